@@ -1,0 +1,136 @@
+"""Velocity profiles (SPEC.md §5.1): mean downward velocity against x in horizontal slabs.
+
+Works on any model's trajectory. Where frames carry velocities (DEM) they are averaged
+directly; otherwise (void, spot) a particle's velocity over a frame interval is its
+displacement divided by the interval, binned at its position at the start of the interval.
+Uncertainties come from splitting the frame intervals into consecutive blocks.
+
+    >>> from siloflow.analysis import VelocityProfile
+    >>> from siloflow.trajectory import open_trajectory
+    >>> vp = VelocityProfile(heights=[20.0, 60.0]).compute(open_trajectory("runs/demo"))  # doctest: +SKIP
+    >>> vp.variance, vp.variance_err                                                      # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+
+from ..trajectory import Frame
+
+
+def _paired(prev: Frame, cur: Frame):
+    """Positions at the start and end of an interval for particles present in both frames."""
+    if prev.ids.shape == cur.ids.shape and np.array_equal(prev.ids, cur.ids):
+        a, b = prev.positions, cur.positions
+    else:
+        _, ia, ib = np.intersect1d(prev.ids, cur.ids, assume_unique=True, return_indices=True)
+        a, b = prev.positions[ia], cur.positions[ib]
+    ok = ~(np.isnan(a).any(axis=1) | np.isnan(b).any(axis=1))
+    return a[ok], b[ok]
+
+
+class VelocityProfile:
+    """Downward velocity profile ``v(x)`` at chosen heights.
+
+    Args:
+        heights: slab centres z in d.
+        thickness: slab thickness in d (particles with ``|z - height| < thickness/2``).
+        bin_width: width of the x bins in d.
+        x_range: ``(lo, hi)`` of the bins; default the trajectory's box.
+        y_range: 3D only: keep particles with ``lo < y < hi`` (a slice); default all.
+        blocks: number of consecutive blocks of intervals used for error bars.
+        start, stop: only use frames with ``start <= time <= stop``.
+
+    After :meth:`compute`: ``x`` (bin centres), ``v_down[height, bin]`` and ``v_down_err`` in
+    d/tau, ``counts`` (samples per bin), and per height the profile's centre ``mean_x``, its
+    ``variance`` (second moment of v about its centre) and ``variance_err``.
+    """
+
+    def __init__(self, heights: Iterable[float], *, thickness: float = 1.0, bin_width: float = 1.0,
+                 x_range: tuple[float, float] | None = None, y_range: tuple[float, float] | None = None,
+                 blocks: int = 10, start: float = -np.inf, stop: float = np.inf):
+        self.heights = np.atleast_1d(np.asarray(heights, dtype=np.float64))
+        if thickness <= 0 or bin_width <= 0:
+            raise ValueError("thickness and bin_width must be positive")
+        self.thickness, self.bin_width, self.x_range, self.y_range = thickness, bin_width, x_range, y_range
+        self.blocks, self.start, self.stop = blocks, start, stop
+
+    def _edges(self, box: np.ndarray) -> np.ndarray:
+        lo, hi = self.x_range if self.x_range is not None else (box[0, 0], box[0, 1])
+        n = max(1, int(round((hi - lo) / self.bin_width)))
+        return np.linspace(lo, hi, n + 1)
+
+    def _accumulate(self, pos: np.ndarray, v_down: np.ndarray):
+        """Sums of v and counts per (height, bin) for one sample of particles."""
+        x, z = pos[:, 0], pos[:, -1]
+        keep = np.ones(len(pos), dtype=bool)
+        if self.y_range is not None and pos.shape[1] == 3:
+            keep &= (pos[:, 1] > self.y_range[0]) & (pos[:, 1] < self.y_range[1])
+        nb = len(self.edges) - 1
+        sums = np.zeros((len(self.heights), nb))
+        counts = np.zeros((len(self.heights), nb))
+        ix = np.searchsorted(self.edges, x, side="right") - 1
+        keep &= (ix >= 0) & (ix < nb)
+        for k, h in enumerate(self.heights):
+            sel = keep & (np.abs(z - h) < 0.5 * self.thickness)
+            sums[k] = np.bincount(ix[sel], weights=v_down[sel], minlength=nb)
+            counts[k] = np.bincount(ix[sel], minlength=nb)
+        return sums, counts
+
+    def compute(self, trajectory, progress: bool = False) -> "VelocityProfile":
+        from ..progress import Progress
+
+        samples = []
+        prev = None
+        total = len(trajectory) if hasattr(trajectory, "__len__") else 0
+        with Progress(total, "velocity profile", unit="frame", enabled=progress and total > 0) as bar:
+            for frame in trajectory:
+                bar.update(1)
+                if not (self.start <= frame.time <= self.stop):
+                    continue
+                if prev is None:
+                    self.edges = self._edges(frame.box)
+                if frame.velocities is not None:
+                    ok = frame.present
+                    samples.append(self._accumulate(frame.positions[ok], -frame.velocities[ok, -1]))
+                elif prev is not None and frame.time > prev.time:
+                    a, b = _paired(prev, frame)
+                    samples.append(self._accumulate(a, -(b[:, -1] - a[:, -1]) / (frame.time - prev.time)))
+                prev = frame
+        if not samples:
+            raise ValueError("velocity profile: the trajectory has no frame interval in the time window")
+        self.x = 0.5 * (self.edges[1:] + self.edges[:-1])
+        sums = np.array([s for s, _ in samples])
+        counts = np.array([c for _, c in samples])
+        self.n_samples = len(samples)
+        self.counts = counts.sum(axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.v_down = np.where(self.counts > 0, sums.sum(axis=0) / self.counts, 0.0)
+        # Block estimates: profile and moments per block of consecutive intervals.
+        nblk = max(1, min(self.blocks, len(samples)))
+        groups = np.array_split(np.arange(len(samples)), nblk)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            block_v = np.array([np.where(counts[g].sum(0) > 0, sums[g].sum(0) / counts[g].sum(0), 0.0)
+                                for g in groups])
+        self.mean_x, self.variance = self._moments(self.v_down)
+        bm, bv = zip(*(self._moments(v) for v in block_v))
+        scale = 1.0 / np.sqrt(nblk) if nblk > 1 else np.nan
+        ddof = 1 if nblk > 1 else 0
+        self.v_down_err = block_v.std(axis=0, ddof=ddof) * scale
+        self.mean_x_err = np.std(np.array(bm), axis=0, ddof=ddof) * scale
+        self.variance_err = np.std(np.array(bv), axis=0, ddof=ddof) * scale
+        return self
+
+    def _moments(self, v: np.ndarray):
+        w = v.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = (v * self.x).sum(axis=1) / w
+            var = (v * (self.x - mean[:, None]) ** 2).sum(axis=1) / w
+        return mean, var
+
+    @property
+    def flux(self) -> np.ndarray:
+        """Downward velocity integrated over x at each height, in d²/tau (2D: area per tau)."""
+        return self.v_down.sum(axis=1) * self.bin_width

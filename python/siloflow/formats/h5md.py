@@ -1,0 +1,171 @@
+"""H5MD 1.1 trajectories: siloflow's native format (DESIGN.md, "Trajectory").
+
+Layout, readable with plain h5py::
+
+    /h5md                              version = [1, 1]; creator, author groups
+    /particles/all/box                 dimension, boundary; edges
+    /particles/all/position/{value,step,time}   value[frame, particle, dim], units of d
+    /particles/all/velocity/{value,step,time}   when the model has velocities
+    /particles/all/id, /species        fixed per particle
+    /observables/discharge/{value,step,time}    cumulative particles out of the orifice
+    /parameters                        attrs: scenario (resolved TOML), d_m, density_kg_m3, ...
+
+The file is flushed after every frame, so a run killed at any moment leaves a readable file with
+every frame written before the kill.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import __version__
+from ..errors import InputError
+from ..trajectory import Frame
+
+_POS = "particles/all/position"
+_VEL = "particles/all/velocity"
+_DIS = "observables/discharge"
+
+
+def _element(group, name: str, shape: tuple[int, ...], dtype) -> None:
+    """A time-dependent H5MD element: value[frame, ...] with step and time, growing by frame."""
+    g = group.create_group(name)
+    g.create_dataset("value", shape=(0, *shape), maxshape=(None, *shape), dtype=dtype,
+                     chunks=(1, *shape) if shape else (1024,))
+    g.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(1024,))
+    g.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(1024,))
+
+
+def _append(g, value, step: int, time: float) -> None:
+    n = g["step"].shape[0]
+    for name, v in (("value", value), ("step", step), ("time", time)):
+        ds = g[name]
+        ds.resize(n + 1, axis=0)
+        ds[n] = v
+
+
+class H5MDWriter:
+    """Write frames of a fixed set of particles to an H5MD file.
+
+    >>> w = H5MDWriter("t.h5", ids=ids, species=bands, box=[[-5, 5], [0, 20]],
+    ...                scenario_text=toml_text, velocities=False)        # doctest: +SKIP
+    >>> w.write(step=0, time=0.0, positions=pos, discharge=0)          # doctest: +SKIP
+    >>> w.close()                                                      # doctest: +SKIP
+    """
+
+    def __init__(self, path, *, ids, species, box, scenario_text: str = "",
+                 parameters: dict | None = None, velocities: bool = False):
+        import h5py
+
+        box = np.asarray(box, dtype=np.float64)
+        self.dimension = box.shape[0]
+        self.n = len(ids)
+        self.file = f = h5py.File(path, "w")
+        h5 = f.create_group("h5md")
+        h5.attrs["version"] = np.array([1, 1], dtype=np.int32)
+        h5.create_group("creator").attrs.update({"name": "siloflow", "version": __version__})
+        h5.create_group("author").attrs["name"] = "siloflow"
+        part = f.create_group("particles/all")
+        b = part.create_group("box")
+        b.attrs["dimension"] = np.int32(self.dimension)
+        b.attrs["boundary"] = np.array([b"none"] * self.dimension)
+        b.create_dataset("edges", data=box[:, 1] - box[:, 0])
+        # H5MD boxes have no origin; keep the container's lower corner beside the edges.
+        b.create_dataset("lower", data=box[:, 0])
+        part.create_dataset("id", data=np.asarray(ids, dtype=np.int64))
+        part.create_dataset("species", data=np.asarray(species, dtype=np.int32))
+        _element(f, _POS, (self.n, self.dimension), np.float64)
+        if velocities:
+            _element(f, _VEL, (self.n, self.dimension), np.float64)
+        _element(f, _DIS, (), np.int64)
+        params = f.create_group("parameters")
+        params.attrs["scenario"] = scenario_text
+        for key, value in (parameters or {}).items():
+            params.attrs[key] = value
+        f.flush()
+
+    def write(self, *, step: int, time: float, positions, discharge: int, velocities=None) -> None:
+        positions = np.asarray(positions, dtype=np.float64)
+        if positions.shape != (self.n, self.dimension):
+            raise ValueError(f"positions have shape {positions.shape}, expected {(self.n, self.dimension)}")
+        _append(self.file[_POS], positions, step, time)
+        if _VEL in self.file:
+            _append(self.file[_VEL], velocities, step, time)
+        _append(self.file[_DIS], int(discharge), step, time)
+        self.file.flush()
+
+    def close(self) -> None:
+        if self.file.id.valid:
+            self.file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class H5MDTrajectory:
+    """Read an H5MD trajectory frame by frame (any writer's, as long as it has position).
+
+    >>> traj = H5MDTrajectory("runs/demo/trajectory.h5")    # doctest: +SKIP
+    >>> len(traj), traj.dimension, traj[0].positions.shape   # doctest: +SKIP
+    """
+
+    def __init__(self, path):
+        import h5py
+
+        self.path = str(path)
+        try:
+            self.file = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise InputError(f"{self.path}: cannot open as HDF5: {exc}") from None
+        f = self.file
+        if _POS not in f:
+            raise InputError(f"{self.path}: not an H5MD trajectory (no /{_POS})")
+        pos = f[_POS]["value"]
+        self.n_frames = min(pos.shape[0], f[_POS]["step"].shape[0], f[_POS]["time"].shape[0])
+        self.dimension = int(pos.shape[2])
+        part = f["particles/all"]
+        n = pos.shape[1]
+        self.ids = part["id"][()] if "id" in part and part["id"].ndim == 1 else np.arange(n)
+        self.species = part["species"][()] if "species" in part and part["species"].ndim == 1 \
+            else np.zeros(n, dtype=np.int32)
+        edges = part["box/edges"][()] if "box/edges" in part else np.full(self.dimension, np.nan)
+        lower = part["box/lower"][()] if "box/lower" in part else np.zeros(self.dimension)
+        self.box = np.stack([lower, lower + edges], axis=1)
+        self.has_velocities = _VEL in f
+        self.times = f[_POS]["time"][: self.n_frames]
+        self.steps = f[_POS]["step"][: self.n_frames]
+
+    @property
+    def scenario_text(self) -> str:
+        return str(self.file["parameters"].attrs.get("scenario", "")) if "parameters" in self.file else ""
+
+    def discharge(self) -> tuple[np.ndarray, np.ndarray]:
+        """Times and cumulative discharge counts."""
+        if _DIS not in self.file:
+            return self.times, np.zeros(self.n_frames, dtype=np.int64)
+        g = self.file[_DIS]
+        n = min(g["value"].shape[0], g["time"].shape[0])
+        return g["time"][:n], g["value"][:n]
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def __getitem__(self, index: int) -> Frame:
+        if index < 0:
+            index += self.n_frames
+        if not 0 <= index < self.n_frames:
+            raise IndexError(f"frame {index} out of range (0..{self.n_frames - 1})")
+        vel = self.file[_VEL]["value"][index] if self.has_velocities else None
+        return Frame(step=int(self.steps[index]), time=float(self.times[index]),
+                     positions=self.file[_POS]["value"][index], ids=self.ids, species=self.species,
+                     box=self.box, velocities=vel)
+
+    def __iter__(self):
+        for i in range(self.n_frames):
+            yield self[i]
+
+    def close(self) -> None:
+        self.file.close()

@@ -1,0 +1,120 @@
+"""The run loop shared by every model: snapshots, trajectory, log, summary and figures.
+
+    >>> from siloflow.scenario import load_scenario
+    >>> from siloflow.run import run
+    >>> summary = run(load_scenario("void-quick"), "runs/quick", force=True)   # doctest: +SKIP
+
+A run directory (DESIGN.md) holds ``trajectory.h5``, ``scenario.toml`` (resolved),
+``summary.json``, ``log.txt`` and the run's figures. Everything that can be checked is checked
+before the directory is created, so invalid input never leaves a half-written output.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import InputError
+from .formats.h5md import H5MDWriter
+from .models import build_model
+from .progress import Progress
+from .scenario import Scenario
+
+RUN_MARKER = "scenario.toml"  # a directory holding this is a siloflow run (safe to replace)
+
+
+def prepare_out_dir(out: Path, force: bool) -> None:
+    """Refuse to mix a new run with old files; with ``force`` replace an old *run* directory."""
+    if out.exists():
+        if not out.is_dir():
+            raise InputError(f"--out {out}: exists and is not a directory")
+        if any(out.iterdir()):
+            if not force:
+                raise InputError(f"--out {out}: directory is not empty (use --force to replace a previous run)")
+            if not (out / RUN_MARKER).exists():
+                raise InputError(f"--out {out}: not a siloflow run directory; refusing to delete it")
+            shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def frame_times(scenario: Scenario) -> np.ndarray:
+    r = scenario.run
+    n = int(np.floor(r.duration / r.snapshot_interval + 1e-9))
+    return np.arange(n + 1) * r.snapshot_interval
+
+
+def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, progress: bool = True,
+        figures: bool = True) -> dict:
+    """Run a scenario into directory ``out`` and return its summary."""
+    out = Path(out)
+    model = build_model(scenario)  # model-level input errors surface before any output exists
+    prepare_out_dir(out, force)
+    toml_text = scenario.to_toml()
+    _write_atomic(out / "scenario.toml", toml_text)
+    times = frame_times(scenario)
+    params = {"d_m": scenario.units.d, "density_kg_m3": scenario.units.density,
+              "tau_s": scenario.tau_seconds, "model": scenario.model}
+
+    wall0 = time.perf_counter()
+    with open(out / "log.txt", "w", encoding="utf-8") as log, \
+            H5MDWriter(out / "trajectory.h5", ids=model.ids, species=model.species, box=model.box,
+                       scenario_text=toml_text, parameters=params,
+                       velocities=model.has_velocities) as traj, \
+            Progress(float(times[-1]), scenario.name, unit="tau", enabled=progress) as bar:
+        log.write(f"# siloflow {__version__} {scenario.model} model, scenario {scenario.name}, "
+                  f"seed {scenario.seed}, {len(model.ids)} particles\n")
+        log.write(f"# {'step':>10} {'time':>10} {'inside':>9} {'discharged':>10} {'wall_s':>9}\n")
+        last = 0.0
+        for t in times:
+            model.advance_to(float(t))
+            traj.write(step=model.step, time=float(t), positions=model.positions(),
+                       velocities=model.velocities(), discharge=model.discharged)
+            wall = time.perf_counter() - wall0
+            log.write(f"  {model.step:>10} {t:>10.4g} {model.n_inside:>9} {model.discharged:>10} {wall:>9.3f}\n")
+            log.flush()
+            bar.update(float(t) - last, out=model.discharged)
+            last = float(t)
+    wall = time.perf_counter() - wall0
+
+    summary = _summary(scenario, model, times, wall)
+    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    if figures:
+        from .figures import run_figures
+        summary["figures"] = run_figures(out)
+        _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _summary(scenario: Scenario, model, times: np.ndarray, wall: float) -> dict:
+    duration = float(times[-1])
+    rate = model.discharged / duration if duration > 0 else 0.0
+    return {
+        "siloflow": __version__,
+        "scenario": scenario.name,
+        "model": scenario.model,
+        "seed": scenario.seed,
+        "particles": int(len(model.ids)),
+        "particles_inside": int(model.n_inside),
+        "discharged": int(model.discharged),
+        "frames": int(len(times)),
+        "duration_tau": duration,
+        "discharge_rate": {"value": rate, "unit": "particles/tau"},
+        "discharge_rate_kg_s": {
+            "value": rate * scenario.particle_mass_kg / scenario.tau_seconds, "unit": "kg/s",
+            "assumes": f"d = {scenario.units.d} m, density = {scenario.units.density} kg/m^3"},
+        "wall_time_s": wall,
+        "particle_steps_per_s": model.work / wall if wall > 0 else None,
+        "model_figures": model.stats(),
+    }

@@ -1,0 +1,314 @@
+"""Scenario files: TOML, validated by pydantic, with SPEC.md's values as defaults.
+
+A scenario names a model and every parameter of a run. Unknown keys are errors, values are
+type-checked strictly (TOML already types them), and cross-key rules (the orifice must fit the
+container, the void model is 2D, ...) are checked after the keys themselves. Every problem is
+reported at once, each naming its dotted key.
+
+    >>> from siloflow.scenario import load_scenario
+    >>> scn = load_scenario("void-silo", overrides=["seed=7", "void.injection_rate=5"])
+    >>> scn.seed, scn.void.injection_rate
+    (7, 5.0)
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .errors import InputError
+
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+Fraction = Annotated[float, Field(gt=0, lt=1)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, populate_by_name=True)
+
+
+class Container(_Section):
+    """Walls at x = ±width/2 (3D: y = ±depth/2), floor at z = 0; the initial fill height."""
+
+    width: Positive = 66.667  # Choi silo, SPEC.md §4
+    depth: Positive = 8.333
+    fill_height: Positive = 264.0
+
+
+class Orifice(_Section):
+    """A slit |x| < width/2 or a circle of diameter `width` centred at x = y = 0; 0 closes it."""
+
+    shape: Literal["slit", "circle"] = "slit"
+    width: NonNegative = 5.333
+
+
+class Run(_Section):
+    """How long, how often to snapshot, and what happens to particles that leave."""
+
+    duration: Positive = 200.0
+    snapshot_interval: Positive = 2.0
+    reinsert: bool = False
+    reinsert_height: Positive | None = None  # default: the fill height
+
+
+class Void(_Section):
+    """Void model, SPEC.md §2: voids per tau (each drains one particle)."""
+
+    injection_rate: Positive = 20.0
+
+
+class Spot(_Section):
+    """Spot model, SPEC.md §3."""
+
+    radius: Positive = 2.5
+    b_s: Positive = 1.5
+    dz: Positive = 0.2
+    w: Positive | None = None  # default: from dphi_over_phi and w_rule
+    dphi_over_phi: Fraction = 0.01
+    w_rule: Literal["phi", "phi2"] = "phi"
+    injection_rate: Positive | None = None  # spots per tau; default from a target discharge
+    discharge: Positive | None = None  # target particles per tau
+    rule: Literal["midpoint", "start"] = "midpoint"
+    relax: bool = False
+
+
+class Dem(_Section):
+    """DEM, SPEC.md §4, in units of m, d and g."""
+
+    contact: Literal["hertz", "hooke"] = "hertz"
+    kn: Positive = 2e5
+    kt: Positive | None = None  # default 2/7 kn
+    gamma_n: NonNegative = 50.0
+    gamma_t: NonNegative | None = None  # default gamma_n (hertz) or 0 (hooke)
+    mu: NonNegative = 0.5
+    mu_wall: NonNegative = 0.5
+    dt: Positive = 1e-4
+    gravity: NonNegative = 1.0
+
+
+class Particles(_Section):
+    """An optional start state instead of the model's own filling."""
+
+    from_: str | None = Field(default=None, alias="from")
+
+
+class Bands(_Section):
+    """Colour bands by initial height, for mixing pictures."""
+
+    count: Annotated[int, Field(ge=1, le=1000)] = 8
+
+
+class Units(_Section):
+    """Physical scale, for conversions only: d in metres, material density in kg/m³."""
+
+    d: Positive = 0.003
+    density: Positive = 2500.0
+
+
+class Scenario(_Section):
+    name: str = "custom"
+    description: str = ""
+    model: Literal["void", "spot", "dem"] = "void"
+    dimension: Literal[2, 3] | None = None  # default: 2 for void, 3 otherwise
+    seed: Annotated[int, Field(ge=0, lt=2**63)] = 1
+    container: Container = Container()
+    orifice: Orifice = Orifice()
+    run: Run = Run()
+    void: Void = Void()
+    spot: Spot = Spot()
+    dem: Dem = Dem()
+    particles: Particles = Particles()
+    bands: Bands = Bands()
+    units: Units = Units()
+
+    # Derived values the models use; the resolved file records them explicitly.
+    def resolved(self) -> "Scenario":
+        s = self.model_copy(deep=True)
+        if s.dimension is None:
+            s.dimension = 2 if s.model == "void" else 3
+        if s.run.reinsert_height is None:
+            s.run.reinsert_height = s.container.fill_height
+        if s.dem.kt is None:
+            s.dem.kt = 2.0 / 7.0 * s.dem.kn
+        if s.dem.gamma_t is None:
+            s.dem.gamma_t = s.dem.gamma_n if s.dem.contact == "hertz" else 0.0
+        return s
+
+    @property
+    def box(self) -> list[list[float]]:
+        """Container bounds ``[[lo, hi], ...]`` per axis, vertical last."""
+        c, dim = self.container, self.dimension or (2 if self.model == "void" else 3)
+        top = max(c.fill_height, self.run.reinsert_height or 0.0)
+        axes = [[-c.width / 2, c.width / 2]]
+        if dim == 3:
+            axes.append([-c.depth / 2, c.depth / 2])
+        return axes + [[0.0, top]]
+
+    @property
+    def tau_seconds(self) -> float:
+        return math.sqrt(self.units.d / 9.81)
+
+    @property
+    def particle_mass_kg(self) -> float:
+        return self.units.density * math.pi * self.units.d**3 / 6.0
+
+    def to_toml(self) -> str:
+        data = self.model_dump(by_alias=True, exclude_none=True)
+        return tomli_w.dumps(data)
+
+
+def _consistency(s: Scenario) -> list[str]:
+    """Rules that tie keys together; each message names the keys."""
+    errors = []
+    dim = s.dimension or (2 if s.model == "void" else 3)
+    if s.model == "void" and dim != 2:
+        errors.append(f"dimension: the void model is 2D only (got {dim})")
+    if s.model == "dem" and dim != 3:
+        errors.append(f"dimension: DEM is 3D only (got {dim})")
+    if s.orifice.width > s.container.width:
+        errors.append(f"orifice.width: {s.orifice.width} is wider than container.width = {s.container.width}")
+    if dim == 3 and s.orifice.shape == "circle" and s.orifice.width > s.container.depth:
+        errors.append(
+            f"orifice.width: a circle of diameter {s.orifice.width} does not fit container.depth = {s.container.depth}")
+    if dim == 2 and s.orifice.shape == "circle":
+        errors.append("orifice.shape: a circular orifice needs dimension = 3; use \"slit\" in 2D")
+    if s.container.width < 1.0:
+        errors.append(f"container.width: {s.container.width} is narrower than one particle diameter")
+    if s.run.snapshot_interval > s.run.duration:
+        errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is longer than run.duration = {s.run.duration}")
+    if s.run.reinsert_height is not None and s.run.reinsert_height < s.container.fill_height and s.model != "void":
+        errors.append(f"run.reinsert_height: {s.run.reinsert_height} is below container.fill_height = {s.container.fill_height}")
+    if s.particles.from_ is not None:
+        p = Path(s.particles.from_)
+        if not p.is_file():
+            errors.append(f"particles.from: {p}: no such file")
+    return errors
+
+
+def _describe(err: dict[str, Any]) -> str:
+    """One pydantic error as 'dotted.key: what is wrong (got value)'."""
+    loc = ".".join("from" if part == "from_" else str(part) for part in err["loc"])
+    kind = err["type"]
+    if kind == "extra_forbidden":
+        return f"{loc}: unknown key"
+    got = err.get("input")
+    msg = err["msg"]
+    if isinstance(got, (dict, list)) or got is None:
+        return f"{loc}: {msg}"
+    return f"{loc}: {msg} (got {got!r})"
+
+
+def _section_keys(loc: str) -> str:
+    """A hint for an unknown key: the keys its table allows."""
+    model: type[BaseModel] = Scenario
+    parts = loc.split(".")[:-1]
+    for part in parts:
+        field = model.model_fields.get(part)
+        if field is None or not isinstance(field.annotation, type) or not issubclass(field.annotation, BaseModel):
+            return ""
+        model = field.annotation
+    names = [f.alias or n for n, f in model.model_fields.items()]
+    return " (allowed: " + ", ".join(names) + ")"
+
+
+def validate(data: dict[str, Any], source: str = "scenario") -> Scenario:
+    """Build a resolved :class:`Scenario` from parsed TOML, or raise InputError listing every problem."""
+    try:
+        scn = Scenario.model_validate(data)
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            line = _describe(err)
+            if err["type"] == "extra_forbidden":
+                line += _section_keys(line.split(":")[0])
+            lines.append(line)
+        raise InputError(_join(source, lines)) from None
+    problems = _consistency(scn)
+    if problems:
+        raise InputError(_join(source, problems))
+    return scn.resolved()
+
+
+def _join(source: str, lines: list[str]) -> str:
+    if len(lines) == 1:
+        return f"{source}: {lines[0]}"
+    return f"{source}: {len(lines)} problems:\n" + "\n".join(f"  {line}" for line in lines)
+
+
+# --- files, built-ins and --set ---------------------------------------------------------
+
+def builtin_dir():
+    return resources.files("siloflow") / "scenarios"
+
+
+def builtin_names() -> list[str]:
+    return sorted(p.name[:-5] for p in builtin_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def read_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: malformed TOML: {exc}") from None
+
+
+def _read_source(name_or_path: str) -> tuple[str, str]:
+    """Text and display name of a scenario given by built-in name or path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists() or "/" in name_or_path:
+        try:
+            return path.read_text(encoding="utf-8"), str(path)
+        except FileNotFoundError:
+            raise InputError(f"{path}: no such scenario file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: cannot read: {exc}") from None
+    builtin = builtin_dir() / f"{name_or_path}.toml"
+    if builtin.is_file():
+        return builtin.read_text(encoding="utf-8"), f"{name_or_path} (built-in)"
+    raise InputError(
+        f"{name_or_path!r} is neither a scenario file nor a built-in scenario "
+        f"(built-ins: {', '.join(builtin_names())})")
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``'spot.radius=2.5'`` -> (['spot', 'radius'], 2.5); the value is read as a TOML value,
+    and as a plain string if it is not one (so ``model=spot`` needs no quotes)."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise InputError(f"--set {text!r}: expected KEY=VALUE, e.g. --set container.width=40")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    parts = key.split(".")
+    if any(not p for p in parts):
+        raise InputError(f"--set {text!r}: {key!r} is not a dotted key")
+    return parts, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    for text in overrides:
+        parts, value = parse_override(text)
+        table = data
+        for depth, part in enumerate(parts[:-1]):
+            table = table.setdefault(part, {})
+            if not isinstance(table, dict):
+                raise InputError(f"--set {text!r}: {'.'.join(parts[:depth + 1])} is a value, not a table")
+        table[parts[-1]] = value
+    return data
+
+
+def load_scenario(name_or_path: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """Read, override and validate a scenario; raises InputError naming the source and keys."""
+    text, source = _read_source(name_or_path)
+    data = apply_overrides(read_toml(text, source), list(overrides))
+    if "name" not in data:
+        data["name"] = Path(name_or_path).stem
+    return validate(data, source)

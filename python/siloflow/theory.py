@@ -1,0 +1,101 @@
+"""Closed forms of SPEC.md that the simulations are tested against.
+
+Void model (§2): void density above an orifice, tracer mean and variance; spot model (§3):
+velocity correlations. Lengths in d. All functions take and return numpy arrays.
+
+    >>> from siloflow import theory
+    >>> round(theory.lattice_b(), 4)
+    0.1443
+    >>> theory.tracer_variance(z=5.0, z0=10.0, b=1.0)
+    5.0
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Touching unit disks on a triangular lattice (SPEC.md §2).
+LATTICE_DX = 0.5
+LATTICE_H = math.sqrt(3.0) / 2.0
+
+
+def lattice_b(dx: float = LATTICE_DX, h: float = LATTICE_H) -> float:
+    """Diffusion length of the void random walk, ``b = d_x² / (2 h)``."""
+    return dx * dx / (2.0 * h)
+
+
+def void_density(x, z, b: float, sources=(0.0,), walls: float | None = None, images: int = 3):
+    """Void density ``eta(x, z)`` per unit x: the normalised Gaussian of variance ``2 b z``
+    (SPEC.md §2), averaged over the orifice's source points, with reflecting side walls at
+    ``±walls`` by the method of images."""
+    x = np.asarray(x, dtype=np.float64)
+    var = 2.0 * b * np.asarray(z, dtype=np.float64)
+    src = np.asarray(sources, dtype=np.float64)
+    if walls is None:
+        centres = src
+    else:
+        period = 4.0 * walls
+        shifts = period * np.arange(-images, images + 1)
+        # Each source s has mirror images s + 4kX and 2X - s + 4kX.
+        centres = np.concatenate([(src[:, None] + shifts).ravel(),
+                                  (2.0 * walls - src[:, None] + shifts).ravel()])
+    g = np.exp(-(x[..., None] - centres) ** 2 / (2.0 * var[..., None])) / np.sqrt(2.0 * np.pi * var[..., None])
+    return g.sum(axis=-1) / len(src)
+
+
+def lattice_orifice_sites(orifice_width: float, dx: float = LATTICE_DX) -> np.ndarray:
+    """x of the bottom-row sites (x = m d_x, m even) that lie over a slit ``|x| < width/2``."""
+    m_max = int(np.floor(orifice_width / 2.0 / dx))
+    m = np.arange(-m_max, m_max + 1)
+    x = m[m % 2 == 0] * dx
+    return x[np.abs(x) < orifice_width / 2.0]
+
+
+def void_velocity(x, z, discharge: float, b: float = None, sources=(0.0,), walls=None,
+                  h: float = LATTICE_H):
+    """Mean downward particle velocity of the void model, ``Q h eta(x, z)`` in d/tau.
+
+    A particle drops by h each time a void passes its site, and voids pass a site at height z
+    and position x at rate Q eta(x, z) per unit-spaced site (sites in a row are 1 d apart).
+    """
+    b = lattice_b() if b is None else b
+    return discharge * h * void_density(x, z, b, sources, walls)
+
+
+def tracer_mean(x0, z0, z):
+    """Mean lateral position at height z of a tracer that started at (x0, z0): ``x0 z / z0``."""
+    return np.asarray(x0) * np.asarray(z) / np.asarray(z0)
+
+
+def tracer_variance(z, z0, b: float):
+    """Lateral variance at height z of a tracer from height z0 that leaves through a point
+    orifice: ``2 b z (1 − z / z0)`` (a Brownian bridge; SPEC.md's corrected form)."""
+    z = np.asarray(z, dtype=np.float64)
+    return 2.0 * b * z * (1.0 - z / z0)
+
+
+def tracer_variance_lattice(z, z0, x0, dx: float = LATTICE_DX, h: float = LATTICE_H):
+    """The same variance exactly on the lattice: the tracer's path is a ±d_x random walk bridge
+    of n0 = z0/h steps ending m0 = x0/d_x away, whose position after n steps has variance
+    ``d_x² n (n0 − n) / (n0 − 1) · (1 − (m0/n0)²)``. Tends to :func:`tracer_variance` as
+    n0 → ∞ with m0/n0 → 0."""
+    n = np.asarray(z, dtype=np.float64) / h
+    n0 = z0 / h
+    m0 = np.asarray(x0, dtype=np.float64) / dx
+    return dx * dx * n * (n0 - n) / (n0 - 1.0) * (1.0 - (m0 / n0) ** 2)
+
+
+def spot_correlation(r, radius: float, dimension: int):
+    """Velocity correlation ``C(r)`` of two particles a distance r apart in a uniform spot flux
+    (SPEC.md §3): the overlap fraction of two spot-sized disks (2D) or spheres (3D)."""
+    r = np.asarray(r, dtype=np.float64)
+    u = np.clip(r / (2.0 * radius), 0.0, 1.0)
+    if dimension == 2:
+        c = 1.0 - (2.0 / np.pi) * np.arcsin(u) - r / (np.pi * radius) * np.sqrt(1.0 - u * u)
+    elif dimension == 3:
+        c = (1.0 + r / (4.0 * radius)) * (1.0 - r / (2.0 * radius)) ** 2
+    else:
+        raise ValueError(f"dimension must be 2 or 3, got {dimension}")
+    return np.where(r < 2.0 * radius, c, 0.0)

@@ -1,0 +1,108 @@
+"""Frames and trajectories: the one in-memory shape every model writes and every analysis reads.
+
+A :class:`Frame` is one snapshot. Positions are in units of d with the vertical axis last
+(``(x, z)`` in 2D, ``(x, y, z)`` in 3D); a particle that has left the container is NaN.
+A *trajectory* is any sequence (or iterable) of frames: an H5MD file, a set of LAMMPS dumps,
+or frames produced on the fly by a model. Analyses consume frames one at a time, so they never
+need the whole trajectory in memory.
+
+    >>> from siloflow.trajectory import open_trajectory
+    >>> traj = open_trajectory("runs/void-silo/trajectory.h5")   # doctest: +SKIP
+    >>> frame = traj[-1]; frame.positions.shape                   # doctest: +SKIP
+    (4800, 2)
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+from dataclasses import dataclass, field
+from typing import Iterator, Protocol, Sequence
+
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass
+class Frame:
+    """One snapshot of the particles.
+
+    Attributes:
+        step: integration step (or event count) of the snapshot.
+        time: time in tau.
+        positions: ``(N, dim)`` float64, units of d; NaN rows for particles not in the container.
+        ids: ``(N,)`` int64 stable particle ids.
+        species: ``(N,)`` int32 colour band (or LAMMPS atom type).
+        velocities: ``(N, dim)`` float64 in d/tau, or None where the model has none.
+        box: ``(dim, 2)`` lower and upper bounds of the container in d.
+        radius: ``(N,)`` radii in d, or None for monodisperse unit-diameter particles.
+    """
+
+    step: int
+    time: float
+    positions: np.ndarray
+    ids: np.ndarray
+    species: np.ndarray
+    box: np.ndarray
+    velocities: np.ndarray | None = None
+    radius: np.ndarray | None = field(default=None)
+
+    @property
+    def dimension(self) -> int:
+        return int(self.positions.shape[1])
+
+    @property
+    def present(self) -> np.ndarray:
+        """Boolean mask of particles that are in the container (not NaN)."""
+        return ~np.isnan(self.positions).any(axis=1)
+
+    def radii(self) -> np.ndarray:
+        """Per-particle radii, 0.5 d where the frame carries none."""
+        if self.radius is not None:
+            return self.radius
+        return np.full(len(self.ids), 0.5)
+
+    def sorted_by_id(self) -> "Frame":
+        """The same frame with rows in increasing id order (LAMMPS dumps come shuffled)."""
+        order = np.argsort(self.ids, kind="stable")
+        if np.all(order == np.arange(len(order))):
+            return self
+        take = lambda a: None if a is None else a[order]  # noqa: E731
+        return Frame(self.step, self.time, self.positions[order], self.ids[order],
+                     self.species[order], self.box, take(self.velocities), take(self.radius))
+
+
+class Trajectory(Protocol):
+    """What an analysis needs of a trajectory: length, indexing and iteration over frames."""
+
+    def __len__(self) -> int: ...
+    def __getitem__(self, index: int) -> Frame: ...
+    def __iter__(self) -> Iterator[Frame]: ...
+
+
+def open_trajectory(path: str | os.PathLike) -> Sequence[Frame]:
+    """Open a trajectory by path: a run directory, an H5MD file, or LAMMPS/LIGGGHTS text dumps.
+
+    A run directory means its ``trajectory.h5``. A path containing ``*`` is a glob of dump files
+    (one or several frames each), read in timestep order. Anything else that is not HDF5 is read
+    as a LAMMPS text dump.
+    """
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        path = os.path.join(path, "trajectory.h5")
+    if any(c in path for c in "*?["):
+        files = sorted(glob.glob(path))
+        if not files:
+            raise InputError(f"{path}: no file matches this pattern")
+        from .formats.lammps import LammpsDump
+        return LammpsDump(files)
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    with open(path, "rb") as fh:
+        magic = fh.read(8)
+    if magic == b"\x89HDF\r\n\x1a\n":
+        from .formats.h5md import H5MDTrajectory
+        return H5MDTrajectory(path)
+    from .formats.lammps import LammpsDump
+    return LammpsDump([path])

@@ -1,0 +1,58 @@
+//! The container shared by every model: side walls, a floor at z = 0 and an orifice in it.
+//!
+//! Lengths are in particle diameters d; the orifice is centred on x = 0 (and y = 0 in 3D).
+
+/// Shape of the hole in the floor.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum OrificeShape {
+    /// `|x| < width/2`, through the whole depth in 3D.
+    Slit,
+    /// `x² + y² < (width/2)²`.
+    Circle,
+}
+
+/// Container walls at `x = ±width/2` (and `y = ±depth/2` in 3D), floor at z = 0.
+#[derive(Clone, Debug)]
+pub struct Container {
+    pub width: f64,
+    pub depth: f64,
+    pub orifice_shape: OrificeShape,
+    /// Slit width or circle diameter; 0 means a closed floor.
+    pub orifice_width: f64,
+}
+
+impl Container {
+    pub fn half_width(&self) -> f64 {
+        0.5 * self.width
+    }
+
+    /// Whether a particle centre at (x, y) lies over the hole, where the floor exerts no force.
+    pub fn over_orifice(&self, x: f64, y: f64) -> bool {
+        let r = 0.5 * self.orifice_width;
+        match self.orifice_shape {
+            OrificeShape::Slit => x.abs() < r,
+            OrificeShape::Circle => x * x + y * y < r * r,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn closed_floor_has_no_hole() {
+        let c = Container { width: 10.0, depth: 4.0, orifice_shape: OrificeShape::Slit, orifice_width: 0.0 };
+        assert!(!c.over_orifice(0.0, 0.0));
+    }
+
+    #[test]
+    fn slit_and_circle() {
+        let mut c = Container { width: 10.0, depth: 4.0, orifice_shape: OrificeShape::Slit, orifice_width: 3.0 };
+        assert!(c.over_orifice(1.4, 1.9));
+        assert!(!c.over_orifice(1.5, 0.0));
+        c.orifice_shape = OrificeShape::Circle;
+        assert!(c.over_orifice(1.0, 1.0));
+        assert!(!c.over_orifice(1.1, 1.1));
+    }
+}

@@ -1,0 +1,11 @@
+//! siloflow's engine: the hot loops of the void, spot and DEM models.
+//!
+//! Pure Rust, testable with `cargo test`; the Python bindings live in `python.rs` behind the
+//! `python` feature, which maturin turns on.
+
+pub mod geometry;
+pub mod rng;
+pub mod void;
+
+#[cfg(feature = "python")]
+mod python;

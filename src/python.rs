@@ -1,0 +1,96 @@
+//! Python bindings (module `siloflow._engine`). Thin: validation and orchestration live in
+//! the Python package; long loops release the GIL.
+
+use numpy::{PyArray1, PyArray2, PyArrayMethods};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+use crate::geometry::{Container, OrificeShape};
+use crate::void::{self, VoidConfig};
+
+fn shape(name: &str) -> PyResult<OrificeShape> {
+    match name {
+        "slit" => Ok(OrificeShape::Slit),
+        "circle" => Ok(OrificeShape::Circle),
+        other => Err(PyValueError::new_err(format!("unknown orifice shape {other:?}"))),
+    }
+}
+
+/// The void lattice (SPEC.md §2). Keyword-only constructor; lengths in d.
+///
+/// >>> lat = VoidLattice(width=40.0, fill_height=30.0, orifice_width=3.0, seed=1)
+/// >>> lat.inject(100)   # voids that found a particle to remove
+/// 100
+#[pyclass(module = "siloflow._engine")]
+struct VoidLattice {
+    inner: void::VoidLattice,
+}
+
+#[pymethods]
+impl VoidLattice {
+    #[new]
+    #[pyo3(signature = (*, width, fill_height, orifice_width, orifice_shape="slit", reinsert=false, seed=1))]
+    fn new(
+        width: f64,
+        fill_height: f64,
+        orifice_width: f64,
+        orifice_shape: &str,
+        reinsert: bool,
+        seed: u64,
+    ) -> PyResult<Self> {
+        let container = Container { width, depth: 0.0, orifice_shape: shape(orifice_shape)?, orifice_width };
+        let cfg = VoidConfig { container, fill_height, reinsert, seed };
+        let inner = void::VoidLattice::new(&cfg).map_err(PyValueError::new_err)?;
+        Ok(VoidLattice { inner })
+    }
+
+    /// Inject `n` voids one after another (GIL released); returns how many drained a particle.
+    fn inject(&mut self, py: Python<'_>, n: u64) -> u64 {
+        let inner = &mut self.inner;
+        py.detach(|| inner.inject(n))
+    }
+
+    /// `(N, 2)` float64 array of `(x, z)` in d; NaN rows for drained particles.
+    fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let n = self.inner.n_particles();
+        PyArray1::from_vec(py, self.inner.positions()).reshape([n, 2])
+    }
+
+    #[getter]
+    fn n_particles(&self) -> usize {
+        self.inner.n_particles()
+    }
+    #[getter]
+    fn n_inside(&self) -> usize {
+        self.inner.n_inside()
+    }
+    /// Voids injected so far, i.e. particles discharged through the orifice.
+    #[getter]
+    fn voids(&self) -> u64 {
+        self.inner.counters.voids
+    }
+    /// Particle moves so far (one per void step).
+    #[getter]
+    fn moves(&self) -> u64 {
+        self.inner.counters.moves
+    }
+    /// Injections that found no particle over the orifice.
+    #[getter]
+    fn starved(&self) -> u64 {
+        self.inner.counters.starved
+    }
+    #[getter]
+    fn orifice_sites(&self) -> usize {
+        self.inner.orifice_sites()
+    }
+}
+
+#[pymodule]
+fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<VoidLattice>()?;
+    m.add("LATTICE_DX", void::DX)?;
+    m.add("LATTICE_H", void::H)?;
+    m.add("LATTICE_B", void::lattice_b())?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

@@ -1,0 +1,84 @@
+//! Seeded random streams. Every stochastic model draws from one of these so that the same
+//! seed gives the same run, bit for bit.
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+
+/// A PCG64 stream with a buffer of single random bits (the void walk needs one per step).
+#[derive(Clone, Debug)]
+pub struct Stream {
+    rng: Pcg64,
+    bits: u64,
+    nbits: u32,
+}
+
+impl Stream {
+    pub fn new(seed: u64) -> Self {
+        Stream { rng: Pcg64::seed_from_u64(seed), bits: 0, nbits: 0 }
+    }
+
+    /// One fair coin flip; 64 flips per generator call.
+    #[inline]
+    pub fn coin(&mut self) -> bool {
+        if self.nbits == 0 {
+            self.bits = self.rng.next_u64();
+            self.nbits = 64;
+        }
+        let b = self.bits & 1 == 1;
+        self.bits >>= 1;
+        self.nbits -= 1;
+        b
+    }
+
+    /// Uniform integer in `0..n` (n > 0), by Lemire's nearly-divisionless method.
+    #[inline]
+    pub fn below(&mut self, n: u64) -> u64 {
+        debug_assert!(n > 0);
+        loop {
+            let m = (self.rng.next_u64() as u128) * (n as u128);
+            let lo = m as u64;
+            if lo >= n.wrapping_neg() % n {
+                return (m >> 64) as u64;
+            }
+        }
+    }
+
+    /// Uniform double in [0, 1) with 53 random bits.
+    #[inline]
+    pub fn uniform(&mut self) -> f64 {
+        (self.rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn same_seed_same_stream() {
+        let (mut a, mut b) = (Stream::new(7), Stream::new(7));
+        for _ in 0..1000 {
+            assert_eq!(a.coin(), b.coin());
+            assert_eq!(a.below(13), b.below(13));
+        }
+    }
+
+    #[test]
+    fn coin_and_below_are_fair() {
+        // 4 sigma bounds on counts from 200k draws.
+        let mut s = Stream::new(3);
+        let n = 200_000;
+        let heads = (0..n).filter(|_| s.coin()).count() as f64;
+        assert!((heads - n as f64 / 2.0).abs() < 4.0 * (n as f64 / 4.0).sqrt());
+        let mut counts = [0usize; 5];
+        for _ in 0..n {
+            counts[s.below(5) as usize] += 1;
+        }
+        let p = 0.2;
+        for c in counts {
+            assert!((c as f64 - n as f64 * p).abs() < 4.0 * (n as f64 * p * (1.0 - p)).sqrt());
+        }
+        let u: f64 = (0..n).map(|_| s.uniform()).sum::<f64>() / n as f64;
+        assert!((u - 0.5).abs() < 4.0 * (1.0f64 / 12.0 / n as f64).sqrt());
+    }
+}
