@@ -16,6 +16,7 @@ import os
 import shutil
 import time
 from pathlib import Path
+from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -25,6 +26,7 @@ from .formats.h5md import H5MDWriter
 from .models import build_model
 from .progress import Progress
 from .scenario import Scenario
+from .trajectory import Frame
 
 RUN_MARKER = "scenario.toml"  # a directory holding this is a siloflow run (safe to replace)
 
@@ -55,6 +57,15 @@ def frame_times(scenario: Scenario) -> np.ndarray:
     return np.arange(n + 1) * r.snapshot_interval
 
 
+def frames(model, times: Iterable[float]) -> Iterator[Frame]:
+    """Advance ``model`` through ``times`` and yield a :class:`Frame` at each: a trajectory in
+    memory, for analyses and tests that need finer snapshots than are worth writing to disk."""
+    for t in times:
+        model.advance_to(float(t))
+        yield Frame(step=model.step, time=float(t), positions=model.positions(), ids=model.ids,
+                    species=model.species, box=model.box, velocities=model.velocities())
+
+
 def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, progress: bool = True,
         figures: bool = True) -> dict:
     """Run a scenario into directory ``out`` and return its summary."""
@@ -77,15 +88,15 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
                   f"seed {scenario.seed}, {len(model.ids)} particles\n")
         log.write(f"# {'step':>10} {'time':>10} {'inside':>9} {'discharged':>10} {'wall_s':>9}\n")
         last = 0.0
-        for t in times:
-            model.advance_to(float(t))
-            traj.write(step=model.step, time=float(t), positions=model.positions(),
-                       velocities=model.velocities(), discharge=model.discharged)
+        for frame in frames(model, times):
+            traj.write(step=frame.step, time=frame.time, positions=frame.positions,
+                       velocities=frame.velocities, discharge=model.discharged)
             wall = time.perf_counter() - wall0
-            log.write(f"  {model.step:>10} {t:>10.4g} {model.n_inside:>9} {model.discharged:>10} {wall:>9.3f}\n")
+            log.write(f"  {frame.step:>10} {frame.time:>10.4g} {model.n_inside:>9} {model.discharged:>10} "
+                      f"{wall:>9.3f}\n")
             log.flush()
-            bar.update(float(t) - last, out=model.discharged)
-            last = float(t)
+            bar.update(frame.time - last, out=model.discharged)
+            last = frame.time
     wall = time.perf_counter() - wall0
 
     summary = _summary(scenario, model, times, wall)

@@ -293,14 +293,28 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return parts, value
 
 
+def _is_value_key(parts: list[str]) -> bool:
+    """Whether a dotted prefix names a plain value (not a table) of the schema."""
+    model: type[BaseModel] = Scenario
+    for part in parts:
+        field = model.model_fields.get("from_" if part == "from" else part)
+        if field is None:
+            return False  # unknown keys are reported by validation, with the allowed ones
+        if not (isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)):
+            return True
+        model = field.annotation
+    return False
+
+
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
     for text in overrides:
         parts, value = parse_override(text)
         table = data
         for depth, part in enumerate(parts[:-1]):
-            table = table.setdefault(part, {})
-            if not isinstance(table, dict):
-                raise InputError(f"--set {text!r}: {'.'.join(parts[:depth + 1])} is a value, not a table")
+            prefix = parts[:depth + 1]
+            if _is_value_key(prefix) or not isinstance(table.setdefault(part, {}), dict):
+                raise InputError(f"--set {text!r}: {'.'.join(prefix)} is a value, not a table")
+            table = table[part]
         table[parts[-1]] = value
     return data
 
@@ -311,4 +325,8 @@ def load_scenario(name_or_path: str, overrides: list[str] | tuple[str, ...] = ()
     data = apply_overrides(read_toml(text, source), list(overrides))
     if "name" not in data:
         data["name"] = Path(name_or_path).stem
+    start = data.get("particles", {}).get("from") if isinstance(data.get("particles"), dict) else None
+    if isinstance(start, str) and not Path(start).is_absolute() and Path(name_or_path).is_file():
+        # Paths inside a scenario file are relative to the file, as in LAMMPS include files.
+        data["particles"]["from"] = str(Path(name_or_path).parent / start)
     return validate(data, source)

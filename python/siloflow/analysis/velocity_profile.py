@@ -18,6 +18,7 @@ from typing import Iterable
 import numpy as np
 
 from ..trajectory import Frame
+from .blocking import Blocks, block_error
 
 
 def _paired(prev: Frame, cur: Frame):
@@ -27,8 +28,8 @@ def _paired(prev: Frame, cur: Frame):
     else:
         _, ia, ib = np.intersect1d(prev.ids, cur.ids, assume_unique=True, return_indices=True)
         a, b = prev.positions[ia], cur.positions[ib]
-    ok = ~(np.isnan(a).any(axis=1) | np.isnan(b).any(axis=1))
-    return a[ok], b[ok]
+    ok = ~(np.isnan(a[:, -1]) | np.isnan(b[:, -1]))  # absent particles are NaN in every axis
+    return (a, b) if ok.all() else (a[ok], b[ok])
 
 
 class VelocityProfile:
@@ -64,25 +65,24 @@ class VelocityProfile:
 
     def _accumulate(self, pos: np.ndarray, v_down: np.ndarray):
         """Sums of v and counts per (height, bin) for one sample of particles."""
-        x, z = pos[:, 0], pos[:, -1]
-        keep = np.ones(len(pos), dtype=bool)
-        if self.y_range is not None and pos.shape[1] == 3:
-            keep &= (pos[:, 1] > self.y_range[0]) & (pos[:, 1] < self.y_range[1])
         nb = len(self.edges) - 1
         sums = np.zeros((len(self.heights), nb))
         counts = np.zeros((len(self.heights), nb))
-        ix = np.searchsorted(self.edges, x, side="right") - 1
-        keep &= (ix >= 0) & (ix < nb)
+        z = pos[:, -1]
         for k, h in enumerate(self.heights):
-            sel = keep & (np.abs(z - h) < 0.5 * self.thickness)
-            sums[k] = np.bincount(ix[sel], weights=v_down[sel], minlength=nb)
-            counts[k] = np.bincount(ix[sel], minlength=nb)
+            sel = np.abs(z - h) < 0.5 * self.thickness
+            if self.y_range is not None and pos.shape[1] == 3:
+                sel &= (pos[:, 1] > self.y_range[0]) & (pos[:, 1] < self.y_range[1])
+            ix = np.floor((pos[sel, 0] - self.edges[0]) / self.bin_width).astype(np.int64)
+            inside = (ix >= 0) & (ix < nb)
+            sums[k] = np.bincount(ix[inside], weights=v_down[sel][inside], minlength=nb)
+            counts[k] = np.bincount(ix[inside], minlength=nb)
         return sums, counts
 
     def compute(self, trajectory, progress: bool = False) -> "VelocityProfile":
         from ..progress import Progress
 
-        samples = []
+        acc = Blocks(self.blocks)
         prev = None
         total = len(trajectory) if hasattr(trajectory, "__len__") else 0
         with Progress(total, "velocity profile", unit="frame", enabled=progress and total > 0) as bar:
@@ -92,35 +92,27 @@ class VelocityProfile:
                     continue
                 if prev is None:
                     self.edges = self._edges(frame.box)
+                    self.bin_width = self.edges[1] - self.edges[0]
                 if frame.velocities is not None:
-                    ok = frame.present
-                    samples.append(self._accumulate(frame.positions[ok], -frame.velocities[ok, -1]))
+                    ok = ~np.isnan(frame.positions[:, -1])
+                    acc.add(*self._accumulate(frame.positions[ok], -frame.velocities[ok, -1]))
                 elif prev is not None and frame.time > prev.time:
                     a, b = _paired(prev, frame)
-                    samples.append(self._accumulate(a, -(b[:, -1] - a[:, -1]) / (frame.time - prev.time)))
+                    acc.add(*self._accumulate(a, -(b[:, -1] - a[:, -1]) / (frame.time - prev.time)))
                 prev = frame
-        if not samples:
+        if acc.n_samples == 0:
             raise ValueError("velocity profile: the trajectory has no frame interval in the time window")
         self.x = 0.5 * (self.edges[1:] + self.edges[:-1])
-        sums = np.array([s for s, _ in samples])
-        counts = np.array([c for _, c in samples])
-        self.n_samples = len(samples)
-        self.counts = counts.sum(axis=0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            self.v_down = np.where(self.counts > 0, sums.sum(axis=0) / self.counts, 0.0)
-        # Block estimates: profile and moments per block of consecutive intervals.
-        nblk = max(1, min(self.blocks, len(samples)))
-        groups = np.array_split(np.arange(len(samples)), nblk)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            block_v = np.array([np.where(counts[g].sum(0) > 0, sums[g].sum(0) / counts[g].sum(0), 0.0)
-                                for g in groups])
+        self.n_samples = acc.n_samples
+        sums, self.counts = acc.total()
+        self.v_down = _ratio(sums, self.counts)
+        block_sums, block_counts = acc.grouped()
+        block_v = _ratio(block_sums, block_counts)
         self.mean_x, self.variance = self._moments(self.v_down)
-        bm, bv = zip(*(self._moments(v) for v in block_v))
-        scale = 1.0 / np.sqrt(nblk) if nblk > 1 else np.nan
-        ddof = 1 if nblk > 1 else 0
-        self.v_down_err = block_v.std(axis=0, ddof=ddof) * scale
-        self.mean_x_err = np.std(np.array(bm), axis=0, ddof=ddof) * scale
-        self.variance_err = np.std(np.array(bv), axis=0, ddof=ddof) * scale
+        bm, bv = map(np.array, zip(*(self._moments(v) for v in block_v)))
+        self.v_down_err = block_error(block_v)
+        self.mean_x_err = block_error(bm)
+        self.variance_err = block_error(bv)
         return self
 
     def _moments(self, v: np.ndarray):
@@ -130,7 +122,8 @@ class VelocityProfile:
             var = (v * (self.x - mean[:, None]) ** 2).sum(axis=1) / w
         return mean, var
 
-    @property
-    def flux(self) -> np.ndarray:
-        """Downward velocity integrated over x at each height, in d²/tau (2D: area per tau)."""
-        return self.v_down.sum(axis=1) * self.bin_width
+
+def _ratio(sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Mean per bin; 0 where a bin saw no particle."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, sums / np.maximum(counts, 1), 0.0)

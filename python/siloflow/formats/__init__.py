@@ -1,0 +1,1 @@
+"""File formats: H5MD (native), LAMMPS text dumps, VTK."""

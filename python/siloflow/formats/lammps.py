@@ -1,0 +1,430 @@
+"""LAMMPS and LIGGGHTS text dumps: the export OVITO, VMD and MDAnalysis read, and an input format.
+
+We write one canonical layout (DESIGN.md, "Trajectory"): no ``ITEM: UNITS`` or ``ITEM: TIME``,
+because MDAnalysis rejects them. We read the variants real runs produce, so users can analyse
+their own simulations: ``ITEM: UNITS``/``ITEM: TIME`` blocks, any boundary flags, triclinic
+boxes, columns in any order, wrapped, unwrapped or scaled coordinates, ``radius`` or
+``diameter``. Dumps list atoms in arbitrary order, so frames come back sorted by id.
+
+    >>> traj = LammpsDump(["dump.0", "dump.1000"], timestep=1e-4)   # doctest: +SKIP
+    >>> traj[-1].positions.shape                                     # doctest: +SKIP
+    (4800, 2)
+"""
+
+from __future__ import annotations
+
+import io
+import mmap
+import operator
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from ..errors import InputError
+from ..trajectory import Frame
+
+# 12 significant digits round-trip to ~1e-12 relative, in files about a quarter smaller than %.17g.
+_FLOAT = "%.12g"
+_COLUMNS = ("id", "type", "x", "y", "z", "vx", "vy", "vz", "radius")
+_ROW = "%d %d " + " ".join([_FLOAT] * 7) + "\n"
+_CHUNK_ROWS = 65536
+# Per axis, the column forms we accept, in order of preference, and whether each is scaled to
+# the box (xs = (x - xlo) / (xhi - xlo)).
+_COORDINATE_FORMS = (("", False), ("u", False), ("s", True), ("su", True))
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def write_dump(frames: Iterable[Frame], path: str | os.PathLike) -> str:
+    """Write frames, concatenated, to one text dump with the canonical header; returns the path.
+
+    Only present (non-NaN) particles are written, as LAMMPS would after deleting lost atoms.
+    2D frames ``(x, z)`` become ``x 0 z`` in a box one d thick, so the vertical axis stays z.
+    """
+    path = os.fspath(path)
+    try:
+        fh = open(path, "w", encoding="ascii")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
+    with fh:
+        for frame in frames:
+            _write_frame(fh, frame)
+    return path
+
+
+def format_rows(table: np.ndarray, row_format: str) -> Iterator[str]:
+    """Text of the rows of a 2D array, one ``%`` operation per chunk of rows.
+
+    Formatting a chunk at once keeps the per-row work in C, unlike ``numpy.savetxt``'s Python
+    loop over rows; chunking bounds the memory the intermediate tuple takes.
+    """
+    for start in range(0, len(table), _CHUNK_ROWS):
+        block = table[start:start + _CHUNK_ROWS]
+        yield (row_format * len(block)) % tuple(block.ravel().tolist())
+
+
+def _write_frame(fh, frame: Frame) -> None:
+    table, box = _atom_table(frame)
+    fh.write(f"ITEM: TIMESTEP\n{int(frame.step)}\nITEM: NUMBER OF ATOMS\n{len(table)}\n"
+             "ITEM: BOX BOUNDS ff ff fm\n")
+    for lo, hi in box:
+        fh.write(f"{_FLOAT % lo} {_FLOAT % hi}\n")
+    fh.write(f"ITEM: ATOMS {' '.join(_COLUMNS)}\n")
+    for text in format_rows(table, _ROW):
+        fh.write(text)
+
+
+def _atom_table(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+    """The present particles as rows of ``_COLUMNS``, and the box as three (lo, hi) rows."""
+    dimension = frame.dimension
+    if dimension not in (2, 3):
+        raise ValueError(f"frame positions must have 2 or 3 columns, not {dimension}")
+    axes = [0, 2] if dimension == 2 else [0, 1, 2]
+    keep = frame.present
+    table = np.zeros((int(keep.sum()), len(_COLUMNS)))
+    table[:, 0] = np.asarray(frame.ids)[keep]
+    table[:, 1] = np.asarray(frame.species)[keep] + 1  # LAMMPS atom types start at 1
+    table[:, [2 + a for a in axes]] = frame.positions[keep]
+    if frame.velocities is not None:
+        table[:, [5 + a for a in axes]] = frame.velocities[keep]
+    table[:, 8] = frame.radii()[keep]
+    box = np.asarray(frame.box, dtype=np.float64)
+    if dimension == 2:
+        box = np.array([box[0], (-0.5, 0.5), box[1]])
+    return table, box
+
+
+# --------------------------------------------------------------------------- reading
+
+
+class LammpsDump(Sequence):
+    """Frames of one or more LAMMPS/LIGGGHTS text dumps, in timestep order, read on access.
+
+    The files are indexed once (byte offset and line of each frame, step, time) so that
+    ``dump[k]`` parses one frame only, and format errors in the frame headers or atom counts
+    surface at construction, before any analysis writes output.
+
+    Args:
+        paths: dump files, each holding one or several frames.
+        timestep: tau per step, for dumps without ``ITEM: TIME``; None means time = step.
+        dimension: 2 returns positions ``(x, z)``, 3 ``(x, y, z)``; None infers 2 when every
+            y of the first frame is exactly 0 (as :func:`write_dump` writes 2D frames).
+    """
+
+    def __init__(self, paths: Sequence[str | os.PathLike] | str | os.PathLike, *,
+                 timestep: float | None = None, dimension: int | None = None):
+        if isinstance(paths, (str, os.PathLike)):
+            paths = [paths]
+        self.paths = [os.fspath(p) for p in paths]
+        if not self.paths:
+            raise InputError("no LAMMPS dump files given")
+        if dimension not in (None, 2, 3):
+            raise ValueError(f"dimension must be 2, 3 or None, not {dimension!r}")
+        self.timestep = timestep
+        entries = [entry for path in self.paths for entry in _index_file(path)]
+        self._entries = sorted(entries, key=lambda e: e.step)  # stable: ties keep file order
+        self._dimension = dimension if dimension is not None else self._infer_dimension()
+
+    @property
+    def dimension(self) -> int:
+        return self._dimension
+
+    @property
+    def n_frames(self) -> int:
+        return len(self._entries)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self._read(entry, self._dimension) for entry in self._entries[index]]
+        try:
+            k = operator.index(index)
+        except TypeError:
+            raise TypeError(f"frame index must be an integer or a slice, "
+                            f"not {type(index).__name__}") from None
+        if not -len(self) <= k < len(self):
+            raise IndexError(f"frame {k} out of range for {len(self)} frames")
+        return self._read(self._entries[k], self._dimension)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for entry in self._entries:
+            yield self._read(entry, self._dimension)
+
+    def __repr__(self) -> str:
+        return (f"LammpsDump({len(self)} frames from {len(self.paths)} files, "
+                f"dimension={self._dimension})")
+
+    def _infer_dimension(self) -> int:
+        for entry in self._entries:
+            frame = self._read(entry, 3)
+            if len(frame.ids):
+                return 2 if bool(np.all(frame.positions[:, 1] == 0.0)) else 3
+        return 3
+
+    def _time(self, entry: _Entry) -> float:
+        if entry.time is not None:
+            return entry.time
+        if self.timestep is not None:
+            return entry.step * self.timestep
+        return float(entry.step)
+
+    def _read(self, entry: _Entry, dimension: int) -> Frame:
+        try:
+            with open(entry.path, "rb") as fh:
+                fh.seek(entry.begin)
+                data = fh.read(entry.end - entry.begin)
+        except OSError as exc:
+            raise InputError(f"{entry.path}: cannot read: {exc.strerror or exc}") from None
+        lines = _Lines(entry.path, data, entry.line)
+        header = _parse_header(lines)
+        table = _parse_atoms(entry.path, data[lines.pos:], lines.line, header)
+        return _to_frame(header, table, dimension, self._time(entry))
+
+
+@dataclass(frozen=True)
+class _Entry:
+    """Where one frame lies: enough to seek to it and to number its lines in errors."""
+
+    path: str
+    begin: int  # byte offset of its first line (ITEM: UNITS, ITEM: TIME or ITEM: TIMESTEP)
+    end: int  # byte offset just past its last atom line
+    line: int  # 1-based line number of its first line
+    step: int
+    time: float | None  # from ITEM: TIME
+
+
+@dataclass
+class _Header:
+    step: int
+    time: float | None
+    n_atoms: int
+    box: np.ndarray  # (3, 2) lo, hi; tilt factors dropped
+    names: list[str]  # the ITEM: ATOMS columns
+    columns: dict[str, int]  # column name -> index (first occurrence)
+
+
+class _Lines:
+    """Reads header lines one at a time, keeping the 1-based number of the next line."""
+
+    def __init__(self, path: str, data, line: int = 1):
+        self.path, self.data, self.pos, self.line = path, data, 0, line
+
+    def error(self, line: int, what: str) -> InputError:
+        return InputError(f"{self.path}:{line}: {what}")
+
+    def next(self, expected: str) -> tuple[int, str]:
+        """The next line's number and stripped text; running out of file is an error."""
+        if self.pos >= len(self.data):
+            raise self.error(self.line, f"file ends where {expected} was expected")
+        newline = self.data.find(b"\n", self.pos)
+        if newline < 0:
+            newline = len(self.data)
+        text = self.data[self.pos:newline].decode("latin-1").strip()
+        self.pos = newline + 1
+        self.line += 1
+        return self.line - 1, text
+
+    def item(self, item: str) -> str:
+        """The next line, which must be ``item`` (possibly followed by arguments)."""
+        number, text = self.next(item)
+        self.expect(number, text, item)
+        return text
+
+    def expect(self, number: int, text: str, item: str) -> None:
+        if text != item and not text.startswith(item + " "):
+            raise self.error(number, f"expected {item!r}, found {text[:60]!r}")
+
+    def number(self, kind: type, what: str):
+        number, text = self.next(what)
+        try:
+            return kind(text)
+        except ValueError:
+            article = "an integer" if kind is int else "a number"
+            raise self.error(number, f"{what} must be {article}, found {text[:60]!r}") from None
+
+
+def _parse_header(lines: _Lines) -> _Header:
+    """Parse from the first line of a frame through its ``ITEM: ATOMS`` line."""
+    time = None
+    number, text = lines.next("ITEM: TIMESTEP")
+    while text in ("ITEM: UNITS", "ITEM: TIME"):  # LAMMPS 'dump_modify units/time yes'
+        if text == "ITEM: TIME":
+            time = lines.number(float, "the time after ITEM: TIME")
+        else:
+            lines.next("the unit style after ITEM: UNITS")
+        number, text = lines.next("ITEM: TIMESTEP")
+    lines.expect(number, text, "ITEM: TIMESTEP")
+    step = lines.number(int, "the step after ITEM: TIMESTEP")
+    lines.item("ITEM: NUMBER OF ATOMS")
+    n_atoms = lines.number(int, "the atom count after ITEM: NUMBER OF ATOMS")
+    if n_atoms < 0:
+        raise lines.error(lines.line - 1, f"negative atom count {n_atoms}")
+    lines.item("ITEM: BOX BOUNDS")
+    box = np.array([_bounds(lines) for _ in range(3)])
+    number = lines.line
+    names = lines.item("ITEM: ATOMS").split()[2:]
+    return _Header(step, time, n_atoms, box, names, _column_map(lines, number, names))
+
+
+def _bounds(lines: _Lines) -> tuple[float, float]:
+    """One box bounds line: ``lo hi``, or ``lo hi tilt`` for triclinic boxes (tilt ignored)."""
+    number, text = lines.next("a box bounds line")
+    parts = text.split()
+    try:
+        if len(parts) < 2:
+            raise ValueError
+        return float(parts[0]), float(parts[1])
+    except ValueError:
+        raise lines.error(number, f"box bounds line must start with two numbers lo hi, "
+                                  f"found {text[:60]!r}") from None
+
+
+def _column_map(lines: _Lines, number: int, names: list[str]) -> dict[str, int]:
+    columns: dict[str, int] = {}
+    for index, name in enumerate(names):
+        columns.setdefault(name, index)
+    for axis in "xyz":
+        forms = [axis + suffix for suffix, _ in _COORDINATE_FORMS]
+        if not any(form in columns for form in forms):
+            raise lines.error(number, f"ITEM: ATOMS has no {axis} coordinate column "
+                                      f"(one of {', '.join(forms)})")
+    return columns
+
+
+def _index_file(path: str) -> list[_Entry]:
+    try:
+        with open(path, "rb") as fh:
+            if os.fstat(fh.fileno()).st_size == 0:
+                raise InputError(f"{path}:1: empty file, expected 'ITEM: TIMESTEP'")
+            with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                return _index_data(path, data)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+
+
+def _index_data(path: str, data) -> list[_Entry]:
+    """Entries of every frame in ``data``, checking headers and atom line counts as we go."""
+    entries = []
+    lines = _Lines(path, data)
+    while lines.pos < len(data):
+        begin, line = lines.pos, lines.line
+        header = _parse_header(lines)
+        end = _skip_atoms(lines, header)
+        entries.append(_Entry(path, begin, end, line, header.step, header.time))
+    return entries
+
+
+def _skip_atoms(lines: _Lines, header: _Header) -> int:
+    """Move past a frame's atom lines without parsing them; returns the offset after them.
+
+    The block ends at the next line starting with ``ITEM:`` (the next frame) or at the end of
+    the file, and must hold exactly the announced number of lines.
+    """
+    data = lines.data
+    start = min(lines.pos, len(data))
+    following = data.find(b"\nITEM:", max(start - 1, 0))
+    end = len(data) if following < 0 else following + 1
+    block = data[start:end]
+    body = block.rstrip()
+    found = body.count(b"\n") + 1 if body else 0
+    if found != header.n_atoms:
+        raise _count_error(lines.path, lines.line, found, header.n_atoms, following < 0)
+    if found:  # a file cut mid-line usually leaves its last line short
+        last = body[body.rfind(b"\n") + 1:].decode("latin-1")
+        _check_row(lines.path, lines.line + found - 1, last, header.names)
+    lines.pos = end
+    lines.line += block.count(b"\n")
+    return end
+
+
+def _count_error(path: str, first_line: int, found: int, n_atoms: int,
+                 at_end: bool) -> InputError:
+    if found > n_atoms:
+        return InputError(f"{path}:{first_line + n_atoms}: more atom lines than the {n_atoms} "
+                          f"given by ITEM: NUMBER OF ATOMS")
+    where = "file ends" if at_end else "next ITEM line comes"
+    return InputError(f"{path}:{first_line + found}: {where} after {found} of the {n_atoms} "
+                      f"atom lines given by ITEM: NUMBER OF ATOMS")
+
+
+def _check_row(path: str, line: int, row: str, names: list[str]) -> None:
+    tokens = row.split()
+    if len(tokens) != len(names):
+        raise InputError(f"{path}:{line}: expected {len(names)} values "
+                         f"(ITEM: ATOMS {' '.join(names)}), found {len(tokens)}")
+    for name, token in zip(names, tokens):
+        try:
+            float(token)
+        except ValueError:
+            raise InputError(f"{path}:{line}: non-numeric value {token[:40]!r} "
+                             f"in column {name}") from None
+
+
+def _parse_atoms(path: str, block: bytes, first_line: int, header: _Header) -> np.ndarray:
+    """The atom lines as an ``(n_atoms, n_columns)`` float array."""
+    text = block.decode("latin-1")
+    table = np.empty((0, len(header.names)))
+    if text.strip():
+        try:
+            table = np.loadtxt(io.StringIO(text), dtype=np.float64, comments=None, ndmin=2)
+        except ValueError:
+            table = None
+    if table is None or table.shape != (header.n_atoms, len(header.names)):
+        raise _diagnose(path, text, first_line, header)
+    return table
+
+
+def _diagnose(path: str, text: str, first_line: int, header: _Header) -> InputError:
+    """Name the first bad atom line; runs only after the fast parse has failed."""
+    rows = text.rstrip().splitlines() if text.strip() else []
+    for offset, row in enumerate(rows):
+        try:
+            _check_row(path, first_line + offset, row, header.names)
+        except InputError as exc:
+            return exc
+    if len(rows) != header.n_atoms:
+        return _count_error(path, first_line, len(rows), header.n_atoms, True)
+    return InputError(f"{path}:{first_line}: cannot parse the atom lines")
+
+
+def _to_frame(header: _Header, table: np.ndarray, dimension: int, time: float) -> Frame:
+    columns = header.columns
+    axes = [0, 2] if dimension == 2 else [0, 1, 2]
+    xyz = np.column_stack([_coordinate(table, columns, axis, header.box[a])
+                           for a, axis in enumerate("xyz")])
+    n = len(table)
+    ids = table[:, columns["id"]].astype(np.int64) if "id" in columns else np.arange(n)
+    species = (table[:, columns["type"]].astype(np.int32) - 1 if "type" in columns
+               else np.zeros(n, dtype=np.int32))
+    velocities = None
+    if all(v in columns for v in ("vx", "vy", "vz")):
+        velocities = table[:, [columns[v] for v in ("vx", "vy", "vz")]][:, axes]
+        # Our writer fills the columns with zeros for models without velocities (void, spot);
+        # a real DEM frame is never exactly at rest, so all-zero means "none".
+        if not velocities.any():
+            velocities = None
+    radius = None
+    if "radius" in columns:
+        radius = table[:, columns["radius"]].copy()
+    elif "diameter" in columns:
+        radius = table[:, columns["diameter"]] / 2
+    frame = Frame(header.step, time, xyz[:, axes], ids.astype(np.int64), species,
+                  header.box[axes].copy(), velocities, radius)
+    return frame.sorted_by_id()
+
+
+def _coordinate(table: np.ndarray, columns: dict[str, int], axis: str,
+                bounds: np.ndarray) -> np.ndarray:
+    """One axis in units of d, from whichever accepted column form the dump has."""
+    for suffix, scaled in _COORDINATE_FORMS:
+        index = columns.get(axis + suffix)
+        if index is not None:
+            values = table[:, index]
+            return bounds[0] + values * (bounds[1] - bounds[0]) if scaled else values
+    raise AssertionError(f"no {axis} column; _column_map should have refused this header")

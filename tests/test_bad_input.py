@@ -1,0 +1,68 @@
+"""Golden "bad input -> expected message" cases (lumol style).
+
+Each ``tests/bad_input/NAME.toml`` is run as ``siloflow run NAME.toml --out OUT`` plus the
+arguments in ``NAME.args`` (one per line) if present; the command must exit 2, print exactly
+``NAME.err`` on stderr (no traceback), and leave no output directory behind.
+Regenerate after an intended message change with ``UPDATE_GOLDEN=1 pytest tests/test_bad_input.py``
+and review the diff.
+"""
+
+import os
+from pathlib import Path
+
+import pytest
+
+from siloflow.cli import main
+
+CASES = Path(__file__).parent / "bad_input"
+
+
+def _cases():
+    return sorted(p.stem for p in CASES.glob("*.toml"))
+
+
+@pytest.mark.parametrize("name", _cases())
+def test_bad_input(name, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(CASES)
+    args_file = CASES / f"{name}.args"
+    extra = args_file.read_text().split("\n") if args_file.exists() else []
+    out = tmp_path / "out"
+    rc = main(["run", f"{name}.toml", "--out", str(out), "--quiet", *[a for a in extra if a]])
+    err = capsys.readouterr().err
+    golden = CASES / f"{name}.err"
+    if os.environ.get("UPDATE_GOLDEN"):
+        golden.write_text(err)
+    assert rc == 2
+    assert "Traceback" not in err
+    assert err == golden.read_text()
+    assert not out.exists()
+
+
+def test_missing_scenario_file(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", str(tmp_path / "nope.toml"), "--out", str(out)]) == 2
+    assert capsys.readouterr().err == f"siloflow: error: {tmp_path / 'nope.toml'}: no such scenario file\n"
+    assert not out.exists()
+
+
+def test_unknown_builtin_lists_the_builtins(capsys):
+    assert main(["run", "no-such-silo"]) == 2
+    err = capsys.readouterr().err
+    assert "'no-such-silo' is neither a scenario file nor a built-in scenario" in err
+    assert "void-silo" in err
+
+
+def test_unreadable_scenario(tmp_path, capsys):
+    bad = tmp_path / "binary.toml"
+    bad.write_bytes(b"\xff\xfe\x00")
+    assert main(["run", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert f"{bad}: cannot read:" in capsys.readouterr().err
+
+
+def test_out_dir_that_is_not_a_run_is_never_deleted(tmp_path, capsys):
+    keep = tmp_path / "precious"
+    keep.mkdir()
+    (keep / "data.txt").write_text("mine")
+    assert main(["run", "void-quick", "--out", str(keep), "--force", "--quiet"]) == 2
+    assert "not a siloflow run directory; refusing to delete it" in capsys.readouterr().err
+    assert (keep / "data.txt").read_text() == "mine"

@@ -1,0 +1,323 @@
+"""LAMMPS text dumps: our canonical writer round-trips, and the reader accepts real variants."""
+
+import re
+import textwrap
+
+import numpy as np
+import pytest
+
+from siloflow.errors import InputError
+from siloflow.formats.lammps import LammpsDump, write_dump
+from siloflow.trajectory import Frame, open_trajectory
+
+
+def make_frame(dimension, n=50, step=0, velocities=True, lost=(), seed=0):
+    """A frame with shuffled ids (as dumps have them), polydisperse radii and optional NaNs."""
+    rng = np.random.default_rng(seed)
+    positions = rng.uniform(0, 10, (n, dimension))
+    positions[list(lost)] = np.nan
+    box = np.tile([0.0, 10.0], (dimension, 1))
+    return Frame(step=step, time=step * 0.01, positions=positions,
+                 ids=rng.permutation(n).astype(np.int64) + 1,
+                 species=rng.integers(0, 4, n).astype(np.int32), box=box,
+                 velocities=rng.normal(size=(n, dimension)) if velocities else None,
+                 radius=rng.uniform(0.4, 0.6, n))
+
+
+def expected(frame):
+    """What reading back should give: present particles only, sorted by id."""
+    keep = frame.present
+    take = lambda a: None if a is None else a[keep]  # noqa: E731
+    return Frame(frame.step, frame.time, frame.positions[keep], frame.ids[keep],
+                 frame.species[keep], frame.box, take(frame.velocities),
+                 take(frame.radius)).sorted_by_id()
+
+
+def assert_same(got, want):
+    assert got.step == want.step
+    np.testing.assert_array_equal(got.ids, want.ids)
+    np.testing.assert_array_equal(got.species, want.species)
+    np.testing.assert_allclose(got.positions, want.positions, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got.radius, want.radius, rtol=1e-9)
+    np.testing.assert_allclose(got.box, want.box)
+    if want.velocities is None:
+        assert got.velocities is None  # written as zeros, read back as "no velocities"
+    else:
+        np.testing.assert_allclose(got.velocities, want.velocities, rtol=1e-9, atol=1e-12)
+
+
+def write_text(tmp_path, text, name="dump.txt"):
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text).lstrip("\n"))
+    return str(path)
+
+
+@pytest.mark.parametrize("dimension", [2, 3])
+@pytest.mark.parametrize("velocities", [True, False])
+def test_round_trip(tmp_path, dimension, velocities):
+    frames = [make_frame(dimension, step=100 * k, velocities=velocities, lost=[3, 7][:k], seed=k)
+              for k in range(3)]
+    path = write_dump(frames, tmp_path / "run.dump")
+    dump = LammpsDump([path], timestep=0.01)
+    assert dump.dimension == dimension and dump.n_frames == len(dump) == 3
+    for got, frame in zip(dump, frames):
+        assert_same(got, expected(frame))
+        assert got.time == pytest.approx(frame.time)
+    assert_same(dump[-1], expected(frames[-1]))
+    assert [f.step for f in dump[1:]] == [100, 200]
+
+
+def test_nan_particles_dropped_and_ids_sorted(tmp_path):
+    frame = make_frame(3, n=10, lost=[0, 4, 9])
+    path = write_dump([frame], tmp_path / "d")
+    with open(path) as fh:
+        assert "ITEM: NUMBER OF ATOMS\n7\n" in fh.read()
+    got = LammpsDump([path])[0]
+    assert list(got.ids) == sorted(frame.ids[frame.present])
+    assert not np.isnan(got.positions).any()
+
+
+def test_canonical_header(tmp_path):
+    path = write_dump([make_frame(2, n=2, step=7)], tmp_path / "d")
+    lines = open(path).read().splitlines()
+    assert lines[:5] == ["ITEM: TIMESTEP", "7", "ITEM: NUMBER OF ATOMS", "2",
+                         "ITEM: BOX BOUNDS ff ff fm"]
+    assert lines[6] == "-0.5 0.5"
+    assert lines[8] == "ITEM: ATOMS id type x y z vx vy vz radius"
+    assert "UNITS" not in "".join(lines) and "ITEM: TIME\n" not in "".join(lines)
+
+
+def test_dimension_and_time_options(tmp_path):
+    path = write_dump([make_frame(2, step=40)], tmp_path / "d")
+    assert LammpsDump(path).dimension == 2
+    assert LammpsDump(path)[0].time == 40.0  # no TIME and no timestep: time = step
+    as_3d = LammpsDump([path], dimension=3)
+    assert as_3d[0].positions.shape[1] == 3 and np.all(as_3d[0].positions[:, 1] == 0)
+
+
+def test_empty_frame_then_inference_from_next(tmp_path):
+    frames = [make_frame(2, n=3, lost=range(3)), make_frame(2, n=3, step=1)]
+    dump = LammpsDump(write_dump(frames, tmp_path / "d"))
+    assert dump.dimension == 2
+    assert dump[0].positions.shape == (0, 2) and len(dump[1].ids) == 3
+
+
+def test_atom_sets_differ_between_frames(tmp_path):
+    text = """
+        ITEM: TIMESTEP
+        0
+        ITEM: NUMBER OF ATOMS
+        3
+        ITEM: BOX BOUNDS pp pp pp
+        0 1
+        0 1
+        0 1
+        ITEM: ATOMS id type x y z
+        3 1 0.3 0.1 0.3
+        1 2 0.1 0.1 0.1
+        2 1 0.2 0.1 0.2
+        ITEM: TIMESTEP
+        10
+        ITEM: NUMBER OF ATOMS
+        2
+        ITEM: BOX BOUNDS pp pp pp
+        0 1
+        0 1
+        0 1
+        ITEM: ATOMS id type x y z
+        3 1 0.3 0.1 0.3
+        1 2 0.1 0.1 0.1
+        """
+    dump = LammpsDump([write_text(tmp_path, text)])
+    assert dump.dimension == 3
+    assert list(dump[0].ids) == [1, 2, 3] and list(dump[1].ids) == [1, 3]
+    assert list(dump[0].species) == [1, 0, 0]
+    assert dump[0].velocities is None and dump[0].radius is None
+
+
+def test_scaled_coordinates_columns_in_any_order(tmp_path):
+    text = """
+        ITEM: TIMESTEP
+        5
+        ITEM: NUMBER OF ATOMS
+        2
+        ITEM: BOX BOUNDS pp pp fm
+        0 10
+        -2 2
+        -5 15
+        ITEM: ATOMS zs type xs id ys
+        0.5 1 0.25 2 0.5
+        0 1 1 1 0.75
+        """
+    frame = LammpsDump([write_text(tmp_path, text)])[0]
+    assert frame.dimension == 3
+    np.testing.assert_allclose(frame.positions, [[10, 1, -5], [2.5, 0, 5]])
+    np.testing.assert_allclose(frame.box, [[0, 10], [-2, 2], [-5, 15]])
+
+
+@pytest.mark.parametrize("suffix", ["u", "su"])
+def test_unwrapped_coordinates(tmp_path, suffix):
+    scale = 10.0 if suffix == "su" else 1.0
+    text = f"""
+        ITEM: TIMESTEP
+        0
+        ITEM: NUMBER OF ATOMS
+        1
+        ITEM: BOX BOUNDS pp pp pp
+        0 10
+        0 10
+        0 10
+        ITEM: ATOMS id x{suffix} y{suffix} z{suffix}
+        1 {12 / scale} {3 / scale} {-4 / scale}
+        """
+    frame = LammpsDump([write_text(tmp_path, text)])[0]
+    np.testing.assert_allclose(frame.positions, [[12, 3, -4]])
+
+
+def test_units_and_time_blocks(tmp_path):
+    text = """
+        ITEM: UNITS
+        lj
+        ITEM: TIME
+        0.25
+        ITEM: TIMESTEP
+        50
+        ITEM: NUMBER OF ATOMS
+        1
+        ITEM: BOX BOUNDS ff ff ff
+        0 1
+        0 1
+        0 1
+        ITEM: ATOMS id type x y z
+        1 1 0.5 0.5 0.5
+        ITEM: TIME
+        0.5
+        ITEM: TIMESTEP
+        100
+        ITEM: NUMBER OF ATOMS
+        1
+        ITEM: BOX BOUNDS ff ff ff
+        0 1
+        0 1
+        0 1
+        ITEM: ATOMS id type x y z
+        1 1 0.5 0.4 0.5
+        """
+    dump = LammpsDump([write_text(tmp_path, text)], timestep=99.0)  # TIME wins over timestep
+    assert [(f.step, f.time) for f in dump] == [(50, 0.25), (100, 0.5)]
+    np.testing.assert_allclose(dump[1].positions, [[0.5, 0.4, 0.5]])
+
+
+def test_diameter_no_id_no_type_triclinic(tmp_path):
+    text = """
+        ITEM: TIMESTEP
+        0
+        ITEM: NUMBER OF ATOMS
+        2
+        ITEM: BOX BOUNDS xy xz yz pp pp ff
+        -1 11 0.5
+        0 10 0
+        0 20 0.25
+        ITEM: ATOMS x y z diameter vx vy vz
+        1 2 3 1.2 0.1 0.2 0.3
+        4 5 6 0.8 0.4 0.5 0.6
+        """
+    frame = LammpsDump([write_text(tmp_path, text)])[0]
+    np.testing.assert_allclose(frame.box, [[-1, 11], [0, 10], [0, 20]])
+    np.testing.assert_array_equal(frame.ids, [0, 1])  # row order
+    np.testing.assert_array_equal(frame.species, [0, 0])
+    np.testing.assert_allclose(frame.radius, [0.6, 0.4])
+    np.testing.assert_allclose(frame.velocities, [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]])
+
+
+def test_multi_file_glob_orders_by_timestep(tmp_path):
+    for step in (1000, 20, 300):  # lexical order of the names is not timestep order
+        write_dump([make_frame(2, n=5, step=step)], tmp_path / f"dump.{step}")
+    write_dump([make_frame(2, n=5, step=s) for s in (5, 500)], tmp_path / "dump.pair")
+    dump = open_trajectory(str(tmp_path / "dump.*"))
+    assert isinstance(dump, LammpsDump)
+    assert [f.step for f in dump] == [5, 20, 300, 500, 1000]
+    assert dump[-2].step == 500 and len(dump) == 5
+
+
+def test_index_errors(tmp_path):
+    dump = LammpsDump(write_dump([make_frame(3, n=2)], tmp_path / "d"))
+    with pytest.raises(IndexError):
+        dump[1]
+    with pytest.raises(TypeError):
+        dump["0"]
+    assert dump[np.int64(-1)].step == 0
+
+
+# --------------------------------------------------------------------------- malformed files
+
+GOOD = """\
+ITEM: TIMESTEP
+0
+ITEM: NUMBER OF ATOMS
+2
+ITEM: BOX BOUNDS ff ff fm
+0 1
+0 1
+0 1
+ITEM: ATOMS id type x y z
+1 1 0.1 0.2 0.3
+2 1 0.4 0.5 0.6
+"""
+
+
+def raises_at(tmp_path, text, line, *words, **options):
+    """Reading ``text`` fails with ``path:line:`` and a message mentioning ``words``."""
+    path = tmp_path / "bad.dump"
+    path.write_text(text)
+    with pytest.raises(InputError) as info:
+        list(LammpsDump([str(path)], **options))
+    message = str(info.value)
+    assert message.startswith(f"{path}:{line}: "), message
+    for word in words:
+        assert word in message, message
+    return message
+
+
+def test_bad_atom_count(tmp_path):
+    raises_at(tmp_path, GOOD.replace("ATOMS\n2", "ATOMS\n3"), 12, "2 of the 3 atom lines")
+    raises_at(tmp_path, GOOD.replace("ATOMS\n2", "ATOMS\n1"), 11, "more atom lines", "1")
+    raises_at(tmp_path, GOOD.replace("ATOMS\n2", "ATOMS\n3") + GOOD, 12, "next ITEM",
+              "2 of the 3")
+    raises_at(tmp_path, GOOD.replace("ATOMS\n2", "ATOMS\ntwo"), 4, "atom count", "'two'")
+
+
+def test_non_numeric_value(tmp_path):
+    raises_at(tmp_path, GOOD.replace("0.5 0.6", "abc 0.6"), 11, "non-numeric", "'abc'",
+              "column y")  # last atom line: caught while indexing
+    for dimension in (None, 3):  # read at construction (inference) or on access
+        raises_at(tmp_path, GOOD.replace("0.2 0.3", "0.2 abc"), 10, "non-numeric", "'abc'",
+                  "column z", dimension=dimension)
+    raises_at(tmp_path, GOOD.replace("0.2 0.3", "0.2"), 10, "expected 5 values", "found 4")
+    raises_at(tmp_path, GOOD.replace("0\nITEM: NUMBER", "0.5\nITEM: NUMBER"), 2,
+              "step", "integer")
+    raises_at(tmp_path, GOOD.replace("0 1\n0 1\n0 1", "0 1\n0 x\n0 1"), 7, "box bounds")
+
+
+def test_missing_column_or_item(tmp_path):
+    raises_at(tmp_path, GOOD.replace("x y z", "x y"), 9, "no z coordinate column")
+    raises_at(tmp_path, GOOD.replace("ITEM: NUMBER OF ATOMS", "ITEM: NATOMS"), 3,
+              "expected 'ITEM: NUMBER OF ATOMS'", "NATOMS")
+    raises_at(tmp_path, "garbage\n" + GOOD, 1, "expected 'ITEM: TIMESTEP'")
+    raises_at(tmp_path, "", 1, "empty file")
+
+
+def test_truncated_file(tmp_path):
+    raises_at(tmp_path, GOOD[:GOOD.index("2 1 0.4")], 11, "file ends after 1 of the 2")
+    raises_at(tmp_path, GOOD[:GOOD.index("2 1 0.4") + 9], 11, "expected 5 values", "found 4")
+    raises_at(tmp_path, GOOD[:GOOD.index("0 1\n0 1")], 6, "file ends", "box bounds")
+    raises_at(tmp_path, GOOD + GOOD[:GOOD.index("2\nITEM: BOX")], 15, "file ends",
+              "atom count")
+
+
+def test_unreadable_file(tmp_path):
+    missing = tmp_path / "nope.dump"
+    with pytest.raises(InputError, match=f"^{re.escape(str(missing))}: cannot read: "):
+        LammpsDump([str(missing)])
+    with pytest.raises(InputError, match="cannot read"):
+        LammpsDump([str(tmp_path)])  # a directory

@@ -1,0 +1,97 @@
+"""VTK export: well-formed XML ParaView can load, one point per present particle, time in the pvd."""
+
+import os
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from siloflow.errors import InputError
+from siloflow.formats.vtk import read_vtp, write_vtk
+from siloflow.trajectory import Frame
+
+
+def make_frame(dimension, n=30, step=0, velocities=True, lost=(), seed=0):
+    rng = np.random.default_rng(seed)
+    positions = rng.uniform(0, 10, (n, dimension))
+    positions[list(lost)] = np.nan
+    return Frame(step=step, time=0.125 * step, positions=positions,
+                 ids=rng.permutation(n).astype(np.int64),
+                 species=rng.integers(0, 3, n).astype(np.int32),
+                 box=np.tile([0.0, 10.0], (dimension, 1)),
+                 velocities=rng.normal(size=(n, dimension)) if velocities else None)
+
+
+def padded(values):
+    if values.shape[1] == 3:
+        return values
+    return np.column_stack([values[:, 0], np.zeros(len(values)), values[:, 1]])
+
+
+@pytest.mark.parametrize("dimension", [2, 3])
+def test_round_trip(tmp_path, dimension):
+    frames = [make_frame(dimension, step=k, velocities=k != 1, lost=range(k), seed=k)
+              for k in range(3)]
+    pvd = write_vtk(frames, tmp_path / "vtk")
+    assert pvd == os.path.join(tmp_path / "vtk", "frame.pvd")
+    for k, frame in enumerate(frames):
+        data = read_vtp(tmp_path / "vtk" / f"frame_{k:05d}.vtp")
+        keep = frame.present
+        np.testing.assert_allclose(data["positions"], padded(frame.positions[keep]), rtol=1e-9)
+        np.testing.assert_array_equal(data["id"], frame.ids[keep])
+        np.testing.assert_array_equal(data["species"], frame.species[keep])
+        np.testing.assert_allclose(data["radius"], 0.5)
+        assert data["time"] == frame.time
+        if frame.velocities is None:
+            assert "velocity" not in data
+        else:
+            np.testing.assert_allclose(data["velocity"], padded(frame.velocities[keep]),
+                                       rtol=1e-9)
+
+
+def test_vtp_is_polydata_with_one_vertex_per_present_particle(tmp_path):
+    frame = make_frame(3, n=12, lost=[2, 5])
+    write_vtk([frame], tmp_path, name="silo")
+    root = ET.parse(tmp_path / "silo_00000.vtp").getroot()
+    assert root.tag == "VTKFile" and root.get("type") == "PolyData"
+    piece = root.find("PolyData/Piece")
+    assert piece.get("NumberOfPoints") == piece.get("NumberOfVerts") == "10"
+    connectivity = piece.find("Verts/DataArray[@Name='connectivity']").text.split()
+    offsets = piece.find("Verts/DataArray[@Name='offsets']").text.split()
+    assert connectivity == [str(i) for i in range(10)]
+    assert offsets == [str(i) for i in range(1, 11)]
+    names = {a.get("Name"): a for a in piece.findall("PointData/DataArray")}
+    assert {n: a.get("type") for n, a in names.items()} == {
+        "id": "Int64", "species": "Int32", "radius": "Float64", "velocity": "Float64"}
+    assert names["velocity"].get("NumberOfComponents") == "3"
+    assert all(a.get("format") == "ascii" for a in root.iter("DataArray"))
+
+
+def test_pvd_lists_every_frame_with_its_time(tmp_path):
+    frames = [make_frame(2, n=4, step=s) for s in (0, 3, 8)]
+    pvd = write_vtk(iter(frames), tmp_path)  # any iterable, consumed once
+    root = ET.parse(pvd).getroot()
+    assert root.get("type") == "Collection"
+    datasets = root.findall("Collection/DataSet")
+    assert [d.get("file") for d in datasets] == [f"frame_{k:05d}.vtp" for k in range(3)]
+    assert [float(d.get("timestep")) for d in datasets] == [0.0, 0.375, 1.0]
+    assert all(os.path.exists(tmp_path / d.get("file")) for d in datasets)
+
+
+def test_empty_frame(tmp_path):
+    frame = make_frame(2, n=3, lost=range(3))
+    write_vtk([frame], tmp_path)
+    data = read_vtp(tmp_path / "frame_00000.vtp")
+    assert data["positions"].shape == (0, 3) and len(data["id"]) == 0
+
+
+def test_read_vtp_errors(tmp_path):
+    bad = tmp_path / "bad.vtp"
+    bad.write_text('<?xml version="1.0"?>\n<VTKFile type="PolyData">\n<PolyData>\n')
+    with pytest.raises(InputError, match=r"bad\.vtp:\d+: malformed XML"):
+        read_vtp(bad)
+    bad.write_text('<VTKFile type="ImageData"/>')
+    with pytest.raises(InputError, match="not a VTK PolyData"):
+        read_vtp(bad)
+    with pytest.raises(InputError, match="cannot read"):
+        read_vtp(tmp_path / "missing.vtp")
