@@ -26,7 +26,7 @@ def lattice_b(dx: float = LATTICE_DX, h: float = LATTICE_H) -> float:
     return dx * dx / (2.0 * h)
 
 
-def void_density(x, z, b: float, sources=(0.0,), walls: float | None = None, images: int = 3):
+def void_density(x, z, b: float, sources=(0.0,), walls: float | None = None):
     """Void density ``eta(x, z)`` per unit x: the normalised Gaussian of variance ``2 b z``
     (SPEC.md §2), averaged over the orifice's source points, with reflecting side walls at
     ``±walls`` by the method of images."""
@@ -37,6 +37,7 @@ def void_density(x, z, b: float, sources=(0.0,), walls: float | None = None, ima
         centres = src
     else:
         period = 4.0 * walls
+        images = int(np.ceil(6.0 * np.sqrt(var.max()) / period)) + 1  # enough to reach 6 sigma
         shifts = period * np.arange(-images, images + 1)
         # Each source s has mirror images s + 4kX and 2X - s + 4kX.
         centres = np.concatenate([(src[:, None] + shifts).ravel(),

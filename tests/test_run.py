@@ -1,0 +1,168 @@
+"""Run directories, the H5MD layout, determinism, kill-safety and export (DESIGN.md contracts)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+
+import h5py
+import numpy as np
+import pytest
+
+from siloflow.cli import main
+from siloflow.formats.h5md import H5MDTrajectory
+from siloflow.formats.lammps import LammpsDump
+from siloflow.formats.vtk import read_vtp
+from siloflow.scenario import load_scenario, validate
+
+
+def run_cli(*args):
+    return main(["run", *args, "--quiet"])
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "quick"
+    assert run_cli("void-quick", "--out", str(out)) == 0
+    return out
+
+
+def test_run_directory_contents(quick_run):
+    names = {p.name for p in quick_run.iterdir()}
+    assert {"trajectory.h5", "scenario.toml", "summary.json", "log.txt", "mixing.png",
+            "velocity_profile.png"} <= names
+    summary = json.loads((quick_run / "summary.json").read_text())
+    assert summary["discharge_rate"] == {"value": 10.0, "unit": "particles/tau"}
+    assert summary["frames"] == 21 and summary["model"] == "void"
+    log = (quick_run / "log.txt").read_text().splitlines()
+    assert log[0].startswith("# siloflow") and len([l for l in log if not l.startswith("#")]) == 21
+
+
+def test_h5md_layout_with_plain_h5py(quick_run):
+    with h5py.File(quick_run / "trajectory.h5", "r") as f:
+        assert list(f["h5md"].attrs["version"]) == [1, 1]
+        assert f["h5md/creator"].attrs["name"] == "siloflow"
+        box = f["particles/all/box"]
+        assert box.attrs["dimension"] == 2 and list(box.attrs["boundary"]) == [b"none", b"none"]
+        np.testing.assert_allclose(box["edges"][()], [30.0, 40.0])
+        pos = f["particles/all/position"]
+        n = f["particles/all/id"].shape[0]
+        assert pos["value"].shape == (21, n, 2) and pos["value"].dtype == np.float64
+        np.testing.assert_allclose(pos["time"][()], np.arange(21.0))
+        assert pos["step"][-1] == 200
+        assert "velocity" not in f["particles/all"]  # the void model has none
+        assert f["particles/all/species"].shape == (n,)
+        assert list(f["observables/discharge/value"][[0, -1]]) == [0, 200]
+        scn = tomllib.loads(f["parameters"].attrs["scenario"])
+        assert scn["model"] == "void" and scn["void"]["injection_rate"] == 10.0
+        assert f["parameters"].attrs["d_m"] == 0.003
+        # Drained particles are NaN.
+        last = pos["value"][-1]
+        assert np.isnan(last[:, 0]).sum() == 200
+
+
+def test_resolved_scenario_reloads_identically(quick_run):
+    text = (quick_run / "scenario.toml").read_text()
+    scn = validate(tomllib.loads(text), "scenario.toml")
+    assert scn.to_toml() == text
+    assert scn == load_scenario("void-quick")
+    assert scn.dimension == 2 and scn.dem.kt == pytest.approx(2e5 * 2 / 7)
+
+
+def test_same_seed_bit_identical_other_seed_differs(tmp_path):
+    for name, seed in (("a", 5), ("b", 5), ("c", 6)):
+        assert run_cli("void-quick", "--out", str(tmp_path / name), "--set", f"seed={seed}", "--no-figures") == 0
+    read = lambda n: H5MDTrajectory(tmp_path / n / "trajectory.h5").file["particles/all/position/value"][()]  # noqa: E731
+    a, b, c = read("a"), read("b"), read("c")
+    assert a.tobytes() == b.tobytes()
+    assert a.tobytes() != c.tobytes()
+
+
+def test_overrides_reach_the_run(tmp_path):
+    out = tmp_path / "o"
+    assert run_cli("void-quick", "--out", str(out), "--set", "void.injection_rate=4",
+                   "--set", "run.duration=5", "--no-figures") == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["discharged"] == 20 and summary["frames"] == 6
+
+
+def test_existing_run_needs_force(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert run_cli("void-quick", "--out", str(out), "--no-figures") == 0
+    assert run_cli("void-quick", "--out", str(out), "--no-figures") == 2
+    assert "use --force" in capsys.readouterr().err
+    assert run_cli("void-quick", "--out", str(out), "--no-figures", "--force") == 0
+
+
+def test_killed_run_leaves_a_readable_file(tmp_path):
+    # Many small frames so that the kill lands while frames are being written.
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "siloflow.cli", "run", "void-quick", "--out", str(out), "--quiet",
+           "--set", "run.duration=2000", "--set", "run.snapshot_interval=0.01", "--no-figures"]
+    for delay in (0.8, 1.3, 1.9):
+        proc = subprocess.Popen(cmd + ["--force"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        time.sleep(delay)
+        assert proc.poll() is None, proc.stderr.read().decode()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        traj = H5MDTrajectory(out / "trajectory.h5")
+        assert len(traj) >= 1
+        last = traj[-1]
+        assert last.positions.shape[1] == 2 and np.isfinite(last.positions).any()
+        times, discharge = traj.discharge()
+        assert len(discharge) >= len(traj)
+        traj.close()
+        assert not (out / "summary.json").exists()
+
+
+def test_plain_progress_lines_without_a_terminal(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "siloflow.cli", "run", "void-quick", "--out",
+                           str(tmp_path / "p"), "--no-figures"], capture_output=True, text=True,
+                          env={**os.environ, "CI": "true"})
+    assert proc.returncode == 0, proc.stderr
+    assert "void-quick: 100.0% 20/20 tau" in proc.stderr
+    assert "\r" not in proc.stderr
+
+
+def test_export_lammps_and_vtk_round_trip(quick_run):
+    assert main(["export", str(quick_run), "--format", "lammps"]) == 0
+    dump = LammpsDump([quick_run / "dump.silo.lammpstrj"])
+    h5 = H5MDTrajectory(quick_run / "trajectory.h5")
+    assert len(dump) == len(h5) and dump.dimension == 2
+    for i in (0, len(h5) - 1):
+        want = h5[i]
+        keep = want.present
+        got = dump[i]
+        np.testing.assert_array_equal(got.ids, want.ids[keep])
+        np.testing.assert_allclose(got.positions, want.positions[keep], atol=1e-9)
+        np.testing.assert_array_equal(got.species, want.species[keep])
+        assert got.velocities is None
+    text = (quick_run / "dump.silo.lammpstrj").read_text().splitlines()
+    assert text[:2] == ["ITEM: TIMESTEP", "0"]
+    assert "ITEM: BOX BOUNDS ff ff fm" in text and "ITEM: ATOMS id type x y z vx vy vz radius" in text
+    assert not any(line.strip() in ("ITEM: UNITS", "ITEM: TIME") for line in text)
+
+    assert main(["export", str(quick_run), "--format", "vtk"]) == 0
+    pvd = (quick_run / "vtk" / "frame.pvd").read_text()
+    assert pvd.count("<DataSet") == len(h5)
+    last = read_vtp(quick_run / "vtk" / f"frame_{len(h5) - 1:05d}.vtp")
+    np.testing.assert_allclose(last["positions"][:, [0, 2]], h5[-1].positions[h5[-1].present], atol=1e-9)
+
+
+def test_scenarios_command_lists_builtins(capsys):
+    assert main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    assert "void-silo" in out and "void-quick" in out
+    assert main(["scenarios", "--show", "void-silo"]) == 0
+    shown = tomllib.loads(capsys.readouterr().out)
+    assert shown["orifice"]["width"] == 5.333 and shown["model"] == "void"
+
+
+def test_help_runs(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    assert "siloflow run void-silo" in capsys.readouterr().out
