@@ -1,8 +1,9 @@
 //! siloflow's engine: the hot loops of the void, spot and DEM models.
 //!
-//! Pure Rust, testable with `cargo test`; the Python bindings live in `python.rs` behind the
+//! Pure Rust, testable with `cargo test`; the Python bindings live in `python/` behind the
 //! `python` feature, which maturin turns on.
 
+pub mod cells;
 pub mod geometry;
 pub mod rng;
 pub mod void;

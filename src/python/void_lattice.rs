@@ -1,20 +1,12 @@
-//! Python bindings (module `siloflow._engine`). Thin: validation and orchestration live in
-//! the Python package; long loops release the GIL.
+//! Python class `VoidLattice`.
 
 use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
-use crate::geometry::{Container, OrificeShape};
+use super::shape;
+use crate::geometry::Container;
 use crate::void::{self, VoidConfig};
-
-fn shape(name: &str) -> PyResult<OrificeShape> {
-    match name {
-        "slit" => Ok(OrificeShape::Slit),
-        "circle" => Ok(OrificeShape::Circle),
-        other => Err(PyValueError::new_err(format!("unknown orifice shape {other:?}"))),
-    }
-}
 
 /// The void lattice (SPEC.md §2). Keyword-only constructor; lengths in d.
 ///
@@ -22,7 +14,7 @@ fn shape(name: &str) -> PyResult<OrificeShape> {
 /// >>> lat.inject(100)   # voids that found a particle to remove
 /// 100
 #[pyclass(module = "siloflow._engine")]
-struct VoidLattice {
+pub struct VoidLattice {
     inner: void::VoidLattice,
 }
 
@@ -83,14 +75,4 @@ impl VoidLattice {
     fn orifice_sites(&self) -> usize {
         self.inner.orifice_sites()
     }
-}
-
-#[pymodule]
-fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_class::<VoidLattice>()?;
-    m.add("LATTICE_DX", void::DX)?;
-    m.add("LATTICE_H", void::H)?;
-    m.add("LATTICE_B", void::lattice_b())?;
-    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
-    Ok(())
 }

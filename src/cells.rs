@@ -1,0 +1,185 @@
+//! Uniform cell grids for neighbour search, shared by the spot model and DEM.
+//!
+//! `CellGrid` is the geometry: which cell a point is in and which cells a ball touches.
+//! `CellMembers` keeps per-cell member lists that follow particles as they move one at a time
+//! (the spot model moves ~75 particles per step, so rebuilding is out of the question).
+//! DEM builds its own cell-sorted arrays on top of `CellGrid`.
+
+/// Square (2D) or cubic (3D) cells over an axis-aligned box. Points outside the box are
+/// clamped into the boundary cells, so every point has a cell.
+#[derive(Clone, Debug)]
+pub struct CellGrid {
+    pub dim: usize,
+    pub lo: [f64; 3],
+    pub size: f64,
+    pub n: [usize; 3],
+}
+
+impl CellGrid {
+    /// Cells at least `min_size` wide covering `lo..hi` (one entry per axis).
+    pub fn new(lo: &[f64], hi: &[f64], min_size: f64) -> Self {
+        assert!(lo.len() == hi.len() && (2..=3).contains(&lo.len()) && min_size > 0.0);
+        let dim = lo.len();
+        let mut g = CellGrid { dim, lo: [0.0; 3], size: min_size, n: [1; 3] };
+        for a in 0..dim {
+            g.lo[a] = lo[a];
+            g.n[a] = (((hi[a] - lo[a]) / min_size).floor() as usize).max(1);
+        }
+        // One common side so that cells are cubes: the smallest allowed by every axis.
+        g.size = (0..dim).map(|a| (hi[a] - lo[a]) / g.n[a] as f64).fold(min_size, f64::max);
+        g
+    }
+
+    pub fn n_cells(&self) -> usize {
+        self.n[0] * self.n[1] * self.n[2]
+    }
+
+    #[inline]
+    fn axis(&self, a: usize, x: f64) -> usize {
+        let k = ((x - self.lo[a]) / self.size).floor();
+        if k <= 0.0 { 0 } else { (k as usize).min(self.n[a] - 1) }
+    }
+
+    /// Index of the cell holding point `p` (clamped into the grid).
+    #[inline]
+    pub fn cell_of(&self, p: &[f64]) -> usize {
+        let mut idx = 0;
+        for a in (0..self.dim).rev() {
+            idx = idx * self.n[a] + self.axis(a, p[a]);
+        }
+        idx
+    }
+
+    /// Call `f` with every cell that intersects the bounding box of the ball (p, radius).
+    #[inline]
+    pub fn for_each_cell_near(&self, p: &[f64], radius: f64, mut f: impl FnMut(usize)) {
+        let mut lo = [0usize; 3];
+        let mut hi = [0usize; 3];
+        for a in 0..self.dim {
+            lo[a] = self.axis(a, p[a] - radius);
+            hi[a] = self.axis(a, p[a] + radius);
+        }
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    f(i + self.n[0] * (j + self.n[1] * k));
+                }
+            }
+        }
+    }
+}
+
+/// Per-cell lists of particle indices, updated one particle at a time.
+#[derive(Clone, Debug)]
+pub struct CellMembers {
+    pub grid: CellGrid,
+    members: Vec<Vec<u32>>,
+    /// particle -> (cell, position in that cell's list); cell = u32::MAX when not stored
+    slot: Vec<(u32, u32)>,
+}
+
+const NONE: u32 = u32::MAX;
+
+impl CellMembers {
+    pub fn new(grid: CellGrid, n_particles: usize) -> Self {
+        CellMembers { members: vec![Vec::new(); grid.n_cells()], grid, slot: vec![(NONE, 0); n_particles] }
+    }
+
+    pub fn insert(&mut self, p: u32, pos: &[f64]) {
+        debug_assert_eq!(self.slot[p as usize].0, NONE);
+        let c = self.grid.cell_of(pos);
+        self.slot[p as usize] = (c as u32, self.members[c].len() as u32);
+        self.members[c].push(p);
+    }
+
+    pub fn remove(&mut self, p: u32) {
+        let (c, i) = self.slot[p as usize];
+        if c == NONE {
+            return;
+        }
+        let list = &mut self.members[c as usize];
+        list.swap_remove(i as usize);
+        if let Some(&moved) = list.get(i as usize) {
+            self.slot[moved as usize].1 = i;
+        }
+        self.slot[p as usize] = (NONE, 0);
+    }
+
+    /// Re-file particle `p` after it moved to `pos` (cheap when it stays in its cell).
+    #[inline]
+    pub fn update(&mut self, p: u32, pos: &[f64]) {
+        let c = self.grid.cell_of(pos) as u32;
+        if self.slot[p as usize].0 != c {
+            self.remove(p);
+            self.insert(p, pos);
+        }
+    }
+
+    pub fn contains(&self, p: u32) -> bool {
+        self.slot[p as usize].0 != NONE
+    }
+
+    /// Members of every cell the ball (p, radius) may touch; the caller checks distances.
+    #[inline]
+    pub fn for_each_candidate(&self, p: &[f64], radius: f64, mut f: impl FnMut(u32)) {
+        self.grid.for_each_cell_near(p, radius, |c| {
+            for &q in &self.members[c] {
+                f(q);
+            }
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cells_cover_the_box_and_clamp() {
+        let g = CellGrid::new(&[-5.0, 0.0, 0.0], &[5.0, 4.0, 20.0], 2.6);
+        assert_eq!(g.n, [3, 1, 7]);
+        assert!(g.size >= 2.6);
+        assert_eq!(g.cell_of(&[-100.0, -1.0, -1.0]), 0);
+        assert_eq!(g.cell_of(&[100.0, 10.0, 100.0]), g.n_cells() - 1);
+    }
+
+    #[test]
+    fn candidates_include_every_particle_within_radius() {
+        // Brute force against the cell query on scattered points, 2D and 3D.
+        for dim in [2usize, 3] {
+            let lo = vec![-10.0; dim];
+            let hi = vec![10.0; dim];
+            let mut cm = CellMembers::new(CellGrid::new(&lo, &hi, 2.5), 500);
+            let mut rng = crate::rng::Stream::new(dim as u64);
+            let mut pts = Vec::new();
+            for p in 0..500u32 {
+                let x: Vec<f64> = (0..dim).map(|_| -10.0 + 20.0 * rng.uniform()).collect();
+                cm.insert(p, &x);
+                pts.push(x);
+            }
+            // Move half of them, then query.
+            for p in (0..500).step_by(2) {
+                for a in 0..dim {
+                    pts[p][a] = (pts[p][a] + 3.3).min(9.9);
+                }
+                cm.update(p as u32, &pts[p]);
+            }
+            cm.remove(7);
+            let centre = vec![1.0; dim];
+            let r = 2.5;
+            let mut found = Vec::new();
+            cm.for_each_candidate(&centre, r, |q| {
+                let d2: f64 = (0..dim).map(|a| (pts[q as usize][a] - centre[a]).powi(2)).sum();
+                if d2 < r * r {
+                    found.push(q);
+                }
+            });
+            found.sort();
+            let want: Vec<u32> = (0..500u32)
+                .filter(|&q| q != 7 && (0..dim).map(|a| (pts[q as usize][a] - centre[a]).powi(2)).sum::<f64>() < r * r)
+                .collect();
+            assert_eq!(found, want);
+            assert!(!cm.contains(7));
+        }
+    }
+}
