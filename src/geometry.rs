@@ -26,6 +26,35 @@ impl Container {
         0.5 * self.width
     }
 
+    /// Move a centre `p` (vertical last; 2D `(x, z)` or 3D `(x, y, z)`) of a sphere of
+    /// `radius` back inside the side walls and above the floor, except over the orifice where
+    /// there is no floor. Returns whether it had to move. Models without wall forces (spot,
+    /// packing generation) confine particles this way.
+    #[inline]
+    pub fn confine(&self, p: &mut [f64], radius: f64) -> bool {
+        let dim = p.len();
+        let mut moved = false;
+        let mut clamp = |v: &mut f64, lim: f64| {
+            if *v > lim {
+                *v = lim;
+                moved = true;
+            } else if *v < -lim {
+                *v = -lim;
+                moved = true;
+            }
+        };
+        clamp(&mut p[0], self.half_width() - radius);
+        if dim == 3 {
+            clamp(&mut p[1], 0.5 * self.depth - radius);
+        }
+        let y = if dim == 3 { p[1] } else { 0.0 };
+        if p[dim - 1] < radius && !self.over_orifice(p[0], y) {
+            p[dim - 1] = radius;
+            moved = true;
+        }
+        moved
+    }
+
     /// Whether a particle centre at (x, y) lies over the hole, where the floor exerts no force.
     pub fn over_orifice(&self, x: f64, y: f64) -> bool {
         let r = 0.5 * self.orifice_width;
@@ -44,6 +73,19 @@ mod tests {
     fn closed_floor_has_no_hole() {
         let c = Container { width: 10.0, depth: 4.0, orifice_shape: OrificeShape::Slit, orifice_width: 0.0 };
         assert!(!c.over_orifice(0.0, 0.0));
+    }
+
+    #[test]
+    fn confine_keeps_spheres_inside_but_not_over_the_hole() {
+        let c = Container { width: 10.0, depth: 4.0, orifice_shape: OrificeShape::Slit, orifice_width: 2.0 };
+        let mut p = [6.0, -3.0, -1.0];
+        assert!(c.confine(&mut p, 0.5));
+        assert_eq!(p, [4.5, -1.5, 0.5]);
+        let mut q = [0.2, 0.0, -1.0];
+        assert!(!c.confine(&mut q, 0.5));
+        assert_eq!(q[2], -1.0);
+        let mut r = [3.0, 0.2];
+        assert!(c.confine(&mut r, 0.5) && r[1] == 0.5);
     }
 
     #[test]

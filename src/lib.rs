@@ -5,7 +5,9 @@
 
 pub mod cells;
 pub mod geometry;
+pub mod packing;
 pub mod rng;
+pub mod spot;
 pub mod void;
 
 #[cfg(feature = "python")]

@@ -48,6 +48,15 @@ impl Stream {
     pub fn uniform(&mut self) -> f64 {
         (self.rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
+
+    /// A pair of independent standard normal deviates (Box–Muller).
+    #[inline]
+    pub fn normal_pair(&mut self) -> (f64, f64) {
+        let u = 1.0 - self.uniform(); // (0, 1]: keeps the log finite
+        let r = (-2.0 * u.ln()).sqrt();
+        let (s, c) = (std::f64::consts::TAU * self.uniform()).sin_cos();
+        (r * c, r * s)
+    }
 }
 
 #[cfg(test)]
@@ -80,5 +89,22 @@ mod tests {
         }
         let u: f64 = (0..n).map(|_| s.uniform()).sum::<f64>() / n as f64;
         assert!((u - 0.5).abs() < 4.0 * (1.0f64 / 12.0 / n as f64).sqrt());
+    }
+
+    #[test]
+    fn normal_pairs_have_unit_variance_and_no_correlation() {
+        let mut s = Stream::new(5);
+        let n = 100_000;
+        let (mut m, mut v, mut c) = (0.0, 0.0, 0.0);
+        for _ in 0..n {
+            let (a, b) = s.normal_pair();
+            m += a + b;
+            v += a * a + b * b;
+            c += a * b;
+        }
+        let n2 = 2.0 * n as f64;
+        assert!((m / n2).abs() < 4.0 / n2.sqrt());
+        assert!((v / n2 - 1.0).abs() < 4.0 * (2.0 / n2).sqrt());
+        assert!((c / n as f64).abs() < 4.0 / (n as f64).sqrt());
     }
 }

@@ -7,6 +7,7 @@ use pyo3::prelude::*;
 use crate::geometry::OrificeShape;
 use crate::void;
 
+mod spot_model;
 mod void_lattice;
 
 pub(crate) fn shape(name: &str) -> PyResult<OrificeShape> {
@@ -20,6 +21,8 @@ pub(crate) fn shape(name: &str) -> PyResult<OrificeShape> {
 #[pymodule]
 fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<void_lattice::VoidLattice>()?;
+    m.add_class::<spot_model::SpotModel>()?;
+    m.add_function(wrap_pyfunction!(spot_model::random_packing, m)?)?;
     m.add("LATTICE_DX", void::DX)?;
     m.add("LATTICE_H", void::H)?;
     m.add("LATTICE_B", void::lattice_b())?;

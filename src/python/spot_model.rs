@@ -1,0 +1,131 @@
+//! Python classes `SpotModel` and the function `random_packing`.
+
+use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+use super::shape;
+use crate::geometry::Container;
+use crate::packing;
+use crate::spot::{self, Rule, SpotConfig};
+
+fn container(width: f64, depth: f64, orifice_shape: &str, orifice_width: f64) -> PyResult<Container> {
+    Ok(Container { width, depth, orifice_shape: shape(orifice_shape)?, orifice_width })
+}
+
+/// A random dense packing of unit disks (2D) or spheres (3D) in the container, relaxed until
+/// no overlap exceeds `tolerance`. Returns `(positions, info)`, info with `sweeps`,
+/// `max_overlap` and `packing_fraction`.
+#[pyfunction]
+#[pyo3(signature = (*, dimension, width, depth, fill_height, packing_fraction, tolerance=0.01, max_sweeps=4000, seed=1))]
+#[allow(clippy::too_many_arguments)]
+pub fn random_packing<'py>(
+    py: Python<'py>,
+    dimension: usize,
+    width: f64,
+    depth: f64,
+    fill_height: f64,
+    packing_fraction: f64,
+    tolerance: f64,
+    max_sweeps: usize,
+    seed: u64,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, (usize, f64, f64))> {
+    if !(dimension == 2 || dimension == 3) {
+        return Err(PyValueError::new_err("dimension must be 2 or 3"));
+    }
+    let c = container(width, depth, "slit", 0.0)?;
+    let p = py.detach(|| packing::random_packing(&c, dimension, fill_height, packing_fraction, tolerance, max_sweeps, seed));
+    let n = p.positions.len() / dimension;
+    let arr = PyArray1::from_vec(py, p.positions).reshape([n, dimension])?;
+    Ok((arr, (p.sweeps, p.max_overlap, p.packing_fraction)))
+}
+
+/// The spot model engine (SPEC.md §3). Keyword-only constructor; lengths in d.
+#[pyclass(module = "siloflow._engine")]
+pub struct SpotModel {
+    inner: spot::SpotModel,
+}
+
+#[pymethods]
+impl SpotModel {
+    #[new]
+    #[pyo3(signature = (*, positions, width, depth, orifice_width, orifice_shape="slit", radius, b_s, dz, w,
+                        rule="midpoint", reinsert=false, ceiling, seed=1))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        positions: PyReadonlyArray2<'_, f64>,
+        width: f64,
+        depth: f64,
+        orifice_width: f64,
+        orifice_shape: &str,
+        radius: f64,
+        b_s: f64,
+        dz: f64,
+        w: f64,
+        rule: &str,
+        reinsert: bool,
+        ceiling: f64,
+        seed: u64,
+    ) -> PyResult<Self> {
+        let dim = positions.shape()[1];
+        let rule = match rule {
+            "midpoint" => Rule::Midpoint,
+            "start" => Rule::Start,
+            other => return Err(PyValueError::new_err(format!("unknown spot rule {other:?}"))),
+        };
+        let cfg = SpotConfig {
+            container: container(width, depth, orifice_shape, orifice_width)?,
+            dim,
+            radius,
+            b_s,
+            dz,
+            w,
+            rule,
+            reinsert,
+            ceiling,
+            seed,
+        };
+        let inner = spot::SpotModel::new(cfg, positions.as_array().iter().copied().collect())
+            .map_err(PyValueError::new_err)?;
+        Ok(SpotModel { inner })
+    }
+
+    /// Inject `n` spots, each climbing the packing (GIL released); returns how many entered.
+    fn inject(&mut self, py: Python<'_>, n: u64) -> u64 {
+        let inner = &mut self.inner;
+        py.detach(|| inner.inject(n))
+    }
+
+    /// `(N, dim)` float64 positions in d; NaN rows for particles that left.
+    fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let n = self.inner.n_particles();
+        let dim = self.inner.positions().len() / n.max(1);
+        PyArray1::from_slice(py, self.inner.positions()).reshape([n, dim.max(1)])
+    }
+
+    #[getter]
+    fn n_particles(&self) -> usize {
+        self.inner.n_particles()
+    }
+    #[getter]
+    fn n_inside(&self) -> usize {
+        self.inner.n_inside()
+    }
+    #[getter]
+    fn spots(&self) -> u64 {
+        self.inner.counters.spots
+    }
+    #[getter]
+    fn spot_steps(&self) -> u64 {
+        self.inner.counters.spot_steps
+    }
+    #[getter]
+    fn particle_moves(&self) -> u64 {
+        self.inner.counters.particle_moves
+    }
+    /// Particles that left through the orifice so far (reinserted ones included).
+    #[getter]
+    fn discharged(&self) -> u64 {
+        self.inner.counters.discharged
+    }
+}

@@ -1,0 +1,316 @@
+//! The spot model (SPEC.md §3): off-lattice particles moved collectively by spots of free
+//! volume that random-walk up from the orifice, in 2D (disks, `(x, z)`) and 3D (`(x, y, z)`).
+//!
+//! A spot enters at a uniform random point of the orifice on the floor and climbs in steps:
+//! up by `dz`, sideways by a Gaussian of variance `2 b_s dz` per horizontal component
+//! (mirrored at the side walls). Every particle within `radius` of the step's midpoint (or of
+//! its start, with [`Rule::Start`]) moves by `−w` times the spot's displacement. The spot
+//! leaves when a step finds no particle: it has reached the free surface. Spots do not
+//! interact, so each one climbs the whole packing at once, in injection order (like the
+//! voids of the void model); the clock lives in Python.
+//!
+//! Particles are confined by the side walls and the floor (spots would otherwise push them
+//! through); one whose centre drops below z = 0 over the orifice leaves, or with reinsertion
+//! is put back on top of the packing above where it left.
+
+use crate::cells::{CellGrid, CellMembers};
+use crate::geometry::Container;
+use crate::rng::Stream;
+
+/// Which point of a spot's step selects the particles it moves.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Rule {
+    /// The midpoint: the mean flow converges towards the orifice and conserves volume.
+    Midpoint,
+    /// The start point: particle increments are independent, `b_p = w b_s` exactly, but the
+    /// lateral spot flux carries no particles.
+    Start,
+}
+
+#[derive(Clone, Debug)]
+pub struct SpotConfig {
+    pub container: Container,
+    pub dim: usize,
+    pub radius: f64,
+    pub b_s: f64,
+    pub dz: f64,
+    pub w: f64,
+    pub rule: Rule,
+    pub reinsert: bool,
+    /// Spots that climb above this are dropped whatever they find (a safety net).
+    pub ceiling: f64,
+    pub seed: u64,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SpotCounters {
+    pub spots: u64,
+    pub spot_steps: u64,
+    pub particle_moves: u64,
+    pub discharged: u64,
+}
+
+const GONE: f64 = f64::NAN;
+
+#[derive(Clone, Debug)]
+pub struct SpotModel {
+    cfg: SpotConfig,
+    /// Centres, `dim` per particle; NaN once a particle has left for good.
+    pos: Vec<f64>,
+    cells: CellMembers,
+    rng: Stream,
+    hits: Vec<u32>,
+    pub counters: SpotCounters,
+}
+
+impl SpotModel {
+    pub fn new(cfg: SpotConfig, positions: Vec<f64>) -> Result<Self, String> {
+        let dim = cfg.dim;
+        if !(dim == 2 || dim == 3) || positions.len() % dim != 0 {
+            return Err(format!("positions must hold {dim} numbers per particle"));
+        }
+        let n = positions.len() / dim;
+        let c = &cfg.container;
+        let mut lo = vec![-c.half_width(); dim];
+        let mut hi = vec![c.half_width(); dim];
+        if dim == 3 {
+            lo[1] = -0.5 * c.depth;
+            hi[1] = 0.5 * c.depth;
+        }
+        lo[dim - 1] = 0.0;
+        hi[dim - 1] = cfg.ceiling;
+        let mut cells = CellMembers::new(CellGrid::new(&lo, &hi, cfg.radius.max(1.0)), n);
+        for p in 0..n {
+            let x = &positions[p * dim..(p + 1) * dim];
+            if x.iter().all(|v| v.is_finite()) {
+                cells.insert(p as u32, x);
+            }
+        }
+        let rng = Stream::new(cfg.seed);
+        Ok(SpotModel { cfg, pos: positions, cells, rng, hits: Vec::new(), counters: SpotCounters::default() })
+    }
+
+    pub fn n_particles(&self) -> usize {
+        self.pos.len() / self.cfg.dim
+    }
+
+    pub fn n_inside(&self) -> usize {
+        (0..self.n_particles()).filter(|&p| self.cells.contains(p as u32)).count()
+    }
+
+    pub fn positions(&self) -> &[f64] {
+        &self.pos
+    }
+
+    /// Inject `n` spots one after another; returns how many entered (0 with a closed floor).
+    pub fn inject(&mut self, n: u64) -> u64 {
+        if self.cfg.container.orifice_width <= 0.0 {
+            return 0;
+        }
+        for _ in 0..n {
+            self.climb();
+        }
+        n
+    }
+
+    /// A uniform random point of the orifice, on the floor.
+    fn entry_point(&mut self) -> [f64; 3] {
+        let c = &self.cfg.container;
+        let r = 0.5 * c.orifice_width;
+        let mut s = [0.0; 3];
+        match (self.cfg.dim, c.orifice_shape) {
+            (2, _) => s[0] = r * (2.0 * self.rng.uniform() - 1.0),
+            (_, crate::geometry::OrificeShape::Slit) => {
+                s[0] = r * (2.0 * self.rng.uniform() - 1.0);
+                s[1] = 0.5 * c.depth * (2.0 * self.rng.uniform() - 1.0);
+            }
+            (_, crate::geometry::OrificeShape::Circle) => loop {
+                let (x, y) = (2.0 * self.rng.uniform() - 1.0, 2.0 * self.rng.uniform() - 1.0);
+                if x * x + y * y < 1.0 {
+                    s[0] = r * x;
+                    s[1] = r * y;
+                    break;
+                }
+            },
+        }
+        s
+    }
+
+    fn climb(&mut self) {
+        let dim = self.cfg.dim;
+        let sigma = (2.0 * self.cfg.b_s * self.cfg.dz).sqrt();
+        let walls = [self.cfg.container.half_width(), 0.5 * self.cfg.container.depth];
+        let mut s = self.entry_point();
+        self.counters.spots += 1;
+        while s[dim - 1] < self.cfg.ceiling {
+            // The step, with the horizontal part mirrored at the walls.
+            let mut end = s;
+            let (g0, g1) = self.rng.normal_pair();
+            for (a, g) in [g0, g1].into_iter().enumerate().take(dim - 1) {
+                end[a] = mirror(s[a] + sigma * g, walls[a]);
+            }
+            end[dim - 1] = s[dim - 1] + self.cfg.dz;
+            let mut centre = [0.0; 3];
+            let mut disp = [0.0; 3];
+            for a in 0..dim {
+                disp[a] = end[a] - s[a];
+                centre[a] = if self.cfg.rule == Rule::Midpoint { 0.5 * (s[a] + end[a]) } else { s[a] };
+            }
+            self.counters.spot_steps += 1;
+            if !self.displace(&centre[..dim], &disp[..dim]) {
+                break; // nothing left above: the spot has reached the free surface
+            }
+            s = end;
+        }
+    }
+
+    /// Move every particle within `radius` of `centre` by `−w disp`; false if there was none.
+    fn displace(&mut self, centre: &[f64], disp: &[f64]) -> bool {
+        let dim = self.cfg.dim;
+        let r2max = self.cfg.radius * self.cfg.radius;
+        let mut hits = std::mem::take(&mut self.hits);
+        hits.clear();
+        let pos = &self.pos;
+        self.cells.for_each_candidate(centre, self.cfg.radius, |q| {
+            let x = &pos[q as usize * dim..(q as usize + 1) * dim];
+            let r2: f64 = (0..dim).map(|a| (x[a] - centre[a]).powi(2)).sum();
+            if r2 < r2max {
+                hits.push(q);
+            }
+        });
+        // Cell order depends only on the state, so the move order is deterministic.
+        for &q in &hits {
+            let p = q as usize;
+            let x = &mut self.pos[p * dim..(p + 1) * dim];
+            for a in 0..dim {
+                x[a] -= self.cfg.w * disp[a];
+            }
+            self.cfg.container.confine(x, 0.5);
+            self.counters.particle_moves += 1;
+            if x[dim - 1] < 0.0 {
+                self.leave(p);
+            } else {
+                self.cells.update(q, &self.pos[p * dim..(p + 1) * dim]);
+            }
+        }
+        let any = !hits.is_empty();
+        self.hits = hits;
+        any
+    }
+
+    fn leave(&mut self, p: usize) {
+        let dim = self.cfg.dim;
+        self.counters.discharged += 1;
+        self.cells.remove(p as u32);
+        if !self.cfg.reinsert {
+            self.pos[p * dim..(p + 1) * dim].iter_mut().for_each(|v| *v = GONE);
+            return;
+        }
+        // Back on top of the packing, above where it left: one diameter above the highest
+        // centre within one diameter horizontally.
+        let mut probe = [0.0; 3];
+        probe[..dim].copy_from_slice(&self.pos[p * dim..(p + 1) * dim]);
+        let mut top = f64::NEG_INFINITY;
+        let g = &self.cells.grid;
+        let (x, y) = (probe[0], if dim == 3 { probe[1] } else { 0.0 });
+        let mut column = probe;
+        let mut z = 0.5 * g.size;
+        while z < self.cfg.ceiling {
+            column[dim - 1] = z;
+            let pos = &self.pos;
+            self.cells.for_each_candidate(&column[..dim], 0.5 * g.size, |q| {
+                let c = &pos[q as usize * dim..(q as usize + 1) * dim];
+                let h2 = (c[0] - x).powi(2) + if dim == 3 { (c[1] - y).powi(2) } else { 0.0 };
+                if h2 < 1.0 {
+                    top = top.max(c[dim - 1]);
+                }
+            });
+            z += g.size;
+        }
+        let slot = &mut self.pos[p * dim..(p + 1) * dim];
+        slot[dim - 1] = if top.is_finite() { top + 1.0 } else { 0.5 };
+        self.cfg.container.confine(slot, 0.5);
+        self.cells.insert(p as u32, &self.pos[p * dim..(p + 1) * dim]);
+    }
+}
+
+/// Reflect a coordinate into `[-wall, wall]`.
+#[inline]
+fn mirror(mut x: f64, wall: f64) -> f64 {
+    loop {
+        if x > wall {
+            x = 2.0 * wall - x;
+        } else if x < -wall {
+            x = -2.0 * wall - x;
+        } else {
+            return x;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::OrificeShape;
+    use crate::packing::random_packing;
+
+    fn model(dim: usize, rule: Rule, reinsert: bool, orifice: f64, seed: u64) -> SpotModel {
+        let container = Container { width: 20.0, depth: 8.0, orifice_shape: OrificeShape::Slit, orifice_width: orifice };
+        let phi = if dim == 3 { 0.58 } else { 0.78 };
+        let packing = random_packing(&container, dim, 14.0, phi, 0.02, 1200, seed);
+        let cfg = SpotConfig { container, dim, radius: 2.5, b_s: 1.0, dz: 0.2, w: 0.05, rule, reinsert,
+                               ceiling: 40.0, seed };
+        SpotModel::new(cfg, packing.positions).unwrap()
+    }
+
+    #[test]
+    fn mirror_reflects_into_the_box() {
+        assert_eq!(mirror(1.0, 2.0), 1.0);
+        assert_eq!(mirror(2.5, 2.0), 1.5);
+        assert_eq!(mirror(-2.5, 2.0), -1.5);
+        assert_eq!(mirror(9.0, 2.0), 1.0);
+    }
+
+    #[test]
+    fn particles_are_conserved_and_stay_inside() {
+        for dim in [2, 3] {
+            for reinsert in [false, true] {
+                let mut m = model(dim, Rule::Midpoint, reinsert, 6.0, 1);
+                let n = m.n_particles();
+                m.inject(300);
+                let inside = m.n_inside() as u64;
+                assert_eq!(inside + if reinsert { 0 } else { m.counters.discharged }, n as u64);
+                assert!(m.counters.discharged > 0, "dim {dim}: nothing drained");
+                for p in 0..n {
+                    let x = &m.pos[p * dim..(p + 1) * dim];
+                    if x[0].is_nan() {
+                        continue;
+                    }
+                    assert!(x[0].abs() <= 9.5 + 1e-12 && x[dim - 1] >= -1e-12);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn same_seed_same_state_and_closed_floor_does_nothing() {
+        let (mut a, mut b) = (model(3, Rule::Midpoint, true, 6.0, 4), model(3, Rule::Midpoint, true, 6.0, 4));
+        a.inject(50);
+        b.inject(50);
+        assert!(a.pos.iter().zip(&b.pos).all(|(x, y)| x.to_bits() == y.to_bits()));
+        let mut c = model(2, Rule::Midpoint, false, 0.0, 1);
+        let before = c.pos.clone();
+        assert_eq!(c.inject(10), 0);
+        assert_eq!(before, c.pos);
+    }
+
+    #[test]
+    fn each_spot_moves_about_n_s_particles_per_step() {
+        // Deep inside the packing a spot moves the particles of its sphere: phi (2R)^3.
+        let mut m = model(3, Rule::Start, false, 6.0, 2);
+        m.inject(200);
+        let per_step = m.counters.particle_moves as f64 / m.counters.spot_steps as f64;
+        let n_s = 0.58 * 125.0;
+        assert!(per_step > 0.5 * n_s && per_step < 1.05 * n_s, "{per_step} vs {n_s}");
+    }
+}
