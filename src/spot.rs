@@ -11,7 +11,7 @@
 //!
 //! Particles are confined by the side walls and the floor (spots would otherwise push them
 //! through); one whose centre drops below z = 0 over the orifice leaves, or with reinsertion
-//! is put back on top of the packing above where it left.
+//! is dropped back onto the top of the packing into a hollow at a random lateral position.
 
 use crate::cells::{CellGrid, CellMembers};
 use crate::geometry::Container;
@@ -206,33 +206,56 @@ impl SpotModel {
             self.pos[p * dim..(p + 1) * dim].iter_mut().for_each(|v| *v = GONE);
             return;
         }
-        // Back on top of the packing, above where it left: one diameter above the highest
-        // centre within one diameter horizontally.
-        let mut probe = [0.0; 3];
-        probe[..dim].copy_from_slice(&self.pos[p * dim..(p + 1) * dim]);
-        let mut top = f64::NEG_INFINITY;
+        // Rained back onto the free surface: dropped straight down at a random lateral
+        // position until it touches the packing; of a few tries the lowest wins, as a grain
+        // rolls into a hollow (dropping it where it left would stack a tower over the orifice).
+        let c = self.cfg.container.clone();
+        let mut best = [0.0, 0.0, f64::INFINITY];
+        for _ in 0..REINSERT_TRIES {
+            let x = (c.half_width() - 0.5) * (2.0 * self.rng.uniform() - 1.0);
+            let y = if dim == 3 { (0.5 * c.depth - 0.5) * (2.0 * self.rng.uniform() - 1.0) } else { 0.0 };
+            let z = self.resting_height(x, y);
+            if z < best[2] {
+                best = [x, y, z];
+            }
+        }
+        let slot = &mut self.pos[p * dim..(p + 1) * dim];
+        slot[0] = best[0];
+        if dim == 3 {
+            slot[1] = best[1];
+        }
+        slot[dim - 1] = best[2];
+        self.cells.insert(p as u32, &self.pos[p * dim..(p + 1) * dim]);
+    }
+
+    /// Height at which a sphere dropped down the vertical line (x, y) first touches another
+    /// (or the floor).
+    fn resting_height(&self, x: f64, y: f64) -> f64 {
+        let dim = self.cfg.dim;
         let g = &self.cells.grid;
-        let (x, y) = (probe[0], if dim == 3 { probe[1] } else { 0.0 });
-        let mut column = probe;
+        let mut rest: f64 = 0.5;
+        let mut probe = [x, y, 0.0];
+        if dim == 2 {
+            probe[1] = 0.0;
+        }
         let mut z = 0.5 * g.size;
-        while z < self.cfg.ceiling {
-            column[dim - 1] = z;
-            let pos = &self.pos;
-            self.cells.for_each_candidate(&column[..dim], 0.5 * g.size, |q| {
-                let c = &pos[q as usize * dim..(q as usize + 1) * dim];
+        while z < self.cfg.ceiling + g.size {
+            probe[dim - 1] = z;
+            self.cells.for_each_candidate(&probe[..dim], 0.5 * g.size, |q| {
+                let c = &self.pos[q as usize * dim..(q as usize + 1) * dim];
                 let h2 = (c[0] - x).powi(2) + if dim == 3 { (c[1] - y).powi(2) } else { 0.0 };
                 if h2 < 1.0 {
-                    top = top.max(c[dim - 1]);
+                    rest = rest.max(c[dim - 1] + (1.0 - h2).sqrt());
                 }
             });
             z += g.size;
         }
-        let slot = &mut self.pos[p * dim..(p + 1) * dim];
-        slot[dim - 1] = if top.is_finite() { top + 1.0 } else { 0.5 };
-        self.cfg.container.confine(slot, 0.5);
-        self.cells.insert(p as u32, &self.pos[p * dim..(p + 1) * dim]);
+        rest
     }
 }
+
+/// Lateral positions tried when a particle is reinserted; the lowest resting place wins.
+const REINSERT_TRIES: usize = 8;
 
 /// Reflect a coordinate into `[-wall, wall]`.
 #[inline]

@@ -35,7 +35,10 @@ def test_run_directory_contents(quick_run):
     assert {"trajectory.h5", "scenario.toml", "summary.json", "log.txt", "mixing.png",
             "velocity_profile.png"} <= names
     summary = json.loads((quick_run / "summary.json").read_text())
-    assert summary["discharge_rate"] == {"value": 10.0, "unit": "particles/tau"}
+    # Voids at 10 per tau, evenly spaced: the cumulative count is floor(10 t), slope 10.
+    assert summary["discharge_rate"]["value"] == pytest.approx(10.0, abs=1e-9)
+    assert summary["discharge_rate"]["unit"] == "particles/tau"
+    assert summary["discharge_mean"]["value"] == 10.0
     assert summary["frames"] == 21 and summary["model"] == "void"
     log = (quick_run / "log.txt").read_text().splitlines()
     assert log[0].startswith("# siloflow") and len([l for l in log if not l.startswith("#")]) == 21

@@ -79,7 +79,7 @@ def mixing_figure(trajectory, path, *, times=None, title: str = "") -> Path:
     handles = [Patch(color=_BAND_COLOURS[b % len(_BAND_COLOURS)], label=f"band {b}") for b in bands[:8]]
     fig.legend(handles=handles, loc="lower center", ncol=min(4, len(handles)), fontsize=7, frameon=False,
                title="initial height band (0 = bottom)", title_fontsize=7)
-    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    fig.tight_layout(rect=(0, 0.1, 1, 0.95))
     fig.savefig(path, dpi=150)
     plt.close(fig)
     return Path(path)

@@ -88,7 +88,9 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
                   f"seed {scenario.seed}, {len(model.ids)} particles\n")
         log.write(f"# {'step':>10} {'time':>10} {'inside':>9} {'discharged':>10} {'wall_s':>9}\n")
         last = 0.0
+        discharge = []
         for frame in frames(model, times):
+            discharge.append(model.discharged)
             traj.write(step=frame.step, time=frame.time, positions=frame.positions,
                        velocities=frame.velocities, discharge=model.discharged)
             wall = time.perf_counter() - wall0
@@ -99,7 +101,7 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
             last = frame.time
     wall = time.perf_counter() - wall0
 
-    summary = _summary(scenario, model, times, wall)
+    summary = _summary(scenario, model, times, np.array(discharge), wall)
     _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     if figures:
         from .figures import run_figures
@@ -108,9 +110,20 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     return summary
 
 
-def _summary(scenario: Scenario, model, times: np.ndarray, wall: float) -> dict:
+def steady_rate(times: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
+    """Discharge rate (per tau) and its standard error: least-squares slope of the cumulative
+    count over the second half of the run, past the start-up transient."""
+    keep = times >= 0.5 * times[-1]
+    t, c = times[keep], counts[keep].astype(np.float64)
+    if len(t) < 3:
+        return (float(counts[-1] / times[-1]) if times[-1] > 0 else 0.0), float("nan")
+    (slope, icpt), cov = np.polyfit(t, c, 1, cov=True)
+    return float(slope), float(np.sqrt(max(cov[0, 0], 0.0)))
+
+
+def _summary(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarray, wall: float) -> dict:
     duration = float(times[-1])
-    rate = model.discharged / duration if duration > 0 else 0.0
+    rate, rate_err = steady_rate(times, discharge)
     return {
         "siloflow": __version__,
         "scenario": scenario.name,
@@ -121,9 +134,12 @@ def _summary(scenario: Scenario, model, times: np.ndarray, wall: float) -> dict:
         "discharged": int(model.discharged),
         "frames": int(len(times)),
         "duration_tau": duration,
-        "discharge_rate": {"value": rate, "unit": "particles/tau"},
+        "discharge_rate": {"value": rate, "error": rate_err, "unit": "particles/tau",
+                           "method": "slope over the second half of the run"},
+        "discharge_mean": {"value": model.discharged / duration, "unit": "particles/tau"},
         "discharge_rate_kg_s": {
-            "value": rate * scenario.particle_mass_kg / scenario.tau_seconds, "unit": "kg/s",
+            "value": rate * scenario.particle_mass_kg / scenario.tau_seconds,
+            "error": rate_err * scenario.particle_mass_kg / scenario.tau_seconds, "unit": "kg/s",
             "assumes": f"d = {scenario.units.d} m, density = {scenario.units.density} kg/m^3"},
         "wall_time_s": wall,
         "particle_steps_per_s": model.work / wall if wall > 0 else None,

@@ -72,8 +72,8 @@ class Spot(_Section):
     w: Positive | None = None  # default: from dphi_over_phi and w_rule
     dphi_over_phi: Fraction = 0.01
     w_rule: Literal["phi", "phi2"] = "phi"
-    injection_rate: Positive | None = None  # spots per tau; default from a target discharge
-    discharge: Positive | None = None  # target particles per tau
+    injection_rate: Positive | None = None  # spots per tau; default from the target discharge
+    discharge: Positive | None = None  # target particles per tau; default 20 (if no injection_rate)
     rule: Literal["midpoint", "start"] = "midpoint"
     relax: bool = False
 
@@ -93,9 +93,10 @@ class Dem(_Section):
 
 
 class Particles(_Section):
-    """An optional start state instead of the model's own filling."""
+    """The start state: a file (``from``), or the model's own filling at a packing fraction."""
 
     from_: str | None = Field(default=None, alias="from")
+    packing_fraction: Fraction | None = None  # generated packings; default 0.58 (3D), 0.80 (2D)
 
 
 class Bands(_Section):
@@ -138,6 +139,10 @@ class Scenario(_Section):
             s.dem.kt = 2.0 / 7.0 * s.dem.kn
         if s.dem.gamma_t is None:
             s.dem.gamma_t = s.dem.gamma_n if s.dem.contact == "hertz" else 0.0
+        if s.spot.injection_rate is None and s.spot.discharge is None:
+            s.spot.discharge = 20.0
+        if s.particles.packing_fraction is None:
+            s.particles.packing_fraction = 0.58 if s.dimension == 3 else 0.80
         return s
 
     @property
@@ -184,6 +189,10 @@ def _consistency(s: Scenario) -> list[str]:
         errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is longer than run.duration = {s.run.duration}")
     if s.run.reinsert_height is not None and s.run.reinsert_height < s.container.fill_height and s.model != "void":
         errors.append(f"run.reinsert_height: {s.run.reinsert_height} is below container.fill_height = {s.container.fill_height}")
+    if s.spot.injection_rate is not None and s.spot.discharge is not None:
+        errors.append("spot.injection_rate: give it or spot.discharge (the target it is computed from), not both")
+    if s.spot.radius < 0.5:
+        errors.append(f"spot.radius: {s.spot.radius} is smaller than a particle radius")
     if s.particles.from_ is not None:
         p = Path(s.particles.from_)
         if not p.is_file():

@@ -12,12 +12,11 @@ drained equals the voids injected, so the discharge is set by the rate.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from . import _engine
 from .bands import assign_bands
+from .models import EventClock
 from .scenario import Scenario
 
 #: Lattice constants of touching unit disks and the diffusion length b = d_x^2 / (2 h).
@@ -35,8 +34,7 @@ class VoidModel:
         self.lattice = _engine.VoidLattice(
             width=c.width, fill_height=c.fill_height, orifice_width=o.width,
             orifice_shape=o.shape, reinsert=scenario.run.reinsert, seed=scenario.seed)
-        self.rate = scenario.void.injection_rate
-        self.attempted = 0
+        self.clock = EventClock(scenario.void.injection_rate)
         start = self.lattice.positions()
         self.ids = np.arange(len(start), dtype=np.int64)
         self.species = assign_bands(start[:, 1], c.fill_height, scenario.bands.count)
@@ -48,10 +46,7 @@ class VoidModel:
 
     def advance_to(self, t: float) -> None:
         """Inject every void due by time t (GIL released inside)."""
-        due = math.floor(self.rate * t + 1e-9)
-        if due > self.attempted:
-            self.lattice.inject(due - self.attempted)
-            self.attempted = due
+        self.lattice.inject(self.clock.due(t))
 
     def positions(self) -> np.ndarray:
         return self.lattice.positions()
@@ -62,7 +57,7 @@ class VoidModel:
     @property
     def step(self) -> int:
         """Voids injected so far: the model's event counter, used as the H5MD step."""
-        return self.attempted
+        return self.clock.count
 
     @property
     def discharged(self) -> int:

@@ -1,0 +1,115 @@
+"""The spot model (SPEC.md §3) as a siloflow model: a packing, the Rust engine and its clock.
+
+Spots enter at ``spot.injection_rate`` per tau, evenly spaced in time, each climbing the whole
+packing at once (spots do not interact). Without an explicit rate the rate follows from the
+target discharge Q: each spot drains ``N_s w`` particles, ``N_s = phi (2 R_s)^dim`` the
+particles in a spot's reach, so ``rate = Q / (N_s w)``.
+
+    >>> from siloflow.scenario import load_scenario
+    >>> model = SpotModel(load_scenario("spot-quick"))          # doctest: +SKIP
+    >>> model.advance_to(5.0); model.discharged                   # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _engine
+from .bands import assign_bands
+from .errors import InputError
+from .models import EventClock
+from .scenario import Scenario
+from .start_state import load_start_state
+
+#: Largest overlap (in d) left in a generated packing (SPEC.md: below 1 % of d).
+PACKING_TOLERANCE = 0.01
+
+
+def spot_w(scenario: Scenario, phi: float) -> float:
+    """``w`` from ``spot.w``, else ``dphi/phi`` (rule "phi") or ``dphi/phi^2`` (rule "phi2")."""
+    s = scenario.spot
+    if s.w is not None:
+        return s.w
+    return s.dphi_over_phi if s.w_rule == "phi" else s.dphi_over_phi / phi
+
+
+def particles_per_spot(phi: float, radius: float, dimension: int) -> float:
+    """``N_s = phi (D/d)^dim``: the particles inside one spot's reach (D = 2 R_s)."""
+    return phi * (2.0 * radius) ** dimension
+
+
+class SpotModel:
+    name = "spot"
+    has_velocities = False
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = scn = scenario
+        c, o, sp = scn.container, scn.orifice, scn.spot
+        self.dimension = dim = scn.dimension
+        if scn.particles.from_:
+            state = load_start_state(scn.particles.from_, dim)
+            positions = np.ascontiguousarray(state.positions, dtype=np.float64)
+            area = c.width * (c.depth if dim == 3 else 1.0)
+            top = max(c.fill_height, float(np.nanmax(positions[:, -1])) + 0.5)
+            vp = np.pi / 6 if dim == 3 else np.pi / 4
+            self.packing = {"source": state.source, "packing_fraction": len(positions) * vp / (area * top)}
+        else:
+            positions, (sweeps, overlap, phi) = _engine.random_packing(
+                dimension=dim, width=c.width, depth=c.depth, fill_height=c.fill_height,
+                packing_fraction=scn.particles.packing_fraction, tolerance=PACKING_TOLERANCE,
+                seed=scn.seed)
+            self.packing = {"source": "generated", "packing_fraction": phi, "sweeps": sweeps,
+                            "max_overlap": overlap}
+        if len(positions) == 0:
+            raise InputError("particles: the packing is empty (container too small?)")
+        phi = self.packing["packing_fraction"]
+        self.w = spot_w(scn, phi)
+        self.n_s = particles_per_spot(phi, sp.radius, dim)
+        rate = sp.injection_rate if sp.injection_rate is not None else sp.discharge / (self.n_s * self.w)
+        self.clock = EventClock(rate)
+        top = max(c.fill_height, scn.run.reinsert_height or 0.0, float(np.nanmax(positions[:, -1])))
+        self.engine = _engine.SpotModel(
+            positions=positions, width=c.width, depth=c.depth, orifice_width=o.width,
+            orifice_shape=o.shape, radius=sp.radius, b_s=sp.b_s, dz=sp.dz, w=self.w, rule=sp.rule,
+            reinsert=scn.run.reinsert, ceiling=top + 2 * sp.radius + 1.0, seed=scn.seed)
+        self.ids = np.arange(len(positions), dtype=np.int64)
+        self.species = assign_bands(positions[:, -1], c.fill_height, scn.bands.count)
+        self.box = np.array(scn.box)
+
+    @property
+    def injection_rate(self) -> float:
+        return self.clock.rate
+
+    def advance_to(self, t: float) -> None:
+        """Inject every spot due by time t (GIL released inside)."""
+        self.engine.inject(self.clock.due(t))
+
+    def positions(self) -> np.ndarray:
+        return self.engine.positions()
+
+    def velocities(self):
+        return None
+
+    @property
+    def step(self) -> int:
+        """Spots injected so far: the model's event counter, used as the H5MD step."""
+        return self.clock.count
+
+    @property
+    def discharged(self) -> int:
+        return self.engine.discharged
+
+    @property
+    def n_inside(self) -> int:
+        return self.engine.n_inside
+
+    @property
+    def work(self) -> int:
+        """Particle moves so far (the throughput unit of the spot model)."""
+        return self.engine.particle_moves
+
+    def stats(self) -> dict:
+        return {"spots": self.engine.spots, "spot_steps": self.engine.spot_steps,
+                "particle_moves": self.engine.particle_moves, "w": self.w, "N_s": self.n_s,
+                "injection_rate": self.clock.rate, "b_s": self.scenario.spot.b_s,
+                "rule": self.scenario.spot.rule, "packing": self.packing}

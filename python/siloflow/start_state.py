@@ -1,0 +1,144 @@
+"""Start states for ``particles.from``: a LAMMPS data file or a frame of an H5MD trajectory.
+
+Shared by every off-lattice model (spot, DEM): the run starts from these positions (and
+velocities, where the file has them) at t = 0 instead of making its own packing.
+
+* LAMMPS data file: the ``Atoms`` section in the styles ``sphere`` (``id type diameter density
+  x y z``), ``atomic`` (``id type x y z``) or any style whose ``# style`` comment names it;
+  an optional ``Velocities`` section (``id vx vy vz``, rotation ignored).
+* H5MD: ``trajectory.h5`` or a run directory (the last frame), or ``PATH.h5@K`` for frame K.
+  Particles that had left (NaN) are dropped.
+
+2D models read ``(x, z)`` from files whose y is zero throughout (our own 2D exports).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass
+class StartState:
+    positions: np.ndarray
+    velocities: np.ndarray | None
+    ids: np.ndarray
+    source: str
+
+
+def load_start_state(spec: str, dimension: int) -> StartState:
+    path, _, frame = spec.partition("@")
+    p = Path(path)
+    if p.is_dir():
+        p = p / "trajectory.h5"
+    if not p.is_file():
+        raise InputError(f"particles.from: {p}: no such file")
+    with open(p, "rb") as fh:
+        is_hdf5 = fh.read(8) == b"\x89HDF\r\n\x1a\n"
+    state = _from_h5md(p, frame) if is_hdf5 else _from_lammps_data(p)
+    return _to_dimension(state, dimension)
+
+
+def _to_dimension(state: StartState, dimension: int) -> StartState:
+    d = state.positions.shape[1]
+    if d == dimension:
+        return state
+    if d == 3 and dimension == 2:
+        if np.any(state.positions[:, 1] != 0.0):
+            raise InputError(f"particles.from: {state.source}: a 2D model needs y = 0 for every particle")
+        keep = [0, 2]
+        vel = None if state.velocities is None else state.velocities[:, keep]
+        return StartState(state.positions[:, keep], vel, state.ids, state.source)
+    raise InputError(f"particles.from: {state.source}: holds {d}D positions, the scenario is {dimension}D")
+
+
+def _from_h5md(path: Path, frame: str) -> StartState:
+    from .formats.h5md import H5MDTrajectory
+
+    traj = H5MDTrajectory(path)
+    try:
+        if len(traj) == 0:
+            raise InputError(f"particles.from: {path}: the trajectory has no frame")
+        try:
+            k = int(frame) if frame else -1
+            f = traj[k]
+        except (ValueError, IndexError):
+            raise InputError(f"particles.from: {path}@{frame}: no such frame (0..{len(traj) - 1})") from None
+        ok = f.present
+        vel = None if f.velocities is None else f.velocities[ok]
+        return StartState(f.positions[ok].copy(), vel, f.ids[ok].copy(), str(path))
+    finally:
+        traj.close()
+
+
+_SECTION = re.compile(r"^\s*([A-Z][A-Za-z]+(?: [A-Z][A-Za-z]+)*)\s*(?:#\s*(\S+))?\s*$")
+_COORDS = {"sphere": (4, 5, 6), "atomic": (2, 3, 4), "granular": (4, 5, 6), "bond": (3, 4, 5),
+           "molecular": (3, 4, 5), "full": (4, 5, 6), "charge": (3, 4, 5)}
+
+
+def _from_lammps_data(path: Path) -> StartState:
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"particles.from: {path}: cannot read: {exc}") from None
+    n_atoms = None
+    sections: dict[str, tuple[int, str | None]] = {}
+    for i, line in enumerate(lines):
+        text = line.split("#")[0].strip()
+        if n_atoms is None and text.endswith(" atoms"):
+            try:
+                n_atoms = int(text.split()[0])
+            except ValueError:
+                raise InputError(f"{path}:{i + 1}: cannot read the atom count") from None
+        m = _SECTION.match(line)
+        if m and m.group(1) in ("Atoms", "Velocities"):
+            sections[m.group(1)] = (i, m.group(2))
+    if n_atoms is None:
+        raise InputError(f"{path}: not a LAMMPS data file (no 'N atoms' line in the header)")
+    if "Atoms" not in sections:
+        raise InputError(f"{path}: no Atoms section")
+    start, style = sections["Atoms"]
+    table = _rows(path, lines, start, n_atoms)
+    cols = _COORDS.get(style or ("sphere" if table.shape[1] >= 7 else "atomic"))
+    if cols is None:
+        raise InputError(f"{path}:{start + 1}: atom style {style!r} is not supported (sphere, atomic, ...)")
+    if table.shape[1] <= max(cols):
+        raise InputError(f"{path}:{start + 1}: Atoms rows have {table.shape[1]} columns, too few for style {style or 'sphere'}")
+    ids = table[:, 0].astype(np.int64)
+    order = np.argsort(ids)
+    pos = table[order][:, list(cols)]
+    vel = None
+    if "Velocities" in sections:
+        vt = _rows(path, lines, sections["Velocities"][0], n_atoms)
+        by_id = {int(r[0]): r[1:4] for r in vt}
+        try:
+            vel = np.array([by_id[i] for i in ids[order]])
+        except KeyError as exc:
+            raise InputError(f"{path}: Velocities has no row for atom {exc.args[0]}") from None
+    return StartState(pos, vel, ids[order], str(path))
+
+
+def _rows(path: Path, lines: list[str], header: int, n: int) -> np.ndarray:
+    """The n numeric rows after a section header (one blank line, then data)."""
+    rows, i = [], header + 1
+    while i < len(lines) and len(rows) < n:
+        text = lines[i].split("#")[0].strip()
+        if text:
+            try:
+                rows.append([float(v) for v in text.split()])
+            except ValueError:
+                raise InputError(f"{path}:{i + 1}: non-numeric value in {lines[header].strip()}") from None
+        elif rows:
+            break
+        i += 1
+    if len(rows) != n:
+        raise InputError(f"{path}:{i + 1}: {lines[header].strip()} has {len(rows)} rows, the header says {n} atoms")
+    width = {len(r) for r in rows}
+    if len(width) != 1:
+        raise InputError(f"{path}:{header + 1}: rows of {lines[header].strip()} differ in length")
+    return np.array(rows)
