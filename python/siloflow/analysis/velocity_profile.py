@@ -17,22 +17,11 @@ from typing import Iterable
 
 import numpy as np
 
-from ..trajectory import Frame
+from .base import FrameAnalysis
 from .blocking import Blocks, block_error
 
 
-def _paired(prev: Frame, cur: Frame):
-    """Positions at the start and end of an interval for particles present in both frames."""
-    if prev.ids.shape == cur.ids.shape and np.array_equal(prev.ids, cur.ids):
-        a, b = prev.positions, cur.positions
-    else:
-        _, ia, ib = np.intersect1d(prev.ids, cur.ids, assume_unique=True, return_indices=True)
-        a, b = prev.positions[ia], cur.positions[ib]
-    ok = ~(np.isnan(a[:, -1]) | np.isnan(b[:, -1]))  # absent particles are NaN in every axis
-    return (a, b) if ok.all() else (a[ok], b[ok])
-
-
-class VelocityProfile:
+class VelocityProfile(FrameAnalysis):
     """Downward velocity profile ``v(x)`` at chosen heights.
 
     Args:
@@ -49,6 +38,9 @@ class VelocityProfile:
     ``variance`` (second moment of v about its centre) and ``variance_err``.
     """
 
+    label = "velocity profile"
+    wants_samples = True
+
     def __init__(self, heights: Iterable[float], *, thickness: float = 1.0, bin_width: float = 1.0,
                  x_range: tuple[float, float] | None = None, y_range: tuple[float, float] | None = None,
                  blocks: int = 10, start: float = -np.inf, stop: float = np.inf):
@@ -56,7 +48,8 @@ class VelocityProfile:
         if thickness <= 0 or bin_width <= 0:
             raise ValueError("thickness and bin_width must be positive")
         self.thickness, self.bin_width, self.x_range, self.y_range = thickness, bin_width, x_range, y_range
-        self.blocks, self.start, self.stop = blocks, start, stop
+        super().__init__(start=start, stop=stop)
+        self.blocks = blocks
 
     def _edges(self, box: np.ndarray) -> np.ndarray:
         lo, hi = self.x_range if self.x_range is not None else (box[0, 0], box[0, 1])
@@ -79,27 +72,19 @@ class VelocityProfile:
             counts[k] = np.bincount(ix[inside], minlength=nb)
         return sums, counts
 
-    def compute(self, trajectory, progress: bool = False) -> "VelocityProfile":
-        from ..progress import Progress
+    def _reset(self):
+        self._acc = Blocks(self.blocks)
+        self._started = False
 
-        acc = Blocks(self.blocks)
-        prev = None
-        total = len(trajectory) if hasattr(trajectory, "__len__") else 0
-        with Progress(total, "velocity profile", unit="frame", enabled=progress and total > 0) as bar:
-            for frame in trajectory:
-                bar.update(1)
-                if not (self.start <= frame.time <= self.stop):
-                    continue
-                if prev is None:
-                    self.edges = self._edges(frame.box)
-                    self.bin_width = self.edges[1] - self.edges[0]
-                if frame.velocities is not None:
-                    ok = ~np.isnan(frame.positions[:, -1])
-                    acc.add(*self._accumulate(frame.positions[ok], -frame.velocities[ok, -1]))
-                elif prev is not None and frame.time > prev.time:
-                    a, b = _paired(prev, frame)
-                    acc.add(*self._accumulate(a, -(b[:, -1] - a[:, -1]) / (frame.time - prev.time)))
-                prev = frame
+    def _samples(self, positions, velocities, snap):
+        if not self._started:
+            self.edges = self._edges(snap.box)
+            self.bin_width = self.edges[1] - self.edges[0]
+            self._started = True
+        self._acc.add(*self._accumulate(positions, -velocities[:, -1]))
+
+    def _finish(self):
+        acc = self._acc
         if acc.n_samples == 0:
             raise ValueError("velocity profile: the trajectory has no frame interval in the time window")
         self.x = 0.5 * (self.edges[1:] + self.edges[:-1])
@@ -113,7 +98,6 @@ class VelocityProfile:
         self.v_down_err = block_error(block_v)
         self.mean_x_err = block_error(bm)
         self.variance_err = block_error(bv)
-        return self
 
     def _moments(self, v: np.ndarray):
         w = v.sum(axis=1)

@@ -1,0 +1,154 @@
+"""Velocity correlations (SPEC.md §5.3) in a square test region of the (x, z) plane.
+
+For the particles of each velocity sample inside the region (and, in 3D, inside a slice in y),
+subtract the mean velocity field interpolated at each particle, take the horizontal component
+``u`` (x by default), and bin every pair of particles by their distance r:
+
+    C(r) = <u(0) u(r)> / sqrt(<u(0)^2> <u(r)^2>)
+
+(averages over the pairs in a bin; the pair set is symmetric, so the denominator is the mean of
+``(u_i^2 + u_j^2) / 2``). Velocity samples are stored velocities (DEM) or displacements over one
+frame interval divided by its length (void, spot), so for the spot model C(r) is the correlation
+of displacements over a short interval. The pair sums come from ``scipy.spatial.cKDTree``'s
+weighted dual-tree counts, in C. Error bars: consecutive blocks of samples.
+
+    >>> vc = VelocityCorrelation((0.0, 88.0), y_range=(-2, 2)).compute(traj)   # doctest: +SKIP
+    >>> vc.r, vc.C, vc.C_err                                                     # doctest: +SKIP
+    >>> vc.fit_spot_radius()        # R_s of the spot model's C(r) that fits best  # doctest: +SKIP
+
+Public API: ``VelocityCorrelation(centre, *, side=16.0, y_range=None, r_max=8.0,
+bin_width=0.25, component=0, subtract="field", mean_field=None, cell=1.0, blocks=10,
+start=-inf, stop=inf)``; after ``compute``: ``r`` (bin centres, d), ``edges``, ``C``,
+``C_err``, ``pairs`` (pair count per bin), ``variance`` (<u^2> in the region, (d/tau)^2),
+``n_samples``, ``mean_field`` (the :class:`MeanField` subtracted), ``fit_spot_radius()``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .base import FrameAnalysis, compute_all, ratio
+from .blocking import Blocks, block_error
+from .mean_field import MeanField
+
+
+class VelocityCorrelation(FrameAnalysis):
+    """C(r) of the horizontal velocity fluctuation in one test region.
+
+    Args:
+        centre: ``(x, z)`` of the square's centre, d.
+        side: the square's side, d (the chapter's 16 d).
+        y_range: 3D: keep particles with ``lo < y < hi`` (the front-wall slice is
+            ``(3.2, inf)``, the bulk slice ``(-2, 2)``); None keeps all. Ignored in 2D.
+        r_max, bin_width: distance bins ``0 .. r_max`` of this width, d.
+        component: which velocity component is ``u`` (0 = x; 1 = y in 3D).
+        subtract: ``"field"`` subtracts the interpolated mean field (``mean_field``, or one
+            computed from the same frames first when None: the trajectory is read twice);
+            ``"region"`` subtracts each sample's mean over the region; ``"none"`` nothing.
+        mean_field: a computed :class:`MeanField` to subtract.
+        cell: cell side of the mean field computed when ``mean_field`` is None.
+        blocks: consecutive blocks of samples for the error bars.
+        start, stop: only frames with ``start <= time <= stop``.
+    """
+
+    label = "velocity correlation"
+    wants_samples = True
+
+    def __init__(self, centre, *, side: float = 16.0, y_range=None, r_max: float = 8.0,
+                 bin_width: float = 0.25, component: int = 0, subtract: str = "field",
+                 mean_field: MeanField | None = None, cell: float = 1.0, blocks: int = 10,
+                 start: float = -np.inf, stop: float = np.inf):
+        super().__init__(start=start, stop=stop)
+        if subtract not in ("field", "region", "none"):
+            raise ValueError(f"subtract must be 'field', 'region' or 'none', not {subtract!r}")
+        if side <= 0 or r_max <= 0 or bin_width <= 0:
+            raise ValueError("side, r_max and bin_width must be positive")
+        self.centre = (float(centre[0]), float(centre[1]))
+        self.side, self.y_range, self.component = float(side), y_range, int(component)
+        self.subtract, self.mean_field, self.cell, self.blocks = subtract, mean_field, cell, blocks
+        n = max(1, int(round(r_max / bin_width)))
+        self.edges = np.linspace(0.0, n * bin_width, n + 1)
+        self.r = 0.5 * (self.edges[1:] + self.edges[:-1])
+
+    def compute(self, trajectory, progress: bool = False):
+        if self.subtract == "field" and self.mean_field is None:
+            self.mean_field = MeanField(cell=self.cell, start=self.start, stop=self.stop)
+            compute_all([self.mean_field], trajectory, progress=progress, desc="mean field")
+        compute_all([self], trajectory, progress=progress, desc=self.label)
+        return self
+
+    def _reset(self):
+        if self.subtract == "field" and self.mean_field is None:
+            raise ValueError("velocity correlation: subtract='field' needs a computed mean_field "
+                             "when run with compute_all")
+        self._acc = Blocks(self.blocks)
+        self._uu = 0.0
+        self._n = 0
+        self.n_samples = 0
+
+    def region_mask(self, positions: np.ndarray) -> np.ndarray:
+        h = 0.5 * self.side
+        m = (np.abs(positions[:, 0] - self.centre[0]) < h) & (np.abs(positions[:, -1] - self.centre[1]) < h)
+        if self.y_range is not None and positions.shape[1] == 3:
+            m &= (positions[:, 1] > self.y_range[0]) & (positions[:, 1] < self.y_range[1])
+        return m
+
+    def _samples(self, positions, velocities, snap):
+        from scipy.spatial import cKDTree
+
+        self._dimension = positions.shape[1]
+        sel = self.region_mask(positions)
+        p, u = positions[sel], velocities[sel, self.component]
+        if self.subtract == "field" and len(p):
+            u = u - self.mean_field.at(p)[:, self.component]
+        ok = ~np.isnan(u)
+        p, u = p[ok], u[ok]
+        if self.subtract == "region" and len(u):
+            u = u - u.mean()
+        nb = len(self.r)
+        sums, counts = np.zeros((2, nb)), np.zeros(nb)
+        if len(p) >= 2:
+            tree = cKDTree(p)
+            radii = np.concatenate([[1e-9], self.edges[1:]])
+            # Ordered pairs per shell: counts, sum u_i u_j, sum u_i^2 (self pairs fall in the
+            # first, zero-width shell and are dropped).
+            counts = tree.count_neighbors(tree, radii, cumulative=False)[1:].astype(np.float64)
+            sums[0] = tree.count_neighbors(tree, radii, weights=u, cumulative=False)[1:]
+            sums[1] = tree.count_neighbors(tree, radii, weights=(u * u, np.ones_like(u)),
+                                           cumulative=False)[1:]
+            self._uu += float(np.sum(u * u))
+            self._n += len(u)
+        self._acc.add(sums, counts)
+        self.n_samples += 1
+
+    def _finish(self):
+        if self.n_samples == 0:
+            raise ValueError("velocity correlation: no velocity sample in the time window "
+                             "(needs stored velocities or two frames)")
+        sums, counts = self._acc.total()
+        self.pairs = counts / 2.0  # unordered pairs
+        self.C = ratio(sums[0], sums[1])
+        bs, _ = self._acc.grouped()
+        self.C_err = block_error(ratio(bs[:, 0], bs[:, 1]))
+        self.variance = self._uu / self._n if self._n else np.nan
+        self.n_particles = self._n / self.n_samples
+
+    def fit_spot_radius(self, dimension: int | None = None, r_min: float = 0.0):
+        """Spot radius R_s (d) whose C(r) of SPEC.md §3 fits the measurement best (weighted
+        least squares over bins with ``r >= r_min`` and a finite error), with its standard
+        error: ``(R, R_err)``; NaNs when there is too little data."""
+        from scipy.optimize import curve_fit
+
+        from ..theory import spot_correlation
+
+        dim = dimension or getattr(self, "_dimension", 3)
+        ok = np.isfinite(self.C) & np.isfinite(self.C_err) & (self.C_err > 0) & (self.r >= r_min)
+        if ok.sum() < 3:
+            return np.nan, np.nan
+        try:
+            popt, pcov = curve_fit(lambda r, R: spot_correlation(r, R, dim), self.r[ok], self.C[ok],
+                                   p0=[2.5], sigma=self.C_err[ok], absolute_sigma=True,
+                                   bounds=(0.05, 100.0))
+        except (RuntimeError, ValueError):
+            return np.nan, np.nan
+        return float(popt[0]), float(np.sqrt(pcov[0, 0]))

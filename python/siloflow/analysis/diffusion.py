@@ -1,0 +1,268 @@
+"""Particle diffusion against distance dropped through an observation window (SPEC.md §5.4).
+
+Each particle is followed from the frame it is first seen inside the window (its entry position
+``(x0, z0)`` at time ``t0``) while it stays inside (:class:`~siloflow.analysis.window.Tracks`).
+Every later frame gives a sample: distance dropped ``dh = z0 - z``, time ``dt = t - t0`` and
+lateral displacement ``dx = x - x0``. Samples are binned in ``dh`` (and, for the collapse
+check, in ``dt``), and in each bin the spread of ``dx`` is measured *with the local mean drift
+removed*: in a converging flow particles drift towards the orifice by an amount that depends on
+where they entered, so by default (``detrend="linear"``) each bin fits
+``dx ~ a + b x0 + c z0 + e x0 z0`` by least squares and keeps the residual variance. ``"mean"``
+subtracts only the bin's mean; ``"none"`` is the raw ``<dx^2>`` of the definition.
+
+From the variance curve ``<dx^2>(dh)``:
+
+    b_p = <dx^2> / (2 dh)        Pe = 2 d dh / <dx^2> = d / b_p
+
+fitted over the bins as the sample-weighted mean of ``<dx^2>/(2 dh)`` (least squares through the
+origin with errors growing like dh); ``D_t`` is the same fit against time. Error bars: blocks of
+consecutive frames. :func:`collapse` compares runs at different discharge rates: if diffusion is
+set by distance dropped, their ``b_p`` agree and their ``D_t`` scale with the flow rate.
+
+    >>> dif = Diffusion(window=(110.0, 190.0), x_range=(-8.5, 8.5)).compute(traj)  # doctest: +SKIP
+    >>> dif.b_p, dif.b_p_err, dif.Pe, dif.Pe_err                                      # doctest: +SKIP
+    >>> dif.dh, dif.variance, dif.variance_err     # the curve, d and d^2             # doctest: +SKIP
+
+Public API: ``Diffusion(window=(z_lo, z_hi) | Window, *, x_range=None, y_range=None,
+component=0, detrend="linear", bins=20, max_lag=200, min_samples=20, blocks=10, start=-inf,
+stop=inf)``; after ``compute``: ``dh`` (mean drop per bin, d), ``variance``, ``variance_err``
+(d^2), ``mean_dx``, ``samples`` (per bin), ``b_p``, ``b_p_err`` (d), ``Pe``, ``Pe_err``,
+``lag`` (mean time per lag bin, tau), ``time_variance``, ``time_variance_err``, ``D_t``,
+``D_t_err`` (d^2/tau), ``tracks`` (tracks started), ``n_samples``. ``collapse(runs)``.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from .base import FrameAnalysis
+from .blocking import Blocks, block_error
+from .window import Tracks, Window
+
+_DETRENDS = {"none": 0, "mean": 1, "linear": 4}
+
+
+def as_window(window, x_range=None, y_range=None) -> Window:
+    """A :class:`Window` from a ``(z_lo, z_hi)`` pair (with optional x and y ranges) or itself."""
+    if isinstance(window, Window):
+        return window
+    return Window(z=(float(window[0]), float(window[1])),
+                  x=None if x_range is None else (float(x_range[0]), float(x_range[1])),
+                  y=None if y_range is None else (float(y_range[0]), float(y_range[1])))
+
+
+class _Moments:
+    """Per-bin sums of v v^T for v = [phi (p terms), dx, dh, dt]: enough to fit the drift
+    ``dx ~ phi . beta`` and keep the residual variance, in bounded memory."""
+
+    def __init__(self, n_bins: int, p: int, blocks: int):
+        self.n_bins, self.p = n_bins, p
+        self.q = p + 3 if p else 4
+        self.blocks = Blocks(blocks)
+
+    def vectors(self, phi: np.ndarray, dx, dh, dt) -> np.ndarray:
+        one = np.ones((len(dx), 1))
+        cols = [phi] if self.p else [one]
+        return np.column_stack(cols + [dx, dh, dt])
+
+    def add(self, bins: np.ndarray, v: np.ndarray) -> None:
+        q = self.q
+        sums = np.zeros((self.n_bins, q * q))
+        if len(bins):
+            order = np.argsort(bins, kind="stable")
+            b, v = bins[order], v[order]
+            outer = (v[:, :, None] * v[:, None, :]).reshape(len(v), q * q)
+            starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
+            sums[b[starts]] = np.add.reduceat(outer, starts, axis=0)
+        counts = sums[:, 0]  # v[0] is 1 in both layouts
+        self.blocks.add(sums.reshape(self.n_bins, q, q), counts)
+
+    def curves(self, sums: np.ndarray) -> dict:
+        """Per bin: samples, mean dh, mean dt, mean dx, and the (detrended) dx variance."""
+        p, q = self.p, self.q
+        n = sums[..., 0, 0]
+        ix, ih, it = q - 3, q - 2, q - 1
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean_dh = sums[..., 0, ih] / n
+            mean_dt = sums[..., 0, it] / n
+            mean_dx = sums[..., 0, ix] / n
+            if p == 0:
+                var = sums[..., ix, ix] / n
+            else:
+                var = np.full(n.shape, np.nan)
+                flat_s = sums.reshape((-1, q, q))
+                flat_v = var.reshape(-1)
+                for k in range(flat_s.shape[0]):
+                    s = flat_s[k]
+                    if s[0, 0] <= p:
+                        continue
+                    a, b = s[:p, :p], s[:p, ix]
+                    scale = np.sqrt(np.maximum(np.diag(a), 1e-300))
+                    an = a / np.outer(scale, scale)
+                    beta = np.linalg.pinv(an, rcond=1e-10) @ (b / scale)
+                    rank = np.linalg.matrix_rank(an, tol=1e-10 * max(1.0, np.abs(an).max()))
+                    rss = s[ix, ix] - (b / scale) @ beta
+                    flat_v[k] = max(rss, 0.0) / (s[0, 0] - rank)
+        return {"n": n, "dh": mean_dh, "dt": mean_dt, "dx": mean_dx, "var": var}
+
+
+def _slope(var: np.ndarray, x: np.ndarray, n: np.ndarray, use: np.ndarray) -> float:
+    """``<var / (2 x)>`` weighted by samples over the bins ``use`` (where x > 0)."""
+    ok = use & (n > 0) & (x > 0) & np.isfinite(var)
+    if not ok.any():
+        return np.nan
+    return float(np.sum(n[ok] * var[ok] / (2.0 * x[ok])) / np.sum(n[ok]))
+
+
+def _scalar_error(estimates) -> float:
+    """Block error of a scalar from its per-block estimates, ignoring blocks without one."""
+    e = np.asarray(estimates, dtype=np.float64)
+    e = e[np.isfinite(e)]
+    return float(block_error(e[:, None])[0]) if len(e) >= 2 else np.nan
+
+
+class Diffusion(FrameAnalysis):
+    """Lateral diffusion of particles dropping through a window.
+
+    Args:
+        window: ``(z_lo, z_hi)`` in d, or a :class:`Window`.
+        x_range, y_range: horizontal extent of the window (with a ``(z_lo, z_hi)`` window);
+            None spans the container.
+        component: the lateral axis measured (0 = x; 1 = y in 3D).
+        detrend: ``"linear"`` (default), ``"mean"`` or ``"none"``; see the module docstring.
+        bins: number of bins of distance dropped over the window's height.
+        max_lag: longest time since entry kept for the time curve, in frame intervals.
+        min_samples: bins with fewer samples are left out of the b_p and D_t fits.
+        blocks: consecutive blocks of frames for the error bars.
+        start, stop: only frames with ``start <= time <= stop``.
+    """
+
+    label = "diffusion"
+
+    def __init__(self, window, *, x_range=None, y_range=None, component: int = 0,
+                 detrend: str = "linear", bins: int = 20, max_lag: int = 200,
+                 min_samples: int = 20, blocks: int = 10, start: float = -np.inf,
+                 stop: float = np.inf):
+        super().__init__(start=start, stop=stop)
+        if detrend not in _DETRENDS:
+            raise ValueError(f"detrend must be one of {sorted(_DETRENDS)}, not {detrend!r}")
+        self.window = as_window(window, x_range, y_range)
+        self.component, self.detrend, self.n_bins = int(component), detrend, int(bins)
+        self.max_lag, self.min_samples, self.blocks = int(max_lag), int(min_samples), blocks
+        self.edges = np.linspace(0.0, self.window.height, self.n_bins + 1)
+
+    def _reset(self):
+        p = _DETRENDS[self.detrend]
+        self._tracks = Tracks(self.window)
+        self._by_dh = _Moments(self.n_bins, p, self.blocks)
+        self._by_dt = _Moments(self.max_lag, p, self.blocks)
+        self._dt_frame = None
+        self._prev_time = None
+        self.tracks = 0
+        self.n_samples = 0
+        self._xc = None
+
+    def _phi(self, x0: np.ndarray, z0: np.ndarray) -> np.ndarray | None:
+        """Drift terms of the entry position, centred and scaled on the window."""
+        if self._by_dh.p == 0:
+            return None
+        x = (x0 - self._xc) / self._xs
+        z = (z0 - self._zc) / self._zs
+        return np.column_stack([np.ones(len(x)), x, z, x * z])[:, :self._by_dh.p]
+
+    def _frame(self, snap):
+        if self._xc is None:
+            w, box = self.window, snap.box
+            xr = w.x if w.x is not None else (box[0, 0], box[0, 1])
+            self._xc, self._xs = 0.5 * (xr[0] + xr[1]), max(0.5 * (xr[1] - xr[0]), 1e-9)
+            self._zc, self._zs = 0.5 * (w.z[0] + w.z[1]), max(0.5 * w.height, 1e-9)
+        if self._prev_time is not None and self._dt_frame is None:
+            self._dt_frame = snap.time - self._prev_time
+        self._prev_time = snap.time
+        pos = snap.positions
+        dim = pos.shape[1]
+        step = self._tracks.update(snap.ids, pos, snap.time)
+        self.tracks += len(step.entered)
+        self.n_samples += 1
+        s = step.stayed
+        p = pos[step.row_of[s]]
+        ref = self._tracks.ref[s]            # entry positions, padded to 3 columns
+        x0, z0 = ref[:, 0], ref[:, dim - 1]
+        dh = z0 - p[:, -1]
+        dt = snap.time - self._tracks.t0[s]
+        dx = p[:, self.component] - ref[:, self.component]
+        phi = self._phi(x0, z0)
+        b = np.floor(dh / self.window.height * self.n_bins).astype(np.int64)
+        ok = (dh >= 0) & (b < self.n_bins)
+        self._by_dh.add(b[ok], self._by_dh.vectors(None if phi is None else phi[ok],
+                                                    dx[ok], dh[ok], dt[ok]))
+        if self._dt_frame:
+            lag = np.rint(dt / self._dt_frame).astype(np.int64) - 1
+            okt = (lag >= 0) & (lag < self.max_lag)
+        else:
+            lag, okt = np.zeros(len(dt), np.int64), np.zeros(len(dt), bool)
+        self._by_dt.add(lag[okt], self._by_dt.vectors(None if phi is None else phi[okt],
+                                                       dx[okt], dh[okt], dt[okt]))
+
+    def _finish(self):
+        if self.n_samples == 0:
+            raise ValueError("diffusion: no frame in the time window")
+        tot, _ = self._by_dh.blocks.total()
+        c = self._by_dh.curves(tot)
+        self.samples, self.dh, self.variance, self.mean_dx = c["n"], c["dh"], c["var"], c["dx"]
+        use = self.samples >= self.min_samples
+        self.b_p = _slope(self.variance, self.dh, self.samples, use)
+        grouped, _ = self._by_dh.blocks.grouped()
+        cb = self._by_dh.curves(grouped)
+        self.variance_err = block_error(cb["var"])
+        self.b_p_err = _scalar_error([_slope(cb["var"][k], cb["dh"][k], cb["n"][k], use)
+                                      for k in range(len(grouped))])
+        self.Pe = 1.0 / self.b_p if self.b_p and np.isfinite(self.b_p) else np.nan
+        self.Pe_err = self.b_p_err / self.b_p ** 2 if np.isfinite(self.Pe) else np.nan
+        tot_t, _ = self._by_dt.blocks.total()
+        ct = self._by_dt.curves(tot_t)
+        used = ct["n"] > 0
+        self.lag, self.time_variance, self.lag_samples = ct["dt"][used], ct["var"][used], ct["n"][used]
+        use_t = ct["n"] >= self.min_samples
+        self.D_t = _slope(ct["var"], ct["dt"], ct["n"], use_t)
+        gt, _ = self._by_dt.blocks.grouped()
+        cbt = self._by_dt.curves(gt)
+        self.time_variance_err = block_error(cbt["var"])[used]
+        self.D_t_err = _scalar_error([_slope(cbt["var"][k], cbt["dt"][k], cbt["n"][k], use_t)
+                                      for k in range(len(gt))])
+
+
+def collapse(runs: Sequence[Diffusion], labels: Sequence[str] | None = None) -> dict:
+    """Do runs at different discharge rates collapse onto distance dropped rather than time?
+
+    Compares the runs' ``b_p`` (diffusion per distance dropped) and ``D_t`` (per time) with a
+    chi-square test of consistency with one common value each. Returns a dict with per-run
+    values, the chi-squares, degrees of freedom, p-values, and the verdicts
+    ``collapses_on_distance`` (b_p consistent, p > 0.001) and ``collapses_on_time``.
+    """
+    from scipy.stats import chi2
+
+    labels = list(labels) if labels is not None else [f"run {k}" for k in range(len(runs))]
+
+    def test(values, errors):
+        v, e = np.asarray(values, float), np.asarray(errors, float)
+        ok = np.isfinite(v) & np.isfinite(e) & (e > 0)
+        if ok.sum() < 2:
+            return {"mean": np.nan, "chi2": np.nan, "dof": 0, "p": np.nan}
+        w = 1.0 / e[ok] ** 2
+        mean = float(np.sum(w * v[ok]) / np.sum(w))
+        c2 = float(np.sum(w * (v[ok] - mean) ** 2))
+        dof = int(ok.sum() - 1)
+        return {"mean": mean, "chi2": c2, "dof": dof, "p": float(chi2.sf(c2, dof))}
+
+    dist = test([r.b_p for r in runs], [r.b_p_err for r in runs])
+    time = test([r.D_t for r in runs], [r.D_t_err for r in runs])
+    return {
+        "runs": [{"label": lab, "b_p": r.b_p, "b_p_err": r.b_p_err, "D_t": r.D_t, "D_t_err": r.D_t_err}
+                 for lab, r in zip(labels, runs)],
+        "distance": dist, "time": time,
+        "collapses_on_distance": bool(np.isfinite(dist["p"]) and dist["p"] > 1e-3),
+        "collapses_on_time": bool(np.isfinite(time["p"]) and time["p"] > 1e-3),
+    }

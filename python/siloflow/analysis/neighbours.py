@@ -1,0 +1,157 @@
+"""Neighbour persistence across an observation window (SPEC.md §5.5).
+
+When a particle enters the window its *initial neighbours* are the particles whose centres lie
+within ``cutoff`` (1.2 d by default) of its own. While it stays inside, every frame measures the
+fraction of them still within the cut-off (a neighbour that left the container counts as lost),
+binned by the distance the particle has dropped since entry. ``kept`` is that fraction for the
+particles that cross the window: measured at the last frame a particle was inside before it
+dropped out through the floor, over the tracks that dropped at least ``min_drop`` (default 80 %
+of the window's height). Choi's experiment found about 90 % over an 87 d tall window.
+
+    >>> nb = NeighbourPersistence(window=(110.0, 190.0), x_range=(-8.5, 8.5)).compute(traj)  # doctest: +SKIP
+    >>> nb.kept, nb.kept_err, nb.crossings                                                    # doctest: +SKIP
+    >>> nb.dh, nb.fraction, nb.fraction_err         # the curve against distance dropped     # doctest: +SKIP
+
+Public API: ``NeighbourPersistence(window=(z_lo, z_hi) | Window, *, x_range=None,
+y_range=None, cutoff=1.2, bins=20, min_drop=None, max_neighbours=32, blocks=10, start=-inf,
+stop=inf)``; after ``compute``: ``dh`` (d), ``fraction``, ``fraction_err``, ``samples``,
+``kept``, ``kept_err``, ``crossings``, ``initial_neighbours`` (mean count at entry),
+``tracks``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .base import FrameAnalysis, ratio
+from .blocking import Blocks, block_error
+from .diffusion import as_window
+from .window import Tracks, _grow
+
+
+class NeighbourPersistence(FrameAnalysis):
+    """Fraction of a particle's initial neighbours kept while it drops through a window.
+
+    Args:
+        window: ``(z_lo, z_hi)`` in d, or a :class:`~siloflow.analysis.window.Window`.
+        x_range, y_range: horizontal extent (with a ``(z_lo, z_hi)`` window); None: all.
+        cutoff: neighbour distance between centres, d.
+        bins: bins of distance dropped over the window's height.
+        min_drop: a track counts as a crossing in ``kept`` if it dropped at least this (d);
+            default 0.8 of the window's height.
+        max_neighbours: neighbours remembered per particle (the closest).
+        blocks: consecutive blocks of frames for error bars.
+        start, stop: only frames with ``start <= time <= stop``.
+    """
+
+    label = "neighbour persistence"
+
+    def __init__(self, window, *, x_range=None, y_range=None, cutoff: float = 1.2, bins: int = 20,
+                 min_drop: float | None = None, max_neighbours: int = 32, blocks: int = 10,
+                 start: float = -np.inf, stop: float = np.inf):
+        super().__init__(start=start, stop=stop)
+        if cutoff <= 0:
+            raise ValueError("cutoff must be positive")
+        self.window = as_window(window, x_range, y_range)
+        self.cutoff, self.n_bins, self.k, self.blocks = float(cutoff), int(bins), int(max_neighbours), blocks
+        self.min_drop = 0.8 * self.window.height if min_drop is None else float(min_drop)
+        self.edges = np.linspace(0.0, self.window.height, self.n_bins + 1)
+
+    def _reset(self):
+        self._tracks = Tracks(self.window)
+        self._nbr = np.full((0, self.k), -1, dtype=np.int64)   # neighbour slots per slot
+        self._n0 = np.zeros(0)                                  # initial neighbour count
+        self._last_frac = np.zeros(0)
+        self._last_drop = np.zeros(0)
+        self._acc = Blocks(self.blocks)
+        self._init_sum = 0.0
+        self.tracks = 0
+        self.n_samples = 0
+
+    def _frame(self, snap):
+        pos, ids = snap.positions, snap.ids
+        tr = self._tracks
+        step = tr.update(ids, pos, snap.time)
+        n = tr.ids.n
+        self._nbr = _grow(self._nbr, n, -1)
+        self._n0 = _grow(self._n0, n, 0.0)
+        self._last_frac = _grow(self._last_frac, n, np.nan)
+        self._last_drop = _grow(self._last_drop, n, np.nan)
+        slots = tr.ids.slots(ids)
+        self.n_samples += 1
+        dim = pos.shape[1]
+
+        # Position of every slot this frame (NaN where absent).
+        where = np.full((len(tr.inside), dim), np.nan)
+        where[slots] = pos
+
+        sums = np.zeros((2, self.n_bins))  # [sum of kept fractions, crossings kept-fraction sum]
+        counts = np.zeros((2, self.n_bins))
+
+        # Crossings: tracks that dropped out through the floor this frame.
+        done = step.left_below
+        done = done[self._last_drop[done] >= self.min_drop] if len(done) else done
+        if len(done):
+            sums[1, 0] = np.nansum(self._last_frac[done])
+            counts[1, 0] = np.isfinite(self._last_frac[done]).sum()
+
+        if len(step.entered):
+            self._enter(step.entered, where, pos, slots)
+            self.tracks += len(step.entered)
+        s = step.stayed
+        if len(s):
+            nbr = self._nbr[s]
+            valid = nbr >= 0
+            d = np.linalg.norm(where[np.where(valid, nbr, 0)] - where[s][:, None, :], axis=-1)
+            kept = (valid & (d < self.cutoff)).sum(axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                frac = kept / self._n0[s]
+            z0 = tr.ref[s, dim - 1]
+            dh = z0 - where[s, -1]
+            self._last_frac[s] = frac
+            self._last_drop[s] = dh
+            b = np.floor(dh / self.window.height * self.n_bins).astype(np.int64)
+            ok = (dh >= 0) & (b < self.n_bins) & np.isfinite(frac)
+            sums[0] = np.bincount(b[ok], weights=frac[ok], minlength=self.n_bins)
+            counts[0] = np.bincount(b[ok], minlength=self.n_bins)
+        self._acc.add(sums, counts)
+
+    def _enter(self, entered: np.ndarray, where: np.ndarray, pos: np.ndarray, slots: np.ndarray):
+        """Remember the neighbours of the particles that just entered."""
+        from scipy.spatial import cKDTree
+
+        w = self.window
+        lo = np.array([(w.x[0] if w.x else -np.inf), (w.y[0] if w.y else -np.inf), w.z[0]])
+        hi = np.array([(w.x[1] if w.x else np.inf), (w.y[1] if w.y else np.inf), w.z[1]])
+        if pos.shape[1] == 2:
+            lo, hi = lo[[0, 2]], hi[[0, 2]]
+        near = np.all((pos > lo - self.cutoff) & (pos < hi + self.cutoff), axis=1)
+        local = np.flatnonzero(near)
+        tree = cKDTree(pos[local])
+        d, j = tree.query(where[entered], k=self.k + 1, distance_upper_bound=self.cutoff)
+        j_slots = np.where(np.isfinite(d), slots[local[np.minimum(j, len(local) - 1)]], -1)
+        j_slots[j_slots == entered[:, None]] = -1          # not its own neighbour
+        # Keep the k closest others.
+        order = np.argsort(j_slots < 0, axis=1, kind="stable")
+        j_slots = np.take_along_axis(j_slots, order, axis=1)[:, :self.k]
+        self._nbr[entered] = j_slots
+        self._n0[entered] = (j_slots >= 0).sum(axis=1)
+        self._init_sum += float(self._n0[entered].sum())
+        self._last_frac[entered] = np.where(self._n0[entered] > 0, 1.0, np.nan)
+        self._last_drop[entered] = 0.0
+
+    def _finish(self):
+        if self.n_samples == 0:
+            raise ValueError("neighbour persistence: no frame in the time window")
+        sums, counts = self._acc.total()
+        self.samples = counts[0]
+        self.fraction = ratio(sums[0], counts[0])
+        self.dh = 0.5 * (self.edges[1:] + self.edges[:-1])
+        self.crossings = int(counts[1, 0])
+        self.kept = float(ratio(sums[1, 0], counts[1, 0]))
+        bs, bc = self._acc.grouped()
+        self.fraction_err = block_error(ratio(bs[:, 0], bc[:, 0]))
+        per_block = ratio(bs[:, 1, 0], bc[:, 1, 0])
+        per_block = per_block[np.isfinite(per_block)]
+        self.kept_err = float(block_error(per_block[:, None])[0]) if len(per_block) >= 2 else np.nan
+        self.initial_neighbours = self._init_sum / self.tracks if self.tracks else np.nan

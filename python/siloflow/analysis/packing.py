@@ -1,0 +1,242 @@
+"""Packing validity (SPEC.md §5.6): the measure of the spot model's density problem.
+
+Per frame: each particle's nearest-neighbour distance, and its largest overlap with a neighbour,
+``R_i + R_j - r_ij`` (1 - r for unit diameters); the fraction of particles overlapping a
+neighbour by more than ``threshold`` (10 % of d by default); the packing fraction of a bulk
+region (particle volume of the centres inside it over its volume: d = 1 spheres in 3D, disks in
+2D). Averaged over frames: the nearest-neighbour distance distribution, the radial distribution
+function g(r) in the bulk region, and maps on a coarse (x, z) grid of the overlap fraction and
+the local packing fraction (cells span the whole depth in 3D), which show where packings go
+wrong (near the orifice, where the shear is largest).
+
+    >>> pk = Packing().compute(traj)                                  # doctest: +SKIP
+    >>> pk.times, pk.overlap_fraction, pk.packing_fraction           # per frame   # doctest: +SKIP
+    >>> pk.nn_edges, pk.nn_density, pk.r, pk.g, pk.g_err              # distributions  # doctest: +SKIP
+    >>> pk.map_edges, pk.overlap_map, pk.packing_map                  # by region  # doctest: +SKIP
+
+Public API: ``Packing(*, threshold=0.1, region=None, nn_max=2.0, nn_bin=0.01, r_max=3.0,
+g_bin=0.05, g_centres=2000, map_cell=4.0, every=1, blocks=10, seed=0, start=-inf, stop=inf)``;
+after ``compute``, per frame used: ``times``, ``overlap_fraction``, ``overlap_fraction_err``
+(binomial), ``max_overlap``, ``mean_nn``, ``packing_fraction``, ``n_present``; over frames:
+``mean_overlap_fraction`` (+ ``_err``), ``mean_packing_fraction`` (+ ``_err``), ``nn_edges``,
+``nn_density`` (probability density, 1/d), ``nn_mean`` (+ ``_err``), ``r``, ``g``, ``g_err``,
+``map_edges`` ((x edges, z edges)), ``overlap_map``, ``packing_map``, ``region`` (the bulk
+region used, last frame).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .base import FrameAnalysis, ratio
+from .blocking import Blocks, block_error
+
+
+def particle_volume(radius, dimension: int):
+    """Volume (3D) or area (2D) of a particle of the given radius."""
+    r = np.asarray(radius, dtype=np.float64)
+    return 4.0 / 3.0 * math.pi * r ** 3 if dimension == 3 else math.pi * r ** 2
+
+
+def shell_volume(edges: np.ndarray, dimension: int) -> np.ndarray:
+    """Volume (3D) or area (2D) of each spherical shell between consecutive radii."""
+    if dimension == 3:
+        return 4.0 / 3.0 * math.pi * np.diff(edges ** 3)
+    return math.pi * np.diff(edges ** 2)
+
+
+class Packing(FrameAnalysis):
+    """Nearest-neighbour distances, overlaps, packing fraction and g(r), frame by frame.
+
+    Args:
+        threshold: a particle overlaps if ``R_i + R_j - r_ij > threshold`` (d) for a neighbour.
+        region: bulk region ``[(lo, hi), ...]`` per axis for the packing fraction and g(r);
+            None takes, each frame, the container less 2 d at the side walls (1 d at the front
+            and back walls in 3D) and 2 d at the floor, up to 60 % of the bed's height (its
+            99th percentile of z).
+        nn_max, nn_bin: range and bin width of the nearest-neighbour histogram, d.
+        r_max, g_bin: range and bin width of g(r), d.
+        g_centres: at most this many centres (chosen at random) per frame for g(r).
+        map_cell: side of the map cells in the (x, z) plane, d.
+        every: use every ``every``-th frame of the time window.
+        blocks: consecutive blocks of frames for error bars.
+        seed: seed of the centre sampling.
+        start, stop: only frames with ``start <= time <= stop``.
+    """
+
+    label = "packing"
+
+    def __init__(self, *, threshold: float = 0.1, region=None, nn_max: float = 2.0,
+                 nn_bin: float = 0.01, r_max: float = 3.0, g_bin: float = 0.05,
+                 g_centres: int = 2000, map_cell: float = 4.0, every: int = 1, blocks: int = 10,
+                 seed: int = 0, start: float = -np.inf, stop: float = np.inf):
+        super().__init__(start=start, stop=stop)
+        if threshold < 0 or nn_max <= 0 or nn_bin <= 0 or r_max <= 0 or g_bin <= 0 or map_cell <= 0:
+            raise ValueError("threshold must be >= 0 and the ranges and bin widths positive")
+        if every < 1:
+            raise ValueError("every must be at least 1")
+        self.threshold, self.user_region = float(threshold), region
+        self.nn_edges = np.linspace(0.0, nn_max, int(round(nn_max / nn_bin)) + 1)
+        self.g_edges = np.linspace(0.0, r_max, int(round(r_max / g_bin)) + 1)
+        self.r = 0.5 * (self.g_edges[1:] + self.g_edges[:-1])
+        self.g_centres, self.map_cell, self.every, self.blocks = int(g_centres), float(map_cell), int(every), blocks
+        self.seed = seed
+
+    def _reset(self):
+        self._rng = np.random.default_rng(self.seed)
+        self._seen = 0
+        self.times, self.overlap_fraction, self.overlap_fraction_err = [], [], []
+        self.max_overlap, self.mean_nn, self.packing_fraction, self.n_present = [], [], [], []
+        self._nn = Blocks(self.blocks)
+        self._g = Blocks(self.blocks)
+        self._map_edges = None
+        self.region = None
+
+    def bulk_region(self, snap) -> np.ndarray:
+        """The region for the packing fraction and g(r) in this frame, ``(dim, 2)``."""
+        if self.user_region is not None:
+            return np.asarray(self.user_region, dtype=np.float64)
+        box = snap.box.copy()
+        dim = snap.dimension
+        z = snap.positions[:, -1]
+        top = float(np.percentile(z, 99)) if len(z) else box[-1, 1]
+        margins = [2.0] + ([1.0] if dim == 3 else [])
+        reg = np.empty((dim, 2))
+        for k, m in enumerate(margins):
+            reg[k] = (box[k, 0] + m, box[k, 1] - m)
+        reg[-1] = (box[-1, 0] + 2.0, max(box[-1, 0] + 2.0, 0.6 * top))
+        return reg
+
+    def _frame(self, snap):
+        self._seen += 1
+        if (self._seen - 1) % self.every:
+            return
+        pos = snap.positions
+        dim = snap.dimension
+        n = len(pos)
+        radii = snap.radii
+        if self._map_edges is None:
+            self._setup_maps(snap.box)
+        self.times.append(snap.time)
+        self.n_present.append(n)
+        if n < 2:
+            for lst in (self.overlap_fraction, self.overlap_fraction_err, self.max_overlap,
+                        self.mean_nn, self.packing_fraction):
+                lst.append(np.nan)
+            self._nn.add(np.zeros(len(self.nn_edges) + 2), np.zeros(1))
+            self._g.add(np.zeros(len(self.r)), np.zeros(1))
+            self._add_maps(pos, np.zeros(n, bool), radii, dim)
+            return
+        tree = snap.tree
+        mono = snap.frame.radius is None or np.ptp(radii) == 0
+        k = 2 if mono else min(n, 13)
+        d, j = tree.query(pos, k=k, distance_upper_bound=max(self.nn_edges[-1], 2 * radii.max()))
+        d, j = d[:, 1:], j[:, 1:]
+        nn = d[:, 0]
+        jj = np.minimum(j, n - 1)
+        overlap = np.where(np.isfinite(d), radii[:, None] + radii[jj] - d, -np.inf).max(axis=1)
+        over = overlap > self.threshold
+        f = float(over.mean())
+        self.overlap_fraction.append(f)
+        self.overlap_fraction_err.append(math.sqrt(max(f * (1 - f), 1.0 / n) / n))
+        self.max_overlap.append(float(overlap.max()))
+        finite = np.isfinite(nn)
+        self.mean_nn.append(float(nn[finite].mean()) if finite.any() else np.nan)
+        hist = np.histogram(nn[finite], bins=self.nn_edges)[0].astype(np.float64)
+        # Beside the histogram: the sum of the finite distances and how many are finite (for
+        # their mean), and how many lie beyond the histogram (none within its range).
+        beyond = (~finite).sum() + (nn[finite] >= self.nn_edges[-1]).sum()
+        self._nn.add(np.concatenate([hist, [nn[finite].sum(), finite.sum(), beyond]]),
+                     np.array([float(n)]))
+        # Bulk region: packing fraction and g(r).
+        reg = self.region = self.bulk_region(snap)
+        inside = np.all((pos >= reg[:, 0]) & (pos <= reg[:, 1]), axis=1)
+        vol = float(np.prod(reg[:, 1] - reg[:, 0]))
+        self.packing_fraction.append(float(particle_volume(radii[inside], dim).sum() / vol) if vol > 0 else np.nan)
+        self._g_frame(pos, tree, reg, inside, dim)
+        self._add_maps(pos, over, radii, dim)
+
+    def _g_frame(self, pos, tree, reg, inside, dim):
+        from scipy.spatial import cKDTree
+
+        rmax = self.g_edges[-1]
+        vol = float(np.prod(reg[:, 1] - reg[:, 0]))
+        rho = inside.sum() / vol if vol > 0 else 0.0
+        core = np.all((pos >= reg[:, 0] + rmax) & (pos <= reg[:, 1] - rmax), axis=1)
+        centres = np.flatnonzero(core)
+        if len(centres) > self.g_centres:
+            centres = self._rng.choice(centres, self.g_centres, replace=False)
+        counts = np.zeros(len(self.r))
+        if len(centres) and rho > 0:
+            ctree = cKDTree(pos[centres])
+            radii = np.concatenate([[1e-9], self.g_edges[1:]])
+            counts = ctree.count_neighbors(tree, radii, cumulative=False)[1:].astype(np.float64)
+            counts /= len(centres) * rho * shell_volume(self.g_edges, dim)
+        # Each frame's g(r) is one estimate; frames weigh by their number of centres.
+        self._g.add(counts * len(centres), np.array([float(len(centres) if rho > 0 else 0)]))
+
+    def _setup_maps(self, box):
+        box = np.asarray(box, dtype=np.float64)
+        ex = self._cells(box[0])
+        ez = self._cells(box[-1])
+        self._map_edges = (ex, ez)
+        depth = float(box[1, 1] - box[1, 0]) if len(box) == 3 else 1.0
+        self._cell_volume = np.outer(np.diff(ex), np.diff(ez)) * depth
+        self._map_over = np.zeros((len(ex) - 1, len(ez) - 1))
+        self._map_n = np.zeros_like(self._map_over)
+        self._map_vol = np.zeros_like(self._map_over)
+        self._map_frames = 0
+
+    def _cells(self, rng):
+        lo, hi = float(rng[0]), float(rng[1])
+        n = max(1, int(np.ceil((hi - lo) / self.map_cell - 1e-9)))
+        return np.minimum(lo + self.map_cell * np.arange(n + 1), hi)
+
+    def _add_maps(self, pos, over, radii, dim):
+        ex, ez = self._map_edges
+        ix = np.clip(np.searchsorted(ex, pos[:, 0], side="right") - 1, 0, len(ex) - 2)
+        iz = np.searchsorted(ez, pos[:, -1], side="right") - 1
+        ok = (iz >= 0) & (iz < len(ez) - 1)
+        shape = self._map_n.shape
+        flat = np.ravel_multi_index((ix[ok], iz[ok]), shape)
+        size = self._map_n.size
+        self._map_n += np.bincount(flat, minlength=size).reshape(shape)
+        self._map_over += np.bincount(flat, weights=over[ok].astype(np.float64), minlength=size).reshape(shape)
+        self._map_vol += np.bincount(flat, weights=particle_volume(radii[ok], dim), minlength=size).reshape(shape)
+        self._map_frames += 1
+
+    def _finish(self):
+        if not self.times:
+            raise ValueError("packing: no frame in the time window")
+        for name in ("times", "overlap_fraction", "overlap_fraction_err", "max_overlap", "mean_nn",
+                     "packing_fraction", "n_present"):
+            setattr(self, name, np.asarray(getattr(self, name), dtype=np.float64))
+        self.mean_overlap_fraction, self.mean_overlap_fraction_err = _series_mean(self.overlap_fraction, self.blocks)
+        self.mean_packing_fraction, self.mean_packing_fraction_err = _series_mean(self.packing_fraction, self.blocks)
+        sums, counts = self._nn.total()
+        width = np.diff(self.nn_edges)
+        total = counts[0]
+        self.nn_density = ratio(sums[:-3], total * width, empty=0.0)
+        self.nn_beyond = float(sums[-1] / total) if total else np.nan
+        self.nn_mean = float(ratio(sums[-3], sums[-2]))
+        bs, _ = self._nn.grouped()
+        self.nn_mean_err = float(block_error(ratio(bs[:, -3], bs[:, -2])[:, None])[0])
+        gs, gc = self._g.total()
+        self.g = ratio(gs, gc[0])
+        bgs, bgc = self._g.grouped()
+        self.g_err = block_error(ratio(bgs, bgc[:, :1]))
+        self.map_edges = self._map_edges
+        self.overlap_map = ratio(self._map_over, self._map_n)
+        self.packing_map = self._map_vol / (self._cell_volume * max(self._map_frames, 1))
+
+
+def _series_mean(values: np.ndarray, blocks: int) -> tuple[float, float]:
+    """Mean of a per-frame series and its error from consecutive blocks (NaN frames skipped)."""
+    v = values[np.isfinite(values)]
+    if not len(v):
+        return np.nan, np.nan
+    groups = np.array_split(v, min(blocks, len(v)))
+    est = np.array([g.mean() for g in groups])
+    return float(v.mean()), float(block_error(est[:, None])[0])

@@ -1,0 +1,162 @@
+"""Observation windows and the particle tracks that cross them (SPEC.md §5.4, §5.5).
+
+A :class:`Window` is a box in the container: a height range ``z``, and optionally an ``x``
+range and (3D) a ``y`` range; by default it spans the whole container horizontally. Particles
+are followed while they are inside it: a *track* starts the first frame a particle is seen
+inside (its entry position is the reference) and ends the first frame it is not (it dropped out
+of the bottom, left by a side, or left the container). A particle that comes back later (a
+periodic run reinserts it at the top) starts a new track.
+
+:class:`Tracks` keeps the per-particle state in arrays indexed by a dense *slot* per particle id
+(:class:`IdSlots`), so it works on H5MD frames (fixed rows) and on LAMMPS dumps (atoms in any
+order, appearing and disappearing) alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Window:
+    """An axis-aligned observation window, lengths in d.
+
+    Args:
+        z: ``(lo, hi)`` heights.
+        x: ``(lo, hi)`` or None for the whole width.
+        y: ``(lo, hi)`` or None for the whole depth (3D only; ignored in 2D).
+    """
+
+    z: tuple[float, float]
+    x: tuple[float, float] | None = None
+    y: tuple[float, float] | None = None
+
+    def __post_init__(self):
+        for name in ("z", "x", "y"):
+            r = getattr(self, name)
+            if r is not None and not (len(r) == 2 and r[0] < r[1]):
+                raise ValueError(f"window {name} range must be (lo, hi) with lo < hi, got {r!r}")
+
+    @property
+    def height(self) -> float:
+        return float(self.z[1] - self.z[0])
+
+    def contains(self, positions: np.ndarray) -> np.ndarray:
+        """Boolean mask of the rows inside (NaN rows are outside)."""
+        z = positions[:, -1]
+        inside = (z > self.z[0]) & (z < self.z[1])
+        if self.x is not None:
+            x = positions[:, 0]
+            inside &= (x > self.x[0]) & (x < self.x[1])
+        if self.y is not None and positions.shape[1] == 3:
+            y = positions[:, 1]
+            inside &= (y > self.y[0]) & (y < self.y[1])
+        return inside
+
+    def as_dict(self) -> dict:
+        return {"z": list(self.z), "x": None if self.x is None else list(self.x),
+                "y": None if self.y is None else list(self.y), "unit": "d"}
+
+
+class IdSlots:
+    """Dense slots ``0..n-1`` for particle ids, growing as new ids appear."""
+
+    def __init__(self):
+        self.sorted_ids = np.empty(0, dtype=np.int64)
+        self.sorted_slots = np.empty(0, dtype=np.int64)
+        self.n = 0
+        self._last_ids = None
+        self._last_slots = None
+
+    def slots(self, ids: np.ndarray) -> np.ndarray:
+        """Slot of each id (new ids get new slots)."""
+        if self._last_ids is not None and (ids is self._last_ids or (
+                ids.shape == self._last_ids.shape and np.array_equal(ids, self._last_ids))):
+            return self._last_slots
+        ids = np.asarray(ids, dtype=np.int64)
+        pos = np.searchsorted(self.sorted_ids, ids)
+        known = pos < len(self.sorted_ids)
+        known[known] = self.sorted_ids[pos[known]] == ids[known]
+        if not known.all():
+            new = np.unique(ids[~known])
+            new_slots = np.arange(self.n, self.n + len(new))
+            self.n += len(new)
+            merged = np.concatenate([self.sorted_ids, new])
+            order = np.argsort(merged, kind="stable")
+            self.sorted_ids = merged[order]
+            self.sorted_slots = np.concatenate([self.sorted_slots, new_slots])[order]
+            pos = np.searchsorted(self.sorted_ids, ids)
+        out = self.sorted_slots[pos]
+        self._last_ids, self._last_slots = ids, out
+        return out
+
+
+def _grow(a: np.ndarray, n: int, fill) -> np.ndarray:
+    if len(a) >= n:
+        return a
+    extra = np.full((max(n, 2 * len(a)) - len(a),) + a.shape[1:], fill, dtype=a.dtype)
+    return np.concatenate([a, extra])
+
+
+class Tracks:
+    """Entry reference of every particle currently inside a window.
+
+    Call :meth:`update` with each frame's present ids and positions (and time); it returns a
+    :class:`TrackStep` naming the particles that entered, stayed and left.
+    """
+
+    def __init__(self, window: Window, dimension: int | None = None):
+        self.window = window
+        self.ids = IdSlots()
+        self.inside = np.zeros(0, dtype=bool)
+        self.ref = np.zeros((0, 3))           # entry position (padded to 3 columns)
+        self.t0 = np.zeros(0)
+        self.last = np.zeros((0, 3))          # last position seen inside
+
+    def update(self, ids: np.ndarray, positions: np.ndarray, time: float) -> "TrackStep":
+        slots = self.ids.slots(ids)
+        n = self.ids.n
+        self.inside = _grow(self.inside, n, False)
+        self.ref = _grow(self.ref, n, np.nan)
+        self.t0 = _grow(self.t0, n, np.nan)
+        self.last = _grow(self.last, n, np.nan)
+        dim = positions.shape[1]
+        now = np.zeros(len(self.inside), dtype=bool)
+        mask = self.window.contains(positions)
+        now[slots[mask]] = True
+        entered = now & ~self.inside
+        left = self.inside & ~now
+        # Where did the leavers go? Below the window's floor, or elsewhere (a side, the orifice).
+        below = np.zeros(len(self.inside), dtype=bool)
+        row_of = np.full(len(self.inside), -1, dtype=np.int64)
+        row_of[slots] = np.arange(len(slots))
+        left_rows = row_of[left]
+        seen = left_rows >= 0
+        z_now = np.full(len(left_rows), np.nan)
+        z_now[seen] = positions[left_rows[seen], -1]
+        below_left = z_now <= self.window.z[0]
+        below[np.flatnonzero(left)[below_left]] = True
+        entered_rows = row_of[entered]
+        self.ref[entered, :dim] = positions[entered_rows]
+        self.t0[entered] = time
+        stayed = now & self.inside
+        step = TrackStep(entered=np.flatnonzero(entered), stayed=np.flatnonzero(stayed),
+                         left=np.flatnonzero(left), left_below=np.flatnonzero(left & below),
+                         row_of=row_of)
+        self.inside = now
+        self.last[now, :dim] = positions[row_of[now]]
+        return step
+
+
+@dataclass
+class TrackStep:
+    """Slots that entered the window this frame, stayed in it, and left it (of which through the
+    bottom); ``row_of[slot]`` is the slot's row in this frame's arrays (-1 if absent)."""
+
+    entered: np.ndarray
+    stayed: np.ndarray
+    left: np.ndarray
+    left_below: np.ndarray
+    row_of: np.ndarray
