@@ -63,6 +63,28 @@ impl Container {
             OrificeShape::Circle => x * x + y * y < r * r,
         }
     }
+
+    /// Vector to the point `p = (x, y, z)` from the nearest point of the floor, the plane
+    /// z = 0 less the orifice: straight down where the floor is solid, from the orifice's rim
+    /// (the slit's edges or the circle) over the hole. Particle–floor contacts use it, so a
+    /// particle passing the rim meets its edge instead of the plane.
+    pub fn from_floor(&self, p: [f64; 3]) -> [f64; 3] {
+        let [x, y, z] = p;
+        if !self.over_orifice(x, y) {
+            return [0.0, 0.0, z];
+        }
+        let r = 0.5 * self.orifice_width;
+        match self.orifice_shape {
+            OrificeShape::Slit => [x - r.copysign(x), 0.0, z],
+            OrificeShape::Circle => {
+                let rho = (x * x + y * y).sqrt();
+                if rho == 0.0 {
+                    return [r, 0.0, z]; // every rim point is nearest; pick one
+                }
+                [x - r * x / rho, y - r * y / rho, z]
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -96,5 +118,17 @@ mod tests {
         c.orifice_shape = OrificeShape::Circle;
         assert!(c.over_orifice(1.0, 1.0));
         assert!(!c.over_orifice(1.1, 1.1));
+    }
+
+    #[test]
+    fn nearest_floor_point_is_below_or_on_the_rim() {
+        let mut c = Container { width: 10.0, depth: 4.0, orifice_shape: OrificeShape::Slit, orifice_width: 3.0 };
+        assert_eq!(c.from_floor([2.0, 1.0, 0.4]), [0.0, 0.0, 0.4]);
+        assert_eq!(c.from_floor([-1.0, 1.0, 0.4]), [0.5, 0.0, 0.4]);
+        c.orifice_shape = OrificeShape::Circle;
+        let d = c.from_floor([0.6, 0.8, -0.2]);
+        assert!((d[0] + 0.3).abs() < 1e-12 && (d[1] + 0.4).abs() < 1e-12 && d[2] == -0.2);
+        c.orifice_width = 0.0;
+        assert_eq!(c.from_floor([0.0, 0.0, 0.3]), [0.0, 0.0, 0.3]);
     }
 }

@@ -8,6 +8,7 @@ pub mod geometry;
 pub mod packing;
 pub mod rng;
 pub mod spot;
+pub mod dem;
 pub mod void;
 
 #[cfg(feature = "python")]

@@ -1,0 +1,689 @@
+//! Discrete element method (SPEC.md §4): frictional soft spheres in the shared container.
+//!
+//! State is a structure of arrays in cell order (`Particles`), re-sorted at every neighbour
+//! rebuild. One step, in LAMMPS's order (`run_verlet`):
+//!
+//! 1. half kick + drift (`fix nve/sphere` initial_integrate), displacement check;
+//! 2. rebuild when some particle moved more than skin/2 (also after removal, reinsertion or
+//!    insertion of particles), carrying the contact history;
+//! 3. pair forces: each pair once (half list), the first particle's share summed on the fly,
+//!    the partner's share written to the pair's own slot;
+//! 4. per particle, in a fixed order: add the partner shares, walls and gravity, half kick.
+//!
+//! No floating-point atomics and fixed task sizes: the result is bit-identical for any
+//! number of threads (which is stronger than the contract, "for a given thread count").
+
+pub mod contact;
+pub mod integrate;
+pub mod neighbours;
+pub mod pour;
+
+
+#[cfg(test)]
+mod tests;
+
+use rayon::prelude::*;
+
+use crate::cells::CellGrid;
+use crate::geometry::Container;
+use contact::{Contact, ContactForce, Law, Model};
+use neighbours::{NeighbourList, ROWS_PER_TASK};
+
+/// Constants of a DEM run in units of m, d and g (SPEC.md §4 defaults via [`DemParams::default`]).
+#[derive(Clone, Debug)]
+pub struct DemParams {
+    pub model: Model,
+    pub kn: f64,
+    pub kt: f64,
+    pub gamma_n: f64,
+    pub gamma_t: f64,
+    pub mu: f64,
+    pub mu_wall: f64,
+    pub dt: f64,
+    pub gravity: f64,
+    /// Verlet skin (in d).
+    pub skin: f64,
+    /// Stop with an error when an overlap exceeds this fraction of d.
+    pub max_overlap: f64,
+}
+
+impl Default for DemParams {
+    fn default() -> Self {
+        DemParams {
+            model: Model::Hertz,
+            kn: 2e5,
+            kt: 2.0 / 7.0 * 2e5,
+            gamma_n: 50.0,
+            gamma_t: 50.0,
+            mu: 0.5,
+            mu_wall: 0.5,
+            dt: 1e-4,
+            gravity: 1.0,
+            skin: 0.1,
+            max_overlap: 0.1,
+        }
+    }
+}
+
+impl DemParams {
+    pub fn pair_law(&self) -> Law {
+        Law { model: self.model, kn: self.kn, kt: self.kt, gamma_n: self.gamma_n, gamma_t: self.gamma_t, mu: self.mu }
+    }
+    pub fn wall_law(&self) -> Law {
+        Law { mu: self.mu_wall, ..self.pair_law() }
+    }
+}
+
+/// Which walls the container has. Side walls at x = ±width/2 and y = ±depth/2 and the floor at
+/// z = 0 (with the container's orifice when open); any of them can be switched off for tests.
+#[derive(Clone, Debug)]
+pub struct Walls {
+    pub x: bool,
+    pub y: bool,
+    pub floor: bool,
+}
+
+/// Per-particle arrays in the current (cell) order.
+#[derive(Clone, Debug, Default)]
+pub struct Particles {
+    pub id: Vec<u32>,
+    pub pos: Vec<[f64; 3]>,
+    pub vel: Vec<[f64; 3]>,
+    pub omega: Vec<[f64; 3]>,
+    pub force: Vec<[f64; 3]>,
+    pub torque: Vec<[f64; 3]>,
+    pub radius: Vec<f64>,
+    pub mass: Vec<f64>,
+    /// Tangential history with the x walls, the y walls and the floor.
+    pub wall_shear: Vec<[[f64; 3]; 3]>,
+}
+
+impl Particles {
+    pub fn len(&self) -> usize {
+        self.id.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.id.is_empty()
+    }
+
+    pub fn push(&mut self, id: u32, pos: [f64; 3], vel: [f64; 3], radius: f64, mass: f64) {
+        self.id.push(id);
+        self.pos.push(pos);
+        self.vel.push(vel);
+        self.omega.push([0.0; 3]);
+        self.force.push([0.0; 3]);
+        self.torque.push([0.0; 3]);
+        self.radius.push(radius);
+        self.mass.push(mass);
+        self.wall_shear.push([[0.0; 3]; 3]);
+    }
+
+    /// Reorder so that new index `k` holds old index `order[k]`.
+    fn permute(&mut self, order: &[u32]) {
+        fn p<T: Copy + Send + Sync>(v: &mut Vec<T>, order: &[u32]) {
+            *v = order.par_iter().map(|&o| v[o as usize]).collect();
+        }
+        p(&mut self.id, order);
+        p(&mut self.pos, order);
+        p(&mut self.vel, order);
+        p(&mut self.omega, order);
+        p(&mut self.force, order);
+        p(&mut self.torque, order);
+        p(&mut self.radius, order);
+        p(&mut self.mass, order);
+        p(&mut self.wall_shear, order);
+    }
+
+    pub fn kinetic_energy(&self) -> f64 {
+        // fixed chunks, summed in order: deterministic
+        let parts: Vec<f64> = (0..self.len().div_ceil(ROWS_PER_TASK))
+            .into_par_iter()
+            .map(|c| {
+                let lo = c * ROWS_PER_TASK;
+                let hi = (lo + ROWS_PER_TASK).min(self.len());
+                (lo..hi)
+                    .map(|i| {
+                        let (v, w, m, r) = (self.vel[i], self.omega[i], self.mass[i], self.radius[i]);
+                        0.5 * m * (v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+                            + 0.5 * integrate::INERTIA * m * r * r * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+                    })
+                    .sum::<f64>()
+            })
+            .collect();
+        parts.iter().sum()
+    }
+}
+
+/// What stops a run: a numerical blow-up, with what to change.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Blowup(pub String);
+
+/// Counters of what has happened so far.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Counters {
+    /// Particles that left through the orifice (removed or reinserted).
+    pub discharged: u64,
+    /// Sum over steps of the particles integrated (the throughput unit).
+    pub particle_steps: u64,
+    pub rebuilds: u64,
+}
+
+/// The DEM engine.
+pub struct Dem {
+    pub params: DemParams,
+    pub container: Container,
+    pub walls: Walls,
+    /// Whether the floor has its orifice (closed while pouring and settling).
+    pub orifice_open: bool,
+    pub p: Particles,
+    pub nl: NeighbourList,
+    /// Partner's share of each pair: force then torque.
+    jside: Vec<[f64; 6]>,
+    /// Steps done (the H5MD step).
+    pub step: u64,
+    /// Particles whose centre falls below this are removed or reinserted.
+    pub z_remove: f64,
+    /// Reinsert drained particles at this height (keeping x, y and velocity) instead of removing them.
+    pub reinsert_height: Option<f64>,
+    /// Ids run from 0 to `n_ids - 1` (positions of absent ones are NaN).
+    pub n_ids: usize,
+    pub counters: Counters,
+    /// Force the next step to rebuild (particles added or removed).
+    dirty: bool,
+    pool: std::sync::Arc<rayon::ThreadPool>,
+    threads: usize,
+}
+
+/// Heights below the floor at which a drained particle leaves (one diameter).
+pub const Z_REMOVE: f64 = -1.0;
+
+impl Dem {
+    /// An engine with no particles (add them with [`Dem::add_particle`], then call
+    /// [`Dem::setup`]). `threads = 0` means rayon's default (all cores).
+    pub fn new(params: DemParams, container: Container, threads: usize) -> Result<Self, String> {
+        if !(params.dt > 0.0 && params.kn > 0.0 && params.kt >= 0.0) {
+            return Err("dem: dt and kn must be positive and kt non-negative".into());
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| format!("cannot start {threads} threads: {e}"))?;
+        let threads = pool.current_num_threads();
+        Ok(Dem {
+            nl: NeighbourList::new(params.skin),
+            params,
+            container,
+            walls: Walls { x: true, y: true, floor: true },
+            orifice_open: false,
+            p: Particles::default(),
+            jside: Vec::new(),
+            step: 0,
+            z_remove: Z_REMOVE,
+            reinsert_height: None,
+            n_ids: 0,
+            counters: Counters::default(),
+            dirty: true,
+            pool: std::sync::Arc::new(pool),
+            threads,
+        })
+    }
+
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// Add a particle (unit density sphere of diameter 2 `radius` unless a mass is given).
+    pub fn add_particle(&mut self, id: u32, pos: [f64; 3], vel: [f64; 3], omega: [f64; 3], radius: f64, mass: f64) {
+        self.p.push(id, pos, vel, radius, mass);
+        *self.p.omega.last_mut().unwrap() = omega;
+        self.n_ids = self.n_ids.max(id as usize + 1);
+        self.dirty = true;
+    }
+
+    /// Build the list and compute the forces of the current state without touching the
+    /// contact history (LAMMPS's `setup`); call once before the first step.
+    pub fn setup(&mut self) {
+        let pool = self.pool.clone();
+        pool.install(|| {
+            self.rebuild();
+            self.pair_forces(false);
+            self.reduce(false);
+        });
+    }
+
+    /// Run `n` velocity-Verlet steps.
+    pub fn run(&mut self, n: u64) -> Result<(), Blowup> {
+        let pool = self.pool.clone();
+        pool.install(|| {
+            for _ in 0..n {
+                self.one_step()?;
+            }
+            Ok(())
+        })
+    }
+
+    fn one_step(&mut self) -> Result<(), Blowup> {
+        let below = self.initial_integrate()?;
+        if below {
+            self.drain();
+        }
+        if self.dirty || self.nl.needs_rebuild(&self.p.pos) {
+            self.rebuild();
+        }
+        let worst = self.pair_forces(true);
+        self.reduce(true);
+        self.step += 1;
+        self.counters.particle_steps += self.p.len() as u64;
+        if worst > self.params.max_overlap {
+            return Err(Blowup(format!(
+                "an overlap reached {worst:.3} d (limit dem.max_overlap = {}) at step {}: the time step is \
+                 too large or the springs too soft for these speeds; lower dem.dt or raise dem.kn",
+                self.params.max_overlap, self.step
+            )));
+        }
+        Ok(())
+    }
+
+    /// Half kick and drift of every particle; whether one fell below `z_remove`.
+    fn initial_integrate(&mut self) -> Result<bool, Blowup> {
+        let dt = self.params.dt;
+        let dtf = 0.5 * dt;
+        let zr = self.z_remove;
+        let p = &mut self.p;
+        let flags: Vec<(bool, bool)> = p
+            .pos
+            .par_chunks_mut(ROWS_PER_TASK)
+            .zip(p.vel.par_chunks_mut(ROWS_PER_TASK))
+            .zip(p.omega.par_chunks_mut(ROWS_PER_TASK))
+            .enumerate()
+            .map(|(c, ((x, v), w))| {
+                let lo = c * ROWS_PER_TASK;
+                let (mut below, mut bad) = (false, false);
+                for k in 0..x.len() {
+                    let i = lo + k;
+                    integrate::kick(dtf, p.mass[i], p.radius[i], &p.force[i], &p.torque[i], &mut v[k], &mut w[k]);
+                    integrate::drift(dt, &v[k], &mut x[k]);
+                    below |= x[k][2] < zr;
+                    bad |= !(x[k][0].is_finite() && x[k][1].is_finite() && x[k][2].is_finite());
+                }
+                (below, bad)
+            })
+            .collect();
+        if flags.iter().any(|f| f.1) {
+            return Err(Blowup(format!(
+                "a particle position became NaN or infinite at step {}: the time step is too large or the \
+                 springs too soft; lower dem.dt or raise dem.kn",
+                self.step + 1
+            )));
+        }
+        Ok(flags.iter().any(|f| f.0))
+    }
+
+    /// Remove, or reinsert at `reinsert_height`, every particle below `z_remove` (in index order).
+    fn drain(&mut self) {
+        let gone: Vec<usize> = (0..self.p.len()).filter(|&i| self.p.pos[i][2] < self.z_remove).collect();
+        if gone.is_empty() {
+            return;
+        }
+        self.counters.discharged += gone.len() as u64;
+        self.dirty = true;
+        match self.reinsert_height {
+            Some(h) => {
+                for &i in &gone {
+                    let mut x = self.p.pos[i];
+                    x[2] = h + (x[2] - self.z_remove);
+                    // lift it clear of anything already there
+                    loop {
+                        let mut lift: f64 = 0.0;
+                        for k in 0..self.p.len() {
+                            let q = self.p.pos[k];
+                            if k == i || (q[2] - x[2]).abs() >= 1.0 + 1e-9 {
+                                continue;
+                            }
+                            let reach = self.p.radius[i] + self.p.radius[k];
+                            let h2 = (q[0] - x[0]).powi(2) + (q[1] - x[1]).powi(2);
+                            let d2 = h2 + (q[2] - x[2]).powi(2);
+                            if d2 < reach * reach {
+                                lift = lift.max(q[2] + (reach * reach - h2).max(0.0).sqrt() - x[2]);
+                            }
+                        }
+                        if lift <= 0.0 {
+                            break;
+                        }
+                        x[2] += lift + 1e-9;
+                    }
+                    self.p.pos[i] = x;
+                    self.p.wall_shear[i] = [[0.0; 3]; 3];
+                }
+            }
+            None => {
+                let keep: Vec<u32> = (0..self.p.len() as u32).filter(|&i| self.p.pos[i as usize][2] >= self.z_remove).collect();
+                self.compact(&keep);
+            }
+        }
+    }
+
+    /// Keep only the particles `keep` (old indices, increasing), carrying the history along.
+    fn compact(&mut self, keep: &[u32]) {
+        let mut new_of_old = vec![u32::MAX; self.p.len()];
+        for (k, &o) in keep.iter().enumerate() {
+            new_of_old[o as usize] = k as u32;
+        }
+        self.p.permute(keep);
+        // remap the list's history onto the kept particles (the rebuild that follows uses it)
+        self.nl = remap_list(&self.nl, &new_of_old, keep.len());
+        self.dirty = true;
+    }
+
+    /// Sort particles by cell and rebuild the Verlet list, carrying the contact history.
+    fn rebuild(&mut self) {
+        let n = self.p.len();
+        let rmax = self.p.radius.iter().cloned().fold(0.5, f64::max);
+        let (zlo, zhi) = self.p.pos.iter().fold((0.0f64, 1.0f64), |(a, b), x| (a.min(x[2]), b.max(x[2])));
+        let (hw, hd) = (0.5 * self.container.width, 0.5 * self.container.depth);
+        let (xlo, xhi) = self.p.pos.iter().fold((-hw, hw), |(a, b), x| (a.min(x[0]), b.max(x[0])));
+        let (ylo, yhi) = self.p.pos.iter().fold((-hd, hd), |(a, b), x| (a.min(x[1]), b.max(x[1])));
+        let grid = CellGrid::new(&[xlo, ylo, zlo], &[xhi, yhi, zhi + 1e-9], 2.0 * rmax + self.params.skin);
+        let (order, start) = neighbours::cell_order(&grid, &self.p.pos);
+        let mut new_of_old = vec![0u32; n];
+        for (k, &o) in order.iter().enumerate() {
+            new_of_old[o as usize] = k as u32;
+        }
+        self.p.permute(&order);
+        let old = std::mem::replace(&mut self.nl, NeighbourList::new(self.params.skin));
+        // particles added since the last build sit at the end and are new to the old list,
+        // whose indices are still the current ones: the same map serves it
+        self.nl = neighbours::build(&grid, &start, &self.p.pos, &self.p.radius, &old, &new_of_old);
+        self.jside.resize(self.nl.n_pairs(), [0.0; 6]);
+        self.counters.rebuilds += 1;
+        self.dirty = false;
+    }
+
+    /// Pair forces: the first particle's share into `force`/`torque`, the partner's into
+    /// `jside`. Returns the largest overlap as a fraction of d.
+    fn pair_forces(&mut self, update: bool) -> f64 {
+        let law = self.params.pair_law();
+        let dt = self.params.dt;
+        let n = self.p.len();
+        let nl = &mut self.nl;
+        let p = &mut self.p;
+        let offsets = &nl.offsets;
+        let partner = &nl.partner;
+        let (pos, vel, omega, radius, mass) = (&p.pos, &p.vel, &p.omega, &p.radius, &p.mass);
+        // split the pair arrays at task boundaries
+        let mut tasks = Vec::new();
+        let mut shear_rest: &mut [[f64; 3]] = &mut nl.shear;
+        let mut js_rest: &mut [[f64; 6]] = &mut self.jside;
+        let mut f_rest: &mut [[f64; 3]] = &mut p.force;
+        let mut t_rest: &mut [[f64; 3]] = &mut p.torque;
+        let mut lo = 0;
+        while lo < n {
+            let hi = (lo + ROWS_PER_TASK).min(n);
+            let np = (offsets[hi] - offsets[lo]) as usize;
+            let (s, sr) = std::mem::take(&mut shear_rest).split_at_mut(np);
+            let (j, jr) = std::mem::take(&mut js_rest).split_at_mut(np);
+            let (f, fr) = std::mem::take(&mut f_rest).split_at_mut(hi - lo);
+            let (t, tr) = std::mem::take(&mut t_rest).split_at_mut(hi - lo);
+            shear_rest = sr;
+            js_rest = jr;
+            f_rest = fr;
+            t_rest = tr;
+            tasks.push((lo, hi, s, j, f, t));
+            lo = hi;
+        }
+        tasks
+            .into_par_iter()
+            .map(|(lo, hi, shear, js, f, t)| {
+                let base = offsets[lo] as usize;
+                let mut worst: f64 = 0.0;
+                for i in lo..hi {
+                    let (xi, vi, wi, ri, mi) = (pos[i], vel[i], omega[i], radius[i], mass[i]);
+                    let mut fi = [0.0; 3];
+                    let mut ti = [0.0; 3];
+                    for pp in offsets[i] as usize..offsets[i + 1] as usize {
+                        let k = pp - base;
+                        let j = partner[pp] as usize;
+                        let xj = pos[j];
+                        let del = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
+                        let rsq = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
+                        let rj = radius[j];
+                        let radsum = ri + rj;
+                        if rsq >= radsum * radsum {
+                            shear[k] = [0.0; 3];
+                            js[k] = [0.0; 6];
+                            continue;
+                        }
+                        let (vj, wj, mj) = (vel[j], omega[j], mass[j]);
+                        let c = Contact {
+                            del,
+                            rsq,
+                            radsum,
+                            vr: [vi[0] - vj[0], vi[1] - vj[1], vi[2] - vj[2]],
+                            wr: [ri * wi[0] + rj * wj[0], ri * wi[1] + rj * wj[1], ri * wi[2] + rj * wj[2]],
+                            meff: mi * mj / (mi + mj),
+                            d: radsum,
+                        };
+                        let cf: ContactForce = contact::force(&law, &c, &mut shear[k], dt, update);
+                        worst = worst.max(cf.overlap / radsum);
+                        for a in 0..3 {
+                            fi[a] += cf.f[a];
+                            ti[a] -= ri * cf.nxft[a];
+                        }
+                        js[k] = [-cf.f[0], -cf.f[1], -cf.f[2], -rj * cf.nxft[0], -rj * cf.nxft[1], -rj * cf.nxft[2]];
+                    }
+                    f[i - lo] = fi;
+                    t[i - lo] = ti;
+                }
+                worst
+            })
+            .reduce(|| 0.0, f64::max)
+    }
+
+    /// Per particle: partner shares, walls, gravity; then the final half kick if `integrate`.
+    fn reduce(&mut self, integrate: bool) {
+        let wall_law = self.params.wall_law();
+        let dt = self.params.dt;
+        let dtf = 0.5 * dt;
+        let g = self.params.gravity;
+        let c = &self.container;
+        let walls = &self.walls;
+        let floor_hole = self.orifice_open && c.orifice_width > 0.0;
+        let (hw, hd) = (0.5 * c.width, 0.5 * c.depth);
+        let nl = &self.nl;
+        let js = &self.jside;
+        let p = &mut self.p;
+        let (pos, radius, mass) = (&p.pos, &p.radius, &p.mass);
+        p.force
+            .par_chunks_mut(ROWS_PER_TASK)
+            .zip(p.torque.par_chunks_mut(ROWS_PER_TASK))
+            .zip(p.vel.par_chunks_mut(ROWS_PER_TASK))
+            .zip(p.omega.par_chunks_mut(ROWS_PER_TASK))
+            .zip(p.wall_shear.par_chunks_mut(ROWS_PER_TASK))
+            .enumerate()
+            .for_each(|(ch, ((((f, t), v), w), ws))| {
+                let lo = ch * ROWS_PER_TASK;
+                for k in 0..f.len() {
+                    let i = lo + k;
+                    let (mut fi, mut ti) = (f[k], t[k]);
+                    for q in nl.in_offsets[i] as usize..nl.in_offsets[i + 1] as usize {
+                        let s = &js[nl.in_pairs[q] as usize];
+                        fi[0] += s[0];
+                        fi[1] += s[1];
+                        fi[2] += s[2];
+                        ti[0] += s[3];
+                        ti[1] += s[4];
+                        ti[2] += s[5];
+                    }
+                    // gravity, then the walls (LAMMPS: fix gravity before fix wall/gran)
+                    fi[2] -= mass[i] * g;
+                    let (x, r) = (pos[i], radius[i]);
+                    // one contact per wall pair (x walls, y walls, floor), as LAMMPS's one
+                    // fix wall/gran per pair of planes; `del` runs from the wall to the centre
+                    let mut wall = |del: [f64; 3], slot: usize| {
+                        let rsq = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
+                        if rsq >= r * r {
+                            ws[k][slot] = [0.0; 3];
+                            return;
+                        }
+                        let cc = Contact {
+                            del,
+                            rsq,
+                            radsum: r,
+                            vr: v[k],
+                            wr: [r * w[k][0], r * w[k][1], r * w[k][2]],
+                            meff: mass[i],
+                            d: 2.0 * r,
+                        };
+                        let cf = contact::force(&wall_law, &cc, &mut ws[k][slot], dt, integrate);
+                        for a in 0..3 {
+                            fi[a] += cf.f[a];
+                            ti[a] -= r * cf.nxft[a];
+                        }
+                    };
+                    // the nearer of two parallel planes (LAMMPS: del1 < del2 ? del1 : -del2)
+                    let plane = |lo_w: f64, hi_w: f64, xa: f64| {
+                        let (d1, d2) = (xa - lo_w, hi_w - xa);
+                        if d1 < d2 { d1 } else { -d2 }
+                    };
+                    if walls.x {
+                        wall([plane(-hw, hw, x[0]), 0.0, 0.0], 0);
+                    }
+                    if walls.y {
+                        wall([0.0, plane(-hd, hd, x[1]), 0.0], 1);
+                    }
+                    if walls.floor {
+                        wall(if floor_hole { c.from_floor(x) } else { [0.0, 0.0, x[2]] }, 2);
+                    }
+                    f[k] = fi;
+                    t[k] = ti;
+                    if integrate {
+                        integrate::kick(dtf, mass[i], r, &fi, &ti, &mut v[k], &mut w[k]);
+                    }
+                }
+            });
+    }
+
+    /// Positions by id (`n_ids` rows), NaN for absent ids.
+    pub fn positions_by_id(&self) -> Vec<[f64; 3]> {
+        self.by_id(&self.p.pos)
+    }
+    pub fn velocities_by_id(&self) -> Vec<[f64; 3]> {
+        self.by_id(&self.p.vel)
+    }
+    pub fn by_id(&self, v: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        let mut out = vec![[f64::NAN; 3]; self.n_ids];
+        for (i, &id) in self.p.id.iter().enumerate() {
+            out[id as usize] = v[i];
+        }
+        out
+    }
+
+    /// Mean kinetic energy (translation + rotation) per particle, in m g d.
+    pub fn kinetic_energy_per_particle(&self) -> f64 {
+        if self.p.is_empty() {
+            0.0
+        } else {
+            self.pool.install(|| self.p.kinetic_energy()) / self.p.len() as f64
+        }
+    }
+
+    /// Potential energy of gravity plus elastic energy of the normal springs (tangential
+    /// springs included), in m g d: the conserved quantity when damping and friction are off.
+    pub fn total_energy(&self) -> f64 {
+        let law = self.params.pair_law();
+        let mut e = self.p.kinetic_energy();
+        let spring = |delta: f64, d: f64| match law.model {
+            Model::Hooke => 0.5 * law.kn * delta * delta,
+            Model::Hertz => 0.4 * law.kn * delta.powf(2.5) / d.sqrt(),
+        };
+        let (hw, hd) = (0.5 * self.container.width, 0.5 * self.container.depth);
+        for i in 0..self.p.len() {
+            let (x, r) = (self.p.pos[i], self.p.radius[i]);
+            e += self.p.mass[i] * self.params.gravity * x[2];
+            // wall springs (the tangential ones carry no energy without friction)
+            let mut gaps = Vec::new();
+            if self.walls.x {
+                gaps.push((x[0] + hw).min(hw - x[0]));
+            }
+            if self.walls.y {
+                gaps.push((x[1] + hd).min(hd - x[1]));
+            }
+            if self.walls.floor {
+                let f = if self.orifice_open && self.container.orifice_width > 0.0 {
+                    self.container.from_floor(x)
+                } else {
+                    [0.0, 0.0, x[2]]
+                };
+                gaps.push((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt());
+            }
+            for gap in gaps {
+                if gap < r {
+                    e += spring(r - gap, 2.0 * r);
+                }
+            }
+            for pp in self.nl.offsets[i] as usize..self.nl.offsets[i + 1] as usize {
+                let j = self.nl.partner[pp] as usize;
+                let d: f64 = (0..3).map(|a| (self.p.pos[i][a] - self.p.pos[j][a]).powi(2)).sum::<f64>().sqrt();
+                let radsum = self.p.radius[i] + self.p.radius[j];
+                let delta = radsum - d;
+                if delta > 0.0 {
+                    e += spring(delta, radsum);
+                    let s = self.nl.shear[pp];
+                    let s2 = s[0] * s[0] + s[1] * s[1] + s[2] * s[2];
+                    e += match law.model {
+                        Model::Hooke => 0.5 * law.kt * s2,
+                        Model::Hertz => 0.5 * law.kt * (delta / radsum).sqrt() * s2,
+                    };
+                }
+            }
+        }
+        e
+    }
+
+    /// Largest overlap between two particles now, as a fraction of d.
+    pub fn max_overlap(&self) -> f64 {
+        let mut worst: f64 = 0.0;
+        for i in 0..self.p.len() {
+            for pp in self.nl.offsets[i] as usize..self.nl.offsets[i + 1] as usize {
+                let j = self.nl.partner[pp] as usize;
+                let d: f64 = (0..3).map(|a| (self.p.pos[i][a] - self.p.pos[j][a]).powi(2)).sum::<f64>().sqrt();
+                let radsum = self.p.radius[i] + self.p.radius[j];
+                worst = worst.max((radsum - d) / radsum);
+            }
+        }
+        worst
+    }
+
+    /// Number of pairs in contact now.
+    pub fn contacts(&self) -> usize {
+        self.jside.iter().filter(|s| s[0] != 0.0 || s[1] != 0.0 || s[2] != 0.0).count()
+    }
+}
+
+/// The list re-indexed after particles were dropped (`new_of_old[old] = new` or u32::MAX).
+fn remap_list(nl: &NeighbourList, new_of_old: &[u32], n_new: usize) -> NeighbourList {
+    let mut out = NeighbourList::new(nl.skin);
+    out.builds = nl.builds;
+    if nl.offsets.is_empty() {
+        return out;
+    }
+    let mut rows: Vec<Vec<(u32, [f64; 3])>> = vec![Vec::new(); n_new];
+    for i in 0..nl.offsets.len() - 1 {
+        let a = new_of_old[i];
+        for p in nl.offsets[i] as usize..nl.offsets[i + 1] as usize {
+            let b = new_of_old[nl.partner[p] as usize];
+            if a != u32::MAX && b != u32::MAX {
+                rows[a as usize].push((b, nl.shear[p]));
+            }
+        }
+    }
+    out.offsets.push(0);
+    for r in rows {
+        for (b, s) in r {
+            out.partner.push(b);
+            out.shear.push(s);
+        }
+        out.offsets.push(out.partner.len() as u32);
+    }
+    out
+}

@@ -1,0 +1,338 @@
+//! Physics tests of the DEM engine against closed forms (SPEC.md §4).
+
+use super::contact::{hertz_contact_time, hooke_restitution, Model};
+use super::pour::{Phase, Pour, PourConfig};
+use super::*;
+use crate::geometry::OrificeShape;
+use crate::rng::Stream;
+
+fn container(width: f64, depth: f64) -> Container {
+    Container { width, depth, orifice_shape: OrificeShape::Circle, orifice_width: 0.0 }
+}
+
+fn engine(params: DemParams, width: f64, depth: f64, threads: usize) -> Dem {
+    Dem::new(params, container(width, depth), threads).unwrap()
+}
+
+fn free(params: DemParams) -> Dem {
+    let mut d = engine(params, 100.0, 100.0, 1);
+    d.walls = Walls { x: false, y: false, floor: false };
+    d
+}
+
+/// Two spheres approach head-on at relative speed `v`; returns (restitution, contact time).
+fn head_on(params: DemParams, v: f64) -> (f64, f64) {
+    let dt = params.dt;
+    let mut d = free(DemParams { gravity: 0.0, ..params });
+    d.add_particle(0, [-0.5 - 0.01, 0.0, 50.0], [0.5 * v, 0.0, 0.0], [0.0; 3], 0.5, 1.0);
+    d.add_particle(1, [0.5 + 0.01, 0.0, 50.0], [-0.5 * v, 0.0, 0.0], [0.0; 3], 0.5, 1.0);
+    d.setup();
+    let gap = |d: &Dem| {
+        let x = d.positions_by_id();
+        x[1][0] - x[0][0] - 1.0
+    };
+    let mut in_contact = 0u64;
+    let mut was = false;
+    loop {
+        d.run(1).unwrap();
+        let touching = gap(&d) < 0.0;
+        if touching {
+            in_contact += 1;
+        }
+        if was && !touching {
+            break;
+        }
+        was |= touching;
+    }
+    let u = d.velocities_by_id();
+    ((u[1][0] - u[0][0]) / v, in_contact as f64 * dt)
+}
+
+/// A sphere falls onto the floor at speed `v` without gravity; returns (restitution, contact time).
+fn wall_hit(params: DemParams, v: f64) -> (f64, f64) {
+    let dt = params.dt;
+    let mut d = free(DemParams { gravity: 0.0, ..params });
+    d.walls.floor = true;
+    d.add_particle(0, [0.0, 0.0, 0.51], [0.0, 0.0, -v], [0.0; 3], 0.5, 1.0);
+    d.setup();
+    let (mut steps, mut was) = (0u64, false);
+    loop {
+        d.run(1).unwrap();
+        let touching = d.p.pos[0][2] < 0.5;
+        if touching {
+            steps += 1;
+        }
+        if was && !touching {
+            break;
+        }
+        was |= touching;
+    }
+    (d.p.vel[0][2] / v, steps as f64 * dt)
+}
+
+fn hooke(dt: f64) -> DemParams {
+    DemParams { model: Model::Hooke, gamma_t: 0.0, dt, ..DemParams::default() }
+}
+
+#[test]
+fn hooke_restitution_and_contact_time_pair_and_wall() {
+    let p = hooke(1e-6);
+    for (meff, (e, t)) in [(0.5, head_on(p.clone(), 1.0)), (1.0, wall_hit(p.clone(), 1.0))] {
+        let (e0, t0) = hooke_restitution(p.kn, p.gamma_n, meff);
+        assert!((e - e0).abs() < 2e-4, "meff {meff}: e = {e}, theory {e0}");
+        assert!((t - t0).abs() < 2.0 * p.dt + 1e-4 * t0, "meff {meff}: t_c = {t}, theory {t0}");
+    }
+    // the chapter's constants give e ≈ 0.88 for pairs at dt = 1e-4
+    let (e, _) = head_on(hooke(1e-4), 1.0);
+    assert!((e - hooke_restitution(2e5, 50.0, 0.5).0).abs() < 5e-3, "{e}");
+}
+
+#[test]
+fn hertz_contact_time_and_its_speed_scaling() {
+    let p = DemParams { gamma_n: 0.0, gamma_t: 0.0, dt: 1e-6, ..DemParams::default() };
+    let mut times = Vec::new();
+    for v in [0.5, 4.0] {
+        let (e, t) = head_on(p.clone(), v);
+        let t0 = hertz_contact_time(p.kn, 0.5, 1.0, v);
+        assert!((e - 1.0).abs() < 1e-6, "undamped e = {e}");
+        assert!((t - t0).abs() < 2.0 * p.dt + 1e-4 * t0, "v {v}: t_c = {t}, theory {t0}");
+        let (ew, tw) = wall_hit(p.clone(), v);
+        let tw0 = hertz_contact_time(p.kn, 1.0, 1.0, v);
+        assert!((ew - 1.0).abs() < 1e-6);
+        assert!((tw - tw0).abs() < 2.0 * p.dt + 1e-4 * tw0, "wall v {v}: t_c = {tw}, theory {tw0}");
+        times.push(t);
+    }
+    // t ∝ v^(-1/5): an eightfold speed shortens the contact by 8^(1/5)
+    let ratio = times[0] / times[1];
+    assert!((ratio - 8f64.powf(0.2)).abs() < 2e-3, "{ratio}");
+}
+
+#[test]
+fn sliding_sphere_decelerates_at_mu_g_then_rolls_at_five_sevenths() {
+    let p = DemParams::default(); // Hertz, mu_wall = 0.5
+    let mut d = free(p.clone());
+    d.walls.floor = true;
+    let delta = (1.0 / p.kn).powf(2.0 / 3.0); // m g = kn delta^{3/2} / sqrt(d)
+    d.add_particle(0, [0.0, 0.0, 0.5 - delta], [1.0, 0.0, 0.0], [0.0; 3], 0.5, 1.0);
+    d.setup();
+    let steps = |t: f64| (t / p.dt).round() as u64;
+    d.run(steps(0.1)).unwrap();
+    let v1 = d.p.vel[0][0];
+    d.run(steps(0.2)).unwrap();
+    let v2 = d.p.vel[0][0];
+    let decel = (v1 - v2) / 0.2;
+    assert!((decel - p.mu_wall).abs() < 2e-3 * p.mu_wall, "deceleration {decel}");
+    d.run(steps(0.9)).unwrap();
+    // rolling: the tangential spring still rings a little, so average over half a tau
+    let (mut v, mut slip) = (0.0, 0.0);
+    let n = steps(0.5);
+    for _ in 0..n {
+        d.run(1).unwrap();
+        v += d.p.vel[0][0] / n as f64;
+        slip += (d.p.vel[0][0] - 0.5 * d.p.omega[0][1]) / n as f64;
+    }
+    assert!((v - 5.0 / 7.0).abs() < 2e-4, "rolling speed {v}");
+    assert!(slip.abs() < 1e-3, "contact point slips at {slip}");
+}
+
+/// A dilute gas of spheres in a closed box, random velocities.
+fn gas(params: DemParams, n: usize, seed: u64, threads: usize) -> Dem {
+    let mut d = engine(params, 6.0, 6.0, threads);
+    let mut rng = Stream::new(seed);
+    let mut k = 0;
+    'outer: for iz in 0..20 {
+        for iy in 0..5 {
+            for ix in 0..5 {
+                if k == n {
+                    break 'outer;
+                }
+                let x = [-2.4 + 1.2 * ix as f64, -2.4 + 1.2 * iy as f64, 0.6 + 1.2 * iz as f64];
+                let v = [2.0 * rng.uniform() - 1.0, 2.0 * rng.uniform() - 1.0, 2.0 * rng.uniform() - 1.0];
+                let w = [rng.uniform() - 0.5, rng.uniform() - 0.5, rng.uniform() - 0.5];
+                d.add_particle(k as u32, x, v, w, 0.5, 1.0);
+                k += 1;
+            }
+        }
+    }
+    d.setup();
+    d
+}
+
+fn energy_error(dt: f64) -> f64 {
+    let p = DemParams { gamma_n: 0.0, gamma_t: 0.0, mu: 0.0, mu_wall: 0.0, dt, ..DemParams::default() };
+    let mut d = gas(p, 150, 5, 1);
+    let e0 = d.total_energy();
+    let mut worst: f64 = 0.0;
+    let every = (0.01 / dt).round() as u64;
+    for _ in 0..50 {
+        d.run(every).unwrap();
+        worst = worst.max((d.total_energy() - e0).abs());
+    }
+    worst / e0.abs()
+}
+
+#[test]
+fn energy_is_conserved_to_second_order_without_damping_and_friction() {
+    let (e1, e2) = (energy_error(2e-4), energy_error(1e-4));
+    assert!(e1 < 1e-3 && e2 < 3e-4, "relative energy errors {e1} {e2}");
+    let order = (e1 / e2).log2();
+    assert!(order > 1.6 && order < 2.6, "energy error order {order} ({e1} -> {e2})");
+}
+
+#[test]
+fn momentum_is_conserved_to_round_off_with_friction_and_damping() {
+    let p = DemParams { gravity: 0.0, ..DemParams::default() };
+    let mut d = gas(p, 100, 9, 2);
+    d.walls = Walls { x: false, y: false, floor: false };
+    let mom = |d: &Dem| {
+        let mut m = [0.0; 3];
+        for (v, &ms) in d.p.vel.iter().zip(&d.p.mass) {
+            for a in 0..3 {
+                m[a] += ms * v[a];
+            }
+        }
+        m
+    };
+    // converge the gas so it collides: velocities towards the centre
+    for i in 0..d.p.len() {
+        let x = d.p.pos[i];
+        d.p.vel[i] = [-0.5 * x[0], -0.5 * x[1], -0.5 * (x[2] - 3.0)];
+    }
+    let m0 = mom(&d);
+    d.run(20_000).unwrap();
+    assert!(d.counters.rebuilds > 1);
+    let m1 = mom(&d);
+    for a in 0..3 {
+        assert!((m1[a] - m0[a]).abs() < 1e-12, "axis {a}: {} -> {}", m0[a], m1[a]);
+    }
+}
+
+#[test]
+fn history_survives_rebuilds_bit_for_bit() {
+    // a sphere sheared on top of another one that rests on the floor; rebuilding every step
+    // (tiny skin) must give exactly the run that never rebuilds (large skin)
+    let run = |skin: f64| {
+        let mut d = engine(DemParams { skin, ..DemParams::default() }, 10.0, 10.0, 1);
+        d.add_particle(0, [0.0, 0.0, 0.4997], [0.0; 3], [0.0; 3], 0.5, 1.0);
+        d.add_particle(1, [0.05, 0.0, 1.498], [0.3, 0.1, 0.0], [0.0; 3], 0.5, 1.0);
+        d.setup();
+        d.run(3000).unwrap();
+        (d.positions_by_id(), d.velocities_by_id(), d.counters.rebuilds)
+    };
+    let (a, b) = (run(1e-7), run(0.5));
+    assert!(a.2 > 1000 && b.2 == 1, "rebuilds {} {}", a.2, b.2);
+    assert_eq!(a.0, b.0);
+    assert_eq!(a.1, b.1);
+}
+
+fn small_pour(threads: usize, n: usize) -> (Dem, Pour) {
+    let mut d = engine(DemParams::default(), 8.0, 6.0, threads);
+    let cfg = PourConfig {
+        n_particles: n,
+        z_low: 12.0,
+        z_high: 30.0,
+        fraction: 0.1,
+        radius: 0.5,
+        mass: 1.0,
+        settle_ke: 1e-5,
+        settle_max_time: 50.0,
+        seed: 3,
+    };
+    let pour = Pour::new(cfg).unwrap();
+    d.setup();
+    (d, pour)
+}
+
+#[test]
+fn bit_identical_for_any_thread_count_and_repeat() {
+    let go = |threads: usize| {
+        let (mut d, mut pour) = small_pour(threads, 300);
+        pour.advance(&mut d, 20_000).unwrap();
+        d.orifice_open = true;
+        (d.positions_by_id(), d.velocities_by_id(), d.p.omega.clone())
+    };
+    let a = go(1);
+    let b = go(2);
+    let c = go(2);
+    assert_eq!(a.0, b.0);
+    assert_eq!(a.1, b.1);
+    assert_eq!(b, c);
+}
+
+#[test]
+fn pour_fills_without_overlaps_and_drains_through_the_orifice() {
+    let (mut d, mut pour) = small_pour(2, 200);
+    pour.advance(&mut d, 400_000).unwrap();
+    assert_eq!(pour.phase, Phase::Done);
+    assert_eq!(d.p.len(), 200);
+    assert!(d.max_overlap() < 0.02, "{}", d.max_overlap());
+    assert!(d.p.pos.iter().all(|x| x[2] > 0.0 && x[2] < 12.0));
+    d.container.orifice_width = 5.0;
+    d.orifice_open = true;
+    d.run(50_000).unwrap();
+    assert!(d.counters.discharged > 30, "{}", d.counters.discharged);
+    assert_eq!(d.p.len() as u64 + d.counters.discharged, 200);
+    // reinsertion keeps the count
+    d.reinsert_height = Some(20.0);
+    d.run(20_000).unwrap();
+    assert!(d.p.len() as u64 + d.counters.discharged > 200);
+}
+
+#[test]
+fn blowup_is_reported() {
+    let p = DemParams { dt: 0.05, gravity: 0.0, ..DemParams::default() };
+    let mut d = free(p);
+    d.add_particle(0, [-0.6, 0.0, 50.0], [5.0, 0.0, 0.0], [0.0; 3], 0.5, 1.0);
+    d.add_particle(1, [0.6, 0.0, 50.0], [-5.0, 0.0, 0.0], [0.0; 3], 0.5, 1.0);
+    d.setup();
+    let err = d.run(100).unwrap_err();
+    assert!(err.0.contains("dem.dt"), "{}", err.0);
+}
+
+/// Packing fraction of a poured bed away from the walls, floor and surface.
+fn packing_fraction(d: &Dem, margin: f64) -> f64 {
+    let top = {
+        let mut z: Vec<f64> = d.p.pos.iter().map(|x| x[2]).collect();
+        z.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        z[(0.98 * z.len() as f64) as usize]
+    };
+    let (hw, hd) = (0.5 * d.container.width - margin, 0.5 * d.container.depth - margin);
+    let (zlo, zhi) = (margin, top - margin);
+    let count = d.p.pos.iter().filter(|x| x[0].abs() < hw && x[1].abs() < hd && x[2] > zlo && x[2] < zhi).count();
+    count as f64 * std::f64::consts::PI / 6.0 / (4.0 * hw * hd * (zhi - zlo))
+}
+
+/// Slow (about a minute in release mode on one core): `cargo test --release -- --ignored`.
+#[test]
+#[ignore]
+fn poured_bed_packing_fraction() {
+    let mut d = engine(DemParams::default(), 14.0, 14.0, 0);
+    let cfg = PourConfig {
+        n_particles: 3000,
+        z_low: 22.0,
+        z_high: 60.0,
+        fraction: 0.1,
+        radius: 0.5,
+        mass: 1.0,
+        settle_ke: 1e-5,
+        settle_max_time: 50.0,
+        seed: 1,
+    };
+    let mut pour = Pour::new(cfg).unwrap();
+    d.setup();
+    let t = std::time::Instant::now();
+    pour.advance(&mut d, 10_000_000).unwrap();
+    let phi = packing_fraction(&d, 2.0);
+    eprintln!(
+        "poured {} particles in {} batches, {} + {} steps, {:.1} s wall; phi = {phi:.4}; KE/N = {:.2e}",
+        d.p.len(),
+        pour.batches,
+        pour.pour_steps,
+        pour.settle_steps,
+        t.elapsed().as_secs_f64(),
+        d.kinetic_energy_per_particle()
+    );
+    assert!(pour.settled);
+    assert!((0.57..=0.64).contains(&phi), "phi = {phi}");
+}
+
