@@ -19,7 +19,7 @@ $(BASE):
 	touch $@
 
 # Build the Rust engine into the venv (and install the package's dependencies).
-$(ENGINE): $(BASE) pyproject.toml Cargo.toml $(wildcard src/*.rs)
+$(ENGINE): $(BASE) pyproject.toml Cargo.toml $(wildcard src/*.rs src/*/*.rs)
 	$(BIN)/maturin develop --release --extras test -q
 	touch $@
 

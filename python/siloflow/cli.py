@@ -71,7 +71,8 @@ def _cmd_run(args) -> int:
         raise InputError(f"--threads: must be at least 1 (got {args.threads})")
     scenario = load_scenario(args.scenario, args.overrides)
     out = Path(args.out) if args.out else _default_out(scenario.name)
-    summary = run(scenario, out, force=args.force, progress=not args.quiet, figures=not args.no_figures)
+    summary = run(scenario, out, force=args.force, progress=not args.quiet, figures=not args.no_figures,
+                  threads=args.threads)
     rate = summary["discharge_rate"]["value"]
     print(f"{scenario.name}: {summary['particles']} particles, {summary['discharged']} discharged "
           f"({rate:.4g} per tau) in {summary['wall_time_s']:.2f} s wall")

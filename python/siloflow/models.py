@@ -31,12 +31,16 @@ class EventClock:
         return n
 
 
-def build_model(scenario: Scenario):
+def build_model(scenario: Scenario, threads: int | None = None):
+    """The model of a scenario; ``threads`` is for the models that use them (DEM)."""
     if scenario.model == "void":
         from .void import VoidModel
         return VoidModel(scenario)
     if scenario.model == "spot":
         from .spot import SpotModel
         return SpotModel(scenario)
+    if scenario.model == "dem":
+        from .dem import DemModel
+        return DemModel(scenario, threads=threads)
     raise InputError(f"model: {scenario.model!r} is not available in this version yet "
-                     f"(available: void, spot)")
+                     f"(available: void, spot, dem)")

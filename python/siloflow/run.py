@@ -67,10 +67,10 @@ def frames(model, times: Iterable[float]) -> Iterator[Frame]:
 
 
 def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, progress: bool = True,
-        figures: bool = True) -> dict:
-    """Run a scenario into directory ``out`` and return its summary."""
+        figures: bool = True, threads: int | None = None) -> dict:
+    """Run a scenario into directory ``out`` and return its summary (``threads``: DEM workers)."""
     out = Path(out)
-    model = build_model(scenario)  # model-level input errors surface before any output exists
+    model = build_model(scenario, threads=threads)  # input errors surface before any output exists
     prepare_out_dir(out, force)
     toml_text = scenario.to_toml()
     _write_atomic(out / "scenario.toml", toml_text)

@@ -90,12 +90,20 @@ class Dem(_Section):
     mu_wall: NonNegative = 0.5
     dt: Positive = 1e-4
     gravity: NonNegative = 1.0
+    skin: Positive = 0.1  # Verlet skin (d); the list is rebuilt when a particle moves skin/2
+    max_overlap: Fraction = 0.1  # stop the run (exit 1) when an overlap exceeds this fraction of d
+    pour_low: Positive | None = None  # insertion region (SPEC.md §4); default 1.25 fill_height
+    pour_high: Positive | None = None  # default pour_low + max(10, fill_height / 8)
+    pour_fraction: Annotated[float, Field(gt=0, lt=0.3)] = 0.1  # packing fraction of each batch
+    settle_ke: Positive = 1e-4  # settled when the kinetic energy per particle is below this (m g d)
+    settle_max_time: Positive = 100.0  # tau; open the orifice anyway after this long (reported)
 
 
 class Particles(_Section):
     """The start state: a file (``from``), or the model's own filling at a packing fraction."""
 
     from_: str | None = Field(default=None, alias="from")
+    count: Annotated[int, Field(ge=1)] | None = None  # DEM: particles poured; default from packing_fraction
     packing_fraction: Fraction | None = None  # generated packings; default 0.58 (3D), 0.80 (2D)
 
 
@@ -176,6 +184,11 @@ def _consistency(s: Scenario) -> list[str]:
         errors.append(f"dimension: the void model is 2D only (got {dim})")
     if s.model == "dem" and dim != 3:
         errors.append(f"dimension: DEM is 3D only (got {dim})")
+    if s.model == "dem" and s.particles.from_ is None and s.dem.gravity == 0:
+        errors.append("dem.gravity: pouring needs gravity > 0; give a start state with particles.from")
+    if s.model == "dem" and s.dem.pour_low is not None and s.dem.pour_high is not None \
+            and s.dem.pour_high <= s.dem.pour_low:
+        errors.append(f"dem.pour_high: {s.dem.pour_high} is not above dem.pour_low = {s.dem.pour_low}")
     if s.orifice.width > s.container.width:
         errors.append(f"orifice.width: {s.orifice.width} is wider than container.width = {s.container.width}")
     if dim == 3 and s.orifice.shape == "circle" and s.orifice.width > s.container.depth:

@@ -7,6 +7,7 @@ use pyo3::prelude::*;
 use crate::geometry::OrificeShape;
 use crate::void;
 
+mod dem;
 mod spot_model;
 mod void_lattice;
 
@@ -21,6 +22,7 @@ pub(crate) fn shape(name: &str) -> PyResult<OrificeShape> {
 #[pymodule]
 fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<void_lattice::VoidLattice>()?;
+    m.add_class::<dem::DemEngine>()?;
     m.add_class::<spot_model::SpotModel>()?;
     m.add_function(wrap_pyfunction!(spot_model::random_packing, m)?)?;
     m.add("LATTICE_DX", void::DX)?;

@@ -1,0 +1,245 @@
+//! Python class `DemEngine`: the DEM engine (SPEC.md §4) with its pouring.
+
+use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+
+use super::shape;
+use crate::dem::contact::Model;
+use crate::dem::pour::{Phase, Pour, PourConfig};
+use crate::dem::{Dem, DemParams};
+use crate::geometry::Container;
+
+/// The DEM engine. Keyword-only constructor; units of m, d and g.
+///
+/// >>> eng = DemEngine(width=8.0, depth=6.0, orifice_width=4.0, orifice_shape="circle", seed=1)
+/// >>> eng.start_pour(n=200, z_low=12.0, z_high=30.0)
+/// >>> while eng.pour(10_000) != "done": pass
+/// >>> eng.open_orifice(); eng.run(20_000)
+#[pyclass(module = "siloflow._engine")]
+pub struct DemEngine {
+    inner: Dem,
+    pour: Option<Pour>,
+    seed: u64,
+}
+
+fn arr3<'py>(py: Python<'py>, v: Vec<[f64; 3]>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let n = v.len();
+    PyArray1::from_vec(py, v.into_iter().flatten().collect()).reshape([n, 3])
+}
+
+fn rows(a: &Option<PyReadonlyArray2<'_, f64>>, n: usize, what: &str) -> PyResult<Vec<[f64; 3]>> {
+    match a {
+        None => Ok(vec![[0.0; 3]; n]),
+        Some(a) => {
+            let s = a.as_array();
+            if s.shape() != [n, 3] {
+                return Err(PyValueError::new_err(format!("{what}: expected shape ({n}, 3), got {:?}", s.shape())));
+            }
+            Ok(s.outer_iter().map(|r| [r[0], r[1], r[2]]).collect())
+        }
+    }
+}
+
+#[pymethods]
+impl DemEngine {
+    #[new]
+    #[pyo3(signature = (*, width, depth, orifice_width, orifice_shape="circle", contact="hertz", kn=2e5, kt=None,
+                        gamma_n=50.0, gamma_t=None, mu=0.5, mu_wall=0.5, dt=1e-4, gravity=1.0, skin=0.1,
+                        max_overlap=0.1, reinsert_height=None, threads=0, seed=1))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        width: f64,
+        depth: f64,
+        orifice_width: f64,
+        orifice_shape: &str,
+        contact: &str,
+        kn: f64,
+        kt: Option<f64>,
+        gamma_n: f64,
+        gamma_t: Option<f64>,
+        mu: f64,
+        mu_wall: f64,
+        dt: f64,
+        gravity: f64,
+        skin: f64,
+        max_overlap: f64,
+        reinsert_height: Option<f64>,
+        threads: usize,
+        seed: u64,
+    ) -> PyResult<Self> {
+        let model = match contact {
+            "hertz" => Model::Hertz,
+            "hooke" => Model::Hooke,
+            other => return Err(PyValueError::new_err(format!("unknown contact model {other:?}"))),
+        };
+        let params = DemParams {
+            model,
+            kn,
+            kt: kt.unwrap_or(2.0 / 7.0 * kn),
+            gamma_n,
+            gamma_t: gamma_t.unwrap_or(if model == Model::Hertz { gamma_n } else { 0.0 }),
+            mu,
+            mu_wall,
+            dt,
+            gravity,
+            skin,
+            max_overlap,
+        };
+        let container = Container { width, depth, orifice_shape: shape(orifice_shape)?, orifice_width };
+        let mut inner = Dem::new(params, container, threads).map_err(PyValueError::new_err)?;
+        inner.reinsert_height = reinsert_height;
+        Ok(DemEngine { inner, pour: None, seed })
+    }
+
+    /// Add particles (ids default to 0..N, radius 0.5, mass 1); then call `setup()`.
+    #[pyo3(signature = (positions, *, velocities=None, omegas=None, radii=None, masses=None, ids=None))]
+    fn add_particles(
+        &mut self,
+        positions: PyReadonlyArray2<'_, f64>,
+        velocities: Option<PyReadonlyArray2<'_, f64>>,
+        omegas: Option<PyReadonlyArray2<'_, f64>>,
+        radii: Option<PyReadonlyArray1<'_, f64>>,
+        masses: Option<PyReadonlyArray1<'_, f64>>,
+        ids: Option<PyReadonlyArray1<'_, i64>>,
+    ) -> PyResult<()> {
+        let n = positions.as_array().shape()[0];
+        let x = rows(&Some(positions), n, "positions")?;
+        let v = rows(&velocities, n, "velocities")?;
+        let w = rows(&omegas, n, "omegas")?;
+        let col = |a: &Option<PyReadonlyArray1<'_, f64>>, dflt: f64, what: &str| -> PyResult<Vec<f64>> {
+            match a {
+                None => Ok(vec![dflt; n]),
+                Some(a) if a.as_array().len() == n => Ok(a.as_array().to_vec()),
+                Some(_) => Err(PyValueError::new_err(format!("{what}: expected {n} values"))),
+            }
+        };
+        let r = col(&radii, 0.5, "radii")?;
+        let m = col(&masses, 1.0, "masses")?;
+        let id: Vec<u32> = match ids {
+            None => (0..n as u32).collect(),
+            Some(a) => a.as_array().iter().map(|&k| k as u32).collect(),
+        };
+        for k in 0..n {
+            self.inner.add_particle(id[k], x[k], v[k], w[k], r[k], m[k]);
+        }
+        Ok(())
+    }
+
+    /// Build the neighbour list and compute the forces of the state as it is (LAMMPS's setup).
+    fn setup(&mut self, py: Python<'_>) {
+        let inner = &mut self.inner;
+        py.detach(|| inner.setup());
+    }
+
+    /// Prepare pouring `n` particles from the region z_low < z < z_high (SPEC.md §4).
+    #[pyo3(signature = (*, n, z_low, z_high, fraction=0.1, settle_ke=1e-4, settle_max_time=100.0))]
+    fn start_pour(&mut self, n: usize, z_low: f64, z_high: f64, fraction: f64, settle_ke: f64, settle_max_time: f64) -> PyResult<()> {
+        let cfg = PourConfig {
+            n_particles: n,
+            z_low,
+            z_high,
+            fraction,
+            radius: 0.5,
+            mass: 1.0,
+            settle_ke,
+            settle_max_time,
+            seed: self.seed,
+        };
+        self.pour = Some(Pour::new(cfg).map_err(PyValueError::new_err)?);
+        self.inner.setup();
+        Ok(())
+    }
+
+    /// Pour and settle for up to `max_steps` steps (GIL released): "pouring", "settling" or "done".
+    fn pour(&mut self, py: Python<'_>, max_steps: u64) -> PyResult<&'static str> {
+        let pour = self.pour.as_mut().ok_or_else(|| PyRuntimeError::new_err("start_pour() first"))?;
+        let inner = &mut self.inner;
+        let phase = py.detach(|| pour.advance(inner, max_steps)).map_err(|e| PyRuntimeError::new_err(e.0))?;
+        Ok(match phase {
+            Phase::Pouring => "pouring",
+            Phase::Settling => "settling",
+            Phase::Done => "done",
+        })
+    }
+
+    /// Pouring figures: batches, pour/settle steps, settled, short batches, inserted.
+    fn pour_stats(&self) -> Option<(usize, u64, u64, bool, usize, usize)> {
+        self.pour.as_ref().map(|p| (p.batches, p.pour_steps, p.settle_steps, p.settled, p.short, p.inserted))
+    }
+
+    /// Open the orifice and restart the step counter (t = 0 of the drainage).
+    fn open_orifice(&mut self) {
+        self.inner.orifice_open = true;
+        self.inner.step = 0;
+    }
+
+    /// Run `n` steps (GIL released); RuntimeError with the reason on a blow-up.
+    fn run(&mut self, py: Python<'_>, n: u64) -> PyResult<()> {
+        let inner = &mut self.inner;
+        py.detach(|| inner.run(n)).map_err(|e| PyRuntimeError::new_err(e.0))
+    }
+
+    /// `(n_ids, 3)` positions by id; NaN rows for particles that left.
+    fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        arr3(py, self.inner.positions_by_id())
+    }
+    fn velocities<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        arr3(py, self.inner.velocities_by_id())
+    }
+    fn omegas<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        arr3(py, self.inner.by_id(&self.inner.p.omega))
+    }
+    /// Total force on each particle at the last step (pairs, walls and gravity).
+    fn forces<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        arr3(py, self.inner.by_id(&self.inner.p.force))
+    }
+    fn torques<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        arr3(py, self.inner.by_id(&self.inner.p.torque))
+    }
+
+    #[getter]
+    fn step(&self) -> u64 {
+        self.inner.step
+    }
+    #[getter]
+    fn n_ids(&self) -> usize {
+        self.inner.n_ids
+    }
+    #[getter]
+    fn n_inside(&self) -> usize {
+        self.inner.p.len()
+    }
+    #[getter]
+    fn discharged(&self) -> u64 {
+        self.inner.counters.discharged
+    }
+    #[getter]
+    fn particle_steps(&self) -> u64 {
+        self.inner.counters.particle_steps
+    }
+    #[getter]
+    fn rebuilds(&self) -> u64 {
+        self.inner.counters.rebuilds
+    }
+    #[getter]
+    fn threads(&self) -> usize {
+        self.inner.threads()
+    }
+    #[getter]
+    fn kinetic_energy(&self) -> f64 {
+        self.inner.kinetic_energy_per_particle()
+    }
+    #[getter]
+    fn max_overlap(&self) -> f64 {
+        self.inner.max_overlap()
+    }
+    #[getter]
+    fn contacts(&self) -> usize {
+        self.inner.contacts()
+    }
+    #[getter]
+    fn pairs(&self) -> usize {
+        self.inner.nl.n_pairs()
+    }
+}
