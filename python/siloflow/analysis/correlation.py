@@ -9,8 +9,9 @@ subtract the mean velocity field interpolated at each particle, take the horizon
 (averages over the pairs in a bin; the pair set is symmetric, so the denominator is the mean of
 ``(u_i^2 + u_j^2) / 2``). Velocity samples are stored velocities (DEM) or displacements over one
 frame interval divided by its length (void, spot), so for the spot model C(r) is the correlation
-of displacements over a short interval. The pair sums come from ``scipy.spatial.cKDTree``'s
-weighted dual-tree counts, in C. Error bars: consecutive blocks of samples.
+of displacements over a short interval. Pairs come from scipy (``pdist`` for a test region's
+thousand-odd particles, a k-d tree beyond), sums from ``numpy.bincount``. Error bars:
+consecutive blocks of samples; the fitted spot radius has a jackknife error.
 
     >>> vc = VelocityCorrelation((0.0, 88.0), y_range=(-2, 2)).compute(traj)   # doctest: +SKIP
     >>> vc.r, vc.C, vc.C_err                                                     # doctest: +SKIP
@@ -30,6 +31,54 @@ import numpy as np
 from .base import FrameAnalysis, compute_all, ratio
 from .blocking import Blocks, block_error
 from .mean_field import MeanField
+
+#: Up to this many particles, all pairs are formed directly (scipy's pdist); beyond, a k-d tree.
+_DENSE_LIMIT = 3000
+
+
+def pair_sums(p: np.ndarray, u: np.ndarray, edges: np.ndarray):
+    """Per distance bin (``edges`` from 0, uniform): ``sums[0] = sum u_i u_j``, ``sums[1] =
+    sum (u_i^2 + u_j^2) / 2`` over unordered pairs, and ``counts`` of pairs."""
+    from scipy.spatial.distance import pdist
+
+    nb = len(edges) - 1
+    width = edges[1] - edges[0]
+    sums, counts = np.zeros((2, nb)), np.zeros(nb)
+    n = len(p)
+    if n < 2:
+        return sums, counts
+    if n <= _DENSE_LIMIT:
+        d = pdist(p)
+        i, j = _upper_pairs(n)
+    else:
+        from scipy.spatial import cKDTree
+        ij = cKDTree(p).query_pairs(edges[-1], output_type="ndarray")
+        i, j = ij[:, 0], ij[:, 1]
+        d = np.linalg.norm(p[i] - p[j], axis=1)
+    d *= 1.0 / width
+    np.minimum(d, nb, out=d)
+    b = d.astype(np.int32)                       # bin nb collects the pairs beyond r_max
+    counts[:] = np.bincount(b, minlength=nb + 1)[:nb]
+    w = u[i] * u[j]
+    sums[0] = np.bincount(b, weights=w, minlength=nb + 1)[:nb]
+    # (u_i^2 + u_j^2) / 2 = (u_i - u_j)^2 / 2 + u_i u_j
+    diff = (u[i] - u[j]) ** 2 if n > _DENSE_LIMIT else pdist(u[:, None], "sqeuclidean")
+    sums[1] = 0.5 * np.bincount(b, weights=diff, minlength=nb + 1)[:nb] + sums[0]
+    return sums, counts
+
+
+_TRIU: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _upper_pairs(n: int):
+    """``i < j`` index pairs in pdist's order, cached for the last few sizes."""
+    got = _TRIU.get(n)
+    if got is None:
+        if len(_TRIU) > 8:
+            _TRIU.clear()
+        i, j = np.triu_indices(n, 1)
+        got = _TRIU[n] = (i.astype(np.int32), j.astype(np.int32))
+    return got
 
 
 class VelocityCorrelation(FrameAnalysis):
@@ -94,8 +143,6 @@ class VelocityCorrelation(FrameAnalysis):
         return m
 
     def _samples(self, positions, velocities, snap):
-        from scipy.spatial import cKDTree
-
         self._dimension = positions.shape[1]
         sel = self.region_mask(positions)
         p, u = positions[sel], velocities[sel, self.component]
@@ -105,17 +152,8 @@ class VelocityCorrelation(FrameAnalysis):
         p, u = p[ok], u[ok]
         if self.subtract == "region" and len(u):
             u = u - u.mean()
-        nb = len(self.r)
-        sums, counts = np.zeros((2, nb)), np.zeros(nb)
-        if len(p) >= 2:
-            tree = cKDTree(p)
-            radii = np.concatenate([[1e-9], self.edges[1:]])
-            # Ordered pairs per shell: counts, sum u_i u_j, sum u_i^2 (self pairs fall in the
-            # first, zero-width shell and are dropped).
-            counts = tree.count_neighbors(tree, radii, cumulative=False)[1:].astype(np.float64)
-            sums[0] = tree.count_neighbors(tree, radii, weights=u, cumulative=False)[1:]
-            sums[1] = tree.count_neighbors(tree, radii, weights=(u * u, np.ones_like(u)),
-                                           cumulative=False)[1:]
+        sums, counts = pair_sums(p, u, self.edges)
+        if len(u) >= 2:
             self._uu += float(np.sum(u * u))
             self._n += len(u)
         self._acc.add(sums, counts)
@@ -126,29 +164,45 @@ class VelocityCorrelation(FrameAnalysis):
             raise ValueError("velocity correlation: no velocity sample in the time window "
                              "(needs stored velocities or two frames)")
         sums, counts = self._acc.total()
-        self.pairs = counts / 2.0  # unordered pairs
+        self.pairs = counts
         self.C = ratio(sums[0], sums[1])
         bs, _ = self._acc.grouped()
+        self._block_sums = bs
         self.C_err = block_error(ratio(bs[:, 0], bs[:, 1]))
         self.variance = self._uu / self._n if self._n else np.nan
         self.n_particles = self._n / self.n_samples
 
     def fit_spot_radius(self, dimension: int | None = None, r_min: float = 0.0):
-        """Spot radius R_s (d) whose C(r) of SPEC.md §3 fits the measurement best (weighted
-        least squares over bins with ``r >= r_min`` and a finite error), with its standard
-        error: ``(R, R_err)``; NaNs when there is too little data."""
-        from scipy.optimize import curve_fit
-
-        from ..theory import spot_correlation
-
+        """Spot radius R_s (d) whose C(r) of SPEC.md §3 fits the measurement best: weighted
+        least squares over the bins with ``r >= r_min`` and a finite error. Returns ``(R, R_err)``
+        with a jackknife error over the blocks (each fit leaves one block out; the bins are
+        correlated, so the fit's own covariance would understate the error); NaNs when there is
+        too little data."""
         dim = dimension or getattr(self, "_dimension", 3)
         ok = np.isfinite(self.C) & np.isfinite(self.C_err) & (self.C_err > 0) & (self.r >= r_min)
         if ok.sum() < 3:
             return np.nan, np.nan
-        try:
-            popt, pcov = curve_fit(lambda r, R: spot_correlation(r, R, dim), self.r[ok], self.C[ok],
-                                   p0=[2.5], sigma=self.C_err[ok], absolute_sigma=True,
-                                   bounds=(0.05, 100.0))
-        except (RuntimeError, ValueError):
-            return np.nan, np.nan
-        return float(popt[0]), float(np.sqrt(pcov[0, 0]))
+        radius = _fit_radius(self.r[ok], self.C[ok], self.C_err[ok], dim)
+        total = self._block_sums.sum(axis=0)
+        loo = np.array([_fit_radius(self.r[ok], ratio(*(total - b))[ok], self.C_err[ok], dim)
+                        for b in self._block_sums])
+        loo = loo[np.isfinite(loo)]
+        n = len(loo)
+        err = float(np.sqrt((n - 1) / n * np.sum((loo - loo.mean()) ** 2))) if n >= 2 else np.nan
+        return radius, err
+
+
+def _fit_radius(r, c, sigma, dim) -> float:
+    from scipy.optimize import curve_fit
+
+    from ..theory import spot_correlation
+
+    good = np.isfinite(c)
+    if good.sum() < 3:
+        return np.nan
+    try:
+        popt, _ = curve_fit(lambda x, R: spot_correlation(x, R, dim), r[good], c[good], p0=[2.5],
+                            sigma=sigma[good], bounds=(0.05, 100.0))
+    except (RuntimeError, ValueError):
+        return np.nan
+    return float(popt[0])

@@ -16,7 +16,7 @@ From the variance curve ``<dx^2>(dh)``:
 
 fitted over the bins as the sample-weighted mean of ``<dx^2>/(2 dh)`` (least squares through the
 origin with errors growing like dh); ``D_t`` is the same fit against time. Error bars: blocks of
-consecutive frames. :func:`collapse` compares runs at different discharge rates: if diffusion is
+tracks that entered in consecutive stretches of frames (so no track is split between blocks). :func:`collapse` compares runs at different discharge rates: if diffusion is
 set by distance dropped, their ``b_p`` agree and their ``D_t`` scale with the flow rate.
 
     >>> dif = Diffusion(window=(110.0, 190.0), x_range=(-8.5, 8.5)).compute(traj)  # doctest: +SKIP
@@ -38,7 +38,7 @@ from typing import Sequence
 import numpy as np
 
 from .base import FrameAnalysis
-from .blocking import Blocks, block_error
+from .blocking import KeyedBlocks, add_keyed, block_error
 from .window import Tracks, Window
 
 _DETRENDS = {"none": 0, "mean": 1, "linear": 4}
@@ -60,24 +60,18 @@ class _Moments:
     def __init__(self, n_bins: int, p: int, blocks: int):
         self.n_bins, self.p = n_bins, p
         self.q = p + 3 if p else 4
-        self.blocks = Blocks(blocks)
+        self.blocks = KeyedBlocks(blocks)
 
     def vectors(self, phi: np.ndarray, dx, dh, dt) -> np.ndarray:
         one = np.ones((len(dx), 1))
         cols = [phi] if self.p else [one]
         return np.column_stack(cols + [dx, dh, dt])
 
-    def add(self, bins: np.ndarray, v: np.ndarray) -> None:
-        q = self.q
-        sums = np.zeros((self.n_bins, q * q))
-        if len(bins):
-            order = np.argsort(bins, kind="stable")
-            b, v = bins[order], v[order]
-            outer = (v[:, :, None] * v[:, None, :]).reshape(len(v), q * q)
-            starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
-            sums[b[starts]] = np.add.reduceat(outer, starts, axis=0)
-        counts = sums[:, 0]  # v[0] is 1 in both layouts
-        self.blocks.add(sums.reshape(self.n_bins, q, q), counts)
+    def add(self, bins: np.ndarray, v: np.ndarray, keys: np.ndarray) -> None:
+        """Add samples ``v`` (rows) to their ``bins``, in the block chunk of their track's
+        ``keys`` (entry frame), so that blocks hold whole tracks."""
+        add_keyed(self.blocks, keys, bins, self.n_bins, (v[:, :, None] * v[:, None, :]).reshape(len(v), self.q * self.q),
+                  item=(self.q, self.q), count=lambda s: s[:, 0])
 
     def curves(self, sums: np.ndarray) -> dict:
         """Per bin: samples, mean dh, mean dt, mean dx, and the (detrended) dx variance."""
@@ -91,20 +85,19 @@ class _Moments:
             if p == 0:
                 var = sums[..., ix, ix] / n
             else:
-                var = np.full(n.shape, np.nan)
-                flat_s = sums.reshape((-1, q, q))
-                flat_v = var.reshape(-1)
-                for k in range(flat_s.shape[0]):
-                    s = flat_s[k]
-                    if s[0, 0] <= p:
-                        continue
-                    a, b = s[:p, :p], s[:p, ix]
-                    scale = np.sqrt(np.maximum(np.diag(a), 1e-300))
-                    an = a / np.outer(scale, scale)
-                    beta = np.linalg.pinv(an, rcond=1e-10) @ (b / scale)
-                    rank = np.linalg.matrix_rank(an, tol=1e-10 * max(1.0, np.abs(an).max()))
-                    rss = s[ix, ix] - (b / scale) @ beta
-                    flat_v[k] = max(rss, 0.0) / (s[0, 0] - rank)
+                flat = sums.reshape((-1, q, q))
+                var = np.full(len(flat), np.nan)
+                use = flat[:, 0, 0] > p
+                s = flat[use]
+                a, b = s[:, :p, :p], s[:, :p, ix]
+                scale = np.sqrt(np.maximum(np.diagonal(a, axis1=1, axis2=2), 1e-300))
+                an = a / (scale[:, :, None] * scale[:, None, :])
+                bn = b / scale
+                beta = np.einsum("kij,kj->ki", np.linalg.pinv(an, rcond=1e-10), bn)
+                rank = np.linalg.matrix_rank(an, tol=1e-10 * np.maximum(1.0, np.abs(an).max(axis=(1, 2))))
+                rss = s[:, ix, ix] - np.einsum("ki,ki->k", bn, beta)
+                var[use] = np.maximum(rss, 0.0) / (s[:, 0, 0] - rank)
+                var = var.reshape(n.shape)
         return {"n": n, "dh": mean_dh, "dt": mean_dt, "dx": mean_dx, "var": var}
 
 
@@ -196,15 +189,16 @@ class Diffusion(FrameAnalysis):
         phi = self._phi(x0, z0)
         b = np.floor(dh / self.window.height * self.n_bins).astype(np.int64)
         ok = (dh >= 0) & (b < self.n_bins)
+        key = self._tracks.key[s]
         self._by_dh.add(b[ok], self._by_dh.vectors(None if phi is None else phi[ok],
-                                                    dx[ok], dh[ok], dt[ok]))
+                                                    dx[ok], dh[ok], dt[ok]), key[ok])
         if self._dt_frame:
             lag = np.rint(dt / self._dt_frame).astype(np.int64) - 1
             okt = (lag >= 0) & (lag < self.max_lag)
         else:
             lag, okt = np.zeros(len(dt), np.int64), np.zeros(len(dt), bool)
         self._by_dt.add(lag[okt], self._by_dt.vectors(None if phi is None else phi[okt],
-                                                       dx[okt], dh[okt], dt[okt]))
+                                                       dx[okt], dh[okt], dt[okt]), key[okt])
 
     def _finish(self):
         if self.n_samples == 0:

@@ -15,7 +15,7 @@ of the window's height). Choi's experiment found about 90 % over an 87 d tall wi
 Public API: ``NeighbourPersistence(window=(z_lo, z_hi) | Window, *, x_range=None,
 y_range=None, cutoff=1.2, bins=20, min_drop=None, max_neighbours=32, blocks=10, start=-inf,
 stop=inf)``; after ``compute``: ``dh`` (d), ``fraction``, ``fraction_err``, ``samples``,
-``kept``, ``kept_err``, ``crossings``, ``initial_neighbours`` (mean count at entry),
+``kept``, ``kept_err`` (blocks of tracks by entry time), ``crossings``, ``initial_neighbours`` (mean count at entry),
 ``tracks``.
 """
 
@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from .base import FrameAnalysis, ratio
-from .blocking import Blocks, block_error
+from .blocking import KeyedBlocks, add_keyed, block_error
 from .diffusion import as_window
 from .window import Tracks, _grow
 
@@ -63,7 +63,8 @@ class NeighbourPersistence(FrameAnalysis):
         self._n0 = np.zeros(0)                                  # initial neighbour count
         self._last_frac = np.zeros(0)
         self._last_drop = np.zeros(0)
-        self._acc = Blocks(self.blocks)
+        self._curve = KeyedBlocks(self.blocks)   # kept fraction per drop bin, by track
+        self._cross = KeyedBlocks(self.blocks)   # kept fraction at the end of each crossing
         self._init_sum = 0.0
         self.tracks = 0
         self.n_samples = 0
@@ -85,20 +86,16 @@ class NeighbourPersistence(FrameAnalysis):
         where = np.full((len(tr.inside), dim), np.nan)
         where[slots] = pos
 
-        sums = np.zeros((2, self.n_bins))  # [sum of kept fractions, crossings kept-fraction sum]
-        counts = np.zeros((2, self.n_bins))
-
         # Crossings: tracks that dropped out through the floor this frame.
         done = step.left_below
-        done = done[self._last_drop[done] >= self.min_drop] if len(done) else done
-        if len(done):
-            sums[1, 0] = np.nansum(self._last_frac[done])
-            counts[1, 0] = np.isfinite(self._last_frac[done]).sum()
+        done = done[(self._last_drop[done] >= self.min_drop) & np.isfinite(self._last_frac[done])]
+        add_keyed(self._cross, tr.key[done], np.zeros(len(done), np.int64), 1, self._last_frac[done])
 
         if len(step.entered):
             self._enter(step.entered, where, pos, slots)
             self.tracks += len(step.entered)
         s = step.stayed
+        frac, b, ok = np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool)
         if len(s):
             nbr = self._nbr[s]
             valid = nbr >= 0
@@ -112,9 +109,7 @@ class NeighbourPersistence(FrameAnalysis):
             self._last_drop[s] = dh
             b = np.floor(dh / self.window.height * self.n_bins).astype(np.int64)
             ok = (dh >= 0) & (b < self.n_bins) & np.isfinite(frac)
-            sums[0] = np.bincount(b[ok], weights=frac[ok], minlength=self.n_bins)
-            counts[0] = np.bincount(b[ok], minlength=self.n_bins)
-        self._acc.add(sums, counts)
+        add_keyed(self._curve, tr.key[s][ok], b[ok], self.n_bins, frac[ok])
 
     def _enter(self, entered: np.ndarray, where: np.ndarray, pos: np.ndarray, slots: np.ndarray):
         """Remember the neighbours of the particles that just entered."""
@@ -143,15 +138,17 @@ class NeighbourPersistence(FrameAnalysis):
     def _finish(self):
         if self.n_samples == 0:
             raise ValueError("neighbour persistence: no frame in the time window")
-        sums, counts = self._acc.total()
-        self.samples = counts[0]
-        self.fraction = ratio(sums[0], counts[0])
+        sums, counts = self._curve.total()
+        self.samples = counts
+        self.fraction = ratio(sums[:, 0], counts)
         self.dh = 0.5 * (self.edges[1:] + self.edges[:-1])
-        self.crossings = int(counts[1, 0])
-        self.kept = float(ratio(sums[1, 0], counts[1, 0]))
-        bs, bc = self._acc.grouped()
-        self.fraction_err = block_error(ratio(bs[:, 0], bc[:, 0]))
-        per_block = ratio(bs[:, 1, 0], bc[:, 1, 0])
+        bs, bc = self._curve.grouped()
+        self.fraction_err = block_error(ratio(bs[..., 0], bc))
+        cs, cc = self._cross.total()
+        self.crossings = int(cc[0])
+        self.kept = float(ratio(cs[0, 0], cc[0]))
+        bs, bc = self._cross.grouped()
+        per_block = ratio(bs[:, 0, 0], bc[:, 0])
         per_block = per_block[np.isfinite(per_block)]
         self.kept_err = float(block_error(per_block[:, None])[0]) if len(per_block) >= 2 else np.nan
         self.initial_neighbours = self._init_sum / self.tracks if self.tracks else np.nan

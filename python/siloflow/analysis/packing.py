@@ -152,7 +152,7 @@ class Packing(FrameAnalysis):
                      np.array([float(n)]))
         # Bulk region: packing fraction and g(r).
         reg = self.region = self.bulk_region(snap)
-        inside = np.all((pos >= reg[:, 0]) & (pos <= reg[:, 1]), axis=1)
+        inside = np.all((pos >= reg[:, 0]) & (pos < reg[:, 1]), axis=1)   # half-open: no double count
         vol = float(np.prod(reg[:, 1] - reg[:, 0]))
         self.packing_fraction.append(float(particle_volume(radii[inside], dim).sum() / vol) if vol > 0 else np.nan)
         self._g_frame(pos, tree, reg, inside, dim)
@@ -164,7 +164,7 @@ class Packing(FrameAnalysis):
         rmax = self.g_edges[-1]
         vol = float(np.prod(reg[:, 1] - reg[:, 0]))
         rho = inside.sum() / vol if vol > 0 else 0.0
-        core = np.all((pos >= reg[:, 0] + rmax) & (pos <= reg[:, 1] - rmax), axis=1)
+        core = np.all((pos >= reg[:, 0] + rmax) & (pos < reg[:, 1] - rmax), axis=1)
         centres = np.flatnonzero(core)
         if len(centres) > self.g_centres:
             centres = self._rng.choice(centres, self.g_centres, replace=False)

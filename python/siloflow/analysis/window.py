@@ -114,6 +114,8 @@ class Tracks:
         self.ref = np.zeros((0, 3))           # entry position (padded to 3 columns)
         self.t0 = np.zeros(0)
         self.last = np.zeros((0, 3))          # last position seen inside
+        self.key = np.zeros(0, dtype=np.int64)  # frame number (from 0) at which the track began
+        self.frames = 0
 
     def update(self, ids: np.ndarray, positions: np.ndarray, time: float) -> "TrackStep":
         slots = self.ids.slots(ids)
@@ -122,6 +124,7 @@ class Tracks:
         self.ref = _grow(self.ref, n, np.nan)
         self.t0 = _grow(self.t0, n, np.nan)
         self.last = _grow(self.last, n, np.nan)
+        self.key = _grow(self.key, n, -1)
         dim = positions.shape[1]
         now = np.zeros(len(self.inside), dtype=bool)
         mask = self.window.contains(positions)
@@ -141,6 +144,8 @@ class Tracks:
         entered_rows = row_of[entered]
         self.ref[entered, :dim] = positions[entered_rows]
         self.t0[entered] = time
+        self.key[entered] = self.frames
+        self.frames += 1
         stayed = now & self.inside
         step = TrackStep(entered=np.flatnonzero(entered), stayed=np.flatnonzero(stayed),
                          left=np.flatnonzero(left), left_below=np.flatnonzero(left & below),

@@ -1,0 +1,118 @@
+"""VelocityCorrelation on velocity fields whose C(r) is known exactly.
+
+The synthetic field is a sum of independent random kicks from Poisson-placed balls of radius R
+(analysis_synthetic.spot_field): the covariance of two particles' velocities is proportional to
+the overlap of the balls around them, so C(r) is the spot-model formula of SPEC.md §3 in the
+positions' dimension. Every frame is independent, so block errors (one frame per block) are
+honest standard errors, and the bounds are 4 of them.
+"""
+
+import numpy as np
+import pytest
+
+from siloflow import theory
+from siloflow.analysis import MeanField, VelocityCorrelation
+from analysis_synthetic import box_of, frame, spot_field
+
+R = 2.5
+CENTRE = (0.0, 30.0)
+
+
+def bin_theory(vc, dimension):
+    """Theory averaged over each r bin with the r^(dim-1) weight of pair distances."""
+    out = []
+    for lo, hi in zip(vc.edges[:-1], vc.edges[1:]):
+        r = np.linspace(lo, hi, 41)[1:]
+        w = r ** (dimension - 1)
+        out.append(np.sum(w * theory.spot_correlation(r, R, dimension)) / w.sum())
+    return np.array(out)
+
+
+def spot_frames(dimension, n_frames, seed, mean_flow=None, density=None, half=10.0):
+    rng = np.random.default_rng(seed)
+    box = box_of(dimension)
+    lo = np.array([CENTRE[0] - half] + ([-4.0] if dimension == 3 else []) + [CENTRE[1] - half])
+    hi = np.array([CENTRE[0] + half] + ([4.0] if dimension == 3 else []) + [CENTRE[1] + half])
+    spots = 6.0 / (np.pi * R * R if dimension == 2 else 4 / 3 * np.pi * R ** 3)
+    density = density or (2.0 if dimension == 2 else 1.0)
+    frames = []
+    for k in range(n_frames):
+        n = rng.poisson(density * np.prod(hi - lo))
+        pos = rng.uniform(lo, hi, size=(n, dimension))
+        vel = np.zeros_like(pos)
+        vel[:, 0] = spot_field(pos, R, spots, rng, lo, hi)
+        vel[:, -1] = rng.normal(size=n)
+        if mean_flow is not None:
+            vel += mean_flow(pos)
+        frames.append(frame(k, float(k), pos, box, velocities=vel))
+    return frames
+
+
+def converging(pos):
+    x, z = pos[:, 0], pos[:, -1]
+    v = np.zeros_like(pos)
+    v[:, 0] = -0.3 * x * (1 + 0.02 * z)
+    v[:, -1] = -2.0 * np.exp(-x * x / 50.0)
+    return v
+
+
+def assert_matches_theory(vc, dimension):
+    want = bin_theory(vc, dimension)
+    ok = vc.pairs > 100
+    assert ok.sum() >= 0.9 * len(vc.r)
+    pull = (vc.C[ok] - want[ok]) / vc.C_err[ok]
+    assert np.all(np.abs(pull) < 4.0), f"pulls {np.round(pull, 2)}"
+    # The test has power: the error bars are small against the signal.
+    assert np.nanmax(vc.C_err[ok]) < 0.06
+
+
+@pytest.mark.parametrize("dimension", [2, 3])
+def test_recovers_the_spot_correlation(dimension):
+    frames = spot_frames(dimension, 40, seed=dimension)
+    y = (-2.0, 2.0) if dimension == 3 else None
+    vc = VelocityCorrelation(CENTRE, y_range=y, subtract="none", blocks=40).compute(frames)
+    assert vc.n_samples == 40
+    assert_matches_theory(vc, dimension)
+    # The spot radius fitted to C(r) is the one that made the field.
+    radius, err = vc.fit_spot_radius(dimension)
+    assert abs(radius - R) < 4 * err and err < 0.1, (radius, err)
+
+
+def test_subtracting_the_interpolated_mean_field():
+    # A converging mean flow much larger than the fluctuations: without subtraction C(r) is
+    # dominated by it; the mean field from an independent run removes it.
+    frames = spot_frames(2, 40, seed=11, mean_flow=converging)
+    field = MeanField().compute(spot_frames(2, 150, seed=12, mean_flow=converging))
+    vc = VelocityCorrelation(CENTRE, mean_field=field, blocks=40).compute(frames)
+    assert_matches_theory(vc, 2)
+    raw = VelocityCorrelation(CENTRE, subtract="none", blocks=40).compute(frames)
+    far = raw.r > 2 * R   # where the fluctuations are uncorrelated, the mean flow is not
+    assert np.all(raw.C[far] > 4 * raw.C_err[far]) and raw.C[far].mean() > 0.05
+
+
+def test_displacements_between_frames_without_velocities():
+    # Void and spot trajectories have no velocities: a sample is the displacement over an
+    # interval divided by its length, at the interval's start.
+    rng = np.random.default_rng(5)
+    box = box_of(2)
+    lo, hi = np.array([-10.0, 20.0]), np.array([10.0, 40.0])
+    pos = rng.uniform(lo, hi, size=(800, 2))
+    spots = 6.0 / (np.pi * R * R)
+    frames, dt = [], 0.01
+    for k in range(41):
+        frames.append(frame(k, k * dt, pos.copy(), box))
+        u = spot_field(pos, R, spots, rng, lo, hi)
+        pos = pos + dt * np.column_stack([u, -np.ones(len(u))])
+    vc = VelocityCorrelation(CENTRE, subtract="none", blocks=40).compute(frames)
+    assert vc.n_samples == 40
+    assert_matches_theory(vc, 2)
+
+
+def test_empty_region_and_single_frame():
+    frames = spot_frames(3, 1, seed=3)
+    far = VelocityCorrelation((0.0, 500.0), subtract="none").compute(frames)
+    assert np.all(np.isnan(far.C)) and np.all(far.pairs == 0)
+    one = VelocityCorrelation(CENTRE, subtract="none").compute(frames)
+    assert np.isfinite(one.C[one.pairs > 0]).all() and np.all(np.isnan(one.C_err))
+    with pytest.raises(ValueError, match="no velocity sample"):
+        VelocityCorrelation(CENTRE, subtract="none").compute([frame(0, 0.0, np.zeros((3, 2)), box_of(2))])

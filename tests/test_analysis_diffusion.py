@@ -1,0 +1,101 @@
+"""Diffusion on random walks of known variance per distance dropped.
+
+Particles fall at a constant speed and take independent lateral Gaussian steps of variance
+2 b_p per d dropped, so <dx^2> = 2 b_p dh exactly; a periodic run puts them back at the top.
+Bounds are 4 block errors; blocks hold whole tracks, which are independent here.
+"""
+
+import numpy as np
+import pytest
+
+from siloflow.analysis import Diffusion, Window, collapse
+from analysis_synthetic import frame
+
+B_P = 0.05
+WINDOW = (30.0, 70.0)
+
+
+def falling(n_frames, speed, seed, beta=0.0, gamma=0.0, n=3000, height=100.0, dimension=2,
+            periodic=True):
+    """Frames of particles falling at ``speed`` d per frame (dt = 1 tau). Inside the window a
+    particle also drifts sideways by ``-beta x_e (z_e - z) (1 + gamma (z_e - 50) / 20)``, where
+    ``(x_e, z_e)`` is where it was first seen inside: a drift set by the entry position."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-20, 20, n)
+    y = rng.uniform(-3, 3, n)
+    z = rng.uniform(0, height, n)
+    box = np.array([[-20.0, 20.0]] + ([[-4.0, 4.0]] if dimension == 3 else []) + [[0.0, height]])
+    tracking = np.zeros(n, bool)
+    xe, ze = np.zeros(n), np.zeros(n)
+    gone = np.zeros(n, bool)
+    frames = []
+    for k in range(n_frames):
+        pos = np.column_stack([x, y, z] if dimension == 3 else [x, z])
+        pos[gone] = np.nan
+        frames.append(frame(k, float(k), pos, box))
+        inside = (z > WINDOW[0]) & (z < WINDOW[1]) & ~gone
+        new = inside & ~tracking
+        xe[new], ze[new] = x[new], z[new]
+        tracking = inside
+        z = z - speed
+        x = x + rng.normal(0, np.sqrt(2 * B_P * speed), n)
+        x[tracking] -= beta * xe[tracking] * speed * (1 + gamma * (ze[tracking] - 50) / 20)
+        y = y + rng.normal(0, 0.1, n)
+        out = z < 0
+        if periodic:
+            z[out] += height
+        else:
+            gone |= out
+    return frames
+
+
+def test_recovers_b_p_and_pe():
+    dif = Diffusion(WINDOW, bins=100).compute(falling(500, 0.41, seed=1))
+    assert abs(dif.b_p - B_P) < 4 * dif.b_p_err and dif.b_p_err < 0.05 * B_P
+    assert abs(dif.Pe - 1 / B_P) < 4 * dif.Pe_err
+    # The curve itself: <dx^2> = 2 b_p dh, bin by bin.
+    ok = dif.samples > 100
+    pull = (dif.variance[ok] - 2 * B_P * dif.dh[ok]) / dif.variance_err[ok]
+    assert np.all(np.abs(pull) < 4.5), np.round(pull, 1)
+    # Against time: the particles drop 0.41 d per tau, so D_t = 0.41 b_p.
+    assert abs(dif.D_t - 0.41 * B_P) < 4 * dif.D_t_err
+    assert dif.tracks > 5000
+
+
+def test_local_mean_drift_is_removed():
+    # A drift towards the axis, set by where each particle entered, dwarfs the diffusion; the
+    # default linear detrend in the entry position removes it, the raw <dx^2> does not.
+    frames = falling(500, 0.41, seed=2, beta=0.02, gamma=0.5)
+    dif = Diffusion(WINDOW, bins=100).compute(frames)
+    assert abs(dif.b_p - B_P) < 4 * dif.b_p_err and dif.b_p_err < 0.05 * B_P
+    raw = Diffusion(WINDOW, bins=100, detrend="none").compute(frames)
+    assert raw.b_p > 3 * B_P
+
+
+def test_collapse_onto_distance_dropped_not_time():
+    slow = Diffusion(WINDOW, bins=100).compute(falling(400, 0.41, seed=3))
+    fast = Diffusion(WINDOW, bins=50).compute(falling(400, 0.82, seed=4))
+    check = collapse([slow, fast], ["slow", "fast"])
+    assert check["collapses_on_distance"] and not check["collapses_on_time"]
+    assert check["time"]["p"] < 1e-6
+    assert fast.D_t == pytest.approx(2 * slow.D_t, rel=0.1)
+
+
+def test_3d_window_with_x_range_and_particles_that_leave():
+    # Non-periodic: particles that reach the floor leave (NaN) and their tracks end.
+    frames = falling(300, 0.41, seed=5, dimension=3, periodic=False)
+    assert np.isnan(frames[-1].positions).any()
+    dif = Diffusion(Window(z=WINDOW, x=(-10.0, 10.0), y=(-2.0, 2.0)), bins=100).compute(frames)
+    assert abs(dif.b_p - B_P) < 4 * dif.b_p_err
+
+
+def test_empty_window_and_single_frame():
+    frames = falling(5, 0.41, seed=6, n=200)
+    empty = Diffusion((500.0, 600.0)).compute(frames)
+    assert empty.tracks == 0 and np.isnan(empty.b_p) and np.all(empty.samples == 0)
+    one = Diffusion(WINDOW).compute(frames[:1])
+    assert one.tracks > 0 and np.isnan(one.b_p) and np.isnan(one.Pe)
+    with pytest.raises(ValueError, match="no frame"):
+        Diffusion(WINDOW, start=100.0).compute(frames)
+    with pytest.raises(ValueError, match="lo < hi"):
+        Diffusion((70.0, 30.0))
