@@ -37,7 +37,8 @@ pub struct SpotConfig {
     pub w: f64,
     pub rule: Rule,
     pub reinsert: bool,
-    /// Spots that climb above this are dropped whatever they find (a safety net).
+    /// Top of the neighbour grid, and a height no spot climbs past (a safety net): set it
+    /// well above the packing, which may rise as reinserted particles settle loosely.
     pub ceiling: f64,
     pub seed: u64,
 }
@@ -229,18 +230,19 @@ impl SpotModel {
     }
 
     /// Height at which a sphere dropped down the vertical line (x, y) first touches another
-    /// (or the floor).
+    /// (or the floor): scan the column's cell layers from the top down, stopping below the
+    /// highest contact found.
     fn resting_height(&self, x: f64, y: f64) -> f64 {
         let dim = self.cfg.dim;
         let g = &self.cells.grid;
         let mut rest: f64 = 0.5;
         let mut probe = [x, y, 0.0];
-        if dim == 2 {
-            probe[1] = 0.0;
-        }
-        let mut z = 0.5 * g.size;
-        while z < self.cfg.ceiling + g.size {
-            probe[dim - 1] = z;
+        for layer in (0..g.n[dim - 1]).rev() {
+            let bottom = g.lo[dim - 1] + layer as f64 * g.size;
+            if bottom + g.size + 1.0 < rest {
+                break; // nothing lower can hold it higher
+            }
+            probe[dim - 1] = bottom + 0.5 * g.size;
             self.cells.for_each_candidate(&probe[..dim], 0.5 * g.size, |q| {
                 let c = &self.pos[q as usize * dim..(q as usize + 1) * dim];
                 let h2 = (c[0] - x).powi(2) + if dim == 3 { (c[1] - y).powi(2) } else { 0.0 };
@@ -248,7 +250,6 @@ impl SpotModel {
                     rest = rest.max(c[dim - 1] + (1.0 - h2).sqrt());
                 }
             });
-            z += g.size;
         }
         rest
     }

@@ -73,7 +73,7 @@ class Spot(_Section):
     dphi_over_phi: Fraction = 0.01
     w_rule: Literal["phi", "phi2"] = "phi"
     injection_rate: Positive | None = None  # spots per tau; default from the target discharge
-    discharge: Positive | None = None  # target particles per tau; default 20 (if no injection_rate)
+    discharge: Positive | None = None  # target particles per tau; 20 if neither is given
     rule: Literal["midpoint", "start"] = "midpoint"
     relax: bool = False
 
@@ -147,8 +147,6 @@ class Scenario(_Section):
             s.dem.kt = 2.0 / 7.0 * s.dem.kn
         if s.dem.gamma_t is None:
             s.dem.gamma_t = s.dem.gamma_n if s.dem.contact == "hertz" else 0.0
-        if s.spot.injection_rate is None and s.spot.discharge is None:
-            s.spot.discharge = 20.0
         if s.particles.packing_fraction is None:
             s.particles.packing_fraction = 0.58 if s.dimension == 3 else 0.80
         return s

@@ -23,6 +23,8 @@ from .start_state import load_start_state
 
 #: Largest overlap (in d) left in a generated packing (SPEC.md: below 1 % of d).
 PACKING_TOLERANCE = 0.01
+#: Target discharge (particles per tau) when neither spot.injection_rate nor spot.discharge is set.
+DEFAULT_DISCHARGE = 20.0
 
 
 def spot_w(scenario: Scenario, phi: float) -> float:
@@ -65,13 +67,14 @@ class SpotModel:
         phi = self.packing["packing_fraction"]
         self.w = spot_w(scn, phi)
         self.n_s = particles_per_spot(phi, sp.radius, dim)
-        rate = sp.injection_rate if sp.injection_rate is not None else sp.discharge / (self.n_s * self.w)
+        rate = sp.injection_rate if sp.injection_rate is not None else \
+            (sp.discharge or DEFAULT_DISCHARGE) / (self.n_s * self.w)
         self.clock = EventClock(rate)
         top = max(c.fill_height, scn.run.reinsert_height or 0.0, float(np.nanmax(positions[:, -1])))
         self.engine = _engine.SpotModel(
             positions=positions, width=c.width, depth=c.depth, orifice_width=o.width,
             orifice_shape=o.shape, radius=sp.radius, b_s=sp.b_s, dz=sp.dz, w=self.w, rule=sp.rule,
-            reinsert=scn.run.reinsert, ceiling=top + 2 * sp.radius + 1.0, seed=scn.seed)
+            reinsert=scn.run.reinsert, ceiling=2.0 * top + 4.0 * sp.radius, seed=scn.seed)
         self.ids = np.arange(len(positions), dtype=np.int64)
         self.species = assign_bands(positions[:, -1], c.fill_height, scn.bands.count)
         self.box = np.array(scn.box)
