@@ -81,12 +81,14 @@ class Trajectory(Protocol):
     def __iter__(self) -> Iterator[Frame]: ...
 
 
-def open_trajectory(path: str | os.PathLike) -> Sequence[Frame]:
+def open_trajectory(path: str | os.PathLike, *, timestep: float | None = None,
+                    dimension: int | None = None) -> Sequence[Frame]:
     """Open a trajectory by path: a run directory, an H5MD file, or LAMMPS/LIGGGHTS text dumps.
 
     A run directory means its ``trajectory.h5``. A path containing ``*`` is a glob of dump files
     (one or several frames each), read in timestep order. Anything else that is not HDF5 is read
-    as a LAMMPS text dump.
+    as a LAMMPS text dump. ``timestep`` (time per step, for dumps without ``ITEM: TIME``) and
+    ``dimension`` are passed to :class:`~siloflow.formats.lammps.LammpsDump`.
     """
     path = os.fspath(path)
     if os.path.isdir(path):
@@ -96,7 +98,7 @@ def open_trajectory(path: str | os.PathLike) -> Sequence[Frame]:
         if not files:
             raise InputError(f"{path}: no file matches this pattern")
         from .formats.lammps import LammpsDump
-        return LammpsDump(files)
+        return LammpsDump(files, timestep=timestep, dimension=dimension)
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
     with open(path, "rb") as fh:
@@ -105,4 +107,4 @@ def open_trajectory(path: str | os.PathLike) -> Sequence[Frame]:
         from .formats.h5md import H5MDTrajectory
         return H5MDTrajectory(path)
     from .formats.lammps import LammpsDump
-    return LammpsDump([path])
+    return LammpsDump([path], timestep=timestep, dimension=dimension)

@@ -158,8 +158,14 @@ class FrameAnalysis:
 
 
 def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], *,
-                progress: bool = False, desc: str = "analysis") -> Sequence[FrameAnalysis]:
-    """Run several analyses over one pass of the trajectory; returns them, computed."""
+                progress: bool = False, desc: str = "analysis",
+                failures: dict[int, str] | None = None) -> Sequence[FrameAnalysis]:
+    """Run several analyses over one pass of the trajectory; returns them, computed.
+
+    An analysis with nothing to measure (no frame or sample in its window) raises ValueError
+    when it finishes; with a ``failures`` dict the message is stored there under the analysis'
+    index instead, and the others still finish.
+    """
     from ..progress import Progress
 
     for a in analyses:
@@ -187,8 +193,13 @@ def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], 
                 if a.wants_samples and frame.velocities is not None:
                     a._samples(snap.positions, snap.velocities, snap)
                 prev[k] = snap
-    for a in analyses:
-        a._finish()
+    for k, a in enumerate(analyses):
+        try:
+            a._finish()
+        except ValueError as exc:
+            if failures is None:
+                raise
+            failures[k] = str(exc)
     return analyses
 
 

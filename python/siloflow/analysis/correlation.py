@@ -20,8 +20,8 @@ consecutive blocks of samples; the fitted spot radius has a jackknife error.
 Public API: ``VelocityCorrelation(centre, *, side=16.0, y_range=None, r_max=8.0,
 bin_width=0.25, component=0, subtract="field", mean_field=None, cell=1.0, blocks=10,
 start=-inf, stop=inf)``; after ``compute``: ``r`` (bin centres, d), ``edges``, ``C``,
-``C_err``, ``pairs`` (pair count per bin), ``variance`` (<u^2> in the region, (d/tau)^2),
-``n_samples``, ``mean_field`` (the :class:`MeanField` subtracted), ``fit_spot_radius()``.
+``C_err``, ``pairs`` (pair count per bin), ``variance`` and ``variance_err`` (<u^2> in the
+region, (d/tau)^2), ``n_particles`` (per sample), ``n_samples``, ``mean_field`` (the :class:`MeanField` subtracted), ``fit_spot_radius()``.
 """
 
 from __future__ import annotations
@@ -131,8 +131,7 @@ class VelocityCorrelation(FrameAnalysis):
             raise ValueError("velocity correlation: subtract='field' needs a computed mean_field "
                              "when run with compute_all")
         self._acc = Blocks(self.blocks)
-        self._uu = 0.0
-        self._n = 0
+        self._var = Blocks(self.blocks)
         self.n_samples = 0
 
     def region_mask(self, positions: np.ndarray) -> np.ndarray:
@@ -153,9 +152,7 @@ class VelocityCorrelation(FrameAnalysis):
         if self.subtract == "region" and len(u):
             u = u - u.mean()
         sums, counts = pair_sums(p, u, self.edges)
-        if len(u) >= 2:
-            self._uu += float(np.sum(u * u))
-            self._n += len(u)
+        self._var.add(np.array([np.sum(u * u)]), np.array([float(len(u))]))
         self._acc.add(sums, counts)
         self.n_samples += 1
 
@@ -169,8 +166,11 @@ class VelocityCorrelation(FrameAnalysis):
         bs, _ = self._acc.grouped()
         self._block_sums = bs
         self.C_err = block_error(ratio(bs[:, 0], bs[:, 1]))
-        self.variance = self._uu / self._n if self._n else np.nan
-        self.n_particles = self._n / self.n_samples
+        vs, vn = self._var.total()
+        self.variance = float(ratio(vs, vn)[0])
+        bvs, bvn = self._var.grouped()
+        self.variance_err = float(block_error(ratio(bvs, bvn))[0])
+        self.n_particles = float(vn[0]) / self.n_samples
 
     def fit_spot_radius(self, dimension: int | None = None, r_min: float = 0.0):
         """Spot radius R_s (d) whose C(r) of SPEC.md §3 fits the measurement best: weighted

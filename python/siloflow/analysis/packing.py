@@ -47,6 +47,25 @@ def shell_volume(edges: np.ndarray, dimension: int) -> np.ndarray:
     return math.pi * np.diff(edges ** 2)
 
 
+def particle_overlaps(positions: np.ndarray, radii: np.ndarray, tree=None, *, reach: float = 2.0):
+    """Each particle's nearest-neighbour distance and largest overlap with a neighbour,
+    ``max_j (R_i + R_j - r_ij)`` (negative: a gap; -inf: no neighbour within ``reach``)."""
+    from scipy.spatial import cKDTree
+
+    n = len(positions)
+    if n < 2:
+        return np.full(n, np.inf), np.full(n, -np.inf)
+    tree = tree if tree is not None else cKDTree(positions)
+    mono = np.ptp(radii) == 0
+    k = 2 if mono else min(n, 13)
+    d, j = tree.query(positions, k=k, distance_upper_bound=max(reach, 2 * float(radii.max())),
+                      workers=-1)
+    d, j = d[:, 1:], j[:, 1:]
+    jj = np.minimum(j, n - 1)
+    overlap = np.where(np.isfinite(d), radii[:, None] + radii[jj] - d, -np.inf).max(axis=1)
+    return d[:, 0], overlap
+
+
 class Packing(FrameAnalysis):
     """Nearest-neighbour distances, overlaps, packing fraction and g(r), frame by frame.
 
@@ -130,13 +149,7 @@ class Packing(FrameAnalysis):
             self._add_maps(pos, np.zeros(n, bool), radii, dim)
             return
         tree = snap.tree
-        mono = snap.frame.radius is None or np.ptp(radii) == 0
-        k = 2 if mono else min(n, 13)
-        d, j = tree.query(pos, k=k, distance_upper_bound=max(self.nn_edges[-1], 2 * radii.max()))
-        d, j = d[:, 1:], j[:, 1:]
-        nn = d[:, 0]
-        jj = np.minimum(j, n - 1)
-        overlap = np.where(np.isfinite(d), radii[:, None] + radii[jj] - d, -np.inf).max(axis=1)
+        nn, overlap = particle_overlaps(pos, radii, tree, reach=self.nn_edges[-1])
         over = overlap > self.threshold
         f = float(over.mean())
         self.overlap_fraction.append(f)
