@@ -289,8 +289,11 @@ fn blowup_is_reported() {
     assert!(err.0.contains("dem.dt"), "{}", err.0);
 }
 
-/// Packing fraction of a poured bed away from the walls, floor and surface.
+/// Packing fraction of a poured bed away from the walls, floor and surface: the fraction of
+/// points of a fine grid in the interior region that lie inside a sphere (a volume measure,
+/// so the region's faces need not fall between the layers that walls induce).
 fn packing_fraction(d: &Dem, margin: f64) -> f64 {
+    use crate::cells::{CellGrid, CellMembers};
     let top = {
         let mut z: Vec<f64> = d.p.pos.iter().map(|x| x[2]).collect();
         z.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -298,11 +301,36 @@ fn packing_fraction(d: &Dem, margin: f64) -> f64 {
     };
     let (hw, hd) = (0.5 * d.container.width - margin, 0.5 * d.container.depth - margin);
     let (zlo, zhi) = (margin, top - margin);
-    let count = d.p.pos.iter().filter(|x| x[0].abs() < hw && x[1].abs() < hd && x[2] > zlo && x[2] < zhi).count();
-    count as f64 * std::f64::consts::PI / 6.0 / (4.0 * hw * hd * (zhi - zlo))
+    let grid = CellGrid::new(&[-hw - 1.0, -hd - 1.0, zlo - 1.0], &[hw + 1.0, hd + 1.0, zhi + 1.0], 1.0);
+    let mut cm = CellMembers::new(grid, d.p.len());
+    for (i, x) in d.p.pos.iter().enumerate() {
+        cm.insert(i as u32, x);
+    }
+    let h = 0.05;
+    let (mut inside, mut total) = (0u64, 0u64);
+    let mut z = zlo + 0.5 * h;
+    while z < zhi {
+        let mut y = -hd + 0.5 * h;
+        while y < hd {
+            let mut x = -hw + 0.5 * h;
+            while x < hw {
+                let mut hit = false;
+                cm.for_each_candidate(&[x, y, z], 0.5, |q| {
+                    let o = d.p.pos[q as usize];
+                    hit |= (o[0] - x).powi(2) + (o[1] - y).powi(2) + (o[2] - z).powi(2) < 0.25;
+                });
+                inside += hit as u64;
+                total += 1;
+                x += h;
+            }
+            y += h;
+        }
+        z += h;
+    }
+    inside as f64 / total as f64
 }
 
-/// Slow (about a minute in release mode on one core): `cargo test --release -- --ignored`.
+/// Slow (several minutes on two busy cores): `cargo test --release -- --ignored`.
 #[test]
 #[ignore]
 fn poured_bed_packing_fraction() {
@@ -310,7 +338,7 @@ fn poured_bed_packing_fraction() {
     let cfg = PourConfig {
         n_particles: 3000,
         z_low: 22.0,
-        z_high: 60.0,
+        z_high: 45.0,
         fraction: 0.1,
         radius: 0.5,
         mass: 1.0,
@@ -323,6 +351,8 @@ fn poured_bed_packing_fraction() {
     let t = std::time::Instant::now();
     pour.advance(&mut d, 10_000_000).unwrap();
     let phi = packing_fraction(&d, 2.0);
+    let phi3 = packing_fraction(&d, 3.0);
+    eprintln!("interior packing fraction: margin 2 d: {phi:.4}, margin 3 d: {phi3:.4}");
     eprintln!(
         "poured {} particles in {} batches, {} + {} steps, {:.1} s wall; phi = {phi:.4}; KE/N = {:.2e}",
         d.p.len(),
