@@ -186,3 +186,39 @@ def test_density_problem_overlaps_grow_in_the_shear_zone():
     near_f, far_f = np.array(history).T
     assert near_f[1] > 0.3 and far_f[1] < 0.1, history  # first near the orifice...
     assert far_f[-1] > far_f[1] and near_f[-1] > 0.5, history  # ...then spreading with the flow
+
+
+def _uniform_flow_frames(dim, rule, n_frames, seed=1):
+    """Frames of uniform spot flux (the orifice is the whole floor), one spot per frame."""
+    from siloflow.trajectory import Frame
+
+    width, depth, height = (60.0, 1.0, 40.0) if dim == 2 else (24.0, 16.0, 28.0)
+    model, _ = engine(dim, width, height, orifice=width, rule=rule, depth=depth, seed=seed, w=0.01)
+    box = np.array([[-width / 2, width / 2]] + ([[-depth / 2, depth / 2]] if dim == 3 else []) + [[0, height]])
+    ids = np.arange(model.n_particles)
+    species = np.zeros(len(ids), dtype=np.int32)
+    for k in range(n_frames):
+        model.inject(1)
+        yield Frame(k, float(k), model.positions(), ids, species, box)
+
+
+@pytest.mark.parametrize("dim", [2, pytest.param(3, marks=pytest.mark.slow)])
+def test_velocity_correlation_follows_the_overlap_formula(dim):
+    """C(r) of displacements over one spot passage against SPEC.md's 2D and 3D formulas.
+
+    Compared from r = 1.5 d: nearer, pairs pile up at contact (r ~ 1) and a bin's centre is not
+    its mean distance. The start rule's increments are independent of the spot path, so C(r) is
+    exactly the overlap fraction; the midpoint rule's hit condition correlates successive steps
+    of one spot, which adds a small tail (a few hundredths, up to beyond 2 R)."""
+    from siloflow.analysis import VelocityCorrelation
+
+    centre, y_range = ((0.0, 20.0), None) if dim == 2 else ((0.0, 16.0), (-4.0, 4.0))
+    for rule, frames_n, slack in (("start", 300, 0.0), ("midpoint", 300, 0.06)):
+        vc = VelocityCorrelation(centre, side=16.0, y_range=y_range, r_max=7.0, bin_width=0.25,
+                                 subtract="none").compute(_uniform_flow_frames(dim, rule, frames_n))
+        far = vc.r >= 1.5
+        want = theory.spot_correlation(vc.r[far], R, dim)
+        dev = np.abs(vc.C[far] - want)
+        assert np.all(dev < 4 * vc.C_err[far] + slack), (rule, vc.r[far], vc.C[far], want, vc.C_err[far])
+        # ... and it does decay on the spot scale: strong at one spot radius, gone past 2 R.
+        assert vc.C[np.argmin(np.abs(vc.r - R))] > 0.3 and np.all(vc.C[vc.r > 2 * R + 0.5] < 0.06)
