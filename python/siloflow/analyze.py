@@ -548,7 +548,7 @@ def summary_lines(src: Source, data: dict) -> list[str]:
             return "n/a"
         v = q["value"] * scale
         e = q.get("error")
-        return f"{v:{fmt}} ± {e * scale:{fmt}}" if e is not None else f"{v:{fmt}}"
+        return f"{v:{fmt}} ± {e * scale:.2g}" if e is not None else f"{v:{fmt}}"
 
     t0, t1 = data["time_range"]["values"]
     geo = src.geometry

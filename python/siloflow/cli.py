@@ -18,6 +18,9 @@ EPILOG = """examples:
   siloflow run void-silo --out runs/void-silo
   siloflow run my-silo.toml --set orifice.width=4 --set seed=7
   siloflow export runs/void-silo --format lammps     # for OVITO, VMD, MDAnalysis
+  siloflow analyze runs/void-silo                    # SPEC §5 measurements -> analysis.json + figures
+  siloflow analyze "dump.silo.*" --d 0.003 --density 2500 --timestep 1e-4
+  siloflow figures runs/dem runs/spot runs/void      # the chapter's figures
 """
 
 
@@ -51,7 +54,176 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--format", required=True, choices=["lammps", "vtk"])
     e.add_argument("--out", metavar="PATH",
                    help="output file (lammps, default DIR/dump.silo.lammpstrj) or folder (vtk, default DIR/vtk)")
+    _analyze_parser(sub)
+    _figures_parser(sub)
     return p
+
+
+def _range(text: str):
+    """``LO:HI`` (either may be empty for an open end) as two floats."""
+    lo, sep, hi = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        pair = (float(lo) if lo.strip() else float("-inf"), float(hi) if hi.strip() else float("inf"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO:HI, e.g. 3.2: or -2:2, got {text!r}") from None
+    if not pair[0] < pair[1]:
+        raise argparse.ArgumentTypeError(f"needs LO < HI, got {text!r}")
+    return pair
+
+
+def _floats(text: str):
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
+
+
+def _centres(text: str):
+    try:
+        return [(float(a), float(b)) for a, b in (c.split(":") for c in text.split(",") if c.strip())]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X:Z centres separated by commas, e.g. 0:88,14:88,0:32, "
+                                         f"got {text!r}") from None
+
+
+def _source_options(p) -> None:
+    g = p.add_argument_group("units and dumps")
+    g.add_argument("--d", type=float, metavar="M", help="particle diameter in metres (for mm/s and kg/s; "
+                   "default from the run, none for dumps)")
+    g.add_argument("--density", type=float, metavar="KG_M3", help="material density in kg/m^3 (for kg/s)")
+    g.add_argument("--timestep", type=float, metavar="TAU", help="time per step, for dumps without ITEM: TIME")
+
+
+def _analyze_parser(sub) -> None:
+    a = sub.add_parser("analyze", help="measure a trajectory (SPEC.md section 5): analysis.json and figures",
+                       description="Measure a run directory, an H5MD file or LAMMPS/LIGGGHTS dumps (a glob such "
+                       "as 'dump.silo.*'): velocity profiles and discharge, the mean velocity field, velocity "
+                       "correlations, diffusion and neighbour persistence through a window, packing validity, "
+                       "mixing pictures. Writes OUT/analysis.json (every number with unit and error), "
+                       "OUT/analysis.npz and OUT/analysis_*.png. Places default to the container's.")
+    a.add_argument("inputs", nargs="+", metavar="DIR|FILE", help="run directory, H5MD file, dump file or glob; "
+                   "several: each is analysed, and diffusion is checked to collapse on distance dropped")
+    a.add_argument("--out", metavar="DIR", help="output folder (default: the run directory or the dumps' "
+                   "folder; with several inputs, where the collapse check goes)")
+    a.add_argument("--start", type=float, default=float("-inf"), metavar="T", help="first time used, tau")
+    a.add_argument("--stop", type=float, default=float("inf"), metavar="T", help="last time used, tau")
+    a.add_argument("--heights", type=_floats, metavar="Z,Z", help="velocity profile heights, d (default 0.1 and "
+                   "0.3 of the fill height)")
+    a.add_argument("--slab", type=float, default=2.0, metavar="D", help="profile slab thickness, d (default 2)")
+    a.add_argument("--regions", type=_centres, metavar="X:Z,...", help="correlation test square centres, d "
+                   "(default the chapter's, scaled: (0, 0.8 H), (0.28 W, 0.8 H), (0, 0.29 H))")
+    a.add_argument("--side", type=float, default=16.0, metavar="D", help="test square side, d (default 16)")
+    a.add_argument("--wall-slice", type=_range, metavar="LO:HI", help="front-wall slice in y, d (default y > depth/2 - 0.8)")
+    a.add_argument("--bulk-slice", type=_range, metavar="LO:HI", help="bulk slice in y, d (default |y| < depth/4)")
+    a.add_argument("--r-max", type=float, default=8.0, metavar="D", help="largest r of C(r), d (default 8)")
+    a.add_argument("--window", type=_range, metavar="ZLO:ZHI", help="observation window heights, d (default "
+                   "Choi's: 0.33 of the fill height, centred at 0.57 of it)")
+    a.add_argument("--window-x", type=_range, metavar="LO:HI", help="window extent in x, d (default -8.5:8.5)")
+    a.add_argument("--window-y", type=_range, metavar="LO:HI", help="window extent in y, d (default all)")
+    a.add_argument("--cutoff", type=float, default=1.2, metavar="D", help="neighbour cut-off, d (default 1.2)")
+    a.add_argument("--overlap", type=float, default=0.1, metavar="D", help="overlap threshold, d (default 0.1)")
+    a.add_argument("--packing-every", type=int, default=1, metavar="N", help="packing on every N-th frame")
+    a.add_argument("--mixing-view", choices=["slice", "projection"], default="slice",
+                   help="3D mixing pictures: the bulk slice, or every particle seen from the front")
+    _source_options(a)
+    a.add_argument("--no-figures", action="store_true", help="only analysis.json and analysis.npz")
+    a.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _figures_parser(sub) -> None:
+    from .figures import CHAPTER
+
+    f = sub.add_parser("figures", help="redraw the chapter's figures, from theory and from runs",
+                       description="Theory alone: Fig. 2-2 (void-model tracer density) and 2-4 (spot-model C(r)). "
+                       "From runs: 2-6 velocity profiles at two heights, 2-7/2-8 correlations in three test "
+                       "squares (wall and bulk slices), 2-9 the runs side by side, 2-10 overlap close-ups "
+                       "near the orifice.")
+    f.add_argument("runs", nargs="*", metavar="DIR|FILE", help="runs to draw from (none: theory figures only)")
+    f.add_argument("--out", metavar="DIR", help="output folder (default: the run directory for one run, else figures/)")
+    f.add_argument("--time", type=float, metavar="T", help="time of the side-by-side snapshots, tau "
+                   "(default the last time all runs reach)")
+    f.add_argument("--only", type=lambda t: t.split(","), metavar="FIG,...",
+                   help=f"draw only these ({', '.join(CHAPTER)})")
+    _source_options(f)
+    f.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _options(args):
+    from .analyze import Options
+
+    return Options(heights=args.heights, slab=args.slab, regions=args.regions, side=args.side,
+                   wall_slice=args.wall_slice, bulk_slice=args.bulk_slice, r_max=args.r_max,
+                   window=args.window, window_x=args.window_x, window_y=args.window_y, cutoff=args.cutoff,
+                   overlap=args.overlap, start=args.start, stop=args.stop, packing_every=args.packing_every,
+                   mixing_view=args.mixing_view)
+
+
+def _check_units(args) -> None:
+    for name in ("d", "density", "timestep"):
+        v = getattr(args, name)
+        if v is not None and not v > 0:
+            raise InputError(f"--{name}: must be positive (got {v})")
+
+
+def _cmd_analyze(args) -> int:
+    from .analyze import analyze, check_options
+
+    options = _options(args)
+    check_options(options)
+    _check_units(args)
+    reports = []
+    single_out = args.out if len(args.inputs) == 1 else None
+    for path in args.inputs:
+        rep = analyze(path, options=options, out=single_out, d=args.d, density=args.density,
+                      timestep=args.timestep, figures=not args.no_figures, progress=not args.quiet)
+        print("\n".join(rep.summary))
+        print(f"  wrote {rep.files[0]}" + (f" and {len(rep.files) - 1} more files in {rep.files[0].parent}"
+                                           if len(rep.files) > 1 else ""))
+        reports.append(rep)
+    if len(reports) > 1:
+        _collapse(reports, Path(args.out) if args.out else reports[0].source.out_dir, not args.no_figures)
+    return 0
+
+
+def _collapse(reports, out: Path, figures: bool) -> None:
+    import json
+
+    from .analysis import collapse
+
+    runs = [(r.source.path, r.results.diffusion) for r in reports if r.results.diffusion is not None]
+    if len(runs) < 2:
+        print("collapse check: needs diffusion from at least two inputs")
+        return
+    check = collapse([d for _, d in runs], [p for p, _ in runs])
+    out.mkdir(parents=True, exist_ok=True)
+    from .analyze import _write_json
+    _write_json(out / "diffusion_collapse.json", json.loads(json.dumps(check, default=float).replace("NaN", "null")))
+    verdict = "distance dropped" if check["collapses_on_distance"] and not check["collapses_on_time"] else \
+        ("both distance and time" if check["collapses_on_time"] else "neither distance nor time")
+    print(f"collapse check over {len(runs)} runs: diffusion collapses on {verdict} "
+          f"(b_p: p = {check['distance']['p']:.3g}; D_t: p = {check['time']['p']:.3g}) -> {out / 'diffusion_collapse.json'}")
+    if figures:
+        from .figures import diffusion_figure
+        path = diffusion_figure(runs, out / "diffusion_collapse.png", title="Diffusion collapse across runs")
+        print(f"  figure: {path}")
+
+
+def _cmd_figures(args) -> int:
+    from .figures import CHAPTER, chapter_figures
+
+    _check_units(args)
+    unknown = [f for f in (args.only or []) if f not in CHAPTER]
+    if unknown:
+        raise InputError(f"--only: unknown figure {', '.join(unknown)} (choose from {', '.join(CHAPTER)})")
+    out = Path(args.out) if args.out else (Path(args.runs[0]) if len(args.runs) == 1 and Path(args.runs[0]).is_dir()
+                                           else Path("figures"))
+    files = chapter_figures(args.runs, out, time=args.time, only=args.only, progress=not args.quiet,
+                            d=args.d, density=args.density, timestep=args.timestep)
+    for name, path in files.items():
+        print(f"{name:<14} {path}")
+    return 0
 
 
 def _default_out(name: str) -> Path:
@@ -112,7 +284,8 @@ def _cmd_export(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _cmd_run, "scenarios": _cmd_scenarios, "export": _cmd_export}
+COMMANDS = {"run": _cmd_run, "scenarios": _cmd_scenarios, "export": _cmd_export,
+            "analyze": _cmd_analyze, "figures": _cmd_figures}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -211,20 +211,25 @@ def mean_field_figure(mf, path, *, title: str = "") -> Path:
     down = np.where(n > 0, -v[..., -1], np.nan)
     ex, ez = mf.edges[0], mf.edges[-1]
     width, height = ex[-1] - ex[0], ez[-1] - ez[0]
-    fig, ax = plt.subplots(figsize=(min(9.0, 2.0 + 6.0 * width / height), 6.4))
+    fig, ax = plt.subplots(figsize=(float(np.clip(2.6 + 6.0 * width / height, 3.8, 9.0)), 6.6))
     mesh = ax.pcolormesh(ex, ez, down.T, cmap="viridis", shading="flat")
     fig.colorbar(mesh, ax=ax, label="mean downward speed / (d/τ)")
     cx, cz = mf.centres[0], mf.centres[-1]
-    step = max(1, int(max(len(cx), len(cz)) / 25))
-    X, Z = np.meshgrid(cx[::step], cz[::step], indexing="ij")
-    U, W = v[::step, ::step, 0], v[::step, ::step, -1]
-    q = ax.quiver(X, Z, U, W, color="white", width=0.003, angles="xy")
-    speed = np.nanmax(np.hypot(U, W)) if np.isfinite(U).any() else 1.0
-    ax.quiverkey(q, 0.8, 1.02, speed, f"{speed:.2g} d/τ", labelpos="E", coordinates="axes")
+    step = max(1, int(round(len(cx) / 12)))
+    X, Z = np.meshgrid(cx[step // 2::step], cz[step // 2::step], indexing="ij")
+    U, W = v[step // 2::step, step // 2::step, 0], v[step // 2::step, step // 2::step, -1]
+    speed = float(np.nanmax(np.hypot(U, W))) if np.isfinite(U).any() else 1.0
+    ax.quiver(X, Z, U, W, color="white", angles="xy", scale_units="xy",
+                  scale=speed / (0.9 * step * mf.cell), width=0.006, headwidth=3.5)
+    from matplotlib.lines import Line2D
+    arrow = Line2D([], [], color="white", marker=r"$\downarrow$", ls="none", markersize=9,
+                   markeredgecolor="k", markeredgewidth=0.3)
+    ax.legend([arrow], [f"mean velocity\n(longest {speed:.2g} d/τ)"], fontsize=7, loc="upper right",
+              facecolor="0.3", labelcolor="white", framealpha=0.8)
     ax.set_aspect("equal")
     ax.set_xlabel("x / d")
     ax.set_ylabel("z / d")
-    ax.set_title(title or "Mean velocity field", fontsize=9, loc="left")
+    fig.suptitle(title or "Mean velocity field", fontsize=9)
     return _save(fig, path)
 
 
@@ -329,9 +334,10 @@ def packing_figure(pk, path, *, title: str = "") -> Path:
     a.set_xlabel("nearest-neighbour distance / d")
     a.set_ylabel("probability density / (1/d)")
     a.set_title("nearest-neighbour distances (all frames)", fontsize=9)
-    b.errorbar(pk.times, 100 * pk.overlap_fraction, yerr=100 * pk.overlap_fraction_err, fmt="o-", ms=2.5,
-               lw=0.8, color="C3", label=f"overlap > {pk.threshold:g} d; mean "
-                                        f"{100 * pk.mean_overlap_fraction:.3g} ± {100 * pk.mean_overlap_fraction_err:.2g} %")
+    f, fe = 100 * pk.overlap_fraction, 100 * pk.overlap_fraction_err
+    b.fill_between(pk.times, f - fe, f + fe, color="C3", alpha=0.25, lw=0)
+    b.plot(pk.times, f, "o-", ms=2.5, lw=0.8, color="C3", label=f"overlap > {pk.threshold:g} d (band: binomial error); "
+           f"mean {100 * pk.mean_overlap_fraction:.3g} ± {100 * pk.mean_overlap_fraction_err:.2g} %")
     b.set_xlabel("t / τ")
     b.set_ylabel("particles overlapping a neighbour / %")
     b.set_title("overlap fraction against time", fontsize=9)
@@ -440,7 +446,7 @@ def snapshots_figure(panels, path, *, title: str = "", view: str = "slice") -> P
     widths = [b[0, 1] - b[0, 0] for b in boxes]
     panel_h = 5.0
     fig, axes = plt.subplots(1, len(panels), squeeze=False, sharey=True,
-                             figsize=(sum(max(1.8, panel_h * w / height + 0.6) for w in widths) + 0.4, panel_h + 1.4),
+                             figsize=(max(6.0, sum(max(1.8, panel_h * w / height + 0.6) for w in widths) + 0.4), panel_h + 1.6),
                              gridspec_kw={"width_ratios": widths})
     bands = set()
     for ax, (label, frame), box in zip(axes[0], panels, boxes):
@@ -456,10 +462,10 @@ def snapshots_figure(panels, path, *, title: str = "", view: str = "slice") -> P
     axes[0][0].set_ylabel("z / d")
     from matplotlib.patches import Patch
     handles = [Patch(color=_BAND_COLOURS[b % len(_BAND_COLOURS)], label=f"band {b}") for b in sorted(bands)[:8]]
-    fig.legend(handles=handles, loc="lower center", ncol=min(8, len(handles)), fontsize=7, frameon=False,
+    fig.legend(handles=handles, loc="lower center", ncol=min(4, len(handles)), fontsize=7, frameon=False,
                title="initial height band (0 = bottom)", title_fontsize=7)
     fig.suptitle(title or "Models side by side", fontsize=10)
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=150)
     plt.close(fig)
     return Path(path)
@@ -490,8 +496,8 @@ def overlap_closeups_figure(trajectory, path, *, times=None, region=None, thresh
     cmap = plt.get_cmap("inferno_r")
     vmax = max(0.3, 2 * threshold)
     norm = Normalize(vmin=threshold, vmax=vmax)
-    fig, axes = plt.subplots(1, len(indices), squeeze=False, sharey=True,
-                             figsize=(3.2 * len(indices) + 1.2, 3.2 * (z1 - z0) / (x1 - x0) + 1.4))
+    fig, axes = plt.subplots(1, len(indices), squeeze=False, sharey=True, layout="constrained",
+                             figsize=(3.2 * len(indices) + 1.2, 3.2 * (z1 - z0) / (x1 - x0) + 1.5))
     for ax, i in zip(axes[0], indices):
         frame = trajectory[i]
         ok = frame.present
@@ -511,11 +517,15 @@ def overlap_closeups_figure(trajectory, path, *, times=None, region=None, thresh
         ax.set_xlabel("x / d")
         ax.set_title(f"t = {frame.time:.4g} τ\n{100 * frac:.3g} % overlapping", fontsize=8)
     axes[0][0].set_ylabel("z / d")
+    from matplotlib.patches import Patch
+    fig.legend(handles=[Patch(color="0.78", label=f"no overlap beyond {threshold:g} d"),
+                        Patch(color=cmap(norm(vmax)), label=f"overlap ≥ {vmax:g} d")],
+               loc="outside lower center", ncol=2, fontsize=7, frameon=False)
     sm = ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(sm, ax=axes[0].tolist(), label=f"largest overlap / d (grey: ≤ {threshold:g} d)", shrink=0.8)
+    fig.colorbar(sm, ax=axes[0].tolist(), label=f"largest overlap / d (grey: ≤ {threshold:g} d)", shrink=0.9)
     three = f" (slice {y_range[0]:g} < y < {y_range[1]:g} d)" if first.dimension == 3 else ""
     fig.suptitle((title or "Overlaps near the orifice") + three, fontsize=10)
-    fig.savefig(path, dpi=150, bbox_inches="tight")
+    fig.savefig(path, dpi=150)
     plt.close(fig)
     return Path(path)
 
@@ -524,7 +534,7 @@ def analysis_figures(src, res, out_dir) -> dict:
     """The figures of ``siloflow analyze``, into ``out_dir``; returns {name: filename}."""
     out_dir = Path(out_dir)
     geo, units, opts = src.geometry, src.units, res.options
-    label = f"{geo.name or Path(src.path).name}: {geo.model or 'trajectory'}"
+    label = f"{geo.name or Path(src.path).name}" + (f" ({geo.model} model)" if geo.model else "")
     files = {}
     traj = src.trajectory
     files["mixing"] = mixing_figure(traj, out_dir / "analysis_mixing.png", title=label,
@@ -562,4 +572,69 @@ def analysis_figures(src, res, out_dir) -> dict:
                                           title=f"{label}: packing validity").name
         files["packing_maps"] = packing_maps_figure(res.packing, out_dir / "analysis_packing_maps.png",
                                                     title=f"{label}: packing by region").name
+    return files
+
+
+CHAPTER = ("fig2-2", "fig2-4", "fig2-6", "fig2-7", "fig2-8", "fig2-9", "fig2-10")
+
+
+def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, only=None,
+                    progress: bool = False, **source_options) -> dict:
+    """Redraw the chapter's figures: from theory alone (Fig. 2-2 tracer density of the void
+    model, Fig. 2-4 spot-model C(r)) and from runs (2-6 velocity profiles at two heights, 2-7 and
+    2-8 correlations in three test squares for the wall and bulk slices, 2-9 runs side by side at
+    one time, 2-10 overlap close-ups near the orifice). ``runs`` are run directories, H5MD files
+    or dumps; ``only`` a subset of :data:`CHAPTER`. Returns {figure: path}."""
+    from .analyze import Options, measure, open_source
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    want = set(only or CHAPTER)
+    files = {}
+    if "fig2-2" in want:
+        files["fig2-2"] = tracer_density_figure(out_dir / "fig2-2_tracer_density.png")
+    if "fig2-4" in want:
+        files["fig2-4"] = spot_correlation_figure(out_dir / "fig2-4_spot_correlation.png")
+    sources = [open_source(r, **source_options) for r in runs]
+    names = [Path(s.path.rstrip("/")).name.replace("*", "") or f"run{k}" for k, s in enumerate(sources)]
+    for name, src in zip(names, sources):
+        tag = f"_{name}" if len(sources) > 1 else ""
+        geo, units = src.geometry, src.units
+        label = (geo.name or name) + (f" ({geo.model} model)" if geo.model else "")
+        todo = [a for a, f in (("profile", "fig2-6"), ("correlation", "fig2-7"), ("correlation", "fig2-8")) if f in want]
+        opts = Options().resolved(geo)
+        res = measure(src, opts, only=tuple(set(todo)), progress=progress) if todo else None
+        if res is not None and res.profile is not None and "fig2-6" in want:
+            p = out_dir / f"fig2-6_velocity_profiles{tag}.png"
+            if units.speed:
+                files[f"fig2-6{tag}"] = velocity_profiles_mm_figure(res.profile, p, d_m=units.d_m, tau_s=units.tau_s,
+                                                                   title=f"{label}: velocity profiles")
+            else:
+                files[f"fig2-6{tag}"] = velocity_profile_figure(res.profile, p, title=f"{label}: velocity profiles")
+        if res is not None and res.correlations:
+            slices = {"wall": ("fig2-7", "front-wall slice"), "bulk": ("fig2-8", "bulk slice"),
+                      "plane": ("fig2-7", "2D")}
+            for key, (fig_id, what) in slices.items():
+                items = [(f"test square at (x, z) = ({c[0]:g}, {c[1]:g}) d", vc)
+                         for n, c, vc in res.correlations if n == key]
+                if items and fig_id in want:
+                    y = items[0][1].y_range
+                    where = "" if y is None else (f", y > {y[0]:g} d" if not np.isfinite(y[1]) else f", {y[0]:g} < y < {y[1]:g} d")
+                    files[f"{fig_id}{tag}"] = correlation_figure(
+                        [(f"{what}{where}", items)], out_dir / f"{fig_id}_correlation_{key}{tag}.png",
+                        dimension=geo.dimension, title=f"{label}: velocity correlations")
+        if "fig2-10" in want:
+            files[f"fig2-10{tag}"] = overlap_closeups_figure(
+                src.trajectory, out_dir / f"fig2-10_overlap_closeups{tag}.png", title=f"{label}: overlaps near the orifice")
+    if sources and "fig2-9" in want:
+        from .analyze import _times
+        ends = [(_times(s.trajectory)) for s in sources]
+        t = time if time is not None else min(e[-1] for e in ends)
+        panels = []
+        for name, src, times in zip(names, sources, ends):
+            k = int(np.argmin(np.abs(times - t)))
+            geo = src.geometry
+            panels.append(((geo.name or name) + (f" ({geo.model})" if geo.model else ""), src.trajectory[k]))
+        files["fig2-9"] = snapshots_figure(panels, out_dir / "fig2-9_snapshots.png",
+                                           title=f"Colour bands at t ≈ {t:.4g} τ")
     return files

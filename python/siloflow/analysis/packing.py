@@ -17,7 +17,7 @@ wrong (near the orifice, where the shear is largest).
 Public API: ``Packing(*, threshold=0.1, region=None, nn_max=2.0, nn_bin=0.01, r_max=3.0,
 g_bin=0.05, g_centres=2000, map_cell=4.0, every=1, blocks=10, seed=0, start=-inf, stop=inf)``;
 after ``compute``, per frame used: ``times``, ``overlap_fraction``, ``overlap_fraction_err``
-(binomial), ``max_overlap``, ``mean_nn``, ``packing_fraction``, ``n_present``; over frames:
+(binomial, sqrt(f (1 - f) / N): 0 when no particle overlaps), ``max_overlap``, ``mean_nn``, ``packing_fraction``, ``n_present``; over frames:
 ``mean_overlap_fraction`` (+ ``_err``), ``mean_packing_fraction`` (+ ``_err``), ``nn_edges``,
 ``nn_density`` (probability density, 1/d), ``nn_mean`` (+ ``_err``), ``r``, ``g``, ``g_err``,
 ``map_edges`` ((x edges, z edges)), ``overlap_map``, ``packing_map``, ``region`` (the bulk
@@ -153,7 +153,7 @@ class Packing(FrameAnalysis):
         over = overlap > self.threshold
         f = float(over.mean())
         self.overlap_fraction.append(f)
-        self.overlap_fraction_err.append(math.sqrt(max(f * (1 - f), 1.0 / n) / n))
+        self.overlap_fraction_err.append(math.sqrt(f * (1 - f) / n))
         self.max_overlap.append(float(overlap.max()))
         finite = np.isfinite(nn)
         self.mean_nn.append(float(nn[finite].mean()) if finite.any() else np.nan)
