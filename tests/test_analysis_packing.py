@@ -26,7 +26,7 @@ def test_triangular_crystal():
     assert np.sum(pk.nn_density[near] * np.diff(pk.nn_edges)[near]) == pytest.approx(1.0)
     # Six neighbours at 1 d: the first shell of g(r) holds exactly six.
     first = pk.r < 1.2
-    shells = np.pi * np.diff(np.linspace(0, pk.r[-1] + 0.025, len(pk.r) + 1) ** 2)
+    shells = np.pi * np.diff(pk.g_edges ** 2)
     pos = hex_frames(n_frames=1)[0].positions
     rho = np.all((pos >= [-15, 5]) & (pos < [15, 30]), axis=1).sum() / (30 * 25)  # g's density
     assert np.sum(pk.g[first] * rho * shells[first]) == pytest.approx(6.0, rel=1e-9)
@@ -38,7 +38,7 @@ def test_fcc_crystal_coordination_and_packing_fraction():
     pk = Packing(region=[(3, 17), (2, 7), (3, 17)], r_max=1.5).compute([frame(0, 0.0, pos, box)])
     assert pk.nn_mean == pytest.approx(1.0)
     assert pk.mean_packing_fraction == pytest.approx(FCC_PHI, rel=0.03)
-    shells = 4 / 3 * np.pi * np.diff(np.linspace(0, 1.5, len(pk.r) + 1) ** 3)
+    shells = 4 / 3 * np.pi * np.diff(pk.g_edges ** 3)
     inside = np.all((pos >= [3, 2, 3]) & (pos < [17, 7, 17]), axis=1).sum()
     rho = inside / (14 * 5 * 14)
     assert np.sum(pk.g[pk.r < 1.2] * rho * shells[pk.r < 1.2]) == pytest.approx(12.0, rel=1e-9)

@@ -67,7 +67,8 @@ def _range(text: str):
             raise ValueError
         pair = (float(lo) if lo.strip() else float("-inf"), float(hi) if hi.strip() else float("inf"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LO:HI, e.g. 3.2: or -2:2, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected LO:HI, e.g. 3.2: or -2:2 (write --option=-2:2 when LO is "
+                                         f"negative), got {text!r}") from None
     if not pair[0] < pair[1]:
         raise argparse.ArgumentTypeError(f"needs LO < HI, got {text!r}")
     return pair
@@ -120,7 +121,8 @@ def _analyze_parser(sub) -> None:
     a.add_argument("--r-max", type=float, default=8.0, metavar="D", help="largest r of C(r), d (default 8)")
     a.add_argument("--window", type=_range, metavar="ZLO:ZHI", help="observation window heights, d (default "
                    "Choi's: 0.33 of the fill height, centred at 0.57 of it)")
-    a.add_argument("--window-x", type=_range, metavar="LO:HI", help="window extent in x, d (default -8.5:8.5)")
+    a.add_argument("--window-x", type=_range, metavar="LO:HI", help="window extent in x, d (default -8.5:8.5; "
+                   "write --window-x=-8.5:8.5 for a negative LO)")
     a.add_argument("--window-y", type=_range, metavar="LO:HI", help="window extent in y, d (default all)")
     a.add_argument("--cutoff", type=float, default=1.2, metavar="D", help="neighbour cut-off, d (default 1.2)")
     a.add_argument("--overlap", type=float, default=0.1, metavar="D", help="overlap threshold, d (default 0.1)")

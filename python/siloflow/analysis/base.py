@@ -203,6 +203,18 @@ def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], 
     return analyses
 
 
+def centred_edges(r_max: float, width: float) -> np.ndarray:
+    """Distance bins centred on multiples of ``width``: ``[0, w/2), [w/2, 3w/2), ...`` up to about
+    ``r_max``. Lattice distances (1, 2, 3 d, ...) then fall at bin centres rather than on edges,
+    where rounding would decide their bin."""
+    n = max(1, int(round(r_max / width)))
+    return np.concatenate([[0.0], (np.arange(n) + 0.5) * width])
+
+
+def bin_centres(edges: np.ndarray) -> np.ndarray:
+    return 0.5 * (edges[1:] + edges[:-1])
+
+
 def ratio(sums: np.ndarray, counts: np.ndarray, empty: float = np.nan) -> np.ndarray:
     """``sums / counts`` elementwise, ``empty`` where a count is 0."""
     sums = np.asarray(sums, dtype=np.float64)

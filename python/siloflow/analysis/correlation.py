@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import FrameAnalysis, compute_all, ratio
+from .base import FrameAnalysis, bin_centres, centred_edges, compute_all, ratio
 from .blocking import Blocks, block_error
 from .mean_field import MeanField
 
@@ -37,12 +37,13 @@ _DENSE_LIMIT = 3000
 
 
 def pair_sums(p: np.ndarray, u: np.ndarray, edges: np.ndarray):
-    """Per distance bin (``edges`` from 0, uniform): ``sums[0] = sum u_i u_j``, ``sums[1] =
-    sum (u_i^2 + u_j^2) / 2`` over unordered pairs, and ``counts`` of pairs."""
+    """Per distance bin (``edges`` from :func:`~siloflow.analysis.base.centred_edges`):
+    ``sums[0] = sum u_i u_j``, ``sums[1] = sum (u_i^2 + u_j^2) / 2`` over unordered pairs, and
+    ``counts`` of pairs."""
     from scipy.spatial.distance import pdist
 
     nb = len(edges) - 1
-    width = edges[1] - edges[0]
+    width = edges[2] - edges[1] if len(edges) > 2 else 2 * edges[1]
     sums, counts = np.zeros((2, nb)), np.zeros(nb)
     n = len(p)
     if n < 2:
@@ -56,8 +57,9 @@ def pair_sums(p: np.ndarray, u: np.ndarray, edges: np.ndarray):
         i, j = ij[:, 0], ij[:, 1]
         d = np.linalg.norm(p[i] - p[j], axis=1)
     d *= 1.0 / width
+    d += 0.5                                     # bin k is [(k - 1/2) w, (k + 1/2) w)
     np.minimum(d, nb, out=d)
-    b = d.astype(np.int32)                       # bin nb collects the pairs beyond r_max
+    b = d.astype(np.int32)                       # bin nb collects the pairs beyond the last edge
     counts[:] = np.bincount(b, minlength=nb + 1)[:nb]
     w = u[i] * u[j]
     sums[0] = np.bincount(b, weights=w, minlength=nb + 1)[:nb]
@@ -89,7 +91,8 @@ class VelocityCorrelation(FrameAnalysis):
         side: the square's side, d (the chapter's 16 d).
         y_range: 3D: keep particles with ``lo < y < hi`` (the front-wall slice is
             ``(3.2, inf)``, the bulk slice ``(-2, 2)``); None keeps all. Ignored in 2D.
-        r_max, bin_width: distance bins ``0 .. r_max`` of this width, d.
+        r_max, bin_width: distance bins of this width centred on its multiples, up to about
+            ``r_max``, d (the first bin is ``[0, bin_width/2)``).
         component: which velocity component is ``u`` (0 = x; 1 = y in 3D).
         subtract: ``"field"`` subtracts the interpolated mean field (``mean_field``, or one
             computed from the same frames first when None: the trajectory is read twice);
@@ -115,9 +118,8 @@ class VelocityCorrelation(FrameAnalysis):
         self.centre = (float(centre[0]), float(centre[1]))
         self.side, self.y_range, self.component = float(side), y_range, int(component)
         self.subtract, self.mean_field, self.cell, self.blocks = subtract, mean_field, cell, blocks
-        n = max(1, int(round(r_max / bin_width)))
-        self.edges = np.linspace(0.0, n * bin_width, n + 1)
-        self.r = 0.5 * (self.edges[1:] + self.edges[:-1])
+        self.edges = centred_edges(r_max, bin_width)
+        self.r = bin_centres(self.edges)
 
     def compute(self, trajectory, progress: bool = False):
         if self.subtract == "field" and self.mean_field is None:

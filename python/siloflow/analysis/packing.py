@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from .base import FrameAnalysis, ratio
+from .base import FrameAnalysis, bin_centres, centred_edges, ratio
 from .blocking import Blocks, block_error
 
 
@@ -74,9 +74,9 @@ class Packing(FrameAnalysis):
         region: bulk region ``[(lo, hi), ...]`` per axis for the packing fraction and g(r);
             None takes, each frame, the container less 2 d at the side walls (1 d at the front
             and back walls in 3D) and 2 d at the floor, up to 60 % of the bed's height (its
-            99th percentile of z).
+            99th percentile of z), rounded down to a whole d.
         nn_max, nn_bin: range and bin width of the nearest-neighbour histogram, d.
-        r_max, g_bin: range and bin width of g(r), d.
+        r_max, g_bin: range and bin width of g(r), d (bins centred on multiples of g_bin).
         g_centres: at most this many centres (chosen at random) per frame for g(r).
         map_cell: side of the map cells in the (x, z) plane, d.
         every: use every ``every``-th frame of the time window.
@@ -98,8 +98,8 @@ class Packing(FrameAnalysis):
             raise ValueError("every must be at least 1")
         self.threshold, self.user_region = float(threshold), region
         self.nn_edges = np.linspace(0.0, nn_max, int(round(nn_max / nn_bin)) + 1)
-        self.g_edges = np.linspace(0.0, r_max, int(round(r_max / g_bin)) + 1)
-        self.r = 0.5 * (self.g_edges[1:] + self.g_edges[:-1])
+        self.g_edges = centred_edges(r_max, g_bin)
+        self.r = bin_centres(self.g_edges)
         self.g_centres, self.map_cell, self.every, self.blocks = int(g_centres), float(map_cell), int(every), blocks
         self.seed = seed
 
@@ -125,7 +125,9 @@ class Packing(FrameAnalysis):
         reg = np.empty((dim, 2))
         for k, m in enumerate(margins):
             reg[k] = (box[k, 0] + m, box[k, 1] - m)
-        reg[-1] = (box[-1, 0] + 2.0, max(box[-1, 0] + 2.0, 0.6 * top))
+        # A whole number of d, so that the region's edge does not follow the data (on a lattice
+        # it would sit on a row, and rounding would decide which side the row falls).
+        reg[-1] = (box[-1, 0] + 2.0, max(box[-1, 0] + 2.0, float(np.floor(0.6 * top))))
         return reg
 
     def _frame(self, snap):

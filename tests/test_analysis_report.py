@@ -1,0 +1,180 @@
+"""``siloflow analyze`` and ``siloflow figures`` end to end: the report, its units and errors,
+LAMMPS dumps in shuffled order giving the same report as the H5MD run, edge cases, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+
+from siloflow.analyze import Options, analyze
+from siloflow.cli import main
+from siloflow.formats.h5md import H5MDWriter
+from siloflow.formats.lammps import write_dump
+from siloflow.trajectory import Frame, open_trajectory
+
+
+@pytest.fixture(scope="module")
+def void_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "void"
+    assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures"]) == 0
+    return out
+
+
+def quantities(node, path=""):
+    """Every {"value", "error", "unit"} in a report, with where it is."""
+    if isinstance(node, dict):
+        if "value" in node and "unit" in node:
+            yield path, node
+        for k, v in node.items():
+            yield from quantities(v, f"{path}/{k}")
+    elif isinstance(node, list):
+        for k, v in enumerate(node):
+            yield from quantities(v, f"{path}[{k}]")
+
+
+def test_analyze_writes_the_report_with_units_and_errors(void_run, capsys):
+    assert main(["analyze", str(void_run), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "discharge" in out and "b_p" in out and "wrote" in out
+    data = json.loads((void_run / "analysis.json").read_text())
+    for key in ("discharge", "velocity_profiles", "mean_field", "correlations", "diffusion",
+                "neighbours", "packing", "figures"):
+        assert key in data, key
+    # Every measured number has a unit, and an error wherever it is a measurement.
+    found = dict(quantities(data))
+    assert len(found) > 20
+    assert all(isinstance(q["unit"], str) for q in found.values())
+    for name in ("/discharge/rate", "/discharge/rate_kg_s", "/diffusion/b_p", "/diffusion/Pe",
+                 "/packing/mean_packing_fraction", "/velocity_profiles/heights[0]/variance",
+                 "/velocity_profiles/heights[0]/peak_v_down_mm_s"):
+        assert found[name]["value"] is not None and found[name]["error"] is not None, name
+    # The void model: 10 voids per tau, one particle out per void; a valid lattice packing.
+    assert data["discharge"]["rate"]["value"] == pytest.approx(10.0)
+    assert data["packing"]["mean_overlap_fraction"]["value"] == 0.0
+    assert data["velocity_profiles"]["heights"][0]["v_down_mm_s"]["unit"] == "mm/s"
+    assert data["units"]["d_m"] == 0.003
+    assert len(data["correlations"]) == 3 and data["correlations"][0]["slice"] == "plane"
+    for name in data["figures"].values():
+        assert (void_run / name).stat().st_size > 10_000
+    npz = np.load(void_run / "analysis.npz")
+    assert npz["mean_velocity"].shape[-1] == 2 and "overlap_map" in npz
+
+
+def shuffled_dump(run_dir, path, seed=0):
+    """The run as a LAMMPS dump with the atoms of every frame in a random order."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    for f in open_trajectory(run_dir):
+        order = rng.permutation(len(f.ids))
+        frames.append(Frame(f.step, f.time, f.positions[order], f.ids[order], f.species[order], f.box))
+    write_dump(frames, path)
+    return path
+
+
+def test_a_shuffled_lammps_dump_gives_the_same_report(void_run, tmp_path):
+    dump = shuffled_dump(void_run, tmp_path / "dump.silo.lammpstrj")
+    # A dump has no scenario: its fill height is estimated from the particles, so the default
+    # places differ a little. Given the same places, the numbers are the same.
+    opts = Options(heights=[4.0, 12.0], regions=[(0.0, 32.0), (8.4, 32.0), (0.0, 11.6)],
+                   window=(16.1, 29.3))
+    h5 = analyze(void_run, options=opts, out=tmp_path / "h5", figures=False).data
+    # The void run's step counts voids, 10 per tau: --timestep 0.1 gives time in tau.
+    lmp = analyze(dump, options=opts, out=tmp_path / "lmp", figures=False, d=0.003, density=2500.0,
+                  timestep=0.1).data
+    want, got = dict(quantities(h5)), dict(quantities(lmp))
+    compared = 0
+    for name in ("/discharge/rate", "/discharge/rate_kg_s", "/diffusion/b_p", "/diffusion/D_t",
+                 "/neighbours/kept", "/packing/mean_packing_fraction", "/packing/nearest_neighbour_mean",
+                 "/velocity_profiles/heights[1]/variance", "/velocity_profiles/heights[1]/peak_v_down_mm_s",
+                 "/correlations[2]/u_variance", "/mean_field/fastest_downward"):
+        for part in ("value", "error"):
+            a, b = want[name][part], got[name][part]
+            assert (a is None and b is None) or a == pytest.approx(b, rel=1e-6, abs=1e-12), (name, part, a, b)
+            compared += 1
+    assert compared == 22
+    for a, b in zip(h5["correlations"], lmp["correlations"]):
+        np.testing.assert_allclose(np.array(a["C"]["values"], float), np.array(b["C"]["values"], float),
+                                   rtol=1e-6, atol=1e-9)
+    # The geometry comes from the box and the particles, not a scenario.
+    assert lmp["model"] is None and lmp["geometry"]["width"] == pytest.approx(30.0)
+    assert lmp["geometry"]["fill_height"] == pytest.approx(h5["geometry"]["fill_height"], abs=1.0)
+
+
+def test_single_frame_and_empty_window(void_run, tmp_path):
+    traj = open_trajectory(void_run)
+    f = traj[0]
+    path = tmp_path / "one.h5"
+    with H5MDWriter(path, ids=f.ids, species=f.species, box=f.box) as w:
+        w.write(step=0, time=0.0, positions=f.positions, discharge=0)
+    rep = analyze(path, options=Options(window=(500.0, 600.0)), figures=False)
+    data = rep.data
+    assert data["frames"] == 1
+    for name in ("profile", "mean_field", "correlation"):
+        assert name in data["skipped"]
+    assert data["packing"]["mean_overlap_fraction"]["value"] == 0.0
+    assert data["diffusion"]["tracks"] == 0 and data["diffusion"]["b_p"]["value"] is None
+    assert any("skipped" in line for line in rep.summary)
+
+
+def test_3d_run_with_velocities_has_wall_and_bulk_slices(tmp_path):
+    rng = np.random.default_rng(0)
+    box = np.array([[-10.0, 10.0], [-4.0, 4.0], [0.0, 30.0]])
+    n = 3000
+    ids = np.arange(n)
+    path = tmp_path / "dem.h5"
+    with H5MDWriter(path, ids=ids, species=np.zeros(n, np.int32), box=box, velocities=True,
+                    parameters={"d_m": 0.002, "density_kg_m3": 2600.0, "tau_s": np.sqrt(0.002 / 9.81)}) as w:
+        for k in range(6):
+            pos = rng.uniform(box[:, 0], box[:, 1], size=(n, 3))
+            vel = rng.normal(size=(n, 3)) * [0.1, 0.1, 0.1] - [0, 0, 1.0]
+            w.write(step=k, time=float(k), positions=pos, velocities=vel, discharge=0)
+    data = analyze(path, figures=False).data
+    assert data["dimension"] == 3
+    assert {c["slice"] for c in data["correlations"]} == {"wall", "bulk"}
+    wall = [c for c in data["correlations"] if c["slice"] == "wall"][0]
+    assert wall["y_range"] == [3.2, None]   # y > depth/2 - 0.8 (open above)
+    prof = data["velocity_profiles"]["heights"][0]
+    # Stored velocities: v_down = 1 d/tau everywhere.
+    assert np.nanmean(prof["v_down"]["values"]) == pytest.approx(1.0, abs=0.02)
+    assert data["units"]["d_m"] == 0.002
+
+
+def test_several_inputs_check_the_collapse(void_run, tmp_path, capsys):
+    other = tmp_path / "fast"
+    assert main(["run", "void-quick", "--out", str(other), "--quiet", "--no-figures",
+                 "--set", "void.injection_rate=20"]) == 0
+    assert main(["analyze", str(void_run), str(other), "--out", str(tmp_path / "both"), "--quiet",
+                 "--no-figures", "--window", "10:30", "--window-x=-10:10"]) == 0
+    check = json.loads((tmp_path / "both" / "diffusion_collapse.json").read_text())
+    assert len(check["runs"]) == 2 and "collapses_on_distance" in check
+    assert "collapse check over 2 runs" in capsys.readouterr().out
+
+
+def test_figures_from_theory_and_from_a_run(void_run, tmp_path, capsys):
+    assert main(["figures", "--out", str(tmp_path / "theory"), "--quiet"]) == 0
+    assert sorted(p.name for p in (tmp_path / "theory").iterdir()) == [
+        "fig2-2_tracer_density.png", "fig2-4_spot_correlation.png"]
+    assert main(["figures", str(void_run), "--out", str(tmp_path / "run"), "--quiet",
+                 "--only", "fig2-6,fig2-9,fig2-10"]) == 0
+    names = sorted(p.name for p in (tmp_path / "run").iterdir())
+    assert names == ["fig2-10_overlap_closeups.png", "fig2-6_velocity_profiles.png", "fig2-9_snapshots.png"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["analyze", "/no/such/run"], "/no/such/run: no such file"),
+    (["analyze", "/no/such/dump.*"], "no file matches"),
+    (["analyze", "RUN", "--cutoff", "-1"], "--cutoff: must be positive"),
+    (["analyze", "RUN", "--d", "0"], "--d: must be positive"),
+    (["analyze", "RUN", "--start", "5", "--stop", "1"], "--start 5.0 is after --stop 1.0"),
+    (["analyze", "RUN", "--window", "30:10"], "argument --window: needs LO < HI"),
+    (["analyze", "RUN", "--regions", "0:1,2"], "argument --regions: expected X:Z"),
+    (["figures", "--only", "fig9"], "--only: unknown figure fig9"),
+])
+def test_bad_input_exits_2_naming_the_option(void_run, args, message, capsys):
+    args = [str(void_run) if a == "RUN" else a for a in args]
+    try:
+        status = main(args)
+    except SystemExit as exc:     # argparse's own errors
+        status = exc.code
+    assert status == 2
+    assert message in capsys.readouterr().err
