@@ -1,0 +1,68 @@
+"""Spot-model throughput on the chapter's correlation silo (SPEC.md §4: 50 × 8 d, circular
+orifice of radius 4, ~55,000 particles) and on the same packing cut to half its height, to show
+that the work per spot step does not grow with the number of particles.
+
+Prints spot steps/s, particle moves/s, moves per step, and the wall time to drain 10,000
+particles from the full silo.
+
+    .venv/bin/python benchmarks/spot_throughput.py
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+
+import numpy as np
+
+from siloflow import _engine
+from siloflow.scenario import load_scenario
+from siloflow.spot import particles_per_spot, spot_w
+
+
+def engine(scn, positions):
+    c, o, s = scn.container, scn.orifice, scn.spot
+    return _engine.SpotModel(positions=positions, width=c.width, depth=c.depth, orifice_width=o.width,
+                             orifice_shape=o.shape, radius=s.radius, b_s=s.b_s, dz=s.dz,
+                             w=spot_w(scn, 0.58), rule=s.rule, reinsert=True,
+                             ceiling=2 * c.fill_height + 10, seed=1)
+
+
+def rate(model, seconds=4.0):
+    steps0, moves0, t0 = model.spot_steps, model.particle_moves, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        model.inject(20)
+    wall = time.perf_counter() - t0
+    steps, moves = model.spot_steps - steps0, model.particle_moves - moves0
+    return steps / wall, moves / wall, moves / steps
+
+
+def main() -> None:
+    scn = load_scenario("spot-silo-3d")
+    c = scn.container
+    t0 = time.perf_counter()
+    pos, (sweeps, overlap, phi) = _engine.random_packing(
+        dimension=3, width=c.width, depth=c.depth, fill_height=c.fill_height,
+        packing_fraction=scn.particles.packing_fraction, seed=1)
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
+    print(f"packing: {len(pos)} particles, phi {phi:.3f}, max overlap {overlap:.4f}, "
+          f"{sweeps} sweeps, {time.perf_counter() - t0:.1f} s")
+    half = pos[pos[:, 2] < c.fill_height / 2]
+    for label, p in (("full silo", pos), ("half height", half)):
+        steps, moves, per = rate(engine(scn, np.ascontiguousarray(p)))
+        print(f"{label:>12}: {len(p):6d} particles  {steps / 1e6:6.2f} M spot steps/s  "
+              f"{moves / 1e6:6.1f} M particle moves/s  {per:5.1f} moves/step")
+    model = engine(scn, pos)
+    n_s = particles_per_spot(phi, scn.spot.radius, 3)
+    t0 = time.perf_counter()
+    while model.discharged < 10_000:
+        model.inject(50)
+    wall = time.perf_counter() - t0
+    print(f"drain 10,000 particles: {wall:.2f} s wall, {model.spots} spots "
+          f"(N_s w = {n_s * spot_w(scn, phi):.3f} particles per spot expected, "
+          f"{model.discharged / model.spots:.3f} measured)")
+
+
+if __name__ == "__main__":
+    main()
