@@ -205,9 +205,9 @@ def _consistency(s: Scenario) -> list[str]:
     if s.spot.radius < 0.5:
         errors.append(f"spot.radius: {s.spot.radius} is smaller than a particle radius")
     if s.particles.from_ is not None:
-        p = Path(s.particles.from_)
-        if not p.is_file():
-            errors.append(f"particles.from: {p}: no such file")
+        p = Path(s.particles.from_.partition("@")[0])  # PATH or PATH@FRAME
+        if not (p.is_file() or (p / "trajectory.h5").is_file()):
+            errors.append(f"particles.from: {p}: no such file (a LAMMPS data file, an H5MD file or a run directory)")
     return errors
 
 

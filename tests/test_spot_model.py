@@ -1,0 +1,93 @@
+"""The spot model's scenario plumbing: w rules, injection rate, start states, determinism."""
+
+import numpy as np
+import pytest
+
+from siloflow.cli import main
+from siloflow.formats.h5md import H5MDTrajectory
+from siloflow.scenario import load_scenario
+from siloflow.spot import SpotModel, particles_per_spot, spot_w
+from siloflow.start_state import load_start_state
+from siloflow.errors import InputError
+
+
+def test_w_rules_and_rate_from_the_target_discharge():
+    scn = load_scenario("spot-quick")
+    assert spot_w(scn, 0.8) == pytest.approx(0.01)  # w = dphi/phi
+    bazant = load_scenario("spot-quick", ["spot.w_rule=phi2"])
+    assert spot_w(bazant, 0.8) == pytest.approx(0.01 / 0.8)  # w = dphi/phi^2
+    assert spot_w(load_scenario("spot-quick", ["spot.w=0.003"]), 0.8) == 0.003
+    assert particles_per_spot(0.6, 2.5, 3) == pytest.approx(75.0)  # SPEC.md: ~75 for D = 5 d
+    m = SpotModel(load_scenario("spot-quick", ["spot.discharge=8"]))
+    phi = m.packing["packing_fraction"]
+    assert 0.77 < phi <= 0.80 and m.packing["max_overlap"] <= 0.01
+    assert m.injection_rate == pytest.approx(8.0 / (phi * 25.0 * 0.01))
+
+
+def test_injection_rate_and_discharge_are_exclusive(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["run", "spot-quick", "--out", str(out), "--set", "spot.injection_rate=3", "--quiet"]) == 2
+    assert "spot.injection_rate: give it or spot.discharge" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_same_seed_same_run_and_a_run_restarts_from_its_own_frame(tmp_path):
+    for name in ("a", "b"):
+        assert main(["run", "spot-quick", "--out", str(tmp_path / name), "--quiet", "--no-figures",
+                     "--set", "run.duration=5"]) == 0
+    a = H5MDTrajectory(tmp_path / "a" / "trajectory.h5")
+    b = H5MDTrajectory(tmp_path / "b" / "trajectory.h5")
+    assert a.file["particles/all/position/value"][()].tobytes() == b.file["particles/all/position/value"][()].tobytes()
+    last = a[-1]
+    # particles.from = a run directory: its last frame, without the particles that left.
+    assert main(["run", "spot-quick", "--out", str(tmp_path / "c"), "--quiet", "--no-figures",
+                 "--set", f"particles.from='{tmp_path / 'a'}'", "--set", "run.duration=1"]) == 0
+    c = H5MDTrajectory(tmp_path / "c" / "trajectory.h5")
+    np.testing.assert_array_equal(c[0].positions, last.positions[last.present])
+
+
+LAMMPS_DATA = """LAMMPS data file written by hand
+
+3 atoms
+1 atom types
+
+-5 5 xlo xhi
+-0.5 0.5 ylo yhi
+0 10 zlo zhi
+
+Atoms # sphere
+
+2 1 1.0 1.9099 1.0 0.0 2.5
+1 1 1.0 1.9099 -1.0 0.0 0.5
+3 1 1.0 1.9099 0.0 0.0 1.5
+
+Velocities
+
+1 0.1 0 -0.2 0 0 0
+2 0 0 0 0 0 0
+3 0.3 0 0 0 0 0
+"""
+
+
+def test_lammps_data_start_state(tmp_path):
+    path = tmp_path / "bed.data"
+    path.write_text(LAMMPS_DATA)
+    s3 = load_start_state(str(path), 3)
+    np.testing.assert_array_equal(s3.ids, [1, 2, 3])
+    np.testing.assert_allclose(s3.positions, [[-1, 0, 0.5], [1, 0, 2.5], [0, 0, 1.5]])
+    np.testing.assert_allclose(s3.velocities[0], [0.1, 0, -0.2])
+    s2 = load_start_state(str(path), 2)  # y = 0 throughout: a 2D state (x, z)
+    np.testing.assert_allclose(s2.positions[:, 1], [0.5, 2.5, 1.5])
+
+
+@pytest.mark.parametrize("text, message", [
+    ("no header\n", "not a LAMMPS data file"),
+    ("x\n\n2 atoms\n\nAtoms # sphere\n\n1 1 1 1 0 0 0\n", ":8: Atoms # sphere has 1 rows, the header says 2 atoms"),
+    ("x\n\n1 atoms\n\nAtoms # sphere\n\n1 1 1 1 zero 0 0\n", ":7: non-numeric value in Atoms"),
+    ("x\n\n1 atoms\n\nAtoms # line\n\n1 1 1 1 0 0 0\n", "atom style 'line' is not supported"),
+])
+def test_bad_lammps_data_names_file_and_line(tmp_path, text, message):
+    path = tmp_path / "bad.data"
+    path.write_text(text)
+    with pytest.raises(InputError, match=message):
+        load_start_state(str(path), 3)
