@@ -164,8 +164,31 @@ def run_figures(run_dir) -> dict:
             vp, run_dir / "velocity_profile.png", theory=curve,
             title=f"{label}, averaged over t = {traj.times[0]:.3g}–{traj.times[-1]:.3g} τ",
             units=(scn.units.d, scn.tau_seconds)).name
+        if scn.model == "spot":
+            out["correlation"] = spot_run_correlation_figure(traj, scn, run_dir / "correlation.png").name
     traj.close()
     return out
+
+
+def spot_run_correlation_figure(traj, scn, path) -> Path:
+    """C(r) of a spot run in a test square high in the silo (bulk slice |y| < 2 d in 3D),
+    against SPEC.md's formula for the run's own spot radius."""
+    from .analysis import VelocityCorrelation
+    from .theory import spot_correlation
+
+    c, dim, R = scn.container, scn.dimension, scn.spot.radius
+    side = min(16.0, c.width - 2.0)
+    centre = (0.0, min(0.7 * c.fill_height, c.fill_height - side / 2 - 2.0))
+    vc = VelocityCorrelation(centre, side=side, y_range=(-2.0, 2.0) if dim == 3 else None,
+                             r_max=min(8.0, side / 2)).compute(traj)
+    plt = _matplotlib()
+    fig, ax = plt.subplots(figsize=(5.6, 4.3))
+    _correlation_axes(ax, [(f"simulation, square of side {side:g} d at (x, z) = ({centre[0]:g}, {centre[1]:.3g}) d", vc)],
+                      dim, title=f"{scn.name}: velocity correlation of the spot model")
+    r = np.linspace(0, vc.edges[-1], 300)
+    ax.plot(r, spot_correlation(r, R, dim), "r-", lw=1.2, label=f"SPEC.md {dim}D formula, R_s = {R:g} d (the run's)")
+    ax.legend(fontsize=7)
+    return _save(fig, path)
 
 
 # --------------------------------------------------------------------------- analysis figures
