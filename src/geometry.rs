@@ -26,6 +26,20 @@ impl Container {
         0.5 * self.width
     }
 
+    /// Lower and upper corners of the container up to height `top`, one entry per axis
+    /// (vertical last): `(x, z)` in 2D, `(x, y, z)` in 3D.
+    pub fn bounds(&self, dim: usize, top: f64) -> (Vec<f64>, Vec<f64>) {
+        let mut lo = vec![-self.half_width(); dim];
+        let mut hi = vec![self.half_width(); dim];
+        if dim == 3 {
+            lo[1] = -0.5 * self.depth;
+            hi[1] = 0.5 * self.depth;
+        }
+        lo[dim - 1] = 0.0;
+        hi[dim - 1] = top;
+        (lo, hi)
+    }
+
     /// Move a centre `p` (vertical last; 2D `(x, z)` or 3D `(x, y, z)`) of a sphere of
     /// `radius` back inside the side walls and above the floor, except over the orifice where
     /// there is no floor. Returns whether it had to move. Models without wall forces (spot,

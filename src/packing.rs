@@ -32,14 +32,7 @@ pub fn particle_volume(dim: usize) -> f64 {
 pub fn random_packing(container: &Container, dim: usize, fill_height: f64, phi: f64, tolerance: f64,
                       max_sweeps: usize, seed: u64) -> Packing {
     let closed = Container { orifice_width: 0.0, ..container.clone() };
-    let mut lo = vec![-container.half_width(); dim];
-    let mut hi = vec![container.half_width(); dim];
-    if dim == 3 {
-        lo[1] = -0.5 * container.depth;
-        hi[1] = 0.5 * container.depth;
-    }
-    lo[dim - 1] = 0.0;
-    hi[dim - 1] = fill_height;
+    let (lo, hi) = container.bounds(dim, fill_height);
     let volume: f64 = (0..dim).map(|a| hi[a] - lo[a]).product();
     let n = (phi * volume / particle_volume(dim)).round() as usize;
     let mut rng = Stream::new(seed);

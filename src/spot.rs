@@ -71,15 +71,7 @@ impl SpotModel {
             return Err(format!("positions must hold {dim} numbers per particle"));
         }
         let n = positions.len() / dim;
-        let c = &cfg.container;
-        let mut lo = vec![-c.half_width(); dim];
-        let mut hi = vec![c.half_width(); dim];
-        if dim == 3 {
-            lo[1] = -0.5 * c.depth;
-            hi[1] = 0.5 * c.depth;
-        }
-        lo[dim - 1] = 0.0;
-        hi[dim - 1] = cfg.ceiling;
+        let (lo, hi) = cfg.container.bounds(dim, cfg.ceiling);
         let mut cells = CellMembers::new(CellGrid::new(&lo, &hi, cfg.radius.max(1.0)), n);
         for p in 0..n {
             let x = &positions[p * dim..(p + 1) * dim];

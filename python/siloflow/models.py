@@ -31,6 +31,43 @@ class EventClock:
         return n
 
 
+class EventModel:
+    """What the void and spot models share: a Rust engine driven by injected events (voids,
+    spots) on an :class:`EventClock`, without velocities. Subclasses set ``engine`` (with
+    ``inject(n)``, ``positions()``, ``discharged``, ``n_inside``, ``particle_moves``),
+    ``clock``, ``ids``, ``species`` and ``box``."""
+
+    has_velocities = False
+
+    def advance_to(self, t: float) -> None:
+        """Inject every event due by time t (the engine releases the GIL)."""
+        self.engine.inject(self.clock.due(t))
+
+    def positions(self):
+        return self.engine.positions()
+
+    def velocities(self):
+        return None
+
+    @property
+    def step(self) -> int:
+        """Events injected so far: the model's counter, used as the H5MD step."""
+        return self.clock.count
+
+    @property
+    def discharged(self) -> int:
+        return self.engine.discharged
+
+    @property
+    def n_inside(self) -> int:
+        return self.engine.n_inside
+
+    @property
+    def work(self) -> int:
+        """Particle moves so far: the throughput unit of event models."""
+        return self.engine.particle_moves
+
+
 def build_model(scenario: Scenario, threads: int | None = None):
     """The model of a scenario; ``threads`` is for the models that use them (DEM)."""
     if scenario.model == "void":

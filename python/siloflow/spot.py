@@ -17,7 +17,7 @@ import numpy as np
 from . import _engine
 from .bands import assign_bands
 from .errors import InputError
-from .models import EventClock
+from .models import EventClock, EventModel
 from .scenario import Scenario
 from .start_state import load_start_state
 
@@ -40,9 +40,8 @@ def particles_per_spot(phi: float, radius: float, dimension: int) -> float:
     return phi * (2.0 * radius) ** dimension
 
 
-class SpotModel:
+class SpotModel(EventModel):
     name = "spot"
-    has_velocities = False
 
     def __init__(self, scenario: Scenario):
         self.scenario = scn = scenario
@@ -82,34 +81,6 @@ class SpotModel:
     @property
     def injection_rate(self) -> float:
         return self.clock.rate
-
-    def advance_to(self, t: float) -> None:
-        """Inject every spot due by time t (GIL released inside)."""
-        self.engine.inject(self.clock.due(t))
-
-    def positions(self) -> np.ndarray:
-        return self.engine.positions()
-
-    def velocities(self):
-        return None
-
-    @property
-    def step(self) -> int:
-        """Spots injected so far: the model's event counter, used as the H5MD step."""
-        return self.clock.count
-
-    @property
-    def discharged(self) -> int:
-        return self.engine.discharged
-
-    @property
-    def n_inside(self) -> int:
-        return self.engine.n_inside
-
-    @property
-    def work(self) -> int:
-        """Particle moves so far (the throughput unit of the spot model)."""
-        return self.engine.particle_moves
 
     def stats(self) -> dict:
         return {"spots": self.engine.spots, "spot_steps": self.engine.spot_steps,

@@ -61,9 +61,14 @@ impl VoidLattice {
     fn voids(&self) -> u64 {
         self.inner.counters.voids
     }
+    /// Particles discharged through the orifice so far (one per void).
+    #[getter]
+    fn discharged(&self) -> u64 {
+        self.inner.counters.voids
+    }
     /// Particle moves so far (one per void step).
     #[getter]
-    fn moves(&self) -> u64 {
+    fn particle_moves(&self) -> u64 {
         self.inner.counters.moves
     }
     /// Injections that found no particle over the orifice.
