@@ -84,7 +84,9 @@ class Options:
     Lengths in d, times in tau. ``regions`` are ``(x, z)`` centres of square test regions of side
     ``side``; ``wall_slice``/``bulk_slice`` are ``(lo, hi)`` ranges of y (3D). ``window`` is the
     ``(z_lo, z_hi)`` of the observation window for diffusion and neighbour persistence, with
-    ``window_x``/``window_y`` its horizontal extent.
+    ``window_x``/``window_y`` its horizontal extent. ``packing_every`` (default: enough to use
+    at most 50 frames) thins the frames of the packing analysis, whose neighbour search over
+    every particle is the costliest per frame.
     """
 
     heights: Sequence[float] | None = None
@@ -104,13 +106,15 @@ class Options:
     start: float = -math.inf
     stop: float = math.inf
     blocks: int = 10
-    packing_every: int = 1
+    packing_every: int | None = None
     mixing_view: str = "slice"
     cell: float = 1.0
 
-    def resolved(self, geo: Geometry) -> "Options":
-        """A copy with every default filled in from the geometry."""
+    def resolved(self, geo: Geometry, frames: int | None = None) -> "Options":
+        """A copy with every default filled in from the geometry (and the number of frames)."""
         o = Options(**asdict(self))
+        if o.packing_every is None:
+            o.packing_every = max(1, -(-(frames or 1) // 50))
         F, W = geo.fill_height, geo.width
         if o.heights is None:
             o.heights = [round(0.1 * F, 1), round(0.3 * F, 1)]
@@ -151,7 +155,7 @@ def check_options(o: Options) -> None:
         raise InputError(f"--overlap: must be at least 0 (got {o.overlap})")
     if o.blocks < 2:
         raise InputError(f"--blocks: must be at least 2 (got {o.blocks})")
-    if o.packing_every < 1:
+    if o.packing_every is not None and o.packing_every < 1:
         raise InputError(f"--packing-every: must be at least 1 (got {o.packing_every})")
     if o.start > o.stop:
         raise InputError(f"--start {o.start} is after --stop {o.stop}")
@@ -220,8 +224,8 @@ def open_source(path, *, d: float | None = None, density: float | None = None,
     if hasattr(traj, "file") and hasattr(traj, "scenario_text"):       # H5MD
         geo, units = _from_h5md(traj, path)
         counts = traj.discharge()
-        if not len(counts[0]) or not np.any(counts[1]):
-            counts = None if not len(counts[0]) else counts
+        if len(counts[0]) < 2:
+            counts = None
     else:
         traj, geo, units = _from_dump(traj, path, d, density, gravity, notes)
     if d is not None:
@@ -603,7 +607,7 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     options = options or Options()
     check_options(options)
     src = open_source(path, d=d, density=density, timestep=timestep, gravity=gravity, out=out)
-    opts = options.resolved(src.geometry)
+    opts = options.resolved(src.geometry, len(src.trajectory))
     check_options(opts)
     res = measure(src, opts, progress=progress)
     data = report(src, res)

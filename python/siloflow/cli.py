@@ -126,7 +126,8 @@ def _analyze_parser(sub) -> None:
     a.add_argument("--window-y", type=_range, metavar="LO:HI", help="window extent in y, d (default all)")
     a.add_argument("--cutoff", type=float, default=1.2, metavar="D", help="neighbour cut-off, d (default 1.2)")
     a.add_argument("--overlap", type=float, default=0.1, metavar="D", help="overlap threshold, d (default 0.1)")
-    a.add_argument("--packing-every", type=int, default=1, metavar="N", help="packing on every N-th frame")
+    a.add_argument("--packing-every", type=int, metavar="N", help="packing on every N-th frame "
+                   "(default: at most 50 frames)")
     a.add_argument("--mixing-view", choices=["slice", "projection"], default="slice",
                    help="3D mixing pictures: the bulk slice, or every particle seen from the front")
     _source_options(a)

@@ -625,7 +625,7 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
         geo, units = src.geometry, src.units
         label = (geo.name or name) + (f" ({geo.model} model)" if geo.model else "")
         todo = [a for a, f in (("profile", "fig2-6"), ("correlation", "fig2-7"), ("correlation", "fig2-8")) if f in want]
-        opts = Options().resolved(geo)
+        opts = Options().resolved(geo, len(src.trajectory))
         res = measure(src, opts, only=tuple(set(todo)), progress=progress) if todo else None
         if res is not None and res.profile is not None and "fig2-6" in want:
             p = out_dir / f"fig2-6_velocity_profiles{tag}.png"

@@ -93,7 +93,8 @@ class Snapshot:
         """``scipy.spatial.cKDTree`` of the present positions (built once, shared)."""
         if self._tree is None:
             from scipy.spatial import cKDTree
-            self._tree = cKDTree(self.positions)
+            # Unbalanced trees build twice as fast and answer as fast here (uniform packings).
+            self._tree = cKDTree(self.positions, balanced_tree=False, compact_nodes=False)
         return self._tree
 
 

@@ -32,7 +32,7 @@ from .base import FrameAnalysis, bin_centres, centred_edges, compute_all, ratio
 from .blocking import Blocks, block_error
 from .mean_field import MeanField
 
-#: Up to this many particles, all pairs are formed directly (scipy's pdist); beyond, a k-d tree.
+#: Up to this many particles, all pairs are formed directly (scipy's cdist); beyond, a k-d tree.
 _DENSE_LIMIT = 3000
 
 
@@ -40,8 +40,6 @@ def pair_sums(p: np.ndarray, u: np.ndarray, edges: np.ndarray):
     """Per distance bin (``edges`` from :func:`~siloflow.analysis.base.centred_edges`):
     ``sums[0] = sum u_i u_j``, ``sums[1] = sum (u_i^2 + u_j^2) / 2`` over unordered pairs, and
     ``counts`` of pairs."""
-    from scipy.spatial.distance import pdist
-
     nb = len(edges) - 1
     width = edges[2] - edges[1] if len(edges) > 2 else 2 * edges[1]
     sums, counts = np.zeros((2, nb)), np.zeros(nb)
@@ -49,38 +47,51 @@ def pair_sums(p: np.ndarray, u: np.ndarray, edges: np.ndarray):
     if n < 2:
         return sums, counts
     if n <= _DENSE_LIMIT:
-        d = pdist(p)
-        i, j = _upper_pairs(n)
-    else:
-        from scipy.spatial import cKDTree
-        ij = cKDTree(p).query_pairs(edges[-1], output_type="ndarray")
-        i, j = ij[:, 0], ij[:, 1]
-        d = np.linalg.norm(p[i] - p[j], axis=1)
-    d *= 1.0 / width
-    d += 0.5                                     # bin k is [(k - 1/2) w, (k + 1/2) w)
-    np.minimum(d, nb, out=d)
-    b = d.astype(np.int32)                       # bin nb collects the pairs beyond the last edge
-    counts[:] = np.bincount(b, minlength=nb + 1)[:nb]
-    w = u[i] * u[j]
-    sums[0] = np.bincount(b, weights=w, minlength=nb + 1)[:nb]
+        return _dense_pair_sums(p, u, 1.0 / width, nb)
+    # Larger sets: most pairs are farther apart than r_max, so find the near ones with a k-d tree.
+    from scipy.spatial import cKDTree
+    ij = cKDTree(p).query_pairs(edges[-1], output_type="ndarray")
+    i, j = ij[:, 0], ij[:, 1]
+    d = np.linalg.norm(p[i] - p[j], axis=1)
+    b = np.minimum(d * (1.0 / width) + 0.5, nb).astype(np.intp)   # bin k: [(k - 1/2) w, (k + 1/2) w)
+    ui, uj = u[i], u[j]
+    w, diff = ui * uj, (ui - uj) ** 2
+    # Bin nb holds the pairs beyond the last edge; the slicing drops it.
+    counts[:] = np.bincount(b, minlength=nb)[:nb]
+    sums[0] = np.bincount(b, weights=w, minlength=nb)[:nb]
     # (u_i^2 + u_j^2) / 2 = (u_i - u_j)^2 / 2 + u_i u_j
-    diff = (u[i] - u[j]) ** 2 if n > _DENSE_LIMIT else pdist(u[:, None], "sqeuclidean")
-    sums[1] = 0.5 * np.bincount(b, weights=diff, minlength=nb + 1)[:nb] + sums[0]
+    sums[1] = 0.5 * np.bincount(b, weights=diff, minlength=nb)[:nb] + sums[0]
     return sums, counts
 
 
-_TRIU: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+_ROWS = 64   # rows per block: a block's arrays stay in cache
+_LOWER = np.tril(np.ones((_ROWS, _ROWS), dtype=bool))
 
 
-def _upper_pairs(n: int):
-    """``i < j`` index pairs in pdist's order, cached for the last few sizes."""
-    got = _TRIU.get(n)
-    if got is None:
-        if len(_TRIU) > 8:
-            _TRIU.clear()
-        i, j = np.triu_indices(n, 1)
-        got = _TRIU[n] = (i.astype(np.int32), j.astype(np.int32))
-    return got
+def _dense_pair_sums(p, u, inv_width, nb):
+    """All pairs, a block of rows at a time against the rows after it: no index arrays to
+    gather through, and every array small enough to stay in cache."""
+    from scipy.spatial.distance import cdist
+
+    n = len(p)
+    c = np.zeros(nb + 1)
+    s0, s1 = np.zeros(nb + 1), np.zeros(nb + 1)
+    for a0 in range(0, n - 1, _ROWS):
+        a1 = min(n, a0 + _ROWS)
+        d = cdist(p[a0:a1], p[a0:])
+        d *= inv_width
+        d += 0.5                                  # bin k is [(k - 1/2) w, (k + 1/2) w)
+        np.minimum(d, nb, out=d)                  # bin nb: beyond the last edge (dropped)
+        b = d.astype(np.intp)
+        k = a1 - a0
+        b[:, :k][_LOWER[:k, :k]] = nb             # each pair once, and no self pairs
+        b = b.ravel()
+        ua, ub = u[a0:a1, None], u[None, a0:]
+        c += np.bincount(b, minlength=nb + 1)
+        s0 += np.bincount(b, weights=(ua * ub).ravel(), minlength=nb + 1)
+        s1 += np.bincount(b, weights=((ua - ub) ** 2).ravel(), minlength=nb + 1)
+    # (u_i^2 + u_j^2) / 2 = (u_i - u_j)^2 / 2 + u_i u_j
+    return np.vstack([s0[:nb], 0.5 * s1[:nb] + s0[:nb]]), c[:nb]
 
 
 class VelocityCorrelation(FrameAnalysis):
@@ -181,6 +192,9 @@ class VelocityCorrelation(FrameAnalysis):
         correlated, so the fit's own covariance would understate the error); NaNs when there is
         too little data."""
         dim = dimension or getattr(self, "_dimension", 3)
+        cache = self.__dict__.setdefault("_fits", {})
+        if (dim, r_min) in cache:
+            return cache[dim, r_min]
         ok = np.isfinite(self.C) & np.isfinite(self.C_err) & (self.C_err > 0) & (self.r >= r_min)
         if ok.sum() < 3:
             return np.nan, np.nan
@@ -191,6 +205,9 @@ class VelocityCorrelation(FrameAnalysis):
         loo = loo[np.isfinite(loo)]
         n = len(loo)
         err = float(np.sqrt((n - 1) / n * np.sum((loo - loo.mean()) ** 2))) if n >= 2 else np.nan
+        if not np.isfinite(radius):
+            err = np.nan
+        cache[dim, r_min] = (radius, err)
         return radius, err
 
 
@@ -202,9 +219,12 @@ def _fit_radius(r, c, sigma, dim) -> float:
     good = np.isfinite(c)
     if good.sum() < 3:
         return np.nan
+    lo, hi = 0.05, 100.0
     try:
         popt, _ = curve_fit(lambda x, R: spot_correlation(x, R, dim), r[good], c[good], p0=[2.5],
-                            sigma=sigma[good], bounds=(0.05, 100.0))
+                            sigma=sigma[good], bounds=(lo, hi))
     except (RuntimeError, ValueError):
         return np.nan
-    return float(popt[0])
+    R = float(popt[0])
+    # At a bound there is no spot-like correlation to fit (e.g. uncorrelated motion).
+    return R if 1.01 * lo < R < 0.99 * hi else np.nan
