@@ -21,7 +21,9 @@ def test_w_rules_and_rate_from_the_target_discharge():
     m = SpotModel(load_scenario("spot-quick", ["spot.discharge=8"]))
     phi = m.packing["packing_fraction"]
     assert 0.77 < phi <= 0.80 and m.packing["max_overlap"] <= 0.01
-    assert m.injection_rate == pytest.approx(8.0 / (phi * 25.0 * 0.01))
+    assert m.injection_rate == pytest.approx(8.0 / (m.n_s * 0.01))
+    # N_s measured on the packing is the formula's phi (2R)^2 less what the walls cut off.
+    assert 0.85 * phi * 25.0 < m.n_s < 1.05 * phi * 25.0
 
 
 def test_injection_rate_and_discharge_are_exclusive(tmp_path, capsys):

@@ -119,6 +119,9 @@ def test_velocity_profile_variance_grows_as_2_b_s_z():
 
 
 def test_discharge_matches_the_target():
+    """Each spot drains N_s w particles, N_s measured on the packing. Over one silo volume of
+    drainage; longer runs with reinsertion come out lower (10 % after two volumes) as the
+    re-deposited packing loosens and spots find fewer particles: the density problem again."""
     from siloflow.run import run, steady_rate
     from siloflow.scenario import load_scenario
     from siloflow.formats.h5md import H5MDTrajectory
@@ -134,7 +137,7 @@ def test_discharge_matches_the_target():
     rates = np.diff(counts[steady]) / np.diff(times[steady])
     blocks = np.array([b.mean() for b in np.array_split(rates, 10)])
     mean, se = blocks.mean(), blocks.std(ddof=1) / np.sqrt(len(blocks))
-    assert abs(mean - 6.0) < 4 * se + 0.03 * 6.0, (mean, se)  # 3 %: N_s from the mean packing fraction
+    assert abs(mean - 6.0) < 4 * se, (mean, se)
 
 
 def _count_in_box(rule, seed):

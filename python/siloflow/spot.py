@@ -2,8 +2,9 @@
 
 Spots enter at ``spot.injection_rate`` per tau, evenly spaced in time, each climbing the whole
 packing at once (spots do not interact). Without an explicit rate the rate follows from the
-target discharge Q: each spot drains ``N_s w`` particles, ``N_s = phi (2 R_s)^dim`` the
-particles in a spot's reach, so ``rate = Q / (N_s w)``.
+target discharge Q: each spot drains ``N_s w`` particles, N_s the particles in a spot's reach
+(``phi (2 R_s)^dim`` in bulk; measured on the packing, walls included), so
+``rate = Q / (N_s w)``.
 
     >>> from siloflow.scenario import load_scenario
     >>> model = SpotModel(load_scenario("spot-quick"))          # doctest: +SKIP
@@ -36,8 +37,23 @@ def spot_w(scenario: Scenario, phi: float) -> float:
 
 
 def particles_per_spot(phi: float, radius: float, dimension: int) -> float:
-    """``N_s = phi (D/d)^dim``: the particles inside one spot's reach (D = 2 R_s)."""
+    """``N_s = phi (D/d)^dim``: the particles inside one spot's reach (D = 2 R_s), in bulk."""
     return phi * (2.0 * radius) ** dimension
+
+
+def measured_particles_per_spot(positions: np.ndarray, box: np.ndarray, radius: float,
+                                fill_height: float, seed: int, samples: int = 4000) -> float:
+    """Mean number of particle centres within ``radius`` of random points of the packing
+    (uniform across the container, between one spot radius above the floor and below the
+    fill height): N_s as the spots will meet it, walls and their looser layers included."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    lo, hi = box[:, 0].copy(), box[:, 1].copy()
+    lo[-1], hi[-1] = radius, max(radius + 1e-9, fill_height - radius)
+    points = rng.uniform(lo, hi, size=(samples, len(lo)))
+    ok = positions[np.isfinite(positions[:, -1])]
+    return float(cKDTree(ok).query_ball_point(points, radius, return_length=True).mean())
 
 
 class SpotModel(EventModel):
@@ -65,7 +81,11 @@ class SpotModel(EventModel):
             raise InputError("particles: the packing is empty (container too small?)")
         phi = self.packing["packing_fraction"]
         self.w = spot_w(scn, phi)
-        self.n_s = particles_per_spot(phi, sp.radius, dim)
+        self.box = np.array(scn.box)
+        # Each spot drains N_s w particles; N_s as the spots meet it in this container (walls
+        # cut spots short: 64 rather than 72 particles in the 8 d deep correlation silo).
+        self.n_s = measured_particles_per_spot(positions, self.box, sp.radius, c.fill_height, scn.seed)
+        self.n_s_bulk = particles_per_spot(phi, sp.radius, dim)
         rate = sp.injection_rate if sp.injection_rate is not None else \
             (sp.discharge or DEFAULT_DISCHARGE) / (self.n_s * self.w)
         self.clock = EventClock(rate)
@@ -76,7 +96,6 @@ class SpotModel(EventModel):
             reinsert=scn.run.reinsert, ceiling=2.0 * top + 4.0 * sp.radius, seed=scn.seed)
         self.ids = np.arange(len(positions), dtype=np.int64)
         self.species = assign_bands(positions[:, -1], c.fill_height, scn.bands.count)
-        self.box = np.array(scn.box)
 
     @property
     def injection_rate(self) -> float:
@@ -84,6 +103,6 @@ class SpotModel(EventModel):
 
     def stats(self) -> dict:
         return {"spots": self.engine.spots, "spot_steps": self.engine.spot_steps,
-                "particle_moves": self.engine.particle_moves, "w": self.w, "N_s": self.n_s,
+                "particle_moves": self.engine.particle_moves, "w": self.w, "N_s": self.n_s, "N_s_formula": self.n_s_bulk,
                 "injection_rate": self.clock.rate, "b_s": self.scenario.spot.b_s,
                 "rule": self.scenario.spot.rule, "packing": self.packing}
