@@ -100,6 +100,26 @@ def test_a_shuffled_lammps_dump_gives_the_same_report(void_run, tmp_path):
     assert lmp["geometry"]["fill_height"] == pytest.approx(h5["geometry"]["fill_height"], abs=1.0)
 
 
+def test_a_liggghts_dump_in_si_units_gives_the_same_report(void_run, tmp_path):
+    # LIGGGHTS 'units si': lengths in m (d = 3 mm), times in s. The report is in d and tau.
+    d, tau = 0.003, np.sqrt(0.003 / 9.81)
+    frames = [Frame(f.step, f.time, f.positions * d, f.ids, f.species, np.asarray(f.box) * d,
+                    radius=np.full(len(f.ids), d / 2)) for f in open_trajectory(void_run)]
+    dump = tmp_path / "dump.si"
+    write_dump(frames, dump)
+    opts = Options(heights=[4.0, 12.0], regions=[(0.0, 32.0)], window=(16.1, 29.3))
+    h5 = analyze(void_run, options=opts, out=tmp_path / "h5", figures=False).data
+    rep = analyze(dump, options=opts, out=tmp_path / "si", figures=False, density=2500.0,
+                  timestep=0.1 * tau)
+    si = rep.data
+    assert any("rescaled by the particle diameter 0.003" in n for n in si["notes"])
+    assert si["units"]["d_m"] == pytest.approx(0.003)
+    want, got = dict(quantities(h5)), dict(quantities(si))
+    for name in ("/discharge/rate", "/discharge/rate_kg_s", "/diffusion/b_p",
+                 "/velocity_profiles/heights[0]/peak_v_down_mm_s", "/packing/nearest_neighbour_mean"):
+        assert got[name]["value"] == pytest.approx(want[name]["value"], rel=1e-6), name
+
+
 def test_single_frame_and_empty_window(void_run, tmp_path):
     traj = open_trajectory(void_run)
     f = traj[0]
