@@ -120,6 +120,25 @@ def test_a_liggghts_dump_in_si_units_gives_the_same_report(void_run, tmp_path):
         assert got[name]["value"] == pytest.approx(want[name]["value"], rel=1e-6), name
 
 
+def test_defaults_follow_a_dump_box_that_is_not_centred(void_run, tmp_path):
+    # A LAMMPS box from 0 to 30 in x with the floor at z = 10: the default heights, squares and
+    # window move with it, so the report is the one of the centred dump.
+    shift = np.array([15.0, 10.0])
+    frames = list(open_trajectory(void_run))
+    moved = [Frame(f.step, f.time, f.positions + shift, f.ids, f.species, np.asarray(f.box) + shift[:, None])
+             for f in frames]
+    write_dump(frames, tmp_path / "centred.dump")
+    write_dump(moved, tmp_path / "moved.dump")
+    a = analyze(tmp_path / "centred.dump", figures=False, timestep=0.1).data
+    b = analyze(tmp_path / "moved.dump", figures=False, timestep=0.1).data
+    assert b["settings"]["regions"][0] == pytest.approx([a["settings"]["regions"][0][0] + 15,
+                                                         a["settings"]["regions"][0][1] + 10])
+    qa, qb = dict(quantities(a)), dict(quantities(b))
+    for name in ("/diffusion/b_p", "/velocity_profiles/heights[1]/variance", "/packing/mean_packing_fraction",
+                 "/correlations[0]/u_variance", "/neighbours/kept", "/mean_field/fastest_downward"):
+        assert qb[name]["value"] == pytest.approx(qa[name]["value"], rel=1e-6), name
+
+
 def test_single_frame_and_empty_window(void_run, tmp_path):
     traj = open_trajectory(void_run)
     f = traj[0]

@@ -55,6 +55,9 @@ class Geometry:
     orifice_shape: str | None = None
     model: str | None = None
     name: str = ""
+    x_centre: float = 0.0     # the orifice's axis: siloflow containers are centred on x = y = 0
+    y_centre: float = 0.0
+    z_floor: float = 0.0      # and have their floor at z = 0
 
 
 @dataclass
@@ -115,27 +118,27 @@ class Options:
         o = Options(**asdict(self))
         if o.packing_every is None:
             o.packing_every = max(1, -(-(frames or 1) // 50))
-        F, W = geo.fill_height, geo.width
+        F, W, xc, yc, z0 = geo.fill_height, geo.width, geo.x_centre, geo.y_centre, geo.z_floor
         if o.heights is None:
-            o.heights = [round(0.1 * F, 1), round(0.3 * F, 1)]
+            o.heights = [round(z0 + 0.1 * F, 1), round(z0 + 0.3 * F, 1)]
         if o.regions is None:
             # The chapter's test squares in its 50 d wide silo filled to 110 d: (0, 88), (14, 88)
             # and (0, 32), scaled to this container.
-            o.regions = [(0.0, round(0.8 * F, 1)), (round(0.28 * W, 1), round(0.8 * F, 1)),
-                         (0.0, round(0.29 * F, 1))]
+            o.regions = [(xc, round(z0 + 0.8 * F, 1)), (round(xc + 0.28 * W, 1), round(z0 + 0.8 * F, 1)),
+                         (xc, round(z0 + 0.29 * F, 1))]
         if geo.dimension == 3 and geo.depth:
             half = geo.depth / 2
             if o.wall_slice is None:
-                o.wall_slice = (round(half - 0.8, 3), math.inf)      # y > 3.2 d for depth 8 d
+                o.wall_slice = (round(yc + half - 0.8, 3), math.inf)      # y > 3.2 d for depth 8 d
             if o.bulk_slice is None:
-                o.bulk_slice = (-round(half / 2, 3), round(half / 2, 3))  # |y| < 2 d for depth 8 d
+                o.bulk_slice = (round(yc - half / 2, 3), round(yc + half / 2, 3))  # |y| < 2 d for depth 8 d
         if o.window is None:
             # Choi's 17 d x 87 d window centred 150 d above the slit of a silo filled to 264 d.
-            centre, height = 0.568 * F, 0.33 * F
+            centre, height = z0 + 0.568 * F, 0.33 * F
             o.window = (round(centre - height / 2, 1), round(centre + height / 2, 1))
         if o.window_x is None:
             half = min(8.5, W / 2)
-            o.window_x = (-half, half)
+            o.window_x = (xc - half, xc + half)
         return o
 
     def slices(self, dimension: int) -> list[tuple[str, tuple[float, float] | None]]:
@@ -218,7 +221,8 @@ def open_source(path, *, d: float | None = None, density: float | None = None,
     elif os.path.isdir(path):
         out_dir = Path(path)
     else:
-        first = sorted(Path().glob(path))[0] if any(c in path for c in "*?[") else Path(path)
+        import glob
+        first = Path(sorted(glob.glob(path))[0]) if any(c in path for c in "*?[") else Path(path)
         out_dir = first.parent if str(first.parent) else Path(".")
     counts = None
     if hasattr(traj, "file") and hasattr(traj, "scenario_text"):       # H5MD
@@ -258,10 +262,11 @@ def _from_h5md(traj, path: str) -> tuple[Geometry, Units]:
 def _geometry_from_frames(traj, box: np.ndarray, dim: int) -> Geometry:
     first = traj[0]
     z = first.positions[first.present, -1]
-    fill = float(np.percentile(z, 99.5)) + 0.5 if len(z) else float(box[-1, 1] - box[-1, 0])
+    fill = float(np.percentile(z, 99.5)) + 0.5 - float(box[-1, 0]) if len(z) else float(box[-1, 1] - box[-1, 0])
     width = float(box[0, 1] - box[0, 0])
     depth = float(box[1, 1] - box[1, 0]) if dim == 3 else None
-    return Geometry(dim, width, depth, fill)
+    return Geometry(dim, width, depth, fill, x_centre=float(box[0].mean()),
+                    y_centre=float(box[1].mean()) if dim == 3 else 0.0, z_floor=float(box[-1, 0]))
 
 
 def _from_dump(traj, path, d, density, gravity, notes):

@@ -127,7 +127,8 @@ class Packing(FrameAnalysis):
             reg[k] = (box[k, 0] + m, box[k, 1] - m)
         # A whole number of d, so that the region's edge does not follow the data (on a lattice
         # it would sit on a row, and rounding would decide which side the row falls).
-        reg[-1] = (box[-1, 0] + 2.0, max(box[-1, 0] + 2.0, float(np.floor(0.6 * top))))
+        floor = box[-1, 0]
+        reg[-1] = (floor + 2.0, floor + max(2.0, float(np.floor(0.6 * (top - floor)))))
         return reg
 
     def _frame(self, snap):
