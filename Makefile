@@ -39,6 +39,7 @@ test-slow: $(ENGINE)
 
 bench: $(ENGINE)
 	$(BIN)/python benchmarks/void_throughput.py
+	$(BIN)/python benchmarks/spot_throughput.py
 
 clean:
 	rm -rf $(VENV) target runs python/siloflow/_engine*.so
