@@ -60,8 +60,12 @@ def test_planted_overlaps_fraction_and_map():
                             & (np.round((pos[:, 1] - 0.5) / (np.sqrt(3) / 2)) % 4 == 0) & (pos[:, 0] < 0)
                             & (pos[:, 0] > -19))
     pos[chosen, 0] += 0.15
-    pk = Packing(threshold=0.1, map_cell=20.5).compute([f])
+    pk = Packing(threshold=0.1, map_cell=20.5, regions={"left": [(-20.5, 0), (0, 41)],
+                                                         "right": [(0, 20.5), (0, 41)]}).compute([f])
     assert pk.overlap_fraction[0] == pytest.approx(2 * len(chosen) / len(pos))
+    left = pos[:, 0] < 0
+    assert pk.region_overlap_fraction["left"][0] == pytest.approx(2 * len(chosen) / left.sum())
+    assert pk.region_overlap_fraction["right"][0] == 0.0
     assert pk.max_overlap[0] == pytest.approx(0.15)
     left, right = pk.overlap_map[0], pk.overlap_map[1]
     assert np.all(right == 0) and np.all(left > 0)

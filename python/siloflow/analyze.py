@@ -345,7 +345,8 @@ def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progres
     if "neighbours" in only:
         first_pass["neighbours"] = NeighbourPersistence(window, cutoff=o.cutoff, blocks=o.blocks, **kw)
     if "packing" in only:
-        first_pass["packing"] = Packing(threshold=o.overlap, every=o.packing_every, blocks=o.blocks, **kw)
+        first_pass["packing"] = Packing(threshold=o.overlap, every=o.packing_every, blocks=o.blocks,
+                                        regions={"near_orifice": near_orifice(geo)}, **kw)
     _run(first_pass, traj, res, progress, "analysis, pass 1")
     if "discharge" in first_pass and "discharge" not in res.skipped:
         res.discharge_source = "particles that left or were reinserted, counted frame to frame"
@@ -368,6 +369,16 @@ def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progres
             res.correlations = [(k.split(" ")[0], vc.centre, vc) for k, vc in second.items()
                                 if k not in res.skipped]
     return res
+
+
+def near_orifice(geo: Geometry) -> list[tuple[float, float]]:
+    """The region where the spot model's packings go wrong first: above the orifice, as wide as
+    twice the orifice (at least 10 d) and 10 d tall, through the whole depth."""
+    half = max(5.0, geo.orifice_width or 0.0)
+    box = [(geo.x_centre - half, geo.x_centre + half)]
+    if geo.dimension == 3:
+        box.append((-math.inf, math.inf))
+    return box + [(geo.z_floor, geo.z_floor + 10.0)]
 
 
 def _run(analyses: dict, traj, res: Results, progress: bool, desc: str) -> None:
@@ -502,6 +513,9 @@ def report(src: Source, res: Results) -> dict:
             "overlap_fraction": series(pk.overlap_fraction, pk.overlap_fraction_err, "fraction of particles"),
             "mean_overlap_fraction": quantity(pk.mean_overlap_fraction, pk.mean_overlap_fraction_err, "fraction of particles"),
             "max_overlap": series(pk.max_overlap, unit="d"),
+            "near_orifice": {"region": {"values": [[_v(a) for a in r] for r in near_orifice(geo)], "unit": "d"},
+                             "overlap_fraction": series(pk.region_overlap_fraction["near_orifice"],
+                                                        unit="fraction of particles")},
             "packing_fraction": series(pk.packing_fraction, unit=""),
             "mean_packing_fraction": quantity(pk.mean_packing_fraction, pk.mean_packing_fraction_err, ""),
             "nearest_neighbour_mean": quantity(pk.nn_mean, pk.nn_mean_err, "d"),

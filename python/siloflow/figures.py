@@ -361,6 +361,9 @@ def packing_figure(pk, path, *, title: str = "") -> Path:
     b.fill_between(pk.times, f - fe, f + fe, color="C3", alpha=0.25, lw=0)
     b.plot(pk.times, f, "o-", ms=2.5, lw=0.8, color="C3", label=f"overlap > {pk.threshold:g} d (band: binomial error); "
            f"mean {100 * pk.mean_overlap_fraction:.3g} ± {100 * pk.mean_overlap_fraction_err:.2g} %")
+    for k, (name, series) in enumerate(getattr(pk, "region_overlap_fraction", {}).items()):
+        b.plot(pk.times, 100 * series, "s--", ms=2.5, lw=0.8, color=f"C{4 + k}",
+               label=f"{name.replace('_', ' ')} only")
     b.set_xlabel("t / τ")
     b.set_ylabel("particles overlapping a neighbour / %")
     b.set_title("overlap fraction against time", fontsize=9)

@@ -16,8 +16,9 @@ From the variance curve ``<dx^2>(dh)``:
 
 fitted over the bins as the sample-weighted mean of ``<dx^2>/(2 dh)`` (least squares through the
 origin with errors growing like dh); ``D_t`` is the same fit against time. Error bars: blocks of
-tracks that entered in consecutive stretches of frames (so no track is split between blocks). :func:`collapse` compares runs at different discharge rates: if diffusion is
-set by distance dropped, their ``b_p`` agree and their ``D_t`` scale with the flow rate.
+tracks that entered in consecutive stretches of frames (no track is split between blocks).
+:func:`collapse` compares runs at different discharge rates: if diffusion is set by distance
+dropped, their ``b_p`` agree and their ``D_t`` scale with the flow rate.
 
     >>> dif = Diffusion(window=(110.0, 190.0), x_range=(-8.5, 8.5)).compute(traj)  # doctest: +SKIP
     >>> dif.b_p, dif.b_p_err, dif.Pe, dif.Pe_err                                      # doctest: +SKIP

@@ -7,17 +7,20 @@ region (particle volume of the centres inside it over its volume: d = 1 spheres 
 2D). Averaged over frames: the nearest-neighbour distance distribution, the radial distribution
 function g(r) in the bulk region, and maps on a coarse (x, z) grid of the overlap fraction and
 the local packing fraction (cells span the whole depth in 3D), which show where packings go
-wrong (near the orifice, where the shear is largest).
+wrong (near the orifice, where the shear is largest); and, per frame, the overlap fraction in
+named regions of your choice (``regions={"orifice": [(-5, 5), (0, 10)]}``).
 
     >>> pk = Packing().compute(traj)                                  # doctest: +SKIP
     >>> pk.times, pk.overlap_fraction, pk.packing_fraction           # per frame   # doctest: +SKIP
     >>> pk.nn_edges, pk.nn_density, pk.r, pk.g, pk.g_err              # distributions  # doctest: +SKIP
     >>> pk.map_edges, pk.overlap_map, pk.packing_map                  # by region  # doctest: +SKIP
 
-Public API: ``Packing(*, threshold=0.1, region=None, nn_max=2.0, nn_bin=0.01, r_max=3.0,
-g_bin=0.05, g_centres=2000, map_cell=4.0, every=1, blocks=10, seed=0, start=-inf, stop=inf)``;
-after ``compute``, per frame used: ``times``, ``overlap_fraction``, ``overlap_fraction_err``
-(binomial, sqrt(f (1 - f) / N): 0 when no particle overlaps), ``max_overlap``, ``mean_nn``, ``packing_fraction``, ``n_present``; over frames:
+Public API: ``Packing(*, threshold=0.1, region=None, regions=None, nn_max=2.0, nn_bin=0.01,
+r_max=3.0, g_bin=0.05, g_centres=2000, map_cell=4.0, every=1, blocks=10, seed=0, start=-inf,
+stop=inf)``; after ``compute``, per frame used: ``times``, ``overlap_fraction``,
+``overlap_fraction_err`` (binomial, sqrt(f (1 - f) / N): 0 when no particle overlaps),
+``max_overlap``, ``mean_nn``, ``packing_fraction``, ``n_present``, ``region_overlap_fraction``
+({name: per-frame fraction in that region}); over frames:
 ``mean_overlap_fraction`` (+ ``_err``), ``mean_packing_fraction`` (+ ``_err``), ``nn_edges``,
 ``nn_density`` (probability density, 1/d), ``nn_mean`` (+ ``_err``), ``r``, ``g``, ``g_err``,
 ``map_edges`` ((x edges, z edges)), ``overlap_map``, ``packing_map``, ``region`` (the bulk
@@ -71,6 +74,8 @@ class Packing(FrameAnalysis):
 
     Args:
         threshold: a particle overlaps if ``R_i + R_j - r_ij > threshold`` (d) for a neighbour.
+        regions: ``{name: [(lo, hi), ...] per axis}``: the overlap fraction of the particles
+            inside each, per frame, in ``region_overlap_fraction[name]``.
         region: bulk region ``[(lo, hi), ...]`` per axis for the packing fraction and g(r);
             None takes, each frame, the container less 2 d at the side walls (1 d at the front
             and back walls in 3D) and 2 d at the floor, up to 60 % of the bed's height (its
@@ -87,7 +92,7 @@ class Packing(FrameAnalysis):
 
     label = "packing"
 
-    def __init__(self, *, threshold: float = 0.1, region=None, nn_max: float = 2.0,
+    def __init__(self, *, threshold: float = 0.1, region=None, regions=None, nn_max: float = 2.0,
                  nn_bin: float = 0.01, r_max: float = 3.0, g_bin: float = 0.05,
                  g_centres: int = 2000, map_cell: float = 4.0, every: int = 1, blocks: int = 10,
                  seed: int = 0, start: float = -np.inf, stop: float = np.inf):
@@ -97,6 +102,7 @@ class Packing(FrameAnalysis):
         if every < 1:
             raise ValueError("every must be at least 1")
         self.threshold, self.user_region = float(threshold), region
+        self.regions = {k: np.asarray(v, dtype=np.float64) for k, v in (regions or {}).items()}
         self.nn_edges = np.linspace(0.0, nn_max, int(round(nn_max / nn_bin)) + 1)
         self.g_edges = centred_edges(r_max, g_bin)
         self.r = bin_centres(self.g_edges)
@@ -112,6 +118,7 @@ class Packing(FrameAnalysis):
         self._g = Blocks(self.blocks)
         self._map_edges = None
         self.region = None
+        self.region_overlap_fraction = {k: [] for k in self.regions}
 
     def bulk_region(self, snap) -> np.ndarray:
         """The region for the packing fraction and g(r) in this frame, ``(dim, 2)``."""
@@ -150,6 +157,7 @@ class Packing(FrameAnalysis):
             self._nn.add(np.zeros(len(self.nn_edges) + 2), np.zeros(1))
             self._g.add(np.zeros(len(self.r)), np.zeros(1))
             self._add_maps(pos, np.zeros(n, bool), radii, dim)
+            self._add_regions(pos, np.zeros(n, bool))
             return
         tree = snap.tree
         nn, overlap = particle_overlaps(pos, radii, tree, reach=self.nn_edges[-1])
@@ -173,6 +181,12 @@ class Packing(FrameAnalysis):
         self.packing_fraction.append(float(particle_volume(radii[inside], dim).sum() / vol) if vol > 0 else np.nan)
         self._g_frame(pos, tree, reg, inside, dim)
         self._add_maps(pos, over, radii, dim)
+        self._add_regions(pos, over)
+
+    def _add_regions(self, pos, over):
+        for name, box in self.regions.items():
+            inside = np.all((pos >= box[:, 0]) & (pos < box[:, 1]), axis=1)
+            self.region_overlap_fraction[name].append(float(over[inside].mean()) if inside.any() else np.nan)
 
     def _g_frame(self, pos, tree, reg, inside, dim):
         from scipy.spatial import cKDTree
@@ -229,6 +243,7 @@ class Packing(FrameAnalysis):
         for name in ("times", "overlap_fraction", "overlap_fraction_err", "max_overlap", "mean_nn",
                      "packing_fraction", "n_present"):
             setattr(self, name, np.asarray(getattr(self, name), dtype=np.float64))
+        self.region_overlap_fraction = {k: np.asarray(v) for k, v in self.region_overlap_fraction.items()}
         self.mean_overlap_fraction, self.mean_overlap_fraction_err = _series_mean(self.overlap_fraction, self.blocks)
         self.mean_packing_fraction, self.mean_packing_fraction_err = _series_mean(self.packing_fraction, self.blocks)
         sums, counts = self._nn.total()
