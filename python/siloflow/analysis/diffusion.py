@@ -1,7 +1,8 @@
 """Particle diffusion against distance dropped through an observation window (SPEC.md §5.4).
 
 Each particle is followed from the frame it is first seen inside the window (its entry position
-``(x0, z0)`` at time ``t0``) while it stays inside (:class:`~siloflow.analysis.window.Tracks`).
+``(x0, z0)`` at time ``t0``) until it drops below the window's floor, while its height stays in
+the window's (sideways it may wander out: see :class:`~siloflow.analysis.window.Tracks`).
 Every later frame gives a sample: distance dropped ``dh = z0 - z``, time ``dt = t - t0`` and
 lateral displacement ``dx = x - x0``. Samples are binned in ``dh`` (and, for the collapse
 check, in ``dt``), and in each bin the spread of ``dx`` is measured *with the local mean drift

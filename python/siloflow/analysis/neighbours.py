@@ -1,7 +1,8 @@
 """Neighbour persistence across an observation window (SPEC.md §5.5).
 
 When a particle enters the window its *initial neighbours* are the particles whose centres lie
-within ``cutoff`` (1.2 d by default) of its own. While it stays inside, every frame measures the
+within ``cutoff`` (1.2 d by default) of its own. While it drops through (its track, as in
+:class:`~siloflow.analysis.window.Tracks`), every frame measures the
 fraction of them still within the cut-off (a neighbour that left the container counts as lost),
 binned by the distance the particle has dropped since entry. ``kept`` is that fraction for the
 particles that cross the window: measured at the last frame a particle was inside before it

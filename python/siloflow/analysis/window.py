@@ -1,11 +1,13 @@
 """Observation windows and the particle tracks that cross them (SPEC.md §5.4, §5.5).
 
 A :class:`Window` is a box in the container: a height range ``z``, and optionally an ``x``
-range and (3D) a ``y`` range; by default it spans the whole container horizontally. Particles
-are followed while they are inside it: a *track* starts the first frame a particle is seen
-inside (its entry position is the reference) and ends the first frame it is not (it dropped out
-of the bottom, left by a side, or left the container). A particle that comes back later (a
-periodic run reinserts it at the top) starts a new track.
+range and (3D) a ``y`` range; by default it spans the whole container horizontally. A *track*
+starts the first frame a particle is seen inside the window (its entry position is the
+reference) and follows it while its height stays within the window's, wherever it wanders
+sideways: ending a track when a particle crosses a side would keep the ones that moved least,
+and bias diffusion low. It ends the first frame the particle is below the window's floor (it
+dropped through), above its top, or gone from the container. A particle that comes back later
+(a periodic run reinserts it at the top) starts a new track.
 
 :class:`Tracks` keeps the per-particle state in arrays indexed by a dense *slot* per particle id
 (:class:`IdSlots`), so it works on H5MD frames (fixed rows) and on LAMMPS dumps (atoms in any
@@ -101,7 +103,7 @@ def _grow(a: np.ndarray, n: int, fill) -> np.ndarray:
 
 
 class Tracks:
-    """Entry reference of every particle currently inside a window.
+    """Entry reference of every particle currently followed through a window.
 
     Call :meth:`update` with each frame's present ids and positions (and time); it returns a
     :class:`TrackStep` naming the particles that entered, stayed and left.
@@ -126,11 +128,14 @@ class Tracks:
         self.last = _grow(self.last, n, np.nan)
         self.key = _grow(self.key, n, -1)
         dim = positions.shape[1]
-        now = np.zeros(len(self.inside), dtype=bool)
-        mask = self.window.contains(positions)
-        now[slots[mask]] = True
-        entered = now & ~self.inside
-        left = self.inside & ~now
+        start = np.zeros(len(self.inside), dtype=bool)
+        start[slots[self.window.contains(positions)]] = True
+        band = np.zeros(len(self.inside), dtype=bool)
+        z = positions[:, -1]
+        band[slots[(z > self.window.z[0]) & (z < self.window.z[1])]] = True
+        entered = start & ~self.inside
+        left = self.inside & ~band
+        now = (self.inside & band) | entered
         # Where did the leavers go? Below the window's floor, or elsewhere (a side, the orifice).
         below = np.zeros(len(self.inside), dtype=bool)
         row_of = np.full(len(self.inside), -1, dtype=np.int64)
@@ -146,7 +151,7 @@ class Tracks:
         self.t0[entered] = time
         self.key[entered] = self.frames
         self.frames += 1
-        stayed = now & self.inside
+        stayed = self.inside & band
         step = TrackStep(entered=np.flatnonzero(entered), stayed=np.flatnonzero(stayed),
                          left=np.flatnonzero(left), left_below=np.flatnonzero(left & below),
                          row_of=row_of)
