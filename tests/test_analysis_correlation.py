@@ -73,6 +73,14 @@ def test_recovers_the_spot_correlation(dimension):
     vc = VelocityCorrelation(CENTRE, y_range=y, subtract="none", blocks=40).compute(frames)
     assert vc.n_samples == 40
     assert_matches_theory(vc, dimension)
+    # Mean pair distance per bin: inside the bin, and for uniform points near the r^(dim-1)
+    # weighted mean (edge effects of the square pull it down a little).
+    ok = vc.pairs > 100
+    inner = vc.edges[1:][ok] > 1.0
+    lo, hi = vc.edges[:-1][ok], vc.edges[1:][ok]
+    assert np.all((vc.r_mean[ok] >= lo) & (vc.r_mean[ok] < hi))
+    want = (dimension / (dimension + 1)) * (hi ** (dimension + 1) - lo ** (dimension + 1)) / (hi ** dimension - lo ** dimension)
+    assert np.all(np.abs(vc.r_mean[ok][inner] - want[inner]) < 0.01)
     # The spot radius fitted to C(r) is the one that made the field.
     radius, err = vc.fit_spot_radius(dimension)
     assert abs(radius - R) < 4 * err and err < 0.1, (radius, err)

@@ -482,7 +482,8 @@ def report(src: Source, res: Results) -> dict:
             items.append({
                 "slice": name, "y_range": None if vc.y_range is None else [_v(y) for y in vc.y_range],
                 "centre": {"values": list(centre), "unit": "d"}, "side": quantity(vc.side, None, "d"),
-                "r": series(vc.r, unit="d"), "C": series(vc.C, vc.C_err, ""),
+                "r": series(vc.r, unit="d"), "r_mean": series(vc.r_mean, unit="d"),
+                "C": series(vc.C, vc.C_err, ""),
                 "pairs": series(vc.pairs, unit="pairs"),
                 "particles_per_sample": _v(vc.n_particles),
                 "u_variance": quantity(vc.variance, vc.variance_err, "(d/tau)^2"),

@@ -20,7 +20,8 @@ consecutive blocks of samples; the fitted spot radius has a jackknife error.
 Public API: ``VelocityCorrelation(centre, *, side=16.0, y_range=None, r_max=8.0,
 bin_width=0.25, component=0, subtract="field", mean_field=None, cell=1.0, blocks=10,
 start=-inf, stop=inf)``; after ``compute``: ``r`` (bin centres, d), ``edges``, ``C``,
-``C_err``, ``pairs`` (pair count per bin), ``variance`` and ``variance_err`` (<u^2> in the
+``C_err``, ``pairs`` (pair count per bin), ``r_mean`` (mean pair distance per bin, d: evaluate
+theory there where pairs pile up, near contact), ``variance`` and ``variance_err`` (<u^2> in the
 region, (d/tau)^2), ``n_particles`` (per sample), ``n_samples``, ``mean_field`` (the :class:`MeanField` subtracted), ``fit_spot_radius()``.
 """
 
@@ -38,11 +39,11 @@ _DENSE_LIMIT = 3000
 
 def pair_sums(p: np.ndarray, u: np.ndarray, edges: np.ndarray):
     """Per distance bin (``edges`` from :func:`~siloflow.analysis.base.centred_edges`):
-    ``sums[0] = sum u_i u_j``, ``sums[1] = sum (u_i^2 + u_j^2) / 2`` over unordered pairs, and
-    ``counts`` of pairs."""
+    ``sums[0] = sum u_i u_j``, ``sums[1] = sum (u_i^2 + u_j^2) / 2`` and ``sums[2] = sum r_ij``
+    over unordered pairs, and ``counts`` of pairs."""
     nb = len(edges) - 1
     width = edges[2] - edges[1] if len(edges) > 2 else 2 * edges[1]
-    sums, counts = np.zeros((2, nb)), np.zeros(nb)
+    sums, counts = np.zeros((3, nb)), np.zeros(nb)
     n = len(p)
     if n < 2:
         return sums, counts
@@ -61,6 +62,7 @@ def pair_sums(p: np.ndarray, u: np.ndarray, edges: np.ndarray):
     sums[0] = np.bincount(b, weights=w, minlength=nb)[:nb]
     # (u_i^2 + u_j^2) / 2 = (u_i - u_j)^2 / 2 + u_i u_j
     sums[1] = 0.5 * np.bincount(b, weights=diff, minlength=nb)[:nb] + sums[0]
+    sums[2] = np.bincount(b, weights=d, minlength=nb)[:nb]
     return sums, counts
 
 
@@ -75,7 +77,7 @@ def _dense_pair_sums(p, u, inv_width, nb):
 
     n = len(p)
     c = np.zeros(nb + 1)
-    s0, s1 = np.zeros(nb + 1), np.zeros(nb + 1)
+    s0, s1, s2 = np.zeros(nb + 1), np.zeros(nb + 1), np.zeros(nb + 1)
     for a0 in range(0, n - 1, _ROWS):
         a1 = min(n, a0 + _ROWS)
         d = cdist(p[a0:a1], p[a0:])
@@ -90,8 +92,10 @@ def _dense_pair_sums(p, u, inv_width, nb):
         c += np.bincount(b, minlength=nb + 1)
         s0 += np.bincount(b, weights=(ua * ub).ravel(), minlength=nb + 1)
         s1 += np.bincount(b, weights=((ua - ub) ** 2).ravel(), minlength=nb + 1)
+        s2 += np.bincount(b, weights=d.ravel(), minlength=nb + 1)     # (r / w + 1/2), summed
+    s2 = (s2[:nb] - 0.5 * c[:nb]) / inv_width
     # (u_i^2 + u_j^2) / 2 = (u_i - u_j)^2 / 2 + u_i u_j
-    return np.vstack([s0[:nb], 0.5 * s1[:nb] + s0[:nb]]), c[:nb]
+    return np.vstack([s0[:nb], 0.5 * s1[:nb] + s0[:nb], s2]), c[:nb]
 
 
 class VelocityCorrelation(FrameAnalysis):
@@ -175,6 +179,7 @@ class VelocityCorrelation(FrameAnalysis):
                              "(needs stored velocities or two frames)")
         sums, counts = self._acc.total()
         self.pairs = counts
+        self.r_mean = ratio(sums[2], counts)
         self.C = ratio(sums[0], sums[1])
         bs, _ = self._acc.grouped()
         self._block_sums = bs
@@ -200,7 +205,7 @@ class VelocityCorrelation(FrameAnalysis):
             return np.nan, np.nan
         radius = _fit_radius(self.r[ok], self.C[ok], self.C_err[ok], dim)
         total = self._block_sums.sum(axis=0)
-        loo = np.array([_fit_radius(self.r[ok], ratio(*(total - b))[ok], self.C_err[ok], dim)
+        loo = np.array([_fit_radius(self.r[ok], ratio((total - b)[0], (total - b)[1])[ok], self.C_err[ok], dim)
                         for b in self._block_sums])
         loo = loo[np.isfinite(loo)]
         n = len(loo)
