@@ -40,6 +40,7 @@ test-slow: $(ENGINE)
 bench: $(ENGINE)
 	$(BIN)/python benchmarks/void_throughput.py
 	$(BIN)/python benchmarks/spot_throughput.py
+	$(BIN)/python benchmarks/analysis_speed.py
 
 clean:
 	rm -rf $(VENV) target runs python/siloflow/_engine*.so
