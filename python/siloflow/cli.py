@@ -21,6 +21,7 @@ EPILOG = """examples:
   siloflow analyze runs/void-silo                    # SPEC §5 measurements -> analysis.json + figures
   siloflow analyze "dump.silo.*" --d 0.003 --density 2500 --timestep 1e-4
   siloflow figures runs/dem runs/spot runs/void      # the chapter's figures
+  siloflow lammps export dem-quick --set orifice.width=0 --out lmp/quick   # then: mpirun -np 2 lmp -in in.silo
 """
 
 
@@ -56,7 +57,28 @@ def _parser() -> argparse.ArgumentParser:
                    help="output file (lammps, default DIR/dump.silo.lammpstrj) or folder (vtk, default DIR/vtk)")
     _analyze_parser(sub)
     _figures_parser(sub)
+    _lammps_parser(sub)
     return p
+
+
+def _lammps_parser(sub) -> None:
+    lp = sub.add_parser("lammps", help="LAMMPS bridge: export a DEM scenario as a LAMMPS input deck",
+                        description="The LAMMPS bridge (DESIGN.md): DEM scenarios as LAMMPS runs that compute "
+                        "the same forces (SPEC.md section 4, \"LAMMPS mapping\").")
+    lsub = lp.add_subparsers(dest="lammps_command", required=True, metavar="ACTION")
+    x = lsub.add_parser("export", help="write DIR/in.silo and DIR/data.silo for a DEM scenario",
+                        description="Write DIR/in.silo (input deck: gran/hertz/history or gran/hooke/history with "
+                        "SPEC's constants mapped, fix wall/gran walls and floor, gravity, nve/sphere, a canonical "
+                        "dump every run.snapshot_interval) and DIR/data.silo (atom style sphere, with Velocities) "
+                        "from particles.from, or from a bed poured and settled by siloflow's DEM. "
+                        "Then, in DIR: mpirun -np 2 lmp -in in.silo (as root add --allow-run-as-root). "
+                        "The floor is closed: give orifice.width = 0.")
+    x.add_argument("scenario", metavar="SCENARIO")
+    x.add_argument("--out", metavar="DIR", required=True, help="folder for in.silo and data.silo")
+    x.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. --set orifice.width=0 (repeatable)")
+    x.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="threads for pouring the bed when there is no particles.from (default: all cores)")
 
 
 def _range(text: str):
@@ -287,7 +309,22 @@ def _cmd_export(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _cmd_run, "scenarios": _cmd_scenarios, "export": _cmd_export,
+def _cmd_lammps(args) -> int:
+    from .lammps import check_exportable, export, find_lmp
+    from .scenario import load_scenario
+
+    if args.threads is not None and args.threads < 1:
+        raise InputError(f"--threads: must be at least 1 (got {args.threads})")
+    scenario = load_scenario(args.scenario, args.overrides)
+    check_exportable(scenario)
+    deck, data, state = export(scenario, args.out, threads=args.threads)
+    print(f"wrote {deck} and {data} ({len(state.positions)} particles from {state.source})")
+    lmp = find_lmp() or "lmp"
+    print(f"run it: cd {deck.parent} && mpirun -np 2 {lmp} -in {deck.name}   (as root: mpirun --allow-run-as-root ...)")
+    return 0
+
+
+COMMANDS = {"run": _cmd_run, "lammps": _cmd_lammps, "scenarios": _cmd_scenarios, "export": _cmd_export,
             "analyze": _cmd_analyze, "figures": _cmd_figures}
 
 

@@ -1,0 +1,225 @@
+"""LAMMPS bridge (DESIGN.md, "LAMMPS bridge"): a DEM scenario as a LAMMPS input deck and data file.
+
+``export(scenario, out)`` writes ``out/in.silo`` and ``out/data.silo``; ``mpirun -np N lmp -in
+in.silo`` (in ``out``) then runs the same physics as ``siloflow run``: LAMMPS's
+``pair gran/hertz/history`` (or ``gran/hooke/history``), ``fix wall/gran`` for the side walls and
+the floor, ``fix gravity`` and ``fix nve/sphere``, with SPEC.md §4's constants mapped so that both
+codes compute the same forces (tests/test_lammps_parity.py checks this to round-off).
+
+The mapping (SPEC.md §4, "LAMMPS mapping"), for spheres of diameter d = 1 (radius R = 1/2):
+
+* Hooke: identical constants (``ccel = kn delta / r - meff gamma_n vn / r²`` in both codes).
+* Hertz pairs: LAMMPS multiplies by ``sqrt(delta R_i R_j / (R_i + R_j)) = sqrt(delta d / 4)``,
+  siloflow by ``sqrt(delta / d)``: kn, kt, gamma_n and gamma_t are multiplied by ``2 / d`` = 2.
+  Multiplying by 2 is exact in floating point, so pair forces agree bit for bit.
+* Hertz walls: LAMMPS multiplies by ``sqrt(delta R) = sqrt(delta d / 2)``, siloflow by
+  ``sqrt(delta / d)``: the wall constants are multiplied by ``sqrt(2) / d`` = sqrt(2).
+* Damping: both codes multiply gamma by the effective mass (``m/2`` for pairs, ``m`` for walls),
+  in the normal and the tangential force; LAMMPS's ``dampflag`` is 1 where gamma_t > 0.
+* Units lj with m = d = g = 1: gravity ``fix gravity 1.0 vector 0 0 -1``; the data file gives
+  diameter 1 and density 6/pi, and the deck sets every mass to exactly 1 (``set ... mass``),
+  so that LAMMPS's ``4/3 pi R³ rho`` rounding does not enter.
+
+The floor is a ``fix wall/gran`` plane without a hole, so the export needs a closed floor
+(``orifice.width = 0``): settling beds and parity checks. An open orifice needs ``fix
+wall/gran/region`` with a holed region whose rim matches siloflow's; not done yet.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import InputError
+from .scenario import Scenario
+
+#: Names the Debian/Ubuntu, conda and source builds give the LAMMPS binary.
+LMP_NAMES = ("lmp", "lmp_serial", "lmp_stable", "lmp_mpi", "lmp_openmpi")
+
+#: The canonical dump columns (formats/lammps.py reads them; DESIGN.md, "Trajectory").
+DUMP_COLUMNS = ("id", "type", "x", "y", "z", "vx", "vy", "vz", "radius")
+
+DIAMETER = 1.0
+#: LAMMPS "density" of a sphere of diameter 1 and mass 1.
+DENSITY = 6.0 / math.pi
+
+
+def find_lmp() -> str | None:
+    """Path of the LAMMPS binary: ``$SILOFLOW_LMP`` if set, else the first of LMP_NAMES on PATH."""
+    env = os.environ.get("SILOFLOW_LMP")
+    if env:
+        return shutil.which(env) or (env if os.access(env, os.X_OK) else None)
+    for name in LMP_NAMES:
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+@dataclass(frozen=True)
+class GranCoeffs:
+    """The six arguments of a LAMMPS gran style: ``Kn Kt gamma_n gamma_t xmu dampflag``."""
+
+    kn: float
+    kt: float
+    gamma_n: float
+    gamma_t: float
+    mu: float
+    dampflag: int
+
+    def args(self) -> str:
+        return f"{self.kn!r} {self.kt!r} {self.gamma_n!r} {self.gamma_t!r} {self.mu!r} {self.dampflag}"
+
+
+def mapped_coefficients(scn: Scenario) -> tuple[str, GranCoeffs, GranCoeffs]:
+    """LAMMPS style name and the pair and wall coefficients that reproduce SPEC.md's forces."""
+    d = scn.dem
+    kt = d.kt if d.kt is not None else 2.0 / 7.0 * d.kn
+    gamma_t = d.gamma_t if d.gamma_t is not None else (d.gamma_n if d.contact == "hertz" else 0.0)
+    if d.contact == "hertz":
+        style, pair_f, wall_f = "hertz/history", 2.0 / DIAMETER, math.sqrt(2.0) / DIAMETER
+    else:
+        style, pair_f, wall_f = "hooke/history", 1.0, 1.0
+    damp = 1 if gamma_t > 0 else 0
+
+    def coeffs(f: float, mu: float) -> GranCoeffs:
+        return GranCoeffs(f * d.kn, f * kt, f * d.gamma_n, f * gamma_t, mu, damp)
+
+    return style, coeffs(pair_f, d.mu), coeffs(wall_f, d.mu_wall)
+
+
+@dataclass
+class BedState:
+    """What the data file holds: positions, velocities and spins, ids 1..N (LAMMPS's)."""
+
+    positions: np.ndarray
+    velocities: np.ndarray
+    omegas: np.ndarray
+    source: str
+
+
+def check_exportable(scn: Scenario) -> None:
+    if scn.model != "dem":
+        raise InputError(f"model: the LAMMPS export is for DEM scenarios (got {scn.model!r}); "
+                         "use --set model=\"dem\"")
+    if scn.orifice.width > 0:
+        raise InputError(f"orifice.width: the LAMMPS export has a closed floor only (got {scn.orifice.width}); "
+                         "export a closed floor with --set orifice.width=0 (pouring, settling, parity checks)")
+
+
+def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
+    """The start state: ``particles.from`` (a data file, H5MD or run directory), else a bed
+    poured and settled by siloflow's own DEM (SPEC.md §4, orifice closed)."""
+    if scn.particles.from_:
+        from .start_state import load_start_state
+
+        st = load_start_state(scn.particles.from_, 3)
+        pos = np.asarray(st.positions, dtype=np.float64)
+        vel = np.zeros_like(pos) if st.velocities is None else np.asarray(st.velocities, dtype=np.float64)
+        return BedState(pos, vel, np.zeros_like(pos), st.source)
+    from .dem import DemModel
+
+    model = DemModel(scn, threads=threads)
+    eng = model.engine
+    pos, vel, om = eng.positions(), eng.velocities(), eng.omegas()
+    ok = ~np.isnan(pos[:, 0])
+    return BedState(pos[ok], vel[ok], om[ok], f"siloflow DEM pour of {scn.name} ({int(ok.sum())} particles)")
+
+
+def box_bounds(scn: Scenario, positions: np.ndarray) -> list[tuple[float, float]]:
+    """Simulation box: the container plus one d of margin (walls are fixes, not the box); the top
+    is shrink-wrapped (``boundary f f fm``) above the highest particle."""
+    c = scn.container
+    top = max(c.fill_height, float(np.max(positions[:, 2])) + 1.0 if len(positions) else 0.0)
+    return [(-c.width / 2 - 1.0, c.width / 2 + 1.0), (-c.depth / 2 - 1.0, c.depth / 2 + 1.0), (-1.0, top + 1.0)]
+
+
+def data_file(scn: Scenario, state: BedState) -> str:
+    """LAMMPS data file, atom style sphere (``id type diameter density x y z``) with Velocities
+    (``id vx vy vz wx wy wz``); ids 1..N in the order of ``state``."""
+    n = len(state.positions)
+    lines = [f"siloflow {__version__}: {scn.name}, from {state.source}", "", f"{n} atoms", "1 atom types", ""]
+    lines += [f"{lo!r} {hi!r} {a}lo {a}hi" for (lo, hi), a in zip(box_bounds(scn, state.positions), "xyz")]
+    lines += ["", "Atoms # sphere", ""]
+    lines += [f"{i + 1} 1 {DIAMETER!r} {DENSITY!r} {x!r} {y!r} {z!r}" for i, (x, y, z) in
+              enumerate(state.positions.tolist())]
+    lines += ["", "Velocities", ""]
+    lines += [f"{i + 1} {v[0]!r} {v[1]!r} {v[2]!r} {w[0]!r} {w[1]!r} {w[2]!r}" for i, (v, w) in
+              enumerate(zip(state.velocities.tolist(), state.omegas.tolist()))]
+    return "\n".join(lines) + "\n"
+
+
+def input_deck(scn: Scenario, *, data: str = "data.silo", steps: int | None = None, dump_every: int | None = None,
+               dump_file: str = "dump.silo.*", dump_columns: tuple[str, ...] = DUMP_COLUMNS,
+               float_format: str = "%.12g", thermo_every: int | None = None) -> str:
+    """The LAMMPS input deck (text). Defaults: ``run.duration / dem.dt`` steps, a canonical dump
+    every ``run.snapshot_interval``."""
+    check_exportable(scn)
+    d, c, r = scn.dem, scn.container, scn.run
+    style, pair, wall = mapped_coefficients(scn)
+    steps = int(round(r.duration / d.dt)) if steps is None else steps
+    dump_every = max(1, int(round(r.snapshot_interval / d.dt))) if dump_every is None else dump_every
+    thermo_every = max(1, dump_every) if thermo_every is None else thermo_every
+    hw, hd = c.width / 2, c.depth / 2
+    kt = d.kt if d.kt is not None else 2.0 / 7.0 * d.kn
+    gamma_t = d.gamma_t if d.gamma_t is not None else (d.gamma_n if d.contact == "hertz" else 0.0)
+    return f"""\
+# siloflow {__version__}: scenario {scn.name!r} for LAMMPS (SPEC.md section 4, "LAMMPS mapping")
+# run: mpirun -np 2 lmp -in in.silo   (as root add --allow-run-as-root)
+# units of m, d, g: every sphere has diameter 1 and mass 1; tau = sqrt(d/g)
+units           lj
+atom_style      sphere
+dimension       3
+boundary        f f fm
+newton          off
+comm_modify     vel yes
+read_data       {data}
+set             group all mass 1.0
+
+# contacts: SPEC {d.contact} with kn = {d.kn!r}, kt = {kt!r}, gamma_n = {d.gamma_n!r}, gamma_t = {gamma_t!r},
+# mu = {d.mu!r}, mu_wall = {d.mu_wall!r};
+# LAMMPS's Hertz factor sqrt(delta R_i R_j/(R_i+R_j)) (pairs) and sqrt(delta R) (walls) vs SPEC's
+# sqrt(delta/d): constants x {pair.kn / d.kn!r} for pairs, x {wall.kn / d.kn!r} for walls
+pair_style      gran/{style} {pair.args()}
+pair_coeff      * *
+neighbor        {d.skin!r} bin
+neigh_modify    delay 0 every 1 check yes
+timestep        {d.dt!r}
+
+fix             integrate all nve/sphere
+# gravity before the walls: the order siloflow adds forces in
+fix             gravity all gravity {d.gravity!r} vector 0 0 -1
+fix             xwalls all wall/gran {style} {wall.args()} xplane {-hw!r} {hw!r}
+fix             ywalls all wall/gran {style} {wall.args()} yplane {-hd!r} {hd!r}
+fix             floor all wall/gran {style} {wall.args()} zplane 0.0 NULL
+
+compute         rke all erotate/sphere
+thermo_style    custom step atoms ke c_rke
+thermo          {thermo_every}
+thermo_modify   lost warn
+dump            silo all custom {dump_every} {dump_file} {' '.join(dump_columns)}
+dump_modify     silo sort id format float {float_format}
+run             {steps}
+"""
+
+
+def export(scn: Scenario, out: str | os.PathLike, threads: int | None = None) -> tuple[Path, Path, BedState]:
+    """Write ``out/in.silo`` and ``out/data.silo``; returns their paths and the state written."""
+    check_exportable(scn)
+    deck = input_deck(scn)  # validates before anything is poured or written
+    state = bed_state(scn, threads)
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        data_path, deck_path = out / "data.silo", out / "in.silo"
+        data_path.write_text(data_file(scn, state), encoding="ascii")
+        deck_path.write_text(deck, encoding="ascii")
+    except OSError as exc:
+        raise InputError(f"--out: {out}: cannot write: {exc.strerror or exc}") from None
+    return deck_path, data_path, state
