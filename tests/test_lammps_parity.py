@@ -172,3 +172,28 @@ def test_exported_deck_runs_and_its_dumps_read_back(tmp_path):
     assert first.positions.shape == (len(pos), 3)
     assert np.allclose(first.positions, pos, rtol=0, atol=1e-11)  # %.12g in the canonical dump
     assert np.all(np.isfinite(traj[-1].positions))
+
+
+def test_export_without_a_start_state_pours_a_bed_first(tmp_path):
+    from siloflow.start_state import load_start_state
+
+    out = tmp_path / "poured"
+    assert main(["lammps", "export", "dem-quick", "--out", str(out), "--threads", "1", "--set", "orifice.width=0",
+                 "--set", "particles.count=60", "--set", "container.fill_height=4.0"]) == 0
+    state = load_start_state(str(out / "data.silo"), 3)
+    assert len(state.positions) == 60 and state.velocities is not None
+    assert np.all(np.abs(state.positions[:, 0]) < 5) and np.all(np.abs(state.positions[:, 1]) < 3)
+    assert np.all(state.positions[:, 2] > 0) and np.all(state.positions[:, 2] < 6)  # settled, not in the air
+    deck = (out / "in.silo").read_text()
+    assert "read_data       data.silo" in deck and "gran/hertz/history 400000.0" in deck
+    assert "zplane 0.0 NULL" in deck and "run             40000" in deck  # 8 tau at dt = 2e-4
+
+
+def test_find_lmp_honours_siloflow_lmp(monkeypatch, tmp_path):
+    monkeypatch.setenv("SILOFLOW_LMP", str(tmp_path / "no-such-lmp"))
+    assert lammps.find_lmp() is None
+    fake = tmp_path / "my_lmp"
+    fake.write_text("#!/bin/sh\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("SILOFLOW_LMP", str(fake))
+    assert lammps.find_lmp() == str(fake)
