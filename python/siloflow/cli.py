@@ -21,6 +21,9 @@ EPILOG = """examples:
   siloflow analyze runs/void-silo                    # SPEC §5 measurements -> analysis.json + figures
   siloflow analyze "dump.silo.*" --d 0.003 --density 2500 --timestep 1e-4
   siloflow figures runs/dem runs/spot runs/void      # the chapter's figures
+  siloflow compare demo-silo --out runs/cmp          # DEM, then void and spot calibrated to it
+  siloflow compare demo-silo --out runs/cmp2 --dem runs/cmp/dem   # reuse a DEM run (or dumps)
+  siloflow demo                                      # compare on the built-in demo silo
   siloflow lammps export dem-quick --set orifice.width=0 --out lmp/quick   # then: mpirun -np 2 lmp -in in.silo
 """
 
@@ -57,6 +60,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="output file (lammps, default DIR/dump.silo.lammpstrj) or folder (vtk, default DIR/vtk)")
     _analyze_parser(sub)
     _figures_parser(sub)
+    _compare_parsers(sub)
     _lammps_parser(sub)
     return p
 
@@ -79,6 +83,29 @@ def _lammps_parser(sub) -> None:
                    help="override a scenario key, e.g. --set orifice.width=0 (repeatable)")
     x.add_argument("--threads", type=int, default=None, metavar="N",
                    help="threads for pouring the bed when there is no particles.from (default: all cores)")
+
+
+def _compare_parsers(sub) -> None:
+    c = sub.add_parser("compare", help="DEM, and void and spot runs calibrated to it (SPEC.md section 6): a report",
+                       description="Run DEM on SCENARIO (or reuse a DEM run with --dem), calibrate a 2D void run and "
+                       "a 2D spot run to it (injection rates from the discharge, b_s from the velocity-profile width, "
+                       "w from the particle diffusion), run both on its geometry, measure all three the same way and "
+                       "write DIR/report.md, DIR/report.html (self-contained), DIR/compare.json and figures.")
+    c.add_argument("scenario", metavar="SCENARIO", help="a DEM scenario (built-in name or TOML path); with --dem, "
+                   "its spot settings (radius, dz, rule), seed, bands and units are used")
+    c.add_argument("--out", required=True, metavar="DIR", help="output folder (DIR/dem, DIR/spot, DIR/void and the report)")
+    c.add_argument("--dem", metavar="DIR|FILE", help="reuse this DEM run: a run directory, H5MD file or LAMMPS dumps")
+    c.add_argument("--threads", type=int, default=None, metavar="N", help="DEM worker threads (default: all cores)")
+    c.add_argument("--force", action="store_true", help="replace DIR if it holds a previous comparison")
+    c.add_argument("--quiet", action="store_true", help="no progress output")
+    _source_options(c)
+    d = sub.add_parser("demo", help="compare the three models on a small built-in silo (a few minutes)",
+                       description="siloflow compare on the built-in quasi-2D silo demo-silo (4,000 spheres): "
+                       "DEM, then void and spot runs calibrated to it, and the report.")
+    d.add_argument("--out", default="runs/demo", metavar="DIR", help="output folder (default runs/demo; replaced "
+                   "if it holds a previous comparison)")
+    d.add_argument("--threads", type=int, default=None, metavar="N", help="DEM worker threads (default: all cores)")
+    d.add_argument("--quiet", action="store_true", help="no progress output")
 
 
 def _range(text: str):
@@ -324,8 +351,30 @@ def _cmd_lammps(args) -> int:
     return 0
 
 
+def _cmd_compare(args) -> int:
+    from .compare import compare, print_comparison
+
+    if args.threads is not None and args.threads < 1:
+        raise InputError(f"--threads: must be at least 1 (got {args.threads})")
+    _check_units(args)
+    source = {k: getattr(args, k) for k in ("d", "density", "timestep") if getattr(args, k) is not None}
+    print_comparison(compare(args.scenario, args.out, dem=args.dem, threads=args.threads, force=args.force,
+                             progress=not args.quiet, source_options=source))
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .compare import demo, print_comparison
+
+    if args.threads is not None and args.threads < 1:
+        raise InputError(f"--threads: must be at least 1 (got {args.threads})")
+    print_comparison(demo(args.out, threads=args.threads, progress=not args.quiet))
+    return 0
+
+
 COMMANDS = {"run": _cmd_run, "lammps": _cmd_lammps, "scenarios": _cmd_scenarios, "export": _cmd_export,
-            "analyze": _cmd_analyze, "figures": _cmd_figures}
+            "analyze": _cmd_analyze, "figures": _cmd_figures,
+            "compare": _cmd_compare, "demo": _cmd_demo}
 
 
 def main(argv: list[str] | None = None) -> int:

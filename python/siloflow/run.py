@@ -31,16 +31,17 @@ from .trajectory import Frame
 RUN_MARKER = "scenario.toml"  # a directory holding this is a siloflow run (safe to replace)
 
 
-def prepare_out_dir(out: Path, force: bool) -> None:
-    """Refuse to mix a new run with old files; with ``force`` replace an old *run* directory."""
+def prepare_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what: str = "run") -> None:
+    """Refuse to mix a new run with old files; with ``force`` replace an old *run* directory
+    (one holding ``marker``; ``what`` names it in the messages, e.g. "comparison")."""
     if out.exists():
         if not out.is_dir():
             raise InputError(f"--out {out}: exists and is not a directory")
         if any(out.iterdir()):
             if not force:
-                raise InputError(f"--out {out}: directory is not empty (use --force to replace a previous run)")
-            if not (out / RUN_MARKER).exists():
-                raise InputError(f"--out {out}: not a siloflow run directory; refusing to delete it")
+                raise InputError(f"--out {out}: directory is not empty (use --force to replace a previous {what})")
+            if not (out / marker).exists():
+                raise InputError(f"--out {out}: not a siloflow {what} directory; refusing to delete it")
             shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
 

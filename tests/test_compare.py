@@ -1,0 +1,158 @@
+"""siloflow compare (SPEC.md §6): calibration of the void and spot models to a reference run,
+and the three-model report.
+
+Fast tests only. The reference of the reduced comparison is a small 3D *spot* run passed as
+``--dem`` (a DEM run takes minutes: pouring alone is most of ``siloflow demo``); compare treats
+any trajectory as the reference, so the whole path — calibration, the two 2D runs, analyses,
+figures, report — is the one a DEM reference takes. The DEM path itself is ``siloflow demo``,
+tested by ``test_demo_end_to_end`` (slow).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+
+from siloflow import theory
+from siloflow.calibrate import Value, discharge_2d, fit_profile_width, number_density, w_from_diffusion
+from siloflow.cli import main
+from siloflow.compare import MODELS, ROWS, _measure_run, calibrate_from, compare, comparison_options
+from siloflow.run import run
+from siloflow.scenario import load_scenario, validate
+
+
+def test_profile_width_fit_on_an_exact_line_and_with_noise():
+    z = np.array([4.0, 8.0, 12.0, 16.0, 20.0])
+    fit = fit_profile_width(z, 2 * 1.3 * z + 2.0, np.full(5, 0.1))
+    assert fit.value == pytest.approx(1.3)
+    rng = np.random.default_rng(1)
+    hits = 0
+    for _ in range(200):
+        err = 0.05 * z + 0.2
+        f = fit_profile_width(z, 2 * 0.8 * z + 1.0 + rng.normal(0, err), err)
+        hits += abs(f.value - 0.8) < f.error
+    assert 0.55 < hits / 200 < 0.8          # a one-sigma error: about 68 % of fits within it
+
+
+def test_discharge_mapping_matches_bulk_flux_per_unit_depth():
+    q3, depth, phi3, phi2 = 100.0, 5.0, 0.58, 0.8
+    q2 = discharge_2d(q3, 3, depth=depth, phi_ref=phi3, phi_model=phi2, q_ref_err=4.0)
+    # the same bulk (d^2 per tau per d of depth) leaves both silos: Q_2 / n_2 = Q_3 / (n_3 D)
+    assert q2.value / number_density(phi2, 2) == pytest.approx(q3 / (number_density(phi3, 3) * depth))
+    assert q2.value == pytest.approx(100 / 5 * (0.8 / (math.pi / 4)) / (0.58 / (math.pi / 6)))
+    assert q2.error / q2.value == pytest.approx(0.04)
+    # void lattice: n_2 = 1/h; a 2D reference maps by the density ratio alone
+    void = discharge_2d(q3, 3, depth=depth, phi_ref=phi3, phi_model=math.pi / 4 / theory.LATTICE_H)
+    assert void.value == pytest.approx(q3 / depth / theory.LATTICE_H / number_density(phi3, 3))
+    assert discharge_2d(10.0, 2, depth=None, phi_ref=0.8, phi_model=0.8).value == pytest.approx(10.0)
+    with pytest.raises(ValueError):
+        discharge_2d(10.0, 3, depth=None, phi_ref=0.6, phi_model=0.8)
+
+
+def test_w_from_diffusion_propagates_errors():
+    w = w_from_diffusion(Value(0.02, 0.002), Value(1.0, 0.03), Value(0.7, 0.007))
+    assert w.value == pytest.approx(0.02 / 0.7)
+    assert w.error == pytest.approx(w.value * math.sqrt(0.1 ** 2 + 0.03 ** 2 + 0.01 ** 2))
+
+
+def _spot_reference(tmp_path, *, dimension=2, b_s=1.0, w=0.03, seed=3, discharge=10.0, **geometry):
+    g = {"width": 40.0, "fill_height": 50.0, "orifice": 4.0, "duration": 40.0} | geometry
+    container = {"width": g["width"], "fill_height": g["fill_height"]}
+    if dimension == 3:
+        container["depth"] = g["depth"]
+    scn = validate({"name": "reference", "model": "spot", "dimension": dimension, "seed": seed,
+                    "container": container, "orifice": {"width": g["orifice"]},
+                    "run": {"duration": g["duration"], "snapshot_interval": 0.5},
+                    "spot": {"b_s": b_s, "w": w, "discharge": discharge}})
+    out = tmp_path / f"reference{dimension}d"
+    run(scn, out, progress=False, figures=False)
+    return scn, out
+
+
+def test_calibration_recovers_b_s_and_w_of_a_spot_run(tmp_path):
+    """A 2D spot run with known b_s and w as the reference: the profile-width fit gives back
+    b_s and the diffusion through the window, divided by kappa b_s, gives back w."""
+    from siloflow.analyze import open_source
+
+    b_s, w = 1.0, 0.03
+    scn, ref_dir = _spot_reference(tmp_path, b_s=b_s, w=w)
+    opts = comparison_options(50.0, 40.0, 4.0).resolved(open_source(ref_dir).geometry, 81)
+    ref = _measure_run("dem", ref_dir, opts, False)
+    cal = calibrate_from(ref, scn)
+    assert abs(cal.b_s.value - b_s) < 3 * cal.b_s.error, cal.b_s
+    assert cal.b_s.error < 0.1 * b_s
+    assert abs(cal.w.value - w) < 3 * cal.w.error, cal.w
+    assert cal.w.error < 0.2 * w
+    kappa, _ = theory.spot_kappa(scn.spot.radius, cal.b_s.value, scn.spot.dz, 2)
+    assert cal.kappa.value == pytest.approx(kappa, abs=4 * cal.kappa.error)
+    # a 2D reference at the spot packing's density: the spot run is asked for its discharge
+    assert cal.spot_discharge.value == pytest.approx(ref.results.discharge.rate * 0.80 / ref.phi, rel=1e-9)
+    assert cal.b_void == pytest.approx(theory.lattice_b())
+
+
+def test_reduced_compare_writes_a_complete_report(tmp_path):
+    _, ref_dir = _spot_reference(tmp_path, dimension=3, width=16.0, depth=4.0, fill_height=24.0,
+                                 orifice=4.0, duration=24.0, w=0.04, discharge=40.0)
+    out = tmp_path / "cmp"
+    res = compare(load_scenario("demo-silo"), out, dem=ref_dir, progress=False, kappa_spots=20_000)
+    data = json.loads((out / "compare.json").read_text())
+    for key in MODELS:
+        row = data["models"][key]
+        for name, _, _ in ROWS:
+            assert row[name]["value"] is not None and math.isfinite(row[name]["value"]), (key, name)
+    for k in ("void_rate", "spot_discharge", "b_s", "w", "kappa", "b_p_ref"):
+        q = data["calibration"][k]
+        assert q["value"] is not None and q["error"] is not None, k
+    # the calibrated runs ran with the calibrated values
+    spot = load_scenario(str(out / "spot" / "scenario.toml"))
+    assert spot.spot.b_s == pytest.approx(res.calibration.b_s.value)
+    assert spot.spot.w == pytest.approx(res.calibration.w.value)
+    assert load_scenario(str(out / "void" / "scenario.toml")).void.injection_rate == \
+        pytest.approx(res.calibration.void_rate.value)
+    assert data["models"]["dem"]["speedup"]["value"] == pytest.approx(1.0)
+
+    md = (out / "report.md").read_text()
+    table = md[md.index("## The three models"):md.index("Errors are")]
+    assert not re.search(r"n/a|nan|None|not recorded", table), table
+    assert len([line for line in table.splitlines() if line.startswith("|")]) == 2 + len(ROWS)
+    page = (out / "report.html").read_text()
+    images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
+    assert len(images) == 4
+    assert all(base64.b64decode(b).startswith(b"\x89PNG") for b in images)
+    assert "src=\"compare_" not in page                    # self-contained: nothing linked
+    for name in ("mixing", "profiles", "diffusion", "packing"):
+        assert (out / f"compare_{name}.png").stat().st_size > 10_000
+
+
+def test_compare_cli_errors_exit_2_and_write_nothing(tmp_path, capsys):
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "keep.txt").write_text("x")
+    assert main(["compare", "demo-silo", "--out", str(busy), "--dem", str(tmp_path / "missing")]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert main(["compare", "void-quick", "--out", str(tmp_path / "a")]) == 2
+    assert "DEM" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    _, ref_dir = _spot_reference(tmp_path, duration=4.0, fill_height=20.0)
+    assert main(["compare", "demo-silo", "--out", str(busy), "--dem", str(ref_dir), "--quiet"]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert (busy / "keep.txt").exists()
+
+
+@pytest.mark.slow
+def test_demo_end_to_end(tmp_path, capsys):
+    """``siloflow demo``: DEM on the built-in demo silo (a few minutes on 2 cores), calibration
+    and the report."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--threads", "2", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert f"report: {out / 'report.html'}" in printed
+    data = json.loads((out / "compare.json").read_text())
+    assert data["calibration"]["w"]["value"] > 0
+    for key in MODELS:
+        assert data["models"][key]["discharge"]["value"] > 0
