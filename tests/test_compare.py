@@ -156,3 +156,23 @@ def test_demo_end_to_end(tmp_path, capsys):
     assert data["calibration"]["w"]["value"] > 0
     for key in MODELS:
         assert data["models"][key]["discharge"]["value"] > 0
+
+
+def test_demo_replaces_an_old_run_directory_but_nothing_else(tmp_path, monkeypatch):
+    """``make demo`` used to write a void run into runs/demo: ``siloflow demo`` replaces such a
+    run directory (as ``run --force`` would) and refuses any other non-empty folder."""
+    import siloflow.compare as cmp
+
+    calls = []
+    monkeypatch.setattr(cmp, "compare", lambda name, out, **kw: calls.append((name, out, kw)) or "done")
+    old = tmp_path / "demo"
+    old.mkdir()
+    (old / "scenario.toml").write_text("name = 'void-silo'\n")
+    (old / "trajectory.h5").write_bytes(b"x")
+    assert cmp.demo(old, progress=False) == "done"
+    assert calls[0][0] == "demo-silo" and list(old.iterdir()) == []
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep")
+    cmp.demo(other, progress=False)               # compare itself refuses this folder (stubbed here)
+    assert (other / "notes.txt").exists()

@@ -376,7 +376,7 @@ def draw_figures(runs: dict, out: Path, opts: Options) -> dict:
                                        title=f"Colour bands at equal drained amount (≈ {100 * target:.3g} % of the particles)")
     files["profiles"] = profiles_figure(runs, out / "compare_profiles.png")
     files["diffusion"] = diffusion_figure([(LABELS[k], runs[k].results.diffusion) for k in MODELS],
-                                          out / "compare_diffusion.png",
+                                          out / "compare_diffusion.png", log=True,
                                           title=f"Diffusion through the window z = {opts.window[0]:g}–{opts.window[1]:g} d")
     files["packing"] = packing_time_figure(runs, out / "compare_packing.png")
     return files
@@ -523,7 +523,14 @@ def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, run
 
 
 def demo(out="runs/demo", *, threads: int | None = None, force: bool = True, progress: bool = True) -> CompareResult:
-    """``compare`` on the built-in ``demo-silo`` (a few minutes on 2 cores)."""
+    """``compare`` on the built-in ``demo-silo`` (a few minutes on 2 cores). ``out`` may hold a
+    previous comparison, or a previous siloflow run (what ``make demo`` wrote before it ran the
+    comparison): with ``force`` either is replaced."""
+    from .run import RUN_MARKER, prepare_out_dir
+
+    out = Path(out)
+    if force and (out / RUN_MARKER).is_file() and not (out / MARKER).exists():
+        prepare_out_dir(out, True)            # an old run directory: replaced, as run --force does
     return compare("demo-silo", out, threads=threads, force=force, progress=progress)
 
 

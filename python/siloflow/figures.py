@@ -293,10 +293,11 @@ def correlation_figure(groups, path, *, dimension: int, title: str = "") -> Path
     return _save(fig, path)
 
 
-def diffusion_figure(runs, path, *, title: str = "") -> Path:
+def diffusion_figure(runs, path, *, title: str = "", log: bool = False) -> Path:
     """Lateral variance against distance dropped (left) and time since entry (right), with the
     fitted 2 b_p dh and 2 D_t dt. ``runs`` = [(label, Diffusion)]: several runs overlay, which
-    is the collapse check of SPEC.md §5.4."""
+    is the collapse check of SPEC.md §5.4. ``log``: log-log axes, for runs whose b_p differ by
+    orders of magnitude (the fits are then parallel lines)."""
     plt = _matplotlib()
     fig, (a, b) = plt.subplots(1, 2, figsize=(10.5, 4.2))
     for k, (label, df) in enumerate(runs):
@@ -317,6 +318,10 @@ def diffusion_figure(runs, path, *, title: str = "") -> Path:
     a.set_ylabel("lateral variance ⟨Δx²⟩ / d²  (mean drift removed)")
     b.set_xlabel("time since entering the window / τ")
     b.set_ylabel("lateral variance ⟨Δx²⟩ / d²")
+    if log:
+        for ax in (a, b):
+            ax.set_xscale("log")
+            ax.set_yscale("log")
     a.set_title("against distance dropped", fontsize=9)
     b.set_title("against time", fontsize=9)
     return _finish(fig, (a, b), path, title)
