@@ -21,6 +21,7 @@ import pytest
 from siloflow import theory
 from siloflow.calibrate import Value, discharge_2d, fit_profile_width, number_density, w_from_diffusion
 from siloflow.cli import main
+from siloflow.errors import InputError
 from siloflow.compare import MODELS, ROWS, _measure_run, calibrate_from, compare, comparison_options
 from siloflow.run import run
 from siloflow.scenario import load_scenario, validate
@@ -176,3 +177,34 @@ def test_demo_replaces_an_old_run_directory_but_nothing_else(tmp_path, monkeypat
     (other / "notes.txt").write_text("keep")
     cmp.demo(other, progress=False)               # compare itself refuses this folder (stubbed here)
     assert (other / "notes.txt").exists()
+
+
+def test_reference_from_a_folder_of_lammps_dumps(tmp_path):
+    """--dem on a folder of LAMMPS dumps (here a small 3D spot run exported by siloflow export):
+    the same calibration as from the run directory; its wall time is not recorded."""
+    from siloflow.compare import reference_path
+    from siloflow.formats.lammps import write_dump
+    from siloflow.trajectory import open_trajectory
+
+    _, ref_dir = _spot_reference(tmp_path, dimension=3, width=16.0, depth=4.0, fill_height=24.0,
+                                 orifice=4.0, duration=24.0, w=0.04, discharge=40.0)
+    dumps = tmp_path / "dumps"
+    dumps.mkdir()
+    write_dump(iter(open_trajectory(ref_dir)), dumps / "dump.silo.lammpstrj")
+    assert reference_path(dumps) == str(dumps / "dump.*")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="neither trajectory.h5 nor LAMMPS dumps"):
+        reference_path(tmp_path / "empty")
+    a = compare(load_scenario("demo-silo"), tmp_path / "a", dem=ref_dir, progress=False, figures=False,
+                kappa_spots=20_000)
+    # the dump's steps are the spot run's spot count: --timestep gives tau per step
+    rate = json.loads((ref_dir / "summary.json").read_text())["model_figures"]["injection_rate"]
+    b = compare(load_scenario("demo-silo"), tmp_path / "b", dem=dumps, progress=False, figures=False,
+                kappa_spots=20_000, source_options={"timestep": 1.0 / rate})
+    # dumps hold positions to 6 digits and a box of their own: the same values, nearly
+    assert b.calibration.b_s.value == pytest.approx(a.calibration.b_s.value, rel=0.01)
+    for k in ("w", "void_rate", "spot_discharge"):
+        qa, qb = getattr(a.calibration, k), getattr(b.calibration, k)
+        assert abs(qb.value - qa.value) < 2 * qa.error, (k, qa, qb)
+    assert b.data["models"]["dem"]["wall"]["value"] is None
+    assert "not recorded" in (tmp_path / "b" / "report.md").read_text()

@@ -117,9 +117,29 @@ def packing_fraction(res, frame, dimension: int, box, fill: float) -> float:
     return n * particle_volume(dimension) / (area * fill)
 
 
+#: File names taken for LAMMPS dumps in a --dem folder without trajectory.h5.
+DUMP_PATTERNS = ("dump.*", "*.lammpstrj", "*.dump", "*.liggghts")
+
+
+def reference_path(dem) -> str:
+    """``--dem`` as :func:`~siloflow.trajectory.open_trajectory` takes it: a run directory, an
+    H5MD file, a dump file or glob — or a folder of LAMMPS dumps, which becomes the glob of the
+    first of :data:`DUMP_PATTERNS` that matches files in it."""
+    p = Path(dem)
+    if p.is_dir() and not (p / "trajectory.h5").exists():
+        for pattern in DUMP_PATTERNS:
+            if any(f.is_file() for f in p.glob(pattern)):
+                return str(p / pattern)
+        raise InputError(f"--dem {p}: a folder with neither trajectory.h5 nor LAMMPS dumps "
+                         f"({', '.join(DUMP_PATTERNS)})")
+    return str(dem)
+
+
 def _wall_time(path) -> float | None:
     p = Path(path)
     p = p if p.is_dir() else p.parent
+    if any(c in str(path) for c in "*?["):
+        return None                                    # dumps: no siloflow summary
     try:
         return float(json.loads((p / "summary.json").read_text())["wall_time_s"])
     except (OSError, KeyError, ValueError, TypeError):
@@ -172,6 +192,7 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
         raise InputError(f"{scn.name}: compare runs DEM on the scenario, whose model is {scn.model!r}; "
                          "give a DEM scenario, or an existing reference run with --dem")
     if dem is not None:
+        dem = reference_path(dem)
         open_source(dem, **(source_options or {}))     # bad --dem fails before anything is written
     prepare(out, force)
     t0 = time.perf_counter()
