@@ -24,7 +24,7 @@ $(ENGINE): $(BASE) pyproject.toml Cargo.toml $(wildcard src/*.rs src/*/*.rs)
 	touch $@
 
 demo: $(ENGINE)
-	$(BIN)/siloflow run void-silo --out runs/demo --force
+	$(BIN)/siloflow demo --out runs/demo
 
 test: test-rust test-python
 
