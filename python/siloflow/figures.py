@@ -496,7 +496,7 @@ def snapshots_figure(panels, path, *, title: str = "", view: str = "slice") -> P
     fig.legend(handles=handles, loc="lower center", ncol=min(4, len(handles)), fontsize=7, frameon=False,
                title="initial height band (0 = bottom)", title_fontsize=7)
     fig.suptitle(title or "Models side by side", fontsize=10)
-    fig.tight_layout(rect=(0, 0.1, 1, 0.95))   # room for the suptitle above two-line panel titles
+    fig.tight_layout(rect=(0, 0.13, 1, 0.93))   # room for the legend below and the suptitle above two-line titles
     fig.savefig(path, dpi=150)
     plt.close(fig)
     return Path(path)
