@@ -17,6 +17,7 @@ EPILOG = """examples:
   siloflow scenarios
   siloflow run void-silo --out runs/void-silo
   siloflow run my-silo.toml --set orifice.width=4 --set seed=7
+  siloflow run dem-quick --out runs/q --resume       # continue an interrupted DEM run from its checkpoint
   siloflow export runs/void-silo --format lammps     # for OVITO, VMD, MDAnalysis
   siloflow analyze runs/void-silo                    # SPEC §5 measurements -> analysis.json + figures
   siloflow analyze "dump.silo.*" --d 0.003 --density 2500 --timestep 1e-4
@@ -37,7 +38,9 @@ def _parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run a scenario into a run directory",
                        description="Run SCENARIO (a built-in name or a TOML path) and write DIR/trajectory.h5, "
-                       "scenario.toml, summary.json, log.txt and figures.")
+                       "scenario.toml, summary.json, log.txt and figures. DEM runs also write DIR/checkpoint.npz "
+                       "every run.checkpoint_every snapshots (default 10) and at the end; --resume continues "
+                       "from it, bit-identical to a run that was never interrupted.")
     r.add_argument("scenario", metavar="SCENARIO")
     r.add_argument("--out", metavar="DIR", help="run directory (default: runs/NAME, made unique)")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -45,6 +48,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--threads", type=int, default=None, metavar="N",
                    help="worker threads for models that use them (default: all cores)")
     r.add_argument("--force", action="store_true", help="replace DIR if it holds a previous run")
+    r.add_argument("--resume", action="store_true",
+                   help="continue the run in DIR (default runs/NAME) from DIR/checkpoint.npz; the scenario and "
+                   "--set options must resolve to DIR/scenario.toml (DEM only for now)")
     r.add_argument("--no-figures", action="store_true", help="skip the figures at the end")
     r.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -294,9 +300,10 @@ def _cmd_run(args) -> int:
     if args.threads is not None and args.threads < 1:
         raise InputError(f"--threads: must be at least 1 (got {args.threads})")
     scenario = load_scenario(args.scenario, args.overrides)
-    out = Path(args.out) if args.out else _default_out(scenario.name)
+    out = Path(args.out) if args.out else (Path("runs") / scenario.name if args.resume
+                                           else _default_out(scenario.name))
     summary = run(scenario, out, force=args.force, progress=not args.quiet, figures=not args.no_figures,
-                  threads=args.threads)
+                  threads=args.threads, resume=args.resume)
     rate = summary["discharge_rate"]["value"]
     print(f"{scenario.name}: {summary['particles']} particles, {summary['discharged']} discharged "
           f"({rate:.4g} per tau) in {summary['wall_time_s']:.2f} s wall")

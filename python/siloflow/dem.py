@@ -48,7 +48,7 @@ class DemModel:
     dimension = 3
     has_velocities = True
 
-    def __init__(self, scenario: Scenario, threads: int | None = None):
+    def __init__(self, scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
         self.scenario = scn = scenario
         c, o, d, r = scn.container, scn.orifice, scn.dem, scn.run
         self.dt = d.dt
@@ -59,6 +59,9 @@ class DemModel:
             reinsert_height=r.reinsert_height if r.reinsert else None, threads=threads or 0,
             seed=scn.seed)
         self.fill = {}
+        if checkpoint is not None:
+            self._restore(checkpoint)
+            return
         if scn.particles.from_:
             state = load_start_state(scn.particles.from_, 3)
             self.engine.add_particles(np.ascontiguousarray(state.positions, dtype=np.float64),
@@ -81,6 +84,25 @@ class DemModel:
         self.species = assign_bands(start[:, 2], top, scn.bands.count)
         self.box = np.array(scn.box)
         self.work0 = self.engine.particle_steps
+
+    def checkpoint_state(self) -> tuple[dict, dict]:
+        """Arrays and JSON-able facts that :meth:`_restore` (``checkpoint=``) continues from
+        bit for bit: the engine's whole state plus what the model derived at the start."""
+        arrays = {f"engine_{k}": v for k, v in self.engine.state().items()}
+        arrays["ids"], arrays["species"] = self.ids, np.asarray(self.species)
+        return arrays, {"fill": self.fill, "work0": int(self.work0)}
+
+    def _restore(self, checkpoint: dict) -> None:
+        arrays, meta = checkpoint["arrays"], checkpoint["meta"]
+        try:
+            self.engine.set_state({k[len("engine_"):]: v for k, v in arrays.items() if k.startswith("engine_")})
+        except (ValueError, TypeError) as exc:
+            raise InputError(f"{checkpoint['path']}: not a usable DEM checkpoint ({exc})") from None
+        self.ids = np.asarray(arrays["ids"], dtype=np.int64)
+        self.species = np.asarray(arrays["species"])
+        self.fill = meta["fill"]
+        self.box = np.array(self.scenario.box)
+        self.work0 = int(meta["work0"])
 
     def _pour(self, scn: Scenario) -> None:
         d = scn.dem

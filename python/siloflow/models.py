@@ -68,8 +68,16 @@ class EventModel:
         return self.engine.particle_moves
 
 
-def build_model(scenario: Scenario, threads: int | None = None):
-    """The model of a scenario; ``threads`` is for the models that use them (DEM)."""
+#: Models whose state can be checkpointed and resumed (``siloflow run --resume``).
+CHECKPOINTED = ("dem",)
+
+
+def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
+    """The model of a scenario; ``threads`` is for the models that use them (DEM);
+    ``checkpoint`` (from :func:`siloflow.checkpoint.load_checkpoint`) restores a saved state."""
+    if checkpoint is not None and scenario.model not in CHECKPOINTED:
+        raise InputError(f"--resume: the {scenario.model} model has no checkpoints yet "
+                         f"(resumable: {', '.join(CHECKPOINTED)})")
     if scenario.model == "void":
         from .void import VoidModel
         return VoidModel(scenario)
@@ -78,6 +86,6 @@ def build_model(scenario: Scenario, threads: int | None = None):
         return SpotModel(scenario)
     if scenario.model == "dem":
         from .dem import DemModel
-        return DemModel(scenario, threads=threads)
+        return DemModel(scenario, threads=threads, checkpoint=checkpoint)
     raise InputError(f"model: {scenario.model!r} is not available in this version yet "
                      f"(available: void, spot, dem)")

@@ -21,6 +21,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from . import __version__
+from .checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint, scenario_differences
 from .errors import InputError
 from .formats.h5md import H5MDWriter
 from .models import build_model
@@ -68,47 +69,120 @@ def frames(model, times: Iterable[float]) -> Iterator[Frame]:
 
 
 def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, progress: bool = True,
-        figures: bool = True, threads: int | None = None) -> dict:
-    """Run a scenario into directory ``out`` and return its summary (``threads``: DEM workers)."""
+        figures: bool = True, threads: int | None = None, resume: bool = False) -> dict:
+    """Run a scenario into directory ``out`` and return its summary (``threads``: DEM workers).
+
+    Models with checkpoints (DEM) write ``out/checkpoint.npz`` every ``run.checkpoint_every``
+    snapshots and at the end; ``resume`` continues from it (the scenario must be the one in
+    ``out/scenario.toml``), rewriting the frames after it, bit-identical to an uninterrupted run.
+    """
     out = Path(out)
-    model = build_model(scenario, threads=threads)  # input errors surface before any output exists
-    prepare_out_dir(out, force)
     toml_text = scenario.to_toml()
-    _write_atomic(out / "scenario.toml", toml_text)
+    checkpoint = _resume_checkpoint(scenario, out, toml_text, force) if resume else None
+    # input errors surface before any output exists
+    model = build_model(scenario, threads=threads, checkpoint=checkpoint)
+    can_checkpoint = hasattr(model, "checkpoint_state")
     times = frame_times(scenario)
     params = {"d_m": scenario.units.d, "density_kg_m3": scenario.units.density,
               "tau_s": scenario.tau_seconds, "model": scenario.model}
+    every = scenario.run.checkpoint_every
+
+    if checkpoint is None:
+        prepare_out_dir(out, force)
+        _write_atomic(out / "scenario.toml", toml_text)
+        first, wall_before, discharge, log_head = 0, 0.0, [], None
+        open_traj = lambda: H5MDWriter(out / "trajectory.h5", ids=model.ids, species=model.species,  # noqa: E731
+                                       box=model.box, scenario_text=toml_text, parameters=params,
+                                       velocities=model.has_velocities)
+    else:
+        first = int(checkpoint["meta"]["frames"])
+        wall_before = float(checkpoint["meta"].get("wall_time_s", 0.0))
+        discharge, log_head = _resume_history(out, first)
+        open_traj = lambda: H5MDWriter.reopen(out / "trajectory.h5", first)  # noqa: E731
 
     wall0 = time.perf_counter()
-    with open(out / "log.txt", "w", encoding="utf-8") as log, \
-            H5MDWriter(out / "trajectory.h5", ids=model.ids, species=model.species, box=model.box,
-                       scenario_text=toml_text, parameters=params,
-                       velocities=model.has_velocities) as traj, \
+    with open(out / "log.txt", "w", encoding="utf-8") as log, open_traj() as traj, \
             Progress(float(times[-1]), scenario.name, unit="tau", enabled=progress) as bar:
-        log.write(f"# siloflow {__version__} {scenario.model} model, scenario {scenario.name}, "
-                  f"seed {scenario.seed}, {len(model.ids)} particles\n")
-        log.write(f"# {'step':>10} {'time':>10} {'inside':>9} {'discharged':>10} {'wall_s':>9}\n")
-        last = 0.0
-        discharge = []
-        for frame in frames(model, times):
+        if log_head is None:
+            log.write(f"# siloflow {__version__} {scenario.model} model, scenario {scenario.name}, "
+                      f"seed {scenario.seed}, {len(model.ids)} particles\n")
+            log.write(f"# {'step':>10} {'time':>10} {'inside':>9} {'discharged':>10} {'wall_s':>9}\n")
+        else:
+            log.write(log_head + f"# resumed from {CHECKPOINT} after frame {first} (t = {times[first - 1]:.6g})\n")
+        log.flush()
+        last = float(times[first - 1]) if first else 0.0
+        if last:
+            bar.update(last, out=model.discharged)
+        for index, frame in enumerate(frames(model, times[first:]), start=first):
             discharge.append(model.discharged)
             traj.write(step=frame.step, time=frame.time, positions=frame.positions,
                        velocities=frame.velocities, discharge=model.discharged)
-            wall = time.perf_counter() - wall0
+            wall = wall_before + time.perf_counter() - wall0
             log.write(f"  {frame.step:>10} {frame.time:>10.4g} {model.n_inside:>9} {model.discharged:>10} "
                       f"{wall:>9.3f}\n")
             log.flush()
+            if can_checkpoint and ((index + 1) % every == 0 or index + 1 == len(times)):
+                save_checkpoint(out, model, frames=index + 1, wall=wall)
             bar.update(frame.time - last, out=model.discharged)
             last = frame.time
-    wall = time.perf_counter() - wall0
+    wall = wall_before + time.perf_counter() - wall0
 
     summary = _summary(scenario, model, times, np.array(discharge), wall)
+    if checkpoint is not None:
+        summary["resumed_after_frame"] = first
     _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     if figures:
         from .figures import run_figures
         summary["figures"] = run_figures(out)
         _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _resume_checkpoint(scenario: Scenario, out: Path, toml_text: str, force: bool) -> dict:
+    """The checkpoint to resume from, after checking that ``out`` is this scenario's run."""
+    from .models import CHECKPOINTED
+
+    if force:
+        raise InputError("--resume: cannot be combined with --force (which starts the run afresh)")
+    if scenario.model not in CHECKPOINTED:
+        raise InputError(f"--resume: the {scenario.model} model has no checkpoints yet "
+                         f"(resumable: {', '.join(CHECKPOINTED)})")
+    saved = out / RUN_MARKER
+    if not saved.is_file():
+        raise InputError(f"--resume: {saved} does not exist: {out} is not a siloflow run directory")
+    diff = scenario_differences(saved.read_text(encoding="utf-8"), toml_text)
+    if diff:
+        raise InputError(f"--resume: the scenario differs from the one in {saved}: " + "; ".join(diff))
+    ckpt = load_checkpoint(out)
+    meta = ckpt["meta"]
+    if meta.get("model") != scenario.model:
+        raise InputError(f"{ckpt['path']}: a checkpoint of the {meta.get('model')} model, not {scenario.model}")
+    if not 1 <= int(meta["frames"]) <= len(frame_times(scenario)):
+        raise InputError(f"{ckpt['path']}: frame count {meta['frames']} does not fit this scenario")
+    return ckpt
+
+
+def _resume_history(out: Path, first: int) -> tuple[list[int], str]:
+    """Discharge counts of the first ``first`` frames, and log.txt's lines up to them."""
+    import h5py
+
+    try:
+        with h5py.File(out / "trajectory.h5", "r") as f:
+            discharge = [int(v) for v in f["observables/discharge/value"][:first]]
+    except (OSError, KeyError) as exc:
+        raise InputError(f"{out / 'trajectory.h5'}: cannot read it to resume: {exc}") from None
+    if len(discharge) < first:
+        raise InputError(f"{out / 'trajectory.h5'}: holds fewer frames than the checkpoint ({first}); cannot resume")
+    head, rows = [], 0
+    log_path = out / "log.txt"
+    lines = log_path.read_text(encoding="utf-8").splitlines(keepends=True) if log_path.exists() else []
+    for line in lines:
+        if not line.startswith("#"):
+            if rows == first:
+                break
+            rows += 1
+        head.append(line if line.endswith("\n") else line + "\n")
+    return discharge, "".join(head)
 
 
 def steady_rate(times: np.ndarray, counts: np.ndarray) -> tuple[float, float]:

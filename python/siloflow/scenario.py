@@ -55,6 +55,7 @@ class Run(_Section):
     snapshot_interval: Positive = 2.0
     reinsert: bool = False
     reinsert_height: Positive | None = None  # default: the fill height
+    checkpoint_every: Annotated[int, Field(ge=1)] = 10  # snapshots between checkpoints (DEM)
 
 
 class Void(_Section):

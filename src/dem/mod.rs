@@ -687,3 +687,69 @@ fn remap_list(nl: &NeighbourList, new_of_old: &[u32], n_new: usize) -> Neighbour
     }
     out
 }
+
+/// Everything that determines the next steps of a [`Dem`], in the engine's own (cell) order:
+/// restoring it with [`Dem::set_state`] makes the following steps bit-identical to those of
+/// the engine it was taken from (checkpoints, `siloflow run --resume`).
+#[derive(Clone, Debug, Default)]
+pub struct DemState {
+    pub p: Particles,
+    pub nl: NeighbourList,
+    pub jside: Vec<[f64; 6]>,
+    pub step: u64,
+    pub counters: Counters,
+    pub n_ids: usize,
+    pub orifice_open: bool,
+    pub dirty: bool,
+}
+
+impl Dem {
+    /// A copy of the whole dynamic state (parameters and geometry excluded).
+    pub fn state(&self) -> DemState {
+        DemState {
+            p: self.p.clone(),
+            nl: self.nl.clone(),
+            jside: self.jside.clone(),
+            step: self.step,
+            counters: self.counters,
+            n_ids: self.n_ids,
+            orifice_open: self.orifice_open,
+            dirty: self.dirty,
+        }
+    }
+
+    /// Restore a state taken with [`Dem::state`] (checked for consistent sizes).
+    pub fn set_state(&mut self, s: DemState) -> Result<(), String> {
+        let n = s.p.id.len();
+        let p = &s.p;
+        let same = [p.pos.len(), p.vel.len(), p.omega.len(), p.force.len(), p.torque.len(), p.radius.len(),
+                    p.mass.len(), p.wall_shear.len()];
+        if same.iter().any(|&k| k != n) {
+            return Err("state: per-particle arrays differ in length".into());
+        }
+        let nl = &s.nl;
+        if !nl.offsets.is_empty() {
+            let np = nl.partner.len();
+            if nl.shear.len() != np || s.jside.len() != np || *nl.offsets.last().unwrap() as usize != np
+                || nl.in_pairs.len() != np || nl.in_offsets.len() != nl.offsets.len()
+                || nl.partner.iter().any(|&j| j as usize >= nl.offsets.len() - 1)
+                || nl.in_pairs.iter().any(|&q| q as usize >= np)
+            {
+                return Err("state: inconsistent neighbour list".into());
+            }
+        }
+        if p.id.iter().any(|&id| id as usize >= s.n_ids) {
+            return Err("state: a particle id is not below n_ids".into());
+        }
+        self.p = s.p;
+        self.nl = s.nl;
+        self.nl.skin = self.params.skin;
+        self.jside = s.jside;
+        self.step = s.step;
+        self.counters = s.counters;
+        self.n_ids = s.n_ids;
+        self.orifice_open = s.orifice_open;
+        self.dirty = s.dirty;
+        Ok(())
+    }
+}

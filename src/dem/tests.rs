@@ -366,3 +366,21 @@ fn poured_bed_packing_fraction() {
     assert!((0.57..=0.64).contains(&phi), "phi = {phi}");
 }
 
+
+#[test]
+fn restored_state_continues_bit_for_bit() {
+    // run 2N steps, or N then copy the state into a fresh engine and run N more
+    let params = DemParams { gamma_t: 20.0, ..DemParams::default() };
+    let mut a = gas(params.clone(), 120, 9, 2);
+    a.run(1500).unwrap();
+    let mut b = gas(params.clone(), 120, 9, 2);
+    b.run(750).unwrap();
+    let mut c = engine(params, 6.0, 6.0, 1);
+    c.set_state(b.state()).unwrap();
+    c.run(750).unwrap();
+    assert_eq!(a.step, c.step);
+    assert_eq!(a.positions_by_id(), c.positions_by_id());
+    assert_eq!(a.velocities_by_id(), c.velocities_by_id());
+    assert_eq!(a.p.omega, c.p.omega);
+    assert_eq!(a.counters, c.counters);
+}

@@ -7,7 +7,8 @@ use pyo3::prelude::*;
 use super::shape;
 use crate::dem::contact::Model;
 use crate::dem::pour::{Phase, Pour, PourConfig};
-use crate::dem::{Dem, DemParams};
+use crate::dem::{Dem, DemParams, DemState};
+use pyo3::types::PyDict;
 use crate::geometry::Container;
 
 /// The DEM engine. Keyword-only constructor; units of m, d and g.
@@ -39,6 +40,38 @@ fn rows(a: &Option<PyReadonlyArray2<'_, f64>>, n: usize, what: &str) -> PyResult
             Ok(s.outer_iter().map(|r| [r[0], r[1], r[2]]).collect())
         }
     }
+}
+
+fn flat<'py, const K: usize>(py: Python<'py>, v: &[[f64; K]]) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let n = v.len();
+    PyArray1::from_vec(py, v.iter().flatten().copied().collect()).reshape([n, K])
+}
+
+fn u32s<'py>(py: Python<'py>, v: &[u32]) -> Bound<'py, PyArray1<i64>> {
+    PyArray1::from_vec(py, v.iter().map(|&k| k as i64).collect())
+}
+
+fn item<'py>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
+    d.get_item(key)?.ok_or_else(|| PyValueError::new_err(format!("state: missing {key:?}")))
+}
+
+fn get_rows<const K: usize>(d: &Bound<'_, PyDict>, key: &str) -> PyResult<Vec<[f64; K]>> {
+    let a: PyReadonlyArray2<'_, f64> = item(d, key)?.extract()?;
+    let a = a.as_array();
+    if a.ncols() != K && a.nrows() > 0 {
+        return Err(PyValueError::new_err(format!("state: {key:?} must have {K} columns")));
+    }
+    Ok(a.outer_iter().map(|r| std::array::from_fn(|c| r[c])).collect())
+}
+
+fn get_f64(d: &Bound<'_, PyDict>, key: &str) -> PyResult<Vec<f64>> {
+    let a: PyReadonlyArray1<'_, f64> = item(d, key)?.extract()?;
+    Ok(a.as_array().to_vec())
+}
+
+fn get_u32(d: &Bound<'_, PyDict>, key: &str) -> PyResult<Vec<u32>> {
+    let a: PyReadonlyArray1<'_, i64> = item(d, key)?.extract()?;
+    a.as_array().iter().map(|&k| u32::try_from(k).map_err(|_| PyValueError::new_err(format!("state: {key:?} out of range")))).collect()
 }
 
 #[pymethods]
@@ -196,6 +229,79 @@ impl DemEngine {
     }
     fn torques<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         arr3(py, self.inner.by_id(&self.inner.p.torque))
+    }
+
+    /// The whole dynamic state as a dict of numpy arrays, in the engine's own (cell) order:
+    /// particles (id, pos, vel, omega, force, torque, radius, mass, wall_shear), the neighbour
+    /// list with its contact history (nl_*), the partner shares (jside) and `scalars` =
+    /// [step, discharged, particle_steps, rebuilds, nl_builds, n_ids, orifice_open, dirty].
+    /// `set_state` of it continues bit for bit (the pour must be done: its RNG is not included).
+    fn state<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = self.inner.state();
+        let d = PyDict::new(py);
+        let p = &s.p;
+        d.set_item("id", u32s(py, &p.id))?;
+        d.set_item("pos", flat(py, &p.pos)?)?;
+        d.set_item("vel", flat(py, &p.vel)?)?;
+        d.set_item("omega", flat(py, &p.omega)?)?;
+        d.set_item("force", flat(py, &p.force)?)?;
+        d.set_item("torque", flat(py, &p.torque)?)?;
+        d.set_item("radius", PyArray1::from_slice(py, &p.radius))?;
+        d.set_item("mass", PyArray1::from_slice(py, &p.mass))?;
+        let ws: Vec<[f64; 9]> = p.wall_shear.iter().map(|w| std::array::from_fn(|k| w[k / 3][k % 3])).collect();
+        d.set_item("wall_shear", flat(py, &ws)?)?;
+        d.set_item("nl_offsets", u32s(py, &s.nl.offsets))?;
+        d.set_item("nl_partner", u32s(py, &s.nl.partner))?;
+        d.set_item("nl_shear", flat(py, &s.nl.shear)?)?;
+        d.set_item("nl_in_offsets", u32s(py, &s.nl.in_offsets))?;
+        d.set_item("nl_in_pairs", u32s(py, &s.nl.in_pairs))?;
+        d.set_item("nl_x_built", flat(py, &s.nl.x_built)?)?;
+        d.set_item("jside", flat(py, &s.jside)?)?;
+        let c = s.counters;
+        let scalars = vec![s.step as i64, c.discharged as i64, c.particle_steps as i64, c.rebuilds as i64,
+                           s.nl.builds as i64, s.n_ids as i64, s.orifice_open as i64, s.dirty as i64];
+        d.set_item("scalars", PyArray1::from_vec(py, scalars))?;
+        Ok(d)
+    }
+
+    /// Restore a state from `state()` (ValueError when it is inconsistent).
+    fn set_state(&mut self, state: &Bound<'_, PyDict>) -> PyResult<()> {
+        let ws9: Vec<[f64; 9]> = get_rows(state, "wall_shear")?;
+        let p = crate::dem::Particles {
+            id: get_u32(state, "id")?,
+            pos: get_rows(state, "pos")?,
+            vel: get_rows(state, "vel")?,
+            omega: get_rows(state, "omega")?,
+            force: get_rows(state, "force")?,
+            torque: get_rows(state, "torque")?,
+            radius: get_f64(state, "radius")?,
+            mass: get_f64(state, "mass")?,
+            wall_shear: ws9.iter().map(|w| std::array::from_fn(|a| std::array::from_fn(|b| w[3 * a + b]))).collect(),
+        };
+        let sc: PyReadonlyArray1<'_, i64> = item(state, "scalars")?.extract()?;
+        let sc = sc.as_array().to_vec();
+        if sc.len() != 8 || sc.iter().any(|&v| v < 0) {
+            return Err(PyValueError::new_err("state: \"scalars\" must hold 8 non-negative integers"));
+        }
+        let mut nl = crate::dem::neighbours::NeighbourList::new(self.inner.params.skin);
+        nl.offsets = get_u32(state, "nl_offsets")?;
+        nl.partner = get_u32(state, "nl_partner")?;
+        nl.shear = get_rows(state, "nl_shear")?;
+        nl.in_offsets = get_u32(state, "nl_in_offsets")?;
+        nl.in_pairs = get_u32(state, "nl_in_pairs")?;
+        nl.x_built = get_rows(state, "nl_x_built")?;
+        nl.builds = sc[4] as u64;
+        let s = DemState {
+            p,
+            nl,
+            jside: get_rows(state, "jside")?,
+            step: sc[0] as u64,
+            counters: crate::dem::Counters { discharged: sc[1] as u64, particle_steps: sc[2] as u64, rebuilds: sc[3] as u64 },
+            n_ids: sc[5] as usize,
+            orifice_open: sc[6] != 0,
+            dirty: sc[7] != 0,
+        };
+        self.inner.set_state(s).map_err(PyValueError::new_err)
     }
 
     #[getter]

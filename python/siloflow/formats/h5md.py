@@ -84,6 +84,28 @@ class H5MDWriter:
             params.attrs[key] = value
         f.flush()
 
+    @classmethod
+    def reopen(cls, path, frames: int) -> "H5MDWriter":
+        """Open a trajectory this class wrote to append to it, cut back to its first ``frames``
+        frames (``--resume``: the frames after the checkpoint are written again)."""
+        import h5py
+
+        self = cls.__new__(cls)
+        try:
+            self.file = f = h5py.File(path, "a")
+        except OSError as exc:
+            raise InputError(f"{path}: cannot open the trajectory to resume it: {exc}") from None
+        groups = [g for g in (_POS, _VEL, _DIS) if g in f]
+        if _POS not in f or any(f[g][k].shape[0] < frames for g in groups for k in ("value", "step", "time")):
+            f.close()
+            raise InputError(f"{path}: holds fewer frames than the checkpoint ({frames}); cannot resume")
+        for g in groups:
+            for k in ("value", "step", "time"):
+                f[g][k].resize(frames, axis=0)
+        _, self.n, self.dimension = f[_POS]["value"].shape
+        f.flush()
+        return self
+
     def write(self, *, step: int, time: float, positions, discharge: int, velocities=None) -> None:
         positions = np.asarray(positions, dtype=np.float64)
         if positions.shape != (self.n, self.dimension):

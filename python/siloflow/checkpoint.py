@@ -1,0 +1,75 @@
+"""Checkpoints of a run (DESIGN.md, "Run directory"): ``DIR/checkpoint.npz``.
+
+A checkpoint is a plain numpy ``.npz`` (no pickle) holding the model's whole state as arrays
+(for DEM: the engine's particles in its own cell order, forces and torques, wall and pair
+contact history with the neighbour list, counters and step) and a JSON ``meta`` string: the
+number of trajectory frames it follows, the wall time so far and what the model derived at
+its start. It is written to a temporary file and moved into place with ``os.replace``, so a
+run killed at any moment leaves the previous checkpoint or the new one, never half of one.
+
+``siloflow run SCENARIO --out DIR --resume`` truncates the trajectory to the checkpoint's frame
+count and continues: the trajectory it ends with is bit-identical to an uninterrupted run's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+CHECKPOINT = "checkpoint.npz"
+FORMAT = 1
+
+
+def save_checkpoint(out: Path, model, *, frames: int, wall: float) -> Path:
+    """Write ``out/checkpoint.npz`` atomically after ``frames`` trajectory frames."""
+    arrays, meta = model.checkpoint_state()
+    meta = {"format": FORMAT, "model": model.name, "frames": int(frames), "step": int(model.step),
+            "discharged": int(model.discharged), "wall_time_s": float(wall), **meta}
+    path = Path(out) / CHECKPOINT
+    tmp = path.with_name("." + CHECKPOINT + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(out: Path) -> dict:
+    """``{"arrays", "meta", "path"}`` of ``out/checkpoint.npz``; InputError when missing or unreadable."""
+    path = Path(out) / CHECKPOINT
+    if not path.is_file():
+        raise InputError(f"--resume: {path} does not exist (no checkpoint yet: the run wrote none before it "
+                         f"stopped; checkpoints come every run.checkpoint_every snapshots)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays.pop("meta")))
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(f"{path}: not a siloflow checkpoint ({exc})") from None
+    if meta.get("format") != FORMAT:
+        raise InputError(f"{path}: checkpoint format {meta.get('format')!r}, this siloflow reads {FORMAT}")
+    return {"arrays": arrays, "meta": meta, "path": str(path)}
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def scenario_differences(saved_text: str, resolved_text: str) -> list[str]:
+    """Dotted keys whose values differ between two resolved scenario TOML texts."""
+    a, b = _flatten(tomllib.loads(saved_text)), _flatten(tomllib.loads(resolved_text))
+    return [f"{k} (run directory: {a.get(k, '<unset>')!r}, now: {b.get(k, '<unset>')!r})"
+            for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]

@@ -1,0 +1,155 @@
+"""Checkpoints and ``siloflow run --resume`` (DESIGN.md, "Run directory"): a run interrupted and
+resumed ends with the trajectory of a run that never stopped, bit for bit."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from siloflow import dem as dem_module
+from siloflow.cli import main
+
+
+def write_data(path, pos, vel):
+    """A LAMMPS data file (atom style sphere, d = 1, mass 1) with velocities."""
+    lines = ["siloflow test state", "", f"{len(pos)} atoms", "1 atom types", "",
+             "-5 5 xlo xhi", "-3 3 ylo yhi", "-1 40 zlo zhi", "", "Atoms # sphere", ""]
+    lines += [f"{i + 1} 1 1.0 {6 / np.pi:.17g} {x:.17g} {y:.17g} {z:.17g}" for i, (x, y, z) in enumerate(pos)]
+    lines += ["", "Velocities", ""]
+    lines += [f"{i + 1} {vx:.17g} {vy:.17g} {vz:.17g} 0 0 0" for i, (vx, vy, vz) in enumerate(vel)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def start(tmp_path_factory):
+    """A loose column of 400 spheres with random velocities: it collapses and drains at once."""
+    g = np.stack(np.meshgrid(np.arange(8), np.arange(5), np.arange(10), indexing="ij"), -1).reshape(-1, 3)
+    pos = g * 1.02 + np.array([-3.57, -2.04, 0.52])
+    vel = np.random.default_rng(4).uniform(-0.3, 0.3, pos.shape)
+    return write_data(tmp_path_factory.mktemp("ckpt") / "start.data", pos, vel)
+
+
+def args(start, out, *extra, duration=3.0, every=3, threads=1):
+    return ["run", "dem-quick", "--out", str(out), "--quiet", "--no-figures", "--threads", str(threads),
+            "--set", f"particles.from={str(start)!r}", "--set", f"run.duration={duration}",
+            "--set", "run.snapshot_interval=0.25", "--set", f"run.checkpoint_every={every}", *extra]
+
+
+def trajectory(out):
+    with h5py.File(out / "trajectory.h5") as f:
+        return {k: f[k][:] for k in ("particles/all/position/value", "particles/all/velocity/value",
+                                     "particles/all/position/step", "particles/all/position/time",
+                                     "observables/discharge/value")}
+
+
+def assert_same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].shape == b[k].shape, k
+        assert a[k].tobytes() == b[k].tobytes(), k
+
+
+@pytest.fixture(scope="module")
+def reference(start, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    assert main(args(start, out)) == 0
+    return trajectory(out)
+
+
+def interrupted(start, out, monkeypatch, stop_at, threads=1):
+    """Run until the snapshot after time ``stop_at``, then 'press Ctrl-C' (exit 130)."""
+    real = dem_module.DemModel.advance_to
+
+    def advance_to(self, t):
+        if t > stop_at + 1e-9:
+            raise KeyboardInterrupt
+        real(self, t)
+
+    with monkeypatch.context() as m:
+        m.setattr(dem_module.DemModel, "advance_to", advance_to)
+        assert main(args(start, out, threads=threads)) == 130
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_resumed_run_is_bit_identical(start, reference, tmp_path, monkeypatch, threads):
+    out = tmp_path / "run"
+    # 13 frames; checkpoints after frames 3 and 6; stopped after frame 8: frames 7 and 8 are redone
+    interrupted(start, out, monkeypatch, stop_at=1.75, threads=threads)
+    assert (out / "checkpoint.npz").is_file()
+    assert trajectory(out)["particles/all/position/value"].shape[0] == 8
+    assert main(args(start, out, "--resume", threads=threads)) == 0
+    got = trajectory(out)
+    assert got["observables/discharge/value"][-1] > 0  # the run drained something
+    assert_same(got, reference)
+    assert "# resumed from checkpoint.npz after frame 6" in (out / "log.txt").read_text()
+
+
+def test_checkpoint_is_npz_without_pickle(start, tmp_path):
+    out = tmp_path / "run"
+    assert main(args(start, out, duration=0.5, every=1)) == 0
+    with np.load(out / "checkpoint.npz", allow_pickle=False) as z:
+        assert "engine_pos" in z.files and "engine_nl_shear" in z.files and z["engine_pos"].dtype == np.float64
+    assert not any(p.name.endswith(".tmp") for p in out.iterdir())
+
+
+def test_resume_after_sigkill(start, reference, tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "siloflow.cli", *args(start, out, every=1)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+
+    def rows():
+        try:
+            return sum(not line.startswith("#") for line in (out / "log.txt").read_text().splitlines())
+        except FileNotFoundError:
+            return 0
+
+    # kill it mid-run, at whatever point of a frame or a checkpoint it has reached
+    while rows() < 6 and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.002)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (out / "checkpoint.npz").exists()
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert main(args(start, out, "--resume", every=1)) == 0
+    # checkpoint_every does not change the trajectory
+    assert_same(trajectory(out), reference)
+
+
+def test_resume_with_another_scenario_exits_2_naming_the_keys(start, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(args(start, out, duration=0.5)) == 0
+    capsys.readouterr()
+    assert main(args(start, out, "--resume", "--set", "dem.mu=0.3", "--set", "seed=5", duration=0.5)) == 2
+    err = capsys.readouterr().err
+    assert "dem.mu" in err and "seed" in err and "Traceback" not in err
+
+
+def test_resume_without_checkpoint_exits_2(start, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(args(start, out, duration=0.5)) == 0
+    (out / "checkpoint.npz").unlink()
+    capsys.readouterr()
+    assert main(args(start, out, "--resume", duration=0.5)) == 2
+    assert "checkpoint.npz does not exist" in capsys.readouterr().err
+    assert main(args(start, tmp_path / "nowhere", "--resume", duration=0.5)) == 2
+    assert "not a siloflow run directory" in capsys.readouterr().err
+
+
+def test_resume_of_a_model_without_checkpoints_exits_2(tmp_path, capsys):
+    out = tmp_path / "void"
+    assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures", "--resume"]) == 2
+    assert "void model has no checkpoints yet" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_checkpoint_every_is_validated(start, tmp_path, capsys):
+    assert main(args(start, tmp_path / "x", every=0)) == 2
+    assert "run.checkpoint_every" in capsys.readouterr().err
