@@ -115,6 +115,12 @@ impl CellMembers {
         }
     }
 
+    /// Every stored particle, cell by cell, each cell's list in its order: refilling an empty
+    /// `CellMembers` in this order ([`CellMembers::insert`]) gives back the same lists.
+    pub fn members_in_order(&self) -> Vec<u32> {
+        self.members.concat()
+    }
+
     pub fn contains(&self, p: u32) -> bool {
         self.slot[p as usize].0 != NONE
     }

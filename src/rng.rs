@@ -10,18 +10,50 @@ pub struct Stream {
     rng: Pcg64,
     bits: u64,
     nbits: u32,
+    seed: u64,
+    /// Generator calls so far (with `bits`/`nbits`, restores the stream from its seed).
+    draws: u64,
+}
+
+/// Where a [`Stream`] is: its seed, generator calls so far and the unused coin bits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StreamState {
+    pub seed: u64,
+    pub draws: u64,
+    pub bits: u64,
+    pub nbits: u32,
 }
 
 impl Stream {
     pub fn new(seed: u64) -> Self {
-        Stream { rng: Pcg64::seed_from_u64(seed), bits: 0, nbits: 0 }
+        Stream { rng: Pcg64::seed_from_u64(seed), bits: 0, nbits: 0, seed, draws: 0 }
+    }
+
+    pub fn state(&self) -> StreamState {
+        StreamState { seed: self.seed, draws: self.draws, bits: self.bits, nbits: self.nbits }
+    }
+
+    /// The stream at `s`: seeded afresh and advanced past its draws (exact, O(log draws)).
+    pub fn from_state(s: StreamState) -> Self {
+        let mut out = Stream::new(s.seed);
+        out.rng.advance(s.draws as u128);
+        out.draws = s.draws;
+        out.bits = s.bits;
+        out.nbits = s.nbits.min(64);
+        out
+    }
+
+    #[inline]
+    fn next(&mut self) -> u64 {
+        self.draws += 1;
+        self.rng.next_u64()
     }
 
     /// One fair coin flip; 64 flips per generator call.
     #[inline]
     pub fn coin(&mut self) -> bool {
         if self.nbits == 0 {
-            self.bits = self.rng.next_u64();
+            self.bits = self.next();
             self.nbits = 64;
         }
         let b = self.bits & 1 == 1;
@@ -35,7 +67,7 @@ impl Stream {
     pub fn below(&mut self, n: u64) -> u64 {
         debug_assert!(n > 0);
         loop {
-            let m = (self.rng.next_u64() as u128) * (n as u128);
+            let m = (self.next() as u128) * (n as u128);
             let lo = m as u64;
             if lo >= n.wrapping_neg() % n {
                 return (m >> 64) as u64;
@@ -46,7 +78,7 @@ impl Stream {
     /// Uniform double in [0, 1) with 53 random bits.
     #[inline]
     pub fn uniform(&mut self) -> f64 {
-        (self.rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+        (self.next() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
 
     /// A pair of independent standard normal deviates (Box–Muller).
@@ -69,6 +101,21 @@ mod tests {
         for _ in 0..1000 {
             assert_eq!(a.coin(), b.coin());
             assert_eq!(a.below(13), b.below(13));
+        }
+    }
+
+    #[test]
+    fn restored_stream_continues_exactly() {
+        let mut a = Stream::new(11);
+        for _ in 0..77 {
+            a.coin();
+            a.below(9);
+        }
+        a.uniform();
+        let mut b = Stream::from_state(a.state());
+        for _ in 0..500 {
+            assert_eq!(a.coin(), b.coin());
+            assert_eq!(a.uniform(), b.uniform());
         }
     }
 

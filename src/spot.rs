@@ -264,6 +264,50 @@ fn mirror(mut x: f64, wall: f64) -> f64 {
     }
 }
 
+/// Everything a [`SpotModel`] changes as it runs: positions, the order of the particles in
+/// their cells (it sets the order of moves), counters and the random stream.
+/// [`SpotModel::set_state`] of it continues bit for bit (checkpoints).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SpotState {
+    pub pos: Vec<f64>,
+    pub cell_order: Vec<u32>,
+    pub counters: SpotCounters,
+    pub rng: crate::rng::StreamState,
+}
+
+impl SpotModel {
+    pub fn state(&self) -> SpotState {
+        SpotState {
+            pos: self.pos.clone(),
+            cell_order: self.cells.members_in_order(),
+            counters: self.counters,
+            rng: self.rng.state(),
+        }
+    }
+
+    /// Restore a state of a model built from the same configuration.
+    pub fn set_state(&mut self, s: SpotState) -> Result<(), String> {
+        let dim = self.cfg.dim;
+        let n = self.n_particles();
+        if s.pos.len() != self.pos.len() {
+            return Err(format!("state: {} coordinates, the model has {}", s.pos.len(), self.pos.len()));
+        }
+        let mut cells = CellMembers::new(self.cells.grid.clone(), n);
+        for &q in &s.cell_order {
+            let p = q as usize;
+            if p >= n || cells.contains(q) {
+                return Err(format!("state: particle {q} is out of range or listed twice"));
+            }
+            cells.insert(q, &s.pos[p * dim..(p + 1) * dim]);
+        }
+        self.cells = cells;
+        self.pos = s.pos;
+        self.counters = s.counters;
+        self.rng = Stream::from_state(s.rng);
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -328,5 +372,18 @@ mod tests {
         let per_step = m.counters.particle_moves as f64 / m.counters.spot_steps as f64;
         let n_s = 0.58 * 125.0;
         assert!(per_step > 0.5 * n_s && per_step < 1.05 * n_s, "{per_step} vs {n_s}");
+    }
+
+    #[test]
+    fn restored_state_continues_bit_for_bit() {
+        let mut a = model(2, Rule::Midpoint, true, 4.0, 3);
+        a.inject(200);
+        let mut b = model(2, Rule::Midpoint, true, 4.0, 3);
+        b.inject(100);
+        let mut c = model(2, Rule::Midpoint, true, 4.0, 3);
+        c.set_state(b.state()).unwrap();
+        c.inject(100);
+        assert!(a.counters.discharged > 0);
+        assert_eq!(a.state(), c.state());
     }
 }

@@ -207,6 +207,43 @@ impl VoidLattice {
     }
 }
 
+/// Everything a [`VoidLattice`] changes as it runs: where each particle is, the counters and
+/// the random stream. [`VoidLattice::set_state`] of it continues bit for bit (checkpoints).
+#[derive(Clone, Debug, PartialEq)]
+pub struct VoidState {
+    pub site_of: Vec<u32>,
+    pub counters: VoidCounters,
+    pub rng: crate::rng::StreamState,
+}
+
+impl VoidLattice {
+    pub fn state(&self) -> VoidState {
+        VoidState { site_of: self.site_of.clone(), counters: self.counters, rng: self.rng.state() }
+    }
+
+    /// Restore a state of a lattice built from the same configuration.
+    pub fn set_state(&mut self, s: VoidState) -> Result<(), String> {
+        if s.site_of.len() != self.site_of.len() {
+            return Err(format!("state: {} particles, the lattice has {}", s.site_of.len(), self.site_of.len()));
+        }
+        let mut grid = vec![EMPTY; self.grid.len()];
+        for (id, &site) in s.site_of.iter().enumerate() {
+            if site == EMPTY {
+                continue;
+            }
+            match grid.get_mut(site as usize) {
+                Some(g) if *g == EMPTY => *g = id as u32,
+                _ => return Err(format!("state: particle {id} has an invalid or shared site {site}")),
+            }
+        }
+        self.grid = grid;
+        self.site_of = s.site_of;
+        self.counters = s.counters;
+        self.rng = Stream::from_state(s.rng);
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -332,5 +369,24 @@ mod tests {
         let se = expect * (2.0 / trials as f64).sqrt();
         assert!((var - expect).abs() < 4.0 * se, "var {var} vs {expect} ± {se}");
         assert!(mean.abs() < 4.0 * (expect / trials as f64).sqrt());
+    }
+
+    #[test]
+    fn restored_state_continues_bit_for_bit() {
+        let cfg = VoidConfig {
+            container: Container { width: 20.0, depth: 1.0, orifice_shape: crate::geometry::OrificeShape::Slit, orifice_width: 4.0 },
+            fill_height: 30.0,
+            reinsert: true,
+            seed: 5,
+        };
+        let mut a = VoidLattice::new(&cfg).unwrap();
+        a.inject(300);
+        let mut b = VoidLattice::new(&cfg).unwrap();
+        b.inject(150);
+        let mut c = VoidLattice::new(&cfg).unwrap();
+        c.set_state(b.state()).unwrap();
+        c.inject(150);
+        assert_eq!(a.state(), c.state());
+        assert_eq!(a.positions(), c.positions());
     }
 }

@@ -143,11 +143,44 @@ def test_resume_without_checkpoint_exits_2(start, tmp_path, capsys):
     assert "not a siloflow run directory" in capsys.readouterr().err
 
 
-def test_resume_of_a_model_without_checkpoints_exits_2(tmp_path, capsys):
-    out = tmp_path / "void"
-    assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures", "--resume"]) == 2
-    assert "void model has no checkpoints yet" in capsys.readouterr().err
+def test_resume_of_a_model_without_checkpoints_exits_2(tmp_path, capsys, monkeypatch):
+    import siloflow.models
+
+    monkeypatch.setattr(siloflow.models, "CHECKPOINTED", ("dem",))  # as a model added later might be
+    out = tmp_path / "spot"
+    assert main(["run", "spot-quick", "--out", str(out), "--quiet", "--no-figures", "--resume"]) == 2
+    assert "spot model has no checkpoints yet" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name, extra", [("void-quick", []), ("spot-quick", ["--set", "run.reinsert=true"])])
+def test_event_model_run_resumes_bit_identical(tmp_path, monkeypatch, name, extra):
+    from siloflow.models import EventModel
+
+    def go(out, *more):
+        return main(["run", name, "--out", str(out), "--quiet", "--no-figures",
+                     "--set", "run.checkpoint_every=2", *extra, *more])
+
+    assert go(tmp_path / "ref") == 0
+    ref = h5py.File(tmp_path / "ref" / "trajectory.h5")
+    times = ref["particles/all/position/time"][:]
+    stop = times[len(times) // 2]
+    real = EventModel.advance_to
+
+    def advance_to(self, t):
+        if t > stop + 1e-9:
+            raise KeyboardInterrupt
+        real(self, t)
+
+    with monkeypatch.context() as m:
+        m.setattr(EventModel, "advance_to", advance_to)
+        assert go(tmp_path / "run") == 130
+    assert go(tmp_path / "run", "--resume") == 0
+    with h5py.File(tmp_path / "run" / "trajectory.h5") as f:
+        for k in ("particles/all/position/value", "particles/all/position/step", "observables/discharge/value"):
+            assert f[k][:].tobytes() == ref[k][:].tobytes(), k
+    assert ref["observables/discharge/value"][-1] > 0
+    ref.close()
 
 
 def test_checkpoint_every_is_validated(start, tmp_path, capsys):

@@ -1,11 +1,14 @@
 """Checkpoints of a run (DESIGN.md, "Run directory"): ``DIR/checkpoint.npz``.
 
 A checkpoint is a plain numpy ``.npz`` (no pickle) holding the model's whole state as arrays
-(for DEM: the engine's particles in its own cell order, forces and torques, wall and pair
-contact history with the neighbour list, counters and step) and a JSON ``meta`` string: the
+(``model.checkpoint_state()``; for DEM: the engine's particles in its own cell order, forces and
+torques, wall and pair contact history with the neighbour list, counters and step; for void and
+spot: positions or sites, counters, random stream and, for spot, the cell order) and a JSON
+``meta`` string: the
 number of trajectory frames it follows, the wall time so far and what the model derived at
 its start. It is written to a temporary file and moved into place with ``os.replace``, so a
-run killed at any moment leaves the previous checkpoint or the new one, never half of one.
+run killed at any moment leaves the previous checkpoint or the new one, never half of one (no
+fsync: a power cut may still lose the newest one; frequent snapshots stay cheap).
 
 ``siloflow run SCENARIO --out DIR --resume`` truncates the trajectory to the checkpoint's frame
 count and continues: the trajectory it ends with is bit-identical to an uninterrupted run's.
@@ -35,8 +38,6 @@ def save_checkpoint(out: Path, model, *, frames: int, wall: float) -> Path:
     tmp = path.with_name("." + CHECKPOINT + ".tmp")
     with open(tmp, "wb") as fh:
         np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
-        fh.flush()
-        os.fsync(fh.fileno())
     os.replace(tmp, path)
     return path
 

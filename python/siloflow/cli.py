@@ -17,7 +17,7 @@ EPILOG = """examples:
   siloflow scenarios
   siloflow run void-silo --out runs/void-silo
   siloflow run my-silo.toml --set orifice.width=4 --set seed=7
-  siloflow run dem-quick --out runs/q --resume       # continue an interrupted DEM run from its checkpoint
+  siloflow run dem-quick --out runs/q --resume       # continue an interrupted run from its checkpoint
   siloflow export runs/void-silo --format lammps     # for OVITO, VMD, MDAnalysis
   siloflow analyze runs/void-silo                    # SPEC §5 measurements -> analysis.json + figures
   siloflow analyze "dump.silo.*" --d 0.003 --density 2500 --timestep 1e-4
@@ -38,7 +38,7 @@ def _parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run a scenario into a run directory",
                        description="Run SCENARIO (a built-in name or a TOML path) and write DIR/trajectory.h5, "
-                       "scenario.toml, summary.json, log.txt and figures. DEM runs also write DIR/checkpoint.npz "
+                       "scenario.toml, summary.json, log.txt and figures, and DIR/checkpoint.npz "
                        "every run.checkpoint_every snapshots (default 10) and at the end; --resume continues "
                        "from it, bit-identical to a run that was never interrupted.")
     r.add_argument("scenario", metavar="SCENARIO")
@@ -50,7 +50,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="replace DIR if it holds a previous run")
     r.add_argument("--resume", action="store_true",
                    help="continue the run in DIR (default runs/NAME) from DIR/checkpoint.npz; the scenario and "
-                   "--set options must resolve to DIR/scenario.toml (DEM only for now)")
+                   "--set options must resolve to DIR/scenario.toml")
     r.add_argument("--no-figures", action="store_true", help="skip the figures at the end")
     r.add_argument("--quiet", action="store_true", help="no progress output")
 

@@ -69,7 +69,7 @@ class EventModel:
 
 
 #: Models whose state can be checkpointed and resumed (``siloflow run --resume``).
-CHECKPOINTED = ("dem",)
+CHECKPOINTED = ("void", "spot", "dem")
 
 
 def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
@@ -80,10 +80,10 @@ def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict
                          f"(resumable: {', '.join(CHECKPOINTED)})")
     if scenario.model == "void":
         from .void import VoidModel
-        return VoidModel(scenario)
+        return VoidModel(scenario, checkpoint=checkpoint)
     if scenario.model == "spot":
         from .spot import SpotModel
-        return SpotModel(scenario)
+        return SpotModel(scenario, checkpoint=checkpoint)
     if scenario.model == "dem":
         from .dem import DemModel
         return DemModel(scenario, threads=threads, checkpoint=checkpoint)

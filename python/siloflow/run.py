@@ -72,7 +72,7 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
         figures: bool = True, threads: int | None = None, resume: bool = False) -> dict:
     """Run a scenario into directory ``out`` and return its summary (``threads``: DEM workers).
 
-    Models with checkpoints (DEM) write ``out/checkpoint.npz`` every ``run.checkpoint_every``
+    Models with checkpoints (all three) write ``out/checkpoint.npz`` every ``run.checkpoint_every``
     snapshots and at the end; ``resume`` continues from it (the scenario must be the one in
     ``out/scenario.toml``), rewriting the frames after it, bit-identical to an uninterrupted run.
     """

@@ -59,7 +59,7 @@ def measured_particles_per_spot(positions: np.ndarray, box: np.ndarray, radius: 
 class SpotModel(EventModel):
     name = "spot"
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, scenario: Scenario, checkpoint: dict | None = None):
         self.scenario = scn = scenario
         c, o, sp = scn.container, scn.orifice, scn.spot
         self.dimension = dim = scn.dimension
@@ -96,6 +96,23 @@ class SpotModel(EventModel):
             reinsert=scn.run.reinsert, ceiling=2.0 * top + 4.0 * sp.radius, seed=scn.seed)
         self.ids = np.arange(len(positions), dtype=np.int64)
         self.species = assign_bands(positions[:, -1], c.fill_height, scn.bands.count)
+        if checkpoint is not None:
+            self._restore(checkpoint)
+
+    def checkpoint_state(self) -> tuple[dict, dict]:
+        """Positions, their order in the cells, counters and random stream, and the clock (the
+        start packing and what it sets, N_s and the rate, are made again from the scenario)."""
+        pos, order, counters, rng = self.engine.state()
+        return ({"positions": pos, "cell_order": order, "counters": counters, "rng": rng},
+                {"clock_count": int(self.clock.count)})
+
+    def _restore(self, checkpoint: dict) -> None:
+        a = checkpoint["arrays"]
+        try:
+            self.engine.set_state(a["positions"], a["cell_order"], a["counters"], a["rng"])
+        except (ValueError, TypeError, KeyError) as exc:
+            raise InputError(f"{checkpoint['path']}: not a usable spot checkpoint ({exc})") from None
+        self.clock.count = int(checkpoint["meta"]["clock_count"])
 
     @property
     def injection_rate(self) -> float:

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import _engine
 from .bands import assign_bands
+from .errors import InputError
 from .models import EventClock, EventModel
 from .scenario import Scenario
 
@@ -27,7 +28,7 @@ class VoidModel(EventModel):
     name = "void"
     dimension = 2
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, scenario: Scenario, checkpoint: dict | None = None):
         c, o = scenario.container, scenario.orifice
         self.scenario = scenario
         self.engine = _engine.VoidLattice(
@@ -38,6 +39,21 @@ class VoidModel(EventModel):
         self.ids = np.arange(len(start), dtype=np.int64)
         self.species = assign_bands(start[:, 1], c.fill_height, scenario.bands.count)
         self.box = np.array(scenario.box)
+        if checkpoint is not None:
+            self._restore(checkpoint)
+
+    def checkpoint_state(self) -> tuple[dict, dict]:
+        """The lattice (where each particle is), its counters and random stream, and the clock."""
+        site_of, counters, rng = self.engine.state()
+        return {"site_of": site_of, "counters": counters, "rng": rng}, {"clock_count": int(self.clock.count)}
+
+    def _restore(self, checkpoint: dict) -> None:
+        a = checkpoint["arrays"]
+        try:
+            self.engine.set_state(a["site_of"], a["counters"], a["rng"])
+        except (ValueError, TypeError, KeyError) as exc:
+            raise InputError(f"{checkpoint['path']}: not a usable void checkpoint ({exc})") from None
+        self.clock.count = int(checkpoint["meta"]["clock_count"])
 
     @property
     def n_particles(self) -> int:

@@ -19,6 +19,21 @@ pub(crate) fn shape(name: &str) -> PyResult<OrificeShape> {
     }
 }
 
+/// A random stream's state as four int64 (`[seed, draws, bits, nbits]`, unsigned bit for bit).
+pub(crate) fn stream_to_i64(s: &crate::rng::StreamState) -> Vec<i64> {
+    vec![s.seed as i64, s.draws as i64, s.bits as i64, s.nbits as i64]
+}
+
+/// The checkpointed `counters` (exactly `n` of them) and random stream (four values) of an
+/// event model, from the int64 arrays its `state()` gave.
+pub(crate) fn counters_and_stream(counters: &[i64], n: usize, rng: &[i64]) -> PyResult<(Vec<u64>, crate::rng::StreamState)> {
+    if counters.len() != n || rng.len() != 4 {
+        return Err(PyValueError::new_err(format!("state: counters need {n} values and rng 4")));
+    }
+    let stream = crate::rng::StreamState { seed: rng[0] as u64, draws: rng[1] as u64, bits: rng[2] as u64, nbits: rng[3] as u32 };
+    Ok((counters.iter().map(|&v| v as u64).collect(), stream))
+}
+
 #[pymodule]
 fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<void_lattice::VoidLattice>()?;

@@ -1,6 +1,6 @@
 //! Python classes `SpotModel` and the function `random_packing`.
 
-use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{PyArray1, PyReadonlyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
@@ -101,6 +101,34 @@ impl SpotModel {
         let n = self.inner.n_particles();
         let dim = self.inner.positions().len() / n.max(1);
         PyArray1::from_slice(py, self.inner.positions()).reshape([n, dim.max(1)])
+    }
+
+    /// The model's changing state: `(positions (flat), cell order, [spots, spot_steps,
+    /// particle_moves, discharged], [seed, draws, bits, nbits])` (unsigned values in int64 bit
+    /// for bit); `set_state` of it continues bit for bit.
+    #[allow(clippy::type_complexity)]
+    fn state<'py>(&self, py: Python<'py>) -> (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>,
+                                              Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>) {
+        let s = self.inner.state();
+        let c = s.counters;
+        (
+            PyArray1::from_vec(py, s.pos),
+            PyArray1::from_vec(py, s.cell_order.iter().map(|&k| k as i64).collect()),
+            PyArray1::from_vec(py, vec![c.spots as i64, c.spot_steps as i64, c.particle_moves as i64, c.discharged as i64]),
+            PyArray1::from_vec(py, super::stream_to_i64(&s.rng)),
+        )
+    }
+
+    fn set_state(&mut self, positions: PyReadonlyArray1<'_, f64>, cell_order: PyReadonlyArray1<'_, i64>,
+                 counters: PyReadonlyArray1<'_, i64>, rng: PyReadonlyArray1<'_, i64>) -> PyResult<()> {
+        let (c, rng) = super::counters_and_stream(&counters.as_array().to_vec(), 4, &rng.as_array().to_vec())?;
+        let s = spot::SpotState {
+            pos: positions.as_array().to_vec(),
+            cell_order: cell_order.as_array().iter().map(|&k| k as u32).collect(),
+            counters: spot::SpotCounters { spots: c[0], spot_steps: c[1], particle_moves: c[2], discharged: c[3] },
+            rng,
+        };
+        self.inner.set_state(s).map_err(PyValueError::new_err)
     }
 
     #[getter]

@@ -1,6 +1,6 @@
 //! Python class `VoidLattice`.
 
-use numpy::{PyArray1, PyArray2, PyArrayMethods};
+use numpy::{PyReadonlyArray1, PyArray1, PyArray2, PyArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
@@ -46,6 +46,29 @@ impl VoidLattice {
     fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let n = self.inner.n_particles();
         PyArray1::from_vec(py, self.inner.positions()).reshape([n, 2])
+    }
+
+    /// The lattice's changing state: `(site_of, [voids, moves, starved], [seed, draws, bits, nbits])`
+    /// (unsigned 64-bit values stored in int64 bit for bit); `set_state` of it continues bit for bit.
+    fn state<'py>(&self, py: Python<'py>) -> (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>) {
+        let s = self.inner.state();
+        let c = s.counters;
+        (
+            PyArray1::from_vec(py, s.site_of.iter().map(|&k| k as i64).collect()),
+            PyArray1::from_vec(py, vec![c.voids as i64, c.moves as i64, c.starved as i64]),
+            PyArray1::from_vec(py, super::stream_to_i64(&s.rng)),
+        )
+    }
+
+    fn set_state(&mut self, site_of: PyReadonlyArray1<'_, i64>, counters: PyReadonlyArray1<'_, i64>,
+                 rng: PyReadonlyArray1<'_, i64>) -> PyResult<()> {
+        let (c, rng) = super::counters_and_stream(&counters.as_array().to_vec(), 3, &rng.as_array().to_vec())?;
+        let s = void::VoidState {
+            site_of: site_of.as_array().iter().map(|&k| k as u32).collect(),
+            counters: void::VoidCounters { voids: c[0], moves: c[1], starved: c[2] },
+            rng,
+        };
+        self.inner.set_state(s).map_err(PyValueError::new_err)
     }
 
     #[getter]
