@@ -28,7 +28,7 @@ def engine_rate(width: float, fill: float, seconds: float) -> tuple[int, float, 
     while time.perf_counter() - t0 < seconds:
         lat.inject(batch)
     wall = time.perf_counter() - t0
-    return lat.n_particles, lat.particle_moves / wall, lat.voids / wall
+    return lat.n_particles, lat.particle_moves / wall, lat.discharged / wall
 
 
 def main() -> None:

@@ -38,6 +38,19 @@ class EventModel:
     ``clock``, ``ids``, ``species`` and ``box``."""
 
     has_velocities = False
+    state_names: tuple[str, ...] = ()
+
+    def checkpoint_state(self) -> tuple[dict, dict]:
+        """The engine's state arrays (named by ``state_names``) and the clock, for a checkpoint."""
+        return dict(zip(self.state_names, self.engine.state())), {"clock_count": int(self.clock.count)}
+
+    def _restore(self, checkpoint: dict) -> None:
+        a = checkpoint["arrays"]
+        try:
+            self.engine.set_state(*(a[k] for k in self.state_names))
+        except (ValueError, TypeError, KeyError) as exc:
+            raise InputError(f"{checkpoint['path']}: not a usable {self.name} checkpoint ({exc})") from None
+        self.clock.count = int(checkpoint["meta"]["clock_count"])
 
     def advance_to(self, t: float) -> None:
         """Inject every event due by time t (the engine releases the GIL)."""

@@ -99,20 +99,9 @@ class SpotModel(EventModel):
         if checkpoint is not None:
             self._restore(checkpoint)
 
-    def checkpoint_state(self) -> tuple[dict, dict]:
-        """Positions, their order in the cells, counters and random stream, and the clock (the
-        start packing and what it sets, N_s and the rate, are made again from the scenario)."""
-        pos, order, counters, rng = self.engine.state()
-        return ({"positions": pos, "cell_order": order, "counters": counters, "rng": rng},
-                {"clock_count": int(self.clock.count)})
-
-    def _restore(self, checkpoint: dict) -> None:
-        a = checkpoint["arrays"]
-        try:
-            self.engine.set_state(a["positions"], a["cell_order"], a["counters"], a["rng"])
-        except (ValueError, TypeError, KeyError) as exc:
-            raise InputError(f"{checkpoint['path']}: not a usable spot checkpoint ({exc})") from None
-        self.clock.count = int(checkpoint["meta"]["clock_count"])
+    #: Arrays of the engine's state(): positions, their order in the cells, counters and random
+    #: stream (the start packing and what it sets, N_s and the rate, come again from the scenario).
+    state_names = ("positions", "cell_order", "counters", "rng")
 
     @property
     def injection_rate(self) -> float:

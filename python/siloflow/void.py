@@ -16,7 +16,6 @@ import numpy as np
 
 from . import _engine
 from .bands import assign_bands
-from .errors import InputError
 from .models import EventClock, EventModel
 from .scenario import Scenario
 
@@ -42,24 +41,15 @@ class VoidModel(EventModel):
         if checkpoint is not None:
             self._restore(checkpoint)
 
-    def checkpoint_state(self) -> tuple[dict, dict]:
-        """The lattice (where each particle is), its counters and random stream, and the clock."""
-        site_of, counters, rng = self.engine.state()
-        return {"site_of": site_of, "counters": counters, "rng": rng}, {"clock_count": int(self.clock.count)}
-
-    def _restore(self, checkpoint: dict) -> None:
-        a = checkpoint["arrays"]
-        try:
-            self.engine.set_state(a["site_of"], a["counters"], a["rng"])
-        except (ValueError, TypeError, KeyError) as exc:
-            raise InputError(f"{checkpoint['path']}: not a usable void checkpoint ({exc})") from None
-        self.clock.count = int(checkpoint["meta"]["clock_count"])
+    #: Names of the arrays the engine's state() returns and set_state() takes, in order: the
+    #: lattice (where each particle is), its counters and random stream.
+    state_names = ("site_of", "counters", "rng")
 
     @property
     def n_particles(self) -> int:
         return self.engine.n_particles
 
     def stats(self) -> dict:
-        return {"voids": self.engine.voids, "void_moves": self.engine.particle_moves,
+        return {"voids": self.engine.discharged, "void_moves": self.engine.particle_moves,
                 "starved_injections": self.engine.starved, "b": B,
                 "lattice_dx": DX, "lattice_h": H, "orifice_sites": self.engine.orifice_sites}

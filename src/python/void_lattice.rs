@@ -79,12 +79,7 @@ impl VoidLattice {
     fn n_inside(&self) -> usize {
         self.inner.n_inside()
     }
-    /// Voids injected so far, i.e. particles discharged through the orifice.
-    #[getter]
-    fn voids(&self) -> u64 {
-        self.inner.counters.voids
-    }
-    /// Particles discharged through the orifice so far (one per void).
+    /// Voids injected so far = particles discharged through the orifice (one per void).
     #[getter]
     fn discharged(&self) -> u64 {
         self.inner.counters.voids
