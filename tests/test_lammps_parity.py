@@ -135,10 +135,10 @@ def test_trajectories_agree_after_400_steps(both):
     assert worst[0] < 1e-11 and worst[1] < 1e-9 and worst[2] < 1e-9, worst
 
 
-def test_export_refuses_an_open_orifice_and_writes_nothing(tmp_path, capsys):
+def test_export_refuses_a_circular_orifice_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "deck"
-    assert main(["lammps", "export", "dem-quick", "--out", str(out)]) == 2
-    assert "orifice.width" in capsys.readouterr().err and not out.exists()
+    assert main(["lammps", "export", "dem-quick", "--out", str(out)]) == 2  # dem-quick: circle of width 4
+    assert "orifice.shape" in capsys.readouterr().err and not out.exists()
     assert main(["lammps", "export", "void-quick", "--out", str(out)]) == 2
     assert "model" in capsys.readouterr().err and not out.exists()
 

@@ -108,9 +108,58 @@ def check_exportable(scn: Scenario) -> None:
     if scn.model != "dem":
         raise InputError(f"model: the LAMMPS export is for DEM scenarios (got {scn.model!r}); "
                          "use --set model=\"dem\"")
-    if scn.orifice.width > 0:
-        raise InputError(f"orifice.width: the LAMMPS export has a closed floor only (got {scn.orifice.width}); "
-                         "export a closed floor with --set orifice.width=0 (pouring, settling, parity checks)")
+    o = scn.orifice
+    if o.width > 0 and o.shape == "circle":
+        raise InputError(
+            f"orifice.shape: the LAMMPS export cannot reproduce a circular orifice (width {o.width}): siloflow's "
+            "rim contact (the nearest point of the rim circle, for particles over the hole only) needs a LAMMPS "
+            "region that selects the particles over the hole without adding contacts of its own, and this "
+            "LAMMPS has none (open regions match every particle; fixes wall/gran refuse dynamic groups); "
+            "export a slit (--set orifice.shape=\"slit\") or a closed floor (--set orifice.width=0)")
+    if 0 < o.width < DIAMETER:
+        raise InputError(
+            f"orifice.width: a slit narrower than one diameter (got {o.width}) lets a particle touch both edges, "
+            "where siloflow takes the nearer edge only and LAMMPS both; export orifice.width >= 1 or 0 (closed)")
+    if o.width > 0 and scn.run.reinsert:
+        raise InputError("run.reinsert: the LAMMPS export removes drained particles only; siloflow's reinsertion "
+                         "(at run.reinsert_height, lifted clear of the particles there) has no LAMMPS equivalent; "
+                         "export with --set run.reinsert=false")
+
+
+#: siloflow's removal height (src/dem/mod.rs, Z_REMOVE): particles whose centre falls below it leave.
+Z_REMOVE = -1.0
+
+
+def floor_commands(scn: Scenario, style: str, wall: GranCoeffs) -> str:
+    """The floor: a plane, or the plane less the orifice with siloflow's rim contacts."""
+    c, o = scn.container, scn.orifice
+    if o.width <= 0:
+        return f"fix             floor all wall/gran {style} {wall.args()} zplane 0.0 NULL\n"
+    r = 0.5 * o.width
+    # a circle is refused by check_exportable (see there); this is the slit
+    return f"""\
+# the floor z = 0 less the slit |x| < {r!r}: two plates of zero thickness (blocks z = 0..0),
+# particles outside them (side out). A closed block's one contact is with its nearest point:
+# straight down over a plate, the plate's edge x = +-{r!r}, z = 0 over the slit (below the floor
+# too), as siloflow's Container::from_floor; its wall id stays 0 from plate to edge, so the
+# tangential history carries over as siloflow's one floor contact does. With orifice.width >= 1
+# no particle reaches both edges, so at most one of the two fixes acts on a particle.
+region          floorlo block INF {-r!r} INF INF 0.0 0.0 side out units box
+region          floorhi block {r!r} INF INF INF 0.0 0.0 side out units box
+fix             floorlo all wall/gran/region {style} {wall.args()} region floorlo
+fix             floorhi all wall/gran/region {style} {wall.args()} region floorhi
+"""
+
+
+def drain_commands(scn: Scenario) -> str:
+    if scn.orifice.width <= 0:
+        return ""
+    return f"""\
+# drainage: every step, delete the particles whose centre fell below z = {Z_REMOVE!r} (siloflow: after
+# the drift, before the forces; here pre_exchange, the same place in the step)
+region          below block INF INF INF INF INF {Z_REMOVE!r} units box
+fix             drain all evaporate 1 1000000000 below 12345
+"""
 
 
 def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
@@ -137,7 +186,8 @@ def box_bounds(scn: Scenario, positions: np.ndarray) -> list[tuple[float, float]
     is shrink-wrapped (``boundary f f fm``) above the highest particle."""
     c = scn.container
     top = max(c.fill_height, float(np.max(positions[:, 2])) + 1.0 if len(positions) else 0.0)
-    return [(-c.width / 2 - 1.0, c.width / 2 + 1.0), (-c.depth / 2 - 1.0, c.depth / 2 + 1.0), (-1.0, top + 1.0)]
+    bottom = Z_REMOVE - 1.0 if scn.orifice.width > 0 else -1.0  # room to fall below Z_REMOVE
+    return [(-c.width / 2 - 1.0, c.width / 2 + 1.0), (-c.depth / 2 - 1.0, c.depth / 2 + 1.0), (bottom, top + 1.0)]
 
 
 def data_file(scn: Scenario, state: BedState) -> str:
@@ -197,8 +247,7 @@ fix             integrate all nve/sphere
 fix             gravity all gravity {d.gravity!r} vector 0 0 -1
 fix             xwalls all wall/gran {style} {wall.args()} xplane {-hw!r} {hw!r}
 fix             ywalls all wall/gran {style} {wall.args()} yplane {-hd!r} {hd!r}
-fix             floor all wall/gran {style} {wall.args()} zplane 0.0 NULL
-
+{floor_commands(scn, style, wall)}{drain_commands(scn)}
 compute         rke all erotate/sphere
 thermo_style    custom step atoms ke c_rke
 thermo          {thermo_every}
