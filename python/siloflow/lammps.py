@@ -3,8 +3,9 @@
 ``export(scenario, out)`` writes ``out/in.silo`` and ``out/data.silo``; ``mpirun -np N lmp -in
 in.silo`` (in ``out``) then runs the same physics as ``siloflow run``: LAMMPS's
 ``pair gran/hertz/history`` (or ``gran/hooke/history``), ``fix wall/gran`` for the side walls and
-the floor, ``fix gravity`` and ``fix nve/sphere``, with SPEC.md §4's constants mapped so that both
-codes compute the same forces (tests/test_lammps_parity.py checks this to round-off).
+the floor (``fix wall/gran/region`` for a floor with a slit), ``fix gravity`` and ``fix
+nve/sphere``, with SPEC.md §4's constants mapped so that both codes compute the same forces
+(tests/test_lammps_parity.py and tests/test_lammps_orifice.py check this to round-off).
 
 The mapping (SPEC.md §4, "LAMMPS mapping"), for spheres of diameter d = 1 (radius R = 1/2):
 
@@ -20,9 +21,34 @@ The mapping (SPEC.md §4, "LAMMPS mapping"), for spheres of diameter d = 1 (radi
   diameter 1 and density 6/pi, and the deck sets every mass to exactly 1 (``set ... mass``),
   so that LAMMPS's ``4/3 pi R³ rho`` rounding does not enter.
 
-The floor is a ``fix wall/gran`` plane without a hole, so the export needs a closed floor
-(``orifice.width = 0``): settling beds and parity checks. An open orifice needs ``fix
-wall/gran/region`` with a holed region whose rim matches siloflow's; not done yet.
+The floor (``floor_commands``): a closed floor (``orifice.width = 0``) is a ``fix wall/gran``
+plane. An open slit (``orifice.shape = "slit"``) is two plates of zero thickness, ``region
+block`` x from the edge outwards, z = 0..0, ``side out``, each a ``fix wall/gran/region``: a
+closed block has one contact, with its nearest point, so a particle over a plate meets the plane
+(vector (0, 0, z)) and a particle over the slit (or below the floor) the plate's edge, as
+siloflow's ``Container::from_floor``, with one wall id from plate to edge (the tangential history
+carries over, as siloflow's one floor slot). Measured (tests/test_lammps_orifice.py): step-0
+forces of single spheres at and around the edges 5e-16 relative (Hertz), bit for bit (Hooke);
+400 steps of a draining packing agree as the closed floor does; an exported deck drains 60
+poured spheres for 10,000 steps with the same ones removed, positions equal to 12 digits. Drained particles (centre below
+``Z_REMOVE`` = -1) are deleted every step by ``fix evaporate 1`` (pre_exchange: after the drift,
+before the forces, where siloflow removes them; it makes LAMMPS rebuild its neighbour list every
+step); the box then starts at z = -2.
+
+Refused (``check_exportable``, exit 2):
+
+* a circular orifice: siloflow's rim contact (nearest point of the rim circle, for particles over
+  the hole only) needs a region that selects particles with x² + y² <= r² without contacts of
+  its own. A zero-height cylinder with open caps gives the rim contact, but for every particle
+  (doubling the floor force over the plate within 0.5 d of the rim: measured |dF| 6.0e4 of
+  7.1e4 at (2, 0, 0.05) for width 4); a closed cylinder that selects the hole adds its own wall
+  contacts (intersect/union keep a contact by where its contact point lies, never by where the
+  particle is); open regions match every particle (Region::match); ``fix wall/gran`` and
+  ``wall/gran/region`` refuse dynamic groups. (LAMMPS 29 Sep 2021 update 2, Debian 20220106.)
+* a slit narrower than one diameter: a particle can touch both edges; siloflow takes the nearer.
+* ``run.reinsert``: siloflow moves a drained particle to ``run.reinsert_height`` keeping x, y and
+  its velocity and lifts it clear of the particles there; a periodic z box would wrap it but
+  also couple the bottom and the top of the box, and nothing in LAMMPS does the lift.
 """
 
 from __future__ import annotations
