@@ -186,3 +186,103 @@ def test_event_model_run_resumes_bit_identical(tmp_path, monkeypatch, name, extr
 def test_checkpoint_every_is_validated(start, tmp_path, capsys):
     assert main(args(start, tmp_path / "x", every=0)) == 2
     assert "run.checkpoint_every" in capsys.readouterr().err
+
+
+# --- checkpoints while a DEM bed is poured and settled (no particles.from) ---------------------
+
+def pour_args(out, *extra, threads=1, every=4, quiet=True):
+    """dem-quick cut down: 250 spheres poured in 4 batches, settled, then 2 tau of drainage;
+    pour checkpoints every 4 x 0.25 tau = 5,000 steps (every=1: 1,300)."""
+    return ["run", "dem-quick", "--out", str(out), *(["--quiet"] if quiet else []), "--no-figures",
+            "--threads", str(threads), "--set", "particles.count=250", "--set", "dem.pour_low=8",
+            "--set", "dem.pour_high=14", "--set", "dem.pour_fraction=0.1", "--set", "dem.settle_ke=2e-3",
+            "--set", "run.duration=2.0",
+            "--set", "run.snapshot_interval=0.25", "--set", f"run.checkpoint_every={every}", *extra]
+
+
+def outcome(out):
+    """The trajectory and the summary's deterministic figures (not wall times or rates)."""
+    import json
+
+    s = json.loads((out / "summary.json").read_text())
+    facts = {k: s[k] for k in ("particles", "particles_inside", "discharged", "frames", "discharge_rate")}
+    facts["fill"] = s["model_figures"]["fill"]
+    facts["steps"] = s["model_figures"]["steps"]
+    return trajectory(out), facts
+
+
+@pytest.fixture(scope="module")
+def poured_reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pour-ref") / "run"
+    assert main(pour_args(out)) == 0
+    return outcome(out)
+
+
+def meta_of(out):
+    import json
+
+    with np.load(out / "checkpoint.npz", allow_pickle=False) as z:
+        return json.loads(str(z["meta"]))
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("phase", ["pouring", "settling"])
+def test_run_interrupted_while_pouring_resumes_bit_identical(poured_reference, tmp_path, monkeypatch, capsys,
+                                                              phase, threads):
+    out = tmp_path / "run"
+    real = dem_module.DemModel._pour_chunk
+    seen = []
+
+    def chunk(self, n):
+        got = real(self, n)
+        seen.append(got)
+        if seen.count(phase) == 3:
+            raise KeyboardInterrupt  # the pour went on past its last checkpoint: resume redoes that part
+        return got
+
+    with monkeypatch.context() as m:
+        m.setattr(dem_module.DemModel, "_pour_chunk", chunk)
+        assert main(pour_args(out, threads=threads)) == 130
+    meta = meta_of(out)
+    assert meta["frames"] == 0 and meta["pour"]["phase"] == phase
+    assert not (out / "trajectory.h5").exists()  # frames start when the orifice opens
+    assert main(pour_args(out, "--resume", threads=threads)) == 0
+    traj, facts = outcome(out)
+    assert_same(traj, poured_reference[0])
+    assert facts == poured_reference[1]
+    assert facts["fill"]["batches"] >= 3 and facts["discharged"] > 0
+    assert f"resumed the pour from checkpoint.npz at pour step {meta['step']}" in (out / "log.txt").read_text()
+    assert "pouring" not in capsys.readouterr().err  # --quiet
+
+
+def test_pour_resumes_after_sigkill_with_progress(poured_reference, tmp_path, capsys):
+    out = tmp_path / "run"
+    # pour checkpoints every 1,300 steps here: the cadence does not change the result
+    cmd = [sys.executable, "-m", "siloflow.cli", *pour_args(out, every=1)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while not (out / "checkpoint.npz").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.3)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert "pour" in meta_of(out)
+    capsys.readouterr()
+    assert main(pour_args(out, "--resume", every=1, quiet=False)) == 0
+    traj, facts = outcome(out)
+    assert_same(traj, poured_reference[0])
+    assert facts == poured_reference[1]
+    err = capsys.readouterr().err
+    assert "dem-quick settling:" in err and "tau" in err  # progress lines (not a terminal)
+
+
+def test_pour_checkpoint_steps_are_whole_pour_checks():
+    from siloflow.scenario import load_scenario
+
+    scn = load_scenario("dem-quick", ["run.checkpoint_every=1", "run.snapshot_interval=0.25"])
+    assert dem_module.pour_checkpoint_steps(scn) == 1300  # 1,250 steps rounded up to 100s
+    scn = load_scenario("dem-quick", ["run.checkpoint_every=4", "run.snapshot_interval=0.25"])
+    assert dem_module.pour_checkpoint_steps(scn) == 5000
+    assert dem_module.POUR_CHUNK % dem_module._engine.DemEngine.POUR_CHECK_EVERY == 0

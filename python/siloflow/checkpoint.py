@@ -4,14 +4,18 @@ A checkpoint is a plain numpy ``.npz`` (no pickle) holding the model's whole sta
 (``model.checkpoint_state()``; for DEM: the engine's particles in its own cell order, forces and
 torques, wall and pair contact history with the neighbour list, counters and step; for void and
 spot: positions or sites, counters, random stream and, for spot, the cell order) and a JSON
-``meta`` string: the
-number of trajectory frames it follows, the wall time so far and what the model derived at
-its start. It is written to a temporary file and moved into place with ``os.replace``, so a
+``meta`` string: the number of trajectory frames it follows, the wall time so far and what the
+model derived at its start. A DEM run also checkpoints while it pours and settles its bed
+(every ``run.checkpoint_every`` x ``run.snapshot_interval`` of simulated pour time, rounded up to
+100 steps, and when the bed has settled; :func:`siloflow.dem.pour_checkpoint_steps`): such a
+checkpoint follows 0 frames, holds the pour's own state as well (``pour_scalars``) and has a
+``pour`` entry in ``meta`` (phase, inserted, step). It is written to a temporary file and moved into place with ``os.replace``, so a
 run killed at any moment leaves the previous checkpoint or the new one, never half of one (no
 fsync: a power cut may still lose the newest one; frequent snapshots stay cheap).
 
 ``siloflow run SCENARIO --out DIR --resume`` truncates the trajectory to the checkpoint's frame
-count and continues: the trajectory it ends with is bit-identical to an uninterrupted run's.
+count and continues (from a pour checkpoint: goes on pouring, then writes the trajectory from
+its first frame): the trajectory it ends with is bit-identical to an uninterrupted run's.
 """
 
 from __future__ import annotations
@@ -47,7 +51,8 @@ def load_checkpoint(out: Path) -> dict:
     path = Path(out) / CHECKPOINT
     if not path.is_file():
         raise InputError(f"--resume: {path} does not exist (no checkpoint yet: the run wrote none before it "
-                         f"stopped; checkpoints come every run.checkpoint_every snapshots)")
+                         f"stopped; checkpoints come every run.checkpoint_every snapshots, and while a DEM "
+                         f"bed is poured every run.checkpoint_every x run.snapshot_interval of pour time)")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}

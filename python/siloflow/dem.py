@@ -7,6 +7,17 @@ until its kinetic energy per particle is below ``dem.settle_ke``, and then opens
 that moment is t = 0 of the trajectory. With ``particles.from`` the run starts from that state
 at t = 0 with the orifice as configured.
 
+Pouring and settling a big silo takes hours, so it checkpoints too: ``DemModel(...,
+pour_now=False)`` leaves the pour to :meth:`DemModel.finish_pour`, which calls ``save()`` every
+:func:`pour_checkpoint_steps` steps of the pour (``run.checkpoint_every`` x
+``run.snapshot_interval`` of simulated time, rounded up to whole pour checks of 100 steps;
+counted from the start of the pour, so the same steps whatever the interruptions) and once when
+the bed has settled. :meth:`DemModel.checkpoint_state` then holds the engine's state and the
+pour's (``DemEngine.pour_state``: phase, counts, last batch, step counters, the random stream
+as seed + draws) and no trajectory facts (frames start when the orifice opens); a model built
+from such a checkpoint continues the pour bit for bit. It shows progress (inserted of total
+particles, then settling time with the kinetic energy against ``dem.settle_ke``) when asked.
+
     >>> from siloflow.scenario import load_scenario
     >>> model = DemModel(load_scenario("dem-quick"))          # doctest: +SKIP
     >>> model.advance_to(1.0); model.discharged                 # doctest: +SKIP
@@ -21,10 +32,12 @@ import numpy as np
 from . import _engine
 from .bands import assign_bands
 from .errors import InputError, RunError
+from .progress import Progress
 from .scenario import Scenario
 from .start_state import load_start_state
 
-#: Steps per engine call while pouring (the GIL is released inside each).
+#: Steps per engine call while pouring (the GIL is released inside each); a multiple of
+#: ``DemEngine.POUR_CHECK_EVERY``, as every call's length must be for a resumable pour.
 POUR_CHUNK = 20_000
 
 
@@ -34,6 +47,14 @@ def particle_count(scenario: Scenario) -> int:
         return scenario.particles.count
     c = scenario.container
     return int(round(scenario.particles.packing_fraction * c.width * c.depth * c.fill_height / (math.pi / 6)))
+
+
+def pour_checkpoint_steps(scenario: Scenario) -> int:
+    """Steps of the pour between its checkpoints: ``run.checkpoint_every`` snapshots' worth of
+    simulated time, rounded up to a multiple of the engine's pour check (100 steps)."""
+    check = _engine.DemEngine.POUR_CHECK_EVERY
+    steps = scenario.run.checkpoint_every * scenario.run.snapshot_interval / scenario.dem.dt
+    return max(1, math.ceil(steps / check - 1e-9)) * check
 
 
 def pour_region(scenario: Scenario) -> tuple[float, float]:
@@ -48,7 +69,8 @@ class DemModel:
     dimension = 3
     has_velocities = True
 
-    def __init__(self, scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
+    def __init__(self, scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None,
+                 *, pour_now: bool = True):
         self.scenario = scn = scenario
         c, o, d, r = scn.container, scn.orifice, scn.dem, scn.run
         self.dt = d.dt
@@ -59,10 +81,12 @@ class DemModel:
             reinsert_height=r.reinsert_height if r.reinsert else None, threads=threads or 0,
             seed=scn.seed)
         self.fill = {}
-        if checkpoint is not None:
+        #: True until the bed is poured and settled (see :meth:`finish_pour`)
+        self.pouring = False
+        if checkpoint is not None and "pour" not in checkpoint["meta"]:
             self._restore(checkpoint)
             return
-        if scn.particles.from_:
+        if checkpoint is None and scn.particles.from_:
             state = load_start_state(scn.particles.from_, 3)
             self.engine.add_particles(np.ascontiguousarray(state.positions, dtype=np.float64),
                                       velocities=None if state.velocities is None
@@ -70,10 +94,15 @@ class DemModel:
                                       ids=np.arange(len(state.positions), dtype=np.int64))
             self.engine.setup()
             self.fill = {"source": state.source}
-            file_ids = state.ids
-        else:
-            self._pour(scn)
-            file_ids = None
+            self._open(state.ids)
+            return
+        self._start_pour(checkpoint)
+        if pour_now:
+            self.finish_pour()
+
+    def _open(self, file_ids) -> None:
+        """Open the orifice: t = 0 of the trajectory (ids, colour bands and bed figures)."""
+        c = self.scenario.container
         self.engine.open_orifice()
         start = self.engine.positions()
         # the engine numbers particles 0..N-1; a start state keeps the ids of its file
@@ -81,47 +110,85 @@ class DemModel:
         top = float(np.nanmax(start[:, 2])) + 0.5 if len(start) else c.fill_height
         self.fill["bed_height"] = top
         self.fill["packing_fraction"] = len(start) * math.pi / 6 / (c.width * c.depth * top) if len(start) else 0.0
-        self.species = assign_bands(start[:, 2], top, scn.bands.count)
-        self.box = np.array(scn.box)
+        self.species = assign_bands(start[:, 2], top, self.scenario.bands.count)
+        self.box = np.array(self.scenario.box)
         self.work0 = self.engine.particle_steps
 
     def checkpoint_state(self) -> tuple[dict, dict]:
         """Arrays and JSON-able facts that :meth:`_restore` (``checkpoint=``) continues from
-        bit for bit: the engine's whole state plus what the model derived at the start."""
+        bit for bit: the engine's whole state plus what the model derived at the start, or,
+        while pouring, plus the pour's state (meta ``pour``: phase, inserted, step)."""
         arrays = {f"engine_{k}": v for k, v in self.engine.state().items()}
+        if self.pouring:
+            arrays["pour_scalars"] = self.engine.pour_state()["scalars"]
+            stats = self.engine.pour_stats()
+            return arrays, {"pour": {"phase": self.engine.pour_phase, "inserted": stats[5],
+                                     "batches": stats[0], "step": int(self.engine.step)},
+                            "fill": {}, "work0": 0}
         arrays["ids"], arrays["species"] = self.ids, np.asarray(self.species)
         return arrays, {"fill": self.fill, "work0": int(self.work0)}
 
-    def _restore(self, checkpoint: dict) -> None:
-        arrays, meta = checkpoint["arrays"], checkpoint["meta"]
+    def _set_engine_state(self, checkpoint: dict) -> None:
+        arrays = checkpoint["arrays"]
         try:
             self.engine.set_state({k[len("engine_"):]: v for k, v in arrays.items() if k.startswith("engine_")})
-        except (ValueError, TypeError) as exc:
+            if self.pouring:
+                self.engine.set_pour_state({"scalars": arrays["pour_scalars"]})
+        except (ValueError, TypeError, KeyError) as exc:
             raise InputError(f"{checkpoint['path']}: not a usable DEM checkpoint ({exc})") from None
+
+    def _restore(self, checkpoint: dict) -> None:
+        arrays, meta = checkpoint["arrays"], checkpoint["meta"]
+        self._set_engine_state(checkpoint)
         self.ids = np.asarray(arrays["ids"], dtype=np.int64)
         self.species = np.asarray(arrays["species"])
         self.fill = meta["fill"]
         self.box = np.array(self.scenario.box)
         self.work0 = int(meta["work0"])
 
-    def _pour(self, scn: Scenario) -> None:
-        d = scn.dem
+    def _start_pour(self, checkpoint: dict | None) -> None:
+        """Set the pour up, afresh or from a checkpoint taken during it."""
+        scn, d = self.scenario, self.scenario.dem
         if d.gravity <= 0:
             raise InputError("dem.gravity: pouring needs gravity > 0; give a start state with particles.from")
-        n = particle_count(scn)
         low, high = pour_region(scn)
-        self.engine.start_pour(n=n, z_low=low, z_high=high, fraction=d.pour_fraction,
+        self.engine.start_pour(n=particle_count(scn), z_low=low, z_high=high, fraction=d.pour_fraction,
                                settle_ke=d.settle_ke, settle_max_time=d.settle_max_time)
-        try:
-            while self.engine.pour(POUR_CHUNK) != "done":
-                pass
-        except RuntimeError as exc:
-            raise RunError(f"pouring failed: {exc}") from None
-        batches, pour_steps, settle_steps, settled, short, inserted = self.engine.pour_stats()
-        self.fill = {"particles": inserted, "batches": batches, "pour_region": [low, high],
+        self.pouring = True
+        if checkpoint is not None:
+            self._set_engine_state(checkpoint)
+
+    def _pour_chunk(self, steps: int) -> str:
+        """One engine call of the pour (a seam for tests that interrupt it)."""
+        return self.engine.pour(steps)
+
+    def finish_pour(self, *, save=None, progress: bool = False) -> None:
+        """Pour and settle the bed (or what is left of it), then open the orifice.
+
+        ``save()``, when given, is called every :func:`pour_checkpoint_steps` steps of the pour
+        and when it is done (the caller writes the checkpoint, e.g. with
+        :func:`siloflow.checkpoint.save_checkpoint`); ``progress`` shows a bar or log lines."""
+        if not self.pouring:
+            return
+        e, d = self.engine, self.scenario.dem
+        every = pour_checkpoint_steps(self.scenario)
+        with _PourReport(self.scenario, e, enabled=progress) as report:
+            phase = e.pour_phase
+            try:
+                while phase != "done":
+                    phase = self._pour_chunk(min(POUR_CHUNK, every - e.step % every))
+                    report.update(phase)
+                    if save is not None and (phase == "done" or e.step % every == 0):
+                        save()
+            except RuntimeError as exc:
+                raise RunError(f"pouring failed: {exc}") from None
+        batches, pour_steps, settle_steps, settled, short, inserted = e.pour_stats()
+        self.fill = {"particles": inserted, "batches": batches, "pour_region": list(pour_region(self.scenario)),
                      "pour_time_tau": pour_steps * d.dt, "settle_time_tau": settle_steps * d.dt,
-                     "settled": settled, "kinetic_energy_per_particle": self.engine.kinetic_energy,
+                     "settled": settled, "kinetic_energy_per_particle": e.kinetic_energy,
                      "short_batches": short}
+        self.pouring = False
+        self._open(None)
 
     @property
     def n_particles(self) -> int:
@@ -164,3 +231,44 @@ class DemModel:
         return {"steps": e.step, "dt": self.dt, "threads": e.threads, "neighbour_rebuilds": e.rebuilds,
                 "pairs_listed": e.pairs, "contacts": e.contacts, "max_overlap": e.max_overlap,
                 "kinetic_energy_per_particle": e.kinetic_energy, "fill": self.fill}
+
+
+class _PourReport:
+    """Progress of a pour: inserted of total particles, then settling time (of at most
+    ``dem.settle_max_time``) with the kinetic energy per particle against ``dem.settle_ke``."""
+
+    def __init__(self, scenario: Scenario, engine, *, enabled: bool):
+        self.name, self.engine, self.enabled = scenario.name, engine, enabled
+        self.dt, self.ke_target = scenario.dem.dt, scenario.dem.settle_ke
+        self.total_particles, self.max_time = particle_count(scenario), scenario.dem.settle_max_time
+        self.bar, self.settling, self.shown = None, False, 0.0
+
+    def update(self, phase: str) -> None:
+        if not self.enabled:
+            return
+        batches, _, settle_steps, _, _, inserted = self.engine.pour_stats()
+        if self.bar is None and phase == "pouring":
+            self.bar = Progress(self.total_particles, f"{self.name} pouring", unit="particles")
+        if not self.settling:
+            if self.bar is not None:
+                self.bar.update(inserted - self.shown, batches=batches)
+                self.shown = inserted
+            if phase == "pouring":
+                return
+            self.close()
+            self.settling, self.shown = True, 0.0
+            self.bar = Progress(self.max_time, f"{self.name} settling", unit="tau")
+        now = settle_steps * self.dt
+        self.bar.update(now - self.shown, ke=f"{self.engine.kinetic_energy:.3g}", target=f"{self.ke_target:.3g}")
+        self.shown = now
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -75,27 +75,33 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     Models with checkpoints (all three) write ``out/checkpoint.npz`` every ``run.checkpoint_every``
     snapshots and at the end; ``resume`` continues from it (the scenario must be the one in
     ``out/scenario.toml``), rewriting the frames after it, bit-identical to an uninterrupted run.
+    A DEM pour checkpoints as well (:meth:`siloflow.dem.DemModel.finish_pour`; no frames yet:
+    the trajectory starts when the orifice opens), and ``resume`` of such a checkpoint goes on
+    pouring.
     """
     out = Path(out)
     toml_text = scenario.to_toml()
     checkpoint = _resume_checkpoint(scenario, out, toml_text, force) if resume else None
     # input errors surface before any output exists
-    model = build_model(scenario, threads=threads, checkpoint=checkpoint)
+    model = _build_model(scenario, threads, checkpoint)
     can_checkpoint = hasattr(model, "checkpoint_state")
     times = frame_times(scenario)
     params = {"d_m": scenario.units.d, "density_kg_m3": scenario.units.density,
               "tau_s": scenario.tau_seconds, "model": scenario.model}
     every = scenario.run.checkpoint_every
 
+    first = int(checkpoint["meta"]["frames"]) if checkpoint is not None else 0
     if checkpoint is None:
         prepare_out_dir(out, force)
         _write_atomic(out / "scenario.toml", toml_text)
-        first, wall_before, discharge, log_head = 0, 0.0, [], None
+    if getattr(model, "pouring", False):
+        model.finish_pour(save=lambda: save_checkpoint(out, model, frames=0, wall=0.0), progress=progress)
+    if first == 0:
+        wall_before, discharge, log_head = 0.0, [], None
         open_traj = lambda: H5MDWriter(out / "trajectory.h5", ids=model.ids, species=model.species,  # noqa: E731
                                        box=model.box, scenario_text=toml_text, parameters=params,
                                        velocities=model.has_velocities)
     else:
-        first = int(checkpoint["meta"]["frames"])
         wall_before = float(checkpoint["meta"].get("wall_time_s", 0.0))
         discharge, log_head = _resume_history(out, first)
         open_traj = lambda: H5MDWriter.reopen(out / "trajectory.h5", first)  # noqa: E731
@@ -106,6 +112,8 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
         if log_head is None:
             log.write(f"# siloflow {__version__} {scenario.model} model, scenario {scenario.name}, "
                       f"seed {scenario.seed}, {len(model.ids)} particles\n")
+            if checkpoint is not None:
+                log.write(f"# resumed the pour from {CHECKPOINT} at pour step {checkpoint['meta']['step']}\n")
             log.write(f"# {'step':>10} {'time':>10} {'inside':>9} {'discharged':>10} {'wall_s':>9}\n")
         else:
             log.write(log_head + f"# resumed from {CHECKPOINT} after frame {first} (t = {times[first - 1]:.6g})\n")
@@ -138,6 +146,14 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     return summary
 
 
+def _build_model(scenario: Scenario, threads: int | None, checkpoint: dict | None):
+    """The model; a DEM pour is left for the run loop, which checkpoints it into the run directory."""
+    if scenario.model == "dem":
+        from .dem import DemModel
+        return DemModel(scenario, threads=threads, checkpoint=checkpoint, pour_now=False)
+    return build_model(scenario, threads=threads, checkpoint=checkpoint)
+
+
 def _resume_checkpoint(scenario: Scenario, out: Path, toml_text: str, force: bool) -> dict:
     """The checkpoint to resume from, after checking that ``out`` is this scenario's run."""
     from .models import CHECKPOINTED
@@ -157,7 +173,7 @@ def _resume_checkpoint(scenario: Scenario, out: Path, toml_text: str, force: boo
     meta = ckpt["meta"]
     if meta.get("model") != scenario.model:
         raise InputError(f"{ckpt['path']}: a checkpoint of the {meta.get('model')} model, not {scenario.model}")
-    if not 1 <= int(meta["frames"]) <= len(frame_times(scenario)):
+    if not (0 if "pour" in meta else 1) <= int(meta["frames"]) <= len(frame_times(scenario)):
         raise InputError(f"{ckpt['path']}: frame count {meta['frames']} does not fit this scenario")
     return ckpt
 

@@ -4,9 +4,16 @@
 //! `z_high`, with `x, y` uniform and `z` drawn so that `v_z` is uniform. The next batch comes
 //! when the top of the last one has fallen to `z_low`; after the last, the bed settles (floor
 //! closed) until its kinetic energy per particle is below a threshold.
+//!
+//! Checkpoints: [`Pour::state`] is everything but the configuration (phase, counts, the last
+//! batch, step counters and the random stream as seed + draws), [`Pour::set_state`] puts it
+//! back. With [`Dem::state`] taken at the same moment, a pour restored into a fresh engine
+//! continues bit for bit — provided the steps per [`Pour::advance`] call stay multiples of
+//! [`CHECK_EVERY`] (the batch and kinetic-energy checks then fall on the same steps however the
+//! calls are split).
 
 use crate::cells::{CellGrid, CellMembers};
-use crate::rng::Stream;
+use crate::rng::{Stream, StreamState};
 
 use super::{Blowup, Dem};
 
@@ -31,6 +38,40 @@ pub enum Phase {
     Pouring,
     Settling,
     Done,
+}
+
+impl Phase {
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Pouring => "pouring",
+            Phase::Settling => "settling",
+            Phase::Done => "done",
+        }
+    }
+    /// 0, 1, 2 for pouring, settling, done (the checkpoint code).
+    pub fn code(self) -> u64 {
+        self as u64
+    }
+    pub fn from_code(c: u64) -> Option<Phase> {
+        [Phase::Pouring, Phase::Settling, Phase::Done].get(c as usize).copied()
+    }
+}
+
+/// Where a [`Pour`] is (for checkpoints): all of it but the configuration, which the caller
+/// gives again, except `n_particles`, which the pour cuts when the region has no room left.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PourState {
+    pub phase: Phase,
+    pub n_particles: usize,
+    pub inserted: usize,
+    pub batches: usize,
+    pub batch_first: u32,
+    pub batch_step: u64,
+    pub pour_steps: u64,
+    pub settle_steps: u64,
+    pub settled: bool,
+    pub short: usize,
+    pub rng: StreamState,
 }
 
 /// The pouring state machine; drive it with [`Pour::advance`].
@@ -81,13 +122,55 @@ impl Pour {
         })
     }
 
-    /// Re-create the random stream after `draws` numbers (for checkpoints).
+    /// Re-create the random stream after `draws` numbers (for checkpoints; exact, O(log draws)).
     pub fn restore_rng(&mut self, draws: u64) {
-        self.rng = Stream::new(self.cfg.seed);
-        for _ in 0..draws {
-            self.rng.uniform();
-        }
+        self.rng = Stream::from_state(StreamState { seed: self.cfg.seed, draws, bits: 0, nbits: 0 });
         self.draws = draws;
+    }
+
+    /// The pour's state for a checkpoint (see the module's note).
+    pub fn state(&self) -> PourState {
+        PourState {
+            phase: self.phase,
+            n_particles: self.cfg.n_particles,
+            inserted: self.inserted,
+            batches: self.batches,
+            batch_first: self.batch_first,
+            batch_step: self.batch_step,
+            pour_steps: self.pour_steps,
+            settle_steps: self.settle_steps,
+            settled: self.settled,
+            short: self.short,
+            rng: self.rng.state(),
+        }
+    }
+
+    /// Put back a state from [`Pour::state`] of a pour with the same configuration.
+    pub fn set_state(&mut self, s: &PourState) -> Result<(), String> {
+        if s.rng.seed != self.cfg.seed {
+            return Err(format!("pour state: seed {} is not this pour's seed {}", s.rng.seed, self.cfg.seed));
+        }
+        if s.inserted > s.n_particles || s.n_particles > self.cfg.n_particles || s.short > s.batches
+            || (s.phase != Phase::Pouring && s.inserted < s.n_particles)
+        {
+            return Err("pour state: inconsistent counts".into());
+        }
+        // a struct literal, not assignments: a field added to Pour must be restored here too
+        *self = Pour {
+            cfg: PourConfig { n_particles: s.n_particles, ..self.cfg.clone() },
+            rng: Stream::from_state(s.rng),
+            draws: s.rng.draws,
+            phase: s.phase,
+            inserted: s.inserted,
+            batches: s.batches,
+            batch_first: s.batch_first,
+            batch_step: s.batch_step,
+            pour_steps: s.pour_steps,
+            settle_steps: s.settle_steps,
+            settled: s.settled,
+            short: s.short,
+        };
+        Ok(())
     }
 
     fn uniform(&mut self) -> f64 {
@@ -203,5 +286,88 @@ impl Pour {
             // no room at all: stop pouring rather than loop forever
             self.cfg.n_particles = self.inserted;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dem::DemParams;
+    use crate::geometry::{Container, OrificeShape};
+
+    fn fresh() -> (Dem, Pour) {
+        let container = Container { width: 8.0, depth: 5.0, orifice_shape: OrificeShape::Circle, orifice_width: 3.0 };
+        let params = DemParams { dt: 2e-4, ..DemParams::default() };
+        let cfg = PourConfig {
+            n_particles: 160,
+            z_low: 6.0,
+            z_high: 11.0,
+            fraction: 0.1,
+            radius: 0.5,
+            mass: 1.0,
+            settle_ke: 1e-6,
+            settle_max_time: 2.0,
+            seed: 5,
+        };
+        let mut dem = Dem::new(params, container, 1).unwrap();
+        dem.setup();
+        (dem, Pour::new(cfg).unwrap())
+    }
+
+    fn finish(dem: &mut Dem, pour: &mut Pour) {
+        while pour.advance(dem, 2_000).unwrap() != Phase::Done {}
+    }
+
+    #[test]
+    fn phase_codes_round_trip() {
+        for p in [Phase::Pouring, Phase::Settling, Phase::Done] {
+            assert_eq!(Phase::from_code(p.code()), Some(p));
+        }
+        assert_eq!(Phase::from_code(3), None);
+    }
+
+    #[test]
+    fn pour_restored_into_a_fresh_engine_continues_bit_for_bit() {
+        let (mut a, mut pa) = fresh();
+        finish(&mut a, &mut pa);
+        assert!(pa.batches >= 3, "the test wants several batches, got {}", pa.batches);
+        for stop in [Phase::Pouring, Phase::Settling] {
+            let (mut b, mut pb) = fresh();
+            // stop after the second check in that phase (calls of 300 steps: not the reference's 2,000)
+            let mut seen = 0;
+            while seen < 2 {
+                let phase = pb.advance(&mut b, 300).unwrap();
+                assert_ne!(phase, Phase::Done, "never stopped while {stop:?}");
+                if phase == stop && pb.batches >= 2 {
+                    seen += 1;
+                }
+            }
+            assert_eq!(pb.phase, stop);
+            let (mut c, mut pc) = fresh();
+            c.set_state(b.state()).unwrap();
+            pc.set_state(&pb.state()).unwrap();
+            assert_eq!(pc.state(), pb.state());
+            finish(&mut c, &mut pc);
+            assert_eq!(pc.state(), pa.state(), "stopped while {stop:?}");
+            assert_eq!(pc.draws, pa.draws);
+            assert_eq!(c.step, a.step);
+            assert_eq!(c.positions_by_id(), a.positions_by_id());
+            assert_eq!(c.velocities_by_id(), a.velocities_by_id());
+            assert_eq!(c.by_id(&c.p.omega), a.by_id(&a.p.omega));
+        }
+    }
+
+    #[test]
+    fn set_state_refuses_another_seed_or_inconsistent_counts() {
+        let (_, mut p) = fresh();
+        let mut s = p.state();
+        s.rng.seed += 1;
+        assert!(p.set_state(&s).is_err());
+        let mut s = p.state();
+        s.inserted = 161;
+        assert!(p.set_state(&s).is_err());
+        let mut s = p.state();
+        s.phase = Phase::Settling;
+        assert!(p.set_state(&s).is_err());
     }
 }

@@ -6,10 +6,11 @@ use pyo3::prelude::*;
 
 use super::shape;
 use crate::dem::contact::Model;
-use crate::dem::pour::{Phase, Pour, PourConfig};
+use crate::dem::pour::{Phase, Pour, PourConfig, PourState, CHECK_EVERY};
 use crate::dem::{Dem, DemParams, DemState};
 use pyo3::types::PyDict;
 use crate::geometry::Container;
+use crate::rng::StreamState;
 
 /// The DEM engine. Keyword-only constructor; units of m, d and g.
 ///
@@ -189,11 +190,59 @@ impl DemEngine {
         let pour = self.pour.as_mut().ok_or_else(|| PyRuntimeError::new_err("start_pour() first"))?;
         let inner = &mut self.inner;
         let phase = py.detach(|| pour.advance(inner, max_steps)).map_err(|e| PyRuntimeError::new_err(e.0))?;
-        Ok(match phase {
-            Phase::Pouring => "pouring",
-            Phase::Settling => "settling",
-            Phase::Done => "done",
-        })
+        Ok(phase.name())
+    }
+
+    /// Steps between the pour's batch and kinetic-energy checks: calls of `pour(n)` with n a
+    /// multiple of it keep a pour restored from `pour_state()` bit-identical.
+    #[classattr]
+    const POUR_CHECK_EVERY: u64 = CHECK_EVERY;
+
+    /// "pouring", "settling" or "done"; None before `start_pour()`.
+    #[getter]
+    fn pour_phase(&self) -> Option<&'static str> {
+        self.pour.as_ref().map(|p| p.phase.name())
+    }
+
+    /// The pour's own state (None before `start_pour()`): `{"scalars": uint64 array}` =
+    /// [phase (0 pouring, 1 settling, 2 done), n_particles, inserted, batches, batch_first,
+    /// batch_step, pour_steps, settle_steps, settled, short, rng seed, rng draws, rng bits,
+    /// rng nbits]. With `state()` taken at the same moment, `start_pour(...)` (same arguments),
+    /// `set_state(...)` and `set_pour_state(...)` continue the pour bit for bit.
+    fn pour_state<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let Some(p) = self.pour.as_ref() else { return Ok(None) };
+        let s = p.state();
+        let v = vec![s.phase.code(), s.n_particles as u64, s.inserted as u64, s.batches as u64, s.batch_first as u64,
+                     s.batch_step, s.pour_steps, s.settle_steps, s.settled as u64, s.short as u64,
+                     s.rng.seed, s.rng.draws, s.rng.bits, s.rng.nbits as u64];
+        let d = PyDict::new(py);
+        d.set_item("scalars", PyArray1::from_vec(py, v))?;
+        Ok(Some(d))
+    }
+
+    /// Restore the pour from `pour_state()` (after `start_pour()` with the same arguments).
+    fn set_pour_state(&mut self, state: &Bound<'_, PyDict>) -> PyResult<()> {
+        let pour = self.pour.as_mut().ok_or_else(|| PyRuntimeError::new_err("start_pour() first"))?;
+        let sc: PyReadonlyArray1<'_, u64> = item(state, "scalars")?.extract()?;
+        let v = sc.as_array().to_vec();
+        let bad = || PyValueError::new_err("pour state: \"scalars\" must hold 14 values as pour_state() writes them");
+        if v.len() != 14 || v[4] > u32::MAX as u64 || v[13] > 64 {
+            return Err(bad());
+        }
+        let s = PourState {
+            phase: Phase::from_code(v[0]).ok_or_else(bad)?,
+            n_particles: v[1] as usize,
+            inserted: v[2] as usize,
+            batches: v[3] as usize,
+            batch_first: v[4] as u32,
+            batch_step: v[5],
+            pour_steps: v[6],
+            settle_steps: v[7],
+            settled: v[8] != 0,
+            short: v[9] as usize,
+            rng: StreamState { seed: v[10], draws: v[11], bits: v[12], nbits: v[13] as u32 },
+        };
+        pour.set_state(&s).map_err(PyValueError::new_err)
     }
 
     /// Pouring figures: batches, pour/settle steps, settled, short batches, inserted.
@@ -235,7 +284,7 @@ impl DemEngine {
     /// particles (id, pos, vel, omega, force, torque, radius, mass, wall_shear), the neighbour
     /// list with its contact history (nl_*), the partner shares (jside) and `scalars` =
     /// [step, discharged, particle_steps, rebuilds, nl_builds, n_ids, orifice_open, dirty].
-    /// `set_state` of it continues bit for bit (the pour must be done: its RNG is not included).
+    /// `set_state` of it continues bit for bit; during a pour, save `pour_state()` beside it.
     fn state<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let s = self.inner.state();
         let d = PyDict::new(py);
