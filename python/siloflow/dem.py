@@ -7,8 +7,8 @@ until its kinetic energy per particle is below ``dem.settle_ke``, and then opens
 that moment is t = 0 of the trajectory. With ``particles.from`` the run starts from that state
 at t = 0 with the orifice as configured.
 
-Pouring and settling a big silo takes hours, so it checkpoints too: ``DemModel(...,
-pour_now=False)`` leaves the pour to :meth:`DemModel.finish_pour`, which calls ``save()`` every
+Pouring and settling a big silo takes hours, so it checkpoints too: the constructor only sets
+the pour up, and :meth:`DemModel.prepare` pours, calling ``save()`` every
 :func:`pour_checkpoint_steps` steps of the pour (``run.checkpoint_every`` x
 ``run.snapshot_interval`` of simulated time, rounded up to whole pour checks of 100 steps;
 counted from the start of the pour, so the same steps whatever the interruptions) and once when
@@ -20,6 +20,7 @@ particles, then settling time with the kinetic energy against ``dem.settle_ke``)
 
     >>> from siloflow.scenario import load_scenario
     >>> model = DemModel(load_scenario("dem-quick"))          # doctest: +SKIP
+    >>> model.prepare()                                         # pour and settle  # doctest: +SKIP
     >>> model.advance_to(1.0); model.discharged                 # doctest: +SKIP
 """
 
@@ -69,8 +70,7 @@ class DemModel:
     dimension = 3
     has_velocities = True
 
-    def __init__(self, scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None,
-                 *, pour_now: bool = True):
+    def __init__(self, scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
         self.scenario = scn = scenario
         c, o, d, r = scn.container, scn.orifice, scn.dem, scn.run
         self.dt = d.dt
@@ -81,7 +81,7 @@ class DemModel:
             reinsert_height=r.reinsert_height if r.reinsert else None, threads=threads or 0,
             seed=scn.seed)
         self.fill = {}
-        #: True until the bed is poured and settled (see :meth:`finish_pour`)
+        #: True until the bed is poured and settled (see :meth:`prepare`)
         self.pouring = False
         if checkpoint is not None and "pour" not in checkpoint["meta"]:
             self._restore(checkpoint)
@@ -97,8 +97,6 @@ class DemModel:
             self._open(state.ids)
             return
         self._start_pour(checkpoint)
-        if pour_now:
-            self.finish_pour()
 
     def _open(self, file_ids) -> None:
         """Open the orifice: t = 0 of the trajectory (ids, colour bands and bed figures)."""
@@ -162,7 +160,7 @@ class DemModel:
         """One engine call of the pour (a seam for tests that interrupt it)."""
         return self.engine.pour(steps)
 
-    def finish_pour(self, *, save=None, progress: bool = False) -> None:
+    def prepare(self, *, save=None, progress: bool = False) -> None:
         """Pour and settle the bed (or what is left of it), then open the orifice.
 
         ``save()``, when given, is called every :func:`pour_checkpoint_steps` steps of the pour

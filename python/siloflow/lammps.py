@@ -201,6 +201,7 @@ def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
     from .dem import DemModel
 
     model = DemModel(scn, threads=threads)
+    model.prepare()
     eng = model.engine
     pos, vel, om = eng.positions(), eng.velocities(), eng.omegas()
     ok = ~np.isnan(pos[:, 0])

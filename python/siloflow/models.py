@@ -40,6 +40,9 @@ class EventModel:
     has_velocities = False
     state_names: tuple[str, ...] = ()
 
+    def prepare(self, *, save=None, progress: bool = False) -> None:
+        """Work before the first frame that checkpoints of its own (DEM's pour); none here."""
+
     def checkpoint_state(self) -> tuple[dict, dict]:
         """The engine's state arrays (named by ``state_names``) and the clock, for a checkpoint."""
         return dict(zip(self.state_names, self.engine.state())), {"clock_count": int(self.clock.count)}
@@ -87,7 +90,8 @@ CHECKPOINTED = ("void", "spot", "dem")
 
 def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
     """The model of a scenario; ``threads`` is for the models that use them (DEM);
-    ``checkpoint`` (from :func:`siloflow.checkpoint.load_checkpoint`) restores a saved state."""
+    ``checkpoint`` (from :func:`siloflow.checkpoint.load_checkpoint`) restores a saved state.
+    Call its ``prepare()`` before the first frame (DEM pours and settles its bed there)."""
     if checkpoint is not None and scenario.model not in CHECKPOINTED:
         raise InputError(f"--resume: the {scenario.model} model has no checkpoints yet "
                          f"(resumable: {', '.join(CHECKPOINTED)})")

@@ -75,7 +75,7 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     Models with checkpoints (all three) write ``out/checkpoint.npz`` every ``run.checkpoint_every``
     snapshots and at the end; ``resume`` continues from it (the scenario must be the one in
     ``out/scenario.toml``), rewriting the frames after it, bit-identical to an uninterrupted run.
-    A DEM pour checkpoints as well (:meth:`siloflow.dem.DemModel.finish_pour`; no frames yet:
+    A DEM pour checkpoints as well (:meth:`siloflow.dem.DemModel.prepare`; no frames yet:
     the trajectory starts when the orifice opens), and ``resume`` of such a checkpoint goes on
     pouring.
     """
@@ -83,7 +83,7 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     toml_text = scenario.to_toml()
     checkpoint = _resume_checkpoint(scenario, out, toml_text, force) if resume else None
     # input errors surface before any output exists
-    model = _build_model(scenario, threads, checkpoint)
+    model = build_model(scenario, threads=threads, checkpoint=checkpoint)
     can_checkpoint = hasattr(model, "checkpoint_state")
     times = frame_times(scenario)
     params = {"d_m": scenario.units.d, "density_kg_m3": scenario.units.density,
@@ -94,8 +94,7 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     if checkpoint is None:
         prepare_out_dir(out, force)
         _write_atomic(out / "scenario.toml", toml_text)
-    if getattr(model, "pouring", False):
-        model.finish_pour(save=lambda: save_checkpoint(out, model, frames=0, wall=0.0), progress=progress)
+    model.prepare(save=lambda: save_checkpoint(out, model, frames=0, wall=0.0), progress=progress)
     if first == 0:
         wall_before, discharge, log_head = 0.0, [], None
         open_traj = lambda: H5MDWriter(out / "trajectory.h5", ids=model.ids, species=model.species,  # noqa: E731
@@ -144,14 +143,6 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
         summary["figures"] = run_figures(out)
         _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-def _build_model(scenario: Scenario, threads: int | None, checkpoint: dict | None):
-    """The model; a DEM pour is left for the run loop, which checkpoints it into the run directory."""
-    if scenario.model == "dem":
-        from .dem import DemModel
-        return DemModel(scenario, threads=threads, checkpoint=checkpoint, pour_now=False)
-    return build_model(scenario, threads=threads, checkpoint=checkpoint)
 
 
 def _resume_checkpoint(scenario: Scenario, out: Path, toml_text: str, force: bool) -> dict:
