@@ -153,7 +153,9 @@ def test_resume_of_a_model_without_checkpoints_exits_2(tmp_path, capsys, monkeyp
     assert not out.exists()
 
 
-@pytest.mark.parametrize("name, extra", [("void-quick", []), ("spot-quick", ["--set", "run.reinsert=true"])])
+@pytest.mark.parametrize("name, extra", [("void-quick", []), ("spot-quick", ["--set", "run.reinsert=true"]),
+                                         ("spot-quick", ["--set", "run.reinsert=true", "--set", "spot.relax=true",
+                                                         "--set", "run.duration=8.0"])])
 def test_event_model_run_resumes_bit_identical(tmp_path, monkeypatch, name, extra):
     from siloflow.models import EventModel
 

@@ -76,7 +76,9 @@ class Spot(_Section):
     injection_rate: Positive | None = None  # spots per tau; default from the target discharge
     discharge: Positive | None = None  # target particles per tau; 20 if neither is given
     rule: Literal["midpoint", "start"] = "midpoint"
-    relax: bool = False
+    relax: bool = False  # elastic relaxation after each spot step (SPEC.md §7)
+    relax_strength: Annotated[float, Field(gt=0, le=1)] = 0.8  # fraction of each overlap removed per relaxation
+    relax_reach: NonNegative = 1.0  # particles relaxed up to radius + relax_reach from the spot (d)
 
 
 class Dem(_Section):

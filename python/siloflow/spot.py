@@ -4,7 +4,8 @@ Spots enter at ``spot.injection_rate`` per tau, evenly spaced in time, each clim
 packing at once (spots do not interact). Without an explicit rate the rate follows from the
 target discharge Q: each spot drains ``N_s w`` particles, N_s the particles in a spot's reach
 (``phi (2 R_s)^dim`` in bulk; measured on the packing, walls included), so
-``rate = Q / (N_s w)``.
+``rate = Q / (N_s w)``. With ``spot.relax`` each spot step is followed by an elastic relaxation
+of the particles around it (SPEC.md §7; src/spot.rs), which keeps the packing valid.
 
     >>> from siloflow.scenario import load_scenario
     >>> model = SpotModel(load_scenario("spot-quick"))          # doctest: +SKIP
@@ -93,7 +94,8 @@ class SpotModel(EventModel):
         self.engine = _engine.SpotModel(
             positions=positions, width=c.width, depth=c.depth, orifice_width=o.width,
             orifice_shape=o.shape, radius=sp.radius, b_s=sp.b_s, dz=sp.dz, w=self.w, rule=sp.rule,
-            reinsert=scn.run.reinsert, ceiling=2.0 * top + 4.0 * sp.radius, seed=scn.seed)
+            reinsert=scn.run.reinsert, relax=(sp.relax_strength, sp.relax_reach) if sp.relax else None,
+            ceiling=2.0 * top + 4.0 * sp.radius, seed=scn.seed)
         self.ids = np.arange(len(positions), dtype=np.int64)
         self.species = assign_bands(positions[:, -1], c.fill_height, scn.bands.count)
         if checkpoint is not None:
@@ -109,6 +111,7 @@ class SpotModel(EventModel):
 
     def stats(self) -> dict:
         return {"spots": self.engine.spots, "spot_steps": self.engine.spot_steps,
-                "particle_moves": self.engine.particle_moves, "w": self.w, "N_s": self.n_s, "N_s_formula": self.n_s_bulk,
+                "particle_moves": self.engine.particle_moves, "relax_moves": self.engine.relax_moves,
+                "relax": self.scenario.spot.relax, "w": self.w, "N_s": self.n_s, "N_s_formula": self.n_s_bulk,
                 "injection_rate": self.clock.rate, "b_s": self.scenario.spot.b_s,
                 "rule": self.scenario.spot.rule, "packing": self.packing}

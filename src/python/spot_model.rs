@@ -7,7 +7,7 @@ use pyo3::prelude::*;
 use super::shape;
 use crate::geometry::Container;
 use crate::packing;
-use crate::spot::{self, Rule, SpotConfig};
+use crate::spot::{self, Relax, Rule, SpotConfig};
 
 fn container(width: f64, depth: f64, orifice_shape: &str, orifice_width: f64) -> PyResult<Container> {
     Ok(Container { width, depth, orifice_shape: shape(orifice_shape)?, orifice_width })
@@ -50,7 +50,7 @@ pub struct SpotModel {
 impl SpotModel {
     #[new]
     #[pyo3(signature = (*, positions, width, depth, orifice_width, orifice_shape="slit", radius, b_s, dz, w,
-                        rule="midpoint", reinsert=false, ceiling, seed=1))]
+                        rule="midpoint", reinsert=false, relax=None, ceiling, seed=1))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         positions: PyReadonlyArray2<'_, f64>,
@@ -64,6 +64,7 @@ impl SpotModel {
         w: f64,
         rule: &str,
         reinsert: bool,
+        relax: Option<(f64, f64)>,
         ceiling: f64,
         seed: u64,
     ) -> PyResult<Self> {
@@ -82,6 +83,7 @@ impl SpotModel {
             w,
             rule,
             reinsert,
+            relax: relax.map(|(strength, reach)| Relax { strength, reach }),
             ceiling,
             seed,
         };
@@ -104,7 +106,7 @@ impl SpotModel {
     }
 
     /// The model's changing state: `(positions (flat), cell order, [spots, spot_steps,
-    /// particle_moves, discharged], [seed, draws, bits, nbits])` (unsigned values in int64 bit
+    /// particle_moves, discharged, relax_moves], [seed, draws, bits, nbits])` (unsigned values in int64 bit
     /// for bit); `set_state` of it continues bit for bit.
     #[allow(clippy::type_complexity)]
     fn state<'py>(&self, py: Python<'py>) -> (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>,
@@ -114,18 +116,21 @@ impl SpotModel {
         (
             PyArray1::from_vec(py, s.pos),
             PyArray1::from_vec(py, s.cell_order.iter().map(|&k| k as i64).collect()),
-            PyArray1::from_vec(py, vec![c.spots as i64, c.spot_steps as i64, c.particle_moves as i64, c.discharged as i64]),
+            PyArray1::from_vec(py, vec![c.spots as i64, c.spot_steps as i64, c.particle_moves as i64, c.discharged as i64,
+                                     c.relax_moves as i64]),
             PyArray1::from_vec(py, super::stream_to_i64(&s.rng)),
         )
     }
 
     fn set_state(&mut self, positions: PyReadonlyArray1<'_, f64>, cell_order: PyReadonlyArray1<'_, i64>,
                  counters: PyReadonlyArray1<'_, i64>, rng: PyReadonlyArray1<'_, i64>) -> PyResult<()> {
-        let (c, rng) = super::counters_and_stream(&counters.as_array().to_vec(), 4, &rng.as_array().to_vec())?;
+        let (c, rng) = super::counters_and_stream(&counters.as_array().to_vec(), 5, &rng.as_array().to_vec())?;
         let s = spot::SpotState {
             pos: positions.as_array().to_vec(),
             cell_order: cell_order.as_array().iter().map(|&k| k as u32).collect(),
-            counters: spot::SpotCounters { spots: c[0], spot_steps: c[1], particle_moves: c[2], discharged: c[3] },
+            counters: spot::SpotCounters {
+                spots: c[0], spot_steps: c[1], particle_moves: c[2], discharged: c[3], relax_moves: c[4],
+            },
             rng,
         };
         self.inner.set_state(s).map_err(PyValueError::new_err)
@@ -150,6 +155,11 @@ impl SpotModel {
     #[getter]
     fn particle_moves(&self) -> u64 {
         self.inner.counters.particle_moves
+    }
+    /// Particles moved by relaxation steps (`spot.relax`).
+    #[getter]
+    fn relax_moves(&self) -> u64 {
+        self.inner.counters.relax_moves
     }
     /// Particles that left through the orifice so far (reinserted ones included).
     #[getter]

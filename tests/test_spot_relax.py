@@ -1,0 +1,86 @@
+"""Spot model with elastic relaxation (SPEC.md §7): packings stay valid, the block keeps the
+spot's mean motion. Each case drains the same packing with and without relaxation, so that
+the basic model's density problem (SPEC.md §3) is the control."""
+
+import numpy as np
+import pytest
+
+from siloflow.analysis.packing import particle_overlaps
+from siloflow.scenario import load_scenario
+from siloflow.spot import SpotModel
+
+SILO_3D = ["dimension=3", "container.width=12.0", "container.depth=6.0", "container.fill_height=16.0",
+           'orifice.shape="circle"', "orifice.width=6.0", "spot.discharge=10.0", "run.reinsert=true"]
+
+
+def drained_model(relax, extra, duration):
+    m = SpotModel(load_scenario("spot-quick", [f"spot.relax={relax}", *extra]))
+    start = m.positions().copy()
+    m.advance_to(duration)
+    return m, start
+
+
+def overlaps(positions):
+    p = positions[np.isfinite(positions[:, 0])]
+    return particle_overlaps(p, np.full(len(p), 0.5))[1]
+
+
+def column_fraction(m, positions, z0, z1):
+    """Packing fraction (centres counted) of the column over the orifice, z0 < z < z1."""
+    p = positions[np.isfinite(positions[:, 0])]
+    r = 3.0
+    sel = (np.abs(p[:, 0]) < r) & (p[:, -1] >= z0) & (p[:, -1] < z1)
+    if m.dimension == 3:
+        depth = m.box[1, 1] - m.box[1, 0]
+        return sel.sum() * np.pi / 6 / (2 * r * depth * (z1 - z0))
+    return sel.sum() * np.pi / 4 / (2 * r * (z1 - z0))
+
+
+@pytest.fixture(scope="module")
+def silo_3d():
+    return {relax: drained_model(relax, SILO_3D, 30.0) for relax in ("false", "true")}
+
+
+def test_relaxation_keeps_a_draining_3d_packing_valid(silo_3d):
+    """After ~300 particles drained (about a third of the silo, reinserted on top), the basic
+    model has most particles overlapping by more than 0.1 d; with relaxation almost none do,
+    and the column over the orifice keeps its packing fraction (counting error ~0.01)."""
+    (basic, start), (relaxed, _) = silo_3d["false"], silo_3d["true"]
+    assert basic.discharged > 200 and relaxed.discharged > 200
+    assert np.mean(overlaps(basic.positions()) > 0.1) > 0.3
+    ov = overlaps(relaxed.positions())
+    assert np.mean(ov > 0.1) < 0.01 and ov.mean() < 0.01, (np.mean(ov > 0.1), ov.mean())
+    before = column_fraction(relaxed, start, 1.0, 10.0)
+    assert abs(column_fraction(relaxed, relaxed.positions(), 1.0, 10.0) - before) < 0.04
+
+
+def test_relaxation_keeps_the_block_motion(silo_3d):
+    """Each spot still drains about N_s w particles (the relaxation's push-back on the block is
+    taken back): measured 1.04 N_s w here (1.1-1.2 in a 20 x 8 d silo), where taking back
+    nothing drained ~0.7 N_s w (in 2D) and the basic model drains 0.79. The count's own error is ~6 %; the
+    bound allows the dilating column to drain a little more than the packing's N_s predicts."""
+    m, _ = silo_3d["true"]
+    per_spot = m.discharged / m.engine.spots
+    assert 0.9 < per_spot / (m.n_s * m.w) < 1.3, (per_spot, m.n_s * m.w)
+    assert m.engine.relax_moves > m.engine.particle_moves  # the shell beyond the spot relaxes too
+    basic, _ = silo_3d["false"]
+    assert basic.engine.relax_moves == 0
+
+
+def test_relaxation_in_2d_removes_most_overlaps():
+    """2D disks pack denser and order near the floor; relaxation still takes the fraction
+    overlapping by more than 0.1 d from ~75 % to under 10 % (what is left sits by the floor)."""
+    extra = ["run.reinsert=true"]
+    (basic, _), (relaxed, _) = (drained_model(r, extra, 40.0) for r in ("false", "true"))
+    assert np.mean(overlaps(basic.positions()) > 0.1) > 0.5
+    ov = overlaps(relaxed.positions())
+    assert np.mean(ov > 0.1) < 0.1 and ov.mean() < 0.02, (np.mean(ov > 0.1), ov.mean())
+
+
+def test_relaxation_without_flow_leaves_a_valid_packing_valid():
+    """Spots that move nothing (w ~ 0) but relax: a packing generated with overlaps below
+    0.01 d must stay so (a simultaneous update or taking back the whole region's net push
+    compacts it instead)."""
+    m, _ = drained_model("true", ["spot.w=1e-9", "spot.discharge=1e-6"], 40.0)
+    assert m.engine.relax_moves > 1_000_000
+    assert overlaps(m.positions()).max() < 0.011
