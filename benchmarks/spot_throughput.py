@@ -2,8 +2,9 @@
 orifice of radius 4, ~55,000 particles) and on the same packing cut to half its height, to show
 that the work per spot step does not grow with the number of particles.
 
-Prints spot steps/s, particle moves/s, moves per step, and the wall time to drain 10,000
-particles from the full silo.
+Prints spot steps/s, particle moves/s, moves per step, for the basic model and with the
+elastic relaxation (``spot.relax``, SPEC.md §7: relaxed particles per step beside), and the
+wall time to drain 10,000 particles from the full silo (basic model).
 
     .venv/bin/python benchmarks/spot_throughput.py
 """
@@ -21,21 +22,22 @@ from siloflow.scenario import load_scenario
 from siloflow.spot import particles_per_spot, spot_w
 
 
-def engine(scn, positions):
+def engine(scn, positions, relax=False):
     c, o, s = scn.container, scn.orifice, scn.spot
     return _engine.SpotModel(positions=positions, width=c.width, depth=c.depth, orifice_width=o.width,
                              orifice_shape=o.shape, radius=s.radius, b_s=s.b_s, dz=s.dz,
                              w=spot_w(scn, 0.58), rule=s.rule, reinsert=True,
+                             relax=(s.relax_strength, s.relax_reach) if relax else None,
                              ceiling=2 * c.fill_height + 10, seed=1)
 
 
 def rate(model, seconds=4.0):
-    steps0, moves0, t0 = model.spot_steps, model.particle_moves, time.perf_counter()
+    steps0, moves0, relax0, t0 = model.spot_steps, model.particle_moves, model.relax_moves, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        model.inject(20)
+        model.inject(5)
     wall = time.perf_counter() - t0
     steps, moves = model.spot_steps - steps0, model.particle_moves - moves0
-    return steps / wall, moves / wall, moves / steps
+    return steps / wall, moves / wall, moves / steps, (model.relax_moves - relax0) / steps
 
 
 def main() -> None:
@@ -50,9 +52,10 @@ def main() -> None:
           f"{sweeps} sweeps, {time.perf_counter() - t0:.1f} s")
     half = pos[pos[:, 2] < c.fill_height / 2]
     for label, p in (("full silo", pos), ("half height", half)):
-        steps, moves, per = rate(engine(scn, np.ascontiguousarray(p)))
-        print(f"{label:>12}: {len(p):6d} particles  {steps / 1e6:6.2f} M spot steps/s  "
-              f"{moves / 1e6:6.1f} M particle moves/s  {per:5.1f} moves/step")
+        for relax in (False, True):
+            steps, moves, per, relaxed = rate(engine(scn, np.ascontiguousarray(p), relax))
+            print(f"{label:>12}{' relax' if relax else '':6}: {len(p):6d} particles  {steps / 1e6:6.3f} M spot steps/s  "
+                  f"{moves / 1e6:6.2f} M particle moves/s  {per:5.1f} moves/step  {relaxed:5.1f} relaxed/step")
     model = engine(scn, pos)
     n_s = particles_per_spot(phi, scn.spot.radius, 3)
     t0 = time.perf_counter()

@@ -36,7 +36,8 @@ impl CellGrid {
 
     #[inline]
     fn axis(&self, a: usize, x: f64) -> usize {
-        let k = ((x - self.lo[a]) / self.size).floor();
+        // truncation is floor here (k > 0), without the libm call floor() costs
+        let k = (x - self.lo[a]) / self.size;
         if k <= 0.0 { 0 } else { (k as usize).min(self.n[a] - 1) }
     }
 

@@ -13,19 +13,12 @@
 //! through); one whose centre drops below z = 0 over the orifice leaves, or with reinsertion
 //! is dropped back onto the top of the packing into a hollow at a random lateral position.
 //!
-//! With elastic relaxation (SPEC.md §7, after Rycroft, Bazant, Grest & Landry 2006), each spot
-//! step is followed by one relaxation sweep over the particles within `radius + reach` of its
-//! centre: a wall or the floor pushes a particle out by `strength` times its overlap with it,
-//! and every overlapping pair pushes apart along its line of centres by `strength` times the
-//! overlap, shared between the two (all of it on the one that relaxes when its neighbour lies
-//! outside the region and stays put). The sweep is Gauss–Seidel in cell order (deterministic;
-//! a simultaneous update overshoots where many contacts meet). Then the particles the spot
-//! moved get the pairs' net push on them taken back, so that the block keeps the spot's mean
-//! motion and the particles around it give way (taking back the net of the whole region
-//! instead compacts the packing wherever the region is lopsided: at the surface, the walls).
+//! With `relax`, each spot step is followed by an elastic relaxation around it
+//! ([`crate::relax`], SPEC.md §7) that keeps the packing valid.
 
 use crate::cells::{CellGrid, CellMembers};
 use crate::geometry::Container;
+use crate::relax::{Relax, Relaxer};
 use crate::rng::Stream;
 
 /// Which point of a spot's step selects the particles it moves.
@@ -36,15 +29,6 @@ pub enum Rule {
     /// The start point: particle increments are independent, `b_p = w b_s` exactly, but the
     /// lateral spot flux carries no particles.
     Start,
-}
-
-/// The elastic relaxation after each spot step (see the module's documentation).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Relax {
-    /// Fraction of each overlap removed in one relaxation (Rycroft et al.: 0.8).
-    pub strength: f64,
-    /// How far beyond the spot's radius particles are relaxed (d).
-    pub reach: f64,
 }
 
 #[derive(Clone, Debug)]
@@ -84,16 +68,7 @@ pub struct SpotModel {
     cells: CellMembers,
     rng: Stream,
     hits: Vec<u32>,
-    /// Scratch of the relaxation: the region's particles, their displacements, and a mark
-    /// (the relaxation's serial number) on each particle of the current region.
-    region: Vec<u32>,
-    shift: Vec<[f64; 3]>,
-    /// Per particle: the serial number of the last relaxation that included it, and its
-    /// index in that relaxation's region.
-    mark: Vec<(u64, u32)>,
-    near: Vec<u32>,
-    moved: Vec<bool>,
-    relaxations: u64,
+    relaxer: Relaxer,
     pub counters: SpotCounters,
 }
 
@@ -123,12 +98,7 @@ impl SpotModel {
             cells,
             rng,
             hits: Vec::new(),
-            region: Vec::new(),
-            shift: Vec::new(),
-            mark: vec![(0, 0); n],
-            near: Vec::new(),
-            moved: Vec::new(),
-            relaxations: 0,
+            relaxer: Relaxer::default(),
             counters: SpotCounters::default(),
         })
     }
@@ -246,106 +216,15 @@ impl SpotModel {
         any
     }
 
-    /// One elastic relaxation of the particles within `radius + reach` of `centre`.
+    /// One elastic relaxation around `centre`; relaxed particles are confined like moved ones.
     fn relax(&mut self, centre: &[f64], relax: Relax) {
         let dim = self.cfg.dim;
-        let reach = self.cfg.radius + relax.reach;
-        let mut region = std::mem::take(&mut self.region);
-        let mut shift = std::mem::take(&mut self.shift);
-        region.clear();
-        self.relaxations += 1;
-        let (pos, mark, serial) = (&self.pos, &mut self.mark, self.relaxations);
-        self.cells.for_each_candidate(centre, reach, |q| {
-            let x = &pos[q as usize * dim..(q as usize + 1) * dim];
-            if (0..dim).map(|a| (x[a] - centre[a]).powi(2)).sum::<f64>() < reach * reach {
-                mark[q as usize] = (serial, region.len() as u32);
-                region.push(q);
-            }
-        });
-        let k = relax.strength;
-        let (r2_spot, mut net, mut block) = (self.cfg.radius * self.cfg.radius, [0.0; 3], 0usize);
-        let in_block = |x: &[f64]| (0..dim).map(|a| (x[a] - centre[a]).powi(2)).sum::<f64>() < r2_spot;
-        let mut moved = std::mem::take(&mut self.moved);
-        moved.clear();
-        moved.extend(region.iter().map(|&q| in_block(&self.pos[q as usize * dim..(q as usize + 1) * dim])));
-        // Gauss–Seidel in cell order: each overlap in turn loses the fraction k, shared when
-        // both particles relax, all on the one that does when the other stays put. Unlike
-        // a simultaneous (Jacobi) update it cannot overshoot however many contacts meet.
-        shift.clear();
-        shift.resize(region.len(), [0.0; 3]);
-        let mut near = std::mem::take(&mut self.near);
-        let c = self.cfg.container.clone();
-        let half = [c.half_width(), 0.5 * c.depth];
-        for (i, &q) in region.iter().enumerate() {
-            let p = q as usize;
-            // walls and the floor (not over the orifice) first: they push out by k times the
-            // overlap, and the pairs then settle around that
-            let x = &mut self.pos[p * dim..(p + 1) * dim];
-            for (a, &h) in half.iter().enumerate().take(dim - 1) {
-                x[a] -= k * ((x[a] - (h - 0.5)).max(0.0) - (-(h - 0.5) - x[a]).max(0.0));
-            }
-            let y = if dim == 3 { x[1] } else { 0.0 };
-            if x[dim - 1] < 0.5 && !c.over_orifice(x[0], y) {
-                x[dim - 1] += k * (0.5 - x[dim - 1]);
-            }
-            near.clear();
-            let pos = &self.pos;
-            self.cells.for_each_candidate(&pos[p * dim..(p + 1) * dim], 1.0 + RELAX_SLACK, |j| {
-                if j != q {
-                    near.push(j);
-                }
-            });
-            for &j in &near {
-                let o = j as usize;
-                let mut sep = [0.0; 3];
-                for a in 0..dim {
-                    sep[a] = self.pos[p * dim + a] - self.pos[o * dim + a];
-                }
-                let r2: f64 = sep[..dim].iter().map(|v| v * v).sum();
-                if !(r2 < 1.0 && r2 > 0.0) {
-                    continue;
-                }
-                let r = r2.sqrt();
-                let (seen, m) = self.mark[o];
-                let both = seen == serial;
-                let f = k * (1.0 - r) / r * if both { 0.5 } else { 1.0 };
-                for a in 0..dim {
-                    self.pos[p * dim + a] += f * sep[a];
-                    shift[i][a] += f * sep[a];
-                    if both {
-                        self.pos[o * dim + a] -= f * sep[a];
-                    }
-                }
-                if both {
-                    // the partner's share, booked where the block's net is summed below
-                    for a in 0..dim {
-                        shift[m as usize][a] -= f * sep[a];
-                    }
-                }
-            }
-        }
-        self.near = near;
-        // keep the block's mean motion: the particles the spot moved keep their mean
-        // displacement (the pairs' net push on them is taken back), so the region around them
-        // gives way instead of pushing the block back
-        for (i, d) in shift.iter().enumerate() {
-            if moved[i] {
-                block += 1;
-                for a in 0..dim {
-                    net[a] += d[a];
-                }
-            }
-        }
-        let n = block.max(1) as f64;
-        for (i, &q) in region.iter().enumerate() {
+        let mut relaxer = std::mem::take(&mut self.relaxer);
+        let relaxed = relaxer.relax(&mut self.pos, dim, &self.cells, centre, self.cfg.radius, relax, &self.cfg.container);
+        for &q in relaxed {
             let p = q as usize;
             let x = &mut self.pos[p * dim..(p + 1) * dim];
-            for a in 0..dim {
-                if moved[i] {
-                    x[a] -= net[a] / n;
-                }
-            }
-            c.confine(x, 0.5);
+            self.cfg.container.confine(x, 0.5);
             self.counters.relax_moves += 1;
             if x[dim - 1] < 0.0 {
                 self.leave(p);
@@ -353,9 +232,7 @@ impl SpotModel {
                 self.cells.update(q, &self.pos[p * dim..(p + 1) * dim]);
             }
         }
-        self.region = region;
-        self.shift = shift;
-        self.moved = moved;
+        self.relaxer = relaxer;
     }
 
     fn leave(&mut self, p: usize) {
@@ -413,10 +290,6 @@ impl SpotModel {
         rest
     }
 }
-
-/// Extra reach of the relaxation's neighbour search: particles move a little within one
-/// relaxation while the cells are updated after it.
-const RELAX_SLACK: f64 = 0.05;
 
 /// Lateral positions tried when a particle is reinserted; the lowest resting place wins.
 const REINSERT_TRIES: usize = 8;

@@ -7,7 +7,8 @@ use pyo3::prelude::*;
 use super::shape;
 use crate::geometry::Container;
 use crate::packing;
-use crate::spot::{self, Relax, Rule, SpotConfig};
+use crate::relax::Relax;
+use crate::spot::{self, Rule, SpotConfig};
 
 fn container(width: f64, depth: f64, orifice_shape: &str, orifice_width: f64) -> PyResult<Container> {
     Ok(Container { width, depth, orifice_shape: shape(orifice_shape)?, orifice_width })
