@@ -164,6 +164,13 @@ def test_export_refuses_what_it_cannot_reproduce(setting, key, tmp_path, capsys)
     assert err.startswith(f"siloflow: error: {key}:") and "Traceback" not in err and not out.exists()
 
 
+def test_export_names_every_problem_at_once(tmp_path, capsys):
+    """The built-in correlation silo has a circle and reinsertion: both keys in one message."""
+    assert main(["lammps", "export", "dem-correlation-silo", "--out", str(tmp_path / "deck")]) == 2
+    err = capsys.readouterr().err
+    assert "orifice.shape:" in err and "; run.reinsert:" in err and not (tmp_path / "deck").exists()
+
+
 def test_open_slit_deck_has_plates_and_removal():
     deck = lammps.input_deck(scenario("hertz", 2.0), steps=10)
     assert "region          floorlo block INF -1.0 INF INF 0.0 0.0 side out" in deck

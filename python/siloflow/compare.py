@@ -173,6 +173,8 @@ def model_scenario(model: str, *, name: str, width: float, fill: float, orifice:
         data["void"] = {"injection_rate": float(c.void_rate.value)}
     else:
         data["spot"] = {"radius": float(spot.radius), "dz": float(spot.dz), "rule": spot.rule,
+                        "relax": bool(spot.relax), "relax_strength": float(spot.relax_strength),
+                        "relax_reach": float(spot.relax_reach),
                         "b_s": float(c.b_s.value), "w": float(c.w.value), "discharge": float(c.spot_discharge.value)}
     return validate(data, f"{model} run of the comparison")
 
@@ -183,7 +185,7 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
     """Run (or reuse, ``dem``) the reference, calibrate, run the void and spot models, measure
     all three and write the report into ``out``. ``scenario`` (a :class:`Scenario`, a built-in
     name or a TOML path) gives the reference's geometry and run when ``dem`` is None, and the
-    spot model's radius, step and rule, the seed, the bands and the units in every case."""
+    spot model's radius, step, rule and relaxation, the seed, the bands and the units in every case."""
     from .run import run
 
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)

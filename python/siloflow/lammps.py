@@ -131,25 +131,28 @@ class BedState:
 
 
 def check_exportable(scn: Scenario) -> None:
+    """InputError naming every key the export cannot reproduce (all of them at once)."""
     if scn.model != "dem":
         raise InputError(f"model: the LAMMPS export is for DEM scenarios (got {scn.model!r}); "
                          "use --set model=\"dem\"")
-    o = scn.orifice
+    o, problems = scn.orifice, []
     if o.width > 0 and o.shape == "circle":
-        raise InputError(
+        problems.append(
             f"orifice.shape: the LAMMPS export cannot reproduce a circular orifice (width {o.width}): siloflow's "
             "rim contact (the nearest point of the rim circle, for particles over the hole only) needs a LAMMPS "
             "region that selects the particles over the hole without adding contacts of its own, and this "
             "LAMMPS has none (open regions match every particle; fixes wall/gran refuse dynamic groups); "
             "export a slit (--set orifice.shape=\"slit\") or a closed floor (--set orifice.width=0)")
-    if 0 < o.width < DIAMETER:
-        raise InputError(
+    elif 0 < o.width < DIAMETER:
+        problems.append(
             f"orifice.width: a slit narrower than one diameter (got {o.width}) lets a particle touch both edges, "
             "where siloflow takes the nearer edge only and LAMMPS both; export orifice.width >= 1 or 0 (closed)")
     if o.width > 0 and scn.run.reinsert:
-        raise InputError("run.reinsert: the LAMMPS export removes drained particles only; siloflow's reinsertion "
-                         "(at run.reinsert_height, lifted clear of the particles there) has no LAMMPS equivalent; "
-                         "export with --set run.reinsert=false")
+        problems.append("run.reinsert: the LAMMPS export removes drained particles only; siloflow's reinsertion "
+                        "(at run.reinsert_height, lifted clear of the particles there) has no LAMMPS equivalent; "
+                        "export with --set run.reinsert=false")
+    if problems:
+        raise InputError("; ".join(problems))
 
 
 #: siloflow's removal height (src/dem/mod.rs, Z_REMOVE): particles whose centre falls below it leave.
