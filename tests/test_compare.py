@@ -113,6 +113,8 @@ def test_reduced_compare_writes_a_complete_report(tmp_path):
     spot = load_scenario(str(out / "spot" / "scenario.toml"))
     assert spot.spot.b_s == pytest.approx(res.calibration.b_s.value)
     assert spot.spot.w == pytest.approx(res.calibration.w.value)
+    assert spot.spot.relax and data["spot_relax"]["on"]     # demo-silo relaxes its spot run
+    assert "| spot relaxation | on: strength 0.8" in (out / "report.md").read_text()
     assert load_scenario(str(out / "void" / "scenario.toml")).void.injection_rate == \
         pytest.approx(res.calibration.void_rate.value)
     assert data["models"]["dem"]["speedup"]["value"] == pytest.approx(1.0)
@@ -143,6 +145,8 @@ def test_compare_cli_errors_exit_2_and_write_nothing(tmp_path, capsys):
     assert main(["compare", "demo-silo", "--out", str(busy), "--dem", str(ref_dir), "--quiet"]) == 2
     assert "not empty" in capsys.readouterr().err
     assert (busy / "keep.txt").exists()
+    assert main(["compare", "demo-silo", "--out", str(tmp_path / "b"), "--set", "spot.relax_strength=2"]) == 2
+    assert "spot.relax_strength" in capsys.readouterr().err and not (tmp_path / "b").exists()
 
 
 @pytest.mark.slow

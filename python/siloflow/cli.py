@@ -98,7 +98,9 @@ def _compare_parsers(sub) -> None:
                        "w from the particle diffusion), run both on its geometry, measure all three the same way and "
                        "write DIR/report.md, DIR/report.html (self-contained), DIR/compare.json and figures.")
     c.add_argument("scenario", metavar="SCENARIO", help="a DEM scenario (built-in name or TOML path); with --dem, "
-                   "its spot settings (radius, dz, rule), seed, bands and units are used")
+                   "its spot settings (radius, dz, rule, relax), seed, bands and units are used")
+    c.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. --set spot.relax=true (repeatable)")
     c.add_argument("--out", required=True, metavar="DIR", help="output folder (DIR/dem, DIR/spot, DIR/void and the report)")
     c.add_argument("--dem", metavar="DIR|FILE", help="reuse this DEM run: a run directory, H5MD file or LAMMPS dumps")
     c.add_argument("--threads", type=int, default=None, metavar="N", help="DEM worker threads (default: all cores)")
@@ -360,12 +362,14 @@ def _cmd_lammps(args) -> int:
 
 def _cmd_compare(args) -> int:
     from .compare import compare, print_comparison
+    from .scenario import load_scenario
 
     if args.threads is not None and args.threads < 1:
         raise InputError(f"--threads: must be at least 1 (got {args.threads})")
     _check_units(args)
     source = {k: getattr(args, k) for k in ("d", "density", "timestep") if getattr(args, k) is not None}
-    print_comparison(compare(args.scenario, args.out, dem=args.dem, threads=args.threads, force=args.force,
+    scenario = load_scenario(args.scenario, args.overrides)
+    print_comparison(compare(scenario, args.out, dem=args.dem, threads=args.threads, force=args.force,
                              progress=not args.quiet, source_options=source))
     return 0
 

@@ -244,6 +244,7 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
             "options": {"heights": list(opts.heights), "window": list(opts.window),
                         "window_x": list(opts.window_x), "cutoff": opts.cutoff, "overlap": opts.overlap},
             "calibration": cal.as_dict(),
+            "spot_relax": {"on": scn.spot.relax, "strength": scn.spot.relax_strength, "reach": scn.spot.relax_reach},
             "models": {row["key"]: row for row in _table_json(table)},
             "figures": {k: v.name for k, v in figs.items()},
             "total_wall_s": time.perf_counter() - t0}
@@ -505,7 +506,10 @@ def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, run
                "Q_2D = Q_3D / depth · n_2D / n_3D (n the particle number densities: a layer one particle "
                "diameter deep at the 2D packing's density), so their mean velocities match the reference's.")
     model_header = ["quantity"] + [t["label"] for t in table]
-    cal_rows = _calibration_rows(cal, ref)
+    relax = data["spot_relax"]
+    cal_rows = _calibration_rows(cal, ref) + [
+        ("spot relaxation", f"on: strength {relax['strength']:g}, reach {relax['reach']:g} d" if relax["on"]
+         else "off (the basic model)", "spot.relax, SPEC.md §7: keeps the spot packing valid")]
     notes = [f"- {n}" for n in cal.notes]
     md = [f"# siloflow compare: {data['scenario']}", "", intro, "", mapping, "", "## Calibration (SPEC.md §6)", "",
           _markdown_table(["quantity", "value", "how"], cal_rows), ""] + notes + [
