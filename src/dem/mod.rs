@@ -177,8 +177,14 @@ pub struct Dem {
     pub orifice_open: bool,
     pub p: Particles,
     pub nl: NeighbourList,
-    /// Partner's share of each pair: force then torque.
+    /// Partner's share of each pair, force then torque, stored in the transposed list's order
+    /// (pair `pp` at `slot[pp]`), so that the per-particle reduction reads it front to back;
+    /// only meaningful where `touch` is set (a pair apart leaves its slot as it was).
     jside: Vec<[f64; 6]>,
+    /// Whether each pair touched at the last force computation (transposed order, as `jside`).
+    touch: Vec<u8>,
+    /// Where pair `pp`'s share goes: the inverse of `nl.in_pairs` (a permutation of the pairs).
+    slot: Vec<u32>,
     /// Steps done (the H5MD step).
     pub step: u64,
     /// Particles whose centre falls below this are removed or reinserted.
@@ -217,6 +223,8 @@ impl Dem {
             orifice_open: false,
             p: Particles::default(),
             jside: Vec::new(),
+            touch: Vec::new(),
+            slot: Vec::new(),
             step: 0,
             z_remove: Z_REMOVE,
             reinsert_height: None,
@@ -263,11 +271,11 @@ impl Dem {
     }
 
     fn one_step(&mut self) -> Result<(), Blowup> {
-        let below = self.initial_integrate()?;
+        let (below, moved) = self.initial_integrate()?;
         if below {
             self.drain();
         }
-        if self.dirty || self.nl.needs_rebuild(&self.p.pos) {
+        if self.dirty || moved {
             self.rebuild();
         }
         let worst = self.pair_forces(true);
@@ -284,13 +292,18 @@ impl Dem {
         Ok(())
     }
 
-    /// Half kick and drift of every particle; whether one fell below `z_remove`.
-    fn initial_integrate(&mut self) -> Result<bool, Blowup> {
+    /// Half kick and drift of every particle; whether one fell below `z_remove` and whether
+    /// the list needs a rebuild because one moved more than skin/2 since the last build (the
+    /// displacement check of [`NeighbourList::needs_rebuild`], fused into the same pass).
+    fn initial_integrate(&mut self) -> Result<(bool, bool), Blowup> {
         let dt = self.params.dt;
         let dtf = 0.5 * dt;
         let zr = self.z_remove;
         let p = &mut self.p;
-        let flags: Vec<(bool, bool)> = p
+        let x_built = &self.nl.x_built;
+        let stale = x_built.len() != p.pos.len();
+        let lim = 0.25 * self.nl.skin * self.nl.skin;
+        let flags: Vec<(bool, bool, bool)> = p
             .pos
             .par_chunks_mut(ROWS_PER_TASK)
             .zip(p.vel.par_chunks_mut(ROWS_PER_TASK))
@@ -298,15 +311,20 @@ impl Dem {
             .enumerate()
             .map(|(c, ((x, v), w))| {
                 let lo = c * ROWS_PER_TASK;
-                let (mut below, mut bad) = (false, false);
+                let (mut below, mut bad, mut moved) = (false, false, stale);
                 for k in 0..x.len() {
                     let i = lo + k;
                     integrate::kick(dtf, p.mass[i], p.radius[i], &p.force[i], &p.torque[i], &mut v[k], &mut w[k]);
                     integrate::drift(dt, &v[k], &mut x[k]);
                     below |= x[k][2] < zr;
                     bad |= !(x[k][0].is_finite() && x[k][1].is_finite() && x[k][2].is_finite());
+                    if !stale {
+                        let b = x_built[i];
+                        let d = [x[k][0] - b[0], x[k][1] - b[1], x[k][2] - b[2]];
+                        moved |= !(d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= lim);
+                    }
                 }
-                (below, bad)
+                (below, bad, moved)
             })
             .collect();
         if flags.iter().any(|f| f.1) {
@@ -316,7 +334,7 @@ impl Dem {
                 self.step + 1
             )));
         }
-        Ok(flags.iter().any(|f| f.0))
+        Ok((flags.iter().any(|f| f.0), flags.iter().any(|f| f.2)))
     }
 
     /// Remove, or reinsert at `reinsert_height`, every particle below `z_remove` (in index order).
@@ -395,6 +413,8 @@ impl Dem {
         // whose indices are still the current ones: the same map serves it
         self.nl = neighbours::build(&grid, &start, &self.p.pos, &self.p.radius, &old, &new_of_old);
         self.jside.resize(self.nl.n_pairs(), [0.0; 6]);
+        self.touch.resize(self.nl.n_pairs(), 0);
+        self.slot = inverse(&self.nl.in_pairs);
         self.counters.rebuilds += 1;
         self.dirty = false;
     }
@@ -413,7 +433,10 @@ impl Dem {
         // split the pair arrays at task boundaries
         let mut tasks = Vec::new();
         let mut shear_rest: &mut [[f64; 3]] = &mut nl.shear;
-        let mut js_rest: &mut [[f64; 6]] = &mut self.jside;
+        debug_assert!(self.jside.len() == partner.len() && self.touch.len() == partner.len());
+        debug_assert!(self.slot.len() == partner.len());
+        let slot = &self.slot;
+        let out = Shares { js: self.jside.as_mut_ptr(), touch: self.touch.as_mut_ptr() };
         let mut f_rest: &mut [[f64; 3]] = &mut p.force;
         let mut t_rest: &mut [[f64; 3]] = &mut p.torque;
         let mut lo = 0;
@@ -421,19 +444,20 @@ impl Dem {
             let hi = (lo + ROWS_PER_TASK).min(n);
             let np = (offsets[hi] - offsets[lo]) as usize;
             let (s, sr) = std::mem::take(&mut shear_rest).split_at_mut(np);
-            let (j, jr) = std::mem::take(&mut js_rest).split_at_mut(np);
+
             let (f, fr) = std::mem::take(&mut f_rest).split_at_mut(hi - lo);
             let (t, tr) = std::mem::take(&mut t_rest).split_at_mut(hi - lo);
             shear_rest = sr;
-            js_rest = jr;
+
             f_rest = fr;
             t_rest = tr;
-            tasks.push((lo, hi, s, j, f, t));
+            tasks.push((lo, hi, s, f, t));
             lo = hi;
         }
         tasks
             .into_par_iter()
-            .map(|(lo, hi, shear, js, f, t)| {
+            .map(|(lo, hi, shear, f, t)| {
+                let out = &out;
                 let base = offsets[lo] as usize;
                 let mut worst: f64 = 0.0;
                 for i in lo..hi {
@@ -449,8 +473,12 @@ impl Dem {
                         let rj = radius[j];
                         let radsum = ri + rj;
                         if rsq >= radsum * radsum {
+                            // apart: no history, no share (the reduction skips the slot, which
+                            // is the same as adding +0.0 to a sum that started at +0.0)
                             shear[k] = [0.0; 3];
-                            js[k] = [0.0; 6];
+                            // SAFETY: `slot` is a permutation of 0..n_pairs (checked by `inverse`),
+                            // so every pair writes its own element and no two tasks share one
+                            unsafe { out.touch.add(slot[pp] as usize).write(0) };
                             continue;
                         }
                         let (vj, wj, mj) = (vel[j], omega[j], mass[j]);
@@ -469,7 +497,13 @@ impl Dem {
                             fi[a] += cf.f[a];
                             ti[a] -= ri * cf.nxft[a];
                         }
-                        js[k] = [-cf.f[0], -cf.f[1], -cf.f[2], -rj * cf.nxft[0], -rj * cf.nxft[1], -rj * cf.nxft[2]];
+                        let share = [-cf.f[0], -cf.f[1], -cf.f[2], -rj * cf.nxft[0], -rj * cf.nxft[1], -rj * cf.nxft[2]];
+                        let q = slot[pp] as usize;
+                        // SAFETY: as above, element q belongs to this pair alone
+                        unsafe {
+                            out.touch.add(q).write(1);
+                            out.js.add(q).write(share);
+                        }
                     }
                     f[i - lo] = fi;
                     t[i - lo] = ti;
@@ -491,6 +525,7 @@ impl Dem {
         let (hw, hd) = (0.5 * c.width, 0.5 * c.depth);
         let nl = &self.nl;
         let js = &self.jside;
+        let touch = &self.touch;
         let p = &mut self.p;
         let (pos, radius, mass) = (&p.pos, &p.radius, &p.mass);
         p.force
@@ -506,7 +541,10 @@ impl Dem {
                     let i = lo + k;
                     let (mut fi, mut ti) = (f[k], t[k]);
                     for q in nl.in_offsets[i] as usize..nl.in_offsets[i + 1] as usize {
-                        let s = &js[nl.in_pairs[q] as usize];
+                        if touch[q] == 0 {
+                            continue;
+                        }
+                        let s = &js[q];
                         fi[0] += s[0];
                         fi[1] += s[1];
                         fi[2] += s[2];
@@ -519,22 +557,21 @@ impl Dem {
                     let (x, r) = (pos[i], radius[i]);
                     // one contact per wall pair (x walls, y walls, floor), as LAMMPS's one
                     // fix wall/gran per pair of planes; `del` runs from the wall to the centre
-                    let mut wall = |del: [f64; 3], slot: usize| {
-                        let rsq = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
-                        if rsq >= r * r {
-                            ws[k][slot] = [0.0; 3];
-                            return;
-                        }
+                    // the touching case, out of line: most particles touch no wall, and the
+                    // test below stays in registers (a call per wall cost a fifth of the step)
+                    let wall = |del: [f64; 3], rsq: f64, shear: &mut [f64; 3], v: &[f64; 3], w: &[f64; 3]| {
                         let cc = Contact {
                             del,
                             rsq,
                             radsum: r,
-                            vr: v[k],
-                            wr: [r * w[k][0], r * w[k][1], r * w[k][2]],
+                            vr: *v,
+                            wr: [r * w[0], r * w[1], r * w[2]],
                             meff: mass[i],
                             d: 2.0 * r,
                         };
-                        let cf = contact::force(&wall_law, &cc, &mut ws[k][slot], dt, integrate);
+                        contact::force(&wall_law, &cc, shear, dt, integrate)
+                    };
+                    let add = |cf: ContactForce, fi: &mut [f64; 3], ti: &mut [f64; 3]| {
                         for a in 0..3 {
                             fi[a] += cf.f[a];
                             ti[a] -= r * cf.nxft[a];
@@ -545,14 +582,41 @@ impl Dem {
                         let (d1, d2) = (xa - lo_w, hi_w - xa);
                         if d1 < d2 { d1 } else { -d2 }
                     };
+                    let rr = r * r;
+                    let rsq_of = |d: &[f64; 3]| d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+                    let mut apart = [false; 3];
                     if walls.x {
-                        wall([plane(-hw, hw, x[0]), 0.0, 0.0], 0);
+                        let del = [plane(-hw, hw, x[0]), 0.0, 0.0];
+                        let rsq = rsq_of(&del);
+                        if rsq >= rr {
+                            apart[0] = true;
+                        } else {
+                            add(wall(del, rsq, &mut ws[k][0], &v[k], &w[k]), &mut fi, &mut ti);
+                        }
                     }
                     if walls.y {
-                        wall([0.0, plane(-hd, hd, x[1]), 0.0], 1);
+                        let del = [0.0, plane(-hd, hd, x[1]), 0.0];
+                        let rsq = rsq_of(&del);
+                        if rsq >= rr {
+                            apart[1] = true;
+                        } else {
+                            add(wall(del, rsq, &mut ws[k][1], &v[k], &w[k]), &mut fi, &mut ti);
+                        }
                     }
                     if walls.floor {
-                        wall(if floor_hole { c.from_floor(x) } else { [0.0, 0.0, x[2]] }, 2);
+                        let del = if floor_hole { c.from_floor(x) } else { [0.0, 0.0, x[2]] };
+                        let rsq = rsq_of(&del);
+                        if rsq >= rr {
+                            apart[2] = true;
+                        } else {
+                            add(wall(del, rsq, &mut ws[k][2], &v[k], &w[k]), &mut fi, &mut ti);
+                        }
+                    }
+                    // a wall apart holds no history
+                    for (slot, &a) in apart.iter().enumerate() {
+                        if a {
+                            ws[k][slot] = [0.0; 3];
+                        }
                     }
                     f[k] = fi;
                     t[k] = ti;
@@ -656,8 +720,33 @@ impl Dem {
 
     /// Number of pairs in contact now.
     pub fn contacts(&self) -> usize {
-        self.jside.iter().filter(|s| s[0] != 0.0 || s[1] != 0.0 || s[2] != 0.0).count()
+        self.jside.iter().zip(&self.touch).filter(|(s, &t)| t != 0 && (s[0] != 0.0 || s[1] != 0.0 || s[2] != 0.0)).count()
     }
+}
+
+/// Raw views of the partner shares for the pair loop's scattered writes (see `Dem::slot`).
+struct Shares {
+    js: *mut [f64; 6],
+    touch: *mut u8,
+}
+// SAFETY: the pair loop writes element `slot[pp]` for pair `pp` only, and `slot` is a
+// permutation, so tasks on different threads never touch the same element.
+unsafe impl Sync for Shares {}
+unsafe impl Send for Shares {}
+
+fn is_permutation(v: &[u32]) -> bool {
+    let mut seen = vec![false; v.len()];
+    v.iter().all(|&x| (x as usize) < v.len() && !std::mem::replace(&mut seen[x as usize], true))
+}
+
+/// `out[v[q]] = q` for a permutation `v` (panics otherwise: the pair loop relies on it).
+fn inverse(v: &[u32]) -> Vec<u32> {
+    assert!(is_permutation(v), "the transposed neighbour list is not a permutation of the pairs");
+    let mut out = vec![0u32; v.len()];
+    for (q, &p) in v.iter().enumerate() {
+        out[p as usize] = q as u32;
+    }
+    out
 }
 
 /// The list re-indexed after particles were dropped (`new_of_old[old] = new` or u32::MAX).
@@ -709,7 +798,12 @@ impl Dem {
         DemState {
             p: self.p.clone(),
             nl: self.nl.clone(),
-            jside: self.jside.clone(),
+            // zeros for the pairs apart, as a list that wrote every slot would hold
+            jside: self
+                .slot
+                .iter()
+                .map(|&q| if self.touch[q as usize] != 0 { self.jside[q as usize] } else { [0.0; 6] })
+                .collect(),
             step: self.step,
             counters: self.counters,
             n_ids: self.n_ids,
@@ -738,13 +832,25 @@ impl Dem {
                 return Err("state: inconsistent neighbour list".into());
             }
         }
+        // the pair loop scatters shares through the inverse of in_pairs
+        if s.jside.len() != nl.in_pairs.len() || !is_permutation(&nl.in_pairs) {
+            return Err("state: inconsistent neighbour list".into());
+        }
         if p.id.iter().any(|&id| id as usize >= s.n_ids) {
             return Err("state: a particle id is not below n_ids".into());
         }
         self.p = s.p;
         self.nl = s.nl;
         self.nl.skin = self.params.skin;
-        self.jside = s.jside;
+        self.slot = inverse(&self.nl.in_pairs);
+        let mut js = vec![[0.0; 6]; s.jside.len()];
+        let mut touch = vec![0u8; s.jside.len()];
+        for (pp, v) in s.jside.iter().enumerate() {
+            js[self.slot[pp] as usize] = *v;
+            touch[self.slot[pp] as usize] = v.iter().any(|&x| x != 0.0) as u8;
+        }
+        self.jside = js;
+        self.touch = touch;
         self.step = s.step;
         self.counters = s.counters;
         self.n_ids = s.n_ids;
