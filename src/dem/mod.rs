@@ -293,8 +293,8 @@ impl Dem {
     }
 
     /// Half kick and drift of every particle; whether one fell below `z_remove` and whether
-    /// the list needs a rebuild because one moved more than skin/2 since the last build (the
-    /// displacement check of [`NeighbourList::needs_rebuild`], fused into the same pass).
+    /// the list needs a rebuild because one moved more than skin/2 since the last build (or
+    /// the particles changed), checked in the same pass.
     fn initial_integrate(&mut self) -> Result<(bool, bool), Blowup> {
         let dt = self.params.dt;
         let dtf = 0.5 * dt;

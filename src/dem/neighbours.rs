@@ -47,22 +47,6 @@ impl NeighbourList {
     pub fn n_pairs(&self) -> usize {
         self.partner.len()
     }
-
-    /// Whether some particle moved more than skin/2 since the last build.
-    pub fn needs_rebuild(&self, pos: &[[f64; 3]]) -> bool {
-        if self.x_built.len() != pos.len() {
-            return true;
-        }
-        let lim = 0.25 * self.skin * self.skin;
-        pos.par_chunks(ROWS_PER_TASK * 4)
-            .zip(self.x_built.par_chunks(ROWS_PER_TASK * 4))
-            .any(|(p, q)| {
-                p.iter().zip(q).any(|(a, b)| {
-                    let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-                    !(d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= lim)
-                })
-            })
-    }
 }
 
 /// Counting sort of items by key: CSR offsets per key and the item indices in key order
