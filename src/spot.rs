@@ -194,17 +194,11 @@ impl SpotModel {
         // Cell order depends only on the state, so the move order is deterministic.
         for &q in &hits {
             let p = q as usize;
-            let x = &mut self.pos[p * dim..(p + 1) * dim];
-            for a in 0..dim {
-                x[a] -= self.cfg.w * disp[a];
+            for (x, d) in self.pos[p * dim..(p + 1) * dim].iter_mut().zip(disp) {
+                *x -= self.cfg.w * d;
             }
-            self.cfg.container.confine(x, 0.5);
             self.counters.particle_moves += 1;
-            if x[dim - 1] < 0.0 {
-                self.leave(p);
-            } else {
-                self.cells.update(q, &self.pos[p * dim..(p + 1) * dim]);
-            }
+            self.place(q);
         }
         let any = !hits.is_empty();
         self.hits = hits;
@@ -222,17 +216,23 @@ impl SpotModel {
         let mut relaxer = std::mem::take(&mut self.relaxer);
         let relaxed = relaxer.relax(&mut self.pos, dim, &self.cells, centre, self.cfg.radius, relax, &self.cfg.container);
         for &q in relaxed {
-            let p = q as usize;
-            let x = &mut self.pos[p * dim..(p + 1) * dim];
-            self.cfg.container.confine(x, 0.5);
             self.counters.relax_moves += 1;
-            if x[dim - 1] < 0.0 {
-                self.leave(p);
-            } else {
-                self.cells.update(q, &self.pos[p * dim..(p + 1) * dim]);
-            }
+            self.place(q);
         }
         self.relaxer = relaxer;
+    }
+
+    /// After a move: confine the particle; it leaves if it dropped below the floor (over the
+    /// orifice), else takes its new cell.
+    fn place(&mut self, q: u32) {
+        let (dim, p) = (self.cfg.dim, q as usize);
+        let x = &mut self.pos[p * dim..(p + 1) * dim];
+        self.cfg.container.confine(x, 0.5);
+        if x[dim - 1] < 0.0 {
+            self.leave(p);
+        } else {
+            self.cells.update(q, &self.pos[p * dim..(p + 1) * dim]);
+        }
     }
 
     fn leave(&mut self, p: usize) {
