@@ -80,11 +80,9 @@ impl SpotModel {
         }
         let n = positions.len() / dim;
         let (lo, hi) = cfg.container.bounds(dim, cfg.ceiling);
-        // Cells of one spot radius suit the spot's own search; the relaxation's pair search
-        // (reach 1 d) is several times cheaper on cells of 1 d, and the spot search on them
-        // no dearer.
-        let cell = if cfg.relax.is_some() { 1.0 } else { cfg.radius.max(1.0) };
-        let mut cells = CellMembers::new(CellGrid::new(&lo, &hi, cell), n);
+        // cells of one spot radius: the spot's search and the relaxation's gathering (which
+        // then sorts what it gathered into a fine grid of its own) visit few of them
+        let mut cells = CellMembers::new(CellGrid::new(&lo, &hi, cfg.radius.max(1.0)), n);
         for p in 0..n {
             let x = &positions[p * dim..(p + 1) * dim];
             if x.iter().all(|v| v.is_finite()) {
