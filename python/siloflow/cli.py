@@ -39,7 +39,8 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run a scenario into a run directory",
                        description="Run SCENARIO (a built-in name or a TOML path) and write DIR/trajectory.h5, "
                        "scenario.toml, summary.json, log.txt and figures, and DIR/checkpoint.npz "
-                       "every run.checkpoint_every snapshots (default 10) and at the end; --resume continues "
+                       "every run.checkpoint_every snapshots (default 10) and at the end (a DEM pour checkpoints "
+                       "too, every run.checkpoint_every x run.snapshot_interval of pour time); --resume continues "
                        "from it, bit-identical to a run that was never interrupted.")
     r.add_argument("scenario", metavar="SCENARIO")
     r.add_argument("--out", metavar="DIR", help="run directory (default: runs/NAME, made unique)")
