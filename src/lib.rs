@@ -6,6 +6,7 @@
 pub mod cells;
 pub mod geometry;
 pub mod packing;
+pub mod pairs;
 pub mod relax;
 pub mod rng;
 pub mod spot;

@@ -124,3 +124,32 @@ def test_empty_region_and_single_frame():
     assert np.isfinite(one.C[one.pairs > 0]).all() and np.all(np.isnan(one.C_err))
     with pytest.raises(ValueError, match="no velocity sample"):
         VelocityCorrelation(CENTRE, subtract="none").compute([frame(0, 0.0, np.zeros((3, 2)), box_of(2))])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_engine_pair_sums_match_a_plain_numpy_count(dim):
+    """The engine's double loop against every pair by scipy.pdist, bins centred on multiples
+    of the width (bin 0 is [0, w/2)); the k-d tree path (larger sets) against the same."""
+    from scipy.spatial.distance import pdist
+
+    from siloflow.analysis.base import centred_edges
+    from siloflow.analysis.correlation import pair_sums
+
+    rng = np.random.default_rng(dim)
+    edges = centred_edges(8.0, 0.25)
+    nb = len(edges) - 1
+    for n in (900, 3500):                        # below and above the dense limit
+        p = rng.uniform(0, 16, (n, dim))
+        u = rng.normal(size=n)
+        sums, counts = pair_sums(p, u, edges)
+        r = pdist(p)
+        i, j = np.triu_indices(n, 1)
+        b = np.floor(r / 0.25 + 0.5).astype(int)
+        keep = b < nb
+        want = np.bincount(b[keep], minlength=nb)[:nb]
+        assert np.array_equal(counts, want)
+        np.testing.assert_allclose(sums[0], np.bincount(b[keep], weights=(u[i] * u[j])[keep], minlength=nb)[:nb],
+                                   rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(sums[1], np.bincount(b[keep], weights=(0.5 * (u[i] ** 2 + u[j] ** 2))[keep],
+                                                        minlength=nb)[:nb], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(sums[2], np.bincount(b[keep], weights=r[keep], minlength=nb)[:nb], rtol=1e-9)

@@ -1,6 +1,7 @@
 //! Python bindings (module `siloflow._engine`), one file per model. Thin: validation and
 //! orchestration live in the Python package; long loops release the GIL.
 
+use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
@@ -34,12 +35,32 @@ pub(crate) fn counters_and_stream(counters: &[i64], n: usize, rng: &[i64]) -> Py
     Ok((counters.iter().map(|&v| v as u64).collect(), stream))
 }
 
+/// Pair sums binned by distance (`crate::pairs::pair_sums`): `(sums (3, nbins), counts
+/// (nbins,))` over unordered pairs of `positions` `(N, 2 or 3)` with values `u` `(N,)`; bin k
+/// holds `(k - 1/2)/inv_width <= r < (k + 1/2)/inv_width`. The GIL is released.
+#[pyfunction]
+#[pyo3(signature = (positions, u, *, inv_width, nbins))]
+#[allow(clippy::type_complexity)]
+fn pair_sums<'py>(py: Python<'py>, positions: PyReadonlyArray2<'py, f64>, u: PyReadonlyArray1<'py, f64>,
+                  inv_width: f64, nbins: usize) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+    let dim = positions.shape()[1];
+    if !(dim == 2 || dim == 3) || positions.shape()[0] != u.len() || !(inv_width > 0.0) {
+        return Err(PyValueError::new_err("pair_sums: positions (N, 2 or 3), u (N,) and inv_width > 0"));
+    }
+    let pos: Vec<f64> = positions.as_array().iter().copied().collect();
+    let uu: Vec<f64> = u.as_array().to_vec();
+    let (sums, counts) = py.detach(|| crate::pairs::pair_sums(&pos, dim, &uu, inv_width, nbins));
+    let flat: Vec<f64> = sums.concat();
+    Ok((PyArray1::from_vec(py, flat).reshape([3, nbins])?, PyArray1::from_vec(py, counts)))
+}
+
 #[pymodule]
 fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<void_lattice::VoidLattice>()?;
     m.add_class::<dem::DemEngine>()?;
     m.add_class::<spot_model::SpotModel>()?;
     m.add_function(wrap_pyfunction!(spot_model::random_packing, m)?)?;
+    m.add_function(wrap_pyfunction!(pair_sums, m)?)?;
     m.add("LATTICE_DX", void::DX)?;
     m.add("LATTICE_H", void::H)?;
     m.add("LATTICE_B", void::lattice_b())?;

@@ -9,8 +9,9 @@ subtract the mean velocity field interpolated at each particle, take the horizon
 (averages over the pairs in a bin; the pair set is symmetric, so the denominator is the mean of
 ``(u_i^2 + u_j^2) / 2``). Velocity samples are stored velocities (DEM) or displacements over one
 frame interval divided by its length (void, spot), so for the spot model C(r) is the correlation
-of displacements over a short interval. Pairs come from scipy (``pdist`` for a test region's
-thousand-odd particles, a k-d tree beyond), sums from ``numpy.bincount``. Error bars:
+of displacements over a short interval. Pairs and their binned sums come from the engine's
+double loop (``_engine.pair_sums``) for a test region's thousand-odd particles, from a k-d tree
+and ``numpy.bincount`` beyond. Error bars:
 consecutive blocks of samples; the fitted spot radius has a jackknife error.
 
     >>> vc = VelocityCorrelation((0.0, 88.0), y_range=(-2, 2)).compute(traj)   # doctest: +SKIP
@@ -33,7 +34,7 @@ from .base import FrameAnalysis, bin_centres, centred_edges, compute_all, ratio
 from .blocking import Blocks, block_error
 from .mean_field import MeanField
 
-#: Up to this many particles, all pairs are formed directly (scipy's cdist); beyond, a k-d tree.
+#: Up to this many particles, all pairs are formed directly (the engine's pair_sums); beyond, a k-d tree.
 _DENSE_LIMIT = 3000
 
 
@@ -48,7 +49,10 @@ def pair_sums(p: np.ndarray, u: np.ndarray, edges: np.ndarray):
     if n < 2:
         return sums, counts
     if n <= _DENSE_LIMIT:
-        return _dense_pair_sums(p, u, 1.0 / width, nb)
+        from .. import _engine   # every pair, in the engine's double loop
+
+        return _engine.pair_sums(np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(u, dtype=np.float64),
+                                 inv_width=1.0 / width, nbins=nb)
     # Larger sets: most pairs are farther apart than r_max, so find the near ones with a k-d tree.
     from scipy.spatial import cKDTree
     ij = cKDTree(p).query_pairs(edges[-1], output_type="ndarray")
@@ -64,38 +68,6 @@ def pair_sums(p: np.ndarray, u: np.ndarray, edges: np.ndarray):
     sums[1] = 0.5 * np.bincount(b, weights=diff, minlength=nb)[:nb] + sums[0]
     sums[2] = np.bincount(b, weights=d, minlength=nb)[:nb]
     return sums, counts
-
-
-_ROWS = 64   # rows per block: a block's arrays stay in cache
-_LOWER = np.tril(np.ones((_ROWS, _ROWS), dtype=bool))
-
-
-def _dense_pair_sums(p, u, inv_width, nb):
-    """All pairs, a block of rows at a time against the rows after it: no index arrays to
-    gather through, and every array small enough to stay in cache."""
-    from scipy.spatial.distance import cdist
-
-    n = len(p)
-    c = np.zeros(nb + 1)
-    s0, s1, s2 = np.zeros(nb + 1), np.zeros(nb + 1), np.zeros(nb + 1)
-    for a0 in range(0, n - 1, _ROWS):
-        a1 = min(n, a0 + _ROWS)
-        d = cdist(p[a0:a1], p[a0:])
-        d *= inv_width
-        d += 0.5                                  # bin k is [(k - 1/2) w, (k + 1/2) w)
-        np.minimum(d, nb, out=d)                  # bin nb: beyond the last edge (dropped)
-        b = d.astype(np.intp)
-        k = a1 - a0
-        b[:, :k][_LOWER[:k, :k]] = nb             # each pair once, and no self pairs
-        b = b.ravel()
-        ua, ub = u[a0:a1, None], u[None, a0:]
-        c += np.bincount(b, minlength=nb + 1)
-        s0 += np.bincount(b, weights=(ua * ub).ravel(), minlength=nb + 1)
-        s1 += np.bincount(b, weights=((ua - ub) ** 2).ravel(), minlength=nb + 1)
-        s2 += np.bincount(b, weights=d.ravel(), minlength=nb + 1)     # (r / w + 1/2), summed
-    s2 = (s2[:nb] - 0.5 * c[:nb]) / inv_width
-    # (u_i^2 + u_j^2) / 2 = (u_i - u_j)^2 / 2 + u_i u_j
-    return np.vstack([s0[:nb], 0.5 * s1[:nb] + s0[:nb], s2]), c[:nb]
 
 
 class VelocityCorrelation(FrameAnalysis):
