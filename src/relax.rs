@@ -41,9 +41,15 @@ enum Role {
     Block,
 }
 
-/// Scratch space of the relaxation, reused from one spot step to the next.
-#[derive(Clone, Debug, Default)]
+/// The relaxation of one spot model: its settings, and scratch space reused from one spot
+/// step to the next.
+#[derive(Clone, Debug)]
 pub struct Relaxer {
+    params: Relax,
+    dim: usize,
+    /// The spot's radius: the block it moves.
+    radius: f64,
+    container: Container,
     idx: Vec<u32>,
     x: Vec<[f64; 3]>,
     role: Vec<Role>,
@@ -57,11 +63,31 @@ pub struct Relaxer {
 }
 
 impl Relaxer {
-    /// Relax around `centre` (`dim` coordinates, a spot of `radius`): moves the relaxed
-    /// particles in `pos` (flat, `dim` per particle) and returns their indices, for the caller
-    /// to confine them and update its cells. `cells` must hold every particle present.
-    pub fn relax(&mut self, pos: &mut [f64], dim: usize, cells: &CellMembers, centre: &[f64], radius: f64,
-                 relax: Relax, container: &Container) -> &[u32] {
+    /// A relaxation for spots of `radius` in `dim` dimensions in `container`.
+    pub fn new(params: Relax, dim: usize, radius: f64, container: Container) -> Self {
+        Relaxer {
+            params,
+            dim,
+            radius,
+            container,
+            idx: Vec::new(),
+            x: Vec::new(),
+            role: Vec::new(),
+            cell: Vec::new(),
+            shift: Vec::new(),
+            start: Vec::new(),
+            order: Vec::new(),
+            relaxed: Vec::new(),
+            tmp_u32: Vec::new(),
+            tmp_role: Vec::new(),
+        }
+    }
+
+    /// Relax around `centre` (`dim` coordinates): moves the relaxed particles in `pos` (flat,
+    /// `dim` per particle) and returns their indices, for the caller to confine them and update
+    /// its cells. `cells` must hold every particle present.
+    pub fn relax(&mut self, pos: &mut [f64], cells: &CellMembers, centre: &[f64]) -> &[u32] {
+        let (dim, radius, relax) = (self.dim, self.radius, self.params);
         let reach = radius + relax.reach;
         let halo = reach + 1.0 + SLACK;
         self.gather(pos, dim, cells, centre, radius, reach, halo);
@@ -70,9 +96,9 @@ impl Relaxer {
         self.sort_into_cells(dim, centre, halo, n_axis, size);
         // the dimension as a constant: the coordinate loops unroll (a third of the time)
         if dim == 3 {
-            self.sweep::<3>(n_axis, relax.strength, container);
+            self.sweep::<3>(n_axis, relax.strength);
         } else {
-            self.sweep::<2>(n_axis, relax.strength, container);
+            self.sweep::<2>(n_axis, relax.strength);
         }
         self.keep_block_motion(dim);
         self.relaxed.clear();
@@ -150,8 +176,9 @@ impl Relaxer {
         permute(&mut self.role, &self.order, &mut self.tmp_role);
     }
 
-    fn sweep<const D: usize>(&mut self, n_axis: usize, k: f64, container: &Container) {
+    fn sweep<const D: usize>(&mut self, n_axis: usize, k: f64) {
         let dim = D;
+        let container = self.container.clone();
         let half = [container.half_width(), 0.5 * container.depth];
         self.shift.clear();
         self.shift.resize(self.x.len(), [0.0; 3]);
@@ -250,8 +277,8 @@ mod tests {
         for p in 0..pos.len() / 3 {
             cells.insert(p as u32, &pos[3 * p..3 * p + 3]);
         }
-        let mut r = Relaxer::default();
-        r.relax(pos, 3, &cells, &centre, radius, Relax { strength: 0.8, reach: 1.0 }, &c).to_vec()
+        let mut r = Relaxer::new(Relax { strength: 0.8, reach: 1.0 }, 3, radius, c);
+        r.relax(pos, &cells, &centre).to_vec()
     }
 
     #[test]

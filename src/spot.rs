@@ -68,7 +68,8 @@ pub struct SpotModel {
     cells: CellMembers,
     rng: Stream,
     hits: Vec<u32>,
-    relaxer: Relaxer,
+    /// With `cfg.relax`: the relaxation after each spot step.
+    relaxer: Option<Relaxer>,
     pub counters: SpotCounters,
 }
 
@@ -90,13 +91,14 @@ impl SpotModel {
             }
         }
         let rng = Stream::new(cfg.seed);
+        let relaxer = cfg.relax.map(|r| Relaxer::new(r, dim, cfg.radius, cfg.container.clone()));
         Ok(SpotModel {
             cfg,
             pos: positions,
             cells,
             rng,
             hits: Vec::new(),
-            relaxer: Relaxer::default(),
+            relaxer,
             counters: SpotCounters::default(),
         })
     }
@@ -201,23 +203,20 @@ impl SpotModel {
         let any = !hits.is_empty();
         self.hits = hits;
         if any {
-            if let Some(relax) = self.cfg.relax {
-                self.relax(centre, relax);
+            if let Some(mut relaxer) = self.relaxer.take() {
+                self.relax(&mut relaxer, centre);
+                self.relaxer = Some(relaxer);
             }
         }
         any
     }
 
     /// One elastic relaxation around `centre`; relaxed particles are confined like moved ones.
-    fn relax(&mut self, centre: &[f64], relax: Relax) {
-        let dim = self.cfg.dim;
-        let mut relaxer = std::mem::take(&mut self.relaxer);
-        let relaxed = relaxer.relax(&mut self.pos, dim, &self.cells, centre, self.cfg.radius, relax, &self.cfg.container);
-        for &q in relaxed {
+    fn relax(&mut self, relaxer: &mut Relaxer, centre: &[f64]) {
+        for &q in relaxer.relax(&mut self.pos, &self.cells, centre) {
             self.counters.relax_moves += 1;
             self.place(q);
         }
-        self.relaxer = relaxer;
     }
 
     /// After a move: confine the particle; it leaves if it dropped below the floor (over the
