@@ -9,38 +9,39 @@
 pub fn pair_sums(pos: &[f64], dim: usize, u: &[f64], inv_width: f64, nb: usize) -> ([Vec<f64>; 3], Vec<f64>) {
     assert!(dim == 2 || dim == 3, "dimension must be 2 or 3");
     assert_eq!(pos.len(), dim * u.len(), "one u per particle");
-    let mut sums = [vec![0.0; nb], vec![0.0; nb], vec![0.0; nb]];
-    let mut counts = vec![0.0; nb];
-    let n = u.len();
+    // the dimension as a constant: the coordinate loop unrolls
+    if dim == 3 { sums_in::<3>(pos, u, inv_width, nb) } else { sums_in::<2>(pos, u, inv_width, nb) }
+}
+
+fn sums_in<const D: usize>(pos: &[f64], u: &[f64], inv_width: f64, nb: usize) -> ([Vec<f64>; 3], Vec<f64>) {
+    // one row per bin: [u_i u_j, (u_i² + u_j²)/2, r, count], adjacent in memory
+    let mut bins = vec![[0.0f64; 4]; nb];
+    let x: Vec<[f64; D]> = pos.chunks_exact(D).map(|c| std::array::from_fn(|a| c[a])).collect();
     // r < r_cut is exactly the pairs whose bin index is below nb
     let r_cut = (nb as f64 - 0.5) / inv_width;
-    let r2_cut = r_cut * r_cut;
-    for i in 0..n {
-        let xi = &pos[i * dim..(i + 1) * dim];
-        let ui = u[i];
-        for j in i + 1..n {
-            let xj = &pos[j * dim..(j + 1) * dim];
+    let r2_cut = r_cut * r_cut * (1.0 + 1e-12); // surely beyond: the margin leaves the edge to `k`
+    for (i, (xi, &ui)) in x.iter().zip(u).enumerate() {
+        for (xj, &uj) in x[i + 1..].iter().zip(&u[i + 1..]) {
             let mut r2 = 0.0;
-            for a in 0..dim {
+            for a in 0..D {
                 let d = xi[a] - xj[a];
                 r2 += d * d;
             }
-            if r2 >= r2_cut * (1.0 + 1e-12) {
-                continue; // surely beyond the last bin (the margin leaves the edge to `k` below)
+            if r2 >= r2_cut {
+                continue;
             }
             let r = r2.sqrt();
             let k = (r * inv_width + 0.5) as usize;
-            if k >= nb {
-                continue;
+            if let Some(b) = bins.get_mut(k) {
+                b[0] += ui * uj;
+                b[1] += 0.5 * (ui * ui + uj * uj);
+                b[2] += r;
+                b[3] += 1.0;
             }
-            let uj = u[j];
-            sums[0][k] += ui * uj;
-            sums[1][k] += 0.5 * (ui * ui + uj * uj);
-            sums[2][k] += r;
-            counts[k] += 1.0;
         }
     }
-    (sums, counts)
+    let col = |c: usize| bins.iter().map(|b| b[c]).collect::<Vec<f64>>();
+    ([col(0), col(1), col(2)], col(3))
 }
 
 #[cfg(test)]
