@@ -29,6 +29,15 @@ EPILOG = """examples:
 """
 
 
+def _add_overrides(parser, example: str) -> None:
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help=f"override a scenario key, e.g. --set {example} (repeatable)")
+
+
+def _add_threads(parser, what: str = "worker threads for models that use them") -> None:
+    parser.add_argument("--threads", type=int, default=None, metavar="N", help=f"{what} (default: all cores)")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="siloflow", description="Granular drainage from silos: void, spot and DEM "
                                 "models with shared measurements.", epilog=EPILOG,
@@ -44,10 +53,8 @@ def _parser() -> argparse.ArgumentParser:
                        "from it, bit-identical to a run that was never interrupted.")
     r.add_argument("scenario", metavar="SCENARIO")
     r.add_argument("--out", metavar="DIR", help="run directory (default: runs/NAME, made unique)")
-    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario key, e.g. --set container.width=40 (repeatable)")
-    r.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="worker threads for models that use them (default: all cores)")
+    _add_overrides(r, "container.width=40")
+    _add_threads(r)
     r.add_argument("--force", action="store_true", help="replace DIR if it holds a previous run")
     r.add_argument("--resume", action="store_true",
                    help="continue the run in DIR (default runs/NAME) from DIR/checkpoint.npz; the scenario and "
@@ -83,13 +90,13 @@ def _lammps_parser(sub) -> None:
                         "dump every run.snapshot_interval) and DIR/data.silo (atom style sphere, with Velocities) "
                         "from particles.from, or from a bed poured and settled by siloflow's DEM. "
                         "Then, in DIR: mpirun -np 2 lmp -in in.silo (as root add --allow-run-as-root). "
-                        "The floor is closed: give orifice.width = 0.")
+                        "The floor is closed (orifice.width = 0) or has a slit of at least 1 d (two zero-thickness "
+                        "fix wall/gran/region plates, drained particles evaporated below z = -1); a circular "
+                        "orifice and run.reinsert have no exact LAMMPS equivalent and are refused (exit 2).")
     x.add_argument("scenario", metavar="SCENARIO")
     x.add_argument("--out", metavar="DIR", required=True, help="folder for in.silo and data.silo")
-    x.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario key, e.g. --set orifice.width=0 (repeatable)")
-    x.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="threads for pouring the bed when there is no particles.from (default: all cores)")
+    _add_overrides(x, "orifice.width=0")
+    _add_threads(x, "threads for pouring the bed when there is no particles.from")
 
 
 def _compare_parsers(sub) -> None:
@@ -100,11 +107,10 @@ def _compare_parsers(sub) -> None:
                        "write DIR/report.md, DIR/report.html (self-contained), DIR/compare.json and figures.")
     c.add_argument("scenario", metavar="SCENARIO", help="a DEM scenario (built-in name or TOML path); with --dem, "
                    "its spot settings (radius, dz, rule, relax), seed, bands and units are used")
-    c.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario key, e.g. --set spot.relax=true (repeatable)")
+    _add_overrides(c, "spot.relax=true")
     c.add_argument("--out", required=True, metavar="DIR", help="output folder (DIR/dem, DIR/spot, DIR/void and the report)")
     c.add_argument("--dem", metavar="DIR|FILE", help="reuse this DEM run: a run directory, H5MD file or LAMMPS dumps")
-    c.add_argument("--threads", type=int, default=None, metavar="N", help="DEM worker threads (default: all cores)")
+    _add_threads(c, "DEM worker threads")
     c.add_argument("--force", action="store_true", help="replace DIR if it holds a previous comparison")
     c.add_argument("--quiet", action="store_true", help="no progress output")
     _source_options(c)
@@ -113,7 +119,7 @@ def _compare_parsers(sub) -> None:
                        "DEM, then void and spot runs calibrated to it, and the report.")
     d.add_argument("--out", default="runs/demo", metavar="DIR", help="output folder (default runs/demo; replaced "
                    "if it holds a previous comparison)")
-    d.add_argument("--threads", type=int, default=None, metavar="N", help="DEM worker threads (default: all cores)")
+    _add_threads(d, "DEM worker threads")
     d.add_argument("--quiet", action="store_true", help="no progress output")
 
 

@@ -33,6 +33,7 @@ import numpy as np
 from . import _engine
 from .bands import assign_bands
 from .errors import InputError, RunError
+from .models import EngineModel
 from .progress import Progress
 from .scenario import Scenario
 from .start_state import load_start_state
@@ -65,7 +66,7 @@ def pour_region(scenario: Scenario) -> tuple[float, float]:
     return low, high
 
 
-class DemModel:
+class DemModel(EngineModel):
     name = "dem"
     dimension = 3
     has_velocities = True
@@ -201,23 +202,12 @@ class DemModel:
             except RuntimeError as exc:
                 raise RunError(f"DEM stopped at t = {self.engine.step * self.dt:.6g}: {exc}") from None
 
-    def positions(self) -> np.ndarray:
-        return self.engine.positions()
-
     def velocities(self) -> np.ndarray:
         return self.engine.velocities()
 
     @property
     def step(self) -> int:
         return self.engine.step
-
-    @property
-    def discharged(self) -> int:
-        return self.engine.discharged
-
-    @property
-    def n_inside(self) -> int:
-        return self.engine.n_inside
 
     @property
     def work(self) -> int:

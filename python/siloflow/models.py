@@ -31,7 +31,26 @@ class EventClock:
         return n
 
 
-class EventModel:
+class EngineModel:
+    """What every model shares: a Rust ``engine`` (with ``positions()``, ``discharged`` and
+    ``n_inside``), read through the same names by the run loop."""
+
+    def prepare(self, *, save=None, progress: bool = False) -> None:
+        """Work before the first frame that checkpoints of its own (DEM's pour); none here."""
+
+    def positions(self):
+        return self.engine.positions()
+
+    @property
+    def discharged(self) -> int:
+        return self.engine.discharged
+
+    @property
+    def n_inside(self) -> int:
+        return self.engine.n_inside
+
+
+class EventModel(EngineModel):
     """What the void and spot models share: a Rust engine driven by injected events (voids,
     spots) on an :class:`EventClock`, without velocities. Subclasses set ``engine`` (with
     ``inject(n)``, ``positions()``, ``discharged``, ``n_inside``, ``particle_moves``),
@@ -39,9 +58,6 @@ class EventModel:
 
     has_velocities = False
     state_names: tuple[str, ...] = ()
-
-    def prepare(self, *, save=None, progress: bool = False) -> None:
-        """Work before the first frame that checkpoints of its own (DEM's pour); none here."""
 
     def checkpoint_state(self) -> tuple[dict, dict]:
         """The engine's state arrays (named by ``state_names``) and the clock, for a checkpoint."""
@@ -59,9 +75,6 @@ class EventModel:
         """Inject every event due by time t (the engine releases the GIL)."""
         self.engine.inject(self.clock.due(t))
 
-    def positions(self):
-        return self.engine.positions()
-
     def velocities(self):
         return None
 
@@ -69,14 +82,6 @@ class EventModel:
     def step(self) -> int:
         """Events injected so far: the model's counter, used as the H5MD step."""
         return self.clock.count
-
-    @property
-    def discharged(self) -> int:
-        return self.engine.discharged
-
-    @property
-    def n_inside(self) -> int:
-        return self.engine.n_inside
 
     @property
     def work(self) -> int:
