@@ -35,7 +35,7 @@ pub(crate) fn counters_and_stream(counters: &[i64], n: usize, rng: &[i64]) -> Py
     Ok((counters.iter().map(|&v| v as u64).collect(), stream))
 }
 
-/// Pair sums binned by distance (`crate::pairs::pair_sums`): `(sums (3, nbins), counts
+/// Pair sums binned by distance (`crate::analysis::pairs::pair_sums`): `(sums (3, nbins), counts
 /// (nbins,))` over unordered pairs of `positions` `(N, 2 or 3)` with values `u` `(N,)`; bin k
 /// holds `(k - 1/2)/inv_width <= r < (k + 1/2)/inv_width`. The GIL is released.
 #[pyfunction]
@@ -49,7 +49,7 @@ fn pair_sums<'py>(py: Python<'py>, positions: PyReadonlyArray2<'py, f64>, u: PyR
     }
     let pos: Vec<f64> = positions.as_array().iter().copied().collect();
     let uu: Vec<f64> = u.as_array().to_vec();
-    let (sums, counts) = py.detach(|| crate::pairs::pair_sums(&pos, dim, &uu, inv_width, nbins));
+    let (sums, counts) = py.detach(|| crate::analysis::pairs::pair_sums(&pos, dim, &uu, inv_width, nbins));
     let flat: Vec<f64> = sums.concat();
     Ok((PyArray1::from_vec(py, flat).reshape([3, nbins])?, PyArray1::from_vec(py, counts)))
 }

@@ -6,8 +6,8 @@ use pyo3::prelude::*;
 
 use super::shape;
 use crate::geometry::Container;
-use crate::packing;
-use crate::relax::Relax;
+use crate::spot::packing;
+use crate::spot::relax::Relax;
 use crate::spot::{self, Rule, SpotConfig};
 
 fn container(width: f64, depth: f64, orifice_shape: &str, orifice_width: f64) -> PyResult<Container> {

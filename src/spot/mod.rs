@@ -14,12 +14,15 @@
 //! is dropped back onto the top of the packing into a hollow at a random lateral position.
 //!
 //! With `relax`, each spot step is followed by an elastic relaxation around it
-//! ([`crate::relax`], SPEC.md §7) that keeps the packing valid.
+//! ([`crate::spot::relax`], SPEC.md §7) that keeps the packing valid.
+
+pub mod packing;
+pub mod relax;
 
 use crate::cells::{CellGrid, CellMembers};
 use crate::geometry::Container;
-use crate::relax::{Relax, Relaxer};
 use crate::rng::Stream;
+use relax::{Relax, Relaxer};
 
 /// Which point of a spot's step selects the particles it moves.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -353,7 +356,7 @@ impl SpotModel {
 mod tests {
     use super::*;
     use crate::geometry::OrificeShape;
-    use crate::packing::random_packing;
+    use crate::spot::packing::random_packing;
 
     fn model(dim: usize, rule: Rule, reinsert: bool, orifice: f64, seed: u64) -> SpotModel {
         let container = Container { width: 20.0, depth: 8.0, orifice_shape: OrificeShape::Slit, orifice_width: orifice };
