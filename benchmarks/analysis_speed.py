@@ -24,8 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from siloflow.analyze import ALL, Options, analyze, measure, open_source
-from siloflow.formats.h5md import H5MDWriter
+from siloflow.analysis import ALL, Options, measure
+from siloflow.io import open_source
+from siloflow.report.analyze import analyze
+from siloflow.io.h5md import H5MDWriter
 
 WIDTH, DEPTH, FILL = 50.0, 8.0, 124.0
 

@@ -39,7 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from siloflow import _engine, lammps
+from siloflow import _engine
+from siloflow.bridges import lammps
 from siloflow.scenario import load_scenario
 
 WIDTH, DEPTH, PHI = 50.0, 8.0, 0.58
@@ -62,7 +63,7 @@ def deck_without_dump(scn, steps: int) -> str:
 
 def child_siloflow(args) -> None:
     """Runs in its own process: reads the data file, sets up (untimed), times run(steps)."""
-    from siloflow.start_state import load_start_state
+    from siloflow.models.start_state import load_start_state
 
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     scn = scenario(args.width, args.depth, args.fill, args.dt)

@@ -19,7 +19,7 @@ import numpy as np
 
 from siloflow import _engine
 from siloflow.scenario import load_scenario
-from siloflow.spot import particles_per_spot, spot_w
+from siloflow.models.spot import particles_per_spot, spot_w
 
 
 def engine(scn, positions, relax=False):

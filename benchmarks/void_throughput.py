@@ -18,7 +18,7 @@ import tempfile
 import time
 
 from siloflow import _engine
-from siloflow.run import run
+from siloflow.run.loop import run
 from siloflow.scenario import load_scenario
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from siloflow.trajectory import Frame
+from siloflow.io.trajectory import Frame
 
 
 def box_of(dimension, width=40.0, depth=8.0, height=60.0):

@@ -6,11 +6,12 @@ import json
 import numpy as np
 import pytest
 
-from siloflow.analyze import Options, analyze
+from siloflow.analysis import Options
+from siloflow.report.analyze import analyze
 from siloflow.cli import main
-from siloflow.formats.h5md import H5MDWriter
-from siloflow.formats.lammps import write_dump
-from siloflow.trajectory import Frame, open_trajectory
+from siloflow.io.h5md import H5MDWriter
+from siloflow.io.lammps_dump import write_dump
+from siloflow.io.trajectory import Frame, open_trajectory
 
 
 @pytest.fixture(scope="module")

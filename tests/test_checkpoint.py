@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from siloflow import dem as dem_module
+from siloflow.models import dem as dem_module
 from siloflow.cli import main
 
 
@@ -144,9 +144,9 @@ def test_resume_without_checkpoint_exits_2(start, tmp_path, capsys):
 
 
 def test_resume_of_a_model_without_checkpoints_exits_2(tmp_path, capsys, monkeypatch):
-    import siloflow.models
+    import siloflow.models.base
 
-    monkeypatch.setattr(siloflow.models, "CHECKPOINTED", ("dem",))  # as a model added later might be
+    monkeypatch.setattr(siloflow.models.base, "CHECKPOINTED", ("dem",))  # as a model added later might be
     out = tmp_path / "spot"
     assert main(["run", "spot-quick", "--out", str(out), "--quiet", "--no-figures", "--resume"]) == 2
     assert "spot model has no checkpoints yet" in capsys.readouterr().err
@@ -157,7 +157,7 @@ def test_resume_of_a_model_without_checkpoints_exits_2(tmp_path, capsys, monkeyp
                                          ("spot-quick", ["--set", "run.reinsert=true", "--set", "spot.relax=true",
                                                          "--set", "run.duration=8.0"])])
 def test_event_model_run_resumes_bit_identical(tmp_path, monkeypatch, name, extra):
-    from siloflow.models import EventModel
+    from siloflow.models.base import EventModel
 
     def go(out, *more):
         return main(["run", name, "--out", str(out), "--quiet", "--no-figures",

@@ -19,11 +19,12 @@ import numpy as np
 import pytest
 
 from siloflow import theory
-from siloflow.calibrate import Value, discharge_2d, fit_profile_width, number_density, w_from_diffusion
+from siloflow.report.calibrate import Value, discharge_2d, fit_profile_width, number_density, w_from_diffusion
 from siloflow.cli import main
 from siloflow.errors import InputError
-from siloflow.compare import MODELS, ROWS, _measure_run, calibrate_from, compare, comparison_options
-from siloflow.run import run
+from siloflow.report.compare import calibrate_from, compare, comparison_options, measure_run
+from siloflow.report.table import MODELS, ROWS
+from siloflow.run.loop import run
 from siloflow.scenario import load_scenario, validate
 
 
@@ -71,19 +72,19 @@ def _spot_reference(tmp_path, *, dimension=2, b_s=1.0, w=0.03, seed=3, discharge
                     "run": {"duration": g["duration"], "snapshot_interval": 0.5},
                     "spot": {"b_s": b_s, "w": w, "discharge": discharge}})
     out = tmp_path / f"reference{dimension}d"
-    run(scn, out, progress=False, figures=False)
+    run(scn, out, progress=False)
     return scn, out
 
 
 def test_calibration_recovers_b_s_and_w_of_a_spot_run(tmp_path):
     """A 2D spot run with known b_s and w as the reference: the profile-width fit gives back
     b_s and the diffusion through the window, divided by kappa b_s, gives back w."""
-    from siloflow.analyze import open_source
+    from siloflow.io import open_source
 
     b_s, w = 1.0, 0.03
     scn, ref_dir = _spot_reference(tmp_path, b_s=b_s, w=w)
     opts = comparison_options(50.0, 40.0, 4.0).resolved(open_source(ref_dir).geometry, 81)
-    ref = _measure_run("dem", ref_dir, opts, False)
+    ref = measure_run("dem", ref_dir, opts, False)
     cal = calibrate_from(ref, scn)
     assert abs(cal.b_s.value - b_s) < 3 * cal.b_s.error, cal.b_s
     assert cal.b_s.error < 0.1 * b_s
@@ -166,7 +167,7 @@ def test_demo_end_to_end(tmp_path, capsys):
 def test_demo_replaces_an_old_run_directory_but_nothing_else(tmp_path, monkeypatch):
     """``make demo`` used to write a void run into runs/demo: ``siloflow demo`` replaces such a
     run directory (as ``run --force`` would) and refuses any other non-empty folder."""
-    import siloflow.compare as cmp
+    import siloflow.report.compare as cmp
 
     calls = []
     monkeypatch.setattr(cmp, "compare", lambda name, out, **kw: calls.append((name, out, kw)) or "done")
@@ -186,9 +187,9 @@ def test_demo_replaces_an_old_run_directory_but_nothing_else(tmp_path, monkeypat
 def test_reference_from_a_folder_of_lammps_dumps(tmp_path):
     """--dem on a folder of LAMMPS dumps (here a small 3D spot run exported by siloflow export):
     the same calibration as from the run directory; its wall time is not recorded."""
-    from siloflow.compare import reference_path
-    from siloflow.formats.lammps import write_dump
-    from siloflow.trajectory import open_trajectory
+    from siloflow.report.compare import reference_path
+    from siloflow.io.lammps_dump import write_dump
+    from siloflow.io.trajectory import open_trajectory
 
     _, ref_dir = _spot_reference(tmp_path, dimension=3, width=16.0, depth=4.0, fill_height=24.0,
                                  orifice=4.0, duration=24.0, w=0.04, discharge=40.0)

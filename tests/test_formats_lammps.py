@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from siloflow.errors import InputError
-from siloflow.formats.lammps import LammpsDump, write_dump
-from siloflow.trajectory import Frame, open_trajectory
+from siloflow.io.lammps_dump import LammpsDump, write_dump
+from siloflow.io.trajectory import Frame, open_trajectory
 
 
 def make_frame(dimension, n=50, step=0, velocities=True, lost=(), seed=0):

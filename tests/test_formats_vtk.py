@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from siloflow.errors import InputError
-from siloflow.formats.vtk import read_vtp, write_vtk
-from siloflow.trajectory import Frame
+from siloflow.io.vtk import read_vtp, write_vtk
+from siloflow.io.trajectory import Frame
 
 
 def make_frame(dimension, n=30, step=0, velocities=True, lost=(), seed=0):

@@ -25,7 +25,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from siloflow import _engine, lammps
+from siloflow import _engine
+from siloflow.bridges import lammps
 from siloflow.cli import main
 from siloflow.scenario import load_scenario
 from test_lammps_parity import A, LMP, N_XYZ, WIDTH, needs_lmp, read_dump

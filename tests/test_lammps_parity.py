@@ -26,9 +26,10 @@ import subprocess
 import numpy as np
 import pytest
 
-from siloflow import _engine, lammps
+from siloflow import _engine
+from siloflow.bridges import lammps
 from siloflow.cli import main
-from siloflow.formats.lammps import LammpsDump
+from siloflow.io.lammps_dump import LammpsDump
 from siloflow.scenario import load_scenario
 
 LMP = lammps.find_lmp()
@@ -175,7 +176,7 @@ def test_exported_deck_runs_and_its_dumps_read_back(tmp_path):
 
 
 def test_export_without_a_start_state_pours_a_bed_first(tmp_path):
-    from siloflow.start_state import load_start_state
+    from siloflow.models.start_state import load_start_state
 
     out = tmp_path / "poured"
     assert main(["lammps", "export", "dem-quick", "--out", str(out), "--threads", "1", "--set", "orifice.width=0",

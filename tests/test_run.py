@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from siloflow.cli import main
-from siloflow.formats.h5md import H5MDTrajectory
-from siloflow.formats.lammps import LammpsDump
-from siloflow.formats.vtk import read_vtp
+from siloflow.io.h5md import H5MDTrajectory
+from siloflow.io.lammps_dump import LammpsDump
+from siloflow.io.vtk import read_vtp
 from siloflow.scenario import load_scenario, validate
 
 
@@ -165,7 +165,5 @@ def test_scenarios_command_lists_builtins(capsys):
 
 
 def test_help_runs(capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["--help"])
-    assert exc.value.code == 0
+    assert main(["--help"]) == 0
     assert "siloflow run void-silo" in capsys.readouterr().out

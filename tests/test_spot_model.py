@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from siloflow.cli import main
-from siloflow.formats.h5md import H5MDTrajectory
+from siloflow.io.h5md import H5MDTrajectory
 from siloflow.scenario import load_scenario
-from siloflow.spot import SpotModel, particles_per_spot, spot_w
-from siloflow.start_state import load_start_state
+from siloflow.models.spot import SpotModel, particles_per_spot, spot_w
+from siloflow.models.start_state import load_start_state
 from siloflow.errors import InputError
 
 

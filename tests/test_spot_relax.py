@@ -7,7 +7,7 @@ import pytest
 
 from siloflow.analysis.packing import particle_overlaps
 from siloflow.scenario import load_scenario
-from siloflow.spot import SpotModel
+from siloflow.models.spot import SpotModel
 
 SILO_3D = ["dimension=3", "container.width=12.0", "container.depth=6.0", "container.fill_height=16.0",
            'orifice.shape="circle"', "orifice.width=6.0", "spot.discharge=10.0", "run.reinsert=true"]

@@ -11,7 +11,7 @@ import pytest
 
 from siloflow import _engine, theory
 from siloflow.analysis import VelocityProfile
-from siloflow.run import frames
+from siloflow.run.loop import frames
 
 R, DZ = 2.5, 0.2
 
@@ -122,15 +122,15 @@ def test_discharge_matches_the_target():
     """Each spot drains N_s w particles, N_s measured on the packing. Over one silo volume of
     drainage; longer runs with reinsertion come out lower (10 % after two volumes) as the
     re-deposited packing loosens and spots find fewer particles: the density problem again."""
-    from siloflow.run import run, steady_rate
+    from siloflow.run.loop import run, steady_rate
     from siloflow.scenario import load_scenario
-    from siloflow.formats.h5md import H5MDTrajectory
+    from siloflow.io.h5md import H5MDTrajectory
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         scn = load_scenario("spot-quick", ["spot.discharge=6", "run.reinsert=true", "run.duration=200",
                                             "run.snapshot_interval=2"])
-        run(scn, f"{tmp}/r", progress=False, figures=False)
+        run(scn, f"{tmp}/r", progress=False)
         times, counts = H5MDTrajectory(f"{tmp}/r/trajectory.h5").discharge()
     steady = times >= 50
     # Per-interval counts, in 10 blocks, for an honest error on the mean rate.
@@ -193,7 +193,7 @@ def test_density_problem_overlaps_grow_in_the_shear_zone():
 
 def _uniform_flow_frames(dim, rule, n_frames, seed=1):
     """Frames of uniform spot flux (the orifice is the whole floor), one spot per frame."""
-    from siloflow.trajectory import Frame
+    from siloflow.io.trajectory import Frame
 
     width, depth, height = (60.0, 1.0, 40.0) if dim == 2 else (24.0, 16.0, 28.0)
     model, _ = engine(dim, width, height, orifice=width, rule=rule, depth=depth, seed=seed, w=0.01)

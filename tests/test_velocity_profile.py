@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from siloflow.analysis import VelocityProfile
-from siloflow.trajectory import Frame
+from siloflow.io.trajectory import Frame
 
 
 def gaussian_flow_frames(n_frames, variance, dimension, with_velocities, seed=0, n=20_000):

@@ -10,9 +10,9 @@ import pytest
 
 from siloflow import theory
 from siloflow.analysis import VelocityProfile
-from siloflow.run import frames
+from siloflow.run.loop import frames
 from siloflow.scenario import load_scenario
-from siloflow.void import B, DX, H, VoidModel
+from siloflow.models.void import B, DX, H, VoidModel
 
 
 def point_orifice_silo(width, fill, seed, rate=1.0):
@@ -105,11 +105,11 @@ def test_tracers_follow_a_brownian_bridge():
 
 
 def test_particles_are_conserved(tmp_path):
-    from siloflow.formats.h5md import H5MDTrajectory
+    from siloflow.io.h5md import H5MDTrajectory
 
     scn = load_scenario("void-quick", ["run.duration=40"])
-    from siloflow.run import run
-    summary = run(scn, tmp_path / "r", progress=False, figures=False)
+    from siloflow.run.loop import run
+    summary = run(scn, tmp_path / "r", progress=False)
     traj = H5MDTrajectory(tmp_path / "r" / "trajectory.h5")
     _, discharge = traj.discharge()
     for i, frame in enumerate(traj):

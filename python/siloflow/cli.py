@@ -7,11 +7,12 @@ Exit status: 0 done; 2 invalid input (message names the key or file, nothing wri
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from . import __version__
-from .errors import InputError, RunError
+from siloflow import __version__
+from siloflow.errors import InputError, RunError
 
 EPILOG = """examples:
   siloflow scenarios
@@ -34,8 +35,27 @@ def _add_overrides(parser, example: str) -> None:
                         help=f"override a scenario key, e.g. --set {example} (repeatable)")
 
 
+#: More worker threads than this per core cannot help and may not start (each has its own stack).
+MAX_THREADS_PER_CORE = 8
+
+
+def _threads(text: str) -> int:
+    """``--threads N``: checked here, before any work starts, for every command that takes it."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer (got {text!r})") from None
+    most = MAX_THREADS_PER_CORE * (os.cpu_count() or 1)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1 (got {n})")
+    if n > most:
+        raise argparse.ArgumentTypeError(f"must be at most {most}, {MAX_THREADS_PER_CORE} per core of this "
+                                         f"machine (got {n})")
+    return n
+
+
 def _add_threads(parser, what: str = "worker threads for models that use them") -> None:
-    parser.add_argument("--threads", type=int, default=None, metavar="N", help=f"{what} (default: all cores)")
+    parser.add_argument("--threads", type=_threads, default=None, metavar="N", help=f"{what} (default: all cores)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -200,7 +220,7 @@ def _analyze_parser(sub) -> None:
 
 
 def _figures_parser(sub) -> None:
-    from .figures import CHAPTER
+    from siloflow.plot.chapter import CHAPTER
 
     f = sub.add_parser("figures", help="redraw the chapter's figures, from theory and from runs",
                        description="Theory alone: Fig. 2-2 (void-model tracer density) and 2-4 (spot-model C(r)). "
@@ -218,7 +238,7 @@ def _figures_parser(sub) -> None:
 
 
 def _options(args):
-    from .analyze import Options
+    from siloflow.analysis import Options
 
     return Options(heights=args.heights, slab=args.slab, regions=args.regions, side=args.side,
                    wall_slice=args.wall_slice, bulk_slice=args.bulk_slice, r_max=args.r_max,
@@ -235,7 +255,8 @@ def _check_units(args) -> None:
 
 
 def _cmd_analyze(args) -> int:
-    from .analyze import analyze, check_options
+    from siloflow.analysis import check_options
+    from siloflow.report.analyze import analyze
 
     options = _options(args)
     check_options(options)
@@ -255,9 +276,7 @@ def _cmd_analyze(args) -> int:
 
 
 def _collapse(reports, out: Path, figures: bool) -> None:
-    import json
-
-    from .analysis import collapse
+    from siloflow.analysis import collapse
 
     runs = [(r.source.path, r.results.diffusion) for r in reports if r.results.diffusion is not None]
     if len(runs) < 2:
@@ -265,20 +284,20 @@ def _collapse(reports, out: Path, figures: bool) -> None:
         return
     check = collapse([d for _, d in runs], [p for p, _ in runs])
     out.mkdir(parents=True, exist_ok=True)
-    from .analyze import _write_json
-    _write_json(out / "diffusion_collapse.json", json.loads(json.dumps(check, default=float).replace("NaN", "null")))
+    from siloflow.io.atomic import write_json
+    write_json(out / "diffusion_collapse.json", check)
     verdict = "distance dropped" if check["collapses_on_distance"] and not check["collapses_on_time"] else \
         ("both distance and time" if check["collapses_on_time"] else "neither distance nor time")
     print(f"collapse check over {len(runs)} runs: diffusion collapses on {verdict} "
           f"(b_p: p = {check['distance']['p']:.3g}; D_t: p = {check['time']['p']:.3g}) -> {out / 'diffusion_collapse.json'}")
     if figures:
-        from .figures import diffusion_figure
+        from siloflow.plot.analyses import diffusion_figure
         path = diffusion_figure(runs, out / "diffusion_collapse.png", title="Diffusion collapse across runs")
         print(f"  figure: {path}")
 
 
 def _cmd_figures(args) -> int:
-    from .figures import CHAPTER, chapter_figures
+    from siloflow.plot.chapter import CHAPTER, chapter_figures
 
     _check_units(args)
     unknown = [f for f in (args.only or []) if f not in CHAPTER]
@@ -303,16 +322,20 @@ def _default_out(name: str) -> Path:
 
 
 def _cmd_run(args) -> int:
-    from .run import run
-    from .scenario import load_scenario
+    from siloflow.run import run
+    from siloflow.scenario import load_scenario
 
-    if args.threads is not None and args.threads < 1:
-        raise InputError(f"--threads: must be at least 1 (got {args.threads})")
     scenario = load_scenario(args.scenario, args.overrides)
     out = Path(args.out) if args.out else (Path("runs") / scenario.name if args.resume
                                            else _default_out(scenario.name))
-    summary = run(scenario, out, force=args.force, progress=not args.quiet, figures=not args.no_figures,
-                  threads=args.threads, resume=args.resume)
+    summary = run(scenario, out, force=args.force, progress=not args.quiet, threads=args.threads,
+                  resume=args.resume)
+    if not args.no_figures:
+        from siloflow.io.atomic import write_json
+        from siloflow.plot.run import run_figures
+
+        summary["figures"] = run_figures(out)
+        write_json(out / "summary.json", summary)
     rate = summary["discharge_rate"]["value"]
     print(f"{scenario.name}: {summary['particles']} particles, {summary['discharged']} discharged "
           f"({rate:.4g} per tau) in {summary['wall_time_s']:.2f} s wall")
@@ -323,7 +346,7 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_scenarios(args) -> int:
-    from .scenario import builtin_names, load_scenario
+    from siloflow.scenario import builtin_names, load_scenario
 
     if args.show:
         print(load_scenario(args.show).to_toml(), end="")
@@ -335,16 +358,16 @@ def _cmd_scenarios(args) -> int:
 
 
 def _cmd_export(args) -> int:
-    from .trajectory import open_trajectory
+    from siloflow.io.trajectory import open_trajectory
 
     run_dir = Path(args.run_dir)
     traj = open_trajectory(run_dir)
     if args.format == "lammps":
-        from .formats.lammps import write_dump
+        from siloflow.io.lammps_dump import write_dump
         target = Path(args.out) if args.out else run_dir / "dump.silo.lammpstrj"
         write_dump(iter(traj), target)
     else:
-        from .formats.vtk import write_vtk
+        from siloflow.io.vtk import write_vtk
         folder = Path(args.out) if args.out else run_dir / "vtk"
         folder.mkdir(parents=True, exist_ok=True)
         target = write_vtk(iter(traj), folder)
@@ -353,11 +376,9 @@ def _cmd_export(args) -> int:
 
 
 def _cmd_lammps(args) -> int:
-    from .lammps import check_exportable, export, find_lmp
-    from .scenario import load_scenario
+    from siloflow.bridges.lammps import check_exportable, export, find_lmp
+    from siloflow.scenario import load_scenario
 
-    if args.threads is not None and args.threads < 1:
-        raise InputError(f"--threads: must be at least 1 (got {args.threads})")
     scenario = load_scenario(args.scenario, args.overrides)
     check_exportable(scenario)
     deck, data, state = export(scenario, args.out, threads=args.threads)
@@ -368,11 +389,9 @@ def _cmd_lammps(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from .compare import compare, print_comparison
-    from .scenario import load_scenario
+    from siloflow.report.compare import compare, print_comparison
+    from siloflow.scenario import load_scenario
 
-    if args.threads is not None and args.threads < 1:
-        raise InputError(f"--threads: must be at least 1 (got {args.threads})")
     _check_units(args)
     source = {k: getattr(args, k) for k in ("d", "density", "timestep") if getattr(args, k) is not None}
     scenario = load_scenario(args.scenario, args.overrides)
@@ -382,10 +401,8 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from .compare import demo, print_comparison
+    from siloflow.report.compare import demo, print_comparison
 
-    if args.threads is not None and args.threads < 1:
-        raise InputError(f"--threads: must be at least 1 (got {args.threads})")
     print_comparison(demo(args.out, threads=args.threads, progress=not args.quiet))
     return 0
 
@@ -396,7 +413,10 @@ COMMANDS = {"run": _cmd_run, "lammps": _cmd_lammps, "scenarios": _cmd_scenarios,
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exc:               # argparse: --help (0) or a bad option (2, message printed)
+        return int(exc.code or 0)
     try:
         return COMMANDS[args.command](args)
     except InputError as exc:

@@ -6,7 +6,7 @@ velocity correlations. Lengths in d. All functions take and return numpy arrays.
     >>> from siloflow import theory
     >>> round(theory.lattice_b(), 4)
     0.1443
-    >>> theory.tracer_variance(z=5.0, z0=10.0, b=1.0)
+    >>> float(theory.tracer_variance(z=5.0, z0=10.0, b=1.0))
     5.0
 """
 
@@ -19,6 +19,15 @@ import numpy as np
 #: Touching unit disks on a triangular lattice (SPEC.md §2).
 LATTICE_DX = 0.5
 LATTICE_H = math.sqrt(3.0) / 2.0
+
+
+def particle_volume(dimension: int, diameter=1.0):
+    """Volume (3D) or area (2D) of a particle of the given diameter (default 1 d).
+
+    >>> round(particle_volume(3), 4), round(particle_volume(2), 4)
+    (0.5236, 0.7854)
+    """
+    return (math.pi / 6.0 if dimension == 3 else math.pi / 4.0) * diameter ** dimension
 
 
 def lattice_b(dx: float = LATTICE_DX, h: float = LATTICE_H) -> float:

@@ -18,19 +18,21 @@ class                       measures                                      SPEC.m
                             fraction, g(r), by time and region
 ==========================  ============================================  =========
 
-``compute_all(analyses, trajectory)`` runs several in one pass over the frames.
+``compute_all(analyses, trajectory)`` runs several in one pass over the frames;
+``measure(source, Options())`` runs all of them on one trajectory (what ``siloflow analyze`` does).
 """
 
-from .base import FrameAnalysis, compute_all
-from .correlation import VelocityCorrelation
-from .diffusion import Diffusion, collapse
-from .discharge import Discharge, discharge_from_counts
-from .mean_field import MeanField
-from .neighbours import NeighbourPersistence
-from .packing import Packing
-from .velocity_profile import VelocityProfile
-from .window import Window
+from siloflow.analysis.base import FrameAnalysis, compute_all
+from siloflow.analysis.correlation import VelocityCorrelation
+from siloflow.analysis.diffusion import Diffusion, collapse
+from siloflow.analysis.discharge import Discharge, discharge_from_counts
+from siloflow.analysis.mean_field import MeanField
+from siloflow.analysis.neighbours import NeighbourPersistence
+from siloflow.analysis.packing import Packing
+from siloflow.analysis.suite import ALL, Options, Results, check_options, measure
+from siloflow.analysis.velocity_profile import VelocityProfile
+from siloflow.analysis.window import Window
 
 __all__ = ["FrameAnalysis", "compute_all", "VelocityProfile", "Discharge", "discharge_from_counts",
            "MeanField", "VelocityCorrelation", "Diffusion", "collapse", "NeighbourPersistence",
-           "Packing", "Window"]
+           "Packing", "Window", "ALL", "Options", "Results", "check_options", "measure"]

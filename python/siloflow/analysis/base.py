@@ -25,7 +25,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from ..trajectory import Frame
+from siloflow.io.trajectory import Frame
 
 
 def pair(prev: Frame, cur: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -167,7 +167,7 @@ def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], 
     when it finishes; with a ``failures`` dict the message is stored there under the analysis'
     index instead, and the others still finish.
     """
-    from ..progress import Progress
+    from siloflow.progress import Progress
 
     for a in analyses:
         a._reset()

@@ -30,9 +30,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import FrameAnalysis, bin_centres, centred_edges, compute_all, ratio
-from .blocking import Blocks, block_error
-from .mean_field import MeanField
+from siloflow.analysis.base import FrameAnalysis, bin_centres, centred_edges, compute_all, ratio
+from siloflow.analysis.blocking import Blocks, block_error
+from siloflow.analysis.mean_field import MeanField
 
 #: Up to this many particles, all pairs are formed directly (the engine's pair_sums); beyond, a k-d tree.
 _DENSE_LIMIT = 3000
@@ -49,7 +49,7 @@ def pair_sums(p: np.ndarray, u: np.ndarray, edges: np.ndarray):
     if n < 2:
         return sums, counts
     if n <= _DENSE_LIMIT:
-        from .. import _engine   # every pair, in the engine's double loop
+        from siloflow import _engine   # every pair, in the engine's double loop
 
         return _engine.pair_sums(np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(u, dtype=np.float64),
                                  inv_width=1.0 / width, nbins=nb)
@@ -191,7 +191,7 @@ class VelocityCorrelation(FrameAnalysis):
 def _fit_radius(r, c, sigma, dim) -> float:
     from scipy.optimize import curve_fit
 
-    from ..theory import spot_correlation
+    from siloflow.theory import spot_correlation
 
     good = np.isfinite(c)
     if good.sum() < 3:

@@ -39,9 +39,9 @@ from typing import Sequence
 
 import numpy as np
 
-from .base import FrameAnalysis
-from .blocking import KeyedBlocks, add_keyed, block_error
-from .window import Tracks, Window
+from siloflow.analysis.base import FrameAnalysis
+from siloflow.analysis.blocking import KeyedBlocks, add_keyed, block_error
+from siloflow.analysis.window import Tracks, Window
 
 _DETRENDS = {"none": 0, "mean": 1, "linear": 4}
 

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import FrameAnalysis
-from .blocking import block_error
+from siloflow.analysis.base import FrameAnalysis
+from siloflow.analysis.blocking import block_error
 
 
 class Discharge(FrameAnalysis):

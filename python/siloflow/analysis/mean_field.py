@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import FrameAnalysis, ratio
+from siloflow.analysis.base import FrameAnalysis, ratio
 
 
 class MeanField(FrameAnalysis):

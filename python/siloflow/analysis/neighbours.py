@@ -24,10 +24,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import FrameAnalysis, ratio
-from .blocking import KeyedBlocks, add_keyed, block_error
-from .diffusion import as_window
-from .window import Tracks, _grow
+from siloflow.analysis.base import FrameAnalysis, ratio
+from siloflow.analysis.blocking import KeyedBlocks, add_keyed, block_error
+from siloflow.analysis.diffusion import as_window
+from siloflow.analysis.window import Tracks, grow
 
 
 class NeighbourPersistence(FrameAnalysis):
@@ -75,10 +75,10 @@ class NeighbourPersistence(FrameAnalysis):
         tr = self._tracks
         step = tr.update(ids, pos, snap.time)
         n = tr.ids.n
-        self._nbr = _grow(self._nbr, n, -1)
-        self._n0 = _grow(self._n0, n, 0.0)
-        self._last_frac = _grow(self._last_frac, n, np.nan)
-        self._last_drop = _grow(self._last_drop, n, np.nan)
+        self._nbr = grow(self._nbr, n, -1)
+        self._n0 = grow(self._n0, n, 0.0)
+        self._last_frac = grow(self._last_frac, n, np.nan)
+        self._last_drop = grow(self._last_drop, n, np.nan)
         slots = tr.ids.slots(ids)
         self.n_samples += 1
         dim = pos.shape[1]

@@ -33,14 +33,15 @@ import math
 
 import numpy as np
 
-from .base import FrameAnalysis, bin_centres, centred_edges, ratio
-from .blocking import Blocks, block_error
+from siloflow import theory
+
+from siloflow.analysis.base import FrameAnalysis, bin_centres, centred_edges, ratio
+from siloflow.analysis.blocking import Blocks, block_error
 
 
 def particle_volume(radius, dimension: int):
     """Volume (3D) or area (2D) of a particle of the given radius."""
-    r = np.asarray(radius, dtype=np.float64)
-    return 4.0 / 3.0 * math.pi * r ** 3 if dimension == 3 else math.pi * r ** 2
+    return theory.particle_volume(dimension, 2.0 * np.asarray(radius, dtype=np.float64))
 
 
 def shell_volume(edges: np.ndarray, dimension: int) -> np.ndarray:

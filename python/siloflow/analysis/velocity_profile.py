@@ -17,8 +17,8 @@ from typing import Iterable
 
 import numpy as np
 
-from .base import FrameAnalysis
-from .blocking import Blocks, block_error
+from siloflow.analysis.base import FrameAnalysis
+from siloflow.analysis.blocking import Blocks, block_error
 
 
 class VelocityProfile(FrameAnalysis):

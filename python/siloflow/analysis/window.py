@@ -95,7 +95,7 @@ class IdSlots:
         return out
 
 
-def _grow(a: np.ndarray, n: int, fill) -> np.ndarray:
+def grow(a: np.ndarray, n: int, fill) -> np.ndarray:
     if len(a) >= n:
         return a
     extra = np.full((max(n, 2 * len(a)) - len(a),) + a.shape[1:], fill, dtype=a.dtype)
@@ -122,11 +122,11 @@ class Tracks:
     def update(self, ids: np.ndarray, positions: np.ndarray, time: float) -> "TrackStep":
         slots = self.ids.slots(ids)
         n = self.ids.n
-        self.inside = _grow(self.inside, n, False)
-        self.ref = _grow(self.ref, n, np.nan)
-        self.t0 = _grow(self.t0, n, np.nan)
-        self.last = _grow(self.last, n, np.nan)
-        self.key = _grow(self.key, n, -1)
+        self.inside = grow(self.inside, n, False)
+        self.ref = grow(self.ref, n, np.nan)
+        self.t0 = grow(self.t0, n, np.nan)
+        self.last = grow(self.last, n, np.nan)
+        self.key = grow(self.key, n, -1)
         dim = positions.shape[1]
         start = np.zeros(len(self.inside), dtype=bool)
         start[slots[self.window.contains(positions)]] = True

@@ -30,13 +30,14 @@ import math
 
 import numpy as np
 
-from . import _engine
-from .bands import assign_bands
-from .errors import InputError, RunError
-from .models import EngineModel
-from .progress import Progress
-from .scenario import Scenario
-from .start_state import load_start_state
+from siloflow import _engine
+from siloflow.theory import particle_volume
+from siloflow.models.bands import assign_bands
+from siloflow.errors import InputError, RunError
+from siloflow.models.base import EngineModel
+from siloflow.progress import Progress
+from siloflow.scenario import Scenario
+from siloflow.models.start_state import load_start_state
 
 #: Steps per engine call while pouring (the GIL is released inside each); a multiple of
 #: ``DemEngine.POUR_CHECK_EVERY``, as every call's length must be for a resumable pour.
@@ -48,7 +49,7 @@ def particle_count(scenario: Scenario) -> int:
     if scenario.particles.count is not None:
         return scenario.particles.count
     c = scenario.container
-    return int(round(scenario.particles.packing_fraction * c.width * c.depth * c.fill_height / (math.pi / 6)))
+    return int(round(scenario.particles.packing_fraction * c.width * c.depth * c.fill_height / particle_volume(3)))
 
 
 def pour_checkpoint_steps(scenario: Scenario) -> int:
@@ -108,7 +109,7 @@ class DemModel(EngineModel):
         self.ids = np.arange(len(start), dtype=np.int64) if file_ids is None else np.asarray(file_ids, dtype=np.int64)
         top = float(np.nanmax(start[:, 2])) + 0.5 if len(start) else c.fill_height
         self.fill["bed_height"] = top
-        self.fill["packing_fraction"] = len(start) * math.pi / 6 / (c.width * c.depth * top) if len(start) else 0.0
+        self.fill["packing_fraction"] = len(start) * particle_volume(3) / (c.width * c.depth * top) if len(start) else 0.0
         self.species = assign_bands(start[:, 2], top, self.scenario.bands.count)
         self.box = np.array(self.scenario.box)
         self.work0 = self.engine.particle_steps

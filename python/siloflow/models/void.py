@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _engine
-from .bands import assign_bands
-from .models import EventClock, EventModel
-from .scenario import Scenario
+from siloflow import _engine
+from siloflow.models.bands import assign_bands
+from siloflow.models.base import EventClock, EventModel
+from siloflow.scenario import Scenario
 
 #: Lattice constants of touching unit disks and the diffusion length b = d_x^2 / (2 h).
 DX, H, B = _engine.LATTICE_DX, _engine.LATTICE_H, _engine.LATTICE_B

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from siloflow.errors import InputError
 
 CHECKPOINT = "checkpoint.npz"
 FORMAT = 1

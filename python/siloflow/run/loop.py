@@ -1,17 +1,16 @@
-"""The run loop shared by every model: snapshots, trajectory, log, summary and figures.
+"""The run loop shared by every model: snapshots, trajectory, log and summary.
 
     >>> from siloflow.scenario import load_scenario
     >>> from siloflow.run import run
     >>> summary = run(load_scenario("void-quick"), "runs/quick", force=True)   # doctest: +SKIP
 
 A run directory (DESIGN.md) holds ``trajectory.h5``, ``scenario.toml`` (resolved),
-``summary.json``, ``log.txt`` and the run's figures. Everything that can be checked is checked
+``summary.json`` and ``log.txt`` (the figures are drawn afterwards, by :func:`siloflow.plot.run.run_figures`). Everything that can be checked is checked
 before the directory is created, so invalid input never leaves a half-written output.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
@@ -20,14 +19,15 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from . import __version__
-from .checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint, scenario_differences
-from .errors import InputError
-from .formats.h5md import H5MDWriter
-from .models import build_model
-from .progress import Progress
-from .scenario import Scenario
-from .trajectory import Frame
+from siloflow import __version__
+from siloflow.run.checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint, scenario_differences
+from siloflow.errors import InputError
+from siloflow.io.atomic import write_json, write_text
+from siloflow.io.h5md import H5MDWriter
+from siloflow.models.base import build_model
+from siloflow.progress import Progress
+from siloflow.scenario import Scenario
+from siloflow.io.trajectory import Frame
 
 RUN_MARKER = "scenario.toml"  # a directory holding this is a siloflow run (safe to replace)
 
@@ -47,12 +47,6 @@ def prepare_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what: s
     out.mkdir(parents=True, exist_ok=True)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def frame_times(scenario: Scenario) -> np.ndarray:
     r = scenario.run
     n = int(np.floor(r.duration / r.snapshot_interval + 1e-9))
@@ -69,7 +63,7 @@ def frames(model, times: Iterable[float]) -> Iterator[Frame]:
 
 
 def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, progress: bool = True,
-        figures: bool = True, threads: int | None = None, resume: bool = False) -> dict:
+        threads: int | None = None, resume: bool = False) -> dict:
     """Run a scenario into directory ``out`` and return its summary (``threads``: DEM workers).
 
     Models with checkpoints (all three) write ``out/checkpoint.npz`` every ``run.checkpoint_every``
@@ -93,7 +87,7 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     first = int(checkpoint["meta"]["frames"]) if checkpoint is not None else 0
     if checkpoint is None:
         prepare_out_dir(out, force)
-        _write_atomic(out / "scenario.toml", toml_text)
+        write_text(out / "scenario.toml", toml_text)
     model.prepare(save=lambda: save_checkpoint(out, model, frames=0, wall=0.0), progress=progress)
     if first == 0:
         wall_before, discharge, log_head = 0.0, [], None
@@ -137,17 +131,13 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     summary = _summary(scenario, model, times, np.array(discharge), wall)
     if checkpoint is not None:
         summary["resumed_after_frame"] = first
-    _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    if figures:
-        from .figures import run_figures
-        summary["figures"] = run_figures(out)
-        _write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_json(out / "summary.json", summary)
     return summary
 
 
 def _resume_checkpoint(scenario: Scenario, out: Path, toml_text: str, force: bool) -> dict:
     """The checkpoint to resume from, after checking that ``out`` is this scenario's run."""
-    from .models import CHECKPOINTED
+    from siloflow.models.base import CHECKPOINTED
 
     if force:
         raise InputError("--resume: cannot be combined with --force (which starts the run afresh)")

@@ -16,9 +16,9 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from ..errors import InputError
-from ..trajectory import Frame
-from .lammps import format_rows
+from siloflow.errors import InputError
+from siloflow.io.trajectory import Frame
+from siloflow.io.lammps_dump import format_rows
 
 _FLOAT = "%.12g"
 _XML_HEADER = '<?xml version="1.0"?>\n'

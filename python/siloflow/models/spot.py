@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _engine
-from .bands import assign_bands
-from .errors import InputError
-from .models import EventClock, EventModel
-from .scenario import Scenario
-from .start_state import load_start_state
+from siloflow import _engine
+from siloflow.theory import particle_volume
+from siloflow.models.bands import assign_bands
+from siloflow.errors import InputError
+from siloflow.models.base import EventClock, EventModel
+from siloflow.scenario import Scenario
+from siloflow.models.start_state import load_start_state
 
 #: Largest overlap (in d) left in a generated packing (SPEC.md: below 1 % of d).
 PACKING_TOLERANCE = 0.01
@@ -69,8 +70,8 @@ class SpotModel(EventModel):
             positions = np.ascontiguousarray(state.positions, dtype=np.float64)
             area = c.width * (c.depth if dim == 3 else 1.0)
             top = max(c.fill_height, float(np.nanmax(positions[:, -1])) + 0.5)
-            vp = np.pi / 6 if dim == 3 else np.pi / 4
-            self.packing = {"source": state.source, "packing_fraction": len(positions) * vp / (area * top)}
+            self.packing = {"source": state.source,
+                            "packing_fraction": len(positions) * particle_volume(dim) / (area * top)}
         else:
             positions, (sweeps, overlap, phi) = _engine.random_packing(
                 dimension=dim, width=c.width, depth=c.depth, fill_height=c.fill_height,

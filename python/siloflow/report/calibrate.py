@@ -37,6 +37,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from siloflow.theory import particle_volume
+
 
 @dataclass
 class Value:
@@ -56,11 +58,6 @@ class Value:
         if math.isfinite(self.error):
             return f"{self.value:{fmt}} ± {self.error:.2g}"
         return f"{self.value:{fmt}}"
-
-
-def particle_volume(dimension: int) -> float:
-    """Volume (3D) or area (2D) of a particle of diameter 1."""
-    return math.pi / 6.0 if dimension == 3 else math.pi / 4.0
 
 
 def number_density(phi: float, dimension: int) -> float:
@@ -165,7 +162,7 @@ def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None
     (:func:`fit_profile_width`), and ``w`` from its particle diffusion ``b_p`` with kappa of the
     2D spot model for ``spot_rule``. A fitted b_s or w outside what the spot model accepts is
     clipped and the clipping recorded in ``notes``."""
-    from .theory import lattice_b, spot_kappa
+    from siloflow.theory import lattice_b, spot_kappa
 
     notes = []
     void_rate = discharge_2d(discharge.value, reference_dimension, depth=depth, phi_ref=phi_ref,

@@ -2,8 +2,8 @@
 
 1. **Reference.** A DEM run of the scenario (into ``DIR/dem``), or an existing run given with
    ``--dem`` (a run directory, an H5MD file or LAMMPS dumps that
-   :func:`siloflow.trajectory.open_trajectory` reads).
-2. **Calibration** (SPEC.md §6, :mod:`siloflow.calibrate`): the reference's discharge sets the
+   :func:`siloflow.io.open_trajectory` reads).
+2. **Calibration** (SPEC.md §6, :mod:`siloflow.report.calibrate`): the reference's discharge sets the
    void run's injection rate and the spot run's target discharge (matched bulk flux per unit
    depth: ``Q_2D = Q_3D / depth * n_2D / n_3D``), the growth of its velocity-profile variance
    with height (``var = 2 b z + c``) sets the spot model's ``b_s`` (the void model's ``b`` is the
@@ -12,22 +12,19 @@
 3. **Runs.** A 2D void run and a 2D spot run on the reference's (x, z) geometry: its width, its
    bed height as fill height, a slit of its orifice's width (a circular orifice becomes a slit of
    the same width), for as long as the reference and with the same snapshot interval.
-4. **Analyses.** All three measured with the same :class:`~siloflow.analyze.Options` (the same
-   heights, window and thresholds), by :func:`siloflow.analyze.measure`.
+4. **Analyses.** All three measured with the same :class:`~siloflow.analysis.Options` (the same
+   heights, window and thresholds), by :func:`siloflow.analysis.measure`.
 5. **Report.** ``DIR/report.md`` and ``DIR/report.html`` (self-contained, figures embedded),
    ``DIR/compare.json`` (every number with its error), and the figures as PNG files.
 
-    >>> from siloflow.compare import compare
+    >>> from siloflow.report.compare import compare
     >>> result = compare("demo-silo", "runs/demo", threads=2)        # doctest: +SKIP
     >>> result.report_html                                            # doctest: +SKIP
 """
 
 from __future__ import annotations
 
-import base64
-import html
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -35,16 +32,21 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .analyze import Options, measure, open_source
-from .calibrate import Calibration, Value, calibrate, number_density
-from .errors import InputError
-from .scenario import Scenario, load_scenario, validate
+from siloflow import __version__
+from siloflow.analysis import Options, measure
+from siloflow.errors import InputError
+from siloflow.io import frame_times, open_source
+from siloflow.io.atomic import write_json, write_text
+from siloflow.plot.comparison import draw_figures
+from siloflow.report import render
+from siloflow.report.calibrate import Calibration, Value, calibrate
+from siloflow.report.table import LABELS, cell, comparison_table, model_rows, table_json
+from siloflow.run import RUN_MARKER, prepare_out_dir, run
+from siloflow.scenario import Scenario, load_scenario, validate
+from siloflow.theory import particle_volume
 
 MARKER = "compare.json"          # a directory holding this is a comparison (safe to replace)
 MEASURED = ("profile", "discharge", "diffusion", "neighbours", "packing")
-MODELS = ("dem", "spot", "void")
-LABELS = {"dem": "DEM (reference)", "spot": "spot (calibrated)", "void": "void (calibrated)"}
 
 
 @dataclass
@@ -82,7 +84,6 @@ def _say(progress: bool, text: str) -> None:
 
 def prepare(out: Path, force: bool) -> None:
     """An empty output folder; ``force`` replaces a previous comparison, nothing else."""
-    from .run import prepare_out_dir
     prepare_out_dir(out, force, marker=MARKER, what="comparison")
 
 
@@ -113,7 +114,6 @@ def packing_fraction(res, frame, dimension: int, box, fill: float) -> float:
         return float(pk.mean_packing_fraction)
     n = int(frame.present.sum())
     area = float(box[0, 1] - box[0, 0]) * (float(box[1, 1] - box[1, 0]) if dimension == 3 else 1.0)
-    from .calibrate import particle_volume
     return n * particle_volume(dimension) / (area * fill)
 
 
@@ -122,7 +122,7 @@ DUMP_PATTERNS = ("dump.*", "*.lammpstrj", "*.dump", "*.liggghts")
 
 
 def reference_path(dem) -> str:
-    """``--dem`` as :func:`~siloflow.trajectory.open_trajectory` takes it: a run directory, an
+    """``--dem`` as :func:`~siloflow.io.open_trajectory` takes it: a run directory, an
     H5MD file, a dump file or glob — or a folder of LAMMPS dumps, which becomes the glob of the
     first of :data:`DUMP_PATTERNS` that matches files in it."""
     p = Path(dem)
@@ -146,7 +146,7 @@ def _wall_time(path) -> float | None:
         return None
 
 
-def _measure_run(name: str, path, opts: Options, progress: bool, **source_kw) -> ModelRun:
+def measure_run(name: str, path, opts: Options, progress: bool, **source_kw) -> ModelRun:
     src = open_source(path, **source_kw)
     res = measure(src, opts, only=MEASURED, progress=progress)
     first = src.trajectory[0]
@@ -186,8 +186,6 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
     all three and write the report into ``out``. ``scenario`` (a :class:`Scenario`, a built-in
     name or a TOML path) gives the reference's geometry and run when ``dem`` is None, and the
     spot model's radius, step, rule and relaxation, the seed, the bands and the units in every case."""
-    from .run import run
-
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     out = Path(out)
     if dem is None and scn.model != "dem":
@@ -201,7 +199,7 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
 
     if dem is None:
         _say(progress, f"1/5 DEM reference run of {scn.name} (pour, settle, drain) -> {out / 'dem'}")
-        run(scn, out / "dem", progress=progress, figures=False, threads=threads)
+        run(scn, out / "dem", progress=progress, threads=threads)
         dem = out / "dem"
     else:
         _say(progress, f"1/5 reference: {dem}")
@@ -213,11 +211,10 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
     fill = bed_height(first)
     geo = probe.geometry
     orifice = float(geo.orifice_width if geo.orifice_width else scn.orifice.width)
-    from .analyze import _times
-    times = _times(probe.trajectory)
+    times = frame_times(probe.trajectory)
     duration, interval = float(times[-1] - times[0]), float(np.median(np.diff(times)))
     opts = comparison_options(fill, width, orifice).resolved(geo, len(probe.trajectory))
-    runs = {"dem": _measure_run("dem", dem, opts, progress, **(source_options or {}))}
+    runs = {"dem": measure_run("dem", dem, opts, progress, **(source_options or {}))}
     ref = runs["dem"]
     ref.summary["orifice_shape"] = geo.orifice_shape or scn.orifice.shape
 
@@ -230,13 +227,13 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
     for k, model in enumerate(("spot", "void")):
         _say(progress, f"4/5 {model} run ({k + 1}/2) -> {out / model}")
         s = model_scenario(model, **common)
-        run(s, out / model, progress=progress, figures=False)
-        runs[model] = _measure_run(model, out / model, opts, progress)
+        run(s, out / model, progress=progress)
+        runs[model] = measure_run(model, out / model, opts, progress)
         runs[model].summary = json.loads((out / model / "summary.json").read_text())
 
     _say(progress, "5/5 report")
     table = comparison_table(runs)
-    figs = draw_figures(runs, out, opts) if figures else {}
+    figs = draw_figures(runs, out, opts, LABELS) if figures else {}
     data = {"siloflow": __version__, "scenario": scn.name, "reference": str(dem),
             "geometry": {"width": width, "fill_height": fill, "orifice_width": orifice,
                          "reference_orifice": ref.summary["orifice_shape"], "depth": ref.depth,
@@ -245,17 +242,17 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
                         "window_x": list(opts.window_x), "cutoff": opts.cutoff, "overlap": opts.overlap},
             "calibration": cal.as_dict(),
             "spot_relax": {"on": scn.spot.relax, "strength": scn.spot.relax_strength, "reach": scn.spot.relax_reach},
-            "models": {row["key"]: row for row in _table_json(table)},
+            "models": {row["key"]: row for row in table_json(table)},
             "figures": {k: v.name for k, v in figs.items()},
             "total_wall_s": time.perf_counter() - t0}
-    (out / MARKER).write_text(json.dumps(data, indent=1, default=_json_default) + "\n", encoding="utf-8")
+    write_json(out / MARKER, data)
     md, page = write_report(out, data, cal, table, figs, runs)
     return CompareResult(out, cal, runs, table, data, md, page, figs)
 
 
 def calibrate_from(ref: ModelRun, scn: Scenario, kappa_spots: int = 100_000) -> Calibration:
-    """SPEC.md §6 from a measured reference run (:func:`siloflow.calibrate.calibrate`)."""
-    from .theory import LATTICE_H
+    """SPEC.md §6 from a measured reference run (:func:`siloflow.report.calibrate.calibrate`)."""
+    from siloflow.theory import LATTICE_H
 
     res = ref.results
     for need in ("profile", "discharge", "diffusion"):
@@ -274,179 +271,13 @@ def calibrate_from(ref: ModelRun, scn: Scenario, kappa_spots: int = 100_000) -> 
 
 def number_to_phi(n2: float) -> float:
     """2D packing fraction of ``n2`` unit disks per d² (the void lattice: 1/h)."""
-    return n2 * math.pi / 4.0
+    return n2 * particle_volume(2)
 
 
 # --------------------------------------------------------------------------- the table
 
 
-def _q(value, error=float("nan"), unit="") -> Value:
-    v = float(value) if value is not None else float("nan")
-    e = float(error) if error is not None else float("nan")
-    return Value(v, e, unit)
-
-
-def model_figures(run: ModelRun) -> dict:
-    """The comparison's numbers for one run, each a :class:`Value`."""
-    from .calibrate import fit_profile_width
-
-    res = run.results
-    q, vp, dif, nb, pk = res.discharge, res.profile, res.diffusion, res.neighbours, res.packing
-    n = number_density(run.phi, run.dimension)
-    flux_factor = 1.0 / (n * (run.depth if run.dimension == 3 else 1.0))
-    try:
-        b = fit_profile_width(vp.heights, vp.variance, vp.variance_err)
-    except ValueError:
-        b = Value(float("nan"))
-    return {
-        "discharge": _q(q.rate, q.rate_err, "particles/τ"),
-        "bulk_flux": _q(q.rate * flux_factor, q.rate_err * flux_factor, "d²/τ per d of depth"),
-        "b": Value(b.value, b.error, "d"),
-        "b_p": _q(dif.b_p, dif.b_p_err, "d"),
-        "Pe": _q(dif.Pe, dif.Pe_err, ""),
-        "kept": _q(100 * nb.kept, 100 * nb.kept_err, "%"),
-        "overlap": _q(100 * pk.mean_overlap_fraction, 100 * pk.mean_overlap_fraction_err, "%"),
-        "phi": _q(run.phi, pk.mean_packing_fraction_err if np.isfinite(pk.mean_packing_fraction) else None, ""),
-        "particles": _q(run.n_particles),
-    }
-
-
-ROWS = [("discharge", "discharge", "particles/τ"),
-        ("bulk_flux", "bulk flux Q / (n · depth), matched by the calibration", "d²/τ"),
-        ("b", "b: growth of the velocity-profile variance, var = 2 b z + c", "d"),
-        ("b_p", "b_p: particle diffusion length", "d"),
-        ("Pe", "Pe = d / b_p", ""),
-        ("kept", "neighbours kept across the window", "%"),
-        ("overlap", "particles overlapping a neighbour by > 0.1 d", "%"),
-        ("phi", "packing fraction (bulk)", ""),
-        ("particles", "particles", ""),
-        ("wall", "wall time of the drainage run", "s"),
-        ("speedup", "speed-up over DEM", "×")]
-
-
-def comparison_table(runs: dict) -> list[dict]:
-    """One entry per model: its :func:`model_figures`, wall time and speed-up over DEM."""
-    dem_wall = runs["dem"].wall_s
-    table = []
-    for key in MODELS:
-        r = runs[key]
-        f = model_figures(r)
-        f["wall"] = _q(r.wall_s, None, "s")
-        f["speedup"] = _q(dem_wall / r.wall_s if dem_wall and r.wall_s else None, None, "×")
-        table.append({"key": key, "label": LABELS[key], "dimension": r.dimension, "path": r.path, "values": f})
-    return table
-
-
-def _table_json(table):
-    return [{"key": t["key"], "label": t["label"], "dimension": t["dimension"], "path": t["path"],
-             **{k: v.as_dict() for k, v in t["values"].items()}} for t in table]
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(type(o))
-
-
-def _cell(v: Value, key: str) -> str:
-    if not math.isfinite(v.value):
-        return "not recorded" if key in ("wall", "speedup") else "n/a"
-    if key == "particles":
-        return f"{v.value:.0f}"
-    if key == "wall":
-        return f"{v.value:.3g}"
-    if key == "speedup":
-        return f"{v.value:.3g}"
-    return v.text(".4g" if key in ("discharge", "bulk_flux", "phi") else ".3g")
-
-
 # --------------------------------------------------------------------------- figures
-
-
-def drained_fraction(frame, n0: int) -> float:
-    return 1.0 - int(frame.present.sum()) / n0 if n0 else 0.0
-
-
-def equal_drained_frames(runs: dict) -> tuple[float, dict]:
-    """For each run, the frame whose drained fraction of the initial particles is closest to
-    the smallest final drained fraction among the runs (so every panel can reach it)."""
-    from .analyze import _times
-
-    fractions = {}
-    for key, r in runs.items():
-        traj = r.source.trajectory
-        n0 = int(traj[0].present.sum())
-        fractions[key] = np.array([drained_fraction(f, n0) for f in traj])
-    target = min(float(f[-1]) for f in fractions.values())
-    picks = {}
-    for key, f in fractions.items():
-        k = int(np.argmin(np.abs(f - target)))
-        picks[key] = (k, float(f[k]), float(_times(runs[key].source.trajectory)[k]))
-    return target, picks
-
-
-def draw_figures(runs: dict, out: Path, opts: Options) -> dict:
-    """The comparison's figures (figures.py's helpers): mixing snapshots at equal drained
-    amount, velocity profiles at two heights, diffusion against distance dropped, packing
-    validity over time."""
-    from .figures import diffusion_figure, snapshots_figure
-
-    files = {}
-    target, picks = equal_drained_frames(runs)
-    panels = [(f"{LABELS[k]}, {100 * picks[k][1]:.3g} % drained", runs[k].source.trajectory[picks[k][0]]) for k in MODELS]
-    files["mixing"] = snapshots_figure(panels, out / "compare_mixing.png",
-                                       title=f"Colour bands at equal drained amount (≈ {100 * target:.3g} % of the particles)")
-    files["profiles"] = profiles_figure(runs, out / "compare_profiles.png")
-    files["diffusion"] = diffusion_figure([(LABELS[k], runs[k].results.diffusion) for k in MODELS],
-                                          out / "compare_diffusion.png", log=True,
-                                          title=f"Diffusion through the window z = {opts.window[0]:g}–{opts.window[1]:g} d")
-    files["packing"] = packing_time_figure(runs, out / "compare_packing.png")
-    return files
-
-
-def profiles_figure(runs: dict, path) -> Path:
-    """Downward velocity against x at two heights (the second and last of the fit heights),
-    the three models in each panel."""
-    from .figures import _errorbar, _finish, _matplotlib
-
-    plt = _matplotlib()
-    heights = runs["dem"].results.profile.heights
-    pick = [1, len(heights) - 1] if len(heights) > 2 else list(range(len(heights)))
-    fig, axes = plt.subplots(1, len(pick), figsize=(5.4 * len(pick), 4.2), squeeze=False)
-    for ax, k in zip(axes[0], pick):
-        for c, key in enumerate(MODELS):
-            vp = runs[key].results.profile
-            _errorbar(ax, vp.x, vp.v_down[k], vp.v_down_err[k], fmt="o-", ms=2.5, lw=0.9, color=f"C{c}",
-                      label=f"{LABELS[key]}: var {vp.variance[k]:.3g} d²")
-        ax.set_xlabel("x / d")
-        ax.set_ylabel("downward velocity / (d/τ)")
-        ax.set_title(f"z = {heights[k]:.3g} d", fontsize=9)
-    return _finish(fig, axes, path, "Velocity profiles of the three models")
-
-
-def packing_time_figure(runs: dict, path) -> Path:
-    """Packing validity against time: particles overlapping a neighbour (%) and the bulk
-    packing fraction, the three models on the same axes."""
-    from .figures import _errorbar, _finish, _matplotlib
-
-    plt = _matplotlib()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10.5, 4.2))
-    for c, key in enumerate(MODELS):
-        pk = runs[key].results.packing
-        _errorbar(a, pk.times, 100 * pk.overlap_fraction, 100 * pk.overlap_fraction_err, fmt="o-", ms=2.5,
-                  lw=0.9, color=f"C{c}", label=f"{LABELS[key]}: mean {100 * pk.mean_overlap_fraction:.3g} %")
-        b.plot(pk.times, pk.packing_fraction, "o-", ms=2.5, lw=0.9, color=f"C{c}",
-               label=f"{LABELS[key]} ({runs[key].dimension}D)")
-    thr = runs["dem"].results.packing.threshold
-    a.set_xlabel("t / τ")
-    a.set_ylabel(f"particles overlapping > {thr:g} d / %")
-    a.set_title("overlap fraction", fontsize=9)
-    b.set_xlabel("t / τ")
-    b.set_ylabel("bulk packing fraction (2D: area, 3D: volume)")
-    b.set_title("packing fraction", fontsize=9)
-    return _finish(fig, (a, b), path, "Packing validity over time")
 
 
 # --------------------------------------------------------------------------- report
@@ -471,19 +302,6 @@ def _calibration_rows(cal: Calibration, ref: ModelRun) -> list[tuple[str, str, s
     ]
 
 
-def _markdown_table(header, rows) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def _model_rows(table) -> list[list[str]]:
-    rows = []
-    for key, what, unit in ROWS:
-        rows.append([what + (f" ({unit})" if unit else "")] + [_cell(t["values"][key], key) for t in table])
-    return rows
-
-
 FIGURE_TITLES = {"mixing": "Mixing: colour bands at equal drained amount",
                  "profiles": "Velocity profiles at two heights",
                  "diffusion": "Diffusion against distance dropped (left) and time (right)",
@@ -491,7 +309,8 @@ FIGURE_TITLES = {"mixing": "Mixing: colour bands at equal drained amount",
 
 
 def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, runs: dict) -> tuple[Path, Path]:
-    """``report.md`` (figures linked) and ``report.html`` (figures embedded as base64)."""
+    """``report.md`` (figures linked) and ``report.html`` (figures embedded), from one list of
+    blocks (:mod:`siloflow.report.render`)."""
     ref = runs["dem"]
     g = data["geometry"]
     intro = (f"Scenario **{data['scenario']}**; reference `{data['reference']}` ({ref.dimension}D, "
@@ -505,47 +324,22 @@ def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, run
     mapping = ("Discharge mapping: the 2D runs move the same bulk per unit depth as the reference, "
                "Q_2D = Q_3D / depth · n_2D / n_3D (n the particle number densities: a layer one particle "
                "diameter deep at the 2D packing's density), so their mean velocities match the reference's.")
-    model_header = ["quantity"] + [t["label"] for t in table]
     relax = data["spot_relax"]
     cal_rows = _calibration_rows(cal, ref) + [
         ("spot relaxation", f"on: strength {relax['strength']:g}, reach {relax['reach']:g} d" if relax["on"]
          else "off (the basic model)", "spot.relax, SPEC.md §7: keeps the spot packing valid")]
-    notes = [f"- {n}" for n in cal.notes]
-    md = [f"# siloflow compare: {data['scenario']}", "", intro, "", mapping, "", "## Calibration (SPEC.md §6)", "",
-          _markdown_table(["quantity", "value", "how"], cal_rows), ""] + notes + [
-          "", "## The three models", "", _markdown_table(model_header, _model_rows(table)), "",
-          "Errors are one standard error (blocks of frames or of tracks). Wall time: the drainage run only "
-          "(DEM without its pouring and settling).", ""]
+    title = f"siloflow compare: {data['scenario']}"
+    blocks = [("h1", title), ("p", intro), ("p", mapping), ("h2", "Calibration (SPEC.md §6)"),
+              ("table", (["quantity", "value", "how"], cal_rows)), ("list", list(cal.notes)),
+              ("h2", "The three models"),
+              ("table", (["quantity"] + [t["label"] for t in table], model_rows(table))),
+              ("p", "Errors are one standard error (blocks of frames or of tracks). Wall time: the drainage run "
+                    "only (DEM without its pouring and settling).")]
     for key, path in figs.items():
-        md += [f"## {FIGURE_TITLES.get(key, key)}", "", f"![{key}]({path.name})", ""]
-    md_path = out / "report.md"
-    md_path.write_text("\n".join(md), encoding="utf-8")
-
-    def html_table(header, rows):
-        head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
-        body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
-        return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-
-    parts = [f"<h1>siloflow compare: {html.escape(data['scenario'])}</h1>",
-             f"<p>{html.escape(intro).replace('**', '')}</p>", f"<p>{html.escape(mapping)}</p>",
-             "<h2>Calibration (SPEC.md §6)</h2>", html_table(["quantity", "value", "how"], cal_rows)]
-    if cal.notes:
-        parts.append("<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in cal.notes) + "</ul>")
-    parts += ["<h2>The three models</h2>", html_table(model_header, _model_rows(table)),
-              "<p>Errors are one standard error (blocks of frames or of tracks). Wall time: the drainage run only "
-              "(DEM without its pouring and settling).</p>"]
-    for key, path in figs.items():
-        b64 = base64.b64encode(Path(path).read_bytes()).decode("ascii")
-        parts += [f"<h2>{html.escape(FIGURE_TITLES.get(key, key))}</h2>",
-                  f'<img alt="{key}" src="data:image/png;base64,{b64}">']
-    style = ("body{font-family:sans-serif;max-width:1150px;margin:2em auto;line-height:1.4}"
-             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:4px 8px;text-align:left}"
-             "th{background:#eee}img{max-width:100%}")
-    page = (f"<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>siloflow compare: "
-            f"{html.escape(data['scenario'])}</title><style>{style}</style></head><body>"
-            + "\n".join(parts) + f"<p><small>siloflow {__version__}</small></p></body></html>\n")
-    html_path = out / "report.html"
-    html_path.write_text(page, encoding="utf-8")
+        blocks += [("h2", FIGURE_TITLES.get(key, key)), ("figure", (key, path))]
+    md_path, html_path = out / "report.md", out / "report.html"
+    write_text(md_path, render.markdown(blocks))
+    write_text(html_path, render.html(blocks, title))
     return md_path, html_path
 
 
@@ -553,8 +347,6 @@ def demo(out="runs/demo", *, threads: int | None = None, force: bool = True, pro
     """``compare`` on the built-in ``demo-silo`` (a few minutes on 2 cores). ``out`` may hold a
     previous comparison, or a previous siloflow run (what ``make demo`` wrote before it ran the
     comparison): with ``force`` either is replaced."""
-    from .run import RUN_MARKER, prepare_out_dir
-
     out = Path(out)
     if force and (out / RUN_MARKER).is_file() and not (out / MARKER).exists():
         prepare_out_dir(out, True)            # an old run directory: replaced, as run --force does
@@ -570,8 +362,8 @@ def print_comparison(res: CompareResult) -> None:
         print(f"  note: {note}")
     for t in res.table:
         v = t["values"]
-        print(f"  {t['label']:<18} Q {_cell(v['discharge'], 'discharge'):>16}  b {_cell(v['b'], 'b'):>14} d  "
-              f"b_p {_cell(v['b_p'], 'b_p'):>18} d  kept {_cell(v['kept'], 'kept'):>12} %  "
-              f"speed-up {_cell(v['speedup'], 'speedup')}")
+        print(f"  {t['label']:<18} Q {cell(v['discharge'], 'discharge'):>16}  b {cell(v['b'], 'b'):>14} d  "
+              f"b_p {cell(v['b_p'], 'b_p'):>18} d  kept {cell(v['kept'], 'kept'):>12} %  "
+              f"speed-up {cell(v['speedup'], 'speedup')}")
     print(f"report: {res.report_html}")
     print(f"        {res.report_md}")

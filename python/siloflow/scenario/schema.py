@@ -1,4 +1,5 @@
-"""Scenario files: TOML, validated by pydantic, with SPEC.md's values as defaults.
+"""The scenario schema: every key of a scenario file, its type and its default (SPEC.md's
+values), validated by pydantic. This is the only place a default lives.
 
 A scenario names a model and every parameter of a run. Unknown keys are errors, values are
 type-checked strictly (TOML already types them), and cross-key rules (the orifice must fit the
@@ -14,15 +15,14 @@ reported at once, each naming its dotted key.
 from __future__ import annotations
 
 import math
-import tomllib
-from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .errors import InputError
+from siloflow.errors import InputError
+from siloflow.theory import particle_volume
 
 Positive = Annotated[float, Field(gt=0)]
 NonNegative = Annotated[float, Field(ge=0)]
@@ -99,6 +99,18 @@ class Dem(_Section):
     pour_high: Positive | None = None  # default pour_low + max(10, fill_height / 8)
     pour_fraction: Annotated[float, Field(gt=0, lt=0.3)] = 0.1  # packing fraction of each batch
     settle_ke: Positive = 1e-4  # settled when the kinetic energy per particle is below this (m g d)
+
+    @property
+    def kt_value(self) -> float:
+        """``kt``, or its default 2/7 kn (SPEC.md §4)."""
+        return self.kt if self.kt is not None else 2.0 / 7.0 * self.kn
+
+    @property
+    def gamma_t_value(self) -> float:
+        """``gamma_t``, or its default: gamma_n for Hertz, 0 for Hooke (SPEC.md §4)."""
+        if self.gamma_t is not None:
+            return self.gamma_t
+        return self.gamma_n if self.contact == "hertz" else 0.0
     settle_max_time: Positive = 100.0  # tau; open the orifice anyway after this long (reported)
 
 
@@ -142,22 +154,23 @@ class Scenario(_Section):
     # Derived values the models use; the resolved file records them explicitly.
     def resolved(self) -> "Scenario":
         s = self.model_copy(deep=True)
-        if s.dimension is None:
-            s.dimension = 2 if s.model == "void" else 3
+        s.dimension = s.effective_dimension
         if s.run.reinsert_height is None:
             s.run.reinsert_height = s.container.fill_height
-        if s.dem.kt is None:
-            s.dem.kt = 2.0 / 7.0 * s.dem.kn
-        if s.dem.gamma_t is None:
-            s.dem.gamma_t = s.dem.gamma_n if s.dem.contact == "hertz" else 0.0
+        s.dem.kt, s.dem.gamma_t = s.dem.kt_value, s.dem.gamma_t_value
         if s.particles.packing_fraction is None:
             s.particles.packing_fraction = 0.58 if s.dimension == 3 else 0.80
         return s
 
     @property
+    def effective_dimension(self) -> int:
+        """``dimension``, or its default: 2 for the void model (a lattice), 3 otherwise."""
+        return self.dimension or (2 if self.model == "void" else 3)
+
+    @property
     def box(self) -> list[list[float]]:
         """Container bounds ``[[lo, hi], ...]`` per axis, vertical last."""
-        c, dim = self.container, self.dimension or (2 if self.model == "void" else 3)
+        c, dim = self.container, self.effective_dimension
         top = max(c.fill_height, self.run.reinsert_height or 0.0)
         axes = [[-c.width / 2, c.width / 2]]
         if dim == 3:
@@ -170,7 +183,7 @@ class Scenario(_Section):
 
     @property
     def particle_mass_kg(self) -> float:
-        return self.units.density * math.pi * self.units.d**3 / 6.0
+        return self.units.density * particle_volume(3) * self.units.d**3
 
     def to_toml(self) -> str:
         data = self.model_dump(by_alias=True, exclude_none=True)
@@ -180,7 +193,7 @@ class Scenario(_Section):
 def _consistency(s: Scenario) -> list[str]:
     """Rules that tie keys together; each message names the keys."""
     errors = []
-    dim = s.dimension or (2 if s.model == "void" else 3)
+    dim = s.effective_dimension
     if s.model == "void" and dim != 2:
         errors.append(f"dimension: the void model is 2D only (got {dim})")
     if s.model == "dem" and dim != 3:
@@ -262,94 +275,3 @@ def _join(source: str, lines: list[str]) -> str:
     if len(lines) == 1:
         return f"{source}: {lines[0]}"
     return f"{source}: {len(lines)} problems:\n" + "\n".join(f"  {line}" for line in lines)
-
-
-# --- files, built-ins and --set ---------------------------------------------------------
-
-def builtin_dir():
-    return resources.files("siloflow") / "scenarios"
-
-
-def builtin_names() -> list[str]:
-    return sorted(p.name[:-5] for p in builtin_dir().iterdir() if p.name.endswith(".toml"))
-
-
-def read_toml(text: str, source: str) -> dict[str, Any]:
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{source}: malformed TOML: {exc}") from None
-
-
-def _read_source(name_or_path: str) -> tuple[str, str]:
-    """Text and display name of a scenario given by built-in name or path."""
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists() or "/" in name_or_path:
-        try:
-            return path.read_text(encoding="utf-8"), str(path)
-        except FileNotFoundError:
-            raise InputError(f"{path}: no such scenario file") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(f"{path}: cannot read: {exc}") from None
-    builtin = builtin_dir() / f"{name_or_path}.toml"
-    if builtin.is_file():
-        return builtin.read_text(encoding="utf-8"), f"{name_or_path} (built-in)"
-    raise InputError(
-        f"{name_or_path!r} is neither a scenario file nor a built-in scenario "
-        f"(built-ins: {', '.join(builtin_names())})")
-
-
-def parse_override(text: str) -> tuple[list[str], Any]:
-    """``'spot.radius=2.5'`` -> (['spot', 'radius'], 2.5); the value is read as a TOML value,
-    and as a plain string if it is not one (so ``model=spot`` needs no quotes)."""
-    key, sep, raw = text.partition("=")
-    key = key.strip()
-    if not sep or not key:
-        raise InputError(f"--set {text!r}: expected KEY=VALUE, e.g. --set container.width=40")
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    parts = key.split(".")
-    if any(not p for p in parts):
-        raise InputError(f"--set {text!r}: {key!r} is not a dotted key")
-    return parts, value
-
-
-def _is_value_key(parts: list[str]) -> bool:
-    """Whether a dotted prefix names a plain value (not a table) of the schema."""
-    model: type[BaseModel] = Scenario
-    for part in parts:
-        field = model.model_fields.get("from_" if part == "from" else part)
-        if field is None:
-            return False  # unknown keys are reported by validation, with the allowed ones
-        if not (isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)):
-            return True
-        model = field.annotation
-    return False
-
-
-def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    for text in overrides:
-        parts, value = parse_override(text)
-        table = data
-        for depth, part in enumerate(parts[:-1]):
-            prefix = parts[:depth + 1]
-            if _is_value_key(prefix) or not isinstance(table.setdefault(part, {}), dict):
-                raise InputError(f"--set {text!r}: {'.'.join(prefix)} is a value, not a table")
-            table = table[part]
-        table[parts[-1]] = value
-    return data
-
-
-def load_scenario(name_or_path: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
-    """Read, override and validate a scenario; raises InputError naming the source and keys."""
-    text, source = _read_source(name_or_path)
-    data = apply_overrides(read_toml(text, source), list(overrides))
-    if "name" not in data:
-        data["name"] = Path(name_or_path).stem
-    start = data.get("particles", {}).get("from") if isinstance(data.get("particles"), dict) else None
-    if isinstance(start, str) and not Path(start).is_absolute() and Path(name_or_path).is_file():
-        # Paths inside a scenario file are relative to the file, as in LAMMPS include files.
-        data["particles"]["from"] = str(Path(name_or_path).parent / start)
-    return validate(data, source)

@@ -6,7 +6,7 @@ A *trajectory* is any sequence (or iterable) of frames: an H5MD file, a set of L
 or frames produced on the fly by a model. Analyses consume frames one at a time, so they never
 need the whole trajectory in memory.
 
-    >>> from siloflow.trajectory import open_trajectory
+    >>> from siloflow.io import open_trajectory
     >>> traj = open_trajectory("runs/void-silo/trajectory.h5")   # doctest: +SKIP
     >>> frame = traj[-1]; frame.positions.shape                   # doctest: +SKIP
     (4800, 2)
@@ -21,7 +21,7 @@ from typing import Iterator, Protocol, Sequence
 
 import numpy as np
 
-from .errors import InputError
+from siloflow.errors import InputError
 
 
 @dataclass
@@ -81,6 +81,15 @@ class Trajectory(Protocol):
     def __iter__(self) -> Iterator[Frame]: ...
 
 
+def frame_times(trajectory) -> np.ndarray:
+    """The times of a trajectory's frames: its ``times`` if it has them (H5MD, dumps: no frame
+    is read), else each frame's."""
+    times = getattr(trajectory, "times", None)
+    if times is not None:
+        return np.asarray(times, dtype=float)
+    return np.array([f.time for f in trajectory])
+
+
 def open_trajectory(path: str | os.PathLike, *, timestep: float | None = None,
                     dimension: int | None = None) -> Sequence[Frame]:
     """Open a trajectory by path: a run directory, an H5MD file, or LAMMPS/LIGGGHTS text dumps.
@@ -88,7 +97,7 @@ def open_trajectory(path: str | os.PathLike, *, timestep: float | None = None,
     A run directory means its ``trajectory.h5``. A path containing ``*`` is a glob of dump files
     (one or several frames each), read in timestep order. Anything else that is not HDF5 is read
     as a LAMMPS text dump. ``timestep`` (time per step, for dumps without ``ITEM: TIME``) and
-    ``dimension`` are passed to :class:`~siloflow.formats.lammps.LammpsDump`.
+    ``dimension`` are passed to :class:`~siloflow.io.lammps_dump.LammpsDump`.
     """
     path = os.fspath(path)
     if os.path.isdir(path):
@@ -97,14 +106,14 @@ def open_trajectory(path: str | os.PathLike, *, timestep: float | None = None,
         files = sorted(glob.glob(path))
         if not files:
             raise InputError(f"{path}: no file matches this pattern")
-        from .formats.lammps import LammpsDump
+        from siloflow.io.lammps_dump import LammpsDump
         return LammpsDump(files, timestep=timestep, dimension=dimension)
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
     with open(path, "rb") as fh:
         magic = fh.read(8)
     if magic == b"\x89HDF\r\n\x1a\n":
-        from .formats.h5md import H5MDTrajectory
+        from siloflow.io.h5md import H5MDTrajectory
         return H5MDTrajectory(path)
-    from .formats.lammps import LammpsDump
+    from siloflow.io.lammps_dump import LammpsDump
     return LammpsDump([path], timestep=timestep, dimension=dimension)

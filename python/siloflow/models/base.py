@@ -1,16 +1,51 @@
-"""Which class runs each ``model =`` of a scenario, and what they share.
+"""The model protocol, which class runs each ``model =`` of a scenario, and what they share.
 
-Every model offers the same small surface to the run loop: ``ids``, ``species``, ``box``,
-``dimension``, ``has_velocities``, ``advance_to(t)``, ``positions()``, ``velocities()``,
-``step``, ``discharged``, ``n_inside``, ``work`` and ``stats()``.
+Every model offers the run loop the same small surface, :class:`Model`; the run loop never
+asks which model it drives.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Protocol, runtime_checkable
 
-from .errors import InputError
-from .scenario import Scenario
+import numpy as np
+
+from siloflow.errors import InputError
+from siloflow.scenario import Scenario
+
+
+@runtime_checkable
+class Model(Protocol):
+    """What the run loop needs of a model (void, spot and DEM all provide it).
+
+    ``ids``/``species`` are per particle (stable ids, colour bands), ``box`` the container's
+    ``(dim, 2)`` bounds; ``step`` counts the model's own steps or events and ``work`` its unit
+    of throughput (particle moves or particle-steps).
+    """
+
+    name: str
+    dimension: int
+    has_velocities: bool
+    ids: np.ndarray
+    species: np.ndarray
+    box: np.ndarray
+
+    def prepare(self, *, save=None, progress: bool = False) -> None: ...
+    def advance_to(self, t: float) -> None: ...
+    def positions(self) -> np.ndarray: ...
+    def velocities(self) -> np.ndarray | None: ...
+    def checkpoint_state(self) -> tuple[dict, dict]: ...
+    def stats(self) -> dict: ...
+
+    @property
+    def step(self) -> int: ...
+    @property
+    def discharged(self) -> int: ...
+    @property
+    def n_inside(self) -> int: ...
+    @property
+    def work(self) -> int: ...
 
 
 class EventClock:
@@ -93,21 +128,21 @@ class EventModel(EngineModel):
 CHECKPOINTED = ("void", "spot", "dem")
 
 
-def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
+def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None) -> Model:
     """The model of a scenario; ``threads`` is for the models that use them (DEM);
-    ``checkpoint`` (from :func:`siloflow.checkpoint.load_checkpoint`) restores a saved state.
+    ``checkpoint`` (from :func:`siloflow.run.checkpoint.load_checkpoint`) restores a saved state.
     Call its ``prepare()`` before the first frame (DEM pours and settles its bed there)."""
     if checkpoint is not None and scenario.model not in CHECKPOINTED:
         raise InputError(f"--resume: the {scenario.model} model has no checkpoints yet "
                          f"(resumable: {', '.join(CHECKPOINTED)})")
     if scenario.model == "void":
-        from .void import VoidModel
+        from siloflow.models.void import VoidModel
         return VoidModel(scenario, checkpoint=checkpoint)
     if scenario.model == "spot":
-        from .spot import SpotModel
+        from siloflow.models.spot import SpotModel
         return SpotModel(scenario, checkpoint=checkpoint)
     if scenario.model == "dem":
-        from .dem import DemModel
+        from siloflow.models.dem import DemModel
         return DemModel(scenario, threads=threads, checkpoint=checkpoint)
     raise InputError(f"model: {scenario.model!r} is not available in this version yet "
                      f"(available: void, spot, dem)")

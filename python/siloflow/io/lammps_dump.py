@@ -23,8 +23,8 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from ..errors import InputError
-from ..trajectory import Frame
+from siloflow.errors import InputError
+from siloflow.io.trajectory import Frame
 
 # 12 significant digits round-trip to ~1e-12 relative, in files about a quarter smaller than %.17g.
 _FLOAT = "%.12g"
@@ -166,6 +166,11 @@ class LammpsDump(Sequence):
             if len(frame.ids):
                 return 2 if bool(np.all(frame.positions[:, 1] == 0.0)) else 3
         return 3
+
+    @property
+    def times(self) -> np.ndarray:
+        """Each frame's time, from the index alone (no frame is read)."""
+        return np.array([self._time(e) for e in self._entries])
 
     def _time(self, entry: _Entry) -> float:
         if entry.time is not None:

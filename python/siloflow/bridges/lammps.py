@@ -61,9 +61,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .errors import InputError
-from .scenario import Scenario
+from siloflow import __version__
+from siloflow.errors import InputError
+from siloflow.scenario import Scenario
 
 #: Names the Debian/Ubuntu, conda and source builds give the LAMMPS binary.
 LMP_NAMES = ("lmp", "lmp_serial", "lmp_stable", "lmp_mpi", "lmp_openmpi")
@@ -106,8 +106,7 @@ class GranCoeffs:
 def mapped_coefficients(scn: Scenario) -> tuple[str, GranCoeffs, GranCoeffs]:
     """LAMMPS style name and the pair and wall coefficients that reproduce SPEC.md's forces."""
     d = scn.dem
-    kt = d.kt if d.kt is not None else 2.0 / 7.0 * d.kn
-    gamma_t = d.gamma_t if d.gamma_t is not None else (d.gamma_n if d.contact == "hertz" else 0.0)
+    kt, gamma_t = d.kt_value, d.gamma_t_value
     if d.contact == "hertz":
         style, pair_f, wall_f = "hertz/history", 2.0 / DIAMETER, math.sqrt(2.0) / DIAMETER
     else:
@@ -195,13 +194,13 @@ def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
     """The start state: ``particles.from`` (a data file, H5MD or run directory), else a bed
     poured and settled by siloflow's own DEM (SPEC.md §4, orifice closed)."""
     if scn.particles.from_:
-        from .start_state import load_start_state
+        from siloflow.models.start_state import load_start_state
 
         st = load_start_state(scn.particles.from_, 3)
         pos = np.asarray(st.positions, dtype=np.float64)
         vel = np.zeros_like(pos) if st.velocities is None else np.asarray(st.velocities, dtype=np.float64)
         return BedState(pos, vel, np.zeros_like(pos), st.source)
-    from .dem import DemModel
+    from siloflow.models.dem import DemModel
 
     model = DemModel(scn, threads=threads)
     model.prepare()
@@ -247,8 +246,7 @@ def input_deck(scn: Scenario, *, data: str = "data.silo", steps: int | None = No
     dump_every = max(1, int(round(r.snapshot_interval / d.dt))) if dump_every is None else dump_every
     thermo_every = max(1, dump_every) if thermo_every is None else thermo_every
     hw, hd = c.width / 2, c.depth / 2
-    kt = d.kt if d.kt is not None else 2.0 / 7.0 * d.kn
-    gamma_t = d.gamma_t if d.gamma_t is not None else (d.gamma_n if d.contact == "hertz" else 0.0)
+    kt, gamma_t = d.kt_value, d.gamma_t_value
     return f"""\
 # siloflow {__version__}: scenario {scn.name!r} for LAMMPS (SPEC.md section 4, "LAMMPS mapping")
 # run: mpirun -np 2 lmp -in in.silo   (as root add --allow-run-as-root)

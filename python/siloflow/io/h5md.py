@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import __version__
-from ..errors import InputError
-from ..trajectory import Frame
+from siloflow import __version__
+from siloflow.errors import InputError
+from siloflow.io.trajectory import Frame
 
 _POS = "particles/all/position"
 _VEL = "particles/all/velocity"

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from siloflow.errors import InputError
 
 
 @dataclass
@@ -58,7 +58,7 @@ def _to_dimension(state: StartState, dimension: int) -> StartState:
 
 
 def _from_h5md(path: Path, frame: str) -> StartState:
-    from .formats.h5md import H5MDTrajectory
+    from siloflow.io.h5md import H5MDTrajectory
 
     traj = H5MDTrajectory(path)
     try:

@@ -1,0 +1,216 @@
+"""Every measurement of SPEC.md §5 on one trajectory in one call: :func:`measure`.
+
+Window positions, heights, test regions and slices default to places taken from the container
+(the chapter's, scaled to it) and can be set in :class:`Options`. Two passes over the frames:
+the first computes the velocity profiles, discharge, mean field, diffusion, neighbour
+persistence and packing together; the second the velocity correlations, which subtract the
+first pass's mean field.
+
+    >>> from siloflow.analysis import Options, measure
+    >>> from siloflow.io import open_source
+    >>> res = measure(src := open_source("runs/void-silo"),                 # doctest: +SKIP
+    ...               Options(heights=[20.0, 60.0]).resolved(src.geometry))
+    >>> res.diffusion.b_p                                                    # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Sequence
+
+from siloflow.analysis.base import compute_all
+from siloflow.analysis.correlation import VelocityCorrelation
+from siloflow.analysis.diffusion import Diffusion
+from siloflow.analysis.discharge import Discharge, discharge_from_counts
+from siloflow.analysis.mean_field import MeanField
+from siloflow.analysis.neighbours import NeighbourPersistence
+from siloflow.analysis.packing import Packing
+from siloflow.analysis.velocity_profile import VelocityProfile
+from siloflow.analysis.window import Window
+from siloflow.errors import InputError
+from siloflow.io.source import Geometry, Source
+
+
+@dataclass
+class Options:
+    """Where and how to measure; None means the default taken from the container.
+
+    Lengths in d, times in tau. ``regions`` are ``(x, z)`` centres of square test regions of side
+    ``side``; ``wall_slice``/``bulk_slice`` are ``(lo, hi)`` ranges of y (3D). ``window`` is the
+    ``(z_lo, z_hi)`` of the observation window for diffusion and neighbour persistence, with
+    ``window_x``/``window_y`` its horizontal extent. ``packing_every`` (default: enough to use
+    at most 50 frames) thins the frames of the packing analysis, whose neighbour search over
+    every particle is the costliest per frame.
+    """
+
+    heights: Sequence[float] | None = None
+    slab: float = 2.0
+    profile_bin: float = 1.0
+    regions: Sequence[tuple[float, float]] | None = None
+    side: float = 16.0
+    wall_slice: tuple[float, float] | None = None
+    bulk_slice: tuple[float, float] | None = None
+    r_max: float = 8.0
+    r_bin: float = 0.25
+    window: tuple[float, float] | None = None
+    window_x: tuple[float, float] | None = None
+    window_y: tuple[float, float] | None = None
+    cutoff: float = 1.2
+    overlap: float = 0.1
+    start: float = -math.inf
+    stop: float = math.inf
+    blocks: int = 10
+    packing_every: int | None = None
+    mixing_view: str = "slice"
+    cell: float = 1.0
+
+    def resolved(self, geo: Geometry, frames: int | None = None) -> "Options":
+        """A copy with every default filled in from the geometry (and the number of frames)."""
+        o = Options(**asdict(self))
+        if o.packing_every is None:
+            o.packing_every = max(1, -(-(frames or 1) // 50))
+        F, W, xc, yc, z0 = geo.fill_height, geo.width, geo.x_centre, geo.y_centre, geo.z_floor
+        if o.heights is None:
+            o.heights = [round(z0 + 0.1 * F, 1), round(z0 + 0.3 * F, 1)]
+        if o.regions is None:
+            # The chapter's test squares in its 50 d wide silo filled to 110 d: (0, 88), (14, 88)
+            # and (0, 32), scaled to this container.
+            o.regions = [(xc, round(z0 + 0.8 * F, 1)), (round(xc + 0.28 * W, 1), round(z0 + 0.8 * F, 1)),
+                         (xc, round(z0 + 0.29 * F, 1))]
+        if geo.dimension == 3 and geo.depth:
+            half = geo.depth / 2
+            if o.wall_slice is None:
+                o.wall_slice = (round(yc + half - 0.8, 3), math.inf)      # y > 3.2 d for depth 8 d
+            if o.bulk_slice is None:
+                o.bulk_slice = (round(yc - half / 2, 3), round(yc + half / 2, 3))  # |y| < 2 d for depth 8 d
+        if o.window is None:
+            # Choi's 17 d x 87 d window centred 150 d above the slit of a silo filled to 264 d.
+            centre, height = z0 + 0.568 * F, 0.33 * F
+            o.window = (round(centre - height / 2, 1), round(centre + height / 2, 1))
+        if o.window_x is None:
+            half = min(8.5, W / 2)
+            o.window_x = (xc - half, xc + half)
+        return o
+
+    def slices(self, dimension: int) -> list[tuple[str, tuple[float, float] | None]]:
+        if dimension == 2:
+            return [("plane", None)]
+        return [("wall", tuple(self.wall_slice)), ("bulk", tuple(self.bulk_slice))]
+
+
+def check_options(o: Options) -> None:
+    """Raise :class:`InputError` naming the option for values no analysis can use."""
+    positive = {"slab": o.slab, "profile_bin": o.profile_bin, "side": o.side, "r_max": o.r_max,
+                "r_bin": o.r_bin, "cutoff": o.cutoff, "cell": o.cell}
+    for name, value in positive.items():
+        if not value > 0:
+            raise InputError(f"--{name.replace('_', '-')}: must be positive (got {value})")
+    if o.overlap < 0:
+        raise InputError(f"--overlap: must be at least 0 (got {o.overlap})")
+    if o.blocks < 2:
+        raise InputError(f"--blocks: must be at least 2 (got {o.blocks})")
+    if o.packing_every is not None and o.packing_every < 1:
+        raise InputError(f"--packing-every: must be at least 1 (got {o.packing_every})")
+    if o.start > o.stop:
+        raise InputError(f"--start {o.start} is after --stop {o.stop}")
+    for name in ("window", "window_x", "window_y", "wall_slice", "bulk_slice"):
+        r = getattr(o, name)
+        if r is not None and not r[0] < r[1]:
+            raise InputError(f"--{name.replace('_', '-')}: needs LO < HI (got {r[0]}:{r[1]})")
+    if o.mixing_view not in ("slice", "projection"):
+        raise InputError(f"--mixing-view: must be 'slice' or 'projection' (got {o.mixing_view!r})")
+
+
+@dataclass
+class Results:
+    """The computed analyses of one trajectory (None where skipped, with the reason)."""
+
+    options: Options
+    profile: VelocityProfile | None = None
+    discharge: object | None = None
+    discharge_source: str = ""
+    mean_field: MeanField | None = None
+    correlations: list[tuple[str, tuple, VelocityCorrelation]] = field(default_factory=list)
+    diffusion: Diffusion | None = None
+    neighbours: NeighbourPersistence | None = None
+    packing: Packing | None = None
+    skipped: dict[str, str] = field(default_factory=dict)
+
+
+ALL = ("profile", "discharge", "mean_field", "correlation", "diffusion", "neighbours", "packing")
+
+
+def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progress: bool = False) -> Results:
+    """Run the analyses named in ``only`` on the source (two passes over its frames)."""
+    o = options
+    res = Results(o)
+    traj, geo = src.trajectory, src.geometry
+    kw = dict(start=o.start, stop=o.stop)
+    first_pass: dict[str, object] = {}
+    if "profile" in only:
+        first_pass["profile"] = VelocityProfile(o.heights, thickness=o.slab, bin_width=o.profile_bin,
+                                                blocks=o.blocks, **kw)
+    if "discharge" in only:
+        if src.discharge_counts is not None:
+            try:
+                res.discharge = discharge_from_counts(*src.discharge_counts, blocks=o.blocks, **kw)
+                res.discharge_source = "recorded by the run (/observables/discharge)"
+            except ValueError as exc:
+                res.skipped["discharge"] = str(exc)
+        else:
+            first_pass["discharge"] = Discharge(blocks=o.blocks, **kw)
+    if "mean_field" in only or "correlation" in only:
+        first_pass["mean_field"] = MeanField(cell=o.cell, **kw)
+    window = Window(z=tuple(o.window), x=tuple(o.window_x) if o.window_x else None,
+                    y=tuple(o.window_y) if o.window_y else None)
+    if "diffusion" in only:
+        first_pass["diffusion"] = Diffusion(window, blocks=o.blocks, **kw)
+    if "neighbours" in only:
+        first_pass["neighbours"] = NeighbourPersistence(window, cutoff=o.cutoff, blocks=o.blocks, **kw)
+    if "packing" in only:
+        first_pass["packing"] = Packing(threshold=o.overlap, every=o.packing_every, blocks=o.blocks,
+                                        regions={"near_orifice": near_orifice(geo)}, **kw)
+    _run(first_pass, traj, res, progress, "analysis, pass 1")
+    if "discharge" in first_pass and "discharge" not in res.skipped:
+        res.discharge_source = "particles that left or were reinserted, counted frame to frame"
+    for name in ("profile", "discharge", "mean_field", "diffusion", "neighbours", "packing"):
+        if name in first_pass and name not in res.skipped:
+            setattr(res, name, first_pass[name])
+
+    if "correlation" in only:
+        if res.mean_field is None:
+            res.skipped["correlation"] = "needs the mean field: " + res.skipped.get("mean_field", "not computed")
+        else:
+            second = {}
+            for name, y in o.slices(geo.dimension):
+                for centre in o.regions:
+                    key = f"{name} ({centre[0]:g}, {centre[1]:g})"
+                    second[key] = VelocityCorrelation(centre, side=o.side, y_range=y, r_max=o.r_max,
+                                                      bin_width=o.r_bin, mean_field=res.mean_field,
+                                                      blocks=o.blocks, **kw)
+            _run(second, traj, res, progress, "analysis, pass 2 (correlations)")
+            res.correlations = [(k.split(" ")[0], vc.centre, vc) for k, vc in second.items()
+                                if k not in res.skipped]
+    return res
+
+
+def near_orifice(geo: Geometry) -> list[tuple[float, float]]:
+    """The region where the spot model's packings go wrong first: above the orifice, as wide as
+    twice the orifice (at least 10 d) and 10 d tall, through the whole depth."""
+    half = max(5.0, geo.orifice_width or 0.0)
+    box = [(geo.x_centre - half, geo.x_centre + half)]
+    if geo.dimension == 3:
+        box.append((-math.inf, math.inf))
+    return box + [(geo.z_floor, geo.z_floor + 10.0)]
+
+
+def _run(analyses: dict, traj, res: Results, progress: bool, desc: str) -> None:
+    """compute_all, but an analysis that has nothing to measure is skipped, not fatal."""
+    if not analyses:
+        return
+    names = list(analyses)
+    failures: dict[int, str] = {}
+    compute_all([analyses[n] for n in names], traj, progress=progress, desc=desc, failures=failures)
+    for k, why in failures.items():
+        res.skipped[names[k]] = why

@@ -1,1 +1,0 @@
-"""File formats: H5MD (native), LAMMPS text dumps, VTK."""

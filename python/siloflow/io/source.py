@@ -1,0 +1,187 @@
+"""Opening any trajectory for analysis: a run directory, an H5MD file or LAMMPS/LIGGGHTS
+dumps, with what can be known about it — the container's geometry (from the run's scenario,
+or from a dump's box and particles) and the physical units.
+
+Dumps whose particle diameter is not 1 are rescaled to units of their diameter, with
+``tau = sqrt(d / g)`` (``g`` = 9.81 for SI dumps, whose diameter is under 0.1; otherwise 1).
+"""
+
+from __future__ import annotations
+
+import glob
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from siloflow.errors import InputError
+from siloflow.theory import particle_volume
+from siloflow.io.trajectory import Frame, frame_times, open_trajectory
+from siloflow.scenario import validate
+
+
+@dataclass
+class Geometry:
+    """What the defaults are taken from: the run's scenario, or a dump's box and particles."""
+
+    dimension: int
+    width: float
+    depth: float | None
+    fill_height: float
+    orifice_width: float | None = None
+    orifice_shape: str | None = None
+    model: str | None = None
+    name: str = ""
+    x_centre: float = 0.0     # the orifice's axis: siloflow containers are centred on x = y = 0
+    y_centre: float = 0.0
+    z_floor: float = 0.0      # and have their floor at z = 0
+
+
+@dataclass
+class Units:
+    """Physical scale, for conversions: particle diameter (m), material density (kg/m^3), tau (s)."""
+
+    d_m: float | None = None
+    density_kg_m3: float | None = None
+    tau_s: float | None = None
+    source: str = "none"
+
+    @property
+    def speed(self) -> float | None:
+        """mm/s per d/tau."""
+        return self.d_m / self.tau_s * 1e3 if self.d_m and self.tau_s else None
+
+    @property
+    def mass_kg(self) -> float | None:
+        """Mass of one particle (a sphere of diameter d), kg."""
+        return self.density_kg_m3 * particle_volume(3) * self.d_m ** 3 if self.d_m and self.density_kg_m3 else None
+
+
+class ScaledTrajectory:
+    """A trajectory in other units (e.g. a LIGGGHTS dump in metres and seconds) seen in d and tau."""
+
+    def __init__(self, inner, length: float, time: float):
+        self.inner, self.length, self.time = inner, float(length), float(time)
+
+    def __len__(self):
+        return len(self.inner)
+
+    def _scale(self, f: Frame) -> Frame:
+        L, T = self.length, self.time
+        return Frame(f.step, f.time / T, f.positions / L, f.ids, f.species, np.asarray(f.box) / L,
+                     None if f.velocities is None else f.velocities * (T / L),
+                     None if f.radius is None else f.radius / L)
+
+    def __getitem__(self, k):
+        return self._scale(self.inner[k])
+
+    def __iter__(self):
+        for f in self.inner:
+            yield self._scale(f)
+
+    @property
+    def times(self) -> np.ndarray:
+        return frame_times(self.inner) / self.time
+
+
+@dataclass
+class Source:
+    """An opened trajectory and what is known about it."""
+
+    path: str
+    trajectory: object
+    geometry: Geometry
+    units: Units
+    out_dir: Path
+    notes: list[str] = field(default_factory=list)
+    discharge_counts: tuple[np.ndarray, np.ndarray] | None = None
+
+
+def open_source(path, *, d: float | None = None, density: float | None = None,
+                timestep: float | None = None, gravity: float | None = None,
+                out: str | os.PathLike | None = None) -> Source:
+    """Open a run directory, H5MD file or LAMMPS dumps, and work out geometry, units and where
+    the output goes (``out``, else the run directory or the dumps' folder)."""
+    path = os.fspath(path)
+    traj = open_trajectory(path, timestep=timestep)
+    if len(traj) == 0:
+        raise InputError(f"{path}: the trajectory has no frame")
+    notes: list[str] = []
+    if out is not None:
+        out_dir = Path(out)
+    elif os.path.isdir(path):
+        out_dir = Path(path)
+    else:
+        first = Path(sorted(glob.glob(path))[0]) if any(c in path for c in "*?[") else Path(path)
+        out_dir = first.parent if str(first.parent) else Path(".")
+    counts = None
+    if hasattr(traj, "file") and hasattr(traj, "scenario_text"):       # H5MD
+        geo, units = _from_h5md(traj, path)
+        counts = traj.discharge()
+        if len(counts[0]) < 2:
+            counts = None
+    else:
+        traj, geo, units = _from_dump(traj, path, d, density, gravity, notes)
+    if d is not None:
+        units.d_m, units.source = d, "--d"
+        units.tau_s = math.sqrt(d / 9.81)
+    if density is not None:
+        units.density_kg_m3 = density
+    return Source(path, traj, geo, units, out_dir, notes, counts)
+
+
+def _from_h5md(traj, path: str) -> tuple[Geometry, Units]:
+    attrs = dict(traj.file["parameters"].attrs) if "parameters" in traj.file else {}
+    units = Units(_num(attrs.get("d_m")), _num(attrs.get("density_kg_m3")), _num(attrs.get("tau_s")),
+                  "trajectory /parameters")
+    text = traj.scenario_text
+    box = traj.box
+    dim = traj.dimension
+    if text:
+        try:
+            scn = validate(tomllib.loads(text), f"{path} /parameters scenario")
+            c, o = scn.container, scn.orifice
+            return Geometry(dim, c.width, c.depth if dim == 3 else None, c.fill_height, o.width,
+                            o.shape, scn.model, scn.name), units
+        except (InputError, tomllib.TOMLDecodeError):
+            pass
+    return _geometry_from_frames(traj, box, dim), units
+
+
+def _geometry_from_frames(traj, box: np.ndarray, dim: int) -> Geometry:
+    first = traj[0]
+    z = first.positions[first.present, -1]
+    fill = float(np.percentile(z, 99.5)) + 0.5 - float(box[-1, 0]) if len(z) else float(box[-1, 1] - box[-1, 0])
+    width = float(box[0, 1] - box[0, 0])
+    depth = float(box[1, 1] - box[1, 0]) if dim == 3 else None
+    return Geometry(dim, width, depth, fill, x_centre=float(box[0].mean()),
+                    y_centre=float(box[1].mean()) if dim == 3 else 0.0, z_floor=float(box[-1, 0]))
+
+
+def _from_dump(traj, path, d, density, gravity, notes):
+    first = traj[0]
+    dim = first.dimension
+    units = Units(source="none")
+    diam = float(np.median(2 * first.radius[first.present])) if first.radius is not None and first.present.any() else 1.0
+    if abs(diam - 1.0) > 1e-3:
+        g = gravity if gravity is not None else (9.81 if diam < 0.1 else 1.0)
+        tau = math.sqrt(diam / g)
+        traj = ScaledTrajectory(traj, diam, tau)
+        notes.append(f"lengths rescaled by the particle diameter {diam:.6g} and times by "
+                     f"tau = sqrt(d/g) = {tau:.6g} (g = {g:g} in the dump's units)")
+        if diam < 0.1 and d is None:
+            units = Units(diam, density, math.sqrt(diam / 9.81), "SI dump (diameter in m)")
+        first = traj[0]
+    box = np.asarray(first.box, dtype=np.float64)
+    return traj, _geometry_from_frames(traj, box, dim), units
+
+
+def _num(v):
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None

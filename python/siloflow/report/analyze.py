@@ -1,0 +1,273 @@
+"""The whole report of SPEC.md §5 on one trajectory: what ``siloflow analyze`` runs.
+
+Works on any model's H5MD run (a run directory or its ``trajectory.h5``) and on LAMMPS or
+LIGGGHTS text dumps (a file or a ``dump.silo.*`` glob). Window positions, heights, test regions
+and slices default to places taken from the container (the chapter's, scaled to it) and can be
+set in :class:`~siloflow.analysis.Options`; :func:`~siloflow.analysis.measure` does the measuring,
+this module the writing and the summary.
+
+    >>> from siloflow.report.analyze import analyze
+    >>> from siloflow.analysis import Options
+    >>> report = analyze("runs/demo", options=Options(heights=[20.0, 60.0]))   # doctest: +SKIP
+    >>> report.data["diffusion"]["b_p"]          # {"value": ..., "error": ..., "unit": "d"}
+    >>> print("\\n".join(report.summary))
+
+Output: ``OUT/analysis.json`` (every measured number as ``{"value", "error", "unit"}``, curves as
+lists with errors), ``OUT/analysis.npz`` (the mean-field grid and the packing maps) and PNG
+figures. Units: lengths d, times tau; physical values (mm/s, kg/s) where the run gives ``d`` and
+the material density (H5MD ``/parameters`` attributes ``d_m``, ``density_kg_m3``, ``tau_s``) or
+the caller does (``d``, ``density``). Dumps whose particle diameter is not 1 are rescaled to
+units of their diameter, with ``tau = sqrt(d / g)`` (``g`` = 9.81 for SI dumps, whose diameter
+is under 0.1; otherwise 1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from siloflow.analysis.suite import Options, Results, check_options, measure, near_orifice
+from siloflow.io.atomic import write_json, write_npz
+from siloflow.io.source import Source, open_source
+from siloflow.io.trajectory import frame_times
+
+
+def _v(x):
+    """A JSON number: finite float or None."""
+    if x is None:
+        return None
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def quantity(value, error, unit: str) -> dict:
+    return {"value": _v(value), "error": _v(error), "unit": unit}
+
+
+def series(values, errors=None, unit: str = "") -> dict:
+    out = {"values": [_v(v) for v in np.ravel(values)], "unit": unit}
+    if errors is not None:
+        out["errors"] = [_v(e) for e in np.ravel(errors)]
+    return out
+
+
+def report(src: Source, res: Results) -> dict:
+    """The JSON-ready report of a :class:`Results`."""
+    o, geo, u = res.options, src.geometry, src.units
+    traj = src.trajectory
+    times = frame_times(traj)
+    data: dict = {
+        "input": src.path,
+        "model": geo.model,
+        "dimension": geo.dimension,
+        "frames": len(traj),
+        "time_range": {"values": [_v(times[0]), _v(times[-1])], "unit": "tau"},
+        "geometry": {k: v for k, v in asdict(geo).items()},
+        "units": {"d_m": u.d_m, "density_kg_m3": u.density_kg_m3, "tau_s": u.tau_s, "source": u.source},
+        "settings": _settings(o, geo.dimension),
+        "notes": src.notes,
+        "skipped": dict(res.skipped),
+    }
+    speed, mass = u.speed, u.mass_kg
+    if res.discharge is not None:
+        q = res.discharge
+        d = {"rate": quantity(q.rate, q.rate_err, "particles/tau"), "source": res.discharge_source,
+             "particles": _v(q.events), "duration": quantity(q.duration, None, "tau")}
+        if u.tau_s:
+            d["rate_per_s"] = quantity(q.rate / u.tau_s, q.rate_err / u.tau_s, "particles/s")
+        if mass and u.tau_s:
+            f = mass / u.tau_s
+            d["rate_kg_s"] = quantity(q.rate * f, q.rate_err * f, "kg/s")
+        data["discharge"] = d
+    if res.profile is not None:
+        vp = res.profile
+        prof = {"x": series(vp.x, unit="d"), "slab_thickness": quantity(vp.thickness, None, "d"),
+                "heights": []}
+        if u.d_m:
+            prof["x_mm"] = series(vp.x * u.d_m * 1e3, unit="mm")
+        for k, z in enumerate(vp.heights):
+            peak = int(np.argmax(vp.v_down[k]))
+            h = {"z": quantity(z, None, "d"),
+                 "v_down": series(vp.v_down[k], vp.v_down_err[k], "d/tau"),
+                 "samples": series(vp.counts[k], unit="particle samples"),
+                 "centre": quantity(vp.mean_x[k], vp.mean_x_err[k], "d"),
+                 "variance": quantity(vp.variance[k], vp.variance_err[k], "d^2"),
+                 "peak_v_down": quantity(vp.v_down[k, peak], vp.v_down_err[k, peak], "d/tau")}
+            if speed:
+                h["v_down_mm_s"] = series(vp.v_down[k] * speed, vp.v_down_err[k] * speed, "mm/s")
+                h["peak_v_down_mm_s"] = quantity(vp.v_down[k, peak] * speed, vp.v_down_err[k, peak] * speed, "mm/s")
+                h["z_mm"] = quantity(z * u.d_m * 1e3, None, "mm")
+            prof["heights"].append(h)
+        data["velocity_profiles"] = prof
+    if res.mean_field is not None:
+        mf = res.mean_field
+        vz = mf.velocity[..., -1]
+        k = np.unravel_index(int(np.nanargmin(np.where(mf.counts > 0, vz, np.inf))), vz.shape)
+        data["mean_field"] = {
+            "file": "analysis.npz", "cell": quantity(mf.cell, None, "d"),
+            "shape": list(mf.shape), "folded_axes": ["xyz"[a] if geo.dimension == 3 else "xz"[a] for a in mf.axes],
+            "samples": mf.n_samples,
+            "fastest_downward": quantity(-vz[k], mf.velocity_err[k][-1], "d/tau"),
+            "fastest_at": {"values": [float(c[i]) for c, i in zip(mf.centres, k)], "unit": "d"}}
+    if res.correlations:
+        items = []
+        for name, centre, vc in res.correlations:
+            R, R_err = vc.fit_spot_radius(geo.dimension)
+            items.append({
+                "slice": name, "y_range": None if vc.y_range is None else [_v(y) for y in vc.y_range],
+                "centre": {"values": list(centre), "unit": "d"}, "side": quantity(vc.side, None, "d"),
+                "r": series(vc.r, unit="d"), "r_mean": series(vc.r_mean, unit="d"),
+                "C": series(vc.C, vc.C_err, ""),
+                "pairs": series(vc.pairs, unit="pairs"),
+                "particles_per_sample": _v(vc.n_particles),
+                "u_variance": quantity(vc.variance, vc.variance_err, "(d/tau)^2"),
+                "spot_radius_fit": quantity(R, R_err, "d")})
+        data["correlations"] = items
+    if res.diffusion is not None:
+        df = res.diffusion
+        data["diffusion"] = {
+            "window": df.window.as_dict(), "detrend": df.detrend, "tracks": df.tracks,
+            "b_p": quantity(df.b_p, df.b_p_err, "d"), "Pe": quantity(df.Pe, df.Pe_err, ""),
+            "D_t": quantity(df.D_t, df.D_t_err, "d^2/tau"),
+            "dh": series(df.dh, unit="d"), "variance": series(df.variance, df.variance_err, "d^2"),
+            "samples": series(df.samples, unit="samples"),
+            "lag": series(df.lag, unit="tau"), "time_variance": series(df.time_variance, df.time_variance_err, "d^2")}
+    if res.neighbours is not None:
+        nb = res.neighbours
+        data["neighbours"] = {
+            "window": nb.window.as_dict(), "cutoff": quantity(nb.cutoff, None, "d"),
+            "kept": quantity(nb.kept, nb.kept_err, "fraction of initial neighbours"),
+            "min_drop": quantity(nb.min_drop, None, "d"), "crossings": nb.crossings,
+            "initial_neighbours": quantity(nb.initial_neighbours, None, "neighbours"), "tracks": nb.tracks,
+            "dh": series(nb.dh, unit="d"), "fraction": series(nb.fraction, nb.fraction_err, "fraction")}
+    if res.packing is not None:
+        pk = res.packing
+        data["packing"] = {
+            "threshold": quantity(pk.threshold, None, "d"),
+            "times": series(pk.times, unit="tau"),
+            "overlap_fraction": series(pk.overlap_fraction, pk.overlap_fraction_err, "fraction of particles"),
+            "mean_overlap_fraction": quantity(pk.mean_overlap_fraction, pk.mean_overlap_fraction_err, "fraction of particles"),
+            "max_overlap": series(pk.max_overlap, unit="d"),
+            "near_orifice": {"region": {"values": [[_v(a) for a in r] for r in near_orifice(geo)], "unit": "d"},
+                             "overlap_fraction": series(pk.region_overlap_fraction["near_orifice"],
+                                                        unit="fraction of particles")},
+            "packing_fraction": series(pk.packing_fraction, unit=""),
+            "mean_packing_fraction": quantity(pk.mean_packing_fraction, pk.mean_packing_fraction_err, ""),
+            "nearest_neighbour_mean": quantity(pk.nn_mean, pk.nn_mean_err, "d"),
+            "nearest_neighbour": {"edges": series(pk.nn_edges, unit="d"), "density": series(pk.nn_density, unit="1/d")},
+            "g": {"r": series(pk.r, unit="d"), "g": series(pk.g, pk.g_err, "")},
+            "bulk_region": None if pk.region is None else {"values": pk.region.tolist(), "unit": "d"},
+            "maps": "analysis.npz (overlap_map, packing_map, map_x_edges, map_z_edges)"}
+    return data
+
+
+def _settings(o: Options, dimension: int) -> dict:
+    d = asdict(o)
+    for k, v in list(d.items()):
+        if isinstance(v, float) and not math.isfinite(v):
+            d[k] = None
+        elif isinstance(v, (list, tuple)):
+            d[k] = [[_v(a) for a in x] if isinstance(x, (list, tuple)) else _v(x) for x in v]
+    d["slices"] = [name for name, _ in o.slices(dimension)]
+    return d
+
+
+def arrays(res: Results) -> dict:
+    """The grids for ``analysis.npz``."""
+    out = {}
+    if res.mean_field is not None:
+        mf = res.mean_field
+        out["mean_velocity"] = mf.velocity
+        out["mean_velocity_err"] = mf.velocity_err
+        out["mean_velocity_counts"] = mf.counts
+        for k, e in enumerate(mf.edges):
+            out[f"mean_velocity_edges_{k}"] = e
+    if res.packing is not None:
+        pk = res.packing
+        out["overlap_map"], out["packing_map"] = pk.overlap_map, pk.packing_map
+        out["map_x_edges"], out["map_z_edges"] = pk.map_edges
+    return out
+
+
+def summary_lines(src: Source, data: dict) -> list[str]:
+    """A short human-readable summary for the terminal."""
+    def pm(q, fmt=".3g", scale=1.0):
+        if q is None or q.get("value") is None:
+            return "n/a"
+        v = q["value"] * scale
+        e = q.get("error")
+        return f"{v:{fmt}} ± {e * scale:.2g}" if e is not None else f"{v:{fmt}}"
+
+    t0, t1 = data["time_range"]["values"]
+    geo = src.geometry
+    lines = [f"{src.path}: {geo.model or 'unknown'} model, {geo.dimension}D, {data['frames']} frames "
+             f"(t = {t0:.4g}–{t1:.4g} tau)"]
+    lines += [f"  note: {n}" for n in src.notes]
+    if "discharge" in data:
+        d = data["discharge"]
+        extra = f"  ({pm(d['rate_kg_s'])} kg/s)" if "rate_kg_s" in d else ""
+        lines.append(f"  discharge        {pm(d['rate'], '.4g')} particles/tau{extra}")
+    if "velocity_profiles" in data:
+        for h in data["velocity_profiles"]["heights"]:
+            mm = f" = {pm(h['peak_v_down_mm_s'])} mm/s" if "peak_v_down_mm_s" in h else ""
+            lines.append(f"  profile z={h['z']['value']:<6g} peak {pm(h['peak_v_down'])} d/tau{mm}, "
+                         f"variance {pm(h['variance'])} d^2")
+    if "diffusion" in data:
+        d = data["diffusion"]
+        w = d["window"]
+        lines.append(f"  diffusion        b_p = {pm(d['b_p'])} d, Pe = {pm(d['Pe'])}  (window z {w['z'][0]:g}–"
+                     f"{w['z'][1]:g} d, {d['tracks']} tracks)")
+    if "neighbours" in data:
+        d = data["neighbours"]
+        lines.append(f"  neighbours       {pm(d['kept'], '.3g', 100)} % kept over >= {d['min_drop']['value']:.3g} d "
+                     f"({d['crossings']} crossings, {pm(d['initial_neighbours'])} initial)")
+    if "packing" in data:
+        d = data["packing"]
+        lines.append(f"  packing          overlapping {pm(d['mean_overlap_fraction'], '.3g', 100)} % "
+                     f"(> {d['threshold']['value']:g} d), packing fraction {pm(d['mean_packing_fraction'])}, "
+                     f"nearest neighbour {pm(d['nearest_neighbour_mean'])} d")
+    if "correlations" in data:
+        parts = [f"{c['slice']} ({c['centre']['values'][0]:g}, {c['centre']['values'][1]:g}): "
+                 f"{pm(c['spot_radius_fit'])}" for c in data["correlations"]]
+        lines.append("  C(r) spot radius " + "; ".join(parts) + " d")
+    for name, why in data["skipped"].items():
+        lines.append(f"  skipped {name}: {why}")
+    return lines
+
+
+@dataclass
+class Report:
+    data: dict
+    summary: list[str]
+    results: Results
+    source: Source
+    files: list[Path]
+
+
+def analyze(path, *, options: Options | None = None, out=None, d: float | None = None,
+            density: float | None = None, timestep: float | None = None, gravity: float | None = None,
+            figures: bool = True, progress: bool = False) -> Report:
+    """Analyse one trajectory and write ``analysis.json``, ``analysis.npz`` and figures."""
+    options = options or Options()
+    check_options(options)
+    src = open_source(path, d=d, density=density, timestep=timestep, gravity=gravity, out=out)
+    opts = options.resolved(src.geometry, len(src.trajectory))
+    check_options(opts)
+    res = measure(src, opts, progress=progress)
+    data = report(src, res)
+    src.out_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    if figures:
+        from siloflow.plot.analyses import analysis_figures
+        data["figures"] = analysis_figures(src, res, src.out_dir)
+        files += [src.out_dir / f for f in data["figures"].values()]
+    write_npz(src.out_dir / "analysis.npz", arrays(res))
+    write_json(src.out_dir / "analysis.json", data)
+    files = [src.out_dir / "analysis.json", src.out_dir / "analysis.npz"] + files
+    return Report(data, summary_lines(src, data), res, src, files)

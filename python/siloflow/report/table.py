@@ -1,0 +1,95 @@
+"""The comparison's table: the same numbers for every model (discharge, bulk flux, profile
+width, diffusion, neighbours kept, overlap, packing fraction, wall time, speed-up over DEM),
+each a :class:`~siloflow.report.calibrate.Value` with its error."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from siloflow.report.calibrate import Value, fit_profile_width, number_density
+
+MODELS = ("dem", "spot", "void")
+LABELS = {"dem": "DEM (reference)", "spot": "spot (calibrated)", "void": "void (calibrated)"}
+
+
+def quantity(value, error=float("nan"), unit="") -> Value:
+    """A :class:`Value` from numbers that may be None (then NaN)."""
+    v = float(value) if value is not None else float("nan")
+    e = float(error) if error is not None else float("nan")
+    return Value(v, e, unit)
+
+
+def model_figures(run) -> dict:
+    """The comparison's numbers for one measured run (a :class:`~siloflow.report.compare.ModelRun`),
+    each a :class:`Value`."""
+    res = run.results
+    q, vp, dif, nb, pk = res.discharge, res.profile, res.diffusion, res.neighbours, res.packing
+    n = number_density(run.phi, run.dimension)
+    flux_factor = 1.0 / (n * (run.depth if run.dimension == 3 else 1.0))
+    try:
+        b = fit_profile_width(vp.heights, vp.variance, vp.variance_err)
+    except ValueError:
+        b = Value(float("nan"))
+    return {
+        "discharge": quantity(q.rate, q.rate_err, "particles/τ"),
+        "bulk_flux": quantity(q.rate * flux_factor, q.rate_err * flux_factor, "d²/τ per d of depth"),
+        "b": Value(b.value, b.error, "d"),
+        "b_p": quantity(dif.b_p, dif.b_p_err, "d"),
+        "Pe": quantity(dif.Pe, dif.Pe_err, ""),
+        "kept": quantity(100 * nb.kept, 100 * nb.kept_err, "%"),
+        "overlap": quantity(100 * pk.mean_overlap_fraction, 100 * pk.mean_overlap_fraction_err, "%"),
+        "phi": quantity(run.phi, pk.mean_packing_fraction_err if np.isfinite(pk.mean_packing_fraction) else None, ""),
+        "particles": quantity(run.n_particles),
+    }
+
+
+ROWS = [("discharge", "discharge", "particles/τ"),
+        ("bulk_flux", "bulk flux Q / (n · depth), matched by the calibration", "d²/τ"),
+        ("b", "b: growth of the velocity-profile variance, var = 2 b z + c", "d"),
+        ("b_p", "b_p: particle diffusion length", "d"),
+        ("Pe", "Pe = d / b_p", ""),
+        ("kept", "neighbours kept across the window", "%"),
+        ("overlap", "particles overlapping a neighbour by > 0.1 d", "%"),
+        ("phi", "packing fraction (bulk)", ""),
+        ("particles", "particles", ""),
+        ("wall", "wall time of the drainage run", "s"),
+        ("speedup", "speed-up over DEM", "×")]
+
+
+def comparison_table(runs: dict) -> list[dict]:
+    """One entry per model: its :func:`model_figures`, wall time and speed-up over DEM."""
+    dem_wall = runs["dem"].wall_s
+    table = []
+    for key in MODELS:
+        r = runs[key]
+        f = model_figures(r)
+        f["wall"] = quantity(r.wall_s, None, "s")
+        f["speedup"] = quantity(dem_wall / r.wall_s if dem_wall and r.wall_s else None, None, "×")
+        table.append({"key": key, "label": LABELS[key], "dimension": r.dimension, "path": r.path, "values": f})
+    return table
+
+
+def table_json(table):
+    return [{"key": t["key"], "label": t["label"], "dimension": t["dimension"], "path": t["path"],
+             **{k: v.as_dict() for k, v in t["values"].items()}} for t in table]
+
+
+def cell(v: Value, key: str) -> str:
+    if not math.isfinite(v.value):
+        return "not recorded" if key in ("wall", "speedup") else "n/a"
+    if key == "particles":
+        return f"{v.value:.0f}"
+    if key == "wall":
+        return f"{v.value:.3g}"
+    if key == "speedup":
+        return f"{v.value:.3g}"
+    return v.text(".4g" if key in ("discharge", "bulk_flux", "phi") else ".3g")
+
+
+def model_rows(table) -> list[list[str]]:
+    rows = []
+    for key, what, unit in ROWS:
+        rows.append([what + (f" ({unit})" if unit else "")] + [cell(t["values"][key], key) for t in table])
+    return rows

@@ -1,0 +1,11 @@
+"""Running a scenario: the run loop (snapshots, trajectory, log, summary), checkpoints and
+``--resume``, and the run directory.
+
+    >>> from siloflow.scenario import load_scenario
+    >>> from siloflow.run import run
+    >>> summary = run(load_scenario("void-quick"), "runs/quick", force=True)   # doctest: +SKIP
+"""
+
+from siloflow.run.loop import RUN_MARKER, frame_times, frames, prepare_out_dir, run, steady_rate
+
+__all__ = ["RUN_MARKER", "frame_times", "frames", "prepare_out_dir", "run", "steady_rate"]

@@ -1,0 +1,65 @@
+"""Scenario sources: built-in names or TOML paths, read, overridden and validated.
+
+    >>> from siloflow.scenario import builtin_names, load_scenario
+    >>> "void-silo" in builtin_names()
+    True
+    >>> load_scenario("void-silo", ["seed=7"]).seed
+    7
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from siloflow.errors import InputError
+from siloflow.scenario.overrides import apply_overrides
+from siloflow.scenario.schema import Scenario, validate
+
+
+def builtin_dir():
+    return resources.files("siloflow.scenario") / "builtin"
+
+
+def builtin_names() -> list[str]:
+    return sorted(p.name[:-5] for p in builtin_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def read_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: malformed TOML: {exc}") from None
+
+
+def _read_source(name_or_path: str) -> tuple[str, str]:
+    """Text and display name of a scenario given by built-in name or path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists() or "/" in name_or_path:
+        try:
+            return path.read_text(encoding="utf-8"), str(path)
+        except FileNotFoundError:
+            raise InputError(f"{path}: no such scenario file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: cannot read: {exc}") from None
+    builtin = builtin_dir() / f"{name_or_path}.toml"
+    if builtin.is_file():
+        return builtin.read_text(encoding="utf-8"), f"{name_or_path} (built-in)"
+    raise InputError(
+        f"{name_or_path!r} is neither a scenario file nor a built-in scenario "
+        f"(built-ins: {', '.join(builtin_names())})")
+
+
+def load_scenario(name_or_path: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """Read, override and validate a scenario; raises InputError naming the source and keys."""
+    text, source = _read_source(name_or_path)
+    data = apply_overrides(read_toml(text, source), list(overrides))
+    if "name" not in data:
+        data["name"] = Path(name_or_path).stem
+    start = data.get("particles", {}).get("from") if isinstance(data.get("particles"), dict) else None
+    if isinstance(start, str) and not Path(start).is_absolute() and Path(name_or_path).is_file():
+        # Paths inside a scenario file are relative to the file, as in LAMMPS include files.
+        data["particles"]["from"] = str(Path(name_or_path).parent / start)
+    return validate(data, source)

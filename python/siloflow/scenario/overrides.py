@@ -1,0 +1,54 @@
+"""``--set KEY=VALUE`` overrides: dotted keys of the scenario file, values read as TOML."""
+
+from __future__ import annotations
+
+import tomllib
+from typing import Any
+
+from pydantic import BaseModel
+
+from siloflow.errors import InputError
+from siloflow.scenario.schema import Scenario
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``'spot.radius=2.5'`` -> (['spot', 'radius'], 2.5); the value is read as a TOML value,
+    and as a plain string if it is not one (so ``model=spot`` needs no quotes)."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise InputError(f"--set {text!r}: expected KEY=VALUE, e.g. --set container.width=40")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    parts = key.split(".")
+    if any(not p for p in parts):
+        raise InputError(f"--set {text!r}: {key!r} is not a dotted key")
+    return parts, value
+
+
+def is_value_key(parts: list[str]) -> bool:
+    """Whether a dotted prefix names a plain value (not a table) of the schema."""
+    model: type[BaseModel] = Scenario
+    for part in parts:
+        field = model.model_fields.get("from_" if part == "from" else part)
+        if field is None:
+            return False  # unknown keys are reported by validation, with the allowed ones
+        if not (isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)):
+            return True
+        model = field.annotation
+    return False
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    for text in overrides:
+        parts, value = parse_override(text)
+        table = data
+        for depth, part in enumerate(parts[:-1]):
+            prefix = parts[:depth + 1]
+            if is_value_key(prefix) or not isinstance(table.setdefault(part, {}), dict):
+                raise InputError(f"--set {text!r}: {'.'.join(prefix)} is a value, not a table")
+            table = table[part]
+        table[parts[-1]] = value
+    return data
