@@ -7,9 +7,17 @@ Folding: the container is symmetric under x -> -x (and y -> -y in 3D) about its 
 each sample also counts, mirrored, in the mirror cell with the matching velocity component
 negated: four times the data in 3D, twice in 2D.
 
-    >>> mf = MeanField(cell=1.0).compute(traj)            # doctest: +SKIP
-    >>> mf.velocity.shape                                  # (nx, [ny,] nz, dim), d/tau
-    >>> mf.at(points)                                      # (n, dim) interpolated, d/tau
+    >>> import numpy as np
+    >>> from siloflow.models import build_model
+    >>> from siloflow.run import frames
+    >>> from siloflow.scenario import load_scenario
+    >>> traj = list(frames(build_model(load_scenario("void-quick")), np.arange(0.0, 21.0)))
+    >>> mf = MeanField(cell=1.0).compute(traj)
+    >>> mf.velocity.shape                                  # (nx, nz, dim) cells of the 30 x 40 d silo
+    (30, 40, 2)
+    >>> vx, vz = mf.at(np.array([[0.0, 5.0]]))[0]           # d/tau, interpolated: down, on the axis
+    >>> bool(vz < 0 and abs(vx) < 1e-12)
+    True
 
 Public API: ``MeanField(cell=1.0, mirror=True, box=None, start=-inf, stop=inf)``; after
 ``compute(trajectory)``: ``edges`` (per axis), ``centres`` (per axis), ``velocity``

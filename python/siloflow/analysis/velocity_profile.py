@@ -5,10 +5,19 @@ directly; otherwise (void, spot) a particle's velocity over a frame interval is 
 displacement divided by the interval, binned at its position at the start of the interval.
 Uncertainties come from splitting the frame intervals into consecutive blocks.
 
+A void run's profiles widen as ``var = 2 b z + c`` with the lattice's b (SPEC.md §2):
+
+    >>> import numpy as np
+    >>> from siloflow import theory
     >>> from siloflow.analysis import VelocityProfile
-    >>> from siloflow.trajectory import open_trajectory
-    >>> vp = VelocityProfile(heights=[20.0, 60.0]).compute(open_trajectory("runs/demo"))  # doctest: +SKIP
-    >>> vp.variance, vp.variance_err                                                      # doctest: +SKIP
+    >>> from siloflow.models import build_model
+    >>> from siloflow.run import frames
+    >>> from siloflow.scenario import load_scenario
+    >>> traj = list(frames(build_model(load_scenario("void-quick")), np.arange(0.0, 21.0)))
+    >>> vp = VelocityProfile(heights=[5.0, 20.0]).compute(traj)
+    >>> growth = vp.variance[1] - vp.variance[0]            # 2 b (20 - 5) = 4.33 d² in theory
+    >>> bool(abs(growth - 2 * theory.lattice_b() * 15) < 3 * np.hypot(*vp.variance_err))
+    True
 """
 
 from __future__ import annotations

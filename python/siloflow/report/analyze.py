@@ -9,8 +9,8 @@ this module the writing and the summary.
     >>> from siloflow.report.analyze import analyze
     >>> from siloflow.analysis import Options
     >>> report = analyze("runs/demo", options=Options(heights=[20.0, 60.0]))   # doctest: +SKIP
-    >>> report.data["diffusion"]["b_p"]          # {"value": ..., "error": ..., "unit": "d"}
-    >>> print("\\n".join(report.summary))
+    >>> report.data["diffusion"]["b_p"]          # {"value": ..., "error": ..., "unit": "d"}  # doctest: +SKIP
+    >>> print("\\n".join(report.summary))                                         # doctest: +SKIP
 
 Output: ``OUT/analysis.json`` (every measured number as ``{"value", "error", "unit"}``, curves as
 lists with errors), ``OUT/analysis.npz`` (the mean-field grid and the packing maps) and PNG
