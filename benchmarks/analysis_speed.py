@@ -1,7 +1,7 @@
 """Speed of ``siloflow analyze`` on a trajectory the size of the chapter's correlation silo.
 
 Writes a synthetic H5MD trajectory of 55,000 spheres in the correlation silo (50 d x 8 d, filled to
-124 d) over 100 frames, then times the whole report (both passes, every analysis of SPEC.md §5),
+124 d) over 100 frames, then times the whole report (both passes, every analysis of docs/measurements.md §5),
 each analysis alone, and the figures. The packing is a jittered face-centred cubic lattice at
 packing fraction 0.58 (a random dense packing takes minutes to make; neighbour searches cost the
 same); particles move down with a mean flow that is fastest over the orifice (volume-conserving,

@@ -1,9 +1,9 @@
-"""siloflow's DEM against LAMMPS on the identical dense bed (issue 3 §7; DESIGN target: at least
+"""siloflow's DEM against LAMMPS on the identical dense bed (issue 3 §7; target: at least
 2x LAMMPS's throughput at equal core count).
 
 One random dense packing (``_engine.random_packing``, phi = 0.58, seed 1) of the correlation
 silo's cross-section (50 x 8 d, fill 124 d: ~55,000 spheres) and the same packing cut at 45 d
-(~20,000), closed floor, gravity on, Hertz with history (SPEC.md §4 constants of
+(~20,000), closed floor, gravity on, Hertz with history (docs/physics.md §4 constants of
 ``dem-correlation-silo``, mapped to LAMMPS by ``siloflow.lammps``). Both codes start from the same
 data file (written by ``siloflow.lammps.data_file``) and run the same steps at dt = 1e-4; the
 bed compresses into contact. Each run is its own process:
@@ -170,7 +170,8 @@ def main() -> None:
         pos, (sweeps, overlap, phi) = z["pos"], (int(z["sweeps"]), float(z["overlap"]), float(z["phi"]))
     else:
         pos, (sweeps, overlap, phi) = _engine.random_packing(dimension=3, width=width, depth=depth,
-                                                             fill_height=fill, packing_fraction=PHI, seed=1)
+                                                             fill_height=fill, packing_fraction=PHI,
+                                                             tolerance=0.01, max_sweeps=4000, seed=1)
         base.mkdir(parents=True, exist_ok=True)
         np.savez(cache, pos=pos, sweeps=sweeps, overlap=overlap, phi=phi)
     pos = pos[np.argsort(pos[:, 2], kind="stable")]

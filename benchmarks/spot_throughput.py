@@ -1,9 +1,9 @@
-"""Spot-model throughput on the chapter's correlation silo (SPEC.md §4: 50 × 8 d, circular
+"""Spot-model throughput on the chapter's correlation silo (docs/physics.md §4: 50 × 8 d, circular
 orifice of radius 4, ~55,000 particles) and on the same packing cut to half its height, to show
 that the work per spot step does not grow with the number of particles.
 
 Prints spot steps/s, particle moves/s, moves per step, for the basic model and with the
-elastic relaxation (``spot.relax``, SPEC.md §7: relaxed particles per step beside), and the
+elastic relaxation (``spot.relax``, docs/physics.md §7: relaxed particles per step beside), and the
 wall time to drain 10,000 particles from the full silo (basic model).
 
     .venv/bin/python benchmarks/spot_throughput.py
@@ -46,7 +46,7 @@ def main() -> None:
     t0 = time.perf_counter()
     pos, (sweeps, overlap, phi) = _engine.random_packing(
         dimension=3, width=c.width, depth=c.depth, fill_height=c.fill_height,
-        packing_fraction=scn.particles.packing_fraction, seed=1)
+        packing_fraction=scn.particles.packing_fraction, tolerance=0.01, max_sweeps=4000, seed=1)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}")
     print(f"packing: {len(pos)} particles, phi {phi:.3f}, max overlap {overlap:.4f}, "
           f"{sweeps} sweeps, {time.perf_counter() - t0:.1f} s")

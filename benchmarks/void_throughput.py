@@ -23,7 +23,8 @@ from siloflow.scenario import load_scenario
 
 
 def engine_rate(width: float, fill: float, seconds: float) -> tuple[int, float, float]:
-    lat = _engine.VoidLattice(width=width, fill_height=fill, orifice_width=6.0, reinsert=True, seed=1)
+    lat = _engine.VoidLattice(width=width, fill_height=fill, orifice_width=6.0, orifice_shape="slit",
+                              reinsert=True, seed=1)
     batch, t0 = 100, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         lat.inject(batch)

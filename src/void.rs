@@ -1,4 +1,4 @@
-//! The void model (SPEC.md §2): particles on a triangular lattice, moved by voids that climb
+//! The void model (docs/physics.md §2): particles on a triangular lattice, moved by voids that climb
 //! from the orifice.
 //!
 //! Rows `n = 0, 1, …` sit at `z = n h`, sites at `x = m d_x` with `m + n` even, so a site has

@@ -17,7 +17,7 @@ def spot_field(positions, radius, density, rng, lo, hi):
     """Velocities ``u_i = sum_s xi_s [|x_i - c_s| < radius]`` for Poisson spots of the given
     density in the box ``lo..hi`` (enlarged by the radius) with independent unit normal xi_s:
     the covariance of u at distance r is then proportional to the overlap of two spot-sized
-    balls, so C(r) is exactly the spot-model formula of SPEC.md §3 in the positions' dimension."""
+    balls, so C(r) is exactly the spot-model formula of docs/physics.md §3 in the positions' dimension."""
     lo = np.asarray(lo) - radius
     hi = np.asarray(hi) + radius
     n_spots = rng.poisson(density * np.prod(hi - lo))

@@ -2,7 +2,7 @@
 
 The synthetic field is a sum of independent random kicks from Poisson-placed balls of radius R
 (analysis_synthetic.spot_field): the covariance of two particles' velocities is proportional to
-the overlap of the balls around them, so C(r) is the spot-model formula of SPEC.md §3 in the
+the overlap of the balls around them, so C(r) is the spot-model formula of docs/physics.md §3 in the
 positions' dimension. Every frame is independent, so block errors (one frame per block) are
 honest standard errors, and the bounds are 4 of them.
 """

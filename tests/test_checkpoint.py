@@ -1,4 +1,4 @@
-"""Checkpoints and ``siloflow run --resume`` (DESIGN.md, "Run directory"): a run interrupted and
+"""Checkpoints and ``siloflow run --resume`` (docs/formats.md, "Run directory"): a run interrupted and
 resumed ends with the trajectory of a run that never stopped, bit for bit."""
 
 import os

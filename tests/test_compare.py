@@ -1,4 +1,4 @@
-"""siloflow compare (SPEC.md §6): calibration of the void and spot models to a reference run,
+"""siloflow compare (docs/calibration.md §6): calibration of the void and spot models to a reference run,
 and the three-model report.
 
 Fast tests only. The reference of the reduced comparison is a small 3D *spot* run passed as

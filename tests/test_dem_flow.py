@@ -2,7 +2,7 @@
 Beverloo's law, and an orifice narrower than about 3 d jamming.
 
 One bed is poured once for the module (2,000 spheres in a 12 x 12 d box, ~1 min on 2 cores) and
-every drainage run starts from it (``particles.from``), with SPEC.md §4's default contact
+every drainage run starts from it (``particles.from``), with docs/physics.md §4's default contact
 constants and time step. Slow: ``make test-slow`` (CI runs it).
 """
 
@@ -36,7 +36,7 @@ def siloflow_run(out, *sets):
 @pytest.fixture(scope="module")
 def bed(tmp_path_factory):
     """Poured with the floor closed and settled: one batch (pour_fraction 0.25 of a 30 d tall
-    region), so that the pour takes ~10 tau instead of SPEC's ~40 at 10 % batches."""
+    region), so that the pour takes ~10 tau instead of the default's ~40 at 10 % batches."""
     return siloflow_run(tmp_path_factory.mktemp("flow") / "bed", "particles.count=2000", "orifice.width=0.0",
                         "dem.pour_low=18.0", "dem.pour_high=48.0", "dem.pour_fraction=0.25",
                         "run.duration=0.25", "run.snapshot_interval=0.25")

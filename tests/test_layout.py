@@ -84,3 +84,31 @@ def test_the_checks_can_fail(tmp_path):
     found = list(imports(f))
     assert found[0] == (1, "siloflow.report.compare", ["_cell"])
     assert RANK[layer_of(found[1][1])] > RANK["io"]
+
+
+def test_engine_stub_matches_the_compiled_module():
+    """_engine.pyi names the same classes, functions and keyword arguments as the engine."""
+    import inspect
+    import re
+
+    from siloflow import _engine
+
+    stub = ast.parse((PACKAGE / "_engine.pyi").read_text(encoding="utf-8"))
+    declared = {}
+    for node in stub.body:
+        if isinstance(node, ast.FunctionDef):
+            declared[node.name] = node
+        elif isinstance(node, ast.ClassDef):
+            for item in node.body:
+                if isinstance(item, ast.FunctionDef) and item.name == "__init__":
+                    declared[node.name] = item
+    compiled = {n for n in dir(_engine) if not n.startswith("_") and callable(getattr(_engine, n))}
+    assert compiled == set(declared), f"stub and engine differ: {compiled ^ set(declared)}"
+    for name, fn in declared.items():
+        sig = getattr(_engine, name).__text_signature__
+        engine_args = [a for a in re.findall(r"(\w+)(?==|,|\))", sig) if a not in ("self", "type")]
+        stub_args = [a.arg for a in fn.args.posonlyargs + fn.args.args + fn.args.kwonlyargs if a.arg != "self"]
+        assert engine_args == stub_args, f"{name}: engine {engine_args} vs stub {stub_args}"
+        # the engine holds no defaults of its own (the scenario schema does)
+        assert "=" not in sig, f"{name}{sig}: a default in the binding"
+    assert inspect.isclass(_engine.DemEngine)

@@ -1,4 +1,4 @@
-"""Run directories, the H5MD layout, determinism, kill-safety and export (DESIGN.md contracts)."""
+"""Run directories, the H5MD layout, determinism, kill-safety and export (docs/formats.md contracts)."""
 
 import json
 import os

@@ -17,7 +17,7 @@ def test_w_rules_and_rate_from_the_target_discharge():
     bazant = load_scenario("spot-quick", ["spot.w_rule=phi2"])
     assert spot_w(bazant, 0.8) == pytest.approx(0.01 / 0.8)  # w = dphi/phi^2
     assert spot_w(load_scenario("spot-quick", ["spot.w=0.003"]), 0.8) == 0.003
-    assert particles_per_spot(0.6, 2.5, 3) == pytest.approx(75.0)  # SPEC.md: ~75 for D = 5 d
+    assert particles_per_spot(0.6, 2.5, 3) == pytest.approx(75.0)  # docs/physics.md: ~75 for D = 5 d
     m = SpotModel(load_scenario("spot-quick", ["spot.discharge=8"]))
     phi = m.packing["packing_fraction"]
     assert 0.77 < phi <= 0.80 and m.packing["max_overlap"] <= 0.01

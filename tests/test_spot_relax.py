@@ -1,6 +1,6 @@
-"""Spot model with elastic relaxation (SPEC.md §7): packings stay valid, the block keeps the
+"""Spot model with elastic relaxation (docs/physics.md §7): packings stay valid, the block keeps the
 spot's mean motion. Each case drains the same packing with and without relaxation, so that
-the basic model's density problem (SPEC.md §3) is the control."""
+the basic model's density problem (docs/physics.md §3) is the control."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""The spot model against SPEC.md §3, within statistical error (fixed seeds).
+"""The spot model against docs/physics.md §3, within statistical error (fixed seeds).
 
 Packings are made once per geometry and shared by the runs of a test (the runs differ in
 their spot seeds), so that the statistics, not the packing generator, set the cost.
@@ -20,7 +20,8 @@ R, DZ = 2.5, 0.2
 def packing(dim, width, depth, height):
     phi = 0.58 if dim == 3 else 0.80
     pos, (_, overlap, measured) = _engine.random_packing(
-        dimension=dim, width=width, depth=depth, fill_height=height, packing_fraction=phi, seed=11)
+        dimension=dim, width=width, depth=depth, fill_height=height, packing_fraction=phi,
+        tolerance=0.01, max_sweeps=4000, seed=11)
     assert overlap <= 0.01
     pos.setflags(write=False)
     return pos, measured
@@ -30,12 +31,13 @@ def engine(dim, width, height, *, orifice, rule="midpoint", b_s=1.5, w=0.02, rei
            depth=10.0, seed=1):
     pos, phi = packing(dim, width, depth, height)
     return _engine.SpotModel(positions=np.array(pos), width=width, depth=depth, orifice_width=orifice,
-                             radius=R, b_s=b_s, dz=DZ, w=w, rule=rule, reinsert=reinsert,
+                             orifice_shape="circle" if dim == 3 else "slit", radius=R, b_s=b_s, dz=DZ, w=w,
+                             rule=rule, reinsert=reinsert, relax=None,
                              ceiling=2 * height + 4 * R, seed=seed), phi
 
 
 def test_kappa_monte_carlo_reproduces_the_reference_values():
-    # SPEC.md §3 quotes kappa for R = 2.5, dz = 0.2 to two digits; the 2D b_s = 3 entry (0.50)
+    # docs/physics.md §3 quotes kappa for R = 2.5, dz = 0.2 to two digits; the 2D b_s = 3 entry (0.50)
     # comes out at 0.535 +- 0.002 here (see the issue note), so it is checked less tightly.
     ref = {(3, 0.5): 0.81, (3, 1.5): 0.70, (3, 3.0): 0.65, (2, 0.5): 0.78, (2, 1.5): 0.62, (2, 3.0): 0.50}
     for (dim, b_s), want in ref.items():
@@ -207,7 +209,7 @@ def _uniform_flow_frames(dim, rule, n_frames, seed=1):
 
 @pytest.mark.parametrize("dim", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_velocity_correlation_follows_the_overlap_formula(dim):
-    """C(r) of displacements over one spot passage against SPEC.md's 2D and 3D formulas.
+    """C(r) of displacements over one spot passage against docs/physics.md's 2D and 3D formulas.
 
     Compared from r = 1.5 d: nearer, pairs pile up at contact (r ~ 1) and a bin's centre is not
     its mean distance. The start rule's increments are independent of the spot path, so C(r) is

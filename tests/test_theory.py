@@ -14,7 +14,7 @@ def test_void_density_is_normalised_with_and_without_walls():
         lo, hi = (-60, 60) if walls is None else (-walls, walls)
         keep = (x >= lo) & (x <= hi)
         assert integrate.trapezoid(eta[keep], x[keep]) == pytest.approx(1.0, abs=1e-6)
-    # Point orifice: the variance is 2 b z (SPEC.md §2, corrected sign of Eq. 2.1).
+    # Point orifice: the variance is 2 b z (docs/physics.md §2, corrected sign of Eq. 2.1).
     eta = theory.void_density(x, 20.0, b=0.25)
     assert integrate.trapezoid(eta * x * x, x) == pytest.approx(2 * 0.25 * 20.0, rel=1e-6)
 

@@ -1,4 +1,4 @@
-"""The void model against SPEC.md §2, within statistical error (fixed seeds).
+"""The void model against docs/physics.md §2, within statistical error (fixed seeds).
 
 Both tests use reinsertion, which keeps the lattice full below a flat surface, so every void is
 a free ±d_x random walk from the orifice: the conditions of the theory. The orifice is one site

@@ -1,4 +1,4 @@
-"""The ``siloflow`` command line (DESIGN.md, "Command line").
+"""The ``siloflow`` command line (docs/cli.md, "Command line").
 
 Exit status: 0 done; 2 invalid input (message names the key or file, nothing written);
 1 a run that failed, with the reason; 130 interrupted.
@@ -20,7 +20,7 @@ EPILOG = """examples:
   siloflow run my-silo.toml --set orifice.width=4 --set seed=7
   siloflow run dem-quick --out runs/q --resume       # continue an interrupted run from its checkpoint
   siloflow export runs/void-silo --format lammps     # for OVITO, VMD, MDAnalysis
-  siloflow analyze runs/void-silo                    # SPEC §5 measurements -> analysis.json + figures
+  siloflow analyze runs/void-silo                    # docs/measurements.md §5 measurements -> analysis.json + figures
   siloflow analyze "dump.silo.*" --d 0.003 --density 2500 --timestep 1e-4
   siloflow figures runs/dem runs/spot runs/void      # the chapter's figures
   siloflow compare demo-silo --out runs/cmp          # DEM, then void and spot calibrated to it
@@ -101,12 +101,12 @@ def _parser() -> argparse.ArgumentParser:
 
 def _lammps_parser(sub) -> None:
     lp = sub.add_parser("lammps", help="LAMMPS bridge: export a DEM scenario as a LAMMPS input deck",
-                        description="The LAMMPS bridge (DESIGN.md): DEM scenarios as LAMMPS runs that compute "
-                        "the same forces (SPEC.md section 4, \"LAMMPS mapping\").")
+                        description="The LAMMPS bridge (docs/formats.md): DEM scenarios as LAMMPS runs that compute "
+                        "the same forces (docs/physics.md section 4, \"LAMMPS mapping\").")
     lsub = lp.add_subparsers(dest="lammps_command", required=True, metavar="ACTION")
     x = lsub.add_parser("export", help="write DIR/in.silo and DIR/data.silo for a DEM scenario",
                         description="Write DIR/in.silo (input deck: gran/hertz/history or gran/hooke/history with "
-                        "SPEC's constants mapped, fix wall/gran walls and floor, gravity, nve/sphere, a canonical "
+                        "siloflow's constants mapped, fix wall/gran walls and floor, gravity, nve/sphere, a canonical "
                         "dump every run.snapshot_interval) and DIR/data.silo (atom style sphere, with Velocities) "
                         "from particles.from, or from a bed poured and settled by siloflow's DEM. "
                         "Then, in DIR: mpirun -np 2 lmp -in in.silo (as root add --allow-run-as-root). "
@@ -120,7 +120,7 @@ def _lammps_parser(sub) -> None:
 
 
 def _compare_parsers(sub) -> None:
-    c = sub.add_parser("compare", help="DEM, and void and spot runs calibrated to it (SPEC.md section 6): a report",
+    c = sub.add_parser("compare", help="DEM, and void and spot runs calibrated to it (docs/calibration.md section 6): a report",
                        description="Run DEM on SCENARIO (or reuse a DEM run with --dem), calibrate a 2D void run and "
                        "a 2D spot run to it (injection rates from the discharge, b_s from the velocity-profile width, "
                        "w from the particle diffusion), run both on its geometry, measure all three the same way and "
@@ -182,7 +182,7 @@ def _source_options(p) -> None:
 
 
 def _analyze_parser(sub) -> None:
-    a = sub.add_parser("analyze", help="measure a trajectory (SPEC.md section 5): analysis.json and figures",
+    a = sub.add_parser("analyze", help="measure a trajectory (docs/measurements.md section 5): analysis.json and figures",
                        description="Measure a run directory, an H5MD file or LAMMPS/LIGGGHTS dumps (a glob such "
                        "as 'dump.silo.*'): velocity profiles and discharge, the mean velocity field, velocity "
                        "correlations, diffusion and neighbour persistence through a window, packing validity, "

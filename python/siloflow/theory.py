@@ -1,4 +1,4 @@
-"""Closed forms of SPEC.md that the simulations are tested against.
+"""Closed forms of docs/physics.md that the simulations are tested against.
 
 Void model (§2): void density above an orifice, tracer mean and variance; spot model (§3):
 velocity correlations. Lengths in d. All functions take and return numpy arrays.
@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-#: Touching unit disks on a triangular lattice (SPEC.md §2).
+#: Touching unit disks on a triangular lattice (docs/physics.md §2).
 LATTICE_DX = 0.5
 LATTICE_H = math.sqrt(3.0) / 2.0
 
@@ -37,7 +37,7 @@ def lattice_b(dx: float = LATTICE_DX, h: float = LATTICE_H) -> float:
 
 def void_density(x, z, b: float, sources=(0.0,), walls: float | None = None):
     """Void density ``eta(x, z)`` per unit x: the normalised Gaussian of variance ``2 b z``
-    (SPEC.md §2), averaged over the orifice's source points, with reflecting side walls at
+    (docs/physics.md §2), averaged over the orifice's source points, with reflecting side walls at
     ``±walls`` by the method of images."""
     x = np.asarray(x, dtype=np.float64)
     var = 2.0 * b * np.asarray(z, dtype=np.float64)
@@ -81,7 +81,7 @@ def tracer_mean(x0, z0, z):
 
 def tracer_variance(z, z0, b: float):
     """Lateral variance at height z of a tracer from height z0 that leaves through a point
-    orifice: ``2 b z (1 − z / z0)`` (a Brownian bridge; SPEC.md's corrected form)."""
+    orifice: ``2 b z (1 − z / z0)`` (a Brownian bridge; docs/physics.md's corrected form)."""
     z = np.asarray(z, dtype=np.float64)
     return 2.0 * b * z * (1.0 - z / z0)
 
@@ -99,7 +99,7 @@ def tracer_variance_lattice(z, z0, x0, dx: float = LATTICE_DX, h: float = LATTIC
 
 def spot_correlation(r, radius: float, dimension: int):
     """Velocity correlation ``C(r)`` of two particles a distance r apart in a uniform spot flux
-    (SPEC.md §3): the overlap fraction of two spot-sized disks (2D) or spheres (3D)."""
+    (docs/physics.md §3): the overlap fraction of two spot-sized disks (2D) or spheres (3D)."""
     r = np.asarray(r, dtype=np.float64)
     u = np.clip(r / (2.0 * radius), 0.0, 1.0)
     if dimension == 2:
@@ -114,7 +114,7 @@ def spot_correlation(r, radius: float, dimension: int):
 def spot_kappa(radius: float, b_s: float, dz: float, dimension: int, rule: str = "midpoint",
                n_spots: int = 200_000, seed: int = 0) -> tuple[float, float]:
     """Single-tracer Monte Carlo of the spot model's diffusion factor ``kappa = b_p / (w b_s)``
-    (SPEC.md §3), independent of the simulation: a tracer fixed at the origin, spots climbing
+    (docs/physics.md §3), independent of the simulation: a tracer fixed at the origin, spots climbing
     past it from uniformly random lateral offsets, and the sum ``X`` of the horizontal steps of
     those whose selection point (midpoint or start of the step) lies within ``radius``.
     ``kappa = E|X|² / (2 d_h b_s dz E[hits])``; 1 for the start rule, below 1 for the midpoint

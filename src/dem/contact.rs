@@ -1,11 +1,11 @@
-//! Contact laws (SPEC.md §4): Hooke or Hertz normal force with viscous damping, and
+//! Contact laws (docs/physics.md §4): Hooke or Hertz normal force with viscous damping, and
 //! Cundall–Strack tangential history kept in the tangent plane with a Coulomb cap.
 //!
 //! The arithmetic follows LAMMPS's `pair gran/hooke/history`, `pair gran/hertz/history` and
 //! `fix wall/gran` step for step (same update order of the history: increment by the relative
 //! tangential velocity of the contact point times dt, then project onto the current tangent
 //! plane, then rescale if the Coulomb cap is exceeded), so the two codes can be compared
-//! term by term. Only the Hertz prefactor differs, by SPEC's normalisation: siloflow multiplies
+//! term by term. Only the Hertz prefactor differs, by docs/physics.md's normalisation: siloflow multiplies
 //! by `sqrt(delta / d)` (pairs: `d = R_i + R_j`; walls: `d = 2 R`), LAMMPS by
 //! `sqrt(delta R_i R_j / (R_i + R_j))` (pairs) and `sqrt(delta R)` (walls).
 

@@ -1,4 +1,4 @@
-//! Discrete element method (SPEC.md §4): frictional soft spheres in the shared container.
+//! Discrete element method (docs/physics.md §4): frictional soft spheres in the shared container.
 //!
 //! State is a structure of arrays in cell order (`Particles`), re-sorted at every neighbour
 //! rebuild. One step, in LAMMPS's order (`run_verlet`):
@@ -29,7 +29,7 @@ use crate::geometry::Container;
 use contact::{Contact, ContactForce, Law, Model};
 use neighbours::{NeighbourList, ROWS_PER_TASK};
 
-/// Constants of a DEM run in units of m, d and g (SPEC.md §4 defaults via [`DemParams::default`]).
+/// Constants of a DEM run in units of m, d and g (docs/physics.md §4 defaults via [`DemParams::default`]).
 #[derive(Clone, Debug)]
 pub struct DemParams {
     pub model: Model,

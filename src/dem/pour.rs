@@ -1,4 +1,4 @@
-//! Filling by pouring (SPEC.md §4): batches of random non-overlapping particles fill the
+//! Filling by pouring (docs/physics.md §4): batches of random non-overlapping particles fill the
 //! insertion region `z_low < z < z_high` to a packing fraction (10 %); each starts with no
 //! horizontal velocity and `v_z = −sqrt(2 g (z_high − z))`, as if dropped from rest at
 //! `z_high`, with `x, y` uniform and `z` drawn so that `v_z` is uniform. The next batch comes

@@ -1,4 +1,4 @@
-//! Physics tests of the DEM engine against closed forms (SPEC.md §4).
+//! Physics tests of the DEM engine against closed forms (docs/physics.md §4).
 
 use super::contact::{hertz_contact_time, hooke_restitution, Model};
 use super::pour::{Phase, Pour, PourConfig};

@@ -1,4 +1,4 @@
-//! Python class `DemEngine`: the DEM engine (SPEC.md §4) with its pouring.
+//! Python class `DemEngine`: the DEM engine (docs/physics.md §4) with its pouring.
 
 use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
@@ -14,8 +14,10 @@ use crate::rng::StreamState;
 
 /// The DEM engine. Keyword-only constructor; units of m, d and g.
 ///
-/// >>> eng = DemEngine(width=8.0, depth=6.0, orifice_width=4.0, orifice_shape="circle", seed=1)
-/// >>> eng.start_pour(n=200, z_low=12.0, z_high=30.0)
+/// Built from a resolved scenario by `siloflow.models.dem.DemModel`, which passes every
+/// parameter; then, as the model does:
+///
+/// >>> eng.start_pour(n=200, z_low=12.0, z_high=30.0, fraction=0.1, settle_ke=1e-4, settle_max_time=100.0)
 /// >>> while eng.pour(10_000) != "done": pass
 /// >>> eng.open_orifice(); eng.run(20_000)
 #[pyclass(module = "siloflow._engine")]
@@ -78,9 +80,9 @@ fn get_u32(d: &Bound<'_, PyDict>, key: &str) -> PyResult<Vec<u32>> {
 #[pymethods]
 impl DemEngine {
     #[new]
-    #[pyo3(signature = (*, width, depth, orifice_width, orifice_shape="circle", contact="hertz", kn=2e5, kt=None,
-                        gamma_n=50.0, gamma_t=None, mu=0.5, mu_wall=0.5, dt=1e-4, gravity=1.0, skin=0.1,
-                        max_overlap=0.1, reinsert_height=None, threads=0, seed=1))]
+    // Every parameter is required: the defaults live in the scenario schema only.
+    #[pyo3(signature = (*, width, depth, orifice_width, orifice_shape, contact, kn, kt, gamma_n, gamma_t, mu,
+                        mu_wall, dt, gravity, skin, max_overlap, reinsert_height, threads, seed))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         width: f64,
@@ -89,9 +91,9 @@ impl DemEngine {
         orifice_shape: &str,
         contact: &str,
         kn: f64,
-        kt: Option<f64>,
+        kt: f64,
         gamma_n: f64,
-        gamma_t: Option<f64>,
+        gamma_t: f64,
         mu: f64,
         mu_wall: f64,
         dt: f64,
@@ -110,9 +112,9 @@ impl DemEngine {
         let params = DemParams {
             model,
             kn,
-            kt: kt.unwrap_or(2.0 / 7.0 * kn),
+            kt,
             gamma_n,
-            gamma_t: gamma_t.unwrap_or(if model == Model::Hertz { gamma_n } else { 0.0 }),
+            gamma_t,
             mu,
             mu_wall,
             dt,
@@ -166,8 +168,8 @@ impl DemEngine {
         py.detach(|| inner.setup());
     }
 
-    /// Prepare pouring `n` particles from the region z_low < z < z_high (SPEC.md §4).
-    #[pyo3(signature = (*, n, z_low, z_high, fraction=0.1, settle_ke=1e-4, settle_max_time=100.0))]
+    /// Prepare pouring `n` particles from the region z_low < z < z_high (docs/physics.md §4).
+    #[pyo3(signature = (*, n, z_low, z_high, fraction, settle_ke, settle_max_time))]
     fn start_pour(&mut self, n: usize, z_low: f64, z_high: f64, fraction: f64, settle_ke: f64, settle_max_time: f64) -> PyResult<()> {
         let cfg = PourConfig {
             n_particles: n,

@@ -18,7 +18,7 @@ fn container(width: f64, depth: f64, orifice_shape: &str, orifice_width: f64) ->
 /// no overlap exceeds `tolerance`. Returns `(positions, info)`, info with `sweeps`,
 /// `max_overlap` and `packing_fraction`.
 #[pyfunction]
-#[pyo3(signature = (*, dimension, width, depth, fill_height, packing_fraction, tolerance=0.01, max_sweeps=4000, seed=1))]
+#[pyo3(signature = (*, dimension, width, depth, fill_height, packing_fraction, tolerance, max_sweeps, seed))]
 #[allow(clippy::too_many_arguments)]
 pub fn random_packing<'py>(
     py: Python<'py>,
@@ -41,7 +41,7 @@ pub fn random_packing<'py>(
     Ok((arr, (p.sweeps, p.max_overlap, p.packing_fraction)))
 }
 
-/// The spot model engine (SPEC.md §3). Keyword-only constructor; lengths in d.
+/// The spot model engine (docs/physics.md §3). Keyword-only constructor; lengths in d.
 #[pyclass(module = "siloflow._engine")]
 pub struct SpotModel {
     inner: spot::SpotModel,
@@ -50,8 +50,8 @@ pub struct SpotModel {
 #[pymethods]
 impl SpotModel {
     #[new]
-    #[pyo3(signature = (*, positions, width, depth, orifice_width, orifice_shape="slit", radius, b_s, dz, w,
-                        rule="midpoint", reinsert=false, relax=None, ceiling, seed=1))]
+    #[pyo3(signature = (*, positions, width, depth, orifice_width, orifice_shape, radius, b_s, dz, w, rule,
+                        reinsert, relax, ceiling, seed))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         positions: PyReadonlyArray2<'_, f64>,

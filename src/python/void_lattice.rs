@@ -8,7 +8,7 @@ use super::shape;
 use crate::geometry::Container;
 use crate::void::{self, VoidConfig};
 
-/// The void lattice (SPEC.md §2). Keyword-only constructor; lengths in d.
+/// The void lattice (docs/physics.md §2). Keyword-only constructor; lengths in d.
 ///
 /// >>> lat = VoidLattice(width=40.0, fill_height=30.0, orifice_width=3.0, seed=1)
 /// >>> lat.inject(100)   # voids that found a particle to remove
@@ -21,7 +21,7 @@ pub struct VoidLattice {
 #[pymethods]
 impl VoidLattice {
     #[new]
-    #[pyo3(signature = (*, width, fill_height, orifice_width, orifice_shape="slit", reinsert=false, seed=1))]
+    #[pyo3(signature = (*, width, fill_height, orifice_width, orifice_shape, reinsert, seed))]
     fn new(
         width: f64,
         fill_height: f64,

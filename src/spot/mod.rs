@@ -1,4 +1,4 @@
-//! The spot model (SPEC.md §3): off-lattice particles moved collectively by spots of free
+//! The spot model (docs/physics.md §3): off-lattice particles moved collectively by spots of free
 //! volume that random-walk up from the orifice, in 2D (disks, `(x, z)`) and 3D (`(x, y, z)`).
 //!
 //! A spot enters at a uniform random point of the orifice on the floor and climbs in steps:
@@ -14,7 +14,7 @@
 //! is dropped back onto the top of the packing into a hollow at a random lateral position.
 //!
 //! With `relax`, each spot step is followed by an elastic relaxation around it
-//! ([`crate::spot::relax`], SPEC.md §7) that keeps the packing valid.
+//! ([`crate::spot::relax`], docs/physics.md §7) that keeps the packing valid.
 
 pub mod packing;
 pub mod relax;

@@ -1,4 +1,4 @@
-//! Elastic relaxation of a packing around a spot (SPEC.md §7, after Rycroft, Bazant, Grest &
+//! Elastic relaxation of a packing around a spot (docs/physics.md §7, after Rycroft, Bazant, Grest &
 //! Landry 2006): after a spot step, the particles within `radius + reach` of the step's centre
 //! relax once. A wall or the floor pushes a particle out by `strength` times its overlap with
 //! it, and every overlapping pair pushes apart along its line of centres by `strength` times

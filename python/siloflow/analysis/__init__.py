@@ -1,9 +1,9 @@
-"""Measurements shared by every model (SPEC.md §5), each a class in the freud style:
+"""Measurements shared by every model (docs/measurements.md §5), each a class in the freud style:
 configure in the constructor, ``compute(trajectory)`` (frames one at a time, bounded memory),
 then read properties; every number comes with a block-average error.
 
 ==========================  ============================================  =========
-class                       measures                                      SPEC.md
+class                       measures                                      docs/physics.md
 ==========================  ============================================  =========
 ``VelocityProfile``         downward velocity against x at heights        §5.1
 ``Discharge``               particles out per tau                         §5.1

@@ -1,4 +1,4 @@
-"""Velocity correlations (SPEC.md §5.3) in a square test region of the (x, z) plane.
+"""Velocity correlations (docs/measurements.md §5.3) in a square test region of the (x, z) plane.
 
 For the particles of each velocity sample inside the region (and, in 3D, inside a slice in y),
 subtract the mean velocity field interpolated at each particle, take the horizontal component
@@ -163,7 +163,7 @@ class VelocityCorrelation(FrameAnalysis):
         self.n_particles = float(vn[0]) / self.n_samples
 
     def fit_spot_radius(self, dimension: int | None = None, r_min: float = 0.0):
-        """Spot radius R_s (d) whose C(r) of SPEC.md §3 fits the measurement best: weighted
+        """Spot radius R_s (d) whose C(r) of docs/physics.md §3 fits the measurement best: weighted
         least squares over the bins with ``r >= r_min`` and a finite error. Returns ``(R, R_err)``
         with a jackknife error over the blocks (each fit leaves one block out; the bins are
         correlated, so the fit's own covariance would understate the error); NaNs when there is

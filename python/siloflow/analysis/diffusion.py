@@ -1,4 +1,4 @@
-"""Particle diffusion against distance dropped through an observation window (SPEC.md §5.4).
+"""Particle diffusion against distance dropped through an observation window (docs/measurements.md §5.4).
 
 Each particle is followed from the frame it is first seen inside the window (its entry position
 ``(x0, z0)`` at time ``t0``) until it drops below the window's floor, while its height stays in

@@ -1,4 +1,4 @@
-"""Discharge rate (SPEC.md §5.1): particles out of the orifice per tau, with an error bar.
+"""Discharge rate (docs/measurements.md §5.1): particles out of the orifice per tau, with an error bar.
 
 From any trajectory, each frame interval's events are the particles that left the container
 (present, then gone: NaN in H5MD, missing in a LAMMPS dump) plus those reinserted at the top in a

@@ -1,4 +1,4 @@
-"""The mean velocity field (SPEC.md §5.2) on a grid of cubic cells, folded by the container's
+"""The mean velocity field (docs/measurements.md §5.2) on a grid of cubic cells, folded by the container's
 mirror symmetries, and evaluated anywhere by trilinear (2D: bilinear) interpolation.
 
 Velocity samples are stored velocities (DEM) or displacements over a frame interval divided by

@@ -1,4 +1,4 @@
-"""Neighbour persistence across an observation window (SPEC.md §5.5).
+"""Neighbour persistence across an observation window (docs/measurements.md §5.5).
 
 When a particle enters the window its *initial neighbours* are the particles whose centres lie
 within ``cutoff`` (1.2 d by default) of its own. While it drops through (its track, as in

@@ -1,4 +1,4 @@
-"""Packing validity (SPEC.md §5.6): the measure of the spot model's density problem.
+"""Packing validity (docs/measurements.md §5.6): the measure of the spot model's density problem.
 
 Per frame: each particle's nearest-neighbour distance, and its largest overlap with a neighbour,
 ``R_i + R_j - r_ij`` (1 - r for unit diameters); the fraction of particles overlapping a

@@ -1,4 +1,4 @@
-"""Every measurement of SPEC.md §5 on one trajectory in one call: :func:`measure`.
+"""Every measurement of docs/measurements.md §5 on one trajectory in one call: :func:`measure`.
 
 Window positions, heights, test regions and slices default to places taken from the container
 (the chapter's, scaled to it) and can be set in :class:`Options`. Two passes over the frames:

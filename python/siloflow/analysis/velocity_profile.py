@@ -1,11 +1,11 @@
-"""Velocity profiles (SPEC.md §5.1): mean downward velocity against x in horizontal slabs.
+"""Velocity profiles (docs/measurements.md §5.1): mean downward velocity against x in horizontal slabs.
 
 Works on any model's trajectory. Where frames carry velocities (DEM) they are averaged
 directly; otherwise (void, spot) a particle's velocity over a frame interval is its
 displacement divided by the interval, binned at its position at the start of the interval.
 Uncertainties come from splitting the frame intervals into consecutive blocks.
 
-A void run's profiles widen as ``var = 2 b z + c`` with the lattice's b (SPEC.md §2):
+A void run's profiles widen as ``var = 2 b z + c`` with the lattice's b (docs/physics.md §2):
 
     >>> import numpy as np
     >>> from siloflow import theory

@@ -1,4 +1,4 @@
-"""Observation windows and the particle tracks that cross them (SPEC.md §5.4, §5.5).
+"""Observation windows and the particle tracks that cross them (docs/measurements.md §5.4, §5.5).
 
 A :class:`Window` is a box in the container: a height range ``z``, and optionally an ``x``
 range and (3D) a ``y`` range; by default it spans the whole container horizontally. A *track*

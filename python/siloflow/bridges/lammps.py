@@ -1,13 +1,13 @@
-"""LAMMPS bridge (DESIGN.md, "LAMMPS bridge"): a DEM scenario as a LAMMPS input deck and data file.
+"""LAMMPS bridge (docs/formats.md, "LAMMPS bridge"): a DEM scenario as a LAMMPS input deck and data file.
 
 ``export(scenario, out)`` writes ``out/in.silo`` and ``out/data.silo``; ``mpirun -np N lmp -in
 in.silo`` (in ``out``) then runs the same physics as ``siloflow run``: LAMMPS's
 ``pair gran/hertz/history`` (or ``gran/hooke/history``), ``fix wall/gran`` for the side walls and
 the floor (``fix wall/gran/region`` for a floor with a slit), ``fix gravity`` and ``fix
-nve/sphere``, with SPEC.md §4's constants mapped so that both codes compute the same forces
+nve/sphere``, with docs/physics.md §4's constants mapped so that both codes compute the same forces
 (tests/test_lammps_parity.py and tests/test_lammps_orifice.py check this to round-off).
 
-The mapping (SPEC.md §4, "LAMMPS mapping"), for spheres of diameter d = 1 (radius R = 1/2):
+The mapping (docs/physics.md §4, "LAMMPS mapping"), for spheres of diameter d = 1 (radius R = 1/2):
 
 * Hooke: identical constants (``ccel = kn delta / r - meff gamma_n vn / r²`` in both codes).
 * Hertz pairs: LAMMPS multiplies by ``sqrt(delta R_i R_j / (R_i + R_j)) = sqrt(delta d / 4)``,
@@ -68,7 +68,7 @@ from siloflow.scenario import Scenario
 #: Names the Debian/Ubuntu, conda and source builds give the LAMMPS binary.
 LMP_NAMES = ("lmp", "lmp_serial", "lmp_stable", "lmp_mpi", "lmp_openmpi")
 
-#: The canonical dump columns (formats/lammps.py reads them; DESIGN.md, "Trajectory").
+#: The canonical dump columns (formats/lammps.py reads them; docs/formats.md, "Trajectory").
 DUMP_COLUMNS = ("id", "type", "x", "y", "z", "vx", "vy", "vz", "radius")
 
 DIAMETER = 1.0
@@ -104,7 +104,7 @@ class GranCoeffs:
 
 
 def mapped_coefficients(scn: Scenario) -> tuple[str, GranCoeffs, GranCoeffs]:
-    """LAMMPS style name and the pair and wall coefficients that reproduce SPEC.md's forces."""
+    """LAMMPS style name and the pair and wall coefficients that reproduce docs/physics.md's forces."""
     d = scn.dem
     kt, gamma_t = d.kt_value, d.gamma_t_value
     if d.contact == "hertz":
@@ -192,7 +192,7 @@ fix             drain all evaporate 1 1000000000 below 12345
 
 def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
     """The start state: ``particles.from`` (a data file, H5MD or run directory), else a bed
-    poured and settled by siloflow's own DEM (SPEC.md §4, orifice closed)."""
+    poured and settled by siloflow's own DEM (docs/physics.md §4, orifice closed)."""
     if scn.particles.from_:
         from siloflow.models.start_state import load_start_state
 
@@ -248,7 +248,7 @@ def input_deck(scn: Scenario, *, data: str = "data.silo", steps: int | None = No
     hw, hd = c.width / 2, c.depth / 2
     kt, gamma_t = d.kt_value, d.gamma_t_value
     return f"""\
-# siloflow {__version__}: scenario {scn.name!r} for LAMMPS (SPEC.md section 4, "LAMMPS mapping")
+# siloflow {__version__}: scenario {scn.name!r} for LAMMPS (docs/physics.md section 4, "LAMMPS mapping")
 # run: mpirun -np 2 lmp -in in.silo   (as root add --allow-run-as-root)
 # units of m, d, g: every sphere has diameter 1 and mass 1; tau = sqrt(d/g)
 units           lj
@@ -260,9 +260,9 @@ comm_modify     vel yes
 read_data       {data}
 set             group all mass 1.0
 
-# contacts: SPEC {d.contact} with kn = {d.kn!r}, kt = {kt!r}, gamma_n = {d.gamma_n!r}, gamma_t = {gamma_t!r},
+# contacts: siloflow's {d.contact} with kn = {d.kn!r}, kt = {kt!r}, gamma_n = {d.gamma_n!r}, gamma_t = {gamma_t!r},
 # mu = {d.mu!r}, mu_wall = {d.mu_wall!r};
-# LAMMPS's Hertz factor sqrt(delta R_i R_j/(R_i+R_j)) (pairs) and sqrt(delta R) (walls) vs SPEC's
+# LAMMPS's Hertz factor sqrt(delta R_i R_j/(R_i+R_j)) (pairs) and sqrt(delta R) (walls) vs siloflow's
 # sqrt(delta/d): constants x {pair.kn / d.kn!r} for pairs, x {wall.kn / d.kn!r} for walls
 pair_style      gran/{style} {pair.args()}
 pair_coeff      * *

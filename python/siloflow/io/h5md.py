@@ -1,4 +1,4 @@
-"""H5MD 1.1 trajectories: siloflow's native format (DESIGN.md, "Trajectory").
+"""H5MD 1.1 trajectories: siloflow's native format (docs/formats.md, "Trajectory").
 
 Layout, readable with plain h5py::
 

@@ -1,6 +1,6 @@
 """LAMMPS and LIGGGHTS text dumps: the export OVITO, VMD and MDAnalysis read, and an input format.
 
-We write one canonical layout (DESIGN.md, "Trajectory"): no ``ITEM: UNITS`` or ``ITEM: TIME``,
+We write one canonical layout (docs/formats.md, "Trajectory"): no ``ITEM: UNITS`` or ``ITEM: TIME``,
 because MDAnalysis rejects them. We read the variants real runs produce, so users can analyse
 their own simulations: ``ITEM: UNITS``/``ITEM: TIME`` blocks, any boundary flags, triclinic
 boxes, columns in any order, wrapped, unwrapped or scaled coordinates, ``radius`` or

@@ -1,4 +1,4 @@
-"""DEM (SPEC.md §4) as a siloflow model: the Rust engine, its pouring and the run clock.
+"""DEM (docs/physics.md §4) as a siloflow model: the Rust engine, its pouring and the run clock.
 
 Without ``particles.from`` the model pours ``particles.count`` spheres (default: the packing
 fraction ``particles.packing_fraction`` times the container volume up to ``fill_height``) from

@@ -1,11 +1,11 @@
-"""The spot model (SPEC.md §3) as a siloflow model: a packing, the Rust engine and its clock.
+"""The spot model (docs/physics.md §3) as a siloflow model: a packing, the Rust engine and its clock.
 
 Spots enter at ``spot.injection_rate`` per tau, evenly spaced in time, each climbing the whole
 packing at once (spots do not interact). Without an explicit rate the rate follows from the
 target discharge Q: each spot drains ``N_s w`` particles, N_s the particles in a spot's reach
 (``phi (2 R_s)^dim`` in bulk; measured on the packing, walls included), so
 ``rate = Q / (N_s w)``. With ``spot.relax`` each spot step is followed by an elastic relaxation
-of the particles around it (SPEC.md §7; src/spot.rs), which keeps the packing valid.
+of the particles around it (docs/physics.md §7; src/spot.rs), which keeps the packing valid.
 
     >>> from siloflow.scenario import load_scenario
     >>> model = SpotModel(load_scenario("spot-quick"))          # doctest: +SKIP
@@ -24,8 +24,9 @@ from siloflow.models.base import EventClock, EventModel
 from siloflow.scenario import Scenario
 from siloflow.models.start_state import load_start_state
 
-#: Largest overlap (in d) left in a generated packing (SPEC.md: below 1 % of d).
+#: Largest overlap (in d) left in a generated packing (docs/physics.md: below 1 % of d).
 PACKING_TOLERANCE = 0.01
+PACKING_MAX_SWEEPS = 4000          # the packing generator gives up (and says so) after this many
 #: Target discharge (particles per tau) when neither spot.injection_rate nor spot.discharge is set.
 DEFAULT_DISCHARGE = 20.0
 
@@ -76,7 +77,7 @@ class SpotModel(EventModel):
             positions, (sweeps, overlap, phi) = _engine.random_packing(
                 dimension=dim, width=c.width, depth=c.depth, fill_height=c.fill_height,
                 packing_fraction=scn.particles.packing_fraction, tolerance=PACKING_TOLERANCE,
-                seed=scn.seed)
+                max_sweeps=PACKING_MAX_SWEEPS, seed=scn.seed)
             self.packing = {"source": "generated", "packing_fraction": phi, "sweeps": sweeps,
                             "max_overlap": overlap}
         if len(positions) == 0:

@@ -1,4 +1,4 @@
-"""The void model (SPEC.md §2) as a siloflow model: the Rust lattice plus its clock.
+"""The void model (docs/physics.md §2) as a siloflow model: the Rust lattice plus its clock.
 
 Voids have no speed of their own: a run injects them at ``void.injection_rate`` per tau, evenly
 spaced in time (void k at t = k / rate), and each climbs instantaneously. The particle count

@@ -1,4 +1,4 @@
-"""The figure of each analysis (SPEC.md §5), drawn from its computed object. The ``draw_*``
+"""The figure of each analysis (docs/measurements.md §5), drawn from its computed object. The ``draw_*``
 functions draw onto a given matplotlib Axes, so the comparison of several runs reuses them;
 the ``*_figure`` functions make and save a whole figure.
 """
@@ -135,7 +135,7 @@ def correlation_figure(groups, path, *, dimension: int, title: str = "") -> Path
 def diffusion_figure(runs, path, *, title: str = "", log: bool = False) -> Path:
     """Lateral variance against distance dropped (left) and time since entry (right), with the
     fitted 2 b_p dh and 2 D_t dt. ``runs`` = [(label, Diffusion)]: several runs overlay, which
-    is the collapse check of SPEC.md §5.4. ``log``: log-log axes, for runs whose b_p differ by
+    is the collapse check of docs/measurements.md §5.4. ``log``: log-log axes, for runs whose b_p differ by
     orders of magnitude (the fits are then parallel lines)."""
     plt = pyplot()
     fig, (a, b) = plt.subplots(1, 2, figsize=(10.5, 4.2))

@@ -31,7 +31,7 @@ def velocity_profiles_mm_figure(profile, path, *, d_m: float, tau_s: float, titl
 
 def tracer_density_figure(path, *, x0: float = 1.6, z0: float = 2.0, b: float = 1.0) -> Path:
     """Fig. 2-2: the probability density of a void-model tracer that started at (x0, z0), at
-    heights z = 0.1, 0.3, ..., 1.9 (SPEC.md's corrected variance 2 b z (1 - z/z0))."""
+    heights z = 0.1, 0.3, ..., 1.9 (docs/physics.md's corrected variance 2 b z (1 - z/z0))."""
     from siloflow import theory
 
     plt = pyplot()

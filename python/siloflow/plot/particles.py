@@ -1,4 +1,4 @@
-"""Pictures of the particles themselves: mixing pictures of the colour bands (SPEC.md §5.7),
+"""Pictures of the particles themselves: mixing pictures of the colour bands (docs/measurements.md §5.7),
 runs side by side, and close-ups of overlaps near the orifice (the spot model's density problem).
 """
 

@@ -56,7 +56,7 @@ def run_figures(run_dir) -> dict:
 
 def spot_run_correlation_figure(traj, scn, path) -> Path:
     """C(r) of a spot run in a test square high in the silo (bulk slice |y| < 2 d in 3D),
-    against SPEC.md's formula for the run's own spot radius."""
+    against docs/physics.md's formula for the run's own spot radius."""
     from siloflow.analysis import VelocityCorrelation
     from siloflow.theory import spot_correlation
 
@@ -70,6 +70,6 @@ def spot_run_correlation_figure(traj, scn, path) -> Path:
     draw_correlation(ax, [(f"simulation, square of side {side:g} d at (x, z) = ({centre[0]:g}, {centre[1]:.3g}) d", vc)],
                       dim, title=f"{scn.name}: velocity correlation of the spot model")
     r = np.linspace(0, vc.edges[-1], 300)
-    ax.plot(r, spot_correlation(r, R, dim), "r-", lw=1.2, label=f"SPEC.md {dim}D formula, R_s = {R:g} d (the run's)")
+    ax.plot(r, spot_correlation(r, R, dim), "r-", lw=1.2, label=f"docs/physics.md {dim}D formula, R_s = {R:g} d (the run's)")
     ax.legend(fontsize=7)
     return save(fig, path)

@@ -1,4 +1,4 @@
-"""The whole report of SPEC.md §5 on one trajectory: what ``siloflow analyze`` runs.
+"""The whole report of docs/measurements.md §5 on one trajectory: what ``siloflow analyze`` runs.
 
 Works on any model's H5MD run (a run directory or its ``trajectory.h5``) and on LAMMPS or
 LIGGGHTS text dumps (a file or a ``dump.silo.*`` glob). Window positions, heights, test regions

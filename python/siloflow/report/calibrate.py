@@ -1,4 +1,4 @@
-"""Calibration of the void and spot models to a reference run (SPEC.md §6): the fitting functions.
+"""Calibration of the void and spot models to a reference run (docs/calibration.md §6): the fitting functions.
 
 The reference is usually a 3D DEM run; the calibrated void and spot runs are 2D, on the
 reference's (x, z) geometry. Three numbers carry over:
@@ -19,7 +19,7 @@ reference's (x, z) geometry. Three numbers carry over:
   block errors. The spot model takes ``b_s = b``. The void model cannot: its ``b`` is fixed by
   the lattice at ``d_x² / (2 h) = 0.144 d``; the mismatch is reported.
 * **Particle diffusion → w.** The spot model's particles diffuse with ``b_p = kappa w b_s``
-  (SPEC.md §3), kappa from :func:`siloflow.theory.spot_kappa` for the run's rule (midpoint:
+  (docs/physics.md §3), kappa from :func:`siloflow.theory.spot_kappa` for the run's rule (midpoint:
   below 1; start: 1), so ``w = b_p / (kappa b_s)`` (:func:`w_from_diffusion`).
 
 Every fitted value comes with a standard error, propagated to first order.
@@ -157,7 +157,7 @@ def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None
               phi_void: float, phi_spot: float, heights, variance, variance_err, b_p: Value,
               spot_radius: float, spot_dz: float, spot_rule: str = "midpoint",
               kappa_spots: int = 100_000) -> Calibration:
-    """SPEC.md §6 from a reference's measurements: the void rate and spot discharge from its
+    """docs/calibration.md §6 from a reference's measurements: the void rate and spot discharge from its
     ``discharge`` (:func:`discharge_2d`), ``b_s`` from its profile variances at ``heights``
     (:func:`fit_profile_width`), and ``w`` from its particle diffusion ``b_p`` with kappa of the
     2D spot model for ``spot_rule``. A fitted b_s or w outside what the spot model accepts is

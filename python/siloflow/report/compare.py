@@ -3,7 +3,7 @@
 1. **Reference.** A DEM run of the scenario (into ``DIR/dem``), or an existing run given with
    ``--dem`` (a run directory, an H5MD file or LAMMPS dumps that
    :func:`siloflow.io.open_trajectory` reads).
-2. **Calibration** (SPEC.md §6, :mod:`siloflow.report.calibrate`): the reference's discharge sets the
+2. **Calibration** (docs/calibration.md §6, :mod:`siloflow.report.calibrate`): the reference's discharge sets the
    void run's injection rate and the spot run's target discharge (matched bulk flux per unit
    depth: ``Q_2D = Q_3D / depth * n_2D / n_3D``), the growth of its velocity-profile variance
    with height (``var = 2 b z + c``) sets the spot model's ``b_s`` (the void model's ``b`` is the
@@ -251,7 +251,7 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
 
 
 def calibrate_from(ref: ModelRun, scn: Scenario, kappa_spots: int = 100_000) -> Calibration:
-    """SPEC.md §6 from a measured reference run (:func:`siloflow.report.calibrate.calibrate`)."""
+    """docs/calibration.md §6 from a measured reference run (:func:`siloflow.report.calibrate.calibrate`)."""
     from siloflow.theory import LATTICE_H
 
     res = ref.results
@@ -327,9 +327,9 @@ def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, run
     relax = data["spot_relax"]
     cal_rows = _calibration_rows(cal, ref) + [
         ("spot relaxation", f"on: strength {relax['strength']:g}, reach {relax['reach']:g} d" if relax["on"]
-         else "off (the basic model)", "spot.relax, SPEC.md §7: keeps the spot packing valid")]
+         else "off (the basic model)", "spot.relax, docs/physics.md §7: keeps the spot packing valid")]
     title = f"siloflow compare: {data['scenario']}"
-    blocks = [("h1", title), ("p", intro), ("p", mapping), ("h2", "Calibration (SPEC.md §6)"),
+    blocks = [("h1", title), ("p", intro), ("p", mapping), ("h2", "Calibration (docs/calibration.md §6)"),
               ("table", (["quantity", "value", "how"], cal_rows)), ("list", list(cal.notes)),
               ("h2", "The three models"),
               ("table", (["quantity"] + [t["label"] for t in table], model_rows(table))),

@@ -1,4 +1,4 @@
-"""Checkpoints of a run (DESIGN.md, "Run directory"): ``DIR/checkpoint.npz``.
+"""Checkpoints of a run (docs/formats.md, "Run directory"): ``DIR/checkpoint.npz``.
 
 A checkpoint is a plain numpy ``.npz`` (no pickle) holding the model's whole state as arrays
 (``model.checkpoint_state()``; for DEM: the engine's particles in its own cell order, forces and

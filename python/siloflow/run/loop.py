@@ -4,7 +4,7 @@
     >>> from siloflow.run import run
     >>> summary = run(load_scenario("void-quick"), "runs/quick", force=True)   # doctest: +SKIP
 
-A run directory (DESIGN.md) holds ``trajectory.h5``, ``scenario.toml`` (resolved),
+A run directory (docs/formats.md) holds ``trajectory.h5``, ``scenario.toml`` (resolved),
 ``summary.json`` and ``log.txt`` (the figures are drawn afterwards, by :func:`siloflow.plot.run.run_figures`). Everything that can be checked is checked
 before the directory is created, so invalid input never leaves a half-written output.
 """

@@ -1,4 +1,4 @@
-"""The scenario schema: every key of a scenario file, its type and its default (SPEC.md's
+"""The scenario schema: every key of a scenario file, its type and its default (docs/physics.md's
 values), validated by pydantic. This is the only place a default lives.
 
 A scenario names a model and every parameter of a run. Unknown keys are errors, values are
@@ -36,7 +36,7 @@ class _Section(BaseModel):
 class Container(_Section):
     """Walls at x = ±width/2 (3D: y = ±depth/2), floor at z = 0; the initial fill height."""
 
-    width: Positive = 66.667  # Choi silo, SPEC.md §4
+    width: Positive = 66.667  # Choi silo, docs/physics.md §4
     depth: Positive = 8.333
     fill_height: Positive = 264.0
 
@@ -59,13 +59,13 @@ class Run(_Section):
 
 
 class Void(_Section):
-    """Void model, SPEC.md §2: voids per tau (each drains one particle)."""
+    """Void model, docs/physics.md §2: voids per tau (each drains one particle)."""
 
     injection_rate: Positive = 20.0
 
 
 class Spot(_Section):
-    """Spot model, SPEC.md §3."""
+    """Spot model, docs/physics.md §3."""
 
     radius: Positive = 2.5
     b_s: Positive = 1.5
@@ -76,13 +76,13 @@ class Spot(_Section):
     injection_rate: Positive | None = None  # spots per tau; default from the target discharge
     discharge: Positive | None = None  # target particles per tau; 20 if neither is given
     rule: Literal["midpoint", "start"] = "midpoint"
-    relax: bool = False  # elastic relaxation after each spot step (SPEC.md §7)
+    relax: bool = False  # elastic relaxation after each spot step (docs/physics.md §7)
     relax_strength: Annotated[float, Field(gt=0, le=1)] = 0.8  # fraction of each overlap removed per relaxation
     relax_reach: NonNegative = 1.0  # particles relaxed up to radius + relax_reach from the spot (d)
 
 
 class Dem(_Section):
-    """DEM, SPEC.md §4, in units of m, d and g."""
+    """DEM, docs/physics.md §4, in units of m, d and g."""
 
     contact: Literal["hertz", "hooke"] = "hertz"
     kn: Positive = 2e5
@@ -95,19 +95,19 @@ class Dem(_Section):
     gravity: NonNegative = 1.0
     skin: Positive = 0.1  # Verlet skin (d); the list is rebuilt when a particle moves skin/2
     max_overlap: Fraction = 0.1  # stop the run (exit 1) when an overlap exceeds this fraction of d
-    pour_low: Positive | None = None  # insertion region (SPEC.md §4); default 1.25 fill_height
+    pour_low: Positive | None = None  # insertion region (docs/physics.md §4); default 1.25 fill_height
     pour_high: Positive | None = None  # default pour_low + max(10, fill_height / 8)
     pour_fraction: Annotated[float, Field(gt=0, lt=0.3)] = 0.1  # packing fraction of each batch
     settle_ke: Positive = 1e-4  # settled when the kinetic energy per particle is below this (m g d)
 
     @property
     def kt_value(self) -> float:
-        """``kt``, or its default 2/7 kn (SPEC.md §4)."""
+        """``kt``, or its default 2/7 kn (docs/physics.md §4)."""
         return self.kt if self.kt is not None else 2.0 / 7.0 * self.kn
 
     @property
     def gamma_t_value(self) -> float:
-        """``gamma_t``, or its default: gamma_n for Hertz, 0 for Hooke (SPEC.md §4)."""
+        """``gamma_t``, or its default: gamma_n for Hertz, 0 for Hooke (docs/physics.md §4)."""
         if self.gamma_t is not None:
             return self.gamma_t
         return self.gamma_n if self.contact == "hertz" else 0.0
