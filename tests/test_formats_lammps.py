@@ -3,6 +3,8 @@
 import re
 import textwrap
 
+import os
+
 import numpy as np
 import pytest
 
@@ -88,9 +90,14 @@ def test_canonical_header(tmp_path):
 
 
 def test_dimension_and_time_options(tmp_path):
-    path = write_dump([make_frame(2, step=40)], tmp_path / "d")
+    frame = make_frame(2, step=40)
+    path = write_dump([frame], tmp_path / "d")
     assert LammpsDump(path).dimension == 2
-    assert LammpsDump(path)[0].time == 40.0  # no TIME and no timestep: time = step
+    assert LammpsDump(path)[0].time == frame.time             # from the sidecar siloflow wrote
+    assert LammpsDump(path, timestep=0.5)[0].time == 20.0    # the caller's timestep wins
+    os.remove(path + ".siloflow.json")
+    assert not LammpsDump(path).time_known
+    assert LammpsDump(path)[0].time == 40.0  # no TIME, no sidecar and no timestep: time = step
     as_3d = LammpsDump([path], dimension=3)
     assert as_3d[0].positions.shape[1] == 3 and np.all(as_3d[0].positions[:, 1] == 0)
 

@@ -28,11 +28,12 @@ def padded(values):
     return np.column_stack([values[:, 0], np.zeros(len(values)), values[:, 1]])
 
 
+@pytest.mark.parametrize("binary", [False, True])
 @pytest.mark.parametrize("dimension", [2, 3])
-def test_round_trip(tmp_path, dimension):
+def test_round_trip(tmp_path, dimension, binary):
     frames = [make_frame(dimension, step=k, velocities=k != 1, lost=range(k), seed=k)
               for k in range(3)]
-    pvd = write_vtk(frames, tmp_path / "vtk")
+    pvd = write_vtk(frames, tmp_path / "vtk", binary=binary)
     assert pvd == os.path.join(tmp_path / "vtk", "frame.pvd")
     for k, frame in enumerate(frames):
         data = read_vtp(tmp_path / "vtk" / f"frame_{k:05d}.vtp")
@@ -40,12 +41,11 @@ def test_round_trip(tmp_path, dimension):
         np.testing.assert_allclose(data["positions"], padded(frame.positions[keep]), rtol=1e-9)
         np.testing.assert_array_equal(data["id"], frame.ids[keep])
         np.testing.assert_array_equal(data["species"], frame.species[keep])
-        np.testing.assert_allclose(data["radius"], 0.5)
-        assert data["time"] == frame.time
+        np.testing.assert_allclose(data["Radius"], 0.5)
         if frame.velocities is None:
-            assert "velocity" not in data
+            assert "Velocity" not in data
         else:
-            np.testing.assert_allclose(data["velocity"], padded(frame.velocities[keep]),
+            np.testing.assert_allclose(data["Velocity"], padded(frame.velocities[keep]),
                                        rtol=1e-9)
 
 
@@ -62,9 +62,9 @@ def test_vtp_is_polydata_with_one_vertex_per_present_particle(tmp_path):
     assert offsets == [str(i) for i in range(1, 11)]
     names = {a.get("Name"): a for a in piece.findall("PointData/DataArray")}
     assert {n: a.get("type") for n, a in names.items()} == {
-        "id": "Int64", "species": "Int32", "radius": "Float64", "velocity": "Float64"}
-    assert names["velocity"].get("NumberOfComponents") == "3"
-    assert all(a.get("format") == "ascii" for a in root.iter("DataArray"))
+        "id": "Int64", "species": "Int32", "Radius": "Float64", "Velocity": "Float64"}
+    assert names["Velocity"].get("NumberOfComponents") == "3"
+    assert all(a.get("format") == "ascii" for a in root.iter("DataArray"))  # the default
 
 
 def test_pvd_lists_every_frame_with_its_time(tmp_path):
@@ -95,3 +95,47 @@ def test_read_vtp_errors(tmp_path):
         read_vtp(bad)
     with pytest.raises(InputError, match="cannot read"):
         read_vtp(tmp_path / "missing.vtp")
+
+
+def test_no_field_data_before_the_piece(tmp_path):
+    """OVITO 3.17 reads a .vtp with <FieldData> before <Piece> as empty: time lives in the .pvd."""
+    write_vtk([make_frame(3, n=5)], tmp_path)
+    assert b"FieldData" not in (tmp_path / "frame_00000.vtp").read_bytes()
+
+
+def test_binary_is_exact(tmp_path):
+    frame = make_frame(3, n=200)
+    write_vtk([frame], tmp_path, binary=True)
+    data = read_vtp(tmp_path / "frame_00000.vtp")
+    np.testing.assert_array_equal(data["positions"], frame.positions)       # bit for bit, no 12-digit rounding
+    np.testing.assert_array_equal(data["Velocity"], frame.velocities)
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_ovito_reads_every_frame(tmp_path, binary):
+    io = pytest.importorskip("ovito.io", reason="ovito not installed (pip install ovito)")
+    frames = [make_frame(3, n=40, step=k, lost=range(k), seed=k) for k in range(3)]
+    pvd = write_vtk(frames, tmp_path, binary=binary)
+    pipeline = io.import_file(pvd)
+    assert pipeline.source.num_frames == 3
+    for k, frame in enumerate(frames):
+        data = pipeline.compute(k)
+        assert data.particles.count == int(frame.present.sum())
+        np.testing.assert_allclose(np.asarray(data.particles.positions), frame.positions[frame.present])
+        np.testing.assert_allclose(np.asarray(data.particles["Velocity"]), frame.velocities[frame.present])
+        np.testing.assert_allclose(np.asarray(data.particles["Radius"]), 0.5)
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_pyvista_reads_every_frame(tmp_path, binary):
+    pv = pytest.importorskip("pyvista", reason="pyvista not installed (pip install pyvista)")
+    frames = [make_frame(3, n=40, step=k, lost=range(k), seed=k) for k in range(3)]
+    pvd = write_vtk(frames, tmp_path, binary=binary)
+    reader = pv.get_reader(pvd)
+    assert list(reader.time_values) == [f.time for f in frames]
+    for k, frame in enumerate(frames):
+        reader.set_active_time_point(k)
+        mesh = reader.read()[0]
+        assert mesh.n_points == mesh.n_cells == int(frame.present.sum())
+        np.testing.assert_allclose(mesh.points, frame.positions[frame.present])
+        np.testing.assert_allclose(mesh.point_data["Velocity"], frame.velocities[frame.present])

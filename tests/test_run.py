@@ -107,6 +107,9 @@ def test_killed_run_leaves_a_readable_file(tmp_path):
            "--set", "run.duration=2000", "--set", "run.snapshot_interval=0.01", "--no-figures"]
     for delay in (0.8, 1.3, 1.9):
         proc = subprocess.Popen(cmd + ["--force"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.time() + 60          # start-up takes longer on a loaded machine
+        while not (out / "log.txt").exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.01)
         time.sleep(delay)
         assert proc.poll() is None, proc.stderr.read().decode()
         proc.send_signal(signal.SIGKILL)
@@ -145,7 +148,7 @@ def test_export_lammps_and_vtk_round_trip(quick_run):
         assert got.velocities is None
     text = (quick_run / "dump.silo.lammpstrj").read_text().splitlines()
     assert text[:2] == ["ITEM: TIMESTEP", "0"]
-    assert "ITEM: BOX BOUNDS ff ff fm" in text and "ITEM: ATOMS id type x y z vx vy vz radius" in text
+    assert "ITEM: BOX BOUNDS ff ff fm" in text and "ITEM: ATOMS id type x y z radius" in text  # void: no velocities
     assert not any(line.strip() in ("ITEM: UNITS", "ITEM: TIME") for line in text)
 
     assert main(["export", str(quick_run), "--format", "vtk"]) == 0

@@ -85,13 +85,20 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
     s.add_argument("--show", metavar="NAME", help="print one scenario, resolved, as TOML")
 
-    e = sub.add_parser("export", help="export a run's trajectory to LAMMPS dumps or VTK",
-                       description="Export DIR/trajectory.h5 for other tools: a LAMMPS text dump "
-                       "(OVITO, VMD, MDAnalysis) or VTK .vtp files with a .pvd collection (ParaView).")
+    e = sub.add_parser("export", help="export a run's trajectory for OVITO, VMD, MDAnalysis or ParaView",
+                       description="Export DIR/trajectory.h5 for other tools: a LAMMPS text dump with its "
+                       "time sidecar (OVITO, VMD, MDAnalysis; siloflow analyze reads it back with no "
+                       "--timestep), VTK .vtp files with a .pvd collection (ParaView, OVITO), or an H5MD file "
+                       "in physical units (nm, ps) that MDAnalysis opens with its defaults. See docs/formats.md.")
     e.add_argument("run_dir", metavar="DIR")
-    e.add_argument("--format", required=True, choices=["lammps", "vtk"])
+    e.add_argument("--format", required=True, choices=["lammps", "vtk", "h5md"])
     e.add_argument("--out", metavar="PATH",
-                   help="output file (lammps, default DIR/dump.silo.lammpstrj) or folder (vtk, default DIR/vtk)")
+                   help="output file (lammps: default DIR/dump.silo.lammpstrj; h5md: DIR/trajectory.h5md) "
+                        "or folder (vtk: default DIR/vtk)")
+    e.add_argument("--constant-n", action="store_true",
+                   help="lammps: every particle in every frame, those that left parked below the floor "
+                        "(MDAnalysis needs a fixed atom count)")
+    e.add_argument("--binary", action="store_true", help="vtk: base64 binary arrays (exact, faster) instead of ASCII")
     _analyze_parser(sub)
     _figures_parser(sub)
     _compare_parsers(sub)
@@ -365,12 +372,21 @@ def _cmd_export(args) -> int:
     if args.format == "lammps":
         from siloflow.io.lammps_dump import write_dump
         target = Path(args.out) if args.out else run_dir / "dump.silo.lammpstrj"
-        write_dump(iter(traj), target)
+        write_dump(iter(traj), target, constant_n=args.constant_n)
+    elif args.format == "h5md":
+        from siloflow.io.h5md import write_physical_h5md
+        from siloflow.io.source import open_source
+        units = open_source(run_dir).units
+        if not (units.d_m and units.tau_s):
+            raise InputError(f"{run_dir}: the trajectory gives no particle diameter in metres (/parameters d_m), "
+                             "which the physical units need")
+        target = write_physical_h5md(traj, Path(args.out) if args.out else run_dir / "trajectory.h5md",
+                                     d_m=units.d_m, tau_s=units.tau_s, scenario_text=traj.scenario_text)
     else:
         from siloflow.io.vtk import write_vtk
         folder = Path(args.out) if args.out else run_dir / "vtk"
         folder.mkdir(parents=True, exist_ok=True)
-        target = write_vtk(iter(traj), folder)
+        target = write_vtk(iter(traj), folder, binary=args.binary)
     print(f"wrote {target} ({len(traj)} frames)")
     return 0
 

@@ -11,7 +11,12 @@ Layout, readable with plain h5py::
     /parameters                        attrs: scenario (resolved TOML), d_m, density_kg_m3, ...
 
 The file is flushed after every frame, so a run killed at any moment leaves a readable file with
-every frame written before the kill.
+every frame written before the kill. It is written in HDF5's single-writer/multiple-reader mode
+(SWMR), so a run in progress can be read: :class:`H5MDTrajectory` (and ``siloflow analyze``)
+open it with ``swmr=True``, as must other h5py readers (``h5py.File(path, "r", swmr=True)``)
+while the run writes. A killed run leaves the file's "open for writing" flag set: readers with
+``swmr=True`` still read it, ``--resume`` rewrites it without the flag, and other tools need
+HDF5's ``h5clear -s`` first.
 """
 
 from __future__ import annotations
@@ -60,7 +65,7 @@ class H5MDWriter:
         box = np.asarray(box, dtype=np.float64)
         self.dimension = box.shape[0]
         self.n = len(ids)
-        self.file = f = h5py.File(path, "w")
+        self.file = f = h5py.File(path, "w", libver="latest")
         h5 = f.create_group("h5md")
         h5.attrs["version"] = np.array([1, 1], dtype=np.int32)
         h5.create_group("creator").attrs.update({"name": "siloflow", "version": __version__})
@@ -82,6 +87,7 @@ class H5MDWriter:
         params.attrs["scenario"] = scenario_text
         for key, value in (parameters or {}).items():
             params.attrs[key] = value
+        f.swmr_mode = True                   # every object exists: from here on frames only grow
         f.flush()
 
     @classmethod
@@ -92,9 +98,13 @@ class H5MDWriter:
 
         self = cls.__new__(cls)
         try:
-            self.file = f = h5py.File(path, "a")
-        except OSError as exc:
-            raise InputError(f"{path}: cannot open the trajectory to resume it: {exc}") from None
+            self.file = f = h5py.File(path, "a", libver="latest")
+        except OSError:
+            _clear_writer_flag(path)        # a killed SWMR writer leaves its flag set
+            try:
+                self.file = f = h5py.File(path, "a", libver="latest")
+            except OSError as exc:
+                raise InputError(f"{path}: cannot open the trajectory to resume it: {exc}") from None
         groups = [g for g in (_POS, _VEL, _DIS) if g in f]
         if _POS not in f or any(f[g][k].shape[0] < frames for g in groups for k in ("value", "step", "time")):
             f.close()
@@ -103,6 +113,7 @@ class H5MDWriter:
             for k in ("value", "step", "time"):
                 f[g][k].resize(frames, axis=0)
         _, self.n, self.dimension = f[_POS]["value"].shape
+        f.swmr_mode = True
         f.flush()
         return self
 
@@ -127,6 +138,27 @@ class H5MDWriter:
         self.close()
 
 
+def _clear_writer_flag(path) -> None:
+    """Rewrite a trajectory whose SWMR writer was killed (its "open for writing" flag still set,
+    so HDF5 refuses to open it for writing) as the same objects in a new file. Readers with
+    ``swmr=True`` see the file as it was at its last flush, which is what is copied."""
+    import os
+
+    import h5py
+
+    tmp = f"{path}.recover.tmp"
+    try:
+        with h5py.File(path, "r", swmr=True) as src, h5py.File(tmp, "w", libver="latest") as dst:
+            for key in src:
+                src.copy(src[key], dst, name=key)
+            dst.attrs.update(dict(src.attrs))
+        os.replace(tmp, path)
+    except OSError as exc:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise InputError(f"{path}: cannot open the trajectory to resume it: {exc}") from None
+
+
 class H5MDTrajectory:
     """Read an H5MD trajectory frame by frame (any writer's, as long as it has position).
 
@@ -139,7 +171,7 @@ class H5MDTrajectory:
 
         self.path = str(path)
         try:
-            self.file = h5py.File(self.path, "r")
+            self.file = h5py.File(self.path, "r", swmr=True)     # also while a run writes it
         except OSError as exc:
             raise InputError(f"{self.path}: cannot open as HDF5: {exc}") from None
         f = self.file
@@ -191,3 +223,65 @@ class H5MDTrajectory:
 
     def close(self) -> None:
         self.file.close()
+
+
+#: Units the MDAnalysis H5MD reader knows, in which :func:`write_physical_h5md` writes.
+PHYSICAL_UNITS = {"length": "nm", "time": "ps", "velocity": "nm ps-1"}
+
+
+def write_physical_h5md(trajectory, path, *, d_m: float, tau_s: float, scenario_text: str = "") -> str:
+    """The trajectory as an H5MD 1.1 file in physical units, for MDAnalysis and other MD tools.
+
+    Our own ``trajectory.h5`` is in d and tau, which have no unit strings MDAnalysis accepts,
+    so it cannot open it with its default ``convert_units=True``. This export converts with the
+    particle diameter ``d_m`` (m) and ``tau_s`` (s): positions in nm, times in ps, velocities
+    in nm/ps, each with its ``unit`` attribute; positions are 3D (a 2D run's ``(x, z)`` becomes
+    ``(x, 0, z)``), the box is a time-dependent ``edges`` element, and the particle group is
+    ``/particles/trajectory`` (the name MDAnalysis looks for). Particles that left are NaN.
+
+    >>> import MDAnalysis as mda                                              # doctest: +SKIP
+    >>> u = mda.Universe("runs/demo/dem/trajectory.h5md")                      # doctest: +SKIP
+    """
+    import h5py
+
+    nm, ps = d_m * 1e9, tau_s * 1e12
+    first = trajectory[0]
+    n, dim = first.positions.shape
+    pad = (lambda a: a) if dim == 3 else (lambda a: np.insert(a, 1, 0.0, axis=1))
+    box = np.asarray(first.box, dtype=np.float64)
+    lower = box[:, 0] if dim == 3 else np.array([box[0, 0], -0.5, box[1, 0]])
+    edges = (box[:, 1] - box[:, 0]) if dim == 3 else np.array([box[0, 1] - box[0, 0], 1.0, box[1, 1] - box[1, 0]])
+    tmp = f"{path}.tmp"
+    with h5py.File(tmp, "w") as f:
+        h5 = f.create_group("h5md")
+        h5.attrs["version"] = np.array([1, 1], dtype=np.int32)
+        h5.create_group("creator").attrs.update({"name": "siloflow", "version": __version__})
+        h5.create_group("author").attrs["name"] = "siloflow"
+        part = f.create_group("particles/trajectory")
+        b = part.create_group("box")
+        b.attrs["dimension"] = np.int32(3)
+        b.attrs["boundary"] = np.array([b"none"] * 3)
+        _element(b, "edges", (3,), np.float64)
+        b["edges/value"].attrs["unit"] = PHYSICAL_UNITS["length"]
+        b.create_dataset("lower", data=lower * nm).attrs["unit"] = PHYSICAL_UNITS["length"]
+        part.create_dataset("id", data=np.asarray(first.ids, dtype=np.int64))
+        part.create_dataset("species", data=np.asarray(first.species, dtype=np.int32))
+        _element(part, "position", (n, 3), np.float64)
+        vel = first.velocities is not None
+        if vel:
+            _element(part, "velocity", (n, 3), np.float64)
+        for name, unit in (("position", "length"), ("velocity", "velocity")):
+            if name in part:
+                part[name]["value"].attrs["unit"] = PHYSICAL_UNITS[unit]
+                part[name]["time"].attrs["unit"] = PHYSICAL_UNITS["time"]
+        f.create_group("parameters").attrs.update({"scenario": scenario_text, "d_m": d_m, "tau_s": tau_s,
+                                                   "units": "positions nm, times ps, velocities nm/ps"})
+        for frame in trajectory:
+            t = float(frame.time) * ps
+            _append(part["position"], pad(frame.positions) * nm, frame.step, t)
+            if vel:
+                _append(part["velocity"], pad(frame.velocities) * (nm / ps), frame.step, t)
+            _append(b["edges"], edges * nm, frame.step, t)
+    import os
+    os.replace(tmp, path)
+    return str(path)

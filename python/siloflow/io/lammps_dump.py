@@ -1,7 +1,13 @@
 """LAMMPS and LIGGGHTS text dumps: the export OVITO, VMD and MDAnalysis read, and an input format.
 
-We write one canonical layout (docs/formats.md, "Trajectory"): no ``ITEM: UNITS`` or ``ITEM: TIME``,
-because MDAnalysis rejects them. We read the variants real runs produce, so users can analyse
+We write one canonical layout (docs/formats.md, "LAMMPS text dumps"): no ``ITEM: UNITS`` or
+``ITEM: TIME``, because MDAnalysis rejects them, and velocity columns only where the model has
+velocities (DEM; void and spot frames have none, and zeros would look like data). The time of
+each frame goes instead into a sidecar, ``DUMP.siloflow.json`` (the step and time of every
+frame: spot and void runs step by events, at uneven times), which this reader uses, so a dump
+siloflow wrote analyses like its H5MD with no ``--timestep``. ``constant_n=True`` writes every
+particle in every frame, those that left parked below the floor (MDAnalysis needs a fixed atom
+count); the sidecar names the parking height, and this reader turns them back into NaN. We read the variants real runs produce, so users can analyse
 their own simulations: ``ITEM: UNITS``/``ITEM: TIME`` blocks, any boundary flags, triclinic
 boxes, columns in any order, wrapped, unwrapped or scaled coordinates, ``radius`` or
 ``diameter``. Dumps list atoms in arbitrary order, so frames come back sorted by id.
@@ -29,7 +35,10 @@ from siloflow.io.trajectory import Frame
 # 12 significant digits round-trip to ~1e-12 relative, in files about a quarter smaller than %.17g.
 _FLOAT = "%.12g"
 _COLUMNS = ("id", "type", "x", "y", "z", "vx", "vy", "vz", "radius")
-_ROW = "%d %d " + " ".join([_FLOAT] * 7) + "\n"
+_STILL = ("id", "type", "x", "y", "z", "radius")         # frames without velocities
+SIDECAR = ".siloflow.json"
+#: Particles that left, in a constant-N dump, sit this far below the lowest point of the box.
+PARK_BELOW = 10.0
 _CHUNK_ROWS = 65536
 # Per axis, the column forms we accept, in order of preference, and whether each is scaled to
 # the box (xs = (x - xlo) / (xhi - xlo)).
@@ -39,20 +48,33 @@ _COORDINATE_FORMS = (("", False), ("u", False), ("s", True), ("su", True))
 # --------------------------------------------------------------------------- writing
 
 
-def write_dump(frames: Iterable[Frame], path: str | os.PathLike) -> str:
-    """Write frames, concatenated, to one text dump with the canonical header; returns the path.
+def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: bool = False) -> str:
+    """Write frames, concatenated, to one text dump with the canonical header and its time
+    sidecar ``PATH.siloflow.json``; returns the path.
 
-    Only present (non-NaN) particles are written, as LAMMPS would after deleting lost atoms.
-    2D frames ``(x, z)`` become ``x 0 z`` in a box one d thick, so the vertical axis stays z.
+    Only present (non-NaN) particles are written, as LAMMPS would after deleting lost atoms,
+    unless ``constant_n``: then every particle, those that left at ``PARK_BELOW`` d under the
+    box. 2D frames ``(x, z)`` become ``x 0 z`` in a box one d thick, so the vertical axis stays
+    z. The box reaches below the floor far enough to hold the centres already in the orifice.
     """
+    import json
+
     path = os.fspath(path)
+    steps, times, dims, park = [], [], set(), None
     try:
         fh = open(path, "w", encoding="ascii")
     except OSError as exc:
         raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
     with fh:
         for frame in frames:
-            _write_frame(fh, frame)
+            park = _write_frame(fh, frame, constant_n)
+            steps.append(int(frame.step))
+            times.append(float(frame.time))
+            dims.add(frame.dimension)
+    side = {"format": "siloflow dump sidecar", "version": 1, "dump": os.path.basename(path),
+            "dimension": dims.pop() if len(dims) == 1 else None, "constant_n": constant_n, "parked_below_z": park, "steps": steps, "times": times}
+    with open(path + SIDECAR, "w", encoding="utf-8") as sc:
+        json.dump(side, sc, indent=1)
     return path
 
 
@@ -67,35 +89,53 @@ def format_rows(table: np.ndarray, row_format: str) -> Iterator[str]:
         yield (row_format * len(block)) % tuple(block.ravel().tolist())
 
 
-def _write_frame(fh, frame: Frame) -> None:
-    table, box = _atom_table(frame)
+def _write_frame(fh, frame: Frame, constant_n: bool = False) -> float | None:
+    """One frame; returns the height particles that left are parked at (constant_n) or None."""
+    table, box, columns, park = _atom_table(frame, constant_n)
     fh.write(f"ITEM: TIMESTEP\n{int(frame.step)}\nITEM: NUMBER OF ATOMS\n{len(table)}\n"
              "ITEM: BOX BOUNDS ff ff fm\n")
     for lo, hi in box:
         fh.write(f"{_FLOAT % lo} {_FLOAT % hi}\n")
-    fh.write(f"ITEM: ATOMS {' '.join(_COLUMNS)}\n")
-    for text in format_rows(table, _ROW):
+    fh.write(f"ITEM: ATOMS {' '.join(columns)}\n")
+    row = "%d %d " + " ".join([_FLOAT] * (len(columns) - 2)) + "\n"
+    for text in format_rows(table, row):
         fh.write(text)
+    return park
 
 
-def _atom_table(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
-    """The present particles as rows of ``_COLUMNS``, and the box as three (lo, hi) rows."""
+def _atom_table(frame: Frame, constant_n: bool = False):
+    """The particles as rows of the frame's columns, the box as three (lo, hi) rows, the
+    column names, and the parking height (constant_n) or None."""
     dimension = frame.dimension
     if dimension not in (2, 3):
         raise ValueError(f"frame positions must have 2 or 3 columns, not {dimension}")
     axes = [0, 2] if dimension == 2 else [0, 1, 2]
-    keep = frame.present
-    table = np.zeros((int(keep.sum()), len(_COLUMNS)))
+    columns = _COLUMNS if frame.velocities is not None else _STILL
+    keep = frame.present if not constant_n else np.ones(len(frame.ids), dtype=bool)
+    table = np.zeros((int(keep.sum()), len(columns)))
     table[:, 0] = np.asarray(frame.ids)[keep]
     table[:, 1] = np.asarray(frame.species)[keep] + 1  # LAMMPS atom types start at 1
     table[:, [2 + a for a in axes]] = frame.positions[keep]
     if frame.velocities is not None:
         table[:, [5 + a for a in axes]] = frame.velocities[keep]
-    table[:, 8] = frame.radii()[keep]
+    radius = frame.radii()[keep]
+    table[:, -1] = radius
     box = np.asarray(frame.box, dtype=np.float64)
     if dimension == 2:
         box = np.array([box[0], (-0.5, 0.5), box[1]])
-    return table, box
+    else:
+        box = box.copy()
+    present = frame.present[keep]
+    if present.any():                       # centres already in the orifice are below the floor
+        box[2, 0] = min(box[2, 0], float(np.min(table[present, 4])))
+    park = None
+    if constant_n:
+        park = box[2, 0] - PARK_BELOW
+        gone = ~present
+        table[gone, 2:5] = (0.0, 0.0, park)
+        table[np.ix_(gone, range(5, len(columns) - 1))] = 0.0
+        box[2, 0] = park - 1.0
+    return table, box, columns, park
 
 
 # --------------------------------------------------------------------------- reading
@@ -125,6 +165,7 @@ class LammpsDump(Sequence):
         if dimension not in (None, 2, 3):
             raise ValueError(f"dimension must be 2, 3 or None, not {dimension!r}")
         self.timestep = timestep
+        self.sidecars = {p: _read_sidecar(p) for p in self.paths}
         entries = [entry for path in self.paths for entry in _index_file(path)]
         self._entries = sorted(entries, key=lambda e: e.step)  # stable: ties keep file order
         self._dimension = dimension if dimension is not None else self._infer_dimension()
@@ -172,12 +213,24 @@ class LammpsDump(Sequence):
         """Each frame's time, from the index alone (no frame is read)."""
         return np.array([self._time(e) for e in self._entries])
 
+    @property
+    def time_known(self) -> bool:
+        """Whether every frame's time is known (ITEM: TIME, a sidecar or ``timestep``); else
+        frames are one tau per step apart, which is almost never right."""
+        return self.timestep is not None or all(
+            e.time is not None or self._sidecar_time(e) is not None for e in self._entries)
+
+    def _sidecar_time(self, entry: _Entry) -> float | None:
+        side = self.sidecars.get(entry.path)
+        return None if side is None else side["times"].get(entry.step)
+
     def _time(self, entry: _Entry) -> float:
         if entry.time is not None:
             return entry.time
-        if self.timestep is not None:
+        if self.timestep is not None:          # the caller's word wins over the sidecar
             return entry.step * self.timestep
-        return float(entry.step)
+        t = self._sidecar_time(entry)
+        return t if t is not None else float(entry.step)
 
     def _read(self, entry: _Entry, dimension: int) -> Frame:
         try:
@@ -189,7 +242,29 @@ class LammpsDump(Sequence):
         lines = _Lines(entry.path, data, entry.line)
         header = _parse_header(lines)
         table = _parse_atoms(entry.path, data[lines.pos:], lines.line, header)
-        return _to_frame(header, table, dimension, self._time(entry))
+        frame = _to_frame(header, table, dimension, self._time(entry))
+        side = self.sidecars.get(entry.path)
+        if side is not None and side["parked_below_z"] is not None:     # constant-N: back to NaN
+            frame.positions[frame.positions[:, -1] <= side["parked_below_z"] + 1e-9] = np.nan
+        return frame
+
+
+def _read_sidecar(path: str) -> dict | None:
+    """The times siloflow wrote beside its dump (None if there is no sidecar)."""
+    import json
+
+    side = path + SIDECAR
+    if not os.path.exists(side):
+        return None
+    try:
+        with open(side, encoding="utf-8") as fh:
+            data = json.load(fh)
+        if data.get("format") != "siloflow dump sidecar" or len(data["steps"]) != len(data["times"]):
+            raise ValueError("not a siloflow dump sidecar")
+        return {"times": {int(s): float(t) for s, t in zip(data["steps"], data["times"])},
+                "parked_below_z": data.get("parked_below_z")}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{side}: unreadable time sidecar of {path} ({exc}); delete it and give --timestep") from None
 
 
 @dataclass(frozen=True)

@@ -109,6 +109,11 @@ def open_source(path, *, d: float | None = None, density: float | None = None,
     traj = open_trajectory(path, timestep=timestep)
     if len(traj) == 0:
         raise InputError(f"{path}: the trajectory has no frame")
+    if not getattr(traj, "time_known", True) and len(traj) > 1:
+        # Reading steps as tau would make every rate wrong by the time step (5000x for DEM).
+        raise InputError(f"{path}: the dump carries no time (no ITEM: TIME, no siloflow sidecar "
+                         f"{os.path.basename(traj.paths[0])}.siloflow.json): give --timestep, the time "
+                         "per step in tau (e.g. 1e-4 for the default dem.dt)")
     notes: list[str] = []
     if out is not None:
         out_dir = Path(out)

@@ -103,7 +103,7 @@ def open_trajectory(path: str | os.PathLike, *, timestep: float | None = None,
     if os.path.isdir(path):
         path = os.path.join(path, "trajectory.h5")
     if any(c in path for c in "*?["):
-        files = sorted(glob.glob(path))
+        files = sorted(f for f in glob.glob(path) if not f.endswith(".siloflow.json"))  # not our time sidecars
         if not files:
             raise InputError(f"{path}: no file matches this pattern")
         from siloflow.io.lammps_dump import LammpsDump

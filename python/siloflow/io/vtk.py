@@ -1,14 +1,20 @@
-"""VTK XML PolyData for ParaView: one ``.vtp`` per frame plus a ``.pvd`` collection of them.
+"""VTK XML PolyData for ParaView and OVITO: one ``.vtp`` per frame plus a ``.pvd`` collection.
 
-ParaView and OVITO do not read H5MD, so runs export this on request. Data arrays are ASCII so
-the files need no binary encoding and stay inspectable; each particle is a vertex cell, which
-ParaView needs to draw points, and ``radius`` lets its Point Gaussian view size them.
+ParaView and OVITO do not read H5MD, so runs export this on request. Each particle is a
+vertex cell (ParaView needs one to draw points); ``Radius`` sizes the particles in ParaView's
+Point Gaussian view and OVITO, and ``Velocity`` is the name OVITO maps to its velocity
+property. The frame's time is in the ``.pvd`` (``timestep``), not in a ``<FieldData>`` block:
+OVITO 3.17 reads such a file as empty. ``binary=True`` writes the arrays as base64-encoded
+binary (little-endian, UInt64 size headers; OVITO does not read raw appended data): exact to
+the last bit and about four times faster to write, at about the size of the ASCII files, whose
+12 significant digits stay inspectable (the default).
 
     >>> pvd = write_vtk(traj, "runs/void-silo/vtk")   # doctest: +SKIP
 """
 
 from __future__ import annotations
 
+import base64
 import os
 import xml.etree.ElementTree as ET
 from typing import Iterable
@@ -17,20 +23,21 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from siloflow.errors import InputError
-from siloflow.io.trajectory import Frame
 from siloflow.io.lammps_dump import format_rows
+from siloflow.io.trajectory import Frame
 
 _FLOAT = "%.12g"
 _XML_HEADER = '<?xml version="1.0"?>\n'
 _DTYPES = {"Int32": np.int32, "Int64": np.int64, "Float32": np.float32, "Float64": np.float64}
 
 
-def write_vtk(frames: Iterable[Frame], directory: str | os.PathLike, name: str = "frame") -> str:
+def write_vtk(frames: Iterable[Frame], directory: str | os.PathLike, name: str = "frame", *,
+              binary: bool = False) -> str:
     """Write ``{name}_{k:05d}.vtp`` per frame and ``{name}.pvd`` listing them; returns the pvd path.
 
     Only present (non-NaN) particles are written. 2D frames ``(x, z)`` become points
     ``(x, 0, z)`` so the vertical axis is z in both dimensions. The collection gives each
-    dataset ``timestep = frame.time``, which drives ParaView's time controls.
+    dataset ``timestep = frame.time``, which drives ParaView's and OVITO's time controls.
     """
     directory = os.fspath(directory)
     try:
@@ -40,7 +47,7 @@ def write_vtk(frames: Iterable[Frame], directory: str | os.PathLike, name: str =
     datasets = []
     for k, frame in enumerate(frames):
         file = f"{name}_{k:05d}.vtp"
-        _write_vtp(os.path.join(directory, file), frame)
+        _write_vtp(os.path.join(directory, file), frame, binary)
         datasets.append((float(frame.time), file))
     pvd = os.path.join(directory, f"{name}.pvd")
     _write_pvd(pvd, datasets)
@@ -56,48 +63,50 @@ def _pad3(values: np.ndarray) -> np.ndarray:
     return padded
 
 
-def _write_vtp(path: str, frame: Frame) -> None:
+def _write_vtp(path: str, frame: Frame, binary: bool) -> None:
     keep = frame.present
     n = int(keep.sum())
-    point_data = [("id", "Int64", np.asarray(frame.ids)[keep]),
-                  ("species", "Int32", np.asarray(frame.species)[keep]),
-                  ("radius", "Float64", frame.radii()[keep])]
+    arrays = [("PointData", "id", "Int64", np.asarray(frame.ids)[keep]),
+              ("PointData", "species", "Int32", np.asarray(frame.species)[keep]),
+              ("PointData", "Radius", "Float64", frame.radii()[keep])]
     if frame.velocities is not None:
-        point_data.append(("velocity", "Float64", _pad3(frame.velocities[keep])))
+        arrays.append(("PointData", "Velocity", "Float64", _pad3(frame.velocities[keep])))
+    arrays += [("Points", "Points", "Float64", _pad3(frame.positions[keep])),
+               ("Verts", "connectivity", "Int64", np.arange(n, dtype=np.int64)),
+               ("Verts", "offsets", "Int64", np.arange(1, n + 1, dtype=np.int64))]
     try:
-        fh = open(path, "w", encoding="ascii")
+        fh = open(path, "wb")
     except OSError as exc:
         raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
+    section = None
     with fh:
-        fh.write(_XML_HEADER)
-        fh.write('<VTKFile type="PolyData" version="0.1" byte_order="LittleEndian">\n'
-                 "<PolyData>\n<FieldData>\n")
-        _write_array(fh, np.array([float(frame.time)]), "Float64", "TimeValue",
-                     extra=' NumberOfTuples="1"')
-        fh.write(f'</FieldData>\n<Piece NumberOfPoints="{n}" NumberOfVerts="{n}" '
-                 'NumberOfLines="0" NumberOfStrips="0" NumberOfPolys="0">\n')
-        fh.write('<PointData Scalars="species">\n')
-        for array_name, vtk_type, values in point_data:
-            _write_array(fh, values, vtk_type, array_name)
-        fh.write("</PointData>\n<Points>\n")
-        _write_array(fh, _pad3(frame.positions[keep]), "Float64", "Points")
-        fh.write("</Points>\n<Verts>\n")
-        _write_array(fh, np.arange(n, dtype=np.int64), "Int64", "connectivity")
-        _write_array(fh, np.arange(1, n + 1, dtype=np.int64), "Int64", "offsets")
-        fh.write("</Verts>\n</Piece>\n</PolyData>\n</VTKFile>\n")
-
-
-def _write_array(fh, values: np.ndarray, vtk_type: str, name: str, extra: str = "") -> None:
-    values = np.asarray(values)
-    table = values.reshape(-1, 1) if values.ndim == 1 else values
-    components = table.shape[1]
-    if components > 1:
-        extra += f' NumberOfComponents="{components}"'
-    fh.write(f'<DataArray type="{vtk_type}" Name={quoteattr(name)}{extra} format="ascii">\n')
-    value_format = "%d" if vtk_type.startswith("Int") else _FLOAT
-    for text in format_rows(table, " ".join([value_format] * components) + "\n"):
-        fh.write(text)
-    fh.write("</DataArray>\n")
+        header = ' header_type="UInt64"' if binary else ""
+        fh.write((_XML_HEADER + f'<VTKFile type="PolyData" version="1.0" byte_order="LittleEndian"{header}>\n'
+                  f'<PolyData>\n<Piece NumberOfPoints="{n}" NumberOfVerts="{n}" '
+                  'NumberOfLines="0" NumberOfStrips="0" NumberOfPolys="0">\n').encode())
+        for where, array_name, vtk_type, values in arrays:
+            if where != section:
+                if section is not None:
+                    fh.write(f"</{section}>\n".encode())
+                fh.write(('<PointData Scalars="species">\n' if where == "PointData" else f"<{where}>\n").encode())
+                section = where
+            values = np.ascontiguousarray(values, dtype=np.dtype(_DTYPES[vtk_type]).newbyteorder("<"))
+            components = 1 if values.ndim == 1 else values.shape[1]
+            attrs = f'type="{vtk_type}" Name={quoteattr(array_name)}'
+            if components > 1:
+                attrs += f' NumberOfComponents="{components}"'
+            if binary:
+                raw = values.tobytes()
+                fh.write(f'<DataArray {attrs} format="binary">'.encode()
+                         + base64.b64encode(np.array([len(raw)], dtype="<u8").tobytes() + raw) + b"</DataArray>\n")
+            else:
+                fh.write(f'<DataArray {attrs} format="ascii">\n'.encode())
+                table = values.reshape(-1, 1) if values.ndim == 1 else values
+                row = " ".join(["%d" if vtk_type.startswith("Int") else _FLOAT] * components) + "\n"
+                for text in format_rows(table, row):
+                    fh.write(text.encode("ascii"))
+                fh.write(b"</DataArray>\n")
+        fh.write(f"</{section}>\n</Piece>\n</PolyData>\n</VTKFile>\n".encode())
 
 
 def _write_pvd(path: str, datasets: list[tuple[float, str]]) -> None:
@@ -115,9 +124,8 @@ def _write_pvd(path: str, datasets: list[tuple[float, str]]) -> None:
 def read_vtp(path: str | os.PathLike) -> dict[str, np.ndarray | float]:
     """Read back a ``.vtp`` written by :func:`write_vtk`, for round-trip checks.
 
-    Returns ``positions`` ``(N, 3)``, every point-data array by name (``id``, ``species``,
-    ``radius`` and, when written, ``velocity`` ``(N, 3)``) and ``time`` when the file has a
-    ``TimeValue``. Only ASCII data arrays are understood.
+    Returns ``positions`` ``(N, 3)`` and every point-data array by name (``id``, ``species``,
+    ``Radius`` and, when written, ``Velocity`` ``(N, 3)``), from ASCII or base64 binary arrays.
     """
     path = os.fspath(path)
     try:
@@ -126,6 +134,7 @@ def read_vtp(path: str | os.PathLike) -> dict[str, np.ndarray | float]:
         raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except ET.ParseError as exc:
         raise InputError(f"{path}:{exc.position[0]}: malformed XML ({exc})") from None
+    header = np.dtype("<u8") if root.get("header_type") == "UInt64" else np.dtype("<u4")
     piece = root.find("PolyData/Piece")
     if root.tag != "VTKFile" or root.get("type") != "PolyData" or piece is None:
         raise InputError(f"{path}: not a VTK PolyData file (no VTKFile/PolyData/Piece)")
@@ -136,20 +145,17 @@ def read_vtp(path: str | os.PathLike) -> dict[str, np.ndarray | float]:
     points = piece.find("Points/DataArray")
     if points is None:
         raise InputError(f"{path}: Piece has no Points DataArray")
-    result: dict[str, np.ndarray | float] = {"positions": _read_array(path, points, n)}
+    result: dict[str, np.ndarray | float] = {"positions": _read_array(path, points, n, header)}
     for element in piece.findall("PointData/DataArray"):
-        result[element.get("Name", "")] = _read_array(path, element, n)
-    time = root.find("PolyData/FieldData/DataArray[@Name='TimeValue']")
-    if time is not None:
-        result["time"] = float(_read_array(path, time, 1)[0])
+        result[element.get("Name", "")] = _read_array(path, element, n, header)
     return result
 
 
-def _read_array(path: str, element: ET.Element, n_tuples: int) -> np.ndarray:
-    """An ASCII DataArray as ``(n_tuples,)`` or ``(n_tuples, components)``, checking its size."""
+def _read_array(path: str, element: ET.Element, n_tuples: int, header=np.dtype("<u4")) -> np.ndarray:
+    """A DataArray as ``(n_tuples,)`` or ``(n_tuples, components)``, checking its size."""
     name = element.get("Name", "(unnamed)")
-    if element.get("format") != "ascii":
-        raise InputError(f"{path}: DataArray {name}: only format=\"ascii\" is read, "
+    if element.get("format") not in ("ascii", "binary"):
+        raise InputError(f"{path}: DataArray {name}: only ascii and binary (base64) arrays are read, "
                          f"found {element.get('format')!r}")
     dtype = _DTYPES.get(element.get("type", ""))
     if dtype is None:
@@ -158,6 +164,16 @@ def _read_array(path: str, element: ET.Element, n_tuples: int) -> np.ndarray:
         components = int(element.get("NumberOfComponents", "1"))
     except ValueError:
         raise InputError(f"{path}: DataArray {name}: invalid NumberOfComponents") from None
+    if element.get("format") == "binary":
+        try:
+            raw = base64.b64decode((element.text or "").strip(), validate=True)
+        except ValueError:
+            raise InputError(f"{path}: DataArray {name}: invalid base64") from None
+        size = int(np.frombuffer(raw[:header.itemsize], header)[0]) if len(raw) >= header.itemsize else -1
+        values = np.frombuffer(raw[header.itemsize:header.itemsize + max(size, 0)], np.dtype(dtype).newbyteorder("<"))
+        if size < 0 or values.size != n_tuples * components:
+            raise InputError(f"{path}: DataArray {name}: binary data does not hold {n_tuples} x {components} values")
+        return values.reshape(n_tuples, components) if components > 1 else values
     tokens = (element.text or "").split()
     if len(tokens) != n_tuples * components:
         raise InputError(f"{path}: DataArray {name} has {len(tokens)} values, "

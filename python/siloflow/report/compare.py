@@ -128,7 +128,7 @@ def reference_path(dem) -> str:
     p = Path(dem)
     if p.is_dir() and not (p / "trajectory.h5").exists():
         for pattern in DUMP_PATTERNS:
-            if any(f.is_file() for f in p.glob(pattern)):
+            if any(f.is_file() and not f.name.endswith(".siloflow.json") for f in p.glob(pattern)):
                 return str(p / pattern)
         raise InputError(f"--dem {p}: a folder with neither trajectory.h5 nor LAMMPS dumps "
                          f"({', '.join(DUMP_PATTERNS)})")

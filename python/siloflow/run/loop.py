@@ -164,7 +164,7 @@ def _resume_history(out: Path, first: int) -> tuple[list[int], str]:
     import h5py
 
     try:
-        with h5py.File(out / "trajectory.h5", "r") as f:
+        with h5py.File(out / "trajectory.h5", "r", swmr=True) as f:
             discharge = [int(v) for v in f["observables/discharge/value"][:first]]
     except (OSError, KeyError) as exc:
         raise InputError(f"{out / 'trajectory.h5'}: cannot read it to resume: {exc}") from None
