@@ -26,6 +26,7 @@ EPILOG = """examples:
   siloflow compare demo-silo --out runs/cmp          # DEM, then void and spot calibrated to it
   siloflow compare demo-silo --out runs/cmp2 --dem runs/cmp/dem   # reuse a DEM run (or dumps)
   siloflow demo                                      # compare on the built-in demo silo
+  siloflow sweep benchmarks/beverloo_sweep.toml --workers 2 --fit beverloo   # variants on Dask -> results.csv
   siloflow lammps export dem-quick --set orifice.width=0 --out lmp/quick   # then: mpirun -np 2 lmp -in in.silo
 """
 
@@ -96,7 +97,39 @@ def _parser() -> argparse.ArgumentParser:
     _figures_parser(sub)
     _compare_parsers(sub)
     _lammps_parser(sub)
+    _sweep_parser(sub)
     return p
+
+
+def _workers(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer (got {text!r})") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1 (got {n})")
+    return n
+
+
+def _sweep_parser(sub) -> None:
+    w = sub.add_parser("sweep", help="run the variants of a sweep file on Dask: one table of results",
+                       description="Run every variant of SWEEP.toml (a base scenario, [vary] keys with lists or "
+                       "ranges, seeds; mode product or zip) as a task on Dask, each into DIR/variants/NAME (a run "
+                       "directory, analysed if the sweep says analyze = true), and gather DIR/results.csv and "
+                       "DIR/results.parquet, one row per variant. A failed variant is a row with its error; the "
+                       "others go on. Rerunning skips finished variants, so an interrupted sweep resumes. "
+                       "Exit status 1 if any variant failed. See README, \"siloflow sweep\".")
+    w.add_argument("sweep_file", metavar="SWEEP.toml")
+    w.add_argument("--out", metavar="DIR", help="sweep folder (default runs/NAME, NAME the sweep's; a rerun "
+                   "into it resumes)")
+    w.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://host:8786 (its "
+                   "workers must import siloflow and see DIR); default: a local cluster")
+    w.add_argument("--workers", type=_workers, metavar="N", help="local worker processes, one thread each "
+                   "(default: one per core)")
+    _add_threads(w, "threads per variant for models that use them (default 1)")
+    w.add_argument("--fit", choices=["beverloo"], help="afterwards, fit Beverloo's law to the discharge rate "
+                   "against orifice.width: DIR/beverloo.json and DIR/beverloo.png")
+    w.add_argument("--quiet", action="store_true", help="no progress output")
 
 
 def _lammps_parser(sub) -> None:
@@ -407,7 +440,37 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-COMMANDS = {"run": _cmd_run, "lammps": _cmd_lammps, "scenarios": _cmd_scenarios, "export": _cmd_export,
+def _cmd_sweep(args) -> int:
+    from siloflow.report.sweep import sweep
+    from siloflow.report.sweep_file import read_sweep
+
+    spec = read_sweep(args.sweep_file)
+    if args.scheduler and args.workers:
+        raise InputError("--workers: the workers of --scheduler are its own; give one or the other")
+    out = Path(args.out) if args.out else Path("runs") / spec.name
+    result = sweep(spec, out, scheduler=args.scheduler, workers=args.workers, threads=args.threads or 1,
+                   progress=not args.quiet, source=args.sweep_file)
+    t = result.table
+    print(f"{spec.name}: {len(t)} variants: {len(result.ran)} ran, {len(result.skipped)} already done, "
+          f"{len(result.failed)} failed")
+    for _, row in t.iterrows():
+        if row["status"] == "ok":
+            print(f"  {row['variant']:<40} {row['discharge_rate']:10.4g} ± {row['discharge_rate_error']:.2g} "
+                  f"per tau  {row['wall_time_s']:8.2f} s")
+        else:
+            print(f"  {row['variant']:<40} failed: {row['error']}")
+    print(f"table: {out / 'results.csv'} and {out / 'results.parquet'}")
+    if args.fit == "beverloo":
+        from siloflow.report.beverloo import describe, fit_sweep
+        print("\n".join(describe(fit_sweep(out, t))))
+        print(f"  wrote {out / 'beverloo.json'} and {out / 'beverloo.png'}")
+    if result.failed:
+        print(f"siloflow: {len(result.failed)} of {len(t)} variants failed (rerun to retry them)", file=sys.stderr)
+        return 1
+    return 0
+
+
+COMMANDS = {"run": _cmd_run, "sweep": _cmd_sweep, "lammps": _cmd_lammps, "scenarios": _cmd_scenarios, "export": _cmd_export,
             "analyze": _cmd_analyze, "figures": _cmd_figures,
             "compare": _cmd_compare, "demo": _cmd_demo}
 

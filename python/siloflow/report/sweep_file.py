@@ -1,0 +1,273 @@
+"""Sweep files: a base scenario and what to vary, expanded into named variants.
+
+A sweep file is TOML, checked as strictly as a scenario (unknown keys and wrong types are
+errors naming the key)::
+
+    scenario = "dem-quick"        # a built-in name, or a path relative to this file
+    mode = "product"              # every combination of the [vary] lists; "zip": element-wise
+    seeds = 2                     # seeds 1..2 (or a list, [4, 7]): replicates of every point
+    analyze = false               # also run `siloflow analyze` (no figures) on every variant
+
+    [set]                         # fixed overrides for every variant, as with --set
+    "run.duration" = 4.0
+
+    [vary]                        # dotted scenario keys; a list, or a range {start, stop, num}
+    "orifice.width" = [3.0, 4.0, 5.0]
+    "dem.mu" = {start = 0.3, stop = 0.7, num = 3}    # inclusive, like numpy.linspace
+
+Keys may be quoted dotted keys or TOML tables (``[vary.orifice] width = [...]``). Each variant
+is the base scenario with ``--set``-style overrides: the fixed ones, then its own values.
+
+    >>> spec = parse_sweep('scenario = "void-quick"\\nseeds = 2\\n[vary]\\n"orifice.width" = [2.0, 4]')
+    >>> [v.name for v in variants(spec)]
+    ['orifice.width=2_seed=1', 'orifice.width=2_seed=2', 'orifice.width=4_seed=1', 'orifice.width=4_seed=2']
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import numpy as np
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from siloflow.errors import InputError
+from siloflow.scenario import read_toml
+from siloflow.scenario.overrides import is_value_key
+
+Scalar = Union[bool, int, float, str]  # bool first: pydantic's strict union keeps TOML's types
+
+
+class Range(BaseModel):
+    """``{start, stop, num}``: ``num`` values from start to stop inclusive (``log``: geometric)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    start: float
+    stop: float
+    num: Annotated[int, Field(ge=1, le=10_000)]
+    log: bool = False
+
+    def values(self) -> list:
+        if self.log and not (self.start > 0 and self.stop > 0):
+            raise ValueError("log ranges need start > 0 and stop > 0")
+        xs = (np.geomspace if self.log else np.linspace)(self.start, self.stop, self.num)
+        ints = all(float(v).is_integer() for v in (self.start, self.stop)) and np.all(xs == np.round(xs))
+        # 12 significant digits: 0.1 steps stay 0.3, not 0.30000000000000004, in names and files
+        return [int(round(x)) for x in xs] if ints else [float(f"{x:.12g}") for x in xs]
+
+
+class SweepSpec(BaseModel):
+    """A parsed sweep file (:func:`read_sweep`); ``vary`` and ``set`` flattened to dotted keys."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    name: str = "sweep"
+    description: str = ""
+    scenario: str
+    mode: Literal["product", "zip"] = "product"
+    seeds: Annotated[int, Field(ge=1, le=100_000)] | list[Annotated[int, Field(ge=0, lt=2**63)]] | None = None
+    analyze: bool = False
+    set: dict[str, Scalar | list[Scalar]] = {}
+    vary: dict[str, Annotated[list[Scalar], Field(min_length=1)] | Range] = {}
+    base_dir: str = Field(default=".", exclude=True)  # where relative scenario paths start
+
+    @property
+    def seed_list(self) -> list[int] | None:
+        if self.seeds is None:
+            return None
+        return list(range(1, self.seeds + 1)) if isinstance(self.seeds, int) else list(self.seeds)
+
+    @property
+    def base(self) -> str:
+        """The base scenario: a path (relative to the sweep file) where one exists or the name looks
+        like one, else the name as given (a built-in, or load_scenario's message listing them)."""
+        path = Path(self.scenario)
+        if not path.is_absolute():
+            path = (Path(self.base_dir) / path).resolve()
+        if path.exists() or path.suffix == ".toml" or "/" in self.scenario:
+            return str(path)
+        return self.scenario
+
+    def axes(self) -> dict[str, list]:
+        """Every varied key and its values, ranges expanded."""
+        return {k: (v.values() if isinstance(v, Range) else list(v)) for k, v in self.vary.items()}
+
+    def record(self) -> dict:
+        """The sweep as the manifest records it."""
+        return {"name": self.name, "scenario": self.base, "mode": self.mode, "seeds": self.seed_list,
+                "analyze": self.analyze, "set": self.set, "vary": self.axes()}
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One point of the sweep: its values of the varied keys, its name and its overrides."""
+
+    name: str
+    values: dict            # dotted key -> value, in the sweep file's order; "seed" last if seeded
+    overrides: tuple[str, ...]
+
+
+def flatten(table: dict, where: str, leaf=lambda v: not isinstance(v, dict)) -> dict[str, Any]:
+    """``{"orifice": {"width": [1]}}`` -> ``{"orifice.width": [1]}``; ``leaf`` says where to stop."""
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if not leaf(value):
+            for sub, v in flatten(value, f"{where}.{key}", leaf).items():
+                out[f"{key}.{sub}"] = v
+        else:
+            out[key] = value
+    return out
+
+
+def _is_range(value) -> bool:
+    return isinstance(value, dict) and "start" in value
+
+
+UNION_MEMBERS = ("Range", "int", "float", "str", "bool", "constrained-int")
+
+
+def _key_path(err: dict) -> tuple:
+    """An error's location as the file's keys: pydantic also names union members ('list[...]', 'Range')."""
+    return tuple(p for p in err["loc"] if not (isinstance(p, str) and ("[" in p or p in UNION_MEMBERS)))
+
+
+def _first_error(errors: list[dict], data: dict) -> dict:
+    """The error to report: a value that fails every member of a union fails each of them; report
+    the member the user meant (a range for a table, a list otherwise) and the deepest key."""
+    def meant(err):
+        loc = err["loc"]
+        if len(loc) > 2 and loc[0] == "vary":
+            as_table = isinstance((data.get("vary") or {}).get(loc[1]), dict)
+            return 0 if ("Range" in loc) == as_table else 1
+        return 0
+    return min(errors, key=lambda e: (meant(e), -len(_key_path(e))))
+
+
+def _describe(err: dict, errors: list[dict], source: str) -> str:
+    loc = ".".join(map(str, _key_path(err)))
+    if err["type"] == "extra_forbidden":
+        return f"{source}: {loc}: unknown key"
+    got = err.get("input")
+    shown = "" if isinstance(got, (dict, list)) or got is None else f" (got {got!r})"
+    if len(_key_path(err)) == 2 and loc.startswith("vary."):
+        return f"{source}: {loc}: expected a list of values or a range {{start, stop, num}}{shown}"
+    if sum(_key_path(e) == _key_path(err) for e in errors) > 1 and loc.split(".")[0] in ("vary", "set"):
+        return f"{source}: {loc}: expected a number, string or boolean{shown}"
+    return f"{source}: {loc}: {err['msg']}{shown}"
+
+
+def parse_sweep(text: str, source: str = "sweep", base_dir: str | Path = ".") -> SweepSpec:
+    """Validate a sweep file's text; raises InputError naming the file and the first bad key."""
+    data = read_toml(text, source)
+    for section in ("vary", "set"):
+        if isinstance(data.get(section), dict):
+            data[section] = flatten(data[section], section, leaf=lambda v: not isinstance(v, dict) or
+                                    (section == "vary" and _is_range(v)))
+    data.setdefault("name", Path(source).stem if source != "sweep" else "sweep")
+    try:
+        spec = SweepSpec.model_validate({**data, "base_dir": str(base_dir)})
+    except ValidationError as exc:
+        errors = exc.errors()
+        raise InputError(_describe(_first_error(errors, data), errors, source)) from None
+    if "base_dir" in data:
+        raise InputError(f"{source}: base_dir: unknown key")
+    for section, keys in (("vary", spec.vary), ("set", spec.set)):
+        for key in keys:
+            parts = key.split(".")
+            if key in ("name", "description"):
+                raise InputError(f"{source}: {section}.{key}: set by the sweep (each variant is named for its values)")
+            if not is_value_key(parts) or is_value_key(parts[:-1]):  # exactly a value, not inside one
+                raise InputError(f"{source}: {section}.{key}: not a scenario key (a dotted key such as "
+                                 f"orifice.width; see `siloflow scenarios --show NAME`)")
+    for key, rng in spec.vary.items():
+        if isinstance(rng, Range):
+            try:
+                rng.values()
+            except ValueError as exc:
+                raise InputError(f"{source}: vary.{key}: {exc}") from None
+    if "seed" in spec.vary and spec.seeds is not None:
+        raise InputError(f"{source}: seeds: give it or vary.seed, not both")
+    if not spec.vary and spec.seeds is None:
+        raise InputError(f"{source}: vary: nothing to vary (give [vary] keys or seeds)")
+    if spec.mode == "zip":
+        lengths = {k: len(v) for k, v in spec.axes().items()}
+        if len(set(lengths.values())) > 1:
+            raise InputError(f"{source}: vary: mode = \"zip\" needs lists of one length (got "
+                             + ", ".join(f"{k}: {n}" for k, n in lengths.items()) + ")")
+    if spec.seed_list is not None and len(set(spec.seed_list)) != len(spec.seed_list):
+        raise InputError(f"{source}: seeds: repeats a seed")
+    try:
+        variants(spec)
+    except InputError as exc:
+        raise InputError(f"{source}: {exc}") from None
+    return spec
+
+
+def read_sweep(path: str | Path) -> SweepSpec:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such sweep file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read: {exc}") from None
+    return parse_sweep(text, str(path), base_dir=path.parent)
+
+
+def toml_value(value) -> str:
+    """A value as TOML text, for a ``KEY=VALUE`` override."""
+    return tomli_w.dumps({"v": value})[len("v = "):].strip()
+
+
+def _label(value) -> str:
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)  # 4.0 and 4 name the same directory
+    text = toml_value(value).strip('"')
+    return re.sub(r"[^A-Za-z0-9.+-]+", "-", text).strip("-") or "-"
+
+
+def variant_name(values: dict) -> str:
+    """A directory name from the values: ``orifice.width=4_seed=2``; long ones are shortened with
+    a hash of the whole, so that names stay unique and below file-system limits."""
+    name = "_".join(f"{k}={_label(v)}" for k, v in values.items())
+    if len(name) > 120:
+        digest = hashlib.sha1(name.encode()).hexdigest()[:10]
+        name = f"{name[:100]}~{digest}"
+    return name
+
+
+def fixed_overrides(spec: SweepSpec) -> tuple[str, ...]:
+    """The ``[set]`` table as ``KEY=VALUE`` overrides."""
+    return tuple(f"{k}={toml_value(v)}" for k, v in spec.set.items())
+
+
+def variants(spec: SweepSpec) -> list[Variant]:
+    """Every variant of the sweep, in a fixed order (the product in the file's key order, or the
+    zipped points), each point repeated for every seed."""
+    axes = spec.axes()
+    keys = list(axes)
+    if not keys:
+        points = [()]
+    elif spec.mode == "zip":
+        points = list(zip(*axes.values()))
+    else:
+        points = list(itertools.product(*axes.values()))
+    seeds = spec.seed_list
+    fixed = fixed_overrides(spec)
+    out, seen = [], {}
+    for point in points:
+        for seed in (seeds if seeds is not None else [None]):
+            values = dict(zip(keys, point))
+            if seed is not None:
+                values["seed"] = seed
+            name = variant_name(values)
+            if name in seen:
+                raise InputError(f"vary: two variants have the same values ({name}); remove the repeat")
+            seen[name] = True
+            own = tuple(f"{k}={toml_value(v)}" for k, v in values.items())
+            out.append(Variant(name, values, fixed + own + (f"name={toml_value(name)}",)))
+    return out

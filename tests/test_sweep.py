@@ -1,0 +1,246 @@
+"""``siloflow sweep``: variants on Dask, one table, failures reported, resumable; and the
+Beverloo fit against its closed form. Tiny void-quick variants (a fraction of a second each) on
+an in-process cluster, except one test of the default cluster of worker processes."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from siloflow.analysis.beverloo import beverloo_rate, fit_beverloo
+from siloflow.cli import main
+from siloflow.errors import InputError
+from siloflow.report.beverloo import fit_sweep
+from siloflow.report.sweep import sweep
+from siloflow.report.sweep_file import parse_sweep, variants
+from siloflow.scenario import load_scenario
+
+SHORT = "\n[set.run]\nduration = 2.0\nsnapshot_interval = 0.5\n"
+
+
+def write(tmp_path, text) -> Path:
+    """A void-quick sweep file: ``text`` (top-level keys, then tables) and short runs."""
+    path = tmp_path / "s.toml"
+    path.write_text('scenario = "void-quick"\n' + text + SHORT)
+    return path
+
+
+def run_sweep(path, out, **kw):
+    return sweep(path, out, workers=2, processes=False, progress=False, **kw)
+
+
+def test_product_sweep_table_has_one_row_per_variant(tmp_path):
+    path = write(tmp_path, 'seeds = 2\n[vary]\n"void.injection_rate" = {start = 5, stop = 15, num = 3}\n')
+    res = run_sweep(path, tmp_path / "out")
+    t = res.table
+    assert len(t) == 6 and sorted(res.ran) == sorted(t["variant"]) and not res.failed
+    assert list(t.columns[:5]) == ["variant", "void.injection_rate", "seed", "status", "error"]
+    assert sorted(zip(t["void.injection_rate"], t["seed"])) == [(r, s) for r in (5, 10, 15) for s in (1, 2)]
+    # each row is its own run: the resolved scenario has the variant's values, and the void model
+    # drains one particle per void, so the measured rate is the varied injection rate
+    for _, row in t.iterrows():
+        run_dir = tmp_path / "out" / row["run_dir"]
+        scn = load_scenario(str(run_dir / "scenario.toml"))
+        assert (scn.void.injection_rate, scn.seed, scn.run.duration) == (row["void.injection_rate"], row["seed"], 2.0)
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert row["discharged"] == summary["discharged"] and row["wall_time_s"] == summary["wall_time_s"]
+        assert row["discharge_rate"] == pytest.approx(row["void.injection_rate"], rel=1e-6)
+    assert len(set(t["discharged"])) > 1
+    back = pd.read_parquet(tmp_path / "out" / "results.parquet")
+    pd.testing.assert_frame_equal(back, t)
+    csv = pd.read_csv(tmp_path / "out" / "results.csv")
+    assert list(csv["variant"]) == list(t["variant"])
+    manifest = json.loads((tmp_path / "out" / "sweep.json").read_text())
+    assert {v["status"] for v in manifest["variants"].values()} == {"ok"}
+
+
+def test_zip_mode_pairs_values_and_analysis_adds_columns(tmp_path):
+    path = write(tmp_path, 'mode = "zip"\nanalyze = true\n[vary]\n"orifice.width" = [2.0, 4.0]\n'
+                 '"void.injection_rate" = [6.0, 12.0]\n')
+    t = run_sweep(path, tmp_path / "out").table
+    assert list(zip(t["orifice.width"], t["void.injection_rate"])) == [(2.0, 6.0), (4.0, 12.0)]
+    for col in ("analysis_discharge_rate", "b_p", "Pe", "packing_fraction"):
+        assert col in t
+    # the analysis counts the discharge from the trajectory, independently of the run's summary
+    assert t["analysis_discharge_rate"].to_numpy() == pytest.approx(t["void.injection_rate"].to_numpy(), rel=0.05)
+    assert any(c.startswith("profile_variance_z") for c in t.columns)
+    assert (tmp_path / "out" / "variants" / t["variant"][0] / "analysis.json").is_file()
+
+
+def test_a_failing_variant_is_reported_and_the_others_finish(tmp_path, capsys):
+    path = write(tmp_path, '[vary]\n"orifice.width" = [2.0, 99.0, 4.0, 6.0]\n')
+    out = tmp_path / "out"
+    # a variant that fails on its worker: its directory holds something that is not a run
+    junk = out / "variants" / "orifice.width=6"
+    junk.mkdir(parents=True)
+    (junk / "notes.txt").write_text("mine")
+    (out / "sweep.json").write_text("{}")
+    rc = main(["sweep", str(path), "--out", str(out), "--workers", "2", "--quiet"])
+    captured = capsys.readouterr()
+    assert rc == 1 and "Traceback" not in captured.out + captured.err
+    t = pd.read_csv(out / "results.csv", keep_default_na=False)
+    status = dict(zip(t["variant"], t["status"]))
+    assert status == {"orifice.width=2": "ok", "orifice.width=99": "failed", "orifice.width=4": "ok",
+                      "orifice.width=6": "failed"}
+    errors = dict(zip(t["variant"], t["error"]))
+    assert "orifice.width: 99.0 is wider than container.width = 30.0" in errors["orifice.width=99"]
+    assert "not a siloflow run directory" in errors["orifice.width=6"]
+    assert "orifice.width=99" in captured.out and "is wider than" in captured.out
+    assert "2 of 4 variants failed" in captured.err
+    assert (junk / "notes.txt").read_text() == "mine"
+
+
+def test_rerun_resumes_running_only_unfinished_variants(tmp_path):
+    path = write(tmp_path, '[vary]\n"orifice.width" = [2.0, 3.0, 4.0]\n')
+    out = tmp_path / "out"
+    first = run_sweep(path, out)
+    summaries = {n: out / "variants" / n / "summary.json" for n in first.table["variant"]}
+    mtimes = {n: p.stat().st_mtime_ns for n, p in summaries.items()}
+    # an interrupted variant: its run never wrote summary.json
+    summaries["orifice.width=3"].unlink()
+    again = run_sweep(path, out)
+    assert again.ran == ["orifice.width=3"]
+    assert sorted(again.skipped) == ["orifice.width=2", "orifice.width=4"]
+    for name in ("orifice.width=2", "orifice.width=4"):
+        assert summaries[name].stat().st_mtime_ns == mtimes[name]
+    assert summaries["orifice.width=3"].is_file()
+    pd.testing.assert_frame_equal(again.table.drop(columns=["wall_time_s", "particle_steps_per_s"]),
+                                  first.table.drop(columns=["wall_time_s", "particle_steps_per_s"]))
+    # a new value runs alone; a changed [set] changes every scenario, so all run again
+    path.write_text(path.read_text().replace("4.0]", "4.0, 5.0]"))
+    assert run_sweep(path, out).ran == ["orifice.width=5"]
+    path.write_text(path.read_text().replace("duration = 2.0", "duration = 1.5"))
+    assert len(run_sweep(path, out).ran) == 4
+
+
+def test_default_cluster_of_processes_and_a_running_scheduler(tmp_path, capsys):
+    from distributed import LocalCluster
+
+    path = write(tmp_path, "seeds = [3, 4]\n")
+    assert main(["sweep", str(path), "--out", str(tmp_path / "a"), "--workers", "2", "--quiet"]) == 0
+    assert "2 variants: 2 ran, 0 already done, 0 failed" in capsys.readouterr().out
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        assert main(["sweep", str(path), "--out", str(tmp_path / "b"), "--scheduler", cluster.scheduler_address,
+                     "--quiet"]) == 0
+    a = pd.read_parquet(tmp_path / "a" / "results.parquet")
+    b = pd.read_parquet(tmp_path / "b" / "results.parquet")
+    assert list(a["seed"]) == [3, 4]
+    assert list(a["discharged"]) == list(b["discharged"])   # same scenario and seed, same run
+
+
+@pytest.mark.parametrize("text, message", [
+    ('[vary]\n"orifice.width" = [2.0]\nspeed = [3]\n', "vary.speed: not a scenario key"),
+    ('mode = "all"\n[vary]\n"orifice.width" = [2.0]\n', "mode: Input should be 'product' or 'zip'"),
+    ('colour = "red"\n[vary]\n"orifice.width" = [2.0]\n', "colour: unknown key"),
+    ('[vary]\n"orifice.width" = {start = 1, stop = 3}\n', "vary.orifice.width.num: Field required"),
+    ('[vary]\n"orifice.width" = 3\n', "vary.orifice.width: expected a list of values or a range"),
+    ('mode = "zip"\n[vary]\n"orifice.width" = [2.0, 3.0]\nseed = [1]\n', 'mode = "zip" needs lists of one length'),
+    ('seeds = 0\n', "seeds: Input should be greater than or equal to 1"),
+    ('analyze = "yes"\nseeds = 1\n', "analyze: Input should be a valid boolean"),
+    ('', "vary: nothing to vary"),
+    ('[vary.run]\nduration = [1, 1.0]\n', "two variants have the same values (run.duration=1)"),
+])
+def test_bad_sweep_file_exits_2_naming_the_key(tmp_path, capsys, text, message):
+    path = write(tmp_path, text)
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"siloflow: error: {path}: ") and message in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_bad_base_scenario_and_out_dir_exit_2(tmp_path, capsys):
+    path = tmp_path / "s.toml"
+    path.write_text('scenario = "no-such-silo"\nseeds = 1\n')
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o")]) == 2
+    assert "'no-such-silo' is neither a scenario file nor a built-in" in capsys.readouterr().err
+    path.write_text('scenario = "void-quick"\nseeds = 1\n[set]\n"orifice.width" = 99.0\n')
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o")]) == 2
+    assert "orifice.width: 99.0 is wider" in capsys.readouterr().err
+    assert main(["sweep", str(tmp_path / "none.toml")]) == 2
+    assert "none.toml: no such sweep file" in capsys.readouterr().err
+    path.write_text('scenario = "void-quick"\nseeds = 1\n')
+    (tmp_path / "o" / "x").mkdir(parents=True)
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o")]) == 2
+    assert "holds no sweep.json: not a sweep" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "variants").exists()
+    assert not (tmp_path / "o").joinpath("sweep.json").exists()
+
+
+def test_scenario_paths_are_relative_to_the_sweep_file(tmp_path):
+    (tmp_path / "silo.toml").write_text(load_scenario("void-quick").to_toml())
+    sub = tmp_path / "sweeps"
+    sub.mkdir()
+    spec = parse_sweep('scenario = "../silo.toml"\nseeds = [1, 2]\n', "x.toml", base_dir=sub)
+    assert spec.base == str((tmp_path / "silo.toml").resolve())
+    v = variants(spec)
+    assert [x.name for x in v] == ["seed=1", "seed=2"]
+    assert load_scenario(spec.base, v[1].overrides).seed == 2
+
+
+def test_ranges_are_inclusive_and_keep_integers():
+    spec = parse_sweep('scenario = "void-quick"\n[vary]\n"bands.count" = {start = 2, stop = 8, num = 4}\n'
+                       '"void.injection_rate" = {start = 1, stop = 100, num = 3, log = true}\n')
+    axes = spec.axes()
+    assert axes["bands.count"] == [2, 4, 6, 8] and all(isinstance(x, int) for x in axes["bands.count"])
+    assert axes["void.injection_rate"] == [1, 10, 100]
+    assert len(variants(spec)) == 12
+    spec = parse_sweep('scenario = "void-quick"\n[vary]\n"orifice.width" = {start = 0.1, stop = 0.3, num = 3}\n')
+    assert spec.axes()["orifice.width"] == [0.1, 0.2, 0.3]
+
+
+# ---- Beverloo's law -----------------------------------------------------------------------------
+
+def test_beverloo_fit_recovers_the_law_with_honest_errors():
+    """Synthetic rates from the closed form with Gaussian noise of known sigma: the fitted C and
+    k scatter around the truth by their own error bars (pulls of unit spread)."""
+    rng = np.random.default_rng(7)
+    D = np.array([4.0, 5.0, 6.0, 7.0, 8.0, 10.0])
+    truth = beverloo_rate(D, C=0.58, k=1.5, rho_b=1.1, exponent=2.5)
+    sigma = 0.03 * truth
+    pulls = []
+    for _ in range(300):
+        fit = fit_beverloo(D, truth + rng.normal(0, sigma), sigma, exponent=2.5, rho_b=1.1)
+        pulls.append(((fit.C - 0.58) / fit.C_err, (fit.k - 1.5) / fit.k_err))
+    pulls = np.array(pulls)
+    # 300 fits: the mean of a unit-variance pull is within 4/sqrt(300) = 0.23 of 0, its spread
+    # within ~0.2 of 1 (errors scaled up by chi^2 when it exceeds 1 make it a little narrower)
+    assert np.all(np.abs(pulls.mean(axis=0)) < 0.23)
+    assert np.all((pulls.std(axis=0) > 0.75) & (pulls.std(axis=0) < 1.2))
+
+
+def test_beverloo_fit_refuses_too_few_widths_and_jammed_orifices():
+    with pytest.raises(InputError, match="three orifice widths"):
+        fit_beverloo([4.0, 4.0, 5.0], [1.0, 1.1, 2.0], None, exponent=1.5, rho_b=1.0)
+    with pytest.raises(InputError, match="drained nothing"):
+        fit_beverloo([2.0, 4.0, 5.0], [0.0, 1.1, 2.0], None, exponent=1.5, rho_b=1.0)
+
+
+def test_fit_sweep_on_a_slit_table(tmp_path):
+    """A 3D slit sweep's table (rates made from the law): C and k come back, with the depth as
+    the slit's length and rho_b from the measured packing fraction; the figure is drawn."""
+    scn = load_scenario("dem-quick", ["orifice.shape=slit"])
+    widths = np.array([3.0, 4.0, 5.0, 6.0, 7.0])
+    rows = []
+    for w in widths:
+        name = f"orifice.width={w:g}"
+        (tmp_path / "variants" / name).mkdir(parents=True)
+        (tmp_path / "variants" / name / "scenario.toml").write_text(
+            load_scenario("dem-quick", ["orifice.shape=slit", f"orifice.width={w}"]).to_toml())
+        rate = float(beverloo_rate(w, C=0.6, k=1.4, rho_b=0.62 / (np.pi / 6), exponent=1.5, length=scn.container.depth))
+        rows.append({"variant": name, "orifice.width": w, "status": "ok", "error": "", "discharge_rate": rate,
+                     "discharge_rate_error": 0.01 * rate, "packing_fraction": 0.62,
+                     "run_dir": f"variants/{name}"})
+    data = fit_sweep(tmp_path, pd.DataFrame(rows))
+    assert data["C"] == pytest.approx(0.6, rel=1e-4) and data["k"] == pytest.approx(1.4, abs=1e-4)
+    assert data["exponent"] == 1.5 and data["length"] == scn.container.depth and not data["notes"]
+    assert data["rho_b"] == pytest.approx(0.62 / (np.pi / 6))
+    assert (tmp_path / "beverloo.png").stat().st_size > 0
+    assert json.loads((tmp_path / "beverloo.json").read_text())["k"] == pytest.approx(1.4, abs=1e-4)
+    other = pd.DataFrame(rows).assign(**{"dem.mu": 0.5})
+    other = other[["variant", "orifice.width", "dem.mu"] + [c for c in other.columns if c not in
+                                                            ("variant", "orifice.width", "dem.mu")]]
+    with pytest.raises(InputError, match="also varies dem.mu"):
+        fit_sweep(tmp_path, other)
