@@ -3,6 +3,7 @@ Beverloo fit against its closed form. Tiny void-quick variants (a fraction of a 
 an in-process cluster, except one test of the default cluster of worker processes."""
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -93,26 +94,30 @@ def test_a_failing_variant_is_reported_and_the_others_finish(tmp_path, capsys):
 
 
 def test_rerun_resumes_running_only_unfinished_variants(tmp_path):
-    path = write(tmp_path, '[vary]\n"orifice.width" = [2.0, 3.0, 4.0]\n')
+    path = write(tmp_path, '[vary]\n"orifice.width" = [2.0, 3.0, 4.0, 5.0]\n')
     out = tmp_path / "out"
     first = run_sweep(path, out)
     summaries = {n: out / "variants" / n / "summary.json" for n in first.table["variant"]}
     mtimes = {n: p.stat().st_mtime_ns for n, p in summaries.items()}
-    # an interrupted variant: its run never wrote summary.json
+    # interrupted variants: one whose run never wrote summary.json (its checkpoint is there), one
+    # that never started (no directory)
     summaries["orifice.width=3"].unlink()
+    shutil.rmtree(out / "variants" / "orifice.width=5")
     again = run_sweep(path, out)
-    assert again.ran == ["orifice.width=3"]
+    assert sorted(again.ran) == ["orifice.width=3", "orifice.width=5"]
     assert sorted(again.skipped) == ["orifice.width=2", "orifice.width=4"]
     for name in ("orifice.width=2", "orifice.width=4"):
         assert summaries[name].stat().st_mtime_ns == mtimes[name]
-    assert summaries["orifice.width=3"].is_file()
-    pd.testing.assert_frame_equal(again.table.drop(columns=["wall_time_s", "particle_steps_per_s"]),
-                                  first.table.drop(columns=["wall_time_s", "particle_steps_per_s"]))
+    for name in ("orifice.width=3", "orifice.width=5"):
+        assert summaries[name].stat().st_mtime_ns > mtimes[name]
+    # the same scenarios and seeds give the same runs, resumed or not
+    timing = ["wall_time_s", "particle_steps_per_s"]
+    pd.testing.assert_frame_equal(again.table.drop(columns=timing), first.table.drop(columns=timing))
     # a new value runs alone; a changed [set] changes every scenario, so all run again
-    path.write_text(path.read_text().replace("4.0]", "4.0, 5.0]"))
-    assert run_sweep(path, out).ran == ["orifice.width=5"]
+    path.write_text(path.read_text().replace("5.0]", "5.0, 6.0]"))
+    assert run_sweep(path, out).ran == ["orifice.width=6"]
     path.write_text(path.read_text().replace("duration = 2.0", "duration = 1.5"))
-    assert len(run_sweep(path, out).ran) == 4
+    assert len(run_sweep(path, out).ran) == 5
 
 
 def test_default_cluster_of_processes_and_a_running_scheduler(tmp_path, capsys):
