@@ -4,6 +4,10 @@ an in-process cluster, except one test of the default cluster of worker processe
 
 import json
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +122,39 @@ def test_rerun_resumes_running_only_unfinished_variants(tmp_path):
     assert run_sweep(path, out).ran == ["orifice.width=6"]
     path.write_text(path.read_text().replace("duration = 2.0", "duration = 1.5"))
     assert len(run_sweep(path, out).ran) == 5
+
+
+@pytest.mark.slow
+def test_interrupted_sweep_resumes_from_the_checkpoint(tmp_path):
+    """Ctrl-C (SIGINT) while a long variant runs (16 s of work): exit 130 within the workers'
+    few seconds of grace, the manifest has it pending; the rerun skips the finished variant and
+    continues the long one from its checkpoint."""
+    path = tmp_path / "s.toml"
+    path.write_text('scenario = "void-quick"\n[set.run]\nreinsert = true\nsnapshot_interval = 1.0\n'
+                    '[vary]\n"run.duration" = [2.0, 3000.0]\n')
+    out = tmp_path / "out"
+    long_dir = out / "variants" / "run.duration=3000"
+    cmd = [sys.executable, "-m", "siloflow.cli", "sweep", str(path), "--out", str(out), "--workers", "1", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+        try:
+            status = json.loads((out / "sweep.json").read_text())["variants"]["run.duration=2"]["status"]
+        except (OSError, ValueError, KeyError):
+            continue
+        if status == "ok" and (long_dir / "checkpoint.npz").is_file():
+            break
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err.strip() == "siloflow: interrupted"
+    manifest = json.loads((out / "sweep.json").read_text())["variants"]
+    assert manifest["run.duration=2"]["status"] == "ok" and manifest["run.duration=3000"]["status"] == "pending"
+    assert not (long_dir / "summary.json").exists()
+    again = sweep(path, out, workers=1, processes=False, progress=False)
+    assert again.ran == ["run.duration=3000"] and again.skipped == ["run.duration=2"]
+    summary = json.loads((long_dir / "summary.json").read_text())
+    assert summary["resumed_after_frame"] > 0 and summary["frames"] == 3001
 
 
 def test_default_cluster_of_processes_and_a_running_scheduler(tmp_path, capsys):
