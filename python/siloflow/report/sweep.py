@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -136,20 +137,13 @@ def run_variant(base: str, overrides: list[str], run_dir: str, analyze: bool, th
 
 # ---- the sweep (runs on the client) ------------------------------------------------------------
 
-def prepare_sweep_dir(out: Path) -> dict:
-    """Check ``out`` is new, empty or a sweep's; return its manifest's variants (empty if new)."""
+def prepare_sweep_dir(out: Path) -> None:
+    """Refuse an ``out`` that holds something other than a sweep (new, empty or a sweep's is fine)."""
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a directory")
-    manifest = out / MANIFEST
-    if manifest.is_file():
-        try:
-            return json.loads(manifest.read_text(encoding="utf-8")).get("variants", {})
-        except (OSError, ValueError, AttributeError):
-            return {}  # unreadable: the run directories themselves say what is finished
-    if out.exists() and any(out.iterdir()):
+    if out.exists() and any(out.iterdir()) and not (out / MANIFEST).is_file():
         raise InputError(f"--out {out}: directory is not empty and holds no {MANIFEST}: not a sweep; "
                          f"refusing to mix a sweep into it")
-    return {}
 
 
 def _client(scheduler: str | None, workers: int | None, processes: bool):
@@ -160,34 +154,50 @@ def _client(scheduler: str | None, workers: int | None, processes: bool):
             return Client(scheduler, timeout="20s"), None
         except (OSError, TimeoutError, ValueError) as exc:
             raise InputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
-    import os
+    # ":0": a free port for the scheduler's HTTP server, so that sweeps side by side do not clash
     cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=processes,
                            dashboard_address=":0", silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 
-def _table(spec: SweepSpec, vs: list[Variant], rows: dict, out: Path):
-    import pandas as pd
+@dataclass
+class _Book:
+    """Every variant's row so far, and the manifest that records them."""
 
-    records = []
-    for v in vs:
-        records.append({"variant": v.name, **v.values, **rows[v.name], "run_dir": f"variants/{v.name}"})
-    df = pd.DataFrame.from_records(records)
-    front = ["variant", *vs[0].values, "status", "error"] if vs else []
-    df = df[front + [c for c in df.columns if c not in front]]
-    for c in INTEGER_COLUMNS:
-        if c in df:
-            df[c] = df[c].astype("Int64")
-    for c in vs[0].values if vs else []:
-        if df[c].dtype == object and len({type(x) for x in df[c]}) > 1:
-            df[c] = df[c].astype(str)   # a column of mixed kinds (parquet needs one type)
-    return df
+    spec: SweepSpec
+    out: Path
+    source: str
+    variants: list[Variant]
+    rows: dict = field(default_factory=dict)       # name -> table columns (status, error, figures)
+    state: dict = field(default_factory=dict)      # name -> manifest entry
 
+    def enter(self, name: str, row: dict, finished: bool = False) -> None:
+        self.rows[name] = row
+        self.state[name] = {"status": row["status"], "error": row["error"]}
+        if finished:
+            self.state[name]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
-def _write_manifest(out: Path, spec: SweepSpec, source: str, vs: list[Variant], state: dict) -> None:
-    write_json(out / MANIFEST, {"siloflow": __version__, "source": source, "sweep": spec.record(),
-                                "variants": {v.name: {"values": v.values, "overrides": list(v.overrides),
-                                                      **state[v.name]} for v in vs}})
+    def save(self) -> None:
+        write_json(self.out / MANIFEST, {
+            "siloflow": __version__, "source": self.source, "sweep": self.spec.record(),
+            "variants": {v.name: {"values": v.values, "overrides": list(v.overrides), **self.state[v.name]}
+                         for v in self.variants}})
+
+    def table(self):
+        import pandas as pd
+
+        keys = list(self.variants[0].values)
+        df = pd.DataFrame.from_records([{"variant": v.name, **v.values, **self.rows[v.name],
+                                         "run_dir": f"variants/{v.name}"} for v in self.variants])
+        front = ["variant", *keys, "status", "error"]
+        df = df[front + [c for c in df.columns if c not in front]]
+        for c in INTEGER_COLUMNS:
+            if c in df:
+                df[c] = df[c].astype("Int64")   # counts stay integers beside the blanks of failed rows
+        for c in keys:
+            if df[c].dtype == object and len({type(x) for x in df[c]}) > 1:
+                df[c] = df[c].astype(str)       # a column of mixed kinds (parquet needs one type)
+        return df
 
 
 def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | None = None,
@@ -197,73 +207,65 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
     source = source or (str(spec) if not isinstance(spec, SweepSpec) else "(in memory)")
     spec = spec if isinstance(spec, SweepSpec) else read_sweep(spec)
     out = Path(out)
-    vs = variants(spec)
     load_scenario(spec.base, fixed_overrides(spec))   # the base and [set] must hold before anything runs
     prepare_sweep_dir(out)
     (out / "variants").mkdir(parents=True, exist_ok=True)
 
+    book = _Book(spec, out, source, variants(spec))
     result = SweepResult(out=out.resolve(), table=None)
-    rows: dict[str, dict] = {}
-    state: dict[str, dict] = {}
     todo: list[Variant] = []
-    for v in vs:
+    for v in book.variants:
         run_dir = out / "variants" / v.name
         try:
             scenario = load_scenario(spec.base, v.overrides)
         except InputError as exc:          # invalid values: this variant's failure, not the sweep's
-            rows[v.name] = {"status": "failed", "error": str(exc)}
+            book.enter(v.name, {"status": "failed", "error": str(exc)})
             continue
         summary = finished_summary(run_dir, scenario.to_toml())
-        if summary is not None and not (spec.analyze and not (run_dir / ANALYSIS).is_file()):
-            row = {"status": "ok", "error": "", **summary_columns(summary)}
-            if spec.analyze:
-                row.update(analysis_columns(json.loads((run_dir / ANALYSIS).read_text(encoding="utf-8"))))
-            rows[v.name] = row
-            result.skipped.append(v.name)
-        else:
+        if summary is None or (spec.analyze and not (run_dir / ANALYSIS).is_file()):
             todo.append(v)
-    for name, row in rows.items():
-        state[name] = {"status": row["status"], "error": row["error"]}
-    for v in todo:
-        state[v.name] = {"status": "pending", "error": ""}
-    _write_manifest(out, spec, source, vs, state)
+            book.enter(v.name, {"status": "pending", "error": ""})
+            continue
+        row = {"status": "ok", "error": "", **summary_columns(summary)}
+        if spec.analyze:
+            row.update(analysis_columns(json.loads((run_dir / ANALYSIS).read_text(encoding="utf-8"))))
+        book.enter(v.name, row)
+        result.skipped.append(v.name)
+    book.save()
 
     if todo:
-        _run_tasks(spec, todo, out, rows, state, vs, source, scheduler, workers, threads, processes, progress)
+        _run_tasks(book, todo, _client(scheduler, workers, processes), threads, progress)
         result.ran = [v.name for v in todo]
-    result.failed = {v.name: rows[v.name]["error"] for v in vs if rows[v.name]["status"] != "ok"}
+    result.failed = {name: row["error"] for name, row in book.rows.items() if row["status"] != "ok"}
 
-    table = _table(spec, vs, rows, out)
-    write_text(out / "results.csv", table.to_csv(index=False))
-    write_bytes(out / "results.parquet", table.to_parquet(index=False))
-    result.table = table
+    result.table = book.table()
+    write_text(out / "results.csv", result.table.to_csv(index=False))
+    write_bytes(out / "results.parquet", result.table.to_parquet(index=False))
     result.files = [out / "results.csv", out / "results.parquet", out / MANIFEST]
     return result
 
 
-def _run_tasks(spec, todo, out, rows, state, vs, source, scheduler, workers, threads, processes, progress) -> None:
+def _run_tasks(book: _Book, todo: list[Variant], client_cluster, threads: int | None, progress: bool) -> None:
+    """Submit ``todo`` and enter each row as its task ends (manifest saved each time)."""
     from distributed import as_completed
 
-    client, cluster = _client(scheduler, workers, processes)
+    client, cluster = client_cluster
     try:
         futures = {}
         for v in todo:
-            run_dir = str((out / "variants" / v.name).resolve())
-            fut = client.submit(run_variant, spec.base, list(v.overrides), run_dir, spec.analyze, threads,
-                                key=f"siloflow-{v.name}-{uuid.uuid4().hex[:8]}", pure=False)
+            run_dir = str((book.out / "variants" / v.name).resolve())
+            fut = client.submit(run_variant, book.spec.base, list(v.overrides), run_dir, book.spec.analyze,
+                                threads, key=f"siloflow-{v.name}-{uuid.uuid4().hex[:8]}", pure=False)
             futures[fut] = v
         ok = failed = 0
-        with Progress(len(todo), f"sweep {spec.name}", unit="variant", enabled=progress) as bar:
+        with Progress(len(todo), f"sweep {book.spec.name}", unit="variant", enabled=progress) as bar:
             for fut in as_completed(futures):
-                v = futures[fut]
                 try:
                     row = fut.result()
                 except Exception as exc:  # noqa: BLE001 - e.g. a worker that died: the variant failed
                     row = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-                rows[v.name] = row
-                state[v.name] = {"status": row["status"], "error": row["error"],
-                                 "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-                _write_manifest(out, spec, source, vs, state)
+                book.enter(futures[fut].name, row, finished=True)
+                book.save()
                 ok, failed = (ok + 1, failed) if row["status"] == "ok" else (ok, failed + 1)
                 bar.update(1, ok=ok, failed=failed)
     finally:
