@@ -111,12 +111,12 @@ class Variant:
     overrides: tuple[str, ...]
 
 
-def flatten(table: dict, where: str, leaf=lambda v: not isinstance(v, dict)) -> dict[str, Any]:
+def flatten(table: dict, leaf=lambda v: not isinstance(v, dict)) -> dict[str, Any]:
     """``{"orifice": {"width": [1]}}`` -> ``{"orifice.width": [1]}``; ``leaf`` says where to stop."""
     out: dict[str, Any] = {}
     for key, value in table.items():
         if not leaf(value):
-            for sub, v in flatten(value, f"{where}.{key}", leaf).items():
+            for sub, v in flatten(value, leaf).items():
                 out[f"{key}.{sub}"] = v
         else:
             out[key] = value
@@ -165,7 +165,7 @@ def parse_sweep(text: str, source: str = "sweep", base_dir: str | Path = ".") ->
     data = read_toml(text, source)
     for section in ("vary", "set"):
         if isinstance(data.get(section), dict):
-            data[section] = flatten(data[section], section, leaf=lambda v: not isinstance(v, dict) or
+            data[section] = flatten(data[section], leaf=lambda v: not isinstance(v, dict) or
                                     (section == "vary" and _is_range(v)))
     data.setdefault("name", Path(source).stem if source != "sweep" else "sweep")
     try:
