@@ -172,6 +172,22 @@ def test_default_cluster_of_processes_and_a_running_scheduler(tmp_path, capsys):
     assert list(a["discharged"]) == list(b["discharged"])   # same scenario and seed, same run
 
 
+def test_unreachable_scheduler_exits_2_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    import socket
+
+    import siloflow.report.sweep as sweep_module
+
+    monkeypatch.setattr(sweep_module, "CONNECT_TIMEOUT", "1s")
+    with socket.socket() as s:          # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "out"
+    assert main(["sweep", str(write(tmp_path, "seeds = 1\n")), "--out", str(out),
+                 "--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
+    assert f"--scheduler tcp://127.0.0.1:{port}: cannot connect" in capsys.readouterr().err
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("text, message", [
     ('[vary]\n"orifice.width" = [2.0]\nspeed = [3]\n', "vary.speed: not a scenario key"),
     ('mode = "all"\n[vary]\n"orifice.width" = [2.0]\n', "mode: Input should be 'product' or 'zip'"),

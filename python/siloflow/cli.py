@@ -126,7 +126,8 @@ def _sweep_parser(sub) -> None:
                    "workers must import siloflow and see DIR); default: a local cluster")
     w.add_argument("--workers", type=_workers, metavar="N", help="local worker processes, one thread each "
                    "(default: one per core)")
-    _add_threads(w, "threads per variant for models that use them (default 1)")
+    w.add_argument("--threads", type=_threads, default=1, metavar="N",
+                   help="threads of each variant, for models that use them (default 1)")
     w.add_argument("--fit", choices=["beverloo"], help="afterwards, fit Beverloo's law to the discharge rate "
                    "against orifice.width: DIR/beverloo.json and DIR/beverloo.png")
     w.add_argument("--quiet", action="store_true", help="no progress output")
@@ -448,7 +449,7 @@ def _cmd_sweep(args) -> int:
     if args.scheduler and args.workers:
         raise InputError("--workers: the workers of --scheduler are its own; give one or the other")
     out = Path(args.out) if args.out else Path("runs") / spec.name
-    result = sweep(spec, out, scheduler=args.scheduler, workers=args.workers, threads=args.threads or 1,
+    result = sweep(spec, out, scheduler=args.scheduler, workers=args.workers, threads=args.threads,
                    progress=not args.quiet, source=args.sweep_file)
     t = result.table
     print(f"{spec.name}: {len(t)} variants: {len(result.ran)} ran, {len(result.skipped)} already done, "

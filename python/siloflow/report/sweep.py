@@ -42,6 +42,7 @@ from siloflow.scenario import load_scenario
 MANIFEST = "sweep.json"     # a directory holding this is a sweep (a rerun resumes it)
 SUMMARY = "summary.json"
 ANALYSIS = "analysis.json"
+CONNECT_TIMEOUT = "20s"  # to a --scheduler
 INTEGER_COLUMNS = ("particles", "particles_inside", "discharged", "frames")
 
 
@@ -151,7 +152,7 @@ def _client(scheduler: str | None, workers: int | None, processes: bool):
 
     if scheduler:
         try:
-            return Client(scheduler, timeout="20s"), None
+            return Client(scheduler, timeout=CONNECT_TIMEOUT), None
         except (OSError, TimeoutError, ValueError) as exc:
             raise InputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
     # ":0": a free port for the scheduler's HTTP server, so that sweeps side by side do not clash
@@ -209,7 +210,6 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
     out = Path(out)
     load_scenario(spec.base, fixed_overrides(spec))   # the base and [set] must hold before anything runs
     prepare_sweep_dir(out)
-    (out / "variants").mkdir(parents=True, exist_ok=True)
 
     book = _Book(spec, out, source, variants(spec))
     result = SweepResult(out=out.resolve(), table=None)
@@ -231,11 +231,20 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
             row.update(analysis_columns(json.loads((run_dir / ANALYSIS).read_text(encoding="utf-8"))))
         book.enter(v.name, row)
         result.skipped.append(v.name)
-    book.save()
 
-    if todo:
-        _run_tasks(book, todo, _client(scheduler, workers, processes), threads, progress)
-        result.ran = [v.name for v in todo]
+    # connect before writing anything: an unreachable scheduler is bad input, and leaves nothing
+    client, cluster = _client(scheduler, workers, processes) if todo else (None, None)
+    try:
+        (out / "variants").mkdir(parents=True, exist_ok=True)
+        book.save()
+        if todo:
+            _run_tasks(book, todo, client, threads, progress)
+            result.ran = [v.name for v in todo]
+    finally:
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
     result.failed = {name: row["error"] for name, row in book.rows.items() if row["status"] != "ok"}
 
     result.table = book.table()
@@ -245,30 +254,24 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
     return result
 
 
-def _run_tasks(book: _Book, todo: list[Variant], client_cluster, threads: int | None, progress: bool) -> None:
+def _run_tasks(book: _Book, todo: list[Variant], client, threads: int | None, progress: bool) -> None:
     """Submit ``todo`` and enter each row as its task ends (manifest saved each time)."""
     from distributed import as_completed
 
-    client, cluster = client_cluster
-    try:
-        futures = {}
-        for v in todo:
-            run_dir = str((book.out / "variants" / v.name).resolve())
-            fut = client.submit(run_variant, book.spec.base, list(v.overrides), run_dir, book.spec.analyze,
-                                threads, key=f"siloflow-{v.name}-{uuid.uuid4().hex[:8]}", pure=False)
-            futures[fut] = v
-        ok = failed = 0
-        with Progress(len(todo), f"sweep {book.spec.name}", unit="variant", enabled=progress) as bar:
-            for fut in as_completed(futures):
-                try:
-                    row = fut.result()
-                except Exception as exc:  # noqa: BLE001 - e.g. a worker that died: the variant failed
-                    row = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-                book.enter(futures[fut].name, row, finished=True)
-                book.save()
-                ok, failed = (ok + 1, failed) if row["status"] == "ok" else (ok, failed + 1)
-                bar.update(1, ok=ok, failed=failed)
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+    futures = {}
+    for v in todo:
+        run_dir = str((book.out / "variants" / v.name).resolve())
+        fut = client.submit(run_variant, book.spec.base, list(v.overrides), run_dir, book.spec.analyze,
+                            threads, key=f"siloflow-{v.name}-{uuid.uuid4().hex[:8]}", pure=False)
+        futures[fut] = v
+    ok = failed = 0
+    with Progress(len(todo), f"sweep {book.spec.name}", unit="variant", enabled=progress) as bar:
+        for fut in as_completed(futures):
+            try:
+                row = fut.result()
+            except Exception as exc:  # noqa: BLE001 - e.g. a worker that died: the variant failed
+                row = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+            book.enter(futures[fut].name, row, finished=True)
+            book.save()
+            ok, failed = (ok + 1, failed) if row["status"] == "ok" else (ok, failed + 1)
+            bar.update(1, ok=ok, failed=failed)
