@@ -74,6 +74,20 @@ def test_zip_mode_pairs_values_and_analysis_adds_columns(tmp_path):
     assert (tmp_path / "out" / "variants" / t["variant"][0] / "analysis.json").is_file()
 
 
+def test_turning_analysis_on_analyses_finished_runs_without_rerunning_them(tmp_path):
+    path = write(tmp_path, "seeds = [1, 2]\n")
+    out = tmp_path / "out"
+    first = run_sweep(path, out)
+    assert "b_p" not in first.table
+    summaries = sorted(out.glob("variants/*/summary.json"))
+    mtimes = [p.stat().st_mtime_ns for p in summaries]
+    path.write_text(path.read_text().replace("seeds", "analyze = true\nseeds"))
+    again = run_sweep(path, out)
+    assert sorted(again.ran) == ["seed=1", "seed=2"] and "b_p" in again.table
+    assert [p.stat().st_mtime_ns for p in summaries] == mtimes
+    assert len(list(out.glob("variants/*/analysis.json"))) == 2
+
+
 def test_a_failing_variant_is_reported_and_the_others_finish(tmp_path, capsys):
     path = write(tmp_path, '[vary]\n"orifice.width" = [2.0, 99.0, 4.0, 6.0]\n')
     out = tmp_path / "out"
