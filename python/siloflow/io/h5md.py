@@ -41,6 +41,19 @@ def _element(group, name: str, shape: tuple[int, ...], dtype) -> None:
     g.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(1024,))
 
 
+def _header(f, group: str, dimension: int):
+    """The H5MD 1.1 header and an open box: returns the particle group and its box."""
+    h5 = f.create_group("h5md")
+    h5.attrs["version"] = np.array([1, 1], dtype=np.int32)
+    h5.create_group("creator").attrs.update({"name": "siloflow", "version": __version__})
+    h5.create_group("author").attrs["name"] = "siloflow"
+    part = f.create_group(f"particles/{group}")
+    b = part.create_group("box")
+    b.attrs["dimension"] = np.int32(dimension)
+    b.attrs["boundary"] = np.array([b"none"] * dimension)
+    return part, b
+
+
 def _append(g, value, step: int, time: float) -> None:
     n = g["step"].shape[0]
     for name, v in (("value", value), ("step", step), ("time", time)):
@@ -66,14 +79,7 @@ class H5MDWriter:
         self.dimension = box.shape[0]
         self.n = len(ids)
         self.file = f = h5py.File(path, "w", libver="latest")
-        h5 = f.create_group("h5md")
-        h5.attrs["version"] = np.array([1, 1], dtype=np.int32)
-        h5.create_group("creator").attrs.update({"name": "siloflow", "version": __version__})
-        h5.create_group("author").attrs["name"] = "siloflow"
-        part = f.create_group("particles/all")
-        b = part.create_group("box")
-        b.attrs["dimension"] = np.int32(self.dimension)
-        b.attrs["boundary"] = np.array([b"none"] * self.dimension)
+        part, b = _header(f, "all", self.dimension)
         b.create_dataset("edges", data=box[:, 1] - box[:, 0])
         # H5MD boxes have no origin; keep the container's lower corner beside the edges.
         b.create_dataset("lower", data=box[:, 0])
@@ -253,14 +259,7 @@ def write_physical_h5md(trajectory, path, *, d_m: float, tau_s: float, scenario_
     edges = (box[:, 1] - box[:, 0]) if dim == 3 else np.array([box[0, 1] - box[0, 0], 1.0, box[1, 1] - box[1, 0]])
     tmp = f"{path}.tmp"
     with h5py.File(tmp, "w") as f:
-        h5 = f.create_group("h5md")
-        h5.attrs["version"] = np.array([1, 1], dtype=np.int32)
-        h5.create_group("creator").attrs.update({"name": "siloflow", "version": __version__})
-        h5.create_group("author").attrs["name"] = "siloflow"
-        part = f.create_group("particles/trajectory")
-        b = part.create_group("box")
-        b.attrs["dimension"] = np.int32(3)
-        b.attrs["boundary"] = np.array([b"none"] * 3)
+        part, b = _header(f, "trajectory", 3)
         _element(b, "edges", (3,), np.float64)
         b["edges/value"].attrs["unit"] = PHYSICAL_UNITS["length"]
         b.create_dataset("lower", data=lower * nm).attrs["unit"] = PHYSICAL_UNITS["length"]
