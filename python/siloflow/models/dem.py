@@ -37,6 +37,7 @@ from siloflow.errors import InputError, RunError
 from siloflow.models.base import EngineModel
 from siloflow.progress import Progress
 from siloflow.scenario import Scenario
+from siloflow.scenario.limits import particles_needed
 from siloflow.models.start_state import load_start_state
 
 #: Steps per engine call while pouring (the GIL is released inside each); a multiple of
@@ -46,10 +47,7 @@ POUR_CHUNK = 20_000
 
 def particle_count(scenario: Scenario) -> int:
     """``particles.count``, else ``phi W D H / (pi/6)`` for the fill height H."""
-    if scenario.particles.count is not None:
-        return scenario.particles.count
-    c = scenario.container
-    return int(round(scenario.particles.packing_fraction * c.width * c.depth * c.fill_height / particle_volume(3)))
+    return int(round(particles_needed(scenario)))
 
 
 def pour_checkpoint_steps(scenario: Scenario) -> int:
@@ -61,10 +59,7 @@ def pour_checkpoint_steps(scenario: Scenario) -> int:
 
 
 def pour_region(scenario: Scenario) -> tuple[float, float]:
-    d, h = scenario.dem, scenario.container.fill_height
-    low = d.pour_low if d.pour_low is not None else 1.25 * h
-    high = d.pour_high if d.pour_high is not None else low + max(10.0, h / 8)
-    return low, high
+    return scenario.pour_region
 
 
 class DemModel(EngineModel):

@@ -15,6 +15,7 @@ reported at once, each naming its dotted key.
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -22,6 +23,7 @@ import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from siloflow.errors import InputError
+from siloflow.scenario.limits import size_problems
 from siloflow.theory import particle_volume
 
 Positive = Annotated[float, Field(gt=0)]
@@ -30,7 +32,8 @@ Fraction = Annotated[float, Field(gt=0, lt=1)]
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, populate_by_name=True)
+    # allow_inf_nan=False: TOML has inf and nan, and no key of a silo means either
+    model_config = ConfigDict(extra="forbid", strict=True, populate_by_name=True, allow_inf_nan=False)
 
 
 class Container(_Section):
@@ -158,9 +161,24 @@ class Scenario(_Section):
         if s.run.reinsert_height is None:
             s.run.reinsert_height = s.container.fill_height
         s.dem.kt, s.dem.gamma_t = s.dem.kt_value, s.dem.gamma_t_value
-        if s.particles.packing_fraction is None:
-            s.particles.packing_fraction = 0.58 if s.dimension == 3 else 0.80
+        s.particles.packing_fraction = s.packing_fraction_value
         return s
+
+    @property
+    def packing_fraction_value(self) -> float:
+        """``particles.packing_fraction``, or its default: 0.58 in 3D, 0.80 in 2D."""
+        if self.particles.packing_fraction is not None:
+            return self.particles.packing_fraction
+        return 0.58 if self.effective_dimension == 3 else 0.80
+
+    @property
+    def pour_region(self) -> tuple[float, float]:
+        """DEM's insertion region (``dem.pour_low``, ``dem.pour_high``), or its default
+        (SPEC.md §4): from 1.25 fill_height, max(10, fill_height / 8) tall."""
+        d, h = self.dem, self.container.fill_height
+        low = d.pour_low if d.pour_low is not None else 1.25 * h
+        high = d.pour_high if d.pour_high is not None else low + max(10.0, h / 8)
+        return low, high
 
     @property
     def effective_dimension(self) -> int:
@@ -194,6 +212,9 @@ def _consistency(s: Scenario) -> list[str]:
     """Rules that tie keys together; each message names the keys."""
     errors = []
     dim = s.effective_dimension
+    if not _is_a_name(s.name):
+        errors.append(f"name: {s.name!r} is not a name (it names the run directory: no / or \\, no NUL or "
+                      f"control characters, not empty, '.' or '..')")
     if s.model == "void" and dim != 2:
         errors.append(f"dimension: the void model is 2D only (got {dim})")
     if s.model == "dem" and dim != 3:
@@ -224,7 +245,11 @@ def _consistency(s: Scenario) -> list[str]:
         p = Path(s.particles.from_.partition("@")[0])  # PATH or PATH@FRAME
         if not (p.is_file() or (p / "trajectory.h5").is_file()):
             errors.append(f"particles.from: {p}: no such file (a LAMMPS data file, an H5MD file or a run directory)")
-    return errors
+    return errors + size_problems(s)
+
+
+def _is_a_name(name: str) -> bool:
+    return name not in ("", ".", "..") and not any(ch in "/\\" or ord(ch) < 32 or ord(ch) == 127 for ch in name)
 
 
 def _describe(err: dict[str, Any]) -> str:
@@ -254,21 +279,61 @@ def _section_keys(loc: str) -> str:
 
 
 def validate(data: dict[str, Any], source: str = "scenario") -> Scenario:
-    """Build a resolved :class:`Scenario` from parsed TOML, or raise InputError listing every problem."""
+    """Build a resolved :class:`Scenario` from parsed TOML, or raise InputError listing every
+    problem: the keys' own and, at the same time, the rules between keys that do not involve a
+    key already reported (those are checked on the rest, with defaults in place of bad values)."""
     try:
-        scn = Scenario.model_validate(data)
+        scn, lines = Scenario.model_validate(data), []
     except ValidationError as exc:
-        lines = []
+        lines, bad = [], []
         for err in exc.errors():
             line = _describe(err)
             if err["type"] == "extra_forbidden":
                 line += _section_keys(line.split(":")[0])
             lines.append(line)
-        raise InputError(_join(source, lines)) from None
-    problems = _consistency(scn)
-    if problems:
-        raise InputError(_join(source, problems))
+            bad.append(tuple(err["loc"]))
+        scn = _without(data, bad)
+    if scn is not None:
+        reported = {line.split(":")[0] for line in lines}
+        lines += [p for p in _consistency(scn) if not reported & _keys_named(p)]
+    if lines:
+        raise InputError(_join(source, lines))
     return scn.resolved()
+
+
+def _without(data: dict[str, Any], locs: list[tuple]) -> Scenario | None:
+    """The scenario with the keys at ``locs`` left at their defaults, or None if even that fails."""
+    import copy
+
+    data = copy.deepcopy(data)
+    for loc in locs:
+        table = data
+        for part in loc[:-1]:
+            table = table.get(part) if isinstance(table, dict) else None
+        if isinstance(table, dict):
+            table.pop(loc[-1], None)
+            table.pop("from" if loc[-1] == "from_" else loc[-1], None)
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError:
+        return None
+
+
+def schema_keys(model: type[BaseModel] = Scenario, prefix: str = "") -> list[str]:
+    """Every dotted key of the schema (``container.width``, ``particles.from``, ...)."""
+    keys = []
+    for name, field in model.model_fields.items():
+        key = prefix + (field.alias or name)
+        if isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel):
+            keys += schema_keys(field.annotation, key + ".")
+        else:
+            keys.append(key)
+    return keys
+
+
+def _keys_named(message: str) -> set[str]:
+    """The dotted keys a message mentions (every rule's message names the keys it uses)."""
+    return {k for k in schema_keys() if re.search(rf"(?<![\w.]){re.escape(k)}(?![\w])", message)}
 
 
 def _join(source: str, lines: list[str]) -> str:

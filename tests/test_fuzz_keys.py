@@ -1,0 +1,91 @@
+"""No value of any numeric key crashes, hangs or panics a run (issue 14).
+
+Every numeric key of the schema is set to each of inf, -inf, nan, 0, -1 and 1e308 on each quick
+scenario, with a short run: the command must end with exit 0 (a value that validates runs) or 2
+(a clear error naming the key), quickly, and never with a traceback or an engine panic.
+Before issue 14, container sizes, run.duration, run.reinsert_height, void.injection_rate,
+spot.radius, dem.pour_high and units.d crashed (engine capacity overflow, int conversions),
+spot.b_s and spot.dz hung a spot's climb. The whole walk takes about 20 s.
+"""
+
+import math
+import time
+
+import pytest
+
+from siloflow.cli import main
+from siloflow.scenario.schema import Scenario, schema_keys
+
+VALUES = ["inf", "-inf", "nan", "0", "-1", "1e308"]
+#: Short runs (and a small DEM pour) so that a value that validates ends in a second or so.
+SHORT = {"void-quick": ["run.duration=2", "run.snapshot_interval=1"],
+         "spot-quick": ["run.duration=2", "run.snapshot_interval=1", "container.width=14",
+                        "container.fill_height=14"],
+         "dem-quick": ["run.duration=0.05", "run.snapshot_interval=0.05", "particles.count=60",
+                       "dem.settle_max_time=0.5"]}
+SECONDS = 20.0
+
+
+def numeric_keys() -> list[str]:
+    """The schema's keys that take a number (floats and ints, bools and strings left out)."""
+    def annotation(key):
+        model = Scenario
+        *tables, last = key.split(".")
+        for t in tables:
+            model = model.model_fields[t].annotation
+        field = model.model_fields["from_" if last == "from" else last]
+        return str(field.annotation)
+    return [k for k in schema_keys() if ("float" in annotation(k) or "int" in annotation(k)
+                                         or "Literal[2, 3]" in annotation(k))]
+
+
+def test_numeric_keys_cover_the_schema():
+    keys = numeric_keys()
+    assert {"container.width", "seed", "dimension", "particles.count", "dem.kn", "spot.dz"} <= set(keys)
+    assert not {"name", "model", "run.reinsert", "particles.from", "orifice.shape"} & set(keys)
+
+
+def _run(capsys, tmp_path, scenario, key, value):
+    out = tmp_path / f"{key}={value}"
+    args = ["run", scenario, "--out", str(out), "--quiet", "--no-figures"]
+    for s in SHORT[scenario] + [f"{key}={value}"]:
+        args += ["--set", s]
+    t0 = time.perf_counter()
+    rc = main(args)   # a traceback or PanicException would escape main and fail the test
+    took = time.perf_counter() - t0
+    err = capsys.readouterr().err
+    assert rc in (0, 2), f"{key}={value}: exit {rc}: {err}"
+    assert "Traceback" not in err and "panicked" not in err, err
+    if rc == 2:
+        assert key in err, f"{key}={value}: the message does not name the key: {err}"
+    assert took < SECONDS, f"{key}={value}: took {took:.1f} s"
+
+
+@pytest.mark.parametrize("value", VALUES)
+def test_non_finite_floats_are_refused_naming_the_key(value, tmp_path, capsys):
+    if math.isfinite(float(value)):
+        pytest.skip("finite")
+    out = tmp_path / "o"
+    assert main(["run", "void-quick", "--out", str(out), "--quiet", "--set", f"container.width={value}"]) == 2
+    assert f"container.width: Input should be a finite number (got {value})" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("scenario", list(SHORT))
+def test_every_numeric_key(scenario, tmp_path, capsys):
+    for key in numeric_keys():
+        for value in VALUES:
+            _run(capsys, tmp_path, scenario, key, value)
+
+
+def test_memory_estimate_names_the_keys(monkeypatch):
+    from siloflow.errors import InputError
+    from siloflow.scenario import limits, load_scenario
+
+    monkeypatch.setattr(limits, "memory_bytes", lambda: 2.0**30)    # a 1 GiB machine
+    load_scenario("dem-quick", ["particles.count=100000"])          # 0.2 GiB: fits
+    with pytest.raises(InputError, match=r"container.width, container.depth, particles.count: this silo needs "
+                                         r"about 1e\+06 particles .* of this machine's 1 GiB"):
+        load_scenario("dem-quick", ["particles.count=1000000"])
+    with pytest.raises(InputError, match=r"container.width, container.fill_height: .* lattice sites"):
+        load_scenario("void-quick", ["container.width=30000", "container.fill_height=30000"])
