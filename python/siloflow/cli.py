@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from siloflow import __version__
-from siloflow.errors import InputError, RunError
+from siloflow.errors import InputError, RunError, is_engine_panic
 
 EPILOG = """examples:
   siloflow scenarios
@@ -431,6 +431,13 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()
         return 0
+    except BaseException as exc:
+        if not is_engine_panic(exc):
+            raise
+        print(f"siloflow: run failed: the engine stopped on an internal error ({exc}). This is a bug in "
+              f"siloflow, not in the input: please report it with the scenario and command "
+              f"(RUST_BACKTRACE=1 shows where it stopped)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

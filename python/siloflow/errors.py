@@ -13,3 +13,9 @@ class RunError(Exception):
 
     Raise it after the output written so far has been flushed, so the user keeps it.
     """
+
+
+def is_engine_panic(exc: BaseException) -> bool:
+    """Whether ``exc`` is a panic of the Rust engine (pyo3's ``PanicException``, a
+    BaseException): a bug in siloflow, which the command line reports without a traceback."""
+    return type(exc).__name__ == "PanicException" and type(exc).__module__ == "pyo3_runtime"

@@ -56,6 +56,15 @@ fn pair_sums<'py>(py: Python<'py>, positions: PyReadonlyArray2<'py, f64>, u: PyR
 
 #[pymodule]
 fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // A panic reaches Python as pyo3's PanicException, which the command line reports in one
+    // line; the default hook would print the panic (and a backtrace) to stderr as well. Keep it
+    // for RUST_BACKTRACE=1, for whoever debugs the engine.
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if std::env::var_os("RUST_BACKTRACE").is_some_and(|v| v != "0") {
+            default_hook(info);
+        }
+    }));
     m.add_class::<void_lattice::VoidLattice>()?;
     m.add_class::<dem::DemEngine>()?;
     m.add_class::<spot_model::SpotModel>()?;
