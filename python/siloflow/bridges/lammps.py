@@ -194,9 +194,10 @@ def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
     """The start state: ``particles.from`` (a data file, H5MD or run directory), else a bed
     poured and settled by siloflow's own DEM (SPEC.md §4, orifice closed)."""
     if scn.particles.from_:
-        from siloflow.models.start_state import load_start_state
+        from siloflow.models.start_state import check_start_state, load_start_state
 
         st = load_start_state(scn.particles.from_, 3)
+        check_start_state(st, scn)
         pos = np.asarray(st.positions, dtype=np.float64)
         vel = np.zeros_like(pos) if st.velocities is None else np.asarray(st.velocities, dtype=np.float64)
         return BedState(pos, vel, np.zeros_like(pos), st.source)

@@ -38,7 +38,7 @@ from siloflow.models.base import EngineModel
 from siloflow.progress import Progress
 from siloflow.scenario import Scenario
 from siloflow.scenario.limits import particles_needed
-from siloflow.models.start_state import load_start_state
+from siloflow.models.start_state import check_start_state, load_start_state
 
 #: Steps per engine call while pouring (the GIL is released inside each); a multiple of
 #: ``DemEngine.POUR_CHECK_EVERY``, as every call's length must be for a resumable pour.
@@ -85,6 +85,7 @@ class DemModel(EngineModel):
             return
         if checkpoint is None and scn.particles.from_:
             state = load_start_state(scn.particles.from_, 3)
+            check_start_state(state, scn)
             self.engine.add_particles(np.ascontiguousarray(state.positions, dtype=np.float64),
                                       velocities=None if state.velocities is None
                                       else np.ascontiguousarray(state.velocities, dtype=np.float64),

@@ -22,7 +22,7 @@ from siloflow.models.bands import assign_bands
 from siloflow.errors import InputError
 from siloflow.models.base import EventClock, EventModel
 from siloflow.scenario import Scenario
-from siloflow.models.start_state import load_start_state
+from siloflow.models.start_state import check_start_state, load_start_state
 
 #: Largest overlap (in d) left in a generated packing (SPEC.md: below 1 % of d).
 PACKING_TOLERANCE = 0.01
@@ -67,6 +67,7 @@ class SpotModel(EventModel):
         self.dimension = dim = scn.dimension
         if scn.particles.from_:
             state = load_start_state(scn.particles.from_, dim)
+            check_start_state(state, scn)
             positions = np.ascontiguousarray(state.positions, dtype=np.float64)
             area = c.width * (c.depth if dim == 3 else 1.0)
             top = max(c.fill_height, float(np.nanmax(positions[:, -1])) + 0.5)

@@ -10,6 +10,9 @@ velocities, where the file has them) at t = 0 instead of making its own packing.
   Particles that had left (NaN) are dropped.
 
 2D models read ``(x, z)`` from files whose y is zero throughout (our own 2D exports).
+:func:`check_start_state` refuses, naming the atom, what no model can start from: non-finite
+coordinates or velocities, duplicate ids, coincident atoms, centres beyond the walls or below
+the floor.
 """
 
 from __future__ import annotations
@@ -42,6 +45,48 @@ def load_start_state(spec: str, dimension: int) -> StartState:
         is_hdf5 = fh.read(8) == b"\x89HDF\r\n\x1a\n"
     state = _from_h5md(p, frame) if is_hdf5 else _from_lammps_data(p)
     return _to_dimension(state, dimension)
+
+
+#: Atoms closer than this (d) are coincident: no contact normal between them.
+COINCIDENT = 1e-6
+
+
+def check_start_state(state: StartState, scenario) -> None:
+    """Raise InputError naming the first atom the scenario's container cannot start from."""
+    src, pos, ids = state.source, state.positions, state.ids
+    where = f"particles.from: {src}"
+    for name, values in (("coordinate", pos), ("velocity", state.velocities)):
+        if values is not None and not np.isfinite(values).all():
+            k = int(np.flatnonzero(~np.isfinite(values).all(axis=1))[0])
+            raise InputError(f"{where}: atom {ids[k]} has a non-finite {name} ({_vector(values[k])})")
+    order = np.argsort(ids, kind="stable")
+    same = np.flatnonzero(np.diff(ids[order]) == 0)
+    if len(same):
+        raise InputError(f"{where}: atom id {ids[order][same[0]]} appears more than once")
+    box, axes = np.array(scenario.box), "xyz" if pos.shape[1] == 3 else "xz"
+    c = scenario.container
+    for a in range(pos.shape[1] - 1):
+        half = box[a, 1]
+        out = np.flatnonzero(np.abs(pos[:, a]) > half)
+        if len(out):
+            k = out[0]
+            key = "container.width" if a == 0 else "container.depth"
+            raise InputError(f"{where}: atom {ids[k]} at {axes[a]} = {pos[k, a]:.6g} is outside the walls "
+                             f"(at {axes[a]} = +-{half:.6g}: {key} = {getattr(c, key.split('.')[1])})")
+    below = np.flatnonzero(pos[:, -1] < 0.0)
+    if len(below):
+        k = below[0]
+        raise InputError(f"{where}: atom {ids[k]} at z = {pos[k, -1]:.6g} is below the floor (z = 0)")
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(pos).query_pairs(COINCIDENT, output_type="ndarray")
+    if len(pairs):
+        i, j = sorted(pairs[0])
+        raise InputError(f"{where}: atoms {ids[i]} and {ids[j]} are at the same place ({_vector(pos[i])})")
+
+
+def _vector(v) -> str:
+    return ", ".join(f"{x:.6g}" for x in v)
 
 
 def _to_dimension(state: StartState, dimension: int) -> StartState:
