@@ -101,13 +101,17 @@ def test_existing_run_needs_force(tmp_path, capsys):
 
 
 def test_killed_run_leaves_a_readable_file(tmp_path):
-    # Many small frames so that the kill lands while frames are being written.
-    out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "siloflow.cli", "run", "void-quick", "--out", str(out), "--quiet",
-           "--set", "run.duration=2000", "--set", "run.snapshot_interval=0.01", "--no-figures"]
-    for delay in (0.8, 1.3, 1.9):
-        proc = subprocess.Popen(cmd + ["--force"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        time.sleep(delay)
+    # Many small frames so that the kill lands while frames are being written; the delays count
+    # from the trajectory's creation (start-up time varies with the machine's load).
+    for delay in (0.0, 0.3, 0.9):
+        out = tmp_path / f"killed-{delay}"
+        cmd = [sys.executable, "-m", "siloflow.cli", "run", "void-quick", "--out", str(out), "--quiet",
+               "--set", "run.duration=2000", "--set", "run.snapshot_interval=0.01", "--no-figures"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + 60
+        while not (out / "trajectory.h5").exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(delay + 0.1)
         assert proc.poll() is None, proc.stderr.read().decode()
         proc.send_signal(signal.SIGKILL)
         proc.wait()

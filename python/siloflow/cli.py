@@ -338,7 +338,7 @@ def _cmd_run(args) -> int:
         write_json(out / "summary.json", summary)
     rate = summary["discharge_rate"]["value"]
     print(f"{scenario.name}: {summary['particles']} particles, {summary['discharged']} discharged "
-          f"({rate:.4g} per tau) in {summary['wall_time_s']:.2f} s wall")
+          f"({'no rate' if rate is None else f'{rate:.4g} per tau'}) in {summary['wall_time_s']:.2f} s wall")
     print(f"run directory: {out}")
     for name in summary.get("figures", {}).values():
         print(f"  figure: {out / name}")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import tomllib
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -57,10 +58,17 @@ def load_checkpoint(out: Path) -> dict:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
         meta = json.loads(str(arrays.pop("meta")))
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputError(f"{path}: not a siloflow checkpoint ({exc})") from None
-    if meta.get("format") != FORMAT:
-        raise InputError(f"{path}: checkpoint format {meta.get('format')!r}, this siloflow reads {FORMAT}")
+    except ValueError as exc:  # numpy's message for object arrays would suggest allow_pickle
+        what = "holds Python objects" if "pickle" in str(exc) else str(exc)
+        raise InputError(f"{path}: not a siloflow checkpoint ({what}); delete it to start afresh") from None
+    except (OSError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        raise InputError(f"{path}: not a siloflow checkpoint ({exc}); delete it to start afresh") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else meta
+        raise InputError(f"{path}: checkpoint format {got!r}, this siloflow reads {FORMAT}")
+    missing = [k for k in ("model", "frames", "step") if k not in meta]
+    if missing:
+        raise InputError(f"{path}: not a siloflow checkpoint (no {', '.join(missing)} in its meta)")
     return {"arrays": arrays, "meta": meta, "path": str(path)}
 
 
@@ -74,8 +82,13 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def scenario_differences(saved_text: str, resolved_text: str) -> list[str]:
-    """Dotted keys whose values differ between two resolved scenario TOML texts."""
-    a, b = _flatten(tomllib.loads(saved_text)), _flatten(tomllib.loads(resolved_text))
+def scenario_differences(saved_text: str, resolved_text: str, source: str = "scenario.toml") -> list[str]:
+    """Dotted keys whose values differ between two resolved scenario TOML texts (the first
+    read from ``source``, named if it is not TOML)."""
+    try:
+        saved = tomllib.loads(saved_text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: not a scenario file ({exc})") from None
+    a, b = _flatten(saved), _flatten(tomllib.loads(resolved_text))
     return [f"{k} (run directory: {a.get(k, '<unset>')!r}, now: {b.get(k, '<unset>')!r})"
             for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]

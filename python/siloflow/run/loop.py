@@ -11,6 +11,7 @@ before the directory is created, so invalid input never leaves a half-written ou
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import time
@@ -21,7 +22,7 @@ import numpy as np
 
 from siloflow import __version__
 from siloflow.run.checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint, scenario_differences
-from siloflow.errors import InputError
+from siloflow.errors import InputError, RunError
 from siloflow.io.atomic import write_json, write_text
 from siloflow.io.h5md import H5MDWriter
 from siloflow.models.base import build_model
@@ -35,16 +36,48 @@ RUN_MARKER = "scenario.toml"  # a directory holding this is a siloflow run (safe
 def prepare_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what: str = "run") -> None:
     """Refuse to mix a new run with old files; with ``force`` replace an old *run* directory
     (one holding ``marker``; ``what`` names it in the messages, e.g. "comparison")."""
-    if out.exists():
-        if not out.is_dir():
-            raise InputError(f"--out {out}: exists and is not a directory")
-        if any(out.iterdir()):
-            if not force:
-                raise InputError(f"--out {out}: directory is not empty (use --force to replace a previous {what})")
-            if not (out / marker).exists():
-                raise InputError(f"--out {out}: not a siloflow {what} directory; refusing to delete it")
-            shutil.rmtree(out)
+    if _check_out_dir(out, force, marker, what):
+        shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
+
+
+def _check_out_dir(out: Path, force: bool, marker: str, what: str) -> bool:
+    """Whether ``out`` holds an old run that ``force`` may replace; InputError if it may not."""
+    if not out.exists():
+        return False
+    if not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a directory")
+    if not any(out.iterdir()):
+        return False
+    if not force:
+        raise InputError(f"--out {out}: directory is not empty (use --force to replace a previous {what})")
+    if not (out / marker).exists():
+        raise InputError(f"--out {out}: not a siloflow {what} directory; refusing to delete it")
+    return True
+
+
+def staging_dir(out: Path, force: bool) -> Path:
+    """Where a new run writes: ``out`` itself, or, when ``force`` replaces an old run there, a
+    fresh sibling ``.NAME.new`` that :func:`replace_run` moves into place once the new run has
+    something to show, so that a new run that fails at its start (or a crash) loses nothing."""
+    if not _check_out_dir(out, force, RUN_MARKER, "run"):
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+    staging = out.with_name(f".{out.name}.new")
+    if staging.exists():
+        shutil.rmtree(staging)  # a replacement that never finished
+    staging.mkdir()
+    return staging
+
+
+def replace_run(out: Path, staging: Path) -> None:
+    """Move the finished ``staging`` run to ``out`` and only then delete the old one."""
+    old = out.with_name(f".{out.name}.old")
+    if old.exists():
+        shutil.rmtree(old)
+    os.replace(out, old)
+    os.replace(staging, out)
+    shutil.rmtree(old)
 
 
 def frame_times(scenario: Scenario) -> np.ndarray:
@@ -77,7 +110,37 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     toml_text = scenario.to_toml()
     checkpoint = _resume_checkpoint(scenario, out, toml_text, force) if resume else None
     # input errors surface before any output exists
-    model = build_model(scenario, threads=threads, checkpoint=checkpoint)
+    try:
+        model = build_model(scenario, threads=threads, checkpoint=checkpoint)
+    except (KeyError, TypeError, ValueError) as exc:
+        if checkpoint is None:
+            raise
+        raise InputError(f"{checkpoint['path']}: not a usable {scenario.model} checkpoint ({exc!r})") from None
+    if checkpoint is not None:
+        return _run_into(out, scenario, model, toml_text, checkpoint, progress)
+    staging = staging_dir(out, force)
+    if staging == out:
+        return _run_into(out, scenario, model, toml_text, None, progress)
+    try:
+        summary = _run_into(staging, scenario, model, toml_text, None, progress)
+    except (RunError, KeyboardInterrupt):
+        # a run that failed or was stopped keeps its output (and checkpoint, to resume) where
+        # the user asked for it, if it wrote any; else the old run stays
+        if (staging / "trajectory.h5").exists() or (staging / CHECKPOINT).exists():
+            replace_run(out, staging)
+        else:
+            shutil.rmtree(staging, ignore_errors=True)
+        raise
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    replace_run(out, staging)
+    return summary
+
+
+def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: dict | None,
+              progress: bool) -> dict:
+    """The run loop proper, writing into ``out`` (which exists, empty unless resuming)."""
     can_checkpoint = hasattr(model, "checkpoint_state")
     times = frame_times(scenario)
     params = {"d_m": scenario.units.d, "density_kg_m3": scenario.units.density,
@@ -86,7 +149,6 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
 
     first = int(checkpoint["meta"]["frames"]) if checkpoint is not None else 0
     if checkpoint is None:
-        prepare_out_dir(out, force)
         write_text(out / "scenario.toml", toml_text)
     model.prepare(save=lambda: save_checkpoint(out, model, frames=0, wall=0.0), progress=progress)
     if first == 0:
@@ -147,7 +209,7 @@ def _resume_checkpoint(scenario: Scenario, out: Path, toml_text: str, force: boo
     saved = out / RUN_MARKER
     if not saved.is_file():
         raise InputError(f"--resume: {saved} does not exist: {out} is not a siloflow run directory")
-    diff = scenario_differences(saved.read_text(encoding="utf-8"), toml_text)
+    diff = scenario_differences(_read_text(saved), toml_text, str(saved))
     if diff:
         raise InputError(f"--resume: the scenario differs from the one in {saved}: " + "; ".join(diff))
     ckpt = load_checkpoint(out)
@@ -157,6 +219,13 @@ def _resume_checkpoint(scenario: Scenario, out: Path, toml_text: str, force: boo
     if not (0 if "pour" in meta else 1) <= int(meta["frames"]) <= len(frame_times(scenario)):
         raise InputError(f"{ckpt['path']}: frame count {meta['frames']} does not fit this scenario")
     return ckpt
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read it to resume ({exc})") from None
 
 
 def _resume_history(out: Path, first: int) -> tuple[list[int], str]:
@@ -172,7 +241,7 @@ def _resume_history(out: Path, first: int) -> tuple[list[int], str]:
         raise InputError(f"{out / 'trajectory.h5'}: holds fewer frames than the checkpoint ({first}); cannot resume")
     head, rows = [], 0
     log_path = out / "log.txt"
-    lines = log_path.read_text(encoding="utf-8").splitlines(keepends=True) if log_path.exists() else []
+    lines = _read_text(log_path).splitlines(keepends=True) if log_path.exists() else []
     for line in lines:
         if not line.startswith("#"):
             if rows == first:
@@ -196,7 +265,7 @@ def steady_rate(times: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
 def _summary(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarray, wall: float) -> dict:
     duration = float(times[-1])
     rate, rate_err = steady_rate(times, discharge)
-    return {
+    summary = {
         "siloflow": __version__,
         "scenario": scenario.name,
         "model": scenario.model,
@@ -217,3 +286,27 @@ def _summary(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarray
         "particle_steps_per_s": model.work / wall if wall > 0 else None,
         "model_figures": model.stats(),
     }
+    if not math.isfinite(rate_err):
+        why = (f"no error: {int(np.sum(times >= 0.5 * duration))} snapshots in the second half of the run, "
+               f"a slope and its error need at least 3 (lower run.snapshot_interval)")
+        summary["discharge_rate"]["why"] = summary["discharge_rate_kg_s"]["why"] = why
+    if wall <= 0:
+        summary["particle_steps_per_s_why"] = "the run took no measurable wall time"
+    return explain_non_finite(summary)
+
+
+def explain_non_finite(data: dict) -> dict:
+    """``data`` with every non-finite float as None and a reason beside it (``why``, or
+    ``KEY_why`` outside a ``value`` table) unless one is given: JSON has no NaN or Infinity,
+    and a bare null would not say what happened."""
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            value = explain_non_finite(value)
+        elif isinstance(value, (float, np.floating)) and not math.isfinite(value):
+            why = "why" if key in ("value", "error") else f"{key}_why"
+            if why not in data and why not in out:
+                out[why] = f"{key} was {float(value)} (not a finite number)"
+            value = None
+        out[key] = value
+    return out
