@@ -203,8 +203,8 @@ def test_figures_from_theory_and_from_a_run(void_run, tmp_path, capsys):
 @pytest.mark.parametrize("args, message", [
     (["analyze", "/no/such/run"], "/no/such/run: no such file"),
     (["analyze", "/no/such/dump.*"], "no file matches"),
-    (["analyze", "RUN", "--cutoff", "-1"], "--cutoff: must be positive"),
-    (["analyze", "RUN", "--d", "0"], "--d: must be positive"),
+    (["analyze", "RUN", "--cutoff", "-1"], "--cutoff: must be a positive finite number"),
+    (["analyze", "RUN", "--d", "0"], "--d: must be a positive finite number"),
     (["analyze", "RUN", "--start", "5", "--stop", "1"], "--start 5.0 is after --stop 1.0"),
     (["analyze", "RUN", "--window", "30:10"], "argument --window: needs LO < HI"),
     (["analyze", "RUN", "--regions", "0:1,2"], "argument --regions: expected X:Z"),

@@ -7,6 +7,7 @@ Exit status: 0 done; 2 invalid input (message names the key or file, nothing wri
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -250,8 +251,14 @@ def _options(args):
 def _check_units(args) -> None:
     for name in ("d", "density", "timestep"):
         v = getattr(args, name)
-        if v is not None and not v > 0:
-            raise InputError(f"--{name}: must be positive (got {v})")
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise InputError(f"--{name}: must be a positive finite number (got {v})")
+    d, rho = args.d or 1.0, args.density or 1.0
+    if not math.isfinite(rho * d * d * d):  # (d**3 would raise rather than overflow)
+        raise InputError(f"--d: {args.d} m with --density {args.density} gives a particle mass that overflows")
+    t = getattr(args, "time", None)
+    if t is not None and not (math.isfinite(t) and t >= 0):
+        raise InputError(f"--time: must be a finite time at least 0 (got {t})")
 
 
 def _cmd_analyze(args) -> int:

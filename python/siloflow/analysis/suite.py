@@ -99,25 +99,58 @@ class Options:
         return [("wall", tuple(self.wall_slice)), ("bulk", tuple(self.bulk_slice))]
 
 
+#: Bins of C(r) at most (``r_max / r_bin``), and the largest neighbour cut-off (d): beyond it
+#: every particle has hundreds of neighbours and the pair lists outgrow the memory.
+MAX_BINS = 100_000
+MAX_CUTOFF = 10.0
+
+
 def check_options(o: Options) -> None:
-    """Raise :class:`InputError` naming the option for values no analysis can use."""
+    """Raise :class:`InputError` naming the option for values no analysis can use, every
+    problem at once: like scenario keys, numbers must be finite (ranges may be open at an end
+    where an open end means something: the slices and the window's y extent)."""
+    problems = []
+
+    def opt(name):
+        return f"--{name.replace('_', '-')}"
     positive = {"slab": o.slab, "profile_bin": o.profile_bin, "side": o.side, "r_max": o.r_max,
                 "r_bin": o.r_bin, "cutoff": o.cutoff, "cell": o.cell}
     for name, value in positive.items():
-        if not value > 0:
-            raise InputError(f"--{name.replace('_', '-')}: must be positive (got {value})")
-    if o.overlap < 0:
-        raise InputError(f"--overlap: must be at least 0 (got {o.overlap})")
+        if not (math.isfinite(value) and value > 0):
+            problems.append(f"{opt(name)}: must be a positive finite number (got {value})")
+    if not (math.isfinite(o.overlap) and o.overlap >= 0):
+        problems.append(f"--overlap: must be a finite number at least 0 (got {o.overlap})")
+    if math.isfinite(o.r_max) and o.r_bin > 0 and not o.r_max / o.r_bin <= MAX_BINS:
+        problems.append(f"--r-max: {o.r_max} is {o.r_max / o.r_bin:.3g} bins of {o.r_bin} d, more than {MAX_BINS}")
+    if math.isfinite(o.cutoff) and o.cutoff > MAX_CUTOFF:
+        problems.append(f"--cutoff: {o.cutoff} d is beyond {MAX_CUTOFF} d (neighbours are particles in contact)")
     if o.blocks < 2:
-        raise InputError(f"--blocks: must be at least 2 (got {o.blocks})")
+        problems.append(f"--blocks: must be at least 2 (got {o.blocks})")
     if o.packing_every is not None and o.packing_every < 1:
-        raise InputError(f"--packing-every: must be at least 1 (got {o.packing_every})")
+        problems.append(f"--packing-every: must be at least 1 (got {o.packing_every})")
+    for name, value in (("start", o.start), ("stop", o.stop)):
+        if math.isnan(value) or value == (math.inf if name == "start" else -math.inf):
+            problems.append(f"{opt(name)}: must be a finite time (got {value})")
     if o.start > o.stop:
-        raise InputError(f"--start {o.start} is after --stop {o.stop}")
+        problems.append(f"--start {o.start} is after --stop {o.stop}")
+    for z in o.heights or ():
+        if not math.isfinite(z):
+            problems.append(f"--heights: must be finite heights (got {z})")
+    for c in o.regions or ():
+        if not all(math.isfinite(v) for v in c):
+            problems.append(f"--regions: must be finite centres (got {c[0]}:{c[1]})")
     for name in ("window", "window_x", "window_y", "wall_slice", "bulk_slice"):
         r = getattr(o, name)
-        if r is not None and not r[0] < r[1]:
-            raise InputError(f"--{name.replace('_', '-')}: needs LO < HI (got {r[0]}:{r[1]})")
+        if r is None:
+            continue
+        if not r[0] < r[1]:
+            problems.append(f"{opt(name)}: needs LO < HI (got {r[0]}:{r[1]})")
+        elif name in ("window", "window_x") and not (math.isfinite(r[0]) and math.isfinite(r[1])):
+            problems.append(f"{opt(name)}: needs finite ends, the window's size enters every measure of it "
+                            f"(got {r[0]}:{r[1]})")
+    if problems:
+        raise InputError(problems[0] if len(problems) == 1 else
+                         f"{len(problems)} problems:\n" + "\n".join(f"  {p}" for p in problems))
     if o.mixing_view not in ("slice", "projection"):
         raise InputError(f"--mixing-view: must be 'slice' or 'projection' (got {o.mixing_view!r})")
 

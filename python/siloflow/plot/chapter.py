@@ -88,6 +88,8 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
     from siloflow.analysis import Options, measure
     from siloflow.io import open_source
 
+    # every input opened (and checked) before the first figure is written
+    sources = [open_source(r, **source_options) for r in runs]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     want = set(only or CHAPTER)
@@ -96,7 +98,6 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
         files["fig2-2"] = tracer_density_figure(out_dir / "fig2-2_tracer_density.png")
     if "fig2-4" in want:
         files["fig2-4"] = spot_correlation_figure(out_dir / "fig2-4_spot_correlation.png")
-    sources = [open_source(r, **source_options) for r in runs]
     names = [Path(s.path.rstrip("/")).name.replace("*", "") or f"run{k}" for k, s in enumerate(sources)]
     for name, src in zip(names, sources):
         tag = f"_{name}" if len(sources) > 1 else ""
