@@ -7,12 +7,13 @@ Exit status: 0 done; 2 invalid input (message names the key or file, nothing wri
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
 
 from siloflow import __version__
-from siloflow.errors import InputError, RunError
+from siloflow.errors import InputError, RunError, is_engine_panic
 
 EPILOG = """examples:
   siloflow scenarios
@@ -291,8 +292,14 @@ def _options(args):
 def _check_units(args) -> None:
     for name in ("d", "density", "timestep"):
         v = getattr(args, name)
-        if v is not None and not v > 0:
-            raise InputError(f"--{name}: must be positive (got {v})")
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise InputError(f"--{name}: must be a positive finite number (got {v})")
+    d, rho = args.d or 1.0, args.density or 1.0
+    if not math.isfinite(rho * d * d * d):  # (d**3 would raise rather than overflow)
+        raise InputError(f"--d: {args.d} m with --density {args.density} gives a particle mass that overflows")
+    t = getattr(args, "time", None)
+    if t is not None and not (math.isfinite(t) and t >= 0):
+        raise InputError(f"--time: must be a finite time at least 0 (got {t})")
 
 
 def _cmd_analyze(args) -> int:
@@ -379,7 +386,7 @@ def _cmd_run(args) -> int:
         write_json(out / "summary.json", summary)
     rate = summary["discharge_rate"]["value"]
     print(f"{scenario.name}: {summary['particles']} particles, {summary['discharged']} discharged "
-          f"({rate:.4g} per tau) in {summary['wall_time_s']:.2f} s wall")
+          f"({'no rate' if rate is None else f'{rate:.4g} per tau'}) in {summary['wall_time_s']:.2f} s wall")
     print(f"run directory: {out}")
     for name in summary.get("figures", {}).values():
         print(f"  figure: {out / name}")
@@ -511,6 +518,13 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()
         return 0
+    except BaseException as exc:
+        if not is_engine_panic(exc):
+            raise
+        print(f"siloflow: run failed: the engine stopped on an internal error ({exc}). This is a bug in "
+              f"siloflow, not in the input: please report it with the scenario and command "
+              f"(RUST_BACKTRACE=1 shows where it stopped)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
