@@ -199,3 +199,26 @@ def test_find_lmp_honours_siloflow_lmp(monkeypatch, tmp_path):
     fake.chmod(0o755)
     monkeypatch.setenv("SILOFLOW_LMP", str(fake))
     assert lammps.find_lmp() == str(fake)
+
+
+@needs_lmp
+def test_a_spinning_start_state_read_through_particles_from_tracks_lammps(both, tmp_path):
+    """particles.from reads the Velocities section's spins (wx wy wz): a run started from a
+    LAMMPS state that rotates follows LAMMPS to round-off, as the engine fed directly does."""
+    from siloflow.models import build_model
+
+    contact, _, frames, _ = both
+    pos, vel, om = packing()
+    data = tmp_path / "spinning.data"
+    data.write_text(lammps.data_file(scenario(contact), lammps.BedState(pos, vel, om, "parity packing")))
+    model = build_model(scenario(contact, [f'particles.from="{data}"']).resolved(), threads=1)
+    model.prepare()
+    eng = model.engine
+    np.testing.assert_array_equal(eng.omegas(), om)          # read, not dropped
+    done = 0
+    for step in sorted(frames)[:7]:                          # 300 steps
+        eng.run(step - done)
+        done = step
+    fr = frames[done]
+    assert np.abs(eng.positions() - fr[:, 1:4]).max() < 1e-11
+    assert np.abs(eng.omegas() - fr[:, 7:10]).max() < 1e-9

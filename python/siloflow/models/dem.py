@@ -89,6 +89,8 @@ class DemModel(EngineModel):
             self.engine.add_particles(np.ascontiguousarray(state.positions, dtype=np.float64),
                                       velocities=None if state.velocities is None
                                       else np.ascontiguousarray(state.velocities, dtype=np.float64),
+                                      omegas=None if state.omegas is None
+                                      else np.ascontiguousarray(state.omegas, dtype=np.float64),
                                       ids=np.arange(len(state.positions), dtype=np.int64))
             self.engine.setup()
             self.fill = {"source": state.source}

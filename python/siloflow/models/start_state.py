@@ -5,7 +5,8 @@ velocities, where the file has them) at t = 0 instead of making its own packing.
 
 * LAMMPS data file: the ``Atoms`` section in the styles ``sphere`` (``id type diameter density
   x y z``), ``atomic`` (``id type x y z``) or any style whose ``# style`` comment names it;
-  an optional ``Velocities`` section (``id vx vy vz``, rotation ignored).
+  an optional ``Velocities`` section (``id vx vy vz``, and for style sphere ``wx wy wz``: the
+  spins are read too, so a LAMMPS state with rotation continues as it would in LAMMPS).
 * H5MD: ``trajectory.h5`` or a run directory (the last frame), or ``PATH.h5@K`` for frame K.
   Particles that had left (NaN) are dropped.
 
@@ -32,6 +33,7 @@ class StartState:
     velocities: np.ndarray | None
     ids: np.ndarray
     source: str
+    omegas: np.ndarray | None = None      # angular velocities (rad/tau), where the file has them
 
 
 def load_start_state(spec: str, dimension: int) -> StartState:
@@ -55,7 +57,7 @@ def check_start_state(state: StartState, scenario) -> None:
     """Raise InputError naming the first atom the scenario's container cannot start from."""
     src, pos, ids = state.source, state.positions, state.ids
     where = f"particles.from: {src}"
-    for name, values in (("coordinate", pos), ("velocity", state.velocities)):
+    for name, values in (("coordinate", pos), ("velocity", state.velocities), ("angular velocity", state.omegas)):
         if values is not None and not np.isfinite(values).all():
             k = int(np.flatnonzero(~np.isfinite(values).all(axis=1))[0])
             raise InputError(f"{where}: atom {ids[k]} has a non-finite {name} ({_vector(values[k])})")
@@ -116,7 +118,9 @@ def _from_h5md(path: Path, frame: str) -> StartState:
             raise InputError(f"particles.from: {path}@{frame}: no such frame (0..{len(traj) - 1})") from None
         ok = f.present
         vel = None if f.velocities is None else f.velocities[ok]
-        return StartState(f.positions[ok].copy(), vel, f.ids[ok].copy(), str(path))
+        spin = traj.file.get("particles/all/angular_velocity/value")     # other writers' spins
+        om = None if spin is None or spin.shape[1:] != (len(ok), 3) else spin[k if k >= 0 else len(traj) + k][ok]
+        return StartState(f.positions[ok].copy(), vel, f.ids[ok].copy(), str(path), om)
     finally:
         traj.close()
 
@@ -157,19 +161,40 @@ def _from_lammps_data(path: Path) -> StartState:
     ids = table[:, 0].astype(np.int64)
     order = np.argsort(ids)
     pos = table[order][:, list(cols)]
-    vel = None
+    vel = om = None
     if "Velocities" in sections:
+        # id vx vy vz, and for atom style sphere also wx wy wz (the spins LAMMPS writes)
         vt = _rows(path, lines, sections["Velocities"][0], n_atoms)
-        by_id = {int(r[0]): r[1:4] for r in vt}
-        try:
-            vel = np.array([by_id[i] for i in ids[order]])
-        except KeyError as exc:
-            raise InputError(f"{path}: Velocities has no row for atom {exc.args[0]}") from None
-    return StartState(pos, vel, ids[order], str(path))
+        if vt.shape[1] < 4:
+            raise InputError(f"{path}:{sections['Velocities'][0] + 1}: Velocities rows need id vx vy vz")
+        vids = vt[:, 0].astype(np.int64)
+        vorder = np.argsort(vids, kind="stable")
+        if not np.array_equal(vids[vorder], ids[order]):
+            missing = np.setdiff1d(ids, vids)
+            what = f"has no row for atom {missing[0]}" if len(missing) else "does not list the atoms of Atoms once each"
+            raise InputError(f"{path}: Velocities {what}")
+        vel = vt[vorder][:, 1:4]
+        if vt.shape[1] >= 7:
+            om = vt[vorder][:, 4:7]
+    return StartState(pos, vel, ids[order], str(path), om)
 
 
 def _rows(path: Path, lines: list[str], header: int, n: int) -> np.ndarray:
-    """The n numeric rows after a section header (one blank line, then data)."""
+    """The n numeric rows after a section header (one blank line, then data).
+
+    numpy parses the block at once (a 20,000-atom bed in ~30 ms instead of ~0.3 s); the line by
+    line reading below only runs to name the line of a problem."""
+    first = header + 1
+    while first < len(lines) and not lines[first].split("#")[0].strip():
+        first += 1
+    block = [line.split("#")[0] for line in lines[first:first + n]]
+    try:
+        table = np.array(" ".join(block).split(), dtype=np.float64)
+        widths = {len(line.split()) for line in block}
+        if len(block) == n and len(widths) == 1 and table.size == n * widths.pop():
+            return table.reshape(n, -1)
+    except ValueError:
+        pass
     rows, i = [], header + 1
     while i < len(lines) and len(rows) < n:
         text = lines[i].split("#")[0].strip()
