@@ -171,3 +171,31 @@ def test_scenarios_command_lists_builtins(capsys):
 def test_help_runs(capsys):
     assert main(["--help"]) == 0
     assert "siloflow run void-silo" in capsys.readouterr().out
+
+
+def test_a_full_disk_stops_the_run_cleanly_and_resume_finishes_it(tmp_path):
+    """ulimit -f stands in for a full disk: exit 1 with the reason, a trajectory that reads to
+    its last frame, and --resume (once there is room) ends where an uninterrupted run does."""
+    import resource
+
+    args = ["run", "void-quick", "--quiet", "--no-figures", "--set", "run.duration=300",
+            "--set", "run.snapshot_interval=1", "--set", "run.checkpoint_every=5"]
+    limit = 2_000_000                      # bytes: room for about 60 of the 301 frames
+
+    def cap():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    out = tmp_path / "full"
+    proc = subprocess.run([sys.executable, "-m", "siloflow.cli", *args, "--out", str(out)],
+                          capture_output=True, text=True, preexec_fn=cap)
+    assert proc.returncode == 1, proc.stderr
+    assert "no room for frame" in proc.stderr and "--resume" in proc.stderr and "Traceback" not in proc.stderr
+    traj = H5MDTrajectory(out / "trajectory.h5")
+    n = len(traj)
+    assert 10 < n < 301 and np.isfinite(traj[-1].positions).any() and traj[-1].positions.any()
+    traj.close()
+    assert main([*args, "--out", str(out), "--resume"]) == 0
+    assert main([*args, "--out", str(tmp_path / "ref")]) == 0
+    a, b = H5MDTrajectory(out / "trajectory.h5"), H5MDTrajectory(tmp_path / "ref" / "trajectory.h5")
+    assert len(a) == len(b) == 301
+    np.testing.assert_array_equal(a[-1].positions, b[-1].positions)

@@ -67,3 +67,18 @@ def write_npz(path: str | os.PathLike, arrays: dict) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def room(path: str | os.PathLike) -> float:
+    """Bytes that can still be written to the file ``path`` (existing or not): the smaller of
+    the free space of its file system and what the file-size limit (``ulimit -f``) leaves."""
+    import resource
+
+    path = Path(path)
+    st = os.statvfs(path.parent)
+    free = float(st.f_bavail) * st.f_frsize
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY:
+        size = path.stat().st_size if path.exists() else 0
+        free = min(free, float(limit - size))
+    return free

@@ -23,7 +23,7 @@ import numpy as np
 from siloflow import __version__
 from siloflow.run.checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint, scenario_differences
 from siloflow.errors import InputError, RunError
-from siloflow.io.atomic import write_json, write_text
+from siloflow.io.atomic import room, write_json, write_text
 from siloflow.io.h5md import H5MDWriter
 from siloflow.models.base import build_model
 from siloflow.progress import Progress
@@ -177,15 +177,20 @@ def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: 
         if last:
             bar.update(last, out=model.discharged)
         for index, frame in enumerate(frames(model, times[first:]), start=first):
+            _check_room(out, frame, index, first)
             discharge.append(model.discharged)
-            traj.write(step=frame.step, time=frame.time, positions=frame.positions,
-                       velocities=frame.velocities, discharge=model.discharged)
             wall = wall_before + time.perf_counter() - wall0
-            log.write(f"  {frame.step:>10} {frame.time:>10.4g} {model.n_inside:>9} {model.discharged:>10} "
-                      f"{wall:>9.3f}\n")
-            log.flush()
-            if can_checkpoint and ((index + 1) % every == 0 or index + 1 == len(times)):
-                save_checkpoint(out, model, frames=index + 1, wall=wall)
+            try:
+                traj.write(step=frame.step, time=frame.time, positions=frame.positions,
+                           velocities=frame.velocities, discharge=model.discharged)
+                log.write(f"  {frame.step:>10} {frame.time:>10.4g} {model.n_inside:>9} {model.discharged:>10} "
+                          f"{wall:>9.3f}\n")
+                log.flush()
+                if can_checkpoint and ((index + 1) % every == 0 or index + 1 == len(times)):
+                    save_checkpoint(out, model, frames=index + 1, wall=wall)
+            except (OSError, RuntimeError) as exc:     # h5py reports a failed write as RuntimeError
+                raise RunError(f"{out}: writing frame {index} failed ({exc}); the frames before it and the "
+                               f"last checkpoint are kept: fix the cause and continue with --resume") from None
             bar.update(frame.time - last, out=model.discharged)
             last = frame.time
     wall = wall_before + time.perf_counter() - wall0
@@ -195,6 +200,20 @@ def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: 
         summary["resumed_after_frame"] = first
     write_json(out / "summary.json", summary)
     return summary
+
+
+def _check_room(out: Path, frame: Frame, index: int, first: int) -> None:
+    """Stop before a frame the disk (or ``ulimit -f``) has no room for: HDF5 that runs out of
+    space mid-write leaves a file it cannot close. Twice the frame's bytes, plus a checkpoint's
+    worth and 1 MiB for the log and metadata, must fit."""
+    need = 2 * (frame.positions.nbytes + (0 if frame.velocities is None else frame.velocities.nbytes))
+    ckpt = out / CHECKPOINT
+    need += (ckpt.stat().st_size if ckpt.exists() else need) + 2**20
+    short = [p.name for p in (out / "trajectory.h5", ckpt) if room(p) < need]
+    if short:
+        raise RunError(f"{out}: no room for frame {index} (about {need / 2**20:.3g} MiB needed for "
+                       f"{', '.join(short)}: the disk is full or a file-size limit is reached). The "
+                       f"trajectory holds frames 0..{index - 1}; free some space and continue with --resume")
 
 
 def _resume_checkpoint(scenario: Scenario, out: Path, toml_text: str, force: bool) -> dict:
