@@ -199,3 +199,27 @@ def test_a_full_disk_stops_the_run_cleanly_and_resume_finishes_it(tmp_path):
     a, b = H5MDTrajectory(out / "trajectory.h5"), H5MDTrajectory(tmp_path / "ref" / "trajectory.h5")
     assert len(a) == len(b) == 301
     np.testing.assert_array_equal(a[-1].positions, b[-1].positions)
+
+
+@pytest.mark.parametrize("model", ["void-quick", "spot-quick", "dem-quick"])
+def test_ctrl_c_stops_a_long_engine_call(tmp_path, model):
+    """One snapshot interval that takes the engine minutes: Ctrl-C still ends the run within
+    seconds (the bindings look for signals between chunks of work), with exit 130."""
+    long = {"void-quick": ["void.injection_rate=1e6"], "spot-quick": ["spot.discharge=1e5"],
+            "dem-quick": []}[model]
+    out = tmp_path / "long"
+    cmd = [sys.executable, "-m", "siloflow.cli", "run", model, "--out", str(out), "--quiet", "--no-figures",
+           "--set", "run.duration=1000", "--set", "run.snapshot_interval=500", "--threads", "1"]
+    for kv in long:
+        cmd += ["--set", kv]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (out / "log.txt").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)                  # (DEM pours first; its pour loop is chunked in Python)
+    time.sleep(1.0)
+    assert proc.poll() is None, proc.stderr.read()
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    rc = proc.wait(timeout=60)
+    assert rc == 130 and time.monotonic() - sent < 10, proc.stderr.read()
+    assert "Traceback" not in proc.stderr.read()

@@ -4,7 +4,7 @@ use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArra
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
-use super::shape;
+use super::{in_chunks, shape};
 use crate::dem::contact::Model;
 use crate::dem::pour::{Phase, Pour, PourConfig, PourState, CHECK_EVERY};
 use crate::dem::{Dem, DemParams, DemState};
@@ -260,8 +260,10 @@ impl DemEngine {
 
     /// Run `n` steps (GIL released); RuntimeError with the reason on a blow-up.
     fn run(&mut self, py: Python<'_>, n: u64) -> PyResult<()> {
-        let inner = &mut self.inner;
-        py.detach(|| inner.run(n)).map_err(|e| PyRuntimeError::new_err(e.0))
+        in_chunks(py, n, 2_000, |k| {
+            let inner = &mut self.inner;
+            py.detach(|| inner.run(k)).map_err(|e| PyRuntimeError::new_err(e.0))
+        })
     }
 
     /// `(n_ids, 3)` positions by id; NaN rows for particles that left.

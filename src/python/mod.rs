@@ -20,6 +20,21 @@ pub(crate) fn shape(name: &str) -> PyResult<OrificeShape> {
     }
 }
 
+/// `work(k)` over `n` units (voids, spots, steps) in chunks of at most `chunk`, answering Ctrl-C
+/// between them: the engine runs without the GIL, so Python's signal handler only runs when
+/// we look. The engines' loops are chunk-invariant (one unit after another), so results do not
+/// depend on the chunk size.
+pub(crate) fn in_chunks(py: Python<'_>, n: u64, chunk: u64, mut work: impl FnMut(u64) -> PyResult<()>) -> PyResult<()> {
+    let mut done = 0;
+    while done < n {
+        let k = (n - done).min(chunk);
+        work(k)?;
+        done += k;
+        py.check_signals()?;
+    }
+    Ok(())
+}
+
 /// A random stream's state as four int64 (`[seed, draws, bits, nbits]`, unsigned bit for bit).
 pub(crate) fn stream_to_i64(s: &crate::rng::StreamState) -> Vec<i64> {
     vec![s.seed as i64, s.draws as i64, s.bits as i64, s.nbits as i64]

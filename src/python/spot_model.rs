@@ -4,7 +4,7 @@ use numpy::{PyArray1, PyReadonlyArray1, PyArray2, PyArrayMethods, PyReadonlyArra
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
-use super::shape;
+use super::{in_chunks, shape};
 use crate::geometry::Container;
 use crate::spot::packing;
 use crate::spot::relax::Relax;
@@ -94,9 +94,14 @@ impl SpotModel {
     }
 
     /// Inject `n` spots, each climbing the packing (GIL released); returns how many entered.
-    fn inject(&mut self, py: Python<'_>, n: u64) -> u64 {
-        let inner = &mut self.inner;
-        py.detach(|| inner.inject(n))
+    fn inject(&mut self, py: Python<'_>, n: u64) -> PyResult<u64> {
+        let mut injected = 0;
+        in_chunks(py, n, 50, |k| {
+            let inner = &mut self.inner;
+            injected += py.detach(|| inner.inject(k));
+            Ok(())
+        })?;
+        Ok(injected)
     }
 
     /// `(N, dim)` float64 positions in d; NaN rows for particles that left.

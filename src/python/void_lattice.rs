@@ -4,7 +4,7 @@ use numpy::{PyReadonlyArray1, PyArray1, PyArray2, PyArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
-use super::shape;
+use super::{in_chunks, shape};
 use crate::geometry::Container;
 use crate::void::{self, VoidConfig};
 
@@ -37,9 +37,14 @@ impl VoidLattice {
     }
 
     /// Inject `n` voids one after another (GIL released); returns how many drained a particle.
-    fn inject(&mut self, py: Python<'_>, n: u64) -> u64 {
-        let inner = &mut self.inner;
-        py.detach(|| inner.inject(n))
+    fn inject(&mut self, py: Python<'_>, n: u64) -> PyResult<u64> {
+        let mut drained = 0;
+        in_chunks(py, n, 20_000, |k| {
+            let inner = &mut self.inner;
+            drained += py.detach(|| inner.inject(k));
+            Ok(())
+        })?;
+        Ok(drained)
     }
 
     /// `(N, 2)` float64 array of `(x, z)` in d; NaN rows for drained particles.
