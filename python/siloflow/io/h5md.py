@@ -159,7 +159,7 @@ def _clear_writer_flag(path) -> None:
                 src.copy(src[key], dst, name=key)
             dst.attrs.update(dict(src.attrs))
         os.replace(tmp, path)
-    except OSError as exc:
+    except (OSError, RuntimeError) as exc:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise InputError(f"{path}: cannot open the trajectory to resume it: {exc}") from None
@@ -178,7 +178,7 @@ class H5MDTrajectory:
         self.path = str(path)
         try:
             self.file = h5py.File(self.path, "r", swmr=True)     # also while a run writes it
-        except OSError as exc:
+        except (OSError, RuntimeError) as exc:                  # swmr opens report some damage so
             raise InputError(f"{self.path}: cannot open as HDF5: {exc}") from None
         f = self.file
         if _POS not in f:

@@ -254,7 +254,7 @@ def _resume_history(out: Path, first: int) -> tuple[list[int], str]:
     try:
         with h5py.File(out / "trajectory.h5", "r", swmr=True) as f:
             discharge = [int(v) for v in f["observables/discharge/value"][:first]]
-    except (OSError, KeyError) as exc:
+    except (OSError, RuntimeError, KeyError) as exc:   # swmr reads report some damage as RuntimeError
         raise InputError(f"{out / 'trajectory.h5'}: cannot read it to resume: {exc}") from None
     if len(discharge) < first:
         raise InputError(f"{out / 'trajectory.h5'}: holds fewer frames than the checkpoint ({first}); cannot resume")
