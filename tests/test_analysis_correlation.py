@@ -82,8 +82,13 @@ def test_recovers_the_spot_correlation(dimension):
     want = (dimension / (dimension + 1)) * (hi ** (dimension + 1) - lo ** (dimension + 1)) / (hi ** dimension - lo ** dimension)
     assert np.all(np.abs(vc.r_mean[ok][inner] - want[inner]) < 0.01)
     # The spot radius fitted to C(r) is the one that made the field.
-    radius, err = vc.fit_spot_radius(dimension)
-    assert abs(radius - R) < 4 * err and err < 0.1, (radius, err)
+    # Fitted over r >= 1 d, amplitude free: both come back (A = 1 without rattling).
+    fit = vc.fit_spot_radius(dimension)
+    assert abs(fit.radius - R) < 4 * fit.radius_err and fit.radius_err < 0.1, fit
+    assert abs(fit.amplitude - 1.0) < 4 * fit.amplitude_err and fit.amplitude_err < 0.05, fit
+    # The fit with C(0) = 1 forced agrees here, where there is no rattling.
+    forced = vc.fit_spot_radius(dimension, r_min=0.0, amplitude=False)
+    assert abs(forced.radius - R) < 4 * forced.radius_err, forced
 
 
 def test_subtracting_the_interpolated_mean_field():
@@ -153,3 +158,50 @@ def test_engine_pair_sums_match_a_plain_numpy_count(dim):
         np.testing.assert_allclose(sums[1], np.bincount(b[keep], weights=(0.5 * (u[i] ** 2 + u[j] ** 2))[keep],
                                                         minlength=nb)[:nb], rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(sums[2], np.bincount(b[keep], weights=r[keep], minlength=nb)[:nb], rtol=1e-9)
+
+
+def test_amplitude_fit_recovers_A_and_R_under_uncorrelated_rattling():
+    """DEM-like velocities: the spot field plus independent per-particle noise ("rattling"),
+    which adds to <u²> but not to <u(0) u(r)>, so C(r > 0) = A C_spot(r; R) with
+    A = var_spot / (var_spot + var_noise). The amplitude fit over r >= 1 d recovers both; forcing
+    C(0) = 1 instead pulls the radius far below R."""
+    A = 0.3
+    frames = spot_frames(3, 40, seed=21)
+    var_spot = 6.0                        # Poisson count of covering spots (mean 6) x unit kicks
+    rng = np.random.default_rng(22)
+    for f in frames:
+        f.velocities[:, 0] += rng.normal(0.0, np.sqrt(var_spot * (1 / A - 1)), len(f.ids))
+    vc = VelocityCorrelation(CENTRE, y_range=(-2.0, 2.0), subtract="none", blocks=40).compute(frames)
+    fit = vc.fit_spot_radius(3)
+    assert abs(fit.radius - R) < 4 * fit.radius_err and fit.radius_err < 0.15 * R, fit
+    assert abs(fit.amplitude - A) < 4 * fit.amplitude_err and fit.amplitude_err < 0.1 * A, fit
+    forced = vc.fit_spot_radius(3, r_min=0.0, amplitude=False)
+    assert forced.amplitude == 1.0
+    assert forced.radius < 0.7 * R, forced      # the artefact: C(0) = 1 forces a narrow spot
+
+
+def test_displacement_velocity_of_a_trajectory_with_stored_velocities():
+    """Stored velocities that are pure rattling (no correlation), positions that move by a spot
+    field: velocity="displacement" measures the displacements' C(r), the spot formula; the
+    stored velocities give no correlation beyond contact."""
+    rng = np.random.default_rng(31)
+    box = box_of(2)
+    lo, hi = np.array([-10.0, 20.0]), np.array([10.0, 40.0])
+    pos = rng.uniform(lo, hi, size=(800, 2))
+    spots = 6.0 / (np.pi * R * R)
+    frames, dt = [], 0.01
+    for k in range(41):
+        frames.append(frame(k, k * dt, pos.copy(), box, velocities=rng.normal(size=pos.shape)))
+        u = spot_field(pos, R, spots, rng, lo, hi)
+        pos = pos + dt * np.column_stack([u, -np.ones(len(u))])
+    disp = VelocityCorrelation(CENTRE, subtract="none", blocks=40, velocity="displacement").compute(frames)
+    assert disp.n_samples == 40
+    assert_matches_theory(disp, 2)
+    fit = disp.fit_spot_radius(2)
+    assert abs(fit.amplitude - 1.0) < 4 * fit.amplitude_err and abs(fit.radius - R) < 4 * fit.radius_err, fit
+    stored = VelocityCorrelation(CENTRE, subtract="none", blocks=40).compute(frames)
+    assert stored.n_samples == 41
+    ok = (stored.pairs > 100) & (stored.r >= 1.0)
+    assert np.all(np.abs(stored.C[ok]) < 4 * stored.C_err[ok])
+    with pytest.raises(ValueError, match="velocity"):
+        VelocityCorrelation(CENTRE, velocity="instant")

@@ -105,3 +105,79 @@ def test_nan_particles_single_and_empty_frames_and_every():
     assert list(sparse.times) == [0.0, 2.0]
     with pytest.raises(ValueError, match="no frame"):
         Packing(start=10.0).compute(frames)
+
+
+def _jittered(pos, sigma, n_frames, seed):
+    rng = np.random.default_rng(seed)
+    return [pos + rng.normal(0.0, sigma, pos.shape) for _ in range(n_frames)]
+
+
+def test_g_peaks_of_a_jittered_fcc_crystal():
+    """fcc with nearest-neighbour distance 1 and Gaussian jitter sigma per coordinate: the first
+    peak sits at 1 d, the second at sqrt(2) d (6 next neighbours). The pair distance of a
+    neighbour at r0 is |r0 + delta|, delta ~ N(0, 2 sigma² I), so |r|² / (2 sigma²) is noncentral
+    chi² (3 dof, non-centrality r0² / (2 sigma²)): the first peak's bin holds 12 P(bin) pairs per
+    centre, which fixes its height g = 12 P / (rho V_shell)."""
+    from scipy.stats import ncx2
+
+    sigma = 0.04
+    base = fcc_lattice(14, 8, 14) + 0.5
+    box = np.array([[0.0, base[:, 0].max() + 0.5], [0.0, base[:, 1].max() + 0.5], [0.0, base[:, 2].max() + 0.5]])
+    region = np.array([(3.0, 17.0), (2.0, 9.0), (3.0, 17.0)])
+    frames = [frame(k, float(k), p, box) for k, p in enumerate(_jittered(base, sigma, 8, seed=4))]
+    pk = Packing(region=region.tolist(), blocks=8).compute(frames)
+    first, second = pk.g_peaks()
+    assert abs(first.position - 1.0) < max(4 * first.position_err, 0.01), first
+    assert abs(second.position - np.sqrt(2)) < max(4 * second.position_err, 0.015), second
+    # The height of the first peak's bin, from the noncentral chi² of the pair distance.
+    k = int(np.argmin(np.abs(pk.r - 1.0)))
+    a, b = pk.g_edges[k], pk.g_edges[k + 1]
+    s2 = 2 * sigma ** 2
+    p_bin = ncx2.cdf(b * b / s2, 3, 1 / s2) - ncx2.cdf(a * a / s2, 3, 1 / s2)
+    rho = np.mean([np.all((f.positions >= region[:, 0]) & (f.positions < region[:, 1]), axis=1).sum()
+                   for f in frames]) / np.prod(np.diff(region, axis=1))
+    want = 12 * p_bin / (rho * 4 / 3 * np.pi * (b ** 3 - a ** 3))
+    assert np.isfinite(first.height_err) and first.height_err < 0.02 * want
+    assert abs(first.height - want) < 4 * first.height_err + 0.005 * want, (first, want)
+
+
+def test_g_peaks_of_a_jittered_triangular_lattice():
+    """2D: touching disks on a triangular lattice, jittered: peaks at 1 d and sqrt(3) d."""
+    base = hex_lattice(40.0, 40.0) + [0.0, 0.5]
+    box = np.array([[-20.5, 20.5], [0.0, 41.0]])
+    frames = [frame(k, float(k), p, box) for k, p in enumerate(_jittered(base, 0.03, 6, seed=5))]
+    first, second = Packing(region=[(-15, 15), (5, 30)], blocks=6).compute(frames).g_peaks()
+    assert abs(first.position - 1.0) < max(4 * first.position_err, 0.01), first
+    assert abs(second.position - np.sqrt(3)) < max(4 * second.position_err, 0.015), second
+    assert first.height > second.height > 1.0
+
+
+def test_g_peaks_of_an_ideal_gas_and_of_a_random_packing_in_lammps():
+    """No shells in an ideal gas (no second peak, the first bin of 0.5..1.5 is noise near 1);
+    the LAMMPS-settled bed (shared/beds): contact at 1 d and the second shell between sqrt(3) d
+    (two triangles sharing an edge) and 2 d (three spheres in a row), where random sphere
+    packings put their split second peak."""
+    import lzma
+    from pathlib import Path
+
+    from siloflow.models.start_state import load_start_state
+
+    rng = np.random.default_rng(6)
+    box = np.array([[-10.0, 10.0], [-10.0, 10.0], [0.0, 20.0]])
+    gas = Packing(region=box.tolist()).compute([frame(0, 0.0, rng.uniform(box[:, 0], box[:, 1], (8000, 3)), box)])
+    assert np.isnan(gas.g_peaks()[1].position)
+    bed = Path("/work/shared/beds/settled_20k.data.xz")
+    if not bed.exists():
+        pytest.skip("the shared LAMMPS bed is not on this machine")
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "bed.data"
+        data.write_bytes(lzma.decompress(bed.read_bytes()))
+        pos = load_start_state(str(data), 3).positions
+    box = np.array([[-25.0, 25.0], [-4.0, 4.0], [0.0, 50.0]])
+    # The whole depth, so that the core (the region less r_max) holds thousands of centres.
+    pk = Packing(region=[(-23, 23), (-4, 4), (2, 40)], r_max=2.5, g_centres=8000)
+    first, second = pk.compute([frame(0, 0.0, pos, box)]).g_peaks()
+    assert abs(first.position - 1.0) < 0.03, first
+    assert np.sqrt(3) - 0.05 < second.position < 2.05, second
+    assert first.height > 2.0 and 1.0 < second.height < first.height

@@ -151,6 +151,9 @@ class FrameAnalysis:
     wants_samples = False
     #: set True by analyses that override ``_interval``
     wants_intervals = False
+    #: set True by sample analyses that want displacements between frames even where frames
+    #: carry velocities (a velocity averaged over one interval instead of the instantaneous one)
+    from_displacements = False
 
     def compute(self, trajectory: Iterable[Frame], progress: bool = False):
         """Consume the trajectory (any iterable of frames); returns ``self``."""
@@ -183,15 +186,15 @@ def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], 
                     continue
                 a._frame(snap)
                 p = prev.get(k)
-                needs_interval = a.wants_intervals or (a.wants_samples and frame.velocities is None)
-                if needs_interval and p is not None and frame.time > p.time:
+                displaced = a.wants_samples and (frame.velocities is None or a.from_displacements)
+                if (a.wants_intervals or displaced) and p is not None and frame.time > p.time:
                     iv = intervals.get(id(p))
                     if iv is None:
                         iv = intervals[id(p)] = Interval.between(p, snap)
                     a._interval(iv)
-                    if a.wants_samples and frame.velocities is None and len(iv.a):
+                    if displaced and len(iv.a):
                         a._samples(iv.a, iv.velocity, p)
-                if a.wants_samples and frame.velocities is not None:
+                if a.wants_samples and not displaced:
                     a._samples(snap.positions, snap.velocities, snap)
                 prev[k] = snap
     for k, a in enumerate(analyses):

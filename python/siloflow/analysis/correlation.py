@@ -16,17 +16,20 @@ consecutive blocks of samples; the fitted spot radius has a jackknife error.
 
     >>> vc = VelocityCorrelation((0.0, 88.0), y_range=(-2, 2)).compute(traj)   # doctest: +SKIP
     >>> vc.r, vc.C, vc.C_err                                                     # doctest: +SKIP
-    >>> vc.fit_spot_radius()        # R_s of the spot model's C(r) that fits best  # doctest: +SKIP
+    >>> vc.fit_spot_radius()        # R_s and amplitude A of A C_spot(r; R_s) over r >= 1 d  # doctest: +SKIP
 
 Public API: ``VelocityCorrelation(centre, *, side=16.0, y_range=None, r_max=8.0,
 bin_width=0.25, component=0, subtract="field", mean_field=None, cell=1.0, blocks=10,
-start=-inf, stop=inf)``; after ``compute``: ``r`` (bin centres, d), ``edges``, ``C``,
+velocity="stored", start=-inf, stop=inf)``; after ``compute``: ``r`` (bin centres, d), ``edges``, ``C``,
 ``C_err``, ``pairs`` (pair count per bin), ``r_mean`` (mean pair distance per bin, d: evaluate
 theory there where pairs pile up, near contact), ``variance`` and ``variance_err`` (<u^2> in the
-region, (d/tau)^2), ``n_particles`` (per sample), ``n_samples``, ``mean_field`` (the :class:`MeanField` subtracted), ``fit_spot_radius()``.
+region, (d/tau)^2), ``n_particles`` (per sample), ``n_samples``, ``mean_field`` (the :class:`MeanField` subtracted), ``fit_spot_radius()`` (a :class:`SpotFit`:
+radius and amplitude of ``A C_spot(r; R_s)`` for r >= 1 d, with errors).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -85,6 +88,10 @@ class VelocityCorrelation(FrameAnalysis):
             computed from the same frames first when None: the trajectory is read twice);
             ``"region"`` subtracts each sample's mean over the region; ``"none"`` nothing.
         mean_field: a computed :class:`MeanField` to subtract.
+        velocity: ``"stored"`` takes a frame's stored velocities where it has them (DEM: the
+            instantaneous velocity, rattling included); ``"displacement"`` always takes the
+            displacement between consecutive frames over the interval's length, the velocity
+            averaged over one snapshot interval (what void and spot trajectories give anyway).
         cell: cell side of the mean field computed when ``mean_field`` is None.
         blocks: consecutive blocks of samples for the error bars.
         start, stop: only frames with ``start <= time <= stop``.
@@ -96,10 +103,15 @@ class VelocityCorrelation(FrameAnalysis):
     def __init__(self, centre, *, side: float = 16.0, y_range=None, r_max: float = 8.0,
                  bin_width: float = 0.25, component: int = 0, subtract: str = "field",
                  mean_field: MeanField | None = None, cell: float = 1.0, blocks: int = 10,
-                 start: float = -np.inf, stop: float = np.inf):
+                 velocity: str = "stored", start: float = -np.inf, stop: float = np.inf):
         super().__init__(start=start, stop=stop)
         if subtract not in ("field", "region", "none"):
             raise ValueError(f"subtract must be 'field', 'region' or 'none', not {subtract!r}")
+        if velocity not in ("stored", "displacement"):
+            raise ValueError(f"velocity must be 'stored' or 'displacement', not {velocity!r}")
+        self.velocity = velocity
+        # Displacements between frames even where velocities are stored (base.compute_all).
+        self.from_displacements = velocity == "displacement"
         if side <= 0 or r_max <= 0 or bin_width <= 0:
             raise ValueError("side, r_max and bin_width must be positive")
         self.centre = (float(centre[0]), float(centre[1]))
@@ -162,46 +174,80 @@ class VelocityCorrelation(FrameAnalysis):
         self.variance_err = float(block_error(ratio(bvs, bvn))[0])
         self.n_particles = float(vn[0]) / self.n_samples
 
-    def fit_spot_radius(self, dimension: int | None = None, r_min: float = 0.0):
-        """Spot radius R_s (d) whose C(r) of docs/physics.md §3 fits the measurement best: weighted
-        least squares over the bins with ``r >= r_min`` and a finite error. Returns ``(R, R_err)``
-        with a jackknife error over the blocks (each fit leaves one block out; the bins are
-        correlated, so the fit's own covariance would understate the error); NaNs when there is
-        too little data."""
+    def fit_spot_radius(self, dimension: int | None = None, r_min: float = 1.0,
+                        amplitude: bool = True) -> "SpotFit":
+        """The spot model's C(r) of docs/physics.md §3.6 fitted to the measurement, by weighted least
+        squares over the bins with ``r >= r_min`` and a finite error: ``C(r) = A C_spot(r; R_s)``.
+
+        The amplitude is free by default: DEM's instantaneous correlation is ~0.3 at contact (the
+        particles' uncorrelated rattling adds to <u²>, not to <u(0) u(r)>) and decays over 5–7 d,
+        so forcing ``C(0) = 1`` (``amplitude=False``, then ``A = 1``) makes the fitted radius an
+        artefact of the contact value. Returns a :class:`SpotFit` ``(radius, radius_err,
+        amplitude, amplitude_err)`` with jackknife errors over the blocks (each fit leaves one
+        block out; the bins are correlated, so the fit's own covariance would understate the
+        errors); NaNs when there is too little data or the fit sits at a bound."""
         dim = dimension or getattr(self, "_dimension", 3)
         cache = self.__dict__.setdefault("_fits", {})
-        if (dim, r_min) in cache:
-            return cache[dim, r_min]
+        key = (dim, r_min, amplitude)
+        if key in cache:
+            return cache[key]
         ok = np.isfinite(self.C) & np.isfinite(self.C_err) & (self.C_err > 0) & (self.r >= r_min)
+        nan = SpotFit(np.nan, np.nan, np.nan, np.nan)
         if ok.sum() < 3:
-            return np.nan, np.nan
-        radius = _fit_radius(self.r[ok], self.C[ok], self.C_err[ok], dim)
+            return nan
+        best = _fit_spot(self.r[ok], self.C[ok], self.C_err[ok], dim, amplitude)
         total = self._block_sums.sum(axis=0)
-        loo = np.array([_fit_radius(self.r[ok], ratio((total - b)[0], (total - b)[1])[ok], self.C_err[ok], dim)
+        loo = np.array([_fit_spot(self.r[ok], ratio((total - b)[0], (total - b)[1])[ok], self.C_err[ok], dim, amplitude)
                         for b in self._block_sums])
-        loo = loo[np.isfinite(loo)]
+        loo = loo[np.all(np.isfinite(loo), axis=1)]
         n = len(loo)
-        err = float(np.sqrt((n - 1) / n * np.sum((loo - loo.mean()) ** 2))) if n >= 2 else np.nan
-        if not np.isfinite(radius):
-            err = np.nan
-        cache[dim, r_min] = (radius, err)
-        return radius, err
+        err = np.sqrt((n - 1) / n * np.sum((loo - loo.mean(axis=0)) ** 2, axis=0)) if n >= 2 else np.full(2, np.nan)
+        if not np.all(np.isfinite(best)):
+            return cache.setdefault(key, nan)
+        fit = SpotFit(float(best[0]), float(err[0]), float(best[1]), float(err[1]) if amplitude else 0.0)
+        cache[key] = fit
+        return fit
 
 
-def _fit_radius(r, c, sigma, dim) -> float:
+class SpotFit(NamedTuple):
+    """``C(r) = amplitude * C_spot(r; radius)`` fitted to a measured C(r), with standard errors."""
+
+    radius: float
+    radius_err: float
+    amplitude: float
+    amplitude_err: float
+
+
+#: Bounds of the fitted spot radius (d) and amplitude: a fit at a bound means "no spot-like
+#: correlation" (e.g. uncorrelated motion) and gives NaN.
+RADIUS_BOUNDS = (0.05, 100.0)
+AMPLITUDE_BOUNDS = (1e-3, 10.0)
+
+
+def _fit_spot(r, c, sigma, dim, amplitude: bool) -> np.ndarray:
+    """``[R, A]`` of the least-squares fit (``A = 1`` held fixed unless ``amplitude``)."""
     from scipy.optimize import curve_fit
 
     from siloflow.theory import spot_correlation
 
     good = np.isfinite(c)
+    nan = np.full(2, np.nan)
     if good.sum() < 3:
-        return np.nan
-    lo, hi = 0.05, 100.0
+        return nan
+    (rlo, rhi), (alo, ahi) = RADIUS_BOUNDS, AMPLITUDE_BOUNDS
+    r, c, sigma = r[good], c[good], sigma[good]
     try:
-        popt, _ = curve_fit(lambda x, R: spot_correlation(x, R, dim), r[good], c[good], p0=[2.5],
-                            sigma=sigma[good], bounds=(lo, hi))
+        if amplitude:
+            # Start A from the first bin at the trial radius, so the search begins near the data.
+            a0 = float(np.clip(c[0] / max(float(spot_correlation(r[0], 2.5, dim)), 1e-3), 2 * alo, 0.5 * ahi))
+            popt, _ = curve_fit(lambda x, R, A: A * spot_correlation(x, R, dim), r, c, p0=[2.5, a0],
+                                sigma=sigma, bounds=([rlo, alo], [rhi, ahi]))
+            R, A = float(popt[0]), float(popt[1])
+        else:
+            popt, _ = curve_fit(lambda x, R: spot_correlation(x, R, dim), r, c, p0=[2.5],
+                                sigma=sigma, bounds=(rlo, rhi))
+            R, A = float(popt[0]), 1.0
     except (RuntimeError, ValueError):
-        return np.nan
-    R = float(popt[0])
-    # At a bound there is no spot-like correlation to fit (e.g. uncorrelated motion).
-    return R if 1.01 * lo < R < 0.99 * hi else np.nan
+        return nan
+    inside = 1.01 * rlo < R < 0.99 * rhi and (not amplitude or 1.01 * alo < A < 0.99 * ahi)
+    return np.array([R, A]) if inside else nan

@@ -24,12 +24,14 @@ stop=inf)``; after ``compute``, per frame used: ``times``, ``overlap_fraction``,
 ``mean_overlap_fraction`` (+ ``_err``), ``mean_packing_fraction`` (+ ``_err``), ``nn_edges``,
 ``nn_density`` (probability density, 1/d), ``nn_mean`` (+ ``_err``), ``r``, ``g``, ``g_err``,
 ``map_edges`` ((x edges, z edges)), ``overlap_map``, ``packing_map``, ``region`` (the bulk
-region used, last frame).
+region used, last frame), ``g_peaks()`` (first and second peak of g(r), positions and heights
+with jackknife errors over the blocks).
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -68,6 +70,65 @@ def particle_overlaps(positions: np.ndarray, radii: np.ndarray, tree=None, *, re
     jj = np.minimum(j, n - 1)
     overlap = np.where(np.isfinite(d), radii[:, None] + radii[jj] - d, -np.inf).max(axis=1)
     return d[:, 0], overlap
+
+
+class Peak(NamedTuple):
+    """One peak of g(r): position (d) and height, each with its standard error."""
+
+    position: float
+    position_err: float
+    height: float
+    height_err: float
+
+
+#: Smallest prominence (in g) of a second peak, and in standard errors of g at it: below
+#: either a bump is noise, not a shell.
+G_PEAK_PROMINENCE = 0.05
+G_PEAK_SIGMAS = 4.0
+
+
+def g_peak_estimates(r: np.ndarray, g: np.ndarray, g_noise: np.ndarray | None = None) -> np.ndarray:
+    """``[r1, h1, r2, h2]``: the first peak of g(r) (its largest bin for 0.5 <= r <= 1.5 d: the
+    contact shell) and the second (the first local maximum beyond the first minimum after it that
+    stands out by :data:`G_PEAK_PROMINENCE` and by :data:`G_PEAK_SIGMAS` times ``g_noise``, the
+    standard error of g per bin: sqrt(2) d in fcc, sqrt(3) d in a triangular lattice, between
+    sqrt(3) and 2 d in random sphere packings, whose second peak is split there). Positions are
+    the vertex of the parabola through the peak bin and its neighbours (within the bin),
+    heights the peak bin's value, so they depend on the bin width for peaks sharper than a bin.
+    NaN where there is no such peak."""
+    from scipy.signal import find_peaks
+
+    out = np.full(4, np.nan)
+    g = np.where(np.isfinite(g), g, 0.0)
+    zone = np.flatnonzero((r >= 0.5) & (r <= 1.5))
+    if not len(zone) or g[zone].max() <= 0:
+        return out
+    i1 = int(zone[np.argmax(g[zone])])
+    out[:2] = _vertex(r, g, i1), g[i1]
+    # The first minimum: the lowest bin within 0.8 d beyond the first peak (the first of equals).
+    after = np.flatnonzero((r > r[i1]) & (r <= r[i1] + 0.8))
+    if not len(after):
+        return out
+    i_min = int(after[np.argmin(g[after])])
+    found, props = find_peaks(g[i_min:], prominence=G_PEAK_PROMINENCE)
+    if g_noise is not None and len(found):
+        noise = np.where(np.isfinite(g_noise), g_noise, 0.0)[i_min:][found]
+        found = found[props["prominences"] > G_PEAK_SIGMAS * noise]
+    if len(found):
+        i2 = i_min + int(found[0])
+        out[2:] = _vertex(r, g, i2), g[i2]
+    return out
+
+
+def _vertex(r, g, i) -> float:
+    """Position of the parabola's vertex through bins i - 1, i, i + 1 (clipped to bin i)."""
+    if i == 0 or i == len(g) - 1:
+        return float(r[i])
+    a, b, c = g[i - 1], g[i], g[i + 1]
+    curv = a - 2 * b + c
+    step = r[i + 1] - r[i]
+    shift = 0.5 * (a - c) / curv if curv < 0 else 0.0
+    return float(r[i] + step * np.clip(shift, -0.5, 0.5))
 
 
 class Packing(FrameAnalysis):
@@ -117,6 +178,7 @@ class Packing(FrameAnalysis):
         self.max_overlap, self.mean_nn, self.packing_fraction, self.n_present = [], [], [], []
         self._nn = Blocks(self.blocks)
         self._g = Blocks(self.blocks)
+        self._g_pairs = np.zeros(len(self.r))
         self._map_edges = None
         self.region = None
         self.region_overlap_fraction = {k: [] for k in self.regions}
@@ -205,7 +267,9 @@ class Packing(FrameAnalysis):
             radii = np.concatenate([[1e-9], self.g_edges[1:]])
             counts = ctree.count_neighbors(tree, radii, cumulative=False)[1:].astype(np.float64)
             counts /= len(centres) * rho * shell_volume(self.g_edges, dim)
-        # Each frame's g(r) is one estimate; frames weigh by their number of centres.
+        # Each frame's g(r) is one estimate; frames weigh by their number of centres. The raw pair
+        # counts give g's Poisson error where there are too few blocks for a block error.
+        self._g_pairs += counts * len(centres) * rho * shell_volume(self.g_edges, dim)
         self._g.add(counts * len(centres), np.array([float(len(centres) if rho > 0 else 0)]))
 
     def _setup_maps(self, box):
@@ -259,9 +323,27 @@ class Packing(FrameAnalysis):
         self.g = ratio(gs, gc[0])
         bgs, bgc = self._g.grouped()
         self.g_err = block_error(ratio(bgs, bgc[:, :1]))
+        self._g_blocks = (bgs, bgc)
         self.map_edges = self._map_edges
         self.overlap_map = ratio(self._map_over, self._map_n)
         self.packing_map = self._map_vol / (self._cell_volume * max(self._map_frames, 1))
+
+    def g_peaks(self) -> tuple[Peak, Peak]:
+        """First and second peak of g(r) (:func:`g_peak_estimates`), with jackknife errors over
+        the blocks of frames (NaN with a single block)."""
+        noise = np.where(np.isfinite(self.g_err), self.g_err, self.g / np.sqrt(np.maximum(self._g_pairs, 1.0)))
+        est = g_peak_estimates(self.r, self.g, noise)
+        bgs, bgc = self._g_blocks
+        total_s, total_c = bgs.sum(axis=0), bgc.sum(axis=0)
+        n = len(bgs)
+        err = np.full(4, np.nan)
+        if n >= 2:
+            loo = np.array([g_peak_estimates(self.r, ratio(total_s - s, (total_c - c)[0]), noise)
+                            for s, c in zip(bgs, bgc)])
+            err = np.sqrt((n - 1) / n * np.nansum((loo - np.nanmean(loo, axis=0)) ** 2, axis=0))
+            err[~np.isfinite(est)] = np.nan
+        return (Peak(float(est[0]), float(err[0]), float(est[1]), float(err[1])),
+                Peak(float(est[2]), float(err[2]), float(est[3]), float(err[3])))
 
 
 def _series_mean(values: np.ndarray, blocks: int) -> tuple[float, float]:

@@ -41,7 +41,9 @@ class Options:
     ``(z_lo, z_hi)`` of the observation window for diffusion and neighbour persistence, with
     ``window_x``/``window_y`` its horizontal extent. ``packing_every`` (default: enough to use
     at most 50 frames) thins the frames of the packing analysis, whose neighbour search over
-    every particle is the costliest per frame.
+    every particle is the costliest per frame. ``displacement_correlations``: for trajectories
+    with stored velocities, C(r) also of the velocities averaged over one snapshot interval
+    (``VelocityCorrelation(velocity="displacement")``, in ``Results.displacement_correlations``).
     """
 
     heights: Sequence[float] | None = None
@@ -64,6 +66,8 @@ class Options:
     packing_every: int | None = None
     mixing_view: str = "slice"
     cell: float = 1.0
+    #: where frames carry velocities (DEM), also C(r) of the displacements between frames
+    displacement_correlations: bool = True
 
     def resolved(self, geo: Geometry, frames: int | None = None) -> "Options":
         """A copy with every default filled in from the geometry (and the number of frames)."""
@@ -132,6 +136,7 @@ class Results:
     discharge_source: str = ""
     mean_field: MeanField | None = None
     correlations: list[tuple[str, tuple, VelocityCorrelation]] = field(default_factory=list)
+    displacement_correlations: list[tuple[str, tuple, VelocityCorrelation]] = field(default_factory=list)
     diffusion: Diffusion | None = None
     neighbours: NeighbourPersistence | None = None
     packing: Packing | None = None
@@ -183,15 +188,20 @@ def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progres
             res.skipped["correlation"] = "needs the mean field: " + res.skipped.get("mean_field", "not computed")
         else:
             second = {}
-            for name, y in o.slices(geo.dimension):
-                for centre in o.regions:
-                    key = f"{name} ({centre[0]:g}, {centre[1]:g})"
-                    second[key] = VelocityCorrelation(centre, side=o.side, y_range=y, r_max=o.r_max,
-                                                      bin_width=o.r_bin, mean_field=res.mean_field,
-                                                      blocks=o.blocks, **kw)
+            modes = ["stored"]
+            if o.displacement_correlations and traj[0].velocities is not None and len(traj) > 1:
+                modes.append("displacement")
+            for mode in modes:
+                for name, y in o.slices(geo.dimension):
+                    for centre in o.regions:
+                        key = f"{name} ({centre[0]:g}, {centre[1]:g})" + (" displacement" if mode != "stored" else "")
+                        second[key] = VelocityCorrelation(centre, side=o.side, y_range=y, r_max=o.r_max,
+                                                          bin_width=o.r_bin, mean_field=res.mean_field,
+                                                          blocks=o.blocks, velocity=mode, **kw)
             _run(second, traj, res, progress, "analysis, pass 2 (correlations)")
-            res.correlations = [(k.split(" ")[0], vc.centre, vc) for k, vc in second.items()
-                                if k not in res.skipped]
+            done = [(k.split(" ")[0], vc.centre, vc) for k, vc in second.items() if k not in res.skipped]
+            res.correlations = [c for c in done if c[2].velocity == "stored"]
+            res.displacement_correlations = [c for c in done if c[2].velocity == "displacement"]
     return res
 
 

@@ -98,19 +98,19 @@ def mean_field_figure(mf, path, *, title: str = "") -> Path:
 def draw_correlation(ax, items, dimension, *, title=""):
     from siloflow.theory import spot_correlation
 
-    radii = []
+    fits = []
     for k, (label, vc) in enumerate(items):
         ok = vc.pairs > 0
         errorbar(ax, vc.r[ok], vc.C[ok], vc.C_err[ok], fmt="o-", ms=2.5, lw=0.8, color=f"C{k}",
                   label=label)
-        R, _ = vc.fit_spot_radius(dimension)
-        if np.isfinite(R):
-            radii.append(R)
+        fit = vc.fit_spot_radius(dimension)
+        if np.isfinite(fit.radius):
+            fits.append((fit.radius, fit.amplitude))
     r = np.linspace(0, items[0][1].edges[-1], 300) if items else np.linspace(0, 8, 300)
-    if radii:
-        R = float(np.mean(radii))
-        ax.plot(r, spot_correlation(r, R, dimension), "k--", lw=1.2,
-                label=f"spot model, {dimension}D, R_s = {R:.2f} d (fitted)")
+    if fits:
+        R, A = np.mean(fits, axis=0)
+        ax.plot(r, A * spot_correlation(r, R, dimension), "k--", lw=1.2,
+                label=f"A C_spot(r; R_s), {dimension}D: A = {A:.2f}, R_s = {R:.2f} d (fitted, r ≥ 1 d)")
     ax.axhline(0.0, color="0.6", lw=0.6)
     ax.set_xlabel("r / d")
     ax.set_ylabel("C(r)")

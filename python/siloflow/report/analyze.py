@@ -116,19 +116,11 @@ def report(src: Source, res: Results) -> dict:
             "fastest_downward": quantity(-vz[k], mf.velocity_err[k][-1], "d/tau"),
             "fastest_at": {"values": [float(c[i]) for c, i in zip(mf.centres, k)], "unit": "d"}}
     if res.correlations:
-        items = []
-        for name, centre, vc in res.correlations:
-            R, R_err = vc.fit_spot_radius(geo.dimension)
-            items.append({
-                "slice": name, "y_range": None if vc.y_range is None else [_v(y) for y in vc.y_range],
-                "centre": {"values": list(centre), "unit": "d"}, "side": quantity(vc.side, None, "d"),
-                "r": series(vc.r, unit="d"), "r_mean": series(vc.r_mean, unit="d"),
-                "C": series(vc.C, vc.C_err, ""),
-                "pairs": series(vc.pairs, unit="pairs"),
-                "particles_per_sample": _v(vc.n_particles),
-                "u_variance": quantity(vc.variance, vc.variance_err, "(d/tau)^2"),
-                "spot_radius_fit": quantity(R, R_err, "d")})
-        data["correlations"] = items
+        data["correlations"] = [correlation_item(name, centre, vc, geo.dimension)
+                                for name, centre, vc in res.correlations]
+    if res.displacement_correlations:
+        data["displacement_correlations"] = [correlation_item(name, centre, vc, geo.dimension)
+                                             for name, centre, vc in res.displacement_correlations]
     if res.diffusion is not None:
         df = res.diffusion
         data["diffusion"] = {
@@ -148,6 +140,7 @@ def report(src: Source, res: Results) -> dict:
             "dh": series(nb.dh, unit="d"), "fraction": series(nb.fraction, nb.fraction_err, "fraction")}
     if res.packing is not None:
         pk = res.packing
+        first, second = pk.g_peaks()
         data["packing"] = {
             "threshold": quantity(pk.threshold, None, "d"),
             "times": series(pk.times, unit="tau"),
@@ -161,10 +154,34 @@ def report(src: Source, res: Results) -> dict:
             "mean_packing_fraction": quantity(pk.mean_packing_fraction, pk.mean_packing_fraction_err, ""),
             "nearest_neighbour_mean": quantity(pk.nn_mean, pk.nn_mean_err, "d"),
             "nearest_neighbour": {"edges": series(pk.nn_edges, unit="d"), "density": series(pk.nn_density, unit="1/d")},
-            "g": {"r": series(pk.r, unit="d"), "g": series(pk.g, pk.g_err, "")},
+            "g": {"r": series(pk.r, unit="d"), "g": series(pk.g, pk.g_err, ""),
+                  "peaks": [peak_item(p) for p in (first, second)]},
             "bulk_region": None if pk.region is None else {"values": pk.region.tolist(), "unit": "d"},
             "maps": "analysis.npz (overlap_map, packing_map, map_x_edges, map_z_edges)"}
     return data
+
+
+def correlation_item(name: str, centre, vc, dimension: int) -> dict:
+    """One test region's C(r) and the spot-model fits: ``spot_fit`` is ``A C_spot(r; R_s)`` over
+    r >= 1 d (the amplitude free), ``spot_radius_fit_unit_amplitude`` the fit with C(0) = 1 forced
+    over every bin, kept to show how far the contact value pulls it."""
+    fit = vc.fit_spot_radius(dimension)
+    unit = vc.fit_spot_radius(dimension, r_min=0.0, amplitude=False)
+    return {"slice": name, "y_range": None if vc.y_range is None else [_v(y) for y in vc.y_range],
+            "velocity": vc.velocity,
+            "centre": {"values": list(centre), "unit": "d"}, "side": quantity(vc.side, None, "d"),
+            "r": series(vc.r, unit="d"), "r_mean": series(vc.r_mean, unit="d"),
+            "C": series(vc.C, vc.C_err, ""),
+            "pairs": series(vc.pairs, unit="pairs"),
+            "particles_per_sample": _v(vc.n_particles),
+            "u_variance": quantity(vc.variance, vc.variance_err, "(d/tau)^2"),
+            "spot_fit": {"radius": quantity(fit.radius, fit.radius_err, "d"),
+                         "amplitude": quantity(fit.amplitude, fit.amplitude_err, ""), "r_min": 1.0},
+            "spot_radius_fit_unit_amplitude": quantity(unit.radius, unit.radius_err, "d")}
+
+
+def peak_item(p) -> dict:
+    return {"position": quantity(p.position, p.position_err, "d"), "height": quantity(p.height, p.height_err, "")}
 
 
 def _settings(o: Options, dimension: int) -> dict:
@@ -232,10 +249,14 @@ def summary_lines(src: Source, data: dict) -> list[str]:
         lines.append(f"  packing          overlapping {pm(d['mean_overlap_fraction'], '.3g', 100)} % "
                      f"(> {d['threshold']['value']:g} d), packing fraction {pm(d['mean_packing_fraction'])}, "
                      f"nearest neighbour {pm(d['nearest_neighbour_mean'])} d")
-    if "correlations" in data:
-        parts = [f"{c['slice']} ({c['centre']['values'][0]:g}, {c['centre']['values'][1]:g}): "
-                 f"{pm(c['spot_radius_fit'])}" for c in data["correlations"]]
-        lines.append("  C(r) spot radius " + "; ".join(parts) + " d")
+        p1, p2 = d["g"]["peaks"]
+        lines.append(f"  g(r) peaks       {pm(p1['position'])} d (g = {pm(p1['height'])}), "
+                     f"{pm(p2['position'])} d (g = {pm(p2['height'])})")
+    for key, what in (("correlations", ""), ("displacement_correlations", " (displacements)")):
+        if key in data:
+            parts = [f"{c['slice']} ({c['centre']['values'][0]:g}, {c['centre']['values'][1]:g}): "
+                     f"R_s {pm(c['spot_fit']['radius'])} d, A {pm(c['spot_fit']['amplitude'])}" for c in data[key]]
+            lines.append(f"  C(r) spot fit{what} " + "; ".join(parts))
     for name, why in data["skipped"].items():
         lines.append(f"  skipped {name}: {why}")
     return lines
