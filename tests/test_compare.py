@@ -56,6 +56,39 @@ def test_discharge_mapping_matches_bulk_flux_per_unit_depth():
         discharge_2d(10.0, 3, depth=None, phi_ref=0.6, phi_model=0.8)
 
 
+def test_3d_spot_calibration_takes_the_discharge_unmapped_and_the_3d_kappa():
+    from siloflow.report.calibrate import calibrate
+
+    z = np.array([4.0, 8.0, 12.0, 16.0])
+    kw = dict(discharge=Value(70.0, 3.0), depth=8.0, phi_ref=0.58, phi_void=0.907, phi_spot=0.8,
+              heights=z, variance=2 * 3.0 * z + 3.0, variance_err=np.full(4, 0.2), b_p=Value(0.01, 0.001),
+              spot_radius=2.5, spot_dz=0.2, kappa_spots=60_000)
+    c3 = calibrate(reference_dimension=3, spot_dimension=3, **kw)
+    c2 = calibrate(reference_dimension=3, spot_dimension=2, **kw)
+    assert c3.spot_discharge.value == 70.0 and c3.spot_discharge.error == 3.0
+    assert c2.spot_discharge.value == pytest.approx(discharge_2d(70.0, 3, depth=8.0, phi_ref=0.58, phi_model=0.8).value)
+    assert c3.void_rate.value == pytest.approx(c2.void_rate.value)          # the void run stays 2D
+    k3, _ = theory.spot_kappa(2.5, 3.0, 0.2, 3, n_spots=60_000)
+    assert c3.kappa.value == pytest.approx(k3) and c3.w.value == pytest.approx(0.01 / (k3 * 3.0))
+    # docs/physics.md §3.4 at b_s = 3: kappa 0.67 in 3D, 0.53 in 2D
+    assert abs(c3.kappa.value - 0.67) < 4 * c3.kappa.error and abs(c2.kappa.value - 0.53) < 4 * c2.kappa.error
+    with pytest.raises(ValueError, match="3D reference"):
+        calibrate(reference_dimension=2, spot_dimension=3, **kw)
+
+
+def test_spot_relaxation_of_the_comparison_run():
+    """3D spot runs relax unless the scenario turns spot.relax off explicitly; 2D ones follow it."""
+    from siloflow.report.compare import spot_relax
+
+    plain = validate({"model": "dem"}).spot
+    off = validate({"model": "dem", "spot": {"relax": False}}).spot
+    on = load_scenario("demo-silo").spot
+    assert spot_relax(plain, 3) and not spot_relax(off, 3) and spot_relax(on, 3)
+    assert not spot_relax(plain, 2) and not spot_relax(off, 2) and spot_relax(on, 2)
+    # the scenario as compare gets it from the command line keeps the distinction
+    assert not spot_relax(load_scenario("demo-silo", ["spot.relax=false"]).spot, 3)
+
+
 def test_w_from_diffusion_propagates_errors():
     w = w_from_diffusion(Value(0.02, 0.002), Value(1.0, 0.03), Value(0.7, 0.007))
     assert w.value == pytest.approx(0.02 / 0.7)
@@ -97,16 +130,40 @@ def test_calibration_recovers_b_s_and_w_of_a_spot_run(tmp_path):
     assert cal.b_void == pytest.approx(theory.lattice_b())
 
 
+#: Table rows that may be n/a: a packing without a second shell, a C(r) without spot-like decay.
+MAY_BE_MISSING = {"g2", "spot_R", "spot_A"}
+
+
 def test_reduced_compare_writes_a_complete_report(tmp_path):
-    _, ref_dir = _spot_reference(tmp_path, dimension=3, width=16.0, depth=4.0, fill_height=24.0,
-                                 orifice=4.0, duration=24.0, w=0.04, discharge=40.0)
+    ref_scn, ref_dir = _spot_reference(tmp_path, dimension=3, width=16.0, depth=4.0, fill_height=24.0,
+                                       orifice=4.0, duration=24.0, w=0.04, discharge=40.0)
     out = tmp_path / "cmp"
     res = compare(load_scenario("demo-silo"), out, dem=ref_dir, progress=False, kappa_spots=20_000)
     data = json.loads((out / "compare.json").read_text())
     for key in MODELS:
         row = data["models"][key]
         for name, _, _ in ROWS:
-            assert row[name]["value"] is not None and math.isfinite(row[name]["value"]), (key, name)
+            assert name in row, (key, name)
+            if name not in MAY_BE_MISSING:
+                assert row[name]["value"] is not None and math.isfinite(row[name]["value"]), (key, name)
+    # The spot run is 3D on the reference's own geometry, from its first frame; the void run 2D.
+    assert data["dimensions"] == {"dem": 3, "spot": 3, "void": 2}
+    assert [data["models"][k]["dimension"]["value"] for k in MODELS] == [3, 3, 2]
+    spot = load_scenario(str(out / "spot" / "scenario.toml"))
+    assert spot.dimension == 3 and spot.container.depth == pytest.approx(4.0)
+    assert spot.container.width == pytest.approx(16.0) and spot.orifice.shape == ref_scn.orifice.shape
+    assert spot.orifice.width == pytest.approx(4.0)
+    assert spot.particles.from_ == f"{ref_dir / 'trajectory.h5'}@0"
+    # No discharge mapping in 3D: the spot run is asked for the reference's own discharge, and
+    # w comes through the 3D kappa.
+    assert res.calibration.spot_dimension == 3
+    assert res.calibration.spot_discharge.value == pytest.approx(res.runs["dem"].results.discharge.rate)
+    k3, k3_err = theory.spot_kappa(spot.spot.radius, res.calibration.b_s.value, spot.spot.dz, 3, n_spots=20_000)
+    assert res.calibration.kappa.value == pytest.approx(k3, abs=4 * max(k3_err, res.calibration.kappa.error))
+    md_text = (out / "report.md").read_text()
+    assert "spot run is **3D**" in md_text and "void run is **2D**" in md_text
+    assert "| spot size the reference implies (bulk slice) | R_s = " in md_text
+    assert [s["velocity"] for s in data["reference_spot_size"]] == ["stored", "stored"]   # no velocities stored
     for k in ("void_rate", "spot_discharge", "b_s", "w", "kappa", "b_p_ref"):
         q = data["calibration"][k]
         assert q["value"] is not None and q["error"] is not None, k
@@ -122,14 +179,16 @@ def test_reduced_compare_writes_a_complete_report(tmp_path):
 
     md = (out / "report.md").read_text()
     table = md[md.index("## The three models"):md.index("Errors are")]
-    assert not re.search(r"n/a|nan|None|not recorded", table), table
+    optional = tuple(what for key, what, _ in ROWS if key in MAY_BE_MISSING)
+    strict = "\n".join(line for line in table.splitlines() if not line.startswith(tuple("| " + o for o in optional)))
+    assert not re.search(r"n/a|nan|None|not recorded", strict), strict
     assert len([line for line in table.splitlines() if line.startswith("|")]) == 2 + len(ROWS)
     page = (out / "report.html").read_text()
     images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
-    assert len(images) == 4
+    assert len(images) == 6
     assert all(base64.b64decode(b).startswith(b"\x89PNG") for b in images)
     assert "src=\"compare_" not in page                    # self-contained: nothing linked
-    for name in ("mixing", "profiles", "diffusion", "packing"):
+    for name in ("mixing", "profiles", "diffusion", "packing", "correlation", "g"):
         assert (out / f"compare_{name}.png").stat().st_size > 10_000
 
 
@@ -145,6 +204,9 @@ def test_compare_cli_errors_exit_2_and_write_nothing(tmp_path, capsys):
     _, ref_dir = _spot_reference(tmp_path, duration=4.0, fill_height=20.0)
     assert main(["compare", "demo-silo", "--out", str(busy), "--dem", str(ref_dir), "--quiet"]) == 2
     assert "not empty" in capsys.readouterr().err
+    assert main(["compare", "demo-silo", "--out", str(tmp_path / "c"), "--dem", str(ref_dir), "--quiet",
+                 "--spot-dimension", "3"]) == 2
+    assert "needs a 3D reference" in capsys.readouterr().err and not any((tmp_path / "c").glob("*/scenario.toml"))
     assert (busy / "keep.txt").exists()
     assert main(["compare", "demo-silo", "--out", str(tmp_path / "b"), "--set", "spot.relax_strength=2"]) == 2
     assert "spot.relax_strength" in capsys.readouterr().err and not (tmp_path / "b").exists()

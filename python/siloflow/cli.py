@@ -130,6 +130,9 @@ def _compare_parsers(sub) -> None:
     _add_overrides(c, "spot.relax=true")
     c.add_argument("--out", required=True, metavar="DIR", help="output folder (DIR/dem, DIR/spot, DIR/void and the report)")
     c.add_argument("--dem", metavar="DIR|FILE", help="reuse this DEM run: a run directory, H5MD file or LAMMPS dumps")
+    c.add_argument("--spot-dimension", type=int, choices=(2, 3), default=None,
+                   help="the spot run's dimension: 3 (default for a 3D reference) on the reference's own geometry, "
+                   "or 2 on its (x, z) plane with the discharge mapping")
     _add_threads(c, "DEM worker threads")
     c.add_argument("--force", action="store_true", help="replace DIR if it holds a previous comparison")
     c.add_argument("--quiet", action="store_true", help="no progress output")
@@ -396,7 +399,7 @@ def _cmd_compare(args) -> int:
     source = {k: getattr(args, k) for k in ("d", "density", "timestep") if getattr(args, k) is not None}
     scenario = load_scenario(args.scenario, args.overrides)
     print_comparison(compare(scenario, args.out, dem=args.dem, threads=args.threads, force=args.force,
-                             progress=not args.quiet, source_options=source))
+                             progress=not args.quiet, source_options=source, spot_dimension=args.spot_dimension))
     return 0
 
 

@@ -31,6 +31,7 @@ with jackknife errors over the blocks).
 from __future__ import annotations
 
 import math
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -51,6 +52,16 @@ def shell_volume(edges: np.ndarray, dimension: int) -> np.ndarray:
     if dimension == 3:
         return 4.0 / 3.0 * math.pi * np.diff(edges ** 3)
     return math.pi * np.diff(edges ** 2)
+
+
+def shell_fraction(y0: np.ndarray, r: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``(len(y0), len(r))``: the fraction of the sphere of radius r around each centre at height
+    y0 (along one axis) that lies between the planes y = lo and y = hi: a zone's area is
+    2 pi r h (Archimedes), so the fraction is its height over 2 r."""
+    y0 = np.asarray(y0, dtype=np.float64)[:, None]
+    r = np.maximum(np.asarray(r, dtype=np.float64)[None, :], 1e-12)
+    h = np.minimum(hi, y0 + r) - np.maximum(lo, y0 - r)
+    return np.clip(h / (2 * r), 0.0, 1.0)
 
 
 def particle_overlaps(positions: np.ndarray, radii: np.ndarray, tree=None, *, reach: float = 2.0):
@@ -242,7 +253,7 @@ class Packing(FrameAnalysis):
         inside = np.all((pos >= reg[:, 0]) & (pos < reg[:, 1]), axis=1)   # half-open: no double count
         vol = float(np.prod(reg[:, 1] - reg[:, 0]))
         self.packing_fraction.append(float(particle_volume(radii[inside], dim).sum() / vol) if vol > 0 else np.nan)
-        self._g_frame(pos, tree, reg, inside, dim)
+        self._g_frame(pos, tree, reg, inside, dim, snap.box, float(np.mean(radii)))
         self._add_maps(pos, over, radii, dim)
         self._add_regions(pos, over)
 
@@ -251,25 +262,36 @@ class Packing(FrameAnalysis):
             inside = np.all((pos >= box[:, 0]) & (pos < box[:, 1]), axis=1)
             self.region_overlap_fraction[name].append(float(over[inside].mean()) if inside.any() else np.nan)
 
-    def _g_frame(self, pos, tree, reg, inside, dim):
+    def _g_frame(self, pos, tree, reg, inside, dim, box, radius):
         from scipy.spatial import cKDTree
 
         rmax = self.g_edges[-1]
         vol = float(np.prod(reg[:, 1] - reg[:, 0]))
         rho = inside.sum() / vol if vol > 0 else 0.0
-        core = np.all((pos >= reg[:, 0] + rmax) & (pos < reg[:, 1] - rmax), axis=1)
+        lo, hi = reg[:, 0] + rmax, reg[:, 1] - rmax
+        if dim == 3:
+            # The depth of a quasi-2D silo is thinner than 2 r_max: take centres from the region's
+            # whole depth and normalise each shell by the part of it where centres can be (the
+            # container less a radius), by Archimedes' rule: a sphere's area between two planes
+            # is 2 pi r h, so the fraction is h / (2 r).
+            lo[1], hi[1] = reg[1]
+        core = np.all((pos >= lo) & (pos < hi), axis=1)
         centres = np.flatnonzero(core)
         if len(centres) > self.g_centres:
             centres = self._rng.choice(centres, self.g_centres, replace=False)
         counts = np.zeros(len(self.r))
+        pairs = counts
         if len(centres) and rho > 0:
             ctree = cKDTree(pos[centres])
             radii = np.concatenate([[1e-9], self.g_edges[1:]])
-            counts = ctree.count_neighbors(tree, radii, cumulative=False)[1:].astype(np.float64)
-            counts /= len(centres) * rho * shell_volume(self.g_edges, dim)
+            pairs = ctree.count_neighbors(tree, radii, cumulative=False)[1:].astype(np.float64)
+            seen = np.full(len(self.r), float(len(centres)))
+            if dim == 3:
+                seen = shell_fraction(pos[centres, 1], self.r, box[1, 0] + radius, box[1, 1] - radius).sum(axis=0)
+            counts = ratio(pairs, seen * rho * shell_volume(self.g_edges, dim), empty=0.0)
         # Each frame's g(r) is one estimate; frames weigh by their number of centres. The raw pair
         # counts give g's Poisson error where there are too few blocks for a block error.
-        self._g_pairs += counts * len(centres) * rho * shell_volume(self.g_edges, dim)
+        self._g_pairs += pairs
         self._g.add(counts * len(centres), np.array([float(len(centres) if rho > 0 else 0)]))
 
     def _setup_maps(self, box):
@@ -340,7 +362,9 @@ class Packing(FrameAnalysis):
         if n >= 2:
             loo = np.array([g_peak_estimates(self.r, ratio(total_s - s, (total_c - c)[0]), noise)
                             for s, c in zip(bgs, bgc)])
-            err = np.sqrt((n - 1) / n * np.nansum((loo - np.nanmean(loo, axis=0)) ** 2, axis=0))
+            with warnings.catch_warnings():          # a peak no block finds: NaN, said below
+                warnings.simplefilter("ignore", RuntimeWarning)
+                err = np.sqrt((n - 1) / n * np.nansum((loo - np.nanmean(loo, axis=0)) ** 2, axis=0))
             err[~np.isfinite(est)] = np.nan
         return (Peak(float(est[0]), float(err[0]), float(est[1]), float(err[1])),
                 Peak(float(est[2]), float(err[2]), float(est[3]), float(err[3])))

@@ -1,7 +1,8 @@
 """Calibration of the void and spot models to a reference run (docs/calibration.md §6): the fitting functions.
 
-The reference is usually a 3D DEM run; the calibrated void and spot runs are 2D, on the
-reference's (x, z) geometry. Three numbers carry over:
+The reference is usually a 3D DEM run. The calibrated void run is 2D on the reference's (x, z)
+geometry; the spot run is 3D on the reference's own geometry for a 3D reference (or 2D, like
+the void run, on request). Three numbers carry over:
 
 * **Discharge → injection rate.** The 2D models must move their particles as fast as the
   reference does, so what is matched is the *bulk* flux, not the particle count: a 3D silo of
@@ -11,8 +12,8 @@ reference's (x, z) geometry. Three numbers carry over:
   ``Q_2 = Q_3 / D * n_2 / n_3`` particles per tau — the particles of a layer one diameter deep,
   at the 2D packing's density (:func:`discharge_2d`). The mean velocity field is then the same.
   The void model drains one particle per void, so ``void.injection_rate = Q_2`` with
-  ``n_2 = 1/h`` of the triangular lattice; the spot model takes ``spot.discharge = Q_2`` with
-  ``n_2`` of its own start packing.
+  ``n_2 = 1/h`` of the triangular lattice; a 2D spot run takes ``spot.discharge = Q_2`` with
+  ``n_2`` of its own start packing, a 3D one the reference's discharge itself.
 * **Velocity-profile width → b_s (and b).** Above the orifice the downward-velocity profile is
   a Gaussian whose variance grows as ``2 b z`` (plus a constant from the orifice's width);
   :func:`fit_profile_width` fits ``var = 2 b z + c`` over several heights, weighted by the
@@ -132,9 +133,10 @@ class Calibration:
     b_s: Value                    # = b_ref
     b_void: float                 # the lattice's, fixed
     b_p_ref: Value                # the reference's particle diffusion length
-    kappa: Value                  # spot_kappa for the spot run's rule and b_s
+    kappa: Value                  # spot_kappa for the spot run's rule, b_s and dimension
     w: Value                      # b_p / (kappa b_s)
     notes: list
+    spot_dimension: int = 2       # 3: the spot run is 3D on the reference's geometry (no mapping)
 
     @property
     def b_mismatch(self) -> float:
@@ -156,19 +158,26 @@ MIN_B_S = 0.05
 def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None, phi_ref: float,
               phi_void: float, phi_spot: float, heights, variance, variance_err, b_p: Value,
               spot_radius: float, spot_dz: float, spot_rule: str = "midpoint",
-              kappa_spots: int = 100_000) -> Calibration:
-    """docs/calibration.md §6 from a reference's measurements: the void rate and spot discharge from its
-    ``discharge`` (:func:`discharge_2d`), ``b_s`` from its profile variances at ``heights``
-    (:func:`fit_profile_width`), and ``w`` from its particle diffusion ``b_p`` with kappa of the
-    2D spot model for ``spot_rule``. A fitted b_s or w outside what the spot model accepts is
-    clipped and the clipping recorded in ``notes``."""
+              kappa_spots: int = 100_000, spot_dimension: int = 2) -> Calibration:
+    """docs/calibration.md §6 from a reference's measurements: the void rate from its ``discharge``
+    (:func:`discharge_2d`: the void run is 2D), the spot discharge the same way for a 2D spot
+    run and the reference's own for a 3D one (``spot_dimension = 3``, which needs a 3D
+    reference), ``b_s`` from its profile variances at ``heights`` (:func:`fit_profile_width`),
+    and ``w`` from its particle diffusion ``b_p`` with kappa of the spot model in
+    ``spot_dimension`` for ``spot_rule``. A fitted b_s or w outside what the spot model accepts
+    is clipped and the clipping recorded in ``notes``."""
     from siloflow.theory import lattice_b, spot_kappa
 
     notes = []
     void_rate = discharge_2d(discharge.value, reference_dimension, depth=depth, phi_ref=phi_ref,
                              phi_model=phi_void, q_ref_err=discharge.error)
-    spot_q = discharge_2d(discharge.value, reference_dimension, depth=depth, phi_ref=phi_ref,
-                          phi_model=phi_spot, q_ref_err=discharge.error)
+    if spot_dimension == 3:
+        if reference_dimension != 3:
+            raise ValueError("calibration: a 3D spot run needs a 3D reference")
+        spot_q = Value(discharge.value, discharge.error, "particles/tau")   # same silo: no mapping
+    else:
+        spot_q = discharge_2d(discharge.value, reference_dimension, depth=depth, phi_ref=phi_ref,
+                              phi_model=phi_spot, q_ref_err=discharge.error)
     b_ref = fit_profile_width(heights, variance, variance_err)
     b_s = Value(b_ref.value, b_ref.error, "d")
     if not b_s.value > MIN_B_S:
@@ -177,7 +186,7 @@ def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None
     if spot_rule == "start":
         kappa = Value(1.0, 0.0, "")
     else:
-        k, ke = spot_kappa(spot_radius, b_s.value, spot_dz, 2, spot_rule, n_spots=kappa_spots)
+        k, ke = spot_kappa(spot_radius, b_s.value, spot_dz, spot_dimension, spot_rule, n_spots=kappa_spots)
         kappa = Value(k, ke, "")
     if not (math.isfinite(b_p.value) and b_p.value > 0):
         raise ValueError(f"calibration: the reference's particle diffusion b_p = {b_p.value} is not positive; "
@@ -186,4 +195,5 @@ def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None
     if w.value >= 0.5:
         notes.append(f"w = {w.text()} from b_p is implausibly large; the spot run uses w = 0.5")
         w = Value(0.5, w.error, "")
-    return Calibration(discharge, phi_ref, void_rate, spot_q, b_ref, b_s, lattice_b(), b_p, kappa, w, notes)
+    return Calibration(discharge, phi_ref, void_rate, spot_q, b_ref, b_s, lattice_b(), b_p, kappa, w, notes,
+                       spot_dimension)

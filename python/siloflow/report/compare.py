@@ -4,14 +4,20 @@
    ``--dem`` (a run directory, an H5MD file or LAMMPS dumps that
    :func:`siloflow.io.open_trajectory` reads).
 2. **Calibration** (docs/calibration.md §6, :mod:`siloflow.report.calibrate`): the reference's discharge sets the
-   void run's injection rate and the spot run's target discharge (matched bulk flux per unit
-   depth: ``Q_2D = Q_3D / depth * n_2D / n_3D``), the growth of its velocity-profile variance
-   with height (``var = 2 b z + c``) sets the spot model's ``b_s`` (the void model's ``b`` is the
-   lattice's 0.144 d: the mismatch is reported), and its particle diffusion ``b_p`` sets ``w``
-   through ``b_p = kappa w b_s``.
-3. **Runs.** A 2D void run and a 2D spot run on the reference's (x, z) geometry: its width, its
-   bed height as fill height, a slit of its orifice's width (a circular orifice becomes a slit of
-   the same width), for as long as the reference and with the same snapshot interval.
+   void run's injection rate (matched bulk flux per unit depth: ``Q_2D = Q_3D / depth * n_2D /
+   n_3D``) and the spot run's target discharge (the same for a 2D spot run; the reference's
+   own for a 3D one), the growth of its velocity-profile variance with height
+   (``var = 2 b z + c``) sets the spot model's ``b_s`` (the void model's ``b`` is the lattice's
+   0.144 d: the mismatch is reported), and its particle diffusion ``b_p`` sets ``w`` through
+   ``b_p = kappa w b_s`` (kappa of the spot run's dimension). The reference's C(r) gives the
+   spot size it implies (``A C_spot(r; R_s)``), reported beside b_s.
+3. **Runs.** The spot run is 3D for a 3D reference (``spot_dimension``, default): on the
+   reference's own geometry (width, depth, orifice shape and width, reinsertion and its height,
+   its bed as fill height, and its first frame as the start packing where the reference is an
+   H5MD run), relaxed unless the scenario sets ``spot.relax = false``. The void run, and a 2D
+   spot run (``spot_dimension=2``), are 2D on the reference's (x, z) geometry: its width, its
+   bed height as fill height, a slit of its orifice's width (a circular orifice becomes a slit
+   of the same width). All run for as long as the reference, with the same snapshot interval.
 4. **Analyses.** All three measured with the same :class:`~siloflow.analysis.Options` (the same
    heights, window and thresholds), by :func:`siloflow.analysis.measure`.
 5. **Report.** ``DIR/report.md`` and ``DIR/report.html`` (self-contained, figures embedded),
@@ -46,7 +52,7 @@ from siloflow.scenario import Scenario, load_scenario, validate
 from siloflow.theory import particle_volume
 
 MARKER = "compare.json"          # a directory holding this is a comparison (safe to replace)
-MEASURED = ("profile", "discharge", "diffusion", "neighbours", "packing")
+MEASURED = ("profile", "discharge", "diffusion", "neighbours", "packing", "correlation")
 
 
 @dataclass
@@ -158,36 +164,100 @@ def measure_run(name: str, path, opts: Options, progress: bool, **source_kw) -> 
                     float(box[1, 1] - box[1, 0]) if dim == 3 else None)
 
 
-def model_scenario(model: str, *, name: str, width: float, fill: float, orifice: float, duration: float,
-                   interval: float, seed: int, bands: int, units, spot=None, calibration: Calibration = None) -> Scenario:
-    """The 2D void or spot scenario of a comparison, on the reference's geometry."""
-    data = {"name": f"{name}-{model}", "model": model, "dimension": 2, "seed": int(seed),
-            "description": f"{model} model calibrated to {name} by siloflow compare",
-            "container": {"width": float(width), "fill_height": float(fill)},
-            "orifice": {"shape": "slit", "width": float(orifice)},
-            "run": {"duration": float(duration), "snapshot_interval": float(interval)},
+@dataclass
+class RunGeometry:
+    """Where a comparison's runs happen: the reference's container, orifice and reinsertion."""
+
+    width: float
+    fill: float
+    orifice: float
+    depth: float | None = None
+    orifice_shape: str = "slit"
+    reinsert: bool = False
+    reinsert_height: float | None = None
+    start: str | None = None        # particles.from of a 3D spot run (the reference's first frame)
+
+
+def model_scenario(model: str, *, name: str, geometry: RunGeometry, duration: float, interval: float,
+                   seed: int, bands: int, units, spot=None, calibration: Calibration = None,
+                   dimension: int = 2) -> Scenario:
+    """The void or spot scenario of a comparison. ``dimension = 2``: on the reference's (x, z)
+    geometry, a slit of its orifice's width. ``dimension = 3`` (spot only): the reference's own
+    container, orifice, reinsertion and start packing, relaxed unless ``spot.relax`` was set
+    false explicitly."""
+    g, c = geometry, calibration
+    container = {"width": float(g.width), "fill_height": float(g.fill)}
+    orifice = {"shape": "slit", "width": float(g.orifice)}
+    run_ = {"duration": float(duration), "snapshot_interval": float(interval)}
+    data = {"name": f"{name}-{model}", "model": model, "dimension": int(dimension), "seed": int(seed),
+            "description": f"{model} model ({dimension}D) calibrated to {name} by siloflow compare",
+            "container": container, "orifice": orifice, "run": run_,
             "bands": {"count": int(bands)},
             "units": {"d": float(units.d), "density": float(units.density)}}
-    c = calibration
+    if dimension == 3:
+        container["depth"] = float(g.depth)
+        orifice["shape"] = g.orifice_shape
+        run_["reinsert"] = bool(g.reinsert)
+        if g.reinsert_height:
+            run_["reinsert_height"] = float(max(g.reinsert_height, g.fill))
+        if g.start:
+            data["particles"] = {"from": g.start}
     if model == "void":
         data["void"] = {"injection_rate": float(c.void_rate.value)}
     else:
         data["spot"] = {"radius": float(spot.radius), "dz": float(spot.dz), "rule": spot.rule,
-                        "relax": bool(spot.relax), "relax_strength": float(spot.relax_strength),
+                        "relax": spot_relax(spot, dimension), "relax_strength": float(spot.relax_strength),
                         "relax_reach": float(spot.relax_reach),
                         "b_s": float(c.b_s.value), "w": float(c.w.value), "discharge": float(c.spot_discharge.value)}
     return validate(data, f"{model} run of the comparison")
 
 
+def spot_relax(spot, dimension: int) -> bool:
+    """Whether the comparison's spot run relaxes: a 3D run does unless the scenario turns
+    ``spot.relax`` off explicitly (the basic model's overlaps grow fastest in 3D, docs/physics.md
+    §3.7); a 2D run follows the scenario."""
+    if dimension == 3 and "relax" not in spot.model_fields_set:
+        return True
+    return bool(spot.relax)
+
+
+def reference_settings(probe, scn: Scenario, own: bool) -> Scenario:
+    """The reference's own scenario (its reinsertion), from its H5MD parameters; the given
+    scenario when it ran the reference (``own``) or the reference has none (dumps)."""
+    import tomllib
+
+    text = getattr(probe.trajectory, "scenario_text", None)
+    if own or not text:
+        return scn
+    try:
+        return validate(tomllib.loads(text), f"{probe.path} /parameters scenario")
+    except (InputError, tomllib.TOMLDecodeError):
+        return scn
+
+
+def start_frame(dem) -> str | None:
+    """``particles.from`` for the reference's first frame: its H5MD file at frame 0 (None for dumps)."""
+    p = Path(dem)
+    if p.is_dir() and (p / "trajectory.h5").is_file():
+        return f"{p / 'trajectory.h5'}@0"
+    if p.is_file() and p.suffix in (".h5", ".hdf5"):
+        return f"{p}@0"
+    return None
+
+
 def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool = False,
             progress: bool = True, figures: bool = True, kappa_spots: int = 100_000,
-            source_options: dict | None = None) -> CompareResult:
+            source_options: dict | None = None, spot_dimension: int | None = None) -> CompareResult:
     """Run (or reuse, ``dem``) the reference, calibrate, run the void and spot models, measure
     all three and write the report into ``out``. ``scenario`` (a :class:`Scenario`, a built-in
     name or a TOML path) gives the reference's geometry and run when ``dem`` is None, and the
-    spot model's radius, step, rule and relaxation, the seed, the bands and the units in every case."""
+    spot model's radius, step, rule and relaxation, the seed, the bands and the units in every case.
+    ``spot_dimension``: 3 (the default for a 3D reference) runs the spot model in 3D on the
+    reference's own geometry; 2 on its (x, z) plane with the discharge mapping, like the void run."""
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     out = Path(out)
+    if spot_dimension not in (None, 2, 3):
+        raise InputError(f"--spot-dimension: must be 2 or 3 (got {spot_dimension})")
     if dem is None and scn.model != "dem":
         raise InputError(f"{scn.name}: compare runs DEM on the scenario, whose model is {scn.model!r}; "
                          "give a DEM scenario, or an existing reference run with --dem")
@@ -197,6 +267,7 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
     prepare(out, force)
     t0 = time.perf_counter()
 
+    ran_reference = dem is None
     if dem is None:
         _say(progress, f"1/5 DEM reference run of {scn.name} (pour, settle, drain) -> {out / 'dem'}")
         run(scn, out / "dem", progress=progress, threads=threads)
@@ -213,35 +284,49 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
     orifice = float(geo.orifice_width if geo.orifice_width else scn.orifice.width)
     times = frame_times(probe.trajectory)
     duration, interval = float(times[-1] - times[0]), float(np.median(np.diff(times)))
+    spot_dim = spot_dimension or (3 if first.dimension == 3 else 2)
+    if spot_dim == 3 and first.dimension != 3:
+        raise InputError(f"{dem}: --spot-dimension 3 needs a 3D reference (this one is {first.dimension}D)")
+    own = reference_settings(probe, scn, own=ran_reference)
+    shape = geo.orifice_shape or scn.orifice.shape
+    where = RunGeometry(width, fill, orifice, depth=float(box[1, 1] - box[1, 0]) if first.dimension == 3 else None,
+                        orifice_shape=shape, reinsert=own.run.reinsert, reinsert_height=own.run.reinsert_height,
+                        start=start_frame(dem) or scn.particles.from_)
     opts = comparison_options(fill, width, orifice).resolved(geo, len(probe.trajectory))
     runs = {"dem": measure_run("dem", dem, opts, progress, **(source_options or {}))}
     ref = runs["dem"]
-    ref.summary["orifice_shape"] = geo.orifice_shape or scn.orifice.shape
+    ref.summary["orifice_shape"] = shape
 
-    _say(progress, "3/5 calibrating the void and spot models")
-    cal = calibrate_from(ref, scn, kappa_spots=kappa_spots)
+    _say(progress, f"3/5 calibrating the void (2D) and spot ({spot_dim}D) models")
+    cal = calibrate_from(ref, scn, kappa_spots=kappa_spots, spot_dimension=spot_dim)
 
-    common = dict(name=scn.name, width=width, fill=fill, orifice=orifice, duration=duration,
+    common = dict(name=scn.name, geometry=where, duration=duration,
                   interval=interval, seed=scn.seed, bands=scn.bands.count, units=scn.units,
                   spot=scn.spot, calibration=cal)
     for k, model in enumerate(("spot", "void")):
-        _say(progress, f"4/5 {model} run ({k + 1}/2) -> {out / model}")
-        s = model_scenario(model, **common)
+        dim = spot_dim if model == "spot" else 2
+        _say(progress, f"4/5 {model} run, {dim}D ({k + 1}/2) -> {out / model}")
+        s = model_scenario(model, dimension=dim, **common)
         run(s, out / model, progress=progress)
         runs[model] = measure_run(model, out / model, opts, progress)
         runs[model].summary = json.loads((out / model / "summary.json").read_text())
 
     _say(progress, "5/5 report")
     table = comparison_table(runs)
-    figs = draw_figures(runs, out, opts, LABELS) if figures else {}
+    figs = draw_figures(runs, out, opts, LABELS, spot_radius=scn.spot.radius) if figures else {}
     data = {"siloflow": __version__, "scenario": scn.name, "reference": str(dem),
             "geometry": {"width": width, "fill_height": fill, "orifice_width": orifice,
                          "reference_orifice": ref.summary["orifice_shape"], "depth": ref.depth,
+                         "reinsert": where.reinsert, "reinsert_height": where.reinsert_height,
+                         "spot_start": where.start if spot_dim == 3 else None,
                          "duration_tau": duration, "snapshot_interval_tau": interval},
+            "dimensions": {k: r.dimension for k, r in runs.items()},
+            "reference_spot_size": reference_spot_size(ref), "spot_radius": scn.spot.radius,
             "options": {"heights": list(opts.heights), "window": list(opts.window),
                         "window_x": list(opts.window_x), "cutoff": opts.cutoff, "overlap": opts.overlap},
             "calibration": cal.as_dict(),
-            "spot_relax": {"on": scn.spot.relax, "strength": scn.spot.relax_strength, "reach": scn.spot.relax_reach},
+            "spot_relax": {"on": spot_relax(scn.spot, spot_dim), "strength": scn.spot.relax_strength,
+                           "reach": scn.spot.relax_reach},
             "models": {row["key"]: row for row in table_json(table)},
             "figures": {k: v.name for k, v in figs.items()},
             "total_wall_s": time.perf_counter() - t0}
@@ -250,7 +335,7 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
     return CompareResult(out, cal, runs, table, data, md, page, figs)
 
 
-def calibrate_from(ref: ModelRun, scn: Scenario, kappa_spots: int = 100_000) -> Calibration:
+def calibrate_from(ref: ModelRun, scn: Scenario, kappa_spots: int = 100_000, spot_dimension: int = 2) -> Calibration:
     """docs/calibration.md §6 from a measured reference run (:func:`siloflow.report.calibrate.calibrate`)."""
     from siloflow.theory import LATTICE_H
 
@@ -266,7 +351,26 @@ def calibrate_from(ref: ModelRun, scn: Scenario, kappa_spots: int = 100_000) -> 
         phi_spot=scn.particles.packing_fraction if scn.dimension == 2 else 0.80,
         heights=vp.heights, variance=vp.variance, variance_err=vp.variance_err,
         b_p=Value(dif.b_p, dif.b_p_err, "d"), spot_radius=scn.spot.radius, spot_dz=scn.spot.dz,
-        spot_rule=scn.spot.rule, kappa_spots=kappa_spots)
+        spot_rule=scn.spot.rule, kappa_spots=kappa_spots, spot_dimension=spot_dimension)
+
+
+def reference_spot_size(ref: ModelRun) -> list[dict]:
+    """The spot size the reference's C(r) implies: ``A C_spot(r; R_s)`` fitted over r >= 1 d in
+    each slice's first test region (the chapter's upper square on the axis), for the stored
+    (instantaneous) velocities and for displacements between frames."""
+    out = []
+    res = ref.results
+    for velocity, items in (("stored", res.correlations), ("displacement", res.displacement_correlations)):
+        seen = set()
+        for name, centre, vc in items:
+            if name in seen:
+                continue
+            seen.add(name)
+            fit = vc.fit_spot_radius(ref.dimension)
+            out.append({"slice": name, "centre": list(centre), "velocity": velocity,
+                        "radius": Value(fit.radius, fit.radius_err, "d").as_dict(),
+                        "amplitude": Value(fit.amplitude, fit.amplitude_err, "").as_dict()})
+    return out
 
 
 def number_to_phi(n2: float) -> float:
@@ -283,29 +387,45 @@ def number_to_phi(n2: float) -> float:
 # --------------------------------------------------------------------------- report
 
 
-def _calibration_rows(cal: Calibration, ref: ModelRun) -> list[tuple[str, str, str]]:
+def _calibration_rows(cal: Calibration, ref: ModelRun, spot_size: list, spot_radius: float,
+                      interval: float) -> list[tuple[str, str, str]]:
     depth = f"{ref.depth:g} d" if ref.depth else "—"
-    return [
+    sd = cal.spot_dimension
+    rows = [
         ("reference discharge Q_ref", cal.discharge_ref.text(".4g") + " particles/τ",
          f"{ref.dimension}D reference, depth {depth}, packing fraction {cal.phi_ref:.3g}"),
         ("void injection rate", cal.void_rate.text(".4g") + " voids/τ",
          "Q_2D = Q_ref / depth · n_2D / n_ref, n_2D = 1/h = 1.155 per d² (the lattice)"),
         ("spot discharge", cal.spot_discharge.text(".4g") + " particles/τ",
-         "the same, n_2D of the spot packing"),
+         "= Q_ref: the 3D spot run drains the reference's own silo" if sd == 3 else
+         "the same mapping, n_2D of the spot packing"),
         ("b of the reference", cal.b_ref.text() + " d", "fit of var = 2 b z + c over the profile heights"),
         ("spot b_s", cal.b_s.text() + " d", "= b of the reference"),
+        ("spot radius R_s", f"{spot_radius:g} d", "spot.radius of the scenario (the run's)")]
+    for item in spot_size:
+        how = ("instantaneous velocities" if item["velocity"] == "stored" and ref.results.displacement_correlations
+               else f"displacements over {interval:.3g} τ" if item["velocity"] == "displacement"
+               else "velocity samples")
+        R, A = Value(**item["radius"]), Value(**item["amplitude"])
+        rows.append((f"spot size the reference implies ({item['slice']} slice)",
+                     f"R_s = {R.text()} d, A = {A.text()}",
+                     f"C(r) ≈ A C_spot(r; R_s) fitted over r ≥ 1 d, {how}, test square at "
+                     f"({item['centre'][0]:g}, {item['centre'][1]:g}) d"))
+    return rows + [
         ("void b", f"{cal.b_void:.3g} d (fixed)",
          f"the lattice's d_x²/(2h): {cal.b_mismatch:.3g} × the reference's — not calibratable"),
         ("reference b_p", cal.b_p_ref.text() + " d", "particle diffusion through the window"),
-        ("kappa", cal.kappa.text(), "siloflow.theory.spot_kappa, 2D, for b_s and the spot rule"),
+        ("kappa", cal.kappa.text(), f"siloflow.theory.spot_kappa, {sd}D, for b_s and the spot rule"),
         ("spot w", cal.w.text(), "w = b_p / (kappa b_s)"),
     ]
 
 
 FIGURE_TITLES = {"mixing": "Mixing: colour bands at equal drained amount",
-                 "profiles": "Velocity profiles at two heights",
+                 "profiles": "Velocity profiles at three heights",
                  "diffusion": "Diffusion against distance dropped (left) and time (right)",
-                 "packing": "Packing validity over time"}
+                 "packing": "Packing validity over time",
+                 "correlation": "Velocity correlations C(r) against the spot formula",
+                 "g": "Radial distribution function g(r) in the bulk"}
 
 
 def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, runs: dict) -> tuple[Path, Path]:
@@ -313,11 +433,21 @@ def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, run
     blocks (:mod:`siloflow.report.render`)."""
     ref = runs["dem"]
     g = data["geometry"]
+    dims = data["dimensions"]
+    plane = (f"on its (x, z) geometry: width {g['width']:.4g} d, fill height {g['fill_height']:.4g} d (the reference's "
+             f"bed), a slit of {g['orifice_width']:.4g} d (the reference's orifice: {g['reference_orifice']})")
+    if dims["spot"] == 3:
+        start = f", starting from its first frame (`{g['spot_start']}`)" if g["spot_start"] else ""
+        reins = (f", reinsertion at z = {g['reinsert_height']:.4g} d" if g["reinsert"] and g["reinsert_height"]
+                 else ", reinsertion" if g["reinsert"] else "")
+        runs_text = (f"The spot run is **3D** on the reference's own geometry (width {g['width']:.4g} d, depth "
+                     f"{g['depth']:.4g} d, {g['reference_orifice']} orifice of {g['orifice_width']:.4g} d, fill height "
+                     f"{g['fill_height']:.4g} d{reins}{start}); the void run is **2D** {plane}.")
+    else:
+        runs_text = f"The void and spot runs are **2D** {plane}."
     intro = (f"Scenario **{data['scenario']}**; reference `{data['reference']}` ({ref.dimension}D, "
-             f"{ref.n_particles} particles, {g['duration_tau']:.4g} τ of drainage). The void and spot runs are 2D "
-             f"on its (x, z) geometry: width {g['width']:.4g} d, fill height {g['fill_height']:.4g} d (the reference's "
-             f"bed), a slit of {g['orifice_width']:.4g} d (the reference's orifice: {g['reference_orifice']}), "
-             f"snapshots every {g['snapshot_interval_tau']:.3g} τ. All three are measured the same way: profiles at "
+             f"{ref.n_particles} particles, {g['duration_tau']:.4g} τ of drainage). {runs_text} "
+             f"Snapshots every {g['snapshot_interval_tau']:.3g} τ. All three are measured the same way: profiles at "
              f"z = {', '.join(f'{h:g}' for h in data['options']['heights'])} d, the window "
              f"z = {data['options']['window'][0]:g}–{data['options']['window'][1]:g} d, "
              f"|x| < {data['options']['window_x'][1]:g} d.")
@@ -325,7 +455,8 @@ def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, run
                "Q_2D = Q_3D / depth · n_2D / n_3D (n the particle number densities: a layer one particle "
                "diameter deep at the 2D packing's density), so their mean velocities match the reference's.")
     relax = data["spot_relax"]
-    cal_rows = _calibration_rows(cal, ref) + [
+    cal_rows = _calibration_rows(cal, ref, data["reference_spot_size"], data["spot_radius"],
+                                 g["snapshot_interval_tau"]) + [
         ("spot relaxation", f"on: strength {relax['strength']:g}, reach {relax['reach']:g} d" if relax["on"]
          else "off (the basic model)", "spot.relax, docs/physics.md §7: keeps the spot packing valid")]
     title = f"siloflow compare: {data['scenario']}"

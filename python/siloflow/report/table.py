@@ -32,7 +32,10 @@ def model_figures(run) -> dict:
         b = fit_profile_width(vp.heights, vp.variance, vp.variance_err)
     except ValueError:
         b = Value(float("nan"))
+    fit = interval_correlation_fit(run)
+    first, second = pk.g_peaks()
     return {
+        "dimension": quantity(run.dimension),
         "discharge": quantity(q.rate, q.rate_err, "particles/τ"),
         "bulk_flux": quantity(q.rate * flux_factor, q.rate_err * flux_factor, "d²/τ per d of depth"),
         "b": Value(b.value, b.error, "d"),
@@ -41,11 +44,31 @@ def model_figures(run) -> dict:
         "kept": quantity(100 * nb.kept, 100 * nb.kept_err, "%"),
         "overlap": quantity(100 * pk.mean_overlap_fraction, 100 * pk.mean_overlap_fraction_err, "%"),
         "phi": quantity(run.phi, pk.mean_packing_fraction_err if np.isfinite(pk.mean_packing_fraction) else None, ""),
+        "g1": quantity(first.position, first.position_err, "d"),
+        "g1_height": quantity(first.height, first.height_err, ""),
+        "g2": quantity(second.position, second.position_err, "d"),
+        "spot_R": quantity(fit.radius, fit.radius_err, "d"),
+        "spot_A": quantity(fit.amplitude, fit.amplitude_err, ""),
         "particles": quantity(run.n_particles),
     }
 
 
-ROWS = [("discharge", "discharge", "particles/τ"),
+def interval_correlation_fit(run):
+    """``A C_spot(r; R_s)`` fitted to C(r) over one snapshot interval (DEM: its displacement
+    correlation; void and spot give no other) in the bulk slice (2D: the plane), first test
+    region: the :class:`~siloflow.analysis.correlation.SpotFit`, NaNs if not measured."""
+    from siloflow.analysis.correlation import SpotFit
+
+    res = run.results
+    for items in (res.displacement_correlations, res.correlations):
+        for name, _, vc in items:
+            if name in ("bulk", "plane"):
+                return vc.fit_spot_radius(run.dimension)
+    return SpotFit(*(4 * [float("nan")]))
+
+
+ROWS = [("dimension", "dimension of the run", ""),
+        ("discharge", "discharge", "particles/τ"),
         ("bulk_flux", "bulk flux Q / (n · depth), matched by the calibration", "d²/τ"),
         ("b", "b: growth of the velocity-profile variance, var = 2 b z + c", "d"),
         ("b_p", "b_p: particle diffusion length", "d"),
@@ -53,6 +76,11 @@ ROWS = [("discharge", "discharge", "particles/τ"),
         ("kept", "neighbours kept across the window", "%"),
         ("overlap", "particles overlapping a neighbour by > 0.1 d", "%"),
         ("phi", "packing fraction (bulk)", ""),
+        ("g1", "g(r): first peak", "d"),
+        ("g1_height", "g(r): height of the first peak (0.05 d bins)", ""),
+        ("g2", "g(r): second peak", "d"),
+        ("spot_R", "C(r) over one snapshot interval, bulk: R_s of A C_spot(r; R_s), r ≥ 1 d", "d"),
+        ("spot_A", "the same fit: amplitude A", ""),
         ("particles", "particles", ""),
         ("wall", "wall time of the drainage run", "s"),
         ("speedup", "speed-up over DEM", "×")]
@@ -81,6 +109,8 @@ def cell(v: Value, key: str) -> str:
         return "not recorded" if key in ("wall", "speedup") else "n/a"
     if key == "particles":
         return f"{v.value:.0f}"
+    if key == "dimension":
+        return f"{v.value:.0f}D"
     if key == "wall":
         return f"{v.value:.3g}"
     if key == "speedup":
