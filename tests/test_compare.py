@@ -134,6 +134,25 @@ def test_calibration_recovers_b_s_and_w_of_a_spot_run(tmp_path):
 MAY_BE_MISSING = {"g2", "spot_R", "spot_A"}
 
 
+@pytest.mark.slow
+def test_3d_calibration_recovers_b_s_and_w_of_a_3d_spot_run(tmp_path):
+    """The 3D path of the calibration: a 3D spot run with known b_s and w as the reference; the
+    profile-width fit gives back b_s, and b_p through the window divided by the 3D kappa b_s
+    gives back w (with the 2D kappa it would come out (k_2D / k_3D) too high)."""
+    from siloflow.io import open_source
+
+    b_s, w = 1.5, 0.03
+    scn, ref_dir = _spot_reference(tmp_path, dimension=3, b_s=b_s, w=w, width=30.0, depth=8.0,
+                                   fill_height=50.0, orifice=4.0, duration=40.0, discharge=40.0)
+    opts = comparison_options(50.0, 30.0, 4.0).resolved(open_source(ref_dir).geometry, 81)
+    ref = measure_run("dem", ref_dir, opts, False)
+    cal = calibrate_from(ref, scn, spot_dimension=3)
+    assert abs(cal.b_s.value - b_s) < 3 * cal.b_s.error, cal.b_s
+    assert abs(cal.w.value - w) < 3 * cal.w.error, cal.w
+    assert cal.w.error < 0.2 * w
+    assert cal.spot_discharge.value == pytest.approx(ref.results.discharge.rate)
+
+
 def test_reduced_compare_writes_a_complete_report(tmp_path):
     ref_scn, ref_dir = _spot_reference(tmp_path, dimension=3, width=16.0, depth=4.0, fill_height=24.0,
                                        orifice=4.0, duration=24.0, w=0.04, discharge=40.0)
