@@ -177,6 +177,13 @@ def test_3d_run_with_velocities_has_wall_and_bulk_slices(tmp_path):
     # Stored velocities: v_down = 1 d/tau everywhere.
     assert np.nanmean(prof["v_down"]["values"]) == pytest.approx(1.0, abs=0.02)
     assert data["units"]["d_m"] == 0.002
+    # Beside the stored velocities, C(r) of the displacements between frames (the same squares);
+    # random positions each frame: no peaks in g(r) beyond noise, so no second peak.
+    disp = data["displacement_correlations"]
+    assert [(c["slice"], c["centre"]) for c in disp] == [(c["slice"], c["centre"]) for c in data["correlations"]]
+    assert {c["velocity"] for c in disp} == {"displacement"} and {c["velocity"] for c in data["correlations"]} == {"stored"}
+    assert all(c["spot_fit"]["r_min"] == 1.0 for c in disp)
+    assert data["packing"]["g"]["peaks"][1]["position"]["value"] is None
 
 
 def test_several_inputs_check_the_collapse(void_run, tmp_path, capsys):
