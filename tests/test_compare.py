@@ -76,6 +76,34 @@ def test_3d_spot_calibration_takes_the_discharge_unmapped_and_the_3d_kappa():
         calibrate(reference_dimension=2, spot_dimension=3, **kw)
 
 
+def test_comparison_scenarios_in_2d_and_3d(tmp_path):
+    """The 3D spot run takes the reference's own geometry; the 2D runs its (x, z) plane with a
+    slit of the orifice's width (--spot-dimension 2, and the void run always)."""
+    from siloflow.report.calibrate import calibrate
+    from siloflow.report.compare import RunGeometry, model_scenario
+
+    z = np.array([4.0, 8.0, 12.0])
+    cal = calibrate(discharge=Value(70.0, 3.0), reference_dimension=3, depth=8.0, phi_ref=0.58, phi_void=0.907,
+                    phi_spot=0.8, heights=z, variance=2 * z + 1.0, variance_err=np.full(3, 0.1),
+                    b_p=Value(0.01, 0.001), spot_radius=2.5, spot_dz=0.2, kappa_spots=2_000, spot_dimension=3)
+    (tmp_path / "trajectory.h5").write_bytes(b"")         # validation checks that the file exists
+    start = f"{tmp_path / 'trajectory.h5'}@0"
+    where = RunGeometry(50.0, 45.9, 8.0, depth=8.0, orifice_shape="circle", reinsert=True, reinsert_height=50.0,
+                        start=start)
+    scn = validate({"model": "dem"})
+    kw = dict(name="t", geometry=where, duration=3.0, interval=0.5, seed=1, bands=8, units=scn.units,
+              spot=scn.spot, calibration=cal)
+    s3 = model_scenario("spot", dimension=3, **kw)
+    assert (s3.dimension, s3.container.depth, s3.orifice.shape, s3.orifice.width) == (3, 8.0, "circle", 8.0)
+    assert s3.run.reinsert and s3.run.reinsert_height == 50.0 and s3.particles.from_ == start
+    assert s3.spot.relax and s3.spot.discharge == pytest.approx(70.0)
+    s2 = model_scenario("spot", dimension=2, **kw)
+    assert (s2.dimension, s2.orifice.shape, s2.orifice.width) == (2, "slit", 8.0)
+    assert not s2.run.reinsert and s2.particles.from_ is None and not s2.spot.relax
+    void = model_scenario("void", **kw)
+    assert void.dimension == 2 and void.orifice.shape == "slit" and void.void.injection_rate == pytest.approx(cal.void_rate.value)
+
+
 def test_spot_relaxation_of_the_comparison_run():
     """3D spot runs relax unless the scenario turns spot.relax off explicitly; 2D ones follow it."""
     from siloflow.report.compare import spot_relax
