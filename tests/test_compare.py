@@ -253,7 +253,7 @@ def test_compare_cli_errors_exit_2_and_write_nothing(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
     assert main(["compare", "demo-silo", "--out", str(tmp_path / "c"), "--dem", str(ref_dir), "--quiet",
                  "--spot-dimension", "3"]) == 2
-    assert "needs a 3D reference" in capsys.readouterr().err and not any((tmp_path / "c").glob("*/scenario.toml"))
+    assert "needs a 3D reference" in capsys.readouterr().err and not (tmp_path / "c").exists()
     assert (busy / "keep.txt").exists()
     assert main(["compare", "demo-silo", "--out", str(tmp_path / "b"), "--set", "spot.relax_strength=2"]) == 2
     assert "spot.relax_strength" in capsys.readouterr().err and not (tmp_path / "b").exists()

@@ -263,7 +263,11 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
                          "give a DEM scenario, or an existing reference run with --dem")
     if dem is not None:
         dem = reference_path(dem)
-        open_source(dem, **(source_options or {}))     # bad --dem fails before anything is written
+        # bad input fails before anything is written: an unreadable --dem, or a 3D spot run asked
+        # of a 2D reference
+        ref_dim = open_source(dem, **(source_options or {})).trajectory[0].dimension
+        if spot_dimension == 3 and ref_dim != 3:
+            raise InputError(f"{dem}: --spot-dimension 3 needs a 3D reference (this one is {ref_dim}D)")
     prepare(out, force)
     t0 = time.perf_counter()
 
@@ -285,8 +289,6 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
     times = frame_times(probe.trajectory)
     duration, interval = float(times[-1] - times[0]), float(np.median(np.diff(times)))
     spot_dim = spot_dimension or (3 if first.dimension == 3 else 2)
-    if spot_dim == 3 and first.dimension != 3:
-        raise InputError(f"{dem}: --spot-dimension 3 needs a 3D reference (this one is {first.dimension}D)")
     own = reference_settings(probe, scn, own=ran_reference)
     shape = geo.orifice_shape or scn.orifice.shape
     where = RunGeometry(width, fill, orifice, depth=float(box[1, 1] - box[1, 0]) if first.dimension == 3 else None,
