@@ -97,7 +97,7 @@ def siloflow_command() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-c", "import sys; from siloflow.cli import main; sys.exit(main())"]
 
 
-def animation(cmp_dir: Path, path: Path, *, frames: int = 24, dpi: int = 55) -> Path:
+def animation(cmp_dir: Path, path: Path, *, frames: int = 24, dpi: int = 80) -> Path:
     """The three runs draining side by side (the bulk slice |y| < 2 d of the 3D runs), at equal
     times: a small GIF through matplotlib's FuncAnimation and Pillow."""
     from matplotlib.animation import FuncAnimation, PillowWriter
@@ -115,8 +115,12 @@ def animation(cmp_dir: Path, path: Path, *, frames: int = 24, dpi: int = 55) -> 
     end = min(float(t[-1] - t[0]) for t in times)
     picks = np.linspace(0.0, end, min(frames, min(len(t) for t in times)))
     first = [t[0] for _, t in trajs]
-    height = max(float(np.nanpercentile(f.positions[f.present, -1], 99.5)) + 2 for f in first)
-    fig, axes = plt.subplots(1, 3, figsize=(9.0, 3.6), sharey=True)
+    # up to the reinsertion height, where DEM drops the particles it reinserts
+    height = max(float(np.asarray(f.box)[-1, 1]) for f in first) + 1.0
+    box = np.asarray(first[0].box)
+    aspect = float(box[0, 1] - box[0, 0]) / height
+    fig, axes = plt.subplots(1, 3, figsize=(9.0, 0.5 + 2.9 / max(aspect, 0.3)), sharey=True)
+    fig.subplots_adjust(left=0.05, right=0.99, bottom=0.1, top=0.86, wspace=0.06)
 
     def draw(k):
         for ax, (label, traj), t in zip(axes, trajs, times):
