@@ -169,10 +169,12 @@ def test_3d_calibration_recovers_b_s_and_w_of_a_3d_spot_run(tmp_path):
     gives back w (with the 2D kappa it would come out (k_2D / k_3D) too high)."""
     from siloflow.io import open_source
 
-    b_s, w = 1.5, 0.03
-    scn, ref_dir = _spot_reference(tmp_path, dimension=3, b_s=b_s, w=w, width=30.0, depth=8.0,
+    # As wide as the 2D test's silo: at 0.5 of the fill the profile's sigma = sqrt(2 b_s z) is
+    # 7 d, well inside the walls (a narrower silo truncates the profile and b comes out low).
+    b_s, w = 1.0, 0.03
+    scn, ref_dir = _spot_reference(tmp_path, dimension=3, b_s=b_s, w=w, width=40.0, depth=8.0,
                                    fill_height=50.0, orifice=4.0, duration=40.0, discharge=40.0)
-    opts = comparison_options(50.0, 30.0, 4.0).resolved(open_source(ref_dir).geometry, 81)
+    opts = comparison_options(50.0, 40.0, 4.0).resolved(open_source(ref_dir).geometry, 81)
     ref = measure_run("dem", ref_dir, opts, False)
     cal = calibrate_from(ref, scn, spot_dimension=3)
     assert abs(cal.b_s.value - b_s) < 3 * cal.b_s.error, cal.b_s
