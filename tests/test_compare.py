@@ -311,12 +311,19 @@ def test_reference_from_a_folder_of_lammps_dumps(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="neither trajectory.h5 nor LAMMPS dumps"):
         reference_path(tmp_path / "empty")
+    # The 2D spot run of --spot-dimension 2 here (the 3D one is the reduced compare's): faster,
+    # and the mapped discharge of docs/calibration.md §6.1.
     a = compare(load_scenario("demo-silo"), tmp_path / "a", dem=ref_dir, progress=False, figures=False,
-                kappa_spots=20_000)
+                kappa_spots=20_000, spot_dimension=2)
+    spot = load_scenario(str(tmp_path / "a" / "spot" / "scenario.toml"))
+    assert spot.dimension == 2 and spot.orifice.shape == "slit" and a.data["dimensions"]["spot"] == 2
+    ref = a.runs["dem"]
+    assert a.calibration.spot_dimension == 2 and a.calibration.spot_discharge.value == pytest.approx(
+        discharge_2d(ref.results.discharge.rate, 3, depth=ref.depth, phi_ref=ref.phi, phi_model=0.80).value)
     # the dump's steps are the spot run's spot count: --timestep gives tau per step
     rate = json.loads((ref_dir / "summary.json").read_text())["model_figures"]["injection_rate"]
     b = compare(load_scenario("demo-silo"), tmp_path / "b", dem=dumps, progress=False, figures=False,
-                kappa_spots=20_000, source_options={"timestep": 1.0 / rate})
+                kappa_spots=20_000, source_options={"timestep": 1.0 / rate}, spot_dimension=2)
     # dumps hold positions to 6 digits and a box of their own: the same values, nearly
     assert b.calibration.b_s.value == pytest.approx(a.calibration.b_s.value, rel=0.01)
     for k in ("w", "void_rate", "spot_discharge"):
