@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import numpy as np
 
 from siloflow.analysis.beverloo import SPEC_C, SPEC_K, beverloo_exponent, fit_beverloo
 from siloflow.errors import InputError
