@@ -9,6 +9,8 @@
 //! by `sqrt(delta / d)` (pairs: `d = R_i + R_j`; walls: `d = 2 R`), LAMMPS by
 //! `sqrt(delta R_i R_j / (R_i + R_j))` (pairs) and `sqrt(delta R)` (walls).
 
+use super::lanes::Lanes;
+
 /// Normal force law: `f(x) = 1` (Hooke) or `f(x) = sqrt(x)` (Hertz), `x = delta / d`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Model {
@@ -29,37 +31,47 @@ pub struct Law {
 }
 
 /// What one contact gives: the force on the first body and the vector `n × F_t` (with
-/// `n = del / r`), from which each body's torque is `−R (n × F_t)`.
+/// `n = del / r`), from which each body's torque is `−R (n × F_t)`. `V` is `f64` or a vector
+/// of lanes (one contact per lane, see `lanes.rs`).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct ContactForce {
-    pub f: [f64; 3],
-    pub nxft: [f64; 3],
+pub struct ContactForce<V = f64> {
+    pub f: [V; 3],
+    pub nxft: [V; 3],
     /// overlap `delta` (for the blow-up check)
-    pub overlap: f64,
+    pub overlap: V,
 }
 
 /// The kinematics of one contact: separation `del` (from the second body to the first),
 /// its square, the sum of the radii in contact (`R_i + R_j`, or `R` for a wall), the
 /// relative velocity `v_i − v_j`, the weighted spin `R_i ω_i + R_j ω_j` and the effective mass.
-pub struct Contact {
-    pub del: [f64; 3],
-    pub rsq: f64,
-    pub radsum: f64,
-    pub vr: [f64; 3],
-    pub wr: [f64; 3],
-    pub meff: f64,
+pub struct Contact<V = f64> {
+    pub del: [V; 3],
+    pub rsq: V,
+    pub radsum: V,
+    pub vr: [V; 3],
+    pub wr: [V; 3],
+    pub meff: V,
     /// Hertz prefactor's length scale `d` (pairs `R_i + R_j`, walls `2 R`).
-    pub d: f64,
+    pub d: V,
 }
 
 /// Force of one touching contact (the caller has checked `rsq < radsum²`); updates the
 /// tangential history `shear` in place when `update` (LAMMPS skips the update at setup).
 #[inline(always)]
 pub fn force(law: &Law, c: &Contact, shear: &mut [f64; 3], dt: f64, update: bool) -> ContactForce {
+    force_lanes(law, c, shear, dt, update)
+}
+
+/// [`force`] on every lane of `V` at once: the same operations in the same order (no branch
+/// but the law's own constants; the Coulomb cap is a per-lane select), so each lane's result
+/// is bit-identical to the scalar one.
+#[inline(always)]
+pub fn force_lanes<V: Lanes>(law: &Law, c: &Contact<V>, shear: &mut [V; 3], dt: f64, update: bool) -> ContactForce<V> {
+    let s = V::splat;
     let [dx, dy, dz] = c.del;
     let r = c.rsq.sqrt();
-    let rinv = 1.0 / r;
-    let rsqinv = 1.0 / c.rsq;
+    let rinv = s(1.0) / r;
+    let rsqinv = s(1.0) / c.rsq;
     let [vr1, vr2, vr3] = c.vr;
     // normal and tangential parts of the relative velocity of the centres
     let vnnr = vr1 * dx + vr2 * dy + vr3 * dz;
@@ -76,53 +88,53 @@ pub fn force(law: &Law, c: &Contact, shear: &mut [f64; 3], dt: f64, update: bool
     let delta = c.radsum - r;
     let meff = c.meff;
     // normal force per unit length of del: spring + damping
-    let damp = meff * law.gamma_n * vnnr * rsqinv;
-    let mut ccel = law.kn * delta * rinv - damp;
+    let damp = meff * s(law.gamma_n) * vnnr * rsqinv;
+    let mut ccel = s(law.kn) * delta * rinv - damp;
     let poly = match law.model {
-        Model::Hooke => 1.0,
+        Model::Hooke => s(1.0),
         Model::Hertz => (delta / c.d).sqrt(),
     };
-    ccel *= poly;
+    ccel = ccel * poly;
     // relative velocity of the contact point, tangential part
     let vtr1 = vt1 - (dz * wr2 - dy * wr3);
     let vtr2 = vt2 - (dx * wr3 - dz * wr1);
     let vtr3 = vt3 - (dy * wr1 - dx * wr2);
+    let [mut sh0, mut sh1, mut sh2] = *shear;
+    let dtv = s(dt);
     if update {
-        shear[0] += vtr1 * dt;
-        shear[1] += vtr2 * dt;
-        shear[2] += vtr3 * dt;
+        sh0 = sh0 + vtr1 * dtv;
+        sh1 = sh1 + vtr2 * dtv;
+        sh2 = sh2 + vtr3 * dtv;
     }
-    let shrmag2 = shear[0] * shear[0] + shear[1] * shear[1] + shear[2] * shear[2];
+    let shrmag2 = sh0 * sh0 + sh1 * sh1 + sh2 * sh2;
     // keep the history in the current tangent plane
-    let rsht = (shear[0] * dx + shear[1] * dy + shear[2] * dz) * rsqinv;
+    let rsht = (sh0 * dx + sh1 * dy + sh2 * dz) * rsqinv;
     if update {
-        shear[0] -= rsht * dx;
-        shear[1] -= rsht * dy;
-        shear[2] -= rsht * dz;
+        sh0 = sh0 - rsht * dx;
+        sh1 = sh1 - rsht * dy;
+        sh2 = sh2 - rsht * dz;
     }
-    let mgt = meff * law.gamma_t;
-    let mut fs1 = -poly * (law.kt * shear[0] + mgt * vtr1);
-    let mut fs2 = -poly * (law.kt * shear[1] + mgt * vtr2);
-    let mut fs3 = -poly * (law.kt * shear[2] + mgt * vtr3);
-    // Coulomb cap: rescale the force and reset the history so the law holds exactly
+    let mgt = meff * s(law.gamma_t);
+    let kt = s(law.kt);
+    let mut fs1 = -poly * (kt * sh0 + mgt * vtr1);
+    let mut fs2 = -poly * (kt * sh1 + mgt * vtr2);
+    let mut fs3 = -poly * (kt * sh2 + mgt * vtr3);
+    // Coulomb cap: rescale the force and reset the history so the law holds exactly (where
+    // the history is zero, the force is zero)
     let fs = (fs1 * fs1 + fs2 * fs2 + fs3 * fs3).sqrt();
-    let fn_ = law.mu * (ccel * r).abs();
-    if fs > fn_ {
-        if shrmag2 != 0.0 {
-            let s = fn_ / fs;
-            let g = mgt / law.kt;
-            shear[0] = s * (shear[0] + g * vtr1) - g * vtr1;
-            shear[1] = s * (shear[1] + g * vtr2) - g * vtr2;
-            shear[2] = s * (shear[2] + g * vtr3) - g * vtr3;
-            fs1 *= s;
-            fs2 *= s;
-            fs3 *= s;
-        } else {
-            fs1 = 0.0;
-            fs2 = 0.0;
-            fs3 = 0.0;
-        }
-    }
+    let fn_ = s(law.mu) * (ccel * r).abs();
+    let cap = fs.gt(fn_);
+    let rescale = V::and(cap, shrmag2.ne(s(0.0)));
+    let zero = V::and_not(cap, shrmag2.ne(s(0.0)));
+    let sc = fn_ / fs;
+    let g = mgt / kt;
+    sh0 = V::select(rescale, sc * (sh0 + g * vtr1) - g * vtr1, sh0);
+    sh1 = V::select(rescale, sc * (sh1 + g * vtr2) - g * vtr2, sh1);
+    sh2 = V::select(rescale, sc * (sh2 + g * vtr3) - g * vtr3, sh2);
+    fs1 = V::select(zero, s(0.0), V::select(rescale, fs1 * sc, fs1));
+    fs2 = V::select(zero, s(0.0), V::select(rescale, fs2 * sc, fs2));
+    fs3 = V::select(zero, s(0.0), V::select(rescale, fs3 * sc, fs3));
+    *shear = [sh0, sh1, sh2];
     ContactForce {
         f: [dx * ccel + fs1, dy * ccel + fs2, dz * ccel + fs3],
         nxft: [rinv * (dy * fs3 - dz * fs2), rinv * (dz * fs1 - dx * fs3), rinv * (dx * fs2 - dy * fs1)],

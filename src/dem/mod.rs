@@ -15,6 +15,8 @@
 
 pub mod contact;
 pub mod integrate;
+pub mod kernel;
+pub mod lanes;
 pub mod neighbours;
 pub mod pour;
 
@@ -27,6 +29,7 @@ use rayon::prelude::*;
 use crate::cells::CellGrid;
 use crate::geometry::Container;
 use contact::{Contact, ContactForce, Law, Model};
+pub use kernel::Isa;
 use neighbours::{NeighbourList, ROWS_PER_TASK};
 
 /// Constants of a DEM run in units of m, d and g (SPEC.md §4 defaults via [`DemParams::default`]).
@@ -198,6 +201,8 @@ pub struct Dem {
     dirty: bool,
     pool: std::sync::Arc<rayon::ThreadPool>,
     threads: usize,
+    /// Instruction set of the pair forces (all give the same bits).
+    isa: Isa,
 }
 
 /// Heights below the floor at which a drained particle leaves (one diameter).
@@ -215,6 +220,7 @@ impl Dem {
             .build()
             .map_err(|e| format!("cannot start {threads} threads: {e}"))?;
         let threads = pool.current_num_threads();
+        let isa = Isa::from_env()?;
         Ok(Dem {
             nl: NeighbourList::new(params.skin),
             params,
@@ -233,11 +239,22 @@ impl Dem {
             dirty: true,
             pool: std::sync::Arc::new(pool),
             threads,
+            isa,
         })
     }
 
     pub fn threads(&self) -> usize {
         self.threads
+    }
+
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Choose the pair kernel's instruction set (an error if this CPU lacks it).
+    pub fn set_isa(&mut self, isa: Isa) -> Result<(), String> {
+        self.isa = Isa::parse(isa.name())?;
+        Ok(())
     }
 
     /// Add a particle (unit density sphere of diameter 2 `radius` unless a mass is given).
@@ -420,97 +437,46 @@ impl Dem {
     }
 
     /// Pair forces: the first particle's share into `force`/`torque`, the partner's into
-    /// `jside`. Returns the largest overlap as a fraction of d.
+    /// `jside`, on the engine's instruction set (`kernel.rs`). Returns the largest overlap as
+    /// a fraction of d.
     fn pair_forces(&mut self, update: bool) -> f64 {
-        let law = self.params.pair_law();
-        let dt = self.params.dt;
         let n = self.p.len();
         let nl = &mut self.nl;
         let p = &mut self.p;
-        let offsets = &nl.offsets;
-        let partner = &nl.partner;
-        let (pos, vel, omega, radius, mass) = (&p.pos, &p.vel, &p.omega, &p.radius, &p.mass);
+        debug_assert!(self.jside.len() == nl.partner.len() && self.touch.len() == nl.partner.len());
+        debug_assert!(self.slot.len() == nl.partner.len());
+        let ctx = kernel::PairCtx {
+            law: self.params.pair_law(),
+            dt: self.params.dt,
+            update,
+            offsets: &nl.offsets,
+            partner: &nl.partner,
+            slot: &self.slot,
+            pos: &p.pos,
+            vel: &p.vel,
+            omega: &p.omega,
+            radius: &p.radius,
+            mass: &p.mass,
+            out: kernel::Shares { js: self.jside.as_mut_ptr(), touch: self.touch.as_mut_ptr() },
+        };
         // split the pair arrays at task boundaries
         let mut tasks = Vec::new();
         let mut shear_rest: &mut [[f64; 3]] = &mut nl.shear;
-        debug_assert!(self.jside.len() == partner.len() && self.touch.len() == partner.len());
-        debug_assert!(self.slot.len() == partner.len());
-        let slot = &self.slot;
-        let out = Shares { js: self.jside.as_mut_ptr(), touch: self.touch.as_mut_ptr() };
         let mut f_rest: &mut [[f64; 3]] = &mut p.force;
         let mut t_rest: &mut [[f64; 3]] = &mut p.torque;
         let mut lo = 0;
         while lo < n {
             let hi = (lo + ROWS_PER_TASK).min(n);
-            let np = (offsets[hi] - offsets[lo]) as usize;
-            let (s, sr) = std::mem::take(&mut shear_rest).split_at_mut(np);
-
+            let np = (ctx.offsets[hi] - ctx.offsets[lo]) as usize;
+            let (shear, sr) = std::mem::take(&mut shear_rest).split_at_mut(np);
             let (f, fr) = std::mem::take(&mut f_rest).split_at_mut(hi - lo);
             let (t, tr) = std::mem::take(&mut t_rest).split_at_mut(hi - lo);
-            shear_rest = sr;
-
-            f_rest = fr;
-            t_rest = tr;
-            tasks.push((lo, hi, s, f, t));
+            (shear_rest, f_rest, t_rest) = (sr, fr, tr);
+            tasks.push(kernel::Task { lo, hi, shear, f, t });
             lo = hi;
         }
-        tasks
-            .into_par_iter()
-            .map(|(lo, hi, shear, f, t)| {
-                let out = &out;
-                let base = offsets[lo] as usize;
-                let mut worst: f64 = 0.0;
-                for i in lo..hi {
-                    let (xi, vi, wi, ri, mi) = (pos[i], vel[i], omega[i], radius[i], mass[i]);
-                    let mut fi = [0.0; 3];
-                    let mut ti = [0.0; 3];
-                    for pp in offsets[i] as usize..offsets[i + 1] as usize {
-                        let k = pp - base;
-                        let j = partner[pp] as usize;
-                        let xj = pos[j];
-                        let del = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
-                        let rsq = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
-                        let rj = radius[j];
-                        let radsum = ri + rj;
-                        if rsq >= radsum * radsum {
-                            // apart: no history, no share (the reduction skips the slot, which
-                            // is the same as adding +0.0 to a sum that started at +0.0)
-                            shear[k] = [0.0; 3];
-                            // SAFETY: `slot` is a permutation of 0..n_pairs (checked by `inverse`),
-                            // so every pair writes its own element and no two tasks share one
-                            unsafe { out.touch.add(slot[pp] as usize).write(0) };
-                            continue;
-                        }
-                        let (vj, wj, mj) = (vel[j], omega[j], mass[j]);
-                        let c = Contact {
-                            del,
-                            rsq,
-                            radsum,
-                            vr: [vi[0] - vj[0], vi[1] - vj[1], vi[2] - vj[2]],
-                            wr: [ri * wi[0] + rj * wj[0], ri * wi[1] + rj * wj[1], ri * wi[2] + rj * wj[2]],
-                            meff: mi * mj / (mi + mj),
-                            d: radsum,
-                        };
-                        let cf: ContactForce = contact::force(&law, &c, &mut shear[k], dt, update);
-                        worst = worst.max(cf.overlap / radsum);
-                        for a in 0..3 {
-                            fi[a] += cf.f[a];
-                            ti[a] -= ri * cf.nxft[a];
-                        }
-                        let share = [-cf.f[0], -cf.f[1], -cf.f[2], -rj * cf.nxft[0], -rj * cf.nxft[1], -rj * cf.nxft[2]];
-                        let q = slot[pp] as usize;
-                        // SAFETY: as above, element q belongs to this pair alone
-                        unsafe {
-                            out.touch.add(q).write(1);
-                            out.js.add(q).write(share);
-                        }
-                    }
-                    f[i - lo] = fi;
-                    t[i - lo] = ti;
-                }
-                worst
-            })
-            .reduce(|| 0.0, f64::max)
+        let isa = self.isa;
+        tasks.into_par_iter().map(|task| ctx.run(isa, task)).reduce(|| 0.0, f64::max)
     }
 
     /// Per particle: partner shares, walls, gravity; then the final half kick if `integrate`.
@@ -723,16 +689,6 @@ impl Dem {
         self.jside.iter().zip(&self.touch).filter(|(s, &t)| t != 0 && (s[0] != 0.0 || s[1] != 0.0 || s[2] != 0.0)).count()
     }
 }
-
-/// Raw views of the partner shares for the pair loop's scattered writes (see `Dem::slot`).
-struct Shares {
-    js: *mut [f64; 6],
-    touch: *mut u8,
-}
-// SAFETY: the pair loop writes element `slot[pp]` for pair `pp` only, and `slot` is a
-// permutation, so tasks on different threads never touch the same element.
-unsafe impl Sync for Shares {}
-unsafe impl Send for Shares {}
 
 fn is_permutation(v: &[u32]) -> bool {
     let mut seen = vec![false; v.len()];

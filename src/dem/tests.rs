@@ -306,3 +306,87 @@ fn restored_state_continues_bit_for_bit() {
     assert_eq!(a.p.omega, c.p.omega);
     assert_eq!(a.counters, c.counters);
 }
+
+/// A jittered, overlapping column of mixed sizes and masses with random velocities and spins:
+/// every branch of the law happens (apart, touching, Coulomb cap with and without history).
+fn dense_mix(params: DemParams, isa: Isa, threads: usize) -> Dem {
+    let mut d = engine(params, 6.0, 5.0, threads);
+    d.set_isa(isa).unwrap();
+    let mut rng = Stream::new(11);
+    let mut k = 0u32;
+    for iz in 0..24 {
+        for iy in 0..5 {
+            for ix in 0..6 {
+                let r = 0.45 + 0.1 * rng.uniform();
+                let x = [-2.5 + 0.95 * ix as f64 + 0.05 * rng.uniform(), -2.0 + 0.95 * iy as f64 + 0.05 * rng.uniform(),
+                         0.5 + 0.95 * iz as f64];
+                let v = [rng.uniform() - 0.5, rng.uniform() - 0.5, rng.uniform() - 0.5];
+                let w = [2.0 * rng.uniform() - 1.0, 2.0 * rng.uniform() - 1.0, 2.0 * rng.uniform() - 1.0];
+                d.add_particle(k, x, v, w, r, (2.0 * r).powi(3) * (0.8 + 0.4 * rng.uniform()));
+                k += 1;
+            }
+        }
+    }
+    d.setup();
+    d
+}
+
+#[test]
+fn every_instruction_set_gives_the_same_bits() {
+    let isas: Vec<Isa> = Isa::ALL.iter().copied().filter(|i| i.available()).collect();
+    eprintln!("instruction sets compared: {isas:?}");
+    for model in [Model::Hertz, Model::Hooke] {
+        // low friction so that the cap engages often
+        let params = DemParams { model, mu: 0.1, mu_wall: 0.2, max_overlap: 0.3, ..DemParams::default() };
+        let go = |isa: Isa, threads: usize| {
+            let mut d = dense_mix(params.clone(), isa, threads);
+            let s0 = d.state(); // after setup (no history update)
+            d.run(300).unwrap();
+            (s0, d.state(), d.counters.rebuilds)
+        };
+        let (s0, s, rebuilds) = go(Isa::Scalar, 1);
+        assert!(rebuilds > 1, "the run should rebuild the list ({rebuilds})");
+        let capped = s.nl.shear.iter().filter(|h| h[0] != 0.0).count();
+        assert!(capped > 100, "too few contacts with history: {capped}");
+        for &isa in &isas {
+            for threads in [1, 2] {
+                let (t0, t, _) = go(isa, threads);
+                let what = format!("{model:?} {isa:?} {threads} threads");
+                assert_eq!(t0.p.force, s0.p.force, "{what}: setup forces");
+                assert_eq!(t0.p.torque, s0.p.torque, "{what}: setup torques");
+                assert_eq!(t.p.pos, s.p.pos, "{what}");
+                assert_eq!(t.p.vel, s.p.vel, "{what}");
+                assert_eq!(t.p.omega, s.p.omega, "{what}");
+                assert_eq!(t.p.force, s.p.force, "{what}");
+                assert_eq!(t.p.torque, s.p.torque, "{what}");
+                assert_eq!(t.nl.shear, s.nl.shear, "{what}");
+                assert_eq!(t.jside, s.jside, "{what}");
+            }
+        }
+    }
+}
+
+#[test]
+fn restored_state_continues_bit_for_bit_on_every_instruction_set() {
+    let params = DemParams { gamma_t: 20.0, max_overlap: 0.3, ..DemParams::default() };
+    let mut a = dense_mix(params.clone(), Isa::Scalar, 1);
+    a.run(400).unwrap();
+    for isa in Isa::ALL.into_iter().filter(|i| i.available()) {
+        let mut b = dense_mix(params.clone(), isa, 2);
+        b.run(200).unwrap();
+        let mut c = engine(params.clone(), 6.0, 5.0, 1);
+        c.set_isa(isa).unwrap();
+        c.set_state(b.state()).unwrap();
+        c.run(200).unwrap();
+        assert_eq!(a.positions_by_id(), c.positions_by_id(), "{isa:?}");
+        assert_eq!(a.velocities_by_id(), c.velocities_by_id(), "{isa:?}");
+        assert_eq!(a.p.omega, c.p.omega, "{isa:?}");
+    }
+}
+
+#[test]
+fn unknown_or_unavailable_instruction_set_is_refused() {
+    assert!(Isa::parse("sse9").unwrap_err().contains("SILOFLOW_DEM_ISA"));
+    assert!(Isa::parse("scalar").is_ok());
+    assert!(Isa::best().available());
+}
