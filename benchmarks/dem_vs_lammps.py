@@ -1,36 +1,41 @@
-"""siloflow's DEM against LAMMPS on the identical dense bed (issue 3 §7; DESIGN target: at least
-2x LAMMPS's throughput at equal core count).
+"""siloflow's DEM against LAMMPS on the LAMMPS-settled bed (issue 12; DESIGN target: at least 2x
+LAMMPS's throughput at equal core count).
 
-One random dense packing (``_engine.random_packing``, phi = 0.58, seed 1) of the correlation
-silo's cross-section (50 x 8 d, fill 124 d: ~55,000 spheres) and the same packing cut at 45 d
-(~20,000), closed floor, gravity on, Hertz with history (SPEC.md §4 constants of
-``dem-correlation-silo``, mapped to LAMMPS by ``siloflow.lammps``). Both codes start from the same
-data file (written by ``siloflow.lammps.data_file``) and run the same steps at dt = 1e-4; the
-bed compresses into contact. Each run is its own process:
+The bed is /work/shared/beds/settled_20k.data.xz (20,000 spheres settled by LAMMPS in the
+correlation silo's 50 x 8 d cross-section, top near 45 d); Hertz with history and walls with the
+``dem-correlation-silo`` constants (mapped to LAMMPS by ``siloflow.lammps``), dt = 1e-4, from the
+bed's own velocities. Two settings, each code in its own process, alternated:
 
-* siloflow: ``DemEngine`` + ``add_particles`` + ``setup()`` untimed, then the wall time of
-  ``run(steps)``; threads = 1 or 2 (the engine's rayon pool).
-* LAMMPS: ``mpirun --allow-run-as-root -np 1|2 lmp`` on the exported deck without the dump,
-  OMP_NUM_THREADS=1; the time is its "Loop time of" line.
+* ``settled``: closed floor (``lammps.input_deck`` as exported, without the dump).
+* ``draining``: circular orifice of radius 4 at x = y = 0, periodic reinsertion at z = 60
+  (``--reinsert``). siloflow: ``orifice_shape="circle"``, ``reinsert_height``. LAMMPS has no exact
+  equivalent (which is why ``siloflow lammps export`` refuses circles): here the floor is
+  ``fix wall/gran/region`` on the union of the half-space z >= 0 and the hole's cylinder below it
+  (a tube wall under the rim instead of siloflow's rim edge), and reinsertion is a periodic z
+  boundary from z = -1 to the reinsertion height, which maps z -> z + (h + 1) exactly as siloflow's
+  ``h + (z - z_remove)`` with z_remove = -1. Same work, not the same trajectory: the discharge of
+  both is printed.
 
-Prints particle-steps per second, the ratio siloflow/LAMMPS, and peak memory per particle:
-the process's peak RSS (``os.wait4``; for LAMMPS with 2 ranks, the sum of the two ranks'
-peaks is estimated as ranks x the largest), and each code's own arrays (siloflow: peak RSS
-minus the RSS after imports; LAMMPS: its "Per MPI rank memory allocation" max x ranks).
+Timed: siloflow, the wall time of ``DemEngine.run(steps)`` after ``add_particles`` + ``setup()``;
+LAMMPS, ``mpirun --allow-run-as-root -np 1|2 lmp`` with OMP_NUM_THREADS=1, its "Loop time of".
+``SILOFLOW_DEM_ISA`` (scalar, avx2, avx512) picks siloflow's pair kernel; ``--isa`` runs each named.
 
-    .venv/bin/python benchmarks/dem_vs_lammps.py [--steps 2000] [--sizes 20000,55000] [--threads 1,2]
-    .venv/bin/python benchmarks/dem_vs_lammps.py --quick      # 5,000 particles, 500 steps
+``--scale N1,N2,...`` instead times the closed-floor bed tiled side by side (k x m copies in a
+k·50 x m·8 d container) at each size for ``--scale-steps`` steps: cost per particle-step, peak RSS
+per particle, LAMMPS beside it up to ``--lammps-max`` particles; ``--plot FILE`` draws the curve.
+
+    .venv/bin/python benchmarks/dem_vs_lammps.py [--steps 2000] [--threads 1,2] [--settings settled,draining]
+    .venv/bin/python benchmarks/dem_vs_lammps.py --scale 20000,100000,200000,500000,1000000 --plot scale.png
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
+import lzma
 import os
 import platform
 import re
-import resource
 import subprocess
 import sys
 import tempfile
@@ -42,39 +47,83 @@ import numpy as np
 from siloflow import _engine, lammps
 from siloflow.scenario import load_scenario
 
-WIDTH, DEPTH, PHI = 50.0, 8.0, 0.58
+BED = "/work/shared/beds/settled_20k.data.xz"
+WIDTH, DEPTH = 50.0, 8.0
+ORIFICE_RADIUS = 4.0
 
 
-def fill_for(n: int, width: float, depth: float) -> float:
-    return n * (math.pi / 6) / (PHI * width * depth)
-
-
-def scenario(width: float, depth: float, fill: float, dt: float):
+def scenario(width: float, depth: float, top: float, dt: float):
     return load_scenario("dem-correlation-silo", [
         "orifice.width=0", "run.reinsert=false", f"container.width={width!r}", f"container.depth={depth!r}",
-        f"container.fill_height={fill!r}", f"dem.dt={dt!r}", "particles.count=1"])
+        f"container.fill_height={top!r}", f"dem.dt={dt!r}", "particles.count=1"])
 
 
-def deck_without_dump(scn, steps: int) -> str:
-    deck = lammps.input_deck(scn, data="data.silo", steps=steps, thermo_every=steps)
-    return "".join(line + "\n" for line in deck.splitlines() if not line.startswith(("dump ", "dump_modify")))
+def read_bed(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities of a LAMMPS data file (xz or plain), in id order."""
+    raw = lzma.open(path, "rt") if path.endswith(".xz") else open(path)
+    with raw as fh:
+        text = fh.read()
+    def section(name: str, cols: int) -> np.ndarray:
+        body = text.split(name, 1)[1].split("\n\n", 2)[1]
+        rows = np.array([line.split()[:cols] for line in body.strip().splitlines()], dtype=np.float64)
+        return rows[np.argsort(rows[:, 0])]  # id order
+
+    pos = section("Atoms", 7)[:, 4:7]
+    vel = section("Velocities", 4)[:, 1:4] if "Velocities" in text else np.zeros_like(pos)
+    return pos, vel
+
+
+def tiled(pos: np.ndarray, vel: np.ndarray, kx: int, ky: int):
+    """kx x ky copies of the bed side by side: a (kx·50) x (ky·8) d container."""
+    shift = [np.array([WIDTH * (a - 0.5 * (kx - 1)), DEPTH * (b - 0.5 * (ky - 1)), 0.0])
+             for a in range(kx) for b in range(ky)]
+    return np.concatenate([pos + s for s in shift]), np.concatenate([vel] * len(shift))
+
+
+def deck(scn, steps: int, draining: bool, reinsert: float) -> str:
+    text = lammps.input_deck(scn, data="data.silo", steps=steps, thermo_every=steps)
+    lines = [line for line in text.splitlines() if not line.startswith(("dump ", "dump_modify"))]
+    if draining:
+        style, _, wall = lammps.mapped_coefficients(scn)
+        floor = [
+            "region          above block -1e4 1e4 -1e4 1e4 0.0 1e4 units box",
+            f"region          hole cylinder z 0.0 0.0 {ORIFICE_RADIUS!r} -1e4 0.0 units box",
+            "region          open union 2 above hole",
+            f"fix             floor all wall/gran/region {style} {wall.args()} region open",
+        ]
+        out = []
+        for line in lines:
+            if line.startswith("boundary"):
+                line = "boundary        f f p"
+            if line.startswith("fix             floor"):
+                out += floor
+                continue
+            out.append(line)
+        lines = out
+    return "\n".join(lines) + "\n"
+
+
+def data_file(scn, pos, vel, draining: bool, reinsert: float) -> str:
+    text = lammps.data_file(scn, lammps.BedState(pos, vel, np.zeros_like(pos), "settled_20k"))
+    if draining:  # the periodic z box from z_remove to the reinsertion height
+        text = re.sub(r"^\S+ \S+ zlo zhi$", f"{lammps.Z_REMOVE!r} {reinsert!r} zlo zhi", text, count=1, flags=re.M)
+    return text
 
 
 def child_siloflow(args) -> None:
-    """Runs in its own process: reads the data file, sets up (untimed), times run(steps)."""
-    from siloflow.start_state import load_start_state
-
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    scn = scenario(args.width, args.depth, args.fill, args.dt)
-    d, c = scn.dem, scn.container
-    st = load_start_state(args.data, 3)
+    """Runs in its own process: reads the bed, sets up (untimed), times run(steps)."""
+    z = np.load(args.data)
+    scn = scenario(args.width, args.depth, 50.0, args.dt)
+    d = scn.dem
+    draining = args.setting == "draining"
     eng = _engine.DemEngine(
-        width=c.width, depth=c.depth, orifice_width=0.0, orifice_shape=scn.orifice.shape, contact=d.contact,
-        kn=d.kn, kt=d.kt, gamma_n=d.gamma_n, gamma_t=d.gamma_t, mu=d.mu, mu_wall=d.mu_wall, dt=d.dt,
-        gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap, reinsert_height=None,
-        threads=args.threads, seed=1)
-    pos = np.ascontiguousarray(st.positions, dtype=np.float64)
-    eng.add_particles(pos, ids=np.arange(len(pos), dtype=np.int64))
+        width=args.width, depth=args.depth, orifice_width=2 * ORIFICE_RADIUS if draining else 0.0,
+        orifice_shape="circle", contact=d.contact, kn=d.kn, kt=d.kt, gamma_n=d.gamma_n, gamma_t=d.gamma_t,
+        mu=d.mu, mu_wall=d.mu_wall, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
+        reinsert_height=args.reinsert if draining else None, threads=args.threads, seed=1)
+    eng.add_particles(z["pos"], velocities=z["vel"], ids=np.arange(len(z["pos"]), dtype=np.int64))
+    if draining:
+        eng.open_orifice()
     eng.setup()
     ps0 = eng.particle_steps
     t0 = time.perf_counter()
@@ -82,31 +131,57 @@ def child_siloflow(args) -> None:
     wall = time.perf_counter() - t0
     print(json.dumps({"wall": wall, "particle_steps": eng.particle_steps - ps0, "n": eng.n_inside,
                       "threads": eng.threads, "rebuilds": eng.rebuilds, "contacts": eng.contacts,
-                      "max_overlap": eng.max_overlap, "ke": eng.kinetic_energy, "rss0_kb": rss0}))
+                      "discharged": eng.discharged, "ke": eng.kinetic_energy}))
+
+
+def tree_rss_kb(root: int) -> int:
+    """Resident memory (kB) of a process and all its descendants, from /proc."""
+    kids: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                ppid = int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(d))
+    total, todo = 0, [root]
+    while todo:
+        pid = todo.pop()
+        todo += kids.get(pid, [])
+        try:
+            total += int(open(f"/proc/{pid}/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") // 1024
+        except (OSError, IndexError, ValueError):
+            pass
+    return total
 
 
 def waited(cmd, cwd, env=None) -> tuple[str, int]:
-    """Run cmd, return (stdout+stderr, peak RSS in kB of the process and its descendants)."""
+    """Run cmd, return (stdout+stderr, peak resident memory in kB of the process tree, sampled every
+    20 ms: wait4's ru_maxrss would include this big parent's image, inherited across fork + exec)."""
     with tempfile.TemporaryFile(mode="w+") as out:
         proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT)
-        _, status, ru = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
+        peak = 0
+        while proc.poll() is None:
+            peak = max(peak, tree_rss_kb(proc.pid))
+            time.sleep(0.02)
         out.seek(0)
         text = out.read()
     if proc.returncode != 0:
         sys.exit(f"{' '.join(map(str, cmd))} failed ({proc.returncode}):\n{text[-3000:]}")
-    return text, ru.ru_maxrss
+    return text, peak
 
 
-def run_siloflow(work: Path, geo, steps: int, threads: int) -> dict:
-    width, depth, fill, dt = geo
-    cmd = [sys.executable, __file__, "--child", "--data", str(work / "data.silo"), "--steps", str(steps),
-           "--threads", str(threads), "--width", repr(width), "--depth", repr(depth), "--fill", repr(fill),
-           "--dt", repr(dt)]
-    text, rss = waited(cmd, work)
+def run_siloflow(work: Path, args, setting: str, threads: int, steps: int, isa: str | None) -> dict:
+    cmd = [sys.executable, __file__, "--child", "--data", str(work / "bed.npz"), "--steps", str(steps),
+           "--threads", str(threads), "--width", repr(args.width_), "--depth", repr(args.depth_),
+           "--dt", repr(args.dt), "--setting", setting, "--reinsert", repr(args.reinsert)]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    if isa:
+        env["SILOFLOW_DEM_ISA"] = isa
+    text, rss = waited(cmd, work, env)
     r = json.loads(text.strip().splitlines()[-1])
     r["rate"] = r["particle_steps"] / r["wall"]
-    r["rss_kb"], r["own_kb"] = rss, rss - r["rss0_kb"]
+    r["rss_kb"] = rss
     return r
 
 
@@ -119,103 +194,144 @@ def run_lammps(work: Path, lmp: str, n: int, ranks: int) -> dict:
         sys.exit(f"no 'Loop time of' line in LAMMPS's output:\n{text[-3000:]}")
     loop, steps, atoms = float(m.group(1)), int(m.group(3)), int(m.group(4))
     mem = re.search(r"Per MPI rank memory allocation \(min/avg/max\) = ([0-9.]+) \| ([0-9.]+) \| ([0-9.]+) Mbytes", text)
-    own_mb = float(mem.group(3)) * ranks if mem else float("nan")
     nb = re.search(r"Neighbor list builds = (\d+)", text)
     th = re.search(rf"^\s*{steps}\s+{atoms}\s+(\S+)\s+(\S+)\s*$", text, re.M)
-    # mpirun's wait4 rusage reports the largest single rank's peak: x ranks for the job
-    return {"wall": loop, "rate": n * steps / loop, "atoms": atoms, "rss_kb": rss * ranks,
-            "own_kb": own_mb * 1024, "rebuilds": int(nb.group(1)) if nb else -1,
+    return {"wall": loop, "rate": n * steps / loop, "atoms": atoms, "rss_kb": rss,
+            "own_kb": float(mem.group(3)) * ranks * 1024 if mem else float("nan"),
+            "rebuilds": int(nb.group(1)) if nb else -1,
             "ke": float(th.group(1)) + float(th.group(2)) if th else float("nan")}
+
+
+def prepare(base: Path, name: str, pos, vel, args, setting: str, steps: int, with_lammps: bool) -> Path:
+    work = base / name
+    work.mkdir(parents=True, exist_ok=True)
+    np.savez(work / "bed.npz", pos=pos, vel=vel)
+    if with_lammps:
+        scn = scenario(args.width_, args.depth_, float(pos[:, 2].max()) + 0.5, args.dt)
+        draining = setting == "draining"
+        (work / "data.silo").write_text(data_file(scn, pos, vel, draining, args.reinsert), encoding="ascii")
+        (work / "in.silo").write_text(deck(scn, steps, draining, args.reinsert), encoding="ascii")
+    return work
+
+
+def compare(args, base: Path, lmp: str, pos, vel) -> None:
+    n = len(pos)
+    isas = args.isa.split(",") if args.isa else [None]
+    print(f"{'setting':>9} {'thr':>3} {'isa':>7} | {'siloflow Mps/s':>14} {'LAMMPS Mps/s':>12} {'ratio':>6} | "
+          f"{'RSS B/particle silo / lmp':>26} | discharged s/l | rebuilds s/l | all runs (M/s)")
+    for setting in args.settings.split(","):
+        work = prepare(base, setting, pos, vel, args, setting, args.steps, True)
+        for t in [int(x) for x in args.threads.split(",")]:
+            for isa in isas:
+                # alternate the two codes, keep each one's fastest of --repeat runs (the machine is shared)
+                runs = [(run_siloflow(work, args, setting, t, args.steps, isa), run_lammps(work, lmp, n, t))
+                        for _ in range(args.repeat)]
+                s = max((r[0] for r in runs), key=lambda r: r["rate"])
+                lm = max((r[1] for r in runs), key=lambda r: r["rate"])
+                all_s = " ".join(f"{r[0]['rate'] / 1e6:.2f}" for r in runs)
+                all_l = " ".join(f"{r[1]['rate'] / 1e6:.2f}" for r in runs)
+                print(f"{setting:>9} {t:>3} {isa or 'best':>7} | {s['rate'] / 1e6:>14.2f} {lm['rate'] / 1e6:>12.2f} "
+                      f"{s['rate'] / lm['rate']:>6.2f} | {s['rss_kb'] * 1024 / n:>12.0f} / {lm['rss_kb'] * 1024 / n:<11.0f} | "
+                      f"{s['discharged']:>6} / {n - lm['atoms'] if setting == 'settled' else '-':<5} | "
+                      f"{s['rebuilds']}/{lm['rebuilds']} | silo {all_s}; lmp {all_l}  (load {os.getloadavg()[0]:.1f}, "
+                      f"KE silo {s['ke']:.4e} lmp {lm['ke']:.4e})", flush=True)
+
+
+def scale(args, base: Path, lmp: str, pos0, vel0) -> None:
+    t = int(args.threads.split(",")[0])
+    rows = []
+    print(f"{'particles':>9} {'tiles':>6} | {'silo ns/p-step':>14} {'lmp ns/p-step':>13} {'ratio':>6} | "
+          f"{'RSS B/particle silo / lmp':>26} | all runs (M/s)")
+    for n in [int(float(x)) for x in args.scale.split(",")]:
+        tiles = max(1, round(n / len(pos0)))
+        # a roughly square floor: ky copies along y (8 d each), kx along x (50 d each)
+        ky = max(k for k in range(1, tiles + 1) if tiles % k == 0 and k * k <= tiles * WIDTH / DEPTH)
+        kx = tiles // ky
+        pos, vel = tiled(pos0, vel0, kx, ky)
+        args.width_, args.depth_ = WIDTH * kx, DEPTH * ky
+        with_l = len(pos) <= args.lammps_max
+        work = prepare(base, f"scale{len(pos)}", pos, vel, args, "settled", args.scale_steps, with_l)
+        runs = []
+        for _ in range(args.repeat):
+            s = run_siloflow(work, args, "settled", t, args.scale_steps, None)
+            lm = run_lammps(work, lmp, len(pos), t) if with_l else None
+            runs.append((s, lm))
+        s = max((r[0] for r in runs), key=lambda r: r["rate"])
+        lm = max((r[1] for r in runs), key=lambda r: r["rate"]) if with_l else None
+        row = {"n": len(pos), "silo_ns": 1e9 / s["rate"], "silo_rss": s["rss_kb"] * 1024 / len(pos),
+               "lmp_ns": 1e9 / lm["rate"] if lm else None, "lmp_rss": lm["rss_kb"] * 1024 / len(pos) if lm else None}
+        rows.append(row)
+        print(f"{len(pos):>9} {kx}x{ky:<4} | {row['silo_ns']:>14.1f} {row['lmp_ns'] or float('nan'):>13.1f} "
+              f"{(row['lmp_ns'] or float('nan')) / row['silo_ns']:>6.2f} | {row['silo_rss']:>12.0f} / "
+              f"{row['lmp_rss'] or float('nan'):<11.0f} | silo "
+              + " ".join(f"{r[0]['rate'] / 1e6:.2f}" for r in runs)
+              + ("; lmp " + " ".join(f"{r[1]['rate'] / 1e6:.2f}" for r in runs) if with_l else "")
+              + f"  (load {os.getloadavg()[0]:.1f})", flush=True)
+    (base / "scale.json").write_text(json.dumps(rows, indent=1))
+    if args.plot:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.plot([r["n"] for r in rows], [r["silo_ns"] for r in rows], "o-", label=f"siloflow, {t} thread(s)")
+        lr = [r for r in rows if r["lmp_ns"]]
+        ax.plot([r["n"] for r in lr], [r["lmp_ns"] for r in lr], "s--", label=f"LAMMPS, {t} rank(s)")
+        ax.set_xscale("log")
+        ax.set_ylim(0, None)
+        ax.set_xlabel("particles")
+        ax.set_ylabel("ns per particle-step")
+        ax.set_title("settled bed tiled, closed floor, Hertz with history")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=120)
+        print(f"plot: {args.plot}")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--bed", default=BED)
     p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--sizes", default="20000,55000", help="particle counts, the largest fills 50 x 8 d")
+    p.add_argument("--settings", default="settled,draining")
     p.add_argument("--threads", default="1,2", help="siloflow threads = LAMMPS MPI ranks")
+    p.add_argument("--isa", help="comma-separated SILOFLOW_DEM_ISA values to time (default: the engine's choice)")
     p.add_argument("--dt", type=float, default=1e-4)
-    p.add_argument("--quick", action="store_true", help="5,000 particles (20 x 8 d), 500 steps")
+    p.add_argument("--reinsert", type=float, default=60.0, help="reinsertion height of the draining setting")
     p.add_argument("--repeat", type=int, default=1, help="runs of each code per row; the fastest is shown")
+    p.add_argument("--scale", help="particle counts for the cost-per-particle-step curve (tiled bed)")
+    p.add_argument("--scale-steps", type=int, default=200)
+    p.add_argument("--lammps-max", type=int, default=1_000_000, help="largest bed LAMMPS runs in --scale")
+    p.add_argument("--plot", help="--scale: write the curve here (PNG)")
     p.add_argument("--keep", help="write the beds and decks here (default: a temporary folder)")
     # the timed child process
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--data", help=argparse.SUPPRESS)
     p.add_argument("--width", type=float, help=argparse.SUPPRESS)
     p.add_argument("--depth", type=float, help=argparse.SUPPRESS)
-    p.add_argument("--fill", type=float, help=argparse.SUPPRESS)
+    p.add_argument("--setting", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
         args.threads = int(args.threads)
         return child_siloflow(args)
-
-    width, depth = (20.0, 8.0) if args.quick else (WIDTH, DEPTH)
-    sizes = [5000] if args.quick else sorted(int(float(s)) for s in args.sizes.split(","))
-    steps = 500 if args.quick else args.steps
-    threads = [int(t) for t in args.threads.split(",")]
     lmp = lammps.find_lmp()
     if lmp is None:
         sys.exit("no LAMMPS binary (apt-get install --no-install-recommends lammps, or SILOFLOW_LMP)")
     ver = subprocess.run([lmp, "-h"], capture_output=True, text=True).stdout
     ver = re.search(r"Large-scale Atomic/Molecular Massively Parallel Simulator - (.+?)\n", ver)
+    flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
+    best = "avx512" if " avx512f" in flags else "avx2" if " avx2" in flags else "scalar"
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
-          f"load {os.getloadavg()[0]:.2f}; LAMMPS {lmp} ({ver.group(1).strip() if ver else '?'})")
-
-    fill = fill_for(max(sizes), width, depth)
-    t0 = time.perf_counter()
+          f"load {os.getloadavg()[0]:.2f}; LAMMPS {lmp} ({ver.group(1).strip() if ver else '?'}); "
+          f"siloflow kernel: {os.environ.get('SILOFLOW_DEM_ISA') or best}")
+    pos, vel = read_bed(args.bed)
+    print(f"bed: {args.bed}: {len(pos)} spheres, top {pos[:, 2].max():.2f} d; dt {args.dt:g}; times exclude setup")
     base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="dem-vs-lammps-"))
-    cache = base / f"packing-{width:g}x{depth:g}x{fill:.3f}.npz"
-    if cache.is_file():  # a --keep folder from an earlier run: the same seeded packing, not regenerated
-        z = np.load(cache)
-        pos, (sweeps, overlap, phi) = z["pos"], (int(z["sweeps"]), float(z["overlap"]), float(z["phi"]))
+    args.width_, args.depth_ = WIDTH, DEPTH
+    if args.scale:
+        scale(args, base, lmp, pos, vel)
     else:
-        pos, (sweeps, overlap, phi) = _engine.random_packing(dimension=3, width=width, depth=depth,
-                                                             fill_height=fill, packing_fraction=PHI, seed=1)
-        base.mkdir(parents=True, exist_ok=True)
-        np.savez(cache, pos=pos, sweeps=sweeps, overlap=overlap, phi=phi)
-    pos = pos[np.argsort(pos[:, 2], kind="stable")]
-    print(f"packing: {len(pos)} spheres in {width:g} x {depth:g} d to {fill:.1f} d, phi {phi:.3f}, "
-          f"max overlap {overlap:.4f} d, {sweeps} sweeps, {time.perf_counter() - t0:.0f} s")
-    print(f"run: Hertz with history (dem-correlation-silo constants), closed floor, gravity, "
-          f"{steps} steps at dt = {args.dt:g}; times exclude setup")
-    print()
-    hdr = (f"{'particles':>9} {'thr':>3} | {'siloflow Mps/s':>14} {'LAMMPS Mps/s':>12} {'ratio':>6} | "
-           f"{'RSS B/particle silo / lmp':>26} | {'own arrays B/part. silo / lmp':>30} | rebuilds s/l")
-    print(hdr)
-    print("-" * len(hdr))
-    rows = []
-    for n in sizes:
-        bed = pos[:n]
-        top = float(bed[:, 2].max()) + 0.5
-        geo = (width, depth, top, args.dt)
-        scn = scenario(*geo)
-        work = base / f"n{n}"
-        work.mkdir(parents=True, exist_ok=True)
-        state = lammps.BedState(bed, np.zeros_like(bed), np.zeros_like(bed),
-                                f"random_packing phi {PHI}, seed 1, lowest {n}")
-        (work / "data.silo").write_text(lammps.data_file(scn, state), encoding="ascii")
-        (work / "in.silo").write_text(deck_without_dump(scn, steps), encoding="ascii")
-        for t in threads:
-            # alternate the two codes, keep each one's fastest of --repeat runs (the machine is shared)
-            runs = [(run_siloflow(work, geo, steps, t), run_lammps(work, lmp, n, t)) for _ in range(args.repeat)]
-            s = max((r[0] for r in runs), key=lambda r: r["rate"])
-            lm = max((r[1] for r in runs), key=lambda r: r["rate"])
-            assert s["threads"] == t, (s["threads"], t)
-            assert s["n"] == n == lm["atoms"], (s["n"], n, lm["atoms"])
-            row = {"n": n, "threads": t, "siloflow": s, "lammps": lm, "ratio": s["rate"] / lm["rate"],
-                   "load": os.getloadavg()[0]}
-            rows.append(row)
-            all_s = " ".join(f"{r[0]['rate'] / 1e6:.2f}" for r in runs)
-            all_l = " ".join(f"{r[1]['rate'] / 1e6:.2f}" for r in runs)
-            print(f"{n:>9} {t:>3} | {s['rate'] / 1e6:>14.2f} {lm['rate'] / 1e6:>12.2f} {row['ratio']:>6.2f} | "
-                  f"{s['rss_kb'] * 1024 / n:>12.0f} / {lm['rss_kb'] * 1024 / n:<11.0f} | "
-                  f"{s['own_kb'] * 1024 / n:>14.0f} / {lm['own_kb'] * 1024 / n:<13.0f} | "
-                  f"{s['rebuilds']}/{lm['rebuilds']}   (load {row['load']:.2f}; all runs: siloflow {all_s}, "
-                  f"LAMMPS {all_l})", flush=True)
-    print()
-    print("siloflow after the run: " + "; ".join(
-        f"{r['n']}/{r['threads']}t: {r['siloflow']['contacts']} contacts, max overlap "
-        f"{r['siloflow']['max_overlap']:.4f} d, KE/particle {r['siloflow']['ke']:.4e} (LAMMPS ke + c_rke "
-        f"{r['lammps']['ke']:.4e})" for r in rows))
+        print(f"{args.steps} steps; draining: circular orifice radius {ORIFICE_RADIUS:g}, reinsertion at "
+              f"{args.reinsert:g}")
+        compare(args, base, lmp, pos, vel)
     print(f"beds and decks in {base}")
 
 
