@@ -218,20 +218,16 @@ impl PairCtx<'_> {
                 // branch-free: every pair is written at the end of the stage, which only
                 // grows for a touching one (whether a pair touches is a coin flip in a dense
                 // bed, a branch on it was mispredicted half the time); an apart pair's history
-                // is reset, a touching one's comes back from the flush
+                // is reset, a touching one's is read and written back by the flush
                 let touching = !(rsq >= radsum * radsum);
                 let n = st.n;
                 st.pp[n] = pp as u32;
                 st.row[n] = (i - lo) as u32;
-                st.j[n] = j as u32;
                 let k = pp - base;
                 for a in 0..3 {
-                    st.del[a][n] = del[a];
                     st.sh[a][n] = shear[k][a];
                 }
                 shear[k] = [0.0; 3];
-                st.rsq[n] = rsq;
-                st.radsum[n] = radsum;
                 self.mark(pp, touching);
                 st.n = n + touching as usize;
                 if st.n == STAGE {
@@ -250,15 +246,22 @@ impl PairCtx<'_> {
     fn flush<V: Lanes>(&self, st: &mut Stage, lo: usize, base: usize, shear: &mut [[f64; 3]],
                        f: &mut [[f64; 3]], t: &mut [[f64; 3]]) -> f64 {
         let n = st.n;
-        let (vel, omega, radius, mass) = (self.vel, self.omega, self.radius, self.mass);
+        let (pos, vel, omega, radius, mass) = (self.pos, self.vel, self.omega, self.radius, self.mass);
+        // gather the touching pairs' kinematics (the same operations as the scalar path)
         for k in 0..n {
-            let (i, j) = (lo + st.row[k] as usize, st.j[k] as usize);
+            let pp = st.pp[k] as usize;
+            let (i, j) = (lo + st.row[k] as usize, self.partner[pp] as usize);
+            let (xi, xj) = (pos[i], pos[j]);
+            let del = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
+            st.rsq[k] = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
             let (vi, vj, wi, wj) = (vel[i], vel[j], omega[i], omega[j]);
             let (ri, rj) = (radius[i], radius[j]);
             for a in 0..3 {
+                st.del[a][k] = del[a];
                 st.vr[a][k] = vi[a] - vj[a];
                 st.wr[a][k] = ri * wi[a] + rj * wj[a];
             }
+            st.radsum[k] = ri + rj;
             st.ri[k] = ri;
             st.rj[k] = rj;
             st.mi[k] = mass[i];
@@ -320,7 +323,6 @@ struct Stage {
     n: usize,
     pp: [u32; STAGE],
     row: [u32; STAGE],
-    j: [u32; STAGE],
     del: [[f64; STAGE]; 3],
     vr: [[f64; STAGE]; 3],
     wr: [[f64; STAGE]; 3],
@@ -344,7 +346,6 @@ impl Stage {
             n: 0,
             pp: [0; STAGE],
             row: [0; STAGE],
-            j: [0; STAGE],
             del: [[1.0; STAGE]; 3],
             vr: [[0.0; STAGE]; 3],
             wr: [[0.0; STAGE]; 3],
