@@ -1,10 +1,11 @@
 //! The pair-force pass over one task's rows, in three instruction sets chosen at run time.
 //!
-//! * `Scalar`: pair by pair, the contact law inline (any CPU).
-//! * `Avx2` (4 lanes) and `Avx512` (8 lanes): the touching pairs of a block of rows are staged
-//!   in a small structure of arrays, the contact law runs on whole vectors of them (so the
-//!   square roots and divisions of 4 or 8 contacts overlap instead of forming one long chain),
-//!   and a last scalar pass adds each contact to its row's sums and writes the partner's share.
+//! The touching pairs of a block of rows are staged in a small structure of arrays (without a
+//! branch on whether a pair touches), the contact law runs on whole vectors of them, and a
+//! last scalar pass adds each contact to its row's sums and writes the partner's share. The
+//! vector is one `f64` (`Scalar`, any CPU), 4 AVX2 lanes (`Avx2`) or 8 AVX-512 lanes (`Avx512`):
+//! with lanes, the square roots and divisions of 4 or 8 contacts overlap instead of forming
+//! one long dependent chain.
 //!
 //! Each lane performs the scalar law's operations in the same order (`contact::force_lanes`,
 //! `lanes.rs`), and the sums per row are taken in the list's order on every path, so the
@@ -125,64 +126,15 @@ impl PairCtx<'_> {
 
     pub fn run(&self, isa: Isa, task: Task) -> f64 {
         match isa {
-            Isa::Scalar => self.scalar(task),
+            Isa::Scalar => self.staged::<f64>(task),
             // SAFETY: `Isa::parse`/`best` only hand out paths the CPU has
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => unsafe { self.avx2(task) },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => unsafe { self.avx512(task) },
             #[cfg(not(target_arch = "x86_64"))]
-            _ => self.scalar(task),
+            _ => self.staged::<f64>(task),
         }
-    }
-
-    fn scalar(&self, task: Task) -> f64 {
-        let Task { lo, hi, shear, f, t } = task;
-        let (pos, vel, omega, radius, mass) = (self.pos, self.vel, self.omega, self.radius, self.mass);
-        let base = self.offsets[lo] as usize;
-        let mut worst: f64 = 0.0;
-        for i in lo..hi {
-            let (xi, vi, wi, ri, mi) = (pos[i], vel[i], omega[i], radius[i], mass[i]);
-            let mut fi = [0.0; 3];
-            let mut ti = [0.0; 3];
-            for pp in self.offsets[i] as usize..self.offsets[i + 1] as usize {
-                let k = pp - base;
-                let j = self.partner[pp] as usize;
-                let xj = pos[j];
-                let del = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
-                let rsq = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
-                let rj = radius[j];
-                let radsum = ri + rj;
-                if rsq >= radsum * radsum {
-                    // apart: no history, no share (the reduction skips the slot, which is the
-                    // same as adding +0.0 to a sum that started at +0.0)
-                    shear[k] = [0.0; 3];
-                    self.mark(pp, false);
-                    continue;
-                }
-                let (vj, wj, mj) = (vel[j], omega[j], mass[j]);
-                let c = Contact {
-                    del,
-                    rsq,
-                    radsum,
-                    vr: [vi[0] - vj[0], vi[1] - vj[1], vi[2] - vj[2]],
-                    wr: [ri * wi[0] + rj * wj[0], ri * wi[1] + rj * wj[1], ri * wi[2] + rj * wj[2]],
-                    meff: mi * mj / (mi + mj),
-                    d: radsum,
-                };
-                let cf = contact::force(&self.law, &c, &mut shear[k], self.dt, self.update);
-                worst = worst.max(cf.overlap / radsum);
-                for a in 0..3 {
-                    fi[a] += cf.f[a];
-                    ti[a] -= ri * cf.nxft[a];
-                }
-                self.mark(pp, true);
-                self.share(pp, [-cf.f[0], -cf.f[1], -cf.f[2], -rj * cf.nxft[0], -rj * cf.nxft[1], -rj * cf.nxft[2]]);
-            }
-            f[i - lo] = fi;
-            t[i - lo] = ti;
-        }
-        worst
     }
 
     #[cfg(target_arch = "x86_64")]
