@@ -203,6 +203,41 @@ pub struct Dem {
     threads: usize,
     /// Instruction set of the pair forces (all give the same bits).
     isa: Isa,
+    /// Flags of a first half already done by the last step (`one_step`).
+    pending: Option<Vec<Flags>>,
+}
+
+/// What the first half of a step found, per task.
+#[derive(Clone, Copy, Debug, Default)]
+struct Flags {
+    below: bool,
+    bad: bool,
+    moved: bool,
+}
+
+/// The first half of a step for one particle: half kick, drift, and the checks.
+struct FirstHalf {
+    dt: f64,
+    zr: f64,
+    lim: f64,
+    /// the list was built for other particles: rebuild whatever moved
+    stale: bool,
+}
+
+impl FirstHalf {
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn apply(&self, m: f64, r: f64, f: &[f64; 3], t: &[f64; 3], v: &mut [f64; 3], w: &mut [f64; 3], x: &mut [f64; 3],
+             built: Option<&[f64; 3]>, fl: &mut Flags) {
+        integrate::kick(0.5 * self.dt, m, r, f, t, v, w);
+        integrate::drift(self.dt, v, x);
+        fl.below |= x[2] < self.zr;
+        fl.bad |= !(x[0].is_finite() && x[1].is_finite() && x[2].is_finite());
+        if let (false, Some(b)) = (self.stale, built) {
+            let d = [x[0] - b[0], x[1] - b[1], x[2] - b[2]];
+            fl.moved |= !(d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= self.lim);
+        }
+    }
 }
 
 /// Heights below the floor at which a drained particle leaves (one diameter).
@@ -240,6 +275,7 @@ impl Dem {
             pool: std::sync::Arc::new(pool),
             threads,
             isa,
+            pending: None,
         })
     }
 
@@ -272,7 +308,7 @@ impl Dem {
         pool.install(|| {
             self.rebuild();
             self.pair_forces(false);
-            self.reduce(false);
+            self.reduce(false, false);
         });
     }
 
@@ -280,15 +316,21 @@ impl Dem {
     pub fn run(&mut self, n: u64) -> Result<(), Blowup> {
         let pool = self.pool.clone();
         pool.install(|| {
-            for _ in 0..n {
-                self.one_step()?;
+            for s in 0..n {
+                self.one_step(s + 1 < n)?;
             }
             Ok(())
         })
     }
 
-    fn one_step(&mut self) -> Result<(), Blowup> {
-        let (below, moved) = self.initial_integrate()?;
+    /// One step; with `fuse_next`, the final half kick also does the next step's first half
+    /// (half kick, drift, checks) in the same pass over the particles, leaving its flags in
+    /// `pending` (the same operations in the same order as two passes: one sweep of memory fewer).
+    fn one_step(&mut self, fuse_next: bool) -> Result<(), Blowup> {
+        let (below, moved) = match self.pending.take() {
+            Some(flags) => self.check_flags(&flags)?,
+            None => self.initial_integrate()?,
+        };
         if below {
             self.drain();
         }
@@ -296,10 +338,12 @@ impl Dem {
             self.rebuild();
         }
         let worst = self.pair_forces(true);
-        self.reduce(true);
+        let blowup = worst > self.params.max_overlap;
+        // not past a blow-up: the state it reports is the end of this step
+        self.pending = self.reduce(true, fuse_next && !blowup);
         self.step += 1;
         self.counters.particle_steps += self.p.len() as u64;
-        if worst > self.params.max_overlap {
+        if blowup {
             return Err(Blowup(format!(
                 "an overlap reached {worst:.3} d (limit dem.max_overlap = {}) at step {}: the time step is \
                  too large or the springs too soft for these speeds; lower dem.dt or raise dem.kn",
@@ -309,18 +353,20 @@ impl Dem {
         Ok(())
     }
 
+    /// What the first half of a step needs (`first_half`).
+    fn drift_params(&self) -> FirstHalf {
+        let stale = self.nl.x_built.len() != self.p.pos.len();
+        FirstHalf { dt: self.params.dt, zr: self.z_remove, lim: 0.25 * self.nl.skin * self.nl.skin, stale }
+    }
+
     /// Half kick and drift of every particle; whether one fell below `z_remove` and whether
     /// the list needs a rebuild because one moved more than skin/2 since the last build (or
     /// the particles changed), checked in the same pass.
     fn initial_integrate(&mut self) -> Result<(bool, bool), Blowup> {
-        let dt = self.params.dt;
-        let dtf = 0.5 * dt;
-        let zr = self.z_remove;
+        let fh = self.drift_params();
         let p = &mut self.p;
         let x_built = &self.nl.x_built;
-        let stale = x_built.len() != p.pos.len();
-        let lim = 0.25 * self.nl.skin * self.nl.skin;
-        let flags: Vec<(bool, bool, bool)> = p
+        let flags: Vec<Flags> = p
             .pos
             .par_chunks_mut(ROWS_PER_TASK)
             .zip(p.vel.par_chunks_mut(ROWS_PER_TASK))
@@ -328,30 +374,28 @@ impl Dem {
             .enumerate()
             .map(|(c, ((x, v), w))| {
                 let lo = c * ROWS_PER_TASK;
-                let (mut below, mut bad, mut moved) = (false, false, stale);
+                let mut fl = Flags { moved: fh.stale, ..Flags::default() };
                 for k in 0..x.len() {
                     let i = lo + k;
-                    integrate::kick(dtf, p.mass[i], p.radius[i], &p.force[i], &p.torque[i], &mut v[k], &mut w[k]);
-                    integrate::drift(dt, &v[k], &mut x[k]);
-                    below |= x[k][2] < zr;
-                    bad |= !(x[k][0].is_finite() && x[k][1].is_finite() && x[k][2].is_finite());
-                    if !stale {
-                        let b = x_built[i];
-                        let d = [x[k][0] - b[0], x[k][1] - b[1], x[k][2] - b[2]];
-                        moved |= !(d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= lim);
-                    }
+                    fh.apply(p.mass[i], p.radius[i], &p.force[i], &p.torque[i], &mut v[k], &mut w[k], &mut x[k],
+                             x_built.get(i), &mut fl);
                 }
-                (below, bad, moved)
+                fl
             })
             .collect();
-        if flags.iter().any(|f| f.1) {
+        self.check_flags(&flags)
+    }
+
+    /// The NaN check of the first half's flags; then (below, moved).
+    fn check_flags(&self, flags: &[Flags]) -> Result<(bool, bool), Blowup> {
+        if flags.iter().any(|f| f.bad) {
             return Err(Blowup(format!(
                 "a particle position became NaN or infinite at step {}: the time step is too large or the \
                  springs too soft; lower dem.dt or raise dem.kn",
                 self.step + 1
             )));
         }
-        Ok((flags.iter().any(|f| f.0), flags.iter().any(|f| f.2)))
+        Ok((flags.iter().any(|f| f.below), flags.iter().any(|f| f.moved)))
     }
 
     /// Remove, or reinsert at `reinsert_height`, every particle below `z_remove` (in index order).
@@ -479,8 +523,10 @@ impl Dem {
         tasks.into_par_iter().map(|task| ctx.run(isa, task)).reduce(|| 0.0, f64::max)
     }
 
-    /// Per particle: partner shares, walls, gravity; then the final half kick if `integrate`.
-    fn reduce(&mut self, integrate: bool) {
+    /// Per particle: partner shares, walls, gravity; then the final half kick if `integrate`,
+    /// and the next step's first half if `next` (its flags returned).
+    fn reduce(&mut self, integrate: bool, next: bool) -> Option<Vec<Flags>> {
+        let fh = self.drift_params();
         let wall_law = self.params.wall_law();
         let dt = self.params.dt;
         let dtf = 0.5 * dt;
@@ -492,17 +538,21 @@ impl Dem {
         let nl = &self.nl;
         let js = &self.jside;
         let touch = &self.touch;
+        let x_built = &nl.x_built;
         let p = &mut self.p;
-        let (pos, radius, mass) = (&p.pos, &p.radius, &p.mass);
-        p.force
+        let (radius, mass) = (&p.radius, &p.mass);
+        let flags: Vec<Flags> = p
+            .force
             .par_chunks_mut(ROWS_PER_TASK)
             .zip(p.torque.par_chunks_mut(ROWS_PER_TASK))
             .zip(p.vel.par_chunks_mut(ROWS_PER_TASK))
             .zip(p.omega.par_chunks_mut(ROWS_PER_TASK))
             .zip(p.wall_shear.par_chunks_mut(ROWS_PER_TASK))
+            .zip(p.pos.par_chunks_mut(ROWS_PER_TASK))
             .enumerate()
-            .for_each(|(ch, ((((f, t), v), w), ws))| {
+            .map(|(ch, (((((f, t), v), w), ws), xs))| {
                 let lo = ch * ROWS_PER_TASK;
+                let mut fl = Flags { moved: fh.stale, ..Flags::default() };
                 for k in 0..f.len() {
                     let i = lo + k;
                     let (mut fi, mut ti) = (f[k], t[k]);
@@ -522,7 +572,7 @@ impl Dem {
                     }
                     // gravity, then the walls (LAMMPS: fix gravity before fix wall/gran)
                     fi[2] -= mass[i] * g;
-                    let (x, r) = (pos[i], radius[i]);
+                    let (x, r) = (xs[k], radius[i]);
                     // one contact per wall pair (x walls, y walls, floor), as LAMMPS's one
                     // fix wall/gran per pair of planes; `del` runs from the wall to the centre
                     // the touching case, out of line: most particles touch no wall, and the
@@ -591,8 +641,14 @@ impl Dem {
                     if integrate {
                         integrate::kick(dtf, mass[i], r, &fi, &ti, &mut v[k], &mut w[k]);
                     }
+                    if next {
+                        fh.apply(mass[i], r, &fi, &ti, &mut v[k], &mut w[k], &mut xs[k], x_built.get(i), &mut fl);
+                    }
                 }
-            });
+                fl
+            })
+            .collect();
+        next.then_some(flags)
     }
 
     /// Positions by id (`n_ids` rows), NaN for absent ids.
@@ -814,6 +870,7 @@ impl Dem {
         self.n_ids = s.n_ids;
         self.orifice_open = s.orifice_open;
         self.dirty = s.dirty;
+        self.pending = None;
         Ok(())
     }
 }
