@@ -169,8 +169,8 @@ impl PairCtx<'_> {
                 let radsum = ri + radius[j];
                 // branch-free: every pair is written at the end of the stage, which only
                 // grows for a touching one (whether a pair touches is a coin flip in a dense
-                // bed, a branch on it was mispredicted half the time); an apart pair's history
-                // is reset, a touching one's is read and written back by the flush
+                // bed, a branch on it was mispredicted half the time); every pair's history is
+                // copied to the stage and reset, the flush writes a touching pair's new one back
                 let touching = !(rsq >= radsum * radsum);
                 let n = st.n;
                 st.pp[n] = pp as u32;

@@ -6,9 +6,11 @@
 //! 1. half kick + drift (`fix nve/sphere` initial_integrate), displacement check;
 //! 2. rebuild when some particle moved more than skin/2 (also after removal, reinsertion or
 //!    insertion of particles), carrying the contact history;
-//! 3. pair forces: each pair once (half list), the first particle's share summed on the fly,
+//! 3. pair forces (`kernel.rs`, scalar, AVX2 or AVX-512 lanes chosen at run time, all giving the
+//!    same bits): each pair once (half list), the first particle's share summed in list order,
 //!    the partner's share written to the pair's own slot;
-//! 4. per particle, in a fixed order: add the partner shares, walls and gravity, half kick.
+//! 4. per particle, in a fixed order: add the partner shares, walls and gravity, half kick
+//!    (within `run(n)`, the same pass goes on with the next step's step 1).
 //!
 //! No floating-point atomics and fixed task sizes: the result is bit-identical for any
 //! number of threads (which is stronger than the contract, "for a given thread count").
