@@ -6,15 +6,19 @@
 //! 1. half kick + drift (`fix nve/sphere` initial_integrate), displacement check;
 //! 2. rebuild when some particle moved more than skin/2 (also after removal, reinsertion or
 //!    insertion of particles), carrying the contact history;
-//! 3. pair forces: each pair once (half list), the first particle's share summed on the fly,
+//! 3. pair forces (`kernel.rs`, scalar, AVX2 or AVX-512 lanes chosen at run time, all giving the
+//!    same bits): each pair once (half list), the first particle's share summed in list order,
 //!    the partner's share written to the pair's own slot;
-//! 4. per particle, in a fixed order: add the partner shares, walls and gravity, half kick.
+//! 4. per particle, in a fixed order: add the partner shares, walls and gravity, half kick
+//!    (within `run(n)`, the same pass goes on with the next step's step 1).
 //!
 //! No floating-point atomics and fixed task sizes: the result is bit-identical for any
 //! number of threads (which is stronger than the contract, "for a given thread count").
 
 pub mod contact;
 pub mod integrate;
+pub mod kernel;
+pub mod lanes;
 pub mod neighbours;
 pub mod pour;
 
@@ -27,6 +31,7 @@ use rayon::prelude::*;
 use crate::cells::CellGrid;
 use crate::geometry::Container;
 use contact::{Contact, ContactForce, Law, Model};
+pub use kernel::Isa;
 use neighbours::{NeighbourList, ROWS_PER_TASK};
 
 /// Constants of a DEM run in units of m, d and g (docs/physics.md §4 defaults via [`DemParams::default`]).
@@ -198,6 +203,43 @@ pub struct Dem {
     dirty: bool,
     pool: std::sync::Arc<rayon::ThreadPool>,
     threads: usize,
+    /// Instruction set of the pair forces (all give the same bits).
+    isa: Isa,
+    /// Flags of a first half already done by the last step (`one_step`).
+    pending: Option<Vec<Flags>>,
+}
+
+/// What the first half of a step found, per task.
+#[derive(Clone, Copy, Debug, Default)]
+struct Flags {
+    below: bool,
+    bad: bool,
+    moved: bool,
+}
+
+/// The first half of a step for one particle: half kick, drift, and the checks.
+struct FirstHalf {
+    dt: f64,
+    zr: f64,
+    lim: f64,
+    /// the list was built for other particles: rebuild whatever moved
+    stale: bool,
+}
+
+impl FirstHalf {
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn apply(&self, m: f64, r: f64, f: &[f64; 3], t: &[f64; 3], v: &mut [f64; 3], w: &mut [f64; 3], x: &mut [f64; 3],
+             built: Option<&[f64; 3]>, fl: &mut Flags) {
+        integrate::kick(0.5 * self.dt, m, r, f, t, v, w);
+        integrate::drift(self.dt, v, x);
+        fl.below |= x[2] < self.zr;
+        fl.bad |= !(x[0].is_finite() && x[1].is_finite() && x[2].is_finite());
+        if let (false, Some(b)) = (self.stale, built) {
+            let d = [x[0] - b[0], x[1] - b[1], x[2] - b[2]];
+            fl.moved |= !(d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= self.lim);
+        }
+    }
 }
 
 /// Heights below the floor at which a drained particle leaves (one diameter).
@@ -215,6 +257,7 @@ impl Dem {
             .build()
             .map_err(|e| format!("cannot start {threads} threads: {e}"))?;
         let threads = pool.current_num_threads();
+        let isa = Isa::from_env()?;
         Ok(Dem {
             nl: NeighbourList::new(params.skin),
             params,
@@ -233,11 +276,23 @@ impl Dem {
             dirty: true,
             pool: std::sync::Arc::new(pool),
             threads,
+            isa,
+            pending: None,
         })
     }
 
     pub fn threads(&self) -> usize {
         self.threads
+    }
+
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Choose the pair kernel's instruction set (an error if this CPU lacks it).
+    pub fn set_isa(&mut self, isa: Isa) -> Result<(), String> {
+        self.isa = Isa::parse(isa.name())?;
+        Ok(())
     }
 
     /// Add a particle (unit density sphere of diameter 2 `radius` unless a mass is given).
@@ -255,7 +310,7 @@ impl Dem {
         pool.install(|| {
             self.rebuild();
             self.pair_forces(false);
-            self.reduce(false);
+            self.reduce(false, false);
         });
     }
 
@@ -263,15 +318,21 @@ impl Dem {
     pub fn run(&mut self, n: u64) -> Result<(), Blowup> {
         let pool = self.pool.clone();
         pool.install(|| {
-            for _ in 0..n {
-                self.one_step()?;
+            for s in 0..n {
+                self.one_step(s + 1 < n)?;
             }
             Ok(())
         })
     }
 
-    fn one_step(&mut self) -> Result<(), Blowup> {
-        let (below, moved) = self.initial_integrate()?;
+    /// One step; with `fuse_next`, the final half kick also does the next step's first half
+    /// (half kick, drift, checks) in the same pass over the particles, leaving its flags in
+    /// `pending` (the same operations in the same order as two passes: one sweep of memory fewer).
+    fn one_step(&mut self, fuse_next: bool) -> Result<(), Blowup> {
+        let (below, moved) = match self.pending.take() {
+            Some(flags) => self.check_flags(&flags)?,
+            None => self.initial_integrate()?,
+        };
         if below {
             self.drain();
         }
@@ -279,10 +340,12 @@ impl Dem {
             self.rebuild();
         }
         let worst = self.pair_forces(true);
-        self.reduce(true);
+        let blowup = worst > self.params.max_overlap;
+        // not past a blow-up: the state it reports is the end of this step
+        self.pending = self.reduce(true, fuse_next && !blowup);
         self.step += 1;
         self.counters.particle_steps += self.p.len() as u64;
-        if worst > self.params.max_overlap {
+        if blowup {
             return Err(Blowup(format!(
                 "an overlap reached {worst:.3} d (limit dem.max_overlap = {}) at step {}: the time step is \
                  too large or the springs too soft for these speeds; lower dem.dt or raise dem.kn",
@@ -292,18 +355,20 @@ impl Dem {
         Ok(())
     }
 
+    /// What the first half of a step needs (`first_half`).
+    fn drift_params(&self) -> FirstHalf {
+        let stale = self.nl.x_built.len() != self.p.pos.len();
+        FirstHalf { dt: self.params.dt, zr: self.z_remove, lim: 0.25 * self.nl.skin * self.nl.skin, stale }
+    }
+
     /// Half kick and drift of every particle; whether one fell below `z_remove` and whether
     /// the list needs a rebuild because one moved more than skin/2 since the last build (or
     /// the particles changed), checked in the same pass.
     fn initial_integrate(&mut self) -> Result<(bool, bool), Blowup> {
-        let dt = self.params.dt;
-        let dtf = 0.5 * dt;
-        let zr = self.z_remove;
+        let fh = self.drift_params();
         let p = &mut self.p;
         let x_built = &self.nl.x_built;
-        let stale = x_built.len() != p.pos.len();
-        let lim = 0.25 * self.nl.skin * self.nl.skin;
-        let flags: Vec<(bool, bool, bool)> = p
+        let flags: Vec<Flags> = p
             .pos
             .par_chunks_mut(ROWS_PER_TASK)
             .zip(p.vel.par_chunks_mut(ROWS_PER_TASK))
@@ -311,30 +376,28 @@ impl Dem {
             .enumerate()
             .map(|(c, ((x, v), w))| {
                 let lo = c * ROWS_PER_TASK;
-                let (mut below, mut bad, mut moved) = (false, false, stale);
+                let mut fl = Flags { moved: fh.stale, ..Flags::default() };
                 for k in 0..x.len() {
                     let i = lo + k;
-                    integrate::kick(dtf, p.mass[i], p.radius[i], &p.force[i], &p.torque[i], &mut v[k], &mut w[k]);
-                    integrate::drift(dt, &v[k], &mut x[k]);
-                    below |= x[k][2] < zr;
-                    bad |= !(x[k][0].is_finite() && x[k][1].is_finite() && x[k][2].is_finite());
-                    if !stale {
-                        let b = x_built[i];
-                        let d = [x[k][0] - b[0], x[k][1] - b[1], x[k][2] - b[2]];
-                        moved |= !(d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= lim);
-                    }
+                    fh.apply(p.mass[i], p.radius[i], &p.force[i], &p.torque[i], &mut v[k], &mut w[k], &mut x[k],
+                             x_built.get(i), &mut fl);
                 }
-                (below, bad, moved)
+                fl
             })
             .collect();
-        if flags.iter().any(|f| f.1) {
+        self.check_flags(&flags)
+    }
+
+    /// The NaN check of the first half's flags; then (below, moved).
+    fn check_flags(&self, flags: &[Flags]) -> Result<(bool, bool), Blowup> {
+        if flags.iter().any(|f| f.bad) {
             return Err(Blowup(format!(
                 "a particle position became NaN or infinite at step {}: the time step is too large or the \
                  springs too soft; lower dem.dt or raise dem.kn",
                 self.step + 1
             )));
         }
-        Ok((flags.iter().any(|f| f.0), flags.iter().any(|f| f.2)))
+        Ok((flags.iter().any(|f| f.below), flags.iter().any(|f| f.moved)))
     }
 
     /// Remove, or reinsert at `reinsert_height`, every particle below `z_remove` (in index order).
@@ -420,101 +483,52 @@ impl Dem {
     }
 
     /// Pair forces: the first particle's share into `force`/`torque`, the partner's into
-    /// `jside`. Returns the largest overlap as a fraction of d.
+    /// `jside`, on the engine's instruction set (`kernel.rs`). Returns the largest overlap as
+    /// a fraction of d.
     fn pair_forces(&mut self, update: bool) -> f64 {
-        let law = self.params.pair_law();
-        let dt = self.params.dt;
         let n = self.p.len();
         let nl = &mut self.nl;
         let p = &mut self.p;
-        let offsets = &nl.offsets;
-        let partner = &nl.partner;
-        let (pos, vel, omega, radius, mass) = (&p.pos, &p.vel, &p.omega, &p.radius, &p.mass);
+        debug_assert!(self.jside.len() == nl.partner.len() && self.touch.len() == nl.partner.len());
+        debug_assert!(self.slot.len() == nl.partner.len());
+        let ctx = kernel::PairCtx {
+            law: self.params.pair_law(),
+            dt: self.params.dt,
+            update,
+            offsets: &nl.offsets,
+            partner: &nl.partner,
+            slot: &self.slot,
+            pos: &p.pos,
+            vel: &p.vel,
+            omega: &p.omega,
+            radius: &p.radius,
+            mass: &p.mass,
+            out: kernel::Shares { js: self.jside.as_mut_ptr(), touch: self.touch.as_mut_ptr() },
+        };
         // split the pair arrays at task boundaries
         let mut tasks = Vec::new();
         let mut shear_rest: &mut [[f64; 3]] = &mut nl.shear;
-        debug_assert!(self.jside.len() == partner.len() && self.touch.len() == partner.len());
-        debug_assert!(self.slot.len() == partner.len());
-        let slot = &self.slot;
-        let out = Shares { js: self.jside.as_mut_ptr(), touch: self.touch.as_mut_ptr() };
         let mut f_rest: &mut [[f64; 3]] = &mut p.force;
         let mut t_rest: &mut [[f64; 3]] = &mut p.torque;
         let mut lo = 0;
         while lo < n {
             let hi = (lo + ROWS_PER_TASK).min(n);
-            let np = (offsets[hi] - offsets[lo]) as usize;
-            let (s, sr) = std::mem::take(&mut shear_rest).split_at_mut(np);
-
+            let np = (ctx.offsets[hi] - ctx.offsets[lo]) as usize;
+            let (shear, sr) = std::mem::take(&mut shear_rest).split_at_mut(np);
             let (f, fr) = std::mem::take(&mut f_rest).split_at_mut(hi - lo);
             let (t, tr) = std::mem::take(&mut t_rest).split_at_mut(hi - lo);
-            shear_rest = sr;
-
-            f_rest = fr;
-            t_rest = tr;
-            tasks.push((lo, hi, s, f, t));
+            (shear_rest, f_rest, t_rest) = (sr, fr, tr);
+            tasks.push(kernel::Task { lo, hi, shear, f, t });
             lo = hi;
         }
-        tasks
-            .into_par_iter()
-            .map(|(lo, hi, shear, f, t)| {
-                let out = &out;
-                let base = offsets[lo] as usize;
-                let mut worst: f64 = 0.0;
-                for i in lo..hi {
-                    let (xi, vi, wi, ri, mi) = (pos[i], vel[i], omega[i], radius[i], mass[i]);
-                    let mut fi = [0.0; 3];
-                    let mut ti = [0.0; 3];
-                    for pp in offsets[i] as usize..offsets[i + 1] as usize {
-                        let k = pp - base;
-                        let j = partner[pp] as usize;
-                        let xj = pos[j];
-                        let del = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
-                        let rsq = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
-                        let rj = radius[j];
-                        let radsum = ri + rj;
-                        if rsq >= radsum * radsum {
-                            // apart: no history, no share (the reduction skips the slot, which
-                            // is the same as adding +0.0 to a sum that started at +0.0)
-                            shear[k] = [0.0; 3];
-                            // SAFETY: `slot` is a permutation of 0..n_pairs (checked by `inverse`),
-                            // so every pair writes its own element and no two tasks share one
-                            unsafe { out.touch.add(slot[pp] as usize).write(0) };
-                            continue;
-                        }
-                        let (vj, wj, mj) = (vel[j], omega[j], mass[j]);
-                        let c = Contact {
-                            del,
-                            rsq,
-                            radsum,
-                            vr: [vi[0] - vj[0], vi[1] - vj[1], vi[2] - vj[2]],
-                            wr: [ri * wi[0] + rj * wj[0], ri * wi[1] + rj * wj[1], ri * wi[2] + rj * wj[2]],
-                            meff: mi * mj / (mi + mj),
-                            d: radsum,
-                        };
-                        let cf: ContactForce = contact::force(&law, &c, &mut shear[k], dt, update);
-                        worst = worst.max(cf.overlap / radsum);
-                        for a in 0..3 {
-                            fi[a] += cf.f[a];
-                            ti[a] -= ri * cf.nxft[a];
-                        }
-                        let share = [-cf.f[0], -cf.f[1], -cf.f[2], -rj * cf.nxft[0], -rj * cf.nxft[1], -rj * cf.nxft[2]];
-                        let q = slot[pp] as usize;
-                        // SAFETY: as above, element q belongs to this pair alone
-                        unsafe {
-                            out.touch.add(q).write(1);
-                            out.js.add(q).write(share);
-                        }
-                    }
-                    f[i - lo] = fi;
-                    t[i - lo] = ti;
-                }
-                worst
-            })
-            .reduce(|| 0.0, f64::max)
+        let isa = self.isa;
+        tasks.into_par_iter().map(|task| ctx.run(isa, task)).reduce(|| 0.0, f64::max)
     }
 
-    /// Per particle: partner shares, walls, gravity; then the final half kick if `integrate`.
-    fn reduce(&mut self, integrate: bool) {
+    /// Per particle: partner shares, walls, gravity; then the final half kick if `integrate`,
+    /// and the next step's first half if `next` (its flags returned).
+    fn reduce(&mut self, integrate: bool, next: bool) -> Option<Vec<Flags>> {
+        let fh = self.drift_params();
         let wall_law = self.params.wall_law();
         let dt = self.params.dt;
         let dtf = 0.5 * dt;
@@ -526,35 +540,41 @@ impl Dem {
         let nl = &self.nl;
         let js = &self.jside;
         let touch = &self.touch;
+        let x_built = &nl.x_built;
         let p = &mut self.p;
-        let (pos, radius, mass) = (&p.pos, &p.radius, &p.mass);
-        p.force
+        let (radius, mass) = (&p.radius, &p.mass);
+        let flags: Vec<Flags> = p
+            .force
             .par_chunks_mut(ROWS_PER_TASK)
             .zip(p.torque.par_chunks_mut(ROWS_PER_TASK))
             .zip(p.vel.par_chunks_mut(ROWS_PER_TASK))
             .zip(p.omega.par_chunks_mut(ROWS_PER_TASK))
             .zip(p.wall_shear.par_chunks_mut(ROWS_PER_TASK))
+            .zip(p.pos.par_chunks_mut(ROWS_PER_TASK))
             .enumerate()
-            .for_each(|(ch, ((((f, t), v), w), ws))| {
+            .map(|(ch, (((((f, t), v), w), ws), xs))| {
                 let lo = ch * ROWS_PER_TASK;
+                let mut fl = Flags { moved: fh.stale, ..Flags::default() };
                 for k in 0..f.len() {
                     let i = lo + k;
                     let (mut fi, mut ti) = (f[k], t[k]);
                     for q in nl.in_offsets[i] as usize..nl.in_offsets[i + 1] as usize {
-                        if touch[q] == 0 {
-                            continue;
-                        }
+                        // a pair apart adds nothing: the sum is kept by a bitwise select, not
+                        // a branch (which a dense bed mispredicts half the time) and not by
+                        // adding +0.0 (which would turn a -0.0 sum into +0.0)
+                        let keep = (touch[q] as u64).wrapping_neg();
                         let s = &js[q];
-                        fi[0] += s[0];
-                        fi[1] += s[1];
-                        fi[2] += s[2];
-                        ti[0] += s[3];
-                        ti[1] += s[4];
-                        ti[2] += s[5];
+                        let add = |a: f64, b: f64| f64::from_bits(((a + b).to_bits() & keep) | (a.to_bits() & !keep));
+                        fi[0] = add(fi[0], s[0]);
+                        fi[1] = add(fi[1], s[1]);
+                        fi[2] = add(fi[2], s[2]);
+                        ti[0] = add(ti[0], s[3]);
+                        ti[1] = add(ti[1], s[4]);
+                        ti[2] = add(ti[2], s[5]);
                     }
                     // gravity, then the walls (LAMMPS: fix gravity before fix wall/gran)
                     fi[2] -= mass[i] * g;
-                    let (x, r) = (pos[i], radius[i]);
+                    let (x, r) = (xs[k], radius[i]);
                     // one contact per wall pair (x walls, y walls, floor), as LAMMPS's one
                     // fix wall/gran per pair of planes; `del` runs from the wall to the centre
                     // the touching case, out of line: most particles touch no wall, and the
@@ -623,8 +643,14 @@ impl Dem {
                     if integrate {
                         integrate::kick(dtf, mass[i], r, &fi, &ti, &mut v[k], &mut w[k]);
                     }
+                    if next {
+                        fh.apply(mass[i], r, &fi, &ti, &mut v[k], &mut w[k], &mut xs[k], x_built.get(i), &mut fl);
+                    }
                 }
-            });
+                fl
+            })
+            .collect();
+        next.then_some(flags)
     }
 
     /// Positions by id (`n_ids` rows), NaN for absent ids.
@@ -723,16 +749,6 @@ impl Dem {
         self.jside.iter().zip(&self.touch).filter(|(s, &t)| t != 0 && (s[0] != 0.0 || s[1] != 0.0 || s[2] != 0.0)).count()
     }
 }
-
-/// Raw views of the partner shares for the pair loop's scattered writes (see `Dem::slot`).
-struct Shares {
-    js: *mut [f64; 6],
-    touch: *mut u8,
-}
-// SAFETY: the pair loop writes element `slot[pp]` for pair `pp` only, and `slot` is a
-// permutation, so tasks on different threads never touch the same element.
-unsafe impl Sync for Shares {}
-unsafe impl Send for Shares {}
 
 fn is_permutation(v: &[u32]) -> bool {
     let mut seen = vec![false; v.len()];
@@ -856,6 +872,7 @@ impl Dem {
         self.n_ids = s.n_ids;
         self.orifice_open = s.orifice_open;
         self.dirty = s.dirty;
+        self.pending = None;
         Ok(())
     }
 }
