@@ -21,8 +21,8 @@ from siloflow.theory import LATTICE_DX, LATTICE_H, particle_volume
 if TYPE_CHECKING:  # pragma: no cover
     from siloflow.scenario.schema import Scenario
 
-#: Memory per particle (per lattice site for the void model), bytes, rounded up: DEM keeps
-#: positions, velocities, forces, torques, spins and a neighbour list with contact history.
+#: Memory per particle (per lattice site for the void model), bytes, rounded up: 3 to 5 times
+#: what the engines were measured to use (benchmarks/memory_per_particle.py: 12, 92 and 611 B).
 BYTES_PER_PARTICLE = {"void": 64, "spot": 256, "dem": 2048}
 #: Memory per cell of a neighbour grid of unit (d) cells, bytes.
 BYTES_PER_CELL = 16
