@@ -93,6 +93,10 @@ class EventModel(EngineModel):
 
     has_velocities = False
     state_names: tuple[str, ...] = ()
+    #: Events per engine call: Python answers Ctrl-C between calls (the engine runs without the
+    #: GIL), so a call should last well under a second. Events are independent of how they are
+    #: split into calls, so this changes no result.
+    events_per_call = 1000
 
     def checkpoint_state(self) -> tuple[dict, dict]:
         """The engine's state arrays (named by ``state_names``) and the clock, for a checkpoint."""
@@ -107,8 +111,13 @@ class EventModel(EngineModel):
         self.clock.count = int(checkpoint["meta"]["clock_count"])
 
     def advance_to(self, t: float) -> None:
-        """Inject every event due by time t (the engine releases the GIL)."""
-        self.engine.inject(self.clock.due(t))
+        """Inject every event due by time t (the engine releases the GIL), in calls of at most
+        ``events_per_call`` so that Ctrl-C is answered during a long snapshot interval."""
+        n = self.clock.due(t)
+        while n > 0:
+            k = min(n, self.events_per_call)
+            self.engine.inject(k)
+            n -= k
 
     def velocities(self):
         return None

@@ -43,6 +43,8 @@ from siloflow.models.start_state import check_start_state, load_start_state
 #: Steps per engine call while pouring (the GIL is released inside each); a multiple of
 #: ``DemEngine.POUR_CHECK_EVERY``, as every call's length must be for a resumable pour.
 POUR_CHUNK = 20_000
+#: Particle-steps per engine call while draining (about a second on one core).
+PARTICLE_STEPS_PER_CALL = 2_000_000
 
 
 def particle_count(scenario: Scenario) -> int:
@@ -191,13 +193,16 @@ class DemModel(EngineModel):
         return len(self.ids)
 
     def advance_to(self, t: float) -> None:
-        """Run every step due by time t; a blow-up raises RunError (the trajectory so far stays)."""
+        """Run every step due by time t; a blow-up raises RunError (the trajectory so far stays).
+        Steps go in calls of about PARTICLE_STEPS_PER_CALL particle-steps, between which Python
+        answers Ctrl-C (a step does not depend on how the steps are split into calls)."""
         target = int(round(t / self.dt))
-        if target > self.engine.step:
-            try:
-                self.engine.run(target - self.engine.step)
-            except RuntimeError as exc:
-                raise RunError(f"DEM stopped at t = {self.engine.step * self.dt:.6g}: {exc}") from None
+        chunk = max(1, PARTICLE_STEPS_PER_CALL // max(1, self.engine.n_inside))
+        try:
+            while target > self.engine.step:
+                self.engine.run(min(chunk, target - self.engine.step))
+        except RuntimeError as exc:
+            raise RunError(f"DEM stopped at t = {self.engine.step * self.dt:.6g}: {exc}") from None
 
     def velocities(self) -> np.ndarray:
         return self.engine.velocities()

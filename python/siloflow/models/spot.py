@@ -60,6 +60,7 @@ def measured_particles_per_spot(positions: np.ndarray, box: np.ndarray, radius: 
 
 class SpotModel(EventModel):
     name = "spot"
+    events_per_call = 20  # a spot climbs ~1000 steps; with relaxation ~0.1 s each
 
     def __init__(self, scenario: Scenario, checkpoint: dict | None = None):
         self.scenario = scn = scenario

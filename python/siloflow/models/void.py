@@ -26,6 +26,7 @@ DX, H, B = _engine.LATTICE_DX, _engine.LATTICE_H, _engine.LATTICE_B
 class VoidModel(EventModel):
     name = "void"
     dimension = 2
+    events_per_call = 20_000  # ~0.2 s of voids (benchmarks/RESULTS.md: 94,600 voids/s)
 
     def __init__(self, scenario: Scenario, checkpoint: dict | None = None):
         c, o = scenario.container, scenario.orifice

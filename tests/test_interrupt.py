@@ -1,0 +1,59 @@
+"""Ctrl-C is answered within a snapshot interval of any length (issue 14 §3, stretch): the
+engines are called in short pieces, which changes no result."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from siloflow.models import dem as dem_module
+from siloflow.models.base import build_model
+from siloflow.scenario import load_scenario
+
+
+def test_ctrl_c_in_one_long_snapshot_interval(tmp_path):
+    out = tmp_path / "long"
+    # one interval of 1e8 voids (about a minute in one engine call)
+    cmd = [sys.executable, "-m", "siloflow.cli", "run", "void-quick", "--out", str(out), "--no-figures", "--quiet",
+           "--set", "run.reinsert=true", "--set", "void.injection_rate=1e6", "--set", "run.duration=100",
+           "--set", "run.snapshot_interval=100"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not (out / "trajectory.h5").exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.5)
+    assert proc.poll() is None, proc.stderr.read()
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    rc = proc.wait(timeout=30)
+    took = time.monotonic() - sent
+    assert rc == 130 and "interrupted" in proc.stderr.read()
+    assert took < 5, f"answered after {took:.1f} s"
+
+
+@pytest.mark.parametrize("name", ["void-quick", "spot-quick"])
+def test_event_calls_in_pieces_change_nothing(name, monkeypatch):
+    scn = load_scenario(name, ["run.duration=3"])
+    whole, pieces = build_model(scn), build_model(scn)
+    whole.events_per_call, pieces.events_per_call = 10**9, 3
+    for t in (1.0, 3.0):
+        whole.advance_to(t)
+        pieces.advance_to(t)
+    assert np.array_equal(whole.positions(), pieces.positions(), equal_nan=True)
+    assert whole.step == pieces.step > 6
+
+
+def test_dem_calls_in_pieces_change_nothing(monkeypatch):
+    scn = load_scenario("dem-quick", ["particles.count=80", "dem.settle_max_time=0.5"])
+    runs = []
+    for per_call in (10**12, 80 * 7):
+        monkeypatch.setattr(dem_module, "PARTICLE_STEPS_PER_CALL", per_call)
+        model = build_model(scn, threads=1)
+        model.prepare()
+        model.advance_to(0.05)
+        runs.append((model.positions(), model.velocities(), model.step))
+    assert np.array_equal(runs[0][0], runs[1][0], equal_nan=True)
+    assert np.array_equal(runs[0][1], runs[1][1], equal_nan=True) and runs[0][2] == runs[1][2]
