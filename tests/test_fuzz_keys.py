@@ -1,11 +1,12 @@
 """No value of any numeric key crashes, hangs or panics a run (issue 14).
 
-Every numeric key of the schema is set to each of inf, -inf, nan, 0, -1 and 1e308 on each quick
+Every numeric key of the schema is set to each of inf, -inf, nan, 0, -1, 1e308 and 1e-300 on each quick
 scenario, with a short run: the command must end with exit 0 (a value that validates runs) or 2
 (a clear error naming the key), quickly, and never with a traceback or an engine panic.
 Before issue 14, container sizes, run.duration, run.reinsert_height, void.injection_rate,
 spot.radius, dem.pour_high and units.d crashed (engine capacity overflow, int conversions),
-spot.b_s and spot.dz hung a spot's climb. The whole walk takes about 20 s.
+spot.b_s and spot.dz hung a spot's climb, a tiny spot.w asked for 1e300 spots and a tiny
+container.fill_height reached the engine's own error. The whole walk takes about 20 s.
 """
 
 import math
@@ -16,7 +17,7 @@ import pytest
 from siloflow.cli import main
 from siloflow.scenario.schema import Scenario, schema_keys
 
-VALUES = ["inf", "-inf", "nan", "0", "-1", "1e308"]
+VALUES = ["inf", "-inf", "nan", "0", "-1", "1e308", "1e-300"]
 #: Short runs (and a small DEM pour) so that a value that validates ends in a second or so.
 SHORT = {"void-quick": ["run.duration=2", "run.snapshot_interval=1"],
          "spot-quick": ["run.duration=2", "run.snapshot_interval=1", "container.width=14",

@@ -22,12 +22,11 @@ from siloflow.models.bands import assign_bands
 from siloflow.errors import InputError
 from siloflow.models.base import EventClock, EventModel
 from siloflow.scenario import Scenario
+from siloflow.scenario.limits import DEFAULT_DISCHARGE
 from siloflow.models.start_state import check_start_state, load_start_state
 
 #: Largest overlap (in d) left in a generated packing (SPEC.md: below 1 % of d).
 PACKING_TOLERANCE = 0.01
-#: Target discharge (particles per tau) when neither spot.injection_rate nor spot.discharge is set.
-DEFAULT_DISCHARGE = 20.0
 
 
 def spot_w(scenario: Scenario, phi: float) -> float:

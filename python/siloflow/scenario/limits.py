@@ -32,6 +32,8 @@ MEMORY_SHARE = 0.5
 MAX_FRAMES = 1_000_000
 #: Events (voids, spots) or DEM steps per run: more is weeks of work, or a typo.
 MAX_EVENTS = 1e12
+#: Target discharge of the spot model without spot.injection_rate or spot.discharge (particles per tau).
+DEFAULT_DISCHARGE = 20.0
 #: Spot steps per climb through the container.
 MAX_STEPS_PER_SPOT = 1e7
 
@@ -107,8 +109,16 @@ def size_problems(s: "Scenario") -> list[str]:
         events = ("void.injection_rate", s.void.injection_rate * r.duration, "voids")
     elif s.model == "spot" and s.spot.injection_rate is not None:
         events = ("spot.injection_rate", s.spot.injection_rate * r.duration, "spots")
-    elif s.model == "spot" and s.spot.discharge is not None:
-        events = ("spot.discharge", s.spot.discharge * r.duration, "particles drained")
+    elif s.model == "spot":
+        # rate = Q / (N_s w) (models/spot.py), N_s = phi (2 R_s)^dim in bulk
+        w = s.spot.w if s.spot.w is not None else s.spot.dphi_over_phi / (
+            1.0 if s.spot.w_rule == "phi" else s.packing_fraction_value)
+        per_spot = s.packing_fraction_value * (2.0 * s.spot.radius) ** dim * w
+        q = s.spot.discharge if s.spot.discharge is not None else DEFAULT_DISCHARGE
+        key = "spot.w" if s.spot.w is not None else "spot.dphi_over_phi"
+        key += ", particles.packing_fraction" if s.particles.packing_fraction is not None else ""
+        if per_spot > 0:  # (a radius that small is refused on its own)
+            events = (f"{key}, spot.discharge", q * r.duration / per_spot, "spots")
     elif s.model == "dem":
         settle = 0.0 if s.particles.from_ is not None else s.dem.settle_max_time
         events = ("dem.dt", (r.duration + settle) / s.dem.dt, "steps")

@@ -233,6 +233,8 @@ def _consistency(s: Scenario) -> list[str]:
         errors.append("orifice.shape: a circular orifice needs dimension = 3; use \"slit\" in 2D")
     if s.container.width < 1.0:
         errors.append(f"container.width: {s.container.width} is narrower than one particle diameter")
+    if s.container.fill_height < 1.0:
+        errors.append(f"container.fill_height: {s.container.fill_height} is lower than one particle diameter")
     if s.run.snapshot_interval > s.run.duration:
         errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is longer than run.duration = {s.run.duration}")
     if s.run.reinsert_height is not None and s.run.reinsert_height < s.container.fill_height and s.model != "void":
