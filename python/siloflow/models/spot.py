@@ -22,13 +22,12 @@ from siloflow.models.bands import assign_bands
 from siloflow.errors import InputError
 from siloflow.models.base import EventClock, EventModel
 from siloflow.scenario import Scenario
+from siloflow.scenario.limits import DEFAULT_DISCHARGE
 from siloflow.models.start_state import check_start_state, load_start_state
 
 #: Largest overlap (in d) left in a generated packing (docs/physics.md: below 1 % of d).
 PACKING_TOLERANCE = 0.01
 PACKING_MAX_SWEEPS = 4000          # the packing generator gives up (and says so) after this many
-#: Target discharge (particles per tau) when neither spot.injection_rate nor spot.discharge is set.
-DEFAULT_DISCHARGE = 20.0
 
 
 def spot_w(scenario: Scenario, phi: float) -> float:
@@ -61,6 +60,7 @@ def measured_particles_per_spot(positions: np.ndarray, box: np.ndarray, radius: 
 
 class SpotModel(EventModel):
     name = "spot"
+    events_per_call = 20  # a spot climbs ~1000 steps; with relaxation ~0.1 s each
 
     def __init__(self, scenario: Scenario, checkpoint: dict | None = None):
         self.scenario = scn = scenario
