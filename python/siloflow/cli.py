@@ -265,7 +265,7 @@ def _analyze_parser(sub) -> None:
 
 
 def _figures_parser(sub) -> None:
-    from siloflow.plot.chapter import CHAPTER
+    from siloflow.plot import CHAPTER
 
     f = sub.add_parser("figures", help="redraw the chapter's figures, from theory and from runs",
                        description="Theory alone: Fig. 2-2 (void-model tracer density) and 2-4 (spot-model C(r)). "
@@ -348,7 +348,8 @@ def _collapse(reports, out: Path, figures: bool) -> None:
 
 
 def _cmd_figures(args) -> int:
-    from siloflow.plot.chapter import CHAPTER, chapter_figures
+    from siloflow.plot import CHAPTER
+    from siloflow.plot.chapter import chapter_figures
 
     _check_units(args)
     unknown = [f for f in (args.only or []) if f not in CHAPTER]

@@ -79,12 +79,27 @@ def check_start_state(state: StartState, scenario) -> None:
     if len(below):
         k = below[0]
         raise InputError(f"{where}: atom {ids[k]} at z = {pos[k, -1]:.6g} is below the floor (z = 0)")
-    from scipy.spatial import cKDTree
-
-    pairs = cKDTree(pos).query_pairs(COINCIDENT, output_type="ndarray")
-    if len(pairs):
-        i, j = sorted(pairs[0])
+    pair = _coincident_pair(pos)
+    if pair is not None:
+        i, j = pair
         raise InputError(f"{where}: atoms {ids[i]} and {ids[j]} are at the same place ({_vector(pos[i])})")
+
+
+def _coincident_pair(pos: np.ndarray) -> tuple[int, int] | None:
+    """The first two rows closer than COINCIDENT, or None. Sorted by x, such a pair lies within
+    COINCIDENT in x, so only runs of near-equal x need a closer look (no scipy import: this runs
+    before every start from a file, and scipy.spatial costs a second of start-up)."""
+    order = np.argsort(pos[:, 0], kind="stable")
+    xs = pos[order, 0]
+    for a in np.flatnonzero(np.diff(xs) < COINCIDENT):
+        i = order[a]
+        b = a + 1
+        while b < len(xs) and xs[b] - xs[a] < COINCIDENT:
+            j = order[b]
+            if np.sum((pos[i] - pos[j]) ** 2) < COINCIDENT ** 2:
+                return (min(i, j), max(i, j))
+            b += 1
+    return None
 
 
 def _vector(v) -> str:
@@ -182,17 +197,17 @@ def _from_lammps_data(path: Path) -> StartState:
 def _rows(path: Path, lines: list[str], header: int, n: int) -> np.ndarray:
     """The n numeric rows after a section header (one blank line, then data).
 
-    numpy parses the block at once (a 20,000-atom bed in ~30 ms instead of ~0.3 s); the line by
-    line reading below only runs to name the line of a problem."""
+    numpy's loadtxt parses the block at once (the 20,000-atom bed in ~0.08 s, a third of a
+    Python loop's time) and refuses ragged rows; the line by line reading below only runs to
+    name the line of a problem."""
     first = header + 1
     while first < len(lines) and not lines[first].split("#")[0].strip():
         first += 1
-    block = [line.split("#")[0] for line in lines[first:first + n]]
+    block = lines[first:first + n]
     try:
-        table = np.array(" ".join(block).split(), dtype=np.float64)
-        widths = {len(line.split()) for line in block}
-        if len(block) == n and len(widths) == 1 and table.size == n * widths.pop():
-            return table.reshape(n, -1)
+        table = np.loadtxt(block, dtype=np.float64, comments="#", ndmin=2)
+        if table.shape[0] == n:
+            return table
     except ValueError:
         pass
     rows, i = [], header + 1

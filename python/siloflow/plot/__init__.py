@@ -11,3 +11,7 @@ module              draws
 ``chapter``         the thesis chapter's figures 2-2 to 2-10
 ==================  ==============================================================
 """
+
+#: The chapter's figures that ``siloflow figures`` redraws (here, so the command line can list
+#: them without importing matplotlib).
+CHAPTER = ("fig2-2", "fig2-4", "fig2-6", "fig2-7", "fig2-8", "fig2-9", "fig2-10")

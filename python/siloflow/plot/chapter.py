@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from siloflow.io.trajectory import frame_times
+from siloflow.plot import CHAPTER
 from siloflow.plot.analyses import correlation_figure, velocity_profile_figure
 from siloflow.plot.particles import overlap_closeups_figure, snapshots_figure
 from siloflow.plot.style import errorbar, pyplot, save
@@ -75,7 +76,6 @@ def spot_correlation_figure(path, *, radius: float = 2.5) -> Path:
     return save(fig, path)
 
 
-CHAPTER = ("fig2-2", "fig2-4", "fig2-6", "fig2-7", "fig2-8", "fig2-9", "fig2-10")
 
 
 def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, only=None,

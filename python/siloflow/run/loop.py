@@ -150,6 +150,7 @@ def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: 
     first = int(checkpoint["meta"]["frames"]) if checkpoint is not None else 0
     if checkpoint is None:
         write_text(out / "scenario.toml", toml_text)
+    startup = since_process_start()       # the command to the model's first step (or pour step)
     model.prepare(save=lambda: save_checkpoint(out, model, frames=0, wall=0.0), progress=progress)
     if first == 0:
         wall_before, discharge, log_head = 0.0, [], None
@@ -196,10 +197,26 @@ def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: 
     wall = wall_before + time.perf_counter() - wall0
 
     summary = _summary(scenario, model, times, np.array(discharge), wall)
+    summary["startup_s"] = startup
+    if startup is None:
+        summary["startup_why"] = "no /proc on this system to time the process from its start"
     if checkpoint is not None:
         summary["resumed_after_frame"] = first
     write_json(out / "summary.json", summary)
     return summary
+
+
+def since_process_start() -> float | None:
+    """Seconds since this process started (Linux: /proc; None elsewhere): start-up time is the
+    interpreter, the imports and reading the start state, before the first step."""
+    try:
+        with open("/proc/self/stat", encoding="ascii") as fh:
+            start_ticks = int(fh.read().rsplit(")", 1)[1].split()[19])     # field 22: starttime
+        with open("/proc/uptime", encoding="ascii") as fh:
+            uptime = float(fh.read().split()[0])
+        return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _check_room(out: Path, frame: Frame, index: int, first: int) -> None:
