@@ -41,7 +41,12 @@ pub fn random_packing<'py>(
     Ok((arr, (p.sweeps, p.max_overlap, p.packing_fraction)))
 }
 
-/// The spot model engine (SPEC.md §3). Keyword-only constructor; lengths in d.
+/// Spot steps per relaxation (`relax_every`) unless told otherwise: see benchmarks/RESULTS.md,
+/// "Relaxed spot model against DEM", for the validity against it.
+const RELAX_EVERY: usize = 1;
+
+/// The spot model engine (SPEC.md §3). Keyword-only constructor; lengths in d. With `relax =
+/// (strength, reach)`, a relaxation follows every `relax_every`-th spot step (SPEC.md §7).
 #[pyclass(module = "siloflow._engine")]
 pub struct SpotModel {
     inner: spot::SpotModel,
@@ -51,7 +56,8 @@ pub struct SpotModel {
 impl SpotModel {
     #[new]
     #[pyo3(signature = (*, positions, width, depth, orifice_width, orifice_shape="slit", radius, b_s, dz, w,
-                        rule="midpoint", reinsert=false, relax=None, ceiling, seed=1))]
+                        rule="midpoint", reinsert=false, relax=None, relax_every=RELAX_EVERY, ceiling,
+                        seed=1))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         positions: PyReadonlyArray2<'_, f64>,
@@ -66,10 +72,14 @@ impl SpotModel {
         rule: &str,
         reinsert: bool,
         relax: Option<(f64, f64)>,
+        relax_every: usize,
         ceiling: f64,
         seed: u64,
     ) -> PyResult<Self> {
         let dim = positions.shape()[1];
+        if relax_every < 1 {
+            return Err(PyValueError::new_err(format!("spot.relax_every: must be at least 1 (got {relax_every})")));
+        }
         let rule = match rule {
             "midpoint" => Rule::Midpoint,
             "start" => Rule::Start,
@@ -84,7 +94,7 @@ impl SpotModel {
             w,
             rule,
             reinsert,
-            relax: relax.map(|(strength, reach)| Relax { strength, reach }),
+            relax: relax.map(|(strength, reach)| Relax { strength, reach, every: relax_every }),
             ceiling,
             seed,
         };

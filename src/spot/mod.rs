@@ -13,8 +13,9 @@
 //! through); one whose centre drops below z = 0 over the orifice leaves, or with reinsertion
 //! is dropped back onto the top of the packing into a hollow at a random lateral position.
 //!
-//! With `relax`, each spot step is followed by an elastic relaxation around it
-//! ([`crate::spot::relax`], SPEC.md §7) that keeps the packing valid.
+//! With `relax`, every `relax.every`-th spot step (and a spot's last) is followed by an elastic
+//! relaxation around the steps since the last one ([`crate::spot::relax`], SPEC.md §7) that
+//! keeps the packing valid.
 
 pub mod packing;
 pub mod relax;
@@ -71,8 +72,14 @@ pub struct SpotModel {
     cells: CellMembers,
     rng: Stream,
     hits: Vec<u32>,
-    /// With `cfg.relax`: the relaxation after each spot step.
+    /// With `cfg.relax`: the relaxation after every `relax.every`-th spot step.
     relaxer: Option<Relaxer>,
+    /// The batch of spot steps (since the last relaxation) that last moved each particle:
+    /// the relaxation's block. Batches never outlive a climb, so this is not state.
+    moved_in: Vec<u32>,
+    batch: u32,
+    /// Centres of the steps of the current batch.
+    batch_centres: Vec<[f64; 3]>,
     pub counters: SpotCounters,
 }
 
@@ -102,6 +109,9 @@ impl SpotModel {
             rng,
             hits: Vec::new(),
             relaxer,
+            moved_in: vec![0; n],
+            batch: 0,
+            batch_centres: Vec::new(),
             counters: SpotCounters::default(),
         })
     }
@@ -156,8 +166,10 @@ impl SpotModel {
         let dim = self.cfg.dim;
         let sigma = (2.0 * self.cfg.b_s * self.cfg.dz).sqrt();
         let walls = [self.cfg.container.half_width(), 0.5 * self.cfg.container.depth];
+        let every = self.cfg.relax.map_or(0, |r| r.every.max(1));
         let mut s = self.entry_point();
         self.counters.spots += 1;
+        self.start_batch();
         while s[dim - 1] < self.cfg.ceiling {
             // The step, with the horizontal part mirrored at the walls.
             let mut end = s;
@@ -176,7 +188,26 @@ impl SpotModel {
             if !self.displace(&centre[..dim], &disp[..dim]) {
                 break; // nothing left above: the spot has reached the free surface
             }
+            if every > 0 {
+                self.batch_centres.push(centre);
+                if self.batch_centres.len() == every {
+                    self.relax_batch();
+                }
+            }
             s = end;
+        }
+        if every > 0 && !self.batch_centres.is_empty() {
+            self.relax_batch(); // what the last steps moved
+        }
+    }
+
+    fn start_batch(&mut self) {
+        self.batch_centres.clear();
+        self.batch = self.batch.wrapping_add(1);
+        if self.batch == 0 {
+            // after 2^32 batches: stale marks could alias the new number
+            self.moved_in.iter_mut().for_each(|b| *b = 0);
+            self.batch = 1;
         }
     }
 
@@ -200,26 +231,38 @@ impl SpotModel {
             for (x, d) in self.pos[p * dim..(p + 1) * dim].iter_mut().zip(disp) {
                 *x -= self.cfg.w * d;
             }
+            self.moved_in[p] = self.batch;
             self.counters.particle_moves += 1;
             self.place(q);
         }
         let any = !hits.is_empty();
         self.hits = hits;
-        if any {
-            if let Some(mut relaxer) = self.relaxer.take() {
-                self.relax(&mut relaxer, centre);
-                self.relaxer = Some(relaxer);
-            }
-        }
         any
     }
 
-    /// One elastic relaxation around `centre`; relaxed particles are confined like moved ones.
-    fn relax(&mut self, relaxer: &mut Relaxer, centre: &[f64]) {
-        for &q in relaxer.relax(&mut self.pos, &self.cells, centre) {
-            self.counters.relax_moves += 1;
-            self.place(q);
+    /// One elastic relaxation around the steps of the batch, then a new batch: the region is
+    /// the ball around the middle of the batch's path that holds every step's spot (radius
+    /// `radius + extra`) and the relaxation's reach; its block, the particles the batch moved.
+    fn relax_batch(&mut self) {
+        let dim = self.cfg.dim;
+        let (first, last) = (self.batch_centres[0], self.batch_centres[self.batch_centres.len() - 1]);
+        let mut mid = [0.0; 3];
+        for a in 0..dim {
+            mid[a] = 0.5 * (first[a] + last[a]);
         }
+        let extra = self.batch_centres.iter()
+            .map(|c| (0..dim).map(|a| (c[a] - mid[a]).powi(2)).sum::<f64>().sqrt())
+            .fold(0.0, f64::max);
+        if let Some(mut relaxer) = self.relaxer.take() {
+            let relaxed = relaxer.relax(&mut self.pos, &self.cells, &mid[..dim], extra, &self.moved_in, self.batch);
+            for &q in relaxed {
+                // relaxed particles are confined like moved ones
+                self.counters.relax_moves += 1;
+                self.place(q);
+            }
+            self.relaxer = Some(relaxer);
+        }
+        self.start_batch();
     }
 
     /// After a move: confine the particle; it leaves if it dropped below the floor (over the
@@ -348,6 +391,8 @@ impl SpotModel {
         self.pos = s.pos;
         self.counters = s.counters;
         self.rng = Stream::from_state(s.rng);
+        self.moved_in.iter_mut().for_each(|b| *b = 0);
+        self.batch = 0;
         Ok(())
     }
 }
@@ -416,6 +461,39 @@ mod tests {
         let per_step = m.counters.particle_moves as f64 / m.counters.spot_steps as f64;
         let n_s = 0.58 * 125.0;
         assert!(per_step > 0.5 * n_s && per_step < 1.05 * n_s, "{per_step} vs {n_s}");
+    }
+
+    #[test]
+    fn relaxing_every_kth_step_keeps_the_packing_valid_and_resumes_bit_for_bit() {
+        // w as in the correlation silo's scenarios (the helper's 0.05 overlaps 5 times as fast)
+        let relaxed = |every: Option<usize>, seed| {
+            let mut m = model(3, Rule::Midpoint, true, 6.0, seed);
+            m.cfg.w = 0.01;
+            m.cfg.relax = every.map(|every| Relax { strength: 0.8, reach: 1.0, every });
+            m.relaxer = m.cfg.relax.map(|r| Relaxer::new(r, 3, m.cfg.radius, m.cfg.container.clone()));
+            m
+        };
+        // fraction of the particles overlapping a neighbour by more than 0.1 d
+        let overlapping = |m: &SpotModel| {
+            let (p, n) = (m.positions(), m.n_particles());
+            let bad = (0..n).filter(|&i| (0..n).any(|j| {
+                j != i && (0..3).map(|a| (p[3 * i + a] - p[3 * j + a]).powi(2)).sum::<f64>() < 0.81
+            })).count();
+            bad as f64 / n as f64
+        };
+        let (mut basic, mut every4) = (relaxed(None, 5), relaxed(Some(4), 5));
+        basic.inject(400);
+        every4.inject(400);
+        assert!(every4.counters.discharged > 0 && every4.counters.relax_moves > 0);
+        // the basic model's blocks overlap their surroundings; relaxing every 4th step undoes it
+        let (b, r) = (overlapping(&basic), overlapping(&every4));
+        assert!(b > 0.2 && r < 0.01, "{b} {r}");
+        let mut b = relaxed(Some(4), 5);
+        b.inject(170);
+        let mut c = relaxed(Some(4), 5);
+        c.set_state(b.state()).unwrap();
+        c.inject(230);
+        assert_eq!(every4.state(), c.state());
     }
 
     #[test]

@@ -26,6 +26,9 @@ pub struct Relax {
     pub strength: f64,
     /// How far beyond the spot's radius particles are relaxed (d).
     pub reach: f64,
+    /// Relax after every `every`-th spot step, around all the steps since the last time
+    /// (1: after each step).
+    pub every: usize,
 }
 
 /// Extra reach of the neighbour search: particles move a little during the sweep while the
@@ -47,7 +50,7 @@ enum Role {
 pub struct Relaxer {
     params: Relax,
     dim: usize,
-    /// The spot's radius: the block it moves.
+    /// The spot's radius.
     radius: f64,
     container: Container,
     idx: Vec<u32>,
@@ -83,14 +86,16 @@ impl Relaxer {
         }
     }
 
-    /// Relax around `centre` (`dim` coordinates): moves the relaxed particles in `pos` (flat,
-    /// `dim` per particle) and returns their indices, for the caller to confine them and update
-    /// its cells. `cells` must hold every particle present.
-    pub fn relax(&mut self, pos: &mut [f64], cells: &CellMembers, centre: &[f64]) -> &[u32] {
-        let (dim, radius, relax) = (self.dim, self.radius, self.params);
-        let reach = radius + relax.reach;
+    /// Relax around `centre` (`dim` coordinates), the particles within `radius + extra +
+    /// reach` of it, the block being those with `moved_in[p] == batch`: moves the relaxed
+    /// particles in `pos` (flat, `dim` per particle) and returns their indices, for the caller
+    /// to confine them and update its cells. `cells` must hold every particle present.
+    pub fn relax(&mut self, pos: &mut [f64], cells: &CellMembers, centre: &[f64], extra: f64, moved_in: &[u32],
+                 batch: u32) -> &[u32] {
+        let (dim, relax) = (self.dim, self.params);
+        let reach = self.radius + extra + relax.reach;
         let halo = reach + 1.0 + SLACK;
-        self.gather(pos, dim, cells, centre, radius, reach, halo);
+        self.gather(pos, dim, cells, centre, reach, halo, moved_in, batch);
         let n_axis = ((2.0 * halo / (1.0 + SLACK)).floor() as usize).max(1);
         let size = 2.0 * halo / n_axis as f64;
         self.sort_into_cells(dim, centre, halo, n_axis, size);
@@ -112,8 +117,8 @@ impl Relaxer {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn gather(&mut self, pos: &[f64], dim: usize, cells: &CellMembers, centre: &[f64], radius: f64, reach: f64,
-              halo: f64) {
+    fn gather(&mut self, pos: &[f64], dim: usize, cells: &CellMembers, centre: &[f64], reach: f64, halo: f64,
+              moved_in: &[u32], batch: u32) {
         self.idx.clear();
         self.x.clear();
         self.role.clear();
@@ -125,12 +130,12 @@ impl Relaxer {
                 x[..dim].copy_from_slice(p);
                 self.idx.push(q);
                 self.x.push(x);
-                self.role.push(if r2 < radius * radius {
-                    Role::Block
-                } else if r2 < reach * reach {
-                    Role::Relaxes
-                } else {
+                self.role.push(if r2 >= reach * reach {
                     Role::Fixed
+                } else if moved_in[q as usize] == batch {
+                    Role::Block
+                } else {
+                    Role::Relaxes
                 });
             }
         });
@@ -277,8 +282,12 @@ mod tests {
         for p in 0..pos.len() / 3 {
             cells.insert(p as u32, &pos[3 * p..3 * p + 3]);
         }
-        let mut r = Relaxer::new(Relax { strength: 0.8, reach: 1.0 }, 3, radius, c);
-        r.relax(pos, &cells, &centre).to_vec()
+        // the block: what a spot step around `centre` would have moved
+        let moved: Vec<u32> = pos.chunks(3)
+            .map(|p| ((0..3).map(|a| (p[a] - centre[a]).powi(2)).sum::<f64>() < radius * radius) as u32)
+            .collect();
+        let mut r = Relaxer::new(Relax { strength: 0.8, reach: 1.0, every: 1 }, 3, radius, c);
+        r.relax(pos, &cells, &centre, 0.0, &moved, 1).to_vec()
     }
 
     #[test]
