@@ -43,7 +43,7 @@ pub fn random_packing<'py>(
 
 /// Spot steps per relaxation (`relax_every`) unless told otherwise: see benchmarks/RESULTS.md,
 /// "Relaxed spot model against DEM", for the validity against it.
-const RELAX_EVERY: usize = 1;
+const RELAX_EVERY: usize = 2;
 
 /// The spot model engine (SPEC.md §3). Keyword-only constructor; lengths in d. With `relax =
 /// (strength, reach)`, a relaxation follows every `relax_every`-th spot step (SPEC.md §7).

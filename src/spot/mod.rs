@@ -78,8 +78,9 @@ pub struct SpotModel {
     /// the relaxation's block. Batches never outlive a climb, so this is not state.
     moved_in: Vec<u32>,
     batch: u32,
-    /// Centres of the steps of the current batch.
-    batch_centres: Vec<[f64; 3]>,
+    /// Centres of the first and the last step of the current batch, and its steps.
+    batch_ends: [[f64; 3]; 2],
+    batch_steps: usize,
     pub counters: SpotCounters,
 }
 
@@ -111,7 +112,8 @@ impl SpotModel {
             relaxer,
             moved_in: vec![0; n],
             batch: 0,
-            batch_centres: Vec::new(),
+            batch_ends: [[0.0; 3]; 2],
+            batch_steps: 0,
             counters: SpotCounters::default(),
         })
     }
@@ -189,20 +191,24 @@ impl SpotModel {
                 break; // nothing left above: the spot has reached the free surface
             }
             if every > 0 {
-                self.batch_centres.push(centre);
-                if self.batch_centres.len() == every {
+                if self.batch_steps == 0 {
+                    self.batch_ends[0] = centre;
+                }
+                self.batch_ends[1] = centre;
+                self.batch_steps += 1;
+                if self.batch_steps == every {
                     self.relax_batch();
                 }
             }
             s = end;
         }
-        if every > 0 && !self.batch_centres.is_empty() {
+        if every > 0 && self.batch_steps > 0 {
             self.relax_batch(); // what the last steps moved
         }
     }
 
     fn start_batch(&mut self) {
-        self.batch_centres.clear();
+        self.batch_steps = 0;
         self.batch = self.batch.wrapping_add(1);
         if self.batch == 0 {
             // after 2^32 batches: stale marks could alias the new number
@@ -241,20 +247,18 @@ impl SpotModel {
     }
 
     /// One elastic relaxation around the steps of the batch, then a new batch: the region is
-    /// the ball around the middle of the batch's path that holds every step's spot (radius
-    /// `radius + extra`) and the relaxation's reach; its block, the particles the batch moved.
+    /// the usual ball (radius + reach) around the middle of the batch's path, its block the
+    /// particles the batch moved. (A ball that holds every step's spot relaxes far more
+    /// particles and compacts the packing more: benchmarks/RESULTS.md.)
     fn relax_batch(&mut self) {
         let dim = self.cfg.dim;
-        let (first, last) = (self.batch_centres[0], self.batch_centres[self.batch_centres.len() - 1]);
+        let [first, last] = self.batch_ends;
         let mut mid = [0.0; 3];
         for a in 0..dim {
             mid[a] = 0.5 * (first[a] + last[a]);
         }
-        let extra = self.batch_centres.iter()
-            .map(|c| (0..dim).map(|a| (c[a] - mid[a]).powi(2)).sum::<f64>().sqrt())
-            .fold(0.0, f64::max);
         if let Some(mut relaxer) = self.relaxer.take() {
-            let relaxed = relaxer.relax(&mut self.pos, &self.cells, &mid[..dim], extra, &self.moved_in, self.batch);
+            let relaxed = relaxer.relax(&mut self.pos, &self.cells, &mid[..dim], &self.moved_in, self.batch);
             for &q in relaxed {
                 // relaxed particles are confined like moved ones
                 self.counters.relax_moves += 1;

@@ -86,14 +86,14 @@ impl Relaxer {
         }
     }
 
-    /// Relax around `centre` (`dim` coordinates), the particles within `radius + extra +
-    /// reach` of it, the block being those with `moved_in[p] == batch`: moves the relaxed
+    /// Relax around `centre` (`dim` coordinates), the particles within `radius + reach` of
+    /// it, the block being those with `moved_in[p] == batch`: moves the relaxed
     /// particles in `pos` (flat, `dim` per particle) and returns their indices, for the caller
     /// to confine them and update its cells. `cells` must hold every particle present.
-    pub fn relax(&mut self, pos: &mut [f64], cells: &CellMembers, centre: &[f64], extra: f64, moved_in: &[u32],
-                 batch: u32) -> &[u32] {
+    pub fn relax(&mut self, pos: &mut [f64], cells: &CellMembers, centre: &[f64], moved_in: &[u32], batch: u32)
+                 -> &[u32] {
         let (dim, relax) = (self.dim, self.params);
-        let reach = self.radius + extra + relax.reach;
+        let reach = self.radius + relax.reach;
         let halo = reach + 1.0 + SLACK;
         self.gather(pos, dim, cells, centre, reach, halo, moved_in, batch);
         let n_axis = ((2.0 * halo / (1.0 + SLACK)).floor() as usize).max(1);
@@ -287,7 +287,7 @@ mod tests {
             .map(|p| ((0..3).map(|a| (p[a] - centre[a]).powi(2)).sum::<f64>() < radius * radius) as u32)
             .collect();
         let mut r = Relaxer::new(Relax { strength: 0.8, reach: 1.0, every: 1 }, 3, radius, c);
-        r.relax(pos, &cells, &centre, 0.0, &moved, 1).to_vec()
+        r.relax(pos, &cells, &centre, &moved, 1).to_vec()
     }
 
     #[test]
