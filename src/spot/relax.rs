@@ -1,16 +1,16 @@
 //! Elastic relaxation of a packing around a spot (SPEC.md §7, after Rycroft, Bazant, Grest &
-//! Landry 2006): after a spot step, the particles within `radius + reach` of the step's centre
-//! relax once. A wall or the floor pushes a particle out by `strength` times its overlap with
-//! it, and every overlapping pair pushes apart along its line of centres by `strength` times
-//! the overlap, shared between the two (all of it on the one that relaxes when its neighbour
-//! lies outside the region and stays put). The sweep is Gauss–Seidel, deterministic in the
-//! order below, and settles a pair of relaxing particles from both sides (an isolated overlap
-//! keeps (1 − strength)² of itself); a simultaneous (Jacobi) update overshoots where many
-//! contacts meet. Then the
-//! particles the spot moved (within `radius`) get the pairs' net push on them taken back, so
-//! that the block keeps the spot's mean motion and the particles around it give way. (Taking
-//! back the net of the whole region instead compacts the packing wherever the region is
-//! lopsided: at the free surface and the walls.)
+//! Landry 2006): after a spot step (or every `every`-th, around the middle of those steps'
+//! path), the particles within `radius + reach` of the step's centre relax once. A wall or the
+//! floor pushes a particle out by `strength` times its overlap with it, and every overlapping
+//! pair pushes apart along its line of centres by `strength` times the overlap, shared between
+//! the two (all of it on the one that relaxes when its neighbour lies outside the region and
+//! stays put). The sweep is Gauss–Seidel, deterministic in the order below, and settles a pair
+//! of relaxing particles from both sides (an isolated overlap keeps (1 − strength)² of itself);
+//! a simultaneous (Jacobi) update overshoots where many contacts meet. Then the particles the
+//! spot moved (since the last relaxation) get the pairs' net push on them taken back, so that
+//! the block keeps the spot's mean motion and the particles around it give way. (Taking back
+//! the net of the whole region instead compacts the packing wherever the region is lopsided:
+//! at the free surface and the walls.)
 //!
 //! The sweep runs on a local copy: the region and the fixed particles around it (within one
 //! diameter) are gathered once, sorted into a small grid of their own and read from there,
