@@ -38,7 +38,10 @@ def column_fraction(m, positions, z0, z1):
 
 @pytest.fixture(scope="module")
 def silo_3d():
-    return {relax: drained_model(relax, SILO_3D, 30.0) for relax in ("false", "true")}
+    """The basic model, relaxation after every step, and after every 4th (the default)."""
+    return {"false": drained_model("false", SILO_3D, 30.0),
+            "true": drained_model("true", SILO_3D + ["spot.relax_every=1"], 30.0),
+            "every4": drained_model("true", SILO_3D + ["spot.relax_every=4"], 30.0)}
 
 
 def test_relaxation_keeps_a_draining_3d_packing_valid(silo_3d):
@@ -52,6 +55,20 @@ def test_relaxation_keeps_a_draining_3d_packing_valid(silo_3d):
     assert np.mean(ov > 0.1) < 0.01 and ov.mean() < 0.01, (np.mean(ov > 0.1), ov.mean())
     before = column_fraction(relaxed, start, 1.0, 10.0)
     assert abs(column_fraction(relaxed, relaxed.positions(), 1.0, 10.0) - before) < 0.04
+
+
+def test_relaxing_every_4th_step_keeps_the_packing_valid(silo_3d):
+    """The default spot.relax_every = 4: still under 1 % of the particles overlapping by more
+    than 0.1 d (issue 11's bound), the mean overlap under 0.02 d (0.014 d measured, against
+    0.001 d relaxing every step) and the column's packing fraction kept."""
+    relaxed, start = silo_3d["every4"]
+    assert relaxed.discharged > 200
+    ov = overlaps(relaxed.positions())
+    assert np.mean(ov > 0.1) < 0.01 and ov.mean() < 0.02, (np.mean(ov > 0.1), ov.mean())
+    before = column_fraction(relaxed, start, 1.0, 10.0)
+    assert abs(column_fraction(relaxed, relaxed.positions(), 1.0, 10.0) - before) < 0.04
+    per_spot = relaxed.discharged / relaxed.engine.spots
+    assert 0.8 < per_spot / (relaxed.n_s * relaxed.w) < 1.3, (per_spot, relaxed.n_s * relaxed.w)
 
 
 def test_relaxation_keeps_the_block_motion(silo_3d):
@@ -71,7 +88,7 @@ def test_relaxation_in_2d_removes_most_overlaps():
     """2D disks pack denser and order near the floor; relaxation still takes the fraction
     overlapping by more than 0.1 d from ~75 % to under 10 % (what is left sits by the floor)."""
     extra = ["run.reinsert=true"]
-    (basic, _), (relaxed, _) = (drained_model(r, extra, 40.0) for r in ("false", "true"))
+    (basic, _), (relaxed, _) = (drained_model(r, extra + ["spot.relax_every=1"], 40.0) for r in ("false", "true"))
     assert np.mean(overlaps(basic.positions()) > 0.1) > 0.5
     ov = overlaps(relaxed.positions())
     assert np.mean(ov > 0.1) < 0.1 and ov.mean() < 0.02, (np.mean(ov > 0.1), ov.mean())
@@ -81,6 +98,6 @@ def test_relaxation_without_flow_leaves_a_valid_packing_valid():
     """Spots that move nothing (w ~ 0) but relax: a packing generated with overlaps below
     0.01 d must stay so (a simultaneous update or taking back the whole region's net push
     compacts it instead)."""
-    m, _ = drained_model("true", ["spot.w=1e-9", "spot.discharge=1e-6"], 40.0)
+    m, _ = drained_model("true", ["spot.w=1e-9", "spot.discharge=1e-6", "spot.relax_every=1"], 40.0)
     assert m.engine.relax_moves > 1_000_000
     assert overlaps(m.positions()).max() < 0.011

@@ -97,7 +97,7 @@ class SpotModel(EventModel):
         self.engine = _engine.SpotModel(
             positions=positions, width=c.width, depth=c.depth, orifice_width=o.width,
             orifice_shape=o.shape, radius=sp.radius, b_s=sp.b_s, dz=sp.dz, w=self.w, rule=sp.rule,
-            reinsert=scn.run.reinsert, relax=(sp.relax_strength, sp.relax_reach) if sp.relax else None,
+            reinsert=scn.run.reinsert, relax=(sp.relax_strength, sp.relax_reach) if sp.relax else None, relax_every=sp.relax_every,
             ceiling=2.0 * top + 4.0 * sp.radius, seed=scn.seed)
         self.ids = np.arange(len(positions), dtype=np.int64)
         self.species = assign_bands(positions[:, -1], c.fill_height, scn.bands.count)

@@ -79,7 +79,11 @@ class Spot(_Section):
     injection_rate: Positive | None = None  # spots per tau; default from the target discharge
     discharge: Positive | None = None  # target particles per tau; 20 if neither is given
     rule: Literal["midpoint", "start"] = "midpoint"
-    relax: bool = False  # elastic relaxation after each spot step (docs/physics.md §7)
+    relax: bool = False  # elastic relaxation of the packing around the spots (docs/physics.md §7)
+    # relax after every k-th step of a spot (and its last), around the steps since the last
+    # relaxation: 4 keeps overlaps > 0.1 d under 1 % and phi within 1 % of DEM's at ~4x less
+    # cost than every step (benchmarks/RESULTS.md, "Relaxed spot model against DEM")
+    relax_every: Annotated[int, Field(ge=1, le=1000)] = 4
     relax_strength: Annotated[float, Field(gt=0, le=1)] = 0.8  # fraction of each overlap removed per relaxation
     relax_reach: NonNegative = 1.0  # particles relaxed up to radius + relax_reach from the spot (d)
 
