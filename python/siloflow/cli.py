@@ -81,6 +81,12 @@ def _parser() -> argparse.ArgumentParser:
                    "--set options must resolve to DIR/scenario.toml")
     r.add_argument("--no-figures", action="store_true", help="skip the figures at the end")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    g = r.add_argument_group("LAMMPS engine (DEM from a start state, particles.from)")
+    g.add_argument("--engine", choices=["siloflow", "lammps"], default="siloflow",
+                   help="who integrates a DEM scenario: siloflow's engine (default) or LAMMPS (deck, data and "
+                   "dumps in DIR, converted to DIR/trajectory.h5 afterwards)")
+    g.add_argument("--np", type=int, default=1, metavar="N", help="MPI ranks: mpirun -np N lmp (default 1)")
+    g.add_argument("--launcher", metavar="CMD", help='replaces "mpirun -np N", e.g. --launcher "srun"')
 
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
     s.add_argument("--show", metavar="NAME", help="print one scenario, resolved, as TOML")
@@ -328,8 +334,16 @@ def _cmd_run(args) -> int:
     scenario = load_scenario(args.scenario, args.overrides)
     out = Path(args.out) if args.out else (Path("runs") / scenario.name if args.resume
                                            else _default_out(scenario.name))
-    summary = run(scenario, out, force=args.force, progress=not args.quiet, threads=args.threads,
-                  resume=args.resume)
+    if args.engine == "lammps":
+        from siloflow.bridges.lammps_run import run_lammps
+
+        if args.resume:
+            raise InputError("--resume: not available with --engine lammps (its runs keep no checkpoints yet)")
+        summary = run_lammps(scenario, out, np_=args.np, launcher=args.launcher, force=args.force,
+                             progress=not args.quiet)
+    else:
+        summary = run(scenario, out, force=args.force, progress=not args.quiet, threads=args.threads,
+                      resume=args.resume)
     if not args.no_figures:
         from siloflow.io.atomic import write_json
         from siloflow.plot.run import run_figures

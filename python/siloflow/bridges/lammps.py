@@ -234,17 +234,11 @@ def data_file(scn: Scenario, state: BedState) -> str:
     return "\n".join(lines) + "\n"
 
 
-def input_deck(scn: Scenario, *, data: str = "data.silo", steps: int | None = None, dump_every: int | None = None,
-               dump_file: str = "dump.silo.*", dump_columns: tuple[str, ...] = DUMP_COLUMNS,
-               float_format: str = "%.12g", thermo_every: int | None = None) -> str:
-    """The LAMMPS input deck (text). Defaults: ``run.duration / dem.dt`` steps, a canonical dump
-    every ``run.snapshot_interval``."""
-    check_exportable(scn)
-    d, c, r = scn.dem, scn.container, scn.run
+def setup_commands(scn: Scenario, data: str = "data.silo") -> str:
+    """The deck up to the floor: units, the data file, the contact law, integration, gravity and
+    the side walls (shared by the export and by ``siloflow run --engine lammps``)."""
+    d, c = scn.dem, scn.container
     style, pair, wall = mapped_coefficients(scn)
-    steps = int(round(r.duration / d.dt)) if steps is None else steps
-    dump_every = max(1, int(round(r.snapshot_interval / d.dt))) if dump_every is None else dump_every
-    thermo_every = max(1, dump_every) if thermo_every is None else thermo_every
     hw, hd = c.width / 2, c.depth / 2
     kt, gamma_t = d.kt_value, d.gamma_t_value
     return f"""\
@@ -275,15 +269,43 @@ fix             integrate all nve/sphere
 fix             gravity all gravity {d.gravity!r} vector 0 0 -1
 fix             xwalls all wall/gran {style} {wall.args()} xplane {-hw!r} {hw!r}
 fix             ywalls all wall/gran {style} {wall.args()} yplane {-hd!r} {hd!r}
-{floor_commands(scn, style, wall)}{drain_commands(scn)}
+"""
+
+
+def output_commands(*, dump_every: int, thermo_every: int, dump_file: str = "dump.silo.*",
+                    dump_columns: tuple[str, ...] = DUMP_COLUMNS, float_format: str = "%.12g") -> str:
+    """Thermo (step, atoms, kinetic energies) and the canonical dump."""
+    return f"""\
 compute         rke all erotate/sphere
 thermo_style    custom step atoms ke c_rke
 thermo          {thermo_every}
 thermo_modify   lost warn
 dump            silo all custom {dump_every} {dump_file} {' '.join(dump_columns)}
 dump_modify     silo sort id format float {float_format}
-run             {steps}
 """
+
+
+def snapshot_steps(scn: Scenario) -> tuple[int, int]:
+    """Steps of ``run.duration`` and between snapshots (``run.snapshot_interval``)."""
+    d, r = scn.dem, scn.run
+    return int(round(r.duration / d.dt)), max(1, int(round(r.snapshot_interval / d.dt)))
+
+
+def input_deck(scn: Scenario, *, data: str = "data.silo", steps: int | None = None, dump_every: int | None = None,
+               dump_file: str = "dump.silo.*", dump_columns: tuple[str, ...] = DUMP_COLUMNS,
+               float_format: str = "%.12g", thermo_every: int | None = None) -> str:
+    """The LAMMPS input deck (text). Defaults: ``run.duration / dem.dt`` steps, a canonical dump
+    every ``run.snapshot_interval``."""
+    check_exportable(scn)
+    style, _, wall = mapped_coefficients(scn)
+    all_steps, every = snapshot_steps(scn)
+    steps = all_steps if steps is None else steps
+    dump_every = every if dump_every is None else dump_every
+    thermo_every = max(1, dump_every) if thermo_every is None else thermo_every
+    return (setup_commands(scn, data) + floor_commands(scn, style, wall) + drain_commands(scn) + "\n"
+            + output_commands(dump_every=dump_every, thermo_every=thermo_every, dump_file=dump_file,
+                              dump_columns=dump_columns, float_format=float_format)
+            + f"run             {steps}\n")
 
 
 def export(scn: Scenario, out: str | os.PathLike, threads: int | None = None) -> tuple[Path, Path, BedState]:

@@ -128,7 +128,7 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
             last = frame.time
     wall = wall_before + time.perf_counter() - wall0
 
-    summary = _summary(scenario, model, times, np.array(discharge), wall)
+    summary = summarize(scenario, model, times, np.array(discharge), wall)
     if checkpoint is not None:
         summary["resumed_after_frame"] = first
     write_json(out / "summary.json", summary)
@@ -193,7 +193,9 @@ def steady_rate(times: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
     return float(slope), float(np.sqrt(max(cov[0, 0], 0.0)))
 
 
-def _summary(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarray, wall: float) -> dict:
+def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarray, wall: float) -> dict:
+    """summary.json of a run: ``model`` gives ids, n_inside, discharged, work and stats() (also
+    the LAMMPS engine's, bridges/lammps_run.py)."""
     duration = float(times[-1])
     rate, rate_err = steady_rate(times, discharge)
     return {

@@ -1,0 +1,342 @@
+"""``siloflow run SCENARIO --engine lammps``: the whole drainage in LAMMPS, our files after it.
+
+From a start state (``particles.from``: a data file, H5MD or run directory) the run writes
+``in.silo`` and ``data.silo`` into the run directory, launches ``mpirun -np N lmp -in in.silo``
+there (``--launcher`` replaces ``mpirun -np N``, e.g. ``srun``), shows LAMMPS's thermo output as
+siloflow's progress, and afterwards converts the dumps (``dumps/dump.silo.STEP``) into the same
+``trajectory.h5`` (H5MD), ``summary.json`` and ``log.txt`` as our engine writes, so ``siloflow
+analyze DIR`` and ``siloflow compare --dem DIR`` take it unchanged. LAMMPS's own log is
+``log.lammps``.
+
+What the deck does beyond ``siloflow lammps export`` (exact for closed floors and slits):
+
+* **Circular orifice** (no LAMMPS region gives a rim contact for the particles over the hole
+  only, see bridges/lammps.py): the floor is ``fix wall/gran`` (the plane z = 0, with friction)
+  on the group ``plate`` of particles whose centre lies outside the rim circle; every other
+  particle near the floor (group ``nearfloor``) gets siloflow's floor contact, frictionless, by
+  ``fix addforce`` with atom-style variables evaluated every step: the nearest point of the rim
+  circle where its centre is over the hole, the plane where it is not (it left the hole since the
+  last refresh). Both groups are refreshed every :data:`CHUNK` steps (``group clear`` + ``group
+  region`` between runs; fixes wall/gran refuse dynamic groups). Missing against siloflow: the
+  rim's friction and damping along the rim, and the plane's friction is kept (or missed) for up
+  to CHUNK steps by a particle that crossed the rim since the last refresh.
+* **Reinsertion** (``run.reinsert``): every CHUNK steps the particles below z = -1 are moved up
+  by ``reinsert_height + 1`` (``displace_atoms``), as siloflow moves them to ``reinsert_height +
+  (z + 1)`` keeping x, y and velocity; nothing lifts them clear of particles already there (the
+  top of a silo is empty at the reinsertion height), and they count as discharged at the refresh.
+  Each refresh prints ``siloflow-reinsert STEP COUNT`` into the log, from which the discharge
+  comes.
+* Pouring is siloflow's (``siloflow run`` with our engine): without ``particles.from`` the run
+  refuses (exit 2) and says so.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from siloflow import __version__
+from siloflow.bridges.lammps import (DIAMETER, LMP_NAMES, Z_REMOVE, BedState, data_file, drain_commands,
+                                     find_lmp, floor_commands, mapped_coefficients, output_commands,
+                                     setup_commands, snapshot_steps)
+from siloflow.errors import InputError, RunError
+from siloflow.io.atomic import write_json, write_text
+from siloflow.io.h5md import H5MDWriter
+from siloflow.io.lammps_dump import LammpsDump
+from siloflow.models.bands import assign_bands
+from siloflow.models.start_state import load_start_state
+from siloflow.progress import Progress
+from siloflow.run.loop import frame_times, prepare_out_dir, summarize
+from siloflow.scenario import Scenario
+from siloflow.theory import particle_volume
+
+#: Steps between refreshes of the floor groups (circle) and reinsertions: short against the
+#: time a particle needs to cross the rim zone (0.02 tau at dt = 1e-4), long against a run's setup.
+CHUNK = 200
+DUMP_DIR = "dumps"
+DECK, DATA, LOG = "in.silo", "data.silo", "log.lammps"
+
+INSTALL_HINT = ("install LAMMPS with the GRANULAR package and MPI, e.g. `apt-get install lammps openmpi-bin` "
+                "(Debian/Ubuntu) or `conda install -c conda-forge lammps`, or point $SILOFLOW_LMP at the binary "
+                f"(looked for {', '.join(LMP_NAMES)} on PATH)")
+
+
+def check_runnable(scn: Scenario) -> None:
+    """InputError naming every key this engine cannot run (all of them at once)."""
+    if scn.model != "dem":
+        raise InputError(f"--engine lammps: runs DEM scenarios only (model is {scn.model!r}); use --set model=\"dem\"")
+    o, problems = scn.orifice, []
+    if not scn.particles.from_:
+        problems.append("particles.from: --engine lammps starts from a bed and does not pour; pour with siloflow's "
+                        f"engine first (siloflow run {scn.name} --set orifice.width=0 --set run.duration=...) and "
+                        "give that run directory (or a LAMMPS data file, or an H5MD trajectory) as --set "
+                        "particles.from=\"DIR\"")
+    if 0 < o.width < DIAMETER:
+        problems.append(f"orifice.width: an orifice narrower than one diameter (got {o.width}) lets a particle "
+                        "touch the rim twice, where siloflow takes the nearer point only; use orifice.width >= 1")
+    if problems:
+        raise InputError("; ".join(problems))
+
+
+def circle_floor_commands(scn: Scenario, style: str, wall) -> str:
+    """The floor less a circular hole: the plane for the particles whose centre lies outside
+    the rim, the rim circle for the others (groups refreshed every CHUNK steps)."""
+    r = 0.5 * scn.orifice.width
+    return f"""\
+# the floor z = 0 less the circle x^2 + y^2 < {r!r}^2 (see siloflow/bridges/lammps_run.py):
+# particles whose centre lies outside the rim (group plate) meet the plane, the others (group
+# hole) the rim: a cylinder of zero height with open caps is the circle itself, whose nearest
+# point is siloflow's rim contact (Container::from_floor). Both with the floor's friction; the
+# groups are refreshed every {CHUNK} steps (wall/gran fixes refuse dynamic groups).
+region          plate cylinder z 0.0 0.0 {r!r} INF INF side out units box
+region          hole cylinder z 0.0 0.0 {r!r} INF INF side in units box
+region          rim cylinder z 0.0 0.0 {r!r} 0.0 0.0 side out open 1 open 2 units box
+group           plate region plate
+group           hole region hole
+fix             floor plate wall/gran {style} {wall.args()} zplane 0.0 NULL
+fix             rim hole wall/gran/region {style} {wall.args()} region rim
+"""
+
+
+def refresh_commands(scn: Scenario) -> str:
+    """Between two runs of CHUNK steps: the floor groups, and the reinsertion."""
+    text = ""
+    if scn.orifice.width > 0 and scn.orifice.shape == "circle":
+        text += ("group           plate clear\ngroup           plate region plate\n"
+                 "group           hole clear\ngroup           hole region hole\n")
+    if scn.orifice.width > 0 and scn.run.reinsert:
+        lift = scn.run.reinsert_height - Z_REMOVE
+        text += ("group           gone clear\ngroup           gone region below\n"
+                 'print           "siloflow-reinsert $(step) $(count(gone))" screen yes\n'
+                 f"displace_atoms  gone move 0.0 0.0 {lift!r} units box\n")
+    return text
+
+
+def reinsert_commands(scn: Scenario) -> str:
+    return f"""\
+# reinsertion: every {CHUNK} steps the particles below z = {Z_REMOVE!r} move up by {scn.run.reinsert_height - Z_REMOVE!r}
+region          below block INF INF INF INF INF {Z_REMOVE!r} units box
+group           gone region below
+"""
+
+
+def run_deck(scn: Scenario) -> str:
+    """The deck of a whole run: one ``run`` where nothing needs refreshing, else a loop of runs
+    of CHUNK steps with the refresh before each (``pre yes``: LAMMPS's setup does not advance
+    the contact histories, so the extra force evaluation changes nothing)."""
+    style, _, wall = mapped_coefficients(scn)
+    o = scn.orifice
+    steps, every = snapshot_steps(scn)
+    circle = o.width > 0 and o.shape == "circle"
+    reinsert = o.width > 0 and scn.run.reinsert
+    floor = circle_floor_commands(scn, style, wall) if circle else floor_commands(scn, style, wall)
+    drain = reinsert_commands(scn) if reinsert else drain_commands(scn)
+    deck = (setup_commands(scn, DATA) + floor + drain + "\n"
+            + output_commands(dump_every=every, thermo_every=min(every, CHUNK * max(1, every // (10 * CHUNK))),
+                              dump_file=f"{DUMP_DIR}/dump.silo.*")
+            + "thermo_modify   flush yes\n")
+    if not (circle or reinsert):
+        return deck + f"run             {steps}\n"
+    chunks, rest = divmod(steps, CHUNK)
+    refresh = refresh_commands(scn)
+    deck += f"""\
+# {chunks} runs of {CHUNK} steps{f' and one of {rest}' if rest else ''}, each after the refresh
+variable        chunk loop {chunks}
+label           chunks
+{refresh}run             {CHUNK} pre yes post no
+next            chunk
+jump            SELF chunks
+"""
+    if rest:
+        deck += f"{refresh}run             {rest} pre yes post no\n"
+    return deck
+
+
+def launch_command(lmp: str, np_: int, launcher: str | None) -> list[str]:
+    """``mpirun -np N lmp -in in.silo ...``; ``launcher`` (a command line) replaces ``mpirun -np N``."""
+    args = [lmp, "-in", DECK, "-log", LOG]
+    if launcher is not None:
+        return shlex.split(launcher) + args
+    if np_ == 1 and shutil.which("mpirun") is None:
+        return args
+    mpirun = shutil.which("mpirun")
+    if mpirun is None:
+        raise InputError(f"--np {np_}: mpirun is not on PATH; install an MPI (e.g. `apt-get install openmpi-bin`), "
+                         "use --np 1, or give the launcher with --launcher (e.g. --launcher \"srun\")")
+    return [mpirun, "-np", str(np_), *args]
+
+
+class ThermoProgress:
+    """LAMMPS's screen output, line by line: thermo rows move the bar (time = step x dt; the
+    atoms column is the particles inside), ERROR lines are kept for the message."""
+
+    def __init__(self, bar: Progress, dt: float, n0: int):
+        self.bar, self.dt, self.n0 = bar, dt, n0
+        self.columns: list[str] | None = None
+        self.shown, self.atoms, self.reinserted = 0.0, n0, 0
+        self.errors: list[str] = []
+        self.t0 = time.perf_counter()
+        #: (step, wall seconds since the start) of every thermo row: the log's wall_s column
+        self.walls: list[tuple[int, float]] = [(0, 0.0)]
+
+    def feed(self, line: str) -> None:
+        words = line.split()
+        if not words:
+            return
+        if words[0] == "Step":
+            self.columns = [w.lower() for w in words]
+            return
+        if words[0] == "siloflow-reinsert" and len(words) == 3:
+            self.reinserted += int(float(words[2]))
+            return
+        if "ERROR" in line:
+            self.errors.append(line.rstrip())
+        if self.columns and len(words) == len(self.columns) and _numbers(words):
+            row = dict(zip(self.columns, words))
+            step = int(float(row["step"]))
+            self.walls.append((step, time.perf_counter() - self.t0))
+            t = step * self.dt
+            self.atoms = int(float(row.get("atoms", self.atoms)))
+            if t > self.shown:
+                out = self.n0 - self.atoms + self.reinserted
+                self.bar.update(t - self.shown, out=out)
+                self.shown = t
+
+
+def _numbers(words: list[str]) -> bool:
+    try:
+        [float(w) for w in words]
+    except ValueError:
+        return False
+    return True
+
+
+def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher: str | None = None,
+               force: bool = False, progress: bool = True) -> dict:
+    """Run ``scn`` in LAMMPS into the run directory ``out``; returns the summary (as :func:`siloflow.run.run`)."""
+    check_runnable(scn)
+    lmp = find_lmp()
+    if lmp is None:
+        raise InputError(f"--engine lammps: no LAMMPS binary found; {INSTALL_HINT}")
+    if np_ < 1:
+        raise InputError(f"--np: must be at least 1 (got {np_})")
+    command = launch_command(lmp, np_, launcher)
+    start = load_start_state(scn.particles.from_, 3)
+    pos = np.asarray(start.positions, dtype=np.float64)
+    vel = np.zeros_like(pos) if start.velocities is None else np.asarray(start.velocities, dtype=np.float64)
+    state = BedState(pos, vel, np.zeros_like(pos), start.source)
+    deck = run_deck(scn)
+    out = Path(out)
+    toml_text = scn.to_toml()
+    prepare_out_dir(out, force)
+    write_text(out / "scenario.toml", toml_text)
+    write_text(out / DATA, data_file(scn, state))
+    write_text(out / DECK, deck)
+    (out / DUMP_DIR).mkdir()
+
+    n0, dt = len(pos), scn.dem.dt
+    times = frame_times(scn)
+    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    wall0 = time.perf_counter()
+    with Progress(float(times[-1]), f"{scn.name} (LAMMPS)", unit="tau", enabled=progress) as bar:
+        thermo = ThermoProgress(bar, dt, n0)
+        try:
+            proc = subprocess.Popen(command, cwd=out, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, text=True, env=env, bufsize=1)
+        except OSError as exc:
+            raise InputError(f"--launcher: cannot start {shlex.join(command)}: {exc.strerror or exc}") from None
+        screen = []
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            screen.append(line)
+            thermo.feed(line)
+        rc = proc.wait()
+    wall = time.perf_counter() - wall0
+    write_text(out / "lammps.screen", "".join(screen))
+    if rc != 0:
+        raise RunError(failure_message(out, command, rc, thermo.errors, screen))
+    ids = np.asarray(start.ids, dtype=np.int64)
+    return convert(scn, out, toml_text, ids, pos, wall, command, reinserted_by_step(screen), thermo.walls)
+
+
+def failure_message(out: Path, command: list[str], rc: int, errors: list[str], screen: list[str]) -> str:
+    """What went wrong: LAMMPS's ERROR lines, else the last lines of its output."""
+    log = out / LOG
+    lines = log.read_text(errors="replace").splitlines() if log.exists() else []
+    lines = lines or [s.rstrip() for s in screen]
+    relevant = errors or [ln for ln in lines if "ERROR" in ln] or lines[-15:]
+    return (f"LAMMPS exited with status {rc} ({shlex.join(command)} in {out}); "
+            f"see {log if log.exists() else out / 'lammps.screen'}:\n  " + "\n  ".join(relevant))
+
+
+def reinserted_by_step(screen: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Steps of the refreshes and the particles reinserted at each."""
+    rows = [ln.split()[1:3] for ln in screen if re.match(r"siloflow-reinsert \S+ \S+\s*$", ln)]
+    steps = np.array([int(float(a)) for a, _ in rows], dtype=np.int64)
+    counts = np.array([int(float(b)) for _, b in rows], dtype=np.int64)
+    return steps, counts
+
+
+class _Counts:
+    """What :func:`siloflow.run.loop.summarize` reads of a model, from the converted frames."""
+
+    def __init__(self, ids, inside: int, discharged: int, work: int, stats: dict):
+        self.ids, self.n_inside, self.discharged, self.work, self._stats = ids, inside, discharged, work, stats
+
+    def stats(self) -> dict:
+        return self._stats
+
+
+def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np.ndarray, wall: float,
+            command: list[str], reinserted: tuple[np.ndarray, np.ndarray],
+            walls: list[tuple[int, float]]) -> dict:
+    """LAMMPS's dumps -> trajectory.h5, log.txt and summary.json, as our engine writes them."""
+    paths = sorted((out / DUMP_DIR).glob("dump.silo.*"), key=lambda p: int(p.name.rsplit(".", 1)[1]))
+    dumps = LammpsDump(paths, timestep=scn.dem.dt, dimension=3)
+    times = frame_times(scn)
+    n0, dt = len(start), scn.dem.dt
+    if len(dumps) != len(times):
+        raise RunError(f"LAMMPS wrote {len(dumps)} snapshots into {out / DUMP_DIR}, expected {len(times)}; "
+                       f"see {out / LOG}")
+    c = scn.container
+    top = float(np.max(start[:, 2])) + 0.5 if n0 else c.fill_height
+    species = assign_bands(start[:, 2], top, scn.bands.count)
+    params = {"d_m": scn.units.d, "density_kg_m3": scn.units.density, "tau_s": scn.tau_seconds,
+              "model": scn.model, "engine": "lammps"}
+    re_steps, re_counts = reinserted
+    wall_steps, wall_s = np.array(walls, dtype=np.float64).T
+    discharge, work, last_step, inside = [], 0, 0, n0
+    with open(out / "log.txt", "w", encoding="utf-8") as log, \
+            H5MDWriter(out / "trajectory.h5", ids=ids, species=species, box=np.array(scn.box),
+                       scenario_text=toml_text, parameters=params, velocities=True) as traj:
+        log.write(f"# siloflow {__version__} dem model in LAMMPS ({shlex.join(command)}), scenario {scn.name}, "
+                  f"seed {scn.seed}, {n0} particles\n")
+        log.write(f"# {'step':>10} {'time':>10} {'inside':>9} {'discharged':>10} {'wall_s':>9}\n")
+        for k, frame in enumerate(dumps):
+            rows = frame.ids - 1  # LAMMPS ids are 1..N in the order of the start state
+            positions = np.full((n0, 3), np.nan)
+            velocities = np.full((n0, 3), np.nan)
+            positions[rows] = frame.positions
+            velocities[rows] = frame.velocities if frame.velocities is not None else 0.0
+            work += inside * (frame.step - last_step)  # particle-steps, counted as our engine does
+            inside, last_step = len(rows), frame.step
+            out_count = n0 - inside + int(re_counts[re_steps <= frame.step].sum())
+            discharge.append(out_count)
+            traj.write(step=frame.step, time=float(times[k]), positions=positions, velocities=velocities,
+                       discharge=out_count)
+            log.write(f"  {frame.step:>10} {times[k]:>10.4g} {inside:>9} {out_count:>10} "
+                      f"{float(np.interp(frame.step, wall_steps, wall_s)):>9.3f}\n")
+    fill = {"source": scn.particles.from_, "bed_height": top,
+            "packing_fraction": n0 * particle_volume(3) / (c.width * c.depth * top) if n0 else 0.0}
+    stats = {"engine": "lammps", "command": shlex.join(command), "steps": last_step, "dt": dt,
+             "refresh_every_steps": CHUNK, "fill": fill}
+    summary = summarize(scn, _Counts(ids, inside, discharge[-1], work, stats), times, np.array(discharge), wall)
+    write_json(out / "summary.json", summary)
+    return summary
