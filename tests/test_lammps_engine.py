@@ -5,14 +5,27 @@
   and moving, at and around the rim, over the plate, over the hole and below the floor feel
   siloflow's floor force at step 0 to round-off (friction included, as the rim is a
   wall/gran/region contact).
+* The command: refusals (no start state, no lmp, narrow orifice) exit 2 naming what to do and
+  write nothing; a LAMMPS error exits 1 with LAMMPS's ERROR line; --launcher replaces
+  "mpirun -np N"; the deck's chunks add up to run.duration; thermo rows move the progress.
+* End to end (slow): from one bed poured by siloflow, ``--engine lammps --np 2`` and siloflow's
+  engine give the same discharge within statistical error (slit: the same trajectory for the
+  first 0.5 tau; circle: the construction), and the run directory passes the same checks as ours
+  (open_trajectory, analyze).
 """
 
+import io
+import json
+import os
 import subprocess
 
 import numpy as np
 import pytest
 
 from siloflow.bridges import lammps, lammps_run
+from siloflow.cli import main
+from siloflow.io.trajectory import open_trajectory
+from siloflow.progress import Progress
 from test_lammps_orifice import COLUMNS, engine
 from test_lammps_parity import LMP, WIDTH, needs_lmp, read_dump
 from siloflow.scenario import load_scenario
@@ -72,3 +85,100 @@ def test_circle_construction_gives_the_rim_force_at_step_0(contact, width, movin
           f"max |dT| {dt:.2e}")
     assert df.max() <= 1e-13, pos[np.argmax(df)]
     assert dt <= 1e-12 * max(1.0, np.abs(torques).max())
+
+
+def small_bed(path, n_xyz=(4, 3, 2)):
+    """A few spheres on a loose lattice just above the floor of dem-quick's 10 x 6 box."""
+    nx, ny, nz = n_xyz
+    g = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1).reshape(-1, 3)
+    pos = (g - [(nx - 1) / 2, (ny - 1) / 2, 0]) * 1.1 + [0.05, 0.0, 0.6]
+    scn = load_scenario("dem-quick")
+    path.write_text(lammps.data_file(scn, lammps.BedState(pos, np.zeros_like(pos), np.zeros_like(pos), "lattice")))
+    return path
+
+
+def lammps_cli(*args):
+    return main(["run", *args, "--engine", "lammps", "--quiet", "--no-figures"])
+
+
+def test_refuses_without_a_start_state_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", "--out", str(out)) == 2
+    err = capsys.readouterr().err
+    assert "particles.from" in err and "pour with siloflow's engine first" in err and not out.exists()
+
+
+def test_refuses_a_void_scenario_and_a_narrow_orifice(tmp_path, capsys):
+    assert lammps_cli("void-quick", "--out", str(tmp_path / "a")) == 2
+    assert "DEM scenarios only" in capsys.readouterr().err
+    bed = small_bed(tmp_path / "bed.data")
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "orifice.width=0.8",
+                      "--out", str(tmp_path / "b")) == 2
+    assert "orifice.width" in capsys.readouterr().err and not (tmp_path / "b").exists()
+
+
+def test_missing_lmp_says_what_to_install(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("SILOFLOW_LMP", str(tmp_path / "no-such-lmp"))
+    bed = small_bed(tmp_path / "bed.data")
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--out", str(tmp_path / "run")) == 2
+    err = capsys.readouterr().err
+    assert "apt-get install lammps" in err and "SILOFLOW_LMP" in err and not (tmp_path / "run").exists()
+
+
+def test_a_lammps_error_exits_1_with_its_error_line(tmp_path, capsys, monkeypatch):
+    fake = tmp_path / "lmp"
+    fake.write_text("#!/bin/sh\necho 'LAMMPS (29 Sep 2021)'\necho 'ERROR: Lost atoms: original 24 current 23 "
+                    "(src/thermo.cpp:481)'\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("SILOFLOW_LMP", str(fake))
+    bed = small_bed(tmp_path / "bed.data")
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--np", "1", "--launcher", "env",
+                      "--out", str(tmp_path / "run")) == 1
+    err = capsys.readouterr().err
+    assert "LAMMPS exited with status 1" in err and "ERROR: Lost atoms" in err
+    assert (tmp_path / "run" / "in.silo").exists()  # what it had stays, for a look
+
+
+def test_deck_chunks_add_up_to_the_duration():
+    for overrides, loop in [((), True), (("run.duration=0.03", "run.snapshot_interval=0.01"), True), (('orifice.shape="slit"', "orifice.width=3.0"), False),
+                            (('orifice.shape="slit"', "orifice.width=3.0", "run.reinsert=true"), True)]:
+        scn = load_scenario("dem-quick", ["run.duration=1.01", *overrides])
+        deck = lammps_run.run_deck(scn)
+        steps = round(scn.run.duration / scn.dem.dt)
+        runs = [int(line.split()[1]) for line in deck.splitlines() if line.startswith("run ")]
+        if loop:
+            chunks = int(next((line.split()[3] for line in deck.splitlines()
+                               if line.startswith("variable        chunk")), 0))
+            assert chunks * lammps_run.CHUNK + sum(runs[1 if chunks else 0:]) == steps
+            assert ("displace_atoms" in deck) == scn.run.reinsert != ("evaporate" in deck)
+        else:
+            assert runs == [steps] and "evaporate" in deck and "jump" not in deck
+
+
+def test_thermo_rows_move_the_progress():
+    stream = io.StringIO()
+    bar = Progress(1.0, "t", unit="tau", stream=stream, every=0.0)
+    thermo = lammps_run.ThermoProgress(bar, 1e-3, 100)
+    for line in ["LAMMPS (29 Sep 2021)", "Step Atoms KinEng c_rke ", "       0      100   0.5   0.1",
+                 "     500       97   0.4   0.1", "siloflow-reinsert 600 2", "WARNING: something",
+                 "Loop time of 1.0 on 2 procs for 600 steps with 97 atoms", "     600       97   0.4   0.1"]:
+        thermo.feed(line)
+    assert thermo.shown == pytest.approx(0.6) and thermo.reinserted == 2 and thermo.atoms == 97
+    assert "out=5" in stream.getvalue().splitlines()[-1]
+
+
+@needs_lmp
+def test_launcher_replaces_mpirun(tmp_path):
+    bed = small_bed(tmp_path / "bed.data")
+    record = tmp_path / "launched"
+    launcher = tmp_path / "launch.sh"
+    launcher.write_text(f'#!/bin/sh\necho "$@" > {record}\nexec "$@"\n')
+    launcher.chmod(0o755)
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "run.duration=0.02",
+                      "--set", "run.snapshot_interval=0.01", "--launcher", str(launcher), "--out", str(out)) == 0
+    assert record.read_text().split()[:3] == [LMP, "-in", "in.silo"]
+    traj = open_trajectory(out)
+    assert len(traj) == 3 and traj[-1].step == 100 and traj[-1].positions.shape == (24, 3)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["model_figures"]["engine"] == "lammps" and summary["frames"] == 3

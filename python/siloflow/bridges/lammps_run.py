@@ -146,7 +146,8 @@ def run_deck(scn: Scenario) -> str:
         return deck + f"run             {steps}\n"
     chunks, rest = divmod(steps, CHUNK)
     refresh = refresh_commands(scn)
-    deck += f"""\
+    if chunks:  # a loop variable of 0 is an error in LAMMPS
+        deck += f"""\
 # {chunks} runs of {CHUNK} steps{f' and one of {rest}' if rest else ''}, each after the refresh
 variable        chunk loop {chunks}
 label           chunks
