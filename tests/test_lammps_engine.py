@@ -52,6 +52,7 @@ def lammps_step0(scn, pos, vel, om, folder):
     style, _, wall = lammps.mapped_coefficients(scn)
     (folder / "data.silo").write_text(lammps.data_file(scn, lammps.BedState(pos, vel, om, "rim test")))
     deck = (lammps.setup_commands(scn) + lammps_run.circle_floor_commands(scn, style, wall)
+            + lammps_run.refresh_commands(scn)
             + "neigh_modify    exclude type 1 1\n"
             + lammps.output_commands(dump_every=1, thermo_every=1, dump_file="dump.rim", dump_columns=COLUMNS,
                                      float_format="%.17g") + "run             0\n")
@@ -149,10 +150,11 @@ def test_deck_chunks_add_up_to_the_duration():
         if loop:
             chunks = int(next((line.split()[3] for line in deck.splitlines()
                                if line.startswith("variable        chunk")), 0))
-            assert chunks * lammps_run.CHUNK + sum(runs[1 if chunks else 0:]) == steps
+            # run 0 (the closed floor's forces), the loop's run (chunks times), the rest
+            assert runs[0] == 0 and sum(runs) + max(0, chunks - 1) * lammps_run.CHUNK == steps
             assert ("displace_atoms" in deck) == scn.run.reinsert != ("evaporate" in deck)
         else:
-            assert runs == [steps] and "evaporate" in deck and "jump" not in deck
+            assert runs == [0, steps] and "evaporate" in deck and "jump" not in deck
 
 
 def test_thermo_rows_move_the_progress():

@@ -158,8 +158,9 @@ def check_exportable(scn: Scenario) -> None:
 Z_REMOVE = -1.0
 
 
-def floor_commands(scn: Scenario, style: str, wall: GranCoeffs) -> str:
-    """The floor: a plane, or the plane less the orifice with siloflow's rim contacts."""
+def floor_commands(scn: Scenario, style: str, wall: GranCoeffs, group: str = "all") -> str:
+    """The floor: a plane, or the plane less the orifice with siloflow's rim contacts (acting on
+    ``group``)."""
     c, o = scn.container, scn.orifice
     if o.width <= 0:
         return f"fix             floor all wall/gran {style} {wall.args()} zplane 0.0 NULL\n"
@@ -174,8 +175,8 @@ def floor_commands(scn: Scenario, style: str, wall: GranCoeffs) -> str:
 # no particle reaches both edges, so at most one of the two fixes acts on a particle.
 region          floorlo block INF {-r!r} INF INF 0.0 0.0 side out units box
 region          floorhi block {r!r} INF INF INF 0.0 0.0 side out units box
-fix             floorlo all wall/gran/region {style} {wall.args()} region floorlo
-fix             floorhi all wall/gran/region {style} {wall.args()} region floorhi
+fix             floorlo {group} wall/gran/region {style} {wall.args()} region floorlo
+fix             floorhi {group} wall/gran/region {style} {wall.args()} region floorhi
 """
 
 

@@ -62,6 +62,8 @@ from siloflow.theory import particle_volume
 CHUNK = 200
 DUMP_DIR = "dumps"
 DECK, DATA, LOG = "in.silo", "data.silo", "log.lammps"
+#: An atom type no particle has (the data file has type 1 only): ``group NAME type 2`` is empty.
+EMPTY_TYPE = 2
 
 INSTALL_HINT = ("install LAMMPS with the GRANULAR package and MPI, e.g. `apt-get install lammps openmpi-bin` "
                 "(Debian/Ubuntu) or `conda install -c conda-forge lammps`, or point $SILOFLOW_LMP at the binary "
@@ -87,19 +89,19 @@ def check_runnable(scn: Scenario) -> None:
 
 def circle_floor_commands(scn: Scenario, style: str, wall) -> str:
     """The floor less a circular hole: the plane for the particles whose centre lies outside
-    the rim, the rim circle for the others (groups refreshed every CHUNK steps)."""
+    the rim, the rim circle for the others (groups assigned by :func:`refresh_commands`)."""
     r = 0.5 * scn.orifice.width
     return f"""\
 # the floor z = 0 less the circle x^2 + y^2 < {r!r}^2 (see siloflow/bridges/lammps_run.py):
 # particles whose centre lies outside the rim (group plate) meet the plane, the others (group
 # hole) the rim: a cylinder of zero height with open caps is the circle itself, whose nearest
 # point is siloflow's rim contact (Container::from_floor). Both with the floor's friction; the
-# groups are refreshed every {CHUNK} steps (wall/gran fixes refuse dynamic groups).
+# groups are assigned every {CHUNK} steps (wall/gran fixes refuse dynamic groups).
 region          plate cylinder z 0.0 0.0 {r!r} INF INF side out units box
 region          hole cylinder z 0.0 0.0 {r!r} INF INF side in units box
 region          rim cylinder z 0.0 0.0 {r!r} 0.0 0.0 side out open 1 open 2 units box
-group           plate region plate
-group           hole region hole
+group           plate type {EMPTY_TYPE}
+group           hole type {EMPTY_TYPE}
 fix             floor plate wall/gran {style} {wall.args()} zplane 0.0 NULL
 fix             rim hole wall/gran/region {style} {wall.args()} region rim
 """
@@ -123,27 +125,39 @@ def reinsert_commands(scn: Scenario) -> str:
     return f"""\
 # reinsertion: every {CHUNK} steps the particles below z = {Z_REMOVE!r} move up by {scn.run.reinsert_height - Z_REMOVE!r}
 region          below block INF INF INF INF INF {Z_REMOVE!r} units box
-group           gone region below
+group           gone type {EMPTY_TYPE}
 """
 
 
 def run_deck(scn: Scenario) -> str:
-    """The deck of a whole run: one ``run`` where nothing needs refreshing, else a loop of runs
-    of CHUNK steps with the refresh before each (``pre yes``: LAMMPS's setup does not advance
-    the contact histories, so the extra force evaluation changes nothing)."""
+    """The deck of a whole run. siloflow opens the orifice after the forces of the closed bed are
+    computed, so its first half kick feels the closed floor: here a ``run 0`` computes them with
+    a closed floor on group ``closed`` (every particle) while the open floor acts on nobody, then
+    the groups swap and the runs go on with ``pre no`` (keeping those forces). One run where
+    nothing needs refreshing, else a loop of runs of CHUNK steps with the refresh before each
+    (group changes and ``displace_atoms`` need no setup: the displaced particles' move exceeds
+    the skin, which rebuilds the neighbour lists before the next forces)."""
     style, _, wall = mapped_coefficients(scn)
     o = scn.orifice
     steps, every = snapshot_steps(scn)
     circle = o.width > 0 and o.shape == "circle"
     reinsert = o.width > 0 and scn.run.reinsert
-    floor = circle_floor_commands(scn, style, wall) if circle else floor_commands(scn, style, wall)
+    floor = circle_floor_commands(scn, style, wall) if circle else floor_commands(scn, style, wall, "opened")
     drain = reinsert_commands(scn) if reinsert else drain_commands(scn)
-    deck = (setup_commands(scn, DATA) + floor + drain + "\n"
+    deck = (setup_commands(scn, DATA)
+            + f"""\
+# the bed as it was before the orifice opened: the forces of step 0 with the floor closed
+group           closed type 1
+group           opened type {EMPTY_TYPE}
+fix             closed closed wall/gran {style} {wall.args()} zplane 0.0 NULL
+"""
+            + floor + drain + "\n"
             + output_commands(dump_every=every, thermo_every=min(every, CHUNK * max(1, every // (10 * CHUNK))),
                               dump_file=f"{DUMP_DIR}/dump.silo.*")
-            + "thermo_modify   flush yes\n")
+            + "thermo_modify   flush yes\nrun             0 post no\n"
+            + "# the orifice opens\ngroup           closed clear\ngroup           opened type 1\n")
     if not (circle or reinsert):
-        return deck + f"run             {steps}\n"
+        return deck + f"run             {steps} pre no post no\n"
     chunks, rest = divmod(steps, CHUNK)
     refresh = refresh_commands(scn)
     if chunks:  # a loop variable of 0 is an error in LAMMPS
@@ -151,12 +165,12 @@ def run_deck(scn: Scenario) -> str:
 # {chunks} runs of {CHUNK} steps{f' and one of {rest}' if rest else ''}, each after the refresh
 variable        chunk loop {chunks}
 label           chunks
-{refresh}run             {CHUNK} pre yes post no
+{refresh}run             {CHUNK} pre no post no
 next            chunk
 jump            SELF chunks
 """
     if rest:
-        deck += f"{refresh}run             {rest} pre yes post no\n"
+        deck += f"{refresh}run             {rest} pre no post no\n"
     return deck
 
 
