@@ -118,6 +118,11 @@ def test_refuses_a_void_scenario_and_a_narrow_orifice(tmp_path, capsys):
     assert "orifice.width" in capsys.readouterr().err and not (tmp_path / "b").exists()
 
 
+def test_np_and_launcher_need_the_lammps_engine(tmp_path, capsys):
+    assert main(["run", "dem-quick", "--np", "2", "--out", str(tmp_path / "run"), "--quiet"]) == 2
+    assert "only with --engine lammps" in capsys.readouterr().err and not (tmp_path / "run").exists()
+
+
 def test_missing_lmp_says_what_to_install(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("SILOFLOW_LMP", str(tmp_path / "no-such-lmp"))
     bed = small_bed(tmp_path / "bed.data")
@@ -184,3 +189,85 @@ def test_launcher_replaces_mpirun(tmp_path):
     assert len(traj) == 3 and traj[-1].step == 100 and traj[-1].positions.shape == (24, 3)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["model_figures"]["engine"] == "lammps" and summary["frames"] == 3
+
+
+# ---------------------------------------------------------------- end to end (slow)
+
+@pytest.fixture(scope="module")
+def poured_bed(tmp_path_factory):
+    """dem-quick's 1,000 spheres poured and settled by siloflow, orifice closed (frame 0 is the bed)."""
+    out = tmp_path_factory.mktemp("bed") / "bed"
+    assert main(["run", "dem-quick", "--set", "orifice.width=0", "--set", "run.duration=0.5", "--set",
+                 "run.snapshot_interval=0.5", "--out", str(out), "--quiet", "--no-figures"]) == 0
+    return out
+
+
+def both_engines(bed, folder, sets, np_=2):
+    runs = {}
+    for engine in ("siloflow", "lammps"):
+        out = folder / engine
+        args = ["run", "dem-quick", "--set", f'particles.from="{bed}"', *[a for s in sets for a in ("--set", s)],
+                "--engine", engine, "--out", str(out), "--quiet", "--no-figures"]
+        assert main(args + (["--np", str(np_)] if engine == "lammps" else [])) == 0
+        runs[engine] = out
+    return open_trajectory(runs["siloflow"]), open_trajectory(runs["lammps"]), runs
+
+
+def same_discharge(ours, theirs):
+    """Final discharge counts equal within statistical error: the difference of two independent
+    counts has variance n1 + n2 at most (granular discharge is sub-Poissonian); three sigma."""
+    n1, n2 = int(ours.discharge()[1][-1]), int(theirs.discharge()[1][-1])
+    print(f"discharged: siloflow {n1}, LAMMPS {n2}")
+    assert n1 > 10 and n2 > 10
+    assert abs(n1 - n2) <= 3 * np.sqrt(n1 + n2)
+
+
+def same_early_frames(ours, theirs, frames, tol):
+    """Same frames (steps, times, ids, who is gone) and positions to ``tol`` over ``frames``:
+    the decks reproduce siloflow's forces, the dumps carry 12 digits, chaos grows it slowly."""
+    assert len(ours) == len(theirs)
+    np.testing.assert_array_equal(ours.times, theirs.times)
+    for k in range(frames):
+        a, b = ours[k], theirs[k]
+        assert a.step == b.step and np.array_equal(a.ids, b.ids) and np.array_equal(a.present, b.present)
+        assert np.nanmax(np.abs(a.positions - b.positions)) < tol, k
+
+
+@needs_lmp
+@pytest.mark.slow
+def test_slit_run_in_lammps_is_siloflows_run(poured_bed, tmp_path):
+    ours, theirs, runs = both_engines(poured_bed, tmp_path, ['orifice.shape="slit"', "orifice.width=3.0",
+                                                              "run.duration=3.0", "run.snapshot_interval=0.25"])
+    same_early_frames(ours, theirs, 3, 1e-8)  # 2,500 steps: measured 5e-11, the dumps' %.12g
+    same_discharge(ours, theirs)
+    # the contract of our runs: analyze takes the directory unchanged
+    assert main(["analyze", str(runs["lammps"]), "--no-figures", "--quiet"]) == 0
+    result = json.loads((runs["lammps"] / "analysis.json").read_text())
+    assert "discharge" in json.dumps(result)
+    summary = json.loads((runs["lammps"] / "summary.json").read_text())
+    assert summary["discharged"] == int(theirs.discharge()[1][-1]) and summary["particles"] == 1000
+    log = (runs["lammps"] / "log.txt").read_text().splitlines()
+    assert len([ln for ln in log if not ln.startswith("#")]) == len(theirs)
+
+
+@needs_lmp
+@pytest.mark.slow
+def test_circle_run_in_lammps_discharges_as_siloflow(poured_bed, tmp_path):
+    ours, theirs, _ = both_engines(poured_bed, tmp_path, ["orifice.width=5.0", "run.duration=3.0",
+                                                         "run.snapshot_interval=0.25"])
+    same_early_frames(ours, theirs, 2, 1e-6)
+    same_discharge(ours, theirs)
+
+
+@needs_lmp
+@pytest.mark.slow
+def test_reinsertion_in_lammps_matches_siloflow(poured_bed, tmp_path):
+    ours, theirs, _ = both_engines(poured_bed, tmp_path, ["orifice.width=5.0", "run.reinsert=true",
+                                                         "run.reinsert_height=18.0", "run.duration=3.0",
+                                                         "run.snapshot_interval=0.25"], np_=1)
+    # reinserted particles fall freely before and after the move, so moving them up to 200 steps
+    # late changes nothing: measured 1.5e-9 d after 3 tau (16 reinserted, width 4)
+    same_early_frames(ours, theirs, 9, 1e-6)
+    same_discharge(ours, theirs)
+    last = theirs[-1]
+    assert last.present.all() and np.nanmax(last.positions[:, 2]) < 18.0 + 1.0  # nobody shot out of the bed

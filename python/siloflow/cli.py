@@ -342,6 +342,8 @@ def _cmd_run(args) -> int:
         summary = run_lammps(scenario, out, np_=args.np, launcher=args.launcher, force=args.force,
                              progress=not args.quiet)
     else:
+        if args.np != 1 or args.launcher:
+            raise InputError("--np, --launcher: only with --engine lammps (siloflow's engine takes --threads)")
         summary = run(scenario, out, force=args.force, progress=not args.quiet, threads=args.threads,
                       resume=args.resume)
     if not args.no_figures:

@@ -8,30 +8,31 @@ siloflow's progress, and afterwards converts the dumps (``dumps/dump.silo.STEP``
 analyze DIR`` and ``siloflow compare --dem DIR`` take it unchanged. LAMMPS's own log is
 ``log.lammps``.
 
-What the deck does beyond ``siloflow lammps export`` (exact for closed floors and slits):
+What the deck does beyond ``siloflow lammps export`` (exact for closed floors and slits;
+docs/physics.md §4.3):
 
+* **Opening** as siloflow's: the forces of step 0 with the floor closed (a ``run 0`` with a
+  closed plane on every particle and the open floor on nobody), then ``pre no`` runs.
 * **Circular orifice** (no LAMMPS region gives a rim contact for the particles over the hole
-  only, see bridges/lammps.py): the floor is ``fix wall/gran`` (the plane z = 0, with friction)
-  on the group ``plate`` of particles whose centre lies outside the rim circle; every other
-  particle near the floor (group ``nearfloor``) gets siloflow's floor contact, frictionless, by
-  ``fix addforce`` with atom-style variables evaluated every step: the nearest point of the rim
-  circle where its centre is over the hole, the plane where it is not (it left the hole since the
-  last refresh). Both groups are refreshed every :data:`CHUNK` steps (``group clear`` + ``group
-  region`` between runs; fixes wall/gran refuse dynamic groups). Missing against siloflow: the
-  rim's friction and damping along the rim, and the plane's friction is kept (or missed) for up
-  to CHUNK steps by a particle that crossed the rim since the last refresh.
-* **Reinsertion** (``run.reinsert``): every CHUNK steps the particles below z = -1 are moved up
-  by ``reinsert_height + 1`` (``displace_atoms``), as siloflow moves them to ``reinsert_height +
-  (z + 1)`` keeping x, y and velocity; nothing lifts them clear of particles already there (the
-  top of a silo is empty at the reinsertion height), and they count as discharged at the refresh.
-  Each refresh prints ``siloflow-reinsert STEP COUNT`` into the log, from which the discharge
-  comes.
+  only, see bridges/lammps.py): ``fix wall/gran`` (the plane) on the group ``plate`` of
+  particles whose centre lies outside the rim circle, ``fix wall/gran/region`` with a cylinder
+  of zero height and open caps (the circle itself: its nearest point is siloflow's rim point)
+  on the others (group ``hole``), both with the floor's friction; the groups are reassigned
+  every :data:`CHUNK` steps (``group clear`` + ``group region`` between runs; fixes wall/gran
+  refuse dynamic groups). Step-0 forces agree with siloflow's to round-off; a particle that
+  crosses the rim while touching the floor keeps the old contact until the next reassignment.
+* **Reinsertion** (``run.reinsert``): every CHUNK steps the particles below z = -1 move up by
+  ``reinsert_height + 1`` (``displace_atoms``), siloflow's ``reinsert_height + (z + 1)``
+  keeping x, y and velocity; in free fall before and after, so the delay changes nothing.
+  Nothing lifts them clear of particles already there, hence :func:`check_reinsert_height`.
+  Each reassignment prints ``siloflow-reinsert STEP COUNT``, from which the discharge comes.
 * Pouring is siloflow's (``siloflow run`` with our engine): without ``particles.from`` the run
   refuses (exit 2) and says so.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shlex
@@ -85,6 +86,21 @@ def check_runnable(scn: Scenario) -> None:
                         "touch the rim twice, where siloflow takes the nearer point only; use orifice.width >= 1")
     if problems:
         raise InputError("; ".join(problems))
+
+
+def check_reinsert_height(scn: Scenario, positions: np.ndarray) -> None:
+    """siloflow lifts a reinserted particle clear of those already there; LAMMPS cannot (a
+    particle dropped into the bed is shot out by the overlap), so the reinsertion height must
+    clear the start bed by one diameter (reinserted particles land at ``reinsert_height`` and
+    above; the bed only sinks as it drains, up to its dilation while flowing)."""
+    if not (scn.orifice.width > 0 and scn.run.reinsert and len(positions)):
+        return
+    need = float(np.max(positions[:, 2])) + DIAMETER
+    if scn.run.reinsert_height < need:
+        raise InputError(f"run.reinsert_height: {scn.run.reinsert_height} is within one diameter of the top of the "
+                         f"start bed ({need - DIAMETER:.4g}, from {scn.particles.from_}); siloflow lifts a reinserted "
+                         "particle clear of the bed, LAMMPS cannot, so --engine lammps needs run.reinsert_height >= "
+                         f"{need:.4g} (e.g. --set run.reinsert_height={math.ceil(need + 1)})")
 
 
 def circle_floor_commands(scn: Scenario, style: str, wall) -> str:
@@ -247,6 +263,7 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     pos = np.asarray(start.positions, dtype=np.float64)
     vel = np.zeros_like(pos) if start.velocities is None else np.asarray(start.velocities, dtype=np.float64)
     state = BedState(pos, vel, np.zeros_like(pos), start.source)
+    check_reinsert_height(scn, pos)
     deck = run_deck(scn)
     out = Path(out)
     toml_text = scn.to_toml()
