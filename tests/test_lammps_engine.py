@@ -248,6 +248,9 @@ def test_slit_run_in_lammps_is_siloflows_run(poured_bed, tmp_path):
     assert summary["discharged"] == int(theirs.discharge()[1][-1]) and summary["particles"] == 1000
     log = (runs["lammps"] / "log.txt").read_text().splitlines()
     assert len([ln for ln in log if not ln.startswith("#")]) == len(theirs)
+    assert main(["compare", "dem-quick", "--dem", str(runs["lammps"]), "--out", str(tmp_path / "cmp"),
+                 "--quiet"]) == 0
+    assert (tmp_path / "cmp" / "report.md").exists()
 
 
 @needs_lmp

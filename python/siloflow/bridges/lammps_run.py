@@ -286,9 +286,15 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
             raise InputError(f"--launcher: cannot start {shlex.join(command)}: {exc.strerror or exc}") from None
         screen = []
         assert proc.stdout is not None
-        for line in proc.stdout:
-            screen.append(line)
-            thermo.feed(line)
+        try:
+            for line in proc.stdout:
+                screen.append(line)
+                thermo.feed(line)
+        except KeyboardInterrupt:  # Ctrl-C: stop LAMMPS too (mpirun passes SIGTERM to its ranks)
+            proc.terminate()
+            proc.wait()
+            write_text(out / "lammps.screen", "".join(screen))
+            raise
         rc = proc.wait()
     wall = time.perf_counter() - wall0
     write_text(out / "lammps.screen", "".join(screen))
