@@ -5,7 +5,7 @@
   and moving, at and around the rim, over the plate, over the hole and below the floor feel
   siloflow's floor force at step 0 to round-off (friction included, as the rim is a
   wall/gran/region contact).
-* The command: refusals (no start state, no lmp, narrow orifice) exit 2 naming what to do and
+* The command: refusals (no lmp, narrow orifice, reinsertion into the bed) exit 2 naming what to do and
   write nothing; a LAMMPS error exits 1 with LAMMPS's ERROR line; --launcher replaces
   "mpirun -np N"; the deck's chunks add up to run.duration; thermo rows move the progress.
 * End to end (slow): from one bed poured by siloflow, ``--engine lammps --np 2`` and siloflow's
@@ -102,11 +102,13 @@ def lammps_cli(*args):
     return main(["run", *args, "--engine", "lammps", "--quiet", "--no-figures"])
 
 
-def test_refuses_without_a_start_state_and_writes_nothing(tmp_path, capsys):
-    out = tmp_path / "run"
-    assert lammps_cli("dem-quick", "--out", str(out)) == 2
-    err = capsys.readouterr().err
-    assert "particles.from" in err and "pour with siloflow's engine first" in err and not out.exists()
+def test_without_a_start_state_the_deck_pours_first():
+    deck = lammps_run.run_deck(load_scenario("dem-quick"))
+    pour, opened, dump = deck.index("fix             pour closed pour 1000 1 "), deck.index("reset_timestep  0"), \
+        deck.index("dump            silo")
+    assert pour < deck.index("label           settled") < opened < dump < deck.index("run             0 post no")
+    assert "region pour vol 0.2 200" in deck and "$(ke+c_rke/atoms) < 0.0001" in deck
+    assert "set             group all mass" not in deck[:pour]  # LAMMPS refuses set in an empty box
 
 
 def test_refuses_a_void_scenario_and_a_narrow_orifice(tmp_path, capsys):
@@ -145,10 +147,11 @@ def test_a_lammps_error_exits_1_with_its_error_line(tmp_path, capsys, monkeypatc
     assert (tmp_path / "run" / "in.silo").exists()  # what it had stays, for a look
 
 
-def test_deck_chunks_add_up_to_the_duration():
+def test_deck_chunks_add_up_to_the_duration(tmp_path):
+    bed = small_bed(tmp_path / "bed.data")
     for overrides, loop in [((), True), (("run.duration=0.03", "run.snapshot_interval=0.01"), True), (('orifice.shape="slit"', "orifice.width=3.0"), False),
                             (('orifice.shape="slit"', "orifice.width=3.0", "run.reinsert=true"), True)]:
-        scn = load_scenario("dem-quick", ["run.duration=1.01", *overrides])
+        scn = load_scenario("dem-quick", ["run.duration=1.01", f'particles.from="{bed}"', *overrides])
         deck = lammps_run.run_deck(scn)
         steps = round(scn.run.duration / scn.dem.dt)
         runs = [int(line.split()[1]) for line in deck.splitlines() if line.startswith("run ")]
@@ -277,3 +280,18 @@ def test_reinsertion_in_lammps_matches_siloflow(poured_bed, tmp_path):
     same_discharge(ours, theirs)
     last = theirs[-1]
     assert last.present.all() and np.nanmax(last.positions[:, 2]) < 18.0 + 1.0  # nobody shot out of the bed
+
+
+@needs_lmp
+@pytest.mark.slow
+def test_pour_in_lammps_then_drain(tmp_path):
+    """Without particles.from LAMMPS pours (fix pour), settles to dem.settle_ke and opens."""
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", "--set", "particles.count=150", "--set", "run.duration=1.0", "--np", "1",
+                      "--out", str(out)) == 0
+    traj = open_trajectory(out)
+    bed = traj[0].positions
+    assert bed.shape == (150, 3) and np.all(bed[:, 2] > 0.4) and np.all(np.abs(bed[:, 0]) < 5.0)
+    fill = json.loads((out / "summary.json").read_text())["model_figures"]["fill"]
+    assert fill["source"] == "LAMMPS fix pour" and fill["kinetic_energy_per_particle"] < 1e-4
+    assert traj[0].step == 0 and traj[-1].time == 1.0

@@ -211,21 +211,24 @@ def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
     return BedState(pos[ok], vel[ok], om[ok], f"siloflow DEM pour of {scn.name} ({int(ok.sum())} particles)")
 
 
-def box_bounds(scn: Scenario, positions: np.ndarray) -> list[tuple[float, float]]:
+def box_bounds(scn: Scenario, positions: np.ndarray, top: float = 0.0) -> list[tuple[float, float]]:
     """Simulation box: the container plus one d of margin (walls are fixes, not the box); the top
-    is shrink-wrapped (``boundary f f fm``) above the highest particle."""
+    is shrink-wrapped (``boundary f f fm``) above the highest particle (and at least ``top``)."""
     c = scn.container
-    top = max(c.fill_height, float(np.max(positions[:, 2])) + 1.0 if len(positions) else 0.0)
+    top = max(c.fill_height, top, float(np.max(positions[:, 2])) + 1.0 if len(positions) else 0.0)
     bottom = Z_REMOVE - 1.0 if scn.orifice.width > 0 else -1.0  # room to fall below Z_REMOVE
     return [(-c.width / 2 - 1.0, c.width / 2 + 1.0), (-c.depth / 2 - 1.0, c.depth / 2 + 1.0), (bottom, top + 1.0)]
 
 
-def data_file(scn: Scenario, state: BedState) -> str:
+def data_file(scn: Scenario, state: BedState, top: float = 0.0) -> str:
     """LAMMPS data file, atom style sphere (``id type diameter density x y z``) with Velocities
-    (``id vx vy vz wx wy wz``); ids 1..N in the order of ``state``."""
+    (``id vx vy vz wx wy wz``); ids 1..N in the order of ``state``; no sections when empty (a box
+    to pour into, reaching at least ``top``)."""
     n = len(state.positions)
     lines = [f"siloflow {__version__}: {scn.name}, from {state.source}", "", f"{n} atoms", "1 atom types", ""]
-    lines += [f"{lo!r} {hi!r} {a}lo {a}hi" for (lo, hi), a in zip(box_bounds(scn, state.positions), "xyz")]
+    lines += [f"{lo!r} {hi!r} {a}lo {a}hi" for (lo, hi), a in zip(box_bounds(scn, state.positions, top), "xyz")]
+    if n == 0:
+        return "\n".join(lines) + "\n"
     lines += ["", "Atoms # sphere", ""]
     lines += [f"{i + 1} 1 {DIAMETER!r} {DENSITY!r} {x!r} {y!r} {z!r}" for i, (x, y, z) in
               enumerate(state.positions.tolist())]
@@ -235,9 +238,10 @@ def data_file(scn: Scenario, state: BedState) -> str:
     return "\n".join(lines) + "\n"
 
 
-def setup_commands(scn: Scenario, data: str = "data.silo") -> str:
+def setup_commands(scn: Scenario, data: str = "data.silo", set_mass: bool = True) -> str:
     """The deck up to the floor: units, the data file, the contact law, integration, gravity and
-    the side walls (shared by the export and by ``siloflow run --engine lammps``)."""
+    the side walls (shared by the export and by ``siloflow run --engine lammps``; ``set_mass``
+    False for an empty box, where LAMMPS refuses ``set``)."""
     d, c = scn.dem, scn.container
     style, pair, wall = mapped_coefficients(scn)
     hw, hd = c.width / 2, c.depth / 2
@@ -253,7 +257,7 @@ boundary        f f fm
 newton          off
 comm_modify     vel yes
 read_data       {data}
-set             group all mass 1.0
+{"set             group all mass 1.0" if set_mass else "# (the masses are set after the pour)"}
 
 # contacts: siloflow's {d.contact} with kn = {d.kn!r}, kt = {kt!r}, gamma_n = {d.gamma_n!r}, gamma_t = {gamma_t!r},
 # mu = {d.mu!r}, mu_wall = {d.mu_wall!r};
@@ -273,17 +277,29 @@ fix             ywalls all wall/gran {style} {wall.args()} yplane {-hd!r} {hd!r}
 """
 
 
-def output_commands(*, dump_every: int, thermo_every: int, dump_file: str = "dump.silo.*",
-                    dump_columns: tuple[str, ...] = DUMP_COLUMNS, float_format: str = "%.12g") -> str:
-    """Thermo (step, atoms, kinetic energies) and the canonical dump."""
+def thermo_commands(thermo_every: int) -> str:
+    """Thermo: step, atoms, kinetic energies per particle (translation, rotation)."""
     return f"""\
 compute         rke all erotate/sphere
 thermo_style    custom step atoms ke c_rke
 thermo          {thermo_every}
 thermo_modify   lost warn
+"""
+
+
+def dump_commands(dump_every: int, dump_file: str = "dump.silo.*", dump_columns: tuple[str, ...] = DUMP_COLUMNS,
+                  float_format: str = "%.12g") -> str:
+    """The canonical dump."""
+    return f"""\
 dump            silo all custom {dump_every} {dump_file} {' '.join(dump_columns)}
 dump_modify     silo sort id format float {float_format}
 """
+
+
+def output_commands(*, dump_every: int, thermo_every: int, dump_file: str = "dump.silo.*",
+                    dump_columns: tuple[str, ...] = DUMP_COLUMNS, float_format: str = "%.12g") -> str:
+    """Thermo and the canonical dump."""
+    return thermo_commands(thermo_every) + dump_commands(dump_every, dump_file, dump_columns, float_format)
 
 
 def snapshot_steps(scn: Scenario) -> tuple[int, int]:

@@ -44,14 +44,15 @@ from pathlib import Path
 import numpy as np
 
 from siloflow import __version__
-from siloflow.bridges.lammps import (DIAMETER, LMP_NAMES, Z_REMOVE, BedState, data_file, drain_commands,
-                                     find_lmp, floor_commands, mapped_coefficients, output_commands,
-                                     setup_commands, snapshot_steps)
+from siloflow.bridges.lammps import (DENSITY, DIAMETER, LMP_NAMES, Z_REMOVE, BedState, data_file, drain_commands,
+                                     dump_commands, find_lmp, floor_commands, mapped_coefficients, setup_commands,
+                                     snapshot_steps, thermo_commands)
 from siloflow.errors import InputError, RunError
 from siloflow.io.atomic import write_json, write_text
 from siloflow.io.h5md import H5MDWriter
 from siloflow.io.lammps_dump import LammpsDump
 from siloflow.models.bands import assign_bands
+from siloflow.models.dem import particle_count, pour_region
 from siloflow.models.start_state import load_start_state
 from siloflow.progress import Progress
 from siloflow.run.loop import frame_times, prepare_out_dir, summarize
@@ -63,6 +64,10 @@ from siloflow.theory import particle_volume
 CHUNK = 200
 DUMP_DIR = "dumps"
 DECK, DATA, LOG = "in.silo", "data.silo", "log.lammps"
+#: Steps between the checks of a pour (siloflow's DemEngine.POUR_CHECK_EVERY).
+POUR_CHECK = 100
+#: Printed when the orifice opens after a pour in LAMMPS: step, particles, kinetic energy.
+OPEN_MARK = "siloflow-open"
 #: An atom type no particle has (the data file has type 1 only): ``group NAME type 2`` is empty.
 EMPTY_TYPE = 2
 
@@ -76,11 +81,13 @@ def check_runnable(scn: Scenario) -> None:
     if scn.model != "dem":
         raise InputError(f"--engine lammps: runs DEM scenarios only (model is {scn.model!r}); use --set model=\"dem\"")
     o, problems = scn.orifice, []
-    if not scn.particles.from_:
-        problems.append("particles.from: --engine lammps starts from a bed and does not pour; pour with siloflow's "
-                        f"engine first (siloflow run {scn.name} --set orifice.width=0 --set run.duration=...) and "
-                        "give that run directory (or a LAMMPS data file, or an H5MD trajectory) as --set "
-                        "particles.from=\"DIR\"")
+    if not scn.particles.from_ and scn.dem.gravity <= 0:
+        problems.append("dem.gravity: pouring needs gravity > 0; give a start state with particles.from")
+    if not scn.particles.from_ and o.width > 0 and scn.run.reinsert \
+            and scn.run.reinsert_height < scn.container.fill_height + DIAMETER:
+        problems.append(f"run.reinsert_height: {scn.run.reinsert_height} is within one diameter of container.fill_height "
+                        f"({scn.container.fill_height}); LAMMPS cannot lift a reinserted particle clear of the bed, so "
+                        f"--engine lammps needs run.reinsert_height >= {scn.container.fill_height + DIAMETER}")
     if 0 < o.width < DIAMETER:
         problems.append(f"orifice.width: an orifice narrower than one diameter (got {o.width}) lets a particle "
                         "touch the rim twice, where siloflow takes the nearer point only; use orifice.width >= 1")
@@ -145,6 +152,46 @@ group           gone type {EMPTY_TYPE}
 """
 
 
+def pour_commands(scn: Scenario) -> str:
+    """docs/physics.md §4.5 with LAMMPS's ``fix pour``: batches at ``dem.pour_fraction`` in the
+    pour region, each particle with v_z = -sqrt(2 g (z_high - z)) (fix pour's "fallen from the top
+    of the region"), the next batch once the last has fallen through the region; then settling,
+    checked every 100 steps, until the kinetic energy per particle (translation + rotation) is
+    below ``dem.settle_ke`` or ``dem.settle_max_time`` has passed; then the clock is reset: t = 0
+    is the opening. The random positions are LAMMPS's, not siloflow's."""
+    d, c = scn.dem, scn.container
+    n, (low, high) = particle_count(scn), pour_region(scn)
+    hw, hd, r = c.width / 2, c.depth / 2, 0.5 * DIAMETER
+    fall = (2 * high / d.gravity) ** 0.5
+    batch = d.pour_fraction * c.width * c.depth * (high - low) / (np.pi / 6)
+    # as siloflow's safeguard allows: at most one batch per 2 fall times, plus the last fall
+    pour_chunks = int(np.ceil((np.ceil(n / batch) + 1) * 2 * fall / (POUR_CHECK * d.dt)))
+    settle_chunks = int(np.ceil(d.settle_max_time / (POUR_CHECK * d.dt)))
+    return f"""\
+# pouring (docs/physics.md section 4.5) with fix pour, the floor closed; {n} particles
+region          pour block {-hw + r!r} {hw - r!r} {-hd + r!r} {hd - r!r} {low!r} {high!r} units box
+fix             pour closed pour {n} 1 {max(1, scn.seed)} region pour vol {d.pour_fraction!r} 200 diam one {DIAMETER!r} dens {DENSITY!r} {DENSITY!r} vel 0.0 0.0 0.0 0.0 0.0 id next
+variable        pourchunk loop {pour_chunks}
+label           pouring
+run             {POUR_CHECK} post no
+if              "$(atoms) >= {n}" then "jump SELF poured"
+next            pourchunk
+jump            SELF pouring
+label           poured
+variable        settlechunk loop {settle_chunks}
+label           settling
+if              "$(ke+c_rke/atoms) < {d.settle_ke!r}" then "jump SELF settled"
+run             {POUR_CHECK} post no
+next            settlechunk
+jump            SELF settling
+label           settled
+unfix           pour
+print           "{OPEN_MARK} $(step) $(atoms) $(ke+c_rke/atoms)" screen yes
+reset_timestep  0
+set             group all mass 1.0
+"""
+
+
 def run_deck(scn: Scenario) -> str:
     """The deck of a whole run. siloflow opens the orifice after the forces of the closed bed are
     computed, so its first half kick feels the closed floor: here a ``run 0`` computes them with
@@ -160,7 +207,7 @@ def run_deck(scn: Scenario) -> str:
     reinsert = o.width > 0 and scn.run.reinsert
     floor = circle_floor_commands(scn, style, wall) if circle else floor_commands(scn, style, wall, "opened")
     drain = reinsert_commands(scn) if reinsert else drain_commands(scn)
-    deck = (setup_commands(scn, DATA)
+    deck = (setup_commands(scn, DATA, set_mass=bool(scn.particles.from_))
             + f"""\
 # the bed as it was before the orifice opened: the forces of step 0 with the floor closed
 group           closed type 1
@@ -168,9 +215,10 @@ group           opened type {EMPTY_TYPE}
 fix             closed closed wall/gran {style} {wall.args()} zplane 0.0 NULL
 """
             + floor + drain + "\n"
-            + output_commands(dump_every=every, thermo_every=min(every, CHUNK * max(1, every // (10 * CHUNK))),
-                              dump_file=f"{DUMP_DIR}/dump.silo.*")
-            + "thermo_modify   flush yes\nrun             0 post no\n"
+            + thermo_commands(min(every, CHUNK * max(1, every // (10 * CHUNK)))) + "thermo_modify   flush yes\n"
+            + ("" if scn.particles.from_ else pour_commands(scn))
+            + dump_commands(every, f"{DUMP_DIR}/dump.silo.*")
+            + "run             0 post no\n"
             + "# the orifice opens\ngroup           closed clear\ngroup           opened type 1\n")
     if not (circle or reinsert):
         return deck + f"run             {steps} pre no post no\n"
@@ -208,14 +256,16 @@ class ThermoProgress:
     """LAMMPS's screen output, line by line: thermo rows move the bar (time = step x dt; the
     atoms column is the particles inside), ERROR lines are kept for the message."""
 
-    def __init__(self, bar: Progress, dt: float, n0: int):
-        self.bar, self.dt, self.n0 = bar, dt, n0
+    def __init__(self, bar: Progress, dt: float, n0: int, pouring: bool = False):
+        self.bar, self.dt, self.n0, self.pouring = bar, dt, n0, pouring
         self.columns: list[str] | None = None
         self.shown, self.atoms, self.reinserted = 0.0, n0, 0
         self.errors: list[str] = []
         self.t0 = time.perf_counter()
         #: (step, wall seconds since the start) of every thermo row: the log's wall_s column
         self.walls: list[tuple[int, float]] = [(0, 0.0)]
+        #: facts of a pour in LAMMPS (from the OPEN_MARK line)
+        self.pour: dict | None = None
 
     def feed(self, line: str) -> None:
         words = line.split()
@@ -224,12 +274,19 @@ class ThermoProgress:
         if words[0] == "Step":
             self.columns = [w.lower() for w in words]
             return
+        if words[0] == OPEN_MARK and len(words) >= 4:  # the pour is over, t = 0 starts
+            self.pouring, self.n0, self.atoms = False, int(float(words[2])), int(float(words[2]))
+            now = time.perf_counter()
+            self.pour = {"source": "LAMMPS fix pour", "particles": self.n0, "pour_and_settle_steps": int(float(words[1])),
+                         "kinetic_energy_per_particle": float(words[3]), "pour_wall_s": now - self.t0}
+            self.t0 = now  # wall times count from the opening, as siloflow's run loop does
+            return
         if words[0] == "siloflow-reinsert" and len(words) == 3:
             self.reinserted += int(float(words[2]))
             return
         if "ERROR" in line:
             self.errors.append(line.rstrip())
-        if self.columns and len(words) == len(self.columns) and _numbers(words):
+        if self.columns and len(words) == len(self.columns) and _numbers(words) and not self.pouring:
             row = dict(zip(self.columns, words))
             step = int(float(row["step"]))
             self.walls.append((step, time.perf_counter() - self.t0))
@@ -259,26 +316,30 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     if np_ < 1:
         raise InputError(f"--np: must be at least 1 (got {np_})")
     command = launch_command(lmp, np_, launcher)
-    start = load_start_state(scn.particles.from_, 3)
-    pos = np.asarray(start.positions, dtype=np.float64)
-    vel = np.zeros_like(pos) if start.velocities is None else np.asarray(start.velocities, dtype=np.float64)
-    state = BedState(pos, vel, np.zeros_like(pos), start.source)
-    check_reinsert_height(scn, pos)
+    if scn.particles.from_:
+        start = load_start_state(scn.particles.from_, 3)
+        pos = np.asarray(start.positions, dtype=np.float64)
+        vel = np.zeros_like(pos) if start.velocities is None else np.asarray(start.velocities, dtype=np.float64)
+        state, top = BedState(pos, vel, np.zeros_like(pos), start.source), 0.0
+        check_reinsert_height(scn, pos)
+    else:  # poured by LAMMPS: the start state is the first dump, ids 0..N-1 as siloflow's pour
+        pos = np.zeros((0, 3))
+        state, top = BedState(pos, pos, pos, "an empty box (fix pour)"), pour_region(scn)[1] + DIAMETER
     deck = run_deck(scn)
     out = Path(out)
     toml_text = scn.to_toml()
     prepare_out_dir(out, force)
     write_text(out / "scenario.toml", toml_text)
-    write_text(out / DATA, data_file(scn, state))
+    write_text(out / DATA, data_file(scn, state, top))
     write_text(out / DECK, deck)
     (out / DUMP_DIR).mkdir()
 
-    n0, dt = len(pos), scn.dem.dt
+    dt = scn.dem.dt
     times = frame_times(scn)
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
     wall0 = time.perf_counter()
     with Progress(float(times[-1]), f"{scn.name} (LAMMPS)", unit="tau", enabled=progress) as bar:
-        thermo = ThermoProgress(bar, dt, n0)
+        thermo = ThermoProgress(bar, dt, len(pos), pouring=not scn.particles.from_)
         try:
             proc = subprocess.Popen(command, cwd=out, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, text=True, env=env, bufsize=1)
@@ -296,12 +357,21 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
             write_text(out / "lammps.screen", "".join(screen))
             raise
         rc = proc.wait()
-    wall = time.perf_counter() - wall0
+    wall = time.perf_counter() - wall0 - (thermo.pour["pour_wall_s"] if thermo.pour else 0.0)
     write_text(out / "lammps.screen", "".join(screen))
     if rc != 0:
         raise RunError(failure_message(out, command, rc, thermo.errors, screen))
-    ids = np.asarray(start.ids, dtype=np.int64)
-    return convert(scn, out, toml_text, ids, pos, wall, command, reinserted_by_step(screen), thermo.walls)
+    if scn.particles.from_:
+        ids = np.asarray(start.ids, dtype=np.int64)
+    else:
+        first = LammpsDump(dump_paths(out)[:1], timestep=dt, dimension=3)[0]
+        pos, ids = first.positions, np.arange(len(first.ids), dtype=np.int64)
+    return convert(scn, out, toml_text, ids, pos, wall, command, reinserted_by_step(screen), thermo.walls,
+                   thermo.pour)
+
+
+def dump_paths(out: Path) -> list[Path]:
+    return sorted((out / DUMP_DIR).glob("dump.silo.*"), key=lambda p: int(p.name.rsplit(".", 1)[1]))
 
 
 def failure_message(out: Path, command: list[str], rc: int, errors: list[str], screen: list[str]) -> str:
@@ -334,10 +404,9 @@ class _Counts:
 
 def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np.ndarray, wall: float,
             command: list[str], reinserted: tuple[np.ndarray, np.ndarray],
-            walls: list[tuple[int, float]]) -> dict:
+            walls: list[tuple[int, float]], pour: dict | None = None) -> dict:
     """LAMMPS's dumps -> trajectory.h5, log.txt and summary.json, as our engine writes them."""
-    paths = sorted((out / DUMP_DIR).glob("dump.silo.*"), key=lambda p: int(p.name.rsplit(".", 1)[1]))
-    dumps = LammpsDump(paths, timestep=scn.dem.dt, dimension=3)
+    dumps = LammpsDump(dump_paths(out), timestep=scn.dem.dt, dimension=3)
     times = frame_times(scn)
     n0, dt = len(start), scn.dem.dt
     if len(dumps) != len(times):
@@ -371,7 +440,7 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
                        discharge=out_count)
             log.write(f"  {frame.step:>10} {times[k]:>10.4g} {inside:>9} {out_count:>10} "
                       f"{float(np.interp(frame.step, wall_steps, wall_s)):>9.3f}\n")
-    fill = {"source": scn.particles.from_, "bed_height": top,
+    fill = {**(pour or {"source": scn.particles.from_}), "bed_height": top,
             "packing_fraction": n0 * particle_volume(3) / (c.width * c.depth * top) if n0 else 0.0}
     stats = {"engine": "lammps", "command": shlex.join(command), "steps": last_step, "dt": dt,
              "refresh_every_steps": CHUNK, "fill": fill}
