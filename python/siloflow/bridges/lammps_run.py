@@ -1,6 +1,7 @@
 """``siloflow run SCENARIO --engine lammps``: the whole drainage in LAMMPS, our files after it.
 
-From a start state (``particles.from``: a data file, H5MD or run directory) the run writes
+From a start state (``particles.from``: a data file, H5MD or run directory; without one LAMMPS
+pours the bed, :func:`pour_commands`) the run writes
 ``in.silo`` and ``data.silo`` into the run directory, launches ``mpirun -np N lmp -in in.silo``
 there (``--launcher`` replaces ``mpirun -np N``, e.g. ``srun``), shows LAMMPS's thermo output as
 siloflow's progress, and afterwards converts the dumps (``dumps/dump.silo.STEP``) into the same
@@ -26,8 +27,9 @@ docs/physics.md §4.3):
   keeping x, y and velocity; in free fall before and after, so the delay changes nothing.
   Nothing lifts them clear of particles already there, hence :func:`check_reinsert_height`.
   Each reassignment prints ``siloflow-reinsert STEP COUNT``, from which the discharge comes.
-* Pouring is siloflow's (``siloflow run`` with our engine): without ``particles.from`` the run
-  refuses (exit 2) and says so.
+* **Pouring** without ``particles.from``: ``fix pour`` in siloflow's pour region, settling to
+  ``dem.settle_ke``, then ``reset_timestep 0`` (:func:`pour_commands`); the random bed is
+  LAMMPS's, so it is not siloflow's bed of the same seed.
 """
 
 from __future__ import annotations
