@@ -158,8 +158,9 @@ def check_exportable(scn: Scenario) -> None:
 Z_REMOVE = -1.0
 
 
-def floor_commands(scn: Scenario, style: str, wall: GranCoeffs) -> str:
-    """The floor: a plane, or the plane less the orifice with siloflow's rim contacts."""
+def floor_commands(scn: Scenario, style: str, wall: GranCoeffs, group: str = "all") -> str:
+    """The floor: a plane, or the plane less the orifice with siloflow's rim contacts (acting on
+    ``group``)."""
     c, o = scn.container, scn.orifice
     if o.width <= 0:
         return f"fix             floor all wall/gran {style} {wall.args()} zplane 0.0 NULL\n"
@@ -174,8 +175,8 @@ def floor_commands(scn: Scenario, style: str, wall: GranCoeffs) -> str:
 # no particle reaches both edges, so at most one of the two fixes acts on a particle.
 region          floorlo block INF {-r!r} INF INF 0.0 0.0 side out units box
 region          floorhi block {r!r} INF INF INF 0.0 0.0 side out units box
-fix             floorlo all wall/gran/region {style} {wall.args()} region floorlo
-fix             floorhi all wall/gran/region {style} {wall.args()} region floorhi
+fix             floorlo {group} wall/gran/region {style} {wall.args()} region floorlo
+fix             floorhi {group} wall/gran/region {style} {wall.args()} region floorhi
 """
 
 
@@ -211,21 +212,24 @@ def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
     return BedState(pos[ok], vel[ok], om[ok], f"siloflow DEM pour of {scn.name} ({int(ok.sum())} particles)")
 
 
-def box_bounds(scn: Scenario, positions: np.ndarray) -> list[tuple[float, float]]:
+def box_bounds(scn: Scenario, positions: np.ndarray, top: float = 0.0) -> list[tuple[float, float]]:
     """Simulation box: the container plus one d of margin (walls are fixes, not the box); the top
-    is shrink-wrapped (``boundary f f fm``) above the highest particle."""
+    is shrink-wrapped (``boundary f f fm``) above the highest particle (and at least ``top``)."""
     c = scn.container
-    top = max(c.fill_height, float(np.max(positions[:, 2])) + 1.0 if len(positions) else 0.0)
+    top = max(c.fill_height, top, float(np.max(positions[:, 2])) + 1.0 if len(positions) else 0.0)
     bottom = Z_REMOVE - 1.0 if scn.orifice.width > 0 else -1.0  # room to fall below Z_REMOVE
     return [(-c.width / 2 - 1.0, c.width / 2 + 1.0), (-c.depth / 2 - 1.0, c.depth / 2 + 1.0), (bottom, top + 1.0)]
 
 
-def data_file(scn: Scenario, state: BedState) -> str:
+def data_file(scn: Scenario, state: BedState, top: float = 0.0) -> str:
     """LAMMPS data file, atom style sphere (``id type diameter density x y z``) with Velocities
-    (``id vx vy vz wx wy wz``); ids 1..N in the order of ``state``."""
+    (``id vx vy vz wx wy wz``); ids 1..N in the order of ``state``; no sections when empty (a box
+    to pour into, reaching at least ``top``)."""
     n = len(state.positions)
     lines = [f"siloflow {__version__}: {scn.name}, from {state.source}", "", f"{n} atoms", "1 atom types", ""]
-    lines += [f"{lo!r} {hi!r} {a}lo {a}hi" for (lo, hi), a in zip(box_bounds(scn, state.positions), "xyz")]
+    lines += [f"{lo!r} {hi!r} {a}lo {a}hi" for (lo, hi), a in zip(box_bounds(scn, state.positions, top), "xyz")]
+    if n == 0:
+        return "\n".join(lines) + "\n"
     lines += ["", "Atoms # sphere", ""]
     lines += [f"{i + 1} 1 {DIAMETER!r} {DENSITY!r} {x!r} {y!r} {z!r}" for i, (x, y, z) in
               enumerate(state.positions.tolist())]
@@ -235,17 +239,12 @@ def data_file(scn: Scenario, state: BedState) -> str:
     return "\n".join(lines) + "\n"
 
 
-def input_deck(scn: Scenario, *, data: str = "data.silo", steps: int | None = None, dump_every: int | None = None,
-               dump_file: str = "dump.silo.*", dump_columns: tuple[str, ...] = DUMP_COLUMNS,
-               float_format: str = "%.12g", thermo_every: int | None = None) -> str:
-    """The LAMMPS input deck (text). Defaults: ``run.duration / dem.dt`` steps, a canonical dump
-    every ``run.snapshot_interval``."""
-    check_exportable(scn)
-    d, c, r = scn.dem, scn.container, scn.run
+def setup_commands(scn: Scenario, data: str = "data.silo", set_mass: bool = True) -> str:
+    """The deck up to the floor: units, the data file, the contact law, integration, gravity and
+    the side walls (shared by the export and by ``siloflow run --engine lammps``; ``set_mass``
+    False for an empty box, where LAMMPS refuses ``set``)."""
+    d, c = scn.dem, scn.container
     style, pair, wall = mapped_coefficients(scn)
-    steps = int(round(r.duration / d.dt)) if steps is None else steps
-    dump_every = max(1, int(round(r.snapshot_interval / d.dt))) if dump_every is None else dump_every
-    thermo_every = max(1, dump_every) if thermo_every is None else thermo_every
     hw, hd = c.width / 2, c.depth / 2
     kt, gamma_t = d.kt_value, d.gamma_t_value
     return f"""\
@@ -259,7 +258,7 @@ boundary        f f fm
 newton          off
 comm_modify     vel yes
 read_data       {data}
-set             group all mass 1.0
+{"set             group all mass 1.0" if set_mass else "# (the masses are set after the pour)"}
 
 # contacts: siloflow's {d.contact} with kn = {d.kn!r}, kt = {kt!r}, gamma_n = {d.gamma_n!r}, gamma_t = {gamma_t!r},
 # mu = {d.mu!r}, mu_wall = {d.mu_wall!r};
@@ -276,15 +275,55 @@ fix             integrate all nve/sphere
 fix             gravity all gravity {d.gravity!r} vector 0 0 -1
 fix             xwalls all wall/gran {style} {wall.args()} xplane {-hw!r} {hw!r}
 fix             ywalls all wall/gran {style} {wall.args()} yplane {-hd!r} {hd!r}
-{floor_commands(scn, style, wall)}{drain_commands(scn)}
+"""
+
+
+def thermo_commands(thermo_every: int) -> str:
+    """Thermo: step, atoms, kinetic energies per particle (translation, rotation)."""
+    return f"""\
 compute         rke all erotate/sphere
 thermo_style    custom step atoms ke c_rke
 thermo          {thermo_every}
 thermo_modify   lost warn
+"""
+
+
+def dump_commands(dump_every: int, dump_file: str = "dump.silo.*", dump_columns: tuple[str, ...] = DUMP_COLUMNS,
+                  float_format: str = "%.12g") -> str:
+    """The canonical dump."""
+    return f"""\
 dump            silo all custom {dump_every} {dump_file} {' '.join(dump_columns)}
 dump_modify     silo sort id format float {float_format}
-run             {steps}
 """
+
+
+def output_commands(*, dump_every: int, thermo_every: int, dump_file: str = "dump.silo.*",
+                    dump_columns: tuple[str, ...] = DUMP_COLUMNS, float_format: str = "%.12g") -> str:
+    """Thermo and the canonical dump."""
+    return thermo_commands(thermo_every) + dump_commands(dump_every, dump_file, dump_columns, float_format)
+
+
+def snapshot_steps(scn: Scenario) -> tuple[int, int]:
+    """Steps of ``run.duration`` and between snapshots (``run.snapshot_interval``)."""
+    d, r = scn.dem, scn.run
+    return int(round(r.duration / d.dt)), max(1, int(round(r.snapshot_interval / d.dt)))
+
+
+def input_deck(scn: Scenario, *, data: str = "data.silo", steps: int | None = None, dump_every: int | None = None,
+               dump_file: str = "dump.silo.*", dump_columns: tuple[str, ...] = DUMP_COLUMNS,
+               float_format: str = "%.12g", thermo_every: int | None = None) -> str:
+    """The LAMMPS input deck (text). Defaults: ``run.duration / dem.dt`` steps, a canonical dump
+    every ``run.snapshot_interval``."""
+    check_exportable(scn)
+    style, _, wall = mapped_coefficients(scn)
+    all_steps, every = snapshot_steps(scn)
+    steps = all_steps if steps is None else steps
+    dump_every = every if dump_every is None else dump_every
+    thermo_every = max(1, dump_every) if thermo_every is None else thermo_every
+    return (setup_commands(scn, data) + floor_commands(scn, style, wall) + drain_commands(scn) + "\n"
+            + output_commands(dump_every=dump_every, thermo_every=thermo_every, dump_file=dump_file,
+                              dump_columns=dump_columns, float_format=float_format)
+            + f"run             {steps}\n")
 
 
 def export(scn: Scenario, out: str | os.PathLike, threads: int | None = None) -> tuple[Path, Path, BedState]:

@@ -196,7 +196,7 @@ def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: 
             last = frame.time
     wall = wall_before + time.perf_counter() - wall0
 
-    summary = _summary(scenario, model, times, np.array(discharge), wall)
+    summary = summarize(scenario, model, times, np.array(discharge), wall)
     summary["startup_s"] = startup
     if startup is None:
         summary["startup_why"] = "no /proc on this system to time the process from its start"
@@ -298,7 +298,9 @@ def steady_rate(times: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
     return float(slope), float(np.sqrt(max(cov[0, 0], 0.0)))
 
 
-def _summary(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarray, wall: float) -> dict:
+def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarray, wall: float) -> dict:
+    """summary.json of a run: ``model`` gives ids, n_inside, discharged, work and stats() (also
+    the LAMMPS engine's, bridges/lammps_run.py)."""
     duration = float(times[-1])
     rate, rate_err = steady_rate(times, discharge)
     summary = {

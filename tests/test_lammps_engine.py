@@ -1,0 +1,297 @@
+"""``siloflow run --engine lammps`` (python/siloflow/bridges/lammps_run.py).
+
+* The circular orifice's construction (the plane for the particles whose centre lies outside the
+  rim, a zero-height open cylinder, i.e. the rim circle, for the others): single spheres at rest
+  and moving, at and around the rim, over the plate, over the hole and below the floor feel
+  siloflow's floor force at step 0 to round-off (friction included, as the rim is a
+  wall/gran/region contact).
+* The command: refusals (no lmp, narrow orifice, reinsertion into the bed) exit 2 naming what to do and
+  write nothing; a LAMMPS error exits 1 with LAMMPS's ERROR line; --launcher replaces
+  "mpirun -np N"; the deck's chunks add up to run.duration; thermo rows move the progress.
+* End to end (slow): from one bed poured by siloflow, ``--engine lammps --np 2`` and siloflow's
+  engine give the same discharge within statistical error (slit: the same trajectory for the
+  first 0.5 tau; circle: the construction), and the run directory passes the same checks as ours
+  (open_trajectory, analyze).
+"""
+
+import io
+import json
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+from siloflow.bridges import lammps, lammps_run
+from siloflow.cli import main
+from siloflow.io.trajectory import open_trajectory
+from siloflow.progress import Progress
+from test_lammps_orifice import COLUMNS, engine
+from test_lammps_parity import LMP, WIDTH, needs_lmp, read_dump
+from siloflow.scenario import load_scenario
+
+
+def circle_scenario(contact, width, overrides=()):
+    return load_scenario("dem-quick", [f"container.width={WIDTH!r}", f"container.depth={WIDTH!r}",
+                                       "container.fill_height=10.0", 'orifice.shape="circle"',
+                                       f"orifice.width={width!r}", f'dem.contact="{contact}"', "dem.dt=1e-4",
+                                       *overrides])
+
+
+def rim_probes(r):
+    """Spheres on rays through the rim at several angles, over the plate, the hole and below.
+    Not on the circle itself: there LAMMPS's region counts the centre in the hole, siloflow on the
+    plate, and the rim point's rounding (x - r x / rho) leaves a sideways force of 2e-7 |F|."""
+    rhos = [0.0, 0.3, r - 0.6, r - 0.3, r - 0.1, r - 1e-9, r + 1e-9, r + 0.1, r + 0.4]
+    zs = [-0.6, -0.3, -0.05, 1e-9, 0.05, 0.2, 0.35, 0.45, 0.499]
+    return np.array([(rho * np.cos(a), rho * np.sin(a), z) for a in (0.0, 0.7, 2.0, 3.9) for rho in rhos
+                     for z in zs if rho < 0.5 * WIDTH - 0.5])
+
+
+def lammps_step0(scn, pos, vel, om, folder):
+    style, _, wall = lammps.mapped_coefficients(scn)
+    (folder / "data.silo").write_text(lammps.data_file(scn, lammps.BedState(pos, vel, om, "rim test")))
+    deck = (lammps.setup_commands(scn) + lammps_run.circle_floor_commands(scn, style, wall)
+            + lammps_run.refresh_commands(scn)
+            + "neigh_modify    exclude type 1 1\n"
+            + lammps.output_commands(dump_every=1, thermo_every=1, dump_file="dump.rim", dump_columns=COLUMNS,
+                                     float_format="%.17g") + "run             0\n")
+    (folder / "in.silo").write_text(deck)
+    done = subprocess.run([LMP, "-in", "in.silo", "-log", "log.lammps", "-screen", "none"], cwd=folder,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, (folder / "log.lammps").read_text()[-3000:]
+    return read_dump(folder / "dump.rim")[0]
+
+
+@needs_lmp
+@pytest.mark.parametrize("contact,width,moving", [("hertz", 4.0, False), ("hertz", 4.0, True),
+                                                  ("hertz", 1.0, True), ("hooke", 2.9, True)])
+def test_circle_construction_gives_the_rim_force_at_step_0(contact, width, moving, tmp_path):
+    scn = circle_scenario(contact, width)
+    pos = rim_probes(width / 2)
+    rng = np.random.default_rng(11)
+    scale = 1.0 if moving else 0.0
+    vel, om = scale * rng.normal(0, 0.3, pos.shape), scale * rng.normal(0, 0.5, pos.shape)
+    theirs = lammps_step0(scn, pos, vel, om, tmp_path)
+    forces, torques = np.empty_like(pos), np.empty_like(pos)
+    for k in range(len(pos)):
+        eng = engine(scn, pos[k:k + 1], vel[k:k + 1], om[k:k + 1])
+        forces[k], torques[k] = eng.forces()[0], eng.torques()[0]
+    rho = np.hypot(pos[:, 0], pos[:, 1])
+    rim = (np.abs(forces[:, 2] + 1.0) > 0) & (rho < width / 2) & (np.hypot(width / 2 - rho, pos[:, 2]) < 0.5)
+    assert rim.sum() > 30
+    df = np.abs(theirs[:, 10:13] - forces).max(1) / np.abs(forces).max(1)
+    dt = np.abs(theirs[:, 13:16] - torques).max()
+    print(f"{contact} W={width} moving={moving}: {rim.sum()} rim contacts, max |dF|/|F| {df.max():.2e}, "
+          f"max |dT| {dt:.2e}")
+    assert df.max() <= 1e-13, pos[np.argmax(df)]
+    assert dt <= 1e-12 * max(1.0, np.abs(torques).max())
+
+
+def small_bed(path, n_xyz=(4, 3, 2)):
+    """A few spheres on a loose lattice just above the floor of dem-quick's 10 x 6 box."""
+    nx, ny, nz = n_xyz
+    g = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1).reshape(-1, 3)
+    pos = (g - [(nx - 1) / 2, (ny - 1) / 2, 0]) * 1.1 + [0.05, 0.0, 0.6]
+    scn = load_scenario("dem-quick")
+    path.write_text(lammps.data_file(scn, lammps.BedState(pos, np.zeros_like(pos), np.zeros_like(pos), "lattice")))
+    return path
+
+
+def lammps_cli(*args):
+    return main(["run", *args, "--engine", "lammps", "--quiet", "--no-figures"])
+
+
+def test_without_a_start_state_the_deck_pours_first():
+    deck = lammps_run.run_deck(load_scenario("dem-quick"))
+    pour, opened, dump = deck.index("fix             pour closed pour 1000 1 "), deck.index("reset_timestep  0"), \
+        deck.index("dump            silo")
+    assert pour < deck.index("label           settled") < opened < dump < deck.index("run             0 post no")
+    assert "region pour vol 0.2 200" in deck and "$(ke+c_rke/atoms) < 0.0001" in deck
+    assert "set             group all mass" not in deck[:pour]  # LAMMPS refuses set in an empty box
+
+
+def test_refuses_a_void_scenario_and_a_narrow_orifice(tmp_path, capsys):
+    assert lammps_cli("void-quick", "--out", str(tmp_path / "a")) == 2
+    assert "DEM scenarios only" in capsys.readouterr().err
+    bed = small_bed(tmp_path / "bed.data")
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "orifice.width=0.8",
+                      "--out", str(tmp_path / "b")) == 2
+    assert "orifice.width" in capsys.readouterr().err and not (tmp_path / "b").exists()
+
+
+def test_np_and_launcher_need_the_lammps_engine(tmp_path, capsys):
+    assert main(["run", "dem-quick", "--np", "2", "--out", str(tmp_path / "run"), "--quiet"]) == 2
+    assert "only with --engine lammps" in capsys.readouterr().err and not (tmp_path / "run").exists()
+
+
+def test_missing_lmp_says_what_to_install(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("SILOFLOW_LMP", str(tmp_path / "no-such-lmp"))
+    bed = small_bed(tmp_path / "bed.data")
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--out", str(tmp_path / "run")) == 2
+    err = capsys.readouterr().err
+    assert "apt-get install lammps" in err and "SILOFLOW_LMP" in err and not (tmp_path / "run").exists()
+
+
+def test_a_lammps_error_exits_1_with_its_error_line(tmp_path, capsys, monkeypatch):
+    fake = tmp_path / "lmp"
+    fake.write_text("#!/bin/sh\necho 'LAMMPS (29 Sep 2021)'\necho 'ERROR: Lost atoms: original 24 current 23 "
+                    "(src/thermo.cpp:481)'\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("SILOFLOW_LMP", str(fake))
+    bed = small_bed(tmp_path / "bed.data")
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--np", "1", "--launcher", "env",
+                      "--out", str(tmp_path / "run")) == 1
+    err = capsys.readouterr().err
+    assert "LAMMPS exited with status 1" in err and "ERROR: Lost atoms" in err
+    assert (tmp_path / "run" / "in.silo").exists()  # what it had stays, for a look
+
+
+def test_deck_chunks_add_up_to_the_duration(tmp_path):
+    bed = small_bed(tmp_path / "bed.data")
+    for overrides, loop in [((), True), (("run.duration=0.03", "run.snapshot_interval=0.01"), True), (('orifice.shape="slit"', "orifice.width=3.0"), False),
+                            (('orifice.shape="slit"', "orifice.width=3.0", "run.reinsert=true"), True)]:
+        scn = load_scenario("dem-quick", ["run.duration=1.01", f'particles.from="{bed}"', *overrides])
+        deck = lammps_run.run_deck(scn)
+        steps = round(scn.run.duration / scn.dem.dt)
+        runs = [int(line.split()[1]) for line in deck.splitlines() if line.startswith("run ")]
+        if loop:
+            chunks = int(next((line.split()[3] for line in deck.splitlines()
+                               if line.startswith("variable        chunk")), 0))
+            # run 0 (the closed floor's forces), the loop's run (chunks times), the rest
+            assert runs[0] == 0 and sum(runs) + max(0, chunks - 1) * lammps_run.CHUNK == steps
+            assert ("displace_atoms" in deck) == scn.run.reinsert != ("evaporate" in deck)
+        else:
+            assert runs == [0, steps] and "evaporate" in deck and "jump" not in deck
+
+
+def test_thermo_rows_move_the_progress():
+    stream = io.StringIO()
+    bar = Progress(1.0, "t", unit="tau", stream=stream, every=0.0)
+    thermo = lammps_run.ThermoProgress(bar, 1e-3, 100)
+    for line in ["LAMMPS (29 Sep 2021)", "Step Atoms KinEng c_rke ", "       0      100   0.5   0.1",
+                 "     500       97   0.4   0.1", "siloflow-reinsert 600 2", "WARNING: something",
+                 "Loop time of 1.0 on 2 procs for 600 steps with 97 atoms", "     600       97   0.4   0.1"]:
+        thermo.feed(line)
+    assert thermo.shown == pytest.approx(0.6) and thermo.reinserted == 2 and thermo.atoms == 97
+    assert "out=5" in stream.getvalue().splitlines()[-1]
+
+
+@needs_lmp
+def test_launcher_replaces_mpirun(tmp_path):
+    bed = small_bed(tmp_path / "bed.data")
+    record = tmp_path / "launched"
+    launcher = tmp_path / "launch.sh"
+    launcher.write_text(f'#!/bin/sh\necho "$@" > {record}\nexec "$@"\n')
+    launcher.chmod(0o755)
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "run.duration=0.02",
+                      "--set", "run.snapshot_interval=0.01", "--launcher", str(launcher), "--out", str(out)) == 0
+    assert record.read_text().split()[:3] == [LMP, "-in", "in.silo"]
+    traj = open_trajectory(out)
+    assert len(traj) == 3 and traj[-1].step == 100 and traj[-1].positions.shape == (24, 3)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["model_figures"]["engine"] == "lammps" and summary["frames"] == 3
+
+
+# ---------------------------------------------------------------- end to end (slow)
+
+@pytest.fixture(scope="module")
+def poured_bed(tmp_path_factory):
+    """dem-quick's 1,000 spheres poured and settled by siloflow, orifice closed (frame 0 is the bed)."""
+    out = tmp_path_factory.mktemp("bed") / "bed"
+    assert main(["run", "dem-quick", "--set", "orifice.width=0", "--set", "run.duration=0.5", "--set",
+                 "run.snapshot_interval=0.5", "--out", str(out), "--quiet", "--no-figures"]) == 0
+    return out
+
+
+def both_engines(bed, folder, sets, np_=2):
+    runs = {}
+    for engine in ("siloflow", "lammps"):
+        out = folder / engine
+        args = ["run", "dem-quick", "--set", f'particles.from="{bed}"', *[a for s in sets for a in ("--set", s)],
+                "--engine", engine, "--out", str(out), "--quiet", "--no-figures"]
+        assert main(args + (["--np", str(np_)] if engine == "lammps" else [])) == 0
+        runs[engine] = out
+    return open_trajectory(runs["siloflow"]), open_trajectory(runs["lammps"]), runs
+
+
+def same_discharge(ours, theirs):
+    """Final discharge counts equal within statistical error: the difference of two independent
+    counts has variance n1 + n2 at most (granular discharge is sub-Poissonian); three sigma."""
+    n1, n2 = int(ours.discharge()[1][-1]), int(theirs.discharge()[1][-1])
+    print(f"discharged: siloflow {n1}, LAMMPS {n2}")
+    assert n1 > 10 and n2 > 10
+    assert abs(n1 - n2) <= 3 * np.sqrt(n1 + n2)
+
+
+def same_early_frames(ours, theirs, frames, tol):
+    """Same frames (steps, times, ids, who is gone) and positions to ``tol`` over ``frames``:
+    the decks reproduce siloflow's forces, the dumps carry 12 digits, chaos grows it slowly."""
+    assert len(ours) == len(theirs)
+    np.testing.assert_array_equal(ours.times, theirs.times)
+    for k in range(frames):
+        a, b = ours[k], theirs[k]
+        assert a.step == b.step and np.array_equal(a.ids, b.ids) and np.array_equal(a.present, b.present)
+        assert np.nanmax(np.abs(a.positions - b.positions)) < tol, k
+
+
+@needs_lmp
+@pytest.mark.slow
+def test_slit_run_in_lammps_is_siloflows_run(poured_bed, tmp_path):
+    ours, theirs, runs = both_engines(poured_bed, tmp_path, ['orifice.shape="slit"', "orifice.width=3.0",
+                                                              "run.duration=3.0", "run.snapshot_interval=0.25"])
+    same_early_frames(ours, theirs, 3, 1e-8)  # 2,500 steps: measured 5e-11, the dumps' %.12g
+    same_discharge(ours, theirs)
+    # the contract of our runs: analyze takes the directory unchanged
+    assert main(["analyze", str(runs["lammps"]), "--no-figures", "--quiet"]) == 0
+    result = json.loads((runs["lammps"] / "analysis.json").read_text())
+    assert "discharge" in json.dumps(result)
+    summary = json.loads((runs["lammps"] / "summary.json").read_text())
+    assert summary["discharged"] == int(theirs.discharge()[1][-1]) and summary["particles"] == 1000
+    log = (runs["lammps"] / "log.txt").read_text().splitlines()
+    assert len([ln for ln in log if not ln.startswith("#")]) == len(theirs)
+    assert main(["compare", "dem-quick", "--dem", str(runs["lammps"]), "--out", str(tmp_path / "cmp"),
+                 "--quiet"]) == 0
+    assert (tmp_path / "cmp" / "report.md").exists()
+
+
+@needs_lmp
+@pytest.mark.slow
+def test_circle_run_in_lammps_discharges_as_siloflow(poured_bed, tmp_path):
+    ours, theirs, _ = both_engines(poured_bed, tmp_path, ["orifice.width=5.0", "run.duration=3.0",
+                                                         "run.snapshot_interval=0.25"])
+    same_early_frames(ours, theirs, 2, 1e-6)
+    same_discharge(ours, theirs)
+
+
+@needs_lmp
+@pytest.mark.slow
+def test_reinsertion_in_lammps_matches_siloflow(poured_bed, tmp_path):
+    ours, theirs, _ = both_engines(poured_bed, tmp_path, ["orifice.width=5.0", "run.reinsert=true",
+                                                         "run.reinsert_height=18.0", "run.duration=3.0",
+                                                         "run.snapshot_interval=0.25"], np_=1)
+    # reinserted particles fall freely before and after the move, so moving them up to 200 steps
+    # late changes nothing (width 4: 1.5e-9 d after 3 tau, 16 reinserted); here the runs part at
+    # t = 1.25 when the first particle slides from the plate over the rim (5e-4 d): LAMMPS's rim
+    # fix starts a fresh tangential history, siloflow's floor keeps it (reassigning the groups
+    # every 20 steps instead of 200 parts them the same way)
+    same_early_frames(ours, theirs, 5, 1e-6)
+    same_discharge(ours, theirs)
+    last = theirs[-1]
+    assert last.present.all() and np.nanmax(last.positions[:, 2]) < 18.0 + 1.0  # nobody shot out of the bed
+
+
+@needs_lmp
+@pytest.mark.slow
+def test_pour_in_lammps_then_drain(tmp_path):
+    """Without particles.from LAMMPS pours (fix pour), settles to dem.settle_ke and opens."""
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", "--set", "particles.count=150", "--set", "run.duration=1.0", "--np", "1",
+                      "--out", str(out)) == 0
+    traj = open_trajectory(out)
+    bed = traj[0].positions
+    assert bed.shape == (150, 3) and np.all(bed[:, 2] > 0.4) and np.all(np.abs(bed[:, 0]) < 5.0)
+    fill = json.loads((out / "summary.json").read_text())["model_figures"]["fill"]
+    assert fill["source"] == "LAMMPS fix pour" and fill["kinetic_energy_per_particle"] < 1e-4
+    assert traj[0].step == 0 and traj[-1].time == 1.0
