@@ -187,9 +187,10 @@ def test_reduced_compare_writes_a_complete_report(tmp_path):
     ref_scn, ref_dir = _spot_reference(tmp_path, dimension=3, width=16.0, depth=4.0, fill_height=24.0,
                                        orifice=4.0, duration=24.0, w=0.04, discharge=40.0)
     out = tmp_path / "cmp"
-    res = compare(load_scenario("demo-silo"), out, dem=ref_dir, progress=False, kappa_spots=20_000)
+    res = compare(load_scenario("demo-silo"), out, dem=ref_dir, progress=False, kappa_spots=20_000,
+                  refine_seeds=2, refine_processes=False)
     data = json.loads((out / "compare.json").read_text())
-    for key in MODELS:
+    for key in (*MODELS, "spot_refined"):
         row = data["models"][key]
         for name, _, _ in ROWS:
             assert name in row, (key, name)
@@ -232,6 +233,22 @@ def test_reduced_compare_writes_a_complete_report(tmp_path):
     strict = "\n".join(line for line in table.splitlines() if not line.startswith(tuple("| " + o for o in optional)))
     assert not re.search(r"n/a|nan|None|not recorded", strict), strict
     assert len([line for line in table.splitlines() if line.startswith("|")]) == 2 + len(ROWS)
+    assert "| spot (pass 2, 2 seeds) |" in table
+    # the second pass: two seeds of the rescaled spot run, both passes in the report
+    ref_b = data["models"]["dem"]["b"]["value"]
+    pass1_b = data["models"]["spot"]["b"]["value"]
+    r = data["refinement"]
+    assert r["seeds"] == ["seed=1", "seed=2"] and r["b"]["pass1"]["value"] == pytest.approx(pass1_b)
+    for name in r["seeds"]:
+        s2 = load_scenario(str(out / "spot-refined" / "variants" / name / "scenario.toml"))
+        assert s2.spot.b_s == pytest.approx(res.calibration.b_s.value * ref_b / pass1_b)
+        assert s2.spot.w == pytest.approx(r["w"]["pass2"]["value"]) and s2.dimension == 3
+        assert s2.particles.from_ == spot.particles.from_ and s2.spot.relax
+    per_seed = [x["value"] for x in r["b"]["per_seed"]]
+    assert r["b"]["pass2"]["value"] == pytest.approx(np.mean(per_seed))
+    assert r["b"]["pass2"]["error"] == pytest.approx(np.std(per_seed, ddof=1) / math.sqrt(2))
+    assert data["models"]["spot_refined"]["b"] == r["b"]["pass2"]
+    assert "## Second calibration pass" in md and "pass 2 (mean of 2 seeds)" in md
     page = (out / "report.html").read_text()
     images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
     assert len(images) == 6
@@ -257,6 +274,9 @@ def test_compare_cli_errors_exit_2_and_write_nothing(tmp_path, capsys):
                  "--spot-dimension", "3"]) == 2
     assert "needs a 3D reference" in capsys.readouterr().err and not (tmp_path / "c").exists()
     assert (busy / "keep.txt").exists()
+    assert main(["compare", "demo-silo", "--out", str(tmp_path / "d"), "--dem", str(ref_dir), "--quiet",
+                 "--refine-seeds", "-1"]) == 2
+    assert "--refine-seeds" in capsys.readouterr().err and not (tmp_path / "d").exists()
     assert main(["compare", "demo-silo", "--out", str(tmp_path / "b"), "--set", "spot.relax_strength=2"]) == 2
     assert "spot.relax_strength" in capsys.readouterr().err and not (tmp_path / "b").exists()
 
@@ -314,7 +334,7 @@ def test_reference_from_a_folder_of_lammps_dumps(tmp_path):
     # The 2D spot run of --spot-dimension 2 here (the 3D one is the reduced compare's): faster,
     # and the mapped discharge of docs/calibration.md §6.1.
     a = compare(load_scenario("demo-silo"), tmp_path / "a", dem=ref_dir, progress=False, figures=False,
-                kappa_spots=20_000, spot_dimension=2)
+                kappa_spots=20_000, spot_dimension=2, refine_seeds=0)
     spot = load_scenario(str(tmp_path / "a" / "spot" / "scenario.toml"))
     assert spot.dimension == 2 and spot.orifice.shape == "slit" and a.data["dimensions"]["spot"] == 2
     ref = a.runs["dem"]
@@ -323,7 +343,7 @@ def test_reference_from_a_folder_of_lammps_dumps(tmp_path):
     # the dump's steps are the spot run's spot count: --timestep gives tau per step
     rate = json.loads((ref_dir / "summary.json").read_text())["model_figures"]["injection_rate"]
     b = compare(load_scenario("demo-silo"), tmp_path / "b", dem=dumps, progress=False, figures=False,
-                kappa_spots=20_000, source_options={"timestep": 1.0 / rate}, spot_dimension=2)
+                kappa_spots=20_000, source_options={"timestep": 1.0 / rate}, spot_dimension=2, refine_seeds=0)
     # dumps hold positions to 6 digits and a box of their own: the same values, nearly
     assert b.calibration.b_s.value == pytest.approx(a.calibration.b_s.value, rel=0.01)
     for k in ("w", "void_rate", "spot_discharge"):
@@ -331,3 +351,58 @@ def test_reference_from_a_folder_of_lammps_dumps(tmp_path):
         assert abs(qb.value - qa.value) < 2 * qa.error, (k, qa, qb)
     assert b.data["models"]["dem"]["wall"]["value"] is None
     assert "not recorded" in (tmp_path / "b" / "report.md").read_text()
+
+
+def test_refined_parameters_rescale_by_target_over_measured():
+    from siloflow.report.refine import refined_parameters, seed_mean
+
+    b, w, notes = refined_parameters(b_s=0.8, w=0.02, b_target=Value(0.82, 0.02), b_measured=Value(0.76, 0.03),
+                                     bp_target=Value(0.011, 0.0011), bp_measured=Value(0.008, 0.001),
+                                     kappa_ratio=Value(1.01, 0.01))
+    assert b.value == pytest.approx(0.8 * 0.82 / 0.76) and not notes
+    assert b.error == pytest.approx(b.value * math.hypot(0.02 / 0.82, 0.03 / 0.76))
+    # b_p = kappa w b_s: the new b_s and kappa change b_p by themselves, and w takes the rest
+    assert w.value * b.value / 1.01 == pytest.approx(0.02 * 0.8 * 0.011 / 0.008)
+    kept, _, notes = refined_parameters(b_s=0.8, w=0.02, b_target=Value(0.82), b_measured=Value(float("nan")),
+                                        bp_target=Value(0.011), bp_measured=Value(-0.001))
+    assert (kept.value, _.value) == (0.8, 0.02) and len(notes) == 2
+    clipped = refined_parameters(b_s=0.8, w=0.3, b_target=Value(0.82), b_measured=Value(0.82),
+                                 bp_target=Value(0.02), bp_measured=Value(0.01))
+    assert clipped[1].value == 0.5 and "clipped" in clipped[2][0]
+    m = seed_mean([Value(1.0), Value(2.0), Value(float("nan")), Value(4.0)])
+    assert m.value == pytest.approx(7 / 3) and m.error == pytest.approx(np.std([1, 2, 4], ddof=1) / math.sqrt(3))
+
+
+def test_second_pass_moves_b_and_b_p_toward_the_reference(tmp_path):
+    """A 2D spot reference with b_s = 1 and a first pass that misses it by a known factor (b_s
+    halved, w kept: b and b_p come out about half the reference's); the second pass, two seeds
+    as one sweep, rescales b_s and w and lands closer to both, within its statistical errors."""
+    import dataclasses
+
+    from siloflow.io import open_source
+    from siloflow.report.compare import RunGeometry, model_scenario, second_pass
+    from siloflow.report.table import run_figures
+
+    scn, ref_dir = _spot_reference(tmp_path, b_s=1.0, w=0.03, duration=30.0)
+    opts = comparison_options(50.0, 40.0, 4.0).resolved(open_source(ref_dir).geometry, 61)
+    ref = measure_run("dem", ref_dir, opts, False)
+    good = calibrate_from(ref, scn, kappa_spots=20_000)
+    cal = dataclasses.replace(good, b_s=Value(0.5 * good.b_s.value, good.b_s.error, "d"))   # the miss
+    out = tmp_path / "cmp"
+    first = model_scenario("spot", name="t", geometry=RunGeometry(40.0, 50.0, 4.0), duration=30.0, interval=0.5,
+                           seed=7, bands=8, units=scn.units, spot=scn.spot, calibration=cal, dimension=2)
+    run(first, out / "spot", progress=False)
+    runs = {"dem": ref, "spot": measure_run("spot", out / "spot", opts, False)}
+    r = second_pass(out, runs, good, scn.spot, opts, 2, kappa_spots=20_000, processes=False)
+    target = run_figures(ref, None)
+    for key in ("b", "b_p"):
+        t, v1, v2 = target[key], r["pass1"][key], r["pass2"][key]
+        assert v1.value < 0.75 * t.value, (key, v1, t)                  # pass 1 missed low
+        assert abs(v2.value - t.value) < abs(v1.value - t.value), (key, v1, v2, t)
+        # within 3 sigma: the target's error and the pass's, the larger of the spread across the
+        # seeds (noisy from two) and their block errors over sqrt(2) (blind to seed-to-seed scatter)
+        runs_err = math.sqrt(sum(f[key].error ** 2 for f in r["per_seed"])) / 2
+        assert abs(v2.value - t.value) < 3 * math.hypot(t.error, max(v2.error, runs_err)), (key, v2, t)
+        assert math.isfinite(v2.error) and v2.error > 0
+    assert r["b_s"][1].value == pytest.approx(cal.b_s.value * good.b_ref.value / r["pass1"]["b"].value)
+    assert (out / "spot-refined" / "results.csv").is_file()

@@ -175,6 +175,7 @@ def _compare_parsers(sub) -> None:
     c.add_argument("--spot-dimension", type=int, choices=(2, 3), default=None,
                    help="the spot run's dimension: 3 (default for a 3D reference) on the reference's own geometry, "
                    "or 2 on its (x, z) plane with the discharge mapping")
+    _add_refine_seeds(c)
     _add_threads(c, "DEM worker threads")
     c.add_argument("--force", action="store_true", help="replace DIR if it holds a previous comparison")
     c.add_argument("--quiet", action="store_true", help="no progress output")
@@ -184,8 +185,16 @@ def _compare_parsers(sub) -> None:
                        "DEM, then void and spot runs calibrated to it, and the report.")
     d.add_argument("--out", default="runs/demo", metavar="DIR", help="output folder (default runs/demo; replaced "
                    "if it holds a previous comparison)")
+    _add_refine_seeds(d)
     _add_threads(d, "DEM worker threads")
     d.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _add_refine_seeds(p) -> None:
+    p.add_argument("--refine-seeds", type=int, default=4, metavar="N",
+                   help="second calibration pass: rerun the spot model with b_s and w rescaled by the reference's "
+                   "b and b_p over the first pass's, over N seeds in parallel (Dask) into DIR/spot-refined "
+                   "(default 4; 0: one pass only)")
 
 
 def _range(text: str):
@@ -456,14 +465,15 @@ def _cmd_compare(args) -> int:
     source = {k: getattr(args, k) for k in ("d", "density", "timestep") if getattr(args, k) is not None}
     scenario = load_scenario(args.scenario, args.overrides)
     print_comparison(compare(scenario, args.out, dem=args.dem, threads=args.threads, force=args.force,
-                             progress=not args.quiet, source_options=source, spot_dimension=args.spot_dimension))
+                             progress=not args.quiet, source_options=source, spot_dimension=args.spot_dimension,
+                             refine_seeds=args.refine_seeds))
     return 0
 
 
 def _cmd_demo(args) -> int:
     from siloflow.report.compare import demo, print_comparison
 
-    print_comparison(demo(args.out, threads=args.threads, progress=not args.quiet))
+    print_comparison(demo(args.out, threads=args.threads, progress=not args.quiet, refine_seeds=args.refine_seeds))
     return 0
 
 

@@ -31,6 +31,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -46,13 +47,15 @@ from siloflow.io.atomic import write_json, write_text
 from siloflow.plot.comparison import draw_figures
 from siloflow.report import render
 from siloflow.report.calibrate import Calibration, Value, calibrate
-from siloflow.report.table import LABELS, cell, comparison_table, model_rows, table_json
+from siloflow.report.refine import refined_parameters, relative_error, seed_mean, seed_sweep
+from siloflow.report.table import LABELS, cell, comparison_table, model_rows, run_figures, table_json
 from siloflow.run import RUN_MARKER, prepare_out_dir, run
 from siloflow.scenario import Scenario, load_scenario, validate
 from siloflow.theory import particle_volume
 
 MARKER = "compare.json"          # a directory holding this is a comparison (safe to replace)
 MEASURED = ("profile", "discharge", "diffusion", "neighbours", "packing", "correlation")
+REFINED_DIR = "spot-refined"     # the second calibration pass's sweep (report.refine)
 
 
 @dataclass
@@ -81,6 +84,7 @@ class CompareResult:
     report_md: Path
     report_html: Path
     figures: dict
+    refinement: dict | None = None
 
 
 def _say(progress: bool, text: str) -> None:
@@ -247,15 +251,21 @@ def start_frame(dem) -> str | None:
 
 def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool = False,
             progress: bool = True, figures: bool = True, kappa_spots: int = 100_000,
-            source_options: dict | None = None, spot_dimension: int | None = None) -> CompareResult:
+            source_options: dict | None = None, spot_dimension: int | None = None, refine_seeds: int = 4,
+            refine_workers: int | None = None, refine_processes: bool = True) -> CompareResult:
     """Run (or reuse, ``dem``) the reference, calibrate, run the void and spot models, measure
     all three and write the report into ``out``. ``scenario`` (a :class:`Scenario`, a built-in
     name or a TOML path) gives the reference's geometry and run when ``dem`` is None, and the
     spot model's radius, step, rule and relaxation, the seed, the bands and the units in every case.
     ``spot_dimension``: 3 (the default for a 3D reference) runs the spot model in 3D on the
-    reference's own geometry; 2 on its (x, z) plane with the discharge mapping, like the void run."""
+    reference's own geometry; 2 on its (x, z) plane with the discharge mapping, like the void run.
+    ``refine_seeds``: the second calibration pass (:func:`second_pass`) over that many seeds, on a
+    local Dask cluster of ``refine_workers`` (processes, or threads with ``refine_processes=False``);
+    0 skips it."""
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     out = Path(out)
+    if not (isinstance(refine_seeds, int) and refine_seeds >= 0):
+        raise InputError(f"--refine-seeds: must be a whole number >= 0 (got {refine_seeds})")
     if spot_dimension not in (None, 2, 3):
         raise InputError(f"--spot-dimension: must be 2 or 3 (got {spot_dimension})")
     if dem is None and scn.model != "dem":
@@ -313,8 +323,14 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
         runs[model] = measure_run(model, out / model, opts, progress)
         runs[model].summary = json.loads((out / model / "summary.json").read_text())
 
+    refined = None
+    if refine_seeds:
+        _say(progress, f"4/5 second calibration pass: spot runs over {refine_seeds} seeds -> {out / REFINED_DIR}")
+        refined = second_pass(out, runs, cal, scn.spot, opts, refine_seeds, kappa_spots=kappa_spots,
+                              workers=refine_workers, processes=refine_processes, progress=progress)
+
     _say(progress, "5/5 report")
-    table = comparison_table(runs)
+    table = comparison_table(runs, refined["column"] if refined else None)
     figs = draw_figures(runs, out, opts, LABELS, spot_radius=scn.spot.radius) if figures else {}
     data = {"siloflow": __version__, "scenario": scn.name, "reference": str(dem),
             "geometry": {"width": width, "fill_height": fill, "orifice_width": orifice,
@@ -330,11 +346,100 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
             "spot_relax": {"on": spot_relax(scn.spot, spot_dim), "strength": scn.spot.relax_strength,
                            "reach": scn.spot.relax_reach},
             "models": {row["key"]: row for row in table_json(table)},
+            "refinement": refinement_json(refined),
             "figures": {k: v.name for k, v in figs.items()},
             "total_wall_s": time.perf_counter() - t0}
     write_json(out / MARKER, data)
-    md, page = write_report(out, data, cal, table, figs, runs)
-    return CompareResult(out, cal, runs, table, data, md, page, figs)
+    md, page = write_report(out, data, cal, table, figs, runs, refined)
+    return CompareResult(out, cal, runs, table, data, md, page, figs, refined)
+
+
+def second_pass(out: Path, runs: dict, cal: Calibration, spot, opts: Options, seeds: int, *,
+                kappa_spots: int = 100_000, workers: int | None = None, processes: bool = True,
+                progress: bool = False) -> dict:
+    """The second calibration pass (docs/calibration.md §6.5, :mod:`siloflow.report.refine`): the
+    pass-1 spot run (``runs["spot"]``, its scenario in ``out/spot/scenario.toml``) rescaled by
+    the reference's b and b_p over its own, rerun over ``seeds`` seeds as one sweep into
+    ``out/spot-refined`` and measured like the others. Returns both passes' figures, the
+    per-seed ones and the table column (means over seeds, standard errors across them)."""
+    from siloflow.errors import RunError
+    from siloflow.theory import spot_kappa
+
+    first = runs["spot"]
+    dem_wall = runs["dem"].wall_s
+    f1 = run_figures(first, dem_wall)
+    base = load_scenario(str(Path(first.path) / "scenario.toml"))
+    b_s1, w1 = float(base.spot.b_s), float(base.spot.w)
+    b2, _, _ = refined_parameters(b_s=b_s1, w=w1, b_target=cal.b_ref, b_measured=f1["b"],
+                                  bp_target=cal.b_p_ref, bp_measured=f1["b_p"])
+    if base.spot.rule == "start":
+        kappa_ratio = Value(1.0, 0.0, "")
+    else:        # the same stream for both (seed 0): kappa's Monte Carlo noise mostly cancels in the ratio
+        k1 = spot_kappa(base.spot.radius, b_s1, base.spot.dz, base.dimension, base.spot.rule, n_spots=kappa_spots)
+        k2 = spot_kappa(base.spot.radius, b2.value, base.spot.dz, base.dimension, base.spot.rule, n_spots=kappa_spots)
+        kappa_ratio = Value(k1[0] / k2[0], k1[0] / k2[0] * math.hypot(k1[1] / k1[0], k2[1] / k2[0]), "")
+    b2, w2, notes = refined_parameters(b_s=b_s1, w=w1, b_target=cal.b_ref, b_measured=f1["b"],
+                                       bp_target=cal.b_p_ref, bp_measured=f1["b_p"], kappa_ratio=kappa_ratio)
+    settings = {"spot.b_s": b2.value, "spot.w": w2.value}
+    if base.particles.from_:      # absolute: the scenario file's relative paths would start at out/spot
+        path, at, frame = base.particles.from_.partition("@")
+        settings["particles.from"] = str(Path(path).resolve()) + at + frame
+    res = seed_sweep(Path(first.path) / "scenario.toml", settings, out / REFINED_DIR, seeds,
+                     workers=workers, processes=processes, progress=progress)
+    ok = [name for name in res.table["variant"] if name not in res.failed]
+    notes += [f"pass 2, {name}: failed: {msg}" for name, msg in res.failed.items()]
+    if not ok:
+        raise RunError(f"{out / REFINED_DIR}: every run of the second calibration pass failed "
+                       f"({'; '.join(res.failed.values())})")
+    per_seed = [run_figures(measure_run(f"spot {name}", out / REFINED_DIR / "variants" / name, opts, progress),
+                            dem_wall) for name in ok]
+    mean = {k: seed_mean([f[k] for f in per_seed]) for k in per_seed[0]}
+    mean["speedup"] = Value(dem_wall / mean["wall"].value if dem_wall and mean["wall"].value else float("nan"),
+                            float("nan"), "×")
+    label = f"spot (pass 2, {len(ok)} seeds)"
+    return {"seeds": ok, "b_s": (Value(b_s1, cal.b_s.error, "d"), b2), "w": (Value(w1, cal.w.error, ""), w2),
+            "kappa_ratio": kappa_ratio, "notes": notes, "pass1": f1, "pass2": mean, "per_seed": per_seed,
+            "column": {"label": label, "dimension": first.dimension, "path": str(out / REFINED_DIR),
+                       "values": mean}}
+
+
+#: What the second pass compares with the reference: (key, quantity, unit).
+PASS_ROWS = (("b", "b: profile-width growth", "d"), ("b_p", "b_p: particle diffusion length", "d"),
+             ("discharge", "discharge", "particles/τ"))
+
+
+def refinement_json(refined: dict | None) -> dict | None:
+    if refined is None:
+        return None
+    return {"seeds": refined["seeds"], "dir": REFINED_DIR, "notes": refined["notes"],
+            "kappa_ratio": refined["kappa_ratio"].as_dict(),
+            **{k: {"pass1": refined[k][0].as_dict(), "pass2": refined[k][1].as_dict()} for k in ("b_s", "w")},
+            **{k: {"pass1": refined["pass1"][k].as_dict(), "pass2": refined["pass2"][k].as_dict(),
+                   "per_seed": [f[k].as_dict() for f in refined["per_seed"]]} for k, _, _ in PASS_ROWS}}
+
+
+def _ratio(v: Value, target: Value) -> str:
+    if not (math.isfinite(v.value) and math.isfinite(target.value) and target.value):
+        return "n/a"
+    return Value(v.value / target.value, abs(v.value / target.value) * relative_error(v, target)).text()
+
+
+def pass_blocks(refined: dict, dem: dict) -> list:
+    """The report's section on the two passes: each pass's b_s and w, and its b, b_p and
+    discharge against the reference's, with the ratios (1 is calibrated)."""
+    n = len(refined["seeds"])
+    head = ["quantity", "DEM (target)", "pass 1", f"pass 2 (mean of {n} seeds)", "pass 1 / DEM", "pass 2 / DEM"]
+    rows = [["spot b_s (d, set)", "—", refined["b_s"][0].text(), refined["b_s"][1].text(), "", ""],
+            ["spot w (set)", "—", refined["w"][0].text(), refined["w"][1].text(), "", ""]]
+    for key, what, unit in PASS_ROWS:
+        t, v1, v2 = dem[key], refined["pass1"][key], refined["pass2"][key]
+        rows.append([f"{what} ({unit})", t.text(), v1.text(), v2.text(), _ratio(v1, t), _ratio(v2, t)])
+    text = (f"Pass 2 reruns the spot model with b_s' = b_s · b_DEM / b_1 and w' = w · (b_p,DEM / b_p,1) · "
+            f"(kappa(b_s) b_s) / (kappa(b_s') b_s') (kappa ratio {refined['kappa_ratio'].text('.4g')}, "
+            f"siloflow.theory.spot_kappa), over seeds {', '.join(refined['seeds'])} (`{REFINED_DIR}/`). Its values are "
+            f"the mean over the seeds, its errors the standard error across them.")
+    return [("h2", "Second calibration pass (docs/calibration.md §6.5)"), ("p", text),
+            ("table", (head, rows))] + ([("list", list(refined["notes"]))] if refined["notes"] else [])
 
 
 def calibrate_from(ref: ModelRun, scn: Scenario, kappa_spots: int = 100_000, spot_dimension: int = 2) -> Calibration:
@@ -430,7 +535,8 @@ FIGURE_TITLES = {"mixing": "Mixing: colour bands at equal drained amount",
                  "g": "Radial distribution function g(r) in the bulk"}
 
 
-def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, runs: dict) -> tuple[Path, Path]:
+def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, runs: dict,
+                 refined: dict | None = None) -> tuple[Path, Path]:
     """``report.md`` (figures linked) and ``report.html`` (figures embedded), from one list of
     blocks (:mod:`siloflow.report.render`)."""
     ref = runs["dem"]
@@ -466,8 +572,10 @@ def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, run
               ("table", (["quantity", "value", "how"], cal_rows)), ("list", list(cal.notes)),
               ("h2", "The three models"),
               ("table", (["quantity"] + [t["label"] for t in table], model_rows(table))),
-              ("p", "Errors are one standard error (blocks of frames or of tracks). Wall time: the drainage run "
-                    "only (DEM without its pouring and settling).")]
+              ("p", "Errors are one standard error (blocks of frames or of tracks; for pass 2, across its seeds). "
+                    "Wall time: the drainage run only (DEM without its pouring and settling).")]
+    if refined is not None:
+        blocks += pass_blocks(refined, table[0]["values"])
     for key, path in figs.items():
         blocks += [("h2", FIGURE_TITLES.get(key, key)), ("figure", (key, path))]
     md_path, html_path = out / "report.md", out / "report.html"
@@ -476,14 +584,15 @@ def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, run
     return md_path, html_path
 
 
-def demo(out="runs/demo", *, threads: int | None = None, force: bool = True, progress: bool = True) -> CompareResult:
+def demo(out="runs/demo", *, threads: int | None = None, force: bool = True, progress: bool = True,
+         refine_seeds: int = 4) -> CompareResult:
     """``compare`` on the built-in ``demo-silo`` (a few minutes on 2 cores). ``out`` may hold a
     previous comparison, or a previous siloflow run (what ``make demo`` wrote before it ran the
     comparison): with ``force`` either is replaced."""
     out = Path(out)
     if force and (out / RUN_MARKER).is_file() and not (out / MARKER).exists():
         prepare_out_dir(out, True)            # an old run directory: replaced, as run --force does
-    return compare("demo-silo", out, threads=threads, force=force, progress=progress)
+    return compare("demo-silo", out, threads=threads, force=force, progress=progress, refine_seeds=refine_seeds)
 
 
 def print_comparison(res: CompareResult) -> None:
@@ -498,5 +607,10 @@ def print_comparison(res: CompareResult) -> None:
         print(f"  {t['label']:<18} Q {cell(v['discharge'], 'discharge'):>16}  b {cell(v['b'], 'b'):>14} d  "
               f"b_p {cell(v['b_p'], 'b_p'):>18} d  kept {cell(v['kept'], 'kept'):>12} %  "
               f"speed-up {cell(v['speedup'], 'speedup')}")
+    if res.refinement:
+        r = res.refinement
+        print(f"  pass 2 ({len(r['seeds'])} seeds): b_s {r['b_s'][0].value:.3g} -> {r['b_s'][1].text()} d, "
+              f"w {r['w'][0].value:.3g} -> {r['w'][1].text()}; b {r['pass1']['b'].text()} -> {r['pass2']['b'].text()} d, "
+              f"b_p {r['pass1']['b_p'].text()} -> {r['pass2']['b_p'].text()} d")
     print(f"report: {res.report_html}")
     print(f"        {res.report_md}")

@@ -12,6 +12,7 @@ from siloflow.report.calibrate import Value, fit_profile_width, number_density
 
 MODELS = ("dem", "spot", "void")
 LABELS = {"dem": "DEM (reference)", "spot": "spot (calibrated)", "void": "void (calibrated)"}
+REFINED = "spot_refined"          # the second calibration pass's column (report.refine), when it ran
 
 
 def quantity(value, error=float("nan"), unit="") -> Value:
@@ -86,16 +87,25 @@ ROWS = [("dimension", "dimension of the run", ""),
         ("speedup", "speed-up over DEM", "×")]
 
 
-def comparison_table(runs: dict) -> list[dict]:
-    """One entry per model: its :func:`model_figures`, wall time and speed-up over DEM."""
+def run_figures(run, dem_wall: float | None) -> dict:
+    """:func:`model_figures` with the run's wall time and its speed-up over DEM's ``dem_wall``."""
+    f = model_figures(run)
+    f["wall"] = quantity(run.wall_s, None, "s")
+    f["speedup"] = quantity(dem_wall / run.wall_s if dem_wall and run.wall_s else None, None, "×")
+    return f
+
+
+def comparison_table(runs: dict, refined: dict | None = None) -> list[dict]:
+    """One entry per model: its :func:`run_figures`; ``refined`` (the second pass's
+    ``{"label", "dimension", "path", "values"}``, values averaged over seeds) goes after the spot run."""
     dem_wall = runs["dem"].wall_s
     table = []
     for key in MODELS:
         r = runs[key]
-        f = model_figures(r)
-        f["wall"] = quantity(r.wall_s, None, "s")
-        f["speedup"] = quantity(dem_wall / r.wall_s if dem_wall and r.wall_s else None, None, "×")
-        table.append({"key": key, "label": LABELS[key], "dimension": r.dimension, "path": r.path, "values": f})
+        table.append({"key": key, "label": LABELS[key], "dimension": r.dimension, "path": r.path,
+                      "values": run_figures(r, dem_wall)})
+        if key == "spot" and refined is not None:
+            table.append({"key": REFINED, **refined})
     return table
 
 
