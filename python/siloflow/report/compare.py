@@ -357,7 +357,7 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
 def second_pass(out: Path, runs: dict, cal: Calibration, spot, opts: Options, seeds: int, *,
                 kappa_spots: int = 100_000, workers: int | None = None, processes: bool = True,
                 progress: bool = False) -> dict:
-    """The second calibration pass (docs/calibration.md §6.5, :mod:`siloflow.report.refine`): the
+    """The second calibration pass (docs/calibration.md §6.7, :mod:`siloflow.report.refine`): the
     pass-1 spot run (``runs["spot"]``, its scenario in ``out/spot/scenario.toml``) rescaled by
     the reference's b and b_p over its own, rerun over ``seeds`` seeds as one sweep into
     ``out/spot-refined`` and measured like the others. Returns both passes' figures, the
@@ -438,7 +438,7 @@ def pass_blocks(refined: dict, dem: dict) -> list:
             f"(kappa(b_s) b_s) / (kappa(b_s') b_s') (kappa ratio {refined['kappa_ratio'].text('.4g')}, "
             f"siloflow.theory.spot_kappa), over seeds {', '.join(refined['seeds'])} (`{REFINED_DIR}/`). Its values are "
             f"the mean over the seeds, its errors the standard error across them.")
-    return [("h2", "Second calibration pass (docs/calibration.md §6.5)"), ("p", text),
+    return [("h2", "Second calibration pass (docs/calibration.md §6.7)"), ("p", text),
             ("table", (head, rows))] + ([("list", list(refined["notes"]))] if refined["notes"] else [])
 
 

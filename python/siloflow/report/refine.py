@@ -1,4 +1,4 @@
-"""The second calibration pass of ``siloflow compare`` (docs/calibration.md §6.5).
+"""The second calibration pass of ``siloflow compare`` (docs/calibration.md §6.7).
 
 The first pass sets ``b_s = b_ref`` and ``w = b_p,ref / (kappa b_s)``, but the spot run's
 measured ``b`` and ``b_p`` need not come out at the reference's: the walls and the converging
