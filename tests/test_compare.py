@@ -393,7 +393,7 @@ def test_second_pass_moves_b_and_b_p_toward_the_reference(tmp_path):
                            seed=7, bands=8, units=scn.units, spot=scn.spot, calibration=cal, dimension=2)
     run(first, out / "spot", progress=False)
     runs = {"dem": ref, "spot": measure_run("spot", out / "spot", opts, False)}
-    r = second_pass(out, runs, good, scn.spot, opts, 2, kappa_spots=20_000, processes=False)
+    r = second_pass(out, runs, good, opts, 2, kappa_spots=20_000, processes=False)
     target = run_figures(ref, None)
     for key in ("b", "b_p"):
         t, v1, v2 = target[key], r["pass1"][key], r["pass2"][key]

@@ -41,13 +41,13 @@ import numpy as np
 
 from siloflow import __version__
 from siloflow.analysis import Options, measure
-from siloflow.errors import InputError
+from siloflow.errors import InputError, RunError
 from siloflow.io import frame_times, open_source
 from siloflow.io.atomic import write_json, write_text
 from siloflow.plot.comparison import draw_figures
 from siloflow.report import render
 from siloflow.report.calibrate import Calibration, Value, calibrate
-from siloflow.report.refine import refined_parameters, relative_error, seed_mean, seed_sweep
+from siloflow.report.refine import refined_b_s, refined_w, relative_error, seed_mean, seed_sweep
 from siloflow.report.table import LABELS, cell, comparison_table, model_rows, run_figures, table_json
 from siloflow.run import RUN_MARKER, prepare_out_dir, run
 from siloflow.scenario import Scenario, load_scenario, validate
@@ -326,7 +326,7 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
     refined = None
     if refine_seeds:
         _say(progress, f"4/5 second calibration pass: spot runs over {refine_seeds} seeds -> {out / REFINED_DIR}")
-        refined = second_pass(out, runs, cal, scn.spot, opts, refine_seeds, kappa_spots=kappa_spots,
+        refined = second_pass(out, runs, cal, opts, refine_seeds, kappa_spots=kappa_spots,
                               workers=refine_workers, processes=refine_processes, progress=progress)
 
     _say(progress, "5/5 report")
@@ -354,7 +354,7 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
     return CompareResult(out, cal, runs, table, data, md, page, figs, refined)
 
 
-def second_pass(out: Path, runs: dict, cal: Calibration, spot, opts: Options, seeds: int, *,
+def second_pass(out: Path, runs: dict, cal: Calibration, opts: Options, seeds: int, *,
                 kappa_spots: int = 100_000, workers: int | None = None, processes: bool = True,
                 progress: bool = False) -> dict:
     """The second calibration pass (docs/calibration.md §6.7, :mod:`siloflow.report.refine`): the
@@ -362,7 +362,6 @@ def second_pass(out: Path, runs: dict, cal: Calibration, spot, opts: Options, se
     the reference's b and b_p over its own, rerun over ``seeds`` seeds as one sweep into
     ``out/spot-refined`` and measured like the others. Returns both passes' figures, the
     per-seed ones and the table column (means over seeds, standard errors across them)."""
-    from siloflow.errors import RunError
     from siloflow.theory import spot_kappa
 
     first = runs["spot"]
@@ -370,16 +369,15 @@ def second_pass(out: Path, runs: dict, cal: Calibration, spot, opts: Options, se
     f1 = run_figures(first, dem_wall)
     base = load_scenario(str(Path(first.path) / "scenario.toml"))
     b_s1, w1 = float(base.spot.b_s), float(base.spot.w)
-    b2, _, _ = refined_parameters(b_s=b_s1, w=w1, b_target=cal.b_ref, b_measured=f1["b"],
-                                  bp_target=cal.b_p_ref, bp_measured=f1["b_p"])
+    b2, notes = refined_b_s(b_s1, cal.b_ref, f1["b"])
     if base.spot.rule == "start":
         kappa_ratio = Value(1.0, 0.0, "")
     else:        # the same stream for both (seed 0): kappa's Monte Carlo noise mostly cancels in the ratio
         k1 = spot_kappa(base.spot.radius, b_s1, base.spot.dz, base.dimension, base.spot.rule, n_spots=kappa_spots)
         k2 = spot_kappa(base.spot.radius, b2.value, base.spot.dz, base.dimension, base.spot.rule, n_spots=kappa_spots)
         kappa_ratio = Value(k1[0] / k2[0], k1[0] / k2[0] * math.hypot(k1[1] / k1[0], k2[1] / k2[0]), "")
-    b2, w2, notes = refined_parameters(b_s=b_s1, w=w1, b_target=cal.b_ref, b_measured=f1["b"],
-                                       bp_target=cal.b_p_ref, bp_measured=f1["b_p"], kappa_ratio=kappa_ratio)
+    w2, more = refined_w(w1, b_s1, b2, cal.b_p_ref, f1["b_p"], kappa_ratio)
+    notes += more
     settings = {"spot.b_s": b2.value, "spot.w": w2.value}
     if base.particles.from_:      # absolute: the scenario file's relative paths would start at out/spot
         path, at, frame = base.particles.from_.partition("@")

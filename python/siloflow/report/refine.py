@@ -40,34 +40,48 @@ def relative_error(*values: Value) -> float:
     return math.sqrt(sum(r * r for r in rel)) if rel else float("nan")
 
 
-def refined_parameters(*, b_s: float, w: float, b_target: Value, b_measured: Value, bp_target: Value,
-                       bp_measured: Value, kappa_ratio: Value = Value(1.0, 0.0)) -> tuple[Value, Value, list]:
-    """``(b_s', w', notes)`` of the second pass from the first pass's ``b_s`` and ``w`` and what
-    its run measured; ``kappa_ratio`` is ``kappa(b_s) / kappa(b_s')`` (1 for the start rule).
-    Errors: the relative errors of the ratios' terms in quadrature. A ratio that cannot be formed
-    (a measured b or b_p not positive) keeps the first pass's value, noted; b_s' and w' are
-    clipped to what the spot model accepts, as in the first pass."""
+def refined_b_s(b_s: float, b_target: Value, b_measured: Value) -> tuple[Value, list]:
+    """``b_s' = b_s b_target / b_measured`` and notes: the first pass's b_s where the measured b
+    is not positive, at least :data:`~siloflow.report.calibrate.MIN_B_S`."""
     notes = []
     if math.isfinite(b_measured.value) and b_measured.value > 0 and math.isfinite(b_target.value):
-        b2 = Value(b_s * b_target.value / b_measured.value, float("nan"), "d")
-        b2.error = b2.value * relative_error(b_target, b_measured)
+        value = b_s * b_target.value / b_measured.value
+        b2 = Value(value, value * relative_error(b_target, b_measured), "d")
     else:
         notes.append(f"pass 1 measured b = {b_measured.text()} d: b_s kept at {b_s:.3g} d")
         b2 = Value(b_s, float("nan"), "d")
     if not b2.value > MIN_B_S:
         notes.append(f"pass 2 b_s = {b2.text()} d is below {MIN_B_S} d; clipped to {MIN_B_S} d")
         b2 = Value(MIN_B_S, b2.error, "d")
+    return b2, notes
+
+
+def refined_w(w: float, b_s: float, b_s2: Value, bp_target: Value, bp_measured: Value,
+              kappa_ratio: Value = Value(1.0, 0.0)) -> tuple[Value, list]:
+    """``w' = w (b_p,target / b_p,measured) (b_s / b_s') kappa_ratio`` (``kappa(b_s) / kappa(b_s')``,
+    1 for the start rule) and notes: the first pass's w where the measured b_p is not positive,
+    below :data:`MAX_W`."""
+    notes = []
     if math.isfinite(bp_measured.value) and bp_measured.value > 0 and math.isfinite(bp_target.value):
-        factor = bp_target.value / bp_measured.value * (b_s / b2.value) * kappa_ratio.value
-        w2 = Value(w * factor, float("nan"), "")
-        w2.error = w2.value * relative_error(bp_target, bp_measured, b2, kappa_ratio)
+        value = w * bp_target.value / bp_measured.value * (b_s / b_s2.value) * kappa_ratio.value
+        w2 = Value(value, value * relative_error(bp_target, bp_measured, b_s2, kappa_ratio), "")
     else:
         notes.append(f"pass 1 measured b_p = {bp_measured.text()} d: w kept at {w:.3g}")
         w2 = Value(w, float("nan"), "")
     if w2.value >= MAX_W:
         notes.append(f"pass 2 w = {w2.text()} is implausibly large; clipped to {MAX_W}")
         w2 = Value(MAX_W, w2.error, "")
-    return b2, w2, notes
+    return w2, notes
+
+
+def refined_parameters(*, b_s: float, w: float, b_target: Value, b_measured: Value, bp_target: Value,
+                       bp_measured: Value, kappa_ratio: Value = Value(1.0, 0.0)) -> tuple[Value, Value, list]:
+    """``(b_s', w', notes)`` of the second pass from the first pass's ``b_s`` and ``w`` and what
+    its run measured (:func:`refined_b_s`, :func:`refined_w`). Errors: the relative errors of
+    the ratios' terms in quadrature."""
+    b2, notes = refined_b_s(b_s, b_target, b_measured)
+    w2, more = refined_w(w, b_s, b2, bp_target, bp_measured, kappa_ratio)
+    return b2, w2, notes + more
 
 
 def seed_mean(values: list[Value]) -> Value:
