@@ -238,9 +238,10 @@ def test_reduced_compare_writes_a_complete_report(tmp_path):
     ref_b = data["models"]["dem"]["b"]["value"]
     pass1_b = data["models"]["spot"]["b"]["value"]
     r = data["refinement"]
-    assert r["seeds"] == ["seed=1", "seed=2"] and r["b"]["pass1"]["value"] == pytest.approx(pass1_b)
-    for name in r["seeds"]:
-        s2 = load_scenario(str(out / "spot-refined" / "variants" / name / "scenario.toml"))
+    assert r["seeds"] == [1, 2] and r["b"]["pass1"]["value"] == pytest.approx(pass1_b)
+    for seed in r["seeds"]:
+        s2 = load_scenario(str(out / "spot-refined" / "variants" / f"seed={seed}" / "scenario.toml"))
+        assert s2.seed == seed
         assert s2.spot.b_s == pytest.approx(res.calibration.b_s.value * ref_b / pass1_b)
         assert s2.spot.w == pytest.approx(r["w"]["pass2"]["value"]) and s2.dimension == 3
         assert s2.particles.from_ == spot.particles.from_ and s2.spot.relax

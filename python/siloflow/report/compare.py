@@ -385,6 +385,7 @@ def second_pass(out: Path, runs: dict, cal: Calibration, opts: Options, seeds: i
     res = seed_sweep(Path(first.path) / "scenario.toml", settings, out / REFINED_DIR, seeds,
                      workers=workers, processes=processes, progress=progress)
     ok = [name for name in res.table["variant"] if name not in res.failed]
+    seeds_ok = [int(k) for k, name in zip(res.table["seed"], res.table["variant"]) if name not in res.failed]
     notes += [f"pass 2, {name}: failed: {msg}" for name, msg in res.failed.items()]
     if not ok:
         raise RunError(f"{out / REFINED_DIR}: every run of the second calibration pass failed "
@@ -395,7 +396,7 @@ def second_pass(out: Path, runs: dict, cal: Calibration, opts: Options, seeds: i
     mean["speedup"] = Value(dem_wall / mean["wall"].value if dem_wall and mean["wall"].value else float("nan"),
                             float("nan"), "×")
     label = f"spot (pass 2, {len(ok)} seeds)"
-    return {"seeds": ok, "b_s": (Value(b_s1, cal.b_s.error, "d"), b2), "w": (Value(w1, cal.w.error, ""), w2),
+    return {"seeds": seeds_ok, "b_s": (Value(b_s1, cal.b_s.error, "d"), b2), "w": (Value(w1, cal.w.error, ""), w2),
             "kappa_ratio": kappa_ratio, "notes": notes, "pass1": f1, "pass2": mean, "per_seed": per_seed,
             "column": {"label": label, "dimension": first.dimension, "path": str(out / REFINED_DIR),
                        "values": mean}}
@@ -434,7 +435,7 @@ def pass_blocks(refined: dict, dem: dict) -> list:
         rows.append([f"{what} ({unit})", t.text(), v1.text(), v2.text(), _ratio(v1, t), _ratio(v2, t)])
     text = (f"Pass 2 reruns the spot model with b_s' = b_s · b_DEM / b_1 and w' = w · (b_p,DEM / b_p,1) · "
             f"(kappa(b_s) b_s) / (kappa(b_s') b_s') (kappa ratio {refined['kappa_ratio'].text('.4g')}, "
-            f"siloflow.theory.spot_kappa), over seeds {', '.join(refined['seeds'])} (`{REFINED_DIR}/`). Its values are "
+            f"siloflow.theory.spot_kappa), over seeds {', '.join(map(str, refined['seeds']))} (`{REFINED_DIR}/variants/seed=K`). Its values are "
             f"the mean over the seeds, its errors the standard error across them.")
     return [("h2", "Second calibration pass (docs/calibration.md §6.7)"), ("p", text),
             ("table", (head, rows))] + ([("list", list(refined["notes"]))] if refined["notes"] else [])
