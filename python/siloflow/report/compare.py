@@ -435,8 +435,9 @@ def pass_blocks(refined: dict, dem: dict) -> list:
         rows.append([f"{what} ({unit})", t.text(), v1.text(), v2.text(), _ratio(v1, t), _ratio(v2, t)])
     text = (f"Pass 2 reruns the spot model with b_s' = b_s · b_DEM / b_1 and w' = w · (b_p,DEM / b_p,1) · "
             f"(kappa(b_s) b_s) / (kappa(b_s') b_s') (kappa ratio {refined['kappa_ratio'].text('.4g')}, "
-            f"siloflow.theory.spot_kappa), over seeds {', '.join(map(str, refined['seeds']))} (`{REFINED_DIR}/variants/seed=K`). Its values are "
-            f"the mean over the seeds, its errors the standard error across them.")
+            f"siloflow.theory.spot_kappa), over seeds {', '.join(map(str, refined['seeds']))} "
+            f"(`{REFINED_DIR}/variants/seed=K`). Its values are the mean over the seeds, its errors the standard "
+            f"error across them. Its wall time is per run, with the seeds' runs sharing the cores.")
     return [("h2", "Second calibration pass (docs/calibration.md §6.7)"), ("p", text),
             ("table", (head, rows))] + ([("list", list(refined["notes"]))] if refined["notes"] else [])
 
