@@ -191,16 +191,16 @@ def _compare_parsers(sub) -> None:
                        "DEM, then void and spot runs calibrated to it, and the report.")
     d.add_argument("--out", default="runs/demo", metavar="DIR", help="output folder (default runs/demo; replaced "
                    "if it holds a previous comparison)")
-    _add_refine_seeds(d)
+    _add_refine_seeds(d, default=0)
     _add_threads(d, "DEM worker threads")
     d.add_argument("--quiet", action="store_true", help="no progress output")
 
 
-def _add_refine_seeds(p) -> None:
-    p.add_argument("--refine-seeds", type=int, default=4, metavar="N",
+def _add_refine_seeds(p, default: int = 4) -> None:
+    p.add_argument("--refine-seeds", type=int, default=default, metavar="N",
                    help="second calibration pass: rerun the spot model with b_s and w rescaled by the reference's "
-                   "b and b_p over the first pass's, over N seeds in parallel (Dask) into DIR/spot-refined "
-                   "(default 4; 0: one pass only)")
+                   f"b and b_p over the first pass's, over N seeds in parallel (Dask) into DIR/spot-refined "
+                   f"(default {default}; 0: one pass only)")
 
 
 def _range(text: str):

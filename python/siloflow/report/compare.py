@@ -584,8 +584,14 @@ def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, run
     return md_path, html_path
 
 
+#: The demo makes one calibration pass: on its silo a spot run's profile width scatters between
+#: seeds by more than the first pass misses DEM's (benchmarks/RESULTS.md), so a second pass
+#: doubles the demo's time without converging; ``siloflow demo --refine-seeds N`` runs it.
+DEMO_REFINE_SEEDS = 0
+
+
 def demo(out="runs/demo", *, threads: int | None = None, force: bool = True, progress: bool = True,
-         refine_seeds: int = 4) -> CompareResult:
+         refine_seeds: int = DEMO_REFINE_SEEDS) -> CompareResult:
     """``compare`` on the built-in ``demo-silo`` (a few minutes on 2 cores). ``out`` may hold a
     previous comparison, or a previous siloflow run (what ``make demo`` wrote before it ran the
     comparison): with ``force`` either is replaced."""
