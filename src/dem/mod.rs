@@ -303,6 +303,13 @@ impl Dem {
         self.dirty = true;
     }
 
+    /// Open the orifice: t = 0 of the drainage, so the step counter restarts (the trajectory's
+    /// steps count from the opening).
+    pub fn open_orifice(&mut self) {
+        self.orifice_open = true;
+        self.step = 0;
+    }
+
     /// Build the list and compute the forces of the current state without touching the
     /// contact history (LAMMPS's `setup`); call once before the first step.
     pub fn setup(&mut self) {

@@ -248,7 +248,7 @@ fn bit_identical_for_any_thread_count_and_repeat() {
     let go = |threads: usize| {
         let (mut d, mut pour) = small_pour(threads, 300);
         pour.advance(&mut d, 20_000).unwrap();
-        d.orifice_open = true;
+        d.open_orifice();
         (d.positions_by_id(), d.velocities_by_id(), d.p.omega.clone())
     };
     let a = go(1);
@@ -268,7 +268,7 @@ fn pour_fills_without_overlaps_and_drains_through_the_orifice() {
     assert!(d.max_overlap() < 0.02, "{}", d.max_overlap());
     assert!(d.p.pos.iter().all(|x| x[2] > 0.0 && x[2] < 12.0));
     d.container.orifice_width = 5.0;
-    d.orifice_open = true;
+    d.open_orifice();
     d.run(50_000).unwrap();
     assert!(d.counters.discharged > 30, "{}", d.counters.discharged);
     assert_eq!(d.p.len() as u64 + d.counters.discharged, 200);

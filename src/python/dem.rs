@@ -254,8 +254,7 @@ impl DemEngine {
 
     /// Open the orifice and restart the step counter (t = 0 of the drainage).
     fn open_orifice(&mut self) {
-        self.inner.orifice_open = true;
-        self.inner.step = 0;
+        self.inner.open_orifice();
     }
 
     /// Run `n` steps (GIL released); RuntimeError with the reason on a blow-up.
