@@ -55,8 +55,13 @@ def json_safe(value):
     return value
 
 
+def json_text(data) -> str:
+    """``data`` as JSON text (non-finite floats as null), for writing later."""
+    return json.dumps(json_safe(data), indent=1, allow_nan=False) + "\n"
+
+
 def write_json(path: str | os.PathLike, data) -> None:
-    write_text(path, json.dumps(json_safe(data), indent=1, allow_nan=False) + "\n")
+    write_text(path, json_text(data))
 
 
 def write_npz(path: str | os.PathLike, arrays: dict) -> None:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from siloflow.analysis.suite import Options, Results, check_options, measure, near_orifice
-from siloflow.io.atomic import write_json, write_npz
+from siloflow.io.atomic import json_text, write_npz, write_text
 from siloflow.io.source import Source, open_source
 from siloflow.io.trajectory import frame_times
 
@@ -288,7 +288,10 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
         from siloflow.plot.analyses import analysis_figures
         data["figures"] = analysis_figures(src, res, src.out_dir)
         files += [src.out_dir / f for f in data["figures"].values()]
+    # Encode first, write last: an encoding problem leaves the previous pair untouched, and the
+    # JSON (which names the figures) goes in only after the arrays it goes with.
+    text = json_text(data)
     write_npz(src.out_dir / "analysis.npz", arrays(res))
-    write_json(src.out_dir / "analysis.json", data)
+    write_text(src.out_dir / "analysis.json", text)
     files = [src.out_dir / "analysis.json", src.out_dir / "analysis.npz"] + files
     return Report(data, summary_lines(src, data), res, src, files)
