@@ -225,3 +225,11 @@ def test_bad_input_exits_2_naming_the_option(void_run, args, message, capsys):
         status = exc.code
     assert status == 2
     assert message in capsys.readouterr().err
+
+
+def test_options_the_trajectory_cannot_serve_are_refused(void_run, tmp_path, capsys):
+    assert main(["analyze", str(void_run), "--out", str(tmp_path / "a"), "--no-figures", "--quiet",
+                 "--start", "1e6", "--heights", "1e4"]) == 2
+    err = capsys.readouterr().err
+    assert "--start/--stop" in err and "--heights: 10000 outside the bed" in err and "Traceback" not in err
+    assert not (tmp_path / "a" / "analysis.json").exists()

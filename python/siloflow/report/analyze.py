@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from siloflow.analysis.suite import Options, Results, check_options, measure, near_orifice
+from siloflow.errors import InputError
 from siloflow.io.atomic import json_text, write_npz, write_text
 from siloflow.io.source import Source, open_source
 from siloflow.io.trajectory import frame_times
@@ -271,6 +272,24 @@ class Report:
     files: list[Path]
 
 
+def check_against_source(o: Options, src: Source) -> None:
+    """Raise InputError for options the trajectory cannot serve: a --start/--stop window that
+    holds no frame, or --heights outside the bed (each problem named at once)."""
+    times = frame_times(src.trajectory)
+    problems = []
+    if not ((times >= o.start) & (times <= o.stop)).any():
+        problems.append(f"--start/--stop: {o.start:g}..{o.stop:g} holds none of the frames "
+                        f"(t = {times[0]:.6g}..{times[-1]:.6g})")
+    geo = src.geometry
+    lo, hi = geo.z_floor, geo.z_floor + geo.fill_height
+    outside = [h for h in o.heights if not lo <= h <= hi]
+    if outside:
+        problems.append(f"--heights: {', '.join(f'{h:g}' for h in outside)} outside the bed "
+                        f"(z = {lo:g}..{hi:.4g})")
+    if problems:
+        raise InputError(f"{src.path}: " + "; ".join(problems))
+
+
 def analyze(path, *, options: Options | None = None, out=None, d: float | None = None,
             density: float | None = None, timestep: float | None = None, gravity: float | None = None,
             figures: bool = True, progress: bool = False) -> Report:
@@ -280,6 +299,7 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     src = open_source(path, d=d, density=density, timestep=timestep, gravity=gravity, out=out)
     opts = options.resolved(src.geometry, len(src.trajectory))
     check_options(opts)
+    check_against_source(opts, src)
     res = measure(src, opts, progress=progress)
     data = report(src, res)
     src.out_dir.mkdir(parents=True, exist_ok=True)
