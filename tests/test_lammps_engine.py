@@ -8,6 +8,9 @@
 * The command: refusals (no lmp, narrow orifice, reinsertion into the bed) exit 2 naming what to do and
   write nothing; a LAMMPS error exits 1 with LAMMPS's ERROR line; --launcher replaces
   "mpirun -np N"; the deck's chunks add up to run.duration; thermo rows move the progress.
+* --resume: a run cut short (a --launcher that shortens the deck) and resumed from its newest
+  complete restart file gives the uninterrupted run's dumps digit for digit (slit; circle with
+  reinsertion); another scenario or no restart file yet exits 2 naming it.
 * End to end (slow): from one bed poured by siloflow, ``--engine lammps --np 2`` and siloflow's
   engine give the same discharge within statistical error (slit: the same trajectory for the
   first 0.5 tau; circle: the construction), and the run directory passes the same checks as ours
@@ -295,3 +298,64 @@ def test_pour_in_lammps_then_drain(tmp_path):
     fill = json.loads((out / "summary.json").read_text())["model_figures"]["fill"]
     assert fill["source"] == "LAMMPS fix pour" and fill["kinetic_energy_per_particle"] < 1e-4
     assert traj[0].step == 0 and traj[-1].time == 1.0
+
+
+# ---------------------------------------------------------------- --resume from restart files
+
+def stopping_launcher(path, step):
+    """A --launcher that cuts the deck's runs short at ``step`` (the one long run, or the chunk
+    loop) before starting LAMMPS: an interrupted run, stopped at a known step."""
+    path.write_text("#!/bin/sh\n"
+                    f'sed -i -e "s/^run             [0-9]\\{{4,\\}} pre no post no$/run             {step} pre no post no/" '
+                    f'-e "s/^variable        chunk loop [0-9]*/variable        chunk loop {step // lammps_run.CHUNK}/" '
+                    'in.silo\nexec "$@"\n')
+    path.chmod(0o755)
+    return path
+
+
+@needs_lmp
+@pytest.mark.parametrize("orifice", [('orifice.shape="slit"', "orifice.width=3.0"),
+                                     ("orifice.width=3.0", "run.reinsert=true", "run.reinsert_height=17.0")])
+def test_resume_from_a_restart_file_gives_the_uninterrupted_run(orifice, tmp_path, capsys):
+    bed = small_bed(tmp_path / "bed.data", (6, 4, 3))
+    sets = [a for s in (f'particles.from="{bed}"', "run.duration=2.0", "run.snapshot_interval=0.1",
+                        "run.checkpoint_every=2", *orifice) for a in ("--set", s)]
+    assert lammps_cli("dem-quick", *sets, "--out", str(tmp_path / "whole")) == 0
+    cut = tmp_path / "cut"
+    # stopped at step 3200: restarts every 1000 steps; 3000's is the newest with a dump after it
+    assert lammps_cli("dem-quick", *sets, "--launcher", str(stopping_launcher(tmp_path / "stop.sh", 3200)),
+                      "--out", str(cut)) == 1
+    assert "--resume" in capsys.readouterr().err
+    assert sorted(p.name for p in (cut / "restarts").iterdir()) == ["restart.1000", "restart.2000", "restart.3000"]
+    assert len(list((cut / "dumps").iterdir())) == 7  # steps 0, 500, ..., 3000
+    (cut / "dumps" / "dump.silo.3000").write_text("half a dump\n")  # as a kill mid-write leaves it
+    assert lammps_cli("dem-quick", *sets, "--out", str(cut), "--resume") == 0
+    assert "read_restart    restarts/restart.2000" in (cut / "in.resume").read_text()
+    whole, resumed = open_trajectory(tmp_path / "whole"), open_trajectory(cut)
+    assert len(whole) == len(resumed) == 21
+    for a, b in zip(whole, resumed):  # binary restarts: the same dumps, digit for digit
+        assert a.step == b.step and np.array_equal(a.present, b.present)
+        np.testing.assert_array_equal(a.positions, b.positions)
+        np.testing.assert_array_equal(a.velocities, b.velocities)
+    np.testing.assert_array_equal(whole.discharge()[1], resumed.discharge()[1])
+    assert whole.discharge()[1][-1] > 0
+    summary = json.loads((cut / "summary.json").read_text())
+    assert summary["model_figures"]["resumed_from_step"] == 2000
+    assert summary["discharged"] == json.loads((tmp_path / "whole" / "summary.json").read_text())["discharged"]
+
+
+@needs_lmp
+def test_resume_refuses_another_scenario_and_a_run_without_restart_files(tmp_path, capsys):
+    bed = small_bed(tmp_path / "bed.data")
+    sets = ["--set", f'particles.from="{bed}"', "--set", "run.duration=0.2", "--set", "run.snapshot_interval=0.1"]
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", *sets, "--launcher", str(stopping_launcher(tmp_path / "stop.sh", 50)),
+                      "--out", str(out)) == 1
+    capsys.readouterr()
+    assert lammps_cli("dem-quick", *sets, "--out", str(out), "--resume") == 2
+    err = capsys.readouterr().err
+    assert "no complete LAMMPS restart file" in err and "restarts" in err
+    assert lammps_cli("dem-quick", *sets, "--set", "run.duration=0.3", "--out", str(out), "--resume") == 2
+    assert "run.duration" in capsys.readouterr().err
+    assert lammps_cli("dem-quick", *sets, "--out", str(tmp_path / "nothing"), "--resume") == 2
+    assert "not a run directory of --engine lammps" in capsys.readouterr().err

@@ -79,7 +79,8 @@ def _parser() -> argparse.ArgumentParser:
     _add_threads(r)
     r.add_argument("--force", action="store_true", help="replace DIR if it holds a previous run")
     r.add_argument("--resume", action="store_true",
-                   help="continue the run in DIR (default runs/NAME) from DIR/checkpoint.npz; the scenario and "
+                   help="continue the run in DIR (default runs/NAME) from DIR/checkpoint.npz (--engine lammps: "
+                   "from the newest complete LAMMPS restart file in DIR/restarts); the scenario and "
                    "--set options must resolve to DIR/scenario.toml")
     r.add_argument("--no-figures", action="store_true", help="skip the figures at the end")
     r.add_argument("--quiet", action="store_true", help="no progress output")
@@ -398,10 +399,8 @@ def _cmd_run(args) -> int:
     if args.engine == "lammps":
         from siloflow.bridges.lammps_run import run_lammps
 
-        if args.resume:
-            raise InputError("--resume: not available with --engine lammps (its runs keep no checkpoints yet)")
         summary = run_lammps(scenario, out, np_=args.np, launcher=args.launcher, force=args.force,
-                             progress=not args.quiet)
+                             progress=not args.quiet, resume=args.resume)
     else:
         if args.np != 1 or args.launcher:
             raise InputError("--np, --launcher: only with --engine lammps (siloflow's engine takes --threads)")

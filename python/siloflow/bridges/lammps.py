@@ -239,18 +239,18 @@ def data_file(scn: Scenario, state: BedState, top: float = 0.0) -> str:
     return "\n".join(lines) + "\n"
 
 
-def setup_commands(scn: Scenario, data: str = "data.silo", set_mass: bool = True) -> str:
+def setup_commands(scn: Scenario, data: str = "data.silo", set_mass: bool = True, restart: str | None = None) -> str:
     """The deck up to the floor: units, the data file, the contact law, integration, gravity and
     the side walls (shared by the export and by ``siloflow run --engine lammps``; ``set_mass``
-    False for an empty box, where LAMMPS refuses ``set``)."""
+    False for an empty box, where LAMMPS refuses ``set``). With ``restart`` (a restart file) the
+    box, atoms and groups come from ``read_restart``; the rest is issued again, the pair style
+    included: a restart keeps granular pair coefficients but not the ghost cut-off they set."""
     d, c = scn.dem, scn.container
     style, pair, wall = mapped_coefficients(scn)
     hw, hd = c.width / 2, c.depth / 2
     kt, gamma_t = d.kt_value, d.gamma_t_value
-    return f"""\
-# siloflow {__version__}: scenario {scn.name!r} for LAMMPS (docs/physics.md section 4, "LAMMPS mapping")
-# run: mpirun -np 2 lmp -in in.silo   (as root add --allow-run-as-root)
-# units of m, d, g: every sphere has diameter 1 and mass 1; tau = sqrt(d/g)
+    if restart is None:
+        start = f"""\
 units           lj
 atom_style      sphere
 dimension       3
@@ -259,7 +259,14 @@ newton          off
 comm_modify     vel yes
 read_data       {data}
 {"set             group all mass 1.0" if set_mass else "# (the masses are set after the pour)"}
-
+"""
+    else:
+        start = f"read_restart    {restart}\ncomm_modify     vel yes\n"
+    return f"""\
+# siloflow {__version__}: scenario {scn.name!r} for LAMMPS (docs/physics.md section 4, "LAMMPS mapping")
+# run: mpirun -np 2 lmp -in in.silo   (as root add --allow-run-as-root)
+# units of m, d, g: every sphere has diameter 1 and mass 1; tau = sqrt(d/g)
+{start}
 # contacts: siloflow's {d.contact} with kn = {d.kn!r}, kt = {kt!r}, gamma_n = {d.gamma_n!r}, gamma_t = {gamma_t!r},
 # mu = {d.mu!r}, mu_wall = {d.mu_wall!r};
 # LAMMPS's Hertz factor sqrt(delta R_i R_j/(R_i+R_j)) (pairs) and sqrt(delta R) (walls) vs siloflow's

@@ -27,6 +27,10 @@ docs/physics.md §4.3):
   keeping x, y and velocity; in free fall before and after, so the delay changes nothing.
   Nothing lifts them clear of particles already there, hence :func:`check_reinsert_height`.
   Each reassignment prints ``siloflow-reinsert STEP COUNT``, from which the discharge comes.
+* **Restarts**: after the opening, ``restart`` writes ``restarts/restart.STEP`` every
+  :func:`restart_every` steps; ``--resume`` runs the deck of :func:`run_deck` with ``restart``
+  from the newest complete one. The pair style is issued again after ``read_restart``: without
+  it the resumed run parts from the whole one (measured: 1.9e-7 d 3,000 steps later, exact with it).
 * **Pouring** without ``particles.from``: ``fix pour`` in siloflow's pour region, settling to
   ``dem.settle_ke``, then ``reset_timestep 0`` (:func:`pour_commands`); the random bed is
   LAMMPS's, so it is not siloflow's bed of the same seed.
@@ -65,7 +69,9 @@ from siloflow.theory import particle_volume
 #: time a particle needs to cross the rim zone (0.02 tau at dt = 1e-4), long against a run's setup.
 CHUNK = 200
 DUMP_DIR = "dumps"
+RESTART_DIR = "restarts"
 DECK, DATA, LOG = "in.silo", "data.silo", "log.lammps"
+RESUME_DECK, RESUME_LOG = "in.resume", "log.resume.lammps"
 #: Steps between the checks of a pour (siloflow's DemEngine.POUR_CHECK_EVERY).
 POUR_CHECK = 100
 #: Printed when the orifice opens after a pour in LAMMPS: step, particles, kinetic energy.
@@ -194,14 +200,36 @@ set             group all mass 1.0
 """
 
 
-def run_deck(scn: Scenario) -> str:
+def restart_every(scn: Scenario) -> int:
+    """Steps between restart files: every ``run.checkpoint_every`` snapshots, rounded up to whole
+    refresh chunks where the deck runs in chunks (a restart then falls between two chunks, where
+    a resumed deck starts again with the refresh)."""
+    _, every = snapshot_steps(scn)
+    steps = every * max(1, scn.run.checkpoint_every)
+    return -(-steps // CHUNK) * CHUNK if _chunked(scn) else steps
+
+
+def _chunked(scn: Scenario) -> bool:
+    o = scn.orifice
+    return o.width > 0 and (o.shape == "circle" or scn.run.reinsert)
+
+
+def run_deck(scn: Scenario, restart: tuple[str, int] | None = None) -> str:
     """The deck of a whole run. siloflow opens the orifice after the forces of the closed bed are
     computed, so its first half kick feels the closed floor: here a ``run 0`` computes them with
     a closed floor on group ``closed`` (every particle) while the open floor acts on nobody, then
     the groups swap and the runs go on with ``pre no`` (keeping those forces). One run where
     nothing needs refreshing, else a loop of runs of CHUNK steps with the refresh before each
     (group changes and ``displace_atoms`` need no setup: the displaced particles' move exceeds
-    the skin, which rebuilds the neighbour lists before the next forces)."""
+    the skin, which rebuilds the neighbour lists before the next forces). After the opening a
+    restart file every :func:`restart_every` steps (``RESTART_DIR/restart.STEP``).
+
+    ``restart`` = (file, step): the deck that goes on from that restart file (written after the
+    opening): ``read_restart`` restores atoms, groups and the walls' contact histories; the
+    rest is issued again (pair style, fixes with their IDs, regions, thermo, dump), a ``run 0``
+    computes the forces of the restart step (before the refresh, as the interrupted run did; LAMMPS
+    also refuses ``displace_atoms`` before a run has taken the restart's per-atom data) and the
+    remaining steps run as in the whole deck."""
     style, _, wall = mapped_coefficients(scn)
     o = scn.orifice
     steps, every = snapshot_steps(scn)
@@ -209,22 +237,26 @@ def run_deck(scn: Scenario) -> str:
     reinsert = o.width > 0 and scn.run.reinsert
     floor = circle_floor_commands(scn, style, wall) if circle else floor_commands(scn, style, wall, "opened")
     drain = reinsert_commands(scn) if reinsert else drain_commands(scn)
-    deck = (setup_commands(scn, DATA, set_mass=bool(scn.particles.from_))
+    first = 0 if restart is None else restart[1]
+    # groups closed/opened: in a restart file they are as the opening left them
+    groups = ("" if restart else f"group           closed type 1\ngroup           opened type {EMPTY_TYPE}\n")
+    deck = (setup_commands(scn, DATA, set_mass=bool(scn.particles.from_), restart=restart and restart[0])
             + f"""\
 # the bed as it was before the orifice opened: the forces of step 0 with the floor closed
-group           closed type 1
-group           opened type {EMPTY_TYPE}
-fix             closed closed wall/gran {style} {wall.args()} zplane 0.0 NULL
+{groups}fix             closed closed wall/gran {style} {wall.args()} zplane 0.0 NULL
 """
             + floor + drain + "\n"
             + thermo_commands(min(every, CHUNK * max(1, every // (10 * CHUNK)))) + "thermo_modify   flush yes\n"
-            + ("" if scn.particles.from_ else pour_commands(scn))
-            + dump_commands(every, f"{DUMP_DIR}/dump.silo.*")
-            + "run             0 post no\n"
-            + "# the orifice opens\ngroup           closed clear\ngroup           opened type 1\n")
+            + ("" if scn.particles.from_ or restart else pour_commands(scn))
+            + dump_commands(every, f"{DUMP_DIR}/dump.silo.*"))
+    deck += "run             0 post no\n"
+    if restart is None:
+        deck += "# the orifice opens\ngroup           closed clear\ngroup           opened type 1\n"
+    deck += f"restart         {restart_every(scn)} {RESTART_DIR}/restart.*\n"
+    left = steps - first
     if not (circle or reinsert):
-        return deck + f"run             {steps} pre no post no\n"
-    chunks, rest = divmod(steps, CHUNK)
+        return deck + f"run             {left} pre no post no\n"
+    chunks, rest = divmod(left, CHUNK)
     refresh = refresh_commands(scn)
     if chunks:  # a loop variable of 0 is an error in LAMMPS
         deck += f"""\
@@ -240,9 +272,9 @@ jump            SELF chunks
     return deck
 
 
-def launch_command(lmp: str, np_: int, launcher: str | None) -> list[str]:
+def launch_command(lmp: str, np_: int, launcher: str | None, deck: str = DECK, log: str = LOG) -> list[str]:
     """``mpirun -np N lmp -in in.silo ...``; ``launcher`` (a command line) replaces ``mpirun -np N``."""
-    args = [lmp, "-in", DECK, "-log", LOG]
+    args = [lmp, "-in", deck, "-log", log]
     if launcher is not None:
         return shlex.split(launcher) + args
     if np_ == 1 and shutil.which("mpirun") is None:
@@ -308,16 +340,52 @@ def _numbers(words: list[str]) -> bool:
     return True
 
 
+def latest_restart(out: Path) -> tuple[Path, int]:
+    """The newest complete restart file: one with a dump after it (LAMMPS writes a step's dump,
+    then its restart file; a later dump means the restart file was closed)."""
+    last_dump = max((int(p.name.rsplit(".", 1)[1]) for p in dump_paths(out)), default=-1)
+    done = sorted((int(p.name.rsplit(".", 1)[1]), p) for p in (out / RESTART_DIR).glob("restart.*")
+                  if p.name.rsplit(".", 1)[1].isdigit() and int(p.name.rsplit(".", 1)[1]) < last_dump)
+    if not done:
+        raise InputError(f"--resume: no complete LAMMPS restart file in {out / RESTART_DIR} (the run stopped before "
+                         f"its first, written every run.checkpoint_every snapshots); start it afresh with --force")
+    return done[-1][1], done[-1][0]
+
+
+def resume_point(scn: Scenario, out: Path, toml_text: str, force: bool) -> tuple[Path, int]:
+    """Check that ``out`` is this scenario's LAMMPS run; its newest complete restart file."""
+    from siloflow.run.checkpoint import scenario_differences
+
+    if force:
+        raise InputError("--resume: cannot be combined with --force (which starts the run afresh)")
+    if not scn.particles.from_:
+        raise InputError("--resume: a run poured by LAMMPS (no particles.from) cannot resume yet; give the bed "
+                         "with particles.from")
+    saved = out / "scenario.toml"
+    if not (saved.is_file() and (out / DECK).is_file()):
+        raise InputError(f"--resume: {out} is not a run directory of --engine lammps (no {saved.name} and {DECK})")
+    diff = scenario_differences(saved.read_text(encoding="utf-8"), toml_text, str(saved))
+    if diff:
+        raise InputError(f"--resume: the scenario differs from the one in {saved}: " + "; ".join(diff))
+    return latest_restart(out)
+
+
 def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher: str | None = None,
-               force: bool = False, progress: bool = True) -> dict:
-    """Run ``scn`` in LAMMPS into the run directory ``out``; returns the summary (as :func:`siloflow.run.run`)."""
+               force: bool = False, progress: bool = True, resume: bool = False) -> dict:
+    """Run ``scn`` in LAMMPS into the run directory ``out``; returns the summary (as :func:`siloflow.run.run`).
+    ``resume``: go on from the newest complete restart file in ``out`` (``in.resume``, ``log.resume.lammps``);
+    the dumps from its step on are written again."""
     check_runnable(scn)
     lmp = find_lmp()
     if lmp is None:
         raise InputError(f"--engine lammps: no LAMMPS binary found; {INSTALL_HINT}")
     if np_ < 1:
         raise InputError(f"--np: must be at least 1 (got {np_})")
-    command = launch_command(lmp, np_, launcher)
+    out = Path(out)
+    toml_text = scn.to_toml()
+    restart = resume_point(scn, out, toml_text, force) if resume else None
+    command = (launch_command(lmp, np_, launcher) if restart is None
+               else launch_command(lmp, np_, launcher, RESUME_DECK, RESUME_LOG))
     if scn.particles.from_:
         start = load_start_state(scn.particles.from_, 3)
         pos = np.asarray(start.positions, dtype=np.float64)
@@ -327,14 +395,26 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     else:  # poured by LAMMPS: the start state is the first dump, ids 0..N-1 as siloflow's pour
         pos = np.zeros((0, 3))
         state, top = BedState(pos, pos, pos, "an empty box (fix pour)"), pour_region(scn)[1] + DIAMETER
-    deck = run_deck(scn)
-    out = Path(out)
-    toml_text = scn.to_toml()
-    prepare_out_dir(out, force)
-    write_text(out / "scenario.toml", toml_text)
-    write_text(out / DATA, data_file(scn, state, top))
-    write_text(out / DECK, deck)
-    (out / DUMP_DIR).mkdir()
+    old_screen: list[str] = []
+    if restart is None:
+        deck = run_deck(scn)
+        prepare_out_dir(out, force)
+        write_text(out / "scenario.toml", toml_text)
+        write_text(out / DATA, data_file(scn, state, top))
+        write_text(out / DECK, deck)
+        (out / DUMP_DIR).mkdir()
+        (out / RESTART_DIR).mkdir()
+    else:
+        path, first = restart
+        for dump in dump_paths(out):  # written again from the restart on
+            if int(dump.name.rsplit(".", 1)[1]) >= first:
+                dump.unlink()
+        # the reinsertions before the restart step (those at it are done again)
+        screen_file = out / "lammps.screen"
+        old = screen_file.read_text(errors="replace").splitlines(keepends=True) if screen_file.exists() else []
+        old_screen = [ln for ln in old if re.match(r"siloflow-reinsert \S+ \S+\s*$", ln)
+                      and int(float(ln.split()[1])) < first]
+        write_text(out / RESUME_DECK, run_deck(scn, (f"{RESTART_DIR}/{path.name}", first)))
 
     dt = scn.dem.dt
     times = frame_times(scn)
@@ -342,43 +422,50 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     wall0 = time.perf_counter()
     with Progress(float(times[-1]), f"{scn.name} (LAMMPS)", unit="tau", enabled=progress) as bar:
         thermo = ThermoProgress(bar, dt, len(pos), pouring=not scn.particles.from_)
+        if restart is not None:  # wall times count from the resumption
+            thermo.walls = [(restart[1], 0.0)]
         try:
             proc = subprocess.Popen(command, cwd=out, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, text=True, env=env, bufsize=1)
         except OSError as exc:
             raise InputError(f"--launcher: cannot start {shlex.join(command)}: {exc.strerror or exc}") from None
-        screen = []
+        screen = list(old_screen)
         assert proc.stdout is not None
-        try:
-            for line in proc.stdout:
-                screen.append(line)
-                thermo.feed(line)
-        except KeyboardInterrupt:  # Ctrl-C: stop LAMMPS too (mpirun passes SIGTERM to its ranks)
-            proc.terminate()
-            proc.wait()
-            write_text(out / "lammps.screen", "".join(screen))
-            raise
+        # written as it comes, so that a run killed with siloflow keeps its reinsertions for --resume
+        with open(out / "lammps.screen", "w", encoding="utf-8") as keep:
+            keep.writelines(screen)
+            try:
+                for line in proc.stdout:
+                    screen.append(line)
+                    keep.write(line)
+                    keep.flush()
+                    thermo.feed(line)
+            except KeyboardInterrupt:  # Ctrl-C: stop LAMMPS too (mpirun passes SIGTERM to its ranks)
+                proc.terminate()
+                proc.wait()
+                raise
         rc = proc.wait()
     wall = time.perf_counter() - wall0 - (thermo.pour["pour_wall_s"] if thermo.pour else 0.0)
-    write_text(out / "lammps.screen", "".join(screen))
     if rc != 0:
-        raise RunError(failure_message(out, command, rc, thermo.errors, screen))
+        raise RunError(failure_message(out, command, rc, thermo.errors, screen, LOG if restart is None else RESUME_LOG)
+                       + f"\n(continue from its last restart file with --resume)")
     if scn.particles.from_:
         ids = np.asarray(start.ids, dtype=np.int64)
     else:
         first = LammpsDump(dump_paths(out)[:1], timestep=dt, dimension=3)[0]
         pos, ids = first.positions, np.arange(len(first.ids), dtype=np.int64)
     return convert(scn, out, toml_text, ids, pos, wall, command, reinserted_by_step(screen), thermo.walls,
-                   thermo.pour)
+                   thermo.pour, resumed_step=None if restart is None else restart[1])
 
 
 def dump_paths(out: Path) -> list[Path]:
     return sorted((out / DUMP_DIR).glob("dump.silo.*"), key=lambda p: int(p.name.rsplit(".", 1)[1]))
 
 
-def failure_message(out: Path, command: list[str], rc: int, errors: list[str], screen: list[str]) -> str:
+def failure_message(out: Path, command: list[str], rc: int, errors: list[str], screen: list[str],
+                    log_name: str = LOG) -> str:
     """What went wrong: LAMMPS's ERROR lines, else the last lines of its output."""
-    log = out / LOG
+    log = out / log_name
     lines = log.read_text(errors="replace").splitlines() if log.exists() else []
     lines = lines or [s.rstrip() for s in screen]
     relevant = errors or [ln for ln in lines if "ERROR" in ln] or lines[-15:]
@@ -406,14 +493,14 @@ class _Counts:
 
 def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np.ndarray, wall: float,
             command: list[str], reinserted: tuple[np.ndarray, np.ndarray],
-            walls: list[tuple[int, float]], pour: dict | None = None) -> dict:
+            walls: list[tuple[int, float]], pour: dict | None = None, resumed_step: int | None = None) -> dict:
     """LAMMPS's dumps -> trajectory.h5, log.txt and summary.json, as our engine writes them."""
     dumps = LammpsDump(dump_paths(out), timestep=scn.dem.dt, dimension=3)
     times = frame_times(scn)
     n0, dt = len(start), scn.dem.dt
     if len(dumps) != len(times):
         raise RunError(f"LAMMPS wrote {len(dumps)} snapshots into {out / DUMP_DIR}, expected {len(times)}; "
-                       f"see {out / LOG}")
+                       f"see {out / LOG}; continue from its last restart file with --resume")
     c = scn.container
     top = float(np.max(start[:, 2])) + 0.5 if n0 else c.fill_height
     species = assign_bands(start[:, 2], top, scn.bands.count)
@@ -445,7 +532,9 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
     fill = {**(pour or {"source": scn.particles.from_}), "bed_height": top,
             "packing_fraction": n0 * particle_volume(3) / (c.width * c.depth * top) if n0 else 0.0}
     stats = {"engine": "lammps", "command": shlex.join(command), "steps": last_step, "dt": dt,
-             "refresh_every_steps": CHUNK, "fill": fill}
+             "refresh_every_steps": CHUNK, "restart_every_steps": restart_every(scn), "fill": fill}
+    if resumed_step is not None:  # wall_s of the frames before it are not known (0)
+        stats["resumed_from_step"] = resumed_step
     summary = summarize(scn, _Counts(ids, inside, discharge[-1], work, stats), times, np.array(discharge), wall)
     write_json(out / "summary.json", summary)
     return summary
