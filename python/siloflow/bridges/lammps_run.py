@@ -448,7 +448,7 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     wall = time.perf_counter() - wall0 - (thermo.pour["pour_wall_s"] if thermo.pour else 0.0)
     if rc != 0:
         raise RunError(failure_message(out, command, rc, thermo.errors, screen, LOG if restart is None else RESUME_LOG)
-                       + f"\n(continue from its last restart file with --resume)")
+                       + "\n(continue from its last restart file with --resume)")
     if scn.particles.from_:
         ids = np.asarray(start.ids, dtype=np.int64)
     else:
