@@ -50,7 +50,7 @@ def main() -> None:
                                       "run.snapshot_interval=2"])
     out = tempfile.mkdtemp(prefix="void-bench-")
     try:
-        s = run(scn, os.path.join(out, "r"), progress=False, figures=False)
+        s = run(scn, os.path.join(out, "r"), progress=False)
         print(f"siloflow run:  {s['particle_steps_per_s'] / 1e6:8.1f} M void moves/s  "
               f"({s['frames']} H5MD frames of {n} particles, {s['wall_time_s']:.2f} s wall)")
     finally:
