@@ -103,19 +103,27 @@ def test_subtracting_the_interpolated_mean_field():
     assert np.all(raw.C[far] > 4 * raw.C_err[far]) and raw.C[far].mean() > 0.05
 
 
-def test_displacements_between_frames_without_velocities():
-    # Void and spot trajectories have no velocities: a sample is the displacement over an
-    # interval divided by its length, at the interval's start.
-    rng = np.random.default_rng(5)
+def drifting_spot_frames(seed, rattle=False):
+    """41 frames 0.01 apart of 800 disks moved by a spot field while drifting down; with
+    ``rattle``, stored velocities of pure noise (uncorrelated) beside the positions."""
+    rng = np.random.default_rng(seed)
     box = box_of(2)
     lo, hi = np.array([-10.0, 20.0]), np.array([10.0, 40.0])
     pos = rng.uniform(lo, hi, size=(800, 2))
     spots = 6.0 / (np.pi * R * R)
     frames, dt = [], 0.01
     for k in range(41):
-        frames.append(frame(k, k * dt, pos.copy(), box))
+        vel = rng.normal(size=pos.shape) if rattle else None
+        frames.append(frame(k, k * dt, pos.copy(), box, velocities=vel))
         u = spot_field(pos, R, spots, rng, lo, hi)
         pos = pos + dt * np.column_stack([u, -np.ones(len(u))])
+    return frames
+
+
+def test_displacements_between_frames_without_velocities():
+    # Void and spot trajectories have no velocities: a sample is the displacement over an
+    # interval divided by its length, at the interval's start.
+    frames = drifting_spot_frames(5)
     vc = VelocityCorrelation(CENTRE, subtract="none", blocks=40).compute(frames)
     assert vc.n_samples == 40
     assert_matches_theory(vc, 2)
@@ -184,16 +192,7 @@ def test_displacement_velocity_of_a_trajectory_with_stored_velocities():
     """Stored velocities that are pure rattling (no correlation), positions that move by a spot
     field: velocity="displacement" measures the displacements' C(r), the spot formula; the
     stored velocities give no correlation beyond contact."""
-    rng = np.random.default_rng(31)
-    box = box_of(2)
-    lo, hi = np.array([-10.0, 20.0]), np.array([10.0, 40.0])
-    pos = rng.uniform(lo, hi, size=(800, 2))
-    spots = 6.0 / (np.pi * R * R)
-    frames, dt = [], 0.01
-    for k in range(41):
-        frames.append(frame(k, k * dt, pos.copy(), box, velocities=rng.normal(size=pos.shape)))
-        u = spot_field(pos, R, spots, rng, lo, hi)
-        pos = pos + dt * np.column_stack([u, -np.ones(len(u))])
+    frames = drifting_spot_frames(31, rattle=True)
     disp = VelocityCorrelation(CENTRE, subtract="none", blocks=40, velocity="displacement").compute(frames)
     assert disp.n_samples == 40
     assert_matches_theory(disp, 2)
