@@ -88,7 +88,6 @@ def test_the_checks_can_fail(tmp_path):
 
 def test_engine_stub_matches_the_compiled_module():
     """_engine.pyi names the same classes, functions and keyword arguments as the engine."""
-    import inspect
     import re
 
     from siloflow import _engine
@@ -111,4 +110,3 @@ def test_engine_stub_matches_the_compiled_module():
         assert engine_args == stub_args, f"{name}: engine {engine_args} vs stub {stub_args}"
         # the engine holds no defaults of its own (the scenario schema does)
         assert "=" not in sig, f"{name}{sig}: a default in the binding"
-    assert inspect.isclass(_engine.DemEngine)

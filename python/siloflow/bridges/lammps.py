@@ -161,7 +161,7 @@ Z_REMOVE = -1.0
 def floor_commands(scn: Scenario, style: str, wall: GranCoeffs, group: str = "all") -> str:
     """The floor: a plane, or the plane less the orifice with siloflow's rim contacts (acting on
     ``group``)."""
-    c, o = scn.container, scn.orifice
+    o = scn.orifice
     if o.width <= 0:
         return f"fix             floor all wall/gran {style} {wall.args()} zplane 0.0 NULL\n"
     r = 0.5 * o.width
