@@ -61,7 +61,7 @@ from siloflow.models.bands import assign_bands
 from siloflow.models.dem import particle_count, pour_region
 from siloflow.models.start_state import load_start_state
 from siloflow.progress import Progress
-from siloflow.run.loop import frame_times, prepare_out_dir, summarize
+from siloflow.run.loop import prepare_out_dir, snapshot_times, summarize
 from siloflow.scenario import Scenario
 from siloflow.theory import particle_volume
 
@@ -417,7 +417,7 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         write_text(out / RESUME_DECK, run_deck(scn, (f"{RESTART_DIR}/{path.name}", first)))
 
     dt = scn.dem.dt
-    times = frame_times(scn)
+    times = snapshot_times(scn)
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
     wall0 = time.perf_counter()
     with Progress(float(times[-1]), f"{scn.name} (LAMMPS)", unit="tau", enabled=progress) as bar:
@@ -496,7 +496,7 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
             walls: list[tuple[int, float]], pour: dict | None = None, resumed_step: int | None = None) -> dict:
     """LAMMPS's dumps -> trajectory.h5, log.txt and summary.json, as our engine writes them."""
     dumps = LammpsDump(dump_paths(out), timestep=scn.dem.dt, dimension=3)
-    times = frame_times(scn)
+    times = snapshot_times(scn)
     n0, dt = len(start), scn.dem.dt
     if len(dumps) != len(times):
         raise RunError(f"LAMMPS wrote {len(dumps)} snapshots into {out / DUMP_DIR}, expected {len(times)}; "

@@ -76,7 +76,7 @@ def summary_columns(summary: dict) -> dict:
 
 
 def analysis_columns(data: dict) -> dict:
-    """The main numbers of an analysis.json (SPEC.md §5); measurements that were skipped are blank."""
+    """The main numbers of an analysis.json (docs/measurements.md §5); measurements that were skipped are blank."""
     cols = {}
     cols.update(_pair("analysis_discharge_rate", (data.get("discharge") or {}).get("rate")))
     for h in (data.get("velocity_profiles") or {}).get("heights", []):

@@ -6,6 +6,6 @@
     >>> summary = run(load_scenario("void-quick"), "runs/quick", force=True)   # doctest: +SKIP
 """
 
-from siloflow.run.loop import RUN_MARKER, frame_times, frames, prepare_out_dir, run, steady_rate
+from siloflow.run.loop import RUN_MARKER, frames, prepare_out_dir, run, snapshot_times, steady_rate
 
-__all__ = ["RUN_MARKER", "frame_times", "frames", "prepare_out_dir", "run", "steady_rate"]
+__all__ = ["RUN_MARKER", "frames", "prepare_out_dir", "run", "snapshot_times", "steady_rate"]

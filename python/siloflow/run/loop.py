@@ -80,7 +80,7 @@ def replace_run(out: Path, staging: Path) -> None:
     shutil.rmtree(old)
 
 
-def frame_times(scenario: Scenario) -> np.ndarray:
+def snapshot_times(scenario: Scenario) -> np.ndarray:
     r = scenario.run
     n = int(np.floor(r.duration / r.snapshot_interval + 1e-9))
     return np.arange(n + 1) * r.snapshot_interval
@@ -142,7 +142,7 @@ def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: 
               progress: bool) -> dict:
     """The run loop proper, writing into ``out`` (which exists, empty unless resuming)."""
     can_checkpoint = hasattr(model, "checkpoint_state")
-    times = frame_times(scenario)
+    times = snapshot_times(scenario)
     params = {"d_m": scenario.units.d, "density_kg_m3": scenario.units.density,
               "tau_s": scenario.tau_seconds, "model": scenario.model}
     every = scenario.run.checkpoint_every
@@ -252,7 +252,7 @@ def _resume_checkpoint(scenario: Scenario, out: Path, toml_text: str, force: boo
     meta = ckpt["meta"]
     if meta.get("model") != scenario.model:
         raise InputError(f"{ckpt['path']}: a checkpoint of the {meta.get('model')} model, not {scenario.model}")
-    if not (0 if "pour" in meta else 1) <= int(meta["frames"]) <= len(frame_times(scenario)):
+    if not (0 if "pour" in meta else 1) <= int(meta["frames"]) <= len(snapshot_times(scenario)):
         raise InputError(f"{ckpt['path']}: frame count {meta['frames']} does not fit this scenario")
     return ckpt
 

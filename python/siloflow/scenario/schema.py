@@ -178,7 +178,7 @@ class Scenario(_Section):
     @property
     def pour_region(self) -> tuple[float, float]:
         """DEM's insertion region (``dem.pour_low``, ``dem.pour_high``), or its default
-        (SPEC.md §4): from 1.25 fill_height, max(10, fill_height / 8) tall."""
+        (docs/physics.md §4): from 1.25 fill_height, max(10, fill_height / 8) tall."""
         d, h = self.dem, self.container.fill_height
         low = d.pour_low if d.pour_low is not None else 1.25 * h
         high = d.pour_high if d.pour_high is not None else low + max(10.0, h / 8)
