@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from siloflow.analysis import Packing
+from siloflow.analysis.packing import g_peak_estimates
 from analysis_synthetic import fcc_lattice, frame, hex_lattice
 
 HEX_PHI = np.pi / (2 * np.sqrt(3))     # touching disks on a triangular lattice
@@ -169,6 +170,26 @@ def test_g_peaks_of_a_jittered_triangular_lattice():
     assert abs(first.position - 1.0) < max(4 * first.position_err, 0.01), first
     assert abs(second.position - np.sqrt(3)) < max(4 * second.position_err, 0.015), second
     assert first.height > second.height > 1.0
+
+
+def test_the_second_peak_of_a_split_shell_is_its_larger_branch():
+    """A random packing's g(r) (shape of the 3,000-sphere DEM bed's, noise-free): contact peak,
+    a minimum with a small bump below 1 in it, then the second shell split into a sqrt(3) d
+    branch that stands out on its own and a larger 2 d branch. The second peak is the 2 d
+    branch (the first local maximum beyond the minimum would be the bump or the sqrt(3) one, as
+    noise has it), and the same curve with the branches swapped gives sqrt(3) d."""
+    r = np.arange(0.0, 3.0, 0.05) + 0.025
+    g = np.interp(r, [0.0, 0.95, 1.0, 1.05, 1.2, 1.4, 1.45, 1.5, 1.7, 1.75, 1.85, 1.95, 2.05, 2.3, 3.0],
+                  [0.0, 0.0, 9.0, 2.0, 0.6, 0.55, 0.64, 0.6, 1.2, 1.42, 1.26, 1.55, 0.9, 0.95, 1.0])
+    r1, h1, r2, h2 = g_peak_estimates(r, g, np.full_like(r, 0.01))
+    assert abs(r1 - 1.0) < 0.05 and h1 == g.max()
+    assert abs(r2 - 1.95) < 0.05 and h2 == g[r > 1.8].max()
+    swapped = g.copy()
+    lo, hi = np.flatnonzero(r > 1.65)[0], np.flatnonzero(r < 2.05)[-1]
+    swapped[lo:hi + 1] = g[lo:hi + 1][::-1]
+    assert abs(g_peak_estimates(r, swapped, np.full_like(r, 0.01))[2] - (r[lo] + r[hi] - 1.95)) < 0.05
+    # noise as large as the shell's height above 1: no second peak
+    assert np.isnan(g_peak_estimates(r, g, np.full_like(r, 0.2))[2])
 
 
 def test_g_peaks_of_an_ideal_gas_and_of_a_random_packing_in_lammps():

@@ -92,23 +92,24 @@ class Peak(NamedTuple):
     height_err: float
 
 
-#: Smallest prominence (in g) of a second peak, and in standard errors of g at it: below
-#: either a bump is noise, not a shell.
+#: How far a second peak must stand out: above the first minimum (in g), and above 1 (in
+#: standard errors of g at it); below either it is noise, not a shell.
 G_PEAK_PROMINENCE = 0.05
 G_PEAK_SIGMAS = 4.0
 
 
 def g_peak_estimates(r: np.ndarray, g: np.ndarray, g_noise: np.ndarray | None = None) -> np.ndarray:
     """``[r1, h1, r2, h2]``: the first peak of g(r) (its largest bin for 0.5 <= r <= 1.5 d: the
-    contact shell) and the second (the first local maximum beyond the first minimum after it that
-    stands out by :data:`G_PEAK_PROMINENCE` and by :data:`G_PEAK_SIGMAS` times ``g_noise``, the
-    standard error of g per bin: sqrt(2) d in fcc, sqrt(3) d in a triangular lattice, between
-    sqrt(3) and 2 d in random sphere packings, whose second peak is split there). Positions are
+    contact shell) and the second: the largest bin of the second shell, the first run of bins
+    above 1 beyond the first minimum, if it stands out from that minimum by
+    :data:`G_PEAK_PROMINENCE` and from 1 by :data:`G_PEAK_SIGMAS` times ``g_noise`` (the standard
+    error of g per bin). That is sqrt(2) d in fcc and sqrt(3) d in a triangular lattice, whose
+    shells are apart; random sphere packings split their second shell between sqrt(3) d and 2 d,
+    and the larger branch is the peak (the first local maximum would be whichever branch noise
+    lets stand out, or a bump in the minimum). Positions are
     the vertex of the parabola through the peak bin and its neighbours (within the bin),
     heights the peak bin's value, so they depend on the bin width for peaks sharper than a bin.
     NaN where there is no such peak."""
-    from scipy.signal import find_peaks
-
     out = np.full(4, np.nan)
     g = np.where(np.isfinite(g), g, 0.0)
     zone = np.flatnonzero((r >= 0.5) & (r <= 1.5))
@@ -121,12 +122,15 @@ def g_peak_estimates(r: np.ndarray, g: np.ndarray, g_noise: np.ndarray | None = 
     if not len(after):
         return out
     i_min = int(after[np.argmin(g[after])])
-    found, props = find_peaks(g[i_min:], prominence=G_PEAK_PROMINENCE)
-    if g_noise is not None and len(found):
-        noise = np.where(np.isfinite(g_noise), g_noise, 0.0)[i_min:][found]
-        found = found[props["prominences"] > G_PEAK_SIGMAS * noise]
-    if len(found):
-        i2 = i_min + int(found[0])
+    above = np.flatnonzero(g[i_min:] > 1.0)
+    if not len(above):
+        return out
+    start = i_min + int(above[0])
+    below = np.flatnonzero(g[start:] <= 1.0)
+    stop = start + (int(below[0]) if len(below) else len(g) - start)
+    i2 = start + int(np.argmax(g[start:stop]))
+    noise = 0.0 if g_noise is None else float(np.nan_to_num(g_noise[i2]))
+    if g[i2] - g[i_min] > G_PEAK_PROMINENCE and g[i2] - 1.0 > G_PEAK_SIGMAS * noise:
         out[2:] = _vertex(r, g, i2), g[i2]
     return out
 
