@@ -11,7 +11,7 @@ and speed-up over DEM. This script then prints the table's key figures, the wall
 stage, and (unless ``--no-animation``) draws ``OUT/compare/draining.gif``: the three draining
 side by side.
 
-    .venv/bin/python benchmarks/chapter_comparison.py --out runs/chapter            # full: about an hour on 2 cores
+    .venv/bin/python benchmarks/chapter_comparison.py --out runs/chapter --docs docs/chapter   # full: about an hour on 2 cores
     .venv/bin/python benchmarks/chapter_comparison.py --out runs/chapter-smoke --duration 3 --interval 0.5   # smoke
 
 DEM costs about 55 s per tau of drainage on one core here (20,000 spheres, 10^4 steps per tau);
@@ -25,6 +25,7 @@ import json
 import lzma
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -154,6 +155,8 @@ def main(argv=None) -> int:
     p.add_argument("--bed", default=str(BED), help="the start bed, a LAMMPS data file (.xz allowed)")
     p.add_argument("--no-animation", action="store_true", help="skip the GIF")
     p.add_argument("--force", action="store_true", help="replace OUT/compare if it holds a previous comparison")
+    p.add_argument("--docs", help="also copy the report's figures and the animation into this folder "
+                                  "(docs/chapter: what docs/chapter.md shows)")
     a = p.parse_args(argv)
 
     out = Path(a.out)
@@ -181,6 +184,12 @@ def main(argv=None) -> int:
         t1 = time.perf_counter()
         gif = animation(out / "compare", out / "compare" / "draining.gif")
         print(f"animation: {gif} ({gif.stat().st_size / 1e3:.0f} kB, {time.perf_counter() - t1:.1f} s)")
+    if a.docs:
+        docs = Path(a.docs)
+        docs.mkdir(parents=True, exist_ok=True)
+        for f in sorted((out / "compare").glob("compare_*.png")) + sorted((out / "compare").glob("draining.gif")):
+            shutil.copyfile(f, docs / f.name)
+        print(f"figures copied into {docs}")
     return 0
 
 

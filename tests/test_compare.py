@@ -407,3 +407,29 @@ def test_second_pass_moves_b_and_b_p_toward_the_reference(tmp_path):
         assert math.isfinite(v2.error) and v2.error > 0
     assert r["b_s"][1].value == pytest.approx(cal.b_s.value * good.b_ref.value / r["pass1"]["b"].value)
     assert (out / "spot-refined" / "results.csv").is_file()
+
+
+def test_mixing_frames_at_equal_drained_amount_with_reinsertion():
+    """With periodic reinsertion no particle is ever missing: the drained amount comes from
+    the run's recorded count (or the frame-to-frame count), so the mixing panels show the runs
+    after the same drainage, not all at t = 0 as when the missing particles were counted."""
+    from types import SimpleNamespace
+
+    from siloflow.plot.comparison import equal_drained_frames
+    from analysis_synthetic import frame
+
+    box = np.array([[-5.0, 5.0], [0.0, 10.0]])
+    pos = np.zeros((100, 2))
+
+    def run_of(rate, counts=True, frames=11):
+        traj = [frame(k, float(k), pos, box) for k in range(frames)]
+        times = np.arange(frames, dtype=float)
+        src = SimpleNamespace(trajectory=traj, discharge_counts=(times, 7.0 + rate * times) if counts else None)
+        res = SimpleNamespace(discharge=SimpleNamespace(times=times, cumulative=rate * times))
+        return SimpleNamespace(source=src, results=res)
+
+    target, picks = equal_drained_frames({"fast": run_of(10.0), "slow": run_of(4.0), "frames": run_of(5.0, False)})
+    assert target == pytest.approx(0.4)                  # the slow run: 40 of 100 by its last frame
+    assert picks["slow"][:2] == (10, pytest.approx(0.4))
+    assert picks["fast"][:2] == (4, pytest.approx(0.4))
+    assert picks["frames"][:2] == (8, pytest.approx(0.4))  # from the counted events

@@ -15,19 +15,34 @@ from siloflow.plot.particles import snapshots_figure
 from siloflow.plot.style import errorbar, finish, pyplot
 
 
-def drained_fraction(frame, n0: int) -> float:
-    return 1.0 - int(frame.present.sum()) / n0 if n0 else 0.0
+def drained_fractions(source, results=None) -> np.ndarray:
+    """The fraction of the first frame's particles drained by each frame of ``source``: from the
+    run's own cumulative count where it recorded one (``source.discharge_counts``), else from the
+    frame-to-frame count of ``results.discharge`` (particles that left or were reinserted), else
+    from the particles missing. With periodic reinsertion none is ever missing, so the count is
+    what says how far a run has drained."""
+    traj = source.trajectory
+    n0 = int(traj[0].present.sum())
+    if not n0:
+        return np.zeros(len(traj))
+    t = frame_times(traj)
+    counted = source.discharge_counts
+    if counted is None:
+        q = getattr(results, "discharge", None)
+        if q is not None and getattr(q, "times", None) is not None and len(q.times) > 1:
+            counted = (q.times, q.cumulative)
+    if counted is not None:
+        times, counts = (np.asarray(c, dtype=np.float64) for c in counted)
+        drained = np.interp(t, times, counts)
+        return (drained - drained[0]) / n0
+    return np.array([1.0 - int(f.present.sum()) / n0 for f in traj])
 
 
 def equal_drained_frames(runs: dict) -> tuple[float, dict]:
     """For each run, the frame whose drained fraction of the initial particles is closest to
     the smallest final drained fraction among the runs (so every panel can reach it)."""
 
-    fractions = {}
-    for key, r in runs.items():
-        traj = r.source.trajectory
-        n0 = int(traj[0].present.sum())
-        fractions[key] = np.array([drained_fraction(f, n0) for f in traj])
+    fractions = {key: drained_fractions(r.source, getattr(r, "results", None)) for key, r in runs.items()}
     target = min(float(f[-1]) for f in fractions.values())
     picks = {}
     for key, f in fractions.items():
