@@ -155,6 +155,8 @@ def main(argv=None) -> int:
     p.add_argument("--bed", default=str(BED), help="the start bed, a LAMMPS data file (.xz allowed)")
     p.add_argument("--no-animation", action="store_true", help="skip the GIF")
     p.add_argument("--force", action="store_true", help="replace OUT/compare if it holds a previous comparison")
+    p.add_argument("--dem", help="reuse this finished DEM run (a run directory of this scenario, e.g. a previous "
+                                 "OUT/compare/dem moved aside) instead of running DEM again")
     p.add_argument("--docs", help="also copy the report's figures and the animation into this folder "
                                   "(docs/chapter: what docs/chapter.md shows)")
     a = p.parse_args(argv)
@@ -167,6 +169,8 @@ def main(argv=None) -> int:
     scn.write_text(scenario_text(bed, duration=a.duration, interval=a.interval,
                                  reinsert_height=max(a.reinsert_height, fill + 1.0), fill=fill))
     cmd = siloflow_command() + ["compare", str(scn), "--out", str(out / "compare"), "--threads", str(a.threads)]
+    if a.dem:
+        cmd += ["--dem", str(Path(a.dem).resolve())]
     if a.force:
         cmd.append("--force")
     print(f"# {platform.node()} {platform.machine()}, {os.cpu_count()} cores, load "
