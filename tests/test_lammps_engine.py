@@ -303,27 +303,33 @@ def test_pour_in_lammps_then_drain(tmp_path):
 # ---------------------------------------------------------------- --resume from restart files
 
 def stopping_launcher(path, step):
-    """A --launcher that cuts the deck's runs short at ``step`` (the one long run, or the chunk
-    loop) before starting LAMMPS: an interrupted run, stopped at a known step."""
+    """A --launcher that makes the deck quit (status 1) at the first run boundary from ``step`` on,
+    after the restart file written there, before starting LAMMPS: an interrupted run, stopped at a
+    known step."""
     path.write_text("#!/bin/sh\n"
-                    f'sed -i -e "s/^run             [0-9]\\{{4,\\}} pre no post no$/run             {step} pre no post no/" '
-                    f'-e "s/^variable        chunk loop [0-9]*/variable        chunk loop {step // lammps_run.CHUNK}/" '
+                    f"sed -i '/^if  *\"\\$(step) > 0 .*write_restart/a if \"$(step) >= {step}\" then \"quit 1\"' "
                     'in.silo\nexec "$@"\n')
     path.chmod(0o755)
     return path
 
 
+#: A bed LAMMPS pours (fix pour) in a few seconds: 300 spheres from a low pour region.
+POURED = ("particles.count=300", "dem.pour_low=3.0", "dem.pour_high=9.0")
+REINSERT = ("orifice.width=3.0", "run.reinsert=true", "run.reinsert_height=17.0")
+
+
 @needs_lmp
-@pytest.mark.parametrize("orifice", [('orifice.shape="slit"', "orifice.width=3.0"),
-                                     ("orifice.width=3.0", "run.reinsert=true", "run.reinsert_height=17.0")])
-def test_resume_from_a_restart_file_gives_the_uninterrupted_run(orifice, tmp_path, capsys):
-    bed = small_bed(tmp_path / "bed.data", (6, 4, 3))
-    sets = [a for s in (f'particles.from="{bed}"', "run.duration=2.0", "run.snapshot_interval=0.1",
+@pytest.mark.parametrize("poured,orifice", [(False, ('orifice.shape="slit"', "orifice.width=3.0")),
+                                            (False, REINSERT), (True, REINSERT)])
+def test_resume_from_a_restart_file_gives_the_uninterrupted_run(poured, orifice, tmp_path, capsys):
+    start = POURED if poured else (f'particles.from="{small_bed(tmp_path / "bed.data", (6, 4, 3))}"',)
+    sets = [a for s in (*start, "run.duration=2.0", "run.snapshot_interval=0.1",
                         "run.checkpoint_every=2", *orifice) for a in ("--set", s)]
     assert lammps_cli("dem-quick", *sets, "--out", str(tmp_path / "whole")) == 0
     cut = tmp_path / "cut"
-    # stopped at step 3200: restarts every 1000 steps; 3000's is the newest with a dump after it
-    assert lammps_cli("dem-quick", *sets, "--launcher", str(stopping_launcher(tmp_path / "stop.sh", 3200)),
+    # stopped at step 3000 after its restart file: restarts every 1000 steps; 2000's is the newest
+    # with a dump after it once 3000's dump is cut short
+    assert lammps_cli("dem-quick", *sets, "--launcher", str(stopping_launcher(tmp_path / "stop.sh", 3000)),
                       "--out", str(cut)) == 1
     assert "--resume" in capsys.readouterr().err
     assert sorted(p.name for p in (cut / "restarts").iterdir()) == ["restart.1000", "restart.2000", "restart.3000"]
@@ -333,15 +339,25 @@ def test_resume_from_a_restart_file_gives_the_uninterrupted_run(orifice, tmp_pat
     assert "read_restart    restarts/restart.2000" in (cut / "in.resume").read_text()
     whole, resumed = open_trajectory(tmp_path / "whole"), open_trajectory(cut)
     assert len(whole) == len(resumed) == 21
-    for a, b in zip(whole, resumed):  # binary restarts: the same dumps, digit for digit
+    for a, b in zip(whole, resumed):  # binary restarts: the same dumps, digit for digit ...
         assert a.step == b.step and np.array_equal(a.present, b.present)
-        np.testing.assert_array_equal(a.positions, b.positions)
-        np.testing.assert_array_equal(a.velocities, b.velocities)
+        # ... but for a bed poured by LAMMPS, where one force component parts by one ulp (1e-16)
+        # 5,600 steps after the restart (from the same bed as a data file the resumption is exact;
+        # the state the pour leaves that a restart file does not hold was not found) and chaos
+        # grows it to 1e-12 d at step 10,000: the first dump after the restart exact, then 1e-9
+        tol = 0.0 if not poured or a.step <= 2500 else 1e-9
+        np.testing.assert_allclose(a.positions, b.positions, rtol=0, atol=tol)
+        np.testing.assert_allclose(a.velocities, b.velocities, rtol=0, atol=tol)
     np.testing.assert_array_equal(whole.discharge()[1], resumed.discharge()[1])
     assert whole.discharge()[1][-1] > 0
     summary = json.loads((cut / "summary.json").read_text())
+    whole_summary = json.loads((tmp_path / "whole" / "summary.json").read_text())
     assert summary["model_figures"]["resumed_from_step"] == 2000
-    assert summary["discharged"] == json.loads((tmp_path / "whole" / "summary.json").read_text())["discharged"]
+    assert summary["discharged"] == whole_summary["discharged"]
+    if poured:  # the pour's facts survive the resumption; its wall time was the cut run's
+        fill, whole_fill = summary["model_figures"]["fill"], whole_summary["model_figures"]["fill"]
+        assert fill["source"] == "LAMMPS fix pour" and summary["particles"] == 300
+        assert {k: v for k, v in whole_fill.items() if k != "pour_wall_s"} == fill
 
 
 @needs_lmp

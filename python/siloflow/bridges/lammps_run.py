@@ -27,13 +27,19 @@ docs/physics.md §4.3):
   keeping x, y and velocity; in free fall before and after, so the delay changes nothing.
   Nothing lifts them clear of particles already there, hence :func:`check_reinsert_height`.
   Each reassignment prints ``siloflow-reinsert STEP COUNT``, from which the discharge comes.
-* **Restarts**: after the opening, ``restart`` writes ``restarts/restart.STEP`` every
-  :func:`restart_every` steps; ``--resume`` runs the deck of :func:`run_deck` with ``restart``
-  from the newest complete one. The pair style is issued again after ``read_restart``: without
-  it the resumed run parts from the whole one (measured: 1.9e-7 d 3,000 steps later, exact with it).
+* **Restarts**: after the opening, ``write_restart`` between two runs writes
+  ``restarts/restart.STEP`` every :func:`restart_every` steps (not ``restart N``, whose files hold
+  the contact histories one tangential increment behind, :func:`run_deck`); ``--resume`` runs the
+  deck of :func:`run_deck` with ``restart`` from the newest complete one. The pair style is
+  issued again after ``read_restart``: without it the resumed run parts from the whole one
+  (measured: 1.9e-7 d 3,000 steps later, exact with it).
 * **Pouring** without ``particles.from``: ``fix pour`` in siloflow's pour region, settling to
   ``dem.settle_ke``, then ``reset_timestep 0`` (:func:`pour_commands`); the random bed is
-  LAMMPS's, so it is not siloflow's bed of the same seed.
+  LAMMPS's, so it is not siloflow's bed of the same seed. Such a run resumes from its dump of
+  step 0 (the bed) and the ``siloflow-open`` line in ``lammps.screen`` (the pour's facts); it
+  matches the whole run digit for digit for thousands of steps, then parts by one ulp in one
+  force (from the same bed as a data file it does not: some state the pour leaves is not in a
+  restart file), which chaos grows (1e-12 d 8,000 steps after the restart, 300 spheres).
 """
 
 from __future__ import annotations
@@ -202,8 +208,8 @@ set             group all mass 1.0
 
 def restart_every(scn: Scenario) -> int:
     """Steps between restart files: every ``run.checkpoint_every`` snapshots, rounded up to whole
-    refresh chunks where the deck runs in chunks (a restart then falls between two chunks, where
-    a resumed deck starts again with the refresh)."""
+    refresh chunks where the deck runs in chunks (restart files are written between two runs,
+    :func:`run_deck`)."""
     _, every = snapshot_steps(scn)
     steps = every * max(1, scn.run.checkpoint_every)
     return -(-steps // CHUNK) * CHUNK if _chunked(scn) else steps
@@ -221,15 +227,24 @@ def run_deck(scn: Scenario, restart: tuple[str, int] | None = None) -> str:
     the groups swap and the runs go on with ``pre no`` (keeping those forces). One run where
     nothing needs refreshing, else a loop of runs of CHUNK steps with the refresh before each
     (group changes and ``displace_atoms`` need no setup: the displaced particles' move exceeds
-    the skin, which rebuilds the neighbour lists before the next forces). After the opening a
-    restart file every :func:`restart_every` steps (``RESTART_DIR/restart.STEP``).
+    the skin, which rebuilds the neighbour lists before the next forces); runs of
+    :func:`restart_every` steps where nothing needs refreshing.
 
-    ``restart`` = (file, step): the deck that goes on from that restart file (written after the
-    opening): ``read_restart`` restores atoms, groups and the walls' contact histories; the
-    rest is issued again (pair style, fixes with their IDs, regions, thermo, dump), a ``run 0``
-    computes the forces of the restart step (before the refresh, as the interrupted run did; LAMMPS
-    also refuses ``displace_atoms`` before a run has taken the restart's per-atom data) and the
-    remaining steps run as in the whole deck."""
+    Restart files (``RESTART_DIR/restart.STEP``) every :func:`restart_every` steps after the
+    opening, written between two runs with ``write_restart``, not by ``restart N`` during a run:
+    LAMMPS packs the contact histories into a restart file at the step's reneighbouring, before
+    that step's forces add their tangential increment, so a periodic restart file is one
+    increment behind its positions (a resumed poured bed parted by 2e-7 in the velocities at the
+    next dump); between runs the packed histories are the current ones. A ``run 0`` follows
+    each restart file, as it follows ``read_restart``: both runs then sort the atoms, build the
+    neighbour lists and compute the restart step's forces from the same state, so the resumed
+    run is the whole one digit for digit.
+
+    ``restart`` = (file, step): the deck that goes on from that restart file: ``read_restart``
+    restores atoms, groups and the walls' contact histories; the rest is issued again (pair
+    style, fixes with their IDs, regions, thermo, dump), then that ``run 0`` (before the refresh,
+    as the whole run; LAMMPS also refuses ``displace_atoms`` before a run has taken the restart's
+    per-atom data) and the remaining steps as in the whole deck."""
     style, _, wall = mapped_coefficients(scn)
     o = scn.orifice
     steps, every = snapshot_steps(scn)
@@ -252,23 +267,24 @@ def run_deck(scn: Scenario, restart: tuple[str, int] | None = None) -> str:
     deck += "run             0 post no\n"
     if restart is None:
         deck += "# the orifice opens\ngroup           closed clear\ngroup           opened type 1\n"
-    deck += f"restart         {restart_every(scn)} {RESTART_DIR}/restart.*\n"
-    left = steps - first
-    if not (circle or reinsert):
-        return deck + f"run             {left} pre no post no\n"
-    chunks, rest = divmod(left, CHUNK)
+    every_restart = restart_every(scn)
+    piece = CHUNK if circle or reinsert else every_restart
     refresh = refresh_commands(scn)
+    # between two runs, at the restart steps: the restart file, then a run 0 as the resumed deck's
+    write = (f'if              "$(step) > {first} && $(step%{every_restart}) == 0" then '
+             f'"write_restart {RESTART_DIR}/restart.*" "run 0 post no"\n')
+    body = f"{write}{refresh}run             {{}} pre no post no\n"
+    chunks, rest = divmod(steps - first, piece)
     if chunks:  # a loop variable of 0 is an error in LAMMPS
         deck += f"""\
-# {chunks} runs of {CHUNK} steps{f' and one of {rest}' if rest else ''}, each after the refresh
+# {chunks} runs of {piece} steps{f' and one of {rest}' if rest else ''}{', each after the refresh' if refresh else ''}
 variable        chunk loop {chunks}
 label           chunks
-{refresh}run             {CHUNK} pre no post no
-next            chunk
+{body.format(piece)}next            chunk
 jump            SELF chunks
 """
     if rest:
-        deck += f"{refresh}run             {rest} pre no post no\n"
+        deck += body.format(rest)
     return deck
 
 
@@ -358,9 +374,6 @@ def resume_point(scn: Scenario, out: Path, toml_text: str, force: bool) -> tuple
 
     if force:
         raise InputError("--resume: cannot be combined with --force (which starts the run afresh)")
-    if not scn.particles.from_:
-        raise InputError("--resume: a run poured by LAMMPS (no particles.from) cannot resume yet; give the bed "
-                         "with particles.from")
     saved = out / "scenario.toml"
     if not (saved.is_file() and (out / DECK).is_file()):
         raise InputError(f"--resume: {out} is not a run directory of --engine lammps (no {saved.name} and {DECK})")
@@ -395,6 +408,8 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     else:  # poured by LAMMPS: the start state is the first dump, ids 0..N-1 as siloflow's pour
         pos = np.zeros((0, 3))
         state, top = BedState(pos, pos, pos, "an empty box (fix pour)"), pour_region(scn)[1] + DIAMETER
+        if restart is not None:  # the pour is over: its bed is the dump of step 0 (kept by a resumption)
+            pos = first_dump(out, dt=scn.dem.dt).positions
     old_screen: list[str] = []
     if restart is None:
         deck = run_deck(scn)
@@ -409,11 +424,12 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         for dump in dump_paths(out):  # written again from the restart on
             if int(dump.name.rsplit(".", 1)[1]) >= first:
                 dump.unlink()
-        # the reinsertions before the restart step (those at it are done again)
+        # the reinsertions before the restart step (those at it are done again), and the facts
+        # of a pour in LAMMPS (its OPEN_MARK line)
         screen_file = out / "lammps.screen"
         old = screen_file.read_text(errors="replace").splitlines(keepends=True) if screen_file.exists() else []
-        old_screen = [ln for ln in old if re.match(r"siloflow-reinsert \S+ \S+\s*$", ln)
-                      and int(float(ln.split()[1])) < first]
+        old_screen = [ln for ln in old if ln.startswith(OPEN_MARK + " ") or (
+            re.match(r"siloflow-reinsert \S+ \S+\s*$", ln) and int(float(ln.split()[1])) < first)]
         write_text(out / RESUME_DECK, run_deck(scn, (f"{RESTART_DIR}/{path.name}", first)))
 
     dt = scn.dem.dt
@@ -421,9 +437,13 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
     wall0 = time.perf_counter()
     with Progress(float(times[-1]), f"{scn.name} (LAMMPS)", unit="tau", enabled=progress) as bar:
-        thermo = ThermoProgress(bar, dt, len(pos), pouring=not scn.particles.from_)
+        thermo = ThermoProgress(bar, dt, len(pos), pouring=not scn.particles.from_ and restart is None)
         if restart is not None:  # wall times count from the resumption
+            for line in old_screen:  # the pour's facts, the discharge before the restart
+                thermo.feed(line)
             thermo.walls = [(restart[1], 0.0)]
+            if thermo.pour:  # its wall time was the interrupted run's, not known here
+                del thermo.pour["pour_wall_s"]
         try:
             proc = subprocess.Popen(command, cwd=out, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, text=True, env=env, bufsize=1)
@@ -445,21 +465,26 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
                 proc.wait()
                 raise
         rc = proc.wait()
-    wall = time.perf_counter() - wall0 - (thermo.pour["pour_wall_s"] if thermo.pour else 0.0)
+    wall = time.perf_counter() - wall0 - (thermo.pour or {}).get("pour_wall_s", 0.0)
     if rc != 0:
         raise RunError(failure_message(out, command, rc, thermo.errors, screen, LOG if restart is None else RESUME_LOG)
                        + "\n(continue from its last restart file with --resume)")
     if scn.particles.from_:
         ids = np.asarray(start.ids, dtype=np.int64)
     else:
-        first = LammpsDump(dump_paths(out)[:1], timestep=dt, dimension=3)[0]
-        pos, ids = first.positions, np.arange(len(first.ids), dtype=np.int64)
+        bed = first_dump(out, dt)
+        pos, ids = bed.positions, np.arange(len(bed.ids), dtype=np.int64)
     return convert(scn, out, toml_text, ids, pos, wall, command, reinserted_by_step(screen), thermo.walls,
                    thermo.pour, resumed_step=None if restart is None else restart[1])
 
 
 def dump_paths(out: Path) -> list[Path]:
     return sorted((out / DUMP_DIR).glob("dump.silo.*"), key=lambda p: int(p.name.rsplit(".", 1)[1]))
+
+
+def first_dump(out: Path, dt: float):
+    """The dump of step 0: the bed as the orifice opens (for a pour in LAMMPS, the start state)."""
+    return LammpsDump(dump_paths(out)[:1], timestep=dt, dimension=3)[0]
 
 
 def failure_message(out: Path, command: list[str], rc: int, errors: list[str], screen: list[str],
