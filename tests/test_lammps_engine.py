@@ -180,6 +180,29 @@ def test_thermo_rows_move_the_progress():
     assert "out=5" in stream.getvalue().splitlines()[-1]
 
 
+@pytest.mark.parametrize("refreshed", [False, True])
+def test_a_frame_shows_a_pending_reinsertion_done(refreshed, tmp_path):
+    """A dump between a particle's crossing of z = -1 and the refresh that lifts it: the frame
+    has it at reinsert_height + (z + 1), counted out once (also where the dump's step is the
+    refresh's, whose siloflow-reinsert line counts the same particle)."""
+    scn = load_scenario("dem-quick", ["run.duration=0.1", "run.snapshot_interval=0.1", "run.reinsert=true",
+                                      "run.reinsert_height=17.0"])
+    out = tmp_path / "run"
+    (out / lammps_run.DUMP_DIR).mkdir(parents=True)
+    start = np.array([[0.0, 0.0, 0.6], [2.0, 0.0, 0.6], [-2.0, 1.0, 0.6]])
+    for step, z in [(0, 0.6), (500, -1.25)]:
+        rows = "".join(f"{i + 1} 1 {x} {y} {z if i == 0 else zz} 0 0 -2.5 0.5\n" for i, (x, y, zz) in enumerate(start))
+        (out / lammps_run.DUMP_DIR / f"dump.silo.{step}").write_text(
+            f"ITEM: TIMESTEP\n{step}\nITEM: NUMBER OF ATOMS\n3\nITEM: BOX BOUNDS ff ff fm\n-5 5\n-3 3\n-2 17\n"
+            "ITEM: ATOMS id type x y z vx vy vz radius\n" + rows)
+    reinserted = (np.array([500]), np.array([1])) if refreshed else (np.array([], dtype=np.int64),) * 2
+    summary = lammps_run.convert(scn, out, scn.to_toml(), np.arange(3), start, 1.0, ["lmp"], reinserted,
+                                 [(0, 0.0), (500, 1.0)])
+    traj = open_trajectory(out)
+    assert traj[1].positions[0, 2] == pytest.approx(17.0 + (-1.25 + 1.0)) and traj[1].positions[1, 2] == 0.6
+    assert list(traj.discharge()[1]) == [0, 1] and summary["discharged"] == 1
+
+
 @needs_lmp
 def test_launcher_replaces_mpirun(tmp_path):
     bed = small_bed(tmp_path / "bed.data")
@@ -274,8 +297,9 @@ def test_reinsertion_in_lammps_matches_siloflow(poured_bed, tmp_path):
     ours, theirs, _ = both_engines(poured_bed, tmp_path, ["orifice.width=5.0", "run.reinsert=true",
                                                          "run.reinsert_height=18.0", "run.duration=3.0",
                                                          "run.snapshot_interval=0.25"], np_=1)
-    # reinserted particles fall freely before and after the move, so moving them up to 200 steps
-    # late changes nothing (width 4: 1.5e-9 d after 3 tau, 16 reinserted); here the runs part at
+    # reinserted particles fall freely before and after the move, so moving them up to 20 steps
+    # late changes nothing (width 4, every 200 steps: 1.5e-9 d after 3 tau, 16 reinserted), and
+    # a frame between shows them moved (lammps_run.convert); here the runs part at
     # t = 1.25 when the first particle slides from the plate over the rim (5e-4 d): LAMMPS's rim
     # fix starts a fresh tangential history, siloflow's floor keeps it (reassigning the groups
     # every 20 steps instead of 200 parts them the same way)

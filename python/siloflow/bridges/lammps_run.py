@@ -24,9 +24,11 @@ docs/physics.md §4.3):
   crosses the rim while touching the floor keeps the old contact until the next reassignment.
 * **Reinsertion** (``run.reinsert``): every CHUNK steps the particles below z = -1 move up by
   ``reinsert_height + 1`` (``displace_atoms``), siloflow's ``reinsert_height + (z + 1)``
-  keeping x, y and velocity; in free fall before and after, so the delay changes nothing.
-  Nothing lifts them clear of particles already there, hence :func:`check_reinsert_height`.
-  Each reassignment prints ``siloflow-reinsert STEP COUNT``, from which the discharge comes.
+  keeping x, y and velocity, and on up clear of any particle they overlap, as siloflow lifts
+  them (:func:`lift_commands`). A lone particle falls freely before and after, so the delay
+  changes nothing. Each refresh prints ``siloflow-reinsert STEP COUNT``, from which the
+  discharge comes. A snapshot between a crossing and its refresh (up to CHUNK steps) would show
+  the particle below z = -1: :func:`convert` shows it where the refresh puts it and counts it out.
 * **Restarts**: after the opening, ``write_restart`` between two runs writes
   ``restarts/restart.STEP`` every :func:`restart_every` steps (not ``restart N``, whose files hold
   the contact histories one tangential increment behind, :func:`run_deck`); ``--resume`` runs the
@@ -100,7 +102,8 @@ def check_runnable(scn: Scenario) -> None:
     if not scn.particles.from_ and o.width > 0 and scn.run.reinsert \
             and scn.run.reinsert_height < scn.container.fill_height + DIAMETER:
         problems.append(f"run.reinsert_height: {scn.run.reinsert_height} is within one diameter of container.fill_height "
-                        f"({scn.container.fill_height}); LAMMPS cannot lift a reinserted particle clear of the bed, so "
+                        f"({scn.container.fill_height}); the LAMMPS deck lifts a reinserted particle over one overlap per pass, "
+                        "a climb through the whole bed, so "
                         f"--engine lammps needs run.reinsert_height >= {scn.container.fill_height + DIAMETER}")
     if 0 < o.width < DIAMETER:
         problems.append(f"orifice.width: an orifice narrower than one diameter (got {o.width}) lets a particle "
@@ -110,17 +113,19 @@ def check_runnable(scn: Scenario) -> None:
 
 
 def check_reinsert_height(scn: Scenario, positions: np.ndarray) -> None:
-    """siloflow lifts a reinserted particle clear of those already there; LAMMPS cannot (a
-    particle dropped into the bed is shot out by the overlap), so the reinsertion height must
-    clear the start bed by one diameter (reinserted particles land at ``reinsert_height`` and
-    above; the bed only sinks as it drains, up to its dilation while flowing)."""
+    """The deck lifts a reinserted particle clear of those already there one overlap per pass of
+    a loop between runs (:func:`lift_commands`): dropped into the bed it would climb the whole
+    column, so the reinsertion height must clear the start bed by one diameter (reinserted
+    particles land at ``reinsert_height`` and above; the bed only sinks as it drains, up to its
+    dilation while flowing)."""
     if not (scn.orifice.width > 0 and scn.run.reinsert and len(positions)):
         return
     need = float(np.max(positions[:, 2])) + DIAMETER
     if scn.run.reinsert_height < need:
         raise InputError(f"run.reinsert_height: {scn.run.reinsert_height} is within one diameter of the top of the "
-                         f"start bed ({need - DIAMETER:.4g}, from {scn.particles.from_}); siloflow lifts a reinserted "
-                         "particle clear of the bed, LAMMPS cannot, so --engine lammps needs run.reinsert_height >= "
+                         f"start bed ({need - DIAMETER:.4g}, from {scn.particles.from_}); the LAMMPS deck lifts a "
+                         "reinserted particle over one overlap per pass, a climb through the whole bed, so --engine "
+                         "lammps needs run.reinsert_height >= "
                          f"{need:.4g} (e.g. --set run.reinsert_height={math.ceil(need + 1)})")
 
 
@@ -144,18 +149,53 @@ fix             rim hole wall/gran/region {style} {wall.args()} region rim
 """
 
 
-def refresh_commands(scn: Scenario) -> str:
-    """Between two runs of CHUNK steps: the floor groups, and the reinsertion."""
+def refresh_commands(scn: Scenario, tag: str = "") -> str:
+    """Between two runs of CHUNK steps: the floor groups, and the reinsertion (``tag`` makes its
+    loop's labels unique in the deck: ``jump SELF`` finds a label's first occurrence)."""
     text = ""
     if scn.orifice.width > 0 and scn.orifice.shape == "circle":
         text += ("group           plate clear\ngroup           plate region plate\n"
                  "group           hole clear\ngroup           hole region hole\n")
     if scn.orifice.width > 0 and scn.run.reinsert:
-        lift = scn.run.reinsert_height - Z_REMOVE
-        text += ("group           gone clear\ngroup           gone region below\n"
-                 'print           "siloflow-reinsert $(step) $(count(gone))" screen yes\n'
-                 f"displace_atoms  gone move 0.0 0.0 {lift!r} units box\n")
+        text += lift_commands(scn.run.reinsert_height - Z_REMOVE, tag)
     return text
+
+
+def lift_commands(lift: float, tag: str) -> str:
+    """siloflow's reinsertion (DemEngine's drain): each particle below z = -1, the lowest first,
+    moves up by ``lift``, then on above the highest particle it overlaps until it overlaps none.
+    A particle lifted from the jet under the orifice left its contacts there: its partner, no
+    longer held off, falls into the lifted copy's place before its own lift (on the 20,000 bed,
+    lifted by ``lift`` alone, by up to 0.02 d in 22 of 49 sampled refreshes, whose repulsion shot
+    particles out at 100 d/tau). Between runs only group functions can reduce over atoms (a
+    compute there is "not current"), so the particle and its highest overlap are one-atom groups
+    (``xcm`` their position)."""
+    return f"""\
+group           gone clear
+group           gone region below
+print           "siloflow-reinsert $(step) $(count(gone))" screen yes
+label           lift{tag}
+if              "$(count(gone)) == 0" then "jump SELF lifted{tag}"
+variable        pick atom gmask(gone)*(z<=$(bound(gone,zmin)))
+group           one clear
+group           one variable pick
+displace_atoms  one move 0.0 0.0 {lift!r} units box
+label           clear{tag}
+variable        hit atom (1-gmask(one))*(((x-$(xcm(one,x)))^2+(y-$(xcm(one,y)))^2+(z-$(xcm(one,z)))^2)<1.0)
+group           hit clear
+group           hit variable hit
+if              "$(count(hit)) == 0" then "jump SELF next{tag}"
+variable        top atom gmask(hit)*(z>=$(bound(hit,zmax)))
+group           top clear
+group           top variable top
+displace_atoms  one move 0.0 0.0 $(xcm(top,z)+sqrt(abs(1.0-(xcm(top,x)-xcm(one,x))^2-(xcm(top,y)-xcm(one,y))^2))-xcm(one,z)+1e-9) units box
+jump            SELF clear{tag}
+label           next{tag}
+group           gone clear
+group           gone region below
+jump            SELF lift{tag}
+label           lifted{tag}
+"""
 
 
 def reinsert_commands(scn: Scenario) -> str:
@@ -163,6 +203,9 @@ def reinsert_commands(scn: Scenario) -> str:
 # reinsertion: every {CHUNK} steps the particles below z = {Z_REMOVE!r} move up by {scn.run.reinsert_height - Z_REMOVE!r}
 region          below block INF INF INF INF INF {Z_REMOVE!r} units box
 group           gone type {EMPTY_TYPE}
+group           one type {EMPTY_TYPE}
+group           hit type {EMPTY_TYPE}
+group           top type {EMPTY_TYPE}
 """
 
 
@@ -269,22 +312,24 @@ def run_deck(scn: Scenario, restart: tuple[str, int] | None = None) -> str:
         deck += "# the orifice opens\ngroup           closed clear\ngroup           opened type 1\n"
     every_restart = restart_every(scn)
     piece = CHUNK if circle or reinsert else every_restart
-    refresh = refresh_commands(scn)
     # between two runs, at the restart steps: the restart file, then a run 0 as the resumed deck's
     write = (f'if              "$(step) > {first} && $(step%{every_restart}) == 0" then '
              f'"write_restart {RESTART_DIR}/restart.*" "run 0 post no"\n')
-    body = f"{write}{refresh}run             {{}} pre no post no\n"
+
+    def body(n: int, tag: str) -> str:
+        return f"{write}{refresh_commands(scn, tag)}run             {n} pre no post no\n"
+
     chunks, rest = divmod(steps - first, piece)
     if chunks:  # a loop variable of 0 is an error in LAMMPS
         deck += f"""\
-# {chunks} runs of {piece} steps{f' and one of {rest}' if rest else ''}{', each after the refresh' if refresh else ''}
+# {chunks} runs of {piece} steps{f' and one of {rest}' if rest else ''}{', each after the refresh' if refresh_commands(scn) else ''}
 variable        chunk loop {chunks}
 label           chunks
-{body.format(piece)}next            chunk
+{body(piece, "_chunk")}next            chunk
 jump            SELF chunks
 """
     if rest:
-        deck += body.format(rest)
+        deck += body(rest, "_rest")
     return deck
 
 
@@ -532,6 +577,12 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
     params = {"d_m": scn.units.d, "density_kg_m3": scn.units.density, "tau_s": scn.tau_seconds,
               "model": scn.model, "engine": "lammps"}
     re_steps, re_counts = reinserted
+    # reinsertion waits for the next refresh: a frame between shows a particle that crossed
+    # z = -1 since the last one below it, where siloflow would have lifted it already. The lift
+    # is a shift and the particle falls freely before and after it, so the frame shows it where
+    # the refresh will put it, reinsert_height + (z + 1), and counts it as out (the refresh of
+    # the frame's own step, printed after the dump, lifts exactly those)
+    lift = scn.run.reinsert_height - Z_REMOVE if scn.orifice.width > 0 and scn.run.reinsert else None
     wall_steps, wall_s = np.array(walls, dtype=np.float64).T
     discharge, work, last_step, inside = [], 0, 0, n0
     with open(out / "log.txt", "w", encoding="utf-8") as log, \
@@ -546,9 +597,11 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
             velocities = np.full((n0, 3), np.nan)
             positions[rows] = frame.positions
             velocities[rows] = frame.velocities if frame.velocities is not None else 0.0
+            pending = positions[:, 2] < Z_REMOVE if lift is not None else np.zeros(n0, dtype=bool)
+            positions[pending, 2] += lift or 0.0
             work += inside * (frame.step - last_step)  # particle-steps, counted as our engine does
             inside, last_step = len(rows), frame.step
-            out_count = n0 - inside + int(re_counts[re_steps <= frame.step].sum())
+            out_count = n0 - inside + int(re_counts[re_steps < frame.step].sum()) + int(pending.sum())
             discharge.append(out_count)
             traj.write(step=frame.step, time=float(times[k]), positions=positions, velocities=velocities,
                        discharge=out_count)
