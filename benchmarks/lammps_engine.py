@@ -5,7 +5,10 @@ Both engines drain the same start state (``particles.from``: a run directory or 
 the same scenario and overrides, each ``siloflow run`` its own process, one after the other
 (alternated when repeated); the rate is summary.json's ``particle_steps_per_s`` (particle-steps
 since the orifice opened over the run's wall time, conversion of the dumps not included for
-LAMMPS: see ``wall_time_s``), and the discharge its ``discharged``.
+LAMMPS: see ``wall_time_s``), the discharge its ``discharged``, and the discharge rate after the
+transient (``--skip-tau``, default the first tau) is the trajectory's recorded count over the
+rest of the run, its error from ``--blocks`` consecutive blocks in time
+(siloflow.analysis.discharge). ``--scenario`` picks the base scenario (default dem-quick).
 
 The Choi silo (docs/physics.md §4.8; 174,249 spheres) costs, in particle-steps at dt = 1e-4:
 
@@ -20,6 +23,10 @@ siloflow's rate, the drain by each engine's.
 
     .venv/bin/python benchmarks/lammps_engine.py BED [--set KEY=VALUE ...] [--np 1,2] [--repeat 1]
     .venv/bin/python benchmarks/lammps_engine.py /tmp/bed --set 'orifice.shape="slit"' --set orifice.width=3
+    nice -n 5 .venv/bin/python benchmarks/lammps_engine.py /tmp/bed20k.data --scenario dem-correlation-silo \
+        --set container.fill_height=45 --set run.reinsert_height=50 --set run.duration=10 \
+        --set run.snapshot_interval=0.1 --np 1 --skip-tau 1 --blocks 9 [--engines lammps] \
+        [--launcher benchmarks/lammps_frictionless_rim.sh] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -33,22 +40,31 @@ import sys
 import tempfile
 from pathlib import Path
 
+from siloflow.analysis.discharge import discharge_from_counts
+from siloflow.io.trajectory import open_trajectory
 from siloflow.models.dem import particle_count, pour_region
 from siloflow.scenario import load_scenario
 
 
-def run_once(bed: str, sets: list[str], engine: str, np_: int, out: Path) -> dict:
-    cmd = [sys.executable, "-m", "siloflow.cli", "run", "dem-quick", "--set", f'particles.from="{bed}"',
+def run_once(scenario: str, bed: str, sets: list[str], engine: str, np_: int, out: Path,
+             launcher: str | None = None) -> dict:
+    cmd = [sys.executable, "-m", "siloflow.cli", "run", scenario, "--set", f'particles.from="{bed}"',
            *[a for s in sets for a in ("--set", s)], "--engine", engine, "--out", str(out), "--force",
            "--no-figures", "--quiet"]
     if engine == "lammps":
-        cmd += ["--np", str(np_)]
+        cmd += ["--np", str(np_)] + (["--launcher", launcher] if launcher else [])
     else:
         cmd += ["--threads", str(np_)]
     done = subprocess.run(cmd, capture_output=True, text=True)
     if done.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stderr[-3000:]}")
     return json.loads((out / "summary.json").read_text())
+
+
+def steady_discharge(out: Path, skip_tau: float, blocks: int):
+    """Rate and block error of the recorded discharge from ``skip_tau`` on."""
+    times, counts = open_trajectory(out).discharge()
+    return discharge_from_counts(times, counts, blocks=blocks, start=skip_tau)
 
 
 def choi_particle_steps() -> dict:
@@ -71,21 +87,33 @@ def main() -> int:
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--np", default="1,2", help="MPI ranks for LAMMPS and threads for siloflow (default 1,2)")
     p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--scenario", default="dem-quick", help="base scenario (default dem-quick)")
+    p.add_argument("--skip-tau", type=float, default=1.0, help="transient left out of the rate (default 1 tau)")
+    p.add_argument("--blocks", type=int, default=10, help="blocks in time for the rate's error (default 10)")
+    p.add_argument("--launcher", help="--launcher for the LAMMPS runs (e.g. a script that edits the deck)")
+    p.add_argument("--engines", default="siloflow,lammps", help="which engines to run (default both)")
+    p.add_argument("--keep", metavar="DIR", help="keep the run directories in DIR (default: a temporary one)")
     args = p.parse_args()
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start")
     rates: dict[tuple[str, int], float] = {}
     with tempfile.TemporaryDirectory() as tmp:
+        root = Path(args.keep or tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        print(f"{args.scenario} from {args.bed}, {' '.join(args.sets)}; rate after {args.skip_tau} tau, "
+              f"error from {args.blocks} blocks")
         print(f"{'engine':<9} {'np':>3} {'particles':>9} {'discharged':>10} {'rate/tau':>14} {'wall s':>8} "
               f"{'M p-steps/s':>11} {'load':>5}")
         for k in range(args.repeat):
             for np_ in [int(v) for v in args.np.split(",")]:
-                for engine in ("siloflow", "lammps") if k % 2 == 0 else ("lammps", "siloflow"):
-                    s = run_once(args.bed, args.sets, engine, np_, Path(tmp) / f"{engine}-{np_}")
+                engines = args.engines.split(",")
+                for engine in engines if k % 2 == 0 else engines[::-1]:
+                    out = root / f"{engine}-{np_}-{k}"
+                    s = run_once(args.scenario, args.bed, args.sets, engine, np_, out, args.launcher)
                     r = s["particle_steps_per_s"] / 1e6
                     rates[(engine, np_)] = max(rates.get((engine, np_), 0.0), r)
-                    rate = s["discharge_rate"]
+                    q = steady_discharge(out, args.skip_tau, args.blocks)
                     print(f"{engine:<9} {np_:>3} {s['particles']:>9} {s['discharged']:>10} "
-                          f"{rate['value']:>7.3g} ± {rate['error']:<5.2g} {s['wall_time_s']:>8.1f} {r:>11.3f} "
+                          f"{q.rate:>7.4g} ± {q.rate_err:<5.2g} {s['wall_time_s']:>8.1f} {r:>11.3f} "
                           f"{os.getloadavg()[0]:>5.1f}")
     cost = choi_particle_steps()
     print(f"\ndem-choi-silo: {cost['particles']} spheres, {cost['batches']} batches, pour ~{cost['pour_tau']:.0f} tau "
