@@ -180,6 +180,29 @@ def test_thermo_rows_move_the_progress():
     assert "out=5" in stream.getvalue().splitlines()[-1]
 
 
+@pytest.mark.parametrize("refreshed", [False, True])
+def test_a_frame_shows_a_pending_reinsertion_done(refreshed, tmp_path):
+    """A dump between a particle's crossing of z = -1 and the refresh that lifts it: the frame
+    has it at reinsert_height + (z + 1), counted out once (also where the dump's step is the
+    refresh's, whose siloflow-reinsert line counts the same particle)."""
+    scn = load_scenario("dem-quick", ["run.duration=0.1", "run.snapshot_interval=0.1", "run.reinsert=true",
+                                      "run.reinsert_height=17.0"])
+    out = tmp_path / "run"
+    (out / lammps_run.DUMP_DIR).mkdir(parents=True)
+    start = np.array([[0.0, 0.0, 0.6], [2.0, 0.0, 0.6], [-2.0, 1.0, 0.6]])
+    for step, z in [(0, 0.6), (500, -1.25)]:
+        rows = "".join(f"{i + 1} 1 {x} {y} {z if i == 0 else zz} 0 0 -2.5 0.5\n" for i, (x, y, zz) in enumerate(start))
+        (out / lammps_run.DUMP_DIR / f"dump.silo.{step}").write_text(
+            f"ITEM: TIMESTEP\n{step}\nITEM: NUMBER OF ATOMS\n3\nITEM: BOX BOUNDS ff ff fm\n-5 5\n-3 3\n-2 17\n"
+            "ITEM: ATOMS id type x y z vx vy vz radius\n" + rows)
+    reinserted = (np.array([500]), np.array([1])) if refreshed else (np.array([], dtype=np.int64),) * 2
+    summary = lammps_run.convert(scn, out, scn.to_toml(), np.arange(3), start, 1.0, ["lmp"], reinserted,
+                                 [(0, 0.0), (500, 1.0)])
+    traj = open_trajectory(out)
+    assert traj[1].positions[0, 2] == pytest.approx(17.0 + (-1.25 + 1.0)) and traj[1].positions[1, 2] == 0.6
+    assert list(traj.discharge()[1]) == [0, 1] and summary["discharged"] == 1
+
+
 @needs_lmp
 def test_launcher_replaces_mpirun(tmp_path):
     bed = small_bed(tmp_path / "bed.data")
@@ -274,8 +297,9 @@ def test_reinsertion_in_lammps_matches_siloflow(poured_bed, tmp_path):
     ours, theirs, _ = both_engines(poured_bed, tmp_path, ["orifice.width=5.0", "run.reinsert=true",
                                                          "run.reinsert_height=18.0", "run.duration=3.0",
                                                          "run.snapshot_interval=0.25"], np_=1)
-    # reinserted particles fall freely before and after the move, so moving them up to 200 steps
-    # late changes nothing (width 4: 1.5e-9 d after 3 tau, 16 reinserted); here the runs part at
+    # reinserted particles fall freely before and after the move, so moving them up to 20 steps
+    # late changes nothing (width 4, every 200 steps: 1.5e-9 d after 3 tau, 16 reinserted), and
+    # a frame between shows them moved (lammps_run.convert); here the runs part at
     # t = 1.25 when the first particle slides from the plate over the rim (5e-4 d): LAMMPS's rim
     # fix starts a fresh tangential history, siloflow's floor keeps it (reassigning the groups
     # every 20 steps instead of 200 parts them the same way)
@@ -303,27 +327,33 @@ def test_pour_in_lammps_then_drain(tmp_path):
 # ---------------------------------------------------------------- --resume from restart files
 
 def stopping_launcher(path, step):
-    """A --launcher that cuts the deck's runs short at ``step`` (the one long run, or the chunk
-    loop) before starting LAMMPS: an interrupted run, stopped at a known step."""
+    """A --launcher that makes the deck quit (status 1) at the first run boundary from ``step`` on,
+    after the restart file written there, before starting LAMMPS: an interrupted run, stopped at a
+    known step."""
     path.write_text("#!/bin/sh\n"
-                    f'sed -i -e "s/^run             [0-9]\\{{4,\\}} pre no post no$/run             {step} pre no post no/" '
-                    f'-e "s/^variable        chunk loop [0-9]*/variable        chunk loop {step // lammps_run.CHUNK}/" '
+                    f"sed -i '/^if  *\"\\$(step) > 0 .*write_restart/a if \"$(step) >= {step}\" then \"quit 1\"' "
                     'in.silo\nexec "$@"\n')
     path.chmod(0o755)
     return path
 
 
+#: A bed LAMMPS pours (fix pour) in a few seconds: 300 spheres from a low pour region.
+POURED = ("particles.count=300", "dem.pour_low=3.0", "dem.pour_high=9.0")
+REINSERT = ("orifice.width=3.0", "run.reinsert=true", "run.reinsert_height=17.0")
+
+
 @needs_lmp
-@pytest.mark.parametrize("orifice", [('orifice.shape="slit"', "orifice.width=3.0"),
-                                     ("orifice.width=3.0", "run.reinsert=true", "run.reinsert_height=17.0")])
-def test_resume_from_a_restart_file_gives_the_uninterrupted_run(orifice, tmp_path, capsys):
-    bed = small_bed(tmp_path / "bed.data", (6, 4, 3))
-    sets = [a for s in (f'particles.from="{bed}"', "run.duration=2.0", "run.snapshot_interval=0.1",
+@pytest.mark.parametrize("poured,orifice", [(False, ('orifice.shape="slit"', "orifice.width=3.0")),
+                                            (False, REINSERT), (True, REINSERT)])
+def test_resume_from_a_restart_file_gives_the_uninterrupted_run(poured, orifice, tmp_path, capsys):
+    start = POURED if poured else (f'particles.from="{small_bed(tmp_path / "bed.data", (6, 4, 3))}"',)
+    sets = [a for s in (*start, "run.duration=2.0", "run.snapshot_interval=0.1",
                         "run.checkpoint_every=2", *orifice) for a in ("--set", s)]
     assert lammps_cli("dem-quick", *sets, "--out", str(tmp_path / "whole")) == 0
     cut = tmp_path / "cut"
-    # stopped at step 3200: restarts every 1000 steps; 3000's is the newest with a dump after it
-    assert lammps_cli("dem-quick", *sets, "--launcher", str(stopping_launcher(tmp_path / "stop.sh", 3200)),
+    # stopped at step 3000 after its restart file: restarts every 1000 steps; 2000's is the newest
+    # with a dump after it once 3000's dump is cut short
+    assert lammps_cli("dem-quick", *sets, "--launcher", str(stopping_launcher(tmp_path / "stop.sh", 3000)),
                       "--out", str(cut)) == 1
     assert "--resume" in capsys.readouterr().err
     assert sorted(p.name for p in (cut / "restarts").iterdir()) == ["restart.1000", "restart.2000", "restart.3000"]
@@ -333,15 +363,25 @@ def test_resume_from_a_restart_file_gives_the_uninterrupted_run(orifice, tmp_pat
     assert "read_restart    restarts/restart.2000" in (cut / "in.resume").read_text()
     whole, resumed = open_trajectory(tmp_path / "whole"), open_trajectory(cut)
     assert len(whole) == len(resumed) == 21
-    for a, b in zip(whole, resumed):  # binary restarts: the same dumps, digit for digit
+    for a, b in zip(whole, resumed):  # binary restarts: the same dumps, digit for digit ...
         assert a.step == b.step and np.array_equal(a.present, b.present)
-        np.testing.assert_array_equal(a.positions, b.positions)
-        np.testing.assert_array_equal(a.velocities, b.velocities)
+        # ... but for a bed poured by LAMMPS, where one force component parts by one ulp (1e-16)
+        # 5,600 steps after the restart (from the same bed as a data file the resumption is exact;
+        # the state the pour leaves that a restart file does not hold was not found) and chaos
+        # grows it to 1e-12 d at step 10,000: the first dump after the restart exact, then 1e-9
+        tol = 0.0 if not poured or a.step <= 2500 else 1e-9
+        np.testing.assert_allclose(a.positions, b.positions, rtol=0, atol=tol)
+        np.testing.assert_allclose(a.velocities, b.velocities, rtol=0, atol=tol)
     np.testing.assert_array_equal(whole.discharge()[1], resumed.discharge()[1])
     assert whole.discharge()[1][-1] > 0
     summary = json.loads((cut / "summary.json").read_text())
+    whole_summary = json.loads((tmp_path / "whole" / "summary.json").read_text())
     assert summary["model_figures"]["resumed_from_step"] == 2000
-    assert summary["discharged"] == json.loads((tmp_path / "whole" / "summary.json").read_text())["discharged"]
+    assert summary["discharged"] == whole_summary["discharged"]
+    if poured:  # the pour's facts survive the resumption; its wall time was the cut run's
+        fill, whole_fill = summary["model_figures"]["fill"], whole_summary["model_figures"]["fill"]
+        assert fill["source"] == "LAMMPS fix pour" and summary["particles"] == 300
+        assert {k: v for k, v in whole_fill.items() if k != "pour_wall_s"} == fill
 
 
 @needs_lmp
