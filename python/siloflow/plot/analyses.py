@@ -189,18 +189,24 @@ def neighbours_figure(nb, path, *, title: str = "") -> Path:
     return save(fig, path)
 
 
+def draw_nearest_neighbours(ax, pk, *, label: str = "", **style) -> None:
+    """The density of nearest-neighbour distances over all frames of a Packing analysis."""
+    centres = 0.5 * (pk.nn_edges[1:] + pk.nn_edges[:-1])
+    ax.plot(centres, pk.nn_density, "-", lw=1, **style,
+            label=f"{label + ': ' if label else ''}mean {pk.nn_mean:.4g} ± {pk.nn_mean_err:.2g} d")
+    ax.set_xlabel("nearest-neighbour distance / d")
+    ax.set_ylabel("probability density / (1/d)")
+    ax.set_title("nearest-neighbour distances (all frames)", fontsize=9)
+
+
 def packing_figure(pk, path, *, title: str = "") -> Path:
     """Packing validity: nearest-neighbour distances, overlap fraction and packing fraction
     against time, and g(r) in the bulk."""
     plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(10.5, 7.2))
     a, b, c, d = axes.ravel()
-    centres = 0.5 * (pk.nn_edges[1:] + pk.nn_edges[:-1])
-    a.plot(centres, pk.nn_density, "-", lw=1, label=f"mean {pk.nn_mean:.4g} ± {pk.nn_mean_err:.2g} d")
+    draw_nearest_neighbours(a, pk)
     a.axvline(1.0 - pk.threshold, color="C3", ls="--", lw=1, label=f"overlap threshold ({pk.threshold:g} d)")
-    a.set_xlabel("nearest-neighbour distance / d")
-    a.set_ylabel("probability density / (1/d)")
-    a.set_title("nearest-neighbour distances (all frames)", fontsize=9)
     f, fe = 100 * pk.overlap_fraction, 100 * pk.overlap_fraction_err
     b.fill_between(pk.times, f - fe, f + fe, color="C3", alpha=0.25, lw=0)
     b.plot(pk.times, f, "o-", ms=2.5, lw=0.8, color="C3", label=f"overlap > {pk.threshold:g} d (band: binomial error); "

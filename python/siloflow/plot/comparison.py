@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from siloflow.io.trajectory import frame_times
-from siloflow.plot.analyses import diffusion_figure, draw_overlap_time, draw_profile
+from siloflow.plot.analyses import diffusion_figure, draw_nearest_neighbours, draw_overlap_time, draw_profile
 from siloflow.plot.particles import snapshots_figure
 from siloflow.plot.style import errorbar, finish, pyplot
 
@@ -89,12 +89,13 @@ def profiles_figure(runs: dict, path, labels: dict) -> Path:
 
 
 def packing_time_figure(runs: dict, path, labels: dict) -> Path:
-    """Packing validity against time: particles overlapping a neighbour (%) and the bulk
-    packing fraction, every model on the same axes."""
+    """Packing validity: the nearest-neighbour distances (all frames), particles overlapping a
+    neighbour (%) and the bulk packing fraction against time, every model on the same axes."""
     plt = pyplot()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10.5, 4.2))
+    fig, (n, a, b) = plt.subplots(1, 3, figsize=(15.0, 4.2))
     for c, key in enumerate(runs):
         pk = runs[key].results.packing
+        draw_nearest_neighbours(n, pk, label=labels[key], color=f"C{c}")
         draw_overlap_time(a, pk, label=labels[key], color=f"C{c}")
         b.plot(pk.times, pk.packing_fraction, "o-", ms=2.5, lw=0.9, color=f"C{c}",
                label=f"{labels[key]} ({runs[key].dimension}D)")
@@ -105,7 +106,9 @@ def packing_time_figure(runs: dict, path, labels: dict) -> Path:
     b.set_xlabel("t / τ")
     b.set_ylabel("bulk packing fraction (2D: area, 3D: volume)")
     b.set_title("packing fraction", fontsize=9)
-    return finish(fig, (a, b), path, "Packing validity over time")
+    n.set_xlim(0.8, 1.3)
+    n.set_yscale("log")           # the overlaps are the tail below 1 d, decades under the peak
+    return finish(fig, (n, a, b), path, "Packing validity")
 
 
 def correlation_figure(runs: dict, path, labels: dict, spot_radius: float | None) -> Path:

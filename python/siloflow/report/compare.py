@@ -530,7 +530,7 @@ def _calibration_rows(cal: Calibration, ref: ModelRun, spot_size: list, spot_rad
 FIGURE_TITLES = {"mixing": "Mixing: colour bands at equal drained amount",
                  "profiles": "Velocity profiles at three heights",
                  "diffusion": "Diffusion against distance dropped (left) and time (right)",
-                 "packing": "Packing validity over time",
+                 "packing": "Packing validity: nearest-neighbour distances, overlap and packing fraction over time",
                  "correlation": "Velocity correlations C(r) against the spot formula",
                  "g": "Radial distribution function g(r) in the bulk"}
 
