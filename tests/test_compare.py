@@ -14,6 +14,7 @@ import base64
 import json
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -433,3 +434,43 @@ def test_mixing_frames_at_equal_drained_amount_with_reinsertion():
     assert picks["slow"][:2] == (10, pytest.approx(0.4))
     assert picks["fast"][:2] == (4, pytest.approx(0.4))
     assert picks["frames"][:2] == (8, pytest.approx(0.4))  # from the counted events
+
+
+def test_compare_force_loses_nothing_when_the_new_comparison_fails(tmp_path, monkeypatch):
+    """--force moves the old comparison aside and puts it back when the new one fails or is
+    interrupted (here: Ctrl-C in the spot run, after the new one had written files); a finished
+    one replaces it and leaves nothing aside. A --dem inside the folder --force would replace is
+    refused before anything moves."""
+    import siloflow.report.compare as cmp
+
+    _, ref_dir = _spot_reference(tmp_path, duration=6.0)
+    out = tmp_path / "cmp"
+    out.mkdir()
+    (out / "compare.json").write_text('{"old": true}')
+    (out / "report.md").write_text("old report")
+
+    def interrupted(scenario, where, **kw):
+        (Path(where) / "partial").mkdir(parents=True)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cmp, "run", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        compare(load_scenario("demo-silo"), out, dem=ref_dir, force=True, progress=False, refine_seeds=0)
+    assert sorted(p.name for p in out.iterdir()) == ["compare.json", "report.md"]
+    assert (out / "report.md").read_text() == "old report"
+    assert not (tmp_path / ".cmp.old").exists()
+
+    inside = out / "dem"
+    inside.mkdir()
+    with pytest.raises(InputError, match="lies inside --out"):
+        compare(load_scenario("demo-silo"), out, dem=inside, force=True, progress=False)
+    assert (out / "report.md").read_text() == "old report"
+
+    def finished(scenario, where, **kw):
+        (Path(where) / "compare.json").write_text('{"new": true}')
+        return "done"
+
+    monkeypatch.setattr(cmp, "compare_into", finished)
+    assert compare("demo-silo", out, dem=ref_dir, force=True) == "done"
+    assert json.loads((out / "compare.json").read_text()) == {"new": True}
+    assert not (out / "report.md").exists() and not (tmp_path / ".cmp.old").exists()

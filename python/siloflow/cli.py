@@ -184,7 +184,7 @@ def _compare_parsers(sub) -> None:
                    "or 2 on its (x, z) plane with the discharge mapping")
     _add_refine_seeds(c)
     _add_threads(c, "DEM worker threads")
-    c.add_argument("--force", action="store_true", help="replace DIR if it holds a previous comparison")
+    c.add_argument("--force", action="store_true", help="replace DIR if it holds a previous comparison (kept until the new one is written)")
     c.add_argument("--quiet", action="store_true", help="no progress output")
     _source_options(c)
     d = sub.add_parser("demo", help="compare the three models on a small built-in silo (a few minutes)",

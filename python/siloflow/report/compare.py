@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -49,7 +50,7 @@ from siloflow.report import render
 from siloflow.report.calibrate import Calibration, Value, calibrate
 from siloflow.report.refine import refined_b_s, refined_w, relative_error, seed_mean, seed_sweep
 from siloflow.report.table import LABELS, cell, comparison_table, model_rows, run_figures, table_json
-from siloflow.run import RUN_MARKER, prepare_out_dir, run
+from siloflow.run import RUN_MARKER, prepare_out_dir, restore_out_dir, run, set_aside_out_dir
 from siloflow.scenario import Scenario, load_scenario, validate
 from siloflow.theory import particle_volume
 
@@ -90,11 +91,6 @@ class CompareResult:
 def _say(progress: bool, text: str) -> None:
     if progress:
         print(f"[compare] {text}", file=sys.stderr, flush=True)
-
-
-def prepare(out: Path, force: bool) -> None:
-    """An empty output folder; ``force`` replaces a previous comparison, nothing else."""
-    prepare_out_dir(out, force, marker=MARKER, what="comparison")
 
 
 def bed_height(frame) -> float:
@@ -249,21 +245,11 @@ def start_frame(dem) -> str | None:
     return None
 
 
-def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool = False,
-            progress: bool = True, figures: bool = True, kappa_spots: int = 100_000,
-            source_options: dict | None = None, spot_dimension: int | None = None, refine_seeds: int = 4,
-            refine_workers: int | None = None, refine_processes: bool = True) -> CompareResult:
-    """Run (or reuse, ``dem``) the reference, calibrate, run the void and spot models, measure
-    all three and write the report into ``out``. ``scenario`` (a :class:`Scenario`, a built-in
-    name or a TOML path) gives the reference's geometry and run when ``dem`` is None, and the
-    spot model's radius, step, rule and relaxation, the seed, the bands and the units in every case.
-    ``spot_dimension``: 3 (the default for a 3D reference) runs the spot model in 3D on the
-    reference's own geometry; 2 on its (x, z) plane with the discharge mapping, like the void run.
-    ``refine_seeds``: the second calibration pass (:func:`second_pass`) over that many seeds, on a
-    local Dask cluster of ``refine_workers`` (processes, or threads with ``refine_processes=False``);
-    0 skips it."""
+def checked_inputs(scenario, dem=None, *, spot_dimension: int | None = None, refine_seeds: int = 4,
+                   source_options: dict | None = None) -> tuple[Scenario, object]:
+    """The scenario and the reference path, or :class:`InputError` for what no comparison can
+    use, before anything is written."""
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    out = Path(out)
     if not (isinstance(refine_seeds, int) and refine_seeds >= 0):
         raise InputError(f"--refine-seeds: must be a whole number >= 0 (got {refine_seeds})")
     if spot_dimension not in (None, 2, 3):
@@ -278,7 +264,47 @@ def compare(scenario, out, *, dem=None, threads: int | None = None, force: bool 
         ref_dim = open_source(dem, **(source_options or {})).trajectory[0].dimension
         if spot_dimension == 3 and ref_dim != 3:
             raise InputError(f"{dem}: --spot-dimension 3 needs a 3D reference (this one is {ref_dim}D)")
-    prepare(out, force)
+    return scn, dem
+
+
+def compare(scenario, out, *, dem=None, force: bool = False, **options) -> CompareResult:
+    """Run (or reuse, ``dem``) the reference, calibrate, run the void and spot models, measure
+    all three and write the report into ``out`` (:func:`compare_into` has the options). With
+    ``force`` a previous comparison in ``out`` moves aside until the new one is written and comes
+    back if it fails or is interrupted, so that nothing is lost."""
+    out = Path(out)
+    if dem is not None and force and Path(dem).resolve().is_relative_to(out.resolve()):
+        raise InputError(f"--dem {dem}: lies inside --out {out}, which --force replaces; "
+                         "move the reference run out of it first, or compare into another folder")
+    picked = {k: options[k] for k in ("spot_dimension", "refine_seeds", "source_options") if k in options}
+    scenario, dem = checked_inputs(scenario, dem, **picked)
+    old = set_aside_out_dir(out, force, marker=MARKER, what="comparison")
+    try:
+        result = compare_into(scenario, out, dem=dem, **options)
+    except BaseException:
+        if old is not None:
+            restore_out_dir(out, old)
+        raise
+    if old is not None:
+        shutil.rmtree(old)
+    return result
+
+
+def compare_into(scenario, out, *, dem=None, threads: int | None = None,
+                 progress: bool = True, figures: bool = True, kappa_spots: int = 100_000,
+                 source_options: dict | None = None, spot_dimension: int | None = None, refine_seeds: int = 4,
+                 refine_workers: int | None = None, refine_processes: bool = True) -> CompareResult:
+    """:func:`compare` into the empty folder ``out``. ``scenario`` (a :class:`Scenario`, a built-in
+    name or a TOML path) gives the reference's geometry and run when ``dem`` is None, and the
+    spot model's radius, step, rule and relaxation, the seed, the bands and the units in every case.
+    ``spot_dimension``: 3 (the default for a 3D reference) runs the spot model in 3D on the
+    reference's own geometry; 2 on its (x, z) plane with the discharge mapping, like the void run.
+    ``refine_seeds``: the second calibration pass (:func:`second_pass`) over that many seeds, on a
+    local Dask cluster of ``refine_workers`` (processes, or threads with ``refine_processes=False``);
+    0 skips it."""
+    scn, dem = checked_inputs(scenario, dem, spot_dimension=spot_dimension, refine_seeds=refine_seeds,
+                              source_options=source_options)
+    out = Path(out)
     t0 = time.perf_counter()
 
     ran_reference = dem is None

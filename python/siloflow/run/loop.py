@@ -41,6 +41,27 @@ def prepare_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what: s
     out.mkdir(parents=True, exist_ok=True)
 
 
+def set_aside_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what: str = "run") -> Path | None:
+    """As :func:`prepare_out_dir`, but an old directory that ``force`` replaces moves aside to
+    ``.NAME.old`` instead of being deleted, and is returned: the caller deletes it once the new
+    output is complete, or puts it back (:func:`restore_out_dir`) if it fails."""
+    if not _check_out_dir(out, force, marker, what):
+        out.mkdir(parents=True, exist_ok=True)
+        return None
+    old = out.with_name(f".{out.name}.old")
+    if old.exists():
+        shutil.rmtree(old)  # left by a replacement that was killed outright
+    os.replace(out, old)
+    out.mkdir()
+    return old
+
+
+def restore_out_dir(out: Path, old: Path) -> None:
+    """Put back what :func:`set_aside_out_dir` moved aside, dropping the unfinished new output."""
+    shutil.rmtree(out, ignore_errors=True)
+    os.replace(old, out)
+
+
 def _check_out_dir(out: Path, force: bool, marker: str, what: str) -> bool:
     """Whether ``out`` holds an old run that ``force`` may replace; InputError if it may not."""
     if not out.exists():
