@@ -35,6 +35,39 @@ pub struct Relax {
 /// local grid stays as it was built.
 const SLACK: f64 = 0.05;
 
+/// Padding of the sweep's coordinate arrays, and the coordinate there (far from everything).
+const PAD: usize = 4;
+const FAR: f64 = 1e30;
+
+fn avx2_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Bit `l` set where candidate `j + l` (`l < 4`, `j + l < end`) lies at `0 < r² < 1` from
+/// particle `i`, `r²` summed in the scalar code's order (no fused multiply-add).
+///
+/// # Safety
+/// AVX2 must be available and every `soa[a]` hold `j + 4` entries.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn touching4<const D: usize>(soa: &[Vec<f64>; 3], j: usize, end: usize, i: usize) -> u32 {
+    use std::arch::x86_64::*;
+    let sep = |a: usize| _mm256_sub_pd(_mm256_set1_pd(soa[a][i]), _mm256_loadu_pd(soa[a].as_ptr().add(j)));
+    let (s0, s1) = (sep(0), sep(1));
+    let mut r2 = _mm256_add_pd(_mm256_mul_pd(s0, s0), _mm256_mul_pd(s1, s1));
+    if D == 3 {
+        let s2 = sep(2);
+        r2 = _mm256_add_pd(r2, _mm256_mul_pd(s2, s2));
+    }
+    let hit = _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(r2, _mm256_set1_pd(1.0)),
+                            _mm256_cmp_pd::<_CMP_GT_OQ>(r2, _mm256_setzero_pd()));
+    let bits = _mm256_movemask_pd(hit) as u32;
+    if end - j < 4 { bits & ((1 << (end - j)) - 1) } else { bits }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Role {
     /// Around the region: pushes, is not pushed.
@@ -63,6 +96,10 @@ pub struct Relaxer {
     relaxed: Vec<u32>,
     tmp_u32: Vec<u32>,
     tmp_role: Vec<Role>,
+    /// The sweep's coordinates, one array per axis (padded by `PAD` far-away entries so that a
+    /// vector load past a row's end stays in bounds), and whether it scans on AVX2 lanes.
+    soa: [Vec<f64>; 3],
+    avx2: bool,
 }
 
 impl Relaxer {
@@ -83,6 +120,8 @@ impl Relaxer {
             relaxed: Vec::new(),
             tmp_u32: Vec::new(),
             tmp_role: Vec::new(),
+            soa: [Vec::new(), Vec::new(), Vec::new()],
+            avx2: avx2_available(),
         }
     }
 
@@ -182,6 +221,40 @@ impl Relaxer {
     }
 
     fn sweep<const D: usize>(&mut self, n_axis: usize, k: f64) {
+        let n = self.x.len();
+        for (a, c) in self.soa.iter_mut().enumerate() {
+            c.clear();
+            c.extend(self.x.iter().map(|x| x[a]));
+            c.resize(n + PAD, FAR);
+        }
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: the CPU has AVX2 (checked when the relaxer was made).
+            unsafe { self.sweep_avx2::<D>(n_axis, k) };
+        } else {
+            self.sweep_with::<D, false>(n_axis, k);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        self.sweep_with::<D, false>(n_axis, k);
+        for (i, x) in self.x.iter_mut().enumerate() {
+            for (a, c) in self.soa.iter().enumerate().take(D) {
+                x[a] = c[i];
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn sweep_avx2<const D: usize>(&mut self, n_axis: usize, k: f64) {
+        self.sweep_with::<D, true>(n_axis, k);
+    }
+
+    /// One Gauss–Seidel sweep on `soa`. Each relaxing particle settles against its candidates
+    /// in increasing index order; with `AVX2` four candidates' distances at a time, settling the
+    /// first one that touches and scanning on from the next, which settles exactly the pairs
+    /// the one-by-one scan settles, with the same arithmetic: the two give the same bits.
+    #[inline(always)]
+    fn sweep_with<const D: usize, const AVX2: bool>(&mut self, n_axis: usize, k: f64) {
         let dim = D;
         let container = self.container.clone();
         let half = [container.half_width(), 0.5 * container.depth];
@@ -192,13 +265,16 @@ impl Relaxer {
                 continue;
             }
             // walls and the floor (not over the orifice) first; the pairs settle around that
-            let x = &mut self.x[i];
+            let mut x = [self.soa[0][i], self.soa[1][i], self.soa[2][i]];
             for (a, &h) in half.iter().enumerate().take(dim - 1) {
                 x[a] -= k * ((x[a] - (h - 0.5)).max(0.0) - (-(h - 0.5) - x[a]).max(0.0));
             }
             let y = if dim == 3 { x[1] } else { 0.0 };
             if x[dim - 1] < 0.5 && !container.over_orifice(x[0], y) {
                 x[dim - 1] += k * (0.5 - x[dim - 1]);
+            }
+            for (a, c) in self.soa.iter_mut().enumerate().take(dim) {
+                c[i] = x[a];
             }
             let mut c = self.cell[i] as usize;
             let mut at = [0usize; 3];
@@ -211,9 +287,26 @@ impl Relaxer {
                 for ky in span(at[1]) {
                     let row = (kz * n_axis + ky) * n_axis;
                     let (lo, hi) = (row + at[0].saturating_sub(1), row + (at[0] + 1).min(n_axis - 1));
-                    for j in self.start[lo] as usize..self.start[hi + 1] as usize {
-                        if j != i {
-                            self.settle_pair::<D>(i, j, k);
+                    let (mut j, end) = (self.start[lo] as usize, self.start[hi + 1] as usize);
+                    if AVX2 {
+                        #[cfg(target_arch = "x86_64")]
+                        while j < end {
+                            // SAFETY: AVX2 is enabled here (sweep_avx2), and soa holds PAD
+                            // entries past every row's end
+                            let bits = unsafe { touching4::<D>(&self.soa, j, end, i) };
+                            if bits == 0 {
+                                j += 4;
+                            } else {
+                                j += bits.trailing_zeros() as usize;
+                                self.settle_pair::<D>(i, j, k);
+                                j += 1;
+                            }
+                        }
+                    } else {
+                        for j in j..end {
+                            if j != i {
+                                self.settle_pair::<D>(i, j, k);
+                            }
                         }
                     }
                 }
@@ -221,12 +314,12 @@ impl Relaxer {
         }
     }
 
-    #[inline]
+    #[inline(always)]
     fn settle_pair<const D: usize>(&mut self, i: usize, j: usize, k: f64) {
         let dim = D;
         let mut sep = [0.0; 3];
-        for a in 0..dim {
-            sep[a] = self.x[i][a] - self.x[j][a];
+        for (a, c) in self.soa.iter().enumerate().take(dim) {
+            sep[a] = c[i] - c[j];
         }
         let r2: f64 = sep[..dim].iter().map(|v| v * v).sum();
         if !(r2 < 1.0 && r2 > 0.0) {
@@ -236,10 +329,10 @@ impl Relaxer {
         let both = self.role[j] != Role::Fixed;
         let f = k * (1.0 - r) / r * if both { 0.5 } else { 1.0 };
         for a in 0..dim {
-            self.x[i][a] += f * sep[a];
+            self.soa[a][i] += f * sep[a];
             self.shift[i][a] += f * sep[a];
             if both {
-                self.x[j][a] -= f * sep[a];
+                self.soa[a][j] -= f * sep[a];
                 self.shift[j][a] -= f * sep[a];
             }
         }
@@ -288,6 +381,46 @@ mod tests {
             .collect();
         let mut r = Relaxer::new(Relax { strength: 0.8, reach: 1.0, every: 1 }, 3, radius, c);
         r.relax(pos, &cells, &centre, &moved, 1).to_vec()
+    }
+
+    /// Relax a jittered random packing around a few centres with the AVX2 scan and with the
+    /// one-by-one scan: the same bits (the scan only finds the pairs; both settle the same ones
+    /// in the same order with the same arithmetic).
+    #[test]
+    fn the_avx2_scan_gives_the_same_bits_as_the_scalar_scan() {
+        use crate::rng::Stream;
+        use crate::spot::packing::random_packing;
+        if !avx2_available() {
+            return;
+        }
+        for dim in [2, 3] {
+            let c = Container { width: 16.0, depth: 6.0, orifice_shape: OrificeShape::Circle, orifice_width: 4.0 };
+            let phi = if dim == 3 { 0.58 } else { 0.8 };
+            let mut pos = random_packing(&c, dim, 14.0, phi, 0.02, 500, 7).positions;
+            let mut rng = Stream::new(3);
+            pos.iter_mut().for_each(|v| *v += 0.06 * (rng.uniform() - 0.5)); // overlaps to settle
+            let (lo, hi) = c.bounds(dim, 20.0);
+            let n = pos.len() / dim;
+            let mut cells = CellMembers::new(CellGrid::new(&lo, &hi, 2.5), n);
+            for p in 0..n {
+                cells.insert(p as u32, &pos[p * dim..(p + 1) * dim]);
+            }
+            let moved: Vec<u32> = (0..n).map(|p| (p % 3 == 0) as u32).collect();
+            let mut out = Vec::new();
+            for avx2 in [true, false] {
+                let mut x = pos.clone();
+                let mut r = Relaxer::new(Relax { strength: 0.8, reach: 1.0, every: 1 }, dim, 2.5, c.clone());
+                r.avx2 = avx2;
+                for centre in [[0.0, 0.0, 3.0], [-5.5, 2.0, 7.0], [6.0, -2.5, 1.0]] {
+                    let centre = if dim == 3 { centre.to_vec() } else { vec![centre[0], centre[2]] };
+                    let k = r.relax(&mut x, &cells, &centre, &moved, 1).len();
+                    assert!(k > 10, "dim {dim} centre {centre:?}: {k} relaxed of {n}");
+                }
+                out.push(x);
+            }
+            assert!(out[0] != pos, "nothing relaxed");
+            assert!(out[0].iter().zip(&out[1]).all(|(a, b)| a.to_bits() == b.to_bits()), "dim {dim}");
+        }
     }
 
     #[test]
