@@ -128,10 +128,10 @@ def child_siloflow(args) -> None:
         eng.open_orifice()
     eng.setup()
     ps0 = eng.particle_steps
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     eng.run(args.steps)
-    wall = time.perf_counter() - t0
-    print(json.dumps({"wall": wall, "particle_steps": eng.particle_steps - ps0, "n": eng.n_inside,
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(json.dumps({"wall": wall, "cpu": cpu, "particle_steps": eng.particle_steps - ps0, "n": eng.n_inside,
                       "threads": eng.threads, "rebuilds": eng.rebuilds, "contacts": eng.contacts,
                       "discharged": eng.discharged, "ke": eng.kinetic_energy}))
 

@@ -12,6 +12,8 @@
 //! three paths give bit-identical results (tested in `tests.rs`). `SILOFLOW_DEM_ISA` =
 //! `scalar`, `avx2` or `avx512` forces a path; the default is the widest one the CPU has.
 
+use std::sync::Mutex;
+
 use super::contact::{self, Contact, Law};
 use super::lanes::Lanes;
 
@@ -96,6 +98,18 @@ pub struct PairCtx<'a> {
     pub radius: &'a [f64],
     pub mass: &'a [f64],
     pub out: Shares,
+    /// One stage per pool thread (`Stages`), reused by its tasks.
+    pub stages: &'a Stages,
+}
+
+/// A stage per pool thread: a task takes its thread's, so a task costs no 14 kB
+/// initialisation (small tasks balance the threads, see `Dem::task_rows`).
+pub struct Stages(Vec<Mutex<Box<Stage>>>);
+
+impl Stages {
+    pub fn new(threads: usize) -> Self {
+        Stages((0..threads.max(1)).map(|_| Mutex::new(Box::new(Stage::new()))).collect())
+    }
 }
 
 /// One task: rows `lo..hi`, their pairs' history `shear` (from `offsets[lo]`), their sums
@@ -125,38 +139,42 @@ impl PairCtx<'_> {
     }
 
     pub fn run(&self, isa: Isa, task: Task) -> f64 {
+        let th = rayon::current_thread_index().unwrap_or(0) % self.stages.0.len();
+        // uncontended: only this thread takes its stage (a poisoned one is still a valid stage)
+        let mut guard = self.stages.0[th].lock().unwrap_or_else(|e| e.into_inner());
+        let st: &mut Stage = &mut guard;
+        st.n = 0;
         match isa {
-            Isa::Scalar => self.staged::<f64>(task),
+            Isa::Scalar => self.staged::<f64>(st, task),
             // SAFETY: `Isa::parse`/`best` only hand out paths the CPU has
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { self.avx2(task) },
+            Isa::Avx2 => unsafe { self.avx2(st, task) },
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { self.avx512(task) },
+            Isa::Avx512 => unsafe { self.avx512(st, task) },
             #[cfg(not(target_arch = "x86_64"))]
-            _ => self.staged::<f64>(task),
+            _ => self.staged::<f64>(st, task),
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn avx2(&self, task: Task) -> f64 {
-        self.staged::<super::lanes::F64x4>(task)
+    unsafe fn avx2(&self, st: &mut Stage, task: Task) -> f64 {
+        self.staged::<super::lanes::F64x4>(st, task)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn avx512(&self, task: Task) -> f64 {
-        self.staged::<super::lanes::F64x8>(task)
+    unsafe fn avx512(&self, st: &mut Stage, task: Task) -> f64 {
+        self.staged::<super::lanes::F64x8>(st, task)
     }
 
     /// The vector path: stage touching pairs, run the law on full vectors, write back in order.
     #[inline(always)]
-    fn staged<V: Lanes>(&self, task: Task) -> f64 {
+    fn staged<V: Lanes>(&self, st: &mut Stage, task: Task) -> f64 {
         let Task { lo, hi, shear, f, t } = task;
         let (pos, radius) = (self.pos, self.radius);
         let base = self.offsets[lo] as usize;
         let mut worst: f64 = 0.0;
-        let mut st = Stage::new();
         for i in lo..hi {
             let (xi, ri) = (pos[i], radius[i]);
             f[i - lo] = [0.0; 3];
@@ -183,12 +201,12 @@ impl PairCtx<'_> {
                 self.mark(pp, touching);
                 st.n = n + touching as usize;
                 if st.n == STAGE {
-                    worst = worst.max(self.flush::<V>(&mut st, lo, base, shear, f, t));
+                    worst = worst.max(self.flush::<V>(st, lo, base, shear, f, t));
                 }
             }
         }
         if st.n > 0 {
-            worst = worst.max(self.flush::<V>(&mut st, lo, base, shear, f, t));
+            worst = worst.max(self.flush::<V>(st, lo, base, shear, f, t));
         }
         worst
     }
@@ -219,7 +237,8 @@ impl PairCtx<'_> {
             st.mi[k] = mass[i];
             st.mj[k] = mass[j];
         }
-        // the lanes past `n` hold earlier (or the initial, harmless) contacts: computed, unused
+        // the lanes past `n` hold earlier contacts (of this or an earlier task on this thread)
+        // or the initial, harmless one: computed, unused
         let mut c = 0;
         while c < n {
             // SAFETY: c + LANES <= STAGE (STAGE is a multiple of every lane width)
@@ -271,7 +290,7 @@ const STAGE: usize = 64;
 
 /// Touching pairs waiting for the vector law, one array per quantity (and the results).
 #[repr(C, align(64))]
-struct Stage {
+pub struct Stage {
     n: usize,
     pp: [u32; STAGE],
     row: [u32; STAGE],

@@ -21,6 +21,7 @@ pub mod kernel;
 pub mod lanes;
 pub mod neighbours;
 pub mod pour;
+pub mod profile;
 
 
 #[cfg(test)]
@@ -33,6 +34,7 @@ use crate::geometry::Container;
 use contact::{Contact, ContactForce, Law, Model};
 pub use kernel::Isa;
 use neighbours::{NeighbourList, ROWS_PER_TASK};
+use profile::{Pass, Profile};
 
 /// Constants of a DEM run in units of m, d and g (docs/physics.md §4 defaults via [`DemParams::default`]).
 #[derive(Clone, Debug)]
@@ -207,6 +209,12 @@ pub struct Dem {
     isa: Isa,
     /// Flags of a first half already done by the last step (`one_step`).
     pending: Option<Vec<Flags>>,
+    /// Per-pass timer (`SILOFLOW_DEM_PROFILE`).
+    prof: Option<Box<Profile>>,
+    /// Rows per task of the step's passes ([`TASK_ROWS`]; changes no result).
+    pub task_rows: usize,
+    /// The pair pass's staging buffers, one per pool thread.
+    stages: kernel::Stages,
 }
 
 /// What the first half of a step found, per task.
@@ -241,6 +249,13 @@ impl FirstHalf {
         }
     }
 }
+
+/// Rows per task of a step's passes (`Dem::task_rows`; `SILOFLOW_DEM_TASK_ROWS` overrides it).
+/// No result depends on it (each row's sums are taken in list order within its task, the flags
+/// are ORs and the overlap a max), so the tasks can be small: with one task per rayon job
+/// (`with_max_len(1)`), a thread that is done steals the next task from the other, which
+/// balances the threads' shares (see RESULTS.md, issue 12).
+pub const TASK_ROWS: usize = 256;
 
 /// Heights below the floor at which a drained particle leaves (one diameter).
 pub const Z_REMOVE: f64 = -1.0;
@@ -278,6 +293,14 @@ impl Dem {
             threads,
             isa,
             pending: None,
+            prof: Profile::from_env(),
+            stages: kernel::Stages::new(threads),
+            task_rows: match std::env::var("SILOFLOW_DEM_TASK_ROWS") {
+                Ok(v) if !v.is_empty() => v.parse().ok().filter(|&r: &usize| r > 0).ok_or_else(|| {
+                    format!("SILOFLOW_DEM_TASK_ROWS={v:?}: not a positive number of rows")
+                })?,
+                _ => TASK_ROWS,
+            },
         })
     }
 
@@ -316,40 +339,56 @@ impl Dem {
         let pool = self.pool.clone();
         pool.install(|| {
             self.rebuild();
-            self.pair_forces(false);
-            self.reduce(false, false);
+            self.pair_forces(false, None);
+            self.reduce(false, false, None);
         });
     }
 
     /// Run `n` velocity-Verlet steps.
     pub fn run(&mut self, n: u64) -> Result<(), Blowup> {
         let pool = self.pool.clone();
-        pool.install(|| {
+        let t0 = std::time::Instant::now();
+        let r = pool.install(|| {
             for s in 0..n {
                 self.one_step(s + 1 < n)?;
             }
             Ok(())
-        })
+        });
+        if let Some(p) = &self.prof {
+            p.report(self.threads, t0.elapsed().as_secs_f64());
+        }
+        r
     }
 
     /// One step; with `fuse_next`, the final half kick also does the next step's first half
     /// (half kick, drift, checks) in the same pass over the particles, leaving its flags in
     /// `pending` (the same operations in the same order as two passes: one sweep of memory fewer).
     fn one_step(&mut self, fuse_next: bool) -> Result<(), Blowup> {
-        let (below, moved) = match self.pending.take() {
-            Some(flags) => self.check_flags(&flags)?,
-            None => self.initial_integrate()?,
-        };
-        if below {
-            self.drain();
+        let prof = self.prof.take();
+        let pr = prof.as_deref();
+        let r = (|| {
+            let (below, moved) = match self.pending.take() {
+                Some(flags) => self.check_flags(&flags)?,
+                None => profile::pass(pr, Pass::First, || self.initial_integrate(pr))?,
+            };
+            if below {
+                profile::pass(pr, Pass::Drain, || self.drain());
+            }
+            if self.dirty || moved {
+                profile::pass(pr, Pass::Rebuild, || self.rebuild());
+            }
+            let worst = profile::pass(pr, Pass::Pair, || self.pair_forces(true, pr));
+            let blowup = worst > self.params.max_overlap;
+            // not past a blow-up: the state it reports is the end of this step
+            self.pending = profile::pass(pr, Pass::Reduce, || self.reduce(true, fuse_next && !blowup, pr));
+            Ok(worst)
+        })();
+        if let Some(p) = pr {
+            p.step();
         }
-        if self.dirty || moved {
-            self.rebuild();
-        }
-        let worst = self.pair_forces(true);
+        self.prof = prof;
+        let worst = r?;
         let blowup = worst > self.params.max_overlap;
-        // not past a blow-up: the state it reports is the end of this step
-        self.pending = self.reduce(true, fuse_next && !blowup);
         self.step += 1;
         self.counters.particle_steps += self.p.len() as u64;
         if blowup {
@@ -371,18 +410,20 @@ impl Dem {
     /// Half kick and drift of every particle; whether one fell below `z_remove` and whether
     /// the list needs a rebuild because one moved more than skin/2 since the last build (or
     /// the particles changed), checked in the same pass.
-    fn initial_integrate(&mut self) -> Result<(bool, bool), Blowup> {
+    fn initial_integrate(&mut self, pr: Option<&Profile>) -> Result<(bool, bool), Blowup> {
         let fh = self.drift_params();
+        let rows = self.task_rows;
         let p = &mut self.p;
         let x_built = &self.nl.x_built;
         let flags: Vec<Flags> = p
             .pos
-            .par_chunks_mut(ROWS_PER_TASK)
-            .zip(p.vel.par_chunks_mut(ROWS_PER_TASK))
-            .zip(p.omega.par_chunks_mut(ROWS_PER_TASK))
+            .par_chunks_mut(rows)
+            .zip(p.vel.par_chunks_mut(rows))
+            .zip(p.omega.par_chunks_mut(rows))
             .enumerate()
-            .map(|(c, ((x, v), w))| {
-                let lo = c * ROWS_PER_TASK;
+            .with_max_len(1)
+            .map(|(c, ((x, v), w))| profile::task(pr, Pass::First, c, || {
+                let lo = c * rows;
                 let mut fl = Flags { moved: fh.stale, ..Flags::default() };
                 for k in 0..x.len() {
                     let i = lo + k;
@@ -390,7 +431,7 @@ impl Dem {
                              x_built.get(i), &mut fl);
                 }
                 fl
-            })
+            }))
             .collect();
         self.check_flags(&flags)
     }
@@ -492,8 +533,9 @@ impl Dem {
     /// Pair forces: the first particle's share into `force`/`torque`, the partner's into
     /// `jside`, on the engine's instruction set (`kernel.rs`). Returns the largest overlap as
     /// a fraction of d.
-    fn pair_forces(&mut self, update: bool) -> f64 {
+    fn pair_forces(&mut self, update: bool, pr: Option<&Profile>) -> f64 {
         let n = self.p.len();
+        let rows = self.task_rows;
         let nl = &mut self.nl;
         let p = &mut self.p;
         debug_assert!(self.jside.len() == nl.partner.len() && self.touch.len() == nl.partner.len());
@@ -511,6 +553,7 @@ impl Dem {
             radius: &p.radius,
             mass: &p.mass,
             out: kernel::Shares { js: self.jside.as_mut_ptr(), touch: self.touch.as_mut_ptr() },
+            stages: &self.stages,
         };
         // split the pair arrays at task boundaries
         let mut tasks = Vec::new();
@@ -519,7 +562,7 @@ impl Dem {
         let mut t_rest: &mut [[f64; 3]] = &mut p.torque;
         let mut lo = 0;
         while lo < n {
-            let hi = (lo + ROWS_PER_TASK).min(n);
+            let hi = (lo + rows).min(n);
             let np = (ctx.offsets[hi] - ctx.offsets[lo]) as usize;
             let (shear, sr) = std::mem::take(&mut shear_rest).split_at_mut(np);
             let (f, fr) = std::mem::take(&mut f_rest).split_at_mut(hi - lo);
@@ -529,13 +572,17 @@ impl Dem {
             lo = hi;
         }
         let isa = self.isa;
-        tasks.into_par_iter().map(|task| ctx.run(isa, task)).reduce(|| 0.0, f64::max)
+        tasks
+            .into_par_iter()
+            .with_max_len(1)
+            .map(|task| profile::task(pr, Pass::Pair, task.lo / rows, || ctx.run(isa, task))).reduce(|| 0.0, f64::max)
     }
 
     /// Per particle: partner shares, walls, gravity; then the final half kick if `integrate`,
     /// and the next step's first half if `next` (its flags returned).
-    fn reduce(&mut self, integrate: bool, next: bool) -> Option<Vec<Flags>> {
+    fn reduce(&mut self, integrate: bool, next: bool, pr: Option<&Profile>) -> Option<Vec<Flags>> {
         let fh = self.drift_params();
+        let rows = self.task_rows;
         let wall_law = self.params.wall_law();
         let dt = self.params.dt;
         let dtf = 0.5 * dt;
@@ -552,15 +599,16 @@ impl Dem {
         let (radius, mass) = (&p.radius, &p.mass);
         let flags: Vec<Flags> = p
             .force
-            .par_chunks_mut(ROWS_PER_TASK)
-            .zip(p.torque.par_chunks_mut(ROWS_PER_TASK))
-            .zip(p.vel.par_chunks_mut(ROWS_PER_TASK))
-            .zip(p.omega.par_chunks_mut(ROWS_PER_TASK))
-            .zip(p.wall_shear.par_chunks_mut(ROWS_PER_TASK))
-            .zip(p.pos.par_chunks_mut(ROWS_PER_TASK))
+            .par_chunks_mut(rows)
+            .zip(p.torque.par_chunks_mut(rows))
+            .zip(p.vel.par_chunks_mut(rows))
+            .zip(p.omega.par_chunks_mut(rows))
+            .zip(p.wall_shear.par_chunks_mut(rows))
+            .zip(p.pos.par_chunks_mut(rows))
             .enumerate()
-            .map(|(ch, (((((f, t), v), w), ws), xs))| {
-                let lo = ch * ROWS_PER_TASK;
+            .with_max_len(1)
+            .map(|(ch, (((((f, t), v), w), ws), xs))| profile::task(pr, Pass::Reduce, ch, || {
+                let lo = ch * rows;
                 let mut fl = Flags { moved: fh.stale, ..Flags::default() };
                 for k in 0..f.len() {
                     let i = lo + k;
@@ -655,7 +703,7 @@ impl Dem {
                     }
                 }
                 fl
-            })
+            }))
             .collect();
         next.then_some(flags)
     }

@@ -338,30 +338,32 @@ fn every_instruction_set_gives_the_same_bits() {
     for model in [Model::Hertz, Model::Hooke] {
         // low friction so that the cap engages often
         let params = DemParams { model, mu: 0.1, mu_wall: 0.2, max_overlap: 0.3, ..DemParams::default() };
-        let go = |isa: Isa, threads: usize| {
+        let go = |isa: Isa, threads: usize, rows: usize| {
             let mut d = dense_mix(params.clone(), isa, threads);
+            d.task_rows = rows;
             let s0 = d.state(); // after setup (no history update)
             d.run(300).unwrap();
             (s0, d.state(), d.counters.rebuilds)
         };
-        let (s0, s, rebuilds) = go(Isa::Scalar, 1);
+        let (s0, s, rebuilds) = go(Isa::Scalar, 1, TASK_ROWS);
         assert!(rebuilds > 1, "the run should rebuild the list ({rebuilds})");
         let capped = s.nl.shear.iter().filter(|h| h[0] != 0.0).count();
         assert!(capped > 100, "too few contacts with history: {capped}");
-        for &isa in &isas {
-            for threads in [1, 2] {
-                let (t0, t, _) = go(isa, threads);
-                let what = format!("{model:?} {isa:?} {threads} threads");
-                assert_eq!(t0.p.force, s0.p.force, "{what}: setup forces");
-                assert_eq!(t0.p.torque, s0.p.torque, "{what}: setup torques");
-                assert_eq!(t.p.pos, s.p.pos, "{what}");
-                assert_eq!(t.p.vel, s.p.vel, "{what}");
-                assert_eq!(t.p.omega, s.p.omega, "{what}");
-                assert_eq!(t.p.force, s.p.force, "{what}");
-                assert_eq!(t.p.torque, s.p.torque, "{what}");
-                assert_eq!(t.nl.shear, s.nl.shear, "{what}");
-                assert_eq!(t.jside, s.jside, "{what}");
-            }
+        // and any split of the rows into tasks (one row, a prime, the default, one task)
+        let runs = isas.iter().flat_map(|&isa| [(isa, 1, TASK_ROWS), (isa, 2, TASK_ROWS), (isa, 2, 1), (isa, 3, 37),
+                                                 (isa, 2, 100_000)]);
+        for (isa, threads, rows) in runs {
+            let (t0, t, _) = go(isa, threads, rows);
+            let what = format!("{model:?} {isa:?} {threads} threads, {rows} rows per task");
+            assert_eq!(t0.p.force, s0.p.force, "{what}: setup forces");
+            assert_eq!(t0.p.torque, s0.p.torque, "{what}: setup torques");
+            assert_eq!(t.p.pos, s.p.pos, "{what}");
+            assert_eq!(t.p.vel, s.p.vel, "{what}");
+            assert_eq!(t.p.omega, s.p.omega, "{what}");
+            assert_eq!(t.p.force, s.p.force, "{what}");
+            assert_eq!(t.p.torque, s.p.torque, "{what}");
+            assert_eq!(t.nl.shear, s.nl.shear, "{what}");
+            assert_eq!(t.jside, s.jside, "{what}");
         }
     }
 }
