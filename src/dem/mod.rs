@@ -12,8 +12,11 @@
 //! 4. per particle, in a fixed order: add the partner shares, walls and gravity, half kick
 //!    (within `run(n)`, the same pass goes on with the next step's step 1).
 //!
-//! No floating-point atomics and fixed task sizes: the result is bit-identical for any
-//! number of threads (which is stronger than the contract, "for a given thread count").
+//! Steps 3 and 4 run on a team of the pool's threads with a spinning barrier between them
+//! (`team.rs`); 1 (when not fused), 2 and the rest on rayon. No floating-point atomics, and no
+//! result depends on how the rows are split into tasks or who runs them: the result is
+//! bit-identical for any number of threads (which is stronger than the contract, "for a given
+//! thread count").
 
 pub mod contact;
 pub mod integrate;
@@ -22,6 +25,7 @@ pub mod lanes;
 pub mod neighbours;
 pub mod pour;
 pub mod profile;
+pub mod team;
 
 
 #[cfg(test)]
@@ -250,6 +254,134 @@ impl FirstHalf {
     }
 }
 
+/// Everything the per-particle pass reads, shared by its tasks (`team.rs`).
+struct ReduceCtx<'a> {
+    fh: &'a FirstHalf,
+    wall_law: Law,
+    dt: f64,
+    gravity: f64,
+    container: &'a Container,
+    walls: &'a Walls,
+    floor_hole: bool,
+    in_offsets: &'a [u32],
+    js: &'a [[f64; 6]],
+    touch: &'a [u8],
+    x_built: &'a [[f64; 3]],
+    radius: &'a [f64],
+    mass: &'a [f64],
+    /// the final half kick (not at setup)
+    integrate: bool,
+    /// and the next step's first half
+    next: bool,
+}
+
+impl ReduceCtx<'_> {
+    /// Rows `lo..lo + f.len()`: partner shares, gravity, walls; then the final half kick if
+    /// `integrate` and the next step's first half if `next` (its flags returned).
+    #[allow(clippy::too_many_arguments)]
+    fn rows(&self, lo: usize, f: &mut [[f64; 3]], t: &mut [[f64; 3]], v: &mut [[f64; 3]], w: &mut [[f64; 3]],
+            ws: &mut [[[f64; 3]; 3]], xs: &mut [[f64; 3]]) -> Flags {
+        let ReduceCtx { fh, wall_law, dt, gravity: g, container: c, walls, floor_hole, in_offsets, js, touch, x_built,
+                        radius, mass, integrate, next } = *self;
+        let dtf = 0.5 * dt;
+        let (hw, hd) = (0.5 * c.width, 0.5 * c.depth);
+        let mut fl = Flags { moved: fh.stale, ..Flags::default() };
+        for k in 0..f.len() {
+            let i = lo + k;
+            let (mut fi, mut ti) = (f[k], t[k]);
+            for q in in_offsets[i] as usize..in_offsets[i + 1] as usize {
+                // a pair apart adds nothing: the sum is kept by a bitwise select, not
+                // a branch (which a dense bed mispredicts half the time) and not by
+                // adding +0.0 (which would turn a -0.0 sum into +0.0)
+                let keep = (touch[q] as u64).wrapping_neg();
+                let s = &js[q];
+                let add = |a: f64, b: f64| f64::from_bits(((a + b).to_bits() & keep) | (a.to_bits() & !keep));
+                fi[0] = add(fi[0], s[0]);
+                fi[1] = add(fi[1], s[1]);
+                fi[2] = add(fi[2], s[2]);
+                ti[0] = add(ti[0], s[3]);
+                ti[1] = add(ti[1], s[4]);
+                ti[2] = add(ti[2], s[5]);
+            }
+            // gravity, then the walls (LAMMPS: fix gravity before fix wall/gran)
+            fi[2] -= mass[i] * g;
+            let (x, r) = (xs[k], radius[i]);
+            // one contact per wall pair (x walls, y walls, floor), as LAMMPS's one
+            // fix wall/gran per pair of planes; `del` runs from the wall to the centre
+            // the touching case, out of line: most particles touch no wall, and the
+            // test below stays in registers (a call per wall cost a fifth of the step)
+            let wall = |del: [f64; 3], rsq: f64, shear: &mut [f64; 3], v: &[f64; 3], w: &[f64; 3]| {
+                let cc = Contact {
+                    del,
+                    rsq,
+                    radsum: r,
+                    vr: *v,
+                    wr: [r * w[0], r * w[1], r * w[2]],
+                    meff: mass[i],
+                    d: 2.0 * r,
+                };
+                contact::force(&wall_law, &cc, shear, dt, integrate)
+            };
+            let add = |cf: ContactForce, fi: &mut [f64; 3], ti: &mut [f64; 3]| {
+                for a in 0..3 {
+                    fi[a] += cf.f[a];
+                    ti[a] -= r * cf.nxft[a];
+                }
+            };
+            // the nearer of two parallel planes (LAMMPS: del1 < del2 ? del1 : -del2)
+            let plane = |lo_w: f64, hi_w: f64, xa: f64| {
+                let (d1, d2) = (xa - lo_w, hi_w - xa);
+                if d1 < d2 { d1 } else { -d2 }
+            };
+            let rr = r * r;
+            let rsq_of = |d: &[f64; 3]| d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+            let mut apart = [false; 3];
+            if walls.x {
+                let del = [plane(-hw, hw, x[0]), 0.0, 0.0];
+                let rsq = rsq_of(&del);
+                if rsq >= rr {
+                    apart[0] = true;
+                } else {
+                    add(wall(del, rsq, &mut ws[k][0], &v[k], &w[k]), &mut fi, &mut ti);
+                }
+            }
+            if walls.y {
+                let del = [0.0, plane(-hd, hd, x[1]), 0.0];
+                let rsq = rsq_of(&del);
+                if rsq >= rr {
+                    apart[1] = true;
+                } else {
+                    add(wall(del, rsq, &mut ws[k][1], &v[k], &w[k]), &mut fi, &mut ti);
+                }
+            }
+            if walls.floor {
+                let del = if floor_hole { c.from_floor(x) } else { [0.0, 0.0, x[2]] };
+                let rsq = rsq_of(&del);
+                if rsq >= rr {
+                    apart[2] = true;
+                } else {
+                    add(wall(del, rsq, &mut ws[k][2], &v[k], &w[k]), &mut fi, &mut ti);
+                }
+            }
+            // a wall apart holds no history
+            for (slot, &a) in apart.iter().enumerate() {
+                if a {
+                    ws[k][slot] = [0.0; 3];
+                }
+            }
+            f[k] = fi;
+            t[k] = ti;
+            if integrate {
+                integrate::kick(dtf, mass[i], r, &fi, &ti, &mut v[k], &mut w[k]);
+            }
+            if next {
+                fh.apply(mass[i], r, &fi, &ti, &mut v[k], &mut w[k], &mut xs[k], x_built.get(i), &mut fl);
+            }
+        }
+        fl
+    }
+}
+
 /// Rows per task of a step's passes (`Dem::task_rows`; `SILOFLOW_DEM_TASK_ROWS` overrides it).
 /// No result depends on it (each row's sums are taken in list order within its task, the flags
 /// are ORs and the overlap a max), so the tasks can be small: with one task per rayon job
@@ -339,66 +471,52 @@ impl Dem {
         let pool = self.pool.clone();
         pool.install(|| {
             self.rebuild();
-            self.pair_forces(false, None);
-            self.reduce(false, false, None);
+            self.team(1, false, None);
         });
     }
 
-    /// Run `n` velocity-Verlet steps.
+    /// Run `n` velocity-Verlet steps: per step, in LAMMPS's order, the first half (fused
+    /// with the previous step's per-particle pass where there was one), drain, rebuild when
+    /// needed (serial parts, here), then pair forces and the per-particle pass (`team.rs`, for
+    /// as many steps in a row as need none of the serial parts).
     pub fn run(&mut self, n: u64) -> Result<(), Blowup> {
         let pool = self.pool.clone();
         let t0 = std::time::Instant::now();
+        let prof = self.prof.take();
+        let pr = prof.as_deref();
         let r = pool.install(|| {
-            for s in 0..n {
-                self.one_step(s + 1 < n)?;
+            let mut done = 0;
+            while done < n {
+                let (below, moved) = match self.pending.take() {
+                    Some(flags) => self.check_flags(&flags)?,
+                    None => profile::pass(pr, Pass::First, || self.initial_integrate(pr))?,
+                };
+                if below {
+                    profile::pass(pr, Pass::Drain, || self.drain());
+                }
+                if self.dirty || moved {
+                    profile::pass(pr, Pass::Rebuild, || self.rebuild());
+                }
+                let out = self.team(n - done, true, pr);
+                done += out.steps;
+                self.step += out.steps;
+                self.counters.particle_steps += out.steps * self.p.len() as u64;
+                self.pending = out.flags.map(|f| vec![f]);
+                if out.blowup {
+                    return Err(Blowup(format!(
+                        "an overlap reached {:.3} d (limit dem.max_overlap = {}) at step {}: the time step is \
+                         too large or the springs too soft for these speeds; lower dem.dt or raise dem.kn",
+                        out.worst, self.params.max_overlap, self.step
+                    )));
+                }
             }
             Ok(())
         });
-        if let Some(p) = &self.prof {
+        if let Some(p) = pr {
             p.report(self.threads, t0.elapsed().as_secs_f64());
         }
-        r
-    }
-
-    /// One step; with `fuse_next`, the final half kick also does the next step's first half
-    /// (half kick, drift, checks) in the same pass over the particles, leaving its flags in
-    /// `pending` (the same operations in the same order as two passes: one sweep of memory fewer).
-    fn one_step(&mut self, fuse_next: bool) -> Result<(), Blowup> {
-        let prof = self.prof.take();
-        let pr = prof.as_deref();
-        let r = (|| {
-            let (below, moved) = match self.pending.take() {
-                Some(flags) => self.check_flags(&flags)?,
-                None => profile::pass(pr, Pass::First, || self.initial_integrate(pr))?,
-            };
-            if below {
-                profile::pass(pr, Pass::Drain, || self.drain());
-            }
-            if self.dirty || moved {
-                profile::pass(pr, Pass::Rebuild, || self.rebuild());
-            }
-            let worst = profile::pass(pr, Pass::Pair, || self.pair_forces(true, pr));
-            let blowup = worst > self.params.max_overlap;
-            // not past a blow-up: the state it reports is the end of this step
-            self.pending = profile::pass(pr, Pass::Reduce, || self.reduce(true, fuse_next && !blowup, pr));
-            Ok(worst)
-        })();
-        if let Some(p) = pr {
-            p.step();
-        }
         self.prof = prof;
-        let worst = r?;
-        let blowup = worst > self.params.max_overlap;
-        self.step += 1;
-        self.counters.particle_steps += self.p.len() as u64;
-        if blowup {
-            return Err(Blowup(format!(
-                "an overlap reached {worst:.3} d (limit dem.max_overlap = {}) at step {}: the time step is \
-                 too large or the springs too soft for these speeds; lower dem.dt or raise dem.kn",
-                self.params.max_overlap, self.step
-            )));
-        }
-        Ok(())
+        r
     }
 
     /// What the first half of a step needs (`first_half`).
@@ -528,184 +646,6 @@ impl Dem {
         self.slot = inverse(&self.nl.in_pairs);
         self.counters.rebuilds += 1;
         self.dirty = false;
-    }
-
-    /// Pair forces: the first particle's share into `force`/`torque`, the partner's into
-    /// `jside`, on the engine's instruction set (`kernel.rs`). Returns the largest overlap as
-    /// a fraction of d.
-    fn pair_forces(&mut self, update: bool, pr: Option<&Profile>) -> f64 {
-        let n = self.p.len();
-        let rows = self.task_rows;
-        let nl = &mut self.nl;
-        let p = &mut self.p;
-        debug_assert!(self.jside.len() == nl.partner.len() && self.touch.len() == nl.partner.len());
-        debug_assert!(self.slot.len() == nl.partner.len());
-        let ctx = kernel::PairCtx {
-            law: self.params.pair_law(),
-            dt: self.params.dt,
-            update,
-            offsets: &nl.offsets,
-            partner: &nl.partner,
-            slot: &self.slot,
-            pos: &p.pos,
-            vel: &p.vel,
-            omega: &p.omega,
-            radius: &p.radius,
-            mass: &p.mass,
-            out: kernel::Shares { js: self.jside.as_mut_ptr(), touch: self.touch.as_mut_ptr() },
-            stages: &self.stages,
-        };
-        // split the pair arrays at task boundaries
-        let mut tasks = Vec::new();
-        let mut shear_rest: &mut [[f64; 3]] = &mut nl.shear;
-        let mut f_rest: &mut [[f64; 3]] = &mut p.force;
-        let mut t_rest: &mut [[f64; 3]] = &mut p.torque;
-        let mut lo = 0;
-        while lo < n {
-            let hi = (lo + rows).min(n);
-            let np = (ctx.offsets[hi] - ctx.offsets[lo]) as usize;
-            let (shear, sr) = std::mem::take(&mut shear_rest).split_at_mut(np);
-            let (f, fr) = std::mem::take(&mut f_rest).split_at_mut(hi - lo);
-            let (t, tr) = std::mem::take(&mut t_rest).split_at_mut(hi - lo);
-            (shear_rest, f_rest, t_rest) = (sr, fr, tr);
-            tasks.push(kernel::Task { lo, hi, shear, f, t });
-            lo = hi;
-        }
-        let isa = self.isa;
-        tasks
-            .into_par_iter()
-            .with_max_len(1)
-            .map(|task| profile::task(pr, Pass::Pair, task.lo / rows, || ctx.run(isa, task))).reduce(|| 0.0, f64::max)
-    }
-
-    /// Per particle: partner shares, walls, gravity; then the final half kick if `integrate`,
-    /// and the next step's first half if `next` (its flags returned).
-    fn reduce(&mut self, integrate: bool, next: bool, pr: Option<&Profile>) -> Option<Vec<Flags>> {
-        let fh = self.drift_params();
-        let rows = self.task_rows;
-        let wall_law = self.params.wall_law();
-        let dt = self.params.dt;
-        let dtf = 0.5 * dt;
-        let g = self.params.gravity;
-        let c = &self.container;
-        let walls = &self.walls;
-        let floor_hole = self.orifice_open && c.orifice_width > 0.0;
-        let (hw, hd) = (0.5 * c.width, 0.5 * c.depth);
-        let nl = &self.nl;
-        let js = &self.jside;
-        let touch = &self.touch;
-        let x_built = &nl.x_built;
-        let p = &mut self.p;
-        let (radius, mass) = (&p.radius, &p.mass);
-        let flags: Vec<Flags> = p
-            .force
-            .par_chunks_mut(rows)
-            .zip(p.torque.par_chunks_mut(rows))
-            .zip(p.vel.par_chunks_mut(rows))
-            .zip(p.omega.par_chunks_mut(rows))
-            .zip(p.wall_shear.par_chunks_mut(rows))
-            .zip(p.pos.par_chunks_mut(rows))
-            .enumerate()
-            .with_max_len(1)
-            .map(|(ch, (((((f, t), v), w), ws), xs))| profile::task(pr, Pass::Reduce, ch, || {
-                let lo = ch * rows;
-                let mut fl = Flags { moved: fh.stale, ..Flags::default() };
-                for k in 0..f.len() {
-                    let i = lo + k;
-                    let (mut fi, mut ti) = (f[k], t[k]);
-                    for q in nl.in_offsets[i] as usize..nl.in_offsets[i + 1] as usize {
-                        // a pair apart adds nothing: the sum is kept by a bitwise select, not
-                        // a branch (which a dense bed mispredicts half the time) and not by
-                        // adding +0.0 (which would turn a -0.0 sum into +0.0)
-                        let keep = (touch[q] as u64).wrapping_neg();
-                        let s = &js[q];
-                        let add = |a: f64, b: f64| f64::from_bits(((a + b).to_bits() & keep) | (a.to_bits() & !keep));
-                        fi[0] = add(fi[0], s[0]);
-                        fi[1] = add(fi[1], s[1]);
-                        fi[2] = add(fi[2], s[2]);
-                        ti[0] = add(ti[0], s[3]);
-                        ti[1] = add(ti[1], s[4]);
-                        ti[2] = add(ti[2], s[5]);
-                    }
-                    // gravity, then the walls (LAMMPS: fix gravity before fix wall/gran)
-                    fi[2] -= mass[i] * g;
-                    let (x, r) = (xs[k], radius[i]);
-                    // one contact per wall pair (x walls, y walls, floor), as LAMMPS's one
-                    // fix wall/gran per pair of planes; `del` runs from the wall to the centre
-                    // the touching case, out of line: most particles touch no wall, and the
-                    // test below stays in registers (a call per wall cost a fifth of the step)
-                    let wall = |del: [f64; 3], rsq: f64, shear: &mut [f64; 3], v: &[f64; 3], w: &[f64; 3]| {
-                        let cc = Contact {
-                            del,
-                            rsq,
-                            radsum: r,
-                            vr: *v,
-                            wr: [r * w[0], r * w[1], r * w[2]],
-                            meff: mass[i],
-                            d: 2.0 * r,
-                        };
-                        contact::force(&wall_law, &cc, shear, dt, integrate)
-                    };
-                    let add = |cf: ContactForce, fi: &mut [f64; 3], ti: &mut [f64; 3]| {
-                        for a in 0..3 {
-                            fi[a] += cf.f[a];
-                            ti[a] -= r * cf.nxft[a];
-                        }
-                    };
-                    // the nearer of two parallel planes (LAMMPS: del1 < del2 ? del1 : -del2)
-                    let plane = |lo_w: f64, hi_w: f64, xa: f64| {
-                        let (d1, d2) = (xa - lo_w, hi_w - xa);
-                        if d1 < d2 { d1 } else { -d2 }
-                    };
-                    let rr = r * r;
-                    let rsq_of = |d: &[f64; 3]| d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
-                    let mut apart = [false; 3];
-                    if walls.x {
-                        let del = [plane(-hw, hw, x[0]), 0.0, 0.0];
-                        let rsq = rsq_of(&del);
-                        if rsq >= rr {
-                            apart[0] = true;
-                        } else {
-                            add(wall(del, rsq, &mut ws[k][0], &v[k], &w[k]), &mut fi, &mut ti);
-                        }
-                    }
-                    if walls.y {
-                        let del = [0.0, plane(-hd, hd, x[1]), 0.0];
-                        let rsq = rsq_of(&del);
-                        if rsq >= rr {
-                            apart[1] = true;
-                        } else {
-                            add(wall(del, rsq, &mut ws[k][1], &v[k], &w[k]), &mut fi, &mut ti);
-                        }
-                    }
-                    if walls.floor {
-                        let del = if floor_hole { c.from_floor(x) } else { [0.0, 0.0, x[2]] };
-                        let rsq = rsq_of(&del);
-                        if rsq >= rr {
-                            apart[2] = true;
-                        } else {
-                            add(wall(del, rsq, &mut ws[k][2], &v[k], &w[k]), &mut fi, &mut ti);
-                        }
-                    }
-                    // a wall apart holds no history
-                    for (slot, &a) in apart.iter().enumerate() {
-                        if a {
-                            ws[k][slot] = [0.0; 3];
-                        }
-                    }
-                    f[k] = fi;
-                    t[k] = ti;
-                    if integrate {
-                        integrate::kick(dtf, mass[i], r, &fi, &ti, &mut v[k], &mut w[k]);
-                    }
-                    if next {
-                        fh.apply(mass[i], r, &fi, &ti, &mut v[k], &mut w[k], &mut xs[k], x_built.get(i), &mut fl);
-                    }
-                }
-                fl
-            }))
-            .collect();
-        next.then_some(flags)
     }
 
     /// Positions by id (`n_ids` rows), NaN for absent ids.
