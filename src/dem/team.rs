@@ -7,33 +7,44 @@
 //! Why not a rayon parallel iterator per pass: between two of them a worker that found no work
 //! went to sleep on a futex, and the next pass started without it until it was woken (on this
 //! VM a wake-up costs tens of microseconds against a pass of ~0.5 ms; RESULTS.md, issue 12).
-//! Here a thread waiting for the others spins, as an MPI rank polls, and yields the core after
-//! a while, so that a loaded machine still runs the others.
+//! Here a thread waiting for the others spins, as an MPI rank polls, for `SPIN` (longer than a
+//! pass's tail on an idle machine), then yields its core for up to `YIELD` (on a loaded machine
+//! the thread it waits for may be off a core for milliseconds; sleeping at once made that case
+//! slower still: each wake-up waited for a core too) and only then sleeps.
 //!
 //! No result depends on the team: a task computes the same rows whichever thread takes it,
 //! rows' sums run in list order within a task, the overlap is a max and the flags are ORs, so
 //! the state is bit-identical for any thread count.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering::*};
+use std::sync::Mutex;
+use std::thread::Thread;
+use std::time::{Duration, Instant};
 
 use super::kernel::{PairCtx, Shares, Task};
 use super::profile::{self, Pass, Profile};
 use super::{Dem, Flags, ReduceCtx};
 
-/// Pause instructions before a waiting thread starts yielding its core (~100 µs).
-const SPINS: u32 = 2_000;
+/// How long a waiting thread spins, then spins yielding its core, before it sleeps.
+const SPIN: Duration = Duration::from_micros(100);
+const YIELD: Duration = Duration::from_millis(2);
 
-/// A reusable barrier for `n` threads that spins; the last thread to arrive runs `leader`
-/// before releasing the others, who then see everything written before and by it.
+/// A reusable barrier for `n` threads that spins, then sleeps; the last thread to arrive runs
+/// `leader` before releasing the others, who then see everything written before and by it.
 pub struct SpinBarrier {
     n: usize,
     count: AtomicUsize,
     generation: AtomicUsize,
+    /// threads that may be asleep (a stale entry only costs a spurious wake-up: every sleep
+    /// re-checks the generation)
+    sleepers: AtomicUsize,
+    asleep: Mutex<Vec<Thread>>,
 }
 
 impl SpinBarrier {
     pub fn new(n: usize) -> Self {
-        SpinBarrier { n, count: AtomicUsize::new(0), generation: AtomicUsize::new(0) }
+        SpinBarrier { n, count: AtomicUsize::new(0), generation: AtomicUsize::new(0), sleepers: AtomicUsize::new(0),
+                      asleep: Mutex::new(Vec::new()) }
     }
 
     pub fn wait(&self, leader: impl FnOnce()) {
@@ -42,18 +53,37 @@ impl SpinBarrier {
         if self.count.fetch_add(1, AcqRel) + 1 == self.n {
             leader();
             self.count.store(0, Relaxed);
-            self.generation.store(g.wrapping_add(1), Release);
-        } else {
-            let mut spins = 0u32;
-            while self.generation.load(Acquire) == g {
-                if spins < SPINS {
-                    std::hint::spin_loop();
-                    spins += 1;
-                } else {
-                    std::thread::yield_now();
+            self.generation.store(g.wrapping_add(1), SeqCst);
+            // SeqCst with the sleeper's announce-then-check: either it sees the new generation
+            // or this sees it announced
+            if self.sleepers.load(SeqCst) > 0 {
+                let mut v = self.asleep.lock().unwrap_or_else(|e| e.into_inner());
+                self.sleepers.store(0, SeqCst);
+                for t in v.drain(..) {
+                    t.unpark();
                 }
             }
+            return;
         }
+        let t0 = Instant::now();
+        let (mut spins, mut yielding) = (0u32, false);
+        while self.generation.load(Acquire) == g {
+            if !yielding {
+                std::hint::spin_loop();
+                spins += 1;
+                yielding = spins % 64 == 0 && t0.elapsed() > SPIN;
+            } else if t0.elapsed() < YIELD {
+                std::thread::yield_now();
+            } else {
+                self.asleep.lock().unwrap_or_else(|e| e.into_inner()).push(std::thread::current());
+                self.sleepers.fetch_add(1, SeqCst);
+                while self.generation.load(SeqCst) == g {
+                    std::thread::park();
+                }
+                break;
+            }
+        }
+        // (the load that saw the new generation, Acquire or SeqCst, acquired the leader's writes)
     }
 }
 
