@@ -6,14 +6,20 @@
 /// `I / (m R²)` of a solid sphere.
 pub const INERTIA: f64 = 0.4;
 
-/// Half kick of one particle's velocity and spin.
+/// The two factors of a half kick `dtf` of one particle: `dtf / m` and `dtf / I`.
 #[inline(always)]
-pub fn kick(dtf: f64, mass: f64, radius: f64, f: &[f64; 3], t: &[f64; 3], v: &mut [f64; 3], w: &mut [f64; 3]) {
-    let dtfm = dtf / mass;
+pub fn kick_factors(dtf: f64, mass: f64, radius: f64) -> [f64; 2] {
+    [dtf / mass, (dtf / INERTIA) / (radius * radius * mass)]
+}
+
+/// Half kick of one particle's velocity and spin, with its [`kick_factors`] (computed once per
+/// particle and time step: the same bits as dividing at every kick, two divisions fewer).
+#[inline(always)]
+pub fn kick(k: [f64; 2], f: &[f64; 3], t: &[f64; 3], v: &mut [f64; 3], w: &mut [f64; 3]) {
+    let [dtfm, dtirotate] = k;
     v[0] += dtfm * f[0];
     v[1] += dtfm * f[1];
     v[2] += dtfm * f[2];
-    let dtirotate = (dtf / INERTIA) / (radius * radius * mass);
     w[0] += dtirotate * t[0];
     w[1] += dtirotate * t[1];
     w[2] += dtirotate * t[2];

@@ -219,6 +219,8 @@ pub struct Dem {
     pub task_rows: usize,
     /// The pair pass's staging buffers, one per pool thread.
     stages: kernel::Stages,
+    /// Each particle's half-kick factors (`integrate::kick_factors`), refreshed by `team`.
+    kick: Vec<[f64; 2]>,
 }
 
 /// What the first half of a step found, per task.
@@ -241,9 +243,9 @@ struct FirstHalf {
 impl FirstHalf {
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    fn apply(&self, m: f64, r: f64, f: &[f64; 3], t: &[f64; 3], v: &mut [f64; 3], w: &mut [f64; 3], x: &mut [f64; 3],
+    fn apply(&self, k: [f64; 2], f: &[f64; 3], t: &[f64; 3], v: &mut [f64; 3], w: &mut [f64; 3], x: &mut [f64; 3],
              built: Option<&[f64; 3]>, fl: &mut Flags) {
-        integrate::kick(0.5 * self.dt, m, r, f, t, v, w);
+        integrate::kick(k, f, t, v, w);
         integrate::drift(self.dt, v, x);
         fl.below |= x[2] < self.zr;
         fl.bad |= !(x[0].is_finite() && x[1].is_finite() && x[2].is_finite());
@@ -269,6 +271,8 @@ struct ReduceCtx<'a> {
     x_built: &'a [[f64; 3]],
     radius: &'a [f64],
     mass: &'a [f64],
+    /// each particle's `integrate::kick_factors` for dt/2
+    kick: &'a [[f64; 2]],
     /// the final half kick (not at setup)
     integrate: bool,
     /// and the next step's first half
@@ -282,8 +286,7 @@ impl ReduceCtx<'_> {
     fn rows(&self, lo: usize, f: &mut [[f64; 3]], t: &mut [[f64; 3]], v: &mut [[f64; 3]], w: &mut [[f64; 3]],
             ws: &mut [[[f64; 3]; 3]], xs: &mut [[f64; 3]]) -> Flags {
         let ReduceCtx { fh, wall_law, dt, gravity: g, container: c, walls, floor_hole, in_offsets, js, touch, x_built,
-                        radius, mass, integrate, next } = *self;
-        let dtf = 0.5 * dt;
+                        radius, mass, kick, integrate, next } = *self;
         let (hw, hd) = (0.5 * c.width, 0.5 * c.depth);
         let mut fl = Flags { moved: fh.stale, ..Flags::default() };
         for k in 0..f.len() {
@@ -372,10 +375,10 @@ impl ReduceCtx<'_> {
             f[k] = fi;
             t[k] = ti;
             if integrate {
-                integrate::kick(dtf, mass[i], r, &fi, &ti, &mut v[k], &mut w[k]);
+                integrate::kick(kick[i], &fi, &ti, &mut v[k], &mut w[k]);
             }
             if next {
-                fh.apply(mass[i], r, &fi, &ti, &mut v[k], &mut w[k], &mut xs[k], x_built.get(i), &mut fl);
+                fh.apply(kick[i], &fi, &ti, &mut v[k], &mut w[k], &mut xs[k], x_built.get(i), &mut fl);
             }
         }
         fl
@@ -427,6 +430,7 @@ impl Dem {
             pending: None,
             prof: Profile::from_env(),
             stages: kernel::Stages::new(threads),
+            kick: Vec::new(),
             task_rows: match std::env::var("SILOFLOW_DEM_TASK_ROWS") {
                 Ok(v) if !v.is_empty() => v.parse().ok().filter(|&r: &usize| r > 0).ok_or_else(|| {
                     format!("SILOFLOW_DEM_TASK_ROWS={v:?}: not a positive number of rows")
@@ -545,7 +549,8 @@ impl Dem {
                 let mut fl = Flags { moved: fh.stale, ..Flags::default() };
                 for k in 0..x.len() {
                     let i = lo + k;
-                    fh.apply(p.mass[i], p.radius[i], &p.force[i], &p.torque[i], &mut v[k], &mut w[k], &mut x[k],
+                    fh.apply(integrate::kick_factors(fh.dt * 0.5, p.mass[i], p.radius[i]), &p.force[i], &p.torque[i],
+                             &mut v[k], &mut w[k], &mut x[k],
                              x_built.get(i), &mut fl);
                 }
                 fl

@@ -21,6 +21,9 @@ use std::sync::Mutex;
 use std::thread::Thread;
 use std::time::{Duration, Instant};
 
+use rayon::prelude::*;
+
+use super::integrate::kick_factors;
 use super::kernel::{PairCtx, Shares, Task};
 use super::profile::{self, Pass, Profile};
 use super::{Dem, Flags, ReduceCtx};
@@ -182,6 +185,10 @@ impl Dem {
         debug_assert!(self.jside.len() == self.nl.partner.len() && self.touch.len() == self.nl.partner.len());
         debug_assert!(self.slot.len() == self.nl.partner.len());
         let np = self.nl.partner.len();
+        // once per call (as many steps as it runs): mass, radius or dt may have changed since
+        let dtf = 0.5 * self.params.dt;
+        self.kick.clear();
+        self.kick.par_extend(self.p.mass.par_iter().zip(&self.p.radius).map(|(&m, &r)| kick_factors(dtf, m, r)));
         let p = &mut self.p;
         let raw = Raw {
             pos: p.pos.as_mut_ptr(),
@@ -282,6 +289,7 @@ impl Dem {
                         x_built: &this.nl.x_built,
                         radius,
                         mass,
+                        kick: &this.kick,
                         integrate: update,
                         next,
                     };
