@@ -19,6 +19,9 @@ bed's own velocities. Two settings, each code in its own process, alternated:
 Timed: siloflow, the wall time of ``DemEngine.run(steps)`` after ``add_particles`` + ``setup()``;
 LAMMPS, ``mpirun --allow-run-as-root -np 1|2 lmp`` with OMP_NUM_THREADS=1, its "Loop time of".
 ``SILOFLOW_DEM_ISA`` (scalar, avx2, avx512) picks siloflow's pair kernel; ``--isa`` runs each named.
+``--baseline DIR`` also times another build of siloflow (a folder holding a ``siloflow`` package with
+its ``_engine``, e.g. a copy of ``python/siloflow`` made before a change) in the same alternation:
+baseline, this build, LAMMPS, per repeat.
 
 ``--scale N1,N2,...`` instead times the closed-floor bed tiled side by side (k x m copies in a
 k·50 x m·8 d container) at each size for ``--scale-steps`` steps: cost per particle-step, peak RSS
@@ -173,11 +176,15 @@ def waited(cmd, cwd, env=None) -> tuple[str, int]:
     return text, peak
 
 
-def run_siloflow(work: Path, args, setting: str, threads: int, steps: int, isa: str | None) -> dict:
+def run_siloflow(work: Path, args, setting: str, threads: int, steps: int, isa: str | None,
+                 build: str | None = None) -> dict:
+    """One timed child run; ``build``: a folder put first on its PYTHONPATH (``--baseline``)."""
     cmd = [sys.executable, __file__, "--child", "--data", str(work / "bed.npz"), "--steps", str(steps),
            "--threads", str(threads), "--width", repr(args.width_), "--depth", repr(args.depth_),
            "--dt", repr(args.dt), "--setting", setting, "--reinsert", repr(args.reinsert)]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    if build:
+        env["PYTHONPATH"] = os.pathsep.join([build] + [p for p in [env.get("PYTHONPATH")] if p])
     if isa:
         env["SILOFLOW_DEM_ISA"] = isa
     text, rss = waited(cmd, work, env)
@@ -225,9 +232,12 @@ def compare(args, base: Path, lmp: str, pos, vel) -> None:
         work = prepare(base, setting, pos, vel, args, setting, args.steps, True)
         for t in [int(x) for x in args.threads.split(",")]:
             for isa in isas:
-                # alternate the two codes, keep each one's fastest of --repeat runs (the machine is shared)
-                runs = [(run_siloflow(work, args, setting, t, args.steps, isa), run_lammps(work, lmp, n, t))
-                        for _ in range(args.repeat)]
+                # alternate the codes, keep each one's fastest of --repeat runs (the machine is shared)
+                runs, base_runs = [], []
+                for _ in range(args.repeat):
+                    if args.baseline:
+                        base_runs.append(run_siloflow(work, args, setting, t, args.steps, isa, args.baseline))
+                    runs.append((run_siloflow(work, args, setting, t, args.steps, isa), run_lammps(work, lmp, n, t)))
                 s = max((r[0] for r in runs), key=lambda r: r["rate"])
                 lm = max((r[1] for r in runs), key=lambda r: r["rate"])
                 all_s = " ".join(f"{r[0]['rate'] / 1e6:.2f}" for r in runs)
@@ -237,6 +247,12 @@ def compare(args, base: Path, lmp: str, pos, vel) -> None:
                       f"{s['discharged']:>6} / {n - lm['atoms'] if setting == 'settled' else '-':<5} | "
                       f"{s['rebuilds']}/{lm['rebuilds']} | silo {all_s}; lmp {all_l}  (load {os.getloadavg()[0]:.1f}, "
                       f"KE silo {s['ke']:.4e} lmp {lm['ke']:.4e})", flush=True)
+                if base_runs:
+                    b = max(base_runs, key=lambda r: r["rate"])
+                    all_b = " ".join(f"{r['rate'] / 1e6:.2f}" for r in base_runs)
+                    print(f"{'':>9} {'':>3} {'':>7}   baseline {b['rate'] / 1e6:.2f} M/s, ratio to LAMMPS "
+                          f"{b['rate'] / lm['rate']:.2f}; this build / baseline {s['rate'] / b['rate']:.2f}; "
+                          f"baseline runs {all_b}; KE {b['ke']:.4e}", flush=True)
 
 
 def scale(args, base: Path, lmp: str, pos0, vel0) -> None:
@@ -304,6 +320,7 @@ def main() -> None:
     p.add_argument("--lammps-max", type=int, default=1_000_000, help="largest bed LAMMPS runs in --scale")
     p.add_argument("--plot", help="--scale: write the curve here (PNG)")
     p.add_argument("--keep", help="write the beds and decks here (default: a temporary folder)")
+    p.add_argument("--baseline", help="folder holding another build's siloflow package, timed beside this one")
     # the timed child process
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--data", help=argparse.SUPPRESS)
@@ -311,6 +328,9 @@ def main() -> None:
     p.add_argument("--depth", type=float, help=argparse.SUPPRESS)
     p.add_argument("--setting", help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.baseline and not (Path(args.baseline) / "siloflow" / "__init__.py").is_file():
+        print(f"--baseline {args.baseline}: no siloflow package in that folder", file=sys.stderr)
+        sys.exit(2)
     if args.child:
         args.threads = int(args.threads)
         return child_siloflow(args)
