@@ -5,8 +5,9 @@
 //! and meets the others at a spinning barrier after each pass.
 //!
 //! Why not a rayon parallel iterator per pass: between two of them a worker that found no work
-//! went to sleep on a futex, and the next pass started without it until it was woken (on this
-//! VM a wake-up costs tens of microseconds against a pass of ~0.5 ms; RESULTS.md, issue 12).
+//! could go to sleep on a futex, and the next pass started without it until it was woken, and
+//! rayon's split of a pass into halves left the per-particle pass ~4 % imbalanced (RESULTS.md,
+//! issue 12: 1.85x at 2 threads on a quiet machine before, 1.98x with the team).
 //! Here a thread waiting for the others spins, as an MPI rank polls, for `SPIN` (longer than a
 //! pass's tail on an idle machine), then yields its core for up to `YIELD` (on a loaded machine
 //! the thread it waits for may be off a core for milliseconds; sleeping at once made that case
