@@ -131,12 +131,22 @@ def child_siloflow(args) -> None:
         eng.open_orifice()
     eng.setup()
     ps0 = eng.particle_steps
-    t0, c0 = time.perf_counter(), time.process_time()
+    s0, t0, c0 = cpu_ticks(), time.perf_counter(), time.process_time()
     eng.run(args.steps)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    print(json.dumps({"wall": wall, "cpu": cpu, "particle_steps": eng.particle_steps - ps0, "n": eng.n_inside,
+    s1, wall, cpu = cpu_ticks(), time.perf_counter() - t0, time.process_time() - c0
+    # the share of the CPUs other processes used meanwhile (a 2-thread run that shares a core is
+    # contention, not scaling)
+    hz = os.sysconf("SC_CLK_TCK")
+    others = max(0.0, (s1[1] - s0[1]) / hz - cpu) / max((s1[0] - s0[0]) / hz, 1e-9)
+    print(json.dumps({"wall": wall, "cpu": cpu, "others": others, "particle_steps": eng.particle_steps - ps0, "n": eng.n_inside,
                       "threads": eng.threads, "rebuilds": eng.rebuilds, "contacts": eng.contacts,
                       "discharged": eng.discharged, "ke": eng.kinetic_energy}))
+
+
+def cpu_ticks() -> tuple[int, int]:
+    """All CPUs' (total, busy) time in clock ticks since boot, from /proc/stat."""
+    v = [int(x) for x in open("/proc/stat").readline().split()[1:9]]
+    return sum(v), sum(v) - v[3] - v[4]
 
 
 def tree_rss_kb(root: int) -> int:
@@ -240,7 +250,7 @@ def compare(args, base: Path, lmp: str, pos, vel) -> None:
                     runs.append((run_siloflow(work, args, setting, t, args.steps, isa), run_lammps(work, lmp, n, t)))
                 s = max((r[0] for r in runs), key=lambda r: r["rate"])
                 lm = max((r[1] for r in runs), key=lambda r: r["rate"])
-                all_s = " ".join(f"{r[0]['rate'] / 1e6:.2f}" for r in runs)
+                all_s = " ".join(f"{r[0]['rate'] / 1e6:.2f} (others {100 * r[0]['others']:.0f} %)" for r in runs)
                 all_l = " ".join(f"{r[1]['rate'] / 1e6:.2f}" for r in runs)
                 print(f"{setting:>9} {t:>3} {isa or 'best':>7} | {s['rate'] / 1e6:>14.2f} {lm['rate'] / 1e6:>12.2f} "
                       f"{s['rate'] / lm['rate']:>6.2f} | {s['rss_kb'] * 1024 / n:>12.0f} / {lm['rss_kb'] * 1024 / n:<11.0f} | "
@@ -249,7 +259,7 @@ def compare(args, base: Path, lmp: str, pos, vel) -> None:
                       f"KE silo {s['ke']:.4e} lmp {lm['ke']:.4e})", flush=True)
                 if base_runs:
                     b = max(base_runs, key=lambda r: r["rate"])
-                    all_b = " ".join(f"{r['rate'] / 1e6:.2f}" for r in base_runs)
+                    all_b = " ".join(f"{r['rate'] / 1e6:.2f} (others {100 * r['others']:.0f} %)" for r in base_runs)
                     print(f"{'':>9} {'':>3} {'':>7}   baseline {b['rate'] / 1e6:.2f} M/s, ratio to LAMMPS "
                           f"{b['rate'] / lm['rate']:.2f}; this build / baseline {s['rate'] / b['rate']:.2f}; "
                           f"baseline runs {all_b}; KE {b['ke']:.4e}", flush=True)
