@@ -43,12 +43,29 @@ pub struct SpinBarrier {
     /// re-checks the generation)
     sleepers: AtomicUsize,
     asleep: Mutex<Vec<Thread>>,
+    /// set when a member panicked: the others must not wait for it forever
+    poisoned: AtomicBool,
 }
 
 impl SpinBarrier {
     pub fn new(n: usize) -> Self {
         SpinBarrier { n, count: AtomicUsize::new(0), generation: AtomicUsize::new(0), sleepers: AtomicUsize::new(0),
-                      asleep: Mutex::new(Vec::new()) }
+                      asleep: Mutex::new(Vec::new()), poisoned: AtomicBool::new(false) }
+    }
+
+    /// A member panicked: every thread waiting (or yet to wait) panics too instead of waiting
+    /// for it, so that the panic reaches the caller instead of hanging the team.
+    pub fn poison(&self) {
+        self.poisoned.store(true, SeqCst);
+        for t in self.asleep.lock().unwrap_or_else(|e| e.into_inner()).drain(..) {
+            t.unpark();
+        }
+    }
+
+    fn check(&self) {
+        if self.poisoned.load(SeqCst) {
+            panic!("another thread of the DEM team panicked");
+        }
     }
 
     pub fn wait(&self, leader: impl FnOnce()) {
@@ -72,6 +89,7 @@ impl SpinBarrier {
         let t0 = Instant::now();
         let (mut spins, mut yielding) = (0u32, false);
         while self.generation.load(Acquire) == g {
+            self.check();
             if !yielding {
                 std::hint::spin_loop();
                 spins += 1;
@@ -82,6 +100,7 @@ impl SpinBarrier {
                 self.asleep.lock().unwrap_or_else(|e| e.into_inner()).push(std::thread::current());
                 self.sleepers.fetch_add(1, SeqCst);
                 while self.generation.load(SeqCst) == g {
+                    self.check();
                     std::thread::park();
                 }
                 break;
@@ -344,7 +363,10 @@ impl Dem {
         } else {
             rayon::broadcast(|ctx| {
                 if ctx.index() < size {
-                    member(ctx.index());
+                    if let Err(e) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| member(ctx.index()))) {
+                        barrier.poison();
+                        std::panic::resume_unwind(e);
+                    }
                 }
             });
         }
@@ -355,5 +377,32 @@ impl Dem {
             blowup: sh.blowup.load(Relaxed),
             flags: next.then(|| Flags { below: sh.below.load(Relaxed), bad: sh.bad.load(Relaxed), moved: sh.moved.load(Relaxed) }),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_member_that_panics_does_not_leave_the_others_waiting() {
+        for sleep_first in [false, true] {
+            let b = SpinBarrier::new(2);
+            let waited = std::thread::scope(|s| {
+                let h = s.spawn(|| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| b.wait(|| {}))));
+                if sleep_first {
+                    std::thread::sleep(YIELD * 3); // the waiting thread is parked by now
+                }
+                b.poison(); // the other member panicked instead of arriving
+                h.join().unwrap()
+            });
+            assert!(waited.is_err(), "the waiting member returned as if the barrier had passed");
+        }
+        // and a barrier nobody poisons still passes
+        let b = SpinBarrier::new(2);
+        std::thread::scope(|s| {
+            s.spawn(|| b.wait(|| {}));
+            b.wait(|| {});
+        });
     }
 }
