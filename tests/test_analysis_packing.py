@@ -82,18 +82,24 @@ def test_polydisperse_radii():
     assert pk.max_overlap[0] == pytest.approx(0.15)
 
 
-def test_ideal_gas_has_flat_g():
-    # Centres half a diameter inside the front and back walls, where unit spheres can be: the
-    # shells that reach beyond are normalised by the part of them inside (the region's whole
-    # depth is used in 3D).
-    rng = np.random.default_rng(2)
-    box = np.array([[-10.0, 10.0], [-10.0, 10.0], [0.0, 20.0]])
+def ideal_gas_g(box, n, seed):
+    """Packing of 20 frames of `n` uniform centres half a diameter inside the front and back
+    walls of `box` (where unit spheres can be), the region that inner box; and the chi² of g
+    against 1 over r > 0.5 d with its degrees of freedom."""
+    rng = np.random.default_rng(seed)
+    box = np.asarray(box, dtype=float)
     inner = box + [[0, 0], [0.5, -0.5], [0, 0]]
-    frames = [frame(k, float(k), rng.uniform(inner[:, 0], inner[:, 1], size=(8000, 3)), box) for k in range(20)]
+    frames = [frame(k, float(k), rng.uniform(inner[:, 0], inner[:, 1], size=(n, 3)), box) for k in range(20)]
     pk = Packing(region=inner.tolist(), blocks=20).compute(frames)
     ok = pk.r > 0.5
     pull = (pk.g[ok] - 1.0) / pk.g_err[ok]
-    chi2, dof = float(np.sum(pull ** 2)), int(ok.sum())
+    return pk, inner, ok, float(np.sum(pull ** 2)), int(ok.sum())
+
+
+def test_ideal_gas_has_flat_g():
+    # The shells that reach beyond the walls are normalised by the part of them inside (the
+    # region's whole depth is used in 3D).
+    pk, inner, _, chi2, dof = ideal_gas_g([[-10.0, 10.0], [-10.0, 10.0], [0.0, 20.0]], 8000, seed=2)
     assert abs(chi2 - dof) < 4 * np.sqrt(2 * dof), (chi2, dof)
     assert pk.mean_packing_fraction == pytest.approx(8000 * np.pi / 6 / np.prod(np.diff(inner)), rel=1e-12)
 
@@ -101,14 +107,7 @@ def test_ideal_gas_has_flat_g():
 def test_g_of_an_ideal_gas_in_a_slab_thinner_than_r_max():
     # A 3 d deep slab (a quasi-2D silo): no centre has its whole shell inside, the edge
     # correction keeps g flat.
-    rng = np.random.default_rng(3)
-    box = np.array([[-15.0, 15.0], [-2.0, 2.0], [0.0, 30.0]])
-    inner = box + [[0, 0], [0.5, -0.5], [0, 0]]
-    frames = [frame(k, float(k), rng.uniform(inner[:, 0], inner[:, 1], size=(6000, 3)), box) for k in range(20)]
-    pk = Packing(region=inner.tolist(), blocks=20).compute(frames)
-    ok = pk.r > 0.5
-    pull = (pk.g[ok] - 1.0) / pk.g_err[ok]
-    chi2, dof = float(np.sum(pull ** 2)), int(ok.sum())
+    pk, _, ok, chi2, dof = ideal_gas_g([[-15.0, 15.0], [-2.0, 2.0], [0.0, 30.0]], 6000, seed=3)
     assert abs(chi2 - dof) < 4 * np.sqrt(2 * dof), (chi2, dof)
     assert np.all(np.isfinite(pk.g)) and pk.g_err[ok].max() < 0.1
 
