@@ -294,17 +294,16 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
                  progress: bool = True, figures: bool = True, kappa_spots: int = 100_000,
                  source_options: dict | None = None, spot_dimension: int | None = None, refine_seeds: int = 4,
                  refine_workers: int | None = None, refine_processes: bool = True) -> CompareResult:
-    """:func:`compare` into the empty folder ``out``. ``scenario`` (a :class:`Scenario`, a built-in
-    name or a TOML path) gives the reference's geometry and run when ``dem`` is None, and the
+    """:func:`compare` into the empty folder ``out``, from what :func:`checked_inputs` returned:
+    ``scenario`` (a :class:`Scenario`) gives the reference's geometry and run when ``dem`` (the
+    reference's path) is None, and the
     spot model's radius, step, rule and relaxation, the seed, the bands and the units in every case.
     ``spot_dimension``: 3 (the default for a 3D reference) runs the spot model in 3D on the
     reference's own geometry; 2 on its (x, z) plane with the discharge mapping, like the void run.
     ``refine_seeds``: the second calibration pass (:func:`second_pass`) over that many seeds, on a
     local Dask cluster of ``refine_workers`` (processes, or threads with ``refine_processes=False``);
     0 skips it."""
-    scn, dem = checked_inputs(scenario, dem, spot_dimension=spot_dimension, refine_seeds=refine_seeds,
-                              source_options=source_options)
-    out = Path(out)
+    scn, out = scenario, Path(out)
     t0 = time.perf_counter()
 
     ran_reference = dem is None
