@@ -48,11 +48,17 @@ def set_aside_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what:
     if not _check_out_dir(out, force, marker, what):
         out.mkdir(parents=True, exist_ok=True)
         return None
+    old = _move_aside(out)
+    out.mkdir()
+    return old
+
+
+def _move_aside(out: Path) -> Path:
+    """Rename ``out`` to ``.NAME.old`` beside it (replacing one a killed replacement left)."""
     old = out.with_name(f".{out.name}.old")
     if old.exists():
-        shutil.rmtree(old)  # left by a replacement that was killed outright
+        shutil.rmtree(old)
     os.replace(out, old)
-    out.mkdir()
     return old
 
 
@@ -93,10 +99,7 @@ def staging_dir(out: Path, force: bool) -> Path:
 
 def replace_run(out: Path, staging: Path) -> None:
     """Move the finished ``staging`` run to ``out`` and only then delete the old one."""
-    old = out.with_name(f".{out.name}.old")
-    if old.exists():
-        shutil.rmtree(old)
-    os.replace(out, old)
+    old = _move_aside(out)
     os.replace(staging, out)
     shutil.rmtree(old)
 
