@@ -262,7 +262,7 @@ def compare(args, base: Path, lmp: str, pos, vel) -> None:
                     all_b = " ".join(f"{r['rate'] / 1e6:.2f} (others {100 * r['others']:.0f} %)" for r in base_runs)
                     print(f"{'':>9} {'':>3} {'':>7}   baseline {b['rate'] / 1e6:.2f} M/s, ratio to LAMMPS "
                           f"{b['rate'] / lm['rate']:.2f}; this build / baseline {s['rate'] / b['rate']:.2f}; "
-                          f"baseline runs {all_b}; KE {b['ke']:.4e}", flush=True)
+                          f"baseline runs {all_b}; KE {b['ke']:.4e}; RSS {b['rss_kb'] * 1024 / n:.0f} B/particle", flush=True)
 
 
 def scale(args, base: Path, lmp: str, pos0, vel0) -> None:

@@ -7,6 +7,7 @@ pub mod analysis;
 pub mod cells;
 pub mod dem;
 pub mod geometry;
+pub mod memory;
 pub mod rng;
 pub mod spot;
 pub mod void;

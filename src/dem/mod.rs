@@ -402,6 +402,7 @@ impl Dem {
         if !(params.dt > 0.0 && params.kn > 0.0 && params.kt >= 0.0) {
             return Err("dem: dt and kn must be positive and kt non-negative".into());
         }
+        crate::memory::return_large_buffers(); // else a rebuild's buffers stay resident
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
@@ -645,7 +646,7 @@ impl Dem {
         let old = std::mem::replace(&mut self.nl, NeighbourList::new(self.params.skin));
         // particles added since the last build sit at the end and are new to the old list,
         // whose indices are still the current ones: the same map serves it
-        self.nl = neighbours::build(&grid, &start, &self.p.pos, &self.p.radius, &old, &new_of_old);
+        self.nl = neighbours::build(&grid, &start, &self.p.pos, &self.p.radius, old, &new_of_old);
         self.jside.resize(self.nl.n_pairs(), [0.0; 6]);
         self.touch.resize(self.nl.n_pairs(), 0);
         self.slot = inverse(&self.nl.in_pairs);

@@ -118,30 +118,32 @@ impl Carried {
 }
 
 /// Build the list for particles already in cell order (`start` from [`cell_order`]), carrying
-/// the history of `old` through `new_of_old`.
+/// the history of `old` through `new_of_old`. `old` is dropped once its history is taken, so
+/// that the two lists are never held at once (the peak memory of a run is a rebuild's).
 pub fn build(
     grid: &CellGrid,
     start: &[u32],
     pos: &[[f64; 3]],
     radius: &[f64],
-    old: &NeighbourList,
+    old: NeighbourList,
     new_of_old: &[u32],
 ) -> NeighbourList {
     let n = pos.len();
-    let skin = old.skin;
-    let carried = Carried::collect(old, new_of_old, n);
+    let (skin, builds) = (old.skin, old.builds);
+    let carried = Carried::collect(&old, new_of_old, n);
+    drop(old);
     let cell_of: Vec<u32> = pos.par_iter().map(|p| grid.cell_of(p) as u32).collect();
     let [nx, ny, nz] = grid.n;
-    // Each task lists its rows into its own buffers; concatenating them in order gives the
-    // same list whatever the number of threads.
-    let rows: Vec<(Vec<u32>, Vec<u32>, Vec<[f64; 3]>)> = (0..n.div_ceil(ROWS_PER_TASK))
+    // Each task lists its rows' partners into its own buffer; concatenating them in order gives
+    // the same list whatever the number of threads. The history (6 times the partners' bytes)
+    // is then written straight into the final array, so no copy of it is ever held twice.
+    let rows: Vec<(Vec<u32>, Vec<u32>)> = (0..n.div_ceil(ROWS_PER_TASK))
         .into_par_iter()
         .map(|task| {
             let lo = task * ROWS_PER_TASK;
             let hi = (lo + ROWS_PER_TASK).min(n);
             let mut counts = Vec::with_capacity(hi - lo);
             let mut partners = Vec::with_capacity(8 * (hi - lo));
-            let mut shears = Vec::with_capacity(8 * (hi - lo));
             for i in lo..hi {
                 let before = partners.len();
                 let c = cell_of[i] as usize;
@@ -181,30 +183,42 @@ pub fn build(
                 }
                 // deterministic order within a row: by partner index
                 partners[before..].sort_unstable();
-                for &j in &partners[before..] {
-                    shears.push(carried.find(i, j));
-                }
                 counts.push((partners.len() - before) as u32);
             }
-            (counts, partners, shears)
+            (counts, partners)
         })
         .collect();
     let total: usize = rows.iter().map(|r| r.1.len()).sum();
     let mut offsets = Vec::with_capacity(n + 1);
     let mut partner = Vec::with_capacity(total);
-    let mut shear = Vec::with_capacity(total);
     offsets.push(0u32);
-    for (counts, p, s) in rows {
+    for (counts, p) in rows {
         for c in counts {
             let last = *offsets.last().unwrap();
             offsets.push(last + c);
         }
         partner.extend_from_slice(&p);
-        shear.extend_from_slice(&s);
     }
+    let mut shear = vec![[0.0; 3]; total];
+    let mut parts = Vec::with_capacity(n.div_ceil(ROWS_PER_TASK));
+    let mut rest = &mut shear[..];
+    for lo in (0..n).step_by(ROWS_PER_TASK) {
+        let hi = (lo + ROWS_PER_TASK).min(n);
+        let (part, tail) = rest.split_at_mut((offsets[hi] - offsets[lo]) as usize);
+        parts.push((lo..hi, part));
+        rest = tail;
+    }
+    parts.into_par_iter().for_each(|(rows, part)| {
+        let base = offsets[rows.start] as usize;
+        for i in rows {
+            for p in offsets[i] as usize..offsets[i + 1] as usize {
+                part[p - base] = carried.find(i, partner[p]);
+            }
+        }
+    });
     // transpose (pairs listed in increasing pair index for each partner)
     let (in_offsets, in_pairs) = bucket(&partner, n);
-    NeighbourList { offsets, partner, shear, in_offsets, in_pairs, x_built: pos.to_vec(), skin, builds: old.builds + 1 }
+    NeighbourList { offsets, partner, shear, in_offsets, in_pairs, x_built: pos.to_vec(), skin, builds: builds + 1 }
 }
 
 #[cfg(test)]
@@ -224,7 +238,7 @@ mod tests {
         let grid = CellGrid::new(&[-4.0, -3.0, 0.0], &[4.0, 3.0, 10.0], 1.2);
         let (order, start) = cell_order(&grid, &pos0);
         let pos: Vec<[f64; 3]> = order.iter().map(|&o| pos0[o as usize]).collect();
-        let nl = build(&grid, &start, &pos, &radius, &NeighbourList::new(0.2), &[]);
+        let nl = build(&grid, &start, &pos, &radius, NeighbourList::new(0.2), &[]);
         let mut got = Vec::new();
         for i in 0..pos.len() {
             for p in nl.offsets[i]..nl.offsets[i + 1] {
@@ -263,7 +277,7 @@ mod tests {
         let grid = CellGrid::new(&[-4.0, -3.0, 0.0], &[4.0, 3.0, 10.0], 1.2);
         let (order, start) = cell_order(&grid, &pos0);
         let pos: Vec<[f64; 3]> = order.iter().map(|&o| pos0[o as usize]).collect();
-        let mut nl = build(&grid, &start, &pos, &radius, &NeighbourList::new(0.2), &[]);
+        let mut nl = build(&grid, &start, &pos, &radius, NeighbourList::new(0.2), &[]);
         let hist = |a: u32, b: u32| [a as f64, b as f64, 1.0];
         for i in 0..pos.len() {
             for p in nl.offsets[i]..nl.offsets[i + 1] {
@@ -278,7 +292,7 @@ mod tests {
         let grid2 = CellGrid::new(&[-4.0, -3.0, 0.0], &[4.0, 3.0, 10.0], 10.0); // one big cell
         let (order2, start2) = cell_order(&grid2, &rev);
         assert!(order2.iter().enumerate().all(|(a, &b)| a as u32 == b));
-        let nl2 = build(&grid2, &start2, &rev, &radius, &nl, &new_of_old);
+        let nl2 = build(&grid2, &start2, &rev, &radius, nl.clone(), &new_of_old);
         let id = |k: usize| order[n - 1 - k];
         let mut checked = 0;
         for i in 0..n {
