@@ -19,7 +19,7 @@ import numpy as np
 
 from siloflow import _engine
 from siloflow.scenario import load_scenario
-from siloflow.models.spot import particles_per_spot, spot_w
+from siloflow.models.spot import particles_per_spot, relax_interval, spot_w
 
 
 def engine(scn, positions, relax=False):
@@ -27,7 +27,8 @@ def engine(scn, positions, relax=False):
     return _engine.SpotModel(positions=positions, width=c.width, depth=c.depth, orifice_width=o.width,
                              orifice_shape=o.shape, radius=s.radius, b_s=s.b_s, dz=s.dz,
                              w=spot_w(scn, 0.58), rule=s.rule, reinsert=True,
-                             relax=(s.relax_strength, s.relax_reach) if relax else None, relax_every=s.relax_every,
+                             relax=(s.relax_strength, s.relax_reach) if relax else None,
+                             relax_every=relax_interval(scn, spot_w(scn, 0.58)),
                              ceiling=2 * c.fill_height + 10, seed=1)
 
 

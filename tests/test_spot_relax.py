@@ -41,7 +41,8 @@ def silo_3d():
     """The basic model, relaxation after every step, and after every 4th (the default)."""
     return {"false": drained_model("false", SILO_3D, 30.0),
             "true": drained_model("true", SILO_3D + ["spot.relax_every=1"], 30.0),
-            "every4": drained_model("true", SILO_3D + ["spot.relax_every=4"], 30.0)}
+            "every4": drained_model("true", SILO_3D + ["spot.relax_every=4"], 30.0),
+            "auto_w005": drained_model("true", SILO_3D + ["spot.w=0.005"], 30.0)}
 
 
 def test_relaxation_keeps_a_draining_3d_packing_valid(silo_3d):
@@ -69,6 +70,24 @@ def test_relaxing_every_4th_step_keeps_the_packing_valid(silo_3d):
     assert abs(column_fraction(relaxed, relaxed.positions(), 1.0, 10.0) - before) < 0.04
     per_spot = relaxed.discharged / relaxed.engine.spots
     assert 0.8 < per_spot / (relaxed.n_s * relaxed.w) < 1.3, (per_spot, relaxed.n_s * relaxed.w)
+
+
+def test_the_automatic_interval_follows_w_and_keeps_the_packing_valid(silo_3d):
+    """spot.relax_every = "auto" (the default) relaxes when the block has moved k w dz = 0.008 d:
+    every 4th step at w = 0.01, every 8th at half that w, where the packing stays as valid as
+    at w = 0.01 and k = 4 (the overlap grows with k w dz, not k; same bounds as the k = 4 test)."""
+    (every4, _), (auto, start) = silo_3d["every4"], silo_3d["auto_w005"]
+    assert every4.relax_every == 4 and auto.relax_every == 8
+    assert SpotModel(load_scenario("spot-quick", ["spot.relax=true"])).relax_every == 4
+    assert auto.discharged > 200
+    ov = overlaps(auto.positions())
+    assert np.mean(ov > 0.1) < 0.01 and ov.mean() < 0.02, (np.mean(ov > 0.1), ov.mean())
+    # the same travel between relaxations leaves the same mean overlap (measured 0.0152 against
+    # 0.0144 d; k = 4 at this w leaves 0.0076, k = 16 0.024 and 2 % over 0.1 d)
+    ref = overlaps(every4.positions()).mean()
+    assert abs(ov.mean() / ref - 1) < 0.25, (ov.mean(), ref)
+    before = column_fraction(auto, start, 1.0, 10.0)
+    assert abs(column_fraction(auto, auto.positions(), 1.0, 10.0) - before) < 0.04
 
 
 def test_relaxation_keeps_the_block_motion(silo_3d):

@@ -38,6 +38,30 @@ def spot_w(scenario: Scenario, phi: float) -> float:
     return s.dphi_over_phi if s.w_rule == "phi" else s.dphi_over_phi / phi
 
 
+#: How far (d) a spot's block moves between two relaxations with ``spot.relax_every = "auto"``:
+#: the overlap a relaxation finds grows with it (docs/physics.md §7.1); 0.008 d is k = 4 at
+#: w = 0.01 and dz = 0.2, the validated default, and k = 8 at the calibrated w = 0.0053.
+RELAX_TRAVEL = 0.008
+
+
+def relax_interval(scenario: Scenario, w: float) -> int:
+    """The spot steps between relaxations: ``spot.relax_every``, or for ``"auto"`` the k with
+    ``k w dz`` nearest ``RELAX_TRAVEL``, at most ``2 relax_reach / dz`` (beyond it the batch's
+    path outgrows the relaxed ball).
+
+    >>> from siloflow.scenario import load_scenario
+    >>> scn = load_scenario("spot-silo-3d", ["spot.relax=true"])
+    >>> relax_interval(scn, 0.01), relax_interval(scn, 0.0053), relax_interval(scn, 0.05)
+    (4, 8, 1)
+    """
+    s = scenario.spot
+    if s.relax_every != "auto":
+        return s.relax_every
+    longest = int(min(1000.0, max(1.0, 2.0 * s.relax_reach / s.dz)))  # 1000: relax_every's own bound
+    k = RELAX_TRAVEL / (w * s.dz)  # huge (or inf) for a tiny w
+    return longest if k >= longest else max(1, round(k))
+
+
 def particles_per_spot(phi: float, radius: float, dimension: int) -> float:
     """``N_s = phi (D/d)^dim``: the particles inside one spot's reach (D = 2 R_s), in bulk."""
     return phi * (2.0 * radius) ** dimension
@@ -85,6 +109,7 @@ class SpotModel(EventModel):
             raise InputError("particles: the packing is empty (container too small?)")
         phi = self.packing["packing_fraction"]
         self.w = spot_w(scn, phi)
+        self.relax_every = relax_interval(scn, self.w)
         self.box = np.array(scn.box)
         # Each spot drains N_s w particles; N_s as the spots meet it in this container (walls
         # cut spots short: 64 rather than 72 particles in the 8 d deep correlation silo).
@@ -97,7 +122,8 @@ class SpotModel(EventModel):
         self.engine = _engine.SpotModel(
             positions=positions, width=c.width, depth=c.depth, orifice_width=o.width,
             orifice_shape=o.shape, radius=sp.radius, b_s=sp.b_s, dz=sp.dz, w=self.w, rule=sp.rule,
-            reinsert=scn.run.reinsert, relax=(sp.relax_strength, sp.relax_reach) if sp.relax else None, relax_every=sp.relax_every,
+            reinsert=scn.run.reinsert, relax=(sp.relax_strength, sp.relax_reach) if sp.relax else None,
+            relax_every=self.relax_every,
             ceiling=2.0 * top + 4.0 * sp.radius, seed=scn.seed)
         self.ids = np.arange(len(positions), dtype=np.int64)
         self.species = assign_bands(positions[:, -1], c.fill_height, scn.bands.count)
@@ -115,6 +141,7 @@ class SpotModel(EventModel):
     def stats(self) -> dict:
         return {"spots": self.engine.spots, "spot_steps": self.engine.spot_steps,
                 "particle_moves": self.engine.particle_moves, "relax_moves": self.engine.relax_moves,
-                "relax": self.scenario.spot.relax, "w": self.w, "N_s": self.n_s, "N_s_formula": self.n_s_bulk,
+                "relax": self.scenario.spot.relax, "relax_every": self.relax_every if self.scenario.spot.relax else None,
+                "w": self.w, "N_s": self.n_s, "N_s_formula": self.n_s_bulk,
                 "injection_rate": self.clock.rate, "b_s": self.scenario.spot.b_s,
                 "rule": self.scenario.spot.rule, "packing": self.packing}

@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic_core import PydanticCustomError
 
 from siloflow.errors import InputError
 from siloflow.scenario.limits import size_problems
@@ -81,11 +82,19 @@ class Spot(_Section):
     rule: Literal["midpoint", "start"] = "midpoint"
     relax: bool = False  # elastic relaxation of the packing around the spots (docs/physics.md §7)
     # relax after every k-th step of a spot (and its last), around the steps since the last
-    # relaxation: 4 keeps overlaps > 0.1 d under 1 % and phi within 1 % of DEM's at ~4x less
-    # cost than every step (benchmarks/RESULTS.md, "Relaxed spot model against DEM")
-    relax_every: Annotated[int, Field(ge=1, le=1000)] = 4
+    # relaxation; "auto": the k over which the block moves w dz k = 0.008 d (k = 4 at w = 0.01,
+    # dz = 0.2, which keeps overlaps > 0.1 d under 1 % and phi within 1 % of DEM's at ~4x less
+    # cost than every step: benchmarks/RESULTS.md, "Relaxed spot model against DEM")
+    relax_every: int | str = "auto"
     relax_strength: Annotated[float, Field(gt=0, le=1)] = 0.8  # fraction of each overlap removed per relaxation
     relax_reach: NonNegative = 1.0  # particles relaxed up to radius + relax_reach from the spot (d)
+
+    @field_validator("relax_every", mode="before")
+    @classmethod
+    def _an_interval(cls, v: Any) -> Any:
+        if v == "auto" or (type(v) is int and 1 <= v <= 1000):
+            return v
+        raise PydanticCustomError("relax_every", 'must be an integer from 1 to 1000, or "auto"')
 
 
 class Dem(_Section):
