@@ -97,12 +97,31 @@ def test_comparison_scenarios_in_2d_and_3d(tmp_path):
     s3 = model_scenario("spot", dimension=3, **kw)
     assert (s3.dimension, s3.container.depth, s3.orifice.shape, s3.orifice.width) == (3, 8.0, "circle", 8.0)
     assert s3.run.reinsert and s3.run.reinsert_height == 50.0 and s3.particles.from_ == start
-    assert s3.spot.relax and s3.spot.discharge == pytest.approx(70.0)
+    assert s3.spot.relax and s3.spot.discharge == pytest.approx(70.0) and s3.spot.relax_every == "auto"
+    own = validate({"model": "dem", "spot": {"relax_every": 3, "relax_reach": 0.5}}).spot
+    s3own = model_scenario("spot", dimension=3, **{**kw, "spot": own})
+    assert (s3own.spot.relax_every, s3own.spot.relax_reach) == (3, 0.5)       # the scenario's relaxation
     s2 = model_scenario("spot", dimension=2, **kw)
     assert (s2.dimension, s2.orifice.shape, s2.orifice.width) == (2, "slit", 8.0)
     assert not s2.run.reinsert and s2.particles.from_ is None and not s2.spot.relax
     void = model_scenario("void", **kw)
     assert void.dimension == 2 and void.orifice.shape == "slit" and void.void.injection_rate == pytest.approx(cal.void_rate.value)
+
+
+def test_the_spot_runs_start_state_is_an_absolute_path(tmp_path, monkeypatch):
+    """A relative --dem (or particles.from) names a file from the current folder; the spot run's
+    scenario.toml lives in DIR/spot, which would resolve it from there (found by `siloflow compare
+    demo-silo --dem runs/demo/dem --out /elsewhere`: "no such file")."""
+    from siloflow.report.compare import absolute_source, start_frame
+
+    (tmp_path / "ref").mkdir()
+    (tmp_path / "ref" / "trajectory.h5").write_bytes(b"")
+    monkeypatch.chdir(tmp_path)
+    assert start_frame("ref") == f"{tmp_path / 'ref' / 'trajectory.h5'}@0"
+    assert start_frame(Path("ref") / "trajectory.h5") == f"{tmp_path / 'ref' / 'trajectory.h5'}@0"
+    assert absolute_source("bed.data") == str(tmp_path / "bed.data")
+    assert absolute_source("ref/trajectory.h5@3") == f"{tmp_path / 'ref' / 'trajectory.h5'}@3"
+    assert absolute_source(None) is None
 
 
 def test_spot_relaxation_of_the_comparison_run():

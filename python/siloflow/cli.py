@@ -170,12 +170,13 @@ def _lammps_parser(sub) -> None:
 
 def _compare_parsers(sub) -> None:
     c = sub.add_parser("compare", help="DEM, and void and spot runs calibrated to it (docs/calibration.md section 6): a report",
-                       description="Run DEM on SCENARIO (or reuse a DEM run with --dem), calibrate a 2D void run and "
-                       "a 2D spot run to it (injection rates from the discharge, b_s from the velocity-profile width, "
-                       "w from the particle diffusion), run both on its geometry, measure all three the same way and "
-                       "write DIR/report.md, DIR/report.html (self-contained), DIR/compare.json and figures.")
+                       description="Run DEM on SCENARIO (or reuse a DEM run with --dem), calibrate a void run (2D, on "
+                       "the (x, z) plane) and a spot run (3D on the reference's own geometry for a 3D reference; "
+                       "--spot-dimension 2 maps it to the plane) to it (injection rates from the discharge, b_s from the "
+                       "velocity-profile width, w from the particle diffusion), run both, measure all three the same "
+                       "way and write DIR/report.md, DIR/report.html (self-contained), DIR/compare.json and figures.")
     c.add_argument("scenario", metavar="SCENARIO", help="a DEM scenario (built-in name or TOML path); with --dem, "
-                   "its spot settings (radius, dz, rule, relax), seed, bands and units are used")
+                   "its spot settings (radius, dz, rule and the relaxation's), seed, bands and units are used")
     _add_overrides(c, "spot.relax=true")
     c.add_argument("--out", required=True, metavar="DIR", help="output folder (DIR/dem, DIR/spot, DIR/void and the report)")
     c.add_argument("--dem", metavar="DIR|FILE", help="reuse this DEM run: a run directory, H5MD file or LAMMPS dumps")

@@ -207,7 +207,7 @@ def model_scenario(model: str, *, name: str, geometry: RunGeometry, duration: fl
     else:
         data["spot"] = {"radius": float(spot.radius), "dz": float(spot.dz), "rule": spot.rule,
                         "relax": spot_relax(spot, dimension), "relax_strength": float(spot.relax_strength),
-                        "relax_reach": float(spot.relax_reach),
+                        "relax_reach": float(spot.relax_reach), "relax_every": spot.relax_every,
                         "b_s": float(c.b_s.value), "w": float(c.w.value), "discharge": float(c.spot_discharge.value)}
     return validate(data, f"{model} run of the comparison")
 
@@ -236,13 +236,23 @@ def reference_settings(probe, scn: Scenario, own: bool) -> Scenario:
 
 
 def start_frame(dem) -> str | None:
-    """``particles.from`` for the reference's first frame: its H5MD file at frame 0 (None for dumps)."""
-    p = Path(dem)
+    """``particles.from`` for the reference's first frame: its H5MD file at frame 0 (None for dumps),
+    as an absolute path (the spot run's scenario file, in another folder, would resolve a relative one
+    from there)."""
+    p = Path(dem).resolve()
     if p.is_dir() and (p / "trajectory.h5").is_file():
         return f"{p / 'trajectory.h5'}@0"
     if p.is_file() and p.suffix in (".h5", ".hdf5"):
         return f"{p}@0"
     return None
+
+
+def absolute_source(spec: str | None) -> str | None:
+    """A ``particles.from`` value (``PATH`` or ``PATH@FRAME``) with its path made absolute."""
+    if not spec:
+        return spec
+    path, at, frame = spec.partition("@")
+    return str(Path(path).resolve()) + at + frame
 
 
 def checked_inputs(scenario, dem=None, *, spot_dimension: int | None = None, refine_seeds: int = 4,
@@ -328,7 +338,7 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
     shape = geo.orifice_shape or scn.orifice.shape
     where = RunGeometry(width, fill, orifice, depth=float(box[1, 1] - box[1, 0]) if first.dimension == 3 else None,
                         orifice_shape=shape, reinsert=own.run.reinsert, reinsert_height=own.run.reinsert_height,
-                        start=start_frame(dem) or scn.particles.from_)
+                        start=start_frame(dem) or absolute_source(scn.particles.from_))
     opts = comparison_options(fill, width, orifice).resolved(geo, len(probe.trajectory))
     runs = {"dem": measure_run("dem", dem, opts, progress, **(source_options or {}))}
     ref = runs["dem"]
@@ -405,8 +415,7 @@ def second_pass(out: Path, runs: dict, cal: Calibration, opts: Options, seeds: i
     notes += more
     settings = {"spot.b_s": b2.value, "spot.w": w2.value}
     if base.particles.from_:      # absolute: the scenario file's relative paths would start at out/spot
-        path, at, frame = base.particles.from_.partition("@")
-        settings["particles.from"] = str(Path(path).resolve()) + at + frame
+        settings["particles.from"] = absolute_source(base.particles.from_)
     res = seed_sweep(Path(first.path) / "scenario.toml", settings, out / REFINED_DIR, seeds,
                      workers=workers, processes=processes, progress=progress)
     ok = [name for name in res.table["variant"] if name not in res.failed]
