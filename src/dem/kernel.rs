@@ -123,14 +123,6 @@ pub struct Task<'a> {
 }
 
 impl PairCtx<'_> {
-    /// Mark pair `pp` apart or touching for the reduction.
-    #[inline(always)]
-    fn mark(&self, pp: usize, touching: bool) {
-        // SAFETY: `slot` is a permutation of 0..n_pairs (checked by `inverse`), so every pair
-        // writes its own element and no two tasks share one
-        unsafe { self.out.touch.add(self.slot[pp] as usize).write(touching as u8) };
-    }
-
     /// Write pair `pp`'s partner share.
     #[inline(always)]
     fn share(&self, pp: usize, s: [f64; 6]) {
@@ -145,68 +137,108 @@ impl PairCtx<'_> {
         let st: &mut Stage = &mut guard;
         st.n = 0;
         match isa {
-            Isa::Scalar => self.staged::<f64>(st, task),
+            Isa::Scalar => self.staged(st, task, Self::flush_scalar),
             // SAFETY: `Isa::parse`/`best` only hand out paths the CPU has
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => unsafe { self.avx2(st, task) },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => unsafe { self.avx512(st, task) },
             #[cfg(not(target_arch = "x86_64"))]
-            _ => self.staged::<f64>(st, task),
+            _ => self.staged(st, task, Self::flush_scalar),
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn avx2(&self, st: &mut Stage, task: Task) -> f64 {
-        self.staged::<super::lanes::F64x4>(st, task)
+        // SAFETY (the closure's call): this CPU has AVX2, as the caller checked
+        self.staged(st, task, |c, st, lo, base, sh, f, t| unsafe { c.flush_avx2(st, lo, base, sh, f, t) })
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn avx512(&self, st: &mut Stage, task: Task) -> f64 {
-        self.staged::<super::lanes::F64x8>(st, task)
+        // SAFETY (the closure's call): this CPU has AVX-512F, as the caller checked
+        self.staged(st, task, |c, st, lo, base, sh, f, t| unsafe { c.flush_avx512(st, lo, base, sh, f, t) })
     }
 
-    /// The vector path: stage touching pairs, run the law on full vectors, write back in order.
+    // The flushes, one per path, out of line: inlined, the law's many vector registers made the
+    // staging loop keep its indices on the stack (RESULTS.md, session 5).
+    #[inline(never)]
+    fn flush_scalar(&self, st: &mut Stage, lo: usize, base: usize, sh: &mut [[f64; 3]], f: &mut [[f64; 3]],
+                    t: &mut [[f64; 3]]) -> f64 {
+        self.flush::<f64>(st, lo, base, sh, f, t)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[inline(never)]
+    unsafe fn flush_avx2(&self, st: &mut Stage, lo: usize, base: usize, sh: &mut [[f64; 3]], f: &mut [[f64; 3]],
+                         t: &mut [[f64; 3]]) -> f64 {
+        self.flush::<super::lanes::F64x4>(st, lo, base, sh, f, t)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[inline(never)]
+    unsafe fn flush_avx512(&self, st: &mut Stage, lo: usize, base: usize, sh: &mut [[f64; 3]], f: &mut [[f64; 3]],
+                           t: &mut [[f64; 3]]) -> f64 {
+        self.flush::<super::lanes::F64x8>(st, lo, base, sh, f, t)
+    }
+
+    /// Stage the touching pairs, running `flush` (the law on full vectors and the write-back in
+    /// order) whenever the stage is full and at the end.
     #[inline(always)]
-    fn staged<V: Lanes>(&self, st: &mut Stage, task: Task) -> f64 {
+    fn staged<F>(&self, st: &mut Stage, task: Task, flush: F) -> f64
+    where
+        F: Fn(&Self, &mut Stage, usize, usize, &mut [[f64; 3]], &mut [[f64; 3]], &mut [[f64; 3]]) -> f64,
+    {
         let Task { lo, hi, shear, f, t } = task;
         let (pos, radius) = (self.pos, self.radius);
         let base = self.offsets[lo] as usize;
         let mut worst: f64 = 0.0;
+        // the stage's fill level in a register (through `st.n` it made a chain of loads and stores)
+        let mut n = st.n;
         for i in lo..hi {
             let (xi, ri) = (pos[i], radius[i]);
             f[i - lo] = [0.0; 3];
             t[i - lo] = [0.0; 3];
-            for pp in self.offsets[i] as usize..self.offsets[i + 1] as usize {
-                let j = self.partner[pp] as usize;
-                let xj = pos[j];
+            let (a, b) = (self.offsets[i] as usize, self.offsets[i + 1] as usize);
+            for ((pp, &j), &slot) in (a..b).zip(&self.partner[a..b]).zip(&self.slot[a..b]) {
+                let j = j as usize;
+                let (xj, rj) = (pos[j], radius[j]);
                 let del = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
                 let rsq = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
-                let radsum = ri + radius[j];
+                let radsum = ri + rj;
                 // branch-free: every pair is written at the end of the stage, which only
                 // grows for a touching one (whether a pair touches is a coin flip in a dense
                 // bed, a branch on it was mispredicted half the time); every pair's history is
                 // copied to the stage and reset, the flush writes a touching pair's new one back
                 let touching = !(rsq >= radsum * radsum);
-                let n = st.n;
-                st.pp[n] = pp as u32;
-                st.row[n] = (i - lo) as u32;
                 let k = pp - base;
-                for a in 0..3 {
-                    st.sh[a][n] = shear[k][a];
+                let h = std::mem::replace(&mut shear[k], [0.0; 3]);
+                // SAFETY: n < STAGE (the stage is flushed when it fills); `slot` is a
+                // permutation of the pairs (checked by `inverse`), so every pair writes its own
+                // element and no two tasks share one
+                unsafe {
+                    *st.pp.get_unchecked_mut(n) = pp as u32;
+                    *st.row.get_unchecked_mut(n) = (i - lo) as u32;
+                    for c in 0..3 {
+                        *st.sh[c].get_unchecked_mut(n) = h[c];
+                    }
+                    self.out.touch.add(slot as usize).write(touching as u8);
                 }
-                shear[k] = [0.0; 3];
-                self.mark(pp, touching);
-                st.n = n + touching as usize;
-                if st.n == STAGE {
-                    worst = worst.max(self.flush::<V>(st, lo, base, shear, f, t));
+                n += touching as usize;
+                if n == STAGE {
+                    st.n = n;
+                    worst = worst.max(flush(self, st, lo, base, shear, f, t));
+                    n = 0;
                 }
             }
         }
-        if st.n > 0 {
-            worst = worst.max(self.flush::<V>(st, lo, base, shear, f, t));
+        st.n = n;
+        if n > 0 {
+            worst = worst.max(flush(self, st, lo, base, shear, f, t));
         }
         worst
     }

@@ -293,18 +293,20 @@ impl ReduceCtx<'_> {
             let i = lo + k;
             let (mut fi, mut ti) = (f[k], t[k]);
             for q in in_offsets[i] as usize..in_offsets[i + 1] as usize {
-                // a pair apart adds nothing: the sum is kept by a bitwise select, not
-                // a branch (which a dense bed mispredicts half the time) and not by
-                // adding +0.0 (which would turn a -0.0 sum into +0.0)
+                // a pair apart adds -0.0, which leaves every sum as it was (x + -0.0 = x,
+                // also for x = ±0.0; +0.0 would turn a -0.0 sum into +0.0): its share is
+                // masked to -0.0 by a bitwise select, neither a branch (which a dense bed
+                // mispredicts half the time) nor a select on the sum (which lengthened the
+                // chain of dependent adds)
                 let keep = (touch[q] as u64).wrapping_neg();
                 let s = &js[q];
-                let add = |a: f64, b: f64| f64::from_bits(((a + b).to_bits() & keep) | (a.to_bits() & !keep));
-                fi[0] = add(fi[0], s[0]);
-                fi[1] = add(fi[1], s[1]);
-                fi[2] = add(fi[2], s[2]);
-                ti[0] = add(ti[0], s[3]);
-                ti[1] = add(ti[1], s[4]);
-                ti[2] = add(ti[2], s[5]);
+                let share = |b: f64| f64::from_bits((b.to_bits() & keep) | ((-0.0f64).to_bits() & !keep));
+                fi[0] += share(s[0]);
+                fi[1] += share(s[1]);
+                fi[2] += share(s[2]);
+                ti[0] += share(s[3]);
+                ti[1] += share(s[4]);
+                ti[2] += share(s[5]);
             }
             // gravity, then the walls (LAMMPS: fix gravity before fix wall/gran)
             fi[2] -= mass[i] * g;
