@@ -368,9 +368,10 @@ impl ReduceCtx<'_> {
                     add(wall(del, rsq, &mut ws[k][2], &v[k], &w[k]), &mut fi, &mut ti);
                 }
             }
-            // a wall apart holds no history
+            // a wall apart holds no history; stored only where some is left, so that the
+            // histories of a particle off the walls (most) stay clean in the cache
             for (slot, &a) in apart.iter().enumerate() {
-                if a {
+                if a && ws[k][slot].iter().any(|h| h.to_bits() != 0) {
                     ws[k][slot] = [0.0; 3];
                 }
             }
