@@ -1,6 +1,6 @@
 //! Physics tests of the DEM engine against closed forms (docs/physics.md §4).
 
-use super::contact::{hertz_contact_time, hooke_restitution, Model};
+use super::contact::{self, hertz_contact_time, hooke_restitution, Contact, Model};
 use super::pour::{Phase, Pour, PourConfig};
 use super::*;
 use crate::geometry::OrificeShape;
@@ -391,4 +391,87 @@ fn unknown_or_unavailable_instruction_set_is_refused() {
     assert!(Isa::parse("sse9").unwrap_err().contains("SILOFLOW_DEM_ISA"));
     assert!(Isa::parse("scalar").is_ok());
     assert!(Isa::best().available());
+}
+
+#[test]
+fn forces_are_the_contact_law_summed_in_list_order() {
+    // the staging, the stage's flushes (a 256-row task of this bed holds several stages of
+    // contacts) and the per-particle pass against a plain loop over the listed pairs: the same
+    // law, summed in the documented order (a row's own pairs in list order, then its partners'
+    // shares in pair order, then gravity), bit for bit
+    let params = DemParams { mu: 0.1, max_overlap: 0.3, ..DemParams::default() };
+    let law = params.pair_law();
+    for isa in Isa::ALL.into_iter().filter(|i| i.available()) {
+        let mut d = dense_mix(params.clone(), isa, 1);
+        d.walls = Walls { x: false, y: false, floor: false };
+        d.setup();
+        let (p, nl, n) = (&d.p, &d.nl, d.p.len());
+        let (mut f, mut t) = (vec![[0.0f64; 3]; n], vec![[0.0f64; 3]; n]);
+        let mut shares: Vec<Vec<[f64; 6]>> = vec![Vec::new(); n];
+        let mut contacts = 0;
+        for i in 0..n {
+            for pp in nl.offsets[i] as usize..nl.offsets[i + 1] as usize {
+                let j = nl.partner[pp] as usize;
+                let (xi, xj, ri, rj) = (p.pos[i], p.pos[j], p.radius[i], p.radius[j]);
+                let del = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
+                let rsq = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
+                let radsum = ri + rj;
+                if rsq >= radsum * radsum {
+                    continue;
+                }
+                contacts += 1;
+                let (mi, mj) = (p.mass[i], p.mass[j]);
+                let c = Contact {
+                    del,
+                    rsq,
+                    radsum,
+                    vr: [0, 1, 2].map(|a| p.vel[i][a] - p.vel[j][a]),
+                    wr: [0, 1, 2].map(|a| ri * p.omega[i][a] + rj * p.omega[j][a]),
+                    meff: mi * mj / (mi + mj),
+                    d: radsum,
+                };
+                let cf = contact::force(&law, &c, &mut [0.0; 3], params.dt, false);
+                for a in 0..3 {
+                    f[i][a] += cf.f[a];
+                    t[i][a] -= ri * cf.nxft[a];
+                }
+                shares[j].push([-cf.f[0], -cf.f[1], -cf.f[2], -(rj * cf.nxft[0]), -(rj * cf.nxft[1]), -(rj * cf.nxft[2])]);
+            }
+        }
+        assert!(contacts > 1000, "{contacts} contacts");
+        for i in 0..n {
+            for s in &shares[i] {
+                for a in 0..3 {
+                    f[i][a] += s[a];
+                    t[i][a] += s[3 + a];
+                }
+            }
+            f[i][2] -= p.mass[i] * params.gravity;
+        }
+        assert_eq!(f, p.force, "{isa:?}");
+        assert_eq!(t, p.torque, "{isa:?}");
+    }
+}
+
+#[test]
+fn a_wall_history_builds_in_contact_and_is_reset_after_it() {
+    // an oblique bounce off the floor: history while touching, none once apart (the pass
+    // resets a history only where one is left)
+    let mut d = free(DemParams { gravity: 0.0, dt: 1e-5, ..DemParams::default() });
+    d.walls.floor = true;
+    d.add_particle(0, [0.0, 0.0, 0.505], [0.3, 0.0, -1.0], [0.0; 3], 0.5, 1.0);
+    d.setup();
+    let (mut held, mut left) = (false, false);
+    for _ in 0..20_000 {
+        d.run(1).unwrap();
+        let h = d.p.wall_shear[0][2];
+        if d.p.pos[0][2] < 0.5 {
+            held |= h.iter().any(|&x| x != 0.0);
+        } else if held {
+            assert!(h.iter().all(|x| x.to_bits() == 0), "history left after the contact: {h:?}");
+            left = true;
+            break;
+        }
+    }
+    assert!(held && left, "the bounce should build a history and end ({held}, {left})");
 }
