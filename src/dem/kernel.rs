@@ -92,6 +92,8 @@ pub struct PairCtx<'a> {
     pub offsets: &'a [u32],
     pub partner: &'a [u32],
     pub slot: &'a [u32],
+    /// each pair's first particle (`Dem::pair_row`)
+    pub pair_row: &'a [u32],
     pub pos: &'a [[f64; 3]],
     pub vel: &'a [[f64; 3]],
     pub omega: &'a [[f64; 3]],
@@ -199,41 +201,43 @@ impl PairCtx<'_> {
         let mut worst: f64 = 0.0;
         // the stage's fill level in a register (through `st.n` it made a chain of loads and stores)
         let mut n = st.n;
-        for i in lo..hi {
+        for k in 0..hi - lo {
+            f[k] = [0.0; 3];
+            t[k] = [0.0; 3];
+        }
+        // the task's pairs as one sequence, each with its row (a loop per row mispredicted
+        // its end at almost every row: rows hold 0 to 8 pairs)
+        let (a, b) = (base, self.offsets[hi] as usize);
+        for (((pp, &j), &slot), &i) in (a..b).zip(&self.partner[a..b]).zip(&self.slot[a..b]).zip(&self.pair_row[a..b]) {
+            let (i, j) = (i as usize, j as usize);
             let (xi, ri) = (pos[i], radius[i]);
-            f[i - lo] = [0.0; 3];
-            t[i - lo] = [0.0; 3];
-            let (a, b) = (self.offsets[i] as usize, self.offsets[i + 1] as usize);
-            for ((pp, &j), &slot) in (a..b).zip(&self.partner[a..b]).zip(&self.slot[a..b]) {
-                let j = j as usize;
-                let (xj, rj) = (pos[j], radius[j]);
-                let del = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
-                let rsq = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
-                let radsum = ri + rj;
-                // branch-free: every pair is written at the end of the stage, which only
-                // grows for a touching one (whether a pair touches is a coin flip in a dense
-                // bed, a branch on it was mispredicted half the time); every pair's history is
-                // copied to the stage and reset, the flush writes a touching pair's new one back
-                let touching = !(rsq >= radsum * radsum);
-                let k = pp - base;
-                let h = std::mem::replace(&mut shear[k], [0.0; 3]);
-                // SAFETY: n < STAGE (the stage is flushed when it fills); `slot` is a
-                // permutation of the pairs (checked by `inverse`), so every pair writes its own
-                // element and no two tasks share one
-                unsafe {
-                    *st.pp.get_unchecked_mut(n) = pp as u32;
-                    *st.row.get_unchecked_mut(n) = (i - lo) as u32;
-                    for c in 0..3 {
-                        *st.sh[c].get_unchecked_mut(n) = h[c];
-                    }
-                    self.out.touch.add(slot as usize).write(touching as u8);
+            let (xj, rj) = (pos[j], radius[j]);
+            let del = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
+            let rsq = del[0] * del[0] + del[1] * del[1] + del[2] * del[2];
+            let radsum = ri + rj;
+            // branch-free: every pair is written at the end of the stage, which only
+            // grows for a touching one (whether a pair touches is a coin flip in a dense
+            // bed, a branch on it was mispredicted half the time); every pair's history is
+            // copied to the stage and reset, the flush writes a touching pair's new one back
+            let touching = !(rsq >= radsum * radsum);
+            let k = pp - base;
+            let h = std::mem::replace(&mut shear[k], [0.0; 3]);
+            // SAFETY: n < STAGE (the stage is flushed when it fills); `slot` is a
+            // permutation of the pairs (checked by `inverse`), so every pair writes its own
+            // element and no two tasks share one
+            unsafe {
+                *st.pp.get_unchecked_mut(n) = pp as u32;
+                *st.row.get_unchecked_mut(n) = (i - lo) as u32;
+                for c in 0..3 {
+                    *st.sh[c].get_unchecked_mut(n) = h[c];
                 }
-                n += touching as usize;
-                if n == STAGE {
-                    st.n = n;
-                    worst = worst.max(flush(self, st, lo, base, shear, f, t));
-                    n = 0;
-                }
+                self.out.touch.add(slot as usize).write(touching as u8);
+            }
+            n += touching as usize;
+            if n == STAGE {
+                st.n = n;
+                worst = worst.max(flush(self, st, lo, base, shear, f, t));
+                n = 0;
             }
         }
         st.n = n;

@@ -196,6 +196,9 @@ pub struct Dem {
     touch: Vec<u8>,
     /// Where pair `pp`'s share goes: the inverse of `nl.in_pairs` (a permutation of the pairs).
     slot: Vec<u32>,
+    /// Each pair's first particle (its row of the list), for the pair pass's loop over a
+    /// task's pairs as one sequence.
+    pair_row: Vec<u32>,
     /// Steps done (the H5MD step).
     pub step: u64,
     /// Particles whose centre falls below this are removed or reinserted.
@@ -421,6 +424,7 @@ impl Dem {
             jside: Vec::new(),
             touch: Vec::new(),
             slot: Vec::new(),
+            pair_row: Vec::new(),
             step: 0,
             z_remove: Z_REMOVE,
             reinsert_height: None,
@@ -652,6 +656,7 @@ impl Dem {
         self.jside.resize(self.nl.n_pairs(), [0.0; 6]);
         self.touch.resize(self.nl.n_pairs(), 0);
         self.slot = inverse(&self.nl.in_pairs);
+        self.pair_row = rows_of(&self.nl.offsets);
         self.counters.rebuilds += 1;
         self.dirty = false;
     }
@@ -751,6 +756,15 @@ impl Dem {
     pub fn contacts(&self) -> usize {
         self.jside.iter().zip(&self.touch).filter(|(s, &t)| t != 0 && (s[0] != 0.0 || s[1] != 0.0 || s[2] != 0.0)).count()
     }
+}
+
+/// Each pair's row in a CSR list with `offsets`.
+fn rows_of(offsets: &[u32]) -> Vec<u32> {
+    let mut out = Vec::with_capacity(offsets.last().map_or(0, |&e| e as usize));
+    for (i, w) in offsets.windows(2).enumerate() {
+        out.extend(std::iter::repeat_n(i as u32, (w[1] - w[0]) as usize));
+    }
+    out
 }
 
 fn is_permutation(v: &[u32]) -> bool {
@@ -862,6 +876,7 @@ impl Dem {
         self.nl = s.nl;
         self.nl.skin = self.params.skin;
         self.slot = inverse(&self.nl.in_pairs);
+        self.pair_row = rows_of(&self.nl.offsets);
         let mut js = vec![[0.0; 6]; s.jside.len()];
         let mut touch = vec![0u8; s.jside.len()];
         for (pp, v) in s.jside.iter().enumerate() {

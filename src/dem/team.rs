@@ -203,7 +203,7 @@ impl Dem {
         let rows = self.task_rows;
         let tasks = n.div_ceil(rows);
         debug_assert!(self.jside.len() == self.nl.partner.len() && self.touch.len() == self.nl.partner.len());
-        debug_assert!(self.slot.len() == self.nl.partner.len());
+        debug_assert!(self.slot.len() == self.nl.partner.len() && self.pair_row.len() == self.nl.partner.len());
         let np = self.nl.partner.len();
         // once per call (as many steps as it runs): mass, radius or dt may have changed since
         let dtf = 0.5 * self.params.dt;
@@ -252,6 +252,7 @@ impl Dem {
                         offsets,
                         partner: &this.nl.partner,
                         slot: &this.slot,
+                        pair_row: &this.pair_row,
                         pos,
                         vel,
                         omega,
