@@ -199,6 +199,9 @@ pub struct Dem {
     /// Each pair's first particle (its row of the list), for the pair pass's loop over a
     /// task's pairs as one sequence.
     pair_row: Vec<u32>,
+    /// Each entry's particle in the transposed list (the partner of pair `in_pairs[q]`), for
+    /// the per-particle pass's loop over a task's partner shares as one sequence.
+    in_row: Vec<u32>,
     /// Steps done (the H5MD step).
     pub step: u64,
     /// Particles whose centre falls below this are removed or reinserted.
@@ -269,6 +272,7 @@ struct ReduceCtx<'a> {
     walls: &'a Walls,
     floor_hole: bool,
     in_offsets: &'a [u32],
+    in_row: &'a [u32],
     js: &'a [[f64; 6]],
     touch: &'a [u8],
     x_built: &'a [[f64; 3]],
@@ -288,29 +292,29 @@ impl ReduceCtx<'_> {
     #[allow(clippy::too_many_arguments)]
     fn rows(&self, lo: usize, f: &mut [[f64; 3]], t: &mut [[f64; 3]], v: &mut [[f64; 3]], w: &mut [[f64; 3]],
             ws: &mut [[[f64; 3]; 3]], xs: &mut [[f64; 3]]) -> Flags {
-        let ReduceCtx { fh, wall_law, dt, gravity: g, container: c, walls, floor_hole, in_offsets, js, touch, x_built,
+        let ReduceCtx { fh, wall_law, dt, gravity: g, container: c, walls, floor_hole, in_offsets, in_row, js, touch, x_built,
                         radius, mass, kick, integrate, next } = *self;
         let (hw, hd) = (0.5 * c.width, 0.5 * c.depth);
         let mut fl = Flags { moved: fh.stale, ..Flags::default() };
+        // the partner shares first, the rows' in one sequence (a loop per row mispredicted its
+        // end at almost every row), each added to its row's sum in list order
+        let (qa, qb) = (in_offsets[lo] as usize, in_offsets[lo + f.len()] as usize);
+        for ((s, &tq), &j) in js[qa..qb].iter().zip(&touch[qa..qb]).zip(&in_row[qa..qb]) {
+            // a pair apart adds -0.0, which leaves every sum as it was (x + -0.0 = x, also for
+            // x = ±0.0; +0.0 would turn a -0.0 sum into +0.0): its share is masked to -0.0 by
+            // a bitwise select, neither a branch (which a dense bed mispredicts half the time)
+            // nor a select on the sum (which lengthened the chain of dependent adds)
+            let keep = (tq as u64).wrapping_neg();
+            let share = |b: f64| f64::from_bits((b.to_bits() & keep) | ((-0.0f64).to_bits() & !keep));
+            let k = j as usize - lo;
+            for a in 0..3 {
+                f[k][a] += share(s[a]);
+                t[k][a] += share(s[3 + a]);
+            }
+        }
         for k in 0..f.len() {
             let i = lo + k;
             let (mut fi, mut ti) = (f[k], t[k]);
-            for q in in_offsets[i] as usize..in_offsets[i + 1] as usize {
-                // a pair apart adds -0.0, which leaves every sum as it was (x + -0.0 = x,
-                // also for x = ±0.0; +0.0 would turn a -0.0 sum into +0.0): its share is
-                // masked to -0.0 by a bitwise select, neither a branch (which a dense bed
-                // mispredicts half the time) nor a select on the sum (which lengthened the
-                // chain of dependent adds)
-                let keep = (touch[q] as u64).wrapping_neg();
-                let s = &js[q];
-                let share = |b: f64| f64::from_bits((b.to_bits() & keep) | ((-0.0f64).to_bits() & !keep));
-                fi[0] += share(s[0]);
-                fi[1] += share(s[1]);
-                fi[2] += share(s[2]);
-                ti[0] += share(s[3]);
-                ti[1] += share(s[4]);
-                ti[2] += share(s[5]);
-            }
             // gravity, then the walls (LAMMPS: fix gravity before fix wall/gran)
             fi[2] -= mass[i] * g;
             let (x, r) = (xs[k], radius[i]);
@@ -425,6 +429,7 @@ impl Dem {
             touch: Vec::new(),
             slot: Vec::new(),
             pair_row: Vec::new(),
+            in_row: Vec::new(),
             step: 0,
             z_remove: Z_REMOVE,
             reinsert_height: None,
@@ -657,6 +662,7 @@ impl Dem {
         self.touch.resize(self.nl.n_pairs(), 0);
         self.slot = inverse(&self.nl.in_pairs);
         self.pair_row = rows_of(&self.nl.offsets);
+        self.in_row = rows_of(&self.nl.in_offsets);
         self.counters.rebuilds += 1;
         self.dirty = false;
     }
@@ -877,6 +883,7 @@ impl Dem {
         self.nl.skin = self.params.skin;
         self.slot = inverse(&self.nl.in_pairs);
         self.pair_row = rows_of(&self.nl.offsets);
+        self.in_row = rows_of(&self.nl.in_offsets);
         let mut js = vec![[0.0; 6]; s.jside.len()];
         let mut touch = vec![0u8; s.jside.len()];
         for (pp, v) in s.jside.iter().enumerate() {

@@ -203,7 +203,7 @@ impl Dem {
         let rows = self.task_rows;
         let tasks = n.div_ceil(rows);
         debug_assert!(self.jside.len() == self.nl.partner.len() && self.touch.len() == self.nl.partner.len());
-        debug_assert!(self.slot.len() == self.nl.partner.len() && self.pair_row.len() == self.nl.partner.len());
+        debug_assert!([self.slot.len(), self.pair_row.len(), self.in_row.len()].iter().all(|&l| l == self.nl.partner.len()));
         let np = self.nl.partner.len();
         // once per call (as many steps as it runs): mass, radius or dt may have changed since
         let dtf = 0.5 * self.params.dt;
@@ -305,6 +305,7 @@ impl Dem {
                         walls: &this.walls,
                         floor_hole: this.orifice_open && this.container.orifice_width > 0.0,
                         in_offsets: &this.nl.in_offsets,
+                        in_row: &this.in_row,
                         js,
                         touch,
                         x_built: &this.nl.x_built,
