@@ -1,8 +1,9 @@
 //! The pair-force pass over one task's rows, in three instruction sets chosen at run time.
 //!
-//! The touching pairs of a block of rows are staged in a small structure of arrays (without a
-//! branch on whether a pair touches), the contact law runs on whole vectors of them, and a
-//! last scalar pass adds each contact to its row's sums and writes the partner's share. The
+//! The touching pairs of a task are staged in a small structure of arrays (one loop over the
+//! task's pairs, each with its row, and no branch on whether a pair touches), the contact law
+//! runs on whole vectors of them, and a last scalar pass (out of line, `flush_*`) adds each
+//! contact to its row's sums and writes the partner's share. The
 //! vector is one `f64` (`Scalar`, any CPU), 4 AVX2 lanes (`Avx2`) or 8 AVX-512 lanes (`Avx512`):
 //! with lanes, the square roots and divisions of 4 or 8 contacts overlap instead of forming
 //! one long dependent chain.

@@ -9,8 +9,9 @@
 //! 3. pair forces (`kernel.rs`, scalar, AVX2 or AVX-512 lanes chosen at run time, all giving the
 //!    same bits): each pair once (half list), the first particle's share summed in list order,
 //!    the partner's share written to the pair's own slot;
-//! 4. per particle, in a fixed order: add the partner shares, walls and gravity, half kick
-//!    (within `run(n)`, the same pass goes on with the next step's step 1).
+//! 4. per particle, in a fixed order: add the partner shares (a task's in one loop, each to its
+//!    row), walls and gravity, half kick (within `run(n)`, the same pass goes on with the next
+//!    step's step 1).
 //!
 //! Steps 3 and 4 run on a team of the pool's threads with a spinning barrier between them
 //! (`team.rs`); 1 (when not fused), 2 and the rest on rayon. No floating-point atomics, and no
