@@ -9,8 +9,9 @@
 //! 3. pair forces (`kernel.rs`, scalar, AVX2 or AVX-512 lanes chosen at run time, all giving the
 //!    same bits): each pair once (half list), the first particle's share summed in list order,
 //!    the partner's share written to the pair's own slot;
-//! 4. per particle, in a fixed order: add the partner shares, walls and gravity, half kick
-//!    (within `run(n)`, the same pass goes on with the next step's step 1).
+//! 4. per particle, in a fixed order: add the partner shares (a task's in one loop, each to its
+//!    row), walls and gravity, half kick (within `run(n)`, the same pass goes on with the next
+//!    step's step 1).
 //!
 //! Steps 3 and 4 run on a team of the pool's threads with a spinning barrier between them
 //! (`team.rs`); 1 (when not fused), 2 and the rest on rayon. No floating-point atomics, and no
@@ -196,6 +197,12 @@ pub struct Dem {
     touch: Vec<u8>,
     /// Where pair `pp`'s share goes: the inverse of `nl.in_pairs` (a permutation of the pairs).
     slot: Vec<u32>,
+    /// Each pair's first particle (its row of the list), for the pair pass's loop over a
+    /// task's pairs as one sequence.
+    pair_row: Vec<u32>,
+    /// Each entry's particle in the transposed list (the partner of pair `in_pairs[q]`), for
+    /// the per-particle pass's loop over a task's partner shares as one sequence.
+    in_row: Vec<u32>,
     /// Steps done (the H5MD step).
     pub step: u64,
     /// Particles whose centre falls below this are removed or reinserted.
@@ -266,6 +273,7 @@ struct ReduceCtx<'a> {
     walls: &'a Walls,
     floor_hole: bool,
     in_offsets: &'a [u32],
+    in_row: &'a [u32],
     js: &'a [[f64; 6]],
     touch: &'a [u8],
     x_built: &'a [[f64; 3]],
@@ -285,27 +293,29 @@ impl ReduceCtx<'_> {
     #[allow(clippy::too_many_arguments)]
     fn rows(&self, lo: usize, f: &mut [[f64; 3]], t: &mut [[f64; 3]], v: &mut [[f64; 3]], w: &mut [[f64; 3]],
             ws: &mut [[[f64; 3]; 3]], xs: &mut [[f64; 3]]) -> Flags {
-        let ReduceCtx { fh, wall_law, dt, gravity: g, container: c, walls, floor_hole, in_offsets, js, touch, x_built,
+        let ReduceCtx { fh, wall_law, dt, gravity: g, container: c, walls, floor_hole, in_offsets, in_row, js, touch, x_built,
                         radius, mass, kick, integrate, next } = *self;
         let (hw, hd) = (0.5 * c.width, 0.5 * c.depth);
         let mut fl = Flags { moved: fh.stale, ..Flags::default() };
+        // the partner shares first, the rows' in one sequence (a loop per row mispredicted its
+        // end at almost every row), each added to its row's sum in list order
+        let (qa, qb) = (in_offsets[lo] as usize, in_offsets[lo + f.len()] as usize);
+        for ((s, &tq), &j) in js[qa..qb].iter().zip(&touch[qa..qb]).zip(&in_row[qa..qb]) {
+            // a pair apart adds -0.0, which leaves every sum as it was (x + -0.0 = x, also for
+            // x = ±0.0; +0.0 would turn a -0.0 sum into +0.0): its share is masked to -0.0 by
+            // a bitwise select, neither a branch (which a dense bed mispredicts half the time)
+            // nor a select on the sum (which lengthened the chain of dependent adds)
+            let keep = (tq as u64).wrapping_neg();
+            let share = |b: f64| f64::from_bits((b.to_bits() & keep) | ((-0.0f64).to_bits() & !keep));
+            let k = j as usize - lo;
+            for a in 0..3 {
+                f[k][a] += share(s[a]);
+                t[k][a] += share(s[3 + a]);
+            }
+        }
         for k in 0..f.len() {
             let i = lo + k;
             let (mut fi, mut ti) = (f[k], t[k]);
-            for q in in_offsets[i] as usize..in_offsets[i + 1] as usize {
-                // a pair apart adds nothing: the sum is kept by a bitwise select, not
-                // a branch (which a dense bed mispredicts half the time) and not by
-                // adding +0.0 (which would turn a -0.0 sum into +0.0)
-                let keep = (touch[q] as u64).wrapping_neg();
-                let s = &js[q];
-                let add = |a: f64, b: f64| f64::from_bits(((a + b).to_bits() & keep) | (a.to_bits() & !keep));
-                fi[0] = add(fi[0], s[0]);
-                fi[1] = add(fi[1], s[1]);
-                fi[2] = add(fi[2], s[2]);
-                ti[0] = add(ti[0], s[3]);
-                ti[1] = add(ti[1], s[4]);
-                ti[2] = add(ti[2], s[5]);
-            }
             // gravity, then the walls (LAMMPS: fix gravity before fix wall/gran)
             fi[2] -= mass[i] * g;
             let (x, r) = (xs[k], radius[i]);
@@ -366,9 +376,10 @@ impl ReduceCtx<'_> {
                     add(wall(del, rsq, &mut ws[k][2], &v[k], &w[k]), &mut fi, &mut ti);
                 }
             }
-            // a wall apart holds no history
+            // a wall apart holds no history; stored only where some is left, so that the
+            // histories of a particle off the walls (most) stay clean in the cache
             for (slot, &a) in apart.iter().enumerate() {
-                if a {
+                if a && ws[k][slot].iter().any(|h| h.to_bits() != 0) {
                     ws[k][slot] = [0.0; 3];
                 }
             }
@@ -419,6 +430,8 @@ impl Dem {
             jside: Vec::new(),
             touch: Vec::new(),
             slot: Vec::new(),
+            pair_row: Vec::new(),
+            in_row: Vec::new(),
             step: 0,
             z_remove: Z_REMOVE,
             reinsert_height: None,
@@ -650,6 +663,8 @@ impl Dem {
         self.jside.resize(self.nl.n_pairs(), [0.0; 6]);
         self.touch.resize(self.nl.n_pairs(), 0);
         self.slot = inverse(&self.nl.in_pairs);
+        self.pair_row = rows_of(&self.nl.offsets);
+        self.in_row = rows_of(&self.nl.in_offsets);
         self.counters.rebuilds += 1;
         self.dirty = false;
     }
@@ -749,6 +764,15 @@ impl Dem {
     pub fn contacts(&self) -> usize {
         self.jside.iter().zip(&self.touch).filter(|(s, &t)| t != 0 && (s[0] != 0.0 || s[1] != 0.0 || s[2] != 0.0)).count()
     }
+}
+
+/// Each pair's row in a CSR list with `offsets`.
+fn rows_of(offsets: &[u32]) -> Vec<u32> {
+    let mut out = Vec::with_capacity(offsets.last().map_or(0, |&e| e as usize));
+    for (i, w) in offsets.windows(2).enumerate() {
+        out.extend(std::iter::repeat_n(i as u32, (w[1] - w[0]) as usize));
+    }
+    out
 }
 
 fn is_permutation(v: &[u32]) -> bool {
@@ -860,6 +884,8 @@ impl Dem {
         self.nl = s.nl;
         self.nl.skin = self.params.skin;
         self.slot = inverse(&self.nl.in_pairs);
+        self.pair_row = rows_of(&self.nl.offsets);
+        self.in_row = rows_of(&self.nl.in_offsets);
         let mut js = vec![[0.0; 6]; s.jside.len()];
         let mut touch = vec![0u8; s.jside.len()];
         for (pp, v) in s.jside.iter().enumerate() {
