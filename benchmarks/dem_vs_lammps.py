@@ -21,7 +21,9 @@ LAMMPS, ``mpirun --allow-run-as-root -np 1|2 lmp`` with OMP_NUM_THREADS=1, its "
 ``SILOFLOW_DEM_ISA`` (scalar, avx2, avx512) picks siloflow's pair kernel; ``--isa`` runs each named.
 ``--baseline DIR`` also times another build of siloflow (a folder holding a ``siloflow`` package with
 its ``_engine``, e.g. a copy of ``python/siloflow`` made before a change) in the same alternation:
-baseline, this build, LAMMPS, per repeat.
+baseline, this build, LAMMPS, per repeat. Memory: siloflow's peak resident memory is its child's
+own VmHWM (exact; the parent does not sample it, which at 2 threads on 2 cores would take time
+from the run), LAMMPS's the peak of its process tree sampled every 20 ms.
 
 ``--scale N1,N2,...`` instead times the closed-floor bed tiled side by side (k x m copies in a
 k·50 x m·8 d container) at each size for ``--scale-steps`` steps: cost per particle-step, peak RSS
@@ -138,7 +140,9 @@ def child_siloflow(args) -> None:
     # contention, not scaling)
     hz = os.sysconf("SC_CLK_TCK")
     others = max(0.0, (s1[1] - s0[1]) / hz - cpu) / max((s1[0] - s0[0]) / hz, 1e-9)
-    print(json.dumps({"wall": wall, "cpu": cpu, "others": others, "particle_steps": eng.particle_steps - ps0, "n": eng.n_inside,
+    # the peak resident memory of this process since its exec (VmHWM: exact, rebuilds included)
+    hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
+    print(json.dumps({"wall": wall, "cpu": cpu, "others": others, "hwm_kb": hwm, "particle_steps": eng.particle_steps - ps0, "n": eng.n_inside,
                       "threads": eng.threads, "rebuilds": eng.rebuilds, "contacts": eng.contacts,
                       "discharged": eng.discharged, "ke": eng.kinetic_energy}))
 
@@ -170,15 +174,18 @@ def tree_rss_kb(root: int) -> int:
     return total
 
 
-def waited(cmd, cwd, env=None) -> tuple[str, int]:
+def waited(cmd, cwd, env=None, sample: bool = True) -> tuple[str, int]:
     """Run cmd, return (stdout+stderr, peak resident memory in kB of the process tree, sampled every
-    20 ms: wait4's ru_maxrss would include this big parent's image, inherited across fork + exec)."""
+    20 ms: wait4's ru_maxrss would include this big parent's image, inherited across fork + exec).
+    ``sample=False``: just wait (0 for the memory), for a child that reports its own peak: the
+    sampling walks /proc and takes ~3 % of a CPU, which a 2-thread run on 2 cores feels."""
     with tempfile.TemporaryFile(mode="w+") as out:
         proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT)
         peak = 0
-        while proc.poll() is None:
+        while sample and proc.poll() is None:
             peak = max(peak, tree_rss_kb(proc.pid))
             time.sleep(0.02)
+        proc.wait()
         out.seek(0)
         text = out.read()
     if proc.returncode != 0:
@@ -197,10 +204,10 @@ def run_siloflow(work: Path, args, setting: str, threads: int, steps: int, isa: 
         env["PYTHONPATH"] = os.pathsep.join([build] + [p for p in [env.get("PYTHONPATH")] if p])
     if isa:
         env["SILOFLOW_DEM_ISA"] = isa
-    text, rss = waited(cmd, work, env)
+    text, _ = waited(cmd, work, env, sample=False)
     r = json.loads(text.strip().splitlines()[-1])
     r["rate"] = r["particle_steps"] / r["wall"]
-    r["rss_kb"] = rss
+    r["rss_kb"] = r["hwm_kb"]
     return r
 
 
