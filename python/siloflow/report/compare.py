@@ -212,6 +212,15 @@ def model_scenario(model: str, *, name: str, geometry: RunGeometry, duration: fl
     return validate(data, f"{model} run of the comparison")
 
 
+def _relax_interval_text(relax: dict) -> str:
+    """'every k spot steps (spot.relax_every = "auto"), ' for the report's calibration table."""
+    k = relax.get("every")
+    if k is None:
+        return ""
+    how = ' (spot.relax_every = "auto")' if relax.get("setting") == "auto" else ""
+    return f"after every {k} spot steps{how}, "
+
+
 def spot_relax(spot, dimension: int) -> bool:
     """Whether the comparison's spot run relaxes: a 3D run does unless the scenario turns
     ``spot.relax`` off explicitly (the basic model's overlaps grow fastest in 3D, docs/physics.md
@@ -379,7 +388,8 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
                         "window_x": list(opts.window_x), "cutoff": opts.cutoff, "overlap": opts.overlap},
             "calibration": cal.as_dict(),
             "spot_relax": {"on": spot_relax(scn.spot, spot_dim), "strength": scn.spot.relax_strength,
-                           "reach": scn.spot.relax_reach},
+                           "reach": scn.spot.relax_reach, "setting": scn.spot.relax_every,
+                           "every": runs["spot"].summary.get("model_figures", {}).get("relax_every")},
             "models": {row["key"]: row for row in table_json(table)},
             "refinement": refinement_json(refined),
             "figures": {k: v.name for k, v in figs.items()},
@@ -599,8 +609,8 @@ def write_report(out: Path, data: dict, cal: Calibration, table, figs: dict, run
     relax = data["spot_relax"]
     cal_rows = _calibration_rows(cal, ref, data["reference_spot_size"], data["spot_radius"],
                                  g["snapshot_interval_tau"]) + [
-        ("spot relaxation", f"on: strength {relax['strength']:g}, reach {relax['reach']:g} d" if relax["on"]
-         else "off (the basic model)", "spot.relax, docs/physics.md §7: keeps the spot packing valid")]
+        ("spot relaxation", f"on: {_relax_interval_text(relax)}strength {relax['strength']:g}, reach {relax['reach']:g} d"
+         if relax["on"] else "off (the basic model)", "spot.relax, docs/physics.md §7: keeps the spot packing valid")]
     title = f"siloflow compare: {data['scenario']}"
     blocks = [("h1", title), ("p", intro), ("p", mapping), ("h2", "Calibration (docs/calibration.md §6)"),
               ("table", (["quantity", "value", "how"], cal_rows)), ("list", list(cal.notes)),
