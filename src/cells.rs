@@ -73,6 +73,50 @@ impl CellGrid {
     }
 }
 
+impl CellGrid {
+    /// Call `f` with every cell that intersects the ball (p, radius), in the order of
+    /// [`CellGrid::for_each_cell_near`] (a ball's bounding box holds ~1.4 times the cells the
+    /// ball meets). The boundary cells reach out to infinity: they hold the points clamped
+    /// into them.
+    #[inline]
+    pub fn for_each_cell_in_ball(&self, p: &[f64], radius: f64, mut f: impl FnMut(usize)) {
+        let mut lo = [0usize; 3];
+        let mut hi = [0usize; 3];
+        for a in 0..self.dim {
+            lo[a] = self.axis(a, p[a] - radius);
+            hi[a] = self.axis(a, p[a] + radius);
+        }
+        // squared distance from p to the slab of cell k along axis a
+        let gap2 = |a: usize, k: usize| -> f64 {
+            if a >= self.dim {
+                return 0.0;
+            }
+            let below = if k == 0 { 0.0 } else { self.lo[a] + k as f64 * self.size - p[a] };
+            let above = if k + 1 == self.n[a] { 0.0 } else { p[a] - (self.lo[a] + (k + 1) as f64 * self.size) };
+            let g = below.max(above).max(0.0);
+            g * g
+        };
+        let r2 = radius * radius;
+        for k in lo[2]..=hi[2] {
+            let gz = gap2(2, k);
+            if gz > r2 {
+                continue;
+            }
+            for j in lo[1]..=hi[1] {
+                let gyz = gz + gap2(1, j);
+                if gyz > r2 {
+                    continue;
+                }
+                for i in lo[0]..=hi[0] {
+                    if gyz + gap2(0, i) <= r2 {
+                        f(i + self.n[0] * (j + self.n[1] * k));
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Per-cell lists of particle indices, updated one particle at a time, with a copy of each
 /// member's position beside it: a search reads the cells' positions contiguously instead of
 /// gathering them from the particle array (the spot step's scan, 2x).
@@ -148,12 +192,12 @@ impl CellMembers {
     }
 
     /// Append to `out` the members filed strictly within `radius` of `centre`, in the order
-    /// [`CellMembers::for_each_candidate`] visits them. Branch-free: a spot step's ~430
+    /// [`CellMembers::for_each_candidate`] visits them (skipping the cells beyond `radius`). Branch-free: a spot step's ~430
     /// candidates for ~60 hits made the test a mispredicted branch in every seventh.
     pub fn collect_within(&self, centre: &[f64], radius: f64, out: &mut Vec<u32>) {
         let c = Self::padded(centre);
         let r2max = radius * radius;
-        self.grid.for_each_cell_near(centre, radius, |cell| {
+        self.grid.for_each_cell_in_ball(centre, radius, |cell| {
             let (ids, xs) = (&self.members[cell], &self.coords[cell]);
             let mut n = out.len();
             out.resize(n + ids.len(), 0);
@@ -167,8 +211,8 @@ impl CellMembers {
         });
     }
 
-    /// Members of every cell the ball (p, radius) may touch, with their filed positions; the
-    /// caller checks distances.
+    /// Members of every cell in the bounding box of the ball (p, radius), with their filed
+    /// positions; the caller checks distances.
     #[inline]
     pub fn for_each_candidate(&self, p: &[f64], radius: f64, mut f: impl FnMut(u32, &[f64; 3])) {
         self.grid.for_each_cell_near(p, radius, |c| {
@@ -176,6 +220,25 @@ impl CellMembers {
                 f(q, x);
             }
         });
+    }
+}
+
+impl CellMembers {
+    /// Members of every cell the ball (p, radius) meets, with their filed positions, in the
+    /// order of [`CellMembers::for_each_candidate`]; the caller checks distances.
+    #[inline]
+    pub fn for_each_candidate_in_ball(&self, p: &[f64], radius: f64, mut f: impl FnMut(u32, &[f64; 3])) {
+        self.grid.for_each_cell_in_ball(p, radius, |c| {
+            for (&q, x) in self.members[c].iter().zip(&self.coords[c]) {
+                f(q, x);
+            }
+        });
+    }
+
+    /// The members (and their filed positions) of cell `c`.
+    #[inline]
+    pub fn cell(&self, c: usize) -> (&[u32], &[[f64; 3]]) {
+        (&self.members[c], &self.coords[c])
     }
 }
 
@@ -230,6 +293,27 @@ mod tests {
                 .collect();
             assert_eq!(found, want);
             assert!(!cm.contains(7));
+            // the ball's cells alone find the same, also for points clamped into the boundary
+            // cells from outside the grid, and visit no more cells than the bounding box's
+            let outside: Vec<f64> = (0..dim).map(|a| if a == 0 { 11.0 } else { 0.5 }).collect();
+            cm.insert(7, &outside);
+            pts[7] = outside;
+            for centre in [vec![1.0; dim], (0..dim).map(|a| if a == 0 { 9.0 } else { 0.0 }).collect()] {
+                let within = |q: u32| (0..dim).map(|a| (pts[q as usize][a] - centre[a]).powi(2)).sum::<f64>() < r * r;
+                let mut found = Vec::new();
+                cm.for_each_candidate_in_ball(&centre, r, |q, _| {
+                    if within(q) {
+                        found.push(q);
+                    }
+                });
+                found.sort();
+                assert_eq!(found, (0..500u32).filter(|&q| within(q)).collect::<Vec<_>>());
+                assert_eq!(found.contains(&7), centre[0] == 9.0, "the clamped point, from {centre:?}");
+                let (mut in_ball, mut in_box) = (0, 0);
+                cm.grid.for_each_cell_in_ball(&centre, r, |_| in_ball += 1);
+                cm.grid.for_each_cell_near(&centre, r, |_| in_box += 1);
+                assert!(in_ball <= in_box);
+            }
         }
     }
 }

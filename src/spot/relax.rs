@@ -57,15 +57,15 @@ fn avx2_available() -> bool {
 }
 
 /// Bit `l` set where candidate `j + l` (`l < 4`, `j + l < end`) lies at `0 < r² < 1` from
-/// particle `i`, `r²` summed in the scalar code's order (no fused multiply-add).
+/// the point `x`, `r²` summed in the scalar code's order (no fused multiply-add).
 ///
 /// # Safety
 /// AVX2 must be available and every `soa[a]` hold `j + 4` entries.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-unsafe fn touching4<const D: usize>(soa: &[Vec<f64>; 3], j: usize, end: usize, i: usize) -> u32 {
+unsafe fn touching4<const D: usize>(soa: &[Vec<f64>; 3], j: usize, end: usize, x: &[f64; 3]) -> u32 {
     use std::arch::x86_64::*;
-    let sep = |a: usize| _mm256_sub_pd(_mm256_set1_pd(soa[a][i]), _mm256_loadu_pd(soa[a].as_ptr().add(j)));
+    let sep = |a: usize| _mm256_sub_pd(_mm256_set1_pd(x[a]), _mm256_loadu_pd(soa[a].as_ptr().add(j)));
     let (s0, s1) = (sep(0), sep(1));
     let mut r2 = _mm256_add_pd(_mm256_mul_pd(s0, s0), _mm256_mul_pd(s1, s1));
     if D == 3 {
@@ -102,6 +102,7 @@ pub struct Relaxer {
     cell: Vec<u32>,
     shift: Vec<[f64; 3]>,
     start: Vec<u32>,
+    fill: Vec<u32>,
     order: Vec<u32>,
     relaxed: Vec<u32>,
     tmp_u32: Vec<u32>,
@@ -126,6 +127,7 @@ impl Relaxer {
             cell: Vec::new(),
             shift: Vec::new(),
             start: Vec::new(),
+            fill: Vec::new(),
             order: Vec::new(),
             relaxed: Vec::new(),
             tmp_u32: Vec::new(),
@@ -171,19 +173,28 @@ impl Relaxer {
         self.idx.clear();
         self.x.clear();
         self.role.clear();
-        cells.for_each_candidate(centre, halo, |q, &x| {
-            let r2: f64 = (0..dim).map(|a| (x[a] - centre[a]).powi(2)).sum();
-            if r2 < halo * halo {
-                self.idx.push(q);
-                self.x.push(x);
-                self.role.push(if r2 >= reach * reach {
-                    Role::Fixed
-                } else if moved_in[q as usize] == batch {
-                    Role::Block
-                } else {
-                    Role::Relaxes
-                });
+        let c = [centre[0], centre[1], if dim == 3 { centre[2] } else { 0.0 }];
+        let (halo2, reach2) = (halo * halo, reach * reach);
+        // branch-free, as the spot step's search: append every candidate, keep those inside
+        cells.grid.for_each_cell_in_ball(centre, halo, |cell| {
+            let (ids, xs) = cells.cell(cell);
+            let mut n = self.idx.len();
+            let end = n + ids.len();
+            self.idx.resize(end, 0);
+            self.x.resize(end, [0.0; 3]);
+            self.role.resize(end, Role::Fixed);
+            for (&q, x) in ids.iter().zip(xs) {
+                // 2D pads with zeros on both sides: the same r² as two terms
+                let r2 = (x[0] - c[0]).powi(2) + (x[1] - c[1]).powi(2) + (x[2] - c[2]).powi(2);
+                let inside = (r2 < reach2) as usize;
+                self.idx[n] = q;
+                self.x[n] = *x;
+                self.role[n] = [Role::Fixed, Role::Relaxes, Role::Block][inside * (1 + (moved_in[q as usize] == batch) as usize)];
+                n += (r2 < halo2) as usize;
             }
+            self.idx.truncate(n);
+            self.x.truncate(n);
+            self.role.truncate(n);
         });
     }
 
@@ -210,10 +221,11 @@ impl Relaxer {
         }
         self.order.clear();
         self.order.resize(self.x.len(), 0);
-        let mut fill = self.start.clone();
+        self.fill.clear();
+        self.fill.extend_from_slice(&self.start);
         for (i, &c) in self.cell.iter().enumerate() {
-            self.order[fill[c as usize] as usize] = i as u32;
-            fill[c as usize] += 1;
+            self.order[self.fill[c as usize] as usize] = i as u32;
+            self.fill[c as usize] += 1;
         }
         // permute everything into cell order, so that each cell's particles are contiguous
         fn permute<T: Copy>(v: &mut Vec<T>, order: &[u32], tmp: &mut Vec<T>) {
@@ -256,64 +268,41 @@ impl Relaxer {
         self.sweep_with::<D, true>(n_axis, k);
     }
 
-    /// One Gauss–Seidel sweep on `soa`. Each relaxing particle settles against its candidates
-    /// in increasing index order; with `AVX2` four candidates' distances at a time, settling the
-    /// first one that touches and scanning on from the next, which settles exactly the pairs
-    /// the one-by-one scan settles, with the same arithmetic: the two give the same bits.
+    /// One Gauss–Seidel sweep on `soa`, in the particles' (cell) order. Each relaxing particle
+    /// settles against its candidates in increasing index order; with `AVX2` four candidates'
+    /// distances at a time, settling the first one that touches and scanning on from the next,
+    /// which settles exactly the pairs the one-by-one scan settles, with the same arithmetic:
+    /// the two give the same bits.
     #[inline(always)]
     fn sweep_with<const D: usize, const AVX2: bool>(&mut self, n_axis: usize, k: f64) {
-        let dim = D;
         let container = self.container.clone();
         let half = [container.half_width(), 0.5 * container.depth];
         self.shift.clear();
         self.shift.resize(self.x.len(), [0.0; 3]);
-        for i in 0..self.x.len() {
-            if self.role[i] == Role::Fixed {
-                continue;
-            }
-            // walls and the floor (not over the orifice) first; the pairs settle around that
-            let mut x = [self.soa[0][i], self.soa[1][i], self.soa[2][i]];
-            for (a, &h) in half.iter().enumerate().take(dim - 1) {
-                x[a] -= k * ((x[a] - (h - 0.5)).max(0.0) - (-(h - 0.5) - x[a]).max(0.0));
-            }
-            let y = if dim == 3 { x[1] } else { 0.0 };
-            if x[dim - 1] < 0.5 && !container.over_orifice(x[0], y) {
-                x[dim - 1] += k * (0.5 - x[dim - 1]);
-            }
-            for (a, c) in self.soa.iter_mut().enumerate().take(dim) {
-                c[i] = x[a];
-            }
-            let mut c = self.cell[i] as usize;
-            let mut at = [0usize; 3];
-            for v in at.iter_mut().take(dim) {
-                *v = c % n_axis;
-                c /= n_axis;
-            }
-            let span = |v: usize| v.saturating_sub(1)..=(v + 1).min(n_axis - 1);
-            for kz in if dim == 3 { span(at[2]) } else { 0..=0 } {
-                for ky in span(at[1]) {
-                    let row = (kz * n_axis + ky) * n_axis;
-                    let (lo, hi) = (row + at[0].saturating_sub(1), row + (at[0] + 1).min(n_axis - 1));
-                    let (mut j, end) = (self.start[lo] as usize, self.start[hi + 1] as usize);
-                    if AVX2 {
-                        #[cfg(target_arch = "x86_64")]
-                        while j < end {
-                            // SAFETY: AVX2 is enabled here (sweep_avx2), and soa holds PAD
-                            // entries past every row's end
-                            let bits = unsafe { touching4::<D>(&self.soa, j, end, i) };
-                            if bits == 0 {
-                                j += 4;
-                            } else {
-                                j += bits.trailing_zeros() as usize;
-                                self.settle_pair::<D>(i, j, k);
-                                j += 1;
-                            }
+        let span = |v: usize| v.saturating_sub(1)..=(v + 1).min(n_axis - 1);
+        // cell by cell (the particles are sorted by cell): a cell's candidate rows are found
+        // once for all its particles
+        for cz in 0..if D == 3 { n_axis } else { 1 } {
+            for cy in 0..n_axis {
+                for cx in 0..n_axis {
+                    let c = (cz * n_axis + cy) * n_axis + cx;
+                    let (first, last) = (self.start[c] as usize, self.start[c + 1] as usize);
+                    if first == last {
+                        continue;
+                    }
+                    let mut rows = [(0usize, 0usize); 9];
+                    let mut n_rows = 0;
+                    for kz in if D == 3 { span(cz) } else { 0..=0 } {
+                        for ky in span(cy) {
+                            let row = (kz * n_axis + ky) * n_axis;
+                            rows[n_rows] = (self.start[row + cx.saturating_sub(1)] as usize,
+                                            self.start[row + (cx + 1).min(n_axis - 1) + 1] as usize);
+                            n_rows += 1;
                         }
-                    } else {
-                        for j in j..end {
-                            if j != i {
-                                self.settle_pair::<D>(i, j, k);
-                            }
+                    }
+                    for i in first..last {
+                        if self.role[i] != Role::Fixed {
+                            self.relax_one::<D, AVX2>(i, &rows[..n_rows], k, half, &container);
                         }
                     }
                 }
@@ -321,22 +310,68 @@ impl Relaxer {
         }
     }
 
+    /// Relax particle `i`: walls and the floor (not over the orifice) first, then its pairs.
+    /// Its position is held in registers (and stored after every push: the scan meets `i`
+    /// itself at distance 0, which is no pair).
     #[inline(always)]
-    fn settle_pair<const D: usize>(&mut self, i: usize, j: usize, k: f64) {
-        let dim = D;
-        let mut sep = [0.0; 3];
-        for (a, c) in self.soa.iter().enumerate().take(dim) {
-            sep[a] = c[i] - c[j];
+    fn relax_one<const D: usize, const AVX2: bool>(&mut self, i: usize, rows: &[(usize, usize)], k: f64,
+                                                   half: [f64; 2], container: &Container) {
+        let mut x = [self.soa[0][i], self.soa[1][i], self.soa[2][i]];
+        for (a, &h) in half.iter().enumerate().take(D - 1) {
+            x[a] -= k * ((x[a] - (h - 0.5)).max(0.0) - (-(h - 0.5) - x[a]).max(0.0));
         }
-        let r2: f64 = sep[..dim].iter().map(|v| v * v).sum();
+        let y = if D == 3 { x[1] } else { 0.0 };
+        if x[D - 1] < 0.5 && !container.over_orifice(x[0], y) {
+            x[D - 1] += k * (0.5 - x[D - 1]);
+        }
+        for (a, c) in self.soa.iter_mut().enumerate().take(D) {
+            c[i] = x[a];
+        }
+        for &(start, end) in rows {
+            if AVX2 {
+                #[cfg(target_arch = "x86_64")]
+                {
+                    let mut j = start;
+                    while j < end {
+                        // SAFETY: AVX2 is enabled here (sweep_avx2), and soa holds PAD entries
+                        // past every row's end
+                        let bits = unsafe { touching4::<D>(&self.soa, j, end, &x) };
+                        if bits == 0 {
+                            j += 4;
+                        } else {
+                            j += bits.trailing_zeros() as usize;
+                            self.settle_pair::<D>(i, &mut x, j, k);
+                            j += 1;
+                        }
+                    }
+                }
+            } else {
+                for j in start..end {
+                    if j != i {
+                        self.settle_pair::<D>(i, &mut x, j, k);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Push `i` (at `x`) and `j` apart if they overlap.
+    #[inline(always)]
+    fn settle_pair<const D: usize>(&mut self, i: usize, x: &mut [f64; 3], j: usize, k: f64) {
+        let mut sep = [0.0; 3];
+        for (a, c) in self.soa.iter().enumerate().take(D) {
+            sep[a] = x[a] - c[j];
+        }
+        let r2: f64 = sep[..D].iter().map(|v| v * v).sum();
         if !(r2 < 1.0 && r2 > 0.0) {
             return;
         }
         let r = r2.sqrt();
         let both = self.role[j] != Role::Fixed;
         let f = k * (1.0 - r) / r * if both { 0.5 } else { 1.0 };
-        for a in 0..dim {
-            self.soa[a][i] += f * sep[a];
+        for a in 0..D {
+            x[a] += f * sep[a];
+            self.soa[a][i] = x[a];
             self.shift[i][a] += f * sep[a];
             if both {
                 self.soa[a][j] -= f * sep[a];
