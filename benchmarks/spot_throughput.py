@@ -29,7 +29,7 @@ def engine(scn, positions, relax=False):
                              w=spot_w(scn, 0.58), rule=s.rule, reinsert=True,
                              relax=(s.relax_strength, s.relax_reach) if relax else None,
                              **dict(zip(("relax_every", "relax_every_floor"), relax_intervals(scn, spot_w(scn, 0.58)))),
-                             ceiling=2 * c.fill_height + 10, seed=1)
+                             ceiling=2 * c.fill_height + 10, seed=1, threads=1)
 
 
 def rate(model, seconds=4.0):

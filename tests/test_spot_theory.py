@@ -33,7 +33,7 @@ def engine(dim, width, height, *, orifice, rule="midpoint", b_s=1.5, w=0.02, rei
     return _engine.SpotModel(positions=np.array(pos), width=width, depth=depth, orifice_width=orifice,
                              orifice_shape="circle" if dim == 3 else "slit", radius=R, b_s=b_s, dz=DZ, w=w,
                              rule=rule, reinsert=reinsert, relax=None, relax_every=1, relax_every_floor=1,
-                             ceiling=2 * height + 4 * R, seed=seed), phi
+                             ceiling=2 * height + 4 * R, seed=seed, threads=1), phi
 
 
 def test_kappa_monte_carlo_reproduces_the_reference_values():

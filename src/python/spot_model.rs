@@ -43,7 +43,8 @@ pub fn random_packing<'py>(
 
 /// The spot model engine (docs/physics.md §3). Keyword-only constructor; lengths in d. With `relax =
 /// (strength, reach)`, a relaxation follows every `relax_every`-th spot step, every
-/// `relax_every_floor`-th while the spot is near the floor (docs/physics.md §7).
+/// `relax_every_floor`-th while the spot is near the floor (docs/physics.md §7). `threads` (0: one
+/// per core) climb the spots of an epoch at once; the results do not depend on it.
 #[pyclass(module = "siloflow._engine")]
 pub struct SpotModel {
     inner: spot::SpotModel,
@@ -53,7 +54,7 @@ pub struct SpotModel {
 impl SpotModel {
     #[new]
     #[pyo3(signature = (*, positions, width, depth, orifice_width, orifice_shape, radius, b_s, dz, w, rule,
-                        reinsert, relax, relax_every, relax_every_floor, ceiling, seed))]
+                        reinsert, relax, relax_every, relax_every_floor, ceiling, seed, threads))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         positions: PyReadonlyArray2<'_, f64>,
@@ -72,6 +73,7 @@ impl SpotModel {
         relax_every_floor: usize,
         ceiling: f64,
         seed: u64,
+        threads: usize,
     ) -> PyResult<Self> {
         let dim = positions.shape()[1];
         if relax_every < 1 {
@@ -99,15 +101,20 @@ impl SpotModel {
             ceiling,
             seed,
         };
-        let inner = spot::SpotModel::new(cfg, positions.as_array().iter().copied().collect())
+        let mut inner = spot::SpotModel::new(cfg, positions.as_array().iter().copied().collect())
             .map_err(PyValueError::new_err)?;
+        inner.set_threads(if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads });
         Ok(SpotModel { inner })
     }
 
     /// Inject `n` spots, each climbing the packing (GIL released); returns how many entered.
-    fn inject(&mut self, py: Python<'_>, n: u64) -> u64 {
+    /// With `rain_back` (the default) the particles that left rain back before it returns;
+    /// without, those of an epoch not yet over (16 spots) wait, and splitting a run into
+    /// calls changes nothing.
+    #[pyo3(signature = (n, *, rain_back = true))]
+    fn inject(&mut self, py: Python<'_>, n: u64, rain_back: bool) -> u64 {
         let inner = &mut self.inner;
-        py.detach(|| inner.inject(n))
+        py.detach(|| inner.inject(n, rain_back))
     }
 
     /// `(N, dim)` float64 positions in d; NaN rows for particles that left.
@@ -117,17 +124,19 @@ impl SpotModel {
         PyArray1::from_slice(py, self.inner.positions()).reshape([n, dim.max(1)])
     }
 
-    /// The model's changing state: `(positions (flat), cell order, [spots, spot_steps,
-    /// particle_moves, discharged, relax_moves], [seed, draws, bits, nbits])` (unsigned values in int64 bit
-    /// for bit); `set_state` of it continues bit for bit.
+    /// The model's changing state: `(positions (flat), cell order, departed (waiting to rain
+    /// back), [spots, spot_steps, particle_moves, discharged, relax_moves], [seed, draws, bits,
+    /// nbits])` (unsigned values in int64 bit for bit); `set_state` of it continues bit for bit.
     #[allow(clippy::type_complexity)]
     fn state<'py>(&self, py: Python<'py>) -> (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<i64>>,
-                                              Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>) {
+                                              Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>,
+                                              Bound<'py, PyArray1<i64>>) {
         let s = self.inner.state();
         let c = s.counters;
         (
             PyArray1::from_vec(py, s.pos),
             PyArray1::from_vec(py, s.cell_order.iter().map(|&k| k as i64).collect()),
+            PyArray1::from_vec(py, s.departed.iter().map(|&k| k as i64).collect()),
             PyArray1::from_vec(py, vec![c.spots as i64, c.spot_steps as i64, c.particle_moves as i64, c.discharged as i64,
                                      c.relax_moves as i64]),
             PyArray1::from_vec(py, super::stream_to_i64(&s.rng)),
@@ -135,11 +144,13 @@ impl SpotModel {
     }
 
     fn set_state(&mut self, positions: PyReadonlyArray1<'_, f64>, cell_order: PyReadonlyArray1<'_, i64>,
-                 counters: PyReadonlyArray1<'_, i64>, rng: PyReadonlyArray1<'_, i64>) -> PyResult<()> {
+                 departed: PyReadonlyArray1<'_, i64>, counters: PyReadonlyArray1<'_, i64>,
+                 rng: PyReadonlyArray1<'_, i64>) -> PyResult<()> {
         let (c, rng) = super::counters_and_stream(&counters.as_array().to_vec(), 5, &rng.as_array().to_vec())?;
         let s = spot::SpotState {
             pos: positions.as_array().to_vec(),
             cell_order: cell_order.as_array().iter().map(|&k| k as u32).collect(),
+            departed: departed.as_array().iter().map(|&k| k as u32).collect(),
             counters: spot::SpotCounters {
                 spots: c[0], spot_steps: c[1], particle_moves: c[2], discharged: c[3], relax_moves: c[4],
             },
@@ -148,6 +159,11 @@ impl SpotModel {
         self.inner.set_state(s).map_err(PyValueError::new_err)
     }
 
+    /// Threads the spots climb on.
+    #[getter]
+    fn threads(&self) -> usize {
+        self.inner.threads()
+    }
     #[getter]
     fn n_particles(&self) -> usize {
         self.inner.n_particles()

@@ -6,19 +6,29 @@
 //! (mirrored at the side walls). Every particle within `radius` of the step's midpoint (or of
 //! its start, with [`Rule::Start`]) moves by `−w` times the spot's displacement. The spot
 //! leaves when a step finds no particle: it has reached the free surface. Spots do not
-//! interact, so each one climbs the whole packing at once, in injection order (like the
-//! voids of the void model); the clock lives in Python.
+//! interact; each one climbs the whole packing, in injection order (like the voids of the void
+//! model), drawing from a random stream of its own; the clock lives in Python.
 //!
 //! Particles are confined by the side walls and the floor (spots would otherwise push them
 //! through); one whose centre drops below z = 0 over the orifice leaves, or with reinsertion
-//! is dropped back onto the top of the packing into a hollow at a random lateral position.
+//! is dropped back onto the top of the packing into a hollow at a random lateral position:
+//! the particles that left during an epoch (of [`EPOCH`] spots, or fewer where the caller ends
+//! it: at a snapshot) rain back when its last spot has left, in the order they left, from the
+//! model's own stream.
 //!
 //! With `relax`, every `relax.every`-th spot step (every `relax.floor_every`-th near the floor,
 //! and a spot's last) is followed by an elastic relaxation around the steps since the last one
 //! ([`crate::spot::relax`], docs/physics.md §7) that keeps the packing valid.
+//!
+//! With several threads the spots of an epoch climb at once, each one far enough below the one
+//! before it ([`SpotModel::lag_steps`]) that the two never read or move the same particles or
+//! cells: the result is the one of the spots climbing one after another, bit for bit, for any
+//! number of threads.
 
 pub mod packing;
 pub mod relax;
+
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::*};
 
 use crate::cells::{CellGrid, CellMembers};
 use crate::geometry::Container;
@@ -62,7 +72,24 @@ pub struct SpotCounters {
     pub relax_moves: u64,
 }
 
+impl SpotCounters {
+    fn add(&mut self, o: &SpotCounters) {
+        self.spots += o.spots;
+        self.spot_steps += o.spot_steps;
+        self.particle_moves += o.particle_moves;
+        self.discharged += o.discharged;
+        self.relax_moves += o.relax_moves;
+    }
+}
+
 const GONE: f64 = f64::NAN;
+
+/// Spots in an epoch: those that may climb at once; what they drain rains back after them
+/// (~0.7 particles a spot in the correlation silo: the surface waits for ~11).
+pub const EPOCH: u64 = 16;
+
+/// Steps a spot climbs between two looks at the spot above it (with several threads).
+const CHUNK: usize = 8;
 
 #[derive(Clone, Debug)]
 pub struct SpotModel {
@@ -70,20 +97,62 @@ pub struct SpotModel {
     /// Centres, `dim` per particle; NaN once a particle has left for good.
     pos: Vec<f64>,
     cells: CellMembers,
+    /// The stream of reinsertion (each spot draws from its own: [`spot_stream`]).
     rng: Stream,
-    hits: Vec<u32>,
-    /// Scratch: the particles a relaxation pushed out through the orifice.
-    leaving: Vec<u32>,
-    /// With `cfg.relax`: the relaxation after every `relax.every`-th spot step.
-    relaxer: Option<Relaxer>,
-    /// The batch of spot steps (since the last relaxation) that last moved each particle:
-    /// the relaxation's block. Batches never outlive a climb, so this is not state.
-    moved_in: Vec<u32>,
-    batch: u32,
+    /// The batch of spot steps (since the last relaxation) that last moved each particle: the
+    /// relaxation's block. A batch's mark (its spot's number and its own) is never reused.
+    moved_in: Vec<u64>,
+    /// Particles that left during this epoch, to rain back in this order.
+    departed: Vec<u32>,
+    /// Climbs' scratch space, kept from one epoch to the next.
+    spare: Vec<Climb>,
+    threads: usize,
+    /// Chunks climbed while a spot above was still climbing (with several threads): how much
+    /// the spots overlapped in time.
+    pub overlapped_chunks: u64,
+    /// Tests: climb the spots together even on one thread, the youngest first (the most
+    /// interleaved of the orders that give the same result).
+    interleave: bool,
+    pub counters: SpotCounters,
+}
+
+/// The packing, as one climb reads and changes it.
+struct Silo<'a> {
+    cfg: &'a SpotConfig,
+    pos: &'a mut [f64],
+    cells: &'a mut CellMembers,
+    moved_in: &'a mut [u64],
+}
+
+/// One spot's climb: where it is, its random stream, its current batch, and scratch space.
+#[derive(Clone, Debug)]
+struct Climb {
+    rng: Stream,
+    /// The spot's number: its stream and its batches' marks.
+    number: u64,
+    s: [f64; 3],
+    steps: usize,
+    done: bool,
+    batch: u64,
     /// Centres of the first and the last step of the current batch, and its steps.
     batch_ends: [[f64; 3]; 2],
     batch_steps: usize,
-    pub counters: SpotCounters,
+    hits: Vec<u32>,
+    /// Scratch: the particles a relaxation pushed out through the orifice.
+    leaving: Vec<u32>,
+    /// Particles that left with `reinsert`, in order.
+    departed: Vec<u32>,
+    relaxer: Option<Relaxer>,
+    counters: SpotCounters,
+}
+
+/// The random stream of spot number `n` of a model seeded with `seed`.
+fn spot_stream(seed: u64, n: u64) -> Stream {
+    // SplitMix64's finaliser: neighbouring numbers give unrelated seeds, none of them `seed`'s
+    let mut z = seed ^ n.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    Stream::new(z ^ (z >> 31))
 }
 
 impl SpotModel {
@@ -104,21 +173,28 @@ impl SpotModel {
             }
         }
         let rng = Stream::new(cfg.seed);
-        let relaxer = cfg.relax.map(|r| Relaxer::new(r, dim, cfg.radius, cfg.container.clone()));
         Ok(SpotModel {
             cfg,
             pos: positions,
             cells,
             rng,
-            hits: Vec::new(),
-            leaving: Vec::new(),
-            relaxer,
             moved_in: vec![0; n],
-            batch: 0,
-            batch_ends: [[0.0; 3]; 2],
-            batch_steps: 0,
+            departed: Vec::new(),
+            spare: Vec::new(),
+            threads: 1,
+            overlapped_chunks: 0,
+            interleave: false,
             counters: SpotCounters::default(),
         })
+    }
+
+    /// Threads the spots of an epoch climb on (at least 1); the results do not depend on it.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
+    }
+
+    pub fn threads(&self) -> usize {
+        self.threads
     }
 
     pub fn n_particles(&self) -> usize {
@@ -134,180 +210,163 @@ impl SpotModel {
     }
 
     /// Inject `n` spots one after another; returns how many entered (0 with a closed floor).
-    pub fn inject(&mut self, n: u64) -> u64 {
+    /// An epoch ends at every multiple of [`EPOCH`] spots, and at the end of a call with
+    /// `rain_back`: so calls without it change nothing (until then, particles that left wait
+    /// below the orifice, in the state).
+    pub fn inject(&mut self, n: u64, rain_back: bool) -> u64 {
         if self.cfg.container.orifice_width <= 0.0 {
             return 0;
         }
-        for _ in 0..n {
-            self.climb();
+        let mut left = n;
+        while left > 0 {
+            let e = left.min(EPOCH - self.counters.spots % EPOCH) as usize;
+            let mut climbs: Vec<Climb> = (0..e as u64).map(|k| {
+                let mut c = self.spare.pop().unwrap_or_else(|| Climb::new(&self.cfg));
+                c.start(&self.cfg, self.counters.spots + k);
+                c
+            }).collect();
+            if (self.threads > 1 || self.interleave) && e > 1 {
+                self.climb_together(&mut climbs);
+            } else {
+                for c in climbs.iter_mut() {
+                    c.advance(&mut self.silo(), usize::MAX);
+                }
+            }
+            for c in climbs.iter_mut() {
+                self.counters.add(&c.counters);
+                self.departed.append(&mut c.departed);
+            }
+            self.spare.append(&mut climbs);
+            left -= e as u64;
+            if self.counters.spots % EPOCH == 0 || (rain_back && left == 0) {
+                self.rain_back();
+            }
         }
         n
     }
 
-    /// A uniform random point of the orifice, on the floor.
-    fn entry_point(&mut self) -> [f64; 3] {
-        let c = &self.cfg.container;
-        let r = 0.5 * c.orifice_width;
-        let mut s = [0.0; 3];
-        match (self.cfg.dim, c.orifice_shape) {
-            (2, _) => s[0] = r * (2.0 * self.rng.uniform() - 1.0),
-            (_, crate::geometry::OrificeShape::Slit) => {
-                s[0] = r * (2.0 * self.rng.uniform() - 1.0);
-                s[1] = 0.5 * c.depth * (2.0 * self.rng.uniform() - 1.0);
-            }
-            (_, crate::geometry::OrificeShape::Circle) => loop {
-                let (x, y) = (2.0 * self.rng.uniform() - 1.0, 2.0 * self.rng.uniform() - 1.0);
-                if x * x + y * y < 1.0 {
-                    s[0] = r * x;
-                    s[1] = r * y;
-                    break;
+    /// End the epoch: the particles that left in it rain back, in the order they left.
+    fn rain_back(&mut self) {
+        let departed = std::mem::take(&mut self.departed);
+        for &p in &departed {
+            self.reinsert(p as usize);
+        }
+        self.departed = departed;
+        self.departed.clear();
+    }
+
+    fn silo(&mut self) -> Silo<'_> {
+        Silo { cfg: &self.cfg, pos: &mut self.pos, cells: &mut self.cells, moved_in: &mut self.moved_in }
+    }
+
+    /// How many steps a spot waits for the one before it: then, climbing at the same pace, the
+    /// two never read or move the same particles or cells, even `CHUNK` steps apart. Around a
+    /// spot at height h, a step reads and moves particles within `radius` of it, a relaxation
+    /// within its halo of the middle of its batch (up to half a batch lower): so a spot `apart`
+    /// below another meets no cell row of it (its rows of cells are `size` tall).
+    pub fn lag_steps(&self) -> usize {
+        let cfg = &self.cfg;
+        let (reach, back) = match cfg.relax {
+            Some(r) => (relax::halo(cfg.radius, r.reach), 0.5 * r.every.max(1) as f64 * cfg.dz + cfg.dz),
+            None => (cfg.radius, 0.0),
+        };
+        // + 0.5 d: the particles' own moves meanwhile (w dz a step, and the relaxation's pushes)
+        let apart = back + 2.0 * reach + self.cells.grid.size + 0.5;
+        (apart / cfg.dz).ceil() as usize + CHUNK
+    }
+
+    /// Climb the spots at once on `self.threads` threads: each takes the oldest spot that may
+    /// move on (the one above it, if still climbing, at least [`SpotModel::lag_steps`] ahead
+    /// once it has), for `CHUNK` steps.
+    fn climb_together(&mut self, climbs: &mut [Climb]) {
+        const DONE: usize = usize::MAX;
+        let (e, lag) = (climbs.len(), self.lag_steps());
+        let progress: Vec<AtomicUsize> = (0..e).map(|_| AtomicUsize::new(0)).collect();
+        let busy: Vec<AtomicBool> = (0..e).map(|_| AtomicBool::new(false)).collect();
+        let first_live = AtomicUsize::new(0);
+        let failed = AtomicBool::new(false);
+        let overlapped = std::sync::atomic::AtomicU64::new(0);
+        let youngest_first = self.interleave;
+        let shared = &Shared { model: self as *mut SpotModel, climbs: climbs.as_mut_ptr() };
+        let work = || {
+            let _guard = FailGuard(&failed);
+            let mut idle = 0u32;
+            loop {
+                let first = first_live.load(Acquire);
+                if first >= e || failed.load(Relaxed) {
+                    return;
                 }
-            },
-        }
-        s
-    }
-
-    fn climb(&mut self) {
-        let dim = self.cfg.dim;
-        let sigma = (2.0 * self.cfg.b_s * self.cfg.dz).sqrt();
-        let walls = [self.cfg.container.half_width(), 0.5 * self.cfg.container.depth];
-        let every = self.cfg.relax.map_or(0, |r| r.every.max(1));
-        let floor_every = self.cfg.relax.map_or(0, |r| r.floor_every.clamp(1, every.max(1)));
-        let floor_zone = self.cfg.relax.map_or(0.0, |r| relax::floor_zone(self.cfg.radius, r.reach));
-        let mut s = self.entry_point();
-        self.counters.spots += 1;
-        self.start_batch();
-        while s[dim - 1] < self.cfg.ceiling {
-            // The step, with the horizontal part mirrored at the walls.
-            let mut end = s;
-            let (g0, g1) = self.rng.normal_pair();
-            for (a, g) in [g0, g1].into_iter().enumerate().take(dim - 1) {
-                end[a] = mirror(s[a] + sigma * g, walls[a]);
-            }
-            end[dim - 1] = s[dim - 1] + self.cfg.dz;
-            let mut centre = [0.0; 3];
-            let mut disp = [0.0; 3];
-            for a in 0..dim {
-                disp[a] = end[a] - s[a];
-                centre[a] = if self.cfg.rule == Rule::Midpoint { 0.5 * (s[a] + end[a]) } else { s[a] };
-            }
-            self.counters.spot_steps += 1;
-            if !self.displace(&centre[..dim], &disp[..dim]) {
-                break; // nothing left above: the spot has reached the free surface
-            }
-            if every > 0 {
-                if self.batch_steps == 0 {
-                    self.batch_ends[0] = centre;
+                // the oldest spot that may move on (the youngest, to test the interleaving)
+                let mut pick = None;
+                let mut above = None; // progress of the nearest older spot still climbing
+                for k in first..e {
+                    let p = progress[k].load(Acquire);
+                    if p == DONE {
+                        continue;
+                    }
+                    let free = above.is_none_or(|q: usize| q >= p + lag);
+                    if free && !busy[k].load(Relaxed) {
+                        pick = Some((k, p, above.is_some()));
+                        if !youngest_first {
+                            break;
+                        }
+                    }
+                    above = Some(p);
                 }
-                self.batch_ends[1] = centre;
-                self.batch_steps += 1;
-                let k = if end[dim - 1] < floor_zone { floor_every } else { every };
-                if self.batch_steps >= k {
-                    self.relax_batch();
+                let mut moved = false;
+                if let Some((k, p, below_another)) = pick {
+                    if !busy[k].swap(true, Acquire) {
+                        if progress[k].load(Acquire) == p {
+                            // SAFETY: `busy[k]` gives this thread spot k alone; every spot still
+                            // climbing above it is at least `lag` steps ahead, and climbs only
+                            // on, so the particles, cells and marks this chunk reads and writes
+                            // are ones no other thread touches meanwhile (`lag_steps`). The
+                            // progress stores (Release) and loads (Acquire) order each chunk after
+                            // the chunks it follows.
+                            let (model, c) = unsafe { shared.get(k) };
+                            c.advance(&mut model.silo(), p + CHUNK);
+                            if below_another {
+                                overlapped.fetch_add(1, Relaxed);
+                            }
+                            progress[k].store(if c.done { DONE } else { c.steps }, Release);
+                            if c.done {
+                                let mut f = first;
+                                while f < e && progress[f].load(Acquire) == DONE {
+                                    f += 1;
+                                }
+                                first_live.fetch_max(f, AcqRel);
+                            }
+                            moved = true;
+                        }
+                        busy[k].store(false, Release);
+                    }
                 }
-            }
-            s = end;
-        }
-        if every > 0 && self.batch_steps > 0 {
-            self.relax_batch(); // what the last steps moved
-        }
-    }
-
-    fn start_batch(&mut self) {
-        self.batch_steps = 0;
-        self.batch = self.batch.wrapping_add(1);
-        if self.batch == 0 {
-            // after 2^32 batches: stale marks could alias the new number
-            self.moved_in.iter_mut().for_each(|b| *b = 0);
-            self.batch = 1;
-        }
-    }
-
-    /// Move every particle within `radius` of `centre` by `−w disp`; false if there was none.
-    fn displace(&mut self, centre: &[f64], disp: &[f64]) -> bool {
-        let dim = self.cfg.dim;
-        let mut hits = std::mem::take(&mut self.hits);
-        hits.clear();
-        self.cells.collect_within(centre, self.cfg.radius, &mut hits);
-        // Cell order depends only on the state, so the move order is deterministic.
-        for &q in &hits {
-            let p = q as usize;
-            for (x, d) in self.pos[p * dim..(p + 1) * dim].iter_mut().zip(disp) {
-                *x -= self.cfg.w * d;
-            }
-            self.moved_in[p] = self.batch;
-            self.counters.particle_moves += 1;
-            self.place(q);
-        }
-        let any = !hits.is_empty();
-        self.hits = hits;
-        any
-    }
-
-    /// One elastic relaxation around the steps of the batch, then a new batch: the region is
-    /// the usual ball (radius + reach) around the middle of the batch's path, its block the
-    /// particles the batch moved. (A ball that holds every step's spot relaxes far more
-    /// particles and compacts the packing more: benchmarks/RESULTS.md.)
-    fn relax_batch(&mut self) {
-        let dim = self.cfg.dim;
-        let [first, last] = self.batch_ends;
-        let mut mid = [0.0; 3];
-        for a in 0..dim {
-            mid[a] = 0.5 * (first[a] + last[a]);
-        }
-        if let Some(mut relaxer) = self.relaxer.take() {
-            let relaxed = relaxer.relax(&mut self.pos, &self.cells, &mid[..dim], &self.moved_in, self.batch);
-            // Relaxed particles are confined like moved ones; all of them are re-filed before
-            // any leaves, since a reinsertion reads the cells' positions.
-            let mut leaving = std::mem::take(&mut self.leaving);
-            leaving.clear();
-            for &q in relaxed {
-                self.counters.relax_moves += 1;
-                if !self.confine_and_file(q) {
-                    leaving.push(q);
+                if moved {
+                    idle = 0;
+                } else {
+                    idle += 1;
+                    if idle < 64 {
+                        std::hint::spin_loop();
+                    } else {
+                        std::thread::yield_now();
+                    }
                 }
             }
-            for &q in &leaving {
-                self.leave(q as usize);
+        };
+        std::thread::scope(|scope| {
+            for _ in 1..self.threads.min(e) {
+                scope.spawn(work);
             }
-            self.leaving = leaving;
-            self.relaxer = Some(relaxer);
-        }
-        self.start_batch();
+            work();
+        });
+        self.overlapped_chunks += overlapped.into_inner();
     }
 
-    /// After a move: confine the particle; it leaves if it dropped below the floor (over the
-    /// orifice), else takes its new cell.
-    fn place(&mut self, q: u32) {
-        if !self.confine_and_file(q) {
-            self.leave(q as usize);
-        }
-    }
-
-    /// Confine the particle and re-file it in its cell; false (and not filed) if it dropped
-    /// below the floor, over the orifice: it is leaving.
-    fn confine_and_file(&mut self, q: u32) -> bool {
-        let (dim, p) = (self.cfg.dim, q as usize);
-        let x = &mut self.pos[p * dim..(p + 1) * dim];
-        self.cfg.container.confine(x, 0.5);
-        if x[dim - 1] < 0.0 {
-            return false;
-        }
-        self.cells.update(q, &self.pos[p * dim..(p + 1) * dim]);
-        true
-    }
-
-    fn leave(&mut self, p: usize) {
+    /// Drop particle `p` (which has left) straight down at a random lateral position until it
+    /// touches the packing; of a few tries the lowest wins, as a grain rolls into a hollow
+    /// (dropping it where it left would stack a tower over the orifice).
+    fn reinsert(&mut self, p: usize) {
         let dim = self.cfg.dim;
-        self.counters.discharged += 1;
-        self.cells.remove(p as u32);
-        if !self.cfg.reinsert {
-            self.pos[p * dim..(p + 1) * dim].iter_mut().for_each(|v| *v = GONE);
-            return;
-        }
-        // Rained back onto the free surface: dropped straight down at a random lateral
-        // position until it touches the packing; of a few tries the lowest wins, as a grain
-        // rolls into a hollow (dropping it where it left would stack a tower over the orifice).
         let c = self.cfg.container.clone();
         let mut best = [0.0, 0.0, f64::INFINITY];
         for _ in 0..REINSERT_TRIES {
@@ -352,6 +411,237 @@ impl SpotModel {
     }
 }
 
+/// The model and the climbs, shared by the threads of [`SpotModel::climb_together`].
+struct Shared {
+    model: *mut SpotModel,
+    climbs: *mut Climb,
+}
+// SAFETY: the threads touch disjoint parts through these (see `climb_together`).
+unsafe impl Sync for Shared {}
+unsafe impl Send for Shared {}
+
+impl Shared {
+    /// The model and climb `k`.
+    ///
+    /// # Safety
+    /// The caller must hold climb `k` alone and touch only what no other thread touches.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn get(&self, k: usize) -> (&mut SpotModel, &mut Climb) {
+        (&mut *self.model, &mut *self.climbs.add(k))
+    }
+}
+
+/// Tells the other threads to stop if this one panics (they would wait for its spot forever).
+struct FailGuard<'a>(&'a AtomicBool);
+
+impl Drop for FailGuard<'_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.0.store(true, Relaxed);
+        }
+    }
+}
+
+impl Climb {
+    fn new(cfg: &SpotConfig) -> Self {
+        Climb {
+            rng: Stream::new(0),
+            number: 0,
+            s: [0.0; 3],
+            steps: 0,
+            done: false,
+            batch: 0,
+            batch_ends: [[0.0; 3]; 2],
+            batch_steps: 0,
+            hits: Vec::new(),
+            leaving: Vec::new(),
+            departed: Vec::new(),
+            relaxer: cfg.relax.map(|r| Relaxer::new(r, cfg.dim, cfg.radius, cfg.container.clone())),
+            counters: SpotCounters::default(),
+        }
+    }
+
+    /// Spot number `n`, at its entry point.
+    fn start(&mut self, cfg: &SpotConfig, n: u64) {
+        self.rng = spot_stream(cfg.seed, n);
+        self.number = n;
+        self.s = entry_point(cfg, &mut self.rng);
+        self.steps = 0;
+        self.done = false;
+        self.batch = (n + 1) << 24; // batch numbers below 2^24 a spot: no mark repeats
+        self.departed.clear();
+        self.counters = SpotCounters { spots: 1, ..SpotCounters::default() };
+        self.start_batch();
+    }
+
+    fn start_batch(&mut self) {
+        self.batch_steps = 0;
+        self.batch += 1;
+    }
+
+    /// Climb on until the spot has taken `until` steps in all, or has left.
+    fn advance(&mut self, silo: &mut Silo, until: usize) {
+        let cfg = silo.cfg;
+        let dim = cfg.dim;
+        let sigma = (2.0 * cfg.b_s * cfg.dz).sqrt();
+        let walls = [cfg.container.half_width(), 0.5 * cfg.container.depth];
+        let every = cfg.relax.map_or(0, |r| r.every.max(1));
+        let floor_every = cfg.relax.map_or(0, |r| r.floor_every.clamp(1, every.max(1)));
+        let floor_zone = cfg.relax.map_or(0.0, |r| relax::floor_zone(cfg.radius, r.reach));
+        while !self.done && self.steps < until {
+            let s = self.s;
+            if s[dim - 1] >= cfg.ceiling {
+                self.finish(silo);
+                break;
+            }
+            // The step, with the horizontal part mirrored at the walls.
+            let mut end = s;
+            let (g0, g1) = self.rng.normal_pair();
+            for (a, g) in [g0, g1].into_iter().enumerate().take(dim - 1) {
+                end[a] = mirror(s[a] + sigma * g, walls[a]);
+            }
+            end[dim - 1] = s[dim - 1] + cfg.dz;
+            let mut centre = [0.0; 3];
+            let mut disp = [0.0; 3];
+            for a in 0..dim {
+                disp[a] = end[a] - s[a];
+                centre[a] = if cfg.rule == Rule::Midpoint { 0.5 * (s[a] + end[a]) } else { s[a] };
+            }
+            self.steps += 1;
+            self.counters.spot_steps += 1;
+            if !self.displace(silo, &centre[..dim], &disp[..dim]) {
+                self.finish(silo); // nothing left above: the spot has reached the free surface
+                break;
+            }
+            if every > 0 {
+                if self.batch_steps == 0 {
+                    self.batch_ends[0] = centre;
+                }
+                self.batch_ends[1] = centre;
+                self.batch_steps += 1;
+                let k = if end[dim - 1] < floor_zone { floor_every } else { every };
+                if self.batch_steps >= k {
+                    self.relax_batch(silo);
+                }
+            }
+            self.s = end;
+        }
+    }
+
+    fn finish(&mut self, silo: &mut Silo) {
+        if silo.cfg.relax.is_some() && self.batch_steps > 0 {
+            self.relax_batch(silo); // what the last steps moved
+        }
+        self.done = true;
+    }
+
+    /// Move every particle within `radius` of `centre` by `−w disp`; false if there was none.
+    fn displace(&mut self, silo: &mut Silo, centre: &[f64], disp: &[f64]) -> bool {
+        let (dim, w) = (silo.cfg.dim, silo.cfg.w);
+        let mut hits = std::mem::take(&mut self.hits);
+        hits.clear();
+        silo.cells.collect_within(centre, silo.cfg.radius, &mut hits);
+        // Cell order depends only on the state, so the move order is deterministic.
+        for &q in &hits {
+            let p = q as usize;
+            for (x, d) in silo.pos[p * dim..(p + 1) * dim].iter_mut().zip(disp) {
+                *x -= w * d;
+            }
+            silo.moved_in[p] = self.batch;
+            self.counters.particle_moves += 1;
+            if !silo.confine_and_file(q) {
+                self.depart(silo, q);
+            }
+        }
+        let any = !hits.is_empty();
+        self.hits = hits;
+        any
+    }
+
+    /// One elastic relaxation around the steps of the batch, then a new batch: the region is
+    /// the usual ball (radius + reach) around the middle of the batch's path, its block the
+    /// particles the batch moved. (A ball that holds every step's spot relaxes far more
+    /// particles and compacts the packing more: benchmarks/RESULTS.md.)
+    fn relax_batch(&mut self, silo: &mut Silo) {
+        let dim = silo.cfg.dim;
+        let [first, last] = self.batch_ends;
+        let mut mid = [0.0; 3];
+        for a in 0..dim {
+            mid[a] = 0.5 * (first[a] + last[a]);
+        }
+        if let Some(mut relaxer) = self.relaxer.take() {
+            let relaxed = relaxer.relax(silo.pos, silo.cells, &mid[..dim], silo.moved_in, self.batch);
+            // Relaxed particles are confined like moved ones; all of them are re-filed before
+            // any leaves.
+            let mut leaving = std::mem::take(&mut self.leaving);
+            leaving.clear();
+            for &q in relaxed {
+                self.counters.relax_moves += 1;
+                if !silo.confine_and_file(q) {
+                    leaving.push(q);
+                }
+            }
+            for &q in &leaving {
+                self.depart(silo, q);
+            }
+            self.leaving = leaving;
+            self.relaxer = Some(relaxer);
+        }
+        self.start_batch();
+    }
+
+    /// Particle `q` has left through the orifice: out of the cells, and gone for good or
+    /// queued to rain back at the end of the epoch.
+    fn depart(&mut self, silo: &mut Silo, q: u32) {
+        self.counters.discharged += 1;
+        silo.cells.remove(q);
+        if silo.cfg.reinsert {
+            self.departed.push(q);
+        } else {
+            let dim = silo.cfg.dim;
+            silo.pos[q as usize * dim..(q as usize + 1) * dim].iter_mut().for_each(|v| *v = GONE);
+        }
+    }
+}
+
+impl Silo<'_> {
+    /// Confine the particle and re-file it in its cell; false (and not filed) if it dropped
+    /// below the floor, over the orifice: it is leaving.
+    fn confine_and_file(&mut self, q: u32) -> bool {
+        let (dim, p) = (self.cfg.dim, q as usize);
+        let x = &mut self.pos[p * dim..(p + 1) * dim];
+        self.cfg.container.confine(x, 0.5);
+        if x[dim - 1] < 0.0 {
+            return false;
+        }
+        self.cells.update(q, &self.pos[p * dim..(p + 1) * dim]);
+        true
+    }
+}
+
+/// A uniform random point of the orifice, on the floor.
+fn entry_point(cfg: &SpotConfig, rng: &mut Stream) -> [f64; 3] {
+    let c = &cfg.container;
+    let r = 0.5 * c.orifice_width;
+    let mut s = [0.0; 3];
+    match (cfg.dim, c.orifice_shape) {
+        (2, _) => s[0] = r * (2.0 * rng.uniform() - 1.0),
+        (_, crate::geometry::OrificeShape::Slit) => {
+            s[0] = r * (2.0 * rng.uniform() - 1.0);
+            s[1] = 0.5 * c.depth * (2.0 * rng.uniform() - 1.0);
+        }
+        (_, crate::geometry::OrificeShape::Circle) => loop {
+            let (x, y) = (2.0 * rng.uniform() - 1.0, 2.0 * rng.uniform() - 1.0);
+            if x * x + y * y < 1.0 {
+                s[0] = r * x;
+                s[1] = r * y;
+                break;
+            }
+        },
+    }
+    s
+}
+
 /// Lateral positions tried when a particle is reinserted; the lowest resting place wins.
 const REINSERT_TRIES: usize = 8;
 
@@ -370,12 +660,15 @@ fn mirror(mut x: f64, wall: f64) -> f64 {
 }
 
 /// Everything a [`SpotModel`] changes as it runs: positions, the order of the particles in
-/// their cells (it sets the order of moves), counters and the random stream.
+/// their cells (it sets the order of moves), the particles waiting to rain back, counters and
+/// the reinsertion's random stream (a spot's own follows from its number).
 /// [`SpotModel::set_state`] of it continues bit for bit (checkpoints).
 #[derive(Clone, Debug, PartialEq)]
 pub struct SpotState {
     pub pos: Vec<f64>,
     pub cell_order: Vec<u32>,
+    /// Particles that left in the current epoch, to rain back at its end.
+    pub departed: Vec<u32>,
     pub counters: SpotCounters,
     pub rng: crate::rng::StreamState,
 }
@@ -385,6 +678,7 @@ impl SpotModel {
         SpotState {
             pos: self.pos.clone(),
             cell_order: self.cells.members_in_order(),
+            departed: self.departed.clone(),
             counters: self.counters,
             rng: self.rng.state(),
         }
@@ -405,12 +699,20 @@ impl SpotModel {
             }
             cells.insert(q, &s.pos[p * dim..(p + 1) * dim]);
         }
+        let mut waiting = vec![false; n];
+        for &q in &s.departed {
+            let p = q as usize;
+            if p >= n || cells.contains(q) || waiting[p] || !self.cfg.reinsert {
+                return Err(format!("state: departed particle {q} is out of range, in the packing or listed twice"));
+            }
+            waiting[p] = true;
+        }
         self.cells = cells;
+        self.departed = s.departed;
         self.pos = s.pos;
         self.counters = s.counters;
         self.rng = Stream::from_state(s.rng);
         self.moved_in.iter_mut().for_each(|b| *b = 0);
-        self.batch = 0;
         Ok(())
     }
 }
@@ -444,14 +746,14 @@ mod tests {
             for reinsert in [false, true] {
                 let mut m = model(dim, Rule::Midpoint, reinsert, 6.0, 1);
                 let n = m.n_particles();
-                m.inject(300);
-                let inside = m.n_inside() as u64;
+                m.inject(300, true);
+                let inside = (m.n_inside() + m.departed.len()) as u64; // some wait to rain back
                 assert_eq!(inside + if reinsert { 0 } else { m.counters.discharged }, n as u64);
                 assert!(m.counters.discharged > 0, "dim {dim}: nothing drained");
                 for p in 0..n {
                     let x = &m.pos[p * dim..(p + 1) * dim];
-                    if x[0].is_nan() {
-                        continue;
+                    if x[0].is_nan() || m.departed.contains(&(p as u32)) {
+                        continue; // gone, or below the orifice until the epoch ends
                     }
                     assert!(x[0].abs() <= 9.5 + 1e-12 && x[dim - 1] >= -1e-12);
                 }
@@ -462,12 +764,12 @@ mod tests {
     #[test]
     fn same_seed_same_state_and_closed_floor_does_nothing() {
         let (mut a, mut b) = (model(3, Rule::Midpoint, true, 6.0, 4), model(3, Rule::Midpoint, true, 6.0, 4));
-        a.inject(50);
-        b.inject(50);
+        a.inject(50, true);
+        b.inject(50, true);
         assert!(a.pos.iter().zip(&b.pos).all(|(x, y)| x.to_bits() == y.to_bits()));
         let mut c = model(2, Rule::Midpoint, false, 0.0, 1);
         let before = c.pos.clone();
-        assert_eq!(c.inject(10), 0);
+        assert_eq!(c.inject(10, true), 0);
         assert_eq!(before, c.pos);
     }
 
@@ -475,7 +777,7 @@ mod tests {
     fn each_spot_moves_about_n_s_particles_per_step() {
         // Deep inside the packing a spot moves the particles of its sphere: phi (2R)^3.
         let mut m = model(3, Rule::Start, false, 6.0, 2);
-        m.inject(200);
+        m.inject(200, true);
         let per_step = m.counters.particle_moves as f64 / m.counters.spot_steps as f64;
         let n_s = 0.58 * 125.0;
         assert!(per_step > 0.5 * n_s && per_step < 1.05 * n_s, "{per_step} vs {n_s}");
@@ -488,7 +790,6 @@ mod tests {
             let mut m = model(3, Rule::Midpoint, true, 6.0, seed);
             m.cfg.w = 0.01;
             m.cfg.relax = every.map(|every| Relax { strength: 0.8, reach: 1.0, every, floor_every: every });
-            m.relaxer = m.cfg.relax.map(|r| Relaxer::new(r, 3, m.cfg.radius, m.cfg.container.clone()));
             m
         };
         // fraction of the particles overlapping a neighbour by more than 0.1 d
@@ -500,29 +801,62 @@ mod tests {
             bad as f64 / n as f64
         };
         let (mut basic, mut every4) = (relaxed(None, 5), relaxed(Some(4), 5));
-        basic.inject(400);
-        every4.inject(400);
+        basic.inject(400, true);
+        every4.inject(400, true);
         assert!(every4.counters.discharged > 0 && every4.counters.relax_moves > 0);
         // the basic model's blocks overlap their surroundings; relaxing every 4th step undoes it
         let (b, r) = (overlapping(&basic), overlapping(&every4));
         assert!(b > 0.2 && r < 0.01, "{b} {r}");
         let mut b = relaxed(Some(4), 5);
-        b.inject(170);
+        b.inject(170, false); // an epoch not over: its departed particles are in the state
         let mut c = relaxed(Some(4), 5);
         c.set_state(b.state()).unwrap();
-        c.inject(230);
+        c.inject(230, true);
         assert_eq!(every4.state(), c.state());
+    }
+
+    #[test]
+    fn threads_and_calls_change_nothing() {
+        // tall enough (50 d) for spots to climb at once: each waits for the one above it to
+        // be `lag_steps` ahead (10 d bare, 17 d relaxed)
+        for (dim, relax) in [(2, None), (3, Some(4))] {
+            let run = |threads: usize, interleave: bool, calls: &[u64]| {
+                let container = Container { width: 14.0, depth: 6.0, orifice_shape: OrificeShape::Circle, orifice_width: 5.0 };
+                let phi = if dim == 3 { 0.58 } else { 0.78 };
+                let packing = random_packing(&container, dim, 50.0, phi, 0.02, 1200, 9);
+                let cfg = SpotConfig { container, dim, radius: 2.5, b_s: 1.0, dz: 0.2, w: if relax.is_some() { 0.02 } else { 0.05 }, rule: Rule::Midpoint,
+                                       reinsert: true, ceiling: 110.0, seed: 9,
+                                       relax: relax.map(|every| Relax { strength: 0.8, reach: 1.0, every, floor_every: 2 }) };
+                let mut m = SpotModel::new(cfg, packing.positions).unwrap();
+                m.set_threads(threads);
+                m.interleave = interleave;
+                for (i, &n) in calls.iter().enumerate() {
+                    m.inject(n, i + 1 == calls.len());
+                }
+                m
+            };
+            let one = run(1, false, &[40]);
+            assert!(one.counters.discharged > 5 && (one.counters.relax_moves > 0 || relax.is_none()), "{:?}", one.counters);
+            // one thread, the youngest spot first whenever it may move: spots far apart in
+            // the order, at once, as much as the lag allows
+            let mixed = run(1, true, &[40]);
+            assert!(mixed.overlapped_chunks > 100, "dim {dim}: overlapped {} chunks", mixed.overlapped_chunks);
+            assert_eq!(one.state(), mixed.state(), "dim {dim}, interleaved");
+            for (threads, calls) in [(2, &[40][..]), (3, &[7, 20, 13][..])] {
+                assert_eq!(one.state(), run(threads, false, calls).state(), "dim {dim}, {threads} threads, calls {calls:?}");
+            }
+        }
     }
 
     #[test]
     fn restored_state_continues_bit_for_bit() {
         let mut a = model(2, Rule::Midpoint, true, 4.0, 3);
-        a.inject(200);
+        a.inject(200, true);
         let mut b = model(2, Rule::Midpoint, true, 4.0, 3);
-        b.inject(100);
+        b.inject(100, false);
         let mut c = model(2, Rule::Midpoint, true, 4.0, 3);
         c.set_state(b.state()).unwrap();
-        c.inject(100);
+        c.inject(100, true);
         assert!(a.counters.discharged > 0);
         assert_eq!(a.state(), c.state());
     }

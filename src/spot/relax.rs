@@ -41,6 +41,12 @@ pub fn floor_zone(radius: f64, reach: f64) -> f64 {
     radius + reach
 }
 
+/// How far from its centre a relaxation reads particles: the relaxed ball (`radius + reach`)
+/// and the fixed particles that push on it.
+pub fn halo(radius: f64, reach: f64) -> f64 {
+    radius + reach + 1.0 + SLACK
+}
+
 /// Extra reach of the neighbour search: particles move a little during the sweep while the
 /// local grid stays as it was built.
 const SLACK: f64 = 0.05;
@@ -141,11 +147,11 @@ impl Relaxer {
     /// it, the block being those with `moved_in[p] == batch`: moves the relaxed
     /// particles in `pos` (flat, `dim` per particle) and returns their indices, for the caller
     /// to confine them and update its cells. `cells` must hold every particle present.
-    pub fn relax(&mut self, pos: &mut [f64], cells: &CellMembers, centre: &[f64], moved_in: &[u32], batch: u32)
+    pub fn relax(&mut self, pos: &mut [f64], cells: &CellMembers, centre: &[f64], moved_in: &[u64], batch: u64)
                  -> &[u32] {
         let (dim, relax) = (self.dim, self.params);
         let reach = self.radius + relax.reach;
-        let halo = reach + 1.0 + SLACK;
+        let halo = halo(self.radius, relax.reach);
         self.gather(dim, cells, centre, reach, halo, moved_in, batch);
         let n_axis = ((2.0 * halo / (1.0 + SLACK)).floor() as usize).max(1);
         let size = 2.0 * halo / n_axis as f64;
@@ -169,7 +175,7 @@ impl Relaxer {
 
     #[allow(clippy::too_many_arguments)]
     fn gather(&mut self, dim: usize, cells: &CellMembers, centre: &[f64], reach: f64, halo: f64,
-              moved_in: &[u32], batch: u32) {
+              moved_in: &[u64], batch: u64) {
         self.idx.clear();
         self.x.clear();
         self.role.clear();
@@ -418,8 +424,8 @@ mod tests {
             cells.insert(p as u32, &pos[3 * p..3 * p + 3]);
         }
         // the block: what a spot step around `centre` would have moved
-        let moved: Vec<u32> = pos.chunks(3)
-            .map(|p| ((0..3).map(|a| (p[a] - centre[a]).powi(2)).sum::<f64>() < radius * radius) as u32)
+        let moved: Vec<u64> = pos.chunks(3)
+            .map(|p| ((0..3).map(|a| (p[a] - centre[a]).powi(2)).sum::<f64>() < radius * radius) as u64)
             .collect();
         let mut r = Relaxer::new(Relax { strength: 0.8, reach: 1.0, every: 1, floor_every: 1 }, 3, radius, c);
         r.relax(pos, &cells, &centre, &moved, 1).to_vec()
@@ -447,7 +453,7 @@ mod tests {
             for p in 0..n {
                 cells.insert(p as u32, &pos[p * dim..(p + 1) * dim]);
             }
-            let moved: Vec<u32> = (0..n).map(|p| (p % 3 == 0) as u32).collect();
+            let moved: Vec<u64> = (0..n).map(|p| (p % 3 == 0) as u64).collect();
             let mut out = Vec::new();
             for avx2 in [true, false] {
                 let mut x = pos.clone();

@@ -116,8 +116,12 @@ class EventModel(EngineModel):
         n = self.clock.due(t)
         while n > 0:
             k = min(n, self.events_per_call)
-            self.engine.inject(k)
             n -= k
+            self.inject(k, last=n == 0)
+
+    def inject(self, n: int, last: bool) -> None:
+        """``n`` events; ``last``: the last call before time t."""
+        self.engine.inject(n)
 
     def velocities(self):
         return None
@@ -138,7 +142,8 @@ CHECKPOINTED = ("void", "spot", "dem")
 
 
 def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None) -> Model:
-    """The model of a scenario; ``threads`` is for the models that use them (DEM);
+    """The model of a scenario; ``threads`` is for the models that use them (DEM, spot; None or
+    0: one per core);
     ``checkpoint`` (from :func:`siloflow.run.checkpoint.load_checkpoint`) restores a saved state.
     Call its ``prepare()`` before the first frame (DEM pours and settles its bed there)."""
     if checkpoint is not None and scenario.model not in CHECKPOINTED:
@@ -149,7 +154,7 @@ def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict
         return VoidModel(scenario, checkpoint=checkpoint)
     if scenario.model == "spot":
         from siloflow.models.spot import SpotModel
-        return SpotModel(scenario, checkpoint=checkpoint)
+        return SpotModel(scenario, threads=threads, checkpoint=checkpoint)
     if scenario.model == "dem":
         from siloflow.models.dem import DemModel
         return DemModel(scenario, threads=threads, checkpoint=checkpoint)

@@ -97,9 +97,11 @@ def measured_particles_per_spot(positions: np.ndarray, box: np.ndarray, radius: 
 
 class SpotModel(EventModel):
     name = "spot"
-    events_per_call = 20  # a spot climbs ~1000 steps; with relaxation ~0.1 s each
+    # two epochs of spots (src/spot/mod.rs: EPOCH = 16, the spots that climb at once): a few ms
+    # to ~0.1 s a call
+    events_per_call = 32
 
-    def __init__(self, scenario: Scenario, checkpoint: dict | None = None):
+    def __init__(self, scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
         self.scenario = scn = scenario
         c, o, sp = scn.container, scn.orifice, scn.spot
         self.dimension = dim = scn.dimension
@@ -137,7 +139,7 @@ class SpotModel(EventModel):
             orifice_shape=o.shape, radius=sp.radius, b_s=sp.b_s, dz=sp.dz, w=self.w, rule=sp.rule,
             reinsert=scn.run.reinsert, relax=(sp.relax_strength, sp.relax_reach) if sp.relax else None,
             relax_every=self.relax_every, relax_every_floor=self.relax_every_floor,
-            ceiling=2.0 * top + 4.0 * sp.radius, seed=scn.seed)
+            ceiling=2.0 * top + 4.0 * sp.radius, seed=scn.seed, threads=threads or 0)
         self.ids = np.arange(len(positions), dtype=np.int64)
         self.species = assign_bands(positions[:, -1], c.fill_height, scn.bands.count)
         if checkpoint is not None:
@@ -145,14 +147,20 @@ class SpotModel(EventModel):
 
     #: Arrays of the engine's state(): positions, their order in the cells, counters and random
     #: stream (the start packing and what it sets, N_s and the rate, come again from the scenario).
-    state_names = ("positions", "cell_order", "counters", "rng")
+    state_names = ("positions", "cell_order", "departed", "counters", "rng")
+
+    def inject(self, n: int, last: bool) -> None:
+        """The particles that left rain back after the last call of a snapshot interval
+        (src/spot/mod.rs: epochs), so that a frame holds every particle; how the spots are
+        split into calls changes nothing."""
+        self.engine.inject(n, rain_back=last)
 
     @property
     def injection_rate(self) -> float:
         return self.clock.rate
 
     def stats(self) -> dict:
-        return {"spots": self.engine.spots, "spot_steps": self.engine.spot_steps,
+        return {"spots": self.engine.spots, "spot_steps": self.engine.spot_steps, "threads": self.engine.threads,
                 "particle_moves": self.engine.particle_moves, "relax_moves": self.engine.relax_moves,
                 "relax": self.scenario.spot.relax, "relax_every": self.relax_every if self.scenario.spot.relax else None,
                 "relax_every_floor": self.relax_every_floor if self.scenario.spot.relax else None,
