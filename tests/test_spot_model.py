@@ -48,6 +48,23 @@ def test_same_seed_same_run_and_a_run_restarts_from_its_own_frame(tmp_path):
     np.testing.assert_array_equal(c[0].positions, last.positions[last.present])
 
 
+
+@pytest.mark.parametrize("extra", [[], ["--set", "spot.relax=true"]])
+def test_spots_climbing_at_once_give_the_serial_run(tmp_path, extra):
+    """--threads 2: the spots of an epoch climb at once (several at a time in this 40 d deep
+    silo: each waits for the one above it to be ~10 d ahead, 15 d with relaxation), and the
+    trajectory is the one-thread trajectory bit for bit (src/spot/mod.rs)."""
+    import json
+    runs = {}
+    for threads in (1, 2):
+        out = tmp_path / f"t{threads}"
+        assert main(["run", "spot-quick", "--out", str(out), "--quiet", "--no-figures", "--threads", str(threads),
+                     "--set", "run.duration=4", "--set", "run.reinsert=true", *extra]) == 0
+        runs[threads] = H5MDTrajectory(out / "trajectory.h5").file["particles/all/position/value"][()]
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["model_figures"]["threads"] == threads and summary["discharged"] > 5
+    assert runs[1].tobytes() == runs[2].tobytes()
+
 LAMMPS_DATA = """LAMMPS data file written by hand
 
 3 atoms

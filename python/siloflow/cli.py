@@ -184,7 +184,7 @@ def _compare_parsers(sub) -> None:
                    help="the spot run's dimension: 3 (default for a 3D reference) on the reference's own geometry, "
                    "or 2 on its (x, z) plane with the discharge mapping")
     _add_refine_seeds(c)
-    _add_threads(c, "DEM worker threads")
+    _add_threads(c, "worker threads of the DEM and spot runs")
     c.add_argument("--force", action="store_true", help="replace DIR if it holds a previous comparison (kept until the new one is written)")
     c.add_argument("--quiet", action="store_true", help="no progress output")
     _source_options(c)
@@ -194,7 +194,7 @@ def _compare_parsers(sub) -> None:
     d.add_argument("--out", default="runs/demo", metavar="DIR", help="output folder (default runs/demo; replaced "
                    "if it holds a previous comparison)")
     _add_refine_seeds(d, default=0)
-    _add_threads(d, "DEM worker threads")
+    _add_threads(d, "worker threads of the DEM and spot runs")
     d.add_argument("--quiet", action="store_true", help="no progress output")
 
 

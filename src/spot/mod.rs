@@ -818,7 +818,7 @@ mod tests {
     #[test]
     fn threads_and_calls_change_nothing() {
         // tall enough (50 d) for spots to climb at once: each waits for the one above it to
-        // be `lag_steps` ahead (10 d bare, 17 d relaxed)
+        // be `lag_steps` ahead (10 d bare, 15 d relaxed)
         for (dim, relax) in [(2, None), (3, Some(4))] {
             let run = |threads: usize, interleave: bool, calls: &[u64]| {
                 let container = Container { width: 14.0, depth: 6.0, orifice_shape: OrificeShape::Circle, orifice_width: 5.0 };

@@ -366,7 +366,7 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
         dim = spot_dim if model == "spot" else 2
         _say(progress, f"4/5 {model} run, {dim}D ({k + 1}/2) -> {out / model}")
         s = model_scenario(model, dimension=dim, **common)
-        run(s, out / model, progress=progress)
+        run(s, out / model, progress=progress, threads=threads)
         runs[model] = measure_run(model, out / model, opts, progress)
         runs[model].summary = json.loads((out / model / "summary.json").read_text())
 

@@ -121,7 +121,7 @@ def frames(model, times: Iterable[float]) -> Iterator[Frame]:
 
 def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, progress: bool = True,
         threads: int | None = None, resume: bool = False) -> dict:
-    """Run a scenario into directory ``out`` and return its summary (``threads``: DEM workers).
+    """Run a scenario into directory ``out`` and return its summary (``threads``: DEM and spot workers).
 
     Models with checkpoints (all three) write ``out/checkpoint.npz`` every ``run.checkpoint_every``
     snapshots and at the end; ``resume`` continues from it (the scenario must be the one in
