@@ -16,10 +16,12 @@ WINDOW = (30.0, 70.0)
 
 
 def falling(n_frames, speed, seed, beta=0.0, gamma=0.0, n=3000, height=100.0, dimension=2,
-            periodic=True):
+            periodic=True, converge=False):
     """Frames of particles falling at ``speed`` d per frame (dt = 1 tau). Inside the window a
     particle also drifts sideways by ``-beta x_e (z_e - z) (1 + gamma (z_e - 50) / 20)``, where
-    ``(x_e, z_e)`` is where it was first seen inside: a drift set by the entry position."""
+    ``(x_e, z_e)`` is where it was first seen inside: a drift set by the entry position. With
+    ``converge`` it drifts instead with the converging flow of a point orifice at the origin,
+    ``dx/dh = -x / (2 z)`` (streamlines x ~ sqrt(z), the kinematic model's), a velocity field."""
     rng = np.random.default_rng(seed)
     x = rng.uniform(-20, 20, n)
     y = rng.uniform(-3, 3, n)
@@ -40,6 +42,8 @@ def falling(n_frames, speed, seed, beta=0.0, gamma=0.0, n=3000, height=100.0, di
         z = z - speed
         x = x + rng.normal(0, np.sqrt(2 * B_P * speed), n)
         x[tracking] -= beta * xe[tracking] * speed * (1 + gamma * (ze[tracking] - 50) / 20)
+        if converge:
+            x -= x * speed / (2 * (z + speed))      # the drift at the step's start height
         y = y + rng.normal(0, 0.1, n)
         out = z < 0
         if periodic:
@@ -64,12 +68,26 @@ def test_recovers_b_p_and_pe():
 
 def test_local_mean_drift_is_removed():
     # A drift towards the axis, set by where each particle entered, dwarfs the diffusion; the
-    # default linear detrend in the entry position removes it, the raw <dx^2> does not.
+    # linear detrend in the entry position removes it, the raw <dx^2> does not.
     frames = falling(500, 0.41, seed=2, beta=0.02, gamma=0.5)
-    dif = Diffusion(WINDOW, bins=100).compute(frames)
+    dif = Diffusion(WINDOW, bins=100, detrend="linear").compute(frames)
     assert abs(dif.b_p - B_P) < 4 * dif.b_p_err and dif.b_p_err < 0.05 * B_P
     raw = Diffusion(WINDOW, bins=100, detrend="none").compute(frames)
     assert raw.b_p > 3 * B_P
+
+
+def test_converging_flow_is_followed_along_each_path():
+    """In a converging flow the mean flow also squeezes each particle's diffusive spread: the
+    lateral variance about the streamline grows as 2 b_p z ln(z0 / z), not 2 b_p dh, so a drift
+    fitted on the entry position leaves <dx^2>/(2 dh) low (by ~20 % over this window). The
+    default ("flow") fits the lateral velocity field on the one-interval steps and subtracts it
+    along each particle's own path: b_p comes back, and so does the steps' own b_p_step."""
+    frames = falling(500, 0.41, seed=7, converge=True, n=4000)
+    flow = Diffusion(WINDOW, bins=100).compute(frames)
+    assert abs(flow.b_p - B_P) < 4 * flow.b_p_err and flow.b_p_err < 0.05 * B_P
+    assert abs(flow.b_p_step - B_P) < 0.03 * B_P
+    linear = Diffusion(WINDOW, bins=100, detrend="linear").compute(frames)
+    assert B_P - linear.b_p > 4 * linear.b_p_err, (linear.b_p, linear.b_p_err)
 
 
 def test_collapse_onto_distance_dropped_not_time():

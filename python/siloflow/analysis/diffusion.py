@@ -5,11 +5,21 @@ Each particle is followed from the frame it is first seen inside the window (its
 the window's (sideways it may wander out: see :class:`~siloflow.analysis.window.Tracks`).
 Every later frame gives a sample: distance dropped ``dh = z0 - z``, time ``dt = t - t0`` and
 lateral displacement ``dx = x - x0``. Samples are binned in ``dh`` (and, for the collapse
-check, in ``dt``), and in each bin the spread of ``dx`` is measured *with the local mean drift
-removed*: in a converging flow particles drift towards the orifice by an amount that depends on
-where they entered, so by default (``detrend="linear"``) each bin fits
-``dx ~ a + b x0 + c z0 + e x0 z0`` by least squares and keeps the residual variance. ``"mean"``
-subtracts only the bin's mean; ``"none"`` is the raw ``<dx^2>`` of the definition.
+check, in ``dt``), and in each bin the spread of ``dx`` is measured *with the mean flow
+removed*. By default (``detrend="flow"``) the lateral velocity field, odd in the lateral
+coordinate about the silo's axis (:func:`flow_terms`), is fitted by least squares on every
+followed particle's one-interval steps, pooled over the run, and integrated along each
+particle's own path: ``dx - path . beta`` is the displacement the mean flow does not explain,
+whose mean square grows as ``2 b_p dh``. Two older choices come out low in a converging flow
+(spot model, docs/calibration.md §6; tests/test_analysis_diffusion.py): a drift taken from the
+entry position misses that the flow also squeezes each particle's spread (about the streamline
+it grows as ``2 b_p z ln(z0/z)``, not ``2 b_p dh``), and a fit per bin (``"linear"``:
+``dx ~ a + b x0 + c z0 + e x0 z0``) also takes out the moves that neighbours share (in the spot
+model particles within a spot's reach move together; in a window two spots wide that is a
+quarter of the variance). ``"mean"`` subtracts only the bin's mean; ``"none"`` is the raw
+``<dx^2>`` of the definition. With ``"flow"``, ``b_p_step`` is also the diffusion length of the
+one-interval steps themselves (``sum (dx - u dt)^2 / (2 sum dh)``; it counts a DEM particle's
+rattling in its cage, which the curve's long drops do not).
 
 From the variance curve ``<dx^2>(dh)``:
 
@@ -26,7 +36,7 @@ dropped, their ``b_p`` agree and their ``D_t`` scale with the flow rate.
     >>> dif.dh, dif.variance, dif.variance_err     # the curve, d and d^2             # doctest: +SKIP
 
 Public API: ``Diffusion(window=(z_lo, z_hi) | Window, *, x_range=None, y_range=None,
-component=0, detrend="linear", bins=20, max_lag=200, min_samples=20, blocks=10, start=-inf,
+component=0, detrend="flow", bins=20, max_lag=200, min_samples=20, blocks=10, start=-inf,
 stop=inf)``; after ``compute``: ``dh`` (mean drop per bin, d), ``variance``, ``variance_err``
 (d^2), ``mean_dx``, ``samples`` (per bin), ``b_p``, ``b_p_err`` (d), ``Pe``, ``Pe_err``,
 ``lag`` (mean time per lag bin, tau), ``time_variance``, ``time_variance_err``, ``D_t``,
@@ -43,7 +53,16 @@ from siloflow.analysis.base import FrameAnalysis
 from siloflow.analysis.blocking import KeyedBlocks, add_keyed, block_error
 from siloflow.analysis.window import Tracks, Window
 
-_DETRENDS = {"none": 0, "mean": 1, "linear": 4}
+_DETRENDS = {"none": 0, "mean": 1, "linear": 4, "flow": 5}
+#: Terms of the "flow" detrend's lateral velocity field, odd in the lateral coordinate about the
+#: silo's axis (the drift of a symmetric silo): u ~ c (1, z, z^2) and c^3, c and z scaled.
+_FLOW_TERMS = 4
+
+
+def flow_terms(c: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """The ``"flow"`` detrend's velocity terms at lateral coordinate ``c`` (from the axis) and
+    height ``z``, both centred and scaled."""
+    return np.column_stack([c, c * z, c * z * z, c ** 3])
 
 
 def as_window(window, x_range=None, y_range=None) -> Window:
@@ -75,8 +94,10 @@ class _Moments:
         add_keyed(self.blocks, keys, bins, self.n_bins, (v[:, :, None] * v[:, None, :]).reshape(len(v), self.q * self.q),
                   item=(self.q, self.q), count=lambda s: s[:, 0])
 
-    def curves(self, sums: np.ndarray) -> dict:
-        """Per bin: samples, mean dh, mean dt, mean dx, and the (detrended) dx variance."""
+    def curves(self, sums: np.ndarray, beta: np.ndarray | None = None) -> dict:
+        """Per bin: samples, mean dh, mean dt, mean dx, and the (detrended) dx variance: with
+        ``beta``, the mean square of ``dx - phi . beta`` (the drift known, not fitted per bin);
+        else the residual variance of the bin's own least-squares fit."""
         p, q = self.p, self.q
         n = sums[..., 0, 0]
         ix, ih, it = q - 3, q - 2, q - 1
@@ -86,6 +107,10 @@ class _Moments:
             mean_dx = sums[..., 0, ix] / n
             if p == 0:
                 var = sums[..., ix, ix] / n
+            elif beta is not None:
+                a, b = sums[..., :p, :p], sums[..., :p, ix]
+                var = (sums[..., ix, ix] - 2.0 * np.einsum("...i,i->...", b, beta)
+                       + np.einsum("i,...ij,j->...", beta, a, beta)) / n
             else:
                 flat = sums.reshape((-1, q, q))
                 var = np.full(len(flat), np.nan)
@@ -126,7 +151,8 @@ class Diffusion(FrameAnalysis):
         x_range, y_range: horizontal extent of the window (with a ``(z_lo, z_hi)`` window);
             None spans the container.
         component: the lateral axis measured (0 = x; 1 = y in 3D).
-        detrend: ``"linear"`` (default), ``"mean"`` or ``"none"``; see the module docstring.
+        detrend: ``"flow"`` (default), ``"linear"``, ``"mean"`` or ``"none"``; see the module
+            docstring.
         bins: number of bins of distance dropped over the window's height.
         max_lag: longest time since entry kept for the time curve, in frame intervals.
         min_samples: bins with fewer samples are left out of the b_p and D_t fits.
@@ -137,7 +163,7 @@ class Diffusion(FrameAnalysis):
     label = "diffusion"
 
     def __init__(self, window, *, x_range=None, y_range=None, component: int = 0,
-                 detrend: str = "linear", bins: int = 20, max_lag: int = 200,
+                 detrend: str = "flow", bins: int = 20, max_lag: int = 200,
                  min_samples: int = 20, blocks: int = 10, start: float = -np.inf,
                  stop: float = np.inf):
         super().__init__(start=start, stop=stop)
@@ -158,14 +184,41 @@ class Diffusion(FrameAnalysis):
         self.tracks = 0
         self.n_samples = 0
         self._xc = None
+        # "flow": one-interval steps [terms * dt, dx, dh] for the velocity fit, and each
+        # track's terms summed along its own path
+        self._steps = _Moments(1, _FLOW_TERMS + 1, self.blocks)
+        self._path = np.zeros((0, _FLOW_TERMS))
+        self.beta = None
 
     def _phi(self, x0: np.ndarray, z0: np.ndarray) -> np.ndarray | None:
         """Drift terms of the entry position, centred and scaled on the window."""
         if self._by_dh.p == 0:
             return None
+        if self.detrend == "flow":
+            return None
         x = (x0 - self._xc) / self._xs
         z = (z0 - self._zc) / self._zs
         return np.column_stack([np.ones(len(x)), x, z, x * z])[:, :self._by_dh.p]
+
+    def _follow(self, step, last: np.ndarray, now: np.ndarray, interval: float, dim: int) -> np.ndarray:
+        """The "flow" detrend's bookkeeping for one frame: the followed particles' steps since the
+        last frame (for the velocity fit), and each track's velocity terms summed along its own
+        path (at the start of each step), which ``dx - path . beta`` turns into the
+        displacement the mean flow does not explain. Returns ``[1, path]`` of the ``stayed``."""
+        n = len(self._tracks.inside)
+        if len(self._path) < n:
+            self._path = np.concatenate([self._path, np.zeros((max(n, 2 * len(self._path)) - len(self._path),
+                                                               _FLOW_TERMS))])
+        self._path[step.entered] = 0.0
+        s = step.stayed
+        terms = flow_terms((last[:, self.component] - self._axis) / self._xs,
+                           (last[:, dim - 1] - self._zc) / self._zs) * interval
+        self._path[s] += terms
+        dx1 = now[:, self.component] - last[:, self.component]
+        dh1 = last[:, dim - 1] - now[:, -1]
+        v = np.column_stack([np.ones(len(s)), terms, dx1, dh1, np.zeros(len(s))])
+        self._steps.add(np.zeros(len(s), np.int64), v, self._tracks.key[s])
+        return np.column_stack([np.ones(len(s)), self._path[s]])
 
     def _frame(self, snap):
         if self._xc is None:
@@ -173,11 +226,14 @@ class Diffusion(FrameAnalysis):
             xr = w.x if w.x is not None else (box[0, 0], box[0, 1])
             self._xc, self._xs = 0.5 * (xr[0] + xr[1]), max(0.5 * (xr[1] - xr[0]), 1e-9)
             self._zc, self._zs = 0.5 * (w.z[0] + w.z[1]), max(0.5 * w.height, 1e-9)
+            self._axis = 0.5 * (box[self.component, 0] + box[self.component, 1])
         if self._prev_time is not None and self._dt_frame is None:
             self._dt_frame = snap.time - self._prev_time
+        interval = snap.time - self._prev_time if self._prev_time is not None else 0.0
         self._prev_time = snap.time
         pos = snap.positions
         dim = pos.shape[1]
+        before = self._tracks.last.copy()    # where each followed particle was last frame
         step = self._tracks.update(snap.ids, pos, snap.time)
         self.tracks += len(step.entered)
         self.n_samples += 1
@@ -189,6 +245,8 @@ class Diffusion(FrameAnalysis):
         dt = snap.time - self._tracks.t0[s]
         dx = p[:, self.component] - ref[:, self.component]
         phi = self._phi(x0, z0)
+        if self.detrend == "flow":
+            phi = self._follow(step, before[s], p, interval, dim)
         b = np.floor(dh / self.window.height * self.n_bins).astype(np.int64)
         ok = (dh >= 0) & (b < self.n_bins)
         key = self._tracks.key[s]
@@ -202,29 +260,51 @@ class Diffusion(FrameAnalysis):
         self._by_dt.add(lag[okt], self._by_dt.vectors(None if phi is None else phi[okt],
                                                        dx[okt], dh[okt], dt[okt]), key[okt])
 
+    def _fit_flow(self) -> np.ndarray:
+        """The lateral velocity field of the "flow" detrend, by least squares on every followed
+        one-interval step (pooled over the run: a fit per bin of distance dropped would also take
+        out the part of the diffusion that neighbours share, the spots' collective moves). Sets
+        ``beta`` and ``b_p_step``, the diffusion length of those steps. Returns the coefficients
+        for ``[1, path]``."""
+        q = _FLOW_TERMS + 4
+        self.b_p_step = np.nan
+        self.beta = np.zeros(_FLOW_TERMS)
+        if self._steps.blocks.sums is None:
+            return np.r_[0.0, self.beta]
+        tot, _ = self._steps.blocks.total()
+        m = tot.reshape(q, q)
+        a, b = m[1:q - 3, 1:q - 3], m[1:q - 3, q - 3]
+        scale = np.sqrt(np.maximum(np.diag(a), 1e-300))
+        self.beta = np.linalg.pinv(a / np.outer(scale, scale), rcond=1e-10) @ (b / scale) / scale
+        rss = m[q - 3, q - 3] - 2.0 * b @ self.beta + self.beta @ a @ self.beta
+        if m[q - 2, 0] > 0:
+            self.b_p_step = float(rss / (2.0 * m[q - 2, 0]))
+        return np.r_[0.0, self.beta]
+
     def _finish(self):
         if self.n_samples == 0:
             raise ValueError("diffusion: no frame in the time window")
+        beta = self._fit_flow() if self.detrend == "flow" else None
         tot, _ = self._by_dh.blocks.total()
-        c = self._by_dh.curves(tot)
+        c = self._by_dh.curves(tot, beta)
         self.samples, self.dh, self.variance, self.mean_dx = c["n"], c["dh"], c["var"], c["dx"]
         use = self.samples >= self.min_samples
         self.b_p = _slope(self.variance, self.dh, self.samples, use)
         grouped, _ = self._by_dh.blocks.grouped()
-        cb = self._by_dh.curves(grouped)
+        cb = self._by_dh.curves(grouped, beta)
         self.variance_err = block_error(cb["var"])
         self.b_p_err = _scalar_error([_slope(cb["var"][k], cb["dh"][k], cb["n"][k], use)
                                       for k in range(len(grouped))])
         self.Pe = 1.0 / self.b_p if self.b_p and np.isfinite(self.b_p) else np.nan
         self.Pe_err = self.b_p_err / self.b_p ** 2 if np.isfinite(self.Pe) else np.nan
         tot_t, _ = self._by_dt.blocks.total()
-        ct = self._by_dt.curves(tot_t)
+        ct = self._by_dt.curves(tot_t, beta)
         used = ct["n"] > 0
         self.lag, self.time_variance, self.lag_samples = ct["dt"][used], ct["var"][used], ct["n"][used]
         use_t = ct["n"] >= self.min_samples
         self.D_t = _slope(ct["var"], ct["dt"], ct["n"], use_t)
         gt, _ = self._by_dt.blocks.grouped()
-        cbt = self._by_dt.curves(gt)
+        cbt = self._by_dt.curves(gt, beta)
         self.time_variance_err = block_error(cbt["var"])[used]
         self.D_t_err = _scalar_error([_slope(cbt["var"][k], cbt["dt"][k], cbt["n"][k], use_t)
                                       for k in range(len(gt))])
