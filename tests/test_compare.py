@@ -180,6 +180,26 @@ def test_calibration_recovers_b_s_and_w_of_a_spot_run(tmp_path):
     assert cal.b_void == pytest.approx(theory.lattice_b())
 
 
+@pytest.mark.slow
+def test_calibrated_w_over_seeds_is_unbiased_within_its_errors(tmp_path):
+    """The single-seed test above, over eight other seeds: the mean w within 4 standard errors
+    (from the seeds' scatter) of the set one, and at most one seed beyond its 3 sigma. With the
+    old per-bin detrend of the diffusion, w came out 27 % low and most seeds beyond 3 sigma
+    (docs/calibration.md §6.3)."""
+    from siloflow.io import open_source
+
+    w_set, ws, pulls = 0.03, [], []
+    for seed in range(15, 23):
+        scn, ref_dir = _spot_reference(tmp_path / f"s{seed}", b_s=1.0, w=w_set, seed=seed)
+        opts = comparison_options(50.0, 40.0, 4.0).resolved(open_source(ref_dir).geometry, 81)
+        cal = calibrate_from(measure_run("dem", ref_dir, opts, False), scn, kappa_spots=40_000)
+        ws.append(cal.w.value)
+        pulls.append((cal.w.value - w_set) / cal.w.error)
+    ws = np.array(ws)
+    assert abs(ws.mean() - w_set) < 4 * ws.std(ddof=1) / np.sqrt(len(ws)), ws
+    assert np.sum(np.abs(pulls) > 3) <= 1, np.round(pulls, 1)
+
+
 #: Table rows that may be n/a: a packing without a second shell, a C(r) without spot-like decay.
 MAY_BE_MISSING = {"g2", "spot_R", "spot_A"}
 

@@ -40,7 +40,8 @@ component=0, detrend="flow", bins=20, max_lag=200, min_samples=20, blocks=10, st
 stop=inf)``; after ``compute``: ``dh`` (mean drop per bin, d), ``variance``, ``variance_err``
 (d^2), ``mean_dx``, ``samples`` (per bin), ``b_p``, ``b_p_err`` (d), ``Pe``, ``Pe_err``,
 ``lag`` (mean time per lag bin, tau), ``time_variance``, ``time_variance_err``, ``D_t``,
-``D_t_err`` (d^2/tau), ``tracks`` (tracks started), ``n_samples``. ``collapse(runs)``.
+``D_t_err`` (d^2/tau), ``tracks`` (tracks started), ``n_samples``; with ``"flow"``, ``beta`` (the
+velocity terms' coefficients, d/tau) and ``b_p_step`` (d). ``collapse(runs)``.
 """
 
 from __future__ import annotations
@@ -189,6 +190,7 @@ class Diffusion(FrameAnalysis):
         self._steps = _Moments(1, _FLOW_TERMS + 1, self.blocks)
         self._path = np.zeros((0, _FLOW_TERMS))
         self.beta = None
+        self.b_p_step = np.nan
 
     def _phi(self, x0: np.ndarray, z0: np.ndarray) -> np.ndarray | None:
         """Drift terms of the entry position, centred and scaled on the window."""

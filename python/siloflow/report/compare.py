@@ -104,8 +104,9 @@ def comparison_options(fill: float, width: float, orifice: float) -> Options:
     ``fill``, width and orifice width: profile heights from 0.1 to 0.5 of the fill (six, for the
     b fit); an observation window for diffusion and neighbours over 0.4–0.9 of the fill, as wide
     as the orifice on either side of the axis (at least an eighth of the width). The window sits
-    high because b_p = kappa w b_s holds where the flow is nearly uniform: in the converging
-    zone near the orifice the measured b_p of a spot run comes out up to 30 % low."""
+    high, above the orifice's shear zone; the diffusion's "flow" detrend (analysis.diffusion)
+    follows the converging flow, so a spot run's b_p through it is kappa w b_s to a few per
+    cent (docs/calibration.md §6.3)."""
     heights = [round(float(h), 2) for h in np.linspace(0.1 * fill, 0.5 * fill, 6)]
     half = float(min(width / 2, max(orifice, 0.125 * width)))
     return Options(heights=heights, slab=2.0, window=(round(0.4 * fill, 2), round(0.9 * fill, 2)),
