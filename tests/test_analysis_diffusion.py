@@ -16,12 +16,14 @@ WINDOW = (30.0, 70.0)
 
 
 def falling(n_frames, speed, seed, beta=0.0, gamma=0.0, n=3000, height=100.0, dimension=2,
-            periodic=True, converge=False):
+            periodic=True, converge=False, ramp=0):
     """Frames of particles falling at ``speed`` d per frame (dt = 1 tau). Inside the window a
     particle also drifts sideways by ``-beta x_e (z_e - z) (1 + gamma (z_e - 50) / 20)``, where
     ``(x_e, z_e)`` is where it was first seen inside: a drift set by the entry position. With
     ``converge`` it drifts instead with the converging flow of a point orifice at the origin,
-    ``dx/dh = -x / (2 z)`` (streamlines x ~ sqrt(z), the kinematic model's), a velocity field."""
+    ``dx/dh = -x / (2 z)`` (streamlines x ~ sqrt(z), the kinematic model's): a drift set by where
+    the particle is. With ``ramp`` the fall speeds up from nothing to ``speed`` over the first
+    ``ramp`` frames, as a silo's discharge does once the orifice opens."""
     rng = np.random.default_rng(seed)
     x = rng.uniform(-20, 20, n)
     y = rng.uniform(-3, 3, n)
@@ -31,7 +33,9 @@ def falling(n_frames, speed, seed, beta=0.0, gamma=0.0, n=3000, height=100.0, di
     xe, ze = np.zeros(n), np.zeros(n)
     gone = np.zeros(n, bool)
     frames = []
+    full = speed
     for k in range(n_frames):
+        speed = full * min(1.0, (k + 1) / ramp) if ramp else full
         pos = np.column_stack([x, y, z] if dimension == 3 else [x, z])
         pos[gone] = np.nan
         frames.append(frame(k, float(k), pos, box))
@@ -80,7 +84,7 @@ def test_converging_flow_is_followed_along_each_path():
     """In a converging flow the mean flow also squeezes each particle's diffusive spread: the
     lateral variance about the streamline grows as 2 b_p z ln(z0 / z), not 2 b_p dh, so a drift
     fitted on the entry position leaves <dx^2>/(2 dh) low (by ~20 % over this window). The
-    default ("flow") fits the lateral velocity field on the one-interval steps and subtracts it
+    default ("flow") fits the drift per drop on the one-interval steps and subtracts it
     along each particle's own path: b_p comes back, and so does the steps' own b_p_step."""
     frames = falling(500, 0.41, seed=7, converge=True, n=4000)
     flow = Diffusion(WINDOW, bins=100).compute(frames)
@@ -88,6 +92,13 @@ def test_converging_flow_is_followed_along_each_path():
     assert abs(flow.b_p_step - B_P) < 0.03 * B_P
     linear = Diffusion(WINDOW, bins=100, detrend="linear").compute(frames)
     assert B_P - linear.b_p > 4 * linear.b_p_err, (linear.b_p, linear.b_p_err)
+
+
+def test_converging_flow_that_speeds_up():
+    """The drift is fitted per distance dropped, not per time: while the flow speeds up (over
+    the first 150 of 500 frames here) the streamlines keep their shape, and b_p comes back."""
+    flow = Diffusion(WINDOW, bins=100).compute(falling(500, 0.41, seed=8, converge=True, n=4000, ramp=150))
+    assert abs(flow.b_p - B_P) < 4 * flow.b_p_err and flow.b_p_err < 0.05 * B_P
 
 
 def test_collapse_onto_distance_dropped_not_time():

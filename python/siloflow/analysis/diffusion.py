@@ -6,11 +6,11 @@ the window's (sideways it may wander out: see :class:`~siloflow.analysis.window.
 Every later frame gives a sample: distance dropped ``dh = z0 - z``, time ``dt = t - t0`` and
 lateral displacement ``dx = x - x0``. Samples are binned in ``dh`` (and, for the collapse
 check, in ``dt``), and in each bin the spread of ``dx`` is measured *with the mean flow
-removed*. By default (``detrend="flow"``) the lateral velocity field, odd in the lateral
-coordinate about the silo's axis (:func:`flow_terms`), is fitted by least squares on every
-followed particle's one-interval steps, pooled over the run, and integrated along each
-particle's own path: ``dx - path . beta`` is the displacement the mean flow does not explain,
-whose mean square grows as ``2 b_p dh``. Two older choices come out low in a converging flow
+removed*. By default (``detrend="flow"``) the lateral drift per distance dropped (the
+streamlines' slope), odd in the lateral coordinate about the silo's axis (:func:`flow_terms`), is
+fitted by least squares on every followed particle's one-interval steps, pooled over the run,
+and integrated over each particle's own drops along its own path: ``dx - path . beta`` is the
+displacement the mean flow does not explain, whose mean square grows as ``2 b_p dh``. Two older choices come out low in a converging flow
 (spot model, docs/calibration.md §6; tests/test_analysis_diffusion.py): a drift taken from the
 entry position misses that the flow also squeezes each particle's spread (about the streamline
 it grows as ``2 b_p z ln(z0/z)``, not ``2 b_p dh``), and a fit per bin (``"linear"``:
@@ -18,7 +18,7 @@ it grows as ``2 b_p z ln(z0/z)``, not ``2 b_p dh``), and a fit per bin (``"linea
 model particles within a spot's reach move together; in a window two spots wide that is a
 quarter of the variance). ``"mean"`` subtracts only the bin's mean; ``"none"`` is the raw
 ``<dx^2>`` of the definition. With ``"flow"``, ``b_p_step`` is also the diffusion length of the
-one-interval steps themselves (``sum (dx - u dt)^2 / (2 sum dh)``; it counts a DEM particle's
+one-interval steps themselves (``sum (dx - s dh)^2 / (2 sum dh)``, s the fitted slope; it counts a DEM particle's
 rattling in its cage, which the curve's long drops do not).
 
 From the variance curve ``<dx^2>(dh)``:
@@ -41,7 +41,7 @@ stop=inf)``; after ``compute``: ``dh`` (mean drop per bin, d), ``variance``, ``v
 (d^2), ``mean_dx``, ``samples`` (per bin), ``b_p``, ``b_p_err`` (d), ``Pe``, ``Pe_err``,
 ``lag`` (mean time per lag bin, tau), ``time_variance``, ``time_variance_err``, ``D_t``,
 ``D_t_err`` (d^2/tau), ``tracks`` (tracks started), ``n_samples``; with ``"flow"``, ``beta`` (the
-velocity terms' coefficients, d/tau) and ``b_p_step`` (d). ``collapse(runs)``.
+drift terms' coefficients, per d dropped) and ``b_p_step`` (d). ``collapse(runs)``.
 """
 
 from __future__ import annotations
@@ -55,13 +55,15 @@ from siloflow.analysis.blocking import KeyedBlocks, add_keyed, block_error
 from siloflow.analysis.window import Tracks, Window
 
 _DETRENDS = {"none": 0, "mean": 1, "linear": 4, "flow": 5}
-#: Terms of the "flow" detrend's lateral velocity field, odd in the lateral coordinate about the
-#: silo's axis (the drift of a symmetric silo): u ~ c (1, z, z^2) and c^3, c and z scaled.
+#: Terms of the "flow" detrend's lateral drift per distance dropped (the streamlines' slope
+#: dx/dh), odd in the lateral coordinate about the silo's axis (the drift of a symmetric silo):
+#: c (1, z, z^2) and c^3, c and z scaled. Per distance dropped, not per time: the streamlines
+#: keep their shape while the flow speeds up (a DEM run's first tau) or varies across the silo.
 _FLOW_TERMS = 4
 
 
 def flow_terms(c: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """The ``"flow"`` detrend's velocity terms at lateral coordinate ``c`` (from the axis) and
+    """The ``"flow"`` detrend's drift terms at lateral coordinate ``c`` (from the axis) and
     height ``z``, both centred and scaled."""
     return np.column_stack([c, c * z, c * z * z, c ** 3])
 
@@ -202,22 +204,23 @@ class Diffusion(FrameAnalysis):
         z = (z0 - self._zc) / self._zs
         return np.column_stack([np.ones(len(x)), x, z, x * z])[:, :self._by_dh.p]
 
-    def _follow(self, step, last: np.ndarray, now: np.ndarray, interval: float, dim: int) -> np.ndarray:
+    def _follow(self, step, last: np.ndarray, now: np.ndarray, dim: int) -> np.ndarray:
         """The "flow" detrend's bookkeeping for one frame: the followed particles' steps since the
-        last frame (for the velocity fit), and each track's velocity terms summed along its own
-        path (at the start of each step), which ``dx - path . beta`` turns into the
-        displacement the mean flow does not explain. Returns ``[1, path]`` of the ``stayed``."""
+        last frame (for the fit of the drift), and each track's drift terms times its drops,
+        summed along its own path (at the start of each step), which ``dx - path . beta`` turns
+        into the displacement the mean flow does not explain. Returns ``[1, path]`` of the
+        ``stayed``."""
         n = len(self._tracks.inside)
         if len(self._path) < n:
             self._path = np.concatenate([self._path, np.zeros((max(n, 2 * len(self._path)) - len(self._path),
                                                                _FLOW_TERMS))])
         self._path[step.entered] = 0.0
         s = step.stayed
-        terms = flow_terms((last[:, self.component] - self._axis) / self._xs,
-                           (last[:, dim - 1] - self._zc) / self._zs) * interval
-        self._path[s] += terms
         dx1 = now[:, self.component] - last[:, self.component]
         dh1 = last[:, dim - 1] - now[:, -1]
+        terms = flow_terms((last[:, self.component] - self._axis) / self._xs,
+                           (last[:, dim - 1] - self._zc) / self._zs) * dh1[:, None]
+        self._path[s] += terms
         v = np.column_stack([np.ones(len(s)), terms, dx1, dh1, np.zeros(len(s))])
         self._steps.add(np.zeros(len(s), np.int64), v, self._tracks.key[s])
         return np.column_stack([np.ones(len(s)), self._path[s]])
@@ -231,7 +234,6 @@ class Diffusion(FrameAnalysis):
             self._axis = 0.5 * (box[self.component, 0] + box[self.component, 1])
         if self._prev_time is not None and self._dt_frame is None:
             self._dt_frame = snap.time - self._prev_time
-        interval = snap.time - self._prev_time if self._prev_time is not None else 0.0
         self._prev_time = snap.time
         pos = snap.positions
         dim = pos.shape[1]
@@ -248,7 +250,7 @@ class Diffusion(FrameAnalysis):
         dx = p[:, self.component] - ref[:, self.component]
         phi = self._phi(x0, z0)
         if self.detrend == "flow":
-            phi = self._follow(step, before[s], p, interval, dim)
+            phi = self._follow(step, before[s], p, dim)
         b = np.floor(dh / self.window.height * self.n_bins).astype(np.int64)
         ok = (dh >= 0) & (b < self.n_bins)
         key = self._tracks.key[s]
@@ -263,7 +265,7 @@ class Diffusion(FrameAnalysis):
                                                        dx[okt], dh[okt], dt[okt]), key[okt])
 
     def _fit_flow(self) -> np.ndarray:
-        """The lateral velocity field of the "flow" detrend, by least squares on every followed
+        """The lateral drift per drop of the "flow" detrend, by least squares on every followed
         one-interval step (pooled over the run: a fit per bin of distance dropped would also take
         out the part of the diffusion that neighbours share, the spots' collective moves). Sets
         ``beta`` and ``b_p_step``, the diffusion length of those steps. Returns the coefficients
