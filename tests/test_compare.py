@@ -170,8 +170,8 @@ def test_calibration_recovers_b_s_and_w_of_a_spot_run(tmp_path):
     assert abs(cal.b_s.value - b_s) < 3 * cal.b_s.error, cal.b_s
     assert cal.b_s.error < 0.1 * b_s
     assert abs(cal.w.value - w) < 3 * cal.w.error, cal.w
-    # b_p through this 10 d x 25 d window over 40 tau scatters by 16 % between seeds (seeds 3-14,
-    # where the block errors quoted range over 11-29 %): the precision claim sits above that.
+    # w from b_p through this 10 d x 25 d window over 40 tau scatters by 17 % between seeds
+    # (seeds 3-22, median quoted error 13 %, range 10-31 %): the precision claim sits above that.
     assert cal.w.error < 0.35 * w
     kappa, _ = theory.spot_kappa(scn.spot.radius, cal.b_s.value, scn.spot.dz, 2)
     assert cal.kappa.value == pytest.approx(kappa, abs=4 * cal.kappa.error)
@@ -221,8 +221,8 @@ def test_3d_calibration_recovers_b_s_and_w_of_a_3d_spot_run(tmp_path):
     cal = calibrate_from(ref, scn, spot_dimension=3)
     assert abs(cal.b_s.value - b_s) < 3 * cal.b_s.error, cal.b_s
     assert abs(cal.w.value - w) < 3 * cal.w.error, cal.w
-    # b_p through this 10 d x 25 d window over 40 tau scatters by 16 % between seeds (seeds 3-14,
-    # where the block errors quoted range over 11-29 %): the precision claim sits above that.
+    # w from b_p through this 10 d x 25 d window over 40 tau scatters by 17 % between seeds
+    # (seeds 3-22, median quoted error 13 %, range 10-31 %): the precision claim sits above that.
     assert cal.w.error < 0.35 * w
     assert cal.spot_discharge.value == pytest.approx(ref.results.discharge.rate)
 
