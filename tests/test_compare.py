@@ -170,12 +170,34 @@ def test_calibration_recovers_b_s_and_w_of_a_spot_run(tmp_path):
     assert abs(cal.b_s.value - b_s) < 3 * cal.b_s.error, cal.b_s
     assert cal.b_s.error < 0.1 * b_s
     assert abs(cal.w.value - w) < 3 * cal.w.error, cal.w
-    assert cal.w.error < 0.2 * w
+    # w from b_p through this 10 d x 25 d window over 40 tau scatters by 17 % between seeds
+    # (seeds 3-22, median quoted error 13 %, range 10-31 %): the precision claim sits above that.
+    assert cal.w.error < 0.35 * w
     kappa, _ = theory.spot_kappa(scn.spot.radius, cal.b_s.value, scn.spot.dz, 2)
     assert cal.kappa.value == pytest.approx(kappa, abs=4 * cal.kappa.error)
     # a 2D reference at the spot packing's density: the spot run is asked for its discharge
     assert cal.spot_discharge.value == pytest.approx(ref.results.discharge.rate * 0.80 / ref.phi, rel=1e-9)
     assert cal.b_void == pytest.approx(theory.lattice_b())
+
+
+@pytest.mark.slow
+def test_calibrated_w_over_seeds_is_unbiased_within_its_errors(tmp_path):
+    """The single-seed test above, over eight other seeds: the mean w within 4 standard errors
+    (from the seeds' scatter) of the set one, and at most one seed beyond its 3 sigma. With the
+    old per-bin detrend of the diffusion, w came out 27 % low and most seeds beyond 3 sigma
+    (docs/calibration.md §6.3)."""
+    from siloflow.io import open_source
+
+    w_set, ws, pulls = 0.03, [], []
+    for seed in range(15, 23):
+        scn, ref_dir = _spot_reference(tmp_path / f"s{seed}", b_s=1.0, w=w_set, seed=seed)
+        opts = comparison_options(50.0, 40.0, 4.0).resolved(open_source(ref_dir).geometry, 81)
+        cal = calibrate_from(measure_run("dem", ref_dir, opts, False), scn, kappa_spots=40_000)
+        ws.append(cal.w.value)
+        pulls.append((cal.w.value - w_set) / cal.w.error)
+    ws = np.array(ws)
+    assert abs(ws.mean() - w_set) < 4 * ws.std(ddof=1) / np.sqrt(len(ws)), ws
+    assert np.sum(np.abs(pulls) > 3) <= 1, np.round(pulls, 1)
 
 
 #: Table rows that may be n/a: a packing without a second shell, a C(r) without spot-like decay.
@@ -199,7 +221,9 @@ def test_3d_calibration_recovers_b_s_and_w_of_a_3d_spot_run(tmp_path):
     cal = calibrate_from(ref, scn, spot_dimension=3)
     assert abs(cal.b_s.value - b_s) < 3 * cal.b_s.error, cal.b_s
     assert abs(cal.w.value - w) < 3 * cal.w.error, cal.w
-    assert cal.w.error < 0.2 * w
+    # w from b_p through this 10 d x 25 d window over 40 tau scatters by 17 % between seeds
+    # (seeds 3-22, median quoted error 13 %, range 10-31 %): the precision claim sits above that.
+    assert cal.w.error < 0.35 * w
     assert cal.spot_discharge.value == pytest.approx(ref.results.discharge.rate)
 
 
