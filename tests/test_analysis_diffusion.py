@@ -128,3 +128,22 @@ def test_empty_window_and_single_frame():
         Diffusion(WINDOW, start=100.0).compute(frames)
     with pytest.raises(ValueError, match="lo < hi"):
         Diffusion((70.0, 30.0))
+
+
+def test_the_void_lattices_window_b_p_is_its_b(tmp_path):
+    """The void model's tracers diffuse with the voids' b (docs/physics.md §2.3): the window
+    analysis with the suite's detrend for void runs gives the lattice's b back (200 tau of
+    void-quick, ~0.6 s). The "flow" detrend puts it at ~1.7 b here (0.25 ± 0.03 d), which is why
+    void runs keep "linear" (default_detrend)."""
+    from siloflow.analysis.diffusion import default_detrend
+    from siloflow.cli import main
+    from siloflow.io import open_source
+    from siloflow import theory
+
+    out = tmp_path / "void"
+    assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures", "--set", "run.duration=200"]) == 0
+    g = open_source(out).geometry
+    d = Diffusion(Window(z=(0.4 * g.fill_height, 0.9 * g.fill_height), x=(-0.3 * g.width, 0.3 * g.width)),
+                  detrend=default_detrend(g.model))
+    d.compute(open_source(out).trajectory)
+    assert abs(d.b_p - theory.lattice_b()) < 3 * d.b_p_err, (d.b_p, d.b_p_err)

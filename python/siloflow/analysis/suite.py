@@ -21,7 +21,7 @@ from typing import Sequence
 
 from siloflow.analysis.base import compute_all
 from siloflow.analysis.correlation import VelocityCorrelation
-from siloflow.analysis.diffusion import Diffusion
+from siloflow.analysis.diffusion import Diffusion, default_detrend
 from siloflow.analysis.discharge import Discharge, discharge_from_counts
 from siloflow.analysis.mean_field import MeanField
 from siloflow.analysis.neighbours import NeighbourPersistence
@@ -203,7 +203,7 @@ def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progres
     window = Window(z=tuple(o.window), x=tuple(o.window_x) if o.window_x else None,
                     y=tuple(o.window_y) if o.window_y else None)
     if "diffusion" in only:
-        first_pass["diffusion"] = Diffusion(window, blocks=o.blocks, **kw)
+        first_pass["diffusion"] = Diffusion(window, blocks=o.blocks, detrend=default_detrend(geo.model), **kw)
     if "neighbours" in only:
         first_pass["neighbours"] = NeighbourPersistence(window, cutoff=o.cutoff, blocks=o.blocks, **kw)
     if "packing" in only:
