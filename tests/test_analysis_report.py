@@ -75,9 +75,10 @@ def shuffled_dump(run_dir, path, seed=0):
 def test_a_shuffled_lammps_dump_gives_the_same_report(void_run, tmp_path):
     dump = shuffled_dump(void_run, tmp_path / "dump.silo.lammpstrj")
     # A dump has no scenario: its fill height is estimated from the particles, so the default
-    # places differ a little. Given the same places, the numbers are the same.
+    # places differ a little, and it has no model, which sets the diffusion's default detrend.
+    # Given the same places and detrend, the numbers are the same.
     opts = Options(heights=[4.0, 12.0], regions=[(0.0, 32.0), (8.4, 32.0), (0.0, 11.6)],
-                   window=(16.1, 29.3))
+                   window=(16.1, 29.3), detrend="linear")
     h5 = analyze(void_run, options=opts, out=tmp_path / "h5", figures=False).data
     # The void run's step counts voids, 10 per tau: --timestep 0.1 gives time in tau.
     lmp = analyze(dump, options=opts, out=tmp_path / "lmp", figures=False, d=0.003, density=2500.0,
@@ -108,7 +109,7 @@ def test_a_liggghts_dump_in_si_units_gives_the_same_report(void_run, tmp_path):
                     radius=np.full(len(f.ids), d / 2)) for f in open_trajectory(void_run)]
     dump = tmp_path / "dump.si"
     write_dump(frames, dump)
-    opts = Options(heights=[4.0, 12.0], regions=[(0.0, 32.0)], window=(16.1, 29.3))
+    opts = Options(heights=[4.0, 12.0], regions=[(0.0, 32.0)], window=(16.1, 29.3), detrend="linear")
     h5 = analyze(void_run, options=opts, out=tmp_path / "h5", figures=False).data
     rep = analyze(dump, options=opts, out=tmp_path / "si", figures=False, density=2500.0,
                   timestep=0.1 * tau)

@@ -353,8 +353,11 @@ impl SpotModel {
                 }
             }
         };
+        // no more threads than spots can climb at once: one per lag in the packing's height
+        // (at most half the ceiling), the others would only spin
+        let room = 1 + (0.5 * self.cfg.ceiling / (lag as f64 * self.cfg.dz)).ceil() as usize;
         std::thread::scope(|scope| {
-            for _ in 1..self.threads.min(e) {
+            for _ in 1..self.threads.min(e).min(room) {
                 scope.spawn(work);
             }
             work();

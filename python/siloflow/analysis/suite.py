@@ -44,6 +44,9 @@ class Options:
     every particle is the costliest per frame. ``displacement_correlations``: for trajectories
     with stored velocities, C(r) also of the velocities averaged over one snapshot interval
     (``VelocityCorrelation(velocity="displacement")``, in ``Results.displacement_correlations``).
+    ``detrend``: the diffusion's (:class:`~siloflow.analysis.diffusion.Diffusion`); None: each
+    source's model's (``default_detrend``: "linear" for void runs, else "flow"; a dump has no
+    model), also when one resolved ``Options`` measures several models (``compare``).
     """
 
     heights: Sequence[float] | None = None
@@ -68,6 +71,7 @@ class Options:
     cell: float = 1.0
     #: where frames carry velocities (DEM), also C(r) of the displacements between frames
     displacement_correlations: bool = True
+    detrend: str | None = None
 
     def resolved(self, geo: Geometry, frames: int | None = None) -> "Options":
         """A copy with every default filled in from the geometry (and the number of frames)."""
@@ -203,7 +207,7 @@ def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progres
     window = Window(z=tuple(o.window), x=tuple(o.window_x) if o.window_x else None,
                     y=tuple(o.window_y) if o.window_y else None)
     if "diffusion" in only:
-        first_pass["diffusion"] = Diffusion(window, blocks=o.blocks, detrend=default_detrend(geo.model), **kw)
+        first_pass["diffusion"] = Diffusion(window, blocks=o.blocks, detrend=o.detrend or default_detrend(geo.model), **kw)
     if "neighbours" in only:
         first_pass["neighbours"] = NeighbourPersistence(window, cutoff=o.cutoff, blocks=o.blocks, **kw)
     if "packing" in only:
