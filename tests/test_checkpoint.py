@@ -288,3 +288,19 @@ def test_pour_checkpoint_steps_are_whole_pour_checks():
     scn = load_scenario("dem-quick", ["run.checkpoint_every=4", "run.snapshot_interval=0.25"])
     assert dem_module.pour_checkpoint_steps(scn) == 5000
     assert dem_module.POUR_CHUNK % dem_module._engine.DemEngine.POUR_CHECK_EVERY == 0
+
+
+def test_a_spot_checkpoint_without_the_departed_array_is_refused(tmp_path, capsys):
+    """Spot checkpoints hold the particles waiting to rain back (``departed``, since spots climb
+    in epochs): one written before that is refused by name, not misread."""
+    out = tmp_path / "spot"
+    run = ["run", "spot-quick", "--out", str(out), "--quiet", "--no-figures",
+           "--set", "run.checkpoint_every=2", "--set", "run.duration=4"]
+    assert main(run) == 0
+    ckpt = out / "checkpoint.npz"
+    with np.load(ckpt, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "departed"}
+    np.savez(ckpt, **arrays)
+    capsys.readouterr()
+    assert main(run + ["--resume"]) == 2
+    assert "not a usable spot checkpoint: no departed" in capsys.readouterr().err

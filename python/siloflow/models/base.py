@@ -104,6 +104,10 @@ class EventModel(EngineModel):
 
     def _restore(self, checkpoint: dict) -> None:
         a = checkpoint["arrays"]
+        missing = [k for k in self.state_names if k not in a]
+        if missing:
+            raise InputError(f"{checkpoint['path']}: not a usable {self.name} checkpoint: no "
+                             f"{', '.join(missing)} (written by another siloflow version?)")
         try:
             self.engine.set_state(*(a[k] for k in self.state_names))
         except (ValueError, TypeError, KeyError) as exc:
