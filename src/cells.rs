@@ -54,15 +54,23 @@ impl CellGrid {
         idx
     }
 
-    /// Call `f` with every cell that intersects the bounding box of the ball (p, radius).
+    /// The first and last cell index along each axis of the bounding box of the ball
+    /// (p, radius) (0 on the axes beyond `dim`).
     #[inline]
-    pub fn for_each_cell_near(&self, p: &[f64], radius: f64, mut f: impl FnMut(usize)) {
+    fn box_of(&self, p: &[f64], radius: f64) -> ([usize; 3], [usize; 3]) {
         let mut lo = [0usize; 3];
         let mut hi = [0usize; 3];
         for a in 0..self.dim {
             lo[a] = self.axis(a, p[a] - radius);
             hi[a] = self.axis(a, p[a] + radius);
         }
+        (lo, hi)
+    }
+
+    /// Call `f` with every cell that intersects the bounding box of the ball (p, radius).
+    #[inline]
+    pub fn for_each_cell_near(&self, p: &[f64], radius: f64, mut f: impl FnMut(usize)) {
+        let (lo, hi) = self.box_of(p, radius);
         for k in lo[2]..=hi[2] {
             for j in lo[1]..=hi[1] {
                 for i in lo[0]..=hi[0] {
@@ -71,21 +79,14 @@ impl CellGrid {
             }
         }
     }
-}
 
-impl CellGrid {
     /// Call `f` with every cell that intersects the ball (p, radius), in the order of
     /// [`CellGrid::for_each_cell_near`] (a ball's bounding box holds ~1.4 times the cells the
     /// ball meets). The boundary cells reach out to infinity: they hold the points clamped
     /// into them.
     #[inline]
     pub fn for_each_cell_in_ball(&self, p: &[f64], radius: f64, mut f: impl FnMut(usize)) {
-        let mut lo = [0usize; 3];
-        let mut hi = [0usize; 3];
-        for a in 0..self.dim {
-            lo[a] = self.axis(a, p[a] - radius);
-            hi[a] = self.axis(a, p[a] + radius);
-        }
+        let (lo, hi) = self.box_of(p, radius);
         // squared distance from p to the slab of cell k along axis a
         let gap2 = |a: usize, k: usize| -> f64 {
             if a >= self.dim {
@@ -191,9 +192,16 @@ impl CellMembers {
         self.slot[p as usize].0 != NONE
     }
 
+    /// The members (and their filed positions) of cell `c`.
+    #[inline]
+    pub fn cell(&self, c: usize) -> (&[u32], &[[f64; 3]]) {
+        (&self.members[c], &self.coords[c])
+    }
+
     /// Append to `out` the members filed strictly within `radius` of `centre`, in the order
-    /// [`CellMembers::for_each_candidate`] visits them (skipping the cells beyond `radius`). Branch-free: a spot step's ~430
-    /// candidates for ~60 hits made the test a mispredicted branch in every seventh.
+    /// [`CellMembers::for_each_candidate`] visits them (skipping the cells beyond `radius`).
+    /// Branch-free: a spot step's ~430 candidates for ~60 hits made the test a mispredicted
+    /// branch in every seventh.
     pub fn collect_within(&self, centre: &[f64], radius: f64, out: &mut Vec<u32>) {
         let c = Self::padded(centre);
         let r2max = radius * radius;
@@ -220,25 +228,6 @@ impl CellMembers {
                 f(q, x);
             }
         });
-    }
-}
-
-impl CellMembers {
-    /// Members of every cell the ball (p, radius) meets, with their filed positions, in the
-    /// order of [`CellMembers::for_each_candidate`]; the caller checks distances.
-    #[inline]
-    pub fn for_each_candidate_in_ball(&self, p: &[f64], radius: f64, mut f: impl FnMut(u32, &[f64; 3])) {
-        self.grid.for_each_cell_in_ball(p, radius, |c| {
-            for (&q, x) in self.members[c].iter().zip(&self.coords[c]) {
-                f(q, x);
-            }
-        });
-    }
-
-    /// The members (and their filed positions) of cell `c`.
-    #[inline]
-    pub fn cell(&self, c: usize) -> (&[u32], &[[f64; 3]]) {
-        (&self.members[c], &self.coords[c])
     }
 }
 
@@ -293,19 +282,15 @@ mod tests {
                 .collect();
             assert_eq!(found, want);
             assert!(!cm.contains(7));
-            // the ball's cells alone find the same, also for points clamped into the boundary
-            // cells from outside the grid, and visit no more cells than the bounding box's
+            // the ball's cells alone (collect_within) find the same, also for points clamped
+            // into the boundary cells from outside the grid, and visit no more cells than the bounding box's
             let outside: Vec<f64> = (0..dim).map(|a| if a == 0 { 11.0 } else { 0.5 }).collect();
             cm.insert(7, &outside);
             pts[7] = outside;
             for centre in [vec![1.0; dim], (0..dim).map(|a| if a == 0 { 9.0 } else { 0.0 }).collect()] {
                 let within = |q: u32| (0..dim).map(|a| (pts[q as usize][a] - centre[a]).powi(2)).sum::<f64>() < r * r;
                 let mut found = Vec::new();
-                cm.for_each_candidate_in_ball(&centre, r, |q, _| {
-                    if within(q) {
-                        found.push(q);
-                    }
-                });
+                cm.collect_within(&centre, r, &mut found);
                 found.sort();
                 assert_eq!(found, (0..500u32).filter(|&q| within(q)).collect::<Vec<_>>());
                 assert_eq!(found.contains(&7), centre[0] == 9.0, "the clamped point, from {centre:?}");

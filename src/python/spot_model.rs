@@ -103,7 +103,7 @@ impl SpotModel {
         };
         let mut inner = spot::SpotModel::new(cfg, positions.as_array().iter().copied().collect())
             .map_err(PyValueError::new_err)?;
-        inner.set_threads(if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads });
+        inner.set_threads(threads);
         Ok(SpotModel { inner })
     }
 

@@ -128,11 +128,10 @@ struct Silo<'a> {
 #[derive(Clone, Debug)]
 struct Climb {
     rng: Stream,
-    /// The spot's number: its stream and its batches' marks.
-    number: u64,
     s: [f64; 3],
     steps: usize,
     done: bool,
+    /// The current batch's mark in `moved_in`: (spot number + 1) 2^24 + batches so far.
     batch: u64,
     /// Centres of the first and the last step of the current batch, and its steps.
     batch_ends: [[f64; 3]; 2],
@@ -188,9 +187,10 @@ impl SpotModel {
         })
     }
 
-    /// Threads the spots of an epoch climb on (at least 1); the results do not depend on it.
+    /// Threads the spots of an epoch climb on (0: one per core, as DEM's pool); the results do
+    /// not depend on it.
     pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads.max(1);
+        self.threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
     }
 
     pub fn threads(&self) -> usize {
@@ -449,7 +449,6 @@ impl Climb {
     fn new(cfg: &SpotConfig) -> Self {
         Climb {
             rng: Stream::new(0),
-            number: 0,
             s: [0.0; 3],
             steps: 0,
             done: false,
@@ -467,7 +466,6 @@ impl Climb {
     /// Spot number `n`, at its entry point.
     fn start(&mut self, cfg: &SpotConfig, n: u64) {
         self.rng = spot_stream(cfg.seed, n);
-        self.number = n;
         self.s = entry_point(cfg, &mut self.rng);
         self.steps = 0;
         self.done = false;

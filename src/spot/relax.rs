@@ -240,7 +240,6 @@ impl Relaxer {
             std::mem::swap(v, tmp);
         }
         permute(&mut self.idx, &self.order, &mut self.tmp_u32);
-        permute(&mut self.cell, &self.order, &mut self.tmp_u32);
         permute(&mut self.x, &self.order, &mut self.shift);
         permute(&mut self.role, &self.order, &mut self.tmp_role);
     }

@@ -207,7 +207,8 @@ def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progres
     window = Window(z=tuple(o.window), x=tuple(o.window_x) if o.window_x else None,
                     y=tuple(o.window_y) if o.window_y else None)
     if "diffusion" in only:
-        first_pass["diffusion"] = Diffusion(window, blocks=o.blocks, detrend=o.detrend or default_detrend(geo.model), **kw)
+        first_pass["diffusion"] = Diffusion(window, blocks=o.blocks,
+                                            detrend=o.detrend or default_detrend(geo.model), **kw)
     if "neighbours" in only:
         first_pass["neighbours"] = NeighbourPersistence(window, cutoff=o.cutoff, blocks=o.blocks, **kw)
     if "packing" in only:

@@ -145,8 +145,9 @@ class SpotModel(EventModel):
         if checkpoint is not None:
             self._restore(checkpoint)
 
-    #: Arrays of the engine's state(): positions, their order in the cells, counters and random
-    #: stream (the start packing and what it sets, N_s and the rate, come again from the scenario).
+    #: Arrays of the engine's state(): positions, their order in the cells, the particles waiting
+    #: to rain back, counters and the reinsertion's random stream (the start packing and what it
+    #: sets, N_s and the rate, come again from the scenario).
     state_names = ("positions", "cell_order", "departed", "counters", "rng")
 
     def inject(self, n: int, last: bool) -> None:
