@@ -140,14 +140,15 @@ def test_rerun_resumes_running_only_unfinished_variants(tmp_path):
 
 @pytest.mark.slow
 def test_interrupted_sweep_resumes_from_the_checkpoint(tmp_path):
-    """Ctrl-C (SIGINT) while a long variant runs (16 s of work): exit 130 within the workers'
-    few seconds of grace, the manifest has it pending; the rerun skips the finished variant and
-    continues the long one from its checkpoint."""
+    """Ctrl-C (SIGINT) while a long variant runs (~16 s of work; 3,000 tau took 4 s, less than
+    the workers' grace, and sometimes finished first): exit 130 within the workers' few seconds
+    of grace, the manifest has it pending; the rerun skips the finished variant and continues
+    the long one from its checkpoint."""
     path = tmp_path / "s.toml"
     path.write_text('scenario = "void-quick"\n[set.run]\nreinsert = true\nsnapshot_interval = 1.0\n'
-                    '[vary]\n"run.duration" = [2.0, 3000.0]\n')
+                    '[vary]\n"run.duration" = [2.0, 12000.0]\n')
     out = tmp_path / "out"
-    long_dir = out / "variants" / "run.duration=3000"
+    long_dir = out / "variants" / "run.duration=12000"
     cmd = [sys.executable, "-m", "siloflow.cli", "sweep", str(path), "--out", str(out), "--workers", "1", "--quiet"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
@@ -163,12 +164,12 @@ def test_interrupted_sweep_resumes_from_the_checkpoint(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and err.strip() == "siloflow: interrupted"
     manifest = json.loads((out / "sweep.json").read_text())["variants"]
-    assert manifest["run.duration=2"]["status"] == "ok" and manifest["run.duration=3000"]["status"] == "pending"
+    assert manifest["run.duration=2"]["status"] == "ok" and manifest["run.duration=12000"]["status"] == "pending"
     assert not (long_dir / "summary.json").exists()
     again = sweep(path, out, workers=1, processes=False, progress=False)
-    assert again.ran == ["run.duration=3000"] and again.skipped == ["run.duration=2"]
+    assert again.ran == ["run.duration=12000"] and again.skipped == ["run.duration=2"]
     summary = json.loads((long_dir / "summary.json").read_text())
-    assert summary["resumed_after_frame"] > 0 and summary["frames"] == 3001
+    assert summary["resumed_after_frame"] > 0 and summary["frames"] == 12001
 
 
 def test_default_cluster_of_processes_and_a_running_scheduler(tmp_path, capsys):
