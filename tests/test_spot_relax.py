@@ -64,8 +64,8 @@ def test_the_automatic_intervals_relax_more_often_near_the_floor(silo_3d):
     """spot.relax_every = "auto" (the default) relaxes when the block has moved k w dz = 0.04 d
     in the bulk (at most 4 relax_reach / dz = 20 steps) and 0.004 d near the floor, where the
     floor stops the block and what it pushes down piles up beside the orifice. Relaxing every
-    10th step everywhere leaves 3.5 % overlapping by more than 0.1 d (~45 particles), all
-    within 5 d of the floor, a mean overlap of 0.026 d, and compacts the column over the
+    10th step everywhere leaves 3-4.5 % overlapping by more than 0.1 d (~45 particles), nearly
+    all within 5 d of the floor, a mean overlap of 0.026 d, and compacts the column over the
     orifice by 0.036 (counting error ~0.01); "auto", with half as many relaxations in the bulk,
     leaves 0-0.16 % (0-2 particles), 0.011 d, and keeps the column (-0.005, +0.010). Each spot
     still drains about N_s w particles (1.0-1.1 measured)."""
@@ -75,7 +75,8 @@ def test_the_automatic_intervals_relax_more_often_near_the_floor(silo_3d):
     assert (half_w.relax_every, half_w.relax_every_floor) == (20, 4)
     p = every10.positions()
     ov10, z10 = overlaps(p), p[np.isfinite(p[:, 0])][:, -1]
-    assert np.mean(ov10 > 0.1) > 0.015 and np.all(z10[ov10 > 0.1] < 5.0), np.mean(ov10 > 0.1)
+    # near the floor: 95-100 % of them within 5 d (seeds 1-3), where uniformly ~30 % would be
+    assert np.mean(ov10 > 0.1) > 0.015 and np.mean(z10[ov10 > 0.1] < 5.0) > 0.9, np.mean(ov10 > 0.1)
     dphi10 = column_fraction(every10, p, 1.0, 10.0) - column_fraction(every10, start10, 1.0, 10.0)
     for m, s0 in ((auto, start), (half_w, start_h)):
         assert m.discharged > 200

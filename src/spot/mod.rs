@@ -16,9 +16,11 @@
 //! it: at a snapshot) rain back when its last spot has left, in the order they left, from the
 //! model's own stream.
 //!
-//! With `relax`, every `relax.every`-th spot step (every `relax.floor_every`-th near the floor,
-//! and a spot's last) is followed by an elastic relaxation around the steps since the last one
-//! ([`crate::spot::relax`], docs/physics.md §7) that keeps the packing valid.
+//! A spot's steps are drawn one by one and applied in batches ([`patch`]: the particles around
+//! them copied once, moved step by step, written back once). With `relax` a batch is the
+//! `relax.every` steps (`relax.floor_every` near the floor, and a spot's last) between two
+//! elastic relaxations, each around the batch's path ([`crate::spot::relax`], docs/physics.md
+//! §7), which keep the packing valid; without, [`BASIC_BATCH`] steps.
 //!
 //! With several threads the spots of an epoch climb at once, each one far enough below the one
 //! before it ([`SpotModel::lag_steps`]) that the two never read or move the same particles or
@@ -26,6 +28,7 @@
 //! number of threads.
 
 pub mod packing;
+pub mod patch;
 pub mod relax;
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::*};
@@ -33,6 +36,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::*};
 use crate::cells::{CellGrid, CellMembers};
 use crate::geometry::Container;
 use crate::rng::Stream;
+use patch::Patch;
 use relax::{Relax, Relaxer};
 
 /// Which point of a spot's step selects the particles it moves.
@@ -91,6 +95,17 @@ pub const EPOCH: u64 = 16;
 /// Steps a spot climbs between two looks at the spot above it (with several threads).
 const CHUNK: usize = 8;
 
+/// Steps of a batch without relaxation: applied together on one patch of the packing.
+const BASIC_BATCH: usize = 16;
+
+/// A batch also ends once its particles may have moved this far (d), `w` times the spot's
+/// path: the patch holds the particles within the spot's radius plus that of its steps.
+const MAX_TRAVEL: f64 = 0.5;
+
+/// How far the floor may lift a particle that a step moves from over the orifice (below
+/// z = 0.5) to over the floor: the patch reaches that much further near the floor.
+const FLOOR_LIFT: f64 = 0.5;
+
 #[derive(Clone, Debug)]
 pub struct SpotModel {
     cfg: SpotConfig,
@@ -99,9 +114,6 @@ pub struct SpotModel {
     cells: CellMembers,
     /// The stream of reinsertion (each spot draws from its own: [`spot_stream`]).
     rng: Stream,
-    /// The batch of spot steps (since the last relaxation) that last moved each particle: the
-    /// relaxation's block. A batch's mark (its spot's number and its own) is never reused.
-    moved_in: Vec<u64>,
     /// Particles that left during this epoch, to rain back in this order.
     departed: Vec<u32>,
     /// Climbs' scratch space, kept from one epoch to the next.
@@ -121,7 +133,6 @@ struct Silo<'a> {
     cfg: &'a SpotConfig,
     pos: &'a mut [f64],
     cells: &'a mut CellMembers,
-    moved_in: &'a mut [u64],
 }
 
 /// One spot's climb: where it is, its random stream, its current batch, and scratch space.
@@ -129,17 +140,14 @@ struct Silo<'a> {
 struct Climb {
     rng: Stream,
     s: [f64; 3],
+    /// Steps drawn (the batch's included).
     steps: usize,
     done: bool,
-    /// The current batch's mark in `moved_in`: (spot number + 1) 2^24 + batches so far.
-    batch: u64,
-    /// Centres of the first and the last step of the current batch, and its steps.
-    batch_ends: [[f64; 3]; 2],
-    batch_steps: usize,
-    hits: Vec<u32>,
-    /// Scratch: the particles a relaxation pushed out through the orifice.
-    leaving: Vec<u32>,
-    /// Particles that left with `reinsert`, in order.
+    /// The current batch: the steps drawn since the last one was applied, each step's centre
+    /// and the particles' move (`−w` times the spot's displacement).
+    batch: Vec<[[f64; 3]; 2]>,
+    patch: Patch,
+    /// Particles that left, in order (with `reinsert`, to rain back).
     departed: Vec<u32>,
     relaxer: Option<Relaxer>,
     counters: SpotCounters,
@@ -177,7 +185,6 @@ impl SpotModel {
             pos: positions,
             cells,
             rng,
-            moved_in: vec![0; n],
             departed: Vec::new(),
             spare: Vec::new(),
             threads: 1,
@@ -256,22 +263,27 @@ impl SpotModel {
     }
 
     fn silo(&mut self) -> Silo<'_> {
-        Silo { cfg: &self.cfg, pos: &mut self.pos, cells: &mut self.cells, moved_in: &mut self.moved_in }
+        Silo { cfg: &self.cfg, pos: &mut self.pos, cells: &mut self.cells }
     }
 
     /// How many steps a spot waits for the one before it: then, climbing at the same pace, the
-    /// two never read or move the same particles or cells, even `CHUNK` steps apart. Around a
-    /// spot at height h, a step reads and moves particles within `radius` of it, a relaxation
-    /// within its halo of the middle of its batch (up to half a batch lower): so a spot `apart`
-    /// below another meets no cell row of it (its rows of cells are `size` tall).
+    /// two never read or move the same particles or cells, even `CHUNK` steps apart. A spot
+    /// at height h applies a batch of steps drawn up to h (at most [`Climb::batch_len`], its
+    /// own `dz` included), in a patch of the cells within `reach` of them: the steps' balls,
+    /// the relaxation's halo. So a spot `apart` below another meets no cell row of it (its
+    /// rows of cells are `size` tall).
     pub fn lag_steps(&self) -> usize {
         let cfg = &self.cfg;
-        let (reach, back) = match cfg.relax {
-            Some(r) => (relax::halo(cfg.radius, r.reach), 0.5 * r.every.max(1) as f64 * cfg.dz + cfg.dz),
-            None => (cfg.radius, 0.0),
+        let (longest, halo) = match cfg.relax {
+            Some(r) => (r.every.max(1), relax::halo(cfg.radius, r.reach)),
+            None => (BASIC_BATCH, 0.0),
         };
+        // a batch's particles move up to MAX_TRAVEL, and one step further (no longer than the
+        // container's diagonal, mirrored at the walls)
+        let step = (cfg.dz.powi(2) + cfg.container.width.powi(2) + cfg.container.depth.powi(2)).sqrt();
+        let reach = halo.max(cfg.radius + MAX_TRAVEL + cfg.w * step + FLOOR_LIFT);
         // + 0.5 d: the particles' own moves meanwhile (w dz a step, and the relaxation's pushes)
-        let apart = back + 2.0 * reach + self.cells.grid.size + 0.5;
+        let apart = (longest + 1) as f64 * cfg.dz + 2.0 * reach + self.cells.grid.size + 0.5;
         (apart / cfg.dz).ceil() as usize + CHUNK
     }
 
@@ -452,11 +464,8 @@ impl Climb {
             s: [0.0; 3],
             steps: 0,
             done: false,
-            batch: 0,
-            batch_ends: [[0.0; 3]; 2],
-            batch_steps: 0,
-            hits: Vec::new(),
-            leaving: Vec::new(),
+            batch: Vec::new(),
+            patch: Patch::default(),
             departed: Vec::new(),
             relaxer: cfg.relax.map(|r| Relaxer::new(r, cfg.dim, cfg.radius, cfg.container.clone())),
             counters: SpotCounters::default(),
@@ -469,30 +478,34 @@ impl Climb {
         self.s = entry_point(cfg, &mut self.rng);
         self.steps = 0;
         self.done = false;
-        self.batch = (n + 1) << 24; // batch numbers below 2^24 a spot: no mark repeats
+        self.batch.clear();
         self.departed.clear();
         self.counters = SpotCounters { spots: 1, ..SpotCounters::default() };
-        self.start_batch();
     }
 
-    fn start_batch(&mut self) {
-        self.batch_steps = 0;
-        self.batch += 1;
+    /// Steps in a batch that ends at height `z`: `relax.every` (`relax.floor_every` near the
+    /// floor), or [`BASIC_BATCH`] without relaxation.
+    fn batch_len(cfg: &SpotConfig, z: f64) -> usize {
+        match cfg.relax {
+            Some(r) if z < relax::floor_zone(cfg.radius, r.reach) => r.floor_every.clamp(1, r.every.max(1)),
+            Some(r) => r.every.max(1),
+            None => BASIC_BATCH,
+        }
     }
 
-    /// Climb on until the spot has taken `until` steps in all, or has left.
+    /// Climb on until the spot has drawn `until` steps in all, or has left. The steps are drawn
+    /// one by one and applied a batch at a time.
     fn advance(&mut self, silo: &mut Silo, until: usize) {
         let cfg = silo.cfg;
         let dim = cfg.dim;
         let sigma = (2.0 * cfg.b_s * cfg.dz).sqrt();
         let walls = [cfg.container.half_width(), 0.5 * cfg.container.depth];
-        let every = cfg.relax.map_or(0, |r| r.every.max(1));
-        let floor_every = cfg.relax.map_or(0, |r| r.floor_every.clamp(1, every.max(1)));
-        let floor_zone = cfg.relax.map_or(0.0, |r| relax::floor_zone(cfg.radius, r.reach));
+        let mut travel: f64 = self.batch.iter().map(|[_, d]| d.iter().map(|v| v * v).sum::<f64>().sqrt()).sum();
         while !self.done && self.steps < until {
             let s = self.s;
             if s[dim - 1] >= cfg.ceiling {
-                self.finish(silo);
+                self.apply_batch(silo);
+                self.done = true;
                 break;
             }
             // The step, with the horizontal part mirrored at the walls.
@@ -503,120 +516,75 @@ impl Climb {
             }
             end[dim - 1] = s[dim - 1] + cfg.dz;
             let mut centre = [0.0; 3];
-            let mut disp = [0.0; 3];
+            let mut shift = [0.0; 3];
             for a in 0..dim {
-                disp[a] = end[a] - s[a];
+                shift[a] = cfg.w * (end[a] - s[a]);
                 centre[a] = if cfg.rule == Rule::Midpoint { 0.5 * (s[a] + end[a]) } else { s[a] };
             }
             self.steps += 1;
-            self.counters.spot_steps += 1;
-            if !self.displace(silo, &centre[..dim], &disp[..dim]) {
-                self.finish(silo); // nothing left above: the spot has reached the free surface
-                break;
-            }
-            if every > 0 {
-                if self.batch_steps == 0 {
-                    self.batch_ends[0] = centre;
-                }
-                self.batch_ends[1] = centre;
-                self.batch_steps += 1;
-                let k = if end[dim - 1] < floor_zone { floor_every } else { every };
-                if self.batch_steps >= k {
-                    self.relax_batch(silo);
-                }
-            }
+            self.batch.push([centre, shift]);
             self.s = end;
-        }
-    }
-
-    fn finish(&mut self, silo: &mut Silo) {
-        if silo.cfg.relax.is_some() && self.batch_steps > 0 {
-            self.relax_batch(silo); // what the last steps moved
-        }
-        self.done = true;
-    }
-
-    /// Move every particle within `radius` of `centre` by `−w disp`; false if there was none.
-    fn displace(&mut self, silo: &mut Silo, centre: &[f64], disp: &[f64]) -> bool {
-        let (dim, w) = (silo.cfg.dim, silo.cfg.w);
-        let mut hits = std::mem::take(&mut self.hits);
-        hits.clear();
-        silo.cells.collect_within(centre, silo.cfg.radius, &mut hits);
-        // Cell order depends only on the state, so the move order is deterministic.
-        for &q in &hits {
-            let p = q as usize;
-            for (x, d) in silo.pos[p * dim..(p + 1) * dim].iter_mut().zip(disp) {
-                *x -= w * d;
-            }
-            silo.moved_in[p] = self.batch;
-            self.counters.particle_moves += 1;
-            if !silo.confine_and_file(q) {
-                self.depart(silo, q);
+            travel += shift.iter().map(|v| v * v).sum::<f64>().sqrt();
+            if self.batch.len() >= Self::batch_len(cfg, end[dim - 1]) || travel >= MAX_TRAVEL {
+                self.apply_batch(silo);
+                travel = 0.0;
             }
         }
-        let any = !hits.is_empty();
-        self.hits = hits;
-        any
     }
 
-    /// One elastic relaxation around the steps of the batch, then a new batch: the region is
-    /// the usual ball (radius + reach) around the middle of the batch's path, its block the
-    /// particles the batch moved. (A ball that holds every step's spot relaxes far more
-    /// particles and compacts the packing more: benchmarks/RESULTS.md.)
-    fn relax_batch(&mut self, silo: &mut Silo) {
-        let dim = silo.cfg.dim;
-        let [first, last] = self.batch_ends;
+    /// Apply the batch on a patch of the packing: each step moves every particle within
+    /// `radius` of its centre; the first that finds none has reached the free surface, and
+    /// the spot leaves. Then (with `relax`) one elastic relaxation around the middle of the
+    /// batch's path, the block the particles the batch moved. (A ball that holds every step's
+    /// spot relaxes far more particles and compacts the packing more: benchmarks/RESULTS.md.)
+    fn apply_batch(&mut self, silo: &mut Silo) {
+        if self.batch.is_empty() {
+            return;
+        }
+        let cfg = silo.cfg;
+        let dim = cfg.dim;
+        let travel: f64 = self.batch.iter().map(|[_, d]| d.iter().map(|v| v * v).sum::<f64>().sqrt()).sum();
+        let lowest = self.batch.iter().map(|[c, _]| c[dim - 1]).fold(f64::INFINITY, f64::min);
+        let lift = if lowest < cfg.radius + travel + FLOOR_LIFT { FLOOR_LIFT } else { 0.0 };
+        let reach = cfg.radius + travel + lift + 1e-9;
+        let patch = &mut self.patch;
+        patch.begin(silo.cells.grid.n_cells());
+        for [c, _] in &self.batch {
+            patch.add_ball(silo.cells, &c[..dim], reach);
+        }
+        let (first, last) = (self.batch[0][0], self.batch[self.batch.len() - 1][0]);
         let mut mid = [0.0; 3];
         for a in 0..dim {
             mid[a] = 0.5 * (first[a] + last[a]);
         }
-        if let Some(mut relaxer) = self.relaxer.take() {
-            let relaxed = relaxer.relax(silo.pos, silo.cells, &mid[..dim], silo.moved_in, self.batch);
-            // Relaxed particles are confined like moved ones; all of them are re-filed before
-            // any leaves.
-            let mut leaving = std::mem::take(&mut self.leaving);
-            leaving.clear();
-            for &q in relaxed {
-                self.counters.relax_moves += 1;
-                if !silo.confine_and_file(q) {
-                    leaving.push(q);
-                }
+        if let Some(r) = cfg.relax {
+            patch.add_ball(silo.cells, &mid[..dim], relax::halo(cfg.radius, r.reach));
+        }
+        let mut moved = false;
+        for [c, shift] in &self.batch {
+            self.counters.spot_steps += 1;
+            let hits = patch.displace(&silo.cells.grid, &cfg.container, c, reach, cfg.radius, shift);
+            self.counters.particle_moves += hits as u64;
+            if hits == 0 {
+                self.done = true; // nothing left above: the spot has reached the free surface
+                break;
             }
-            for &q in &leaving {
-                self.depart(silo, q);
+            moved = true;
+        }
+        if moved {
+            if let Some(relaxer) = self.relaxer.as_mut() {
+                self.counters.relax_moves += relaxer.relax(patch, &mid) as u64;
             }
-            self.leaving = leaving;
-            self.relaxer = Some(relaxer);
         }
-        self.start_batch();
-    }
-
-    /// Particle `q` has left through the orifice: out of the cells, and gone for good or
-    /// queued to rain back at the end of the epoch.
-    fn depart(&mut self, silo: &mut Silo, q: u32) {
-        self.counters.discharged += 1;
-        silo.cells.remove(q);
-        if silo.cfg.reinsert {
-            self.departed.push(q);
-        } else {
-            let dim = silo.cfg.dim;
-            silo.pos[q as usize * dim..(q as usize + 1) * dim].iter_mut().for_each(|v| *v = GONE);
+        let before = self.departed.len();
+        patch.write_back(silo.pos, silo.cells, &cfg.container, &mut self.departed);
+        self.counters.discharged += (self.departed.len() - before) as u64;
+        if !cfg.reinsert {
+            for q in self.departed.drain(before..) {
+                silo.pos[q as usize * dim..(q as usize + 1) * dim].iter_mut().for_each(|v| *v = GONE);
+            }
         }
-    }
-}
-
-impl Silo<'_> {
-    /// Confine the particle and re-file it in its cell; false (and not filed) if it dropped
-    /// below the floor, over the orifice: it is leaving.
-    fn confine_and_file(&mut self, q: u32) -> bool {
-        let (dim, p) = (self.cfg.dim, q as usize);
-        let x = &mut self.pos[p * dim..(p + 1) * dim];
-        self.cfg.container.confine(x, 0.5);
-        if x[dim - 1] < 0.0 {
-            return false;
-        }
-        self.cells.update(q, &self.pos[p * dim..(p + 1) * dim]);
-        true
+        self.batch.clear();
     }
 }
 
@@ -713,7 +681,6 @@ impl SpotModel {
         self.pos = s.pos;
         self.counters = s.counters;
         self.rng = Stream::from_state(s.rng);
-        self.moved_in.iter_mut().for_each(|b| *b = 0);
         Ok(())
     }
 }

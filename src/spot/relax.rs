@@ -13,11 +13,12 @@
 //! at the free surface and the walls.)
 //!
 //! The sweep runs on a local copy: the region and the fixed particles around it (within one
-//! diameter) are gathered once, sorted into a small grid of their own and read from there,
-//! contiguous, instead of through the global cells (several times faster).
+//! diameter) are taken from the batch's patch ([`crate::spot::patch`]), sorted into a small
+//! grid of their own and read from there, contiguous, instead of through the global cells
+//! (several times faster).
 
-use crate::cells::CellMembers;
 use crate::geometry::Container;
+use crate::spot::patch::{Patch, MOVED, RELAXED};
 
 /// The relaxation's parameters (see the module's documentation).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -110,7 +111,6 @@ pub struct Relaxer {
     start: Vec<u32>,
     fill: Vec<u32>,
     order: Vec<u32>,
-    relaxed: Vec<u32>,
     tmp_u32: Vec<u32>,
     tmp_role: Vec<Role>,
     /// The sweep's coordinates, one array per axis (padded by `PAD` far-away entries so that a
@@ -135,7 +135,6 @@ impl Relaxer {
             start: Vec::new(),
             fill: Vec::new(),
             order: Vec::new(),
-            relaxed: Vec::new(),
             tmp_u32: Vec::new(),
             tmp_role: Vec::new(),
             soa: [Vec::new(), Vec::new(), Vec::new()],
@@ -143,16 +142,14 @@ impl Relaxer {
         }
     }
 
-    /// Relax around `centre` (`dim` coordinates), the particles within `radius + reach` of
-    /// it, the block being those with `moved_in[p] == batch`: moves the relaxed
-    /// particles in `pos` (flat, `dim` per particle) and returns their indices, for the caller
-    /// to confine them and update its cells. `cells` must hold every particle present.
-    pub fn relax(&mut self, pos: &mut [f64], cells: &CellMembers, centre: &[f64], moved_in: &[u64], batch: u64)
-                 -> &[u32] {
+    /// Relax the particles of `patch` within `radius + reach` of `centre` (zero-padded in 2D),
+    /// the block being those the patch's steps moved: moves them in the patch, marks them
+    /// [`RELAXED`], and returns how many. The patch must hold every particle within the halo.
+    pub fn relax(&mut self, patch: &mut Patch, centre: &[f64; 3]) -> usize {
         let (dim, relax) = (self.dim, self.params);
         let reach = self.radius + relax.reach;
         let halo = halo(self.radius, relax.reach);
-        self.gather(dim, cells, centre, reach, halo, moved_in, batch);
+        self.gather(patch, centre, reach, halo);
         let n_axis = ((2.0 * halo / (1.0 + SLACK)).floor() as usize).max(1);
         let size = 2.0 * halo / n_axis as f64;
         self.sort_into_cells(dim, centre, halo, n_axis, size);
@@ -163,45 +160,38 @@ impl Relaxer {
             self.sweep::<2>(n_axis, relax.strength);
         }
         self.keep_block_motion(dim);
-        self.relaxed.clear();
-        for (i, &q) in self.idx.iter().enumerate() {
+        let mut relaxed = 0;
+        for (i, &l) in self.idx.iter().enumerate() {
             if self.role[i] != Role::Fixed {
-                pos[q as usize * dim..(q as usize + 1) * dim].copy_from_slice(&self.x[i][..dim]);
-                self.relaxed.push(q);
+                patch.x[l as usize] = self.x[i];
+                patch.flags[l as usize] |= RELAXED;
+                relaxed += 1;
             }
         }
-        &self.relaxed
+        relaxed
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn gather(&mut self, dim: usize, cells: &CellMembers, centre: &[f64], reach: f64, halo: f64,
-              moved_in: &[u64], batch: u64) {
-        self.idx.clear();
-        self.x.clear();
-        self.role.clear();
-        let c = [centre[0], centre[1], if dim == 3 { centre[2] } else { 0.0 }];
+    /// The patch's particles within the halo, and their roles (branch-free: most are kept).
+    fn gather(&mut self, patch: &Patch, c: &[f64; 3], reach: f64, halo: f64) {
         let (halo2, reach2) = (halo * halo, reach * reach);
-        // branch-free, as the spot step's search: append every candidate, keep those inside
-        cells.grid.for_each_cell_in_ball(centre, halo, |cell| {
-            let (ids, xs) = cells.cell(cell);
-            let mut n = self.idx.len();
-            let end = n + ids.len();
-            self.idx.resize(end, 0);
-            self.x.resize(end, [0.0; 3]);
-            self.role.resize(end, Role::Fixed);
-            for (&q, x) in ids.iter().zip(xs) {
-                // 2D pads with zeros on both sides: the same r² as two terms
-                let r2 = (x[0] - c[0]).powi(2) + (x[1] - c[1]).powi(2) + (x[2] - c[2]).powi(2);
-                let inside = (r2 < reach2) as usize;
-                self.idx[n] = q;
-                self.x[n] = *x;
-                self.role[n] = [Role::Fixed, Role::Relaxes, Role::Block][inside * (1 + (moved_in[q as usize] == batch) as usize)];
-                n += (r2 < halo2) as usize;
-            }
-            self.idx.truncate(n);
-            self.x.truncate(n);
-            self.role.truncate(n);
-        });
+        let len = patch.x.len();
+        self.idx.resize(len, 0);
+        self.x.resize(len, [0.0; 3]);
+        self.role.resize(len, Role::Fixed);
+        let mut n = 0;
+        for (l, (x, &f)) in patch.x.iter().zip(&patch.flags).enumerate() {
+            // 2D pads with zeros on both sides: the same r² as two terms (and those that left
+            // are far away)
+            let r2 = (x[0] - c[0]).powi(2) + (x[1] - c[1]).powi(2) + (x[2] - c[2]).powi(2);
+            let inside = (r2 < reach2) as usize;
+            self.idx[n] = l as u32;
+            self.x[n] = *x;
+            self.role[n] = [Role::Fixed, Role::Relaxes, Role::Block][inside * (1 + (f & MOVED != 0) as usize)];
+            n += (r2 < halo2) as usize;
+        }
+        self.idx.truncate(n);
+        self.x.truncate(n);
+        self.role.truncate(n);
     }
 
     /// Counting sort of the gathered particles into a local grid of `n_axis` cells a side.
@@ -413,8 +403,33 @@ impl Relaxer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cells::CellGrid;
+    use crate::cells::{CellGrid, CellMembers};
     use crate::geometry::{Container, OrificeShape};
+
+    /// Relax around `centre` (`dim` coordinates) as a spot's batch would, the block those with
+    /// `moved(q)`: writes the relaxed positions back into `pos` (unconfined) and returns the
+    /// relaxed particles.
+    fn relax_in_patch(r: &mut Relaxer, pos: &mut [f64], cells: &CellMembers, centre: &[f64],
+                      moved: impl Fn(u32) -> bool) -> Vec<u32> {
+        let dim = centre.len();
+        let mut patch = Patch::default();
+        patch.begin(cells.grid.n_cells());
+        patch.add_ball(cells, centre, halo(r.radius, r.params.reach));
+        for (f, &q) in patch.flags.iter_mut().zip(&patch.idx) {
+            *f = if moved(q) { MOVED } else { 0 };
+        }
+        let c = [centre[0], centre[1], if dim == 3 { centre[2] } else { 0.0 }];
+        let n = r.relax(&mut patch, &c);
+        let relaxed: Vec<u32> = (0..patch.idx.len()).filter(|&l| patch.flags[l] & RELAXED != 0).map(|l| patch.idx[l]).collect();
+        assert_eq!(relaxed.len(), n);
+        for l in 0..patch.idx.len() {
+            if patch.flags[l] & RELAXED != 0 {
+                let q = patch.idx[l] as usize;
+                pos[q * dim..(q + 1) * dim].copy_from_slice(&patch.x[l][..dim]);
+            }
+        }
+        relaxed
+    }
 
     fn relax_once(pos: &mut [f64], centre: [f64; 3], radius: f64) -> Vec<u32> {
         let c = Container { width: 20.0, depth: 20.0, orifice_shape: OrificeShape::Circle, orifice_width: 2.0 };
@@ -423,11 +438,10 @@ mod tests {
             cells.insert(p as u32, &pos[3 * p..3 * p + 3]);
         }
         // the block: what a spot step around `centre` would have moved
-        let moved: Vec<u64> = pos.chunks(3)
-            .map(|p| ((0..3).map(|a| (p[a] - centre[a]).powi(2)).sum::<f64>() < radius * radius) as u64)
-            .collect();
+        let start = pos.to_vec();
+        let moved = |q: u32| (0..3).map(|a| (start[3 * q as usize + a] - centre[a]).powi(2)).sum::<f64>() < radius * radius;
         let mut r = Relaxer::new(Relax { strength: 0.8, reach: 1.0, every: 1, floor_every: 1 }, 3, radius, c);
-        r.relax(pos, &cells, &centre, &moved, 1).to_vec()
+        relax_in_patch(&mut r, pos, &cells, &centre, moved)
     }
 
     /// Relax a jittered random packing around a few centres with the AVX2 scan and with the
@@ -452,7 +466,6 @@ mod tests {
             for p in 0..n {
                 cells.insert(p as u32, &pos[p * dim..(p + 1) * dim]);
             }
-            let moved: Vec<u64> = (0..n).map(|p| (p % 3 == 0) as u64).collect();
             let mut out = Vec::new();
             for avx2 in [true, false] {
                 let mut x = pos.clone();
@@ -460,7 +473,7 @@ mod tests {
                 r.avx2 = avx2;
                 for centre in [[0.0, 0.0, 3.0], [-5.5, 2.0, 7.0], [6.0, -2.5, 1.0]] {
                     let centre = if dim == 3 { centre.to_vec() } else { vec![centre[0], centre[2]] };
-                    let k = r.relax(&mut x, &cells, &centre, &moved, 1).len();
+                    let k = relax_in_patch(&mut r, &mut x, &cells, &centre, |q| q % 3 == 0).len();
                     assert!(k > 10, "dim {dim} centre {centre:?}: {k} relaxed of {n}");
                 }
                 out.push(x);
