@@ -30,6 +30,7 @@
 pub mod packing;
 pub mod patch;
 pub mod relax;
+pub mod simd;
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::*};
 
@@ -125,6 +126,8 @@ pub struct SpotModel {
     /// Tests: climb the spots together even on one thread, the youngest first (the most
     /// interleaved of the orders that give the same result).
     interleave: bool,
+    /// Tests: the scans one candidate at a time even where AVX2 runs them four at a time.
+    scalar: bool,
     pub counters: SpotCounters,
 }
 
@@ -190,6 +193,7 @@ impl SpotModel {
             threads: 1,
             overlapped_chunks: 0,
             interleave: false,
+            scalar: false,
             counters: SpotCounters::default(),
         })
     }
@@ -229,6 +233,10 @@ impl SpotModel {
             let e = left.min(EPOCH - self.counters.spots % EPOCH) as usize;
             let mut climbs: Vec<Climb> = (0..e as u64).map(|k| {
                 let mut c = self.spare.pop().unwrap_or_else(|| Climb::new(&self.cfg));
+                if self.scalar {
+                    c.patch.avx2 = false;
+                    c.relaxer.iter_mut().for_each(|r| r.avx2 = false);
+                }
                 c.start(&self.cfg, self.counters.spots + k);
                 c
             }).collect();
@@ -813,6 +821,24 @@ mod tests {
             for (threads, calls) in [(2, &[40][..]), (3, &[7, 20, 13][..])] {
                 assert_eq!(one.state(), run(threads, false, calls).state(), "dim {dim}, {threads} threads, calls {calls:?}");
             }
+        }
+    }
+
+    #[test]
+    fn the_four_wide_scans_change_nothing() {
+        // the step's hits and the relaxation's pairs found four at a time (AVX2) or one by one
+        for dim in [2, 3] {
+            let run = |scalar: bool| {
+                let mut m = model(dim, Rule::Midpoint, true, 6.0, 6);
+                m.cfg.w = 0.02;
+                m.cfg.relax = Some(Relax { strength: 0.8, reach: 1.0, every: 6, floor_every: 2 });
+                m.scalar = scalar;
+                m.inject(150, true);
+                m
+            };
+            let (fast, slow) = (run(false), run(true));
+            assert!(fast.counters.discharged > 0 && fast.counters.relax_moves > 0);
+            assert_eq!(fast.state(), slow.state(), "dim {dim}");
         }
     }
 

@@ -11,6 +11,7 @@
 
 use crate::cells::{CellGrid, CellMembers};
 use crate::geometry::Container;
+use crate::spot::simd;
 
 /// The spot moved the particle in this batch.
 pub const MOVED: u8 = 1;
@@ -22,12 +23,13 @@ pub const GONE: u8 = 4;
 /// Where a particle that has left is parked: no step or relaxation reaches it.
 const FAR: f64 = 1e30;
 
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct Patch {
     /// The particles, cell by cell, in the order the cells were added, and each cell's order.
     pub idx: Vec<u32>,
-    /// Their positions (zero-padded in 2D).
-    pub x: Vec<[f64; 3]>,
+    /// Their positions, one array per axis (zero in 2D's third), padded by 4 `FAR` entries
+    /// for the scan's vector loads.
+    pub x: [Vec<f64>; 3],
     pub flags: Vec<u8>,
     /// Local indices of the particles that left during the steps, in the order they left.
     pub left: Vec<u32>,
@@ -35,15 +37,25 @@ pub struct Patch {
     added: Vec<u32>,
     range: Vec<(u32, u32)>,
     stamp: u32,
-    /// Scratch: a step's hits.
+    /// Scratch: a step's hits (4 entries of slack for the packing stores).
     hits: Vec<u32>,
+    pub(crate) avx2: bool,
 }
+
+impl Default for Patch {
+    fn default() -> Self {
+        Patch { idx: Vec::new(), x: Default::default(), flags: Vec::new(), left: Vec::new(), added: Vec::new(),
+                range: Vec::new(), stamp: 0, hits: Vec::new(), avx2: simd::available() }
+    }
+}
+
+const PAD: usize = 4;
 
 impl Patch {
     /// Empty the patch for a grid of `n_cells` cells.
     pub fn begin(&mut self, n_cells: usize) {
         self.idx.clear();
-        self.x.clear();
+        self.x.iter_mut().for_each(|v| v.clear());
         self.flags.clear();
         self.left.clear();
         if self.added.len() != n_cells || self.stamp == u32::MAX {
@@ -55,18 +67,31 @@ impl Patch {
         self.stamp += 1;
     }
 
+    pub fn len(&self) -> usize {
+        self.idx.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.idx.is_empty()
+    }
+
     /// Add every cell meeting the ball (`centre`, `radius`) that is not in yet, whole.
     pub fn add_ball(&mut self, cells: &CellMembers, centre: &[f64], radius: f64) {
+        let n = self.idx.len();
+        self.x.iter_mut().for_each(|v| v.truncate(n)); // the padding
         cells.grid.for_each_cell_in_ball(centre, radius, |c| {
             if self.added[c] != self.stamp {
                 self.added[c] = self.stamp;
                 let (ids, xs) = cells.cell(c);
                 let start = self.idx.len() as u32;
                 self.idx.extend_from_slice(ids);
-                self.x.extend_from_slice(xs);
+                for (a, v) in self.x.iter_mut().enumerate() {
+                    v.extend(xs.iter().map(|x| x[a]));
+                }
                 self.range[c] = (start, start + ids.len() as u32);
             }
         });
+        self.x.iter_mut().for_each(|v| v.resize(v.len() + PAD, FAR));
         self.flags.resize(self.idx.len(), 0);
     }
 
@@ -77,41 +102,78 @@ impl Patch {
     /// Returns how many particles it moved.
     pub fn displace(&mut self, grid: &CellGrid, container: &Container, centre: &[f64; 3], reach: f64, radius: f64,
                     step: &[f64; 3]) -> usize {
-        let dim = grid.dim;
-        let r2max = radius * radius;
-        // find the hits branch-free first (a spot step's ~430 candidates for ~60 hits made the
-        // test a mispredicted branch in every seventh), then move them
         let mut hits = std::mem::take(&mut self.hits);
         hits.clear();
-        grid.for_each_cell_in_ball(&centre[..dim], reach, |c| {
-            debug_assert_eq!(self.added[c], self.stamp, "a step's cell is not in the patch");
-            let (a, b) = self.range[c];
-            let mut n = hits.len();
-            hits.resize(n + (b - a) as usize, 0);
-            for (i, x) in (a..b).zip(&self.x[a as usize..b as usize]) {
-                // 2D pads with zeros on both sides: the same r² as two terms
-                let r2 = (x[0] - centre[0]).powi(2) + (x[1] - centre[1]).powi(2) + (x[2] - centre[2]).powi(2);
-                hits[n] = i;
-                n += (r2 < r2max) as usize;
-            }
-            hits.truncate(n);
-        });
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: the CPU has AVX2 and POPCNT (checked when the patch was made)
+            unsafe { self.find_hits_avx2(grid, centre, reach, radius, &mut hits) };
+        } else {
+            self.find_hits::<false>(grid, centre, reach, radius, &mut hits);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        self.find_hits::<false>(grid, centre, reach, radius, &mut hits);
+        let dim = grid.dim;
         for &i in &hits {
-            let x = &mut self.x[i as usize];
+            let i = i as usize;
+            let mut x = [self.x[0][i], self.x[1][i], self.x[2][i]];
             for a in 0..dim {
                 x[a] -= step[a];
             }
             container.confine(&mut x[..dim], 0.5);
-            self.flags[i as usize] |= MOVED;
+            self.flags[i] |= MOVED;
             if x[dim - 1] < 0.0 {
-                *x = [FAR; 3];
-                self.flags[i as usize] |= GONE;
-                self.left.push(i);
+                x = [FAR; 3];
+                self.flags[i] |= GONE;
+                self.left.push(i as u32);
+            }
+            for (a, v) in self.x.iter_mut().enumerate() {
+                v[i] = x[a];
             }
         }
         let n = hits.len();
         self.hits = hits;
         n
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,popcnt")]
+    unsafe fn find_hits_avx2(&mut self, grid: &CellGrid, centre: &[f64; 3], reach: f64, radius: f64, hits: &mut Vec<u32>) {
+        self.find_hits::<true>(grid, centre, reach, radius, hits);
+    }
+
+    /// The particles strictly within `radius` of `centre`, in patch order, found branch-free
+    /// (a spot step's ~430 candidates for ~60 hits made the test a mispredicted branch in
+    /// every seventh); with `AVX2` four at a time, the same ones.
+    #[inline(always)]
+    fn find_hits<const AVX2: bool>(&self, grid: &CellGrid, centre: &[f64; 3], reach: f64, radius: f64, hits: &mut Vec<u32>) {
+        let r2max = radius * radius;
+        grid.for_each_cell_in_ball(&centre[..grid.dim], reach, |c| {
+            debug_assert_eq!(self.added[c], self.stamp, "a step's cell is not in the patch");
+            let (a, b) = (self.range[c].0 as usize, self.range[c].1 as usize);
+            let mut n = hits.len();
+            hits.resize(n + b - a + PAD, 0);
+            if AVX2 {
+                #[cfg(target_arch = "x86_64")]
+                for j in (a..b).step_by(4) {
+                    // SAFETY: AVX2 and POPCNT are enabled here (find_hits_avx2); the axes hold
+                    // PAD entries past every cell's end, and hits PAD past n
+                    unsafe {
+                        // 2D pads with zeros on both sides: the same r² as two terms
+                        let bits = simd::within4::<3>(&self.x, j, b, centre, -1.0, r2max);
+                        n += simd::compress4(j as u32, bits, hits.as_mut_ptr().add(n));
+                    }
+                }
+            } else {
+                let [x0, x1, x2] = &self.x;
+                for i in a..b {
+                    let r2 = (x0[i] - centre[0]).powi(2) + (x1[i] - centre[1]).powi(2) + (x2[i] - centre[2]).powi(2);
+                    hits[n] = i as u32;
+                    n += (r2 < r2max) as usize;
+                }
+            }
+            hits.truncate(n);
+        });
     }
 
     /// Write the particles that moved back into `pos` (`dim` per particle) and re-file them;
@@ -126,11 +188,12 @@ impl Patch {
             cells.remove(q);
             departed.push(q);
         }
-        for (i, (&q, x)) in self.idx.iter().zip(&mut self.x).enumerate() {
+        for (i, &q) in self.idx.iter().enumerate() {
             let f = self.flags[i];
             if f & (MOVED | RELAXED) == 0 || f & GONE != 0 {
                 continue;
             }
+            let mut x = [self.x[0][i], self.x[1][i], self.x[2][i]];
             if f & RELAXED != 0 {
                 container.confine(&mut x[..dim], 0.5);
             }

@@ -19,6 +19,7 @@
 
 use crate::geometry::Container;
 use crate::spot::patch::{Patch, MOVED, RELAXED};
+use crate::spot::simd;
 
 /// The relaxation's parameters (see the module's documentation).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -56,35 +57,6 @@ const SLACK: f64 = 0.05;
 const PAD: usize = 4;
 const FAR: f64 = 1e30;
 
-fn avx2_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    false
-}
-
-/// Bit `l` set where candidate `j + l` (`l < 4`, `j + l < end`) lies at `0 < r² < 1` from
-/// the point `x`, `r²` summed in the scalar code's order (no fused multiply-add).
-///
-/// # Safety
-/// AVX2 must be available and every `soa[a]` hold `j + 4` entries.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-unsafe fn touching4<const D: usize>(soa: &[Vec<f64>; 3], j: usize, end: usize, x: &[f64; 3]) -> u32 {
-    use std::arch::x86_64::*;
-    let sep = |a: usize| _mm256_sub_pd(_mm256_set1_pd(x[a]), _mm256_loadu_pd(soa[a].as_ptr().add(j)));
-    let (s0, s1) = (sep(0), sep(1));
-    let mut r2 = _mm256_add_pd(_mm256_mul_pd(s0, s0), _mm256_mul_pd(s1, s1));
-    if D == 3 {
-        let s2 = sep(2);
-        r2 = _mm256_add_pd(r2, _mm256_mul_pd(s2, s2));
-    }
-    let hit = _mm256_and_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(r2, _mm256_set1_pd(1.0)),
-                            _mm256_cmp_pd::<_CMP_GT_OQ>(r2, _mm256_setzero_pd()));
-    let bits = _mm256_movemask_pd(hit) as u32;
-    if end - j < 4 { bits & ((1 << (end - j)) - 1) } else { bits }
-}
-
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Role {
     /// Around the region: pushes, is not pushed.
@@ -116,7 +88,7 @@ pub struct Relaxer {
     /// The sweep's coordinates, one array per axis (padded by `PAD` far-away entries so that a
     /// vector load past a row's end stays in bounds), and whether it scans on AVX2 lanes.
     soa: [Vec<f64>; 3],
-    avx2: bool,
+    pub(crate) avx2: bool,
 }
 
 impl Relaxer {
@@ -138,7 +110,7 @@ impl Relaxer {
             tmp_u32: Vec::new(),
             tmp_role: Vec::new(),
             soa: [Vec::new(), Vec::new(), Vec::new()],
-            avx2: avx2_available(),
+            avx2: simd::available(),
         }
     }
 
@@ -163,7 +135,9 @@ impl Relaxer {
         let mut relaxed = 0;
         for (i, &l) in self.idx.iter().enumerate() {
             if self.role[i] != Role::Fixed {
-                patch.x[l as usize] = self.x[i];
+                for a in 0..3 {
+                    patch.x[a][l as usize] = self.x[i][a];
+                }
                 patch.flags[l as usize] |= RELAXED;
                 relaxed += 1;
             }
@@ -174,18 +148,20 @@ impl Relaxer {
     /// The patch's particles within the halo, and their roles (branch-free: most are kept).
     fn gather(&mut self, patch: &Patch, c: &[f64; 3], reach: f64, halo: f64) {
         let (halo2, reach2) = (halo * halo, reach * reach);
-        let len = patch.x.len();
+        let len = patch.idx.len();
         self.idx.resize(len, 0);
         self.x.resize(len, [0.0; 3]);
         self.role.resize(len, Role::Fixed);
         let mut n = 0;
-        for (l, (x, &f)) in patch.x.iter().zip(&patch.flags).enumerate() {
+        let [p0, p1, p2] = &patch.x;
+        for (l, &f) in patch.flags.iter().enumerate() { // (the axes' padding left out)
+            let x = [p0[l], p1[l], p2[l]];
             // 2D pads with zeros on both sides: the same r² as two terms (and those that left
             // are far away)
             let r2 = (x[0] - c[0]).powi(2) + (x[1] - c[1]).powi(2) + (x[2] - c[2]).powi(2);
             let inside = (r2 < reach2) as usize;
             self.idx[n] = l as u32;
-            self.x[n] = *x;
+            self.x[n] = x;
             self.role[n] = [Role::Fixed, Role::Relaxes, Role::Block][inside * (1 + (f & MOVED != 0) as usize)];
             n += (r2 < halo2) as usize;
         }
@@ -330,7 +306,7 @@ impl Relaxer {
                     while j < end {
                         // SAFETY: AVX2 is enabled here (sweep_avx2), and soa holds PAD entries
                         // past every row's end
-                        let bits = unsafe { touching4::<D>(&self.soa, j, end, &x) };
+                        let bits = unsafe { simd::within4::<D>(&self.soa, j, end, &x, 0.0, 1.0) };
                         if bits == 0 {
                             j += 4;
                         } else {
@@ -420,12 +396,14 @@ mod tests {
         }
         let c = [centre[0], centre[1], if dim == 3 { centre[2] } else { 0.0 }];
         let n = r.relax(&mut patch, &c);
-        let relaxed: Vec<u32> = (0..patch.idx.len()).filter(|&l| patch.flags[l] & RELAXED != 0).map(|l| patch.idx[l]).collect();
+        let relaxed: Vec<u32> = (0..patch.len()).filter(|&l| patch.flags[l] & RELAXED != 0).map(|l| patch.idx[l]).collect();
         assert_eq!(relaxed.len(), n);
         for l in 0..patch.idx.len() {
             if patch.flags[l] & RELAXED != 0 {
                 let q = patch.idx[l] as usize;
-                pos[q * dim..(q + 1) * dim].copy_from_slice(&patch.x[l][..dim]);
+                for a in 0..dim {
+                    pos[q * dim + a] = patch.x[a][l];
+                }
             }
         }
         relaxed
@@ -451,7 +429,7 @@ mod tests {
     fn the_avx2_scan_gives_the_same_bits_as_the_scalar_scan() {
         use crate::rng::Stream;
         use crate::spot::packing::random_packing;
-        if !avx2_available() {
+        if !simd::available() {
             return;
         }
         for dim in [2, 3] {
