@@ -292,7 +292,8 @@ impl SpotModel {
         let reach = halo.max(cfg.radius + MAX_TRAVEL + cfg.w * step + FLOOR_LIFT);
         // + 0.5 d: the particles' own moves meanwhile (w dz a step, and the relaxation's pushes)
         let apart = (longest + 1) as f64 * cfg.dz + 2.0 * reach + self.cells.grid.size + 0.5;
-        (apart / cfg.dz).ceil() as usize + CHUNK
+        // saturating: a huge w or reach (an infinite apart) is no lag at all, not a short one
+        ((apart / cfg.dz).ceil() as usize).saturating_add(CHUNK)
     }
 
     /// Climb the spots at once on `self.threads` threads: each takes the oldest spot that may
@@ -324,7 +325,7 @@ impl SpotModel {
                     if p == DONE {
                         continue;
                     }
-                    let free = above.is_none_or(|q: usize| q >= p + lag);
+                    let free = above.is_none_or(|q: usize| q >= p.saturating_add(lag));
                     if free && !busy[k].load(Relaxed) {
                         pick = Some((k, p, above.is_some()));
                         if !youngest_first {
@@ -822,6 +823,10 @@ mod tests {
                 assert_eq!(one.state(), run(threads, false, calls).state(), "dim {dim}, {threads} threads, calls {calls:?}");
             }
         }
+        // a w so large that spots could never climb at once: no lag, not a wrapped short one
+        let mut m = model(3, Rule::Midpoint, true, 6.0, 1);
+        m.cfg.w = 1e308;
+        assert_eq!(m.lag_steps(), usize::MAX);
     }
 
     #[test]
