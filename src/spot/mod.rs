@@ -544,7 +544,8 @@ impl Climb {
     /// Apply the batch on a patch of the packing: each step moves every particle within
     /// `radius` of its centre; the first that finds none has reached the free surface, and
     /// the spot leaves. Then (with `relax`) one elastic relaxation around the middle of the
-    /// batch's path, the block the particles the batch moved. (A ball that holds every step's
+    /// batch's path as drawn (in a spot's last batch, steps after the one that found none
+    /// included), the block the particles the batch moved. (A ball that holds every step's
     /// spot relaxes far more particles and compacts the packing more: benchmarks/RESULTS.md.)
     fn apply_batch(&mut self, silo: &mut Silo) {
         if self.batch.is_empty() {
