@@ -39,7 +39,6 @@ import argparse
 import json
 import lzma
 import os
-import platform
 import re
 import subprocess
 import sys
@@ -52,6 +51,8 @@ import numpy as np
 from siloflow import _engine
 from siloflow.bridges import lammps
 from siloflow.scenario import load_scenario
+
+from machine import describe  # benchmarks/machine.py
 
 # The reference bed lives beside the repository, in the project's shared/ folder (see its README).
 BED = str(Path(__file__).resolve().parents[2] / "shared" / "beds" / "settled_20k.data.xz")
@@ -358,7 +359,7 @@ def main() -> None:
     ver = re.search(r"Large-scale Atomic/Molecular Massively Parallel Simulator - (.+?)\n", ver)
     flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
     best = "avx512" if " avx512f" in flags else "avx2" if " avx2" in flags else "scalar"
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
+    print(f"machine: {describe()}, "
           f"load {os.getloadavg()[0]:.2f}; LAMMPS {lmp} ({ver.group(1).strip() if ver else '?'}); "
           f"siloflow kernel: {os.environ.get('SILOFLOW_DEM_ISA') or best}")
     pos, vel = read_bed(args.bed)

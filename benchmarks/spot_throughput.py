@@ -15,8 +15,6 @@ With ``--threads T`` the spots of an epoch (16) climb at once on T threads, with
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
 
 import numpy as np
@@ -24,6 +22,8 @@ import numpy as np
 from siloflow import _engine
 from siloflow.scenario import load_scenario
 from siloflow.models.spot import particles_per_spot, relax_intervals, spot_w
+
+from machine import describe  # benchmarks/machine.py
 
 
 def engine(scn, positions, relax=False, threads=1):
@@ -55,7 +55,7 @@ def main() -> None:
     pos, (sweeps, overlap, phi) = _engine.random_packing(
         dimension=3, width=c.width, depth=c.depth, fill_height=c.fill_height,
         packing_fraction=scn.particles.packing_fraction, tolerance=0.01, max_sweeps=4000, seed=1)
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
+    print(f"machine: {describe()}, "
           f"{threads} thread(s)")
     print(f"packing: {len(pos)} particles, phi {phi:.3f}, max overlap {overlap:.4f}, "
           f"{sweeps} sweeps, {time.perf_counter() - t0:.1f} s")

@@ -31,7 +31,6 @@ import argparse
 import json
 import lzma
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -40,6 +39,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 from scipy.spatial import cKDTree
+
+from machine import describe  # benchmarks/machine.py
 
 ROOT = Path(__file__).resolve().parent.parent
 BED = Path("/work/shared/beds/settled_20k.data.xz")
@@ -146,7 +147,7 @@ def main() -> None:
     import tempfile
     work = Path(args.work or tempfile.mkdtemp(prefix="spot-vs-dem-"))
     work.mkdir(parents=True, exist_ok=True)
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
+    print(f"machine: {describe()}, "
           f"load {load_average():.2f} at start; work in {work}")
     beds = make_beds(work, args.beds.split(","))
     everies = [int(k) for k in args.relax_every.split(",") if k] or [None]

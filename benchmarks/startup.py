@@ -10,13 +10,14 @@ import argparse
 import json
 import lzma
 import os
-import platform
 import resource
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from machine import describe  # benchmarks/machine.py
 
 BED = Path(__file__).resolve().parents[2] / "shared" / "beds" / "settled_20k.data.xz"
 SCENARIO = """name = "startup"
@@ -49,7 +50,7 @@ def main() -> None:
         scn = Path(tmp) / "startup.toml"
         scn.write_text(SCENARIO.format(bed=bed))
         exe = Path(sys.executable).with_name("siloflow")
-        print(f"machine: {platform.machine()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}")
+        print(f"machine: {describe()}, load {os.getloadavg()[0]:.1f}")
         for k in range(args.repeats):
             before = resource.getrusage(resource.RUSAGE_CHILDREN)
             t0 = time.perf_counter()
