@@ -198,27 +198,6 @@ impl CellMembers {
         (&self.members[c], &self.coords[c])
     }
 
-    /// Append to `out` the members filed strictly within `radius` of `centre`, in the order
-    /// [`CellMembers::for_each_candidate`] visits them (skipping the cells beyond `radius`).
-    /// Branch-free: a spot step's ~430 candidates for ~60 hits made the test a mispredicted
-    /// branch in every seventh.
-    pub fn collect_within(&self, centre: &[f64], radius: f64, out: &mut Vec<u32>) {
-        let c = Self::padded(centre);
-        let r2max = radius * radius;
-        self.grid.for_each_cell_in_ball(centre, radius, |cell| {
-            let (ids, xs) = (&self.members[cell], &self.coords[cell]);
-            let mut n = out.len();
-            out.resize(n + ids.len(), 0);
-            for (&q, x) in ids.iter().zip(xs) {
-                // 2D pads with zeros on both sides: the same r² as two terms
-                let r2 = (x[0] - c[0]).powi(2) + (x[1] - c[1]).powi(2) + (x[2] - c[2]).powi(2);
-                out[n] = q;
-                n += (r2 < r2max) as usize;
-            }
-            out.truncate(n);
-        });
-    }
-
     /// Members of every cell in the bounding box of the ball (p, radius), with their filed
     /// positions; the caller checks distances.
     #[inline]
@@ -282,7 +261,7 @@ mod tests {
                 .collect();
             assert_eq!(found, want);
             assert!(!cm.contains(7));
-            // the ball's cells alone (collect_within) find the same, also for points clamped
+            // the ball's cells alone (what a spot's patch reads) hold the same, also for points clamped
             // into the boundary cells from outside the grid, and visit no more cells than the bounding box's
             let outside: Vec<f64> = (0..dim).map(|a| if a == 0 { 11.0 } else { 0.5 }).collect();
             cm.insert(7, &outside);
@@ -290,7 +269,7 @@ mod tests {
             for centre in [vec![1.0; dim], (0..dim).map(|a| if a == 0 { 9.0 } else { 0.0 }).collect()] {
                 let within = |q: u32| (0..dim).map(|a| (pts[q as usize][a] - centre[a]).powi(2)).sum::<f64>() < r * r;
                 let mut found = Vec::new();
-                cm.collect_within(&centre, r, &mut found);
+                cm.grid.for_each_cell_in_ball(&centre, r, |c| found.extend(cm.cell(c).0.iter().filter(|&&q| within(q))));
                 found.sort();
                 assert_eq!(found, (0..500u32).filter(|&q| within(q)).collect::<Vec<_>>());
                 assert_eq!(found.contains(&7), centre[0] == 9.0, "the clamped point, from {centre:?}");

@@ -149,6 +149,8 @@ struct Climb {
     /// The current batch: the steps drawn since the last one was applied, each step's centre
     /// and the particles' move (`−w` times the spot's displacement).
     batch: Vec<[[f64; 3]; 2]>,
+    /// How far the batch may have moved a particle: the sum of its steps' move lengths.
+    travel: f64,
     patch: Patch,
     /// Particles that left, in order (with `reinsert`, to rain back).
     departed: Vec<u32>,
@@ -474,6 +476,7 @@ impl Climb {
             steps: 0,
             done: false,
             batch: Vec::new(),
+            travel: 0.0,
             patch: Patch::default(),
             departed: Vec::new(),
             relaxer: cfg.relax.map(|r| Relaxer::new(r, cfg.dim, cfg.radius, cfg.container.clone())),
@@ -488,6 +491,7 @@ impl Climb {
         self.steps = 0;
         self.done = false;
         self.batch.clear();
+        self.travel = 0.0;
         self.departed.clear();
         self.counters = SpotCounters { spots: 1, ..SpotCounters::default() };
     }
@@ -509,7 +513,6 @@ impl Climb {
         let dim = cfg.dim;
         let sigma = (2.0 * cfg.b_s * cfg.dz).sqrt();
         let walls = [cfg.container.half_width(), 0.5 * cfg.container.depth];
-        let mut travel: f64 = self.batch.iter().map(|[_, d]| d.iter().map(|v| v * v).sum::<f64>().sqrt()).sum();
         while !self.done && self.steps < until {
             let s = self.s;
             if s[dim - 1] >= cfg.ceiling {
@@ -533,10 +536,9 @@ impl Climb {
             self.steps += 1;
             self.batch.push([centre, shift]);
             self.s = end;
-            travel += shift.iter().map(|v| v * v).sum::<f64>().sqrt();
-            if self.batch.len() >= Self::batch_len(cfg, end[dim - 1]) || travel >= MAX_TRAVEL {
+            self.travel += shift.iter().map(|v| v * v).sum::<f64>().sqrt();
+            if self.batch.len() >= Self::batch_len(cfg, end[dim - 1]) || self.travel >= MAX_TRAVEL {
                 self.apply_batch(silo);
-                travel = 0.0;
             }
         }
     }
@@ -553,7 +555,7 @@ impl Climb {
         }
         let cfg = silo.cfg;
         let dim = cfg.dim;
-        let travel: f64 = self.batch.iter().map(|[_, d]| d.iter().map(|v| v * v).sum::<f64>().sqrt()).sum();
+        let travel = self.travel;
         let lowest = self.batch.iter().map(|[c, _]| c[dim - 1]).fold(f64::INFINITY, f64::min);
         let lift = if lowest < cfg.radius + travel + FLOOR_LIFT { FLOOR_LIFT } else { 0.0 };
         let reach = cfg.radius + travel + lift + 1e-9;
@@ -595,6 +597,7 @@ impl Climb {
             }
         }
         self.batch.clear();
+        self.travel = 0.0;
     }
 }
 

@@ -67,14 +67,6 @@ impl Patch {
         self.stamp += 1;
     }
 
-    pub fn len(&self) -> usize {
-        self.idx.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.idx.is_empty()
-    }
-
     /// Add every cell meeting the ball (`centre`, `radius`) that is not in yet, whole.
     pub fn add_ball(&mut self, cells: &CellMembers, centre: &[f64], radius: f64) {
         let n = self.idx.len();

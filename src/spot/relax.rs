@@ -396,7 +396,7 @@ mod tests {
         }
         let c = [centre[0], centre[1], if dim == 3 { centre[2] } else { 0.0 }];
         let n = r.relax(&mut patch, &c);
-        let relaxed: Vec<u32> = (0..patch.len()).filter(|&l| patch.flags[l] & RELAXED != 0).map(|l| patch.idx[l]).collect();
+        let relaxed: Vec<u32> = (0..patch.idx.len()).filter(|&l| patch.flags[l] & RELAXED != 0).map(|l| patch.idx[l]).collect();
         assert_eq!(relaxed.len(), n);
         for l in 0..patch.idx.len() {
             if patch.flags[l] & RELAXED != 0 {
