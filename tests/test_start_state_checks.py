@@ -69,3 +69,20 @@ def test_bad_atoms_are_refused_naming_them(tmp_path, capsys, model, case, expect
     assert rc == 2, err
     assert err == f"siloflow: error: particles.from: {data}: {expect}\n"
     assert not out.exists()
+
+
+def test_a_frame_of_a_draining_run_drops_what_falls_out(tmp_path, capsys):
+    """A trajectory frame mid-drain has particles in the orifice, below the floor: they are
+    leaving, so the start state leaves them out (a data file with one is still refused)."""
+    from siloflow.io.h5md import H5MDWriter
+    from siloflow.models.start_state import load_start_state
+
+    pos = np.vstack([GOOD, [[0.0, 0.0, -0.4]]])
+    box = np.array([[-5.0, 5.0], [-3.0, 3.0], [0.0, 40.0]])
+    with H5MDWriter(tmp_path / "t.h5", ids=np.arange(1, 5), species=np.zeros(4, np.int32), box=box) as w:
+        w.write(step=0, time=0.0, positions=pos, discharge=0)
+    state = load_start_state(f"{tmp_path / 't.h5'}@0", 3)
+    np.testing.assert_array_equal(state.ids, [1, 2, 3])
+    np.testing.assert_array_equal(state.positions, GOOD)
+    rc, err, _ = _run(tmp_path, capsys, f"{tmp_path / 't.h5'}@0", model="spot-quick")
+    assert rc == 0, err

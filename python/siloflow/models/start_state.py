@@ -8,7 +8,8 @@ velocities, where the file has them) at t = 0 instead of making its own packing.
   an optional ``Velocities`` section (``id vx vy vz``, and for style sphere ``wx wy wz``: the
   spins are read too, so a LAMMPS state with rotation continues as it would in LAMMPS).
 * H5MD: ``trajectory.h5`` or a run directory (the last frame), or ``PATH.h5@K`` for frame K.
-  Particles that had left (NaN) are dropped.
+  Particles that had left (NaN) are dropped, and so are those already below the floor: in a
+  frame of a draining run they are falling out through the orifice.
 
 2D models read ``(x, z)`` from files whose y is zero throughout (our own 2D exports).
 :func:`check_start_state` refuses, naming the atom, what no model can start from: non-finite
@@ -131,7 +132,8 @@ def _from_h5md(path: Path, frame: str) -> StartState:
             f = traj[k]
         except (ValueError, IndexError):
             raise InputError(f"particles.from: {path}@{frame}: no such frame (0..{len(traj) - 1})") from None
-        ok = f.present
+        ok = f.present.copy()
+        ok[ok] = f.positions[ok, -1] >= 0.0          # falling out through the orifice: gone
         vel = None if f.velocities is None else f.velocities[ok]
         spin = traj.file.get("particles/all/angular_velocity/value")     # other writers' spins
         om = None if spin is None or spin.shape[1:] != (len(ok), 3) else spin[k if k >= 0 else len(traj) + k][ok]
