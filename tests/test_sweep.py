@@ -224,6 +224,17 @@ def test_bad_sweep_file_exits_2_naming_the_key(tmp_path, capsys, text, message):
     assert not out.exists()
 
 
+def test_every_problem_of_a_sweep_file_at_once(tmp_path, capsys):
+    path = write(tmp_path, 'seedz = 2\n[set]\n"run.durration" = 3\n[vary]\n"orifice.widht" = [1]\n"dem.mu" = 3\n')
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: 4 problems:\n" in err, err
+    for message in ("seedz: unknown key", "set.run.durration: not a scenario key", "vary.orifice.widht: not a scenario key",
+                    "vary.dem.mu: expected a list of values or a range"):
+        assert f"\n  {message}" in err, err
+    assert not (tmp_path / "out").exists()
+
+
 def test_bad_base_scenario_and_out_dir_exit_2(tmp_path, capsys):
     path = tmp_path / "s.toml"
     path.write_text('scenario = "no-such-silo"\nseeds = 1\n')
@@ -231,7 +242,8 @@ def test_bad_base_scenario_and_out_dir_exit_2(tmp_path, capsys):
     assert "'no-such-silo' is neither a scenario file nor a built-in" in capsys.readouterr().err
     path.write_text('scenario = "void-quick"\nseeds = 1\n[set]\n"orifice.width" = 99.0\n')
     assert main(["sweep", str(path), "--out", str(tmp_path / "o")]) == 2
-    assert "orifice.width: 99.0 is wider" in capsys.readouterr().err
+    assert f"{path}: the base scenario with [set]: void-quick (built-in): orifice.width: 99.0 is wider" \
+        in capsys.readouterr().err
     assert main(["sweep", str(tmp_path / "none.toml")]) == 2
     assert "none.toml: no such sweep file" in capsys.readouterr().err
     path.write_text('scenario = "void-quick"\nseeds = 1\n')

@@ -326,9 +326,13 @@ def _cmd_analyze(args) -> int:
     from siloflow.analysis import check_options
     from siloflow.report.analyze import analyze
 
+    from siloflow.io.atomic import check_out_dir
+
     options = _options(args)
     check_options(options)
     _check_units(args)
+    if args.out:
+        check_out_dir(args.out)
     reports = []
     single_out = args.out if len(args.inputs) == 1 else None
     for path in args.inputs:
@@ -343,6 +347,13 @@ def _cmd_analyze(args) -> int:
     return 0
 
 
+def collapse_verdict(check: dict) -> str:
+    """What the diffusion of several runs collapses on, in words (analysis.collapse's result)."""
+    return {(True, False): "distance dropped, not time", (False, True): "time, not distance dropped",
+            (True, True): "both distance and time", (False, False): "neither distance nor time"}[
+        (bool(check["collapses_on_distance"]), bool(check["collapses_on_time"]))]
+
+
 def _collapse(reports, out: Path, figures: bool) -> None:
     from siloflow.analysis import collapse
 
@@ -351,11 +362,10 @@ def _collapse(reports, out: Path, figures: bool) -> None:
         print("collapse check: needs diffusion from at least two inputs")
         return
     check = collapse([d for _, d in runs], [p for p, _ in runs])
-    out.mkdir(parents=True, exist_ok=True)
-    from siloflow.io.atomic import write_json
+    from siloflow.io.atomic import make_out_dir, write_json
+    make_out_dir(out)
     write_json(out / "diffusion_collapse.json", check)
-    verdict = "distance dropped" if check["collapses_on_distance"] and not check["collapses_on_time"] else \
-        ("both distance and time" if check["collapses_on_time"] else "neither distance nor time")
+    verdict = collapse_verdict(check)
     print(f"collapse check over {len(runs)} runs: diffusion collapses on {verdict} "
           f"(b_p: p = {check['distance']['p']:.3g}; D_t: p = {check['time']['p']:.3g}) -> {out / 'diffusion_collapse.json'}")
     if figures:
@@ -365,6 +375,7 @@ def _collapse(reports, out: Path, figures: bool) -> None:
 
 
 def _cmd_figures(args) -> int:
+    from siloflow.io.atomic import check_out_dir
     from siloflow.plot import CHAPTER
     from siloflow.plot.chapter import chapter_figures
 
@@ -372,8 +383,8 @@ def _cmd_figures(args) -> int:
     unknown = [f for f in (args.only or []) if f not in CHAPTER]
     if unknown:
         raise InputError(f"--only: unknown figure {', '.join(unknown)} (choose from {', '.join(CHAPTER)})")
-    out = Path(args.out) if args.out else (Path(args.runs[0]) if len(args.runs) == 1 and Path(args.runs[0]).is_dir()
-                                           else Path("figures"))
+    out = check_out_dir(Path(args.out) if args.out else (Path(args.runs[0]) if len(args.runs) == 1 and
+                                                         Path(args.runs[0]).is_dir() else Path("figures")))
     files = chapter_figures(args.runs, out, time=args.time, only=args.only, progress=not args.quiet,
                             d=args.d, density=args.density, timestep=args.timestep)
     for name, path in files.items():
@@ -435,9 +446,13 @@ def _cmd_scenarios(args) -> int:
 
 
 def _cmd_export(args) -> int:
+    from siloflow.io.atomic import check_out_file, make_out_dir
     from siloflow.io.trajectory import open_trajectory
 
     run_dir = Path(args.run_dir)
+    for option, fmt in (("constant_n", "lammps"), ("binary", "vtk")):
+        if getattr(args, option) and args.format != fmt:
+            raise InputError(f"--{option.replace('_', '-')}: applies to --format {fmt} only (got --format {args.format})")
     traj = open_trajectory(run_dir)
     if args.format == "lammps":
         from siloflow.io.lammps_dump import write_dump
@@ -450,12 +465,12 @@ def _cmd_export(args) -> int:
         if not (units.d_m and units.tau_s):
             raise InputError(f"{run_dir}: the trajectory gives no particle diameter in metres (/parameters d_m), "
                              "which the physical units need")
-        target = write_physical_h5md(traj, Path(args.out) if args.out else run_dir / "trajectory.h5md",
+        target = check_out_file(Path(args.out) if args.out else run_dir / "trajectory.h5md")
+        target = write_physical_h5md(traj, target,
                                      d_m=units.d_m, tau_s=units.tau_s, scenario_text=traj.scenario_text)
     else:
         from siloflow.io.vtk import write_vtk
-        folder = Path(args.out) if args.out else run_dir / "vtk"
-        folder.mkdir(parents=True, exist_ok=True)
+        folder = make_out_dir(Path(args.out) if args.out else run_dir / "vtk")
         target = write_vtk(iter(traj), folder, binary=args.binary)
     print(f"wrote {target} ({len(traj)} frames)")
     return 0

@@ -63,6 +63,7 @@ import numpy as np
 
 from siloflow import __version__
 from siloflow.errors import InputError
+from siloflow.io.atomic import check_out_dir, make_out_dir
 from siloflow.scenario import Scenario
 
 #: Names the Debian/Ubuntu, conda and source builds give the LAMMPS binary.
@@ -337,10 +338,10 @@ def export(scn: Scenario, out: str | os.PathLike, threads: int | None = None) ->
     """Write ``out/in.silo`` and ``out/data.silo``; returns their paths and the state written."""
     check_exportable(scn)
     deck = input_deck(scn)  # validates before anything is poured or written
+    out = check_out_dir(out)
     state = bed_state(scn, threads)
-    out = Path(out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        make_out_dir(out)
         data_path, deck_path = out / "data.silo", out / "in.silo"
         data_path.write_text(data_file(scn, state), encoding="ascii")
         deck_path.write_text(deck, encoding="ascii")

@@ -444,6 +444,8 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     restart = resume_point(scn, out, toml_text, force) if resume else None
     command = (launch_command(lmp, np_, launcher) if restart is None
                else launch_command(lmp, np_, launcher, RESUME_DECK, RESUME_LOG))
+    if shutil.which(command[0]) is None:  # before the run directory is touched
+        raise InputError(f"--launcher: cannot start {shlex.join(command)}: {command[0]}: no such command")
     if scn.particles.from_:
         start = load_start_state(scn.particles.from_, 3)
         pos = np.asarray(start.positions, dtype=np.float64)

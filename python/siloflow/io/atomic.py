@@ -87,3 +87,53 @@ def room(path: str | os.PathLike) -> float:
         size = path.stat().st_size if path.exists() else 0
         free = min(free, float(limit - size))
     return free
+
+
+def check_out_dir(path: str | os.PathLike, option: str = "--out") -> Path:
+    """Refuse, before any work, an output folder that cannot be made: a file in its place or
+    on its path, or a nearest existing folder we may not write in. Returns it as a Path."""
+    from siloflow.errors import InputError
+
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise InputError(f"{option} {path}: exists and is not a directory")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise InputError(f"{option} {path}: cannot write in this directory (permission denied)")
+        return path
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"{option} {path}: cannot create it: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{option} {path}: cannot create it: no permission to write in {parent}")
+    return path
+
+
+def make_out_dir(path: str | os.PathLike, option: str = "--out") -> Path:
+    """``mkdir -p`` of an output folder, with what stops it (see :func:`check_out_dir`, or a
+    read-only file system) as an InputError naming ``option`` instead of a traceback."""
+    from siloflow.errors import InputError
+
+    path = check_out_dir(path, option)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{option} {path}: cannot create it ({exc.strerror or exc})") from None
+    return path
+
+
+def check_out_file(path: str | os.PathLike, option: str = "--out") -> Path:
+    """As :func:`check_out_dir`, for an output file: its folder must be one we can make."""
+    from siloflow.errors import InputError
+
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{option} {path}: is a directory; give a file name")
+    try:
+        check_out_dir(path.parent, option)
+    except InputError:
+        raise InputError(f"{option} {path}: cannot write it: its folder {path.parent} cannot be made "
+                         "(a file is in the way, or no permission)") from None
+    return path

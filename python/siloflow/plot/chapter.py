@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from siloflow.io.atomic import make_out_dir
 from siloflow.io.trajectory import frame_times
 from siloflow.plot import CHAPTER
 from siloflow.plot.analyses import correlation_figure, velocity_profile_figure
@@ -91,7 +92,7 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
     # every input opened (and checked) before the first figure is written
     sources = [open_source(r, **source_options) for r in runs]
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_out_dir(out_dir)
     want = set(only or CHAPTER)
     files = {}
     if "fig2-2" in want:

@@ -31,7 +31,7 @@ import numpy as np
 
 from siloflow.analysis.suite import Options, Results, check_options, measure, near_orifice
 from siloflow.errors import InputError
-from siloflow.io.atomic import json_text, write_npz, write_text
+from siloflow.io.atomic import json_text, make_out_dir, write_npz, write_text
 from siloflow.io.source import Source, open_source
 from siloflow.io.trajectory import frame_times
 
@@ -302,7 +302,7 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     check_against_source(opts, src)
     res = measure(src, opts, progress=progress)
     data = report(src, res)
-    src.out_dir.mkdir(parents=True, exist_ok=True)
+    make_out_dir(src.out_dir)
     files = []
     if figures:
         from siloflow.plot.analyses import analysis_figures

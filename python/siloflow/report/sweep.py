@@ -208,7 +208,10 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
     source = source or (str(spec) if not isinstance(spec, SweepSpec) else "(in memory)")
     spec = spec if isinstance(spec, SweepSpec) else read_sweep(spec)
     out = Path(out)
-    load_scenario(spec.base, fixed_overrides(spec))   # the base and [set] must hold before anything runs
+    try:                                   # the base and [set] must hold before anything runs
+        load_scenario(spec.base, fixed_overrides(spec))
+    except InputError as exc:
+        raise InputError(f"{source}: the base scenario with [set]: {exc}") from None
     prepare_sweep_dir(out)
 
     book = _Book(spec, out, source, variants(spec))

@@ -147,48 +147,65 @@ def _first_error(errors: list[dict], data: dict) -> dict:
     return min(errors, key=lambda e: (meant(e), -len(_key_path(e))))
 
 
-def _describe(err: dict, errors: list[dict], source: str) -> str:
+def _describe(err: dict, errors: list[dict]) -> str:
     loc = ".".join(map(str, _key_path(err)))
     if err["type"] == "extra_forbidden":
-        return f"{source}: {loc}: unknown key"
+        return f"{loc}: unknown key"
     got = err.get("input")
     shown = "" if isinstance(got, (dict, list)) or got is None else f" (got {got!r})"
     if len(_key_path(err)) == 2 and loc.startswith("vary."):
-        return f"{source}: {loc}: expected a list of values or a range {{start, stop, num}}{shown}"
+        return f"{loc}: expected a list of values or a range {{start, stop, num}}{shown}"
     if sum(_key_path(e) == _key_path(err) for e in errors) > 1 and loc.split(".")[0] in ("vary", "set"):
-        return f"{source}: {loc}: expected a number, string or boolean{shown}"
-    return f"{source}: {loc}: {err['msg']}{shown}"
+        return f"{loc}: expected a number, string or boolean{shown}"
+    return f"{loc}: {err['msg']}{shown}"
+
+
+def _problems(errors: list[dict], data: dict) -> list[str]:
+    """One line per bad key (a value failing every member of a union is one problem), in order.
+    A key whose table is bad is not reported again for what lies inside it."""
+    groups: dict[tuple, list[dict]] = {}
+    for err in errors:
+        groups.setdefault(_key_path(err)[:2] if _key_path(err)[:1] in (("vary",), ("set",)) else _key_path(err),
+                          []).append(err)
+    return [_describe(_first_error(group, data), group) for group in groups.values()]
+
+
+def _refuse(source: str, problems: list[str]) -> None:
+    """Raise one InputError for every problem found (the scenario's format: a count, one a line)."""
+    if len(problems) == 1:
+        raise InputError(f"{source}: {problems[0]}")
+    raise InputError(f"{source}: {len(problems)} problems:\n" + "\n".join(f"  {p}" for p in problems))
 
 
 def parse_sweep(text: str, source: str = "sweep", base_dir: str | Path = ".") -> SweepSpec:
-    """Validate a sweep file's text; raises InputError naming the file and the first bad key."""
+    """Validate a sweep file's text; raises InputError naming the file and every bad key."""
     data = read_toml(text, source)
     for section in ("vary", "set"):
         if isinstance(data.get(section), dict):
             data[section] = flatten(data[section], leaf=lambda v: not isinstance(v, dict) or
                                     (section == "vary" and _is_range(v)))
     data.setdefault("name", Path(source).stem if source != "sweep" else "sweep")
+    problems = ["base_dir: unknown key"] if "base_dir" in data else []
+    for section in ("vary", "set"):
+        for key in data.get(section) if isinstance(data.get(section), dict) else ():
+            parts = key.split(".")
+            if key in ("name", "description"):
+                problems.append(f"{section}.{key}: set by the sweep (each variant is named for its values)")
+            elif not is_value_key(parts) or is_value_key(parts[:-1]):  # exactly a value, not inside one
+                problems.append(f"{section}.{key}: not a scenario key (a dotted key such as "
+                                f"orifice.width; see `siloflow scenarios --show NAME`)")
     try:
         spec = SweepSpec.model_validate({**data, "base_dir": str(base_dir)})
     except ValidationError as exc:
-        errors = exc.errors()
-        raise InputError(_describe(_first_error(errors, data), errors, source)) from None
-    if "base_dir" in data:
-        raise InputError(f"{source}: base_dir: unknown key")
-    for section, keys in (("vary", spec.vary), ("set", spec.set)):
-        for key in keys:
-            parts = key.split(".")
-            if key in ("name", "description"):
-                raise InputError(f"{source}: {section}.{key}: set by the sweep (each variant is named for its values)")
-            if not is_value_key(parts) or is_value_key(parts[:-1]):  # exactly a value, not inside one
-                raise InputError(f"{source}: {section}.{key}: not a scenario key (a dotted key such as "
-                                 f"orifice.width; see `siloflow scenarios --show NAME`)")
+        _refuse(source, problems + _problems(exc.errors(), data))
     for key, rng in spec.vary.items():
         if isinstance(rng, Range):
             try:
                 rng.values()
             except ValueError as exc:
-                raise InputError(f"{source}: vary.{key}: {exc}") from None
+                problems.append(f"vary.{key}: {exc}")
+    if problems:
+        _refuse(source, problems)
     if "seed" in spec.vary and spec.seeds is not None:
         raise InputError(f"{source}: seeds: give it or vary.seed, not both")
     if not spec.vary and spec.seeds is None:

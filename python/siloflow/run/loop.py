@@ -23,7 +23,7 @@ import numpy as np
 from siloflow import __version__
 from siloflow.run.checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint, scenario_differences
 from siloflow.errors import InputError, RunError
-from siloflow.io.atomic import room, write_json, write_text
+from siloflow.io.atomic import check_out_dir, make_out_dir, room, write_json, write_text
 from siloflow.io.h5md import H5MDWriter
 from siloflow.models.base import build_model
 from siloflow.progress import Progress
@@ -38,7 +38,7 @@ def prepare_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what: s
     (one holding ``marker``; ``what`` names it in the messages, e.g. "comparison")."""
     if _check_out_dir(out, force, marker, what):
         shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
+    make_out_dir(out)
 
 
 def set_aside_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what: str = "run") -> Path | None:
@@ -46,7 +46,7 @@ def set_aside_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what:
     ``.NAME.old`` instead of being deleted, and is returned: the caller deletes it once the new
     output is complete, or puts it back (:func:`restore_out_dir`) if it fails."""
     if not _check_out_dir(out, force, marker, what):
-        out.mkdir(parents=True, exist_ok=True)
+        make_out_dir(out)
         return None
     old = _move_aside(out)
     out.mkdir()
@@ -70,10 +70,9 @@ def restore_out_dir(out: Path, old: Path) -> None:
 
 def _check_out_dir(out: Path, force: bool, marker: str, what: str) -> bool:
     """Whether ``out`` holds an old run that ``force`` may replace; InputError if it may not."""
+    check_out_dir(out)
     if not out.exists():
         return False
-    if not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a directory")
     if not any(out.iterdir()):
         return False
     if not force:
@@ -88,7 +87,7 @@ def staging_dir(out: Path, force: bool) -> Path:
     fresh sibling ``.NAME.new`` that :func:`replace_run` moves into place once the new run has
     something to show, so that a new run that fails at its start (or a crash) loses nothing."""
     if not _check_out_dir(out, force, RUN_MARKER, "run"):
-        out.mkdir(parents=True, exist_ok=True)
+        make_out_dir(out)
         return out
     staging = out.with_name(f".{out.name}.new")
     if staging.exists():

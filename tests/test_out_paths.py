@@ -1,0 +1,69 @@
+"""Output folders and files that cannot be made: exit 2 naming --out, before any work, and no
+traceback (a file in the way, a file where a folder should be); export options for the other
+format; the collapse check's verdict in words."""
+
+import pytest
+
+from siloflow.cli import collapse_verdict, main
+
+
+@pytest.fixture(scope="module")
+def void_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("op") / "void"
+    assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures",
+                 "--set", "run.duration=2", "--set", "run.snapshot_interval=1"]) == 0
+    return out
+
+
+@pytest.mark.parametrize("command", [
+    ["run", "void-quick", "--quiet"], ["demo"], ["analyze", "{run}", "--no-figures", "--quiet"],
+    ["figures", "{run}", "--quiet"], ["export", "{run}", "--format", "vtk"], ["lammps", "export", "dem-quick", "--set", "orifice.shape='slit'"],
+])
+@pytest.mark.parametrize("where", ["file", "below_a_file"])
+def test_an_out_that_cannot_be_made_is_refused(command, where, void_run, tmp_path, capsys):
+    blocker = tmp_path / "afile"
+    blocker.write_text("")
+    out = blocker if where == "file" else blocker / "sub"
+    args = [a.replace("{run}", str(void_run)) for a in command] + ["--out", str(out)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"--out {out}: " in err and "Traceback" not in err, err
+    assert ("exists and is not a directory" if where == "file" else f"{blocker} is a file") in err, err
+    assert blocker.is_file() and blocker.read_text() == ""
+
+
+def test_an_h5md_export_into_a_file_path_is_refused(void_run, tmp_path, capsys):
+    (tmp_path / "afile").write_text("")
+    for out, expect in ((tmp_path / "afile" / "x.h5", "cannot write it: its folder"),
+                        (tmp_path, "is a directory; give a file name")):
+        assert main(["export", str(void_run), "--format", "h5md", "--out", str(out)]) == 2
+        assert f"--out {out}: {expect}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fmt, option, other", [("vtk", "--constant-n", "lammps"), ("lammps", "--binary", "vtk"),
+                                                ("h5md", "--binary", "vtk")])
+def test_an_export_option_of_the_other_format_is_refused(fmt, option, other, void_run, tmp_path, capsys):
+    out = tmp_path / "x"
+    assert main(["export", str(void_run), "--format", fmt, option, "--out", str(out)]) == 2
+    assert f"{option}: applies to --format {other} only (got --format {fmt})" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_the_collapse_verdict_says_which_test_passed():
+    def check(d, t):
+        return {"collapses_on_distance": d, "collapses_on_time": t}
+    assert collapse_verdict(check(True, False)) == "distance dropped, not time"
+    assert collapse_verdict(check(False, True)) == "time, not distance dropped"
+    assert collapse_verdict(check(True, True)) == "both distance and time"
+    assert collapse_verdict(check(False, False)) == "neither distance nor time"
+
+
+def test_a_launcher_that_does_not_exist_leaves_no_run_directory(tmp_path, capsys):
+    from siloflow.bridges.lammps import find_lmp
+    if find_lmp() is None:
+        pytest.skip("no LAMMPS binary")
+    out = tmp_path / "el"
+    assert main(["run", "dem-quick", "--engine", "lammps", "--launcher", "nosuchmpi -x", "--out", str(out),
+                 "--quiet"]) == 2
+    assert "--launcher: cannot start nosuchmpi -x" in capsys.readouterr().err
+    assert not out.exists()
