@@ -105,13 +105,13 @@ def _corrupt_npz_pickle(path):
 
 
 CORRUPTIONS = {
-    "checkpoint.npz": [(lambda p: p.write_bytes(b"garbage"), "not a siloflow checkpoint"),
+    "checkpoint.npz": [(lambda p: p.write_bytes(b"garbage"), "not a siloflow checkpoint (not an .npz archive"),
                        (lambda p: p.write_bytes(p.read_bytes()[:200]), "not a siloflow checkpoint"),
                        (_corrupt_npz_pickle, "holds Python objects"),
                        (lambda p: np.savez(p, meta=np.array("{not json")), "not a siloflow checkpoint"),
                        (lambda p: np.savez(p, meta=np.array('{"format": 1, "model": "void", "frames": 2, '
                                                             '"step": 1}')), "not a usable void checkpoint"),
-                       (lambda p: p.write_bytes(pickle.dumps({"a": 1})), "not a siloflow checkpoint")],
+                       (lambda p: p.write_bytes(pickle.dumps({"a": 1})), "not a siloflow checkpoint (not an .npz archive")],
     "scenario.toml": [(lambda p: p.write_text("[[[ not toml"), "not a scenario file"),
                       (lambda p: p.write_bytes(b"\xff\xfe"), "cannot read it to resume")],
     "log.txt": [(lambda p: p.write_bytes(b"\xff\xfe\x00"), "cannot read it to resume")],

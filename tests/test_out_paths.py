@@ -1,6 +1,7 @@
-"""Output folders and files that cannot be made: exit 2 naming --out, before any work, and no
-traceback (a file in the way, a file where a folder should be); export options for the other
-format; the collapse check's verdict in words."""
+"""Command-line inputs a new user gets wrong, each exit 2 naming the option before any work and
+leaving nothing behind: an --out that cannot be made (a file in its place or on its path), an
+export option of the other format, a LAMMPS launcher or $SILOFLOW_LMP that does not exist,
+analysis places beside the bed. And the collapse check's verdict in words."""
 
 import pytest
 
@@ -66,4 +67,24 @@ def test_a_launcher_that_does_not_exist_leaves_no_run_directory(tmp_path, capsys
     assert main(["run", "dem-quick", "--engine", "lammps", "--launcher", "nosuchmpi -x", "--out", str(out),
                  "--quiet"]) == 2
     assert "--launcher: cannot start nosuchmpi -x" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_wrong_siloflow_lmp_is_named(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("SILOFLOW_LMP", str(tmp_path / "nonexistent"))
+    out = tmp_path / "el"
+    assert main(["run", "dem-quick", "--engine", "lammps", "--out", str(out), "--quiet"]) == 2
+    assert f"$SILOFLOW_LMP={tmp_path / 'nonexistent'}: no such command" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--regions", "0:1000", "--regions: 0:1000 outside the bed"),
+    ("--window", "100:200", "--window: 100:200 misses the bed"),
+    ("--window-x", "40:50", "--window-x: 40:50 misses the container"),
+])
+def test_analyze_places_beside_the_bed_are_refused(option, value, message, void_run, tmp_path, capsys):
+    out = tmp_path / "a"
+    assert main(["analyze", str(void_run), "--no-figures", "--quiet", "--out", str(out), f"{option}={value}"]) == 2
+    assert message in capsys.readouterr().err
     assert not out.exists()

@@ -274,7 +274,8 @@ class Report:
 
 def check_against_source(o: Options, src: Source) -> None:
     """Raise InputError for options the trajectory cannot serve: a --start/--stop window that
-    holds no frame, or --heights outside the bed (each problem named at once)."""
+    holds no frame, --heights or --regions outside the bed, a --window beside it (each problem
+    named at once)."""
     times = frame_times(src.trajectory)
     problems = []
     if not ((times >= o.start) & (times <= o.stop)).any():
@@ -286,6 +287,14 @@ def check_against_source(o: Options, src: Source) -> None:
     if outside:
         problems.append(f"--heights: {', '.join(f'{h:g}' for h in outside)} outside the bed "
                         f"(z = {lo:g}..{hi:.4g})")
+    x0, x1 = geo.x_centre - 0.5 * geo.width, geo.x_centre + 0.5 * geo.width
+    away = [f"{x:g}:{z:g}" for x, z in (o.regions or ()) if not (x0 <= x <= x1 and lo <= z <= hi)]
+    if away:
+        problems.append(f"--regions: {', '.join(away)} outside the bed (x = {x0:g}..{x1:g}, z = {lo:g}..{hi:.4g})")
+    if o.window is not None and not (o.window[0] < hi and o.window[1] > lo):
+        problems.append(f"--window: {o.window[0]:g}:{o.window[1]:g} misses the bed (z = {lo:g}..{hi:.4g})")
+    if o.window_x is not None and not (o.window_x[0] < x1 and o.window_x[1] > x0):
+        problems.append(f"--window-x: {o.window_x[0]:g}:{o.window_x[1]:g} misses the container (x = {x0:g}..{x1:g})")
     if problems:
         raise InputError(f"{src.path}: " + "; ".join(problems))
 

@@ -54,15 +54,18 @@ def load_checkpoint(out: Path) -> dict:
         raise InputError(f"--resume: {path} does not exist (no checkpoint yet: the run wrote none before it "
                          f"stopped; checkpoints come every run.checkpoint_every snapshots, and while a DEM "
                          f"bed is poured every run.checkpoint_every x run.snapshot_interval of pour time)")
+    afresh = "run again with --force instead of --resume to start afresh"
+    if not zipfile.is_zipfile(path):  # np.load would take anything else for a pickle
+        raise InputError(f"{path}: not a siloflow checkpoint (not an .npz archive: damaged or replaced); {afresh}")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
         meta = json.loads(str(arrays.pop("meta")))
     except ValueError as exc:  # numpy's message for object arrays would suggest allow_pickle
         what = "holds Python objects" if "pickle" in str(exc) else str(exc)
-        raise InputError(f"{path}: not a siloflow checkpoint ({what}); delete it to start afresh") from None
+        raise InputError(f"{path}: not a siloflow checkpoint ({what}); {afresh}") from None
     except (OSError, EOFError, KeyError, zipfile.BadZipFile) as exc:
-        raise InputError(f"{path}: not a siloflow checkpoint ({exc}); delete it to start afresh") from None
+        raise InputError(f"{path}: not a siloflow checkpoint ({exc}); {afresh}") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         got = meta.get("format") if isinstance(meta, dict) else meta
         raise InputError(f"{path}: checkpoint format {got!r}, this siloflow reads {FORMAT}")
