@@ -88,3 +88,20 @@ def test_analyze_places_beside_the_bed_are_refused(option, value, message, void_
     assert main(["analyze", str(void_run), "--no-figures", "--quiet", "--out", str(out), f"{option}={value}"]) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_figures_at_a_time_the_run_does_not_reach_is_refused(void_run, tmp_path, capsys):
+    out = tmp_path / "f"
+    assert main(["figures", str(void_run), "--time", "1000", "--only", "fig2-9", "--out", str(out), "--quiet"]) == 2
+    assert "--time: 1000 is outside" in capsys.readouterr().err and not out.exists()
+    assert main(["figures", str(void_run), "--time", "1.2", "--only", "fig2-9", "--out", str(out), "--quiet"]) == 0
+
+
+def test_compare_refuses_a_one_frame_reference_leaving_nothing(void_run, tmp_path, capsys):
+    from siloflow.io.lammps_dump import write_dump
+    from siloflow.io.trajectory import open_trajectory
+    dump = write_dump([open_trajectory(void_run)[0]], tmp_path / "one")
+    out = tmp_path / "c"
+    assert main(["compare", "dem-quick", "--dem", str(dump), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "needs at least two" in err and "RuntimeWarning" not in err and not out.exists()

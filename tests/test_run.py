@@ -30,6 +30,18 @@ def quick_run(tmp_path_factory):
     return out
 
 
+def test_a_silo_that_empties_reports_the_rate_while_it_flowed(tmp_path, capsys):
+    """void-quick empties at t = 103 tau (1022 voids at 10 per tau): a run four times as long
+    reports the flow's own rate and when it stopped, not a slope over the empty silo."""
+    out = tmp_path / "long"
+    assert run_cli("void-quick", "--out", str(out), "--set", "run.duration=400", "--no-figures") == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["flow_stopped_tau"] == pytest.approx(103.0)
+    assert summary["discharge_rate"]["value"] == pytest.approx(10.0, rel=0.01)
+    assert "stopped at t = 103 tau" in summary["discharge_rate"]["method"]
+    assert "the flow stopped at t = 103 tau" in capsys.readouterr().out
+
+
 def test_run_directory_contents(quick_run):
     names = {p.name for p in quick_run.iterdir()}
     assert {"trajectory.h5", "scenario.toml", "summary.json", "log.txt", "mixing.png",

@@ -424,9 +424,12 @@ def _cmd_run(args) -> int:
 
         summary["figures"] = run_figures(out)
         write_json(out / "summary.json", summary)
-    rate = summary["discharge_rate"]["value"]
+    rate, stopped = summary["discharge_rate"]["value"], summary.get("flow_stopped_tau")
+    flow = "no rate" if rate is None else f"{rate:.4g} per tau"
+    if stopped is not None:
+        flow += f" while it flowed; the flow stopped at t = {stopped:.4g} tau"
     print(f"{scenario.name}: {summary['particles']} particles, {summary['discharged']} discharged "
-          f"({'no rate' if rate is None else f'{rate:.4g} per tau'}) in {summary['wall_time_s']:.2f} s wall")
+          f"({flow}) in {summary['wall_time_s']:.2f} s wall")
     print(f"run directory: {out}")
     for name in summary.get("figures", {}).values():
         print(f"  figure: {out / name}")

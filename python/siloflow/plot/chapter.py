@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from siloflow.errors import InputError
 from siloflow.io.atomic import make_out_dir
 from siloflow.io.trajectory import frame_times
 from siloflow.plot import CHAPTER
@@ -92,8 +93,13 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
     # every input opened (and checked) before the first figure is written
     sources = [open_source(r, **source_options) for r in runs]
     out_dir = Path(out_dir)
-    make_out_dir(out_dir)
     want = set(only or CHAPTER)
+    ends = [frame_times(s.trajectory) for s in sources]
+    if time is not None and "fig2-9" in want:
+        for s, times in zip(sources, ends):
+            if not times[0] - 1e-9 <= time <= times[-1] + 1e-9:
+                raise InputError(f"--time: {time:g} is outside {s.path} (its frames span t = {times[0]:.6g}..{times[-1]:.6g})")
+    make_out_dir(out_dir)
     files = {}
     if "fig2-2" in want:
         files["fig2-2"] = tracer_density_figure(out_dir / "fig2-2_tracer_density.png")
@@ -130,13 +136,13 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
             files[f"fig2-10{tag}"] = overlap_closeups_figure(
                 src.trajectory, out_dir / f"fig2-10_overlap_closeups{tag}.png", title=f"{label}: overlaps near the orifice")
     if sources and "fig2-9" in want:
-        ends = [(frame_times(s.trajectory)) for s in sources]
         t = time if time is not None else min(e[-1] for e in ends)
-        panels = []
+        panels, shown = [], []
         for name, src, times in zip(names, sources, ends):
             k = int(np.argmin(np.abs(times - t)))
             geo = src.geometry
             panels.append(((geo.name or name) + (f" ({geo.model})" if geo.model else ""), src.trajectory[k]))
-        files["fig2-9"] = snapshots_figure(panels, out_dir / "fig2-9_snapshots.png",
-                                           title=f"Colour bands at t ≈ {t:.4g} τ")
+            shown.append(float(times[k]))
+        when = f"{shown[0]:.4g} τ" if np.ptp(shown) == 0 else ", ".join(f"{v:.4g}" for v in shown) + " τ"
+        files["fig2-9"] = snapshots_figure(panels, out_dir / "fig2-9_snapshots.png", title=f"Colour bands at t = {when}")
     return files

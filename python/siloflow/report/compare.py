@@ -284,7 +284,11 @@ def checked_inputs(scenario, dem=None, *, spot_dimension: int | None = None, ref
         dem = reference_path(dem)
         # bad input fails before anything is written: an unreadable --dem, or a 3D spot run asked
         # of a 2D reference
-        ref_dim = open_source(dem, **(source_options or {})).trajectory[0].dimension
+        ref = open_source(dem, **(source_options or {})).trajectory
+        if len(ref) < 2:
+            raise InputError(f"{dem}: the reference has {len(ref)} frame(s); a comparison measures the flow "
+                             "between frames and needs at least two")
+        ref_dim = ref[0].dimension
         if spot_dimension == 3 and ref_dim != 3:
             raise InputError(f"{dem}: --spot-dimension 3 needs a 3D reference (this one is {ref_dim}D)")
     return scn, dem
@@ -301,12 +305,15 @@ def compare(scenario, out, *, dem=None, force: bool = False, **options) -> Compa
                          "move the reference run out of it first, or compare into another folder")
     picked = {k: options[k] for k in ("spot_dimension", "refine_seeds", "source_options") if k in options}
     scenario, dem = checked_inputs(scenario, dem, **picked)
+    created = not out.exists()
     old = set_aside_out_dir(out, force, marker=MARKER, what="comparison")
     try:
         result = compare_into(scenario, out, dem=dem, **options)
-    except BaseException:
+    except BaseException as exc:
         if old is not None:
             restore_out_dir(out, old)
+        elif created and isinstance(exc, InputError):
+            shutil.rmtree(out, ignore_errors=True)   # refused late: leave no folder behind
         raise
     if old is not None:
         shutil.rmtree(old)

@@ -310,6 +310,11 @@ def _resume_history(out: Path, first: int) -> tuple[list[int], str]:
     return discharge, "".join(head)
 
 
+#: A run whose discharge count last changed before this fraction of its duration has stopped
+#: flowing (emptied or jammed): its rate is measured over the flow before that.
+STOPPED = 0.9
+
+
 def steady_rate(times: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
     """Discharge rate (per tau) and its standard error: least-squares slope of the cumulative
     count over the second half of the run, past the start-up transient."""
@@ -317,6 +322,8 @@ def steady_rate(times: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
     t, c = times[keep], counts[keep].astype(np.float64)
     if len(t) < 3:
         return (float(counts[-1] / times[-1]) if times[-1] > 0 else 0.0), float("nan")
+    if np.ptp(c) == 0:
+        return 0.0, 0.0                       # nothing left: exactly none (a fit gives round-off)
     (slope, icpt), cov = np.polyfit(t, c, 1, cov=True)
     return float(slope), float(np.sqrt(max(cov[0, 0], 0.0)))
 
@@ -326,6 +333,14 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
     the LAMMPS engine's, bridges/lammps_run.py)."""
     duration = float(times[-1])
     rate, rate_err = steady_rate(times, discharge)
+    method = "slope over the second half of the run"
+    changed = np.flatnonzero(np.diff(discharge))
+    stopped = float(times[changed[-1] + 1]) if len(changed) else None
+    if stopped is not None and stopped < STOPPED * duration:
+        # the flow stopped (the silo emptied, or it jammed): the rate is that of the flow before
+        flowing = times <= stopped
+        rate, rate_err = steady_rate(times[flowing], discharge[flowing])
+        method = f"slope over the second half of the flow, which stopped at t = {stopped:.6g} tau"
     summary = {
         "siloflow": __version__,
         "scenario": scenario.name,
@@ -336,8 +351,7 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
         "discharged": int(model.discharged),
         "frames": int(len(times)),
         "duration_tau": duration,
-        "discharge_rate": {"value": rate, "error": rate_err, "unit": "particles/tau",
-                           "method": "slope over the second half of the run"},
+        "discharge_rate": {"value": rate, "error": rate_err, "unit": "particles/tau", "method": method},
         "discharge_mean": {"value": model.discharged / duration, "unit": "particles/tau"},
         "discharge_rate_kg_s": {
             "value": rate * scenario.particle_mass_kg / scenario.tau_seconds,
@@ -347,8 +361,10 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
         "particle_steps_per_s": model.work / wall if wall > 0 else None,
         "model_figures": model.stats(),
     }
+    if stopped is not None and stopped < STOPPED * duration:
+        summary["flow_stopped_tau"] = stopped
     if not math.isfinite(rate_err):
-        why = (f"no error: {int(np.sum(times >= 0.5 * duration))} snapshots in the second half of the run, "
+        why = (f"no error: fewer than 3 snapshots in the second half of the {'flow' if 'flow' in method else 'run'}; "
                f"a slope and its error need at least 3 (lower run.snapshot_interval)")
         summary["discharge_rate"]["why"] = summary["discharge_rate_kg_s"]["why"] = why
     if wall <= 0:
