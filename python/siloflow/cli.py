@@ -337,7 +337,8 @@ def _cmd_analyze(args) -> int:
     single_out = args.out if len(args.inputs) == 1 else None
     for path in args.inputs:
         rep = analyze(path, options=options, out=single_out, d=args.d, density=args.density,
-                      timestep=args.timestep, figures=not args.no_figures, progress=not args.quiet)
+                      timestep=args.timestep, figures=not args.no_figures, progress=not args.quiet,
+                      check_places=True)
         print("\n".join(rep.summary))
         print(f"  wrote {rep.files[0]}" + (f" and {len(rep.files) - 1} more files in {rep.files[0].parent}"
                                            if len(rep.files) > 1 else ""))

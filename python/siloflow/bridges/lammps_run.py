@@ -438,7 +438,7 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     if lmp is None:
         env = os.environ.get("SILOFLOW_LMP")
         if env:
-            raise InputError(f"--engine lammps: $SILOFLOW_LMP={env}: no such command, or not executable")
+            raise InputError(f"--engine lammps: $SILOFLOW_LMP={env}: no such command, or not executable; {INSTALL_HINT}")
         raise InputError(f"--engine lammps: no LAMMPS binary found; {INSTALL_HINT}")
     if np_ < 1:
         raise InputError(f"--np: must be at least 1 (got {np_})")

@@ -272,10 +272,11 @@ class Report:
     files: list[Path]
 
 
-def check_against_source(o: Options, src: Source) -> None:
+def check_against_source(o: Options, src: Source, places: bool = False) -> None:
     """Raise InputError for options the trajectory cannot serve: a --start/--stop window that
-    holds no frame, --heights or --regions outside the bed, a --window beside it (each problem
-    named at once)."""
+    holds no frame, --heights outside the bed, and with ``places`` (the command line, where
+    they were given) --regions outside the bed or a --window beside it (each problem named at
+    once). The library measures such places as empty instead."""
     times = frame_times(src.trajectory)
     problems = []
     if not ((times >= o.start) & (times <= o.stop)).any():
@@ -287,28 +288,30 @@ def check_against_source(o: Options, src: Source) -> None:
     if outside:
         problems.append(f"--heights: {', '.join(f'{h:g}' for h in outside)} outside the bed "
                         f"(z = {lo:g}..{hi:.4g})")
-    x0, x1 = geo.x_centre - 0.5 * geo.width, geo.x_centre + 0.5 * geo.width
-    away = [f"{x:g}:{z:g}" for x, z in (o.regions or ()) if not (x0 <= x <= x1 and lo <= z <= hi)]
-    if away:
-        problems.append(f"--regions: {', '.join(away)} outside the bed (x = {x0:g}..{x1:g}, z = {lo:g}..{hi:.4g})")
-    if o.window is not None and not (o.window[0] < hi and o.window[1] > lo):
-        problems.append(f"--window: {o.window[0]:g}:{o.window[1]:g} misses the bed (z = {lo:g}..{hi:.4g})")
-    if o.window_x is not None and not (o.window_x[0] < x1 and o.window_x[1] > x0):
-        problems.append(f"--window-x: {o.window_x[0]:g}:{o.window_x[1]:g} misses the container (x = {x0:g}..{x1:g})")
+    if places:
+        x0, x1 = geo.x_centre - 0.5 * geo.width, geo.x_centre + 0.5 * geo.width
+        away = [f"{x:g}:{z:g}" for x, z in (o.regions or ()) if not (x0 <= x <= x1 and lo <= z <= hi)]
+        if away:
+            problems.append(f"--regions: {', '.join(away)} outside the bed (x = {x0:g}..{x1:g}, z = {lo:g}..{hi:.4g})")
+        if o.window is not None and not (o.window[0] < hi and o.window[1] > lo):
+            problems.append(f"--window: {o.window[0]:g}:{o.window[1]:g} misses the bed (z = {lo:g}..{hi:.4g})")
+        if o.window_x is not None and not (o.window_x[0] < x1 and o.window_x[1] > x0):
+            problems.append(f"--window-x: {o.window_x[0]:g}:{o.window_x[1]:g} misses the container (x = {x0:g}..{x1:g})")
     if problems:
         raise InputError(f"{src.path}: " + "; ".join(problems))
 
 
 def analyze(path, *, options: Options | None = None, out=None, d: float | None = None,
             density: float | None = None, timestep: float | None = None, gravity: float | None = None,
-            figures: bool = True, progress: bool = False) -> Report:
-    """Analyse one trajectory and write ``analysis.json``, ``analysis.npz`` and figures."""
+            figures: bool = True, progress: bool = False, check_places: bool = False) -> Report:
+    """Analyse one trajectory and write ``analysis.json``, ``analysis.npz`` and figures.
+    ``check_places``: refuse --regions and --window beside the bed (:func:`check_against_source`)."""
     options = options or Options()
     check_options(options)
     src = open_source(path, d=d, density=density, timestep=timestep, gravity=gravity, out=out)
     opts = options.resolved(src.geometry, len(src.trajectory))
     check_options(opts)
-    check_against_source(opts, src)
+    check_against_source(opts, src, places=check_places)
     res = measure(src, opts, progress=progress)
     data = report(src, res)
     make_out_dir(src.out_dir)
