@@ -67,8 +67,26 @@ def test_dump_box_holds_centres_in_the_orifice(tmp_path):
     path = write_dump(frames_3d(count=1), tmp_path / "d")
     lines = open(path).read().splitlines()
     zlo = float(lines[7].split()[0])
-    assert zlo == pytest.approx(-0.7)
-    assert LammpsDump(path)[0].positions[-1, 2] == pytest.approx(-0.7)
+    assert zlo == pytest.approx(-2.0) and zlo < -0.7
+    got = LammpsDump(path)[0]
+    assert got.positions[-1, 2] == pytest.approx(-0.7) and got.box[-1, 0] == 0.0   # the run's floor again
+
+
+@pytest.mark.parametrize("constant_n", [False, True])
+def test_a_dump_keeps_one_box_and_lammps_ids(tmp_path, constant_n):
+    """MDAnalysis measures positions from the box's corner: a box that moved from frame to
+    frame (as centres entered the orifice) moved every particle with it. And LAMMPS ids start at 1."""
+    frames = frames_3d()
+    frames[0].positions[-1, 2] = 1.0                        # no centre below the floor yet
+    path = write_dump(frames, tmp_path / "d", constant_n=constant_n)
+    text = open(path).read().split("ITEM: TIMESTEP")[1:]
+    boxes = {tuple(block.splitlines()[5:8]) for block in text}
+    assert len(boxes) == 1, boxes
+    written = sorted(int(line.split()[0]) for line in text[0].splitlines()[9:] if line.strip())
+    assert written == sorted(frames[0].ids[frames[0].present] + 1)   # siloflow's ids, plus one
+    for want, got in zip(frames, LammpsDump(path)):
+        keep = want.present
+        np.testing.assert_array_equal(got.ids, want.ids[keep] if not constant_n else want.ids)
 
 
 def test_constant_n_dump_round_trip(tmp_path):

@@ -7,7 +7,9 @@ each frame goes instead into a sidecar, ``DUMP.siloflow.json`` (the step and tim
 frame: spot and void runs step by events, at uneven times), which this reader uses, so a dump
 siloflow wrote analyses like its H5MD with no ``--timestep``. ``constant_n=True`` writes every
 particle in every frame, those that left parked below the floor (MDAnalysis needs a fixed atom
-count); the sidecar names the parking height, and this reader turns them back into NaN. We read the variants real runs produce, so users can analyse
+count); the sidecar names the parking height, and this reader turns them back into NaN.
+Atom ids are siloflow's plus one (LAMMPS's start at 1), and every frame's box reaches
+``FLOOR_REACH`` below the floor, so that it is the same box in every frame. We read the variants real runs produce, so users can analyse
 their own simulations: ``ITEM: UNITS``/``ITEM: TIME`` blocks, any boundary flags, triclinic
 boxes, columns in any order, wrapped, unwrapped or scaled coordinates, ``radius`` or
 ``diameter``. Dumps list atoms in arbitrary order, so frames come back sorted by id.
@@ -39,6 +41,13 @@ _STILL = ("id", "type", "x", "y", "z", "radius")         # frames without veloci
 SIDECAR = ".siloflow.json"
 #: Particles that left, in a constant-N dump, sit this far below the lowest point of the box.
 PARK_BELOW = 10.0
+#: How far below the floor every frame's box reaches, so that the box (and a constant-N dump's
+#: parking height) is the same in every frame: centres in the orifice are above it (DEM removes
+#: a particle one diameter below the floor, the spot model at the floor). MDAnalysis measures
+#: positions from the box's corner, so a box that moved would move every particle with it.
+FLOOR_REACH = 2.0
+#: LAMMPS atom ids start at 1: a dump writes siloflow's id + 1 (the sidecar says so).
+ID_OFFSET = 1
 _CHUNK_ROWS = 65536
 # Per axis, the column forms we accept, in order of preference, and whether each is scaled to
 # the box (xs = (x - xlo) / (xhi - xlo)).
@@ -60,19 +69,22 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
     import json
 
     path = os.fspath(path)
-    steps, times, dims, park = [], [], set(), None
+    steps, times, dims, park, floor = [], [], set(), None, None
     try:
         fh = open(path, "w", encoding="ascii")
     except OSError as exc:
         raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
     with fh:
         for frame in frames:
-            park = _write_frame(fh, frame, constant_n)
+            here = _write_frame(fh, frame, constant_n)
+            floor = float(np.asarray(frame.box)[-1, 0]) if floor is None else floor
+            park = here if park is None or here is None else max(park, here)
             steps.append(int(frame.step))
             times.append(float(frame.time))
             dims.add(frame.dimension)
     side = {"format": "siloflow dump sidecar", "version": 1, "dump": os.path.basename(path),
-            "dimension": dims.pop() if len(dims) == 1 else None, "constant_n": constant_n, "parked_below_z": park, "steps": steps, "times": times}
+            "dimension": dims.pop() if len(dims) == 1 else None, "constant_n": constant_n, "parked_below_z": park, "id_offset": ID_OFFSET, "floor_z": floor,
+            "steps": steps, "times": times}
     with open(path + SIDECAR, "w", encoding="utf-8") as sc:
         json.dump(side, sc, indent=1)
     return path
@@ -113,7 +125,7 @@ def _atom_table(frame: Frame, constant_n: bool = False):
     columns = _COLUMNS if frame.velocities is not None else _STILL
     keep = frame.present if not constant_n else np.ones(len(frame.ids), dtype=bool)
     table = np.zeros((int(keep.sum()), len(columns)))
-    table[:, 0] = np.asarray(frame.ids)[keep]
+    table[:, 0] = np.asarray(frame.ids)[keep] + ID_OFFSET
     table[:, 1] = np.asarray(frame.species)[keep] + 1  # LAMMPS atom types start at 1
     table[:, [2 + a for a in axes]] = frame.positions[keep]
     if frame.velocities is not None:
@@ -126,7 +138,8 @@ def _atom_table(frame: Frame, constant_n: bool = False):
     else:
         box = box.copy()
     present = frame.present[keep]
-    if present.any():                       # centres already in the orifice are below the floor
+    box[2, 0] -= FLOOR_REACH               # centres already in the orifice are below the floor
+    if present.any():                       # (deeper ones, from other codes: this frame reaches them)
         box[2, 0] = min(box[2, 0], float(np.min(table[present, 4])))
     park = None
     if constant_n:
@@ -246,6 +259,10 @@ class LammpsDump(Sequence):
         side = self.sidecars.get(entry.path)
         if side is not None and side["parked_below_z"] is not None:     # constant-N: back to NaN
             frame.positions[frame.positions[:, -1] <= side["parked_below_z"] + 1e-9] = np.nan
+        if side is not None and side["id_offset"]:                       # siloflow's own ids again
+            frame.ids -= side["id_offset"]
+        if side is not None and side["floor_z"] is not None:             # the box as the run had it
+            frame.box[-1, 0] = side["floor_z"]
         return frame
 
 
@@ -262,7 +279,8 @@ def _read_sidecar(path: str) -> dict | None:
         if data.get("format") != "siloflow dump sidecar" or len(data["steps"]) != len(data["times"]):
             raise ValueError("not a siloflow dump sidecar")
         return {"times": {int(s): float(t) for s, t in zip(data["steps"], data["times"])},
-                "parked_below_z": data.get("parked_below_z")}
+                "parked_below_z": data.get("parked_below_z"), "id_offset": int(data.get("id_offset", 0)),
+                "floor_z": data.get("floor_z")}
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(f"{side}: unreadable time sidecar of {path} ({exc}); delete it and give --timestep") from None
 

@@ -74,7 +74,7 @@ class Spot(_Section):
     radius: Positive = 2.5
     b_s: Positive = 1.5
     dz: Positive = 0.2
-    w: Positive | None = None  # default: from dphi_over_phi and w_rule
+    w: Fraction | None = None  # default: from dphi_over_phi and w_rule
     dphi_over_phi: Fraction = 0.01
     w_rule: Literal["phi", "phi2"] = "phi"
     injection_rate: Positive | None = None  # spots per tau; default from the target discharge
@@ -253,6 +253,15 @@ def _consistency(s: Scenario) -> list[str]:
         errors.append(f"run.reinsert_height: {s.run.reinsert_height} is below container.fill_height = {s.container.fill_height}")
     if s.spot.injection_rate is not None and s.spot.discharge is not None:
         errors.append("spot.injection_rate: give it or spot.discharge (the target it is computed from), not both")
+    if s.model != "dem" and s.particles.count is not None:
+        errors.append(f"particles.count: DEM only (the {s.model} model fills the container up to "
+                      f"container.fill_height; got {s.particles.count})")
+    if s.model == "dem" and s.run.snapshot_interval < s.dem.dt:
+        errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is shorter than dem.dt = {s.dem.dt} "
+                      "(a snapshot needs at least one time step)")
+    elif s.model == "dem" and abs((k := s.run.snapshot_interval / s.dem.dt) - round(k)) > 1e-6 * max(1.0, k):
+        errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is not a whole number of dem.dt = "
+                      f"{s.dem.dt} steps ({k:.6g}): its frames would fall between steps")
     if s.spot.radius < 0.5:
         errors.append(f"spot.radius: {s.spot.radius} is smaller than a particle radius")
     if s.particles.from_ is not None:
