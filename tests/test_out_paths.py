@@ -105,3 +105,11 @@ def test_compare_refuses_a_one_frame_reference_leaving_nothing(void_run, tmp_pat
     assert main(["compare", "dem-quick", "--dem", str(dump), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "needs at least two" in err and "RuntimeWarning" not in err and not out.exists()
+
+
+def test_a_bed_that_did_not_settle_is_said(tmp_path, capsys):
+    out = tmp_path / "d2"
+    assert main(["run", "dem-quick", "--out", str(out), "--quiet", "--no-figures", "--set", "particles.count=2",
+                 "--set", "run.duration=0.5", "--set", "dem.settle_max_time=0.5"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: the poured bed did not settle within dem.settle_max_time = 0.5 tau" in err, err

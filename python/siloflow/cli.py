@@ -419,6 +419,12 @@ def _cmd_run(args) -> int:
             raise InputError("--np, --launcher: only with --engine lammps (siloflow's engine takes --threads)")
         summary = run(scenario, out, force=args.force, progress=not args.quiet, threads=args.threads,
                       resume=args.resume)
+    fill = (summary.get("model_figures") or {}).get("fill") or {}
+    if fill.get("settled") is False:
+        d = scenario.dem
+        print(f"siloflow: warning: the poured bed did not settle within dem.settle_max_time = {d.settle_max_time:g} tau "
+              f"(kinetic energy per particle {fill.get('kinetic_energy_per_particle', float('nan')):.3g}, "
+              f"dem.settle_ke = {d.settle_ke:g}); the orifice opened on a moving bed", file=sys.stderr)
     if not args.no_figures:
         from siloflow.io.atomic import write_json
         from siloflow.plot.run import run_figures
