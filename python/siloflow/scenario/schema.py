@@ -259,7 +259,7 @@ def _consistency(s: Scenario) -> list[str]:
     if s.model == "dem" and s.run.snapshot_interval < s.dem.dt:
         errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is shorter than dem.dt = {s.dem.dt} "
                       "(a snapshot needs at least one time step)")
-    elif s.model == "dem" and abs((k := s.run.snapshot_interval / s.dem.dt) - round(k)) > 1e-6 * max(1.0, k):
+    elif s.model == "dem" and (k := s.run.snapshot_interval / s.dem.dt) < 1e12 and abs(k - round(k)) > 1e-6 * k:
         errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is not a whole number of dem.dt = "
                       f"{s.dem.dt} steps ({k:.6g}): its frames would fall between steps")
     if s.spot.radius < 0.5:
