@@ -29,7 +29,8 @@ DURATION = 6.0
 
 @pytest.fixture(scope="module")
 def drained(tmp_path_factory):
-    """{"dem": Packing, "spot": Packing} of the two drained runs, and DEM's discharge."""
+    """{"dem": Packing, "spot": Packing, "spot_from_dem": Packing} of the drained runs (the last
+    a spot run from DEM's dilated last frame), and both models' discharge."""
     out = tmp_path_factory.mktemp("spot-vs-dem")
     frames = ["run.snapshot_interval=0.5", f"run.duration={DURATION}"]
     # the spot model's generated packing (phi = 0.58, overlaps < 0.01 d), settled by DEM
@@ -45,8 +46,11 @@ def drained(tmp_path_factory):
     spot = run(load_scenario("spot-quick", GEOMETRY + [bed, *frames, f"spot.discharge={rate!r}", "spot.relax=true",
                                                        "spot.b_s=1.5", "spot.radius=2.5"]),
                out / "spot", progress=False)
+    run(load_scenario("spot-quick", GEOMETRY + [f"particles.from={out / 'dem' / 'trajectory.h5'}@-1", *frames,
+                                                f"spot.discharge={rate!r}", "spot.relax=true", "spot.b_s=1.5",
+                                                "spot.radius=2.5"]), out / "spot_from_dem", progress=False)
     packings = {name: Packing(region=REGION, start=2.0, blocks=4).compute(open_source(str(out / name)).trajectory)
-                for name in ("dem", "spot")}
+                for name in ("dem", "spot", "spot_from_dem")}
     return packings, dem["discharged"], spot["discharged"]
 
 
@@ -83,3 +87,14 @@ def test_packing_fraction_within_one_percent_of_dem(drained):
     p, _, _ = drained
     dem, spot = p["dem"].mean_packing_fraction, p["spot"].mean_packing_fraction
     assert abs(spot / dem - 1.0) < 0.01, (dem, spot)
+
+
+def test_the_shortfall_is_dems_dilation_which_the_spot_model_lacks(drained):
+    """Why the bound above fails (benchmarks/spot_density.py at the chapter's scale): started
+    from DEM's own last frame, once DEM has dilated, the same spot run sits much nearer DEM's
+    packing fraction than the one started from the bed. The gap is DEM's dilation, which the
+    spot model never makes, more than anything the spot model does to the packing (measured:
+    DEM 0.634; spot from the bed 0.648, +2.2 %; from DEM's last frame 0.629, -0.8 %)."""
+    p, _, _ = drained
+    dem, bed, dilated = (p[k].mean_packing_fraction for k in ("dem", "spot", "spot_from_dem"))
+    assert abs(dilated - dem) < 0.5 * abs(bed - dem), (dem, bed, dilated)
