@@ -1,5 +1,7 @@
 """Whole files or none: every output is written to a temporary file beside its target and
-moved into place, so a reader (or a crash) never sees half of one.
+moved into place, so a reader (or a crash) never sees half of one. And output folders checked
+before any work (:func:`check_out_dir`, :func:`make_out_dir`), so that one that cannot be made
+is an input error naming the option, not a traceback after the work.
 
     >>> import tempfile, pathlib
     >>> out = pathlib.Path(tempfile.mkdtemp()) / "summary.json"
