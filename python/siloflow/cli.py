@@ -324,9 +324,8 @@ def _check_units(args) -> None:
 
 def _cmd_analyze(args) -> int:
     from siloflow.analysis import check_options
-    from siloflow.report.analyze import analyze
-
     from siloflow.io.atomic import check_out_dir
+    from siloflow.report.analyze import analyze
 
     options = _options(args)
     check_options(options)

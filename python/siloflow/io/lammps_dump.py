@@ -9,7 +9,8 @@ siloflow wrote analyses like its H5MD with no ``--timestep``. ``constant_n=True`
 particle in every frame, those that left parked below the floor (MDAnalysis needs a fixed atom
 count); the sidecar names the parking height, and this reader turns them back into NaN.
 Atom ids are siloflow's plus one (LAMMPS's start at 1), and every frame's box reaches
-``FLOOR_REACH`` below the floor, so that it is the same box in every frame. We read the variants real runs produce, so users can analyse
+``FLOOR_REACH`` below the floor, so that it is the same box in every frame; the sidecar records
+both, and this reader undoes them. We read the variants real runs produce, so users can analyse
 their own simulations: ``ITEM: UNITS``/``ITEM: TIME`` blocks, any boundary flags, triclinic
 boxes, columns in any order, wrapped, unwrapped or scaled coordinates, ``radius`` or
 ``diameter``. Dumps list atoms in arbitrary order, so frames come back sorted by id.
@@ -83,8 +84,8 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
             times.append(float(frame.time))
             dims.add(frame.dimension)
     side = {"format": "siloflow dump sidecar", "version": 1, "dump": os.path.basename(path),
-            "dimension": dims.pop() if len(dims) == 1 else None, "constant_n": constant_n, "parked_below_z": park, "id_offset": ID_OFFSET, "floor_z": floor,
-            "steps": steps, "times": times}
+            "dimension": dims.pop() if len(dims) == 1 else None, "constant_n": constant_n,
+            "parked_below_z": park, "id_offset": ID_OFFSET, "floor_z": floor, "steps": steps, "times": times}
     with open(path + SIDECAR, "w", encoding="utf-8") as sc:
         json.dump(side, sc, indent=1)
     return path

@@ -165,8 +165,9 @@ def _problems(errors: list[dict], data: dict) -> list[str]:
     A key whose table is bad is not reported again for what lies inside it."""
     groups: dict[tuple, list[dict]] = {}
     for err in errors:
-        groups.setdefault(_key_path(err)[:2] if _key_path(err)[:1] in (("vary",), ("set",)) else _key_path(err),
-                          []).append(err)
+        path = _key_path(err)
+        key = path[:2] if path[:1] in (("vary",), ("set",)) else path   # vary.KEY, set.KEY: one problem each
+        groups.setdefault(key, []).append(err)
     return [_describe(_first_error(group, data), group) for group in groups.values()]
 
 

@@ -332,8 +332,6 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
     """summary.json of a run: ``model`` gives ids, n_inside, discharged, work and stats() (also
     the LAMMPS engine's, bridges/lammps_run.py)."""
     duration = float(times[-1])
-    rate, rate_err = steady_rate(times, discharge)
-    method = "slope over the second half of the run"
     changed = np.flatnonzero(np.diff(discharge))
     stopped = float(times[changed[-1] + 1]) if len(changed) else None
     if stopped is not None and stopped < STOPPED * duration:
@@ -341,6 +339,10 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
         flowing = times <= stopped
         rate, rate_err = steady_rate(times[flowing], discharge[flowing])
         method = f"slope over the second half of the flow, which stopped at t = {stopped:.6g} tau"
+    else:
+        stopped = None
+        rate, rate_err = steady_rate(times, discharge)
+        method = "slope over the second half of the run"
     summary = {
         "siloflow": __version__,
         "scenario": scenario.name,
@@ -361,10 +363,10 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
         "particle_steps_per_s": model.work / wall if wall > 0 else None,
         "model_figures": model.stats(),
     }
-    if stopped is not None and stopped < STOPPED * duration:
+    if stopped is not None:
         summary["flow_stopped_tau"] = stopped
     if not math.isfinite(rate_err):
-        why = (f"no error: fewer than 3 snapshots in the second half of the {'flow' if 'flow' in method else 'run'}; "
+        why = (f"no error: fewer than 3 snapshots in the second half of the {'run' if stopped is None else 'flow'}; "
                f"a slope and its error need at least 3 (lower run.snapshot_interval)")
         summary["discharge_rate"]["why"] = summary["discharge_rate_kg_s"]["why"] = why
     if wall <= 0:
