@@ -37,16 +37,17 @@ def engine(dim, width, height, *, orifice, rule="midpoint", b_s=1.5, w=0.02, rei
 
 
 def test_kappa_monte_carlo_reproduces_the_reference_values():
-    # docs/physics.md §3 quotes kappa for R = 2.5, dz = 0.2 to two digits; the 2D b_s = 3 entry (0.50)
-    # comes out at 0.535 +- 0.002 here (see the issue note), so it is checked less tightly.
-    ref = {(3, 0.5): 0.81, (3, 1.5): 0.70, (3, 3.0): 0.65, (2, 0.5): 0.78, (2, 1.5): 0.62, (2, 3.0): 0.50}
+    # SPEC.md's table for R = 2.5, dz = 0.2 (docs/physics.md §3.4), which it gives to ±0.01: the
+    # Monte Carlo must land within that plus 4 of its own standard errors (0.0015-0.0025 here,
+    # so a kappa 4 % off fails).
+    ref = {(3, 0.5): 0.80, (3, 1.5): 0.71, (3, 3.0): 0.67, (2, 0.5): 0.79, (2, 1.5): 0.63, (2, 3.0): 0.53}
     for (dim, b_s), want in ref.items():
-        k, se = theory.spot_kappa(R, b_s, DZ, dim, n_spots=200_000, seed=dim)
-        slack = 0.05 if (dim, b_s) == (2, 3.0) else 0.01  # 0.01: the reference's rounding
-        assert abs(k - want) < 4 * se + slack, (dim, b_s, k, se)
+        k, se = theory.spot_kappa(R, b_s, DZ, dim, n_spots=1_000_000 if dim == 3 else 4_000_000, seed=dim)
+        assert se < 0.0025, (dim, b_s, se)
+        assert abs(k - want) < 0.01 + 4 * se, (dim, b_s, k, se)
     for dim in (2, 3):
-        k, se = theory.spot_kappa(R, 1.5, DZ, dim, rule="start", n_spots=100_000, seed=5)
-        assert abs(k - 1.0) < 4 * se
+        k, se = theory.spot_kappa(R, 1.5, DZ, dim, rule="start", n_spots=400_000, seed=5)
+        assert abs(k - 1.0) < 4 * se and se < 0.005, (dim, k, se)
 
 
 def _b_p(dim, rule, seed, b_s=1.5, w=0.02, drop=8.0):
@@ -87,6 +88,7 @@ def test_particle_diffusion_b_p_is_kappa_w_b_s(dim):
 def test_velocity_profile_variance_grows_as_2_b_s_z():
     # A narrow slit in a wide 2D silo: the profile at height z is the spot density (variance
     # 2 b_s z plus the orifice's W^2/12) seen through a spot-sized disk (its chord adds R^2/4).
+    # Without the chord (intercept 0.08 - 0.1) the intercept check fails by 6 of its errors.
     b_s, width, height, orifice = 1.0, 80.0, 36.0, 1.0
     model, _ = engine(2, width, height, orifice=orifice, b_s=b_s, w=0.02, reinsert=True, seed=3)
 
@@ -111,13 +113,15 @@ def test_velocity_profile_variance_grows_as_2_b_s_z():
     Clocked().advance_to(150)  # past the start-up transient
     src = Clocked()
     src.n = int(40 * 150)
-    vp = VelocityProfile(heights, thickness=2.0, bin_width=1.0, blocks=10).compute(frames(src, np.arange(150, 450)))
+    # 1,200 frames: the intercept's error (0.2) is then well below the chord's R^2/4 it checks
+    vp = VelocityProfile(heights, thickness=2.0, bin_width=1.0, blocks=10).compute(frames(src, np.arange(150, 1350)))
     slope, icpt = np.polyfit(heights, vp.variance, 1, w=1 / vp.variance_err)
     # Straight-line fit errors from the block errors.
     A = np.vstack([heights, np.ones_like(heights)]).T / vp.variance_err[:, None]
     cov = np.linalg.inv(A.T @ A)
     assert abs(slope - 2 * b_s) < 4 * np.sqrt(cov[0, 0]), (slope, np.sqrt(cov[0, 0]))
-    assert abs(icpt - (R**2 / 4 + orifice**2 / 12)) < 4 * np.sqrt(cov[1, 1]) + 0.5
+    # a step's midpoint lies dz/2 above its start with half a step's lateral variance: - b_s dz/2
+    assert abs(icpt - (R**2 / 4 + orifice**2 / 12 - b_s * DZ / 2)) < 4 * np.sqrt(cov[1, 1]), (icpt, np.sqrt(cov[1, 1]))
 
 
 def test_discharge_matches_the_target():
@@ -161,12 +165,23 @@ def _count_in_box(rule, seed):
 
 
 def test_midpoint_rule_conserves_volume_where_the_start_rule_fails():
-    before, after = _count_in_box("midpoint", 2)
-    noise = after.std(ddof=1) + 1.0
-    assert abs(after.mean() - before) < 4 * noise, (before, after)
-    before_s, after_s = _count_in_box("start", 2)
-    # Without the lateral flux the central column drains faster than it is fed.
-    assert before_s - after_s.mean() > 4 * (after_s.std(ddof=1) + 1.0), (before_s, after_s)
+    # Ten spot seeds on one packing; each seed's deficit is its mean count against the count
+    # before, and the seeds' spread gives the standard error of their mean. The midpoint rule
+    # keeps the box's count to 1.4 +- 0.2 % (a small discrete-packing loss, not resolved by the
+    # continuum argument of docs/physics.md §3.2): required within 3 % at 4 standard errors.
+    # The start rule's central column drains faster than it is fed (21 % here).
+    def deficits(rule):
+        d = []
+        for seed in range(1, 11):
+            before, after = _count_in_box(rule, seed)
+            d.append((before - after.mean()) / before)
+        d = np.array(d)
+        return d.mean(), d.std(ddof=1) / np.sqrt(len(d))
+
+    mid, mid_se = deficits("midpoint")
+    assert abs(mid) + 4 * mid_se < 0.03, (mid, mid_se)
+    start, start_se = deficits("start")
+    assert start - 4 * start_se > 0.1 and start > 5 * abs(mid), (start, start_se, mid)
 
 
 def test_density_problem_overlaps_grow_in_the_shear_zone():

@@ -111,6 +111,10 @@ def spot_correlation(r, radius: float, dimension: int):
     return np.where(r < 2.0 * radius, c, 0.0)
 
 
+#: Lateral offsets sampled per spot path in :func:`spot_kappa`.
+OFFSETS = 16
+
+
 def spot_kappa(radius: float, b_s: float, dz: float, dimension: int, rule: str = "midpoint",
                n_spots: int = 200_000, seed: int = 0) -> tuple[float, float]:
     """Single-tracer Monte Carlo of the spot model's diffusion factor ``kappa = b_p / (w b_s)``
@@ -118,33 +122,40 @@ def spot_kappa(radius: float, b_s: float, dz: float, dimension: int, rule: str =
     past it from uniformly random lateral offsets, and the sum ``X`` of the horizontal steps of
     those whose selection point (midpoint or start of the step) lies within ``radius``.
     ``kappa = E|X|² / (2 d_h b_s dz E[hits])``; 1 for the start rule, below 1 for the midpoint
-    rule. Returns ``(kappa, standard error)`` from 20 independent batches.
+    rule. ``n_spots`` spot passages (path and offset) are sampled; returns ``(kappa, standard
+    error)`` from 20 independent batches.
+
+    >>> k, se = spot_kappa(2.5, 1.5, 0.2, 3, n_spots=100_000, seed=1)
+    >>> abs(k - 0.71) < 0.01 + 4 * se
+    True
     """
+    if rule not in ("midpoint", "start"):
+        raise ValueError(f"rule must be 'midpoint' or 'start', got {rule!r}")
     rng = np.random.default_rng(seed)
     dh = dimension - 1
     sigma = np.sqrt(2.0 * b_s * dz)
     n_steps = int(np.ceil((2.0 * radius + 2.0) / dz))
     mid = n_steps // 2
-    # Uniform offsets are translation invariant, so anchor each path where it passes the
-    # tracer's height: a hit needs the spot within R vertically, i.e. within about R/dz steps of
-    # the anchor, and so within R + 6 sigma sqrt(R/dz) laterally; farther offsets never hit.
-    reach = radius + 6.0 * sigma * np.sqrt(radius / dz + 1.0)
+    # Each path is anchored where it passes the tracer's height and given OFFSETS lateral
+    # offsets, drawn uniformly over the box that holds every offset at which it can hit (its
+    # centres within `radius` of the tracer's height, widened by `radius`), each weighted by
+    # that box's size: the uniform average over offsets, without the offsets that never hit.
+    z0 = dz * (np.arange(n_steps) - mid) + (0.5 * dz if rule == "midpoint" else 0.0)
+    near = np.abs(z0) < radius
+    per_batch = max(1, n_spots // (20 * OFFSETS))
     batches = []
-    per_batch = max(1, n_spots // 20)
     for _ in range(20):
-        x0 = rng.uniform(-reach, reach, size=(per_batch, 1, dh))
         steps = rng.normal(0.0, sigma, size=(per_batch, n_steps, dh))
         walk = np.concatenate([np.zeros((per_batch, 1, dh)), np.cumsum(steps, axis=1)[:, :-1]], axis=1)
-        start = x0 + walk - walk[:, mid:mid + 1]
-        z0 = dz * (np.arange(n_steps) - mid)
-        if rule == "midpoint":
-            cx, cz = start + 0.5 * steps, z0 + 0.5 * dz
-        elif rule == "start":
-            cx, cz = start, z0
-        else:
-            raise ValueError(f"rule must be 'midpoint' or 'start', got {rule!r}")
-        hit = (cx ** 2).sum(axis=2) + cz[None, :] ** 2 < radius * radius
-        X = (steps * hit[..., None]).sum(axis=1)
-        batches.append(((X ** 2).sum(), hit.sum()))
+        start = walk - walk[:, mid:mid + 1]
+        cx = start + 0.5 * steps if rule == "midpoint" else start
+        lo = cx[:, near].min(axis=1) - radius  # (paths, dh)
+        hi = cx[:, near].max(axis=1) + radius
+        weight = np.prod(hi - lo, axis=1)  # (paths,)
+        u = lo[:, None, :] + (hi - lo)[:, None, :] * rng.uniform(size=(per_batch, OFFSETS, dh))
+        r2 = ((cx[:, None, :, :] - u[:, :, None, :]) ** 2).sum(axis=3) + z0 ** 2  # (paths, offsets, steps)
+        hit = r2 < radius * radius
+        X = np.einsum("pos,psd->pod", hit, steps)
+        batches.append(((weight[:, None] * (X ** 2).sum(axis=2)).sum(), (weight[:, None] * hit.sum(axis=2)).sum()))
     ratios = np.array([x2 / (2.0 * dh * b_s * dz * k) for x2, k in batches])
     return float(ratios.mean()), float(ratios.std(ddof=1) / np.sqrt(len(ratios)))

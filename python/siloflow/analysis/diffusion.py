@@ -64,7 +64,7 @@ _FLOW_TERMS = 4
 
 def default_detrend(model: str | None) -> str:
     """The detrend the analysis suite uses for a run of ``model``: ``"flow"``, except for the
-    void lattice, whose window b_p "flow" puts at 1.7 times the lattice's b = 0.147 d that the
+    void lattice, whose window b_p "flow" puts at 1.7 times the lattice's b = 0.144 d that the
     tracer theory predicts (docs/physics.md §2.3; the chapter comparison's void run, 50 tau:
     0.247 ± 0.021 d, its one-interval steps 0.138 d) while ``"linear"`` gives 0.143 ± 0.014 d.
     Why the fitted flow field misses the lattice's drift is not yet understood.
