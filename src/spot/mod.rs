@@ -754,14 +754,63 @@ mod tests {
         assert_eq!(before, c.pos);
     }
 
+    /// The spot model as docs/physics.md §3 states it, one spot after another, with none of
+    /// the engine's machinery (cells, patches, batches, four-wide scans): every step moves every
+    /// particle strictly within the radius of its centre, confined; below the floor it leaves.
+    /// Returns (particle moves, steps applied).
+    fn naive_spots(cfg: &SpotConfig, pos: &mut [f64], spots: u64) -> (u64, u64) {
+        let (dim, walls) = (cfg.dim, [cfg.container.half_width(), 0.5 * cfg.container.depth]);
+        let sigma = (2.0 * cfg.b_s * cfg.dz).sqrt();
+        let (mut moves, mut steps) = (0, 0);
+        for n in 0..spots {
+            let mut rng = spot_stream(cfg.seed, n);
+            let mut s = entry_point(cfg, &mut rng);
+            while s[dim - 1] < cfg.ceiling {
+                let mut end = s;
+                let (g0, g1) = rng.normal_pair();
+                for (a, g) in [g0, g1].into_iter().enumerate().take(dim - 1) {
+                    end[a] = mirror(s[a] + sigma * g, walls[a]);
+                }
+                end[dim - 1] = s[dim - 1] + cfg.dz;
+                let pick = |a: usize| if cfg.rule == Rule::Midpoint { 0.5 * (s[a] + end[a]) } else { s[a] };
+                let mut hits = 0;
+                for x in pos.chunks_exact_mut(dim).filter(|x| x[0].is_finite()) {
+                    if (0..dim).map(|a| (x[a] - pick(a)).powi(2)).sum::<f64>() < cfg.radius * cfg.radius {
+                        for a in 0..dim {
+                            x[a] -= cfg.w * (end[a] - s[a]);
+                        }
+                        cfg.container.confine(x, 0.5);
+                        if x[dim - 1] < 0.0 {
+                            x.iter_mut().for_each(|v| *v = GONE);
+                        }
+                        hits += 1;
+                    }
+                }
+                steps += 1;
+                moves += hits;
+                s = end;
+                if hits == 0 {
+                    break;
+                }
+            }
+        }
+        (moves, steps)
+    }
+
     #[test]
-    fn each_spot_moves_about_n_s_particles_per_step() {
-        // Deep inside the packing a spot moves the particles of its sphere: phi (2R)^3.
-        let mut m = model(3, Rule::Start, false, 6.0, 2);
-        m.inject(200, true);
-        let per_step = m.counters.particle_moves as f64 / m.counters.spot_steps as f64;
-        let n_s = 0.58 * 125.0;
-        assert!(per_step > 0.5 * n_s && per_step < 1.05 * n_s, "{per_step} vs {n_s}");
+    fn the_engine_moves_exactly_the_particles_the_model_says() {
+        // Bit for bit against the naive model, both rules, 2D and 3D: each step's hits come from
+        // the patch's cells, four at a time, and batches write back once; none of that may change
+        // which particles move or where to.
+        for (dim, rule) in [(2, Rule::Midpoint), (3, Rule::Midpoint), (3, Rule::Start)] {
+            let mut m = model(dim, rule, false, 6.0, 2);
+            let mut want = m.pos.clone();
+            let (moves, steps) = naive_spots(&m.cfg, &mut want, 40);
+            m.inject(40, true);
+            assert!(moves > 10_000 && m.counters.discharged > 0, "dim {dim}: {moves} moves");
+            assert_eq!((m.counters.particle_moves, m.counters.spot_steps), (moves, steps), "dim {dim} {rule:?}");
+            assert!(m.pos.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "dim {dim} {rule:?}");
+        }
     }
 
     #[test]
