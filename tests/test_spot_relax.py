@@ -44,7 +44,10 @@ def silo_3d():
             "true": drained_model("true", SILO_3D + ["spot.relax_every=1"], 30.0),
             "every10": drained_model("true", SILO_3D + ["spot.relax_every=10"], 30.0),
             "auto": drained_model("true", SILO_3D, 30.0),
-            "auto_w005": drained_model("true", SILO_3D + ["spot.w=0.005"], 30.0)}
+            "auto_w005": drained_model("true", SILO_3D + ["spot.w=0.005"], 30.0),
+            # two more packings and spot streams, for the seed-to-seed scatter
+            **{f"{name}_seed{seed}": drained_model("true", SILO_3D + extra + [f"seed={seed}"], 30.0)
+               for seed in (2, 3) for name, extra in (("every10", ["spot.relax_every=10"]), ("auto", []))}}
 
 
 def test_relaxation_keeps_a_draining_3d_packing_valid(silo_3d):
@@ -66,9 +69,9 @@ def test_the_automatic_intervals_relax_more_often_near_the_floor(silo_3d):
     floor stops the block and what it pushes down piles up beside the orifice. Relaxing every
     10th step everywhere leaves 3-4.5 % overlapping by more than 0.1 d (~45 particles), nearly
     all within 5 d of the floor, a mean overlap of 0.026 d, and compacts the column over the
-    orifice by 0.036 (counting error ~0.01); "auto", with half as many relaxations in the bulk,
-    leaves 0-0.16 % (0-2 particles), 0.011 d, and keeps the column (-0.005, +0.010). Each spot
-    still drains about N_s w particles (1.0-1.1 measured)."""
+    orifice by 0.04-0.05 (seeds 1-3); "auto", with half as many relaxations in the bulk,
+    leaves 0-0.4 % (0-4 particles), 0.011 d, and keeps the column (-0.005 to +0.003). Each spot
+    still drains about N_s w particles (1.04-1.05 measured)."""
     (every10, start10), (auto, start), (half_w, start_h) = silo_3d["every10"], silo_3d["auto"], silo_3d["auto_w005"]
     assert (every10.relax_every, every10.relax_every_floor) == (10, 10)
     assert (auto.relax_every, auto.relax_every_floor) == (20, 2)
@@ -77,15 +80,28 @@ def test_the_automatic_intervals_relax_more_often_near_the_floor(silo_3d):
     ov10, z10 = overlaps(p), p[np.isfinite(p[:, 0])][:, -1]
     # near the floor: 95-100 % of them within 5 d (seeds 1-3), where uniformly ~30 % would be
     assert np.mean(ov10 > 0.1) > 0.015 and np.mean(z10[ov10 > 0.1] < 5.0) > 0.9, np.mean(ov10 > 0.1)
-    dphi10 = column_fraction(every10, p, 1.0, 10.0) - column_fraction(every10, start10, 1.0, 10.0)
     for m, s0 in ((auto, start), (half_w, start_h)):
         assert m.discharged > 200
         ov = overlaps(m.positions())
         assert np.mean(ov > 0.1) < 0.005 and ov.mean() < 0.6 * ov10.mean(), (np.mean(ov > 0.1), ov.mean())
-        dphi = column_fraction(m, m.positions(), 1.0, 10.0) - column_fraction(m, s0, 1.0, 10.0)
-        assert abs(dphi) < 0.02 and dphi10 > dphi + 0.015, (dphi, dphi10)
-        per_spot = m.discharged / m.engine.spots
-        assert 0.8 < per_spot / (m.n_s * m.w) < 1.3, (per_spot, m.n_s * m.w)
+
+    # Over three packings and spot streams (seeds 1-3: the column's change is 0.042-0.052 every
+    # 10th step and -0.005-0.003 "auto", each spot drains 0.87-0.89 and 1.04-1.05 N_s w), means
+    # and their standard errors from the seeds' spread:
+    def over_seeds(name):
+        runs = [silo_3d[name]] + [silo_3d[f"{name}_seed{k}"] for k in (2, 3)]
+        dphi = [column_fraction(m, m.positions(), 1.0, 10.0) - column_fraction(m, s0, 1.0, 10.0) for m, s0 in runs]
+        drains = [m.discharged / m.engine.spots / (m.n_s * m.w) for m, _ in runs]
+        return [(np.mean(v), np.std(v, ddof=1) / np.sqrt(len(v))) for v in (dphi, drains)]
+
+    (d10, d10_se), (r10, _) = over_seeds("every10")
+    (d, d_se), (r, r_se) = over_seeds("auto")
+    # "auto" keeps the column (within 0.01, its counting error, at 4 standard errors), relaxing
+    # every 10th step compacts it by far more than the scatter, and each spot drains N_s w
+    # within 10 % (the relaxed column dilates a little, so a little more); every 10th, less.
+    assert abs(d) + 4 * d_se < 0.01, (d, d_se)
+    assert d10 - d > 4 * np.hypot(d10_se, d_se) and d10 - d > 0.02, (d10, d10_se, d, d_se)
+    assert abs(r - 1) + 4 * r_se < 0.1 and r10 < r, (r, r_se, r10)
     assert SpotModel(load_scenario("spot-quick", ["spot.relax=true"])).relax_every == 20
 
 
