@@ -222,6 +222,15 @@ def _uniform_flow_frames(dim, rule, n_frames, seed=1):
         yield Frame(k, float(k), model.positions(), ids, species, box)
 
 
+def test_correlation_monte_carlo_reproduces_the_overlap_formula():
+    # The start rule's hits are independent of the path: its two-tracer Monte Carlo must give the
+    # closed form, whatever the region's shape, within 4 standard errors (~0.003).
+    for dim, region in ((2, (16.0, 16.0)), (3, (16.0, 8.0, 16.0))):
+        for r in (1.5, 3.0, 4.5):
+            c, se = theory.spot_correlation_mc(r, R, 1.5, DZ, dim, "start", region=region, n_spots=100_000, seed=2)
+            assert abs(c - theory.spot_correlation(r, R, dim)) < 4 * se and se < 0.01, (dim, r, c, se)
+
+
 @pytest.mark.parametrize("dim", [2, pytest.param(3, marks=pytest.mark.slow)])
 def test_velocity_correlation_follows_the_overlap_formula(dim):
     """C(r) of displacements over one spot passage against docs/physics.md's 2D and 3D formulas.
@@ -229,16 +238,28 @@ def test_velocity_correlation_follows_the_overlap_formula(dim):
     Compared from r = 1.5 d: nearer, pairs pile up at contact (r ~ 1) and a bin's centre is not
     its mean distance. The start rule's increments are independent of the spot path, so C(r) is
     exactly the overlap fraction; the midpoint rule's hit condition correlates successive steps
-    of one spot, which adds a small tail (a few hundredths, up to beyond 2 R)."""
+    of one spot, which adds a small tail (a few hundredths, up to beyond 2 R): checked against a
+    two-tracer Monte Carlo of the same rule (`theory.spot_correlation_mc`), whose start-rule
+    version reproduces the overlap formula."""
     from siloflow.analysis import VelocityCorrelation
 
     centre, y_range = ((0.0, 20.0), None) if dim == 2 else ((0.0, 16.0), (-4.0, 4.0))
-    for rule, frames_n, slack in (("start", 300, 0.0), ("midpoint", 300, 0.06)):
+    region = (16.0, 16.0) if dim == 2 else (16.0, 8.0, 16.0)
+    for rule in ("start", "midpoint"):
         vc = VelocityCorrelation(centre, side=16.0, y_range=y_range, r_max=7.0, bin_width=0.25,
-                                 subtract="none").compute(_uniform_flow_frames(dim, rule, frames_n))
+                                 subtract="none").compute(_uniform_flow_frames(dim, rule, 300))
         far = vc.r >= 1.5
-        want = theory.spot_correlation(vc.r[far], R, dim)
+        if rule == "start":
+            want, want_err = theory.spot_correlation(vc.r[far], R, dim), 0.0
+        else:  # against the two-tracer Monte Carlo, every second bin (0.5 d apart)
+            far &= np.isclose((vc.r - 1.5) % 0.5, 0.0) | np.isclose((vc.r - 1.5) % 0.5, 0.5)
+            mc = np.array([theory.spot_correlation_mc(r, R, 1.5, DZ, dim, rule, region=region, seed=k)
+                           for k, r in enumerate(vc.r[far])])
+            want, want_err = mc[:, 0], mc[:, 1]
+            # the tail is real: the overlap formula alone misses it by more than the errors
+            tail = want - theory.spot_correlation(vc.r[far], R, dim)
+            assert np.any(tail > 4 * want_err), (vc.r[far], tail, want_err)
         dev = np.abs(vc.C[far] - want)
-        assert np.all(dev < 4 * vc.C_err[far] + slack), (rule, vc.r[far], vc.C[far], want, vc.C_err[far])
+        assert np.all(dev < 4 * np.hypot(vc.C_err[far], want_err)), (rule, vc.r[far], vc.C[far], want, vc.C_err[far])
         # ... and it does decay on the spot scale: strong at one spot radius, gone past 2 R.
         assert vc.C[np.argmin(np.abs(vc.r - R))] > 0.3 and np.all(vc.C[vc.r > 2 * R + 0.5] < 0.06)

@@ -111,6 +111,52 @@ def spot_correlation(r, radius: float, dimension: int):
     return np.where(r < 2.0 * radius, c, 0.0)
 
 
+def spot_correlation_mc(r: float, radius: float, b_s: float, dz: float, dimension: int,
+                        rule: str = "midpoint", region=(16.0, 16.0), n_spots: int = 200_000,
+                        seed: int = 0) -> tuple[float, float]:
+    """Two-tracer Monte Carlo of ``C(r)``, the correlation of two particles' horizontal (x)
+    displacements by one passing spot, a distance ``r`` apart (docs/physics.md §3), for either
+    rule: for the start rule the overlap fraction :func:`spot_correlation`, for the midpoint rule
+    that plus the tail its correlated hits add. Pair directions are weighted as a rectangular
+    test region of sides ``region`` (x, then y in 3D, then z) holds them, ``prod(L_a − r|n_a|)``:
+    what :class:`siloflow.analysis.VelocityCorrelation` averages over. Paths are sampled as in
+    :func:`spot_kappa` (offsets over the box where a path can hit either tracer, weighted by its
+    size). Returns ``(C, standard error)`` from 20 batches.
+    """
+    if rule not in ("midpoint", "start"):
+        raise ValueError(f"rule must be 'midpoint' or 'start', got {rule!r}")
+    rng = np.random.default_rng(seed)
+    dh = dimension - 1
+    sigma = np.sqrt(2.0 * b_s * dz)
+    reach = radius + 1.0 + r
+    n_steps = int(np.ceil(2.0 * reach / dz))
+    mid = n_steps // 2
+    z0 = dz * (np.arange(n_steps) - mid) + (0.5 * dz if rule == "midpoint" else 0.0)
+    sides = np.asarray(region, dtype=np.float64)
+    per_batch = max(1, n_spots // (20 * OFFSETS))
+    batches = []
+    for _ in range(20):
+        steps = rng.normal(0.0, sigma, size=(per_batch, n_steps, dh))
+        walk = np.concatenate([np.zeros((per_batch, 1, dh)), np.cumsum(steps, axis=1)[:, :-1]], axis=1)
+        start = walk - walk[:, mid:mid + 1]
+        cx = start + 0.5 * steps if rule == "midpoint" else start
+        lo, hi = cx.min(axis=1) - radius - r, cx.max(axis=1) + radius + r
+        weight = np.prod(hi - lo, axis=1)[:, None]
+        u = lo[:, None, :] + (hi - lo)[:, None, :] * rng.uniform(size=(per_batch, OFFSETS, dh))
+        n = rng.normal(size=(per_batch, OFFSETS, dimension))
+        n /= np.linalg.norm(n, axis=2, keepdims=True)  # uniform directions, (lateral..., z)
+        weight = weight * np.prod(np.clip(sides - r * np.abs(n), 0.0, None), axis=2)
+        x = []
+        for t in (np.zeros(dimension), None):
+            shift = np.zeros((per_batch, OFFSETS, dimension)) if t is not None else r * n
+            lat = u + shift[..., :dh]
+            r2 = ((cx[:, None, :, :] - lat[:, :, None, :]) ** 2).sum(axis=3) + (z0 - shift[..., dh:]) ** 2
+            x.append(np.einsum("pos,ps->po", r2 < radius * radius, steps[..., 0]))
+        batches.append(((weight * x[0] * x[1]).sum(), (weight * 0.5 * (x[0] ** 2 + x[1] ** 2)).sum()))
+    ratios = np.array([a / b for a, b in batches])
+    return float(ratios.mean()), float(ratios.std(ddof=1) / np.sqrt(len(ratios)))
+
+
 #: Lateral offsets sampled per spot path in :func:`spot_kappa`.
 OFFSETS = 16
 
