@@ -130,20 +130,62 @@ def test_empty_window_and_single_frame():
         Diffusion((70.0, 30.0))
 
 
-def test_the_void_lattices_window_b_p_is_its_b(tmp_path):
-    """The void model's tracers diffuse with the voids' b (docs/physics.md §2.3): the window
-    analysis with the suite's detrend for void runs gives the lattice's b back (200 tau of
-    void-quick, ~0.6 s). The "flow" detrend puts it at ~1.7 b here (0.25 ± 0.03 d), which is why
-    void runs keep "linear" (default_detrend)."""
+def void_window_b_p(seed, orifice_width, duration=200.0):
+    """Window b_p of a void-quick run that keeps flowing (drained particles are reinserted at the
+    surface, so the fill, the flow and the window stay the same all run), analysed as the suite
+    analyses void runs: the window 0.4-0.9 of the fill high and 0.6 of the width wide, with
+    default_detrend("void")."""
     from siloflow.analysis.diffusion import default_detrend
-    from siloflow.cli import main
-    from siloflow.io import open_source
+    from siloflow.models import build_model
+    from siloflow.run import frames
+    from siloflow.scenario import load_scenario
+
+    scn = load_scenario("void-quick", [f"seed={seed}", f"run.duration={duration}", "run.reinsert=true",
+                                       f"orifice.width={orifice_width}"])
+    c = scn.container
+    model = build_model(scn)
+    dif = Diffusion(Window(z=(0.4 * c.fill_height, 0.9 * c.fill_height), x=(-0.3 * c.width, 0.3 * c.width)),
+                    detrend=default_detrend(model.name))
+    return dif.compute(frames(model, np.arange(0.0, duration + 1.0, 1.0)))
+
+
+def test_the_void_lattices_window_b_p_is_its_b():
+    """The void model's tracers diffuse with the voids' b = d_x^2 / (2 h) = 0.1443 d
+    (docs/physics.md §2.3), and the window analysis gives it back where the flow does not
+    converge: an orifice as wide as the silo feeds voids uniformly, so eta is flat, there is no
+    drift and <dx^2> = 2 b dh exactly (independent +-d_x steps). 20 seeds of 200 tau (~5 s).
+
+    Statistics: each run's b_p carries a block error of 0.003-0.005 d (2-3.5 % of b); the
+    seeds are independent, so the mean over 20 of them has standard error sd / sqrt(20),
+    ~0.0006 d (0.4 % of b; the block errors give the same, 0.0007 d). Require each run precise
+    (b_p_err < 5 % of b), the mean to within 4 of its standard errors of b (t with 19 degrees of
+    freedom: P(|t| > 4) = 8e-4), and that standard error below 1.25 % of b so that 4 of them
+    stay under 5 %: a b off by 5 % or more fails. Seeds 1-30 give 0.1440 +- 0.0005 d."""
     from siloflow import theory
 
-    out = tmp_path / "void"
-    assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures", "--set", "run.duration=200"]) == 0
-    g = open_source(out).geometry
-    d = Diffusion(Window(z=(0.4 * g.fill_height, 0.9 * g.fill_height), x=(-0.3 * g.width, 0.3 * g.width)),
-                  detrend=default_detrend(g.model))
-    d.compute(open_source(out).trajectory)
-    assert abs(d.b_p - theory.lattice_b()) < 3 * d.b_p_err, (d.b_p, d.b_p_err)
+    b = theory.lattice_b()
+    runs = [void_window_b_p(seed, orifice_width=30.0) for seed in range(1, 21)]
+    b_p = np.array([r.b_p for r in runs])
+    err = np.array([r.b_p_err for r in runs])
+    mean, sem = b_p.mean(), b_p.std(ddof=1) / np.sqrt(len(b_p))
+    assert np.all(err < 0.05 * b), err
+    assert sem < 0.0125 * b, sem
+    assert abs(mean - b) < 4 * sem, (mean, sem, b)
+
+
+def test_a_converging_void_flow_puts_the_window_b_p_below_b():
+    """Through void-quick's 3 d orifice the flow converges, and the mean flow squeezes each
+    tracer's spread: about its mean path x0 z / z0 the variance is the bridge's
+    2 b dh (z0 - dh) / z0 < 2 b dh (docs/physics.md §2.3), which a detrend on the entry position
+    cannot undo. So there the window b_p is not the lattice's b but below it: seeds 1-6 give
+    0.129 +- 0.001 d, 0.89 b, 15 standard errors (as in the test above) below b. Its size is
+    not predicted here (no closed form for this window's weighting of the bridge yet), only
+    its sign, to 4 standard errors."""
+    from siloflow import theory
+
+    b = theory.lattice_b()
+    runs = [void_window_b_p(seed, orifice_width=3.0) for seed in range(1, 7)]
+    b_p = np.array([r.b_p for r in runs])
+    mean, sem = b_p.mean(), b_p.std(ddof=1) / np.sqrt(len(b_p))
+    assert np.all(np.array([r.b_p_err for r in runs]) < 0.05 * b)
+    assert b - mean > 4 * sem, (mean, sem, b)

@@ -66,7 +66,8 @@ def default_detrend(model: str | None) -> str:
     """The detrend the analysis suite uses for a run of ``model``: ``"flow"``, except for the
     void lattice, whose window b_p "flow" puts at 1.7 times the lattice's b = 0.144 d that the
     tracer theory predicts (docs/physics.md §2.3; the chapter comparison's void run, 50 tau:
-    0.247 ± 0.021 d, its one-interval steps 0.138 d) while ``"linear"`` gives 0.143 ± 0.014 d.
+    0.247 ± 0.021 d, its one-interval steps 0.138 d) while ``"linear"`` gives b back in a uniform
+    flow (0.1434 ± 0.0006 d) and 0.89 b where the flow converges (docs/measurements.md §5.4).
     Why the fitted flow field misses the lattice's drift is not yet understood.
 
     >>> default_detrend("spot"), default_detrend("void")
