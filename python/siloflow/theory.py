@@ -111,6 +111,15 @@ def spot_correlation(r, radius: float, dimension: int):
     return np.where(r < 2.0 * radius, c, 0.0)
 
 
+def _spot_paths(rng, n: int, n_steps: int, sigma: float, dh: int, rule: str):
+    """``n`` spot paths of ``n_steps`` Gaussian lateral steps, each anchored (zero) at its
+    middle step: the steps, and each step's selection point (its start, or its midpoint)."""
+    steps = rng.normal(0.0, sigma, size=(n, n_steps, dh))
+    walk = np.concatenate([np.zeros((n, 1, dh)), np.cumsum(steps, axis=1)[:, :-1]], axis=1)
+    start = walk - walk[:, n_steps // 2:n_steps // 2 + 1]
+    return steps, (start + 0.5 * steps if rule == "midpoint" else start)
+
+
 def spot_correlation_mc(r: float, radius: float, b_s: float, dz: float, dimension: int,
                         rule: str = "midpoint", region=(16.0, 16.0), n_spots: int = 200_000,
                         seed: int = 0) -> tuple[float, float]:
@@ -136,10 +145,7 @@ def spot_correlation_mc(r: float, radius: float, b_s: float, dz: float, dimensio
     per_batch = max(1, n_spots // (20 * OFFSETS))
     batches = []
     for _ in range(20):
-        steps = rng.normal(0.0, sigma, size=(per_batch, n_steps, dh))
-        walk = np.concatenate([np.zeros((per_batch, 1, dh)), np.cumsum(steps, axis=1)[:, :-1]], axis=1)
-        start = walk - walk[:, mid:mid + 1]
-        cx = start + 0.5 * steps if rule == "midpoint" else start
+        steps, cx = _spot_paths(rng, per_batch, n_steps, sigma, dh, rule)
         lo, hi = cx.min(axis=1) - radius - r, cx.max(axis=1) + radius + r
         weight = np.prod(hi - lo, axis=1)[:, None]
         u = lo[:, None, :] + (hi - lo)[:, None, :] * rng.uniform(size=(per_batch, OFFSETS, dh))
@@ -191,10 +197,7 @@ def spot_kappa(radius: float, b_s: float, dz: float, dimension: int, rule: str =
     per_batch = max(1, n_spots // (20 * OFFSETS))
     batches = []
     for _ in range(20):
-        steps = rng.normal(0.0, sigma, size=(per_batch, n_steps, dh))
-        walk = np.concatenate([np.zeros((per_batch, 1, dh)), np.cumsum(steps, axis=1)[:, :-1]], axis=1)
-        start = walk - walk[:, mid:mid + 1]
-        cx = start + 0.5 * steps if rule == "midpoint" else start
+        steps, cx = _spot_paths(rng, per_batch, n_steps, sigma, dh, rule)
         lo = cx[:, near].min(axis=1) - radius  # (paths, dh)
         hi = cx[:, near].max(axis=1) + radius
         weight = np.prod(hi - lo, axis=1)  # (paths,)
