@@ -2,7 +2,8 @@
 
 The same small dense packing (288 spheres on a slightly compressed cubic lattice, every sphere
 overlapping its neighbours, the outer layers overlapping the four side walls and the floor,
-random velocities and spins, gravity, friction) runs in both codes, Hertz and Hooke:
+random velocities and spins, gravity, friction) runs in both codes, Hertz (each wall pair with
+its own friction: x walls 0.3, y walls 0.7, floor 0.2) and Hooke (0.5 for all):
 
 * forces and torques at step 0 (LAMMPS: a dump at the setup of the run) agree to round-off:
   measured max |dF| / max |F| = 2.6e-16 (Hertz), 2.0e-16 (Hooke); the test allows 1e-12. A
@@ -40,6 +41,7 @@ A = 0.995  # lattice spacing: 0.5 % overlap between neighbours
 N_XYZ = (6, 6, 8)
 WIDTH = (N_XYZ[0] - 1) * A + 0.995  # the outer centres sit 0.4975 from the walls
 STEPS, EVERY = 400, 50
+WALL_MUS = ("dem.mu_wall_x=0.3", "dem.mu_wall_y=0.7", "dem.mu_floor=0.2")
 COLUMNS = ("id", "x", "y", "z", "vx", "vy", "vz", "omegax", "omegay", "omegaz", "fx", "fy", "fz", "tqx", "tqy", "tqz")
 
 
@@ -55,6 +57,11 @@ def scenario(contact, overrides=()):
     return load_scenario("dem-quick", [f"container.width={WIDTH!r}", f"container.depth={WIDTH!r}",
                                        "container.fill_height=10.0", "orifice.width=0.0", f'dem.contact="{contact}"',
                                        "dem.dt=1e-4", *overrides])
+
+
+def parity_scenario(contact, overrides=()):
+    """The parity runs' scenario: Hertz with each wall its own friction, Hooke with one for all."""
+    return scenario(contact, [*(WALL_MUS if contact == "hertz" else ()), *overrides])
 
 
 def read_dump(path):
@@ -82,7 +89,7 @@ def siloflow_engine(scn, pos, vel, om):
     d = scn.dem
     eng = _engine.DemEngine(width=WIDTH, depth=WIDTH, orifice_width=0.0, orifice_shape="slit", contact=d.contact,
                             kn=d.kn, kt=d.kt, gamma_n=d.gamma_n, gamma_t=d.gamma_t, mu=d.mu, mu_wall=d.mu_wall,
-                            dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
+                            mu_walls=d.mu_walls, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
                             reinsert_height=None, threads=1, seed=1)
     eng.add_particles(pos, velocities=vel, omegas=om)
     eng.setup()
@@ -94,7 +101,9 @@ def both(request, tmp_path_factory):
     if LMP is None:
         pytest.skip("the LAMMPS binary (lmp, lmp_serial, ...) is not installed")
     contact = request.param
-    scn = scenario(contact)
+    # Hertz with each wall its own friction (the outer layers slide on them within the 400
+    # steps, so a friction on the wrong wall is an O(1) force error); Hooke with one for all
+    scn = parity_scenario(contact)
     pos, vel, om = packing()
     frames = run_lammps(scn, lammps.BedState(pos, vel, om, "parity packing"), tmp_path_factory.mktemp(contact))
     return contact, siloflow_engine(scn, pos, vel, om), frames, pos
@@ -146,6 +155,8 @@ def test_export_refuses_a_circular_orifice_and_writes_nothing(tmp_path, capsys):
 
 
 def test_mapping_factors():
+    xw, yw, fw = lammps.wall_coefficients(scenario("hertz", WALL_MUS))
+    assert (xw.mu, yw.mu, fw.mu) == (0.3, 0.7, 0.2) and xw.kn == yw.kn == fw.kn
     _, pair, wall = lammps.mapped_coefficients(scenario("hertz"))
     assert (pair.kn, pair.kt, pair.gamma_n, pair.gamma_t) == (4e5, 2 * 2 / 7 * 2e5, 100.0, 100.0)
     assert wall.kn == pytest.approx(np.sqrt(2) * 2e5) and wall.gamma_t == pytest.approx(np.sqrt(2) * 50)
@@ -210,8 +221,8 @@ def test_a_spinning_start_state_read_through_particles_from_tracks_lammps(both, 
     contact, _, frames, _ = both
     pos, vel, om = packing()
     data = tmp_path / "spinning.data"
-    data.write_text(lammps.data_file(scenario(contact), lammps.BedState(pos, vel, om, "parity packing")))
-    model = build_model(scenario(contact, [f'particles.from="{data}"']).resolved(), threads=1)
+    data.write_text(lammps.data_file(parity_scenario(contact), lammps.BedState(pos, vel, om, "parity packing")))
+    model = build_model(parity_scenario(contact, [f'particles.from="{data}"']).resolved(), threads=1)
     model.prepare()
     eng = model.engine
     np.testing.assert_array_equal(eng.omegas(), om)          # read, not dropped

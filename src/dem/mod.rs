@@ -50,7 +50,8 @@ pub struct DemParams {
     pub gamma_n: f64,
     pub gamma_t: f64,
     pub mu: f64,
-    pub mu_wall: f64,
+    /// Friction with the x walls, the y walls and the floor (and the orifice's rim).
+    pub mu_walls: [f64; 3],
     pub dt: f64,
     pub gravity: f64,
     /// Verlet skin (in d).
@@ -68,7 +69,7 @@ impl Default for DemParams {
             gamma_n: 50.0,
             gamma_t: 50.0,
             mu: 0.5,
-            mu_wall: 0.5,
+            mu_walls: [0.5; 3],
             dt: 1e-4,
             gravity: 1.0,
             skin: 0.1,
@@ -81,8 +82,9 @@ impl DemParams {
     pub fn pair_law(&self) -> Law {
         Law { model: self.model, kn: self.kn, kt: self.kt, gamma_n: self.gamma_n, gamma_t: self.gamma_t, mu: self.mu }
     }
-    pub fn wall_law(&self) -> Law {
-        Law { mu: self.mu_wall, ..self.pair_law() }
+    /// The laws of the x walls, the y walls and the floor.
+    pub fn wall_laws(&self) -> [Law; 3] {
+        self.mu_walls.map(|mu| Law { mu, ..self.pair_law() })
     }
 }
 
@@ -266,7 +268,7 @@ impl FirstHalf {
 /// Everything the per-particle pass reads, shared by its tasks (`team.rs`).
 struct ReduceCtx<'a> {
     fh: &'a FirstHalf,
-    wall_law: Law,
+    wall_laws: [Law; 3],
     dt: f64,
     gravity: f64,
     container: &'a Container,
@@ -293,7 +295,7 @@ impl ReduceCtx<'_> {
     #[allow(clippy::too_many_arguments)]
     fn rows(&self, lo: usize, f: &mut [[f64; 3]], t: &mut [[f64; 3]], v: &mut [[f64; 3]], w: &mut [[f64; 3]],
             ws: &mut [[[f64; 3]; 3]], xs: &mut [[f64; 3]]) -> Flags {
-        let ReduceCtx { fh, wall_law, dt, gravity: g, container: c, walls, floor_hole, in_offsets, in_row, js, touch, x_built,
+        let ReduceCtx { fh, wall_laws, dt, gravity: g, container: c, walls, floor_hole, in_offsets, in_row, js, touch, x_built,
                         radius, mass, kick, integrate, next } = *self;
         let (hw, hd) = (0.5 * c.width, 0.5 * c.depth);
         let mut fl = Flags { moved: fh.stale, ..Flags::default() };
@@ -323,7 +325,7 @@ impl ReduceCtx<'_> {
             // fix wall/gran per pair of planes; `del` runs from the wall to the centre
             // the touching case, out of line: most particles touch no wall, and the
             // test below stays in registers (a call per wall cost a fifth of the step)
-            let wall = |del: [f64; 3], rsq: f64, shear: &mut [f64; 3], v: &[f64; 3], w: &[f64; 3]| {
+            let wall = |slot: usize, del: [f64; 3], rsq: f64, shear: &mut [f64; 3], v: &[f64; 3], w: &[f64; 3]| {
                 let cc = Contact {
                     del,
                     rsq,
@@ -333,7 +335,7 @@ impl ReduceCtx<'_> {
                     meff: mass[i],
                     d: 2.0 * r,
                 };
-                contact::force(&wall_law, &cc, shear, dt, integrate)
+                contact::force(&wall_laws[slot], &cc, shear, dt, integrate)
             };
             let add = |cf: ContactForce, fi: &mut [f64; 3], ti: &mut [f64; 3]| {
                 for a in 0..3 {
@@ -355,7 +357,7 @@ impl ReduceCtx<'_> {
                 if rsq >= rr {
                     apart[0] = true;
                 } else {
-                    add(wall(del, rsq, &mut ws[k][0], &v[k], &w[k]), &mut fi, &mut ti);
+                    add(wall(0, del, rsq, &mut ws[k][0], &v[k], &w[k]), &mut fi, &mut ti);
                 }
             }
             if walls.y {
@@ -364,7 +366,7 @@ impl ReduceCtx<'_> {
                 if rsq >= rr {
                     apart[1] = true;
                 } else {
-                    add(wall(del, rsq, &mut ws[k][1], &v[k], &w[k]), &mut fi, &mut ti);
+                    add(wall(1, del, rsq, &mut ws[k][1], &v[k], &w[k]), &mut fi, &mut ti);
                 }
             }
             if walls.floor {
@@ -373,7 +375,7 @@ impl ReduceCtx<'_> {
                 if rsq >= rr {
                     apart[2] = true;
                 } else {
-                    add(wall(del, rsq, &mut ws[k][2], &v[k], &w[k]), &mut fi, &mut ti);
+                    add(wall(2, del, rsq, &mut ws[k][2], &v[k], &w[k]), &mut fi, &mut ti);
                 }
             }
             // a wall apart holds no history; stored only where some is left, so that the

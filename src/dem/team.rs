@@ -298,7 +298,7 @@ impl Dem {
                     let (js, touch) = unsafe { (std::slice::from_raw_parts(raw.js, np), std::slice::from_raw_parts(raw.touch, np)) };
                     let rc = ReduceCtx {
                         fh: &fh,
-                        wall_law: this.params.wall_law(),
+                        wall_laws: this.params.wall_laws(),
                         dt: this.params.dt,
                         gravity: this.params.gravity,
                         container: &this.container,

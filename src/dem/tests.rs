@@ -109,9 +109,11 @@ fn hertz_contact_time_and_its_speed_scaling() {
 
 #[test]
 fn sliding_sphere_decelerates_at_mu_g_then_rolls_at_five_sevenths() {
-    let p = DemParams::default(); // Hertz, mu_wall = 0.5
+    // Hertz; each wall its own friction: the floor's sets the deceleration (the side walls are
+    // far, and there to show their friction is not the floor's)
+    let p = DemParams { mu_walls: [0.9, 0.7, 0.3], ..DemParams::default() };
     let mut d = free(p.clone());
-    d.walls.floor = true;
+    (d.walls.x, d.walls.y, d.walls.floor) = (true, true, true);
     let delta = (1.0 / p.kn).powf(2.0 / 3.0); // m g = kn delta^{3/2} / sqrt(d)
     d.add_particle(0, [0.0, 0.0, 0.5 - delta], [1.0, 0.0, 0.0], [0.0; 3], 0.5, 1.0);
     d.setup();
@@ -121,7 +123,7 @@ fn sliding_sphere_decelerates_at_mu_g_then_rolls_at_five_sevenths() {
     d.run(steps(0.2)).unwrap();
     let v2 = d.p.vel[0][0];
     let decel = (v1 - v2) / 0.2;
-    assert!((decel - p.mu_wall).abs() < 2e-3 * p.mu_wall, "deceleration {decel}");
+    assert!((decel - p.mu_walls[2]).abs() < 2e-3 * p.mu_walls[2], "deceleration {decel}");
     d.run(steps(0.9)).unwrap();
     // rolling: the tangential spring still rings a little, so average over half a tau
     let (mut v, mut slip) = (0.0, 0.0);
@@ -159,7 +161,7 @@ fn gas(params: DemParams, n: usize, seed: u64, threads: usize) -> Dem {
 }
 
 fn energy_error(dt: f64) -> f64 {
-    let p = DemParams { gamma_n: 0.0, gamma_t: 0.0, mu: 0.0, mu_wall: 0.0, dt, ..DemParams::default() };
+    let p = DemParams { gamma_n: 0.0, gamma_t: 0.0, mu: 0.0, mu_walls: [0.0; 3], dt, ..DemParams::default() };
     let mut d = gas(p, 150, 5, 1);
     let e0 = d.total_energy();
     let mut worst: f64 = 0.0;
@@ -337,7 +339,7 @@ fn every_instruction_set_gives_the_same_bits() {
     eprintln!("instruction sets compared: {isas:?}");
     for model in [Model::Hertz, Model::Hooke] {
         // low friction so that the cap engages often
-        let params = DemParams { model, mu: 0.1, mu_wall: 0.2, max_overlap: 0.3, ..DemParams::default() };
+        let params = DemParams { model, mu: 0.1, mu_walls: [0.2; 3], max_overlap: 0.3, ..DemParams::default() };
         let go = |isa: Isa, threads: usize, rows: usize| {
             let mut d = dense_mix(params.clone(), isa, threads);
             d.task_rows = rows;

@@ -80,9 +80,11 @@ fn get_u32(d: &Bound<'_, PyDict>, key: &str) -> PyResult<Vec<u32>> {
 #[pymethods]
 impl DemEngine {
     #[new]
-    // Every parameter is required: the defaults live in the scenario schema only.
+    // Every parameter is required (the defaults live in the scenario schema only), but
+    // `mu_walls`: the x walls', the y walls' and the floor's friction where they differ from
+    // `mu_wall`.
     #[pyo3(signature = (*, width, depth, orifice_width, orifice_shape, contact, kn, kt, gamma_n, gamma_t, mu,
-                        mu_wall, dt, gravity, skin, max_overlap, reinsert_height, threads, seed))]
+                        mu_wall, dt, gravity, skin, max_overlap, reinsert_height, threads, seed, mu_walls = None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         width: f64,
@@ -103,6 +105,7 @@ impl DemEngine {
         reinsert_height: Option<f64>,
         threads: usize,
         seed: u64,
+        mu_walls: Option<(f64, f64, f64)>,
     ) -> PyResult<Self> {
         let model = match contact {
             "hertz" => Model::Hertz,
@@ -116,7 +119,7 @@ impl DemEngine {
             gamma_n,
             gamma_t,
             mu,
-            mu_wall,
+            mu_walls: mu_walls.map_or([mu_wall; 3], |(x, y, floor)| [x, y, floor]),
             dt,
             gravity,
             skin,

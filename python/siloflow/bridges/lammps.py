@@ -56,7 +56,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +120,13 @@ def mapped_coefficients(scn: Scenario) -> tuple[str, GranCoeffs, GranCoeffs]:
     return style, coeffs(pair_f, d.mu), coeffs(wall_f, d.mu_wall)
 
 
+def wall_coefficients(scn: Scenario) -> tuple[GranCoeffs, GranCoeffs, GranCoeffs]:
+    """The x walls', the y walls' and the floor's coefficients: :func:`mapped_coefficients`'s
+    wall with each one's own friction (``dem.mu_wall_x``, ``mu_wall_y``, ``mu_floor``)."""
+    wall = mapped_coefficients(scn)[2]
+    return tuple(replace(wall, mu=mu) for mu in scn.dem.mu_walls)
+
+
 @dataclass
 class BedState:
     """What the data file holds: positions, velocities and spins, ids 1..N (LAMMPS's)."""
@@ -160,8 +167,8 @@ Z_REMOVE = -1.0
 
 
 def floor_commands(scn: Scenario, style: str, wall: GranCoeffs, group: str = "all") -> str:
-    """The floor: a plane, or the plane less the orifice with siloflow's rim contacts (acting on
-    ``group``)."""
+    """The floor (``wall``: its coefficients, :func:`wall_coefficients`): a plane, or the plane
+    less the orifice with siloflow's rim contacts (acting on ``group``)."""
     o = scn.orifice
     if o.width <= 0:
         return f"fix             floor all wall/gran {style} {wall.args()} zplane 0.0 NULL\n"
@@ -248,6 +255,7 @@ def setup_commands(scn: Scenario, data: str = "data.silo", set_mass: bool = True
     included: a restart keeps granular pair coefficients but not the ghost cut-off they set."""
     d, c = scn.dem, scn.container
     style, pair, wall = mapped_coefficients(scn)
+    xwall, ywall, _ = wall_coefficients(scn)
     hw, hd = c.width / 2, c.depth / 2
     kt, gamma_t = d.kt_value, d.gamma_t_value
     if restart is None:
@@ -269,7 +277,7 @@ read_data       {data}
 # units of m, d, g: every sphere has diameter 1 and mass 1; tau = sqrt(d/g)
 {start}
 # contacts: siloflow's {d.contact} with kn = {d.kn!r}, kt = {kt!r}, gamma_n = {d.gamma_n!r}, gamma_t = {gamma_t!r},
-# mu = {d.mu!r}, mu_wall = {d.mu_wall!r};
+# mu = {d.mu!r}, the walls' mu (x, y, floor) = {", ".join(repr(m) for m in d.mu_walls)};
 # LAMMPS's Hertz factor sqrt(delta R_i R_j/(R_i+R_j)) (pairs) and sqrt(delta R) (walls) vs siloflow's
 # sqrt(delta/d): constants x {pair.kn / d.kn!r} for pairs, x {wall.kn / d.kn!r} for walls
 pair_style      gran/{style} {pair.args()}
@@ -281,8 +289,8 @@ timestep        {d.dt!r}
 fix             integrate all nve/sphere
 # gravity before the walls: the order siloflow adds forces in
 fix             gravity all gravity {d.gravity!r} vector 0 0 -1
-fix             xwalls all wall/gran {style} {wall.args()} xplane {-hw!r} {hw!r}
-fix             ywalls all wall/gran {style} {wall.args()} yplane {-hd!r} {hd!r}
+fix             xwalls all wall/gran {style} {xwall.args()} xplane {-hw!r} {hw!r}
+fix             ywalls all wall/gran {style} {ywall.args()} yplane {-hd!r} {hd!r}
 """
 
 
@@ -323,7 +331,7 @@ def input_deck(scn: Scenario, *, data: str = "data.silo", steps: int | None = No
     """The LAMMPS input deck (text). Defaults: ``run.duration / dem.dt`` steps, a canonical dump
     every ``run.snapshot_interval``."""
     check_exportable(scn)
-    style, _, wall = mapped_coefficients(scn)
+    style, wall = mapped_coefficients(scn)[0], wall_coefficients(scn)[2]
     all_steps, every = snapshot_steps(scn)
     steps = all_steps if steps is None else steps
     dump_every = every if dump_every is None else dump_every

@@ -105,7 +105,10 @@ class Dem(_Section):
     gamma_n: NonNegative = 50.0
     gamma_t: NonNegative | None = None  # default gamma_n (hertz) or 0 (hooke)
     mu: NonNegative = 0.5
-    mu_wall: NonNegative = 0.5
+    mu_wall: NonNegative = 0.5  # friction with the walls and the floor, unless one of these says:
+    mu_wall_x: NonNegative | None = None  # the x walls' (Choi's side walls)
+    mu_wall_y: NonNegative | None = None  # the y walls' (front and back, 3D)
+    mu_floor: NonNegative | None = None  # the floor's and the orifice rim's
     dt: Positive = 1e-4
     gravity: NonNegative = 1.0
     skin: Positive = 0.1  # Verlet skin (d); the list is rebuilt when a particle moves skin/2
@@ -119,6 +122,11 @@ class Dem(_Section):
     def kt_value(self) -> float:
         """``kt``, or its default 2/7 kn (docs/physics.md §4)."""
         return self.kt if self.kt is not None else 2.0 / 7.0 * self.kn
+
+    @property
+    def mu_walls(self) -> tuple[float, float, float]:
+        """The friction of the x walls, the y walls and the floor: each its own, or ``mu_wall``."""
+        return tuple(self.mu_wall if mu is None else mu for mu in (self.mu_wall_x, self.mu_wall_y, self.mu_floor))
 
     @property
     def gamma_t_value(self) -> float:
