@@ -127,7 +127,7 @@ def child_siloflow(args) -> None:
     eng = _engine.DemEngine(
         width=args.width, depth=args.depth, orifice_width=2 * ORIFICE_RADIUS if draining else 0.0,
         orifice_shape="circle", contact=d.contact, kn=d.kn, kt=d.kt, gamma_n=d.gamma_n, gamma_t=d.gamma_t,
-        mu=d.mu, mu_wall=d.mu_wall, mu_walls=d.mu_walls, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
+        mu=d.mu, mu_walls=d.mu_walls, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
         reinsert_height=args.reinsert if draining else None, threads=args.threads, seed=1)
     eng.add_particles(z["pos"], velocities=z["vel"], ids=np.arange(len(z["pos"]), dtype=np.int64))
     if draining:

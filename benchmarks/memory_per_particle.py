@@ -31,7 +31,7 @@ n = len(pos)
 g = np.stack(np.meshgrid(np.arange(40), np.arange(20), np.arange(125), indexing="ij"), -1).reshape(-1, 3)
 g = g * 1.0 + np.array([-19.5, -9.5, 0.5])
 e = _engine.DemEngine(width=41.0, depth=21.0, orifice_width=0.0, orifice_shape="slit", contact="hertz",
-                      kn=2e5, kt=2e5 * 2 / 7, gamma_n=50.0, gamma_t=50.0, mu=0.5, mu_wall=0.5, dt=1e-4,
+                      kn=2e5, kt=2e5 * 2 / 7, gamma_n=50.0, gamma_t=50.0, mu=0.5, mu_walls=(0.5, 0.5, 0.5), dt=1e-4,
                       gravity=1.0, skin=0.1, max_overlap=0.1, reinsert_height=None, threads=1, seed=1)
 e.add_particles(np.ascontiguousarray(g), velocities=None, ids=np.arange(len(g), dtype=np.int64))
 e.setup(); e.open_orifice(); e.run(20)

@@ -45,7 +45,7 @@ def engine(scn, pos, vel, om):
     d, o = scn.dem, scn.orifice
     eng = _engine.DemEngine(width=WIDTH, depth=WIDTH, orifice_width=o.width, orifice_shape=o.shape,
                             contact=d.contact, kn=d.kn, kt=d.kt, gamma_n=d.gamma_n, gamma_t=d.gamma_t, mu=d.mu,
-                            mu_wall=d.mu_wall, mu_walls=d.mu_walls, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
+                            mu_walls=d.mu_walls, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
                             reinsert_height=None, threads=1, seed=1)
     eng.add_particles(pos, velocities=vel, omegas=om)
     eng.open_orifice()
@@ -215,7 +215,7 @@ def test_exported_slit_deck_drains_as_siloflow_does(tmp_path):
     d, c, o = scn.dem, scn.container, scn.orifice
     eng = _engine.DemEngine(width=c.width, depth=c.depth, orifice_width=o.width, orifice_shape=o.shape,
                             contact=d.contact, kn=d.kn, kt=d.kt, gamma_n=d.gamma_n, gamma_t=d.gamma_t, mu=d.mu,
-                            mu_wall=d.mu_wall, mu_walls=d.mu_walls, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
+                            mu_walls=d.mu_walls, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
                             reinsert_height=None, threads=1, seed=1)
     pos, vel, om = read_data_file(out / "data.silo")
     eng.add_particles(pos, velocities=vel, omegas=om)

@@ -88,7 +88,7 @@ def run_lammps(scn, state, folder):
 def siloflow_engine(scn, pos, vel, om):
     d = scn.dem
     eng = _engine.DemEngine(width=WIDTH, depth=WIDTH, orifice_width=0.0, orifice_shape="slit", contact=d.contact,
-                            kn=d.kn, kt=d.kt, gamma_n=d.gamma_n, gamma_t=d.gamma_t, mu=d.mu, mu_wall=d.mu_wall,
+                            kn=d.kn, kt=d.kt, gamma_n=d.gamma_n, gamma_t=d.gamma_t, mu=d.mu,
                             mu_walls=d.mu_walls, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
                             reinsert_height=None, threads=1, seed=1)
     eng.add_particles(pos, velocities=vel, omegas=om)

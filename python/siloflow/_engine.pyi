@@ -59,7 +59,8 @@ class DemEngine:
     POUR_CHECK_EVERY: int
     def __init__(self, *, width: float, depth: float, orifice_width: float, orifice_shape: Shape,
                  contact: Literal["hertz", "hooke"], kn: float, kt: float, gamma_n: float, gamma_t: float,
-                 mu: float, mu_wall: float, dt: float, gravity: float, skin: float, max_overlap: float,
+                 mu: float, mu_walls: tuple[float, float, float], dt: float, gravity: float, skin: float,
+                 max_overlap: float,
                  reinsert_height: float | None, threads: int, seed: int) -> None: ...
     contacts: int
     discharged: int

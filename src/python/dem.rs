@@ -80,11 +80,10 @@ fn get_u32(d: &Bound<'_, PyDict>, key: &str) -> PyResult<Vec<u32>> {
 #[pymethods]
 impl DemEngine {
     #[new]
-    // Every parameter is required (the defaults live in the scenario schema only), but
-    // `mu_walls`: the x walls', the y walls' and the floor's friction where they differ from
-    // `mu_wall`.
+    // Every parameter is required: the defaults live in the scenario schema only. `mu_walls`:
+    // the friction of the x walls, the y walls and the floor.
     #[pyo3(signature = (*, width, depth, orifice_width, orifice_shape, contact, kn, kt, gamma_n, gamma_t, mu,
-                        mu_wall, dt, gravity, skin, max_overlap, reinsert_height, threads, seed, mu_walls = None))]
+                        mu_walls, dt, gravity, skin, max_overlap, reinsert_height, threads, seed))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         width: f64,
@@ -97,7 +96,7 @@ impl DemEngine {
         gamma_n: f64,
         gamma_t: f64,
         mu: f64,
-        mu_wall: f64,
+        mu_walls: (f64, f64, f64),
         dt: f64,
         gravity: f64,
         skin: f64,
@@ -105,7 +104,6 @@ impl DemEngine {
         reinsert_height: Option<f64>,
         threads: usize,
         seed: u64,
-        mu_walls: Option<(f64, f64, f64)>,
     ) -> PyResult<Self> {
         let model = match contact {
             "hertz" => Model::Hertz,
@@ -119,7 +117,7 @@ impl DemEngine {
             gamma_n,
             gamma_t,
             mu,
-            mu_walls: mu_walls.map_or([mu_wall; 3], |(x, y, floor)| [x, y, floor]),
+            mu_walls: [mu_walls.0, mu_walls.1, mu_walls.2],
             dt,
             gravity,
             skin,

@@ -76,7 +76,7 @@ class DemModel(EngineModel):
         self.engine = _engine.DemEngine(
             width=c.width, depth=c.depth, orifice_width=o.width, orifice_shape=o.shape,
             contact=d.contact, kn=d.kn, kt=d.kt, gamma_n=d.gamma_n, gamma_t=d.gamma_t, mu=d.mu,
-            mu_wall=d.mu_wall, mu_walls=d.mu_walls, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
+            mu_walls=d.mu_walls, dt=d.dt, gravity=d.gravity, skin=d.skin, max_overlap=d.max_overlap,
             reinsert_height=r.reinsert_height if r.reinsert else None, threads=threads or 0,
             seed=scn.seed)
         self.fill = {}
