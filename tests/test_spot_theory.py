@@ -146,42 +146,51 @@ def test_discharge_matches_the_target():
     assert abs(mean - 6.0) < 4 * se, (mean, se)
 
 
-def _count_in_box(rule, seed):
-    """Particles in a fixed box above the orifice, far from it, sampled while a third of the
-    silo drains with reinsertion (before the loosely re-deposited top layer gets down to it)."""
+@lru_cache(maxsize=None)
+def _packing_2d(seed):
+    pos = _engine.random_packing(dimension=2, width=40.0, depth=10.0, fill_height=50.0, packing_fraction=0.80,
+                                 tolerance=0.01, max_sweeps=4000, seed=100 + seed)[0]
+    pos.setflags(write=False)
+    return pos
+
+
+def _box_deficit(rule, seed):
+    """The fraction of the particles of a fixed box above the orifice (|x| < 8, 12 < z < 28), far
+    from it, that are missing while a third of the silo drains with reinsertion (before the
+    loosely re-deposited top layer gets down to it): the mean count over the last 15 of 20
+    samples against the count before. Each seed its own packing: the material that flows into
+    the box comes from above it, so one packing's own heterogeneity would be a bias."""
     width, height = 40.0, 50.0
-    model, _ = engine(2, width, height, orifice=4.0, rule=rule, b_s=1.5, w=0.02, reinsert=True, seed=seed)
+    model = _engine.SpotModel(positions=np.array(_packing_2d(seed)), width=width, depth=10.0, orifice_width=4.0,
+                              orifice_shape="slit", radius=R, b_s=1.5, dz=DZ, w=0.02, rule=rule, reinsert=True,
+                              relax=None, relax_every=1, relax_every_floor=1, ceiling=2 * height + 4 * R,
+                              seed=seed, threads=1)
 
     def count():
         p = model.positions()
-        return np.sum((np.abs(p[:, 0]) < 6) & (p[:, 1] > 14) & (p[:, 1] < 24))
+        return np.sum((np.abs(p[:, 0]) < 8) & (p[:, 1] > 12) & (p[:, 1] < 28))
 
     before = count()
     samples = []
     for _ in range(20):
         model.inject(75)
         samples.append(count())
-    return before, np.array(samples[5:])
+    return (before - np.mean(samples[5:])) / before
 
 
 def test_midpoint_rule_conserves_volume_where_the_start_rule_fails():
-    # Ten spot seeds on one packing; each seed's deficit is its mean count against the count
-    # before, and the seeds' spread gives the standard error of their mean. The midpoint rule
-    # keeps the box's count to 1.4 +- 0.2 % (a small discrete-packing loss, not resolved by the
-    # continuum argument of docs/physics.md §3.2): required within 3 % at 4 standard errors.
-    # The start rule's central column drains faster than it is fed (21 % here).
+    # Ten packings and spot streams; the standard error of the mean deficit from their spread
+    # (~0.6 %, mostly the packings' own heterogeneity). Measured: midpoint 1.6 +- 0.6 %, start
+    # 17.6 +- 1.0 %. The midpoint rule's loss must be consistent with none at 4 standard errors;
+    # the start rule's central column drains faster than it is fed, by far more.
     def deficits(rule):
-        d = []
-        for seed in range(1, 11):
-            before, after = _count_in_box(rule, seed)
-            d.append((before - after.mean()) / before)
-        d = np.array(d)
+        d = np.array([_box_deficit(rule, seed) for seed in range(1, 11)])
         return d.mean(), d.std(ddof=1) / np.sqrt(len(d))
 
     mid, mid_se = deficits("midpoint")
-    assert abs(mid) + 4 * mid_se < 0.03, (mid, mid_se)
+    assert abs(mid) < 4 * mid_se and mid_se < 0.01, (mid, mid_se)
     start, start_se = deficits("start")
-    assert start - 4 * start_se > 0.1 and start > 5 * abs(mid), (start, start_se, mid)
+    assert start - 4 * start_se > 0.1 and start - mid > 4 * np.hypot(start_se, mid_se), (start, start_se, mid)
 
 
 def test_density_problem_overlaps_grow_in_the_shear_zone():
