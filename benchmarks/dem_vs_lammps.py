@@ -92,7 +92,7 @@ def deck(scn, steps: int, draining: bool, reinsert: float) -> str:
     text = lammps.input_deck(scn, data="data.silo", steps=steps, thermo_every=steps)
     lines = [line for line in text.splitlines() if not line.startswith(("dump ", "dump_modify"))]
     if draining:
-        style, _, wall = lammps.mapped_coefficients(scn)
+        style, _, (_, _, wall) = lammps.mapped_coefficients(scn)
         floor = [
             "region          above block -1e4 1e4 -1e4 1e4 0.0 1e4 units box",
             f"region          hole cylinder z 0.0 0.0 {ORIFICE_RADIUS!r} -1e4 0.0 units box",

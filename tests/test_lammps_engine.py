@@ -52,7 +52,7 @@ def rim_probes(r):
 
 
 def lammps_step0(scn, pos, vel, om, folder):
-    style, _, wall = lammps.mapped_coefficients(scn)
+    style, _, (_, _, wall) = lammps.mapped_coefficients(scn)
     (folder / "data.silo").write_text(lammps.data_file(scn, lammps.BedState(pos, vel, om, "rim test")))
     deck = (lammps.setup_commands(scn) + lammps_run.circle_floor_commands(scn, style, wall)
             + lammps_run.refresh_commands(scn)

@@ -155,13 +155,13 @@ def test_export_refuses_a_circular_orifice_and_writes_nothing(tmp_path, capsys):
 
 
 def test_mapping_factors():
-    xw, yw, fw = lammps.wall_coefficients(scenario("hertz", WALL_MUS))
+    _, _, (xw, yw, fw) = lammps.mapped_coefficients(scenario("hertz", WALL_MUS))
     assert (xw.mu, yw.mu, fw.mu) == (0.3, 0.7, 0.2) and xw.kn == yw.kn == fw.kn
-    _, pair, wall = lammps.mapped_coefficients(scenario("hertz"))
+    _, pair, (wall, *_) = lammps.mapped_coefficients(scenario("hertz"))
     assert (pair.kn, pair.kt, pair.gamma_n, pair.gamma_t) == (4e5, 2 * 2 / 7 * 2e5, 100.0, 100.0)
     assert wall.kn == pytest.approx(np.sqrt(2) * 2e5) and wall.gamma_t == pytest.approx(np.sqrt(2) * 50)
     assert pair.dampflag == wall.dampflag == 1
-    _, pair, wall = lammps.mapped_coefficients(scenario("hooke"))
+    _, pair, (wall, *_) = lammps.mapped_coefficients(scenario("hooke"))
     assert pair == wall and (pair.kn, pair.gamma_n, pair.gamma_t, pair.dampflag) == (2e5, 50.0, 0.0, 0)
 
 

@@ -56,7 +56,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -104,8 +104,9 @@ class GranCoeffs:
         return f"{self.kn!r} {self.kt!r} {self.gamma_n!r} {self.gamma_t!r} {self.mu!r} {self.dampflag}"
 
 
-def mapped_coefficients(scn: Scenario) -> tuple[str, GranCoeffs, GranCoeffs]:
-    """LAMMPS style name and the pair and wall coefficients that reproduce docs/physics.md's forces."""
+def mapped_coefficients(scn: Scenario) -> tuple[str, GranCoeffs, tuple[GranCoeffs, GranCoeffs, GranCoeffs]]:
+    """LAMMPS style name, the pair coefficients and the x walls', the y walls' and the floor's
+    (each with its own friction, ``dem.mu_walls``) that reproduce docs/physics.md's forces."""
     d = scn.dem
     kt, gamma_t = d.kt_value, d.gamma_t_value
     if d.contact == "hertz":
@@ -117,14 +118,7 @@ def mapped_coefficients(scn: Scenario) -> tuple[str, GranCoeffs, GranCoeffs]:
     def coeffs(f: float, mu: float) -> GranCoeffs:
         return GranCoeffs(f * d.kn, f * kt, f * d.gamma_n, f * gamma_t, mu, damp)
 
-    return style, coeffs(pair_f, d.mu), coeffs(wall_f, d.mu_wall)
-
-
-def wall_coefficients(scn: Scenario) -> tuple[GranCoeffs, GranCoeffs, GranCoeffs]:
-    """The x walls', the y walls' and the floor's coefficients: :func:`mapped_coefficients`'s
-    wall with each one's own friction (``dem.mu_wall_x``, ``mu_wall_y``, ``mu_floor``)."""
-    wall = mapped_coefficients(scn)[2]
-    return tuple(replace(wall, mu=mu) for mu in scn.dem.mu_walls)
+    return style, coeffs(pair_f, d.mu), tuple(coeffs(wall_f, mu) for mu in d.mu_walls)
 
 
 @dataclass
@@ -167,8 +161,8 @@ Z_REMOVE = -1.0
 
 
 def floor_commands(scn: Scenario, style: str, wall: GranCoeffs, group: str = "all") -> str:
-    """The floor (``wall``: its coefficients, :func:`wall_coefficients`): a plane, or the plane
-    less the orifice with siloflow's rim contacts (acting on ``group``)."""
+    """The floor (``wall``: its coefficients, the last of :func:`mapped_coefficients`'s walls):
+    a plane, or the plane less the orifice with siloflow's rim contacts (acting on ``group``)."""
     o = scn.orifice
     if o.width <= 0:
         return f"fix             floor all wall/gran {style} {wall.args()} zplane 0.0 NULL\n"
@@ -254,8 +248,7 @@ def setup_commands(scn: Scenario, data: str = "data.silo", set_mass: bool = True
     box, atoms and groups come from ``read_restart``; the rest is issued again, the pair style
     included: a restart keeps granular pair coefficients but not the ghost cut-off they set."""
     d, c = scn.dem, scn.container
-    style, pair, wall = mapped_coefficients(scn)
-    xwall, ywall, _ = wall_coefficients(scn)
+    style, pair, (xwall, ywall, _) = mapped_coefficients(scn)
     hw, hd = c.width / 2, c.depth / 2
     kt, gamma_t = d.kt_value, d.gamma_t_value
     if restart is None:
@@ -279,7 +272,7 @@ read_data       {data}
 # contacts: siloflow's {d.contact} with kn = {d.kn!r}, kt = {kt!r}, gamma_n = {d.gamma_n!r}, gamma_t = {gamma_t!r},
 # mu = {d.mu!r}, the walls' mu (x, y, floor) = {", ".join(repr(m) for m in d.mu_walls)};
 # LAMMPS's Hertz factor sqrt(delta R_i R_j/(R_i+R_j)) (pairs) and sqrt(delta R) (walls) vs siloflow's
-# sqrt(delta/d): constants x {pair.kn / d.kn!r} for pairs, x {wall.kn / d.kn!r} for walls
+# sqrt(delta/d): constants x {pair.kn / d.kn!r} for pairs, x {xwall.kn / d.kn!r} for walls
 pair_style      gran/{style} {pair.args()}
 pair_coeff      * *
 neighbor        {d.skin!r} bin
@@ -331,7 +324,7 @@ def input_deck(scn: Scenario, *, data: str = "data.silo", steps: int | None = No
     """The LAMMPS input deck (text). Defaults: ``run.duration / dem.dt`` steps, a canonical dump
     every ``run.snapshot_interval``."""
     check_exportable(scn)
-    style, wall = mapped_coefficients(scn)[0], wall_coefficients(scn)[2]
+    style, _, (_, _, wall) = mapped_coefficients(scn)
     all_steps, every = snapshot_steps(scn)
     steps = all_steps if steps is None else steps
     dump_every = every if dump_every is None else dump_every

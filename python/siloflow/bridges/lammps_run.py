@@ -60,7 +60,7 @@ import numpy as np
 from siloflow import __version__
 from siloflow.bridges.lammps import (DENSITY, DIAMETER, LMP_NAMES, Z_REMOVE, BedState, data_file, drain_commands,
                                      dump_commands, find_lmp, floor_commands, mapped_coefficients, setup_commands,
-                                     snapshot_steps, thermo_commands, wall_coefficients)
+                                     snapshot_steps, thermo_commands)
 from siloflow.errors import InputError, RunError
 from siloflow.io.atomic import write_json, write_text
 from siloflow.io.h5md import H5MDWriter
@@ -288,7 +288,7 @@ def run_deck(scn: Scenario, restart: tuple[str, int] | None = None) -> str:
     style, fixes with their IDs, regions, thermo, dump), then that ``run 0`` (before the refresh,
     as the whole run; LAMMPS also refuses ``displace_atoms`` before a run has taken the restart's
     per-atom data) and the remaining steps as in the whole deck."""
-    style, wall = mapped_coefficients(scn)[0], wall_coefficients(scn)[2]  # the floor's
+    style, _, (_, _, wall) = mapped_coefficients(scn)  # the floor's
     o = scn.orifice
     steps, every = snapshot_steps(scn)
     circle = o.width > 0 and o.shape == "circle"
