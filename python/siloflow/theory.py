@@ -111,6 +111,10 @@ def spot_correlation(r, radius: float, dimension: int):
     return np.where(r < 2.0 * radius, c, 0.0)
 
 
+#: Lateral offsets sampled per spot path in :func:`spot_kappa` and :func:`spot_correlation_mc`.
+OFFSETS = 16
+
+
 def _spot_paths(rng, n: int, n_steps: int, sigma: float, dh: int, rule: str):
     """``n`` spot paths of ``n_steps`` Gaussian lateral steps, each anchored (zero) at its
     middle step: the steps, and each step's selection point (its start, or its midpoint)."""
@@ -118,6 +122,14 @@ def _spot_paths(rng, n: int, n_steps: int, sigma: float, dh: int, rule: str):
     walk = np.concatenate([np.zeros((n, 1, dh)), np.cumsum(steps, axis=1)[:, :-1]], axis=1)
     start = walk - walk[:, n_steps // 2:n_steps // 2 + 1]
     return steps, (start + 0.5 * steps if rule == "midpoint" else start)
+
+
+def _offsets(rng, lo, hi):
+    """OFFSETS lateral offsets per path, uniform over its box ``lo``-``hi`` (paths, dh), and each
+    path's weight, the box's size: the uniform average over all offsets, without those outside
+    the box (which never hit)."""
+    u = lo[:, None, :] + (hi - lo)[:, None, :] * rng.uniform(size=(lo.shape[0], OFFSETS, lo.shape[1]))
+    return u, np.prod(hi - lo, axis=1)
 
 
 def spot_correlation_mc(r: float, radius: float, b_s: float, dz: float, dimension: int,
@@ -146,25 +158,18 @@ def spot_correlation_mc(r: float, radius: float, b_s: float, dz: float, dimensio
     batches = []
     for _ in range(20):
         steps, cx = _spot_paths(rng, per_batch, n_steps, sigma, dh, rule)
-        lo, hi = cx.min(axis=1) - radius - r, cx.max(axis=1) + radius + r
-        weight = np.prod(hi - lo, axis=1)[:, None]
-        u = lo[:, None, :] + (hi - lo)[:, None, :] * rng.uniform(size=(per_batch, OFFSETS, dh))
+        u, weight = _offsets(rng, cx.min(axis=1) - radius - r, cx.max(axis=1) + radius + r)
         n = rng.normal(size=(per_batch, OFFSETS, dimension))
         n /= np.linalg.norm(n, axis=2, keepdims=True)  # uniform directions, (lateral..., z)
-        weight = weight * np.prod(np.clip(sides - r * np.abs(n), 0.0, None), axis=2)
+        weight = weight[:, None] * np.prod(np.clip(sides - r * np.abs(n), 0.0, None), axis=2)
         x = []
-        for t in (np.zeros(dimension), None):
-            shift = np.zeros((per_batch, OFFSETS, dimension)) if t is not None else r * n
+        for shift in (np.zeros_like(n), r * n):  # the first tracer, the second r away
             lat = u + shift[..., :dh]
             r2 = ((cx[:, None, :, :] - lat[:, :, None, :]) ** 2).sum(axis=3) + (z0 - shift[..., dh:]) ** 2
             x.append(np.einsum("pos,ps->po", r2 < radius * radius, steps[..., 0]))
         batches.append(((weight * x[0] * x[1]).sum(), (weight * 0.5 * (x[0] ** 2 + x[1] ** 2)).sum()))
     ratios = np.array([a / b for a, b in batches])
     return float(ratios.mean()), float(ratios.std(ddof=1) / np.sqrt(len(ratios)))
-
-
-#: Lateral offsets sampled per spot path in :func:`spot_kappa`.
-OFFSETS = 16
 
 
 def spot_kappa(radius: float, b_s: float, dz: float, dimension: int, rule: str = "midpoint",
@@ -188,20 +193,16 @@ def spot_kappa(radius: float, b_s: float, dz: float, dimension: int, rule: str =
     sigma = np.sqrt(2.0 * b_s * dz)
     n_steps = int(np.ceil((2.0 * radius + 2.0) / dz))
     mid = n_steps // 2
-    # Each path is anchored where it passes the tracer's height and given OFFSETS lateral
-    # offsets, drawn uniformly over the box that holds every offset at which it can hit (its
-    # centres within `radius` of the tracer's height, widened by `radius`), each weighted by
-    # that box's size: the uniform average over offsets, without the offsets that never hit.
+    # Each path is anchored where it passes the tracer's height; its offsets are drawn over the
+    # box of every offset at which it can hit (its centres within `radius` of that height,
+    # widened by `radius`).
     z0 = dz * (np.arange(n_steps) - mid) + (0.5 * dz if rule == "midpoint" else 0.0)
     near = np.abs(z0) < radius
     per_batch = max(1, n_spots // (20 * OFFSETS))
     batches = []
     for _ in range(20):
         steps, cx = _spot_paths(rng, per_batch, n_steps, sigma, dh, rule)
-        lo = cx[:, near].min(axis=1) - radius  # (paths, dh)
-        hi = cx[:, near].max(axis=1) + radius
-        weight = np.prod(hi - lo, axis=1)  # (paths,)
-        u = lo[:, None, :] + (hi - lo)[:, None, :] * rng.uniform(size=(per_batch, OFFSETS, dh))
+        u, weight = _offsets(rng, cx[:, near].min(axis=1) - radius, cx[:, near].max(axis=1) + radius)
         r2 = ((cx[:, None, :, :] - u[:, :, None, :]) ** 2).sum(axis=3) + z0 ** 2  # (paths, offsets, steps)
         hit = r2 < radius * radius
         X = np.einsum("pos,psd->pod", hit, steps)
