@@ -109,8 +109,8 @@ fn hertz_contact_time_and_its_speed_scaling() {
 
 #[test]
 fn sliding_sphere_decelerates_at_mu_g_then_rolls_at_five_sevenths() {
-    // Hertz; each wall its own friction: the floor's sets the deceleration (the side walls are
-    // far, and there to show their friction is not the floor's)
+    // Hertz; each wall its own friction: the floor's sets the deceleration (the x or y walls'
+    // 0.9 or 0.7 would give another; they are present but far)
     let p = DemParams { mu_walls: [0.9, 0.7, 0.3], ..DemParams::default() };
     let mut d = free(p.clone());
     (d.walls.x, d.walls.y, d.walls.floor) = (true, true, true);

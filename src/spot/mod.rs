@@ -511,8 +511,6 @@ impl Climb {
     fn advance(&mut self, silo: &mut Silo, until: usize) {
         let cfg = silo.cfg;
         let dim = cfg.dim;
-        let sigma = (2.0 * cfg.b_s * cfg.dz).sqrt();
-        let walls = [cfg.container.half_width(), 0.5 * cfg.container.depth];
         while !self.done && self.steps < until {
             let s = self.s;
             if s[dim - 1] >= cfg.ceiling {
@@ -520,13 +518,7 @@ impl Climb {
                 self.done = true;
                 break;
             }
-            // The step, with the horizontal part mirrored at the walls.
-            let mut end = s;
-            let (g0, g1) = self.rng.normal_pair();
-            for (a, g) in [g0, g1].into_iter().enumerate().take(dim - 1) {
-                end[a] = mirror(s[a] + sigma * g, walls[a]);
-            }
-            end[dim - 1] = s[dim - 1] + cfg.dz;
+            let end = step_end(cfg, &mut self.rng, s);
             let mut centre = [0.0; 3];
             let mut shift = [0.0; 3];
             for a in 0..dim {
@@ -599,6 +591,20 @@ impl Climb {
         self.batch.clear();
         self.travel = 0.0;
     }
+}
+
+/// Where a spot at `s` steps to: up by `dz`, sideways by a Gaussian of variance `2 b_s dz` per
+/// horizontal component, mirrored at the walls.
+fn step_end(cfg: &SpotConfig, rng: &mut Stream, s: [f64; 3]) -> [f64; 3] {
+    let (dim, walls) = (cfg.dim, [cfg.container.half_width(), 0.5 * cfg.container.depth]);
+    let sigma = (2.0 * cfg.b_s * cfg.dz).sqrt();
+    let mut end = s;
+    let (g0, g1) = rng.normal_pair();
+    for (a, g) in [g0, g1].into_iter().enumerate().take(dim - 1) {
+        end[a] = mirror(s[a] + sigma * g, walls[a]);
+    }
+    end[dim - 1] = s[dim - 1] + cfg.dz;
+    end
 }
 
 /// A uniform random point of the orifice, on the floor.
@@ -755,23 +761,17 @@ mod tests {
     }
 
     /// The spot model as docs/physics.md §3 states it, one spot after another, with none of
-    /// the engine's machinery (cells, patches, batches, four-wide scans): every step moves every
-    /// particle strictly within the radius of its centre, confined; below the floor it leaves.
-    /// Returns (particle moves, steps applied).
+    /// the engine's machinery (cells, patches, batches, four-wide scans): every step (the
+    /// engine's own draw) moves every particle strictly within the radius of its centre,
+    /// confined; below the floor it leaves. Returns (particle moves, steps applied).
     fn naive_spots(cfg: &SpotConfig, pos: &mut [f64], spots: u64) -> (u64, u64) {
-        let (dim, walls) = (cfg.dim, [cfg.container.half_width(), 0.5 * cfg.container.depth]);
-        let sigma = (2.0 * cfg.b_s * cfg.dz).sqrt();
+        let dim = cfg.dim;
         let (mut moves, mut steps) = (0, 0);
         for n in 0..spots {
             let mut rng = spot_stream(cfg.seed, n);
             let mut s = entry_point(cfg, &mut rng);
             while s[dim - 1] < cfg.ceiling {
-                let mut end = s;
-                let (g0, g1) = rng.normal_pair();
-                for (a, g) in [g0, g1].into_iter().enumerate().take(dim - 1) {
-                    end[a] = mirror(s[a] + sigma * g, walls[a]);
-                }
-                end[dim - 1] = s[dim - 1] + cfg.dz;
+                let end = step_end(cfg, &mut rng, s);
                 let pick = |a: usize| if cfg.rule == Rule::Midpoint { 0.5 * (s[a] + end[a]) } else { s[a] };
                 let mut hits = 0;
                 for x in pos.chunks_exact_mut(dim).filter(|x| x[0].is_finite()) {
