@@ -94,9 +94,8 @@ pub struct Relaxer {
     /// The spot's radius.
     radius: f64,
     container: Container,
-    /// The particles gathered, in the order found: slots, positions, roles, local cells.
+    /// The particles gathered, in the order found: slots, roles, local cells.
     found_idx: Vec<u32>,
-    found_x: Vec<[f64; 3]>,
     found_role: Vec<Role>,
     cell: Vec<u32>,
     /// The same in cell order, where the sweep works: slots, roles, coordinates one array per
@@ -126,7 +125,6 @@ impl Relaxer {
             radius,
             container,
             found_idx: Vec::new(),
-            found_x: Vec::new(),
             found_role: Vec::new(),
             cell: Vec::new(),
             idx: Vec::new(),
@@ -149,23 +147,25 @@ impl Relaxer {
         let (dim, relax) = (self.dim, self.params);
         let reach = self.radius + relax.reach;
         let halo = halo(self.radius, relax.reach);
-        self.gather(store, centre, reach, halo, drift);
+        self.gather(store, centre, halo, drift);
         let n_axis = ((2.0 * halo / (1.0 + SLACK)).floor() as usize).max(1);
         let size = 2.0 * halo / n_axis as f64;
-        self.sort_into_cells(dim, centre, halo, n_axis, size);
         // the dimension as a constant: the coordinate loops unroll (a third of the time)
         if dim == 3 {
+            self.sort_into_cells::<3>(store, centre, reach * reach, halo, n_axis, size);
             self.sweep::<3>(n_axis, relax.strength);
         } else {
+            self.sort_into_cells::<2>(store, centre, reach * reach, halo, n_axis, size);
             self.sweep::<2>(n_axis, relax.strength);
         }
-        self.keep_block_motion(dim);
+        let back = self.block_take_back(dim);
         let mut relaxed = 0;
         for (i, &s) in self.idx.iter().enumerate() {
             if self.role[i] != Role::Fixed {
                 let s = s as usize;
+                let block = (self.role[i] == Role::Block) as u8 as f64;
                 for a in 0..3 {
-                    store.x[a][s] = self.soa[a][i];
+                    store.x[a][s] = self.soa[a][i] - block * back[a];
                 }
                 if store.flags[s] == 0 {
                     touched.push(s as u32);
@@ -177,45 +177,36 @@ impl Relaxer {
         relaxed
     }
 
-    /// The particles within the halo, their slots and their roles (branch-free: most are kept).
-    fn gather(&mut self, store: &Store, c: &[f64; 3], reach: f64, halo: f64, drift: f64) {
+    /// The slots of the particles within the halo, in the cells' order (branch-free: most are
+    /// kept).
+    fn gather(&mut self, store: &Store, c: &[f64; 3], halo: f64, drift: f64) {
         #[cfg(target_arch = "x86_64")]
         if self.avx2 && store.avx2 {
             // SAFETY: the CPU has AVX2 and POPCNT (checked when the relaxer and store were made)
-            return unsafe { self.gather_avx2(store, c, reach, halo, drift) };
+            return unsafe { self.gather_avx2(store, c, halo, drift) };
         }
-        let (halo2, reach2) = (halo * halo, reach * reach);
-        self.found_idx.clear();
-        self.found_x.clear();
-        self.found_role.clear();
+        let halo2 = halo * halo;
+        let idx = &mut self.found_idx;
+        idx.clear();
         let [p0, p1, p2] = &store.x;
-        let flags = &store.flags;
-        let (idx, xs, role) = (&mut self.found_idx, &mut self.found_x, &mut self.found_role);
         store.for_each_slot_range(c, halo + drift, |a, b| {
             let mut n = idx.len();
             idx.resize(n + b - a, 0);
-            xs.resize(n + b - a, [0.0; 3]);
-            role.resize(n + b - a, Role::Fixed);
             for s in a..b {
-                let x = [p0[s], p1[s], p2[s]];
-                let r2 = dist2(&x, c); // (those that left are far away)
+                let r2 = dist2(&[p0[s], p1[s], p2[s]], c); // (those that left are far away)
                 idx[n] = s as u32;
-                xs[n] = x;
-                role[n] = role_of(r2 < reach2, flags[s]);
                 n += (r2 < halo2) as usize;
             }
             idx.truncate(n);
-            xs.truncate(n);
-            role.truncate(n);
         });
     }
 
-    /// The same, the slots within the halo found four at a time (a third of those scanned are
-    /// kept), then their positions and roles: the same particles in the same order.
+    /// The same, four at a time (a third of those scanned are kept): the same slots in the
+    /// same order.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,popcnt")]
-    unsafe fn gather_avx2(&mut self, store: &Store, c: &[f64; 3], reach: f64, halo: f64, drift: f64) {
-        let (halo2, reach2) = (halo * halo, reach * reach);
+    unsafe fn gather_avx2(&mut self, store: &Store, c: &[f64; 3], halo: f64, drift: f64) {
+        let halo2 = halo * halo;
         let idx = &mut self.found_idx;
         idx.clear();
         store.for_each_slot_range(c, halo + drift, |a, b| {
@@ -228,61 +219,65 @@ impl Relaxer {
             }
             idx.truncate(n);
         });
-        let [p0, p1, p2] = &store.x;
-        self.found_x.clear();
-        self.found_role.clear();
-        for &s in idx.iter() {
-            let s = s as usize;
-            let x = [p0[s], p1[s], p2[s]];
-            self.found_x.push(x);
-            self.found_role.push(role_of(dist2(&x, c) < reach2, store.flags[s]));
-        }
     }
 
-    /// Counting sort of the gathered particles into a local grid of `n_axis` cells a side:
-    /// each cell's particles contiguous, their coordinates scattered straight into the sweep's
+    /// Counting sort of the gathered particles into a local grid of `n_axis` cells a side, with
+    /// their roles (within `reach2` of `centre`, moved or not): each cell's particles contiguous, their coordinates scattered straight into the sweep's
     /// arrays.
-    fn sort_into_cells(&mut self, dim: usize, centre: &[f64], halo: f64, n_axis: usize, size: f64) {
-        let n_cells = n_axis.pow(dim as u32);
-        self.cell.clear();
+    fn sort_into_cells<const D: usize>(&mut self, store: &Store, centre: &[f64; 3], reach2: f64, halo: f64, n_axis: usize,
+                                      size: f64) {
+        let n_cells = n_axis.pow(D as u32);
+        let Relaxer { found_idx, found_role, cell, idx, role, soa, start, fill, relaxing, .. } = self;
+        let n = found_idx.len();
         let per_size = 1.0 / size; // (a rounding off by one cell is within the search's slack)
-        for x in &self.found_x {
+        let top = (n_axis - 1) as f64;
+        let [p0, p1, p2] = &store.x;
+        found_role.clear();
+        cell.clear();
+        start.clear();
+        start.resize(n_cells + 1, 0);
+        // each gathered particle's position, role and local cell
+        for &s in found_idx.iter() {
+            let s = s as usize;
+            let x = [p0[s], p1[s], p2[s]];
+            found_role.push(role_of(dist2(&x, centre) < reach2, store.flags[s]));
             let mut c = 0;
-            for a in (0..dim).rev() {
-                // gathered particles lie within the halo, so the offset is >= 0: truncation is floor
-                let k = (((x[a] - (centre[a] - halo)) * per_size) as usize).min(n_axis - 1);
-                c = c * n_axis + k;
+            for a in (0..D).rev() {
+                // within [0, n_axis - 1] (gathered particles lie within the halo: the clamps
+                // only catch roundings), so the cast needs no checks
+                let k = ((x[a] - (centre[a] - halo)) * per_size).max(0.0).min(top);
+                // SAFETY: k is finite and in [0, n_axis - 1]
+                c = c * n_axis + unsafe { k.to_int_unchecked::<u32>() } as usize;
             }
-            self.cell.push(c as u32);
-        }
-        self.start.clear();
-        self.start.resize(n_cells + 1, 0);
-        for &c in &self.cell {
-            self.start[c as usize + 1] += 1;
+            cell.push(c as u32);
+            start[c + 1] += 1;
         }
         for c in 0..n_cells {
-            self.start[c + 1] += self.start[c];
+            start[c + 1] += start[c];
         }
-        let n = self.found_x.len();
-        self.fill.clear();
-        self.fill.extend_from_slice(&self.start);
-        self.idx.resize(n, 0);
-        self.role.resize(n, Role::Fixed);
-        for c in self.soa.iter_mut() {
+        fill.clear();
+        fill.extend_from_slice(&start[..n_cells]);
+        idx.resize(n, 0);
+        role.resize(n, Role::Fixed);
+        for c in soa.iter_mut() {
             c.clear();
             c.resize(n + PAD, FAR);
         }
-        self.relaxing.clear();
-        self.relaxing.resize(n_cells, false);
-        for (i, &c) in self.cell.iter().enumerate() {
-            self.relaxing[c as usize] |= self.found_role[i] != Role::Fixed;
-            let k = self.fill[c as usize] as usize;
-            self.fill[c as usize] += 1;
-            self.idx[k] = self.found_idx[i];
-            self.role[k] = self.found_role[i];
-            for a in 0..3 {
-                self.soa[a][k] = self.found_x[i][a];
-            }
+        relaxing.clear();
+        relaxing.resize(n_cells, false);
+        let [s0, s1, s2] = soa;
+        for (i, &c) in cell.iter().enumerate() {
+            let c = c as usize;
+            relaxing[c] |= found_role[i] != Role::Fixed;
+            let k = fill[c] as usize;
+            fill[c] += 1;
+            let s = found_idx[i];
+            idx[k] = s;
+            role[k] = found_role[i];
+            let s = s as usize;
+            s0[k] = p0[s];
+            s1[k] = p1[s];
+            s2[k] = p2[s];
         }
     }
 
@@ -416,8 +411,9 @@ impl Relaxer {
         }
     }
 
-    /// Take the pairs' net push on the block back from the block.
-    fn keep_block_motion(&mut self, dim: usize) {
+    /// What each particle of the block gives back so that the block keeps its mean motion:
+    /// the mean of the pairs' pushes on it.
+    fn block_take_back(&self, dim: usize) -> [f64; 3] {
         let mut net = [0.0; 3];
         let mut n = 0usize;
         for (d, &role) in self.shift.iter().zip(&self.role) {
@@ -428,16 +424,10 @@ impl Relaxer {
                 }
             }
         }
-        if n == 0 {
-            return;
+        if n > 0 {
+            net.iter_mut().for_each(|v| *v /= n as f64);
         }
-        for (i, &role) in self.role.iter().enumerate() {
-            if role == Role::Block {
-                for a in 0..dim {
-                    self.soa[a][i] -= net[a] / n as f64;
-                }
-            }
-        }
+        net
     }
 }
 
