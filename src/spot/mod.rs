@@ -514,11 +514,13 @@ impl Climb {
         self.counters = SpotCounters { spots: 1, ..SpotCounters::default() };
     }
 
-    /// Steps in a batch that ends at height `z`: `relax.every` (`relax.floor_every` near the
+    /// Steps in a batch that ends at `end`: `relax.every` (`relax.floor_every` near the
     /// floor), or [`BASIC_BATCH`] without relaxation.
-    fn batch_len(cfg: &SpotConfig, z: f64) -> usize {
+    fn batch_len(cfg: &SpotConfig, end: &[f64; 3]) -> usize {
         match cfg.relax {
-            Some(r) if z < relax::floor_zone(cfg.radius, r.reach) => r.floor_every.clamp(1, r.every.max(1)),
+            Some(r) if relax::near_floor(&cfg.container, cfg.dim, cfg.radius, r.reach, end) => {
+                r.floor_every.clamp(1, r.every.max(1))
+            }
             Some(r) => r.every.max(1),
             None => BASIC_BATCH,
         }
@@ -547,7 +549,7 @@ impl Climb {
             self.batch.push([centre, shift]);
             self.s = end;
             self.travel += shift.iter().map(|v| v * v).sum::<f64>().sqrt();
-            if self.batch.len() >= Self::batch_len(cfg, end[dim - 1]) || self.travel >= MAX_TRAVEL {
+            if self.batch.len() >= Self::batch_len(cfg, &end) || self.travel >= MAX_TRAVEL {
                 self.apply_batch(silo);
             }
         }

@@ -18,7 +18,7 @@
 //! grid of their own and read from there, contiguous, instead of through the cells (several
 //! times faster), and written back into their slots after it.
 
-use crate::geometry::Container;
+use crate::geometry::{Container, OrificeShape};
 use crate::spot::store::{Store, MOVED, RELAXED};
 use crate::spot::simd;
 
@@ -37,16 +37,25 @@ pub struct Relax {
     /// Relax after every `every`-th spot step, around all the steps since the last time
     /// (1: after each step).
     pub every: usize,
-    /// The same while the spot is low enough for the relaxed ball to reach the floor's first
-    /// layers ([`floor_zone`]): there the floor stops the block, so what it pushes down
-    /// piles up (beside the orifice) unless relaxed more often. At most `every`.
+    /// The same while the relaxed ball reaches the solid floor ([`near_floor`]): there the
+    /// floor stops the block, so what it pushes down piles up (beside the orifice) unless
+    /// relaxed more often. At most `every`.
     pub floor_every: usize,
 }
 
-/// Below this height a spot step counts as near the floor: the relaxed ball, `radius + reach`
-/// around it, reaches the floor.
-pub fn floor_zone(radius: f64, reach: f64) -> f64 {
-    radius + reach
+/// Whether a spot step ending at `p` (zero-padded in 2D) counts as near the floor: the relaxed
+/// ball, `radius + reach` around it, reaches the solid floor (z = 0 beside the orifice). Over
+/// the orifice nothing stops the block: what it pushes down leaves.
+pub fn near_floor(container: &Container, dim: usize, radius: f64, reach: f64, p: &[f64; 3]) -> bool {
+    let rim = 0.5 * container.orifice_width;
+    // how far the solid floor lies sideways: from the orifice's rim, 0 beside it
+    let aside = if dim == 3 && container.orifice_shape == OrificeShape::Circle {
+        (rim - p[0].hypot(p[1])).max(0.0)
+    } else {
+        (rim - p[0].abs()).max(0.0)
+    };
+    let z = p[dim - 1].max(0.0);
+    z * z + aside * aside < (radius + reach).powi(2)
 }
 
 /// How far from its centre a relaxation reads particles: the relaxed ball (`radius + reach`)
@@ -435,7 +444,6 @@ impl Relaxer {
 mod tests {
     use super::*;
     use crate::cells::CellGrid;
-    use crate::geometry::{Container, OrificeShape};
 
     /// Relax around `centre` (`dim` coordinates) as a spot's batch would, the block those with
     /// `moved(q)`, on the packing `pos` filed in cells of `cell` d: writes the relaxed positions
@@ -523,6 +531,22 @@ mod tests {
             let want = 1.0 - left;
             assert!((after - want).abs() < 1e-12, "gap {gap}: {after}");
         }
+    }
+
+    #[test]
+    fn near_the_floor_is_where_the_relaxed_ball_reaches_the_solid_floor() {
+        // a circular orifice of radius 4, a ball of 2.5 + 1: over the orifice only the steps
+        // within 3.5 d of its rim count, over the solid floor everything up to 3.5 d
+        let c = Container { width: 50.0, depth: 8.0, orifice_shape: OrificeShape::Circle, orifice_width: 8.0 };
+        let near = |p: [f64; 3]| near_floor(&c, 3, 2.5, 1.0, &p);
+        assert!(!near([0.0, 0.0, 0.0]) && !near([0.0, 0.4, 0.2]), "the rim is 4 d from the axis");
+        assert!(near([1.0, 0.0, 1.7]) && !near([0.0, 1.0, 1.9]), "3 d from the rim: sqrt(12.25 - 9) = 1.80");
+        assert!(near([3.0, 0.0, 3.3]) && !near([3.0, 0.0, 3.4]), "1 d from the rim: sqrt(12.25 - 1) = 3.354");
+        assert!(near([5.0, 2.0, 3.49]) && !near([5.0, 2.0, 3.5]), "over the solid floor");
+        // a slit of half-width 2 (3D, and 2D with (x, z))
+        let s = Container { orifice_shape: OrificeShape::Slit, orifice_width: 4.0, ..c };
+        assert!(near_floor(&s, 3, 2.5, 1.0, &[0.0, 3.0, 2.85]) && !near_floor(&s, 3, 2.5, 1.0, &[0.0, 3.0, 2.9]));
+        assert!(near_floor(&s, 2, 2.5, 1.0, &[1.0, 3.3, 0.0]) && !near_floor(&s, 2, 2.5, 1.0, &[1.0, 3.4, 0.0]));
     }
 
     #[test]
