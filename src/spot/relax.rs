@@ -268,9 +268,12 @@ impl Relaxer {
         fill.extend_from_slice(&start[..n_cells]);
         idx.resize(n, 0);
         role.resize(n, Role::Fixed);
+        // every entry below n is written below: only the padding needs its far-away value
         for c in soa.iter_mut() {
-            c.clear();
-            c.resize(n + PAD, FAR);
+            if c.len() < n + PAD {
+                c.resize(n + PAD, FAR);
+            }
+            c[n..n + PAD].fill(FAR);
         }
         relaxing.clear();
         relaxing.resize(n_cells, false);
