@@ -89,7 +89,7 @@ def drained(tmp_path_factory):
 
 def test_both_drain_and_the_spot_packing_stays_valid(drained):
     """Both runs drain, the spot model at DEM's rate, and under 1 % of the spot model's particles
-    overlap a neighbour by more than 0.1 d (measured 0.02 %, 0.06 % relaxing every 4th step
+    overlap a neighbour by more than 0.1 d (measured 0.03 %, 0.06 % relaxing every 4th step
     everywhere; the basic model has 34-45 % here).
 
     The spot run is asked for DEM's rate over t >= START, so over that window the two rates
@@ -97,8 +97,8 @@ def test_both_drain_and_the_spot_packing_stays_valid(drained):
     counts (rate_comparison). That sigma must be at most 14 % of DEM's rate, so that a spot run
     at half DEM's rate (sigma then sqrt(0.75) of it) is beyond 4 sigma: 0.5 / (0.14 sqrt(0.75))
     = 4.1. The 10 tau window gives ~12 % (6 tau gave ~22 %: a half-rate run passed the old
-    0.4-1.6 count window). Measured: DEM 13.40 +- 1.16 per tau, spot 12.70 +- 1.13, sigma 1.62
-    (12.1 %), pull -0.43; a spot run at half the rate from the same bed: 6.30, -5.1 sigma."""
+    0.4-1.6 count window). Measured: DEM 13.40 +- 1.16 per tau, spot 12.80, sigma 1.62
+    (12.1 %), pull -0.37; a spot run at half the rate from the same bed: 6.30, -5.1 sigma."""
     p, dem_counts, spot_counts = drained
     q_dem, q_spot, sigma = rate_comparison(dem_counts, spot_counts)
     measured = dict(dem=q_dem, spot=q_spot, sigma=sigma, pull=(q_spot - q_dem) / sigma)
@@ -110,8 +110,8 @@ def test_both_drain_and_the_spot_packing_stays_valid(drained):
 
 def test_g_of_r_peaks_where_dem_has_them(drained):
     """Issue 11 §2's bounds: both peaks of g(r) within 0.05 d of DEM's, heights within 20 %
-    (measured: 1.003 / 1.002 d, heights 9.04 / 8.01, 8.35 with no relaxation tolerance; second
-    shell 1.95 / 1.94 d, 1.52 / 1.49)."""
+    (measured: 1.003 / 1.002 d, heights 9.04 / 8.03, 8.35 with no relaxation tolerance; second
+    shell 1.95 / 1.94 d, 1.52 / 1.50)."""
     p, _, _ = drained
     dem, spot = p["dem"].g_peaks(), p["spot"].g_peaks()
     for k in (0, 1):
@@ -138,7 +138,7 @@ def test_the_shortfall_is_dems_dilation_which_the_spot_model_lacks(drained):
     from DEM's own frame at PACKING_STOP, once DEM has dilated, the same spot run sits much nearer DEM's
     packing fraction than the one started from the bed. The gap is DEM's dilation, which the
     spot model never makes, more than anything the spot model does to the packing (measured:
-    DEM 0.634; spot from the bed 0.650, +2.6 %; from DEM's frame 0.634, +0.05 %)."""
+    DEM 0.634; spot from the bed 0.650, +2.6 %; from DEM's frame 0.633, −0.08 %)."""
     p, _, _ = drained
     dem, bed, dilated = (p[k].mean_packing_fraction for k in ("dem", "spot", "spot_from_dem"))
     assert abs(dilated - dem) < 0.5 * abs(bed - dem), (dem, bed, dilated)
