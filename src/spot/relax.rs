@@ -4,10 +4,10 @@
 //! floor pushes a particle out by `strength` times its overlap with it, and every pair
 //! overlapping by more than `tolerance` pushes apart along its line of centres by `strength`
 //! times the overlap, shared between the two (all of it on the one that relaxes when its
-//! neighbour lies outside the region and stays put). The sweep is Gauss–Seidel, deterministic in the order below, and settles a pair
-//! of relaxing particles from both sides (an isolated overlap keeps (1 − strength)² of itself, or
-//! 1 − strength where that is within the tolerance);
-//! a simultaneous (Jacobi) update overshoots where many contacts meet. Then the particles the
+//! neighbour lies outside the region and stays put). The sweep is Gauss–Seidel, deterministic in
+//! the order below, and settles a pair of relaxing particles from both sides (an isolated
+//! overlap keeps (1 − strength)² of itself, or 1 − strength where that is within the
+//! tolerance); a simultaneous (Jacobi) update overshoots where many contacts meet. Then the particles the
 //! spot moved (since the last relaxation) get the pairs' net push on them taken back, so that
 //! the block keeps the spot's mean motion and the particles around it give way. (Taking back
 //! the net of the whole region instead compacts the packing wherever the region is lopsided:
@@ -18,7 +18,7 @@
 //! grid of their own and read from there, contiguous, instead of through the cells (several
 //! times faster), and written back into their slots after it.
 
-use crate::geometry::{Container, OrificeShape};
+use crate::geometry::Container;
 use crate::spot::store::{Store, MOVED, RELAXED};
 use crate::spot::simd;
 
@@ -47,15 +47,9 @@ pub struct Relax {
 /// ball, `radius + reach` around it, reaches the solid floor (z = 0 beside the orifice). Over
 /// the orifice nothing stops the block: what it pushes down leaves.
 pub fn near_floor(container: &Container, dim: usize, radius: f64, reach: f64, p: &[f64; 3]) -> bool {
-    let rim = 0.5 * container.orifice_width;
-    // how far the solid floor lies sideways: from the orifice's rim, 0 beside it
-    let aside = if dim == 3 && container.orifice_shape == OrificeShape::Circle {
-        (rim - p[0].hypot(p[1])).max(0.0)
-    } else {
-        (rim - p[0].abs()).max(0.0)
-    };
-    let z = p[dim - 1].max(0.0);
-    z * z + aside * aside < (radius + reach).powi(2)
+    let q = if dim == 3 { *p } else { [p[0], 0.0, p[1]] };
+    let v = container.from_floor(q); // (from the rim over the orifice, straight down beside it)
+    v[0] * v[0] + v[1] * v[1] + v[2] * v[2] < (radius + reach).powi(2)
 }
 
 /// How far from its centre a relaxation reads particles: the relaxed ball (`radius + reach`)
@@ -231,8 +225,8 @@ impl Relaxer {
     }
 
     /// Counting sort of the gathered particles into a local grid of `n_axis` cells a side, with
-    /// their roles (within `reach2` of `centre`, moved or not): each cell's particles contiguous, their coordinates scattered straight into the sweep's
-    /// arrays.
+    /// their roles (within `reach2` of `centre`, moved or not): each cell's particles
+    /// contiguous, their coordinates scattered straight into the sweep's arrays.
     fn sort_into_cells<const D: usize>(&mut self, store: &Store, centre: &[f64; 3], reach2: f64, halo: f64, n_axis: usize,
                                       size: f64) {
         let n_cells = n_axis.pow(D as u32);
@@ -447,6 +441,7 @@ impl Relaxer {
 mod tests {
     use super::*;
     use crate::cells::CellGrid;
+    use crate::geometry::OrificeShape;
 
     /// Relax around `centre` (`dim` coordinates) as a spot's batch would, the block those with
     /// `moved(q)`, on the packing `pos` filed in cells of `cell` d: writes the relaxed positions
