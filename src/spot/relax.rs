@@ -7,11 +7,11 @@
 //! neighbour lies outside the region and stays put). The sweep is Gauss–Seidel, deterministic in
 //! the order below, and settles a pair of relaxing particles from both sides (an isolated
 //! overlap keeps (1 − strength)² of itself, or 1 − strength where that is within the
-//! tolerance); a simultaneous (Jacobi) update overshoots where many contacts meet. Then the particles the
-//! spot moved (since the last relaxation) get the pairs' net push on them taken back, so that
-//! the block keeps the spot's mean motion and the particles around it give way. (Taking back
-//! the net of the whole region instead compacts the packing wherever the region is lopsided:
-//! at the free surface and the walls.)
+//! tolerance); a simultaneous (Jacobi) update overshoots where many contacts meet. Then the
+//! particles the spot moved (since the last relaxation) get the pairs' net push on them taken
+//! back, so that the block keeps the spot's mean motion and the particles around it give way.
+//! (Taking back the net of the whole region instead compacts the packing wherever the region
+//! is lopsided: at the free surface and the walls.)
 //!
 //! The sweep runs on a local copy: the region and the fixed particles around it (within one
 //! diameter) are taken from the packing's cells ([`crate::spot::store`]), sorted into a small
