@@ -194,17 +194,6 @@ impl SpotModel {
     fn relax_moves(&self) -> u64 {
         self.inner.counters.relax_moves
     }
-    /// Chunks of steps a spot climbed while an older spot was still climbing (several threads):
-    /// how much the spots overlapped in time.
-    #[getter]
-    fn overlapped_chunks(&self) -> u64 {
-        self.inner.overlapped_chunks
-    }
-    /// Steps a spot keeps below the one before it when several climb at once.
-    #[getter]
-    fn lag_steps(&self) -> usize {
-        self.inner.lag_steps()
-    }
     /// Particles that left through the orifice so far (reinserted ones included).
     #[getter]
     fn discharged(&self) -> u64 {

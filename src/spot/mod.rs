@@ -142,7 +142,6 @@ struct Silo<'a> {
 
 /// One spot's climb: where it is, its random stream, its current batch, and scratch space.
 #[derive(Clone, Debug)]
-#[repr(align(128))] // (two cache lines: the climbs, side by side, are written by different threads)
 struct Climb {
     rng: Stream,
     s: [f64; 3],
@@ -328,14 +327,7 @@ impl SpotModel {
         let overlapped = std::sync::atomic::AtomicU64::new(0);
         let youngest_first = self.interleave;
         let shared = &Shared { model: self as *mut SpotModel, climbs: climbs.as_mut_ptr() };
-        // Each spot stays with the thread that started it: its scratch space and the cells
-        // around it stay in that core's cache (a spot handed from core to core every chunk
-        // ran a third slower). A thread with nothing of its own to climb takes a new spot, and
-        // after a while idle one of another thread's.
-        const NOBODY: usize = usize::MAX;
-        const PATIENCE: u32 = 64;
-        let owner: Vec<AtomicUsize> = (0..e).map(|_| AtomicUsize::new(NOBODY)).collect();
-        let work = |me: usize| {
+        let work = || {
             let _guard = FailGuard(&failed);
             let mut idle = 0u32;
             loop {
@@ -343,10 +335,8 @@ impl SpotModel {
                 if first >= e || failed.load(Relaxed) {
                     return;
                 }
-                // of the spots that may move on: the oldest of this thread's own, else the
-                // oldest nobody's, else (when idle long enough) the oldest; the youngest, to
-                // test the interleaving
-                let (mut own, mut new, mut any) = (None, None, None);
+                // the oldest spot that may move on (the youngest, to test the interleaving)
+                let mut pick = None;
                 let mut above = None; // progress of the nearest older spot still climbing
                 for k in first..e {
                     let p = progress[k].load(Acquire);
@@ -355,28 +345,17 @@ impl SpotModel {
                     }
                     let free = above.is_none_or(|q: usize| q >= p.saturating_add(lag));
                     if free && !busy[k].load(Relaxed) {
-                        let pick = Some((k, p, above.is_some()));
-                        if youngest_first {
-                            any = pick;
-                        } else {
-                            match owner[k].load(Relaxed) {
-                                o if o == me => {
-                                    own = pick;
-                                    break;
-                                }
-                                NOBODY => new = new.or(pick),
-                                _ => any = any.or(pick),
-                            }
+                        pick = Some((k, p, above.is_some()));
+                        if !youngest_first {
+                            break;
                         }
                     }
                     above = Some(p);
                 }
-                let pick = own.or(new).or(if idle >= PATIENCE || youngest_first { any } else { None });
                 let mut moved = false;
                 if let Some((k, p, below_another)) = pick {
                     if !busy[k].swap(true, Acquire) {
                         if progress[k].load(Acquire) == p {
-                            owner[k].store(me, Relaxed);
                             // SAFETY: `busy[k]` gives this thread spot k alone; every spot still
                             // climbing above it is at least `lag` steps ahead, and climbs only
                             // on, so the particles, cells and marks this chunk reads and writes
@@ -404,8 +383,8 @@ impl SpotModel {
                 if moved {
                     idle = 0;
                 } else {
-                    idle = idle.saturating_add(1);
-                    if idle < PATIENCE {
+                    idle += 1;
+                    if idle < 64 {
                         std::hint::spin_loop();
                     } else {
                         std::thread::yield_now();
@@ -417,10 +396,10 @@ impl SpotModel {
         // (at most half the ceiling), the others would only spin
         let room = 1 + (0.5 * self.cfg.ceiling / (lag as f64 * self.cfg.dz)).ceil() as usize;
         std::thread::scope(|scope| {
-            for me in 1..self.threads.min(e).min(room) {
-                scope.spawn(move || work(me));
+            for _ in 1..self.threads.min(e).min(room) {
+                scope.spawn(work);
             }
-            work(0);
+            work();
         });
         self.overlapped_chunks += overlapped.into_inner();
     }
