@@ -314,9 +314,9 @@ impl SpotModel {
         ((apart / cfg.dz).ceil() as usize).saturating_add(CHUNK)
     }
 
-    /// Climb the spots at once on `self.threads` threads: each takes the oldest spot that may
-    /// move on (the one above it, if still climbing, at least [`SpotModel::lag_steps`] ahead
-    /// once it has), for `CHUNK` steps.
+    /// Climb the spots at once on `self.threads` threads: each takes the oldest spot in its band
+    /// of heights that may move on (the one above it, if still climbing, at least
+    /// [`SpotModel::lag_steps`] ahead once it has), for `CHUNK` steps.
     fn climb_together(&mut self, climbs: &mut [Climb]) {
         const DONE: usize = usize::MAX;
         let (e, lag) = (climbs.len(), self.lag_steps());
@@ -327,7 +327,17 @@ impl SpotModel {
         let overlapped = std::sync::atomic::AtomicU64::new(0);
         let youngest_first = self.interleave;
         let shared = &Shared { model: self as *mut SpotModel, climbs: climbs.as_mut_ptr() };
-        let work = || {
+        // no more threads than spots can climb at once: one per lag in the packing's height (at
+        // most half the ceiling), the others would only spin
+        let room = 1 + (0.5 * self.cfg.ceiling / (lag as f64 * self.cfg.dz)).ceil() as usize;
+        let n_threads = self.threads.min(e).min(room);
+        // Each thread climbs the spots while they are in its band of heights, `lag` steps a
+        // band from the floor (the last band up to the top): every spot passes the same column,
+        // and a band's cells then stay in one core's cache instead of moving to the other
+        // core's with every spot. A thread idle for a while takes whatever may move on.
+        const PATIENCE: u32 = 64;
+        let band = |p: usize| (p / lag.max(1)).min(n_threads - 1);
+        let work = |me: usize| {
             let _guard = FailGuard(&failed);
             let mut idle = 0u32;
             loop {
@@ -335,8 +345,9 @@ impl SpotModel {
                 if first >= e || failed.load(Relaxed) {
                     return;
                 }
-                // the oldest spot that may move on (the youngest, to test the interleaving)
-                let mut pick = None;
+                // the oldest spot in this thread's band that may move on, else (when idle long
+                // enough) the oldest of any; the youngest, to test the interleaving
+                let (mut mine, mut any) = (None, None);
                 let mut above = None; // progress of the nearest older spot still climbing
                 for k in first..e {
                     let p = progress[k].load(Acquire);
@@ -345,13 +356,20 @@ impl SpotModel {
                     }
                     let free = above.is_none_or(|q: usize| q >= p.saturating_add(lag));
                     if free && !busy[k].load(Relaxed) {
-                        pick = Some((k, p, above.is_some()));
-                        if !youngest_first {
-                            break;
+                        let pick = Some((k, p, above.is_some()));
+                        if youngest_first {
+                            any = pick;
+                        } else {
+                            any = any.or(pick);
+                            if band(p) == me {
+                                mine = pick;
+                                break;
+                            }
                         }
                     }
                     above = Some(p);
                 }
+                let pick = if youngest_first || idle >= PATIENCE { mine.or(any) } else { mine };
                 let mut moved = false;
                 if let Some((k, p, below_another)) = pick {
                     if !busy[k].swap(true, Acquire) {
@@ -383,8 +401,8 @@ impl SpotModel {
                 if moved {
                     idle = 0;
                 } else {
-                    idle += 1;
-                    if idle < 64 {
+                    idle = idle.saturating_add(1);
+                    if idle < PATIENCE {
                         std::hint::spin_loop();
                     } else {
                         std::thread::yield_now();
@@ -392,14 +410,11 @@ impl SpotModel {
                 }
             }
         };
-        // no more threads than spots can climb at once: one per lag in the packing's height
-        // (at most half the ceiling), the others would only spin
-        let room = 1 + (0.5 * self.cfg.ceiling / (lag as f64 * self.cfg.dz)).ceil() as usize;
         std::thread::scope(|scope| {
-            for _ in 1..self.threads.min(e).min(room) {
-                scope.spawn(work);
+            for me in 1..n_threads {
+                scope.spawn(move || work(me));
             }
-            work();
+            work(0);
         });
         self.overlapped_chunks += overlapped.into_inner();
     }
