@@ -113,9 +113,15 @@ CORRUPTIONS = {
                                                             '"step": 1}')), "not a usable void checkpoint"),
                        (lambda p: p.write_bytes(pickle.dumps({"a": 1})), "not a siloflow checkpoint (not an .npz archive")],
     "scenario.toml": [(lambda p: p.write_text("[[[ not toml"), "not a scenario file"),
-                      (lambda p: p.write_bytes(b"\xff\xfe"), "cannot read it to resume")],
-    "log.txt": [(lambda p: p.write_bytes(b"\xff\xfe\x00"), "cannot read it to resume")],
-    "trajectory.h5": [(lambda p: p.write_bytes(b"\x89HDF\r\n\x1a\ngarbage"), "trajectory.h5")],
+                      (lambda p: p.write_bytes(b"\xff\xfe"), "cannot read it to resume"),
+                      (lambda p: p.write_text(""), "empty"),
+                      (lambda p: p.write_text('name = "void-quick"\n'), "not the scenario a run wrote")],
+    "log.txt": [(lambda p: p.write_bytes(b"\xff\xfe\x00"), "cannot read it to resume"),
+                (lambda p: p.write_text("garbage line\n"), "line 1 is not a row of a run's log"),
+                (lambda p: p.write_text(""), "holds 0 rows, fewer than the checkpoint's"),
+                (lambda p: p.unlink(), "missing")],
+    "trajectory.h5": [(lambda p: p.write_bytes(b"\x89HDF\r\n\x1a\ngarbage"), "trajectory.h5"),
+                      (lambda p: p.write_bytes(p.read_bytes()[:20000]), "the file is cut short")],
 }
 
 
@@ -124,7 +130,35 @@ def test_corrupt_run_files_on_resume_exit_2_naming_the_file(old_run, capsys, nam
     out, _ = old_run
     damage, expect = CORRUPTIONS[name][k]
     damage(out / name)
+    damaged = {p.name: p.read_bytes() for p in out.iterdir()}
     assert main(["run", "void-quick", "--out", str(out), "--resume", *QUICK]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"siloflow: error: {out / name}: ") or f"{out / name}" in err, err
     assert expect in err and "allow_pickle" not in err and "Traceback" not in err, err
+    # nothing else touched (the log not emptied, no recovery copy left behind)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == damaged
+
+
+def test_a_cut_short_trajectory_is_an_error_at_once(quick_run, tmp_path):
+    """HDF5's SWMR readers wait for a missing end (a run still writing it) forever: a file cut
+    short, with or without a killed writer's flag, is exit 2 at once, for analyze and resume."""
+    import subprocess
+    import sys
+
+    flagged = tmp_path / "flagged.h5"
+    shutil.copy(quick_run / "trajectory.h5", flagged)
+    # a writer killed while the file is open for SWMR writing: its flag stays set
+    subprocess.run([sys.executable, "-c", "import h5py, os; f = h5py.File(os.sys.argv[1], 'a', libver='latest'); "
+                    "f.swmr_mode = True; f.flush(); os._exit(0)", str(flagged)], check=True)
+    for source in (quick_run / "trajectory.h5", flagged):
+        cut = tmp_path / f"cut-{source.name}"
+        cut.write_bytes(source.read_bytes()[:len(source.read_bytes()) // 3])
+        proc = subprocess.run([sys.executable, "-m", "siloflow.cli", "analyze", str(cut), "--quiet", "--no-figures"],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and "the file is cut short" in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr
+    # the flagged file itself, whole, still reads (a killed run is analysed as it stands)
+    from siloflow.io.h5md import H5MDTrajectory
+    traj = H5MDTrajectory(flagged)
+    assert len(traj) == 5
+    traj.close()

@@ -41,6 +41,23 @@ def test_an_h5md_export_into_a_file_path_is_refused(void_run, tmp_path, capsys):
         assert f"--out {out}: {expect}" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("fmt", ["lammps", "h5md"])
+@pytest.mark.parametrize("name, expect", [("trajectory.h5", "is the trajectory this export reads"),
+                                          ("summary.json", "is a file of the run in"),
+                                          ("scenario.toml", "is a file of the run in")])
+def test_an_export_over_the_run_it_reads_is_refused(fmt, name, expect, void_run, tmp_path, capsys):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(void_run, run)
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    for source in (run, run / "trajectory.h5"):
+        assert main(["export", str(source), "--format", fmt, "--out", str(run / name)]) == 2
+        err = capsys.readouterr().err
+        assert f"--out {run / name}: {expect}" in err and "Traceback" not in err, err
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+
+
 @pytest.mark.parametrize("fmt, option, other", [("vtk", "--constant-n", "lammps"), ("lammps", "--binary", "vtk"),
                                                 ("h5md", "--binary", "vtk")])
 def test_an_export_option_of_the_other_format_is_refused(fmt, option, other, void_run, tmp_path, capsys):
@@ -113,3 +130,16 @@ def test_a_bed_that_did_not_settle_is_said(tmp_path, capsys):
                  "--set", "run.duration=0.5", "--set", "dem.settle_max_time=0.5"]) == 0
     err = capsys.readouterr().err
     assert "warning: the poured bed did not settle within dem.settle_max_time = 0.5 tau" in err, err
+
+
+def test_a_folder_named_like_a_built_in_does_not_hide_it(tmp_path, capsys, monkeypatch):
+    # `siloflow run void-quick --out void-quick`, then the same again: the folder is a run, not
+    # a scenario file, so the built-in is meant
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "void-quick").mkdir()
+    (tmp_path / "mine").mkdir()
+    assert main(["scenarios", "--show", "void-quick"]) == 0
+    assert 'name = "void-quick"' in capsys.readouterr().out
+    assert main(["run", "mine", "--out", "x", "--quiet"]) == 2
+    assert "mine: is a directory, not a scenario file" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -454,6 +454,24 @@ def _cmd_scenarios(args) -> int:
     return 0
 
 
+#: The files of a run directory that an export must not write over.
+RUN_FILES = ("scenario.toml", "trajectory.h5", "summary.json", "log.txt", "checkpoint.npz", "analysis.json",
+             "analysis.npz")
+
+
+def _export_target(target: Path, source: Path) -> Path:
+    """``--out`` of an export, checked: not the trajectory it reads, nor a file of a run."""
+    import glob
+
+    inputs = [Path(p) for p in glob.glob(str(source))] if any(c in str(source) for c in "*?[") else [source]
+    inputs = [p / "trajectory.h5" if p.is_dir() else p for p in inputs]
+    if any(target.exists() and p.exists() and os.path.samefile(target, p) for p in inputs):
+        raise InputError(f"--out {target}: is the trajectory this export reads; give another file name")
+    if target.name in RUN_FILES and (target.parent / "scenario.toml").is_file():
+        raise InputError(f"--out {target}: is a file of the run in {target.parent}; give another file name")
+    return target
+
+
 def _cmd_export(args) -> int:
     from siloflow.io.atomic import check_out_file, make_out_dir
     from siloflow.io.trajectory import open_trajectory
@@ -465,7 +483,7 @@ def _cmd_export(args) -> int:
     traj = open_trajectory(run_dir)
     if args.format == "lammps":
         from siloflow.io.lammps_dump import write_dump
-        target = Path(args.out) if args.out else run_dir / "dump.silo.lammpstrj"
+        target = _export_target(Path(args.out), run_dir) if args.out else run_dir / "dump.silo.lammpstrj"
         write_dump(iter(traj), target, constant_n=args.constant_n)
     elif args.format == "h5md":
         from siloflow.io.h5md import write_physical_h5md
@@ -474,7 +492,7 @@ def _cmd_export(args) -> int:
         if not (units.d_m and units.tau_s):
             raise InputError(f"{run_dir}: the trajectory gives no particle diameter in metres (/parameters d_m), "
                              "which the physical units need")
-        target = check_out_file(Path(args.out) if args.out else run_dir / "trajectory.h5md")
+        target = check_out_file(_export_target(Path(args.out), run_dir) if args.out else run_dir / "trajectory.h5md")
         target = write_physical_h5md(traj, target,
                                      d_m=units.d_m, tau_s=units.tau_s, scenario_text=traj.scenario_text)
     else:

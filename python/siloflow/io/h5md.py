@@ -13,8 +13,9 @@ Layout, readable with plain h5py::
 The file is flushed after every frame, so a run killed at any moment leaves a readable file with
 every frame written before the kill. It is written in HDF5's single-writer/multiple-reader mode
 (SWMR), so a run in progress can be read: :class:`H5MDTrajectory` (and ``siloflow analyze``)
-open it with ``swmr=True``, as must other h5py readers (``h5py.File(path, "r", swmr=True)``)
-while the run writes. A killed run leaves the file's "open for writing" flag set: readers with
+open it with ``swmr=True`` while it is open for writing (:func:`open_for_reading`), as must
+other h5py readers (``h5py.File(path, "r", swmr=True)``) while the run writes. A file cut short
+(an interrupted copy) is refused at once: a SWMR reader would wait for its end. A killed run leaves the file's "open for writing" flag set: readers with
 ``swmr=True`` still read it, ``--resume`` rewrites it without the flag, and other tools need
 HDF5's ``h5clear -s`` first.
 """
@@ -144,6 +145,52 @@ class H5MDWriter:
         self.close()
 
 
+def _stored_end(path) -> int | None:
+    """The end of the file as its HDF5 superblock records it (at offset 0; versions 0-3), or
+    None where it cannot be read."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(64)
+    except OSError:
+        return None
+    if len(head) < 64 or head[:8] != b"\x89HDF\r\n\x1a\n":
+        return None
+    version = head[8]
+    size = head[13] if version < 2 else head[9]             # bytes of an address
+    at = {0: 24 + 2 * size, 1: 28 + 2 * size}.get(version, 12 + 2 * size)
+    if size not in (4, 8) or at + size > len(head):
+        return None
+    return int.from_bytes(head[at:at + size], "little")
+
+
+def open_for_reading(path):
+    """``path`` opened read-only with h5py: whole files as they are, one that a run is writing
+    (or whose writer was killed) as a SWMR reader. A file cut short is an input error, at once:
+    a SWMR reader would wait for its missing end forever (HDF5 retries such reads)."""
+    import os
+
+    import h5py
+
+    def cut_short(stored: int, size: int) -> InputError:
+        return InputError(f"{path}: the file is cut short ({size} of its {stored} bytes): not a whole "
+                          "HDF5 trajectory (a copy interrupted, or a full disk)")
+
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        if "truncated" in str(exc):
+            stored = _stored_end(path)
+            raise cut_short(stored or 0, os.path.getsize(path)) from None
+    # open for writing (a run in progress, or one killed): read what its last flush wrote
+    stored = _stored_end(path)
+    if stored is not None and os.path.getsize(path) < stored:
+        raise cut_short(stored, os.path.getsize(path))
+    try:
+        return h5py.File(path, "r", swmr=True)
+    except (OSError, RuntimeError) as exc:                  # swmr opens report some damage so
+        raise InputError(f"{path}: cannot open as HDF5: {exc}") from None
+
+
 def _clear_writer_flag(path) -> None:
     """Rewrite a trajectory whose SWMR writer was killed (its "open for writing" flag still set,
     so HDF5 refuses to open it for writing) as the same objects in a new file. Readers with
@@ -153,8 +200,9 @@ def _clear_writer_flag(path) -> None:
     import h5py
 
     tmp = f"{path}.recover.tmp"
+    src = open_for_reading(path)
     try:
-        with h5py.File(path, "r", swmr=True) as src, h5py.File(tmp, "w", libver="latest") as dst:
+        with src, h5py.File(tmp, "w", libver="latest") as dst:
             for key in src:
                 src.copy(src[key], dst, name=key)
             dst.attrs.update(dict(src.attrs))
@@ -173,14 +221,8 @@ class H5MDTrajectory:
     """
 
     def __init__(self, path):
-        import h5py
-
         self.path = str(path)
-        try:
-            self.file = h5py.File(self.path, "r", swmr=True)     # also while a run writes it
-        except (OSError, RuntimeError) as exc:                  # swmr opens report some damage so
-            raise InputError(f"{self.path}: cannot open as HDF5: {exc}") from None
-        f = self.file
+        self.file = f = open_for_reading(self.path)             # also while a run writes it
         if _POS not in f:
             raise InputError(f"{self.path}: not an H5MD trajectory (no /{_POS})")
         pos = f[_POS]["value"]

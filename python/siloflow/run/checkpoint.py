@@ -92,6 +92,9 @@ def scenario_differences(saved_text: str, resolved_text: str, source: str = "sce
         saved = tomllib.loads(saved_text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{source}: not a scenario file ({exc})") from None
+    if "model" not in saved:                 # a run writes its scenario whole, model included
+        what = "empty" if not saved_text.strip() else "not the scenario a run wrote (no model key)"
+        raise InputError(f"{source}: {what}; cannot compare it with this scenario")
     a, b = _flatten(saved), _flatten(tomllib.loads(resolved_text))
     return [f"{k} (run directory: {a.get(k, '<unset>')!r}, now: {b.get(k, '<unset>')!r})"
             for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]

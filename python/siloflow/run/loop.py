@@ -186,7 +186,8 @@ def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: 
         open_traj = lambda: H5MDWriter.reopen(out / "trajectory.h5", first)  # noqa: E731
 
     wall0 = time.perf_counter()
-    with open(out / "log.txt", "w", encoding="utf-8") as log, open_traj() as traj, \
+    # the trajectory first: a resume that cannot open it leaves the log as it was
+    with open_traj() as traj, open(out / "log.txt", "w", encoding="utf-8") as log, \
             Progress(float(times[-1]), scenario.name, unit="tau", enabled=progress) as bar:
         if log_head is None:
             log.write(f"# siloflow {__version__} {scenario.model} model, scenario {scenario.name}, "
@@ -289,25 +290,40 @@ def _read_text(path: Path) -> str:
 
 def _resume_history(out: Path, first: int) -> tuple[list[int], str]:
     """Discharge counts of the first ``first`` frames, and log.txt's lines up to them."""
-    import h5py
+    from siloflow.io.h5md import open_for_reading
 
     try:
-        with h5py.File(out / "trajectory.h5", "r", swmr=True) as f:
+        with open_for_reading(out / "trajectory.h5") as f:
             discharge = [int(v) for v in f["observables/discharge/value"][:first]]
     except (OSError, RuntimeError, KeyError) as exc:   # swmr reads report some damage as RuntimeError
         raise InputError(f"{out / 'trajectory.h5'}: cannot read it to resume: {exc}") from None
     if len(discharge) < first:
         raise InputError(f"{out / 'trajectory.h5'}: holds fewer frames than the checkpoint ({first}); cannot resume")
+    # the log's rows of those frames, kept: each a step, a time, two counts and a wall time
     head, rows = [], 0
     log_path = out / "log.txt"
-    lines = _read_text(log_path).splitlines(keepends=True) if log_path.exists() else []
-    for line in lines:
+    if not log_path.is_file():
+        raise InputError(f"{log_path}: missing; the run's log is needed to resume it")
+    for number, line in enumerate(_read_text(log_path).splitlines(keepends=True), start=1):
         if not line.startswith("#"):
             if rows == first:
                 break
+            if not _is_log_row(line):
+                raise InputError(f"{log_path}: line {number} is not a row of a run's log "
+                                 f"(step, time, inside, discharged, wall_s): {line.strip()[:60]!r}; cannot resume")
             rows += 1
         head.append(line if line.endswith("\n") else line + "\n")
+    if rows < first:
+        raise InputError(f"{log_path}: holds {rows} rows, fewer than the checkpoint's {first} frames; cannot resume")
     return discharge, "".join(head)
+
+
+def _is_log_row(line: str) -> bool:
+    fields = line.split()
+    try:
+        return len(fields) == 5 and all(np.isfinite(float(v)) for v in fields)
+    except ValueError:
+        return False
 
 
 #: A run whose discharge count last changed before this fraction of its duration has stopped

@@ -37,6 +37,12 @@ def read_toml(text: str, source: str) -> dict[str, Any]:
 def _read_source(name_or_path: str) -> tuple[str, str]:
     """Text and display name of a scenario given by built-in name or path."""
     path = Path(name_or_path)
+    builtin = builtin_dir() / f"{name_or_path}.toml"
+    if path.is_dir() and "/" not in name_or_path and builtin.is_file():
+        # a folder of that name here (a run's --out, say) is no scenario: the built-in is meant
+        return builtin.read_text(encoding="utf-8"), f"{name_or_path} (built-in)"
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, not a scenario file")
     if path.suffix == ".toml" or path.exists() or "/" in name_or_path:
         try:
             return path.read_text(encoding="utf-8"), str(path)
@@ -44,7 +50,6 @@ def _read_source(name_or_path: str) -> tuple[str, str]:
             raise InputError(f"{path}: no such scenario file") from None
         except (OSError, UnicodeDecodeError) as exc:
             raise InputError(f"{path}: cannot read: {exc}") from None
-    builtin = builtin_dir() / f"{name_or_path}.toml"
     if builtin.is_file():
         return builtin.read_text(encoding="utf-8"), f"{name_or_path} (built-in)"
     raise InputError(
