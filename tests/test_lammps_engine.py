@@ -15,6 +15,9 @@
   engine give the same discharge within statistical error (slit: the same trajectory for the
   first 0.5 tau; circle: the construction), and the run directory passes the same checks as ours
   (open_trajectory, analyze).
+* The dumps in ``DIR/dumps`` analyse with the container's geometry (floor z = 0, width, depth) and
+  the run's times, from the sidecar written beside each; without one the floor is not the deck's
+  box bottom 2 d below it.
 """
 
 import io
@@ -203,6 +206,54 @@ def test_a_frame_shows_a_pending_reinsertion_done(refreshed, tmp_path):
     assert list(traj.discharge()[1]) == [0, 1] and summary["discharged"] == 1
 
 
+def deck_dump(path, step, positions):
+    """A dump as the deck writes it: its box is dem-quick's 10 x 6 container with 1 d of margin,
+    reaching 2 d below the floor (bridges/lammps.py, box_bounds)."""
+    rows = "".join(f"{i + 1} 1 {x!r} {y!r} {z!r} 0 0 -1e-3 0.5\n" for i, (x, y, z) in enumerate(positions.tolist()))
+    path.write_text(f"ITEM: TIMESTEP\n{step}\nITEM: NUMBER OF ATOMS\n{len(positions)}\n"
+                    "ITEM: BOX BOUNDS ff ff fm\n-6 6\n-4 4\n-2 17.65\nITEM: ATOMS id type x y z vx vy vz radius\n" + rows)
+
+
+def test_the_decks_dumps_analyse_with_the_containers_geometry(tmp_path):
+    """convert writes a sidecar beside each dump: `siloflow analyze "DIR/dumps/dump.silo.*"` takes
+    the container's floor, width and depth (not the deck's wider box) and the frames' times with
+    no --timestep; LAMMPS's ids stay. Without the sidecars the box's bottom, 2.5 d under the bed,
+    is not taken for the floor (a note says so) and no default profile lies below the bed."""
+    from siloflow.analysis.suite import Options
+    from siloflow.io.source import open_source
+    from siloflow.io.trajectory import frame_times
+
+    scn = load_scenario("dem-quick", ["run.duration=0.1", "run.snapshot_interval=0.1"])  # steps 0, 500
+    out = tmp_path / "run"
+    (out / lammps_run.DUMP_DIR).mkdir(parents=True)
+    g = np.stack(np.meshgrid(np.arange(9), np.arange(5), np.arange(3), indexing="ij"), -1).reshape(-1, 3)
+    start = (g - [4, 2, 0]) * 1.05 + [0.0, 0.0, 0.5]  # resting on the floor, inside the walls
+    for step in (0, 500):
+        deck_dump(out / lammps_run.DUMP_DIR / f"dump.silo.{step}", step, start - [0, 0, 1e-3 * step / 500])
+    pattern = str(out / lammps_run.DUMP_DIR / "dump.silo.*")
+    for _ in range(2):  # again over dumps with sidecars, as --resume converts
+        lammps_run.convert(scn, out, scn.to_toml(), np.arange(len(start)), start, 1.0, ["lmp"],
+                           (np.array([], dtype=np.int64),) * 2, [(0, 0.0), (500, 1.0)])
+        assert [p.name for p in lammps_run.dump_paths(out)] == ["dump.silo.0", "dump.silo.500"]
+    assert sorted(p.name for p in (out / lammps_run.DUMP_DIR).iterdir()) == [
+        "dump.silo.0", "dump.silo.0.siloflow.json", "dump.silo.500", "dump.silo.500.siloflow.json"]
+    src = open_source(pattern)  # no --timestep
+    geo = src.geometry
+    assert (geo.z_floor, geo.width, geo.depth, geo.x_centre, geo.y_centre) == (0.0, 10.0, 6.0, 0.0, 0.0)
+    assert geo.fill_height == pytest.approx(2 * 1.05 + 1.0, abs=0.01) and src.notes == []
+    np.testing.assert_array_equal(frame_times(src.trajectory), [0.0, 0.1])
+    assert list(src.trajectory[0].ids[:3]) == [1, 2, 3]
+    assert np.array_equal(src.trajectory[1].box, [[-5, 5], [-3, 3], [0, 16]])
+    assert min(Options().resolved(geo, len(src.trajectory)).heights) > 0
+
+    for side in (out / lammps_run.DUMP_DIR).glob("*.siloflow.json"):  # dumps of an older siloflow
+        side.unlink()
+    src = open_source(pattern, timestep=scn.dem.dt)
+    assert src.geometry.z_floor == pytest.approx(0.0, abs=1e-9) and src.geometry.width == 12.0
+    assert len(src.notes) == 1 and "no siloflow sidecar" in src.notes[0] and "z = -2" in src.notes[0]
+    assert min(Options().resolved(src.geometry, len(src.trajectory)).heights) > 0
+
+
 @needs_lmp
 def test_launcher_replaces_mpirun(tmp_path):
     bed = small_bed(tmp_path / "bed.data")
@@ -218,6 +269,24 @@ def test_launcher_replaces_mpirun(tmp_path):
     assert len(traj) == 3 and traj[-1].step == 100 and traj[-1].positions.shape == (24, 3)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["model_figures"]["engine"] == "lammps" and summary["frames"] == 3
+
+
+@needs_lmp
+def test_a_runs_dumps_analyse_like_its_trajectory(tmp_path):
+    """The dumps LAMMPS wrote have the container's geometry and the run's times (their sidecars)."""
+    from siloflow.io.source import open_source
+    from siloflow.io.trajectory import frame_times
+
+    bed = small_bed(tmp_path / "bed.data")
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "run.duration=0.02",
+                      "--set", "run.snapshot_interval=0.01", "--out", str(out)) == 0
+    dumps, run = open_source(str(out / "dumps" / "dump.silo.*")), open_source(str(out))
+    geo = dumps.geometry
+    assert (geo.z_floor, geo.width, geo.depth) == (0.0, 10.0, 6.0) and dumps.notes == []
+    assert (geo.x_centre, geo.y_centre) == (0.0, 0.0)  # (the fill height: the bed's top, not the scenario's)
+    np.testing.assert_array_equal(frame_times(dumps.trajectory), frame_times(run.trajectory))
+    np.testing.assert_array_equal(dumps.trajectory[-1].positions, run.trajectory[-1].positions)
 
 
 # ---------------------------------------------------------------- end to end (slow)

@@ -6,8 +6,10 @@ pours the bed, :func:`pour_commands`) the run writes
 there (``--launcher`` replaces ``mpirun -np N``, e.g. ``srun``), shows LAMMPS's thermo output as
 siloflow's progress, and afterwards converts the dumps (``dumps/dump.silo.STEP``) into the same
 ``trajectory.h5`` (H5MD), ``summary.json`` and ``log.txt`` as our engine writes, so ``siloflow
-analyze DIR`` and ``siloflow compare --dem DIR`` take it unchanged. LAMMPS's own log is
-``log.lammps``.
+analyze DIR`` and ``siloflow compare --dem DIR`` take it unchanged. Beside each dump it writes
+a sidecar (``dump.silo.STEP.siloflow.json``, io/lammps_dump.py) with the frame's time and the
+container's box, so that ``siloflow analyze "DIR/dumps/dump.silo.*"`` measures the container,
+not the deck's wider box. LAMMPS's own log is ``log.lammps``.
 
 What the deck does beyond ``siloflow lammps export`` (exact for closed floors and slits;
 docs/physics.md §4.3):
@@ -64,7 +66,7 @@ from siloflow.bridges.lammps import (DENSITY, DIAMETER, LMP_NAMES, Z_REMOVE, Bed
 from siloflow.errors import InputError, RunError
 from siloflow.io.atomic import write_json, write_text
 from siloflow.io.h5md import H5MDWriter
-from siloflow.io.lammps_dump import LammpsDump
+from siloflow.io.lammps_dump import SIDECAR, LammpsDump, write_sidecar
 from siloflow.models.bands import assign_bands
 from siloflow.models.dem import particle_count, pour_region
 from siloflow.models.start_state import load_start_state
@@ -474,6 +476,7 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         for dump in dump_paths(out):  # written again from the restart on
             if int(dump.name.rsplit(".", 1)[1]) >= first:
                 dump.unlink()
+                dump.with_name(dump.name + SIDECAR).unlink(missing_ok=True)
         # the reinsertions before the restart step (those at it are done again), and the facts
         # of a pour in LAMMPS (its OPEN_MARK line)
         screen_file = out / "lammps.screen"
@@ -529,7 +532,22 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
 
 
 def dump_paths(out: Path) -> list[Path]:
-    return sorted((out / DUMP_DIR).glob("dump.silo.*"), key=lambda p: int(p.name.rsplit(".", 1)[1]))
+    """The deck's dumps, ``dumps/dump.silo.STEP``, by step (not their sidecars, :func:`convert`)."""
+    return sorted((p for p in (out / DUMP_DIR).glob("dump.silo.*") if p.name.rsplit(".", 1)[1].isdigit()),
+                  key=lambda p: int(p.name.rsplit(".", 1)[1]))
+
+
+def write_dump_sidecars(scn: Scenario, out: Path, steps: list[int], times: np.ndarray) -> None:
+    """Beside each dump ``dumps/dump.silo.STEP``, the sidecar ``dump.silo.STEP.siloflow.json``
+    (io/lammps_dump.py) that ``siloflow analyze`` reads: the frame's time and the container's
+    box (the deck's box has a margin of 1 d round the walls and reaches below the floor, so
+    the dumps alone would give a container 2 d wider and deeper with its floor at the box's
+    bottom). LAMMPS's ids stay as the dump has them (id_offset 0: 1..N are the start state's
+    rows, not siloflow's ids minus one)."""
+    box = np.array(scn.box, dtype=np.float64)  # the container, vertical last; the deck is 3D
+    for step, t in zip(steps, times):
+        write_sidecar(out / DUMP_DIR / f"dump.silo.{step}", [step], [float(t)], dimension=3, id_offset=0,
+                      floor_z=float(box[-1, 0]), box=box)
 
 
 def first_dump(out: Path, dt: float):
@@ -589,7 +607,7 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
     # the frame's own step, printed after the dump, lifts exactly those)
     lift = scn.run.reinsert_height - Z_REMOVE if scn.orifice.width > 0 and scn.run.reinsert else None
     wall_steps, wall_s = np.array(walls, dtype=np.float64).T
-    discharge, work, last_step, inside = [], 0, 0, n0
+    discharge, work, last_step, inside, steps = [], 0, 0, n0, []
     with open(out / "log.txt", "w", encoding="utf-8") as log, \
             H5MDWriter(out / "trajectory.h5", ids=ids, species=species, box=np.array(scn.box),
                        scenario_text=toml_text, parameters=params, velocities=True) as traj:
@@ -606,6 +624,7 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
             positions[pending, 2] += lift or 0.0
             work += inside * (frame.step - last_step)  # particle-steps, counted as our engine does
             inside, last_step = len(rows), frame.step
+            steps.append(frame.step)
             out_count = n0 - inside + int(re_counts[re_steps < frame.step].sum()) + int(pending.sum())
             discharge.append(out_count)
             traj.write(step=frame.step, time=float(times[k]), positions=positions, velocities=velocities,
@@ -618,6 +637,7 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
              "refresh_every_steps": CHUNK, "restart_every_steps": restart_every(scn), "fill": fill}
     if resumed_step is not None:  # wall_s of the frames before it are not known (0)
         stats["resumed_from_step"] = resumed_step
+    write_dump_sidecars(scn, out, steps, times)
     summary = summarize(scn, _Counts(ids, inside, discharge[-1], work, stats), times, np.array(discharge), wall)
     write_json(out / "summary.json", summary)
     return summary

@@ -10,7 +10,10 @@ particle in every frame, those that left parked below the floor (MDAnalysis need
 count); the sidecar names the parking height, and this reader turns them back into NaN.
 Atom ids are siloflow's plus one (LAMMPS's start at 1), and every frame's box reaches
 ``FLOOR_REACH`` below the floor, so that it is the same box in every frame; the sidecar records
-both, and this reader undoes them. We read the variants real runs produce, so users can analyse
+both, and this reader undoes them. A sidecar may also hold ``box``, the container's bounds
+where the dump's box is wider (``siloflow run --engine lammps`` writes one beside each dump of
+its deck, whose box has a margin of 1 d round the container and reaches 2 d below the floor,
+:func:`write_sidecar`); the reader gives the frames that box. We read the variants real runs produce, so users can analyse
 their own simulations: ``ITEM: UNITS``/``ITEM: TIME`` blocks, any boundary flags, triclinic
 boxes, columns in any order, wrapped, unwrapped or scaled coordinates, ``radius`` or
 ``diameter``. Dumps list atoms in arbitrary order, so frames come back sorted by id.
@@ -67,8 +70,6 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
     box. 2D frames ``(x, z)`` become ``x 0 z`` in a box one d thick, so the vertical axis stays
     z. The box reaches below the floor far enough to hold the centres already in the orifice.
     """
-    import json
-
     path = os.fspath(path)
     steps, times, dims, park, floor = [], [], set(), None, None
     try:
@@ -83,12 +84,38 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
             steps.append(int(frame.step))
             times.append(float(frame.time))
             dims.add(frame.dimension)
-    side = {"format": "siloflow dump sidecar", "version": 1, "dump": os.path.basename(path),
-            "dimension": dims.pop() if len(dims) == 1 else None, "constant_n": constant_n,
-            "parked_below_z": park, "id_offset": ID_OFFSET, "floor_z": floor, "steps": steps, "times": times}
-    with open(path + SIDECAR, "w", encoding="utf-8") as sc:
-        json.dump(side, sc, indent=1)
+    write_sidecar(path, steps, times, dimension=dims.pop() if len(dims) == 1 else None, constant_n=constant_n,
+                  parked_below_z=park, id_offset=ID_OFFSET, floor_z=floor)
     return path
+
+
+def write_sidecar(path: str | os.PathLike, steps: Sequence[int], times: Sequence[float], *,
+                  dimension: int | None, constant_n: bool = False, parked_below_z: float | None = None,
+                  id_offset: int = ID_OFFSET, floor_z: float | None = None,
+                  box: Sequence[Sequence[float]] | None = None) -> str:
+    """Write ``PATH.siloflow.json`` beside the dump ``path``: the step and time of each of its
+    frames and what the dump's box does not say; returns the sidecar's path.
+
+    ``floor_z``: the container's floor (the dump's box reaches below it); ``box``: the
+    container's bounds ``[[xlo, xhi], [ylo, yhi], [zlo, zhi]]`` in the dump's axes (y from -0.5
+    to 0.5 for a 2D frame), for dumps whose box is wider than the container; the reader gives
+    the frames this box. Readers before ``box`` ignore it (the format stays version 1).
+    """
+    import json
+
+    path = os.fspath(path)
+    side = {"format": "siloflow dump sidecar", "version": 1, "dump": os.path.basename(path),
+            "dimension": dimension, "constant_n": constant_n, "parked_below_z": parked_below_z,
+            "id_offset": id_offset, "floor_z": floor_z, "steps": [int(s) for s in steps],
+            "times": [float(t) for t in times]}
+    if box is not None:
+        side["box"] = [[float(lo), float(hi)] for lo, hi in box]
+    try:
+        with open(path + SIDECAR, "w", encoding="utf-8") as sc:
+            json.dump(side, sc, indent=1)
+    except OSError as exc:
+        raise InputError(f"{path + SIDECAR}: cannot write: {exc.strerror or exc}") from None
+    return path + SIDECAR
 
 
 def format_rows(table: np.ndarray, row_format: str) -> Iterator[str]:
@@ -223,6 +250,14 @@ class LammpsDump(Sequence):
         return 3
 
     @property
+    def geometry_known(self) -> bool:
+        """Whether every file's sidecar gives the container (its floor, or its whole box), so
+        that the frames' box is the container's rather than the dump's box, which may reach
+        below the floor and beyond the walls."""
+        return all(side is not None and (side["floor_z"] is not None or side["box"] is not None)
+                   for side in self.sidecars.values())
+
+    @property
     def times(self) -> np.ndarray:
         """Each frame's time, from the index alone (no frame is read)."""
         return np.array([self._time(e) for e in self._entries])
@@ -262,6 +297,9 @@ class LammpsDump(Sequence):
             frame.positions[frame.positions[:, -1] <= side["parked_below_z"] + 1e-9] = np.nan
         if side is not None and side["id_offset"]:                       # siloflow's own ids again
             frame.ids -= side["id_offset"]
+        if side is not None and side["box"] is not None:                 # the container's box
+            axes = [0, 2] if dimension == 2 else [0, 1, 2]
+            frame.box = side["box"][axes].copy()
         if side is not None and side["floor_z"] is not None:             # the box as the run had it
             frame.box[-1, 0] = side["floor_z"]
         return frame
@@ -279,9 +317,14 @@ def _read_sidecar(path: str) -> dict | None:
             data = json.load(fh)
         if data.get("format") != "siloflow dump sidecar" or len(data["steps"]) != len(data["times"]):
             raise ValueError("not a siloflow dump sidecar")
+        box = data.get("box")
+        if box is not None:
+            box = np.array(box, dtype=np.float64)
+            if box.shape != (3, 2) or not np.all(np.isfinite(box)) or np.any(box[:, 1] < box[:, 0]):
+                raise ValueError("box must be three finite [lo, hi] pairs")
         return {"times": {int(s): float(t) for s, t in zip(data["steps"], data["times"])},
                 "parked_below_z": data.get("parked_below_z"), "id_offset": int(data.get("id_offset", 0)),
-                "floor_z": data.get("floor_z")}
+                "floor_z": data.get("floor_z"), "box": box}
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(f"{side}: unreadable time sidecar of {path} ({exc}); delete it and give --timestep") from None
 

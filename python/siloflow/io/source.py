@@ -2,6 +2,12 @@
 dumps, with what can be known about it — the container's geometry (from the run's scenario,
 or from a dump's box and particles) and the physical units.
 
+A dump's box is the container's only where siloflow's sidecar says so (``DUMP.siloflow.json``,
+io/lammps_dump.py: ``siloflow export --format lammps`` and ``siloflow run --engine lammps``
+write one); other boxes often reach below the floor, so where the box's bottom lies more than
+1 d under the lowest particle of the first frame the floor is taken at that particle's bottom,
+with a note.
+
 Dumps whose particle diameter is not 1 are rescaled to units of their diameter, with
 ``tau = sqrt(d / g)`` (``g`` = 9.81 for SI dumps, whose diameter is under 0.1; otherwise 1).
 """
@@ -167,6 +173,7 @@ def _geometry_from_frames(traj, box: np.ndarray, dim: int) -> Geometry:
 
 
 def _from_dump(traj, path, d, density, gravity, notes):
+    known = getattr(traj, "geometry_known", True)    # a siloflow sidecar gives the container
     first = traj[0]
     dim = first.dimension
     units = Units(source="none")
@@ -180,8 +187,32 @@ def _from_dump(traj, path, d, density, gravity, notes):
         if diam < 0.1 and d is None:
             units = Units(diam, density, math.sqrt(diam / 9.81), "SI dump (diameter in m)")
         first = traj[0]
-    box = np.asarray(first.box, dtype=np.float64)
+    box = np.array(first.box, dtype=np.float64)
+    if not known:
+        _floor_from_particles(first, box, notes)
     return traj, _geometry_from_frames(traj, box, dim), units
+
+
+#: How far (d) a dump's box may reach below the lowest particle of its first frame before its
+#: bottom is not taken for the floor.
+FLOOR_GAP = 1.0
+
+
+def _floor_from_particles(first: Frame, box: np.ndarray, notes: list[str]) -> None:
+    """A box bottom more than ``FLOOR_GAP`` under the first frame's lowest particle is room
+    below the floor (for particles falling out, as in siloflow's LAMMPS deck), not the floor:
+    move ``box``'s bottom up to that particle's bottom, and say so."""
+    present = first.present
+    if not present.any():
+        return
+    bottom = float(np.min(first.positions[present, -1] - first.radii()[present]))
+    gap = bottom - float(box[-1, 0])
+    if gap > FLOOR_GAP:
+        notes.append(f"no siloflow sidecar gives the container: the dump's box reaches {gap:.3g} d below the "
+                     f"lowest particle of the first frame, so the floor is taken at that particle's bottom, "
+                     f"z = {bottom:.4g} (not the box's z = {float(box[-1, 0]):.4g}); width and depth are the box's; "
+                     "choose the places with --heights, --window and --regions")
+        box[-1, 0] = bottom
 
 
 def _num(v):
