@@ -407,6 +407,34 @@ def test_compare_cli_errors_exit_2_and_write_nothing(tmp_path, capsys):
     assert "spot.relax_strength" in capsys.readouterr().err and not (tmp_path / "b").exists()
 
 
+def test_a_reference_that_drained_nothing_exits_2_naming_it(tmp_path, capsys):
+    """No discharge, no target for the void and spot runs: refused naming the reference (not the
+    spot.discharge it would have set), before anything is written."""
+    closed = validate({"name": "closed", "model": "void", "container": {"width": 20.0, "fill_height": 20.0},
+                       "orifice": {"width": 0.0}, "run": {"duration": 1.0, "snapshot_interval": 0.5}})
+    ref_dir = tmp_path / "closed"
+    run(closed, ref_dir, progress=False)
+    out = tmp_path / "cmp"
+    assert main(["compare", "dem-quick", "--dem", str(ref_dir), "--out", str(out), "--refine-seeds", "0",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err == (f"siloflow: error: --dem {ref_dir}: the DEM reference drained no particles in its 1 tau, so "
+                   "there is no discharge to calibrate the void and spot models to; give a reference run whose "
+                   "orifice is open and that runs long enough to drain\n")
+    assert not out.exists()
+    # and at the calibration, before the void and spot runs (where dumps, which record no count, are refused)
+    from siloflow.io.source import open_source
+
+    ref = measure_run("dem", ref_dir, comparison_options(20.0, 20.0, 4.0).resolved(open_source(ref_dir).geometry, 3),
+                      False)
+    with pytest.raises(InputError, match=f"^{re.escape(str(ref_dir))}: the DEM reference drained no particles"):
+        calibrate_from(ref, load_scenario("dem-quick"))
+    # a DEM scenario with a closed orifice: refused before its DEM run
+    assert main(["compare", "dem-quick", "--set", "orifice.width=0", "--out", str(out), "--quiet"]) == 2
+    assert "dem-quick: orifice.width = 0 closes the orifice" in capsys.readouterr().err
+    assert not out.exists()
+
+
 @pytest.mark.slow
 def test_demo_end_to_end(tmp_path, capsys):
     """``siloflow demo``: DEM on the built-in demo silo (a few minutes on 2 cores), calibration

@@ -235,6 +235,32 @@ def test_every_problem_of_a_sweep_file_at_once(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+def test_bad_set_keys_and_the_values_they_make_invalid_at_once(tmp_path, capsys):
+    """An unknown [set] key does not hide what the other [set] values do to the base scenario:
+    every problem in one message, as ``siloflow run --set`` gives them."""
+    path = tmp_path / "s.toml"
+    path.write_text('scenario = "void-quick"\nseeds = [1, 1]\n[set]\n"run.durration" = 5.0\n'
+                    '"container.width" = -1\n"bands.count" = 0\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out)]) == 2
+    assert capsys.readouterr().err == (
+        f"siloflow: error: {path}: 4 problems:\n"
+        "  set.run.durration: not a scenario key (a dotted key such as orifice.width; "
+        "see `siloflow scenarios --show NAME`)\n"
+        "  seeds: repeats a seed\n"
+        "  the base scenario with [set]: void-quick (built-in): container.width: Input should be greater than 0 "
+        "(got -1)\n"
+        "  the base scenario with [set]: void-quick (built-in): bands.count: Input should be greater than or "
+        "equal to 1 (got 0)\n")
+    assert not out.exists()
+    # a sweep made in code is checked the same way when it runs
+    spec = parse_sweep('scenario = "void-quick"\nseeds = 1\n')
+    spec.set.update({"container.width": -1, "bands.count": 0})
+    with pytest.raises(InputError, match=r"^\(in memory\): 2 problems:\n  the base scenario with \[set\]: "):
+        run_sweep(spec, out)
+    assert not out.exists()
+
+
 def test_bad_base_scenario_and_out_dir_exit_2(tmp_path, capsys):
     path = tmp_path / "s.toml"
     path.write_text('scenario = "no-such-silo"\nseeds = 1\n')

@@ -281,18 +281,34 @@ def checked_inputs(scenario, dem=None, *, spot_dimension: int | None = None, ref
     if dem is None and scn.model != "dem":
         raise InputError(f"{scn.name}: compare runs DEM on the scenario, whose model is {scn.model!r}; "
                          "give a DEM scenario, or an existing reference run with --dem")
+    if dem is None and scn.orifice.width == 0:
+        raise InputError(f"{scn.name}: orifice.width = 0 closes the orifice, so the DEM reference would drain "
+                         "no particles and leave no discharge to calibrate the void and spot models to; "
+                         "give an open orifice")
     if dem is not None:
         dem = reference_path(dem)
-        # bad input fails before anything is written: an unreadable --dem, or a 3D spot run asked
-        # of a 2D reference
-        ref = open_source(dem, **(source_options or {})).trajectory
+        # bad input fails before anything is written: an unreadable --dem, a reference that drained
+        # nothing, or a 3D spot run asked of a 2D reference
+        src = open_source(dem, **(source_options or {}))
+        ref = src.trajectory
         if len(ref) < 2:
             raise InputError(f"{dem}: the reference has {len(ref)} frame(s); a comparison measures the flow "
                              "between frames and needs at least two")
+        if src.discharge_counts is not None:             # recorded by the run: no need to read the frames
+            times, counts = src.discharge_counts
+            if counts[-1] - counts[0] <= 0:
+                raise drained_nothing(f"--dem {dem}", float(times[-1] - times[0]))
         ref_dim = ref[0].dimension
         if spot_dimension == 3 and ref_dim != 3:
             raise InputError(f"{dem}: --spot-dimension 3 needs a 3D reference (this one is {ref_dim}D)")
     return scn, dem
+
+
+def drained_nothing(where: str, duration: float) -> InputError:
+    """The refusal of a reference with no discharge, which the void and spot runs need as their target."""
+    return InputError(f"{where}: the DEM reference drained no particles in its {duration:.4g} tau, so there is "
+                      "no discharge to calibrate the void and spot models to; give a reference run whose "
+                      "orifice is open and that runs long enough to drain")
 
 
 def compare(scenario, out, *, dem=None, force: bool = False, **options) -> CompareResult:
@@ -505,6 +521,8 @@ def calibrate_from(ref: ModelRun, scn: Scenario, kappa_spots: int = 100_000, spo
     from siloflow.theory import LATTICE_H
 
     res = ref.results
+    if res.discharge is not None and not res.discharge.events > 0:   # dumps, or a run without a recorded count
+        raise drained_nothing(ref.path, res.discharge.duration)
     for need in ("profile", "discharge", "diffusion"):
         if getattr(res, need) is None:
             raise InputError(f"{ref.path}: cannot calibrate, the reference's {need} was not measured "

@@ -35,7 +35,8 @@ from siloflow.errors import InputError, RunError
 from siloflow.io.atomic import write_bytes, write_json, write_text
 from siloflow.models.base import CHECKPOINTED
 from siloflow.progress import Progress
-from siloflow.report.sweep_file import SweepSpec, Variant, fixed_overrides, read_sweep, variants
+from siloflow.report.sweep_file import (SweepSpec, Variant, _refuse, base_problems, fixed_overrides, read_sweep,
+                                        variants)
 from siloflow.run import RUN_MARKER, run
 from siloflow.scenario import load_scenario
 
@@ -208,10 +209,10 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
     source = source or (str(spec) if not isinstance(spec, SweepSpec) else "(in memory)")
     spec = spec if isinstance(spec, SweepSpec) else read_sweep(spec)
     out = Path(out)
-    try:                                   # the base and [set] must hold before anything runs
-        load_scenario(spec.base, fixed_overrides(spec))
-    except InputError as exc:
-        raise InputError(f"{source}: the base scenario with [set]: {exc}") from None
+    # the base and [set] must hold before anything runs (read_sweep checked a file's; a spec made in code not)
+    problems = base_problems(spec.base, fixed_overrides(spec))
+    if problems:
+        _refuse(source, problems)
     prepare_sweep_dir(out)
 
     book = _Book(spec, out, source, variants(spec))

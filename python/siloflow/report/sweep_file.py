@@ -37,7 +37,7 @@ import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from siloflow.errors import InputError
-from siloflow.scenario import read_toml
+from siloflow.scenario import load_scenario, read_toml
 from siloflow.scenario.overrides import is_value_key
 
 Scalar = Union[bool, int, float, str]  # bool first: pydantic's strict union keeps TOML's types
@@ -85,12 +85,7 @@ class SweepSpec(BaseModel):
     def base(self) -> str:
         """The base scenario: a path (relative to the sweep file) where one exists or the name looks
         like one, else the name as given (a built-in, or load_scenario's message listing them)."""
-        path = Path(self.scenario)
-        if not path.is_absolute():
-            path = (Path(self.base_dir) / path).resolve()
-        if path.exists() or path.suffix == ".toml" or "/" in self.scenario:
-            return str(path)
-        return self.scenario
+        return base_scenario(self.scenario, self.base_dir)
 
     def axes(self) -> dict[str, list]:
         """Every varied key and its values, ranges expanded."""
@@ -100,6 +95,33 @@ class SweepSpec(BaseModel):
         """The sweep as the manifest records it."""
         return {"name": self.name, "scenario": self.base, "mode": self.mode, "seeds": self.seed_list,
                 "analyze": self.analyze, "set": self.set, "vary": self.axes()}
+
+
+def base_scenario(scenario: str, base_dir: str | Path = ".") -> str:
+    """:attr:`SweepSpec.base` of a sweep file's ``scenario`` in ``base_dir``."""
+    path = Path(scenario)
+    if not path.is_absolute():
+        path = (Path(base_dir) / path).resolve()
+    if path.exists() or path.suffix == ".toml" or "/" in scenario:
+        return str(path)
+    return scenario
+
+
+def base_problems(scenario: str, overrides: list[str] | tuple[str, ...]) -> list[str]:
+    """What is wrong with the base scenario under the ``[set]`` overrides, one line per problem
+    (the scenario's own lines: every one of them at once), or nothing."""
+    try:
+        load_scenario(scenario, overrides)
+    except InputError as exc:
+        source, lines = getattr(exc, "problems", (None, None))
+        if lines is None:                  # not the scenario's values: no such file, malformed TOML, ...
+            return [f"{BASE}: {exc}"]
+        return [f"{BASE}: {source}: {line}" for line in lines]
+    return []
+
+
+#: How a problem of the base scenario under ``[set]`` starts, in a sweep file's message.
+BASE = "the base scenario with [set]"
 
 
 @dataclass(frozen=True)
@@ -195,34 +217,51 @@ def parse_sweep(text: str, source: str = "sweep", base_dir: str | Path = ".") ->
             elif not is_value_key(parts) or is_value_key(parts[:-1]):  # exactly a value, not inside one
                 problems.append(f"{section}.{key}: not a scenario key (a dotted key such as "
                                 f"orifice.width; see `siloflow scenarios --show NAME`)")
+    bad_set = {p.split(":")[0][len("set."):] for p in problems if p.startswith("set.")}
+    spec = None
     try:
         spec = SweepSpec.model_validate({**data, "base_dir": str(base_dir)})
     except ValidationError as exc:
-        _refuse(source, problems + _problems(exc.errors(), data))
+        problems += _problems(exc.errors(), data)
+        bad_set |= {str(e["loc"][1]) for e in exc.errors() if e["loc"][:1] == ("set",) and len(e["loc"]) > 1}
+    if spec is not None:
+        problems += _spec_problems(spec)
+    if isinstance(data.get("scenario"), str):
+        # the base with the [set] values that are themselves sound: its problems join the file's
+        fixed = data.get("set") if isinstance(data.get("set"), dict) else {}
+        problems += base_problems(base_scenario(data["scenario"], base_dir),
+                                  [f"{k}={toml_value(v)}" for k, v in fixed.items() if k not in bad_set])
+    if problems:
+        _refuse(source, problems)
+    try:
+        variants(spec)
+    except InputError as exc:
+        raise InputError(f"{source}: {exc}") from None
+    return spec
+
+
+def _spec_problems(spec: SweepSpec) -> list[str]:
+    """The rules between a valid sweep's keys: its ranges, seeds and zipped lists."""
+    problems = []
     for key, rng in spec.vary.items():
         if isinstance(rng, Range):
             try:
                 rng.values()
             except ValueError as exc:
                 problems.append(f"vary.{key}: {exc}")
-    if problems:
-        _refuse(source, problems)
+    ranges_ok = not problems
     if "seed" in spec.vary and spec.seeds is not None:
-        raise InputError(f"{source}: seeds: give it or vary.seed, not both")
+        problems.append("seeds: give it or vary.seed, not both")
     if not spec.vary and spec.seeds is None:
-        raise InputError(f"{source}: vary: nothing to vary (give [vary] keys or seeds)")
-    if spec.mode == "zip":
+        problems.append("vary: nothing to vary (give [vary] keys or seeds)")
+    if spec.mode == "zip" and ranges_ok:
         lengths = {k: len(v) for k, v in spec.axes().items()}
         if len(set(lengths.values())) > 1:
-            raise InputError(f"{source}: vary: mode = \"zip\" needs lists of one length (got "
-                             + ", ".join(f"{k}: {n}" for k, n in lengths.items()) + ")")
+            problems.append("vary: mode = \"zip\" needs lists of one length (got "
+                            + ", ".join(f"{k}: {n}" for k, n in lengths.items()) + ")")
     if spec.seed_list is not None and len(set(spec.seed_list)) != len(spec.seed_list):
-        raise InputError(f"{source}: seeds: repeats a seed")
-    try:
-        variants(spec)
-    except InputError as exc:
-        raise InputError(f"{source}: {exc}") from None
-    return spec
+        problems.append("seeds: repeats a seed")
+    return problems
 
 
 def read_sweep(path: str | Path) -> SweepSpec:

@@ -292,11 +292,20 @@ def _describe(err: dict[str, Any]) -> str:
     kind = err["type"]
     if kind == "extra_forbidden":
         return f"{loc}: unknown key"
+    return f"{loc}: {err['msg']}{got_text(err)}"
+
+
+def got_text(err: dict[str, Any], limit: int = 60) -> str:
+    """`` (got VALUE)`` for a pydantic error, as every value error ends: a list or table too
+    (shortened past ``limit`` characters); nothing for a missing key, whose input is the table
+    around it."""
     got = err.get("input")
-    msg = err["msg"]
-    if isinstance(got, (dict, list)) or got is None:
-        return f"{loc}: {msg}"
-    return f"{loc}: {msg} (got {got!r})"
+    if got is None or err["type"] == "missing":
+        return ""
+    text = repr(got)
+    if isinstance(got, (dict, list, tuple)) and len(text) > limit:
+        text = text[:limit - 5].rstrip(", ") + ", ..." + text[-1]
+    return f" (got {text})"
 
 
 def _section_keys(loc: str) -> str:
@@ -331,7 +340,9 @@ def validate(data: dict[str, Any], source: str = "scenario") -> Scenario:
         reported = {line.split(":")[0] for line in lines}
         lines += [p for p in _consistency(scn) if not reported & _keys_named(p)]
     if lines:
-        raise InputError(_join(source, lines))
+        err = InputError(_join(source, lines))
+        err.problems = (source, lines)     # for callers that list them among their own (sweep files)
+        raise err
     return scn.resolved()
 
 
