@@ -143,3 +143,15 @@ def test_a_folder_named_like_a_built_in_does_not_hide_it(tmp_path, capsys, monke
     assert main(["run", "mine", "--out", "x", "--quiet"]) == 2
     assert "mine: is a directory, not a scenario file" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_start_state_folder_that_is_not_a_run_is_named_so(void_run, tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    for start, expect in ((tmp_path / "empty", "a directory but not a run directory (no trajectory.h5 in it)"),
+                          (f"{void_run}@abc", "@abc: the frame must be a whole number (0..2"),
+                          (f"{void_run}@7", "@7: no such frame (0..2)")):
+        assert main(["run", "spot-quick", "--out", str(tmp_path / "x"), "--quiet",
+                     "--set", f"particles.from={str(start)!r}"]) == 2
+        err = capsys.readouterr().err
+        assert "particles.from: " in err and expect in err and "Traceback" not in err, err
+    assert not (tmp_path / "x").exists()

@@ -403,6 +403,15 @@ def _numbers(words: list[str]) -> bool:
     return True
 
 
+def _how_to_go_on(out: Path) -> str:
+    """What a failed LAMMPS run can do next: resume only where a complete restart file exists."""
+    try:
+        latest_restart(out)
+    except InputError:
+        return "(it wrote no complete restart file: fix the cause and start it afresh with --force)"
+    return "(continue from its last restart file with --resume)"
+
+
 def latest_restart(out: Path) -> tuple[Path, int]:
     """The newest complete restart file: one with a dump after it (LAMMPS writes a step's dump,
     then its restart file; a later dump means the restart file was closed)."""
@@ -521,7 +530,7 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     wall = time.perf_counter() - wall0 - (thermo.pour or {}).get("pour_wall_s", 0.0)
     if rc != 0:
         raise RunError(failure_message(out, command, rc, thermo.errors, screen, LOG if restart is None else RESUME_LOG)
-                       + "\n(continue from its last restart file with --resume)")
+                       + "\n" + _how_to_go_on(out))
     if scn.particles.from_:
         ids = np.asarray(start.ids, dtype=np.int64)
     else:
@@ -593,7 +602,7 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
     n0, dt = len(start), scn.dem.dt
     if len(dumps) != len(times):
         raise RunError(f"LAMMPS wrote {len(dumps)} snapshots into {out / DUMP_DIR}, expected {len(times)}; "
-                       f"see {out / LOG}; continue from its last restart file with --resume")
+                       f"see {out / LOG}; {_how_to_go_on(out)}")
     c = scn.container
     top = float(np.max(start[:, 2])) + 0.5 if n0 else c.fill_height
     species = assign_bands(start[:, 2], top, scn.bands.count)

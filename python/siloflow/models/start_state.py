@@ -129,8 +129,12 @@ def _from_h5md(path: Path, frame: str) -> StartState:
             raise InputError(f"particles.from: {path}: the trajectory has no frame")
         try:
             k = int(frame) if frame else -1
+        except ValueError:
+            raise InputError(f"particles.from: {path}@{frame}: the frame must be a whole number "
+                             f"(0..{len(traj) - 1}, or negative from the end)") from None
+        try:
             f = traj[k]
-        except (ValueError, IndexError):
+        except IndexError:
             raise InputError(f"particles.from: {path}@{frame}: no such frame (0..{len(traj) - 1})") from None
         ok = f.present.copy()
         ok[ok] = f.positions[ok, -1] >= 0.0          # falling out through the orifice: gone

@@ -264,6 +264,9 @@ def _consistency(s: Scenario) -> list[str]:
         errors.append(f"run.reinsert_height: {s.run.reinsert_height} is below container.fill_height = {s.container.fill_height}")
     if s.spot.injection_rate is not None and s.spot.discharge is not None:
         errors.append("spot.injection_rate: give it or spot.discharge (the target it is computed from), not both")
+    if s.model == "void" and s.particles.from_ is not None:
+        errors.append(f"particles.from: spot and DEM only (the void model starts from its own lattice; "
+                      f"got {s.particles.from_!r})")
     if s.model != "dem" and s.particles.count is not None:
         errors.append(f"particles.count: DEM only (the {s.model} model fills the container up to "
                       f"container.fill_height; got {s.particles.count})")
@@ -277,7 +280,9 @@ def _consistency(s: Scenario) -> list[str]:
         errors.append(f"spot.radius: {s.spot.radius} is smaller than a particle radius")
     if s.particles.from_ is not None:
         p = Path(s.particles.from_.partition("@")[0])  # PATH or PATH@FRAME
-        if not (p.is_file() or (p / "trajectory.h5").is_file()):
+        if p.is_dir() and not (p / "trajectory.h5").is_file():
+            errors.append(f"particles.from: {p}: a directory but not a run directory (no trajectory.h5 in it)")
+        elif not (p.is_file() or p.is_dir()):
             errors.append(f"particles.from: {p}: no such file (a LAMMPS data file, an H5MD file or a run directory)")
     return errors + size_problems(s)
 
