@@ -155,3 +155,22 @@ def test_a_start_state_folder_that_is_not_a_run_is_named_so(void_run, tmp_path, 
         err = capsys.readouterr().err
         assert "particles.from: " in err and expect in err and "Traceback" not in err, err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_lammps_export_makes_its_folder_and_never_leaves_half_a_dump(void_run, tmp_path, capsys):
+    from siloflow.io.lammps_dump import write_dump
+    from siloflow.io.trajectory import open_trajectory
+
+    assert main(["export", str(void_run), "--format", "lammps", "--out", str(tmp_path / "new" / "d.dump")]) == 0
+    assert (tmp_path / "new" / "d.dump").is_file()
+    (tmp_path / "afile").write_text("")
+    assert main(["export", str(void_run), "--format", "lammps", "--out", str(tmp_path / "afile" / "d")]) == 2
+    assert f"--out {tmp_path / 'afile' / 'd'}: cannot write it: its folder" in capsys.readouterr().err
+
+    def frames_then_a_failure():
+        yield from list(open_trajectory(void_run))[:2]
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_dump(frames_then_a_failure(), tmp_path / "cut.dump")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "new"]

@@ -484,6 +484,7 @@ def _cmd_export(args) -> int:
     if args.format == "lammps":
         from siloflow.io.lammps_dump import write_dump
         target = _export_target(Path(args.out), run_dir) if args.out else run_dir / "dump.silo.lammpstrj"
+        make_out_dir(check_out_file(target).parent)
         write_dump(iter(traj), target, constant_n=args.constant_n)
     elif args.format == "h5md":
         from siloflow.io.h5md import write_physical_h5md

@@ -72,18 +72,25 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
     """
     path = os.fspath(path)
     steps, times, dims, park, floor = [], [], set(), None, None
+    tmp = f"{path}.tmp"                     # written whole, then renamed: never half a dump
     try:
-        fh = open(path, "w", encoding="ascii")
+        fh = open(tmp, "w", encoding="ascii")
     except OSError as exc:
         raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
-    with fh:
-        for frame in frames:
-            here = _write_frame(fh, frame, constant_n)
-            floor = float(np.asarray(frame.box)[-1, 0]) if floor is None else floor
-            park = here if park is None or here is None else max(park, here)
-            steps.append(int(frame.step))
-            times.append(float(frame.time))
-            dims.add(frame.dimension)
+    try:
+        with fh:
+            for frame in frames:
+                here = _write_frame(fh, frame, constant_n)
+                floor = float(np.asarray(frame.box)[-1, 0]) if floor is None else floor
+                park = here if park is None or here is None else max(park, here)
+                steps.append(int(frame.step))
+                times.append(float(frame.time))
+                dims.add(frame.dimension)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
     write_sidecar(path, steps, times, dimension=dims.pop() if len(dims) == 1 else None, constant_n=constant_n,
                   parked_below_z=park, id_offset=ID_OFFSET, floor_z=floor)
     return path
