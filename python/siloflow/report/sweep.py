@@ -35,7 +35,7 @@ from siloflow.errors import InputError, RunError
 from siloflow.io.atomic import write_bytes, write_json, write_text
 from siloflow.models.base import CHECKPOINTED
 from siloflow.progress import Progress
-from siloflow.report.sweep_file import (SweepSpec, Variant, _refuse, base_problems, fixed_overrides, read_sweep,
+from siloflow.report.sweep_file import (SweepSpec, Variant, base_problems, fixed_overrides, read_sweep, refuse,
                                         variants)
 from siloflow.run import RUN_MARKER, run
 from siloflow.scenario import load_scenario
@@ -212,7 +212,7 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
     # the base and [set] must hold before anything runs (read_sweep checked a file's; a spec made in code not)
     problems = base_problems(spec.base, fixed_overrides(spec))
     if problems:
-        _refuse(source, problems)
+        refuse(source, problems)
     prepare_sweep_dir(out)
 
     book = _Book(spec, out, source, variants(spec))

@@ -193,7 +193,7 @@ def _problems(errors: list[dict], data: dict) -> list[str]:
     return [_describe(_first_error(group, data), group) for group in groups.values()]
 
 
-def _refuse(source: str, problems: list[str]) -> None:
+def refuse(source: str, problems: list[str]) -> None:
     """Raise one InputError for every problem found (the scenario's format: a count, one a line)."""
     if len(problems) == 1:
         raise InputError(f"{source}: {problems[0]}")
@@ -232,7 +232,7 @@ def parse_sweep(text: str, source: str = "sweep", base_dir: str | Path = ".") ->
         problems += base_problems(base_scenario(data["scenario"], base_dir),
                                   [f"{k}={toml_value(v)}" for k, v in fixed.items() if k not in bad_set])
     if problems:
-        _refuse(source, problems)
+        refuse(source, problems)
     try:
         variants(spec)
     except InputError as exc:
