@@ -139,3 +139,71 @@ def test_pyvista_reads_every_frame(tmp_path, binary):
         assert mesh.n_points == mesh.n_cells == int(frame.present.sum())
         np.testing.assert_allclose(mesh.points, frame.positions[frame.present])
         np.testing.assert_allclose(mesh.point_data["Velocity"], frame.velocities[frame.present])
+
+
+def snapshot(folder):
+    """Every entry under ``folder`` (hidden ones included) with its bytes."""
+    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None)
+            for p in sorted(folder.rglob("*"))}
+
+
+def interrupted_after(frames, count, exc=KeyboardInterrupt):
+    for k, frame in enumerate(frames):
+        if k == count:
+            raise exc()
+        yield frame
+
+
+@pytest.mark.parametrize("exc", [KeyboardInterrupt, RuntimeError])
+def test_interrupted_export_leaves_the_earlier_one_intact(tmp_path, exc):
+    """Ctrl-C (or a failing source) mid-export: no half-written .vtp, no mix of two runs."""
+    out = tmp_path / "vtk"
+    write_vtk([make_frame(3, n=20, step=k, seed=k) for k in range(3)], out)
+    before = snapshot(out)
+    newer = [make_frame(3, n=50, step=10 + k, seed=100 + k) for k in range(5)]
+    with pytest.raises(exc):
+        write_vtk(interrupted_after(newer, 2, exc), out)
+    assert snapshot(out) == before
+    assert not [p for p in os.listdir(out) if p.startswith(".")]
+
+
+def test_interrupted_first_export_leaves_nothing(tmp_path):
+    out = tmp_path / "vtk"
+    with pytest.raises(KeyboardInterrupt):
+        write_vtk(interrupted_after([make_frame(2, step=k) for k in range(4)], 2), out)
+    assert os.listdir(out) == []
+
+
+def test_shorter_export_over_a_longer_one_leaves_no_stale_frames(tmp_path):
+    out = tmp_path / "vtk"
+    write_vtk([make_frame(3, n=20, step=k, seed=k) for k in range(5)], out)
+    (out / "notes.txt").write_text("mine")                    # not ours: left alone
+    (out / "other_00007.vtp").write_text("another name")      # nor another export's frames
+    frames = [make_frame(2, n=8, step=k, seed=50 + k) for k in range(2)]
+    pvd = write_vtk(frames, out)
+    assert sorted(os.listdir(out)) == ["frame.pvd", "frame_00000.vtp", "frame_00001.vtp",
+                                       "notes.txt", "other_00007.vtp"]
+    files = [d.get("file") for d in ET.parse(pvd).getroot().findall("Collection/DataSet")]
+    assert files == ["frame_00000.vtp", "frame_00001.vtp"]
+    for k, frame in enumerate(frames):
+        np.testing.assert_array_equal(read_vtp(out / files[k])["id"], frame.ids)
+
+
+def test_failed_move_into_place_restores_the_earlier_export(tmp_path, monkeypatch):
+    """A failure while moving the files into place puts back every file it replaced."""
+    out = tmp_path / "vtk"
+    write_vtk([make_frame(3, n=20, step=k, seed=k) for k in range(4)], out)
+    before = snapshot(out)
+    real_replace, calls = os.replace, []
+
+    def flaky_replace(src, dst):
+        calls.append(dst)
+        if len(calls) == 3:          # after two frames were moved into place
+            raise OSError(28, "No space left on device")
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", flaky_replace)
+    with pytest.raises(InputError, match="cannot write"):
+        write_vtk([make_frame(3, n=9, step=k, seed=30 + k) for k in range(2)], out)
+    monkeypatch.undo()
+    assert snapshot(out) == before

@@ -57,3 +57,44 @@ def test_dem_calls_in_pieces_change_nothing(monkeypatch):
         runs.append((model.positions(), model.velocities(), model.step))
     assert np.array_equal(runs[0][0], runs[1][0], equal_nan=True)
     assert np.array_equal(runs[0][1], runs[1][1], equal_nan=True) and runs[0][2] == runs[1][2]
+
+
+CRASH_PROBE = """
+import os, signal, sys, threading
+import numpy as np
+from scipy.spatial import cKDTree
+from siloflow.analysis.packing import particle_overlaps
+p = np.random.default_rng(0).uniform(0, 40, size=(200_000, 3))
+tree = cKDTree(p)
+threading.Timer(0.05, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+try:
+    for _ in range(200):
+        particle_overlaps(p, np.full(len(p), 0.5), tree)
+except KeyboardInterrupt:
+    sys.exit(130)
+"""
+
+
+def test_ctrl_c_amid_a_parallel_neighbour_query_is_an_interrupt_not_a_crash():
+    # scipy's threaded k-d tree query, cut short by a KeyboardInterrupt, left its threads writing
+    # into freed arrays: a segmentation fault (rc -11) in about one try of three
+    for _ in range(3):
+        proc = subprocess.run([sys.executable, "-c", CRASH_PROBE], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 130, (proc.returncode, proc.stderr[-2000:])
+
+
+def test_a_deferred_interrupt_comes_at_the_check():
+    import os
+
+    from siloflow.interrupt import deferred_interrupt
+
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with deferred_interrupt() as check:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+            reached.append("after the signal")      # held back: the block goes on
+            check()
+            reached.append("after the check")
+    assert reached == ["after the signal"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -162,3 +162,21 @@ def test_a_cut_short_trajectory_is_an_error_at_once(quick_run, tmp_path):
     traj = H5MDTrajectory(flagged)
     assert len(traj) == 5
     traj.close()
+
+
+def test_an_analysis_stopped_on_the_way_leaves_the_previous_one_whole(quick_run, tmp_path, monkeypatch):
+    from siloflow.plot import analyses
+
+    out = tmp_path / "an"
+    assert main(["analyze", str(quick_run), "--out", str(out), "--quiet"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert "analysis.json" in before and any(name.endswith(".png") for name in before)
+    real = analyses.analysis_figures
+
+    def drawn_then_stopped(src, res, folder):
+        real(src, res, folder)           # every figure drawn (aside), then Ctrl-C
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(analyses, "analysis_figures", drawn_then_stopped)
+    assert main(["analyze", str(quick_run), "--out", str(out), "--quiet", "--heights", "1,2"]) == 130
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before

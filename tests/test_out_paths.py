@@ -174,3 +174,17 @@ def test_a_lammps_export_makes_its_folder_and_never_leaves_half_a_dump(void_run,
     with pytest.raises(KeyboardInterrupt):
         write_dump(frames_then_a_failure(), tmp_path / "cut.dump")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "new"]
+
+
+def test_a_vtk_export_stopped_on_the_way_leaves_no_folder_it_made(void_run, tmp_path, monkeypatch):
+    from siloflow.io import vtk
+
+    def stopped(frames, folder, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(vtk, "write_vtk", stopped)
+    assert main(["export", str(void_run), "--format", "vtk", "--out", str(tmp_path / "new")]) == 130
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "mine").mkdir()
+    assert main(["export", str(void_run), "--format", "vtk", "--out", str(tmp_path / "mine")]) == 130
+    assert (tmp_path / "mine").is_dir()

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -494,12 +495,20 @@ def _cmd_export(args) -> int:
             raise InputError(f"{run_dir}: the trajectory gives no particle diameter in metres (/parameters d_m), "
                              "which the physical units need")
         target = check_out_file(_export_target(Path(args.out), run_dir) if args.out else run_dir / "trajectory.h5md")
+        make_out_dir(target.parent)
         target = write_physical_h5md(traj, target,
                                      d_m=units.d_m, tau_s=units.tau_s, scenario_text=traj.scenario_text)
     else:
         from siloflow.io.vtk import write_vtk
-        folder = make_out_dir(Path(args.out) if args.out else run_dir / "vtk")
-        target = write_vtk(iter(traj), folder, binary=args.binary)
+        folder = Path(args.out) if args.out else run_dir / "vtk"
+        fresh = not folder.exists()
+        folder = make_out_dir(folder)
+        try:
+            target = write_vtk(iter(traj), folder, binary=args.binary)
+        except BaseException:
+            if fresh:                  # an export stopped on the way leaves no folder it made
+                shutil.rmtree(folder, ignore_errors=True)
+            raise
     print(f"wrote {target} ({len(traj)} frames)")
     return 0
 

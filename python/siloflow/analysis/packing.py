@@ -40,6 +40,7 @@ from siloflow import theory
 
 from siloflow.analysis.base import FrameAnalysis, bin_centres, centred_edges, ratio
 from siloflow.analysis.blocking import Blocks, block_error
+from siloflow.interrupt import deferred_interrupt
 
 
 def particle_volume(radius, dimension: int):
@@ -75,8 +76,9 @@ def particle_overlaps(positions: np.ndarray, radii: np.ndarray, tree=None, *, re
     tree = tree if tree is not None else cKDTree(positions)
     mono = np.ptp(radii) == 0
     k = 2 if mono else min(n, 13)
-    d, j = tree.query(positions, k=k, distance_upper_bound=max(reach, 2 * float(radii.max())),
-                      workers=-1)
+    with deferred_interrupt():       # Ctrl-C amid the query's threads would crash the process
+        d, j = tree.query(positions, k=k, distance_upper_bound=max(reach, 2 * float(radii.max())),
+                          workers=-1)
     d, j = d[:, 1:], j[:, 1:]
     jj = np.minimum(j, n - 1)
     overlap = np.where(np.isfinite(d), radii[:, None] + radii[jj] - d, -np.inf).max(axis=1)

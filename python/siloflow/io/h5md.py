@@ -299,30 +299,41 @@ def write_physical_h5md(trajectory, path, *, d_m: float, tau_s: float, scenario_
     box = np.asarray(first.box, dtype=np.float64)
     lower = box[:, 0] if dim == 3 else np.array([box[0, 0], -0.5, box[1, 0]])
     edges = (box[:, 1] - box[:, 0]) if dim == 3 else np.array([box[0, 1] - box[0, 0], 1.0, box[1, 1] - box[1, 0]])
-    tmp = f"{path}.tmp"
-    with h5py.File(tmp, "w") as f:
-        part, b = _header(f, "trajectory", 3)
-        _element(b, "edges", (3,), np.float64)
-        b["edges/value"].attrs["unit"] = PHYSICAL_UNITS["length"]
-        b.create_dataset("lower", data=lower * nm).attrs["unit"] = PHYSICAL_UNITS["length"]
-        part.create_dataset("id", data=np.asarray(first.ids, dtype=np.int64))
-        part.create_dataset("species", data=np.asarray(first.species, dtype=np.int32))
-        _element(part, "position", (n, 3), np.float64)
-        vel = first.velocities is not None
-        if vel:
-            _element(part, "velocity", (n, 3), np.float64)
-        for name, unit in (("position", "length"), ("velocity", "velocity")):
-            if name in part:
-                part[name]["value"].attrs["unit"] = PHYSICAL_UNITS[unit]
-                part[name]["time"].attrs["unit"] = PHYSICAL_UNITS["time"]
-        f.create_group("parameters").attrs.update({"scenario": scenario_text, "d_m": d_m, "tau_s": tau_s,
-                                                   "units": "positions nm, times ps, velocities nm/ps"})
-        for frame in trajectory:
-            t = float(frame.time) * ps
-            _append(part["position"], pad(frame.positions) * nm, frame.step, t)
-            if vel:
-                _append(part["velocity"], pad(frame.velocities) * (nm / ps), frame.step, t)
-            _append(b["edges"], edges * nm, frame.step, t)
     import os
+
+    from siloflow.interrupt import deferred_interrupt
+
+    tmp = f"{path}.tmp"
+    try:
+        # Ctrl-C between frames: inside h5py it may land in a callback that swallows it
+        with deferred_interrupt() as check, h5py.File(tmp, "w") as f:
+            part, b = _header(f, "trajectory", 3)
+            _element(b, "edges", (3,), np.float64)
+            b["edges/value"].attrs["unit"] = PHYSICAL_UNITS["length"]
+            b["edges/time"].attrs["unit"] = PHYSICAL_UNITS["time"]
+            b.create_dataset("lower", data=lower * nm).attrs["unit"] = PHYSICAL_UNITS["length"]
+            part.create_dataset("id", data=np.asarray(first.ids, dtype=np.int64))
+            part.create_dataset("species", data=np.asarray(first.species, dtype=np.int32))
+            _element(part, "position", (n, 3), np.float64)
+            vel = first.velocities is not None
+            if vel:
+                _element(part, "velocity", (n, 3), np.float64)
+            for name, unit in (("position", "length"), ("velocity", "velocity")):
+                if name in part:
+                    part[name]["value"].attrs["unit"] = PHYSICAL_UNITS[unit]
+                    part[name]["time"].attrs["unit"] = PHYSICAL_UNITS["time"]
+            f.create_group("parameters").attrs.update({"scenario": scenario_text, "d_m": d_m, "tau_s": tau_s,
+                                                       "units": "positions nm, times ps, velocities nm/ps"})
+            for frame in trajectory:
+                check()
+                t = float(frame.time) * ps
+                _append(part["position"], pad(frame.positions) * nm, frame.step, t)
+                if vel:
+                    _append(part["velocity"], pad(frame.velocities) * (nm / ps), frame.step, t)
+                _append(b["edges"], edges * nm, frame.step, t)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
     os.replace(tmp, path)
     return str(path)

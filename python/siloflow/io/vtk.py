@@ -15,7 +15,12 @@ the last bit and about four times faster to write, at about the size of the ASCI
 from __future__ import annotations
 
 import base64
+import contextlib
 import os
+import re
+import shutil
+import signal
+import tempfile
 import xml.etree.ElementTree as ET
 from typing import Iterable
 from xml.sax.saxutils import quoteattr
@@ -38,20 +43,100 @@ def write_vtk(frames: Iterable[Frame], directory: str | os.PathLike, name: str =
     Only present (non-NaN) particles are written. 2D frames ``(x, z)`` become points
     ``(x, 0, z)`` so the vertical axis is z in both dimensions. The collection gives each
     dataset ``timestep = frame.time``, which drives ParaView's and OVITO's time controls.
+
+    Whole export or none: the files are written into a hidden staging folder inside
+    ``directory`` and moved into place only once every frame is written (the ``.vtp`` files
+    first, the ``.pvd`` last), then the ``{name}_*.vtp`` of an earlier, longer export are
+    removed. An error or Ctrl-C before that leaves ``directory`` as it was.
+
+        >>> import tempfile
+        >>> out = tempfile.mkdtemp()
+        >>> def frames():
+        ...     yield Frame(step=0, time=0.0, positions=np.zeros((1, 2)), ids=np.array([1]),
+        ...                 species=np.array([0]), box=np.tile([0.0, 1.0], (2, 1)))
+        ...     raise RuntimeError("source gone")
+        >>> write_vtk(frames(), out)
+        Traceback (most recent call last):
+        RuntimeError: source gone
+        >>> os.listdir(out)
+        []
     """
     directory = os.fspath(directory)
     try:
         os.makedirs(directory, exist_ok=True)
+        staging = tempfile.mkdtemp(prefix=".siloflow-vtk-", dir=directory)
     except OSError as exc:
         raise InputError(f"{directory}: cannot write: {exc.strerror or exc}") from None
-    datasets = []
-    for k, frame in enumerate(frames):
-        file = f"{name}_{k:05d}.vtp"
-        _write_vtp(os.path.join(directory, file), frame, binary)
-        datasets.append((float(frame.time), file))
-    pvd = os.path.join(directory, f"{name}.pvd")
-    _write_pvd(pvd, datasets)
-    return pvd
+    try:
+        datasets = []
+        for k, frame in enumerate(frames):
+            file = f"{name}_{k:05d}.vtp"
+            _write_vtp(os.path.join(staging, file), frame, binary)
+            datasets.append((float(frame.time), file))
+        _write_pvd(os.path.join(staging, f"{name}.pvd"), datasets)
+        _commit(staging, directory, [file for _, file in datasets] + [f"{name}.pvd"],
+                _stale_frames(directory, name, {file for _, file in datasets}))
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return os.path.join(directory, f"{name}.pvd")
+
+
+def _stale_frames(directory: str, name: str, keep: set[str]) -> list[str]:
+    """The ``{name}_NNNNN.vtp`` files in ``directory`` that are not in ``keep``."""
+    pattern = re.compile(re.escape(name) + r"_\d{5,}\.vtp")
+    return sorted(entry.name for entry in os.scandir(directory)
+                  if pattern.fullmatch(entry.name) and entry.name not in keep
+                  and entry.is_file(follow_symlinks=False))
+
+
+@contextlib.contextmanager
+def _sigint_deferred():
+    """Hold back Ctrl-C (delivered on leaving) where the platform allows: the moves into place
+    are quick, and one interrupted half-way would leave a mix of two exports."""
+    try:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _commit(staging: str, directory: str, files: list[str], stale: list[str]) -> None:
+    """Move ``files`` from ``staging`` into ``directory`` in order, then remove ``stale``;
+    on any failure put back what was there before, so that ``directory`` is unchanged."""
+    backup = os.path.join(staging, ".previous")
+    saved: list[str] = []    # files of directory kept in backup, to put back on failure
+    placed: list[str] = []   # files moved into directory that were not there before
+    with _sigint_deferred():
+        try:
+            os.mkdir(backup)
+            for file in files:
+                target = os.path.join(directory, file)
+                if os.path.lexists(target):
+                    try:
+                        os.link(target, os.path.join(backup, file), follow_symlinks=False)
+                    except OSError:   # no hard links on this file system
+                        shutil.copy2(target, os.path.join(backup, file), follow_symlinks=False)
+                    saved.append(file)
+                else:
+                    placed.append(file)
+                os.replace(os.path.join(staging, file), target)
+            for file in stale:
+                os.replace(os.path.join(directory, file), os.path.join(backup, file))
+                saved.append(file)
+        except BaseException as exc:
+            for file in placed:
+                with contextlib.suppress(OSError):
+                    os.unlink(os.path.join(directory, file))
+            for file in saved:
+                with contextlib.suppress(OSError):
+                    os.replace(os.path.join(backup, file), os.path.join(directory, file))
+            if isinstance(exc, OSError):
+                raise InputError(f"{directory}: cannot write: {exc.strerror or exc}") from None
+            raise
 
 
 def _pad3(values: np.ndarray) -> np.ndarray:

@@ -24,6 +24,9 @@ is under 0.1; otherwise 1).
 from __future__ import annotations
 
 import math
+import os
+import shutil
+import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -31,6 +34,7 @@ import numpy as np
 
 from siloflow.analysis.suite import Options, Results, check_options, measure, near_orifice
 from siloflow.errors import InputError
+from siloflow.interrupt import deferred_interrupt
 from siloflow.io.atomic import json_text, make_out_dir, write_npz, write_text
 from siloflow.io.source import Source, open_source
 from siloflow.io.trajectory import frame_times
@@ -315,15 +319,21 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     res = measure(src, opts, progress=progress)
     data = report(src, res)
     make_out_dir(src.out_dir)
-    files = []
-    if figures:
-        from siloflow.plot.analyses import analysis_figures
-        data["figures"] = analysis_figures(src, res, src.out_dir)
-        files += [src.out_dir / f for f in data["figures"].values()]
-    # Encode first, write last: an encoding problem leaves the previous pair untouched, and the
-    # JSON (which names the figures) goes in only after the arrays it goes with.
-    text = json_text(data)
-    write_npz(src.out_dir / "analysis.npz", arrays(res))
-    write_text(src.out_dir / "analysis.json", text)
-    files = [src.out_dir / "analysis.json", src.out_dir / "analysis.npz"] + files
+    # The figures are drawn aside and everything goes in together at the end: an analysis
+    # stopped or failed on the way leaves the previous one whole (its JSON, arrays and figures).
+    staging = Path(tempfile.mkdtemp(prefix=".siloflow-analysis-", dir=src.out_dir))
+    try:
+        if figures:
+            from siloflow.plot.analyses import analysis_figures
+            data["figures"] = analysis_figures(src, res, staging)
+        # encoded first: an encoding problem leaves the previous analysis untouched
+        text = json_text(data)
+        with deferred_interrupt():
+            for name in data.get("figures", {}).values():
+                os.replace(staging / name, src.out_dir / name)
+            write_npz(src.out_dir / "analysis.npz", arrays(res))
+            write_text(src.out_dir / "analysis.json", text)    # the JSON, which names them, last
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    files = [src.out_dir / f for f in ("analysis.json", "analysis.npz", *data.get("figures", {}).values())]
     return Report(data, summary_lines(src, data), res, src, files)
