@@ -188,3 +188,29 @@ def test_a_vtk_export_stopped_on_the_way_leaves_no_folder_it_made(void_run, tmp_
     (tmp_path / "mine").mkdir()
     assert main(["export", str(void_run), "--format", "vtk", "--out", str(tmp_path / "mine")]) == 130
     assert (tmp_path / "mine").is_dir()
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--window-y", "50:60", "--window-y: 50:60 misses the container (y = -4..4)"),
+    ("--wall-slice", "100:200", "--wall-slice: 100:200 misses the container"),
+    ("--bulk-slice", "-100:-50", "--bulk-slice: -100:-50 misses the container"),
+    ("--heights", ",", "argument --heights: expected numbers separated by commas, got ','"),
+    ("--heights", "5,,6", "expected numbers separated by commas"),
+    ("--regions", ",", "argument --regions: expected X:Z centres"),
+])
+def test_analyze_slices_beside_a_3d_container_and_empty_lists_are_refused(option, value, message, tmp_path, capsys):
+    import numpy as np
+
+    from siloflow.io.h5md import H5MDWriter
+
+    rng = np.random.default_rng(0)
+    box = np.array([[-10.0, 10.0], [-4.0, 4.0], [0.0, 30.0]])
+    path = tmp_path / "dem.h5"
+    with H5MDWriter(path, ids=np.arange(500), species=np.zeros(500, np.int32), box=box, velocities=True) as w:
+        for k in range(3):
+            w.write(step=k, time=float(k), positions=rng.uniform(box[:, 0], box[:, 1], size=(500, 3)),
+                    velocities=rng.normal(size=(500, 3)), discharge=0)
+    out = tmp_path / "a"
+    assert main(["analyze", str(path), "--no-figures", "--quiet", "--out", str(out), f"{option}={value}"]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()

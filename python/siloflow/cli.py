@@ -223,17 +223,19 @@ def _range(text: str):
 
 def _floats(text: str):
     try:
-        return [float(v) for v in text.split(",") if v.strip()]
+        values = [float(v) for v in text.rstrip().removesuffix(",").split(",")]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
+    return values    # (finite? check_options says, naming the option)
 
 
 def _centres(text: str):
     try:
-        return [(float(a), float(b)) for a, b in (c.split(":") for c in text.split(",") if c.strip())]
+        centres = [(float(a), float(b)) for a, b in (c.split(":") for c in text.rstrip().removesuffix(",").split(","))]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected X:Z centres separated by commas, e.g. 0:88,14:88,0:32, "
                                          f"got {text!r}") from None
+    return centres
 
 
 def _source_options(p) -> None:

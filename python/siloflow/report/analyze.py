@@ -279,8 +279,9 @@ class Report:
 def check_against_source(o: Options, src: Source, places: bool = False) -> None:
     """Raise InputError for options the trajectory cannot serve: a --start/--stop window that
     holds no frame, --heights outside the bed, and with ``places`` (the command line, where
-    they were given) --regions outside the bed or a --window beside it (each problem named at
-    once). The library measures such places as empty instead."""
+    they were given) --regions outside the bed, or a --window, --window-x/-y or a 3D run's
+    --wall-slice/--bulk-slice beside the container (each problem named at once). The library
+    measures such places as empty instead."""
     times = frame_times(src.trajectory)
     problems = []
     if not ((times >= o.start) & (times <= o.stop)).any():
@@ -301,6 +302,12 @@ def check_against_source(o: Options, src: Source, places: bool = False) -> None:
             problems.append(f"--window: {o.window[0]:g}:{o.window[1]:g} misses the bed (z = {lo:g}..{hi:.4g})")
         if o.window_x is not None and not (o.window_x[0] < x1 and o.window_x[1] > x0):
             problems.append(f"--window-x: {o.window_x[0]:g}:{o.window_x[1]:g} misses the container (x = {x0:g}..{x1:g})")
+        if geo.dimension == 3 and geo.depth:
+            y0, y1 = geo.y_centre - 0.5 * geo.depth, geo.y_centre + 0.5 * geo.depth
+            for option, span in (("--window-y", o.window_y), ("--wall-slice", o.wall_slice),
+                                 ("--bulk-slice", o.bulk_slice)):
+                if span is not None and not (span[0] < y1 and span[1] > y0):
+                    problems.append(f"{option}: {span[0]:g}:{span[1]:g} misses the container (y = {y0:g}..{y1:g})")
     if problems:
         raise InputError(f"{src.path}: " + "; ".join(problems))
 
