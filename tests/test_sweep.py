@@ -355,3 +355,19 @@ def test_fit_sweep_on_a_slit_table(tmp_path):
                                                             ("variant", "orifice.width", "dem.mu")]]
     with pytest.raises(InputError, match="also varies dem.mu"):
         fit_sweep(tmp_path, other)
+
+
+def test_the_sweeps_workers_leave_ctrl_c_to_the_sweep():
+    # Ctrl-C reaches the whole process group: workers that took it printed their tracebacks
+    import signal
+
+    from siloflow.report.sweep import _client
+
+    client, cluster = _client(None, 1, processes=True)
+    try:
+        handlers = client.run(lambda: int(signal.getsignal(signal.SIGINT) == signal.SIG_IGN))
+        assert list(handlers.values()) == [1]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # the sweep's own is back
+    finally:
+        client.close()
+        cluster.close()
