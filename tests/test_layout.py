@@ -8,7 +8,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "python" / "siloflow"
 
 # Lowest first. A module may import from its own layer or any layer listed before it.
 LAYERS = [
-    {"errors", "progress", "theory", "_engine"},
+    {"errors", "progress", "interrupt", "theory", "_engine"},
     {"scenario"},
     {"io"},
     {"models"},
