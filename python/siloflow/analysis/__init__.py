@@ -20,9 +20,13 @@ class                       measures                                      docs/p
 
 ``compute_all(analyses, trajectory)`` runs several in one pass over the frames;
 ``measure(source, Options())`` runs all of them on one trajectory (what ``siloflow analyze`` does).
+Each class checks its parameters when constructed: a value it cannot use raises
+``ParameterError`` (a ``ValueError``) naming the class, the parameter and the value
+(:mod:`siloflow.analysis.checks`, shared with ``siloflow analyze``'s option checks).
 """
 
 from siloflow.analysis.base import FrameAnalysis, compute_all
+from siloflow.analysis.checks import ParameterError
 from siloflow.analysis.correlation import VelocityCorrelation
 from siloflow.analysis.diffusion import Diffusion, collapse
 from siloflow.analysis.discharge import Discharge, discharge_from_counts
@@ -35,4 +39,4 @@ from siloflow.analysis.window import Window
 
 __all__ = ["FrameAnalysis", "compute_all", "VelocityProfile", "Discharge", "discharge_from_counts",
            "MeanField", "VelocityCorrelation", "Diffusion", "collapse", "NeighbourPersistence",
-           "Packing", "Window", "ALL", "Options", "Results", "check_options", "measure"]
+           "Packing", "Window", "ALL", "Options", "Results", "check_options", "measure", "ParameterError"]

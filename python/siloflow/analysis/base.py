@@ -25,6 +25,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from siloflow.analysis.checks import Params
 from siloflow.io.trajectory import Frame
 
 
@@ -137,8 +138,17 @@ class FrameAnalysis:
     #: what the progress bar and error messages call this analysis
     label = "analysis"
 
-    def __init__(self, *, start: float = -np.inf, stop: float = np.inf):
-        self.start, self.stop = float(start), float(stop)
+    def __init__(self, *, start: float = -np.inf, stop: float = np.inf, params: Params | None = None):
+        """``params``: a subclass's :class:`~siloflow.analysis.checks.Params`, to which the problems
+        of ``start`` and ``stop`` are added (the subclass raises them with its own); without it
+        they are raised here."""
+        p = params if params is not None else Params(type(self).__name__)
+        before = len(p.problems)
+        p.time_bounds(start, stop)
+        if params is None:
+            p.done()
+        bad = len(p.problems) > before      # (then the subclass's p.done() raises)
+        self.start, self.stop = (np.nan, np.nan) if bad else (float(start), float(stop))
 
     # hooks -------------------------------------------------------------------------------
     def _reset(self) -> None: ...

@@ -35,6 +35,7 @@ import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis, bin_centres, centred_edges, compute_all, ratio
 from siloflow.analysis.blocking import Blocks, block_error
+from siloflow.analysis.checks import Params, show
 from siloflow.analysis.mean_field import MeanField
 
 #: Up to this many particles, all pairs are formed directly (the engine's pair_sums); beyond, a k-d tree.
@@ -104,16 +105,24 @@ class VelocityCorrelation(FrameAnalysis):
                  bin_width: float = 0.25, component: int = 0, subtract: str = "field",
                  mean_field: MeanField | None = None, cell: float = 1.0, blocks: int = 10,
                  velocity: str = "stored", start: float = -np.inf, stop: float = np.inf):
-        super().__init__(start=start, stop=stop)
-        if subtract not in ("field", "region", "none"):
-            raise ValueError(f"subtract must be 'field', 'region' or 'none', not {subtract!r}")
-        if velocity not in ("stored", "displacement"):
-            raise ValueError(f"velocity must be 'stored' or 'displacement', not {velocity!r}")
+        p = Params(type(self).__name__)
+        p.point("centre", centre)
+        p.positive("side", side)
+        p.span("y_range", y_range, open_ends=True)
+        p.positive("r_max", r_max)
+        p.positive("bin_width", bin_width)
+        p.bins("r_max", r_max, r_max, bin_width, f"of bin_width {show(bin_width)}")
+        component = p.lateral_axis("component", component)
+        p.choice("subtract", subtract, ("field", "region", "none"))
+        if subtract == "field" and mean_field is None:
+            p.positive("cell", cell)
+        blocks = p.count("blocks", blocks)
+        p.choice("velocity", velocity, ("stored", "displacement"))
+        super().__init__(start=start, stop=stop, params=p)
+        p.done()
         self.velocity = velocity
         # Displacements between frames even where velocities are stored (base.compute_all).
         self.from_displacements = velocity == "displacement"
-        if side <= 0 or r_max <= 0 or bin_width <= 0:
-            raise ValueError("side, r_max and bin_width must be positive")
         self.centre = (float(centre[0]), float(centre[1]))
         self.side, self.y_range, self.component = float(side), y_range, int(component)
         self.subtract, self.mean_field, self.cell, self.blocks = subtract, mean_field, cell, blocks

@@ -52,6 +52,7 @@ import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis
 from siloflow.analysis.blocking import KeyedBlocks, add_keyed, block_error
+from siloflow.analysis.checks import Params
 from siloflow.analysis.window import Tracks, Window
 
 _DETRENDS = {"none": 0, "mean": 1, "linear": 4, "flow": 5}
@@ -82,10 +83,21 @@ def flow_terms(c: np.ndarray, z: np.ndarray) -> np.ndarray:
     return np.column_stack([c, c * z, c * z * z, c ** 3])
 
 
-def as_window(window, x_range=None, y_range=None) -> Window:
-    """A :class:`Window` from a ``(z_lo, z_hi)`` pair (with optional x and y ranges) or itself."""
+def as_window(window, x_range=None, y_range=None, params: Params | None = None) -> Window | None:
+    """A :class:`Window` from a ``(z_lo, z_hi)`` pair (with optional x and y ranges) or itself.
+    The problems with the ranges go to ``params`` (then None is returned where there are some),
+    or are raised."""
     if isinstance(window, Window):
         return window
+    p = params if params is not None else Params("Window")
+    before = len(p.problems)
+    p.span("window", window)
+    p.span("x_range", x_range)
+    p.span("y_range", y_range, open_ends=True)
+    if params is None:
+        p.done()
+    if len(p.problems) > before:
+        return None
     return Window(z=(float(window[0]), float(window[1])),
                   x=None if x_range is None else (float(x_range[0]), float(x_range[1])),
                   y=None if y_range is None else (float(y_range[0]), float(y_range[1])))
@@ -183,10 +195,16 @@ class Diffusion(FrameAnalysis):
                  detrend: str = "flow", bins: int = 20, max_lag: int = 200,
                  min_samples: int = 20, blocks: int = 10, start: float = -np.inf,
                  stop: float = np.inf):
-        super().__init__(start=start, stop=stop)
-        if detrend not in _DETRENDS:
-            raise ValueError(f"detrend must be one of {sorted(_DETRENDS)}, not {detrend!r}")
-        self.window = as_window(window, x_range, y_range)
+        p = Params(type(self).__name__)
+        self.window = as_window(window, x_range, y_range, p)
+        component = p.lateral_axis("component", component)
+        p.choice("detrend", detrend, sorted(_DETRENDS))
+        bins = p.count("bins", bins)
+        max_lag = p.count("max_lag", max_lag)
+        min_samples = p.count("min_samples", min_samples, 0)
+        blocks = p.count("blocks", blocks)
+        super().__init__(start=start, stop=stop, params=p)
+        p.done()
         self.component, self.detrend, self.n_bins = int(component), detrend, int(bins)
         self.max_lag, self.min_samples, self.blocks = int(max_lag), int(min_samples), blocks
         self.edges = np.linspace(0.0, self.window.height, self.n_bins + 1)

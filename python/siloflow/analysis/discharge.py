@@ -20,6 +20,7 @@ import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis
 from siloflow.analysis.blocking import block_error
+from siloflow.analysis.checks import Params
 
 
 class Discharge(FrameAnalysis):
@@ -29,7 +30,10 @@ class Discharge(FrameAnalysis):
     wants_intervals = True
 
     def __init__(self, *, blocks: int = 10, start: float = -np.inf, stop: float = np.inf):
-        super().__init__(start=start, stop=stop)
+        p = Params(type(self).__name__)
+        blocks = p.count("blocks", blocks)
+        super().__init__(start=start, stop=stop, params=p)
+        p.done()
         self.blocks = blocks
 
     def _reset(self):
@@ -69,6 +73,10 @@ class _Counted:
 def discharge_from_counts(times, counts, *, blocks: int = 10, start: float = -np.inf,
                           stop: float = np.inf):
     """Discharge rate from a recorded cumulative count of particles out (H5MD observable)."""
+    p = Params("discharge_from_counts")
+    blocks = p.count("blocks", blocks)
+    p.time_bounds(start, stop)
+    p.done()
     times = np.asarray(times, dtype=np.float64)
     counts = np.asarray(counts, dtype=np.float64)
     keep = (times >= start) & (times <= stop)

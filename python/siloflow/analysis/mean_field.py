@@ -30,6 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis, ratio
+from siloflow.analysis.checks import Params, show, whole
 
 
 class MeanField(FrameAnalysis):
@@ -49,9 +50,26 @@ class MeanField(FrameAnalysis):
 
     def __init__(self, *, cell: float = 1.0, mirror=True, box=None, start: float = -np.inf,
                  stop: float = np.inf):
-        super().__init__(start=start, stop=stop)
-        if cell <= 0:
-            raise ValueError("cell must be positive")
+        p = Params(type(self).__name__)
+        p.positive("cell", cell)
+        if not (mirror is None or isinstance(mirror, (bool, np.bool_))):
+            try:
+                axes = list(mirror)
+            except TypeError:
+                axes = None
+            if axes is None or any(whole(a, 0) or a > 1 for a in axes):
+                p.add("mirror", "must be True, False or a tuple of horizontal axes (0 = x, 1 = y) "
+                      f"(got {show(mirror)})")
+        if box is not None:
+            try:
+                b = np.asarray(box, dtype=np.float64)
+            except (TypeError, ValueError):
+                b = None
+            if b is None or b.ndim != 2 or b.shape[1] != 2 or b.shape[0] not in (2, 3) \
+                    or not (np.isfinite(b).all() and (b[:, 0] < b[:, 1]).all()):
+                p.add("box", f"must be (dim, 2) finite bounds [[lo, hi], ...] with lo < hi (got {show(box)})")
+        super().__init__(start=start, stop=stop, params=p)
+        p.done()
         self.cell, self.mirror, self.box = float(cell), mirror, None if box is None else np.asarray(box, float)
 
     def _mirror_axes(self, dim: int) -> tuple[int, ...]:

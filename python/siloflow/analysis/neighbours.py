@@ -26,6 +26,7 @@ import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis, ratio
 from siloflow.analysis.blocking import KeyedBlocks, add_keyed, block_error
+from siloflow.analysis.checks import Params
 from siloflow.analysis.diffusion import as_window
 from siloflow.analysis.window import Tracks, grow
 
@@ -50,10 +51,16 @@ class NeighbourPersistence(FrameAnalysis):
     def __init__(self, window, *, x_range=None, y_range=None, cutoff: float = 1.2, bins: int = 20,
                  min_drop: float | None = None, max_neighbours: int = 32, blocks: int = 10,
                  start: float = -np.inf, stop: float = np.inf):
-        super().__init__(start=start, stop=stop)
-        if cutoff <= 0:
-            raise ValueError("cutoff must be positive")
-        self.window = as_window(window, x_range, y_range)
+        p = Params(type(self).__name__)
+        self.window = as_window(window, x_range, y_range, p)
+        p.positive("cutoff", cutoff)
+        bins = p.count("bins", bins)
+        if min_drop is not None:
+            p.at_least_zero("min_drop", min_drop)
+        max_neighbours = p.count("max_neighbours", max_neighbours)
+        blocks = p.count("blocks", blocks)
+        super().__init__(start=start, stop=stop, params=p)
+        p.done()
         self.cutoff, self.n_bins, self.k, self.blocks = float(cutoff), int(bins), int(max_neighbours), blocks
         self.min_drop = 0.8 * self.window.height if min_drop is None else float(min_drop)
         self.edges = np.linspace(0.0, self.window.height, self.n_bins + 1)

@@ -19,7 +19,9 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Sequence
 
+from siloflow.analysis import checks
 from siloflow.analysis.base import compute_all
+from siloflow.analysis.checks import MAX_BINS  # noqa: F401  (siloflow.analysis.suite.MAX_BINS)
 from siloflow.analysis.correlation import VelocityCorrelation
 from siloflow.analysis.diffusion import Diffusion, default_detrend
 from siloflow.analysis.discharge import Discharge, discharge_from_counts
@@ -107,9 +109,9 @@ class Options:
         return [("wall", tuple(self.wall_slice)), ("bulk", tuple(self.bulk_slice))]
 
 
-#: Bins of C(r) at most (``r_max / r_bin``), and the largest neighbour cut-off (d): beyond it
-#: every particle has hundreds of neighbours and the pair lists outgrow the memory.
-MAX_BINS = 100_000
+#: Bins of C(r) at most (``r_max / r_bin``: :data:`siloflow.analysis.checks.MAX_BINS`), and the
+#: largest neighbour cut-off (d): beyond it every particle has hundreds of neighbours and the pair
+#: lists outgrow the memory.
 MAX_CUTOFF = 10.0
 
 
@@ -121,29 +123,29 @@ def check_options(o: Options) -> None:
 
     def opt(name):
         return f"--{name.replace('_', '-')}"
+
+    def check(name, problem):
+        if problem:
+            problems.append(f"{opt(name)}: {problem}")
     positive = {"slab": o.slab, "profile_bin": o.profile_bin, "side": o.side, "r_max": o.r_max,
                 "r_bin": o.r_bin, "cutoff": o.cutoff, "cell": o.cell}
     for name, value in positive.items():
-        if not (math.isfinite(value) and value > 0):
-            problems.append(f"{opt(name)}: must be a positive finite number (got {value})")
-    if not (math.isfinite(o.overlap) and o.overlap >= 0):
-        problems.append(f"--overlap: must be a finite number at least 0 (got {o.overlap})")
-    if math.isfinite(o.r_max) and o.r_bin > 0 and not o.r_max / o.r_bin <= MAX_BINS:
-        problems.append(f"--r-max: {o.r_max} is {o.r_max / o.r_bin:.3g} bins of {o.r_bin} d, more than {MAX_BINS}")
+        check(name, checks.positive(value))
+    check("overlap", checks.at_least_zero(o.overlap))
+    bins = checks.too_many_bins(o.r_max, o.r_bin, about=f"of --r-bin {o.r_bin} d")
+    check("r_max", bins and f"{o.r_max} {bins}")
     if math.isfinite(o.cutoff) and o.cutoff > MAX_CUTOFF:
         problems.append(f"--cutoff: {o.cutoff} d is beyond {MAX_CUTOFF} d (neighbours are particles in contact)")
-    if o.blocks < 2:
-        problems.append(f"--blocks: must be at least 2 (got {o.blocks})")
-    if o.packing_every is not None and o.packing_every < 1:
-        problems.append(f"--packing-every: must be at least 1 (got {o.packing_every})")
+    check("blocks", checks.whole(o.blocks, 2))
+    if o.packing_every is not None:
+        check("packing_every", checks.whole(o.packing_every, 1))
     for name, value in (("start", o.start), ("stop", o.stop)):
         if math.isnan(value) or value == (math.inf if name == "start" else -math.inf):
             problems.append(f"{opt(name)}: must be a finite time (got {value})")
     if o.start > o.stop:
         problems.append(f"--start {o.start} is after --stop {o.stop}")
-    for z in o.heights or ():
-        if not math.isfinite(z):
-            problems.append(f"--heights: must be finite heights (got {z})")
+    if o.heights is not None:
+        check("heights", checks.finite_numbers(o.heights, "heights"))
     for c in o.regions or ():
         if not all(math.isfinite(v) for v in c):
             problems.append(f"--regions: must be finite centres (got {c[0]}:{c[1]})")

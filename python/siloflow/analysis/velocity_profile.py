@@ -28,6 +28,7 @@ import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis
 from siloflow.analysis.blocking import Blocks, block_error
+from siloflow.analysis.checks import Params, show
 
 
 class VelocityProfile(FrameAnalysis):
@@ -53,15 +54,33 @@ class VelocityProfile(FrameAnalysis):
     def __init__(self, heights: Iterable[float], *, thickness: float = 1.0, bin_width: float = 1.0,
                  x_range: tuple[float, float] | None = None, y_range: tuple[float, float] | None = None,
                  blocks: int = 10, start: float = -np.inf, stop: float = np.inf):
+        p = Params(type(self).__name__)
+        if not isinstance(heights, (str, bytes)) and not hasattr(heights, "__len__") and hasattr(heights, "__iter__"):
+            heights = list(heights)                     # a generator
+        p.finite_numbers("heights", heights)
+        p.positive("thickness", thickness)
+        p.positive("bin_width", bin_width)
+        p.span("x_range", x_range)
+        p.span("y_range", y_range, open_ends=True)
+        if x_range is not None and not p.problems:
+            p.bins("bin_width", bin_width, x_range[1] - x_range[0], bin_width, f"over x_range {show(x_range)}")
+        blocks = p.count("blocks", blocks)
+        super().__init__(start=start, stop=stop, params=p)
+        p.done()
         self.heights = np.atleast_1d(np.asarray(heights, dtype=np.float64))
-        if thickness <= 0 or bin_width <= 0:
-            raise ValueError("thickness and bin_width must be positive")
         self.thickness, self.bin_width, self.x_range, self.y_range = thickness, bin_width, x_range, y_range
-        super().__init__(start=start, stop=stop)
         self.blocks = blocks
 
     def _edges(self, box: np.ndarray) -> np.ndarray:
         lo, hi = self.x_range if self.x_range is not None else (box[0, 0], box[0, 1])
+        p = Params(type(self).__name__)
+        if self.x_range is None:
+            p.add("x_range", None if np.isfinite(lo) and np.isfinite(hi) else
+                  f"must be given: the trajectory's box has no finite x extent (got {show((lo, hi))})")
+            if not p.problems:
+                p.bins("bin_width", self.bin_width, float(hi - lo), self.bin_width,
+                       f"over the box's x extent {show((float(lo), float(hi)))}")
+        p.done()
         n = max(1, int(round((hi - lo) / self.bin_width)))
         return np.linspace(lo, hi, n + 1)
 

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from siloflow.analysis.checks import Params
+
 
 @dataclass(frozen=True)
 class Window:
@@ -36,10 +38,13 @@ class Window:
     y: tuple[float, float] | None = None
 
     def __post_init__(self):
-        for name in ("z", "x", "y"):
-            r = getattr(self, name)
-            if r is not None and not (len(r) == 2 and r[0] < r[1]):
-                raise ValueError(f"window {name} range must be (lo, hi) with lo < hi, got {r!r}")
+        # The height and width enter every measure of the window, so they are finite; the depth
+        # may be open at an end (a slice by the front wall).
+        p = Params(type(self).__name__)
+        p.span("z", self.z)
+        p.span("x", self.x)
+        p.span("y", self.y, open_ends=True)
+        p.done()
 
     @property
     def height(self) -> float:

@@ -255,7 +255,15 @@ class H5MDTrajectory:
     def __len__(self) -> int:
         return self.n_frames
 
-    def __getitem__(self, index: int) -> Frame:
+    def __getitem__(self, index):
+        """Frame ``index``, or a list of frames for a slice (as :class:`~siloflow.io.lammps_dump.LammpsDump`)."""
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(self.n_frames))]
+        import operator
+        try:
+            index = operator.index(index)
+        except TypeError:
+            raise TypeError(f"frame index must be an integer or a slice, not {type(index).__name__}") from None
         if index < 0:
             index += self.n_frames
         if not 0 <= index < self.n_frames:
