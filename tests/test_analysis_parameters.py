@@ -67,6 +67,11 @@ BAD = [
     (lambda: NeighbourPersistence(()), "NeighbourPersistence: window must be (lo, hi)"),
     (lambda: Window(z=(0.0, 10.0), x=(-inf, inf)), "Window: x must be (lo, hi) with finite ends (got (-inf, inf))"),
     (lambda: Packing(start=nan), "Packing: start must be a time"),
+    (lambda: Packing(blocks=0), "Packing: blocks must be a whole number >= 1 (got 0)"),
+    (lambda: Packing(every=0.5), "Packing: every must be a whole number >= 1 (got 0.5)"),
+    (lambda: Packing(threshold=-1.0), "Packing: threshold must be a finite number at least 0 (got -1.0)"),
+    (lambda: Packing(g_bin=0.0), "Packing: g_bin must be a positive finite number (got 0.0)"),
+    (lambda: Packing(r_max=1e9), "Packing: r_max 1000000000.0 gives 2e+10 bins of g_bin 0.05, more than 100000"),
 ]
 
 

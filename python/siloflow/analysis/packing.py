@@ -40,6 +40,7 @@ from siloflow import theory
 
 from siloflow.analysis.base import FrameAnalysis, bin_centres, centred_edges, ratio
 from siloflow.analysis.blocking import Blocks, block_error
+from siloflow.analysis.checks import Params
 from siloflow.interrupt import deferred_interrupt
 
 
@@ -175,11 +176,17 @@ class Packing(FrameAnalysis):
                  nn_bin: float = 0.01, r_max: float = 3.0, g_bin: float = 0.05,
                  g_centres: int = 2000, map_cell: float = 4.0, every: int = 1, blocks: int = 10,
                  seed: int = 0, start: float = -np.inf, stop: float = np.inf):
-        super().__init__(start=start, stop=stop)
-        if threshold < 0 or nn_max <= 0 or nn_bin <= 0 or r_max <= 0 or g_bin <= 0 or map_cell <= 0:
-            raise ValueError("threshold must be >= 0 and the ranges and bin widths positive")
-        if every < 1:
-            raise ValueError("every must be at least 1")
+        p = Params(type(self).__name__)
+        p.at_least_zero("threshold", threshold)
+        for name, value in (("nn_max", nn_max), ("nn_bin", nn_bin), ("r_max", r_max), ("g_bin", g_bin),
+                            ("map_cell", map_cell)):
+            p.positive(name, value)
+        if not p.problems:
+            p.bins("r_max", r_max, r_max, g_bin, about=f"of g_bin {g_bin:g}")
+            p.bins("nn_max", nn_max, nn_max, nn_bin, about=f"of nn_bin {nn_bin:g}")
+        every, blocks, g_centres = p.count("every", every), p.count("blocks", blocks), p.count("g_centres", g_centres)
+        super().__init__(start=start, stop=stop, params=p)
+        p.done()
         self.threshold, self.user_region = float(threshold), region
         self.regions = {k: np.asarray(v, dtype=np.float64) for k, v in (regions or {}).items()}
         self.nn_edges = np.linspace(0.0, nn_max, int(round(nn_max / nn_bin)) + 1)
