@@ -222,20 +222,18 @@ def _range(text: str):
 
 
 def _floats(text: str):
-    try:
-        values = [float(v) for v in text.rstrip().removesuffix(",").split(",")]
+    try:   # (whether they are finite, check_options says, naming the option)
+        return [float(v) for v in text.rstrip().removesuffix(",").split(",")]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
-    return values    # (finite? check_options says, naming the option)
 
 
 def _centres(text: str):
     try:
-        centres = [(float(a), float(b)) for a, b in (c.split(":") for c in text.rstrip().removesuffix(",").split(","))]
+        return [(float(a), float(b)) for a, b in (c.split(":") for c in text.rstrip().removesuffix(",").split(","))]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected X:Z centres separated by commas, e.g. 0:88,14:88,0:32, "
                                          f"got {text!r}") from None
-    return centres
 
 
 def _source_options(p) -> None:
@@ -466,11 +464,13 @@ def _export_target(target: Path, source: Path) -> Path:
     """``--out`` of an export, checked: not the trajectory it reads, nor a file of a run."""
     import glob
 
+    from siloflow.run import RUN_MARKER
+
     inputs = [Path(p) for p in glob.glob(str(source))] if any(c in str(source) for c in "*?[") else [source]
     inputs = [p / "trajectory.h5" if p.is_dir() else p for p in inputs]
     if any(target.exists() and p.exists() and os.path.samefile(target, p) for p in inputs):
         raise InputError(f"--out {target}: is the trajectory this export reads; give another file name")
-    if target.name in RUN_FILES and (target.parent / "scenario.toml").is_file():
+    if target.name in RUN_FILES and (target.parent / RUN_MARKER).is_file():
         raise InputError(f"--out {target}: is a file of the run in {target.parent}; give another file name")
     return target
 
@@ -484,10 +484,12 @@ def _cmd_export(args) -> int:
         if getattr(args, option) and args.format != fmt:
             raise InputError(f"--{option.replace('_', '-')}: applies to --format {fmt} only (got --format {args.format})")
     traj = open_trajectory(run_dir)
+    one_file = {"lammps": "dump.silo.lammpstrj", "h5md": "trajectory.h5md"}.get(args.format)
+    if one_file:
+        target = check_out_file(_export_target(Path(args.out), run_dir) if args.out else run_dir / one_file)
     if args.format == "lammps":
         from siloflow.io.lammps_dump import write_dump
-        target = _export_target(Path(args.out), run_dir) if args.out else run_dir / "dump.silo.lammpstrj"
-        make_out_dir(check_out_file(target).parent)
+        make_out_dir(target.parent)
         write_dump(iter(traj), target, constant_n=args.constant_n)
     elif args.format == "h5md":
         from siloflow.io.h5md import write_physical_h5md
@@ -496,7 +498,6 @@ def _cmd_export(args) -> int:
         if not (units.d_m and units.tau_s):
             raise InputError(f"{run_dir}: the trajectory gives no particle diameter in metres (/parameters d_m), "
                              "which the physical units need")
-        target = check_out_file(_export_target(Path(args.out), run_dir) if args.out else run_dir / "trajectory.h5md")
         make_out_dir(target.parent)
         target = write_physical_h5md(traj, target,
                                      d_m=units.d_m, tau_s=units.tau_s, scenario_text=traj.scenario_text)

@@ -40,7 +40,7 @@ from siloflow import theory
 
 from siloflow.analysis.base import FrameAnalysis, bin_centres, centred_edges, ratio
 from siloflow.analysis.blocking import Blocks, block_error
-from siloflow.analysis.checks import Params
+from siloflow.analysis.checks import Params, show
 from siloflow.interrupt import deferred_interrupt
 
 
@@ -181,9 +181,8 @@ class Packing(FrameAnalysis):
         for name, value in (("nn_max", nn_max), ("nn_bin", nn_bin), ("r_max", r_max), ("g_bin", g_bin),
                             ("map_cell", map_cell)):
             p.positive(name, value)
-        if not p.problems:
-            p.bins("r_max", r_max, r_max, g_bin, about=f"of g_bin {g_bin:g}")
-            p.bins("nn_max", nn_max, nn_max, nn_bin, about=f"of nn_bin {nn_bin:g}")
+        p.bins("r_max", r_max, r_max, g_bin, about=f"of g_bin {show(g_bin)}")    # (once both are sound)
+        p.bins("nn_max", nn_max, nn_max, nn_bin, about=f"of nn_bin {show(nn_bin)}")
         every, blocks, g_centres = p.count("every", every), p.count("blocks", blocks), p.count("g_centres", g_centres)
         super().__init__(start=start, stop=stop, params=p)
         p.done()

@@ -15,23 +15,29 @@ from __future__ import annotations
 import json
 import math
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp")
-
-
-def write_bytes(path: str | os.PathLike, data: bytes) -> None:
+@contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str = ""):
+    """A temporary path beside ``path`` (hidden, ending in ``suffix`` for writers that insist on
+    theirs) to write the file to: moved onto ``path`` when the block ends without an error, and
+    gone in any case (an error, Ctrl-C)."""
     path = Path(path)
-    tmp = _tmp(path)
+    tmp = path.with_name(f".{path.name}.tmp{suffix}")
     try:
-        tmp.write_bytes(data)
+        yield tmp
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:
@@ -67,13 +73,8 @@ def write_json(path: str | os.PathLike, data) -> None:
 
 
 def write_npz(path: str | os.PathLike, arrays: dict) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp.npz")
-    try:
+    with atomic_path(path, ".npz") as tmp:          # (numpy adds .npz to a name without it)
         np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def room(path: str | os.PathLike) -> float:

@@ -15,17 +15,21 @@ every frame written before the kill. It is written in HDF5's single-writer/multi
 (SWMR), so a run in progress can be read: :class:`H5MDTrajectory` (and ``siloflow analyze``)
 open it with ``swmr=True`` while it is open for writing (:func:`open_for_reading`), as must
 other h5py readers (``h5py.File(path, "r", swmr=True)``) while the run writes. A file cut short
-(an interrupted copy) is refused at once: a SWMR reader would wait for its end. A killed run leaves the file's "open for writing" flag set: readers with
-``swmr=True`` still read it, ``--resume`` rewrites it without the flag, and other tools need
-HDF5's ``h5clear -s`` first.
+(an interrupted copy) is refused at once: a SWMR reader would wait for its end. A killed run
+leaves the file's "open for writing" flag set: readers with ``swmr=True`` still read it,
+``--resume`` rewrites it without the flag, and other tools need HDF5's ``h5clear -s`` first.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 
 from siloflow import __version__
 from siloflow.errors import InputError
+from siloflow.interrupt import deferred_interrupt
+from siloflow.io.atomic import atomic_path
 from siloflow.io.trajectory import Frame
 
 _POS = "particles/all/position"
@@ -167,8 +171,6 @@ def open_for_reading(path):
     """``path`` opened read-only with h5py: whole files as they are, one that a run is writing
     (or whose writer was killed) as a SWMR reader. A file cut short is an input error, at once:
     a SWMR reader would wait for its missing end forever (HDF5 retries such reads)."""
-    import os
-
     import h5py
 
     def cut_short(stored: int, size: int) -> InputError:
@@ -195,8 +197,6 @@ def _clear_writer_flag(path) -> None:
     """Rewrite a trajectory whose SWMR writer was killed (its "open for writing" flag still set,
     so HDF5 refuses to open it for writing) as the same objects in a new file. Readers with
     ``swmr=True`` see the file as it was at its last flush, which is what is copied."""
-    import os
-
     import h5py
 
     tmp = f"{path}.recover.tmp"
@@ -307,41 +307,30 @@ def write_physical_h5md(trajectory, path, *, d_m: float, tau_s: float, scenario_
     box = np.asarray(first.box, dtype=np.float64)
     lower = box[:, 0] if dim == 3 else np.array([box[0, 0], -0.5, box[1, 0]])
     edges = (box[:, 1] - box[:, 0]) if dim == 3 else np.array([box[0, 1] - box[0, 0], 1.0, box[1, 1] - box[1, 0]])
-    import os
-
-    from siloflow.interrupt import deferred_interrupt
-
-    tmp = f"{path}.tmp"
-    try:
-        # Ctrl-C between frames: inside h5py it may land in a callback that swallows it
-        with deferred_interrupt() as check, h5py.File(tmp, "w") as f:
-            part, b = _header(f, "trajectory", 3)
-            _element(b, "edges", (3,), np.float64)
-            b["edges/value"].attrs["unit"] = PHYSICAL_UNITS["length"]
-            b["edges/time"].attrs["unit"] = PHYSICAL_UNITS["time"]
-            b.create_dataset("lower", data=lower * nm).attrs["unit"] = PHYSICAL_UNITS["length"]
-            part.create_dataset("id", data=np.asarray(first.ids, dtype=np.int64))
-            part.create_dataset("species", data=np.asarray(first.species, dtype=np.int32))
-            _element(part, "position", (n, 3), np.float64)
-            vel = first.velocities is not None
+    # Ctrl-C between frames: inside h5py it may land in a callback that swallows it
+    with atomic_path(path) as tmp, deferred_interrupt() as check, h5py.File(tmp, "w") as f:
+        part, b = _header(f, "trajectory", 3)
+        _element(b, "edges", (3,), np.float64)
+        b["edges/value"].attrs["unit"] = PHYSICAL_UNITS["length"]
+        b["edges/time"].attrs["unit"] = PHYSICAL_UNITS["time"]
+        b.create_dataset("lower", data=lower * nm).attrs["unit"] = PHYSICAL_UNITS["length"]
+        part.create_dataset("id", data=np.asarray(first.ids, dtype=np.int64))
+        part.create_dataset("species", data=np.asarray(first.species, dtype=np.int32))
+        _element(part, "position", (n, 3), np.float64)
+        vel = first.velocities is not None
+        if vel:
+            _element(part, "velocity", (n, 3), np.float64)
+        for name, unit in (("position", "length"), ("velocity", "velocity")):
+            if name in part:
+                part[name]["value"].attrs["unit"] = PHYSICAL_UNITS[unit]
+                part[name]["time"].attrs["unit"] = PHYSICAL_UNITS["time"]
+        f.create_group("parameters").attrs.update({"scenario": scenario_text, "d_m": d_m, "tau_s": tau_s,
+                                                   "units": "positions nm, times ps, velocities nm/ps"})
+        for frame in trajectory:
+            check()
+            t = float(frame.time) * ps
+            _append(part["position"], pad(frame.positions) * nm, frame.step, t)
             if vel:
-                _element(part, "velocity", (n, 3), np.float64)
-            for name, unit in (("position", "length"), ("velocity", "velocity")):
-                if name in part:
-                    part[name]["value"].attrs["unit"] = PHYSICAL_UNITS[unit]
-                    part[name]["time"].attrs["unit"] = PHYSICAL_UNITS["time"]
-            f.create_group("parameters").attrs.update({"scenario": scenario_text, "d_m": d_m, "tau_s": tau_s,
-                                                       "units": "positions nm, times ps, velocities nm/ps"})
-            for frame in trajectory:
-                check()
-                t = float(frame.time) * ps
-                _append(part["position"], pad(frame.positions) * nm, frame.step, t)
-                if vel:
-                    _append(part["velocity"], pad(frame.velocities) * (nm / ps), frame.step, t)
-                _append(b["edges"], edges * nm, frame.step, t)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    os.replace(tmp, path)
+                _append(part["velocity"], pad(frame.velocities) * (nm / ps), frame.step, t)
+            _append(b["edges"], edges * nm, frame.step, t)
     return str(path)

@@ -13,10 +13,10 @@ Atom ids are siloflow's plus one (LAMMPS's start at 1), and every frame's box re
 both, and this reader undoes them. A sidecar may also hold ``box``, the container's bounds
 where the dump's box is wider (``siloflow run --engine lammps`` writes one beside each dump of
 its deck, whose box has a margin of 1 d round the container and reaches 2 d below the floor,
-:func:`write_sidecar`); the reader gives the frames that box. We read the variants real runs produce, so users can analyse
-their own simulations: ``ITEM: UNITS``/``ITEM: TIME`` blocks, any boundary flags, triclinic
-boxes, columns in any order, wrapped, unwrapped or scaled coordinates, ``radius`` or
-``diameter``. Dumps list atoms in arbitrary order, so frames come back sorted by id.
+:func:`write_sidecar`); the reader gives the frames that box. We read the variants real runs
+produce, so users can analyse their own simulations: ``ITEM: UNITS``/``ITEM: TIME`` blocks,
+any boundary flags, triclinic boxes, columns in any order, wrapped, unwrapped or scaled
+coordinates, ``radius`` or ``diameter``. Dumps list atoms in arbitrary order, so frames come back sorted by id.
 
     >>> traj = LammpsDump(["dump.0", "dump.1000"], timestep=1e-4)   # doctest: +SKIP
     >>> traj[-1].positions.shape                                     # doctest: +SKIP
@@ -36,6 +36,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from siloflow.errors import InputError
+from siloflow.io.atomic import atomic_path, write_json
 from siloflow.io.trajectory import Frame
 
 # 12 significant digits round-trip to ~1e-12 relative, in files about a quarter smaller than %.17g.
@@ -72,12 +73,11 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
     """
     path = os.fspath(path)
     steps, times, dims, park, floor = [], [], set(), None, None
-    tmp = f"{path}.tmp"                     # written whole, then renamed: never half a dump
-    try:
-        fh = open(tmp, "w", encoding="ascii")
-    except OSError as exc:
-        raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
-    try:
+    with atomic_path(path) as tmp:                   # written whole, then renamed: never half a dump
+        try:
+            fh = open(tmp, "w", encoding="ascii")
+        except OSError as exc:
+            raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
         with fh:
             for frame in frames:
                 here = _write_frame(fh, frame, constant_n)
@@ -86,11 +86,6 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
                 steps.append(int(frame.step))
                 times.append(float(frame.time))
                 dims.add(frame.dimension)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
     write_sidecar(path, steps, times, dimension=dims.pop() if len(dims) == 1 else None, constant_n=constant_n,
                   parked_below_z=park, id_offset=ID_OFFSET, floor_z=floor)
     return path
@@ -108,8 +103,6 @@ def write_sidecar(path: str | os.PathLike, steps: Sequence[int], times: Sequence
     to 0.5 for a 2D frame), for dumps whose box is wider than the container; the reader gives
     the frames this box. Readers before ``box`` ignore it (the format stays version 1).
     """
-    import json
-
     path = os.fspath(path)
     side = {"format": "siloflow dump sidecar", "version": 1, "dump": os.path.basename(path),
             "dimension": dimension, "constant_n": constant_n, "parked_below_z": parked_below_z,
@@ -118,8 +111,7 @@ def write_sidecar(path: str | os.PathLike, steps: Sequence[int], times: Sequence
     if box is not None:
         side["box"] = [[float(lo), float(hi)] for lo, hi in box]
     try:
-        with open(path + SIDECAR, "w", encoding="utf-8") as sc:
-            json.dump(side, sc, indent=1)
+        write_json(path + SIDECAR, side)
     except OSError as exc:
         raise InputError(f"{path + SIDECAR}: cannot write: {exc.strerror or exc}") from None
     return path + SIDECAR

@@ -19,7 +19,6 @@ import contextlib
 import os
 import re
 import shutil
-import signal
 import tempfile
 import xml.etree.ElementTree as ET
 from typing import Iterable
@@ -28,6 +27,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from siloflow.errors import InputError
+from siloflow.interrupt import deferred_interrupt
 from siloflow.io.lammps_dump import format_rows
 from siloflow.io.trajectory import Frame
 
@@ -89,28 +89,13 @@ def _stale_frames(directory: str, name: str, keep: set[str]) -> list[str]:
                   and entry.is_file(follow_symlinks=False))
 
 
-@contextlib.contextmanager
-def _sigint_deferred():
-    """Hold back Ctrl-C (delivered on leaving) where the platform allows: the moves into place
-    are quick, and one interrupted half-way would leave a mix of two exports."""
-    try:
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    except (AttributeError, OSError, ValueError):
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
 def _commit(staging: str, directory: str, files: list[str], stale: list[str]) -> None:
     """Move ``files`` from ``staging`` into ``directory`` in order, then remove ``stale``;
     on any failure put back what was there before, so that ``directory`` is unchanged."""
     backup = os.path.join(staging, ".previous")
     saved: list[str] = []    # files of directory kept in backup, to put back on failure
     placed: list[str] = []   # files moved into directory that were not there before
-    with _sigint_deferred():
+    with deferred_interrupt():      # quick, and one stopped half-way would leave a mix of two exports
         try:
             os.mkdir(backup)
             for file in files:

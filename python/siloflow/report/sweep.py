@@ -25,8 +25,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import signal
-import threading
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -34,6 +32,7 @@ from pathlib import Path
 
 from siloflow import __version__
 from siloflow.errors import InputError, RunError
+from siloflow.interrupt import ignored_interrupt
 from siloflow.io.atomic import write_bytes, write_json, write_text
 from siloflow.models.base import CHECKPOINTED
 from siloflow.progress import Progress
@@ -158,17 +157,12 @@ def _client(scheduler: str | None, workers: int | None, processes: bool):
             return Client(scheduler, timeout=CONNECT_TIMEOUT), None
         except (OSError, TimeoutError, ValueError) as exc:
             raise InputError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
-    # The workers start with Ctrl-C ignored (a process started so keeps it so): Ctrl-C stops the
-    # sweep here, which closes them, instead of each printing its own tracebacks as it dies.
-    main_thread = threading.current_thread() is threading.main_thread()
-    held = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
-    try:
-        # ":0": a free port for the scheduler's HTTP server, so that sweeps side by side do not clash
+    # The workers start with Ctrl-C ignored: Ctrl-C stops the sweep here, which closes them,
+    # instead of each printing its own tracebacks as it dies. ":0": a free port for the
+    # scheduler's HTTP server, so that sweeps side by side do not clash.
+    with ignored_interrupt():
         cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=processes,
                                dashboard_address=":0", silence_logs=logging.ERROR)
-    finally:
-        if main_thread:
-            signal.signal(signal.SIGINT, held if held is not None else signal.default_int_handler)
     return Client(cluster), cluster
 
 

@@ -282,7 +282,7 @@ def _consistency(s: Scenario) -> list[str]:
         p = Path(s.particles.from_.partition("@")[0])  # PATH or PATH@FRAME
         if p.is_dir() and not (p / "trajectory.h5").is_file():
             errors.append(f"particles.from: {p}: a directory but not a run directory (no trajectory.h5 in it)")
-        elif not (p.is_file() or p.is_dir()):
+        elif not p.exists():
             errors.append(f"particles.from: {p}: no such file (a LAMMPS data file, an H5MD file or a run directory)")
     return errors + size_problems(s)
 
