@@ -461,7 +461,7 @@ def test_demo_replaces_an_old_run_directory_but_nothing_else(tmp_path, monkeypat
     (old / "scenario.toml").write_text("name = 'void-silo'\n")
     (old / "trajectory.h5").write_bytes(b"x")
     assert cmp.demo(old, progress=False) == "done"
-    assert calls[0][0] == "demo-silo" and list(old.iterdir()) == []
+    assert calls[0][0].name == "demo-silo" and list(old.iterdir()) == []
     other = tmp_path / "mine"
     other.mkdir()
     (other / "notes.txt").write_text("keep")
@@ -626,3 +626,66 @@ def test_compare_force_loses_nothing_when_the_new_comparison_fails(tmp_path, mon
     assert compare("demo-silo", out, dem=ref_dir, force=True) == "done"
     assert json.loads((out / "compare.json").read_text()) == {"new": True}
     assert not (out / "report.md").exists() and not (tmp_path / ".cmp.old").exists()
+
+
+def test_an_interrupted_comparison_resumes_reusing_its_finished_runs(tmp_path, monkeypatch, capsys):
+    """Ctrl-C in the void run (the spot run finished): the folder keeps what it had, and says so;
+    ``--resume`` with the same inputs reuses the spot run as it is, runs the void run and writes
+    the report. Other inputs, a finished comparison, a folder that is none, and --force with
+    --resume are refused naming why; --force replaces an unfinished comparison; ``siloflow demo``
+    goes on with an unfinished demo of its own."""
+    import siloflow.report.compare as cmp
+
+    _, ref_dir = _spot_reference(tmp_path, duration=6.0)
+    out = tmp_path / "cmp"
+    args = ["compare", "demo-silo", "--out", str(out), "--dem", str(ref_dir), "--quiet", "--refine-seeds", "0"]
+    real_run = cmp.run
+
+    def stopped_in_void(scenario, where, **kw):
+        if Path(where).name == "void":
+            raise KeyboardInterrupt
+        return real_run(scenario, where, **kw)
+
+    monkeypatch.setattr(cmp, "run", stopped_in_void)
+    assert main(args) == 130
+    assert (f"siloflow: the comparison so far is kept in {out}; the same command with --resume goes on from it"
+            in capsys.readouterr().err)
+    monkeypatch.setattr(cmp, "run", real_run)
+    assert cmp.unfinished(out) and (out / "spot" / "summary.json").is_file() and not (out / "void").exists()
+    spot_file = out / "spot" / "trajectory.h5"
+    before = spot_file.stat().st_mtime_ns
+
+    # refused, with the folder left as it was
+    assert main(args) == 2
+    assert "not empty (use --force" in capsys.readouterr().err
+    assert main(args[:-1] + ["1", "--resume"]) == 2
+    assert "was started with other inputs: refine_seeds: 0 then, 1 now" in capsys.readouterr().err
+    assert main(args + ["--resume", "--set", "spot.relax_strength=0.7"]) == 2
+    assert "spot.relax_strength" in capsys.readouterr().err
+    assert main(args + ["--resume", "--force"]) == 2
+    assert "cannot be combined with --force" in capsys.readouterr().err
+    assert main(["compare", "demo-silo", "--out", str(ref_dir), "--dem", str(ref_dir), "--resume", "--quiet"]) == 2
+    assert "holds no unfinished comparison" in capsys.readouterr().err
+    assert cmp.unfinished(out) and spot_file.stat().st_mtime_ns == before
+
+    assert main(args + ["--resume"]) == 0
+    assert spot_file.stat().st_mtime_ns == before                # reused, not run again
+    data = json.loads((out / "compare.json").read_text())
+    assert data["models"]["void"]["discharge"]["value"] > 0 and not cmp.unfinished(out)
+    spot = load_scenario(str(out / "spot" / "scenario.toml"))
+    assert spot.spot.w == pytest.approx(data["calibration"]["w"]["value"])
+    assert main(args + ["--resume"]) == 2
+    assert "holds a finished comparison" in capsys.readouterr().err
+
+    # --force replaces an unfinished comparison (before, it refused: "not a comparison directory")
+    (out / "compare.json").unlink()
+    calls = []
+    monkeypatch.setattr(cmp, "compare_into", lambda scn, where, **kw: calls.append(kw) or "done")
+    assert compare(load_scenario("demo-silo"), out, dem=ref_dir, force=True, refine_seeds=0) == "done"
+    assert "resume" not in calls[-1] and sorted(p.name for p in out.iterdir()) == ["compare.inputs.json"]
+    # and the demo resumes an unfinished demo of its own, replaces another
+    (tmp_path / "demo").mkdir()
+    inputs = cmp.comparison_inputs(load_scenario("demo-silo"), None, {"refine_seeds": 0})
+    (tmp_path / "demo" / "compare.inputs.json").write_text(json.dumps(inputs))
+    assert cmp.demo(tmp_path / "demo", progress=False) == "done" and calls[-1]["resume"] is True
+    assert cmp.demo(tmp_path / "demo", progress=False, refine_seeds=1) == "done" and "resume" not in calls[-1]

@@ -7,6 +7,7 @@ Exit status: 0 done; 2 invalid input (message names the key or file, nothing wri
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import shutil
@@ -27,6 +28,7 @@ EPILOG = """examples:
   siloflow figures runs/dem runs/spot runs/void      # the chapter's figures
   siloflow compare demo-silo --out runs/cmp          # DEM, then void and spot calibrated to it
   siloflow compare demo-silo --out runs/cmp2 --dem runs/cmp/dem   # reuse a DEM run (or dumps)
+  siloflow compare demo-silo --out runs/cmp --resume # go on after Ctrl-C or a failure
   siloflow demo                                      # compare on the built-in demo silo
   siloflow sweep benchmarks/beverloo_sweep.toml --workers 2 --fit beverloo   # variants on Dask -> results.csv
   siloflow lammps export dem-quick --set orifice.width=0 --out lmp/quick   # then: mpirun -np 2 lmp -in in.silo
@@ -187,6 +189,8 @@ def _compare_parsers(sub) -> None:
     _add_refine_seeds(c)
     _add_threads(c, "worker threads of the DEM and spot runs")
     c.add_argument("--force", action="store_true", help="replace DIR if it holds a previous comparison (kept until the new one is written)")
+    c.add_argument("--resume", action="store_true", help="continue the comparison in DIR that failed or was interrupted, "
+                   "with the same arguments: its finished runs are reused, an interrupted one continues from its checkpoint")
     c.add_argument("--quiet", action="store_true", help="no progress output")
     _source_options(c)
     d = sub.add_parser("demo", help="compare the three models on a small built-in silo (a few minutes)",
@@ -536,17 +540,35 @@ def _cmd_compare(args) -> int:
     _check_units(args)
     source = {k: getattr(args, k) for k in ("d", "density", "timestep") if getattr(args, k) is not None}
     scenario = load_scenario(args.scenario, args.overrides)
-    print_comparison(compare(scenario, args.out, dem=args.dem, threads=args.threads, force=args.force,
-                             progress=not args.quiet, source_options=source, spot_dimension=args.spot_dimension,
-                             refine_seeds=args.refine_seeds))
+    with _kept_hint(args.out, "the same command with --resume"):
+        res = compare(scenario, args.out, dem=args.dem, threads=args.threads, force=args.force, resume=args.resume,
+                      progress=not args.quiet, source_options=source, spot_dimension=args.spot_dimension,
+                      refine_seeds=args.refine_seeds)
+    print_comparison(res)
     return 0
 
 
 def _cmd_demo(args) -> int:
     from siloflow.report.compare import demo, print_comparison
 
-    print_comparison(demo(args.out, threads=args.threads, progress=not args.quiet, refine_seeds=args.refine_seeds))
+    with _kept_hint(args.out, "the same command"):
+        res = demo(args.out, threads=args.threads, progress=not args.quiet, refine_seeds=args.refine_seeds)
+    print_comparison(res)
     return 0
+
+
+@contextlib.contextmanager
+def _kept_hint(out: str, how: str):
+    """A comparison that fails or is stopped keeps its runs so far (unless it put an old one back):
+    say so, and how to go on."""
+    from siloflow.report.compare import unfinished
+
+    try:
+        yield
+    except (RunError, KeyboardInterrupt):
+        if unfinished(out):
+            print(f"siloflow: the comparison so far is kept in {out}; {how} goes on from it", file=sys.stderr)
+        raise
 
 
 def _cmd_sweep(args) -> int:

@@ -50,11 +50,14 @@ from siloflow.report import render
 from siloflow.report.calibrate import Calibration, Value, calibrate
 from siloflow.report.refine import refined_b_s, refined_w, relative_error, seed_mean, seed_sweep
 from siloflow.report.table import LABELS, cell, comparison_table, model_rows, run_figures, table_json
-from siloflow.run import RUN_MARKER, prepare_out_dir, restore_out_dir, run, set_aside_out_dir
+from siloflow.run import (RUN_MARKER, finished_summary, prepare_out_dir, restore_out_dir, run, run_or_reuse,
+                          set_aside_out_dir)
+from siloflow.run.checkpoint import scenario_differences
 from siloflow.scenario import Scenario, load_scenario, validate
 from siloflow.theory import particle_volume
 
-MARKER = "compare.json"          # a directory holding this is a comparison (safe to replace)
+MARKER = "compare.json"          # a directory holding this is a finished comparison
+INPUTS = "compare.inputs.json"   # ... and this one, written first, any comparison (safe to replace)
 MEASURED = ("profile", "discharge", "diffusion", "neighbours", "packing", "correlation")
 REFINED_DIR = "spot-refined"     # the second calibration pass's sweep (report.refine)
 
@@ -311,20 +314,75 @@ def drained_nothing(where: str, duration: float) -> InputError:
                       "orifice is open and that runs long enough to drain")
 
 
-def compare(scenario, out, *, dem=None, force: bool = False, **options) -> CompareResult:
+#: compare's options that shape what it computes, with their defaults: what ``--resume`` must
+#: find as they were (threads and workers only change how fast)
+SHAPING = {"spot_dimension": None, "refine_seeds": 4, "kappa_spots": 100_000, "source_options": None,
+           "figures": True}
+
+
+def comparison_inputs(scenario: Scenario, dem, options: dict) -> dict:
+    """What a comparison is made of (JSON), as ``DIR/compare.inputs.json`` records it."""
+    shaping = {k: options.get(k, default) for k, default in SHAPING.items()}
+    shaping["source_options"] = shaping["source_options"] or None          # {} is no options too
+    return {"siloflow": __version__, "scenario": scenario.to_toml(),
+            "dem": None if dem is None else str(Path(dem).resolve()), **shaping}
+
+
+def unfinished(out) -> bool:
+    """Whether ``out`` holds a comparison that stopped before its report (``--resume`` goes on)."""
+    return (Path(out) / INPUTS).is_file() and not (Path(out) / MARKER).exists()
+
+
+def resume_problem(out: Path, inputs: dict) -> str | None:
+    """Why ``out`` cannot be resumed as the comparison of ``inputs`` (None: it can)."""
+    if not (out / INPUTS).is_file():
+        return (f"--resume: {out} holds no unfinished comparison ({INPUTS} is missing); "
+                "start the comparison without --resume")
+    if (out / MARKER).exists():
+        return f"--resume: {out} holds a finished comparison ({MARKER}); use --force to run it again"
+    try:
+        saved = json.loads((out / INPUTS).read_text(encoding="utf-8"))
+        if not isinstance(saved, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as exc:
+        return f"{out / INPUTS}: cannot read it to resume ({exc})"
+    diff = []
+    if saved.get("scenario") != inputs["scenario"]:
+        saved_text = saved.get("scenario") if isinstance(saved.get("scenario"), str) else ""
+        diff += scenario_differences(saved_text, inputs["scenario"], "the scenario") or ["the scenario"]
+    for key in ("dem", *SHAPING):
+        if saved.get(key) != inputs[key]:
+            diff.append(f"{key}: {saved.get(key)!r} then, {inputs[key]!r} now")
+    if diff:
+        return f"--resume: the comparison in {out} was started with other inputs: " + "; ".join(diff)
+    return None
+
+
+def compare(scenario, out, *, dem=None, force: bool = False, resume: bool = False, **options) -> CompareResult:
     """Run (or reuse, ``dem``) the reference, calibrate, run the void and spot models, measure
     all three and write the report into ``out`` (:func:`compare_into` has the options). With
     ``force`` a previous comparison in ``out`` moves aside until the new one is written and comes
-    back if it fails or is interrupted, so that nothing is lost."""
+    back if it fails or is interrupted, so that nothing is lost. A comparison that fails or is
+    interrupted in a new folder keeps what it had there, and ``resume`` goes on from it with the
+    same inputs: its finished runs are reused, interrupted ones continue from their checkpoints."""
     out = Path(out)
+    if resume and force:
+        raise InputError("--resume: cannot be combined with --force (which starts the comparison afresh)")
     if dem is not None and force and Path(dem).resolve().is_relative_to(out.resolve()):
         raise InputError(f"--dem {dem}: lies inside --out {out}, which --force replaces; "
                          "move the reference run out of it first, or compare into another folder")
     picked = {k: options[k] for k in ("spot_dimension", "refine_seeds", "source_options") if k in options}
     scenario, dem = checked_inputs(scenario, dem, **picked)
+    inputs = comparison_inputs(scenario, dem, options)
+    if resume:
+        problem = resume_problem(out, inputs)
+        if problem:
+            raise InputError(problem)
+        return compare_into(scenario, out, dem=dem, resume=True, **options)
     created = not out.exists()
-    old = set_aside_out_dir(out, force, marker=MARKER, what="comparison")
+    old = set_aside_out_dir(out, force, marker=(INPUTS, MARKER), what="comparison")
     try:
+        write_json(out / INPUTS, inputs)
         result = compare_into(scenario, out, dem=dem, **options)
     except BaseException as exc:
         if old is not None:
@@ -340,8 +398,10 @@ def compare(scenario, out, *, dem=None, force: bool = False, **options) -> Compa
 def compare_into(scenario, out, *, dem=None, threads: int | None = None,
                  progress: bool = True, figures: bool = True, kappa_spots: int = 100_000,
                  source_options: dict | None = None, spot_dimension: int | None = None, refine_seeds: int = 4,
-                 refine_workers: int | None = None, refine_processes: bool = True) -> CompareResult:
-    """:func:`compare` into the empty folder ``out``, from what :func:`checked_inputs` returned:
+                 refine_workers: int | None = None, refine_processes: bool = True,
+                 resume: bool = False) -> CompareResult:
+    """:func:`compare` into the empty folder ``out`` (``resume``: into the unfinished comparison
+    there, reusing its finished runs), from what :func:`checked_inputs` returned:
     ``scenario`` (a :class:`Scenario`) gives the reference's geometry and run when ``dem`` (the
     reference's path) is None, and the
     spot model's radius, step, rule and relaxation, the seed, the bands and the units in every case.
@@ -356,7 +416,7 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
     ran_reference = dem is None
     if dem is None:
         _say(progress, f"1/5 DEM reference run of {scn.name} (pour, settle, drain) -> {out / 'dem'}")
-        run(scn, out / "dem", progress=progress, threads=threads)
+        _stage(scn, out / "dem", resume, progress=progress, threads=threads)
         dem = out / "dem"
     else:
         _say(progress, f"1/5 reference: {dem}")
@@ -391,7 +451,7 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
         dim = spot_dim if model == "spot" else 2
         _say(progress, f"4/5 {model} run, {dim}D ({k + 1}/2) -> {out / model}")
         s = model_scenario(model, dimension=dim, **common)
-        run(s, out / model, progress=progress, threads=threads)
+        _stage(s, out / model, resume, progress=progress, threads=threads)
         runs[model] = measure_run(model, out / model, opts, progress)
         runs[model].summary = json.loads((out / model / "summary.json").read_text())
 
@@ -427,6 +487,17 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
     write_json(out / MARKER, data)
     md, page = write_report(out, data, cal, table, figs, runs, refined)
     return CompareResult(out, cal, runs, table, data, md, page, figs, refined)
+
+
+def _stage(scenario: Scenario, where: Path, resume: bool, *, progress: bool, threads: int | None) -> None:
+    """One of the comparison's runs; resuming, a finished run of it is reused and an interrupted one
+    continues from its checkpoint."""
+    if not resume:
+        run(scenario, where, progress=progress, threads=threads)
+        return
+    if finished_summary(where, scenario.to_toml()) is not None:
+        _say(progress, f"    reusing the finished run in {where}")
+    run_or_reuse(scenario, where, threads=threads, progress=progress)
 
 
 def second_pass(out: Path, runs: dict, cal: Calibration, opts: Options, seeds: int, *,
@@ -670,11 +741,17 @@ def demo(out="runs/demo", *, threads: int | None = None, force: bool = True, pro
          refine_seeds: int = DEMO_REFINE_SEEDS) -> CompareResult:
     """``compare`` on the built-in ``demo-silo`` (a few minutes on 2 cores). ``out`` may hold a
     previous comparison, or a previous siloflow run (what ``make demo`` wrote before it ran the
-    comparison): with ``force`` either is replaced."""
+    comparison): with ``force`` either is replaced. A demo that was interrupted there goes on
+    where it stopped (``compare --resume``)."""
     out = Path(out)
     if force and (out / RUN_MARKER).is_file() and not (out / MARKER).exists():
         prepare_out_dir(out, True)            # an old run directory: replaced, as run --force does
-    return compare("demo-silo", out, threads=threads, force=force, progress=progress, refine_seeds=refine_seeds)
+    scenario = load_scenario("demo-silo")
+    options = dict(threads=threads, progress=progress, refine_seeds=refine_seeds)
+    if force and resume_problem(out, comparison_inputs(scenario, None, options)) is None:
+        _say(progress, f"resuming the unfinished demo in {out} (remove the folder to start afresh)")
+        return compare(scenario, out, resume=True, **options)
+    return compare(scenario, out, force=force, **options)
 
 
 def print_comparison(res: CompareResult) -> None:

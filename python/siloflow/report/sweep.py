@@ -34,15 +34,13 @@ from siloflow import __version__
 from siloflow.errors import InputError, RunError
 from siloflow.interrupt import ignored_interrupt
 from siloflow.io.atomic import write_bytes, write_json, write_text
-from siloflow.models.base import CHECKPOINTED
 from siloflow.progress import Progress
 from siloflow.report.sweep_file import (SweepSpec, Variant, base_problems, fixed_overrides, read_sweep, refuse,
                                         variants)
-from siloflow.run import RUN_MARKER, run
+from siloflow.run import finished_summary, run_or_reuse
 from siloflow.scenario import load_scenario
 
 MANIFEST = "sweep.json"     # a directory holding this is a sweep (a rerun resumes it)
-SUMMARY = "summary.json"
 ANALYSIS = "analysis.json"
 CONNECT_TIMEOUT = "20s"  # to a --scheduler
 INTEGER_COLUMNS = ("particles", "particles_inside", "discharged", "frames")
@@ -96,30 +94,6 @@ def analysis_columns(data: dict) -> dict:
     return cols
 
 
-def finished_summary(run_dir: Path, toml_text: str) -> dict | None:
-    """The run's summary if ``run_dir`` holds a finished run of exactly this scenario."""
-    try:
-        if (run_dir / RUN_MARKER).read_text(encoding="utf-8") != toml_text:
-            return None
-        return json.loads((run_dir / SUMMARY).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-
-
-def _run_or_resume(scenario, run_dir: Path, threads: int | None) -> dict:
-    """Run into ``run_dir``; continue from its checkpoint when it holds an interrupted run of this scenario."""
-    try:
-        same = (run_dir / RUN_MARKER).read_text(encoding="utf-8") == scenario.to_toml()
-    except OSError:
-        same = False
-    if same and scenario.model in CHECKPOINTED and (run_dir / "checkpoint.npz").is_file():
-        try:
-            return run(scenario, run_dir, resume=True, progress=False, threads=threads)
-        except InputError:
-            pass  # an unusable checkpoint: start afresh, as for any unfinished run
-    return run(scenario, run_dir, force=True, progress=False, threads=threads)
-
-
 def run_variant(base: str, overrides: list[str], run_dir: str, analyze: bool, threads: int | None) -> dict:
     """One variant: its run (and analysis) into ``run_dir``; the table's columns, never an exception."""
     from siloflow.report.analyze import analyze as analyze_run
@@ -127,7 +101,7 @@ def run_variant(base: str, overrides: list[str], run_dir: str, analyze: bool, th
     run_dir = Path(run_dir)
     try:
         scenario = load_scenario(base, overrides)
-        summary = finished_summary(run_dir, scenario.to_toml()) or _run_or_resume(scenario, run_dir, threads)
+        summary = run_or_reuse(scenario, run_dir, threads=threads)[0]
         row = {"status": "ok", "error": "", **summary_columns(summary)}
         if analyze:
             row.update(analysis_columns(analyze_run(run_dir, figures=False).data))

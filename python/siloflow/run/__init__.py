@@ -6,8 +6,8 @@
     >>> summary = run(load_scenario("void-quick"), "runs/quick", force=True)   # doctest: +SKIP
 """
 
-from siloflow.run.loop import (RUN_MARKER, frames, prepare_out_dir, restore_out_dir, run, set_aside_out_dir,
-                               snapshot_times, steady_rate)
+from siloflow.run.loop import (RUN_MARKER, SUMMARY, finished_summary, frames, prepare_out_dir, restore_out_dir, run,
+                               run_or_reuse, set_aside_out_dir, snapshot_times, steady_rate)
 
-__all__ = ["RUN_MARKER", "frames", "prepare_out_dir", "restore_out_dir", "run", "set_aside_out_dir",
-           "snapshot_times", "steady_rate"]
+__all__ = ["RUN_MARKER", "SUMMARY", "finished_summary", "frames", "prepare_out_dir", "restore_out_dir", "run",
+           "run_or_reuse", "set_aside_out_dir", "snapshot_times", "steady_rate"]

@@ -11,6 +11,7 @@ before the directory is created, so invalid input never leaves a half-written ou
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -31,6 +32,7 @@ from siloflow.scenario import Scenario
 from siloflow.io.trajectory import Frame
 
 RUN_MARKER = "scenario.toml"  # a directory holding this is a siloflow run (safe to replace)
+SUMMARY = "summary.json"      # ... and this a finished one
 
 
 def prepare_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what: str = "run") -> None:
@@ -41,7 +43,8 @@ def prepare_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what: s
     make_out_dir(out)
 
 
-def set_aside_out_dir(out: Path, force: bool, *, marker: str = RUN_MARKER, what: str = "run") -> Path | None:
+def set_aside_out_dir(out: Path, force: bool, *, marker: str | tuple[str, ...] = RUN_MARKER,
+                      what: str = "run") -> Path | None:
     """As :func:`prepare_out_dir`, but an old directory that ``force`` replaces moves aside to
     ``.NAME.old`` instead of being deleted, and is returned: the caller deletes it once the new
     output is complete, or puts it back (:func:`restore_out_dir`) if it fails."""
@@ -68,8 +71,9 @@ def restore_out_dir(out: Path, old: Path) -> None:
     os.replace(old, out)
 
 
-def _check_out_dir(out: Path, force: bool, marker: str, what: str) -> bool:
-    """Whether ``out`` holds an old run that ``force`` may replace; InputError if it may not."""
+def _check_out_dir(out: Path, force: bool, marker: str | tuple[str, ...], what: str) -> bool:
+    """Whether ``out`` holds an old run that ``force`` may replace (a file named ``marker``, or one
+    of several); InputError if it may not."""
     check_out_dir(out)
     if not out.exists():
         return False
@@ -77,7 +81,7 @@ def _check_out_dir(out: Path, force: bool, marker: str, what: str) -> bool:
         return False
     if not force:
         raise InputError(f"--out {out}: directory is not empty (use --force to replace a previous {what})")
-    if not (out / marker).exists():
+    if not any((out / m).exists() for m in ((marker,) if isinstance(marker, str) else marker)):
         raise InputError(f"--out {out}: not a siloflow {what} directory; refusing to delete it")
     return True
 
@@ -159,6 +163,39 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
         raise
     replace_run(out, staging)
     return summary
+
+
+def finished_summary(run_dir: Path, toml_text: str) -> dict | None:
+    """The run's summary if ``run_dir`` holds a finished run of exactly this scenario."""
+    try:
+        if (run_dir / RUN_MARKER).read_text(encoding="utf-8") != toml_text:
+            return None
+        return json.loads((run_dir / SUMMARY).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def run_or_reuse(scenario: Scenario, run_dir: Path, *, threads: int | None = None,
+                 progress: bool = False) -> tuple[dict, str]:
+    """The summary of this scenario's run in ``run_dir``, and how it came: "reused" a finished
+    run of it there, "resumed" an interrupted one from its checkpoint, or "ran" it afresh
+    (replacing whatever run was there). What a sweep's rerun and ``compare --resume`` do."""
+    from siloflow.models.base import CHECKPOINTED
+
+    toml_text = scenario.to_toml()
+    summary = finished_summary(run_dir, toml_text)
+    if summary is not None:
+        return summary, "reused"
+    try:
+        same = (run_dir / RUN_MARKER).read_text(encoding="utf-8") == toml_text
+    except (OSError, UnicodeDecodeError):
+        same = False
+    if same and scenario.model in CHECKPOINTED and (run_dir / CHECKPOINT).is_file():
+        try:
+            return run(scenario, run_dir, resume=True, progress=progress, threads=threads), "resumed"
+        except InputError:
+            pass  # an unusable checkpoint: start afresh, as for any unfinished run
+    return run(scenario, run_dir, force=True, progress=progress, threads=threads), "ran"
 
 
 def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: dict | None,
