@@ -120,6 +120,14 @@ def test_a_liggghts_dump_in_si_units_gives_the_same_report(void_run, tmp_path):
     for name in ("/discharge/rate", "/discharge/rate_kg_s", "/diffusion/b_p",
                  "/velocity_profiles/heights[0]/peak_v_down_mm_s", "/packing/nearest_neighbour_mean"):
         assert got[name]["value"] == pytest.approx(want[name]["value"], rel=1e-6), name
+    # the rescaled trajectory slices as the others do, in d and tau
+    from siloflow.io.source import open_source
+
+    scaled = open_source(str(dump), density=2500.0, timestep=0.1 * tau).trajectory
+    part = scaled[1:3]
+    assert len(part) == 2 and part[0].time == pytest.approx(scaled[1].time)
+    np.testing.assert_array_equal(part[1].positions, scaled[2].positions)
+    assert np.nanmax(np.abs(part[1].positions)) < 40.0          # in d, not metres
 
 
 def test_defaults_follow_a_dump_box_that_is_not_centred(void_run, tmp_path):

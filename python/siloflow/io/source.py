@@ -82,6 +82,8 @@ class ScaledTrajectory:
                      None if f.radius is None else f.radius / L)
 
     def __getitem__(self, k):
+        if isinstance(k, slice):                 # the inner trajectory gives a list of frames
+            return [self._scale(f) for f in self.inner[k]]
         return self._scale(self.inner[k])
 
     def __iter__(self):
