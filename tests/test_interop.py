@@ -110,6 +110,8 @@ def test_physical_h5md_export_values(tmp_path):
         np.testing.assert_allclose(p["value"][2], frames[2].positions * 3e6)
         np.testing.assert_allclose(p["time"][()], [f.time * 1.75e10 for f in frames])
         assert f["particles/trajectory/box/edges/value"].shape == (4, 3)
+        units = f["h5md/modules/units"].attrs         # H5MD's units module declares the system
+        assert list(units["version"]) == [1, 0] and units["system"] == b"SI"
 
 
 def test_mdanalysis_opens_the_h5md_export_and_a_constant_n_dump(void_run, tmp_path):

@@ -310,6 +310,10 @@ def write_physical_h5md(trajectory, path, *, d_m: float, tau_s: float, scenario_
     # Ctrl-C between frames: inside h5py it may land in a callback that swallows it
     with atomic_path(path) as tmp, deferred_interrupt() as check, h5py.File(tmp, "w") as f:
         part, b = _header(f, "trajectory", 3)
+        # the H5MD units module (1.0): the unit attributes below are SI symbols and prefixes
+        units = f["h5md"].create_group("modules/units")
+        units.attrs["version"] = np.array([1, 0], dtype=np.int32)
+        units.attrs["system"] = np.bytes_("SI")
         _element(b, "edges", (3,), np.float64)
         b["edges/value"].attrs["unit"] = PHYSICAL_UNITS["length"]
         b["edges/time"].attrs["unit"] = PHYSICAL_UNITS["time"]
