@@ -72,6 +72,14 @@ BAD = [
     (lambda: Packing(threshold=-1.0), "Packing: threshold must be a finite number at least 0 (got -1.0)"),
     (lambda: Packing(g_bin=0.0), "Packing: g_bin must be a positive finite number (got 0.0)"),
     (lambda: Packing(r_max=1e9), "Packing: r_max 1000000000.0 gives 2e+10 bins of g_bin 0.05, more than 100000"),
+    # sums that would exhaust the memory (an audit: 30 GiB and more, allocated before any frame)
+    (lambda: VelocityProfile([5.0], blocks=10**9), "VelocityProfile: blocks must be at most 1000 (got 1000000000)"),
+    (lambda: Diffusion((10.0, 50.0), bins=10**5),
+     "Diffusion: bins = 100000, max_lag = 200 and blocks = 10 would keep 7.76 GiB of sums, more than 1 GiB"),
+    (lambda: Diffusion((10.0, 50.0), max_lag=10**9), "max_lag = 1000000000 and blocks = 10 would keep 7.75e+04 GiB"),
+    (lambda: NeighbourPersistence((10.0, 50.0), bins=10**8), "NeighbourPersistence: bins = 100000000 and blocks = 10 would keep 238 GiB"),
+    (lambda: MeanField(cell=1e-5, box=[[-5.0, 5.0], [0.0, 20.0]]),
+     "MeanField: cell 1e-05 over the box [10.0, 20.0] d (2e+12 cells) would keep 7.45e+04 GiB of sums, more than 1 GiB"),
 ]
 
 
@@ -130,12 +138,24 @@ def test_a_too_fine_bin_over_the_box_is_refused_before_allocating():
         VelocityProfile([5.0], bin_width=1e-7).compute(frames)
 
 
+def test_a_mean_field_too_fine_for_the_box_is_refused_before_allocating():
+    pos = np.array([[0.0, 5.0], [1.0, 5.0]])
+    frames = [frame(k, float(k), pos, box_of(2), velocities=np.zeros((2, 2))) for k in range(2)]
+    with pytest.raises(ParameterError, match=r"MeanField: cell 1e-06 over the box \[40.0, 60.0\] d \(2.4e\+15 cells\)"):
+        MeanField(cell=1e-6).compute(frames)
+    with pytest.raises(ParameterError, match=r"MeanField: cell 1e-06 over the box"):     # through the correlation
+        VelocityCorrelation((0.0, 5.0), cell=1e-6).compute(frames)
+    assert MeanField(cell=0.05, mirror=False).compute(frames).counts.sum() == 4
+
+
 def test_the_command_line_checks_share_the_words():
     with pytest.raises(InputError) as info:
         check_options(Options(r_max=1e9, blocks=1, heights=[nan], slab=nan))
     text = str(info.value)
     assert "--r-max: 1000000000.0 gives 4e+09 bins of --r-bin 0.25 d, more than 100000" in text
     assert "--blocks: must be a whole number >= 2 (got 1)" in text
+    with pytest.raises(InputError, match="--blocks: must be at most 1000 "):
+        check_options(Options(blocks=10**6))
     assert "--heights: must be finite heights (got [nan])" in text
     assert "--slab: must be a positive finite number (got nan)" in text
 

@@ -90,6 +90,11 @@ class KeyedBlocks:
         self.n_chunks = 0     # chunks in use: 0 .. n_chunks - 1
         self.n_samples = 0
 
+    @staticmethod
+    def nbytes(blocks: int, n_bins: int, width: int) -> float:
+        """The bytes of the sums and counts of ``n_bins`` bins of ``width`` numbers each."""
+        return 16.0 * max(1, blocks) * n_bins * (width + 1) * 8
+
     def _setup(self, n_bins: int, item: tuple[int, ...]) -> None:
         self.item = tuple(item)
         self.sums = np.zeros((self.capacity, n_bins, int(np.prod(item))))

@@ -30,6 +30,15 @@ from siloflow.errors import InputError
 #: sums outgrow the memory long before they mean anything.
 MAX_BINS = 100_000
 
+#: Most blocks an error bar may come from: it wants far fewer blocks than samples, and blocked
+#: sums keep 16 chunks a block (:mod:`siloflow.analysis.blocking`).
+MAX_BLOCKS = 1000
+
+#: Most bytes of sums one analysis may keep (the defaults keep a few MB): more is a parameter
+#: that asks for far finer bins, cells or blocks than a trajectory can fill, refused before it
+#: exhausts the memory.
+MAX_SUMS_BYTES = 2**30
+
 
 class ParameterError(InputError, ValueError):
     """An analysis parameter no analysis can use; the message names the class, the parameter and
@@ -146,6 +155,22 @@ def too_many_bins(length, width, *, about: str) -> str | None:
     return None
 
 
+def too_many_blocks(value, least: int = 1) -> str | None:
+    """A block count: a whole number from ``least`` to :data:`MAX_BLOCKS`."""
+    problem = whole(value, least)
+    if problem is None and int(number(value)) > MAX_BLOCKS:
+        problem = f"must be at most {MAX_BLOCKS} (got {show(value)})"
+    return problem
+
+
+def too_large(nbytes: float, *, about: str) -> str | None:
+    """Sums of ``nbytes`` bytes: more than :data:`MAX_SUMS_BYTES` is a problem, ``"{about} would keep
+    12 GiB of sums, more than 1 GiB"``."""
+    if nbytes > MAX_SUMS_BYTES:
+        return f"{about} would keep {nbytes / 2**30:.3g} GiB of sums, more than {MAX_SUMS_BYTES / 2**30:g} GiB"
+    return None
+
+
 def time_bounds(start, stop) -> list[tuple[str, str]]:
     """``(name, problem)`` for ``start`` and ``stop``: numbers (-inf and inf for no bound), not
     NaN, and ``start <= stop``."""
@@ -163,7 +188,7 @@ class Params:
     """The problems with one analysis' parameters, raised all at once by :meth:`done`.
 
     Each method checks one parameter and returns its value (counts as ``int``), so a constructor
-    reads ``self.blocks = p.count("blocks", blocks)`` and ends with ``p.done()``.
+    reads ``self.blocks = p.blocks(blocks)`` and ends with ``p.done()``.
     """
 
     def __init__(self, owner: str):
@@ -188,6 +213,18 @@ class Params:
         if self.add(name, whole(value, least)):
             return value
         return operator.index(value) if isinstance(value, (int, np.integer)) else int(value)
+
+    def blocks(self, value, name: str = "blocks"):
+        """A block count (at most :data:`MAX_BLOCKS`), as ``int``."""
+        if self.add(name, too_many_blocks(value)):
+            return value
+        return int(number(value))
+
+    def sums(self, nbytes: float, about: str) -> None:
+        """What the parameters in ``about`` make keep ``nbytes`` of sums: at most :data:`MAX_SUMS_BYTES`."""
+        problem = too_large(nbytes, about=about)
+        if problem:
+            self.problems.append(problem)
 
     def lateral_axis(self, name: str, value):
         """A horizontal axis: 0 (x) or 1 (y, 3D only)."""

@@ -116,7 +116,7 @@ class VelocityCorrelation(FrameAnalysis):
         p.choice("subtract", subtract, ("field", "region", "none"))
         if subtract == "field" and mean_field is None:
             p.positive("cell", cell)
-        blocks = p.count("blocks", blocks)
+        blocks = p.blocks(blocks)
         p.choice("velocity", velocity, ("stored", "displacement"))
         super().__init__(start=start, stop=stop, params=p)
         p.done()

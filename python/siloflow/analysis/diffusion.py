@@ -109,8 +109,13 @@ class _Moments:
 
     def __init__(self, n_bins: int, p: int, blocks: int):
         self.n_bins, self.p = n_bins, p
-        self.q = p + 3 if p else 4
+        self.q = self.width(p)
         self.blocks = KeyedBlocks(blocks)
+
+    @staticmethod
+    def width(p: int) -> int:
+        """The length of v for ``p`` drift terms."""
+        return p + 3 if p else 4
 
     def vectors(self, phi: np.ndarray, dx, dh, dt) -> np.ndarray:
         one = np.ones((len(dx), 1))
@@ -202,7 +207,11 @@ class Diffusion(FrameAnalysis):
         bins = p.count("bins", bins)
         max_lag = p.count("max_lag", max_lag)
         min_samples = p.count("min_samples", min_samples, 0)
-        blocks = p.count("blocks", blocks)
+        blocks = p.blocks(blocks)
+        if not p.problems:           # moment matrices by drop bin and by lag, each block chunk
+            q = _Moments.width(_DETRENDS[detrend])
+            p.sums(KeyedBlocks.nbytes(blocks, bins + max_lag + 1, q * q),
+                   f"bins = {bins}, max_lag = {max_lag} and blocks = {blocks}")
         super().__init__(start=start, stop=stop, params=p)
         p.done()
         self.component, self.detrend, self.n_bins = int(component), detrend, int(bins)

@@ -31,7 +31,7 @@ class Discharge(FrameAnalysis):
 
     def __init__(self, *, blocks: int = 10, start: float = -np.inf, stop: float = np.inf):
         p = Params(type(self).__name__)
-        blocks = p.count("blocks", blocks)
+        blocks = p.blocks(blocks)
         super().__init__(start=start, stop=stop, params=p)
         p.done()
         self.blocks = blocks
@@ -74,7 +74,7 @@ def discharge_from_counts(times, counts, *, blocks: int = 10, start: float = -np
                           stop: float = np.inf):
     """Discharge rate from a recorded cumulative count of particles out (H5MD observable)."""
     p = Params("discharge_from_counts")
-    blocks = p.count("blocks", blocks)
+    blocks = p.blocks(blocks)
     p.time_bounds(start, stop)
     p.done()
     times = np.asarray(times, dtype=np.float64)

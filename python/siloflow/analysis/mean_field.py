@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis, ratio
-from siloflow.analysis.checks import Params, show, whole
+from siloflow.analysis.checks import ParameterError, Params, show, too_large, whole
 
 
 class MeanField(FrameAnalysis):
@@ -68,6 +68,8 @@ class MeanField(FrameAnalysis):
             if b is None or b.ndim != 2 or b.shape[1] != 2 or b.shape[0] not in (2, 3) \
                     or not (np.isfinite(b).all() and (b[:, 0] < b[:, 1]).all()):
                 p.add("box", f"must be (dim, 2) finite bounds [[lo, hi], ...] with lo < hi (got {show(box)})")
+            elif not p.problems:
+                p.add("cell", _grid_problem(float(cell), b))
         super().__init__(start=start, stop=stop, params=p)
         p.done()
         self.cell, self.mirror, self.box = float(cell), mirror, None if box is None else np.asarray(box, float)
@@ -85,6 +87,9 @@ class MeanField(FrameAnalysis):
 
     def _setup(self, box: np.ndarray, dim: int):
         box = np.asarray(box, float) if self.box is None else self.box
+        problem = _grid_problem(self.cell, box)
+        if problem:
+            raise ParameterError(f"{type(self).__name__}: cell {problem}")
         self.axes = self._mirror_axes(dim)
         edges = []
         for k in range(dim):
@@ -182,3 +187,14 @@ class MeanField(FrameAnalysis):
         out[den <= 1e-12] = np.nan
         out[np.isnan(positions).any(axis=1)] = np.nan
         return out
+
+
+def _grid_problem(cell: float, box: np.ndarray) -> str | None:
+    """What is wrong with a grid of ``cell`` over ``box`` (None: nothing): its sums must fit
+    :data:`~siloflow.analysis.checks.MAX_SUMS_BYTES`."""
+    extent = np.asarray(box, float)[:, 1] - np.asarray(box, float)[:, 0]
+    cells = float(np.prod(np.maximum(1.0, np.ceil(extent / cell))))
+    dim = len(extent)
+    problem = too_large(cells * (2 * dim + 1) * 8.0,
+                        about=f"{show(cell)} over the box {show([float(e) for e in extent])} d ({cells:.3g} cells)")
+    return problem

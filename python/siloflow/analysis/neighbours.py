@@ -58,7 +58,9 @@ class NeighbourPersistence(FrameAnalysis):
         if min_drop is not None:
             p.at_least_zero("min_drop", min_drop)
         max_neighbours = p.count("max_neighbours", max_neighbours)
-        blocks = p.count("blocks", blocks)
+        blocks = p.blocks(blocks)
+        if not p.problems:
+            p.sums(KeyedBlocks.nbytes(blocks, bins + 1, 1), f"bins = {bins} and blocks = {blocks}")
         super().__init__(start=start, stop=stop, params=p)
         p.done()
         self.cutoff, self.n_bins, self.k, self.blocks = float(cutoff), int(bins), int(max_neighbours), blocks

@@ -183,7 +183,7 @@ class Packing(FrameAnalysis):
             p.positive(name, value)
         p.bins("r_max", r_max, r_max, g_bin, about=f"of g_bin {show(g_bin)}")    # (once both are sound)
         p.bins("nn_max", nn_max, nn_max, nn_bin, about=f"of nn_bin {show(nn_bin)}")
-        every, blocks, g_centres = p.count("every", every), p.count("blocks", blocks), p.count("g_centres", g_centres)
+        every, blocks, g_centres = p.count("every", every), p.blocks(blocks), p.count("g_centres", g_centres)
         super().__init__(start=start, stop=stop, params=p)
         p.done()
         self.threshold, self.user_region = float(threshold), region

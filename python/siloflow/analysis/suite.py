@@ -136,7 +136,7 @@ def check_options(o: Options) -> None:
     check("r_max", bins and f"{o.r_max} {bins}")
     if math.isfinite(o.cutoff) and o.cutoff > MAX_CUTOFF:
         problems.append(f"--cutoff: {o.cutoff} d is beyond {MAX_CUTOFF} d (neighbours are particles in contact)")
-    check("blocks", checks.whole(o.blocks, 2))
+    check("blocks", checks.too_many_blocks(o.blocks, 2))
     if o.packing_every is not None:
         check("packing_every", checks.whole(o.packing_every, 1))
     for name, value in (("start", o.start), ("stop", o.stop)):

@@ -64,7 +64,7 @@ class VelocityProfile(FrameAnalysis):
         p.span("y_range", y_range, open_ends=True)
         if x_range is not None and not p.problems:
             p.bins("bin_width", bin_width, x_range[1] - x_range[0], bin_width, f"over x_range {show(x_range)}")
-        blocks = p.count("blocks", blocks)
+        blocks = p.blocks(blocks)
         super().__init__(start=start, stop=stop, params=p)
         p.done()
         self.heights = np.atleast_1d(np.asarray(heights, dtype=np.float64))
