@@ -214,3 +214,37 @@ def test_analyze_slices_beside_a_3d_container_and_empty_lists_are_refused(option
     assert main(["analyze", str(path), "--no-figures", "--quiet", "--out", str(out), f"{option}={value}"]) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name", ["silo[v2]", "silo*", "what?"])
+def test_a_run_folder_named_like_a_pattern_is_itself(name, void_run, tmp_path, capsys):
+    """A path that exists is read as written, though it holds glob characters (a run named
+    "silo[v2]", or a parent folder such as proj[2024]); a dump pattern inside such a folder
+    still globs the dumps."""
+    import shutil
+
+    run_dir = tmp_path / name
+    shutil.copytree(void_run, run_dir)
+    assert main(["analyze", str(run_dir), "--no-figures", "--quiet"]) == 0
+    assert (run_dir / "analysis.json").is_file()
+    assert main(["export", str(run_dir), "--format", "lammps"]) == 0
+    capsys.readouterr()
+    dumps = str(run_dir / "dump.*")
+    assert main(["analyze", dumps, "--no-figures", "--quiet", "--out", str(tmp_path / "from_dumps")]) == 0
+    assert (tmp_path / "from_dumps" / "analysis.json").is_file()
+    assert main(["analyze", str(run_dir / "nothing.*"), "--quiet"]) == 2
+    assert "no file matches this pattern" in capsys.readouterr().err
+
+
+def test_a_bed_at_rest_analyses_without_warnings(tmp_path, capsys):
+    """Nothing drained (a closed orifice): the figures draw without numpy or matplotlib warnings
+    (the mean-field arrows had a zero scale)."""
+    import warnings
+
+    out = tmp_path / "closed"
+    assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures", "--set", "orifice.width=0",
+                 "--set", "run.duration=3"]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main(["analyze", str(out), "--quiet"]) == 0
+    assert (out / "analysis_mean_field.png").is_file()

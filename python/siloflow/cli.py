@@ -466,11 +466,11 @@ RUN_FILES = ("scenario.toml", "trajectory.h5", "summary.json", "log.txt", "check
 
 def _export_target(target: Path, source: Path) -> Path:
     """``--out`` of an export, checked: not the trajectory it reads, nor a file of a run."""
-    import glob
-
+    from siloflow.io.trajectory import pattern_files
     from siloflow.run import RUN_MARKER
 
-    inputs = [Path(p) for p in glob.glob(str(source))] if any(c in str(source) for c in "*?[") else [source]
+    files = pattern_files(source)
+    inputs = [source] if files is None else [Path(p) for p in files]
     inputs = [p / "trajectory.h5" if p.is_dir() else p for p in inputs]
     if any(target.exists() and p.exists() and os.path.samefile(target, p) for p in inputs):
         raise InputError(f"--out {target}: is the trajectory this export reads; give another file name")

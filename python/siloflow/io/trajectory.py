@@ -90,20 +90,34 @@ def frame_times(trajectory) -> np.ndarray:
     return np.array([f.time for f in trajectory])
 
 
+def pattern_files(path: str | os.PathLike) -> list[str] | None:
+    """The dump files that the glob ``path`` names, sorted (our ``.siloflow.json`` sidecars left
+    out), or None where ``path`` is no pattern: it holds no ``*``, ``?`` or ``[``, or it exists as
+    written (a run folder named ``silo[v2]`` is that folder). Folders of a pattern that match
+    nothing as patterns are taken as written (``runs/silo[v2]/dump.*``)."""
+    path = os.fspath(path)
+    if not any(c in path for c in "*?[") or os.path.exists(path):
+        return None
+    head, tail = os.path.split(path)
+    found = glob.glob(path) or glob.glob(os.path.join(glob.escape(head), tail))
+    return sorted(f for f in found if not f.endswith(".siloflow.json"))
+
+
 def open_trajectory(path: str | os.PathLike, *, timestep: float | None = None,
                     dimension: int | None = None) -> Sequence[Frame]:
     """Open a trajectory by path: a run directory, an H5MD file, or LAMMPS/LIGGGHTS text dumps.
 
     A run directory means its ``trajectory.h5``. A path containing ``*`` is a glob of dump files
-    (one or several frames each), read in timestep order. Anything else that is not HDF5 is read
+    (one or several frames each), read in timestep order, unless it exists as written
+    (:func:`pattern_files`). Anything else that is not HDF5 is read
     as a LAMMPS text dump. ``timestep`` (time per step, for dumps without ``ITEM: TIME``) and
     ``dimension`` are passed to :class:`~siloflow.io.lammps_dump.LammpsDump`.
     """
     path = os.fspath(path)
     if os.path.isdir(path):
         path = os.path.join(path, "trajectory.h5")
-    if any(c in path for c in "*?["):
-        files = sorted(f for f in glob.glob(path) if not f.endswith(".siloflow.json"))  # not our time sidecars
+    files = pattern_files(path)
+    if files is not None:
         if not files:
             raise InputError(f"{path}: no file matches this pattern")
         from siloflow.io.lammps_dump import LammpsDump

@@ -44,6 +44,7 @@ from siloflow import __version__
 from siloflow.analysis import Options, measure
 from siloflow.errors import InputError, RunError
 from siloflow.io import frame_times, open_source
+from siloflow.io.trajectory import pattern_files
 from siloflow.io.atomic import write_json, write_text
 from siloflow.plot.comparison import draw_figures
 from siloflow.report import render
@@ -148,7 +149,7 @@ def reference_path(dem) -> str:
 def _wall_time(path) -> float | None:
     p = Path(path)
     p = p if p.is_dir() else p.parent
-    if any(c in str(path) for c in "*?["):
+    if pattern_files(path) is not None:
         return None                                    # dumps: no siloflow summary
     try:
         return float(json.loads((p / "summary.json").read_text())["wall_time_s"])
