@@ -104,6 +104,18 @@ def test_overrides_reach_the_run(tmp_path):
     assert summary["discharged"] == 20 and summary["frames"] == 6
 
 
+def test_a_duration_between_snapshots_is_run_to_its_end(tmp_path):
+    """2.5 tau in frames of 1 tau: frames at 0, 1, 2 and 2.5 (it stopped at 2 before, silently)."""
+    out = tmp_path / "o"
+    assert run_cli("void-quick", "--out", str(out), "--set", "run.duration=2.5", "--set", "run.snapshot_interval=1",
+                   "--no-figures") == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 4 and summary["duration_tau"] == pytest.approx(2.5)
+    assert summary["discharged"] == 25                          # the void-quick rate, 10 per tau
+    from siloflow.io.trajectory import frame_times, open_trajectory
+    np.testing.assert_allclose(frame_times(open_trajectory(out)), [0.0, 1.0, 2.0, 2.5])
+
+
 def test_existing_run_needs_force(tmp_path, capsys):
     out = tmp_path / "o"
     assert run_cli("void-quick", "--out", str(out), "--no-figures") == 0

@@ -108,9 +108,14 @@ def replace_run(out: Path, staging: Path) -> None:
 
 
 def snapshot_times(scenario: Scenario) -> np.ndarray:
+    """Every ``run.snapshot_interval`` from 0, and ``run.duration`` itself where it is not one of
+    those (the run goes to its duration, its last interval shorter)."""
     r = scenario.run
     n = int(np.floor(r.duration / r.snapshot_interval + 1e-9))
-    return np.arange(n + 1) * r.snapshot_interval
+    times = np.arange(n + 1) * r.snapshot_interval
+    if r.duration - times[-1] > 1e-9 * r.snapshot_interval:
+        times = np.append(times, r.duration)
+    return times
 
 
 def frames(model, times: Iterable[float]) -> Iterator[Frame]:
