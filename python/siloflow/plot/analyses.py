@@ -80,8 +80,9 @@ def mean_field_figure(mf, path, *, title: str = "") -> Path:
     step = max(1, int(round(len(cx) / 12)))
     X, Z = np.meshgrid(cx[step // 2::step], cz[step // 2::step], indexing="ij")
     U, W = v[step // 2::step, step // 2::step, 0], v[step // 2::step, step // 2::step, -1]
-    speed = float(np.nanmax(np.hypot(U, W))) if np.isfinite(U).any() else 1.0
-    ax.quiver(X, Z, U, W, color="white", angles="xy", scale_units="xy",
+    speed = float(np.nanmax(np.hypot(U, W))) if np.isfinite(U).any() else 0.0
+    if speed > 0:            # (a bed at rest has no arrows to scale: the colours say it all)
+        ax.quiver(X, Z, U, W, color="white", angles="xy", scale_units="xy",
                   scale=speed / (0.9 * step * mf.cell), width=0.006, headwidth=3.5)
     from matplotlib.lines import Line2D
     arrow = Line2D([], [], color="white", marker=r"$\downarrow$", ls="none", markersize=9,
