@@ -328,3 +328,55 @@ def test_unreadable_file(tmp_path):
         LammpsDump([str(missing)])
     with pytest.raises(InputError, match="cannot read"):
         LammpsDump([str(tmp_path)])  # a directory
+
+
+# --------------------------------------------------------------------------- the run's record
+
+RECORD = {"geometry": {"dimension": 2, "width": 10.0, "depth": None, "fill_height": 8.0, "orifice_width": 3.0,
+                       "orifice_shape": "slit", "model": "void", "name": "tiny", "x_centre": 0.0,
+                       "y_centre": 0.0, "z_floor": 0.0},
+          "units": {"d_m": 0.003, "density_kg_m3": 2500.0, "tau_s": 0.0175},
+          "discharge": {"steps": [0, 100, 200], "times": [0.0, 0.25, 0.75], "values": [0, 4, 9]}}
+
+
+def test_the_sidecar_carries_the_runs_container_units_and_discharge(tmp_path):
+    frames = [make_frame(2, n=5, step=100 * k, seed=k) for k in range(3)]
+    path = write_dump(frames, tmp_path / "d", run=RECORD)
+    rec = LammpsDump(path).recorded
+    assert rec["geometry"] == RECORD["geometry"] and rec["units"] == RECORD["units"]
+    times, values = rec["discharge"]
+    assert list(times) == [0.0, 0.25, 0.75] and list(values) == [0, 4, 9]
+    # --timestep wins over the sidecar, for the recorded discharge as for the frames
+    dump = LammpsDump(path, timestep=0.01)
+    assert list(dump.recorded["discharge"][0]) == [0.0, 1.0, 2.0]
+    assert dump.timestep_conflict(0.02) == (100, 1.0)          # make_frame: t = 0.01 step
+    assert dump.timestep_conflict(0.01 * (1 + 1e-12)) is None  # the same, to rounding
+    # an old sidecar, times only: nothing recorded
+    plain = LammpsDump(write_dump(frames, tmp_path / "old")).recorded
+    assert plain == {"geometry": None, "units": None, "discharge": None}
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("geometry", {**RECORD["geometry"], "width": "wide"}, "geometry.width must be a finite number"),
+    ("geometry", {**RECORD["geometry"], "dimension": 4}, "dimension 2 or 3"),
+    ("units", {"d_m": -1.0}, "units must be positive"),
+    ("discharge", {"steps": [0], "times": [0.0, 1.0], "values": [0]}, "differ in length"),
+])
+def test_a_bad_record_in_a_sidecar_is_refused_naming_it(tmp_path, key, value, words):
+    import json
+
+    path = write_dump([make_frame(2, n=3)], tmp_path / "d", run=RECORD)
+    side = json.loads(open(path + ".siloflow.json").read())
+    side[key] = value
+    open(path + ".siloflow.json", "w").write(json.dumps(side))
+    with pytest.raises(InputError, match=f"^{re.escape(path)}.siloflow.json: unreadable time sidecar") as info:
+        LammpsDump(path)
+    assert words in str(info.value)
+
+
+def test_a_pattern_skips_the_folders_it_matches(tmp_path):
+    """``dump.silo.*`` also matches the analysis folder ``dump.silo.analysis`` beside the dump."""
+    write_dump([make_frame(2, n=5, step=3)], tmp_path / "dump.silo.lammpstrj")
+    (tmp_path / "dump.silo.analysis").mkdir()
+    dump = open_trajectory(str(tmp_path / "dump.silo.*"))
+    assert dump.paths == [str(tmp_path / "dump.silo.lammpstrj")] and [f.step for f in dump] == [3]

@@ -1,6 +1,7 @@
 """Our outputs open in the tools users have (OVITO, MDAnalysis, ParaView/pyvista: skipped when
 absent), dumps carry their time, and a running run can be read (docs/formats.md)."""
 
+import json
 import os
 import signal
 import subprocess
@@ -45,13 +46,141 @@ def test_void_dump_has_no_velocity_columns_and_its_time_sidecar(void_run, tmp_pa
     assert (tmp_path / "d.lammpstrj.siloflow.json").exists()
 
 
-def test_an_exported_dump_analyses_like_its_h5md_without_timestep(void_run, tmp_path):
-    main(["export", str(void_run), "--format", "lammps", "--out", str(tmp_path / "d.lammpstrj")])
+def assert_same_analysis(want: dict, got: dict, skip=()) -> None:
+    """Every number of two analysis.json alike, to what a dump's 12 digits allow: 1e-8 relative
+    (1e-9 absolute, for numbers that are 0 up to rounding), 1e-6 for the spot-model fits, whose
+    least squares stop at that; strings, counts and keys exactly. ``skip``: paths left out."""
+    skip = {"/input", "/units/source", *skip}
+
+    def walk(a, b, where):
+        if where in skip:
+            return
+        if isinstance(a, dict):
+            assert a.keys() == b.keys(), where
+            for k in a:
+                walk(a[k], b[k], f"{where}/{k}")
+        elif isinstance(a, list):
+            assert len(a) == len(b), where
+            for k, (x, y) in enumerate(zip(a, b)):
+                walk(x, y, f"{where}[{k}]")
+        elif isinstance(a, float) or isinstance(b, float):
+            rel = 1e-6 if "_fit" in where else 1e-8
+            assert a == pytest.approx(b, rel=rel, abs=1e-9), (where, a, b)
+        else:
+            assert a == b, (where, a, b)
+    walk(want, got, "")
+
+
+@pytest.fixture(scope="module")
+def spot_run(tmp_path_factory):
+    # spot.dz off 0.2: drops of 0.2 d multiples fall on the diffusion's bin edges (13.2 d / 20),
+    # where the dump's last digit would decide the bin of a sample
+    out = tmp_path_factory.mktemp("iop") / "spot"
+    assert main(["run", "spot-quick", "--out", str(out), "--quiet", "--no-figures", "--set", "run.duration=5",
+                 "--set", "spot.dz=0.2020305"]) == 0
+    return out
+
+
+@pytest.mark.parametrize("which", ["void", "spot"])
+def test_an_exported_dump_analyses_like_its_run(which, void_run, spot_run, tmp_path):
+    """The sidecar carries the model (the void's diffusion detrends "linear"), the container
+    (the default places), the units (mm/s, kg/s) and the recorded discharge: every number of
+    analysis.json is the run's, with no option given."""
+    run = {"void": void_run, "spot": spot_run}[which]
+    dump = tmp_path / "d.lammpstrj"
+    assert main(["export", str(run), "--format", "lammps", "--out", str(dump)]) == 0
+    h5 = analyze(run, out=tmp_path / "a", figures=False).data
+    got = analyze(dump, out=tmp_path / "b", figures=False).data
+    # the void packing is a lattice: its nearest neighbours at exactly 1 d, a bin edge of the
+    # histogram, on which side of it the 12th digit decides
+    assert_same_analysis(h5, got, skip={"/packing/nearest_neighbour/density"})
+    assert got["model"] == which and got["geometry"] == h5["geometry"]
+    assert got["units"]["d_m"] == 0.003 and got["units"]["density_kg_m3"] == 2500.0
+    assert got["discharge"]["source"] == "recorded by the run (/observables/discharge)"
+    if which == "void":
+        assert got["diffusion"]["detrend"] == "linear" and got["diffusion"]["tracks"] == 432
+        assert got["diffusion"]["b_p"]["value"] == pytest.approx(0.12710, abs=1e-5)
+        # 10 per tau of 3 mm spheres of 2500 kg/m^3, tau = sqrt(d/g) = 17.5 ms
+        assert got["discharge"]["rate_kg_s"]["value"] == pytest.approx(0.0202105, rel=1e-5)
+    else:
+        assert got["diffusion"]["detrend"] == "flow" and got["geometry"]["orifice_width"] == 4.0
+        assert got["diffusion"]["b_p"]["value"] == pytest.approx(0.00866, abs=1e-5)
+        assert got["discharge"]["rate"]["value"] == pytest.approx(2.2)
+
+
+def test_a_sidecar_without_the_runs_record_analyses_as_before(void_run, tmp_path):
+    """Older sidecars, times only: no model (diffusion detrends "flow"), the container from the
+    box and the particles, no physical units, the discharge counted frame to frame."""
+    import json
+
+    dump = tmp_path / "d.lammpstrj"
+    main(["export", str(void_run), "--format", "lammps", "--out", str(dump)])
+    side = json.loads((tmp_path / "d.lammpstrj.siloflow.json").read_text())
+    for key in ("geometry", "units", "discharge"):
+        del side[key]
+    (tmp_path / "d.lammpstrj.siloflow.json").write_text(json.dumps(side))
     h5 = analyze(void_run, out=tmp_path / "a", figures=False).data
-    dump = analyze(tmp_path / "d.lammpstrj", out=tmp_path / "b", figures=False).data
-    assert dump["time_range"] == h5["time_range"]
-    # the H5MD records the discharge, the dump's is counted frame to frame: the same here
-    assert dump["discharge"]["rate"]["value"] == pytest.approx(h5["discharge"]["rate"]["value"], rel=1e-9)
+    old = analyze(dump, out=tmp_path / "b", figures=False).data
+    assert dump.exists() and old["model"] is None and old["diffusion"]["detrend"] == "flow"
+    assert old["diffusion"]["b_p"]["value"] == pytest.approx(0.157, abs=1e-3)        # the audit's number
+    assert old["time_range"] == h5["time_range"] and "rate_kg_s" not in old["discharge"]
+    assert old["units"]["d_m"] is None and old["geometry"]["fill_height"] != h5["geometry"]["fill_height"]
+    # the discharge is counted frame to frame: the same here
+    assert old["discharge"]["rate"]["value"] == pytest.approx(h5["discharge"]["rate"]["value"], rel=1e-9)
+
+
+def test_analysing_an_export_leaves_the_runs_analysis(tmp_path, capsys):
+    """A file in a run's folder that is not its trajectory.h5 is analysed into FILE.analysis/
+    (a pattern's: NAME.analysis/, NAME up to its wildcard), not over the run's analysis.json."""
+    run = tmp_path / "v"
+    assert main(["run", "void-quick", "--out", str(run), "--quiet", "--no-figures"]) == 0
+    assert main(["analyze", str(run), "--quiet", "--no-figures"]) == 0
+    assert main(["export", str(run), "--format", "lammps"]) == 0
+    before = {name: (run / name).read_bytes() for name in ("analysis.json", "analysis.npz")}
+    capsys.readouterr()
+    assert main(["analyze", str(run / "dump.silo.lammpstrj"), "--quiet", "--no-figures"]) == 0
+    assert f"wrote {run / 'dump.silo.lammpstrj.analysis' / 'analysis.json'}" in capsys.readouterr().out
+    for pattern in ("dump.silo.*", "dump.silo.*"):        # twice: the pattern matches the folder it made
+        assert main(["analyze", str(run / pattern), "--quiet", "--no-figures"]) == 0
+    assert (run / "dump.silo.analysis" / "analysis.json").is_file()
+    assert {name: (run / name).read_bytes() for name in before} == before
+    out = json.loads((run / "dump.silo.lammpstrj.analysis" / "analysis.json").read_text())
+    assert out["diffusion"]["b_p"]["value"] == pytest.approx(
+        json.loads(before["analysis.json"])["diffusion"]["b_p"]["value"], rel=1e-9)
+    # the run's own trajectory.h5 is the run's; an explicit --out is used as given
+    assert main(["analyze", str(run / "trajectory.h5"), "--quiet", "--no-figures"]) == 0
+    assert (run / "analysis.json").read_bytes() != before["analysis.json"]     # its input is named anew
+    assert main(["analyze", str(run / "dump.silo.lammpstrj"), "--quiet", "--no-figures", "--out", str(run)]) == 0
+    assert json.loads((run / "analysis.json").read_text())["input"] == str(run / "dump.silo.lammpstrj")
+    # outside a run, the dump's folder as before
+    other = tmp_path / "elsewhere"
+    assert main(["export", str(run), "--format", "lammps", "--out", str(other / "d.lammpstrj")]) == 0
+    assert main(["analyze", str(other / "d.lammpstrj"), "--quiet", "--no-figures"]) == 0
+    assert (other / "analysis.json").is_file()
+
+
+def test_options_that_differ_from_the_sidecar_win_with_a_warning(void_run, tmp_path, capsys):
+    """The README's --timestep 1e-4 on a void run's dump (0.1 tau per step): a discharge 1000x
+    the run's, as asked, but said on stderr and in the notes, with both values."""
+    dump = tmp_path / "d.lammpstrj"
+    main(["export", str(void_run), "--format", "lammps", "--out", str(dump)])
+    capsys.readouterr()
+    assert main(["analyze", str(dump), "--out", str(tmp_path / "a"), "--quiet", "--no-figures",
+                 "--timestep", "1e-4", "--d", "0.004", "--density", "2500"]) == 0
+    err = capsys.readouterr().err
+    assert ("siloflow: warning: --timestep 0.0001 differs from the times the sidecar d.lammpstrj.siloflow.json "
+            "records: step 10 is at t = 1 tau there (0.1 tau per step), 0.001 tau with --timestep") in err
+    assert ("siloflow: warning: --d 0.004 m differs from the 0.003 m that the sidecar d.lammpstrj.siloflow.json "
+            "records; using --d 0.004") in err
+    assert "--density" not in err                            # the same as the sidecar's
+    data = json.loads((tmp_path / "a" / "analysis.json").read_text())
+    assert sum("differs from" in n for n in data["notes"]) == 2
+    assert data["discharge"]["rate"]["value"] == pytest.approx(1e4, rel=1e-9)      # the option won
+    assert data["units"]["d_m"] == 0.004 and data["units"]["source"] == "--d"
+    # the sidecar's own values (to rounding): no warning
+    assert main(["analyze", str(dump), "--out", str(tmp_path / "b"), "--quiet", "--no-figures",
+                 "--timestep", "0.1", "--d", "0.003"]) == 0
+    assert "warning" not in capsys.readouterr().err
 
 
 def test_a_dump_of_unknown_time_is_refused(void_run, tmp_path, capsys):
@@ -112,6 +241,49 @@ def test_physical_h5md_export_values(tmp_path):
         assert f["particles/trajectory/box/edges/value"].shape == (4, 3)
         units = f["h5md/modules/units"].attrs         # H5MD's units module declares the system
         assert list(units["version"]) == [1, 0] and units["system"] == b"SI"
+
+
+def test_physical_h5md_export_of_a_2d_run_leaves_no_zero_in_a_gone_row(tmp_path):
+    """A 2D run's (x, z) is padded to (x, 0, z), but a particle that left is NaN in y too."""
+    frames = [Frame(step=k, time=float(k), positions=np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]),
+                    ids=np.arange(3), species=np.zeros(3, np.int32), box=np.array([[-5, 5], [0, 10.0]]))
+              for k in range(2)]
+    frames[1].positions[1] = np.nan
+    import h5py
+    with h5py.File(write_physical_h5md(frames, tmp_path / "t.h5md", d_m=0.002, tau_s=0.01), "r") as f:
+        p = f["particles/trajectory/position/value"][()]
+    assert list(np.isnan(p[1]).all(-1)) == [False, True, False] and not np.isnan(p[0]).any()
+    np.testing.assert_allclose(p[1, 2], [5e6 * 2, 0.0, 6e6 * 2])
+
+
+def test_siloflow_reads_its_physical_h5md_export_back(void_run, tmp_path, capsys):
+    """In d and tau again (/parameters d_m, tau_s); a 2D run's y padding dropped. A physical-units
+    H5MD without them is refused, exit 2, saying what to analyse instead."""
+    frames = frames_3d()
+    back = H5MDTrajectory(write_physical_h5md(frames, tmp_path / "t.h5md", d_m=0.003, tau_s=0.0175))
+    assert back.dimension == 3 and len(back) == 4 and list(back.times) == pytest.approx([0, 0.1, 0.2, 0.3])
+    for want, got in zip(frames, back):
+        np.testing.assert_allclose(got.positions, want.positions, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(got.velocities, want.velocities, rtol=1e-14, atol=1e-14)
+        assert np.isnan(got.positions).any(-1).sum() == np.isnan(want.positions).any(-1).sum()
+    np.testing.assert_allclose(back.box, frames[0].box, atol=1e-12)
+    # a 2D run through the command line: the run's numbers, units included
+    assert main(["export", str(void_run), "--format", "h5md", "--out", str(tmp_path / "v.h5md")]) == 0
+    assert H5MDTrajectory(tmp_path / "v.h5md").dimension == 2
+    h5 = analyze(void_run, out=tmp_path / "a", figures=False).data
+    got = analyze(tmp_path / "v.h5md", out=tmp_path / "b", figures=False).data
+    # no /observables in the export (MDAnalysis's reader): its discharge is counted frame to frame
+    assert_same_analysis(h5, got, skip={"/packing/nearest_neighbour/density", "/discharge/source"})
+    assert got["units"] == {**h5["units"], "source": "trajectory /parameters"} and got["model"] == "void"
+    # another code's physical-units H5MD: no d_m to go back to d
+    import h5py
+    with h5py.File(tmp_path / "v.h5md", "a") as f:
+        del f["parameters"].attrs["d_m"]
+    capsys.readouterr()
+    assert main(["analyze", str(tmp_path / "v.h5md"), "--quiet", "--no-figures", "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"siloflow: error: {tmp_path / 'v.h5md'}: an H5MD file in physical units") and \
+        "analyse the run folder (or its trajectory.h5) instead" in err and err.count("\n") == 1
 
 
 def test_mdanalysis_opens_the_h5md_export_and_a_constant_n_dump(void_run, tmp_path):

@@ -214,7 +214,9 @@ def _clear_writer_flag(path) -> None:
 
 
 class H5MDTrajectory:
-    """Read an H5MD trajectory frame by frame (any writer's, as long as it has position).
+    """Read an H5MD trajectory frame by frame (any writer's, as long as it has position), in d
+    and tau: also siloflow's own export in physical units (:func:`write_physical_h5md`), which
+    is converted back with its ``/parameters`` ``d_m`` and ``tau_s``.
 
     >>> traj = H5MDTrajectory("runs/demo/trajectory.h5")    # doctest: +SKIP
     >>> len(traj), traj.dimension, traj[0].positions.shape   # doctest: +SKIP
@@ -223,34 +225,82 @@ class H5MDTrajectory:
     def __init__(self, path):
         self.path = str(path)
         self.file = f = open_for_reading(self.path)             # also while a run writes it
-        if _POS not in f:
+        # nm and ps per d and tau, and the axes kept (a 2D run's export pads y): 1, 1, all
+        self._length, self._time, self._axes = 1.0, 1.0, slice(None)
+        if _POS in f:
+            group = "particles/all"
+        elif f"{_PHYS}/position" in f:
+            group = _PHYS
+            self._physical(f)
+        else:
             raise InputError(f"{self.path}: not an H5MD trajectory (no /{_POS})")
-        pos = f[_POS]["value"]
-        self.n_frames = min(pos.shape[0], f[_POS]["step"].shape[0], f[_POS]["time"].shape[0])
-        self.dimension = int(pos.shape[2])
-        part = f["particles/all"]
+        self._pos, self._vel = f"{group}/position", f"{group}/velocity"
+        pos = f[self._pos]["value"]
+        self.n_frames = min(pos.shape[0], f[self._pos]["step"].shape[0], f[self._pos]["time"].shape[0])
+        part = f[group]
         n = pos.shape[1]
         self.ids = part["id"][()] if "id" in part and part["id"].ndim == 1 else np.arange(n)
         self.species = part["species"][()] if "species" in part and part["species"].ndim == 1 \
             else np.zeros(n, dtype=np.int32)
-        edges = part["box/edges"][()] if "box/edges" in part else np.full(self.dimension, np.nan)
-        lower = part["box/lower"][()] if "box/lower" in part else np.zeros(self.dimension)
+        if group == _PHYS:
+            self.dimension = self._dimension_of_physical(f)
+            axes = [0, 2] if self.dimension == 2 else [0, 1, 2]
+            self._axes = axes
+            edges = part["box/edges/value"][0] if "box/edges/value" in part and len(part["box/edges/value"]) \
+                else np.full(3, np.nan)
+            lower = part["box/lower"][()] if "box/lower" in part else np.zeros(3)
+            edges, lower = edges[axes] / self._length, lower[axes] / self._length
+        else:
+            self.dimension = int(pos.shape[2])
+            edges = part["box/edges"][()] if "box/edges" in part else np.full(self.dimension, np.nan)
+            lower = part["box/lower"][()] if "box/lower" in part else np.zeros(self.dimension)
         self.box = np.stack([lower, lower + edges], axis=1)
-        self.has_velocities = _VEL in f
-        self.times = f[_POS]["time"][: self.n_frames]
-        self.steps = f[_POS]["step"][: self.n_frames]
+        self.has_velocities = self._vel in f
+        self.has_discharge = _DIS in f
+        self.times = f[self._pos]["time"][: self.n_frames] / self._time
+        self.steps = f[self._pos]["step"][: self.n_frames]
+
+    def _physical(self, f) -> None:
+        """Scales of siloflow's physical-units export, or an input error saying what it is."""
+        attrs = f["parameters"].attrs if "parameters" in f else {}
+        try:
+            d_m, tau_s = float(attrs["d_m"]), float(attrs["tau_s"])
+        except (KeyError, TypeError, ValueError):
+            d_m = tau_s = float("nan")
+        units = (f[f"{_PHYS}/position/value"].attrs.get("unit"), f[f"{_PHYS}/position/time"].attrs.get("unit"))
+        units = tuple(u.decode() if isinstance(u, bytes) else u for u in units)
+        if not (np.isfinite(d_m) and d_m > 0 and np.isfinite(tau_s) and tau_s > 0) or \
+                units != (PHYSICAL_UNITS["length"], PHYSICAL_UNITS["time"]):
+            raise InputError(f"{self.path}: an H5MD file in physical units (/{_PHYS}) without siloflow's "
+                             "/parameters d_m and tau_s and nm/ps unit attributes to convert it back to d and "
+                             "tau; analyse the run folder (or its trajectory.h5) instead")
+        self._length, self._time = d_m * 1e9, tau_s * 1e12
+
+    def _dimension_of_physical(self, f) -> int:
+        """2 where the export padded a 2D run: its /parameters say so, or (older exports) the
+        box is 1 d deep round y = 0 and every y of the first frame is exactly 0."""
+        dim = f["parameters"].attrs.get("dimension") if "parameters" in f else None
+        if dim is not None:
+            return int(dim)
+        part = f[_PHYS]
+        if "box/lower" not in part or "box/edges/value" not in part or not len(part["box/edges/value"]):
+            return 3
+        lower_y, edge_y = part["box/lower"][1] / self._length, part["box/edges/value"][0][1] / self._length
+        y = part["position/value"][0][:, 1] if self.n_frames else np.zeros(0)
+        flat = bool(np.all(y[np.isfinite(y)] == 0.0))
+        return 2 if flat and abs(lower_y + 0.5) < 1e-9 and abs(edge_y - 1.0) < 1e-9 else 3
 
     @property
     def scenario_text(self) -> str:
         return str(self.file["parameters"].attrs.get("scenario", "")) if "parameters" in self.file else ""
 
     def discharge(self) -> tuple[np.ndarray, np.ndarray]:
-        """Times and cumulative discharge counts."""
+        """Times and cumulative discharge counts (zeros where the file records none: ``has_discharge``)."""
         if _DIS not in self.file:
             return self.times, np.zeros(self.n_frames, dtype=np.int64)
         g = self.file[_DIS]
         n = min(g["value"].shape[0], g["time"].shape[0])
-        return g["time"][:n], g["value"][:n]
+        return g["time"][:n] / self._time, g["value"][:n]
 
     def __len__(self) -> int:
         return self.n_frames
@@ -268,19 +318,41 @@ class H5MDTrajectory:
             index += self.n_frames
         if not 0 <= index < self.n_frames:
             raise IndexError(f"frame {index} out of range (0..{self.n_frames - 1})")
-        vel = self.file[_VEL]["value"][index] if self.has_velocities else None
+        pos = self.file[self._pos]["value"][index][:, self._axes]
+        vel = self.file[self._vel]["value"][index][:, self._axes] if self.has_velocities else None
+        if self._length != 1.0 or self._time != 1.0:                # physical units: back to d, tau
+            pos = pos / self._length
+            vel = None if vel is None else vel * (self._time / self._length)
         return Frame(step=int(self.steps[index]), time=float(self.times[index]),
-                     positions=self.file[_POS]["value"][index], ids=self.ids, species=self.species,
+                     positions=pos, ids=self.ids, species=self.species,
                      box=self.box, velocities=vel)
 
-    def __iter__(self):
-        for i in range(self.n_frames):
-            yield self[i]
+    def __iter__(self) -> "_Frames":
+        return _Frames(self)
 
     def close(self) -> None:
         self.file.close()
 
 
+class _Frames:
+    """An iterator over an H5MD trajectory's frames that names the trajectory, so that
+    ``write_dump(iter(traj), ...)`` can put the run's container and units in its sidecar."""
+
+    def __init__(self, trajectory: H5MDTrajectory):
+        self.trajectory, self._next = trajectory, 0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> Frame:
+        if self._next >= self.trajectory.n_frames:
+            raise StopIteration
+        self._next += 1
+        return self.trajectory[self._next - 1]
+
+
+#: The particle group of :func:`write_physical_h5md` (the name MDAnalysis looks for).
+_PHYS = "particles/trajectory"
 #: Units the MDAnalysis H5MD reader knows, in which :func:`write_physical_h5md` writes.
 PHYSICAL_UNITS = {"length": "nm", "time": "ps", "velocity": "nm ps-1"}
 
@@ -293,7 +365,10 @@ def write_physical_h5md(trajectory, path, *, d_m: float, tau_s: float, scenario_
     particle diameter ``d_m`` (m) and ``tau_s`` (s): positions in nm, times in ps, velocities
     in nm/ps, each with its ``unit`` attribute; positions are 3D (a 2D run's ``(x, z)`` becomes
     ``(x, 0, z)``), the box is a time-dependent ``edges`` element, and the particle group is
-    ``/particles/trajectory`` (the name MDAnalysis looks for). Particles that left are NaN.
+    ``/particles/trajectory`` (the name MDAnalysis looks for). Particles that left are NaN in
+    every axis. ``/parameters`` holds ``d_m``, ``tau_s``, the run's ``dimension`` and, where
+    ``trajectory`` is an H5MD file, its other parameters (density, model), so that
+    :class:`H5MDTrajectory` reads the file back in d and tau.
 
     >>> import MDAnalysis as mda                                              # doctest: +SKIP
     >>> u = mda.Universe("runs/demo/dem/trajectory.h5md")                      # doctest: +SKIP
@@ -303,7 +378,14 @@ def write_physical_h5md(trajectory, path, *, d_m: float, tau_s: float, scenario_
     nm, ps = d_m * 1e9, tau_s * 1e12
     first = trajectory[0]
     n, dim = first.positions.shape
-    pad = (lambda a: a) if dim == 3 else (lambda a: np.insert(a, 1, 0.0, axis=1))
+    def pad(a):
+        if dim == 3:
+            return a
+        out = np.insert(a, 1, 0.0, axis=1)
+        out[np.isnan(a).any(axis=1)] = np.nan         # a particle that left: NaN in y too, not 0
+        return out
+    source = getattr(trajectory, "file", None)
+    params = {k: v for k, v in source["parameters"].attrs.items()} if source is not None and "parameters" in source else {}
     box = np.asarray(first.box, dtype=np.float64)
     lower = box[:, 0] if dim == 3 else np.array([box[0, 0], -0.5, box[1, 0]])
     edges = (box[:, 1] - box[:, 0]) if dim == 3 else np.array([box[0, 1] - box[0, 0], 1.0, box[1, 1] - box[1, 0]])
@@ -328,8 +410,9 @@ def write_physical_h5md(trajectory, path, *, d_m: float, tau_s: float, scenario_
             if name in part:
                 part[name]["value"].attrs["unit"] = PHYSICAL_UNITS[unit]
                 part[name]["time"].attrs["unit"] = PHYSICAL_UNITS["time"]
-        f.create_group("parameters").attrs.update({"scenario": scenario_text, "d_m": d_m, "tau_s": tau_s,
-                                                   "units": "positions nm, times ps, velocities nm/ps"})
+        params.update({"scenario": scenario_text, "d_m": d_m, "tau_s": tau_s, "dimension": np.int32(dim),
+                       "units": "positions nm, times ps, velocities nm/ps"})
+        f.create_group("parameters").attrs.update(params)
         for frame in trajectory:
             check()
             t = float(frame.time) * ps

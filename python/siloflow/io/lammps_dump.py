@@ -5,9 +5,13 @@ We write one canonical layout (docs/formats.md, "LAMMPS text dumps"): no ``ITEM:
 velocities (DEM; void and spot frames have none, and zeros would look like data). The time of
 each frame goes instead into a sidecar, ``DUMP.siloflow.json`` (the step and time of every
 frame: spot and void runs step by events, at uneven times), which this reader uses, so a dump
-siloflow wrote analyses like its H5MD with no ``--timestep``. ``constant_n=True`` writes every
-particle in every frame, those that left parked below the floor (MDAnalysis needs a fixed atom
-count); the sidecar names the parking height, and this reader turns them back into NaN.
+siloflow wrote analyses like its H5MD with no ``--timestep``. A dump exported from a run's H5MD
+also gets in its sidecar what the analysis takes from that file and the dump cannot say: the
+container (``geometry``: the model, fill height, orifice, width and depth), the physical scale
+(``units``: d_m, density_kg_m3, tau_s) and the discharge the run recorded (``discharge``), so
+that it analyses like the run. ``constant_n=True`` writes every particle in every frame, those
+that left parked below the floor (MDAnalysis needs a fixed atom count); the sidecar names the
+parking height, and this reader turns them back into NaN.
 Atom ids are siloflow's plus one (LAMMPS's start at 1), and every frame's box reaches
 ``FLOOR_REACH`` below the floor, so that it is the same box in every frame; the sidecar records
 both, and this reader undoes them. A sidecar may also hold ``box``, the container's bounds
@@ -62,7 +66,8 @@ _COORDINATE_FORMS = (("", False), ("u", False), ("s", True), ("su", True))
 # --------------------------------------------------------------------------- writing
 
 
-def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: bool = False) -> str:
+def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: bool = False,
+               run=None) -> str:
     """Write frames, concatenated, to one text dump with the canonical header and its time
     sidecar ``PATH.siloflow.json``; returns the path.
 
@@ -70,8 +75,18 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
     unless ``constant_n``: then every particle, those that left at ``PARK_BELOW`` d under the
     box. 2D frames ``(x, z)`` become ``x 0 z`` in a box one d thick, so the vertical axis stays
     z. The box reaches below the floor far enough to hold the centres already in the orifice.
+
+    ``run``: the H5MD trajectory the frames come from (or its
+    :func:`~siloflow.io.source.run_record`), whose container, units and discharge go into the
+    sidecar; by default the one whose iterator ``frames`` is (``iter(H5MDTrajectory(...))``
+    names it), else none, and the sidecar has times only.
     """
     path = os.fspath(path)
+    if run is None:
+        run = getattr(frames, "trajectory", None)
+    if run is not None and not isinstance(run, dict):
+        from siloflow.io.source import run_record      # lazily: io.source reads dumps with this module
+        run = run_record(run)
     steps, times, dims, park, floor = [], [], set(), None, None
     with atomic_path(path) as tmp:                   # written whole, then renamed: never half a dump
         try:
@@ -87,21 +102,30 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
                 times.append(float(frame.time))
                 dims.add(frame.dimension)
     write_sidecar(path, steps, times, dimension=dims.pop() if len(dims) == 1 else None, constant_n=constant_n,
-                  parked_below_z=park, id_offset=ID_OFFSET, floor_z=floor)
+                  parked_below_z=park, id_offset=ID_OFFSET, floor_z=floor, run=run)
     return path
+
+
+#: What a sidecar's ``geometry`` holds (io.source.Geometry's fields), and which may be null.
+GEOMETRY_KEYS = {"dimension": False, "width": False, "depth": True, "fill_height": False,
+                 "orifice_width": True, "orifice_shape": True, "model": True, "name": True,
+                 "x_centre": False, "y_centre": False, "z_floor": False}
+UNIT_KEYS = ("d_m", "density_kg_m3", "tau_s")
 
 
 def write_sidecar(path: str | os.PathLike, steps: Sequence[int], times: Sequence[float], *,
                   dimension: int | None, constant_n: bool = False, parked_below_z: float | None = None,
                   id_offset: int = ID_OFFSET, floor_z: float | None = None,
-                  box: Sequence[Sequence[float]] | None = None) -> str:
+                  box: Sequence[Sequence[float]] | None = None, run: dict | None = None) -> str:
     """Write ``PATH.siloflow.json`` beside the dump ``path``: the step and time of each of its
     frames and what the dump's box does not say; returns the sidecar's path.
 
     ``floor_z``: the container's floor (the dump's box reaches below it); ``box``: the
     container's bounds ``[[xlo, xhi], [ylo, yhi], [zlo, zhi]]`` in the dump's axes (y from -0.5
     to 0.5 for a 2D frame), for dumps whose box is wider than the container; the reader gives
-    the frames this box. Readers before ``box`` ignore it (the format stays version 1).
+    the frames this box. ``run``: :func:`~siloflow.io.source.run_record` of the run the frames
+    come from; its ``geometry``, ``units`` and ``discharge`` are written as they are. Readers
+    before ``box`` and ``run`` ignore them (the format stays version 1).
     """
     path = os.fspath(path)
     side = {"format": "siloflow dump sidecar", "version": 1, "dump": os.path.basename(path),
@@ -110,6 +134,9 @@ def write_sidecar(path: str | os.PathLike, steps: Sequence[int], times: Sequence
             "times": [float(t) for t in times]}
     if box is not None:
         side["box"] = [[float(lo), float(hi)] for lo, hi in box]
+    for key in ("geometry", "units", "discharge"):
+        if run and run.get(key) is not None:
+            side[key] = run[key]
     try:
         write_json(path + SIDECAR, side)
     except OSError as exc:
@@ -200,6 +227,9 @@ class LammpsDump(Sequence):
         if isinstance(paths, (str, os.PathLike)):
             paths = [paths]
         self.paths = [os.fspath(p) for p in paths]
+        if len(self.paths) > 1:
+            # a pattern matches folders too: "dump.silo.*" the analysis folder dump.silo.analysis
+            self.paths = [p for p in self.paths if not os.path.isdir(p)] or self.paths[:1]
         if not self.paths:
             raise InputError("no LAMMPS dump files given")
         if dimension not in (None, 2, 3):
@@ -255,6 +285,34 @@ class LammpsDump(Sequence):
         below the floor and beyond the walls."""
         return all(side is not None and (side["floor_z"] is not None or side["box"] is not None)
                    for side in self.sidecars.values())
+
+    @property
+    def recorded(self) -> dict:
+        """What the sidecars record of the run the dumps come from: ``geometry`` and ``units``
+        (dicts, from the first sidecar that has them, else None) and ``discharge`` (times and
+        cumulative counts, in step order, from every sidecar that has it, else None; the times
+        are ``step * timestep`` where ``timestep`` is given, as the frames' are)."""
+        sides = [s for s in self.sidecars.values() if s is not None]
+        out = {key: next((s[key] for s in sides if s[key] is not None), None) for key in ("geometry", "units")}
+        seen = {}
+        for s in sides:
+            if s["discharge"] is not None:
+                seen.update(zip(s["discharge"][0], zip(*s["discharge"][1:])))   # a step twice: once
+        out["discharge"] = None
+        if seen:
+            steps = sorted(seen)
+            times = [s * self.timestep if self.timestep is not None else seen[s][0] for s in steps]
+            out["discharge"] = (np.array(times), np.array([seen[s][1] for s in steps], dtype=np.int64))
+        return out
+
+    def timestep_conflict(self, timestep: float) -> tuple[int, float] | None:
+        """The step and sidecar time of the first frame whose time ``step * timestep`` differs
+        from the time its sidecar records (by more than 1e-9 relative), or None."""
+        for e in self._entries:
+            t = self._sidecar_time(e) if e.time is None else None
+            if t is not None and abs(e.step * timestep - t) > 1e-9 * max(abs(t), abs(e.step * timestep)):
+                return e.step, t
+        return None
 
     @property
     def times(self) -> np.ndarray:
@@ -323,9 +381,59 @@ def _read_sidecar(path: str) -> dict | None:
                 raise ValueError("box must be three finite [lo, hi] pairs")
         return {"times": {int(s): float(t) for s, t in zip(data["steps"], data["times"])},
                 "parked_below_z": data.get("parked_below_z"), "id_offset": int(data.get("id_offset", 0)),
-                "floor_z": data.get("floor_z"), "box": box}
+                "floor_z": data.get("floor_z"), "box": box, "geometry": _sidecar_geometry(data.get("geometry")),
+                "units": _sidecar_units(data.get("units")), "discharge": _sidecar_discharge(data.get("discharge"))}
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(f"{side}: unreadable time sidecar of {path} ({exc}); delete it and give --timestep") from None
+
+
+def _finite(value, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise ValueError(f"{what} must be a finite number, not {value!r}")
+    return float(value)
+
+
+def _sidecar_geometry(geo) -> dict | None:
+    """A sidecar's ``geometry``, checked (None where it has none); keys we do not know are left out."""
+    if geo is None:
+        return None
+    if not isinstance(geo, dict):
+        raise ValueError("geometry must be an object")
+    out = {}
+    for key, nullable in GEOMETRY_KEYS.items():
+        value = geo.get(key)
+        if value is None and nullable:
+            out[key] = None
+        elif key in ("orifice_shape", "model", "name"):
+            if not isinstance(value, str):
+                raise ValueError(f"geometry.{key} must be a string, not {value!r}")
+            out[key] = value
+        else:
+            out[key] = _finite(value, f"geometry.{key}")
+    if out["dimension"] not in (2, 3) or out["width"] <= 0 or out["fill_height"] <= 0:
+        raise ValueError("geometry needs dimension 2 or 3 and a positive width and fill_height")
+    out["dimension"] = int(out["dimension"])
+    return out
+
+
+def _sidecar_units(units) -> dict | None:
+    if units is None:
+        return None
+    if not isinstance(units, dict):
+        raise ValueError("units must be an object")
+    out = {k: None if units.get(k) is None else _finite(units[k], f"units.{k}") for k in UNIT_KEYS}
+    if any(v is not None and v <= 0 for v in out.values()):
+        raise ValueError("units must be positive")
+    return out
+
+
+def _sidecar_discharge(dis) -> tuple[list[int], list[float], list[int]] | None:
+    if dis is None:
+        return None
+    steps, times, values = dis["steps"], dis["times"], dis["values"]
+    if not len(steps) == len(times) == len(values):
+        raise ValueError("discharge steps, times and values differ in length")
+    return [int(s) for s in steps], [_finite(t, "discharge.times") for t in times], [int(v) for v in values]
 
 
 @dataclass(frozen=True)

@@ -8,24 +8,31 @@ write one); other boxes often reach below the floor, so where the box's bottom l
 1 d under the lowest particle of the first frame the floor is taken at that particle's bottom,
 with a note.
 
+A sidecar written by ``siloflow export`` also carries what the run's H5MD told the analysis
+(:func:`run_record`: the container and model, the units, the recorded discharge), which is then
+used as the H5MD's would be, so that the export analyses like the run.
+
 Dumps whose particle diameter is not 1 are rescaled to units of their diameter, with
 ``tau = sqrt(d / g)`` (``g`` = 9.81 for SI dumps, whose diameter is under 0.1; otherwise 1).
+
+Output goes to ``out``, else the run directory (a run folder, or its own ``trajectory.h5``), else
+the input file's folder; but a file in a run's folder that is not its ``trajectory.h5`` (an
+export) gets ``FILE.analysis/`` beside it (:func:`default_out_dir`): the run's analysis stays.
 """
 
 from __future__ import annotations
 
-import glob
 import math
 import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from siloflow.errors import InputError
 from siloflow.theory import particle_volume
-from siloflow.io.trajectory import Frame, frame_times, open_trajectory
+from siloflow.io.trajectory import Frame, frame_times, open_trajectory, pattern_files
 from siloflow.scenario import validate
 
 
@@ -106,6 +113,57 @@ class Source:
     out_dir: Path
     notes: list[str] = field(default_factory=list)
     discharge_counts: tuple[np.ndarray, np.ndarray] | None = None
+    #: options that override what the input records (also in ``notes``): ``analyze`` prints them
+    warnings: list[str] = field(default_factory=list)
+
+
+#: A folder holding this is a siloflow run (siloflow.run.RUN_MARKER; not imported: io stays below run).
+RUN_MARKER = "scenario.toml"
+#: What :func:`default_out_dir` appends to the name of a file in a run's folder.
+ANALYSIS_SUFFIX = ".analysis"
+
+
+def default_out_dir(path) -> Path:
+    """Where the analysis of ``path`` goes without ``--out``: a run folder, or the folder of its
+    own ``trajectory.h5``, is the run's; other files (and dump patterns) go to their folder,
+    unless it holds a run (``scenario.toml``): then to ``NAME.analysis`` beside them (``NAME``:
+    the file's name, or a pattern's up to its first wildcard), not over the run's analysis."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        return Path(path)
+    files = pattern_files(path)
+    first = Path(files[0] if files else path)
+    folder = first.parent if str(first.parent) else Path(".")
+    own = folder / "trajectory.h5"
+    if not (folder / RUN_MARKER).is_file() or (files is None and own.exists() and os.path.samefile(first, own)):
+        return folder
+    tail = os.path.basename(path)
+    wild = [tail.index(c) for c in "*?[" if c in tail]
+    if files is None or not wild:             # a file, or a pattern in the folders only
+        name = first.name
+    else:
+        name = tail[:min(wild)].rstrip("._-") or "dumps"
+    return folder / (name + ANALYSIS_SUFFIX)
+
+
+def run_record(traj) -> dict | None:
+    """What the analysis of an H5MD trajectory takes from the file beyond its frames, for the
+    sidecar of a dump exported from it: ``geometry`` (a :class:`Geometry` as a dict, where the
+    file's scenario gives it), ``units`` (its /parameters d_m, density_kg_m3, tau_s) and
+    ``discharge`` (the recorded cumulative counts). None for other trajectories."""
+    if not (hasattr(traj, "file") and hasattr(traj, "scenario_text")):
+        return None
+    geo = _scenario_geometry(traj, traj.path)
+    units = _h5md_units(traj)
+    scale = {k: getattr(units, k) for k in ("d_m", "density_kg_m3", "tau_s")}
+    record = {"geometry": None if geo is None else asdict(geo),
+              "units": scale if any(v is not None for v in scale.values()) else None}
+    if getattr(traj, "has_discharge", False):
+        times, values = traj.discharge()
+        steps = traj.file["observables/discharge/step"][:len(times)]
+        record["discharge"] = {"steps": [int(s) for s in steps], "times": [float(t) for t in times],
+                               "values": [int(v) for v in values]}
+    return record
 
 
 def open_source(path, *, d: float | None = None, density: float | None = None,
@@ -123,45 +181,80 @@ def open_source(path, *, d: float | None = None, density: float | None = None,
                          f"{os.path.basename(traj.paths[0])}.siloflow.json): give --timestep, the time "
                          "per step in tau (e.g. 1e-4 for the default dem.dt)")
     notes: list[str] = []
-    if out is not None:
-        out_dir = Path(out)
-    elif os.path.isdir(path):
-        out_dir = Path(path)
-    else:
-        first = Path(sorted(glob.glob(path))[0]) if any(c in path for c in "*?[") else Path(path)
-        out_dir = first.parent if str(first.parent) else Path(".")
+    out_dir = Path(out) if out is not None else default_out_dir(path)
+    warnings: list[str] = []
     counts = None
     if hasattr(traj, "file") and hasattr(traj, "scenario_text"):       # H5MD
         geo, units = _from_h5md(traj, path)
-        counts = traj.discharge()
-        if len(counts[0]) < 2:
+        counts = traj.discharge() if getattr(traj, "has_discharge", True) else None
+        if counts is not None and len(counts[0]) < 2:
             counts = None
+        where = f"{path}'s /parameters"
     else:
-        traj, geo, units = _from_dump(traj, path, d, density, gravity, notes)
+        if timestep is not None and hasattr(traj, "timestep_conflict"):
+            warnings += _timestep_warning(traj, timestep)
+        where = f"the sidecar {_sidecar_name(traj)}"
+        traj, geo, units, counts = _from_dump(traj, path, d, density, gravity, notes)
+    # The option wins, as documented, but a value that differs from the input's own is
+    # usually a mistake (--timestep 1e-4 on a void run's dump: rates hundreds of times too high): say so.
+    for option, value, recorded, unit in (("--d", d, units.d_m, " m"), ("--density", density, units.density_kg_m3, " kg/m^3")):
+        if value is not None and recorded is not None and _differs(value, recorded):
+            warnings.append(f"{option} {value:g}{unit} differs from the {recorded:g}{unit} that {where} records; "
+                            f"using {option} {value:g}")
     if d is not None:
         units.d_m, units.source = d, "--d"
         units.tau_s = math.sqrt(d / 9.81)
     if density is not None:
         units.density_kg_m3 = density
-    return Source(path, traj, geo, units, out_dir, notes, counts)
+    return Source(path, traj, geo, units, out_dir, notes + warnings, counts, warnings)
 
 
-def _from_h5md(traj, path: str) -> tuple[Geometry, Units]:
+def _differs(a: float, b: float) -> bool:
+    return abs(a - b) > 1e-9 * max(abs(a), abs(b))
+
+
+def _timestep_warning(dump, timestep: float) -> list[str]:
+    clash = dump.timestep_conflict(timestep)
+    if clash is None:
+        return []
+    step, t = clash
+    side = _sidecar_name(dump)
+    per = f" ({t / step:.6g} tau per step)" if step else ""
+    return [f"--timestep {timestep:g} differs from the times the sidecar {side} records: step {step} is at "
+            f"t = {t:.6g} tau there{per}, {step * timestep:.6g} tau with --timestep; using --timestep "
+            "(leave it out to use the sidecar's times)"]
+
+
+def _sidecar_name(dump) -> str:
+    """The (first) sidecar's file name, for messages."""
+    sides = [p for p, side in getattr(dump, "sidecars", {}).items() if side is not None]
+    return os.path.basename(sides[0] if sides else dump.paths[0]) + ".siloflow.json"
+
+
+def _h5md_units(traj) -> Units:
     attrs = dict(traj.file["parameters"].attrs) if "parameters" in traj.file else {}
-    units = Units(_num(attrs.get("d_m")), _num(attrs.get("density_kg_m3")), _num(attrs.get("tau_s")),
-                  "trajectory /parameters")
+    return Units(_num(attrs.get("d_m")), _num(attrs.get("density_kg_m3")), _num(attrs.get("tau_s")),
+                 "trajectory /parameters")
+
+
+def _scenario_geometry(traj, path: str) -> Geometry | None:
+    """The container as the H5MD's scenario gives it, or None (no scenario, or one that does not load)."""
     text = traj.scenario_text
-    box = traj.box
     dim = traj.dimension
     if text:
         try:
             scn = validate(tomllib.loads(text), f"{path} /parameters scenario")
             c, o = scn.container, scn.orifice
             return Geometry(dim, c.width, c.depth if dim == 3 else None, c.fill_height, o.width,
-                            o.shape, scn.model, scn.name), units
+                            o.shape, scn.model, scn.name)
         except (InputError, tomllib.TOMLDecodeError):
             pass
-    return _geometry_from_frames(traj, box, dim), units
+    return None
+
+
+def _from_h5md(traj, path: str) -> tuple[Geometry, Units]:
+    geo = _scenario_geometry(traj, path)
+    return geo or _geometry_from_frames(traj, traj.box, traj.dimension), _h5md_units(traj)
 
 
 def _geometry_from_frames(traj, box: np.ndarray, dim: int) -> Geometry:
@@ -176,10 +269,26 @@ def _geometry_from_frames(traj, box: np.ndarray, dim: int) -> Geometry:
 
 def _from_dump(traj, path, d, density, gravity, notes):
     known = getattr(traj, "geometry_known", True)    # a siloflow sidecar gives the container
+    recorded = getattr(traj, "recorded", {})         # and, from an export, what the run's H5MD said
     first = traj[0]
     dim = first.dimension
     units = Units(source="none")
     diam = float(np.median(2 * first.radius[first.present])) if first.radius is not None and first.present.any() else 1.0
+    counts, geo = None, None
+    if abs(diam - 1.0) <= 1e-3:                      # in d, as the run was: its record applies
+        rec = recorded.get("units")
+        if rec is not None:
+            units = Units(rec["d_m"], rec["density_kg_m3"], rec["tau_s"], "dump sidecar (the run's /parameters)")
+        counts = recorded.get("discharge")
+        if counts is not None and len(counts[0]) < 2:
+            counts = None
+        geo = recorded.get("geometry")
+        if geo is not None and geo["dimension"] != dim:
+            notes.append(f"the sidecar's container is {geo['dimension']}D, the dump's frames {dim}D: "
+                         "the container is taken from the dump's box and particles")
+            geo = None
+        if geo is not None:
+            return traj, Geometry(**geo), units, counts
     if abs(diam - 1.0) > 1e-3:
         g = gravity if gravity is not None else (9.81 if diam < 0.1 else 1.0)
         tau = math.sqrt(diam / g)
@@ -192,7 +301,7 @@ def _from_dump(traj, path, d, density, gravity, notes):
     box = np.array(first.box, dtype=np.float64)
     if not known:
         _floor_from_particles(first, box, notes)
-    return traj, _geometry_from_frames(traj, box, dim), units
+    return traj, _geometry_from_frames(traj, box, dim), units, counts
 
 
 #: How far (d) a dump's box may reach below the lowest particle of its first frame before its
