@@ -244,7 +244,10 @@ def test_a_bed_at_rest_analyses_without_warnings(tmp_path, capsys):
     out = tmp_path / "closed"
     assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures", "--set", "orifice.width=0",
                  "--set", "run.duration=3"]) == 0
+    capsys.readouterr()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert main(["analyze", str(out), "--quiet"]) == 0
     assert (out / "analysis_mean_field.png").is_file()
+    printed = capsys.readouterr().out     # what cannot be measured is "n/a", with no unit after it
+    assert "neighbours       n/a kept over" in printed and "n/a %" not in printed, printed

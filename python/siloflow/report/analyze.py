@@ -18,7 +18,11 @@ figures. Units: lengths d, times tau; physical values (mm/s, kg/s) where the run
 the material density (H5MD ``/parameters`` attributes ``d_m``, ``density_kg_m3``, ``tau_s``) or
 the caller does (``d``, ``density``). Dumps whose particle diameter is not 1 are rescaled to
 units of their diameter, with ``tau = sqrt(d / g)`` (``g`` = 9.81 for SI dumps, whose diameter
-is under 0.1; otherwise 1).
+is under 0.1; otherwise 1). ``--d``, ``--density`` or ``--timestep`` differing from what the
+input records (H5MD ``/parameters``, a dump's sidecar) still win, with a warning on stderr and
+in the report's ``notes``. Without ``out``, a file in a run's folder other than its
+``trajectory.h5`` (an export) is analysed into ``FILE.analysis/`` beside it
+(:func:`~siloflow.io.source.default_out_dir`), leaving the run's own analysis as it was.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
+import sys
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -219,12 +224,12 @@ def arrays(res: Results) -> dict:
 
 def summary_lines(src: Source, data: dict) -> list[str]:
     """A short human-readable summary for the terminal."""
-    def pm(q, fmt=".3g", scale=1.0):
+    def pm(q, fmt=".3g", scale=1.0, unit=""):
         if q is None or q.get("value") is None:
-            return "n/a"
+            return "n/a"                                   # (and no unit: "n/a %" reads as a number)
         v = q["value"] * scale
         e = q.get("error")
-        return f"{v:{fmt}} ± {e * scale:.2g}" if e is not None else f"{v:{fmt}}"
+        return (f"{v:{fmt}} ± {e * scale:.2g}" if e is not None else f"{v:{fmt}}") + unit
 
     t0, t1 = data["time_range"]["values"]
     geo = src.geometry
@@ -247,11 +252,11 @@ def summary_lines(src: Source, data: dict) -> list[str]:
                      f"{w['z'][1]:g} d, {d['tracks']} tracks)")
     if "neighbours" in data:
         d = data["neighbours"]
-        lines.append(f"  neighbours       {pm(d['kept'], '.3g', 100)} % kept over >= {d['min_drop']['value']:.3g} d "
+        lines.append(f"  neighbours       {pm(d['kept'], '.3g', 100, ' %')} kept over >= {d['min_drop']['value']:.3g} d "
                      f"({d['crossings']} crossings, {pm(d['initial_neighbours'])} initial)")
     if "packing" in data:
         d = data["packing"]
-        lines.append(f"  packing          overlapping {pm(d['mean_overlap_fraction'], '.3g', 100)} % "
+        lines.append(f"  packing          overlapping {pm(d['mean_overlap_fraction'], '.3g', 100, ' %')} "
                      f"(> {d['threshold']['value']:g} d), packing fraction {pm(d['mean_packing_fraction'])}, "
                      f"nearest neighbour {pm(d['nearest_neighbour_mean'])} d")
         p1, p2 = d["g"]["peaks"]
@@ -320,6 +325,8 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     options = options or Options()
     check_options(options)
     src = open_source(path, d=d, density=density, timestep=timestep, gravity=gravity, out=out)
+    for warning in src.warnings:            # also in the notes, but a wrong unit is easy to miss there
+        print(f"siloflow: warning: {warning}", file=sys.stderr)
     opts = options.resolved(src.geometry, len(src.trajectory))
     check_options(opts)
     check_against_source(opts, src, places=check_places)
