@@ -257,8 +257,9 @@ def _analyze_parser(sub) -> None:
                        "OUT/analysis.npz and OUT/analysis_*.png. Places default to the container's.")
     a.add_argument("inputs", nargs="+", metavar="DIR|FILE", help="run directory, H5MD file, dump file or glob; "
                    "several: each is analysed, and diffusion is checked to collapse on distance dropped")
-    a.add_argument("--out", metavar="DIR", help="output folder (default: the run directory or the dumps' "
-                   "folder; with several inputs, where the collapse check goes)")
+    a.add_argument("--out", metavar="DIR", help="output folder (default: the run directory, or the dumps' "
+                   "folder; a file exported into a run's folder gets FILE.analysis/ beside it; with several "
+                   "inputs, where the collapse check goes)")
     a.add_argument("--start", type=float, default=float("-inf"), metavar="T", help="first time used, tau")
     a.add_argument("--stop", type=float, default=float("inf"), metavar="T", help="last time used, tau")
     a.add_argument("--heights", type=_floats, metavar="Z,Z", help="velocity profile heights, d (default 0.1 and "
