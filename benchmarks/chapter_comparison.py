@@ -87,7 +87,7 @@ count = 8
 
 def bed_top(path: Path) -> float:
     """The bed's height: the 99th percentile of its centres plus a radius (as compare measures it)."""
-    from siloflow.models.start_state import load_start_state
+    from siloflow.io.start_state import load_start_state
 
     z = load_start_state(str(path), 3).positions[:, 2]
     return float(np.percentile(z, 99.0)) + 0.5

@@ -90,7 +90,7 @@ def main() -> None:
 
     top = args.top
     if top is None:
-        from siloflow.models.start_state import load_start_state  # noqa: PLC0415 (only for the default)
+        from siloflow.io.start_state import load_start_state  # noqa: PLC0415 (only for the default)
         top = float(np.max(load_start_state(args.bed, 3).positions[:, 2])) + 0.5
     sets = [f"particles.from={args.bed}", f"container.fill_height={top!r}",
             f"spot.relax={'false' if args.basic else 'true'}", *args.set]

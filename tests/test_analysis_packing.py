@@ -199,7 +199,7 @@ def test_g_peaks_of_an_ideal_gas_and_of_a_random_packing_in_lammps():
     import lzma
     from pathlib import Path
 
-    from siloflow.models.start_state import load_start_state
+    from siloflow.io.start_state import load_start_state
 
     rng = np.random.default_rng(6)
     box = np.array([[-10.0, 10.0], [-10.0, 10.0], [0.0, 20.0]])

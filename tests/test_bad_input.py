@@ -66,3 +66,39 @@ def test_out_dir_that_is_not_a_run_is_never_deleted(tmp_path, capsys):
     assert main(["run", "void-quick", "--out", str(keep), "--force", "--quiet"]) == 2
     assert "not a siloflow run directory; refusing to delete it" in capsys.readouterr().err
     assert (keep / "data.txt").read_text() == "mine"
+
+
+def test_a_byte_order_mark_is_read_past(tmp_path):
+    """Windows editors start UTF-8 files with a BOM; TOML forbids it, but it says nothing."""
+    from siloflow.scenario import load_scenario
+
+    plain, bom = tmp_path / "plain.toml", tmp_path / "bom.toml"
+    plain.write_text('model = "spot"\n[container]\nwidth = 20.0\n', encoding="utf-8")
+    bom.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes())
+    same = {"name"}
+    assert load_scenario(str(bom)).model_dump(exclude=same) == load_scenario(str(plain)).model_dump(exclude=same)
+
+
+def test_particles_from_in_a_file_is_the_files_and_on_the_command_line_the_current_folders(tmp_path, monkeypatch):
+    """A relative particles.from written in a scenario file is relative to the file (as LAMMPS
+    include files); one given with --set is the command line's, relative to the current folder."""
+    from siloflow.errors import InputError
+    from siloflow.scenario import load_scenario
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    write_column(tmp_path / "sub" / "bed.data", 3)         # next to the file
+    write_column(tmp_path / "here.data", 5)                # in the current folder
+    (tmp_path / "sub" / "my.toml").write_text('model = "dem"\n[particles]\nfrom = "bed.data"\n')
+    assert load_scenario("sub/my.toml").particles.from_ == str(Path("sub") / "bed.data")
+    s = load_scenario("sub/my.toml", ['particles.from="here.data"'])
+    assert s.particles.from_ == "here.data" and s.container.fill_height == 5.0
+    with pytest.raises(InputError, match=r"^sub/my.toml: particles.from: bed.data: no such file"):
+        load_scenario("sub/my.toml", ['particles.from="bed.data"'])     # not sub/bed.data
+
+
+def write_column(path, n):
+    """A LAMMPS data file of n spheres stacked on the floor at x = y = 0 (top at z = n)."""
+    lines = ["column", "", f"{n} atoms", "1 atom types", "", "Atoms # sphere", ""]
+    path.write_text("\n".join(lines + [f"{i + 1} 1 1.0 1.9099 0 0 {0.5 + i}" for i in range(n)]) + "\n")
+    return path

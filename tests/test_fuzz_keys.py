@@ -15,6 +15,7 @@ import time
 import pytest
 
 from siloflow.cli import main
+from siloflow.scenario import builtin_names
 from siloflow.scenario.schema import Scenario, schema_keys
 
 VALUES = ["inf", "-inf", "nan", "0", "-1", "1e308", "1e-300"]
@@ -90,3 +91,63 @@ def test_memory_estimate_names_the_keys(monkeypatch):
         load_scenario("dem-quick", ["particles.count=1000000"])
     with pytest.raises(InputError, match=r"container.width, container.fill_height: .* lattice sites"):
         load_scenario("void-quick", ["container.width=30000", "container.fill_height=30000"])
+
+
+@pytest.mark.parametrize("value", ["1e308", "1e6", "5.01"])
+def test_a_relaxation_reach_beyond_two_spot_radii_is_refused(value, tmp_path, capsys):
+    """spot.relax_reach = 1e6 asked the relaxer for a 14 TB grid (exit 134); the walk above
+    leaves spot.relax off, where the reach is not used."""
+    out = tmp_path / "o"
+    assert main(["run", "spot-quick", "--out", str(out), "--quiet", "--set", "spot.relax=true",
+                 "--set", f"spot.relax_reach={value}", "--set", "run.duration=1"]) == 2
+    assert f"spot.relax_reach: {float(value)} is more than 2 x spot.radius = 2.5" in capsys.readouterr().err
+    assert not out.exists()
+
+
+#: The scenarios siloflow ships or runs on purpose, which the work limits must never refuse:
+#: the built-ins, benchmarks/beverloo_sweep.toml's variants, and tests/test_interrupt.py's
+#: deliberately long void run (1e8 voids, a minute).
+SHIPPED = [(name, []) for name in builtin_names()] + [
+    ("dem-quick", ['orifice.shape="slit"', "run.duration=4.0", "run.snapshot_interval=0.25", f"orifice.width={w}"])
+    for w in (3.0, 4.0, 5.0, 6.0, 7.0)] + [
+    ("void-quick", ["run.reinsert=true", "void.injection_rate=1e6", "run.duration=100", "run.snapshot_interval=100"])]
+
+
+@pytest.mark.parametrize("name, sets", SHIPPED)
+def test_shipped_scenarios_are_within_the_work_limits(name, sets):
+    from siloflow.scenario import load_scenario, limits
+
+    s = load_scenario(name, sets)
+    assert limits.size_problems(s) == []
+
+
+def test_the_pour_estimate_is_dem_choi_silos():
+    """The pour as docs/scenario.md costs dem-choi-silo (benchmarks/lammps_engine.py): 50 batches,
+    408 tau, 3.6e11 particle-steps; the whole run 8.8e11 with 100 tau of settling."""
+    from siloflow.scenario import limits, load_scenario
+
+    s = load_scenario("dem-choi-silo")
+    pour = limits.pour_estimate(s, limits.particles_needed(s))
+    assert pour["batches"] == 50 and pour["tau"] == pytest.approx(408, abs=1)
+    assert pour["particle_steps"] == pytest.approx(3.56e11, rel=0.01)
+    assert limits.MAX_WORK["dem"] > 10 * (pour["particle_steps"] + 174249 * 300 / 1e-4)
+
+
+@pytest.mark.parametrize("sets, expect", [
+    (["spot.discharge=1e7", "run.duration=1"], "spot.discharge, run.duration: about 5e+07 spots of 200 steps each"),
+    (["spot.discharge=1e6", "run.duration=10", "run.reinsert=true"], "1e+10 spot steps of work, more than 1e+09"),
+])
+def test_a_spot_run_far_beyond_any_sensible_one_is_refused(sets, expect, tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["run", "spot-quick", "--out", str(out), "--quiet", *[a for s in sets for a in ("--set", s)]]) == 2
+    err = capsys.readouterr().err
+    assert expect in err and "lower spot.discharge or run.duration" in err
+    assert not out.exists()
+
+
+def test_a_pour_of_one_particle_a_batch_is_refused(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["run", "dem-quick", "--out", str(out), "--quiet", "--set", "dem.pour_fraction=1e-6"]) == 2
+    err = capsys.readouterr().err
+    assert "dem.pour_fraction: a batch of 1e-06 of the pour region (1.5e+03 d^3) holds 0.0029 particles" in err
+    assert "1000 batches over about 7.1e+03 tau" in err and not out.exists()

@@ -188,7 +188,7 @@ def test_exported_deck_runs_and_its_dumps_read_back(tmp_path):
 
 
 def test_export_without_a_start_state_pours_a_bed_first(tmp_path):
-    from siloflow.models.start_state import load_start_state
+    from siloflow.io.start_state import load_start_state
 
     out = tmp_path / "poured"
     assert main(["lammps", "export", "dem-quick", "--out", str(out), "--threads", "1", "--set", "orifice.width=0",

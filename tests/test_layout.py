@@ -9,8 +9,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "python" / "siloflow"
 # Lowest first. A module may import from its own layer or any layer listed before it.
 LAYERS = [
     {"errors", "progress", "interrupt", "theory", "_engine"},
-    {"scenario"},
-    {"io"},
+    {"scenario", "io"},        # validation reads start states; readers resolve recorded scenarios
     {"models"},
     {"run", "analysis"},
     {"plot"},

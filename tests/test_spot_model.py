@@ -7,7 +7,7 @@ from siloflow.cli import main
 from siloflow.io.h5md import H5MDTrajectory
 from siloflow.scenario import load_scenario
 from siloflow.models.spot import SpotModel, particles_per_spot, spot_w
-from siloflow.models.start_state import load_start_state
+from siloflow.io.start_state import load_start_state
 from siloflow.errors import InputError
 
 

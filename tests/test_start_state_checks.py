@@ -75,7 +75,7 @@ def test_a_frame_of_a_draining_run_drops_what_falls_out(tmp_path, capsys):
     """A trajectory frame mid-drain has particles in the orifice, below the floor: they are
     leaving, so the start state leaves them out (a data file with one is still refused)."""
     from siloflow.io.h5md import H5MDWriter
-    from siloflow.models.start_state import load_start_state
+    from siloflow.io.start_state import load_start_state
 
     pos = np.vstack([GOOD, [[0.0, 0.0, -0.4]]])
     box = np.array([[-5.0, 5.0], [-3.0, 3.0], [0.0, 40.0]])
@@ -86,3 +86,89 @@ def test_a_frame_of_a_draining_run_drops_what_falls_out(tmp_path, capsys):
     np.testing.assert_array_equal(state.positions, GOOD)
     rc, err, _ = _run(tmp_path, capsys, f"{tmp_path / 't.h5'}@0", model="spot-quick")
     assert rc == 0, err
+
+
+# --- container.fill_height with a start state (the bed's height) -------------------------------
+
+def test_the_fill_height_is_the_start_beds(tmp_path, capsys):
+    """Without a fill height of its own (dem-quick's 16 d is its pour's), a start state sets it:
+    its highest particle's top. The box, the reinsertion default, the resolved scenario and so
+    the analyses' default places follow the bed."""
+    from siloflow.scenario import load_scenario
+
+    data = write_data(tmp_path / "ok.data", rows(GOOD))            # top centre at z = 2.5
+    s = load_scenario("dem-quick", [f"particles.from={str(data)!r}"])
+    assert s.container.fill_height == 3.0 and s.run.reinsert_height == 3.0 and s.box[-1] == [0.0, 3.0]
+    assert 'fill_height = 3.0' in s.to_toml()
+    rc, err, out = _run(tmp_path, capsys, data)
+    assert rc == 0, err
+    import h5py
+    with h5py.File(out / "trajectory.h5") as f:
+        box = f["particles/all/box/edges"][()]
+    assert box[-1] == pytest.approx(3.0)
+    # a scenario file's own particles.from goes with its own fill height, which must agree
+    scn = tmp_path / "mine.toml"
+    scn.write_text(f'model = "dem"\n[container]\nwidth = 10.0\ndepth = 6.0\nfill_height = 3.4\n'
+                   f'[particles]\nfrom = {str(data)!r}\n')
+    assert load_scenario(str(scn)).container.fill_height == 3.4     # within a diameter of 3.0
+    assert load_scenario(str(scn), ["container.fill_height=4.5"]).container.fill_height == 4.5
+
+
+def test_a_shown_scenario_takes_a_start_state_given_on_the_command_line(tmp_path, capsys, monkeypatch):
+    """`scenarios --show` writes fill_height and reinsert_height out; a --set particles.from
+    replaces the first (written for the pour) and the second is no rule without run.reinsert."""
+    from siloflow.scenario import load_scenario
+
+    monkeypatch.chdir(tmp_path)
+    column = np.array([[0.0, 0.0, 0.5 + k] for k in range(20)])      # top at 20: above dem-quick's 16
+    write_data(tmp_path / "bed.data", rows(column))
+    assert main(["scenarios", "--show", "dem-quick"]) == 0
+    (tmp_path / "my.toml").write_text(capsys.readouterr().out)
+    s = load_scenario("my.toml", ['particles.from="bed.data"'])
+    assert s.container.fill_height == 20.0 and s.run.reinsert_height == 16.0 and not s.run.reinsert
+    with pytest.raises(Exception, match=r"run.reinsert_height: 16.0 is below container.fill_height = 20.0, "
+                                        r"the top of the bed of particles.from = 'bed.data'"):
+        load_scenario("my.toml", ['particles.from="bed.data"', "run.reinsert=true"])
+
+
+@pytest.mark.parametrize("fill, ok", [(8.0, True), (7.9, False), (15.0, True), (15.1, False)])
+def test_a_given_fill_height_must_agree_with_the_bed(tmp_path, capsys, fill, ok):
+    """Given with the start state (here both with --set), the fill height may lie a diameter
+    below the bed's surface and half the bed (at least a diameter) above its top. A column of
+    10 spheres: top 10, surface 9 (the top of its last full layer, one sphere a diameter)."""
+    column = np.array([[0.0, 0.0, 0.5 + k] for k in range(10)])
+    data = write_data(tmp_path / "column.data", rows(column))
+    out = tmp_path / "o"
+    sets = [f"particles.from={str(data)!r}", f"container.fill_height={fill}", "run.duration=0.5",
+            "run.snapshot_interval=0.5", "container.width=10", "container.depth=6", "orifice.width=2"]
+    rc = main(["run", "dem-quick", "--out", str(out), "--quiet", "--no-figures", *[a for s in sets for a in ("--set", s)]])
+    err = capsys.readouterr().err
+    if ok:
+        assert rc == 0, err
+    else:
+        where = "below" if fill < 10 else "far above"
+        assert rc == 2 and not out.exists(), err
+        assert err == (f"siloflow: error: dem-quick (built-in): container.fill_height: {fill} is {where} the bed of "
+                       f"particles.from = '{data}': surface 9, top 10 (with a start state the fill height is the "
+                       f"bed's: leave container.fill_height out to take 10.0)\n")
+
+
+def test_frame_problems_are_listed_with_the_others(tmp_path, capsys):
+    """PATH@K's K (a whole number, a frame of the file) is checked with the other keys."""
+    from siloflow.io.h5md import H5MDWriter
+
+    box = np.array([[-5.0, 5.0], [-3.0, 3.0], [0.0, 40.0]])
+    with H5MDWriter(tmp_path / "t.h5", ids=np.arange(1, 4), species=np.zeros(3, np.int32), box=box) as w:
+        for k in range(2):
+            w.write(step=k, time=float(k), positions=GOOD, discharge=0)
+    for frame, expect in (("abc", "the frame must be a whole number (0..1, or negative from the end)"),
+                          ("9", "no such frame (0..1)")):
+        out = tmp_path / "o"
+        sets = [f"particles.from='{tmp_path / 't.h5'}@{frame}'", "seed=-1", "container.depth=0.5", 'orifice.shape="slit"']
+        rc = main(["run", "dem-quick", "--out", str(out), "--quiet", *[a for s in sets for a in ("--set", s)]])
+        err = capsys.readouterr().err
+        assert rc == 2 and not out.exists()
+        assert err == (f"siloflow: error: dem-quick (built-in): 3 problems:\n"
+                       f"  seed: Input should be greater than or equal to 0 (got -1)\n"
+                       f"  particles.from: {tmp_path / 't.h5'}@{frame}: {expect}\n"
+                       f"  container.depth: 0.5 is shallower than one particle diameter\n")

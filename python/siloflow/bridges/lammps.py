@@ -197,7 +197,7 @@ def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
     """The start state: ``particles.from`` (a data file, H5MD or run directory), else a bed
     poured and settled by siloflow's own DEM (docs/physics.md §4, orifice closed)."""
     if scn.particles.from_:
-        from siloflow.models.start_state import check_start_state, load_start_state
+        from siloflow.io.start_state import check_start_state, load_start_state
 
         st = load_start_state(scn.particles.from_, 3)
         check_start_state(st, scn)

@@ -69,7 +69,7 @@ from siloflow.io.h5md import H5MDWriter
 from siloflow.io.lammps_dump import SIDECAR, LammpsDump, write_sidecar
 from siloflow.models.bands import assign_bands
 from siloflow.models.dem import particle_count, pour_region
-from siloflow.models.start_state import load_start_state
+from siloflow.io.start_state import load_start_state
 from siloflow.progress import Progress
 from siloflow.run.loop import prepare_out_dir, snapshot_times, summarize
 from siloflow.scenario import Scenario

@@ -38,7 +38,7 @@ from siloflow.models.base import EngineModel
 from siloflow.progress import Progress
 from siloflow.scenario import Scenario
 from siloflow.scenario.limits import particles_needed
-from siloflow.models.start_state import check_start_state, load_start_state
+from siloflow.io.start_state import check_start_state, load_start_state
 
 #: Steps per engine call while pouring (the GIL is released inside each); a multiple of
 #: ``DemEngine.POUR_CHECK_EVERY``, as every call's length must be for a resumable pour.

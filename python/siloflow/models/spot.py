@@ -24,7 +24,7 @@ from siloflow.errors import InputError
 from siloflow.models.base import EventClock, EventModel
 from siloflow.scenario import Scenario
 from siloflow.scenario.limits import DEFAULT_DISCHARGE
-from siloflow.models.start_state import check_start_state, load_start_state
+from siloflow.io.start_state import check_start_state, load_start_state
 
 #: Largest overlap (in d) left in a generated packing (docs/physics.md: below 1 % of d).
 PACKING_TOLERANCE = 0.01

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from siloflow.errors import InputError
-from siloflow.scenario.overrides import apply_overrides
+from siloflow.scenario.overrides import apply_overrides, parse_override
 from siloflow.scenario.schema import Scenario, validate
 
 
@@ -28,6 +28,9 @@ def builtin_names() -> list[str]:
 
 
 def read_toml(text: str, source: str) -> dict[str, Any]:
+    # Windows editors (Notepad) start UTF-8 files with a byte-order mark, which TOML forbids
+    # but which says nothing: read past it
+    text = text.removeprefix("\ufeff")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -60,11 +63,20 @@ def _read_source(name_or_path: str) -> tuple[str, str]:
 def load_scenario(name_or_path: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
     """Read, override and validate a scenario; raises InputError naming the source and keys."""
     text, source = _read_source(name_or_path)
-    data = apply_overrides(read_toml(text, source), list(overrides))
+    data = read_toml(text, source)
+    file_fill = isinstance(data.get("container"), dict) and "fill_height" in data["container"]
+    data = apply_overrides(data, list(overrides), source)
+    set_keys = {".".join(parse_override(o)[0]) for o in overrides}
     if "name" not in data:
         data["name"] = Path(name_or_path).stem
     start = data.get("particles", {}).get("from") if isinstance(data.get("particles"), dict) else None
-    if isinstance(start, str) and not Path(start).is_absolute() and Path(name_or_path).is_file():
-        # Paths inside a scenario file are relative to the file, as in LAMMPS include files.
+    start_set = "particles.from" in set_keys
+    if isinstance(start, str) and not start_set and not Path(start).is_absolute() and Path(name_or_path).is_file():
+        # Paths inside a scenario file are relative to the file, as in LAMMPS include files;
+        # a --set path is the command line's, relative to the current folder.
         data["particles"]["from"] = str(Path(name_or_path).parent / start)
-    return validate(data, source)
+    # A fill height counts for a start state given with it: both in the file, or on the command
+    # line. A file's fill height with a --set particles.from was written for the file's own
+    # packing or pour (every built-in's), not for this bed, whose height it then takes.
+    fill_given = "container.fill_height" in set_keys or (file_fill and not start_set)
+    return validate(data, source, fill_height_given=fill_given)

@@ -41,14 +41,22 @@ def is_value_key(parts: list[str]) -> bool:
     return False
 
 
-def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+def apply_overrides(data: dict[str, Any], overrides: list[str], source: str = "the scenario") -> dict[str, Any]:
+    """Set each ``KEY=VALUE`` in ``data`` (parsed TOML of ``source``, named in messages)."""
     for text in overrides:
         parts, value = parse_override(text)
         table = data
         for depth, part in enumerate(parts[:-1]):
-            prefix = parts[:depth + 1]
-            if is_value_key(prefix) or not isinstance(table.setdefault(part, {}), dict):
-                raise InputError(f"--set {text!r}: {'.'.join(prefix)} is a value, not a table")
-            table = table[part]
+            prefix = ".".join(parts[:depth + 1])
+            if is_value_key(parts[:depth + 1]):
+                raise InputError(f"--set {text!r}: {prefix} is a value, not a table")
+            got = table.setdefault(part, {})
+            # a table of the schema that the file gave as something else: that is the file's error
+            if isinstance(got, list) and all(isinstance(t, dict) for t in got):
+                raise InputError(f"--set {text!r}: {source} gives {prefix} as an array of tables ([[{prefix}]]); "
+                                 f"it is one table, [{prefix}]")
+            if not isinstance(got, dict):
+                raise InputError(f"--set {text!r}: {source} gives {prefix} as a value ({got!r}), not a table")
+            table = got
         table[parts[-1]] = value
     return data

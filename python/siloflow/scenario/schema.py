@@ -20,11 +20,11 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 from pydantic_core import PydanticCustomError
 
 from siloflow.errors import InputError
-from siloflow.scenario.limits import size_problems
+from siloflow.scenario.limits import RELAX_REACH_RADII, size_problems
 from siloflow.theory import particle_volume
 
 Positive = Annotated[float, Field(gt=0)]
@@ -86,7 +86,9 @@ class Spot(_Section):
     # floor, at most 4 relax_reach / dz (models/spot.py relax_intervals, docs/physics.md §7.1)
     relax_every: int | str = "auto"
     relax_strength: Annotated[float, Field(gt=0, le=1)] = 0.8  # fraction of each overlap removed per relaxation
-    relax_reach: NonNegative = 1.0  # particles relaxed up to radius + relax_reach from the spot (d)
+    # particles relaxed up to radius + relax_reach from the spot (d); at most RELAX_REACH_RADII
+    # spot radii (a cross-key rule)
+    relax_reach: NonNegative = 1.0
     # overlaps up to this are left as they are (d): the relaxed packing's own network of small
     # overlaps, which a sweep would only pass from contact to contact (docs/physics.md §7.1)
     relax_tolerance: Annotated[float, Field(ge=0, lt=0.5)] = 0.015
@@ -162,6 +164,9 @@ class Units(_Section):
 
 
 class Scenario(_Section):
+    #: where container.fill_height came from when validation took it from the start state
+    _fill_from: str | None = PrivateAttr(default=None)
+
     name: str = "custom"
     description: str = ""
     model: Literal["void", "spot", "dem"] = "void"
@@ -256,17 +261,21 @@ def _consistency(s: Scenario) -> list[str]:
         errors.append("orifice.shape: a circular orifice needs dimension = 3; use \"slit\" in 2D")
     if s.container.width < 1.0:
         errors.append(f"container.width: {s.container.width} is narrower than one particle diameter")
+    if dim == 3 and s.container.depth < 1.0:
+        errors.append(f"container.depth: {s.container.depth} is shallower than one particle diameter")
     if s.container.fill_height < 1.0:
         errors.append(f"container.fill_height: {s.container.fill_height} is lower than one particle diameter")
     if s.run.snapshot_interval > s.run.duration:
         errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is longer than run.duration = {s.run.duration}")
-    if s.run.reinsert_height is not None and s.run.reinsert_height < s.container.fill_height and s.model != "void":
-        errors.append(f"run.reinsert_height: {s.run.reinsert_height} is below container.fill_height = {s.container.fill_height}")
+    # only when particles come back: a resolved file (scenarios --show) writes the height out
+    # either way, and a start state's bed may stand a little above that file's fill height
+    if s.run.reinsert and s.run.reinsert_height is not None and s.run.reinsert_height < s.container.fill_height \
+            and s.model != "void":
+        bed = f", {s._fill_from}" if s._fill_from else ""
+        errors.append(f"run.reinsert_height: {s.run.reinsert_height} is below container.fill_height = "
+                      f"{s.container.fill_height}{bed}")
     if s.spot.injection_rate is not None and s.spot.discharge is not None:
         errors.append("spot.injection_rate: give it or spot.discharge (the target it is computed from), not both")
-    if s.model == "void" and s.particles.from_ is not None:
-        errors.append(f"particles.from: spot and DEM only (the void model starts from its own lattice; "
-                      f"got {s.particles.from_!r})")
     if s.model != "dem" and s.particles.count is not None:
         errors.append(f"particles.count: DEM only (the {s.model} model fills the container up to "
                       f"container.fill_height; got {s.particles.count})")
@@ -278,13 +287,55 @@ def _consistency(s: Scenario) -> list[str]:
                       f"{s.dem.dt} steps ({k:.6g}): its frames would fall between steps")
     if s.spot.radius < 0.5:
         errors.append(f"spot.radius: {s.spot.radius} is smaller than a particle radius")
-    if s.particles.from_ is not None:
-        p = Path(s.particles.from_.partition("@")[0])  # PATH or PATH@FRAME
-        if p.is_dir() and not (p / "trajectory.h5").is_file():
-            errors.append(f"particles.from: {p}: a directory but not a run directory (no trajectory.h5 in it)")
-        elif not p.exists():
-            errors.append(f"particles.from: {p}: no such file (a LAMMPS data file, an H5MD file or a run directory)")
+    elif s.model == "spot" and s.spot.relax_reach > RELAX_REACH_RADII * s.spot.radius:
+        errors.append(f"spot.relax_reach: {s.spot.relax_reach} is more than {RELAX_REACH_RADII:g} x spot.radius = "
+                      f"{s.spot.radius} (the overlaps a spot leaves sit at the edge of its block: the default "
+                      f"1 d past it relaxes them)")
     return errors + size_problems(s)
+
+
+#: An explicit container.fill_height with particles.from must lie within this (d) of the bed
+#: below its free surface (the container must hold the bed), and above its top by at most this
+#: or half the bed's height, whichever is more (a template's round number over a small bed);
+#: further off, the analyses' default places (fractions of the fill height) and a spot run's
+#: N_s (sampled up to the fill height) would be taken over empty space.
+FILL_SLACK = 1.0
+
+
+def _start_state(s: Scenario, fill_given: bool) -> list[str]:
+    """particles.from's rules. With a start state, container.fill_height is the bed's height:
+    taken from the bed (its highest particle's top) unless the scenario gives one for this start
+    state (``fill_given``), which must then agree with the bed. Sets ``s.container.fill_height``."""
+    from siloflow.io.start_state import bed_summary   # (lazily: siloflow.io.source imports this module)
+
+    spec = s.particles.from_
+    if spec is None:
+        return []
+    if s.model == "void":
+        return [f"particles.from: spot and DEM only (the void model starts from its own lattice; got {spec!r})"]
+    p = Path(spec.partition("@")[0])  # PATH or PATH@FRAME
+    if p.is_dir() and not (p / "trajectory.h5").is_file():
+        return [f"particles.from: {p}: a directory but not a run directory (no trajectory.h5 in it)"]
+    if not p.exists():
+        return [f"particles.from: {p}: no such file (a LAMMPS data file, an H5MD file or a run directory)"]
+    bed, frame_problem = bed_summary(spec, s.effective_dimension)
+    if frame_problem:
+        return [frame_problem.partition("\n")[0]]
+    if bed is None:
+        return []                    # unreadable: the model names the problem when it loads it
+    c, surface = s.container, bed.surface
+    where = f"the bed of particles.from = {spec!r}: surface {surface:.4g}, top {bed.top:.4g}"
+    if not fill_given:
+        c.fill_height = round(bed.top, 3)
+        s._fill_from = f"the top of the bed of particles.from = {spec!r}"
+        return []
+    if c.fill_height < surface - FILL_SLACK:
+        return [f"container.fill_height: {c.fill_height} is below {where} (with a start state the fill height "
+                f"is the bed's: leave container.fill_height out to take {round(bed.top, 3)})"]
+    if c.fill_height > bed.top + max(FILL_SLACK, 0.5 * bed.top):
+        return [f"container.fill_height: {c.fill_height} is far above {where} (with a start state the fill "
+                f"height is the bed's: leave container.fill_height out to take {round(bed.top, 3)})"]
+    return []
 
 
 def _is_a_name(name: str) -> bool:
@@ -326,10 +377,15 @@ def _section_keys(loc: str) -> str:
     return " (allowed: " + ", ".join(names) + ")"
 
 
-def validate(data: dict[str, Any], source: str = "scenario") -> Scenario:
+def validate(data: dict[str, Any], source: str = "scenario", *, fill_height_given: bool | None = None) -> Scenario:
     """Build a resolved :class:`Scenario` from parsed TOML, or raise InputError listing every
     problem: the keys' own and, at the same time, the rules between keys that do not involve a
-    key already reported (those are checked on the rest, with defaults in place of bad values)."""
+    key already reported (those are checked on the rest, with defaults in place of bad values).
+
+    ``fill_height_given``: whether ``container.fill_height`` was given for ``particles.from``'s
+    start state (default: whether ``data`` has it); if not, the start state's bed sets it."""
+    if fill_height_given is None:
+        fill_height_given = isinstance(data.get("container"), dict) and "fill_height" in data["container"]
     try:
         scn, lines = Scenario.model_validate(data), []
     except ValidationError as exc:
@@ -343,7 +399,8 @@ def validate(data: dict[str, Any], source: str = "scenario") -> Scenario:
         scn = _without(data, bad)
     if scn is not None:
         reported = {line.split(":")[0] for line in lines}
-        lines += [p for p in _consistency(scn) if not reported & _keys_named(p)]
+        rules = _start_state(scn, fill_height_given) + _consistency(scn)
+        lines += [p for p in rules if not reported & _keys_named(p)]
     if lines:
         err = InputError(_join(source, lines))
         err.problems = (source, lines)     # for callers that list them among their own (sweep files)

@@ -14,11 +14,13 @@ velocities, where the file has them) at t = 0 instead of making its own packing.
 2D models read ``(x, z)`` from files whose y is zero throughout (our own 2D exports).
 :func:`check_start_state` refuses, naming the atom, what no model can start from: non-finite
 coordinates or velocities, duplicate ids, coincident atoms, centres beyond the walls or below
-the floor.
+the floor. :func:`bed_summary` gives validation the bed's height (``container.fill_height``
+follows the start state) and the frame problems of ``PATH@K``, before any model is built.
 """
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,17 +39,84 @@ class StartState:
     omegas: np.ndarray | None = None      # angular velocities (rad/tau), where the file has them
 
 
-def load_start_state(spec: str, dimension: int) -> StartState:
-    path, _, frame = spec.partition("@")
+class FrameError(InputError):
+    """A ``PATH@K`` whose K names no frame of PATH (validation lists it with the other problems)."""
+
+
+def _file_of(spec: str) -> tuple[Path, str, str]:
+    """The file of a ``particles.from`` value, its ``@`` (or ''), and the frame after it."""
+    path, at, frame = spec.partition("@")
     p = Path(path)
-    if p.is_dir():
-        p = p / "trajectory.h5"
+    return (p / "trajectory.h5" if p.is_dir() else p), at, frame
+
+
+def load_start_state(spec: str, dimension: int) -> StartState:
+    p, at, frame = _file_of(spec)
     if not p.is_file():
         raise InputError(f"particles.from: {p}: no such file")
     with open(p, "rb") as fh:
         is_hdf5 = fh.read(8) == b"\x89HDF\r\n\x1a\n"
+    if at and not is_hdf5:
+        # a data file holds one state: a frame asked of it would be dropped without a word (an
+        # InputError, not a FrameError: validation leaves a file it cannot read to the model)
+        raise InputError(f"particles.from: {p}@{frame}: @K picks a frame of an H5MD trajectory; "
+                         f"{p} is not one (a LAMMPS data file holds one state)")
     state = _from_h5md(p, frame) if is_hdf5 else _from_lammps_data(p)
     return _to_dimension(state, dimension)
+
+
+@dataclass(frozen=True)
+class BedSummary:
+    """What validation needs of a start state: its size and its bed's height."""
+
+    heights: np.ndarray     # the centres' heights, highest first
+
+    @property
+    def count(self) -> int:
+        return len(self.heights)
+
+    @property
+    def top(self) -> float:
+        """The highest particle's top: its centre + 0.5 d."""
+        return float(self.heights[0]) + 0.5
+
+    @property
+    def surface(self) -> float:
+        """The free surface: the 99th percentile of the centres + 0.5 d (as ``siloflow compare``
+        measures a bed), or, where lower, the top of the last full layer (as many particles
+        above it as the bed holds per d of its height): grains in flight (a reinsertion, a frame
+        mid-drain) lift the percentile, and a tall bed's 1 % is several layers deep."""
+        k = min(self.count - 1, int(self.count / self.top))
+        return min(float(np.percentile(self.heights, 99.0)), float(self.heights[k])) + 0.5
+
+
+_SUMMARIES: dict[tuple, BedSummary | None] = {}
+
+
+def bed_summary(spec: str, dimension: int) -> tuple[BedSummary | None, str | None]:
+    """``(summary, frame problem)`` of a ``particles.from`` value. The summary is None when
+    the state cannot be read or holds no particle: the model names that problem when it loads
+    the state (as it always did). The frame problem of ``PATH@K`` (K not a whole number, or no
+    such frame) is returned instead, for validation to list with the rest.
+
+    Cached by file, frame and modification time: a sweep validates the same start state once
+    per variant, and a 55,000-sphere data file takes ~0.2 s to read."""
+    p, _, frame = _file_of(spec)
+    try:
+        st = os.stat(p)
+    except OSError:
+        return None, None                        # (validation reports a missing file itself)
+    key = (str(p.resolve()), frame, dimension, st.st_mtime_ns, st.st_size)
+    if key not in _SUMMARIES:
+        try:
+            z = load_start_state(spec, dimension).positions[:, -1]
+        except FrameError as exc:
+            return None, str(exc)
+        except (InputError, OSError, KeyError, ValueError):
+            return None, None
+        z = np.sort(z[np.isfinite(z)])[::-1]
+        _SUMMARIES[key] = BedSummary(z) if len(z) else None
+    return _SUMMARIES[key], None
 
 
 #: Atoms closer than this (d) are coincident: no contact normal between them.
@@ -126,16 +195,16 @@ def _from_h5md(path: Path, frame: str) -> StartState:
     traj = H5MDTrajectory(path)
     try:
         if len(traj) == 0:
-            raise InputError(f"particles.from: {path}: the trajectory has no frame")
+            raise FrameError(f"particles.from: {path}: the trajectory has no frame")
         try:
             k = int(frame) if frame else -1
         except ValueError:
-            raise InputError(f"particles.from: {path}@{frame}: the frame must be a whole number "
+            raise FrameError(f"particles.from: {path}@{frame}: the frame must be a whole number "
                              f"(0..{len(traj) - 1}, or negative from the end)") from None
         try:
             f = traj[k]
         except IndexError:
-            raise InputError(f"particles.from: {path}@{frame}: no such frame (0..{len(traj) - 1})") from None
+            raise FrameError(f"particles.from: {path}@{frame}: no such frame (0..{len(traj) - 1})") from None
         ok = f.present.copy()
         ok[ok] = f.positions[ok, -1] >= 0.0          # falling out through the orifice: gone
         vel = None if f.velocities is None else f.velocities[ok]
