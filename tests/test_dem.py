@@ -77,9 +77,16 @@ def test_blowup_stops_with_exit_1_and_keeps_the_trajectory(tmp_path, capsys):
                "--set", "dem.dt=0.002", "--set", "run.duration=1", "--set", "run.snapshot_interval=0.01"])
     assert rc == 1
     err = capsys.readouterr().err
-    assert "overlap" in err and "dem.dt" in err
+    assert "overlap" in err and "lower dem.dt or raise dem.kn" in err
     with h5py.File(out / "trajectory.h5") as f:
         assert f["particles/all/position/value"].shape[0] >= 1
+    # damping too strong for the step is refused up front, naming it (an audit: gamma_n = 1e6 blew up,
+    # blamed on dem.dt and dem.kn)
+    rc = main(["run", "dem-quick", "--out", str(tmp_path / "damped"), "--quiet", "--no-figures",
+               "--set", "dem.gamma_n=1e6", "--set", "run.duration=0.1", "--set", "run.snapshot_interval=0.05"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "dem.gamma_n: 1e+06 is beyond the integrator's stability limit" in err, err
+    assert not (tmp_path / "damped").exists()
 
 
 def test_dem_scenarios_resolve():

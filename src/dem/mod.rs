@@ -86,6 +86,20 @@ impl DemParams {
     pub fn wall_laws(&self) -> [Law; 3] {
         self.mu_walls.map(|mu| Law { mu, ..self.pair_law() })
     }
+
+    /// Why a run blew up, and what to change. The damping as well as the springs limit the
+    /// step: a wall contact's damping alone is unstable once `gamma_n dt` passes 2 (pairs: 4).
+    pub fn blowup_advice(&self) -> String {
+        let damping = self.gamma_n.max(self.gamma_t) * self.dt;
+        if damping > 0.5 {
+            let shown = if damping >= 10.0 { format!("{damping:.0}") } else { format!("{damping:.2}") };
+            format!("the damping is too strong for the time step (dem.gamma_n dt = {shown}; explicit \
+                     integration needs it well below 2): lower dem.gamma_n or dem.dt")
+        } else {
+            "the time step is too large or the springs too soft for these speeds; lower dem.dt or raise dem.kn"
+                .to_string()
+        }
+    }
 }
 
 /// Which walls the container has. Side walls at x = ±width/2 and y = ±depth/2 and the floor at
@@ -524,9 +538,8 @@ impl Dem {
                 self.pending = out.flags.map(|f| vec![f]);
                 if out.blowup {
                     return Err(Blowup(format!(
-                        "an overlap reached {:.3} d (limit dem.max_overlap = {}) at step {}: the time step is \
-                         too large or the springs too soft for these speeds; lower dem.dt or raise dem.kn",
-                        out.worst, self.params.max_overlap, self.step
+                        "an overlap reached {:.3} d (limit dem.max_overlap = {}) at step {}: {}",
+                        out.worst, self.params.max_overlap, self.step, self.params.blowup_advice()
                     )));
                 }
             }
@@ -579,9 +592,9 @@ impl Dem {
     fn check_flags(&self, flags: &[Flags]) -> Result<(bool, bool), Blowup> {
         if flags.iter().any(|f| f.bad) {
             return Err(Blowup(format!(
-                "a particle position became NaN or infinite at step {}: the time step is too large or the \
-                 springs too soft; lower dem.dt or raise dem.kn",
-                self.step + 1
+                "a particle position became NaN or infinite at step {}: {}",
+                self.step + 1,
+                self.params.blowup_advice()
             )));
         }
         Ok((flags.iter().any(|f| f.below), flags.iter().any(|f| f.moved)))

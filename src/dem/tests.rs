@@ -477,3 +477,12 @@ fn a_wall_history_builds_in_contact_and_is_reset_after_it() {
     }
     assert!(held && left, "the bounce should build a history and end ({held}, {left})");
 }
+
+#[test]
+fn a_blow_up_names_the_damping_when_it_is_what_limits_the_step() {
+    let p = DemParams::default();
+    assert!(p.blowup_advice().contains("lower dem.dt or raise dem.kn"));
+    let damped = DemParams { gamma_n: 1e4, gamma_t: 1e4, ..DemParams::default() };
+    let advice = damped.blowup_advice();
+    assert!(advice.contains("dem.gamma_n dt = 1.00") && advice.contains("lower dem.gamma_n or dem.dt"), "{advice}");
+}
