@@ -134,8 +134,8 @@ def test_the_pour_estimate_is_dem_choi_silos():
 
 
 @pytest.mark.parametrize("sets, expect", [
-    (["spot.discharge=1e7", "run.duration=1"], "spot.discharge, run.duration: about 5e+07 spots of 200 steps each"),
-    (["spot.discharge=1e6", "run.duration=10", "run.reinsert=true"], "1e+10 spot steps of work, more than 1e+09"),
+    (["spot.discharge=1e9", "run.duration=1"], "spot.discharge, run.duration: about 5e+09 spots of 200 steps each"),
+    (["spot.discharge=1e8", "run.duration=10", "run.reinsert=true"], "1e+12 spot steps of work, more than 1e+11"),
 ])
 def test_a_spot_run_far_beyond_any_sensible_one_is_refused(sets, expect, tmp_path, capsys):
     out = tmp_path / "o"

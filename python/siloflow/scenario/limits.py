@@ -36,14 +36,15 @@ MAX_FRAMES = 1_000_000
 MAX_EVENTS = 1e12
 #: Work per run, in each engine's unit: void moves (a void's climb is a move per row), spot steps
 #: (a spot's climb is fill_height / dz steps) and DEM particle-steps (pour, settling and drainage,
-#: as benchmarks/lammps_engine.py counts dem-choi-silo's). Each is far beyond the model's largest
-#: built-in, benchmark or test run: void 1e12, 200 times tests/test_interrupt.py's minute-long
-#: 4.6e9 (void-silo: 1.2e6), about 3 h at the measured 100 M moves/s; spot 1e9, 40 times
-#: spot-silo-2d's 2.6e7, about 0.5-1.5 h at the measured 0.2-0.5 M steps/s (relaxed or not);
-#: DEM 1e13, 11 times dem-choi-silo's 8.8e11, about a month at 4.4 M particle-steps/s
-#: (benchmarks/RESULTS.md). What asks for more (spot.discharge = 1e7 on spot-quick: 1e10 spot
-#: steps) is a typo or a misunderstanding, not a run.
-MAX_WORK = {"void": 1e12, "spot": 1e9, "dem": 1e13}
+#: as benchmarks/lammps_engine.py counts dem-choi-silo's). Each is days of one machine, far beyond
+#: the model's largest built-in, benchmark or test run, so that long research runs still go (with
+#: a progress bar and its ETA) and only a typo's is refused: void 1e14, 2e4 times
+#: tests/test_interrupt.py's minute-long 4.6e9 (void-silo: 1.2e6), about 12 days at the measured
+#: 100 M moves/s; spot 1e11, 4,000 times spot-silo-2d's 2.6e7, 2-6 days at the measured
+#: 0.2-0.5 M steps/s (relaxed or not); DEM 1e13, 11 times dem-choi-silo's 8.8e11, about a month
+#: at 4.4 M particle-steps/s (benchmarks/RESULTS.md). spot.discharge = 1e9 on spot-quick (1e12
+#: spot steps) is refused.
+MAX_WORK = {"void": 1e14, "spot": 1e11, "dem": 1e13}
 WORK_UNIT = {"void": "void moves", "spot": "spot steps", "dem": "particle-steps"}
 #: spot.relax_reach's bound, in spot radii (a rule of scenario/schema.py). A spot moves only the
 #: particles within its radius; the overlaps it leaves sit at the edge of that block, and
