@@ -124,6 +124,11 @@ def test_refuses_a_void_scenario_and_a_narrow_orifice(tmp_path, capsys):
     assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "orifice.width=0.8",
                       "--out", str(tmp_path / "b")) == 2
     assert "orifice.width" in capsys.readouterr().err and not (tmp_path / "b").exists()
+    # siloflow runs a duration between snapshots to its end; the deck's dumps could not
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "run.duration=2.5",
+                      "--set", "run.snapshot_interval=1", "--out", str(tmp_path / "c")) == 2
+    assert "run.duration: 2.5 is not a whole number of run.snapshot_interval = 1.0: LAMMPS" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
 
 
 def test_np_and_launcher_need_the_lammps_engine(tmp_path, capsys):

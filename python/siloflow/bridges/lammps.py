@@ -152,6 +152,7 @@ def check_exportable(scn: Scenario) -> None:
         problems.append("run.reinsert: the LAMMPS export removes drained particles only; siloflow's reinsertion "
                         "(at run.reinsert_height, lifted clear of the particles there) has no LAMMPS equivalent; "
                         "export with --set run.reinsert=false")
+    problems += snapshot_problems(scn)
     if problems:
         raise InputError("; ".join(problems))
 
@@ -310,6 +311,17 @@ def output_commands(*, dump_every: int, thermo_every: int, dump_file: str = "dum
                     dump_columns: tuple[str, ...] = DUMP_COLUMNS, float_format: str = "%.12g") -> str:
     """Thermo and the canonical dump."""
     return thermo_commands(thermo_every) + dump_commands(dump_every, dump_file, dump_columns, float_format)
+
+
+def snapshot_problems(scn: Scenario) -> list[str]:
+    """A duration between snapshots: siloflow ends such a run with a shorter last interval
+    (run.loop.snapshot_times), the deck's dump fires every interval only."""
+    all_steps, every = snapshot_steps(scn)
+    if not all_steps % every:
+        return []
+    return [f"run.duration: {scn.run.duration} is not a whole number of run.snapshot_interval = "
+            f"{scn.run.snapshot_interval}: LAMMPS dumps every interval only, so its last frame would not be the "
+            "duration's; give a duration that is a multiple of the interval"]
 
 
 def snapshot_steps(scn: Scenario) -> tuple[int, int]:

@@ -62,7 +62,7 @@ import numpy as np
 from siloflow import __version__
 from siloflow.bridges.lammps import (DENSITY, DIAMETER, LMP_NAMES, Z_REMOVE, BedState, data_file, drain_commands,
                                      dump_commands, find_lmp, floor_commands, mapped_coefficients, setup_commands,
-                                     snapshot_steps, thermo_commands)
+                                     snapshot_problems, snapshot_steps, thermo_commands)
 from siloflow.errors import InputError, RunError
 from siloflow.io.atomic import write_json, write_text
 from siloflow.io.h5md import H5MDWriter
@@ -110,6 +110,7 @@ def check_runnable(scn: Scenario) -> None:
     if 0 < o.width < DIAMETER:
         problems.append(f"orifice.width: an orifice narrower than one diameter (got {o.width}) lets a particle "
                         "touch the rim twice, where siloflow takes the nearer point only; use orifice.width >= 1")
+    problems += snapshot_problems(scn)
     if problems:
         raise InputError("; ".join(problems))
 
