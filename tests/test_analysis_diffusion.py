@@ -189,3 +189,15 @@ def test_a_converging_void_flow_puts_the_window_b_p_below_b():
     mean, sem = b_p.mean(), b_p.std(ddof=1) / np.sqrt(len(b_p))
     assert np.all(np.array([r.b_p_err for r in runs]) < 0.05 * b)
     assert b - mean > 4 * sem, (mean, sem, b)
+
+
+def test_a_shorter_last_interval_joins_no_lag_bin():
+    """A run whose duration falls between snapshots ends with a shorter interval: its last frame's
+    times since entry lie between the lag bins, and go into none (rounded, t + 0.5 went into the
+    bin of t or t + 1). The drop curve keeps them."""
+    frames = falling(12, 1.0, seed=3)
+    short = frames[:-1] + [frames[-1].__class__(**{**frames[-1].__dict__, "time": frames[-2].time + 0.5})]
+    whole, cut = Diffusion(WINDOW, detrend="none").compute(frames[:-1]), Diffusion(WINDOW, detrend="none").compute(short)
+    np.testing.assert_array_equal(cut.lag, whole.lag)
+    np.testing.assert_array_equal(cut.lag_samples, whole.lag_samples)
+    assert cut.samples.sum() > whole.samples.sum()

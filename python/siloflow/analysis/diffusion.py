@@ -298,8 +298,10 @@ class Diffusion(FrameAnalysis):
         self._by_dh.add(b[ok], self._by_dh.vectors(None if phi is None else phi[ok],
                                                     dx[ok], dh[ok], dt[ok]), key[ok])
         if self._dt_frame:
-            lag = np.rint(dt / self._dt_frame).astype(np.int64) - 1
-            okt = (lag >= 0) & (lag < self.max_lag)
+            lags = dt / self._dt_frame
+            lag = np.rint(lags).astype(np.int64) - 1
+            # a time between the frame intervals (a run's shorter last one) belongs to no lag bin
+            okt = (lag >= 0) & (lag < self.max_lag) & (np.abs(lags - np.rint(lags)) < 1e-3)
         else:
             lag, okt = np.zeros(len(dt), np.int64), np.zeros(len(dt), bool)
         self._by_dt.add(lag[okt], self._by_dt.vectors(None if phi is None else phi[okt],
