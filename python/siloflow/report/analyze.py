@@ -281,6 +281,32 @@ class Report:
     files: list[Path]
 
 
+def shared_squares(o: Options, src: Source) -> list[str]:
+    """Notes on test squares that mostly cover the same particles (the default squares, scaled to a
+    narrow silo, or --regions close together): their C(r) then repeat one another."""
+    geo, half = src.geometry, 0.5 * o.side
+    x0, x1 = geo.x_centre - 0.5 * geo.width, geo.x_centre + 0.5 * geo.width
+    z0, z1 = geo.z_floor, geo.z_floor + geo.fill_height
+
+    def square(c):       # within the container: what the correlation can see of it
+        return (max(c[0] - half, x0), min(c[0] + half, x1)), (max(c[1] - half, z0), min(c[1] + half, z1))
+
+    def area(sq):
+        return max(0.0, sq[0][1] - sq[0][0]) * max(0.0, sq[1][1] - sq[1][0])
+
+    notes, regions = [], list(o.regions or ())
+    for i, a in enumerate(regions):
+        for b in regions[i + 1:]:
+            sa, sb = square(a), square(b)
+            both = ((max(sa[0][0], sb[0][0]), min(sa[0][1], sb[0][1])), (max(sa[1][0], sb[1][0]), min(sa[1][1], sb[1][1])))
+            smaller = min(area(sa), area(sb))
+            if smaller > 0 and area(both) > 0.5 * smaller:
+                notes.append(f"the test squares at ({a[0]:g}, {a[1]:g}) and ({b[0]:g}, {b[1]:g}) (side {o.side:g} d) share "
+                             f"{100 * area(both) / smaller:.0f} % of what they cover of the container: their C(r) repeat "
+                             "one another; give --side or --regions")
+    return notes
+
+
 def check_against_source(o: Options, src: Source, places: bool = False) -> None:
     """Raise InputError for options the trajectory cannot serve: a --start/--stop window that
     holds no frame, --heights outside the bed, and with ``places`` (the command line, where
@@ -330,6 +356,7 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     opts = options.resolved(src.geometry, len(src.trajectory))
     check_options(opts)
     check_against_source(opts, src, places=check_places)
+    src.notes += shared_squares(opts, src)
     res = measure(src, opts, progress=progress)
     data = report(src, res)
     make_out_dir(src.out_dir)
