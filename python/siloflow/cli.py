@@ -243,9 +243,10 @@ def _centres(text: str):
 def _source_options(p) -> None:
     g = p.add_argument_group("units and dumps")
     g.add_argument("--d", type=float, metavar="M", help="particle diameter in metres (for mm/s and kg/s; "
-                   "default from the run, none for dumps)")
+                   "default from the run or a dump's siloflow sidecar; none for other dumps)")
     g.add_argument("--density", type=float, metavar="KG_M3", help="material density in kg/m^3 (for kg/s)")
-    g.add_argument("--timestep", type=float, metavar="TAU", help="time per step, for dumps without ITEM: TIME")
+    g.add_argument("--timestep", type=float, metavar="TAU", help="time per step, for dumps without ITEM: TIME "
+                   "(an exported dump's sidecar has its times: a different value warns)")
 
 
 def _analyze_parser(sub) -> None:
@@ -266,14 +267,14 @@ def _analyze_parser(sub) -> None:
                    "0.3 of the fill height)")
     a.add_argument("--slab", type=float, default=2.0, metavar="D", help="profile slab thickness, d (default 2)")
     a.add_argument("--regions", type=_centres, metavar="X:Z,...", help="correlation test square centres, d "
-                   "(default the chapter's, scaled: (0, 0.8 H), (0.28 W, 0.8 H), (0, 0.29 H))")
+                   "(default the chapter's, scaled: (0, 0.8 F), (0.28 W, 0.8 F), (0, 0.29 F), F the fill height, W the width)")
     a.add_argument("--side", type=float, default=16.0, metavar="D", help="test square side, d (default 16)")
     a.add_argument("--wall-slice", type=_range, metavar="LO:HI", help="front-wall slice in y, d (default y > depth/2 - 0.8)")
     a.add_argument("--bulk-slice", type=_range, metavar="LO:HI", help="bulk slice in y, d (default |y| < depth/4)")
     a.add_argument("--r-max", type=float, default=8.0, metavar="D", help="largest r of C(r), d (default 8)")
     a.add_argument("--window", type=_range, metavar="ZLO:ZHI", help="observation window heights, d (default "
                    "Choi's: 0.33 of the fill height, centred at 0.57 of it)")
-    a.add_argument("--window-x", type=_range, metavar="LO:HI", help="window extent in x, d (default -8.5:8.5; "
+    a.add_argument("--window-x", type=_range, metavar="LO:HI", help="window extent in x, d (default -8.5:8.5, at most the container's half-width; "
                    "write --window-x=-8.5:8.5 for a negative LO)")
     a.add_argument("--window-y", type=_range, metavar="LO:HI", help="window extent in y, d (default all)")
     a.add_argument("--cutoff", type=float, default=1.2, metavar="D", help="neighbour cut-off, d (default 1.2)")

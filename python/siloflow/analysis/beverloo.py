@@ -2,7 +2,7 @@
 
 ``W = C rho_b sqrt(g) (D_o - k d)^(5/2)`` for a circular orifice of diameter D_o; a slit gives
 ``(W_s - k d)^(3/2)`` per unit length (3D: times the slit's length, the container depth; 2D:
-the rate is already per unit length). SPEC's values: C ≈ 0.58, k ≈ 1.5. In simulation units
+the rate is already per unit length). Beverloo's values (docs/physics.md §7.2): C ≈ 0.58, k ≈ 1.5. In simulation units
 (d, tau, particle mass m) ``rho_b`` is the number of particles per d^3 (2D: per d^2).
 
     >>> import numpy as np
@@ -22,7 +22,7 @@ import numpy as np
 
 from siloflow.errors import InputError
 
-SPEC_C, SPEC_K = 0.58, 1.5
+BEVERLOO_C, BEVERLOO_K = 0.58, 1.5
 
 
 def beverloo_exponent(shape: str) -> float:

@@ -110,8 +110,9 @@ def draw_correlation(ax, items, dimension, *, title=""):
     r = np.linspace(0, items[0][1].edges[-1], 300) if items else np.linspace(0, 8, 300)
     if fits:
         R, A = np.mean(fits, axis=0)
+        what = "fitted" if len(fits) == 1 else f"mean of the {len(fits)} regions' fits"
         ax.plot(r, A * spot_correlation(r, R, dimension), "k--", lw=1.2,
-                label=f"A C_spot(r; R_s), {dimension}D: A = {A:.2f}, R_s = {R:.2f} d (fitted, r ≥ 1 d)")
+                label=f"A C_spot(r; R_s), {dimension}D: A = {A:.2f}, R_s = {R:.2f} d ({what}, r ≥ 1 d)")
     ax.axhline(0.0, color="0.6", lw=0.6)
     ax.set_xlabel("r / d")
     ax.set_ylabel("C(r)")

@@ -19,7 +19,7 @@ import math
 from pathlib import Path
 
 
-from siloflow.analysis.beverloo import SPEC_C, SPEC_K, beverloo_exponent, fit_beverloo
+from siloflow.analysis.beverloo import BEVERLOO_C, BEVERLOO_K, beverloo_exponent, fit_beverloo
 from siloflow.errors import InputError
 from siloflow.io.atomic import write_json
 from siloflow.plot.beverloo import beverloo_figure
@@ -66,11 +66,11 @@ def fit_sweep(out: str | Path, table=None) -> dict:
             "shape": scenario.orifice.shape, "dimension": dim, "model": scenario.model,
             "rates_from": rate_col, "packing_fraction": phi,
             "packing_fraction_from": "measured (analysis)" if measured_phi else "scenario particles.packing_fraction",
-            "spec": {"C": SPEC_C, "k": SPEC_K}, "notes": notes,
+            "reference": {"C": BEVERLOO_C, "k": BEVERLOO_K, "source": "Beverloo 1961 (docs/physics.md §7.2)"}, "notes": notes,
             "measured": {"width": ok[KEY].tolist(), "rate": ok[rate_col].tolist(),
                        "error": ok[f"{rate_col}_error"].tolist()},
             "figure": "beverloo.png"}
-    data["pulls"] = {"C": _pull(fit.C, fit.C_err, SPEC_C), "k": _pull(fit.k, fit.k_err, SPEC_K)}
+    data["pulls"] = {"C": _pull(fit.C, fit.C_err, BEVERLOO_C), "k": _pull(fit.k, fit.k_err, BEVERLOO_K)}
     beverloo_figure(ok[KEY].to_numpy(float), ok[rate_col].to_numpy(float), ok[f"{rate_col}_error"].to_numpy(float),
                     fit, out / "beverloo.png", title=f"Beverloo's law: {scenario.model}, {scenario.orifice.shape}")
     write_json(out / "beverloo.json", data)
@@ -78,7 +78,7 @@ def fit_sweep(out: str | Path, table=None) -> dict:
 
 
 def _pull(value: float, error: float, expected: float) -> float | None:
-    """(fit - SPEC) / error: how many errors the fit is from SPEC's value."""
+    """(fit - reference) / error: how many errors the fit is from Beverloo's value."""
     return (value - expected) / error if error and math.isfinite(error) and error > 0 else None
 
 
@@ -86,8 +86,8 @@ def describe(data: dict) -> list[str]:
     chi = data["chi2_per_dof"]
     lines = [f"Beverloo fit over {data['points']} variants ({data['shape']}, exponent {data['exponent']:g}, rho_b = {data['rho_b']:.3g} from "
              f"packing fraction {data['packing_fraction']:.3g}, {data['packing_fraction_from']}):",
-             f"  C = {data['C']:.3g} ± {data['C_err']:.2g}   (SPEC {SPEC_C})",
-             f"  k = {data['k']:.3g} ± {data['k_err']:.2g}   (SPEC {SPEC_K})"
+             f"  C = {data['C']:.3g} ± {data['C_err']:.2g}   (Beverloo 1961: {BEVERLOO_C})",
+             f"  k = {data['k']:.3g} ± {data['k_err']:.2g}   (Beverloo 1961: {BEVERLOO_K})"
              + (f"   chi2/dof = {chi:.3g}" if chi is not None else "")]
     lines += [f"  note: {n}" for n in data["notes"]]
     return lines
