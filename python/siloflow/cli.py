@@ -588,8 +588,9 @@ def _cmd_sweep(args) -> int:
           f"{len(result.failed)} failed")
     for _, row in t.iterrows():
         if row["status"] == "ok":
-            print(f"  {row['variant']:<40} {row['discharge_rate']:10.4g} ± {row['discharge_rate_error']:.2g} "
-                  f"per tau  {row['wall_time_s']:8.2f} s")
+            rate, err = row["discharge_rate"], row["discharge_rate_error"]
+            err = 0.0 if abs(err) <= 1e-9 * abs(rate) else err     # an exact line's fit leaves ~1e-16
+            print(f"  {row['variant']:<40} {rate:10.4g} ± {err:.2g} per tau  {row['wall_time_s']:8.2f} s")
         else:
             print(f"  {row['variant']:<40} failed: {row['error']}")
     print(f"table: {out / 'results.csv'} and {out / 'results.parquet'}")
