@@ -204,11 +204,11 @@ def test_a_shorter_last_interval_joins_no_lag_bin():
 
 
 def test_a_bed_that_hardly_moves_has_no_b_p():
-    """Particles that drop through one bin of distance dropped only (a jammed silo: ~0.001 d over
-    the run) give no slope: b_p and Pe are NaN, not a number from that one bin."""
+    """Particles that drop a few thousandths of a bin (a jammed silo: ~0.001 d over the run) give
+    no b_p: NaN, not a number from that first bin's variance over its tiny drop."""
     frames = falling(30, 0.002, seed=4)
     d = Diffusion(WINDOW, detrend="none").compute(frames)
-    assert d.tracks > 0 and np.count_nonzero(d.samples >= d.min_samples) == 1
+    assert d.tracks > 0 and np.count_nonzero(d.samples >= d.min_samples) == 1 and d.dh[0] < 0.1
     assert np.isnan(d.b_p) and np.isnan(d.Pe)
     moving = Diffusion(WINDOW, detrend="none").compute(falling(30, 1.0, seed=4))
     assert np.isfinite(moving.b_p)

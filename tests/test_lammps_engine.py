@@ -339,7 +339,9 @@ def same_early_frames(ours, theirs, frames, tol):
 @needs_lmp
 @pytest.mark.slow
 def test_slit_run_in_lammps_is_siloflows_run(poured_bed, tmp_path):
-    ours, theirs, runs = both_engines(poured_bed, tmp_path, ['orifice.shape="slit"', "orifice.width=3.0",
+    # (a 5 d slit: through 3 d the bed hardly moved in the analysis window, 0.01 d, too little
+    # for the comparison's calibration to measure a b_p)
+    ours, theirs, runs = both_engines(poured_bed, tmp_path, ['orifice.shape="slit"', "orifice.width=5.0",
                                                               "run.duration=3.0", "run.snapshot_interval=0.25"])
     same_early_frames(ours, theirs, 3, 1e-8)  # 2,500 steps: measured 5e-11, the dumps' %.12g
     same_discharge(ours, theirs)

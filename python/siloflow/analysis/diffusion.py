@@ -189,8 +189,8 @@ class Diffusion(FrameAnalysis):
             docstring.
         bins: number of bins of distance dropped over the window's height.
         max_lag: longest time since entry kept for the time curve, in frame intervals.
-        min_samples: bins with fewer samples are left out of the b_p and D_t fits; b_p needs two
-            bins of distance dropped that have them (else it is NaN).
+        min_samples: bins with fewer samples are left out of the b_p and D_t fits (and of b_p's,
+            bins whose mean drop is under a quarter of their width: a bed at rest has no b_p).
         blocks: consecutive blocks of frames for the error bars.
         start, stop: only frames with ``start <= time <= stop``.
     """
@@ -336,11 +336,10 @@ class Diffusion(FrameAnalysis):
         tot, _ = self._by_dh.blocks.total()
         c = self._by_dh.curves(tot, beta)
         self.samples, self.dh, self.variance, self.mean_dx = c["n"], c["dh"], c["var"], c["dx"]
-        use = self.samples >= self.min_samples
-        # b_p is a slope: one bin of distance dropped gives none (a bed at rest, whose particles
-        # drop ~0.001 d, gave a finite b_p and a Pe of 4e4 from its first bin)
-        if np.count_nonzero(use & (self.dh > 0)) < 2:
-            use = np.zeros_like(use)
+        # b_p is variance over drop: a bin whose particles dropped on average less than a quarter
+        # of its width measures no drop (a bed at rest, whose particles drop ~0.001 d, gave a b_p
+        # and a Pe of 4e4 from its first bin); a flowing bed's first bin has about half
+        use = (self.samples >= self.min_samples) & (self.dh >= 0.25 * self.window.height / self.n_bins)
         self.b_p = _slope(self.variance, self.dh, self.samples, use)
         grouped, _ = self._by_dh.blocks.grouped()
         cb = self._by_dh.curves(grouped, beta)

@@ -38,7 +38,13 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from siloflow.errors import InputError
 from siloflow.theory import particle_volume
+
+
+class CalibrationError(InputError, ValueError):
+    """A reference the calibration cannot use (exit 2 on the command line, and a ValueError):
+    the message says what it lacks."""
 
 
 @dataclass
@@ -79,7 +85,7 @@ def fit_profile_width(heights, variance, variance_err=None) -> Value:
         ok &= np.isfinite(e)
     z, v = z[ok], v[ok]
     if len(z) < 2:
-        raise ValueError("profile width: needs at least two heights with a measured variance")
+        raise CalibrationError("profile width: needs at least two heights with a measured variance")
     if e is not None and np.all(e[ok] > 0):
         w = 1.0 / e[ok] ** 2
     else:
@@ -107,7 +113,7 @@ def discharge_2d(q_ref: float, ref_dimension: int, *, depth: float | None, phi_r
     n_ref = number_density(phi_ref, ref_dimension)
     if ref_dimension == 3:
         if not depth or depth <= 0:
-            raise ValueError("discharge_2d: a 3D reference needs its depth")
+            raise CalibrationError("discharge_2d: a 3D reference needs its depth")
         factor = n_model / (n_ref * depth)
     else:
         factor = n_model / n_ref
@@ -173,7 +179,7 @@ def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None
                              phi_model=phi_void, q_ref_err=discharge.error)
     if spot_dimension == 3:
         if reference_dimension != 3:
-            raise ValueError("calibration: a 3D spot run needs a 3D reference")
+            raise CalibrationError("calibration: a 3D spot run needs a 3D reference")
         spot_q = Value(discharge.value, discharge.error, "particles/tau")   # same silo: no mapping
     else:
         spot_q = discharge_2d(discharge.value, reference_dimension, depth=depth, phi_ref=phi_ref,
@@ -189,7 +195,7 @@ def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None
         k, ke = spot_kappa(spot_radius, b_s.value, spot_dz, spot_dimension, spot_rule, n_spots=kappa_spots)
         kappa = Value(k, ke, "")
     if not (math.isfinite(b_p.value) and b_p.value > 0):
-        raise ValueError(f"calibration: the reference's particle diffusion b_p = {b_p.value} is not positive; "
+        raise CalibrationError(f"calibration: the reference's particle diffusion b_p = {b_p.value} is not positive; "
                          "w cannot be set (run it longer, or widen the observation window)")
     w = w_from_diffusion(b_p, b_s, kappa)
     if w.value >= 0.5:

@@ -388,8 +388,8 @@ def compare(scenario, out, *, dem=None, force: bool = False, resume: bool = Fals
     except BaseException as exc:
         if old is not None:
             restore_out_dir(out, old)
-        elif created and isinstance(exc, InputError):
-            shutil.rmtree(out, ignore_errors=True)   # refused late: leave no folder behind
+        elif created and isinstance(exc, InputError) and all(p.name == INPUTS for p in out.iterdir()):
+            shutil.rmtree(out, ignore_errors=True)   # refused before any run: leave no folder behind
         raise
     if old is not None:
         shutil.rmtree(old)
