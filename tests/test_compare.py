@@ -474,13 +474,15 @@ def test_reference_from_a_folder_of_lammps_dumps(tmp_path):
     the same calibration as from the run directory; its wall time is not recorded."""
     from siloflow.report.compare import reference_path
     from siloflow.io.lammps_dump import write_dump
+    from siloflow.io.source import run_record
     from siloflow.io.trajectory import open_trajectory
 
     _, ref_dir = _spot_reference(tmp_path, dimension=3, width=16.0, depth=4.0, fill_height=24.0,
                                  orifice=4.0, duration=24.0, w=0.04, discharge=40.0)
     dumps = tmp_path / "dumps"
     dumps.mkdir()
-    write_dump(iter(open_trajectory(ref_dir)), dumps / "dump.silo.lammpstrj")
+    traj = open_trajectory(ref_dir)
+    write_dump(iter(traj), dumps / "dump.silo.lammpstrj", run=run_record(traj))
     assert reference_path(dumps) == str(dumps / "dump.*")
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="neither trajectory.h5 nor LAMMPS dumps"):

@@ -495,8 +495,9 @@ def _cmd_export(args) -> int:
         target = check_out_file(_export_target(Path(args.out), run_dir) if args.out else run_dir / one_file)
     if args.format == "lammps":
         from siloflow.io.lammps_dump import write_dump
+        from siloflow.io.source import run_record
         make_out_dir(target.parent)
-        write_dump(iter(traj), target, constant_n=args.constant_n)
+        write_dump(iter(traj), target, constant_n=args.constant_n, run=run_record(traj))
     elif args.format == "h5md":
         from siloflow.io.h5md import write_physical_h5md
         from siloflow.io.source import open_source

@@ -276,19 +276,11 @@ class H5MDTrajectory:
                              "tau; analyse the run folder (or its trajectory.h5) instead")
         self._length, self._time = d_m * 1e9, tau_s * 1e12
 
-    def _dimension_of_physical(self, f) -> int:
-        """2 where the export padded a 2D run: its /parameters say so, or (older exports) the
-        box is 1 d deep round y = 0 and every y of the first frame is exactly 0."""
+    @staticmethod
+    def _dimension_of_physical(f) -> int:
+        """2 where the export padded a 2D run (its /parameters say so), else 3, as written."""
         dim = f["parameters"].attrs.get("dimension") if "parameters" in f else None
-        if dim is not None:
-            return int(dim)
-        part = f[_PHYS]
-        if "box/lower" not in part or "box/edges/value" not in part or not len(part["box/edges/value"]):
-            return 3
-        lower_y, edge_y = part["box/lower"][1] / self._length, part["box/edges/value"][0][1] / self._length
-        y = part["position/value"][0][:, 1] if self.n_frames else np.zeros(0)
-        flat = bool(np.all(y[np.isfinite(y)] == 0.0))
-        return 2 if flat and abs(lower_y + 0.5) < 1e-9 and abs(edge_y - 1.0) < 1e-9 else 3
+        return 3 if dim is None else int(dim)
 
     @property
     def scenario_text(self) -> str:
@@ -327,28 +319,12 @@ class H5MDTrajectory:
                      positions=pos, ids=self.ids, species=self.species,
                      box=self.box, velocities=vel)
 
-    def __iter__(self) -> "_Frames":
-        return _Frames(self)
+    def __iter__(self):
+        for i in range(self.n_frames):
+            yield self[i]
 
     def close(self) -> None:
         self.file.close()
-
-
-class _Frames:
-    """An iterator over an H5MD trajectory's frames that names the trajectory, so that
-    ``write_dump(iter(traj), ...)`` can put the run's container and units in its sidecar."""
-
-    def __init__(self, trajectory: H5MDTrajectory):
-        self.trajectory, self._next = trajectory, 0
-
-    def __iter__(self):
-        return self
-
-    def __next__(self) -> Frame:
-        if self._next >= self.trajectory.n_frames:
-            raise StopIteration
-        self._next += 1
-        return self.trajectory[self._next - 1]
 
 
 #: The particle group of :func:`write_physical_h5md` (the name MDAnalysis looks for).

@@ -34,13 +34,14 @@ import mmap
 import operator
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Iterable, Iterator
 
 import numpy as np
 
 from siloflow.errors import InputError
 from siloflow.io.atomic import atomic_path, write_json
+from siloflow.io.source import UNIT_SCALES, Geometry
 from siloflow.io.trajectory import Frame
 
 # 12 significant digits round-trip to ~1e-12 relative, in files about a quarter smaller than %.17g.
@@ -67,7 +68,7 @@ _COORDINATE_FORMS = (("", False), ("u", False), ("s", True), ("su", True))
 
 
 def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: bool = False,
-               run=None) -> str:
+               run: dict | None = None) -> str:
     """Write frames, concatenated, to one text dump with the canonical header and its time
     sidecar ``PATH.siloflow.json``; returns the path.
 
@@ -76,17 +77,11 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
     box. 2D frames ``(x, z)`` become ``x 0 z`` in a box one d thick, so the vertical axis stays
     z. The box reaches below the floor far enough to hold the centres already in the orifice.
 
-    ``run``: the H5MD trajectory the frames come from (or its
-    :func:`~siloflow.io.source.run_record`), whose container, units and discharge go into the
-    sidecar; by default the one whose iterator ``frames`` is (``iter(H5MDTrajectory(...))``
-    names it), else none, and the sidecar has times only.
+    ``run``: :func:`~siloflow.io.source.run_record` of the H5MD trajectory the frames come from,
+    whose container, units and discharge go into the sidecar; without it the sidecar has times
+    only.
     """
     path = os.fspath(path)
-    if run is None:
-        run = getattr(frames, "trajectory", None)
-    if run is not None and not isinstance(run, dict):
-        from siloflow.io.source import run_record      # lazily: io.source reads dumps with this module
-        run = run_record(run)
     steps, times, dims, park, floor = [], [], set(), None, None
     with atomic_path(path) as tmp:                   # written whole, then renamed: never half a dump
         try:
@@ -106,11 +101,10 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
     return path
 
 
-#: What a sidecar's ``geometry`` holds (io.source.Geometry's fields), and which may be null.
-GEOMETRY_KEYS = {"dimension": False, "width": False, "depth": True, "fill_height": False,
-                 "orifice_width": True, "orifice_shape": True, "model": True, "name": True,
-                 "x_centre": False, "y_centre": False, "z_floor": False}
-UNIT_KEYS = ("d_m", "density_kg_m3", "tau_s")
+#: What a sidecar's ``geometry`` holds: io.source.Geometry's fields, and whether each may be null.
+GEOMETRY_KEYS = {f.name: "None" in str(f.type) for f in fields(Geometry)}
+#: What its ``units`` hold: io.source.Units's scales.
+UNIT_KEYS = UNIT_SCALES
 
 
 def write_sidecar(path: str | os.PathLike, steps: Sequence[int], times: Sequence[float], *,
@@ -227,9 +221,6 @@ class LammpsDump(Sequence):
         if isinstance(paths, (str, os.PathLike)):
             paths = [paths]
         self.paths = [os.fspath(p) for p in paths]
-        if len(self.paths) > 1:
-            # a pattern matches folders too: "dump.silo.*" the analysis folder dump.silo.analysis
-            self.paths = [p for p in self.paths if not os.path.isdir(p)] or self.paths[:1]
         if not self.paths:
             raise InputError("no LAMMPS dump files given")
         if dimension not in (None, 2, 3):

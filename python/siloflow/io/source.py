@@ -32,7 +32,7 @@ import numpy as np
 
 from siloflow.errors import InputError
 from siloflow.theory import particle_volume
-from siloflow.io.trajectory import Frame, frame_times, open_trajectory, pattern_files
+from siloflow.io.trajectory import RUN_MARKER, Frame, frame_times, open_trajectory, pattern_files
 from siloflow.scenario import validate
 
 
@@ -51,6 +51,10 @@ class Geometry:
     x_centre: float = 0.0     # the orifice's axis: siloflow containers are centred on x = y = 0
     y_centre: float = 0.0
     z_floor: float = 0.0      # and have their floor at z = 0
+
+
+#: The physical scales a :class:`Units` holds (what a run's /parameters and a sidecar record).
+UNIT_SCALES = ("d_m", "density_kg_m3", "tau_s")
 
 
 @dataclass
@@ -117,8 +121,6 @@ class Source:
     warnings: list[str] = field(default_factory=list)
 
 
-#: A folder holding this is a siloflow run (siloflow.run.RUN_MARKER; not imported: io stays below run).
-RUN_MARKER = "scenario.toml"
 #: What :func:`default_out_dir` appends to the name of a file in a run's folder.
 ANALYSIS_SUFFIX = ".analysis"
 
@@ -155,7 +157,7 @@ def run_record(traj) -> dict | None:
         return None
     geo = _scenario_geometry(traj, traj.path)
     units = _h5md_units(traj)
-    scale = {k: getattr(units, k) for k in ("d_m", "density_kg_m3", "tau_s")}
+    scale = {k: getattr(units, k) for k in UNIT_SCALES}
     record = {"geometry": None if geo is None else asdict(geo),
               "units": scale if any(v is not None for v in scale.values()) else None}
     if getattr(traj, "has_discharge", False):

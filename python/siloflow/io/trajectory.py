@@ -90,6 +90,10 @@ def frame_times(trajectory) -> np.ndarray:
     return np.array([f.time for f in trajectory])
 
 
+#: A folder holding this is a siloflow run (safe to replace; run.loop writes it, io reads by it).
+RUN_MARKER = "scenario.toml"
+
+
 def pattern_files(path: str | os.PathLike) -> list[str] | None:
     """The dump files that the glob ``path`` names, sorted (our ``.siloflow.json`` sidecars left
     out), or None where ``path`` is no pattern: it holds no ``*``, ``?`` or ``[``, or it exists as
@@ -100,7 +104,8 @@ def pattern_files(path: str | os.PathLike) -> list[str] | None:
         return None
     head, tail = os.path.split(path)
     found = glob.glob(path) or glob.glob(os.path.join(glob.escape(head), tail))
-    return sorted(f for f in found if not f.endswith(".siloflow.json"))
+    # not our sidecars, nor folders ("dump.silo.*" matches the dump.silo.analysis/ beside the dump)
+    return sorted(f for f in found if not f.endswith(".siloflow.json") and not os.path.isdir(f))
 
 
 def open_trajectory(path: str | os.PathLike, *, timestep: float | None = None,

@@ -29,9 +29,8 @@ from siloflow.io.h5md import H5MDWriter
 from siloflow.models.base import build_model
 from siloflow.progress import Progress
 from siloflow.scenario import Scenario
-from siloflow.io.trajectory import Frame
+from siloflow.io.trajectory import RUN_MARKER, Frame
 
-RUN_MARKER = "scenario.toml"  # a directory holding this is a siloflow run (safe to replace)
 SUMMARY = "summary.json"      # ... and this a finished one
 
 
