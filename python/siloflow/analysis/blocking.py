@@ -26,10 +26,12 @@ class Blocks:
             self.sums[-1] = self.sums[-1] + sums
             self.counts[-1] = self.counts[-1] + counts
             self.filled += 1
-            return
-        self.sums.append(np.array(sums, dtype=np.float64))
-        self.counts.append(np.array(counts, dtype=np.float64))
-        self.filled = 1
+        else:
+            self.sums.append(np.array(sums, dtype=np.float64))
+            self.counts.append(np.array(counts, dtype=np.float64))
+            self.filled = 1
+        # Checked whenever the last chunk fills, not only when a chunk is opened: once chunks hold
+        # two samples a new chunk is never full on opening, and the list grew without bound.
         if len(self.sums) > 16 * self.blocks and self.filled == self.per_chunk:
             self._merge()
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis, bin_centres, centred_edges, compute_all, ratio
 from siloflow.analysis.blocking import Blocks, block_error
-from siloflow.analysis.checks import Params, show
+from siloflow.analysis.checks import ParameterError, Params, show
 from siloflow.analysis.mean_field import MeanField
 
 #: Up to this many particles, all pairs are formed directly (the engine's pair_sums); beyond, a k-d tree.
@@ -116,6 +116,8 @@ class VelocityCorrelation(FrameAnalysis):
         p.choice("subtract", subtract, ("field", "region", "none"))
         if subtract == "field" and mean_field is None:
             p.positive("cell", cell)
+        if mean_field is not None and not isinstance(mean_field, MeanField):
+            p.add("mean_field", f"must be a MeanField (got {type(mean_field).__name__})")
         blocks = p.blocks(blocks)
         p.choice("velocity", velocity, ("stored", "displacement"))
         super().__init__(start=start, stop=stop, params=p)
@@ -131,6 +133,12 @@ class VelocityCorrelation(FrameAnalysis):
 
     def compute(self, trajectory, progress: bool = False):
         if self.subtract == "field" and self.mean_field is None:
+            if iter(trajectory) is trajectory:
+                # The mean field's pass would use up a one-shot iterator, and C(r) would then
+                # see no frame and report "no velocity sample".
+                raise ParameterError(f"{type(self).__name__}: subtract='field' without a mean_field reads "
+                                     "the trajectory twice: pass a sequence of frames (a list, "
+                                     "open_trajectory(...)) or a computed mean_field, not a one-shot iterator")
             self.mean_field = MeanField(cell=self.cell, start=self.start, stop=self.stop)
             compute_all([self.mean_field], trajectory, progress=progress, desc="mean field")
         compute_all([self], trajectory, progress=progress, desc=self.label)
@@ -140,6 +148,10 @@ class VelocityCorrelation(FrameAnalysis):
         if self.subtract == "field" and self.mean_field is None:
             raise ValueError("velocity correlation: subtract='field' needs a computed mean_field "
                              "when run with compute_all")
+        if self.subtract == "field" and not hasattr(self.mean_field, "velocity"):
+            # (an uncomputed one has no cells to interpolate: AttributeError on the first sample)
+            raise ParameterError(f"{type(self).__name__}: mean_field has not been computed: "
+                                 "call its compute(trajectory) first")
         self._acc = Blocks(self.blocks)
         self._var = Blocks(self.blocks)
         self.n_samples = 0
@@ -152,6 +164,8 @@ class VelocityCorrelation(FrameAnalysis):
         return m
 
     def _samples(self, positions, velocities, snap):
+        if self.n_samples == 0:
+            self._check_dimension(positions.shape[1])
         self._dimension = positions.shape[1]
         sel = self.region_mask(positions)
         p, u = positions[sel], velocities[sel, self.component]
@@ -165,6 +179,19 @@ class VelocityCorrelation(FrameAnalysis):
         self._var.add(np.array([np.sum(u * u)]), np.array([float(len(u))]))
         self._acc.add(sums, counts)
         self.n_samples += 1
+
+    def _check_dimension(self, dim: int) -> None:
+        """What the constructor cannot know: a 2D trajectory has no y, so ``component=1`` would
+        take the vertical velocity; a mean field of another dimension would be read at the
+        wrong coordinates."""
+        p = Params(type(self).__name__)
+        if self.component > dim - 2:
+            p.add("component", f"{self.component} is not a horizontal axis of a {dim}D trajectory "
+                  "(0 = x; 1 = y in 3D only)")
+        mf = self.mean_field
+        if self.subtract == "field" and mf is not None and len(mf.shape) != dim:
+            p.add("mean_field", f"is {len(mf.shape)}D, the trajectory {dim}D")
+        p.done()
 
     def _finish(self):
         if self.n_samples == 0:
@@ -207,7 +234,7 @@ class VelocityCorrelation(FrameAnalysis):
         best = _fit_spot(self.r[ok], self.C[ok], self.C_err[ok], dim, amplitude)
         total = self._block_sums.sum(axis=0)
         loo = np.array([_fit_spot(self.r[ok], ratio((total - b)[0], (total - b)[1])[ok], self.C_err[ok], dim, amplitude)
-                        for b in self._block_sums])
+                        for b in self._block_sums if b[1].any()]).reshape(-1, 2)  # (an empty block leaves nothing out)
         loo = loo[np.all(np.isfinite(loo), axis=1)]
         n = len(loo)
         err = np.sqrt((n - 1) / n * np.sum((loo - loo.mean(axis=0)) ** 2, axis=0)) if n >= 2 else np.full(2, np.nan)

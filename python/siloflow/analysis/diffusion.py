@@ -52,7 +52,7 @@ import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis
 from siloflow.analysis.blocking import KeyedBlocks, add_keyed, block_error
-from siloflow.analysis.checks import Params
+from siloflow.analysis.checks import ParameterError, Params
 from siloflow.analysis.window import Tracks, Window
 
 _DETRENDS = {"none": 0, "mean": 1, "linear": 4, "flow": 5}
@@ -269,6 +269,10 @@ class Diffusion(FrameAnalysis):
 
     def _frame(self, snap):
         if self._xc is None:
+            if self.component > snap.dimension - 2:
+                # A 2D trajectory has no y: component 1 would be the height, and dx = -dh.
+                raise ParameterError(f"{type(self).__name__}: component {self.component} is not a horizontal "
+                                     f"axis of a {snap.dimension}D trajectory (0 = x; 1 = y in 3D only)")
             w, box = self.window, snap.box
             xr = w.x if w.x is not None else (box[0, 0], box[0, 1])
             self._xc, self._xs = 0.5 * (xr[0] + xr[1]), max(0.5 * (xr[1] - xr[0]), 1e-9)
@@ -372,6 +376,9 @@ def collapse(runs: Sequence[Diffusion], labels: Sequence[str] | None = None) -> 
     from scipy.stats import chi2
 
     labels = list(labels) if labels is not None else [f"run {k}" for k in range(len(runs))]
+    if len(labels) != len(runs):
+        # zip() would silently drop the runs without a label from the per-run list
+        raise ParameterError(f"collapse: labels must name each of the {len(runs)} runs (got {len(labels)})")
 
     def test(values, errors):
         v, e = np.asarray(values, float), np.asarray(errors, float)

@@ -76,9 +76,15 @@ def discharge_from_counts(times, counts, *, blocks: int = 10, start: float = -np
     p = Params("discharge_from_counts")
     blocks = p.blocks(blocks)
     p.time_bounds(start, stop)
-    p.done()
     times = np.asarray(times, dtype=np.float64)
     counts = np.asarray(counts, dtype=np.float64)
+    # Mismatched lengths raised an IndexError; times out of order gave a rate from negative
+    # intervals without a word.
+    if times.ndim != 1 or counts.shape != times.shape:
+        p.add("counts", f"must be one count per time (got shapes {times.shape} and {counts.shape})")
+    elif not np.isfinite(times).all() or (np.diff(times) < 0).any():
+        p.add("times", "must be finite and in increasing order")
+    p.done()
     keep = (times >= start) & (times <= stop)
     times, counts = times[keep], counts[keep]
     return _fill(_Counted(), times, np.diff(counts), np.diff(times), blocks)

@@ -162,6 +162,10 @@ class MeanField(FrameAnalysis):
         sampled cell among its neighbours gets NaN."""
         positions = np.asarray(positions, dtype=np.float64)
         dim = len(self.shape)
+        if positions.ndim != 2 or positions.shape[1] != dim:
+            # (a 3-column array on a 2D field would be read as (x, y), not (x, z))
+            raise ParameterError(f"MeanField.at: positions must be an (n, {dim}) array of points of this "
+                                 f"{dim}D field (got shape {positions.shape})")
         base = np.empty((len(positions), dim), dtype=np.int64)
         frac = np.empty((len(positions), dim))
         for k, c in enumerate(self.centres):

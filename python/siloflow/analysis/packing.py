@@ -184,6 +184,20 @@ class Packing(FrameAnalysis):
         p.bins("r_max", r_max, r_max, g_bin, about=f"of g_bin {show(g_bin)}")    # (once both are sound)
         p.bins("nn_max", nn_max, nn_max, nn_bin, about=f"of nn_bin {show(nn_bin)}")
         every, blocks, g_centres = p.count("every", every), p.blocks(blocks), p.count("g_centres", g_centres)
+        # Boxes are checked here: a wrong shape broadcast against the positions, and lo > hi gave
+        # a positive volume and a packing fraction of 0, without a word.
+        if region is not None:
+            p.add("region", _box_problem(region, open_ends=False))
+        if regions is not None:
+            if not isinstance(regions, dict):
+                p.add("regions", f"must be a dict {{name: [(lo, hi), ...] per axis}} (got {show(regions)})")
+            else:
+                for name, box in regions.items():
+                    p.add(f"regions[{name!r}]", _box_problem(box, open_ends=True))
+        try:
+            np.random.default_rng(seed)
+        except (TypeError, ValueError):
+            p.add("seed", f"must be an integer seed (got {show(seed)})")
         super().__init__(start=start, stop=stop, params=p)
         p.done()
         self.threshold, self.user_region = float(threshold), region
@@ -224,7 +238,18 @@ class Packing(FrameAnalysis):
         reg[-1] = (floor + 2.0, floor + max(2.0, float(np.floor(0.6 * (top - floor)))))
         return reg
 
+    def _check_dimension(self, dim: int) -> None:
+        p = Params(type(self).__name__)
+        if self.user_region is not None and len(self.user_region) != dim:
+            p.add("region", f"has {len(self.user_region)} axes, the trajectory is {dim}D")
+        for name, box in self.regions.items():
+            if len(box) != dim:
+                p.add(f"regions[{name!r}]", f"has {len(box)} axes, the trajectory is {dim}D")
+        p.done()
+
     def _frame(self, snap):
+        if self._seen == 0:
+            self._check_dimension(snap.dimension)
         self._seen += 1
         if (self._seen - 1) % self.every:
             return
@@ -369,6 +394,10 @@ class Packing(FrameAnalysis):
         est = g_peak_estimates(self.r, self.g, noise)
         bgs, bgc = self._g_blocks
         total_s, total_c = bgs.sum(axis=0), bgc.sum(axis=0)
+        # Only blocks that sampled g jackknife: leaving out an empty block changes nothing, so
+        # counting them shrank the error (to 0 for a g(r) from one centre in one frame).
+        used = bgc[:, 0] > 0
+        bgs, bgc = bgs[used], bgc[used]
         n = len(bgs)
         err = np.full(4, np.nan)
         if n >= 2:
@@ -380,6 +409,19 @@ class Packing(FrameAnalysis):
             err[~np.isfinite(est)] = np.nan
         return (Peak(float(est[0]), float(err[0]), float(est[1]), float(err[1])),
                 Peak(float(est[2]), float(err[2]), float(est[3]), float(err[3])))
+
+
+def _box_problem(box, *, open_ends: bool) -> str | None:
+    """What is wrong with a box ``[(lo, hi), ...]``, one row per axis (2 or 3), lo < hi."""
+    try:
+        b = np.asarray(box, dtype=np.float64)
+    except (TypeError, ValueError):
+        b = None
+    if b is None or b.ndim != 2 or b.shape[1] != 2 or b.shape[0] not in (2, 3) or np.isnan(b).any() \
+            or not (b[:, 0] < b[:, 1]).all() or (not open_ends and not np.isfinite(b).all()):
+        ends = "" if open_ends else " finite"
+        return f"must be [(lo, hi), ...], one{ends} (lo, hi) with lo < hi per axis of a 2D or 3D box (got {show(box)})"
+    return None
 
 
 def _series_mean(values: np.ndarray, blocks: int) -> tuple[float, float]:

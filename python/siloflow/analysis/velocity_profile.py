@@ -69,19 +69,23 @@ class VelocityProfile(FrameAnalysis):
         p.done()
         self.heights = np.atleast_1d(np.asarray(heights, dtype=np.float64))
         self.thickness, self.bin_width, self.x_range, self.y_range = thickness, bin_width, x_range, y_range
+        # compute() sets bin_width to the width the box allows; the edges of a later compute()
+        # (another trajectory) start again from the width asked for
+        self._asked_bin_width = bin_width
         self.blocks = blocks
 
     def _edges(self, box: np.ndarray) -> np.ndarray:
         lo, hi = self.x_range if self.x_range is not None else (box[0, 0], box[0, 1])
+        asked = self._asked_bin_width
         p = Params(type(self).__name__)
         if self.x_range is None:
             p.add("x_range", None if np.isfinite(lo) and np.isfinite(hi) else
                   f"must be given: the trajectory's box has no finite x extent (got {show((lo, hi))})")
             if not p.problems:
-                p.bins("bin_width", self.bin_width, float(hi - lo), self.bin_width,
+                p.bins("bin_width", asked, float(hi - lo), asked,
                        f"over the box's x extent {show((float(lo), float(hi)))}")
         p.done()
-        n = max(1, int(round((hi - lo) / self.bin_width)))
+        n = max(1, int(round((hi - lo) / asked)))
         return np.linspace(lo, hi, n + 1)
 
     def _accumulate(self, pos: np.ndarray, v_down: np.ndarray):
