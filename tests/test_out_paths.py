@@ -266,3 +266,14 @@ def test_test_squares_that_cover_the_same_particles_are_noted(void_run, tmp_path
     assert main(["analyze", str(out), "--no-figures", "--quiet", "--side", "3", "--regions=-3:10,3:10",
                  "--out", str(tmp_path / "apart")]) == 0
     assert "test squares" not in capsys.readouterr().out
+
+
+def test_y_ranges_on_a_2d_run_are_noted_as_unused(void_run, tmp_path, capsys):
+    """A 2D run has no y: --window-y, --wall-slice and --bulk-slice are noted as not used (with
+    several inputs the same options serve a 3D run too), not applied or refused."""
+    assert main(["analyze", str(void_run), "--no-figures", "--quiet", "--window-y=-2:2", "--bulk-slice=-1:1",
+                 "--out", str(tmp_path / "y")]) == 0
+    printed = capsys.readouterr().out
+    assert "note: --window-y, --bulk-slice: not used, the run is 2D (x, z) and has no y" in printed, printed
+    assert main(["analyze", str(void_run), "--no-figures", "--quiet", "--out", str(tmp_path / "plain")]) == 0
+    assert "has no y" not in capsys.readouterr().out

@@ -175,3 +175,16 @@ def test_profile_bins_do_not_depend_on_an_earlier_compute():
     np.testing.assert_array_equal(reused.x, fresh.x)
     np.testing.assert_allclose(reused.v_down, fresh.v_down)
     assert fresh.bin_width == 1.0 and len(fresh.x) == 20
+
+
+def test_what_is_no_analysis_and_no_dimension_are_refused():
+    # compute_all([5], ...) died in AttributeError on the first frame; fit_spot_radius(dimension=4)
+    # gave NaNs as if the data were too thin.
+    from siloflow.analysis import compute_all
+    traj = falling()
+    with pytest.raises(TypeError, match="1: int"):
+        compute_all([Discharge(), 5], traj)
+    vc = VelocityCorrelation((0.0, 20.0), subtract="region").compute(traj)
+    with pytest.raises(ParameterError, match="dimension must be 2 or 3"):
+        vc.fit_spot_radius(dimension=4)
+    assert len(vc.fit_spot_radius()) == 4

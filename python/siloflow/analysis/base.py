@@ -182,6 +182,10 @@ def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], 
     """
     from siloflow.progress import Progress
 
+    wrong = [f"{k}: {type(a).__name__}" for k, a in enumerate(analyses) if not isinstance(a, FrameAnalysis)]
+    if wrong:
+        raise TypeError(f"compute_all: analyses must be FrameAnalysis objects (VelocityProfile(), Packing(), ...); "
+                        f"got {', '.join(wrong)}")
     for a in analyses:
         a._reset()
     prev: dict[int, Snapshot] = {}

@@ -222,6 +222,8 @@ class VelocityCorrelation(FrameAnalysis):
         amplitude, amplitude_err)`` with jackknife errors over the blocks (each fit leaves one
         block out; the bins are correlated, so the fit's own covariance would understate the
         errors); NaNs when there is too little data or the fit sits at a bound."""
+        if dimension not in (None, 2, 3):
+            raise ParameterError(f"fit_spot_radius: dimension must be 2 or 3 (got {dimension!r})")
         dim = dimension or getattr(self, "_dimension", 3)
         cache = self.__dict__.setdefault("_fits", {})
         key = (dim, r_min, amplitude)

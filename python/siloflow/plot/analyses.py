@@ -14,6 +14,18 @@ from siloflow.plot.particles import mixing_figure
 from siloflow.plot.style import errorbar, finish, pyplot, save
 
 
+def pm(value, error, fmt: str = ".3g") -> str:
+    """``value ± error`` for a legend; "n/a" where nothing was measured (a bed at rest has no
+    b_p), and no "± nan" where the error is unknown.
+
+    >>> pm(0.00512, 0.0003), pm(float("nan"), float("nan")), pm(2.0, float("nan"))
+    ('0.00512 ± 0.0003', 'n/a', '2')
+    """
+    if not np.isfinite(value):
+        return "n/a"
+    return f"{value:{fmt}} ± {error:.2g}" if np.isfinite(error) else f"{value:{fmt}}"
+
+
 def velocity_profile_figure(profile: VelocityProfile, path, *, theory=None, title: str = "",
                             units: tuple[float, float] | None = None) -> Path:
     """Measured profiles with block error bars, and theory curves ``theory(x, z)`` if given.
@@ -145,13 +157,13 @@ def diffusion_figure(runs, path, *, title: str = "", log: bool = False) -> Path:
         c = f"C{k}"
         ok = df.samples >= df.min_samples
         errorbar(a, df.dh[ok], df.variance[ok], df.variance_err[ok], fmt="o", ms=3, color=c,
-                  label=f"{label}: b_p = {df.b_p:.3g} ± {df.b_p_err:.2g} d, Pe = {df.Pe:.3g}")
+                  label=f"{label}: b_p = {pm(df.b_p, df.b_p_err)} d, Pe = {pm(df.Pe, np.nan)}")
         if np.isfinite(df.b_p):
             h = np.linspace(0, np.nanmax(df.dh[ok]) if ok.any() else 1, 50)
             a.plot(h, 2 * df.b_p * h, "-", color=c, lw=1)
         okt = df.lag_samples >= df.min_samples
         errorbar(b, df.lag[okt], df.time_variance[okt], df.time_variance_err[okt], fmt="s", ms=3,
-                  color=c, label=f"{label}: D_t = {df.D_t:.3g} ± {df.D_t_err:.2g} d²/τ")
+                  color=c, label=f"{label}: D_t = {pm(df.D_t, df.D_t_err)} d²/τ")
         if np.isfinite(df.D_t) and okt.any():
             t = np.linspace(0, df.lag[okt].max(), 50)
             b.plot(t, 2 * df.D_t * t, "-", color=c, lw=1)

@@ -307,6 +307,16 @@ def shared_squares(o: Options, src: Source) -> list[str]:
     return notes
 
 
+def unused_y(o: Options, src: Source) -> list[str]:
+    """Notes for the y ranges a 2D run, which has no y, leaves unused (they apply to 3D runs: with
+    several inputs the same options serve both)."""
+    if src.geometry.dimension != 2:
+        return []
+    given = [name for name, span in (("--window-y", o.window_y), ("--wall-slice", o.wall_slice),
+                                     ("--bulk-slice", o.bulk_slice)) if span is not None]
+    return [f"{', '.join(given)}: not used, the run is 2D (x, z) and has no y"] if given else []
+
+
 def check_against_source(o: Options, src: Source, places: bool = False) -> None:
     """Raise InputError for options the trajectory cannot serve: a --start/--stop window that
     holds no frame, --heights outside the bed, and with ``places`` (the command line, where
@@ -356,7 +366,7 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     opts = options.resolved(src.geometry, len(src.trajectory))
     check_options(opts)
     check_against_source(opts, src, places=check_places)
-    src.notes += shared_squares(opts, src)
+    src.notes += shared_squares(opts, src) + unused_y(opts, src)
     res = measure(src, opts, progress=progress)
     data = report(src, res)
     make_out_dir(src.out_dir)
