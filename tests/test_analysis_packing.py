@@ -22,9 +22,14 @@ def test_triangular_crystal():
     assert np.allclose(pk.mean_nn, 1.0) and pk.nn_mean == pytest.approx(1.0)
     assert np.all(pk.overlap_fraction == 0.0) and np.all(pk.max_overlap == pytest.approx(0.0, abs=1e-12))
     assert pk.mean_packing_fraction == pytest.approx(HEX_PHI, rel=0.01)
-    # Every nearest-neighbour distance falls in the bins either side of 1 d (rounding).
-    near = np.abs(pk.nn_edges[:-1] - 1.0) < 0.015
-    assert np.sum(pk.nn_density[near] * np.diff(pk.nn_edges)[near]) == pytest.approx(1.0)
+    # Every nearest-neighbour distance falls in the one bin centred on 1 d (bins centred on
+    # multiples of nn_bin: a lattice distance is never on an edge, where rounding picks the bin),
+    # also with the positions rounded as an export's text rounds them.
+    at_one = np.flatnonzero((pk.nn_edges[:-1] < 1.0) & (pk.nn_edges[1:] > 1.0))
+    assert len(at_one) == 1 and pk.nn_density[at_one[0]] * np.diff(pk.nn_edges)[at_one[0]] == pytest.approx(1.0)
+    rounded = [frame(k, f.time, np.round(f.positions, 10), f.box) for k, f in enumerate(hex_frames())]
+    again = Packing(region=[(-15, 15), (5, 30)]).compute(rounded)
+    assert np.array_equal(again.nn_density, pk.nn_density)
     # Six neighbours at 1 d: the first shell of g(r) holds exactly six.
     first = pk.r < 1.2
     shells = np.pi * np.diff(pk.g_edges ** 2)

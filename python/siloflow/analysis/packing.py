@@ -160,7 +160,8 @@ class Packing(FrameAnalysis):
             None takes, each frame, the container less 2 d at the side walls (1 d at the front
             and back walls in 3D) and 2 d at the floor, up to 60 % of the bed's height (its
             99th percentile of z), rounded down to a whole d.
-        nn_max, nn_bin: range and bin width of the nearest-neighbour histogram, d.
+        nn_max, nn_bin: range and bin width of the nearest-neighbour histogram, d (bins centred on
+            multiples of nn_bin).
         r_max, g_bin: range and bin width of g(r), d (bins centred on multiples of g_bin).
         g_centres: at most this many centres (chosen at random) per frame for g(r).
         map_cell: side of the map cells in the (x, z) plane, d.
@@ -202,7 +203,9 @@ class Packing(FrameAnalysis):
         p.done()
         self.threshold, self.user_region = float(threshold), region
         self.regions = {k: np.asarray(v, dtype=np.float64) for k, v in (regions or {}).items()}
-        self.nn_edges = np.linspace(0.0, nn_max, int(round(nn_max / nn_bin)) + 1)
+        # centred on multiples of nn_bin, as g(r)'s: a lattice's 1 d then lies mid-bin, not on an
+        # edge where a rounding of 1e-11 (an export's digits) picks the bin
+        self.nn_edges = centred_edges(nn_max + nn_bin, nn_bin)
         self.g_edges = centred_edges(r_max, g_bin)
         self.r = bin_centres(self.g_edges)
         self.g_centres, self.map_cell, self.every, self.blocks = int(g_centres), float(map_cell), int(every), blocks
