@@ -215,22 +215,25 @@ def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
     return BedState(pos[ok], vel[ok], om[ok], f"siloflow DEM pour of {scn.name} ({int(ok.sum())} particles)")
 
 
-def box_bounds(scn: Scenario, positions: np.ndarray, top: float = 0.0) -> list[tuple[float, float]]:
+def box_bounds(scn: Scenario, positions: np.ndarray, top: float = 0.0,
+               bottom: float | None = None) -> list[tuple[float, float]]:
     """Simulation box: the container plus one d of margin (walls are fixes, not the box); the top
-    is shrink-wrapped (``boundary f f fm``) above the highest particle (and at least ``top``)."""
+    is shrink-wrapped (``boundary f f fm``) above the highest particle (and at least ``top``);
+    the bottom at most ``bottom`` (lower for a deck that removes particles only now and then)."""
     c = scn.container
     top = max(c.fill_height, top, float(np.max(positions[:, 2])) + 1.0 if len(positions) else 0.0)
-    bottom = Z_REMOVE - 1.0 if scn.orifice.width > 0 else -1.0  # room to fall below Z_REMOVE
+    lowest = Z_REMOVE - 1.0 if scn.orifice.width > 0 else -1.0  # room to fall below Z_REMOVE
+    bottom = lowest if bottom is None else min(lowest, bottom)
     return [(-c.width / 2 - 1.0, c.width / 2 + 1.0), (-c.depth / 2 - 1.0, c.depth / 2 + 1.0), (bottom, top + 1.0)]
 
 
-def data_file(scn: Scenario, state: BedState, top: float = 0.0) -> str:
+def data_file(scn: Scenario, state: BedState, top: float = 0.0, bottom: float | None = None) -> str:
     """LAMMPS data file, atom style sphere (``id type diameter density x y z``) with Velocities
     (``id vx vy vz wx wy wz``); ids 1..N in the order of ``state``; no sections when empty (a box
     to pour into, reaching at least ``top``)."""
     n = len(state.positions)
     lines = [f"siloflow {__version__}: {scn.name}, from {state.source}", "", f"{n} atoms", "1 atom types", ""]
-    lines += [f"{lo!r} {hi!r} {a}lo {a}hi" for (lo, hi), a in zip(box_bounds(scn, state.positions, top), "xyz")]
+    lines += [f"{lo!r} {hi!r} {a}lo {a}hi" for (lo, hi), a in zip(box_bounds(scn, state.positions, top, bottom), "xyz")]
     if n == 0:
         return "\n".join(lines) + "\n"
     lines += ["", "Atoms # sphere", ""]
@@ -289,12 +292,14 @@ fix             ywalls all wall/gran {style} {ywall.args()} yplane {-hd!r} {hd!r
 
 
 def thermo_commands(thermo_every: int) -> str:
-    """Thermo: step, atoms, kinetic energies per particle (translation, rotation)."""
+    """Thermo: step, atoms, kinetic energies per particle (translation, rotation). A lost atom
+    (one that left the box: a blow-up) stops the run: with ``lost warn`` it went on, and the
+    missing atom counted as discharged, even through a closed floor."""
     return f"""\
 compute         rke all erotate/sphere
 thermo_style    custom step atoms ke c_rke
 thermo          {thermo_every}
-thermo_modify   lost warn
+thermo_modify   lost error
 """
 
 

@@ -132,6 +132,20 @@ def check_reinsert_height(scn: Scenario, positions: np.ndarray) -> None:
                          f"{need:.4g} (e.g. --set run.reinsert_height={math.ceil(need + 1)})")
 
 
+def reinsert_bottom(scn: Scenario, top: float) -> float | None:
+    """The deck's box bottom with an open floor: a particle below z = -1 waits up to CHUNK steps
+    for its refresh (reinserted or deleted), falling on; one that fell out of the box (2 d below
+    the floor by default) was lost (LAMMPS's "Lost atoms", which stop the run: with dem.dt =
+    2e-3, 14 of 200 in 6 tau). Room for a fall from ``top`` (the box's top, or the reinsertion
+    height) to z = -1 and on for CHUNK steps, plus 0.5 d; None (the default box) where that fits."""
+    if not scn.orifice.width > 0:
+        return None
+    g, wait = scn.dem.gravity, CHUNK * scn.dem.dt
+    high = max(top, scn.run.reinsert_height) if scn.run.reinsert else top
+    speed = math.sqrt(2.0 * g * max(0.0, high + 1.0 - Z_REMOVE))
+    return Z_REMOVE - speed * wait - 0.5 * g * wait ** 2 - 0.5
+
+
 def circle_floor_commands(scn: Scenario, style: str, wall) -> str:
     """The floor less a circular hole: the plane for the particles whose centre lies outside
     the rim, the rim circle for the others (groups assigned by :func:`refresh_commands`)."""
@@ -229,6 +243,9 @@ def pour_commands(scn: Scenario) -> str:
     settle_chunks = int(np.ceil(d.settle_max_time / (POUR_CHECK * d.dt)))
     return f"""\
 # pouring (docs/physics.md section 4.5) with fix pour, the floor closed; {n} particles
+# ke counts the degrees of freedom at a run's setup: without dynamic/dof, a batch poured into
+# the empty box during the run has ke 0 after it, and the bed would "settle" in mid-air
+compute_modify  thermo_temp dynamic/dof yes
 region          pour block {-hw + r!r} {hw - r!r} {-hd + r!r} {hd - r!r} {low!r} {high!r} units box
 fix             pour closed pour {n} 1 {max(1, scn.seed)} region pour vol {d.pour_fraction!r} 200 diam one {DIAMETER!r} dens {DENSITY!r} {DENSITY!r} vel 0.0 0.0 0.0 0.0 0.0 id next
 variable        pourchunk loop {pour_chunks}
@@ -477,7 +494,8 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         deck = run_deck(scn)
         prepare_out_dir(out, force)
         write_text(out / "scenario.toml", toml_text)
-        write_text(out / DATA, data_file(scn, state, top))
+        write_text(out / DATA, data_file(scn, state, top, reinsert_bottom(
+            scn, max(top, scn.container.fill_height, float(np.max(pos[:, 2])) if len(pos) else 0.0))))
         write_text(out / DECK, deck)
         (out / DUMP_DIR).mkdir()
         (out / RESTART_DIR).mkdir()
@@ -529,6 +547,8 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
                 raise
         rc = proc.wait()
     wall = time.perf_counter() - wall0 - (thermo.pour or {}).get("pour_wall_s", 0.0)
+    if thermo.pour is not None:  # the loop also ends at dem.settle_max_time: say which, as our engine's fill does
+        thermo.pour["settled"] = thermo.pour["kinetic_energy_per_particle"] < scn.dem.settle_ke
     if rc != 0:
         raise RunError(failure_message(out, command, rc, thermo.errors, screen, LOG if restart is None else RESUME_LOG)
                        + "\n" + _how_to_go_on(out))
@@ -572,6 +592,9 @@ def failure_message(out: Path, command: list[str], rc: int, errors: list[str], s
     lines = log.read_text(errors="replace").splitlines() if log.exists() else []
     lines = lines or [s.rstrip() for s in screen]
     relevant = errors or [ln for ln in lines if "ERROR" in ln] or lines[-15:]
+    if any("Lost atoms" in ln for ln in relevant):  # thermo_modify lost error (bridges/lammps.py)
+        relevant = [*relevant, "a particle left the deck's box (through a wall or the floor): the run blew up; "
+                               "lower dem.dt or raise dem.kn (the dumps so far are kept in dumps/)"]
     return (f"LAMMPS exited with status {rc} ({shlex.join(command)} in {out}); "
             f"see {log if log.exists() else out / 'lammps.screen'}:\n  " + "\n  ".join(relevant))
 

@@ -56,7 +56,10 @@ class Range(BaseModel):
         if self.log and not (self.start > 0 and self.stop > 0):
             raise ValueError("log ranges need start > 0 and stop > 0")
         xs = (np.geomspace if self.log else np.linspace)(self.start, self.stop, self.num)
-        ints = all(float(v).is_integer() for v in (self.start, self.stop)) and np.all(xs == np.round(xs))
+        # whole numbers stay integers, but only where a float holds them exactly (|x| < 2**53):
+        # beyond, they would be ints too large for the table's int64 columns (parquet fails)
+        ints = (all(float(v).is_integer() for v in (self.start, self.stop)) and np.all(xs == np.round(xs))
+                and np.all(np.abs(xs) < 2.0 ** 53))
         # 12 significant digits: 0.1 steps stay 0.3, not 0.30000000000000004, in names and files
         return [int(round(x)) for x in xs] if ints else [float(f"{x:.12g}") for x in xs]
 
@@ -259,6 +262,8 @@ def _spec_problems(spec: SweepSpec) -> list[str]:
         if len(set(lengths.values())) > 1:
             problems.append("vary: mode = \"zip\" needs lists of one length (got "
                             + ", ".join(f"{k}: {n}" for k, n in lengths.items()) + ")")
+    if spec.seed_list == []:  # the product with no seed has no variant: nothing would run
+        problems.append("seeds: an empty list gives no variants; give at least one seed, or leave seeds out")
     if spec.seed_list is not None and len(set(spec.seed_list)) != len(spec.seed_list):
         problems.append("seeds: repeats a seed")
     return problems
