@@ -54,9 +54,9 @@ def test_a_lost_atom_stops_the_run_with_exit_1(tmp_path, capsys):
 def test_the_reinsertion_decks_box_has_room_for_a_refresh_wait():
     base = ["orifice.width=3.0", "run.reinsert=true", "run.reinsert_height=17.0"]
     default = load_scenario("dem-quick", base)               # dt 2e-4: the default box (2 d below)
-    assert lammps_run.reinsert_bottom(default, 17.0) > lammps.Z_REMOVE - 1.0
+    assert lammps_run.refresh_bottom(default, 17.0) > lammps.Z_REMOVE - 1.0
     big = load_scenario("dem-quick", [*base, "dem.dt=2e-3"])  # 0.4 tau between refreshes
-    bottom = lammps_run.reinsert_bottom(big, 17.0)
+    bottom = lammps_run.refresh_bottom(big, 17.0)
     fall = np.sqrt(2 * 18.0) * 0.4 + 0.5 * 0.4 ** 2          # from z = 17 to -1, then 0.4 tau on
     assert bottom < lammps.Z_REMOVE - fall
     assert lammps.box_bounds(big, np.zeros((1, 3)), 0.0, bottom)[2][0] == bottom
@@ -81,5 +81,5 @@ def test_a_drain_without_reinsertion_has_the_same_room_to_fall():
     meanwhile: the box leaves them the same room (a lost atom now stops a run)."""
     big = load_scenario("dem-quick", ["orifice.width=3.0", "dem.dt=2e-3"])
     fall = np.sqrt(2 * 18.0) * 0.4 + 0.5 * 0.4 ** 2          # from z = 17 to -1, then 0.4 tau on
-    assert lammps_run.reinsert_bottom(big, 17.0) < lammps.Z_REMOVE - fall
-    assert lammps_run.reinsert_bottom(load_scenario("dem-quick", ["orifice.width=0"]), 17.0) is None
+    assert lammps_run.refresh_bottom(big, 17.0) < lammps.Z_REMOVE - fall
+    assert lammps_run.refresh_bottom(load_scenario("dem-quick", ["orifice.width=0"]), 17.0) is None

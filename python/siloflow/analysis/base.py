@@ -190,16 +190,15 @@ def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], 
         a._reset()
     prev: dict[int, Snapshot] = {}
     total = len(trajectory) if hasattr(trajectory, "__len__") else 0
-    last_time, index = -np.inf, -1
+    last_time = -np.inf
     with Progress(total, desc, unit="frame", enabled=progress and total > 0) as bar:
-        for frame in trajectory:
+        for index, frame in enumerate(trajectory):
             bar.update(1)
-            index += 1
             # Frames out of time order would pair the wrong frames (intervals, tracks, blocks)
             # and give other numbers, or none at all, for the same frames: refuse them.
             if frame.time < last_time:
                 raise ParameterError(f"trajectory: frame {index} at t = {frame.time:.6g} comes after a frame at "
-                                 f"t = {last_time:.6g}: frames must be in time order")
+                                     f"t = {last_time:.6g}: frames must be in time order")
             last_time = frame.time
             snap = Snapshot(frame)
             intervals: dict[int, Interval] = {}

@@ -83,6 +83,14 @@ def positive(value) -> str | None:
     return None
 
 
+def horizontal(component: int, dimension: int) -> str | None:
+    """The problem with a velocity ``component`` on a ``dimension``-D trajectory: a 2D one has no
+    y, so component 1 would be the height (dx = -dh)."""
+    if component > dimension - 2:
+        return f"{component} is not a horizontal axis of a {dimension}D trajectory (0 = x; 1 = y in 3D only)"
+    return None
+
+
 def at_least_zero(value) -> str | None:
     x = number(value)
     if x is None or not (math.isfinite(x) and x >= 0):

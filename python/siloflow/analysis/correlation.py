@@ -35,7 +35,7 @@ import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis, bin_centres, centred_edges, compute_all, ratio
 from siloflow.analysis.blocking import Blocks, block_error
-from siloflow.analysis.checks import ParameterError, Params, show
+from siloflow.analysis.checks import ParameterError, Params, horizontal, show
 from siloflow.analysis.mean_field import MeanField
 
 #: Up to this many particles, all pairs are formed directly (the engine's pair_sums); beyond, a k-d tree.
@@ -185,9 +185,7 @@ class VelocityCorrelation(FrameAnalysis):
         take the vertical velocity; a mean field of another dimension would be read at the
         wrong coordinates."""
         p = Params(type(self).__name__)
-        if self.component > dim - 2:
-            p.add("component", f"{self.component} is not a horizontal axis of a {dim}D trajectory "
-                  "(0 = x; 1 = y in 3D only)")
+        p.add("component", horizontal(self.component, dim))
         mf = self.mean_field
         if self.subtract == "field" and mf is not None and len(mf.shape) != dim:
             p.add("mean_field", f"is {len(mf.shape)}D, the trajectory {dim}D")

@@ -52,7 +52,7 @@ import numpy as np
 
 from siloflow.analysis.base import FrameAnalysis
 from siloflow.analysis.blocking import KeyedBlocks, add_keyed, block_error
-from siloflow.analysis.checks import ParameterError, Params
+from siloflow.analysis.checks import ParameterError, Params, horizontal
 from siloflow.analysis.window import Tracks, Window
 
 _DETRENDS = {"none": 0, "mean": 1, "linear": 4, "flow": 5}
@@ -269,10 +269,9 @@ class Diffusion(FrameAnalysis):
 
     def _frame(self, snap):
         if self._xc is None:
-            if self.component > snap.dimension - 2:
-                # A 2D trajectory has no y: component 1 would be the height, and dx = -dh.
-                raise ParameterError(f"{type(self).__name__}: component {self.component} is not a horizontal "
-                                     f"axis of a {snap.dimension}D trajectory (0 = x; 1 = y in 3D only)")
+            p = Params(type(self).__name__)
+            p.add("component", horizontal(self.component, snap.dimension))
+            p.done()
             w, box = self.window, snap.box
             xr = w.x if w.x is not None else (box[0, 0], box[0, 1])
             self._xc, self._xs = 0.5 * (xr[0] + xr[1]), max(0.5 * (xr[1] - xr[0]), 1e-9)

@@ -60,9 +60,9 @@ from pathlib import Path
 import numpy as np
 
 from siloflow import __version__
-from siloflow.bridges.lammps import (DENSITY, DIAMETER, LMP_NAMES, Z_REMOVE, BedState, data_file, drain_commands,
-                                     dump_commands, find_lmp, floor_commands, mapped_coefficients, setup_commands,
-                                     snapshot_problems, snapshot_steps, thermo_commands)
+from siloflow.bridges.lammps import (DENSITY, DIAMETER, LMP_NAMES, Z_REMOVE, BedState, box_bounds, data_file,
+                                     drain_commands, dump_commands, find_lmp, floor_commands, mapped_coefficients,
+                                     setup_commands, snapshot_problems, snapshot_steps, thermo_commands)
 from siloflow.errors import InputError, RunError
 from siloflow.io.atomic import write_json, write_text
 from siloflow.io.h5md import H5MDWriter
@@ -132,7 +132,7 @@ def check_reinsert_height(scn: Scenario, positions: np.ndarray) -> None:
                          f"{need:.4g} (e.g. --set run.reinsert_height={math.ceil(need + 1)})")
 
 
-def reinsert_bottom(scn: Scenario, top: float) -> float | None:
+def refresh_bottom(scn: Scenario, top: float) -> float | None:
     """The deck's box bottom with an open floor: a particle below z = -1 waits up to CHUNK steps
     for its refresh (reinserted or deleted), falling on; one that fell out of the box (2 d below
     the floor by default) was lost (LAMMPS's "Lost atoms", which stop the run: with dem.dt =
@@ -494,8 +494,8 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         deck = run_deck(scn)
         prepare_out_dir(out, force)
         write_text(out / "scenario.toml", toml_text)
-        write_text(out / DATA, data_file(scn, state, top, reinsert_bottom(
-            scn, max(top, scn.container.fill_height, float(np.max(pos[:, 2])) if len(pos) else 0.0))))
+        box_top = box_bounds(scn, state.positions, top)[2][1]      # (the fall starts at most there)
+        write_text(out / DATA, data_file(scn, state, top, refresh_bottom(scn, box_top)))
         write_text(out / DECK, deck)
         (out / DUMP_DIR).mkdir()
         (out / RESTART_DIR).mkdir()

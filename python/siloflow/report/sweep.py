@@ -172,11 +172,8 @@ class _Book:
         front = ["variant", *keys, "status", "error"]
         df = df[front + [c for c in df.columns if c not in front]]
         for c in df.columns.difference([*front, "run_dir", "analysis_skipped", *INTEGER_COLUMNS]):
-            if df[c].dtype == object:  # a figure no row has (None throughout, e.g. every rate's error): NaN
-                try:
-                    df[c] = df[c].astype("float64")
-                except (TypeError, ValueError):
-                    pass
+            if df[c].dtype == object and df[c].isna().all():  # a figure no row has (e.g. every rate's error)
+                df[c] = df[c].astype("float64")
         for c in INTEGER_COLUMNS:
             if c in df:
                 df[c] = df[c].astype("Int64")   # counts stay integers beside the blanks of failed rows
