@@ -432,7 +432,8 @@ def test_resume_from_a_restart_file_gives_the_uninterrupted_run(poured, orifice,
     assert lammps_cli("dem-quick", *sets, "--launcher", str(stopping_launcher(tmp_path / "stop.sh", 3000)),
                       "--out", str(cut)) == 1
     assert "--resume" in capsys.readouterr().err
-    assert sorted(p.name for p in (cut / "restarts").iterdir()) == ["restart.1000", "restart.2000", "restart.3000"]
+    # the newest two are kept (1000's deleted): all --resume can need
+    assert sorted(p.name for p in (cut / "restarts").iterdir()) == ["restart.2000", "restart.3000"]
     assert len(list((cut / "dumps").iterdir())) == 7  # steps 0, 500, ..., 3000
     (cut / "dumps" / "dump.silo.3000").write_text("half a dump\n")  # as a kill mid-write leaves it
     assert lammps_cli("dem-quick", *sets, "--out", str(cut), "--resume") == 0

@@ -530,7 +530,8 @@ def _cmd_lammps(args) -> int:
     scenario = load_scenario(args.scenario, args.overrides)
     check_exportable(scenario)
     deck, data, state = export(scenario, args.out, threads=args.threads)
-    print(f"wrote {deck} and {data} ({len(state.positions)} particles from {state.source})")
+    print(f"wrote {deck}, {data} ({len(state.positions)} particles from {state.source}) and "
+          f"{deck.parent / 'dump.silo.siloflow.json'} (the dumps' container and times, for siloflow analyze)")
     lmp = find_lmp() or "lmp"
     print(f"run it: cd {deck.parent} && mpirun -np 2 {lmp} -in {deck.name}   (as root: mpirun --allow-run-as-root ...)")
     return 0
@@ -582,6 +583,9 @@ def _cmd_sweep(args) -> int:
     if args.scheduler and args.workers:
         raise InputError("--workers: the workers of --scheduler are its own; give one or the other")
     out = Path(args.out) if args.out else Path("runs") / spec.name
+    if args.fit == "beverloo":
+        from siloflow.report.beverloo import check_sweep
+        check_sweep(spec)       # before the variants run, not after
     result = sweep(spec, out, scheduler=args.scheduler, workers=args.workers, threads=args.threads,
                    progress=not args.quiet, source=args.sweep_file)
     t = result.table

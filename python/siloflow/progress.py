@@ -48,11 +48,12 @@ class Progress:
     def _line(self, now: float, info: dict) -> None:
         elapsed = now - self.start
         rate = self.done / elapsed if elapsed > 0 else 0.0
-        eta = (self.total - self.done) / rate if rate > 0 else float("nan")
+        # no rate yet (nothing done, or no time passed): no estimate, not "eta nan s"
+        eta = f", eta {max(self.total - self.done, 0.0) / rate:.0f} s" if rate > 0 else ""
         extra = "".join(f" {k}={v}" for k, v in info.items())
         pct = 100.0 * self.done / self.total if self.total else 100.0
         print(f"{self.desc}: {pct:5.1f}% {self.done:.4g}/{self.total:.4g} {self.unit}, "
-              f"{rate:.3g} {self.unit}/s, eta {eta:.0f} s{extra}", file=self.stream, flush=True)
+              f"{rate:.3g} {self.unit}/s{eta}{extra}", file=self.stream, flush=True)
 
     def close(self) -> None:
         if self.bar is not None:

@@ -34,7 +34,8 @@ docs/physics.md §4.3):
 * **Restarts**: after the opening, ``write_restart`` between two runs writes
   ``restarts/restart.STEP`` every :func:`restart_every` steps (not ``restart N``, whose files hold
   the contact histories one tangential increment behind, :func:`run_deck`); ``--resume`` runs the
-  deck of :func:`run_deck` with ``restart`` from the newest complete one. The pair style is
+  deck of :func:`run_deck` with ``restart`` from the newest complete one. Only the newest two are
+  kept (:func:`prune_restarts`: each holds the whole state). The pair style is
   issued again after ``read_restart``: without it the resumed run parts from the whole one
   (measured: 1.9e-7 d 3,000 steps later, exact with it).
 * **Pouring** without ``particles.from``: ``fix pour`` in siloflow's pour region, settling to
@@ -430,6 +431,23 @@ def _how_to_go_on(out: Path) -> str:
     return "(continue from its last restart file with --resume)"
 
 
+#: Restart files kept (the newest may still be being written; the one before it is complete), and
+#: how often a running deck's older ones are deleted (each holds the whole state: ~40 MB at 174k
+#: spheres, one every run.checkpoint_every snapshots).
+KEEP_RESTARTS = 2
+PRUNE_EVERY_S = 10.0
+
+
+def prune_restarts(out: Path, keep: int = KEEP_RESTARTS) -> None:
+    """Delete all but the ``keep`` newest restart files of the run in ``out``: ``--resume`` needs the
+    newest complete one only, and LAMMPS writes them one after another, so all but the newest are
+    complete."""
+    files = sorted((int(p.name.rsplit(".", 1)[1]), p) for p in (out / RESTART_DIR).glob("restart.*")
+                   if p.name.rsplit(".", 1)[1].isdigit())
+    for _, old in files[:-keep] if keep > 0 else files:
+        old.unlink(missing_ok=True)
+
+
 def latest_restart(out: Path) -> tuple[Path, int]:
     """The newest complete restart file: one with a dump after it (LAMMPS writes a step's dump,
     then its restart file; a later dump means the restart file was closed)."""
@@ -535,17 +553,22 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         # written as it comes, so that a run killed with siloflow keeps its reinsertions for --resume
         with open(out / "lammps.screen", "w", encoding="utf-8") as keep:
             keep.writelines(screen)
+            pruned = time.perf_counter()
             try:
                 for line in proc.stdout:
                     screen.append(line)
                     keep.write(line)
                     keep.flush()
                     thermo.feed(line)
+                    if time.perf_counter() - pruned > PRUNE_EVERY_S:
+                        prune_restarts(out)
+                        pruned = time.perf_counter()
             except KeyboardInterrupt:  # Ctrl-C: stop LAMMPS too (mpirun passes SIGTERM to its ranks)
                 proc.terminate()
                 proc.wait()
                 raise
         rc = proc.wait()
+    prune_restarts(out)
     wall = time.perf_counter() - wall0 - (thermo.pour or {}).get("pour_wall_s", 0.0)
     if thermo.pour is not None:  # the loop also ends at dem.settle_max_time: say which, as our engine's fill does
         thermo.pour["settled"] = thermo.pour["kinetic_energy_per_particle"] < scn.dem.settle_ke

@@ -126,16 +126,46 @@ def write_sidecar(path: str | os.PathLike, steps: Sequence[int], times: Sequence
             "dimension": dimension, "constant_n": constant_n, "parked_below_z": parked_below_z,
             "id_offset": id_offset, "floor_z": floor_z, "steps": [int(s) for s in steps],
             "times": [float(t) for t in times]}
+    return _save_sidecar(path + SIDECAR, side, box, run)
+
+
+def _save_sidecar(target: str, side: dict, box, run: dict | None) -> str:
+    """Write the sidecar ``side`` to ``target``, with the container's ``box`` and the ``run``'s
+    record where given; returns ``target``."""
     if box is not None:
         side["box"] = [[float(lo), float(hi)] for lo, hi in box]
     for key in ("geometry", "units", "discharge"):
         if run and run.get(key) is not None:
             side[key] = run[key]
     try:
-        write_json(path + SIDECAR, side)
+        write_json(target, side)
     except OSError as exc:
-        raise InputError(f"{path + SIDECAR}: cannot write: {exc.strerror or exc}") from None
-    return path + SIDECAR
+        raise InputError(f"{target}: cannot write: {exc.strerror or exc}") from None
+    return target
+
+
+def family_sidecar(path: str | os.PathLike) -> str | None:
+    """The sidecar of a family of dumps that one deck writes, ``STEM.siloflow.json`` for the
+    dumps ``STEM.STEP`` (``dump silo all custom N dump.silo.*``), or None where the file's name
+    ends in no step."""
+    path = os.fspath(path)
+    stem, _, step = path.rpartition(".")
+    return stem + SIDECAR if stem and step.isdigit() else None
+
+
+def write_family_sidecar(stem: str | os.PathLike, *, timestep: float, dimension: int, id_offset: int = 0,
+                         floor_z: float | None = None, box: Sequence[Sequence[float]] | None = None,
+                         run: dict | None = None) -> str:
+    """Write ``STEM.siloflow.json``, the sidecar of every dump ``STEM.STEP`` a deck will write
+    (``siloflow lammps export``): a frame's time is its step times ``timestep``, and ``box``,
+    ``floor_z`` and ``run`` are as :func:`write_sidecar`'s. A dump's own sidecar wins over it."""
+    if not (isinstance(timestep, (int, float)) and np.isfinite(timestep) and timestep > 0):
+        raise ValueError(f"timestep must be a positive number, not {timestep!r}")
+    stem = os.fspath(stem)
+    side = {"format": "siloflow dump sidecar", "version": 1, "dump": os.path.basename(stem) + ".*",
+            "dimension": dimension, "constant_n": False, "parked_below_z": None, "id_offset": id_offset,
+            "floor_z": floor_z, "steps": [], "times": [], "timestep": float(timestep)}
+    return _save_sidecar(stem + SIDECAR, side, box, run)
 
 
 def format_rows(table: np.ndarray, row_format: str) -> Iterator[str]:
@@ -319,7 +349,10 @@ class LammpsDump(Sequence):
 
     def _sidecar_time(self, entry: _Entry) -> float | None:
         side = self.sidecars.get(entry.path)
-        return None if side is None else side["times"].get(entry.step)
+        if side is None:
+            return None
+        t = side["times"].get(entry.step)
+        return entry.step * side["timestep"] if t is None and side["timestep"] is not None else t
 
     def _time(self, entry: _Entry) -> float:
         if entry.time is not None:
@@ -354,12 +387,15 @@ class LammpsDump(Sequence):
 
 
 def _read_sidecar(path: str) -> dict | None:
-    """The times siloflow wrote beside its dump (None if there is no sidecar)."""
+    """The times siloflow wrote beside its dump, or for the deck that writes it
+    (:func:`family_sidecar`); None if there is no sidecar."""
     import json
 
     side = path + SIDECAR
     if not os.path.exists(side):
-        return None
+        side = family_sidecar(path)
+        if side is None or not os.path.exists(side):
+            return None
     try:
         with open(side, encoding="utf-8") as fh:
             data = json.load(fh)
@@ -370,7 +406,12 @@ def _read_sidecar(path: str) -> dict | None:
             box = np.array(box, dtype=np.float64)
             if box.shape != (3, 2) or not np.all(np.isfinite(box)) or np.any(box[:, 1] < box[:, 0]):
                 raise ValueError("box must be three finite [lo, hi] pairs")
-        return {"times": {int(s): float(t) for s, t in zip(data["steps"], data["times"])},
+        timestep = data.get("timestep")
+        if timestep is not None:
+            timestep = _finite(timestep, "timestep")
+            if timestep <= 0:
+                raise ValueError(f"timestep must be positive, not {timestep}")
+        return {"times": {int(s): float(t) for s, t in zip(data["steps"], data["times"])}, "timestep": timestep,
                 "parked_below_z": data.get("parked_below_z"), "id_offset": int(data.get("id_offset", 0)),
                 "floor_z": data.get("floor_z"), "box": box, "geometry": _sidecar_geometry(data.get("geometry")),
                 "units": _sidecar_units(data.get("units")), "discharge": _sidecar_discharge(data.get("discharge"))}

@@ -29,6 +29,23 @@ from siloflow.theory import particle_volume
 KEY = "orifice.width"
 
 
+def check_sweep(spec) -> None:
+    """Refuse, before any variant runs, a sweep that ``--fit beverloo`` could not fit: one that
+    does not vary ``orifice.width`` over three widths at least, or varies anything else (seeds
+    are replicates)."""
+    axes = spec.axes()
+    if KEY not in axes:
+        raise InputError(f"--fit beverloo: the sweep does not vary {KEY}")
+    others = [k for k in axes if k not in (KEY, "seed")]
+    if others:
+        raise InputError(f"--fit beverloo: the sweep also varies {', '.join(others)}; Beverloo's law is "
+                         f"a curve in {KEY} alone (seeds are replicates)")
+    widths = {float(w) for w in axes[KEY] if isinstance(w, (int, float)) and not isinstance(w, bool)}
+    if len(widths) < 3:
+        raise InputError(f"--fit beverloo: needs three orifice widths at least, the sweep varies {KEY} over "
+                         f"{len(widths)}")
+
+
 def fit_sweep(out: str | Path, table=None) -> dict:
     """Fit the sweep in ``out``; returns what ``beverloo.json`` holds."""
     import pandas as pd

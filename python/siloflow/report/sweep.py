@@ -183,6 +183,16 @@ class _Book:
         return df
 
 
+def _manifest_variants(out: Path) -> dict:
+    """The variants an earlier run of the sweep recorded in ``OUT/sweep.json`` ({} where it has none)."""
+    try:
+        data = json.loads((out / MANIFEST).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    variants = data.get("variants") if isinstance(data, dict) else None
+    return variants if isinstance(variants, dict) else {}
+
+
 def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | None = None,
           workers: int | None = None, threads: int | None = 1, processes: bool = True,
           progress: bool = True, source: str | None = None) -> SweepResult:
@@ -197,6 +207,7 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
     prepare_sweep_dir(out)
 
     book = _Book(spec, out, source, variants(spec))
+    before = _manifest_variants(out)     # a rerun keeps the finished times of the variants it skips
     result = SweepResult(out=out.resolve(), table=None)
     todo: list[Variant] = []
     for v in book.variants:
@@ -215,6 +226,9 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
         if spec.analyze:
             row.update(analysis_columns(json.loads((run_dir / ANALYSIS).read_text(encoding="utf-8"))))
         book.enter(v.name, row)
+        finished = before.get(v.name, {}).get("finished") if isinstance(before.get(v.name), dict) else None
+        if isinstance(finished, str):
+            book.state[v.name]["finished"] = finished
         result.skipped.append(v.name)
 
     # connect before writing anything: an unreachable scheduler is bad input, and leaves nothing
