@@ -413,6 +413,11 @@ def _cmd_run(args) -> int:
     from siloflow.scenario import load_scenario
 
     scenario = load_scenario(args.scenario, args.overrides)
+    width = scenario.orifice.width
+    if scenario.model in ("void", "spot") and 0 < width < 1:
+        # their discharge is an input (voids or spots injected at a rate): nothing jams
+        print(f"siloflow: warning: orifice.width = {width:g} d is narrower than a particle; the {scenario.model} model "
+              f"drains through it at the rate it is given all the same (a DEM silo would jam)", file=sys.stderr)
     out = Path(args.out) if args.out else (Path("runs") / scenario.name if args.resume
                                            else _default_out(scenario.name))
     if args.engine == "lammps":

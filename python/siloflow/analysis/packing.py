@@ -383,6 +383,7 @@ class Packing(FrameAnalysis):
         self.nn_mean_err = float(block_error(ratio(bs[:, -3], bs[:, -2])[:, None])[0])
         gs, gc = self._g.total()
         self.g = ratio(gs, gc[0])
+        self.g_centres_per_frame = float(gc[0] / len(self.times))
         bgs, bgc = self._g.grouped()
         self.g_err = block_error(ratio(bgs, bgc[:, :1]))
         self._g_blocks = (bgs, bgc)

@@ -307,6 +307,23 @@ def shared_squares(o: Options, src: Source) -> list[str]:
     return notes
 
 
+#: Below this many centres a frame, g(r) says so (its peaks then rest on a few particles' shells).
+FEW_G_CENTRES = 50
+
+
+def few_g_centres(res: Results) -> list[str]:
+    """A note where g(r) had few centres: they lie r_max from the bulk region's ends in x and z
+    (in y a 3D silo's shells are normalised instead), which a narrow or shallow silo leaves few of."""
+    pk = res.packing
+    if pk is None or not pk.g_centres_per_frame >= 0 or pk.g_centres_per_frame >= FEW_G_CENTRES:
+        return []
+    where = f"at least r_max = {pk.g_edges[-1]:.3g} d from the ends of the bulk region in x and z"
+    if pk.g_centres_per_frame == 0:
+        return [f"g(r) not measured: no particle lies {where} (the silo is too narrow or shallow for it)"]
+    return [f"g(r) rests on {pk.g_centres_per_frame:.3g} centres a frame (the particles {where}): its peaks are "
+            "rough (a wider or taller silo, or more frames, give more)"]
+
+
 def unused_y(o: Options, src: Source) -> list[str]:
     """Notes for the y ranges a 2D run, which has no y, leaves unused (they apply to 3D runs: with
     several inputs the same options serve both)."""
@@ -368,6 +385,7 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     check_against_source(opts, src, places=check_places)
     src.notes += shared_squares(opts, src) + unused_y(opts, src)
     res = measure(src, opts, progress=progress)
+    src.notes += few_g_centres(res)
     data = report(src, res)
     make_out_dir(src.out_dir)
     # The figures are drawn aside and everything goes in together at the end: an analysis
