@@ -76,6 +76,7 @@ def test_an_exported_decks_dumps_analyse_with_the_scenarios_container(tmp_path, 
     np.testing.assert_allclose(src.trajectory.times, [0.0, 0.1, 0.2])   # 500 steps of dem.dt 2e-4 each
     g = src.geometry
     assert (g.width, g.depth, g.z_floor, g.orifice_width) == (10.0, 6.0, 0.0, 0.0)
+    assert g.fill_height == pytest.approx(0.6 + 1.1 + 0.5)      # the bed's top, not dem-quick's 16
     assert src.trajectory[0].positions.shape == (24, 3)
 
 

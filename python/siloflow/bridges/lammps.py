@@ -365,16 +365,17 @@ def export(scn: Scenario, out: str | os.PathLike, threads: int | None = None) ->
         deck_path.write_text(deck, encoding="ascii")
     except OSError as exc:
         raise InputError(f"--out: {out}: cannot write: {exc.strerror or exc}") from None
-    write_dumps_sidecar(scn, out / "dump.silo")
+    top = float(np.max(state.positions[:, 2])) + 0.5 if len(state.positions) else scn.container.fill_height
+    write_dumps_sidecar(scn, out / "dump.silo", fill_height=top)
     return deck_path, data_path, state
 
 
-def write_dumps_sidecar(scn: Scenario, stem: Path) -> Path:
+def write_dumps_sidecar(scn: Scenario, stem: Path, fill_height: float | None = None) -> Path:
     """Beside a deck, the sidecar of the dumps ``STEM.STEP`` it will write
     (io.lammps_dump.write_family_sidecar), so that ``siloflow analyze`` reads them with the
     scenario's container, not the deck's box (1 d wider round the walls, reaching below the
     floor), and their times as steps of ``dem.dt``. Ids stay LAMMPS's (id_offset 0: 1..N are the
-    data file's rows)."""
+    data file's rows). ``fill_height``: the bed's (a poured bed's top need not be the scenario's)."""
     from dataclasses import asdict
 
     from siloflow.io.lammps_dump import write_family_sidecar
@@ -382,6 +383,7 @@ def write_dumps_sidecar(scn: Scenario, stem: Path) -> Path:
 
     box = np.array(scn.box, dtype=np.float64)
     c, o = scn.container, scn.orifice
-    geo = Geometry(3, c.width, c.depth, c.fill_height, o.width, o.shape, scn.model, scn.name)
+    fill = c.fill_height if fill_height is None else fill_height
+    geo = Geometry(3, c.width, c.depth, fill, o.width, o.shape, scn.model, scn.name)
     return Path(write_family_sidecar(stem, timestep=scn.dem.dt, dimension=3, id_offset=0, floor_z=float(box[-1, 0]),
                                      box=box, run={"geometry": asdict(geo)}))
