@@ -50,7 +50,31 @@ def _file_of(spec: str) -> tuple[Path, str, str]:
     return (p / "trajectory.h5" if p.is_dir() else p), at, frame
 
 
+#: The state read last, by file, frame, dimension and modification time: validation reads the bed
+#: (bed_summary), then the model reads it again (a 55,000-sphere data file takes ~0.2 s).
+_LAST: dict[tuple, StartState] = {}
+
+
 def load_start_state(spec: str, dimension: int) -> StartState:
+    """The start state ``spec`` names, as ``dimension``-D positions (copies: callers may change them)."""
+    p, _, frame = _file_of(spec)
+    try:
+        st = os.stat(p)
+        key = (str(p.resolve()), frame, dimension, st.st_mtime_ns, st.st_size)
+    except OSError:
+        key = None
+    if key is None or key not in _LAST:
+        state = _read_start_state(spec, dimension)
+        if key is None:
+            return state
+        _LAST.clear()
+        _LAST[key] = state
+    s = _LAST[key]
+    copy = (lambda a: None if a is None else a.copy())  # noqa: E731
+    return StartState(s.positions.copy(), copy(s.velocities), s.ids.copy(), s.source, copy(s.omegas))
+
+
+def _read_start_state(spec: str, dimension: int) -> StartState:
     p, at, frame = _file_of(spec)
     if not p.is_file():
         raise InputError(f"particles.from: {p}: no such file")
