@@ -11,13 +11,15 @@ from siloflow.cli import main
 from siloflow.report.analyze import FEW_G_CENTRES, few_g_centres
 
 
-def _packing(per_frame):
-    return SimpleNamespace(packing=SimpleNamespace(g_centres_per_frame=per_frame, g_edges=np.array([0.025, 2.975])))
+def _packing(per_frame, frames=10):
+    return SimpleNamespace(packing=SimpleNamespace(g_centres_per_frame=per_frame, g_edges=np.array([0.025, 2.975]),
+                                                   times=np.arange(frames)))
 
 
 def test_g_of_r_with_few_or_no_centres_says_so(tmp_path, capsys):
     assert few_g_centres(_packing(float(FEW_G_CENTRES))) == [] and few_g_centres(SimpleNamespace(packing=None)) == []
     assert "rests on 12 centres a frame" in few_g_centres(_packing(12.0))[0]
+    assert few_g_centres(_packing(1.0, 5))[0].startswith("g(r)'s peaks not given: 5 centres in all frames")
     # a void silo 5 d wide: no particle is 3 d from both ends of the bulk region in x
     out = tmp_path / "v"
     assert main(["run", "void-quick", "--set", "container.width=5", "--set", "orifice.width=2", "--out", str(out),

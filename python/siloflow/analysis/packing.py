@@ -86,6 +86,10 @@ def particle_overlaps(positions: np.ndarray, radii: np.ndarray, tree=None, *, re
     return d[:, 0], overlap
 
 
+#: Fewest g(r) centres, over all frames, whose peaks are given (each sees ~12 in its first shell).
+MIN_G_CENTRES = 20
+
+
 class Peak(NamedTuple):
     """One peak of g(r): position (d) and height, each with its standard error."""
 
@@ -393,7 +397,12 @@ class Packing(FrameAnalysis):
 
     def g_peaks(self) -> tuple[Peak, Peak]:
         """First and second peak of g(r) (:func:`g_peak_estimates`), with jackknife errors over
-        the blocks of frames (NaN with a single block)."""
+        the blocks of frames (NaN with a single block); NaN from fewer than ``MIN_G_CENTRES``
+        centres over all frames (one centre's shells gave peaks, which a comparison read as
+        agreement)."""
+        if self.g_centres_per_frame * len(self.times) < MIN_G_CENTRES:
+            nan = Peak(np.nan, np.nan, np.nan, np.nan)
+            return nan, nan
         noise = np.where(np.isfinite(self.g_err), self.g_err, self.g / np.sqrt(np.maximum(self._g_pairs, 1.0)))
         est = g_peak_estimates(self.r, self.g, noise)
         bgs, bgc = self._g_blocks

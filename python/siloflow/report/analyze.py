@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from siloflow.analysis.suite import Options, Results, check_options, measure, near_orifice
+from siloflow.analysis.packing import MIN_G_CENTRES
 from siloflow.errors import InputError
 from siloflow.interrupt import deferred_interrupt
 from siloflow.io.atomic import json_text, make_out_dir, write_npz, write_text
@@ -318,8 +319,12 @@ def few_g_centres(res: Results) -> list[str]:
     if pk is None or not pk.g_centres_per_frame >= 0 or pk.g_centres_per_frame >= FEW_G_CENTRES:
         return []
     where = f"at least r_max = {pk.g_edges[-1]:.3g} d from the ends of the bulk region in x and z"
-    if pk.g_centres_per_frame == 0:
+    total = pk.g_centres_per_frame * len(pk.times)
+    if total == 0:
         return [f"g(r) not measured: no particle lies {where} (the silo is too narrow or shallow for it)"]
+    if total < MIN_G_CENTRES:
+        return [f"g(r)'s peaks not given: {total:.0f} centres in all frames (the particles {where}), fewer than "
+                f"{MIN_G_CENTRES}"]
     return [f"g(r) rests on {pk.g_centres_per_frame:.3g} centres a frame (the particles {where}): its peaks are "
             "rough (a wider or taller silo, or more frames, give more)"]
 

@@ -305,7 +305,32 @@ def checked_inputs(scenario, dem=None, *, spot_dimension: int | None = None, ref
         ref_dim = ref[0].dimension
         if spot_dimension == 3 and ref_dim != 3:
             raise InputError(f"{dem}: --spot-dimension 3 needs a 3D reference (this one is {ref_dim}D)")
+        box = np.asarray(ref[0].box)
+        geo = RunGeometry(float(box[0, 1] - box[0, 0]), bed_height(ref[0]),
+                          float(src.geometry.orifice_width or scn.orifice.width or 1.0),
+                          depth=float(box[1, 1] - box[1, 0]) if ref_dim == 3 else None,
+                          orifice_shape=src.geometry.orifice_shape or scn.orifice.shape)
+    else:
+        ref_dim, c = scn.dimension, scn.container
+        geo = RunGeometry(c.width, c.fill_height, scn.orifice.width, depth=c.depth if ref_dim == 3 else None,
+                          orifice_shape=scn.orifice.shape)
+    check_model_scenarios(scn, geo, spot_dimension or (3 if ref_dim == 3 else 2))
     return scn, dem
+
+
+def check_model_scenarios(scn: Scenario, geo: RunGeometry, spot_dimension: int) -> None:
+    """Refuse, before the reference runs, the spot settings no spot run of the comparison could
+    take (``spot.relax_reach`` beyond two radii, a step ``spot.dz`` out of its bounds): the spot
+    and void scenarios are built on the reference's container ``geo`` with stand-in calibration
+    values (a narrow b_s: the calibration sets it), and validated."""
+    one, narrow = Value(1.0), Value(0.1)
+    stand_in = Calibration(discharge_ref=one, phi_ref=0.6, void_rate=one, spot_discharge=one, b_ref=narrow, b_s=narrow,
+                           b_void=1.0, b_p_ref=Value(0.01), kappa=one, w=Value(0.01), notes=[],
+                           spot_dimension=spot_dimension)
+    common = dict(name=scn.name, geometry=geo, duration=1.0, interval=1.0, seed=scn.seed, bands=scn.bands.count,
+                  units=scn.units, spot=scn.spot, calibration=stand_in)
+    model_scenario("spot", dimension=spot_dimension if geo.depth is not None else 2, **common)
+    model_scenario("void", **common)
 
 
 def drained_nothing(where: str, duration: float) -> InputError:

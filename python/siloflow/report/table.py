@@ -84,7 +84,7 @@ ROWS = [("dimension", "dimension of the run", ""),
         ("spot_A", "the same fit: amplitude A", ""),
         ("particles", "particles", ""),
         ("wall", "wall time of the drainage run", "s"),
-        ("speedup", "speed-up over DEM", "×")]
+        ("speedup", "speed-up over the reference", "×")]
 
 
 def run_figures(run, dem_wall: float | None) -> dict:
@@ -102,7 +102,11 @@ def comparison_table(runs: dict, refined: dict | None = None) -> list[dict]:
     table = []
     for key in MODELS:
         r = runs[key]
-        table.append({"key": key, "label": LABELS[key], "dimension": r.dimension, "path": r.path,
+        label = LABELS[key]
+        model = getattr(r.source.geometry, "model", None) if key == "dem" else None
+        if model not in (None, "dem"):          # --dem took another model's run: say which
+            label = f"{model} (reference)"
+        table.append({"key": key, "label": label, "dimension": r.dimension, "path": r.path,
                       "values": run_figures(r, dem_wall)})
         if key == "spot" and refined is not None:
             table.append({"key": REFINED, **refined})

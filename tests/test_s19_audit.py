@@ -1,0 +1,39 @@
+"""Session 19's new-user audits (fixes; each test names what went wrong before)."""
+
+import pytest
+
+from siloflow.cli import main
+
+
+@pytest.mark.parametrize("setting,words", [
+    ("spot.relax_reach=6", "spot.relax_reach: 6.0 is more than 2 x spot.radius"),
+    ("spot.dz=100", "spot.dz: 100.0 is longer than container.fill_height"),
+    ("spot.dz=1e-9", "spot.dz: 1e-09 takes"),
+    ("spot.radius=100", "spot.radius: 100.0 is larger than the container")])
+def test_compare_refuses_spot_settings_before_the_reference_runs(tmp_path, capsys, setting, words):
+    """They failed only after the DEM run (17 s for dem-quick, hours for the chapter's silo), with a
+    half-written folder --resume could not finish, or a traceback (dz = 100: a ValueError in
+    spot_kappa; dz = 1e-9: a 52 GiB allocation)."""
+    out = tmp_path / "c"
+    assert main(["compare", "dem-quick", "--out", str(out), "--set", setting, "--refine-seeds", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert words in err and "spot run of the comparison" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_the_comparison_table_names_a_reference_that_is_not_dem(tmp_path):
+    """--dem took a void run and the table called it "DEM (reference)"."""
+    from types import SimpleNamespace
+
+    from siloflow.report import table
+
+    runs = {k: SimpleNamespace(source=SimpleNamespace(geometry=SimpleNamespace(model=m)), dimension=2, path=k,
+                               wall_s=1.0) for k, m in (("dem", "void"), ("spot", "spot"), ("void", "void"))}
+    table.run_figures, real = (lambda r, wall: {}), table.run_figures
+    try:
+        labels = [t["label"] for t in table.comparison_table(runs)]
+        runs["dem"].source.geometry.model = "dem"
+        assert [t["label"] for t in table.comparison_table(runs)][0] == "DEM (reference)"
+    finally:
+        table.run_figures = real
+    assert labels == ["void (reference)", "spot (calibrated)", "void (calibrated)"]
