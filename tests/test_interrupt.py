@@ -98,3 +98,22 @@ def test_a_deferred_interrupt_comes_at_the_check():
             reached.append("after the check")
     assert reached == ["after the signal"]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_ctrl_c_while_the_spot_model_builds_its_packing(tmp_path):
+    """The packing was one engine call that never looked at signals: Ctrl-C waited ~15 s for it,
+    then broke numpy's first import and the engine panicked (exit 1, a Rust backtrace)."""
+    out = tmp_path / "packing"
+    # a 3D spot-quick: its dense packing of ~2,600 spheres takes ~15 s
+    cmd = [sys.executable, "-m", "siloflow.cli", "run", "spot-quick", "--out", str(out), "--no-figures", "--quiet",
+           "--threads", "1", "--set", "dimension=3", "--set", "container.depth=6", "--set", "run.duration=2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    assert proc.poll() is None, proc.stderr.read()
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    rc = proc.wait(timeout=30)
+    took, err = time.monotonic() - sent, proc.stderr.read()
+    assert rc == 130 and "interrupted" in err and "panicked" not in err, err
+    assert took < 3, f"answered after {took:.1f} s"
+    assert not out.exists()

@@ -35,7 +35,16 @@ pub fn random_packing<'py>(
         return Err(PyValueError::new_err("dimension must be 2 or 3"));
     }
     let c = container(width, depth, "slit", 0.0)?;
-    let p = py.detach(|| packing::random_packing(&c, dimension, fill_height, packing_fraction, tolerance, max_sweeps, seed));
+    // Ctrl-C between sweeps: checked with the GIL taken back for a moment (before, the signal
+    // waited for the whole packing, then broke numpy's first import and panicked)
+    let mut interrupted: Option<PyErr> = None;
+    let p = py.detach(|| {
+        packing::random_packing_until(&c, dimension, fill_height, packing_fraction, tolerance, max_sweeps, seed,
+                                      &mut || Python::attach(|py| py.check_signals()).map_err(|e| interrupted = Some(e)).is_err())
+    });
+    if let Some(e) = interrupted {
+        return Err(e);
+    }
     let n = p.positions.len() / dimension;
     let arr = PyArray1::from_vec(py, p.positions).reshape([n, dimension])?;
     Ok((arr, (p.sweeps, p.max_overlap, p.packing_fraction)))

@@ -31,6 +31,14 @@ pub fn particle_volume(dim: usize) -> f64 {
 /// `phi`, relaxing overlaps below `tolerance` (in d) within at most `max_sweeps` sweeps.
 pub fn random_packing(container: &Container, dim: usize, fill_height: f64, phi: f64, tolerance: f64,
                       max_sweeps: usize, seed: u64) -> Packing {
+    random_packing_until(container, dim, fill_height, phi, tolerance, max_sweeps, seed, &mut || false)
+}
+
+/// [`random_packing`], asking `stop` before every sweep (Ctrl-C: a dense packing of 10^5 spheres
+/// takes minutes): where it says so, the packing so far.
+#[allow(clippy::too_many_arguments)]
+pub fn random_packing_until(container: &Container, dim: usize, fill_height: f64, phi: f64, tolerance: f64,
+                            max_sweeps: usize, seed: u64, stop: &mut dyn FnMut() -> bool) -> Packing {
     let closed = Container { orifice_width: 0.0, ..container.clone() };
     let (lo, hi) = container.bounds(dim, fill_height);
     let volume: f64 = (0..dim).map(|a| hi[a] - lo[a]).product();
@@ -55,7 +63,7 @@ pub fn random_packing(container: &Container, dim: usize, fill_height: f64, phi: 
     // and the surface rises just enough.
     let grow = (max_sweeps * 2 / 5).max(1);
     let lid_until = max_sweeps * 4 / 5;
-    while sweeps < max_sweeps && (max_overlap > tolerance || sweeps < grow) {
+    while sweeps < max_sweeps && (max_overlap > tolerance || sweeps < grow) && !stop() {
         let lid = if sweeps < lid_until { fill_height } else { f64::INFINITY };
         let sigma = (0.7 + 0.3 * sweeps as f64 / grow as f64).min(1.0);
         sweeps += 1;
