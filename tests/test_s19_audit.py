@@ -37,3 +37,20 @@ def test_the_comparison_table_names_a_reference_that_is_not_dem(tmp_path):
     finally:
         table.run_figures = real
     assert labels == ["void (reference)", "spot (calibrated)", "void (calibrated)"]
+
+
+def test_an_exported_dump_keeps_the_times_of_frames_that_share_a_step(tmp_path):
+    """An event model's frames share a step where no event falls between two snapshots (a void
+    every 2 tau, snapshots every 1): the sidecar's times were looked up by step, so every second
+    frame took the next one's time (10 of 21 wrong; `analyze` of the dump then disagreed with
+    the run's)."""
+    from siloflow.io import open_trajectory
+
+    run = tmp_path / "v"
+    assert main(["run", "void-quick", "--set", "void.injection_rate=0.5", "--out", str(run), "--quiet",
+                 "--no-figures"]) == 0
+    assert main(["export", str(run), "--format", "lammps"]) == 0
+    a, b = open_trajectory(run), open_trajectory(run / "dump.silo.lammpstrj")
+    steps = [f.step for f in a]
+    assert len(set(steps)) < len(steps)                   # the case: steps repeat
+    assert [f.time for f in b] == [f.time for f in a] and [f.step for f in b] == steps

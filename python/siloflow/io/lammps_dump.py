@@ -29,6 +29,7 @@ coordinates, ``radius`` or ``diameter``. Dumps list atoms in arbitrary order, so
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import mmap
 import operator
@@ -257,7 +258,15 @@ class LammpsDump(Sequence):
             raise ValueError(f"dimension must be 2, 3 or None, not {dimension!r}")
         self.timestep = timestep
         self.sidecars = {p: _read_sidecar(p) for p in self.paths}
-        entries = [entry for path in self.paths for entry in _index_file(path)]
+        entries = []
+        for path in self.paths:
+            found = _index_file(path)
+            side = self.sidecars[path]
+            # the k-th frame of a file takes its sidecar's k-th time: an event model's frames
+            # may share a step (no event between two snapshots), so the step alone is ambiguous
+            if side is not None and [e.step for e in found] == side["steps"]:
+                found = [dataclasses.replace(e, side_time=t) for e, t in zip(found, side["time_list"])]
+            entries += found
         self._entries = sorted(entries, key=lambda e: e.step)  # stable: ties keep file order
         self._dimension = dimension if dimension is not None else self._infer_dimension()
 
@@ -348,6 +357,8 @@ class LammpsDump(Sequence):
             e.time is not None or self._sidecar_time(e) is not None for e in self._entries)
 
     def _sidecar_time(self, entry: _Entry) -> float | None:
+        if entry.side_time is not None:
+            return entry.side_time
         side = self.sidecars.get(entry.path)
         if side is None:
             return None
@@ -412,6 +423,7 @@ def _read_sidecar(path: str) -> dict | None:
             if timestep <= 0:
                 raise ValueError(f"timestep must be positive, not {timestep}")
         return {"times": {int(s): float(t) for s, t in zip(data["steps"], data["times"])}, "timestep": timestep,
+                "steps": [int(s) for s in data["steps"]], "time_list": [float(t) for t in data["times"]],
                 "parked_below_z": data.get("parked_below_z"), "id_offset": int(data.get("id_offset", 0)),
                 "floor_z": data.get("floor_z"), "box": box, "geometry": _sidecar_geometry(data.get("geometry")),
                 "units": _sidecar_units(data.get("units")), "discharge": _sidecar_discharge(data.get("discharge"))}
@@ -478,6 +490,7 @@ class _Entry:
     line: int  # 1-based line number of its first line
     step: int
     time: float | None  # from ITEM: TIME
+    side_time: float | None = None  # this frame's time in its file's sidecar (by position)
 
 
 @dataclass
