@@ -54,3 +54,23 @@ def test_an_exported_dump_keeps_the_times_of_frames_that_share_a_step(tmp_path):
     steps = [f.step for f in a]
     assert len(set(steps)) < len(steps)                   # the case: steps repeat
     assert [f.time for f in b] == [f.time for f in a] and [f.step for f in b] == steps
+
+
+def test_a_dumps_box_holds_particles_above_the_fill_height(tmp_path):
+    """A reinserting run's bed rises above its fill height; the dump declared a box (boundary ff)
+    whose top was the fill height, with a third of the particles above it in OVITO."""
+    import numpy as np
+
+    from siloflow.io.lammps_dump import LammpsDump, write_dump
+    from siloflow.io.trajectory import Frame
+
+    pos = np.array([[0.0, 5.0], [1.0, 31.5]])
+    frame = Frame(step=0, time=0.0, positions=pos, ids=np.arange(2), species=np.zeros(2, np.int32),
+                  box=np.array([[-5.0, 5.0], [0.0, 20.0]]))
+    path = write_dump([frame], tmp_path / "d.lammpstrj")
+    text = (tmp_path / "d.lammpstrj").read_text().splitlines()
+    zlo, zhi = map(float, text[text.index("ITEM: BOX BOUNDS ff ff fm") + 3].split())
+    assert zhi == 32.0 and zlo == -2.0
+    back = LammpsDump(path)[0]                     # the sidecar keeps the container's box
+    np.testing.assert_allclose(back.positions, pos)
+    np.testing.assert_allclose(back.box, frame.box)

@@ -84,6 +84,7 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
     """
     path = os.fspath(path)
     steps, times, dims, park, floor = [], [], set(), None, None
+    boxes, raised = set(), False
     with atomic_path(path) as tmp:                   # written whole, then renamed: never half a dump
         try:
             fh = open(tmp, "w", encoding="ascii")
@@ -91,14 +92,22 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
             raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
         with fh:
             for frame in frames:
-                here = _write_frame(fh, frame, constant_n)
-                floor = float(np.asarray(frame.box)[-1, 0]) if floor is None else floor
+                here, top = _write_frame(fh, frame, constant_n)
+                box = np.asarray(frame.box, dtype=np.float64)
+                floor = float(box[-1, 0]) if floor is None else floor
                 park = here if park is None or here is None else max(park, here)
                 steps.append(int(frame.step))
                 times.append(float(frame.time))
                 dims.add(frame.dimension)
+                boxes.add(tuple(map(tuple, box)))
+                raised |= top > box[-1, 1]
+    # a box raised to hold a bed above the container: the sidecar keeps the container's
+    container = None
+    if raised and len(boxes) == 1 and len(dims) == 1:
+        b = np.array(boxes.pop())
+        container = b if len(b) == 3 else np.array([b[0], (-0.5, 0.5), b[1]])
     write_sidecar(path, steps, times, dimension=dims.pop() if len(dims) == 1 else None, constant_n=constant_n,
-                  parked_below_z=park, id_offset=ID_OFFSET, floor_z=floor, run=run)
+                  parked_below_z=park, id_offset=ID_OFFSET, floor_z=floor, box=container, run=run)
     return path
 
 
@@ -180,8 +189,9 @@ def format_rows(table: np.ndarray, row_format: str) -> Iterator[str]:
         yield (row_format * len(block)) % tuple(block.ravel().tolist())
 
 
-def _write_frame(fh, frame: Frame, constant_n: bool = False) -> float | None:
-    """One frame; returns the height particles that left are parked at (constant_n) or None."""
+def _write_frame(fh, frame: Frame, constant_n: bool = False) -> tuple[float | None, float]:
+    """One frame; returns the height particles that left are parked at (constant_n) or None,
+    and the top of the box written."""
     table, box, columns, park = _atom_table(frame, constant_n)
     fh.write(f"ITEM: TIMESTEP\n{int(frame.step)}\nITEM: NUMBER OF ATOMS\n{len(table)}\n"
              "ITEM: BOX BOUNDS ff ff fm\n")
@@ -191,7 +201,7 @@ def _write_frame(fh, frame: Frame, constant_n: bool = False) -> float | None:
     row = "%d %d " + " ".join([_FLOAT] * (len(columns) - 2)) + "\n"
     for text in format_rows(table, row):
         fh.write(text)
-    return park
+    return park, float(box[2, 1])
 
 
 def _atom_table(frame: Frame, constant_n: bool = False):
@@ -220,6 +230,9 @@ def _atom_table(frame: Frame, constant_n: bool = False):
     box[2, 0] -= FLOOR_REACH               # centres already in the orifice are below the floor
     if present.any():                       # (deeper ones, from other codes: this frame reaches them)
         box[2, 0] = min(box[2, 0], float(np.min(table[present, 4])))
+        # and up to the highest particle: a reinserting run's bed may rise above the container's
+        # fill height (the declared box must hold every particle: OVITO, MDAnalysis)
+        box[2, 1] = max(box[2, 1], float(np.max(table[present, 4] + radius[present])))
     park = None
     if constant_n:
         park = box[2, 0] - PARK_BELOW
