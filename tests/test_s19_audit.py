@@ -74,3 +74,24 @@ def test_a_dumps_box_holds_particles_above_the_fill_height(tmp_path):
     back = LammpsDump(path)[0]                     # the sidecar keeps the container's box
     np.testing.assert_allclose(back.positions, pos)
     np.testing.assert_allclose(back.box, frame.box)
+
+
+def test_a_dem_start_sunk_into_the_floor_or_a_wall_is_refused_naming_the_atom():
+    """A frame of a run through a wider orifice, started with a closed one, held spheres sunk
+    0.45 d into the new floor: the run stopped at step 12 as a blow-up, advising dem.dt."""
+    import numpy as np
+
+    from siloflow.errors import InputError
+    from siloflow.io.start_state import StartState, check_start_state
+    from siloflow.scenario import load_scenario
+
+    def check(z, x=0.0, orifice=("orifice.width=0",)):
+        pos = np.array([[x, 0.0, z], [2.0, 0.0, 0.5]])
+        check_start_state(StartState(pos, None, np.array([7, 8]), "bed"), load_scenario("dem-quick", list(orifice)))
+
+    with pytest.raises(InputError, match=r"atom 7 at z = 0.2 overlaps the floor by 0.3 d, more than dem.max_overlap"):
+        check(0.2)
+    check(0.45)                                               # within dem.max_overlap
+    check(0.2, orifice=("orifice.width=3",))                  # over the hole: falling through it
+    with pytest.raises(InputError, match=r"atom 7 at x = 4.8 overlaps the wall at x = \+-5 by 0.3 d"):
+        check(3.0, x=4.8)

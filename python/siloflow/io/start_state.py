@@ -173,10 +173,38 @@ def check_start_state(state: StartState, scenario) -> None:
     if len(below):
         k = below[0]
         raise InputError(f"{where}: atom {ids[k]} at z = {pos[k, -1]:.6g} is below the floor (z = 0)")
+    if scenario.model == "dem":
+        _check_wall_overlaps(state, scenario, where, axes)
     pair = _coincident_pair(pos)
     if pair is not None:
         i, j = pair
         raise InputError(f"{where}: atoms {ids[i]} and {ids[j]} are at the same place ({_vector(pos[i])})")
+
+
+def _check_wall_overlaps(state: StartState, scenario, where: str, axes: str) -> None:
+    """A DEM start whose sphere overlaps a wall or the solid floor by more than
+    ``dem.max_overlap`` stops at its first steps as a blow-up, with advice about dem.dt that does
+    not apply (a frame of a run through a wider orifice holds spheres sunk into the new floor)."""
+    pos, ids, limit = state.positions, state.ids, scenario.dem.max_overlap
+    box = np.array(scenario.box)
+    for a in range(pos.shape[1] - 1):
+        depth = np.abs(pos[:, a]) - (box[a, 1] - 0.5)
+        bad = np.flatnonzero(depth > limit)
+        if len(bad):
+            k = bad[0]
+            raise InputError(f"{where}: atom {ids[k]} at {axes[a]} = {pos[k, a]:.6g} overlaps the wall at "
+                             f"{axes[a]} = +-{box[a, 1]:.6g} by {depth[k]:.3g} d, more than dem.max_overlap = {limit:g}")
+    o = scenario.orifice
+    r = 0.5 * o.width
+    x, y = pos[:, 0], (pos[:, 1] if pos.shape[1] == 3 else np.zeros(len(pos)))
+    over = (np.abs(x) < r) if o.shape == "slit" else (x * x + y * y < r * r)
+    depth = np.where(over, -np.inf, 0.5 - pos[:, -1])
+    bad = np.flatnonzero(depth > limit)
+    if len(bad):
+        k = bad[0]
+        raise InputError(f"{where}: atom {ids[k]} at z = {pos[k, -1]:.6g} overlaps the floor by {depth[k]:.3g} d, "
+                         f"more than dem.max_overlap = {limit:g} (it is not over the orifice: orifice.width = "
+                         f"{o.width:g}); a frame of a run through a wider orifice holds spheres sunk into it")
 
 
 def _coincident_pair(pos: np.ndarray) -> tuple[int, int] | None:
