@@ -95,3 +95,19 @@ def test_a_dem_start_sunk_into_the_floor_or_a_wall_is_refused_naming_the_atom():
     check(0.2, orifice=("orifice.width=3",))                  # over the hole: falling through it
     with pytest.raises(InputError, match=r"atom 7 at x = 4.8 overlaps the wall at x = \+-5 by 0.3 d"):
         check(3.0, x=4.8)
+
+
+@pytest.mark.parametrize("name", ["mixing.png", "velocity_profile.png", "analysis_packing.png",
+                                  "dump.silo.lammpstrj.siloflow.json"])
+def test_export_refuses_a_runs_figures_and_a_sidecar_as_its_out(tmp_path, capsys, name):
+    """They were overwritten in silence: a PNG became HDF5, and an overwritten sidecar left the
+    other export's dump unreadable."""
+    run, other = tmp_path / "v", tmp_path / "w"
+    for d in (run, other):
+        assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(d), "--quiet"]) == 0
+    (other / "analysis_packing.png").write_bytes(b"png")
+    target = other / name
+    before = target.read_bytes() if target.exists() else None
+    assert main(["export", str(run), "--format", "lammps", "--out", str(target)]) == 2
+    assert "give another file name" in capsys.readouterr().err
+    assert (target.read_bytes() if target.exists() else None) == before

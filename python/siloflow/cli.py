@@ -468,11 +468,12 @@ def _cmd_scenarios(args) -> int:
 
 #: The files of a run directory that an export must not write over.
 RUN_FILES = ("scenario.toml", "trajectory.h5", "summary.json", "log.txt", "checkpoint.npz", "analysis.json",
-             "analysis.npz")
+             "analysis.npz", "mixing.png", "velocity_profile.png", "correlation.png")
 
 
 def _export_target(target: Path, source: Path) -> Path:
     """``--out`` of an export, checked: not the trajectory it reads, nor a file of a run."""
+    from siloflow.io.lammps_dump import SIDECAR
     from siloflow.io.trajectory import pattern_files
     from siloflow.run import RUN_MARKER
 
@@ -481,8 +482,11 @@ def _export_target(target: Path, source: Path) -> Path:
     inputs = [p / "trajectory.h5" if p.is_dir() else p for p in inputs]
     if any(target.exists() and p.exists() and os.path.samefile(target, p) for p in inputs):
         raise InputError(f"--out {target}: is the trajectory this export reads; give another file name")
-    if target.name in RUN_FILES and (target.parent / RUN_MARKER).is_file():
+    in_run = (target.parent / RUN_MARKER).is_file()
+    if in_run and (target.name in RUN_FILES or (target.name.startswith("analysis_") and target.suffix == ".png")):
         raise InputError(f"--out {target}: is a file of the run in {target.parent}; give another file name")
+    if target.name.endswith(SIDECAR):
+        raise InputError(f"--out {target}: is the name of a dump's sidecar ({SIDECAR}); give another file name")
     return target
 
 
