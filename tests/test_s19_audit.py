@@ -111,3 +111,27 @@ def test_export_refuses_a_runs_figures_and_a_sidecar_as_its_out(tmp_path, capsys
     assert main(["export", str(run), "--format", "lammps", "--out", str(target)]) == 2
     assert "give another file name" in capsys.readouterr().err
     assert (target.read_bytes() if target.exists() else None) == before
+
+
+def test_a_name_too_long_for_the_file_system_is_exit_2(tmp_path, capsys):
+    """run and export --out with a 300-character name gave OSError tracebacks."""
+    long = "a" * 300
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(tmp_path / long), "--quiet"]) == 2
+    assert "File name too long" in capsys.readouterr().err
+    run = tmp_path / "v"
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--quiet", "--no-figures"]) == 0
+    assert main(["export", str(run), "--format", "lammps", "--out", str(tmp_path / long)]) == 2
+    err = capsys.readouterr().err
+    assert "File name too long" in err and "Traceback" not in err
+
+
+def test_resume_in_a_folder_it_cannot_write_is_refused_first(tmp_path, capsys, monkeypatch):
+    """It ran the rest of the run, then failed writing the summary (a traceback)."""
+    import os
+
+    run = tmp_path / "v"
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--quiet", "--no-figures"]) == 0
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if str(p) == str(run) else real(p, mode, **kw))
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--resume", "--quiet"]) == 2
+    assert "--resume: cannot write in" in capsys.readouterr().err

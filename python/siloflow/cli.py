@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import math
 import os
 import shutil
@@ -623,6 +624,12 @@ COMMANDS = {"run": _cmd_run, "sweep": _cmd_sweep, "lammps": _cmd_lammps, "scenar
             "compare": _cmd_compare, "demo": _cmd_demo}
 
 
+#: File-system errors that come from the paths given (exit 2, bad input); others (a full disk)
+#: are the run's failure (exit 1).
+BAD_PATH = {errno.ENAMETOOLONG, errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOENT, errno.ENOTDIR, errno.EISDIR,
+            errno.ELOOP}
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
@@ -642,6 +649,10 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()
         return 0
+    except OSError as exc:   # what the file system refused where no check foresaw it: no traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"siloflow: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2 if exc.errno in BAD_PATH else 1
     except BaseException as exc:
         if not is_engine_panic(exc):
             raise

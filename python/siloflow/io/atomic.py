@@ -98,6 +98,15 @@ def check_out_dir(path: str | os.PathLike, option: str = "--out") -> Path:
     from siloflow.errors import InputError
 
     path = Path(path)
+    try:
+        return _checked_out_dir(path, option)
+    except OSError as exc:          # a name too long for the file system, an unreadable parent, ...
+        raise InputError(f"{option} {path}: cannot use it ({exc.strerror or exc})") from None
+
+
+def _checked_out_dir(path: Path, option: str) -> Path:
+    from siloflow.errors import InputError
+
     if path.exists():
         if not path.is_dir():
             raise InputError(f"{option} {path}: exists and is not a directory")

@@ -93,9 +93,13 @@ def staging_dir(out: Path, force: bool) -> Path:
         make_out_dir(out)
         return out
     staging = out.with_name(f".{out.name}.new")
-    if staging.exists():
-        shutil.rmtree(staging)  # a replacement that never finished
-    staging.mkdir()
+    try:
+        if staging.exists():
+            shutil.rmtree(staging)  # a replacement that never finished
+        staging.mkdir()
+    except OSError as exc:         # the new run is made beside the old one: its folder must be writable
+        raise InputError(f"--out {out}: cannot replace it: cannot write in {out.parent} "
+                         f"({exc.strerror or exc})") from None
     return staging
 
 
@@ -310,6 +314,8 @@ def _resume_checkpoint(scenario: Scenario, out: Path, toml_text: str, force: boo
     saved = out / RUN_MARKER
     if not saved.is_file():
         raise InputError(f"--resume: {saved} does not exist: {out} is not a siloflow run directory")
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise InputError(f"--resume: cannot write in {out} (permission denied): the run cannot go on there")
     diff = scenario_differences(_read_text(saved), toml_text, str(saved))
     if diff:
         raise InputError(f"--resume: the scenario differs from the one in {saved}: " + "; ".join(diff))
