@@ -135,3 +135,9 @@ def test_resume_in_a_folder_it_cannot_write_is_refused_first(tmp_path, capsys, m
     monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if str(p) == str(run) else real(p, mode, **kw))
     assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--resume", "--quiet"]) == 2
     assert "--resume: cannot write in" in capsys.readouterr().err
+
+
+def test_a_dem_duration_between_steps_is_refused(capsys):
+    """run.duration = 1.30001 ran to step 6500 and recorded its last frame at t = 1.30001."""
+    assert main(["run", "dem-quick", "--set", "run.duration=1.30001", "--out", "unused", "--quiet"]) == 2
+    assert "run.duration: 1.30001 is not a whole number of dem.dt = 0.0002 steps" in capsys.readouterr().err

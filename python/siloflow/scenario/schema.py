@@ -285,6 +285,10 @@ def _consistency(s: Scenario) -> list[str]:
     elif s.model == "dem" and (k := s.run.snapshot_interval / s.dem.dt) < 1e12 and abs(k - round(k)) > 1e-6 * k:
         errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is not a whole number of dem.dt = "
                       f"{s.dem.dt} steps ({k:.6g}): its frames would fall between steps")
+    if s.model == "dem" and s.run.duration >= s.dem.dt and (k := s.run.duration / s.dem.dt) < 1e12 \
+            and abs(k - round(k)) > 1e-6 * k:
+        errors.append(f"run.duration: {s.run.duration} is not a whole number of dem.dt = {s.dem.dt} steps "
+                      f"({k:.6g}): the last frame would fall between steps (its time and step would disagree)")
     if s.spot.radius < 0.5:
         errors.append(f"spot.radius: {s.spot.radius} is smaller than a particle radius")
     elif s.model == "spot" and s.spot.relax_reach > RELAX_REACH_RADII * s.spot.radius:
