@@ -141,3 +141,23 @@ def test_a_dem_duration_between_steps_is_refused(capsys):
     """run.duration = 1.30001 ran to step 6500 and recorded its last frame at t = 1.30001."""
     assert main(["run", "dem-quick", "--set", "run.duration=1.30001", "--out", "unused", "--quiet"]) == 2
     assert "run.duration: 1.30001 is not a whole number of dem.dt = 0.0002 steps" in capsys.readouterr().err
+
+
+def test_resume_of_a_finished_run_changes_nothing(tmp_path, capsys):
+    """It appended '# resumed from checkpoint.npz after frame 21' to the log and recorded a
+    resumption that did not happen."""
+    import json
+
+    run = tmp_path / "v"
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--quiet", "--no-figures"]) == 0
+    log, summary = (run / "log.txt").read_text(), json.loads((run / "summary.json").read_text())
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--resume", "--quiet",
+                 "--no-figures"]) == 0
+    assert "the run is complete" in capsys.readouterr().err
+    assert (run / "log.txt").read_text() == log and json.loads((run / "summary.json").read_text()) == summary
+
+
+def test_an_empty_out_is_refused(capsys):
+    """--out "" ran into runs/void-quick, as if --out were not given."""
+    assert main(["run", "void-quick", "--out", ""]) == 2
+    assert "--out: an empty path" in capsys.readouterr().err

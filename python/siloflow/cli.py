@@ -636,6 +636,8 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:               # argparse: --help (0) or a bad option (2, message printed)
         return int(exc.code or 0)
     try:
+        if getattr(args, "out", None) == "":     # not the same as leaving --out out
+            raise InputError("--out: an empty path; give a folder or file name, or leave --out out")
         return COMMANDS[args.command](args)
     except InputError as exc:
         print(f"siloflow: error: {exc}", file=sys.stderr)

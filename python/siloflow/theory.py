@@ -42,6 +42,8 @@ def void_density(x, z, b: float, sources=(0.0,), walls: float | None = None):
     x = np.asarray(x, dtype=np.float64)
     var = 2.0 * b * np.asarray(z, dtype=np.float64)
     src = np.asarray(sources, dtype=np.float64)
+    if src.size == 0:                     # a closed orifice feeds no voids
+        return np.zeros(np.broadcast(x, var).shape)
     if walls is None:
         centres = src
     else:

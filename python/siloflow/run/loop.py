@@ -15,6 +15,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -151,6 +152,12 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
         if checkpoint is None:
             raise
         raise InputError(f"{checkpoint['path']}: not a usable {scenario.model} checkpoint ({exc!r})") from None
+    if checkpoint is not None and int(checkpoint["meta"]["frames"]) == len(snapshot_times(scenario)):
+        done = finished_summary(out, toml_text)
+        if done is not None:        # nothing to resume: the files stay as the run left them
+            print(f"siloflow: {out}: the run is complete (all {len(snapshot_times(scenario))} frames); "
+                  "nothing to resume", file=sys.stderr)
+            return done
     if checkpoint is not None:
         return _run_into(out, scenario, model, toml_text, checkpoint, progress)
     staging = staging_dir(out, force)
