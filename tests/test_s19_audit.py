@@ -161,3 +161,23 @@ def test_an_empty_out_is_refused(capsys):
     """--out "" ran into runs/void-quick, as if --out were not given."""
     assert main(["run", "void-quick", "--out", ""]) == 2
     assert "--out: an empty path" in capsys.readouterr().err
+
+
+def test_a_runs_scenario_toml_runs_again_from_another_folder(tmp_path, monkeypatch):
+    """A scenario file's relative particles.from ('../ref/dq@0') was stored in the run's
+    scenario.toml relative to where the run started, so the run could not be run again from it."""
+    from siloflow.scenario import load_scenario
+    from test_lammps_engine import small_bed
+
+    (tmp_path / "ref").mkdir()
+    (tmp_path / "sc").mkdir()
+    small_bed(tmp_path / "ref" / "bed.data")
+    (tmp_path / "sc" / "from.toml").write_text('model = "dem"\n[particles]\nfrom = "../ref/bed.data"\n'
+                                              "[run]\nduration = 0.1\nsnapshot_interval = 0.1\n")
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "sc/from.toml", "--out", "rr/a", "--quiet", "--no-figures"]) == 0
+    saved = (tmp_path / "rr" / "a" / "scenario.toml").read_text()
+    assert f'from = "{tmp_path / "sc" / ".." / "ref" / "bed.data"}"' in saved
+    monkeypatch.chdir(tmp_path / "rr")
+    assert main(["run", "a/scenario.toml", "--out", "b", "--quiet", "--no-figures"]) == 0
+    assert load_scenario("a/scenario.toml").particles.from_.startswith(str(tmp_path))

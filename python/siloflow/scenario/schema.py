@@ -232,7 +232,15 @@ class Scenario(_Section):
         return self.units.density * particle_volume(3) * self.units.d**3
 
     def to_toml(self) -> str:
+        """The resolved scenario as TOML; a relative ``particles.from`` written absolute, so that
+        the run folder's scenario.toml runs again from any folder (it was the command line's
+        path, relative to where the run was started)."""
         data = self.model_dump(by_alias=True, exclude_none=True)
+        start = data.get("particles", {}).get("from")
+        if isinstance(start, str):
+            path, at, frame = start.partition("@")
+            if path and not Path(path).is_absolute():
+                data["particles"]["from"] = str(Path(path).absolute()) + at + frame
         return tomli_w.dumps(data)
 
 
