@@ -181,3 +181,15 @@ def test_a_runs_scenario_toml_runs_again_from_another_folder(tmp_path, monkeypat
     monkeypatch.chdir(tmp_path / "rr")
     assert main(["run", "a/scenario.toml", "--out", "b", "--quiet", "--no-figures"]) == 0
     assert load_scenario("a/scenario.toml").particles.from_.startswith(str(tmp_path))
+
+
+def test_a_spot_packing_denser_than_random_close_packing_is_refused_and_a_stuck_one_warned(tmp_path, capsys):
+    """phi = 0.99 in 2D ran on a packing whose particles overlapped by 0.175 d, in silence."""
+    assert main(["run", "spot-quick", "--set", "particles.packing_fraction=0.99", "--out", str(tmp_path / "a")]) == 2
+    assert "denser than random close packing in 2D (0.84)" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    assert main(["run", "spot-quick", "--set", "dimension=3", "--set", "container.width=8", "--set",
+                 "container.depth=5", "--set", "container.fill_height=8", "--set", "orifice.width=3", "--set",
+                 "particles.packing_fraction=0.63", "--set", "run.duration=1", "--out", str(tmp_path / "b"),
+                 "--quiet", "--no-figures"]) == 0
+    assert "the generated packing still overlaps by" in capsys.readouterr().err

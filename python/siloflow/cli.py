@@ -431,6 +431,13 @@ def _cmd_run(args) -> int:
             raise InputError("--np, --launcher: only with --engine lammps (siloflow's engine takes --threads)")
         summary = run(scenario, out, force=args.force, progress=not args.quiet, threads=args.threads,
                       resume=args.resume)
+    packing = (summary.get("model_figures") or {}).get("packing") or {}
+    if packing.get("relaxed") is False:
+        from siloflow.models.spot import PACKING_MAX_SWEEPS, PACKING_TOLERANCE
+        print(f"siloflow: warning: the generated packing still overlaps by {packing['max_overlap']:.3g} d after "
+              f"{PACKING_MAX_SWEEPS} sweeps (the generator stops at {PACKING_TOLERANCE:g} d): "
+              f"particles.packing_fraction = {scenario.particles.packing_fraction:g} is near the densest this "
+              "container takes; a lower one starts from a valid packing", file=sys.stderr)
     fill = (summary.get("model_figures") or {}).get("fill") or {}
     if fill.get("settled") is False:
         d = scenario.dem

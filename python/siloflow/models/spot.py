@@ -119,7 +119,7 @@ class SpotModel(EventModel):
                 packing_fraction=scn.particles.packing_fraction, tolerance=PACKING_TOLERANCE,
                 max_sweeps=PACKING_MAX_SWEEPS, seed=scn.seed)
             self.packing = {"source": "generated", "packing_fraction": phi, "sweeps": sweeps,
-                            "max_overlap": overlap}
+                            "max_overlap": overlap, "relaxed": bool(overlap <= PACKING_TOLERANCE)}
         if len(positions) == 0:
             raise InputError("particles: the packing is empty (container too small?)")
         phi = self.packing["packing_fraction"]

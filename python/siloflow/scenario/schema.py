@@ -244,6 +244,11 @@ class Scenario(_Section):
         return tomli_w.dumps(data)
 
 
+#: The densest random packings of equal spheres (3D) and disks (2D): what the spot model's generator
+#: can approach (it relaxes overlaps; it does not crystallise).
+RANDOM_CLOSE_PACKING = {3: 0.64, 2: 0.84}
+
+
 def _consistency(s: Scenario) -> list[str]:
     """Rules that tie keys together; each message names the keys."""
     errors = []
@@ -260,6 +265,12 @@ def _consistency(s: Scenario) -> list[str]:
     if s.model == "dem" and s.dem.pour_low is not None and s.dem.pour_high is not None \
             and s.dem.pour_high <= s.dem.pour_low:
         errors.append(f"dem.pour_high: {s.dem.pour_high} is not above dem.pour_low = {s.dem.pour_low}")
+    phi_max = RANDOM_CLOSE_PACKING[dim] if dim in RANDOM_CLOSE_PACKING else 1.0
+    if s.model == "spot" and s.particles.from_ is None and s.particles.packing_fraction is not None \
+            and s.particles.packing_fraction > phi_max:
+        errors.append(f"particles.packing_fraction: {s.particles.packing_fraction} is denser than random close "
+                      f"packing in {dim}D ({phi_max}): no random packing of equal "
+                      f"{'spheres' if dim == 3 else 'disks'} reaches it")
     if s.orifice.width > s.container.width:
         errors.append(f"orifice.width: {s.orifice.width} is wider than container.width = {s.container.width}")
     if dim == 3 and s.orifice.shape == "circle" and s.orifice.width > s.container.depth:
