@@ -193,3 +193,17 @@ def test_a_spot_packing_denser_than_random_close_packing_is_refused_and_a_stuck_
                  "particles.packing_fraction=0.63", "--set", "run.duration=1", "--out", str(tmp_path / "b"),
                  "--quiet", "--no-figures"]) == 0
     assert "the generated packing still overlaps by" in capsys.readouterr().err
+
+
+def test_a_dem_start_states_count_is_the_one_recorded(tmp_path):
+    """particles.count = 5 with a bed of 24 ran the 24 and recorded count = 5."""
+    import tomllib
+
+    from test_lammps_engine import small_bed
+
+    bed = small_bed(tmp_path / "bed.data")
+    out = tmp_path / "d"
+    assert main(["run", "dem-quick", "--set", f'particles.from="{bed}"', "--set", "particles.count=5", "--set",
+                 "run.duration=0.1", "--set", "run.snapshot_interval=0.1", "--out", str(out), "--quiet",
+                 "--no-figures"]) == 0
+    assert tomllib.loads((out / "scenario.toml").read_text())["particles"]["count"] == 24

@@ -346,6 +346,8 @@ def _start_state(s: Scenario, fill_given: bool) -> list[str]:
         return [frame_problem.partition("\n")[0]]
     if bed is None:
         return []                    # unreadable: the model names the problem when it loads it
+    if s.model == "dem":                 # the run's count, as its scenario.toml records it (not a given one)
+        s.particles.count = bed.count
     c, surface = s.container, bed.surface
     where = f"the bed of particles.from = {spec!r}: surface {surface:.4g}, top {bed.top:.4g}"
     if not fill_given:
