@@ -207,3 +207,19 @@ def test_a_dem_start_states_count_is_the_one_recorded(tmp_path):
                  "run.duration=0.1", "--set", "run.snapshot_interval=0.1", "--out", str(out), "--quiet",
                  "--no-figures"]) == 0
     assert tomllib.loads((out / "scenario.toml").read_text())["particles"]["count"] == 24
+
+
+def test_unreadable_references_and_start_states_say_what_they_are(tmp_path, capsys):
+    """An empty trajectory.h5 was read as a LAMMPS dump ("expected 'ITEM: TIMESTEP'"); a
+    checkpoint given as a start state gave "'utf-8' codec can't decode byte 0xa6"."""
+    import numpy as np
+
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    (ref / "trajectory.h5").write_bytes(b"")
+    assert main(["compare", "dem-quick", "--dem", str(ref), "--out", str(tmp_path / "c"), "--quiet"]) == 2
+    assert "trajectory.h5: not an HDF5 file (empty" in capsys.readouterr().err
+    np.savez(tmp_path / "checkpoint.npz", a=np.arange(3))
+    assert main(["run", "dem-quick", "--set", f'particles.from="{tmp_path / "checkpoint.npz"}"', "--out",
+                 str(tmp_path / "r"), "--quiet"]) == 2
+    assert "not a text file, so not a LAMMPS data file" in capsys.readouterr().err

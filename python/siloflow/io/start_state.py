@@ -275,8 +275,11 @@ _COORDS = {"sphere": (4, 5, 6), "atomic": (2, 3, 4), "granular": (4, 5, 6), "bon
 def _from_lammps_data(path: Path) -> StartState:
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"particles.from: {path}: cannot read: {exc}") from None
+    except UnicodeDecodeError:         # a binary file: a checkpoint, an image, a restart file...
+        raise InputError(f"particles.from: {path}: not a text file, so not a LAMMPS data file (a start state is a "
+                         "LAMMPS data file, an H5MD trajectory or a run directory)") from None
+    except OSError as exc:
+        raise InputError(f"particles.from: {path}: cannot read: {exc.strerror or exc}") from None
     n_atoms = None
     sections: dict[str, tuple[int, str | None]] = {}
     for i, line in enumerate(lines):

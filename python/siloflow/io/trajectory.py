@@ -134,5 +134,8 @@ def open_trajectory(path: str | os.PathLike, *, timestep: float | None = None,
     if magic == b"\x89HDF\r\n\x1a\n":
         from siloflow.io.h5md import H5MDTrajectory
         return H5MDTrajectory(path)
+    if path.endswith((".h5", ".h5md", ".hdf5")):     # (it was read as a dump: "expected 'ITEM: TIMESTEP'")
+        what = "empty" if not magic else "it does not start with HDF5's signature"
+        raise InputError(f"{path}: not an HDF5 file ({what}: damaged, or not written whole)")
     from siloflow.io.lammps_dump import LammpsDump
     return LammpsDump([path], timestep=timestep, dimension=dimension)
