@@ -223,3 +223,36 @@ def test_unreadable_references_and_start_states_say_what_they_are(tmp_path, caps
     assert main(["run", "dem-quick", "--set", f'particles.from="{tmp_path / "checkpoint.npz"}"', "--out",
                  str(tmp_path / "r"), "--quiet"]) == 2
     assert "not a text file, so not a LAMMPS data file" in capsys.readouterr().err
+
+
+def test_the_model_api_checks_its_inputs():
+    """VoidModel ran a 3D DEM scenario as a lattice, SpotModel a void one; threads = 10,000
+    started 10,000 threads and -1 raised OverflowError; advance_to(nan) and (inf) raised numpy
+    and overflow errors; a name for the scenario an AttributeError; one height's profile width a
+    raw LinAlgError."""
+    from siloflow.errors import InputError
+    from siloflow.models.dem import DemModel
+    from siloflow.models.spot import SpotModel
+    from siloflow.models.void import VoidModel
+    from siloflow.report.calibrate import CalibrationError, fit_profile_width
+    from siloflow.scenario import load_scenario
+
+    with pytest.raises(InputError, match="a dem scenario, not a void one"):
+        VoidModel(load_scenario("dem-quick"))
+    with pytest.raises(InputError, match="a void scenario, not a spot one"):
+        SpotModel(load_scenario("void-quick"))
+    with pytest.raises(InputError, match="a spot scenario, not a dem one"):
+        DemModel(load_scenario("spot-quick"))
+    for bad in (-1, 10_000, 1.5, True):
+        with pytest.raises(ValueError, match="threads must be None or a whole number"):
+            SpotModel(load_scenario("spot-quick"), threads=bad)
+    with pytest.raises(TypeError, match="scenario must be a Scenario"):
+        VoidModel(42)
+    m = VoidModel("void-quick")                            # a name is loaded
+    for t in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="t must be a finite time"):
+            m.advance_to(t)
+    m.advance_to(1.0)
+    assert m.step > 0
+    with pytest.raises(CalibrationError, match="two different heights"):
+        fit_profile_width([5, 5, 5], [1.0, 1.1, 0.9])

@@ -41,12 +41,10 @@ def _add_overrides(parser, example: str) -> None:
                         help=f"override a scenario key, e.g. --set {example} (repeatable)")
 
 
-#: More worker threads than this per core cannot help and may not start (each has its own stack).
-MAX_THREADS_PER_CORE = 8
-
-
 def _threads(text: str) -> int:
     """``--threads N``: checked here, before any work starts, for every command that takes it."""
+    from siloflow.models.base import MAX_THREADS_PER_CORE   # (the model API's limit too)
+
     try:
         n = int(text)
     except ValueError:

@@ -48,6 +48,45 @@ class Model(Protocol):
     def work(self) -> int: ...
 
 
+#: More worker threads than this per core cannot help and may not start (each has its own stack).
+MAX_THREADS_PER_CORE = 8
+
+
+def model_inputs(name: str, scenario, threads: int | None = None) -> Scenario:
+    """A model's constructor arguments, checked (the Python API's; the command line checks its
+    own): ``scenario`` a :class:`Scenario` of this model (or a scenario's name or file, loaded),
+    ``threads`` None or a whole number from 0 (one per core) to MAX_THREADS_PER_CORE per core."""
+    import os
+
+    if isinstance(scenario, str):
+        from siloflow.scenario import load_scenario
+        scenario = load_scenario(scenario)
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"{name} model: scenario must be a Scenario (siloflow.scenario.load_scenario) or a "
+                        f"scenario's name, not {type(scenario).__name__}")
+    if scenario.model != name:
+        raise InputError(f"{scenario.name}: a {scenario.model} scenario, not a {name} one (build_model picks "
+                         "the model a scenario names)")
+    most = MAX_THREADS_PER_CORE * (os.cpu_count() or 1)
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
+                                or not 0 <= threads <= most):
+        raise ValueError(f"threads must be None or a whole number from 0 (one per core) to {most} "
+                         f"({MAX_THREADS_PER_CORE} per core), not {threads!r}")
+    return scenario
+
+
+def finite_time(t) -> float:
+    """``advance_to``'s time, checked: a finite number (NaN and infinity gave numpy and
+    overflow errors)."""
+    try:
+        t = float(t)
+    except (TypeError, ValueError):
+        raise TypeError(f"t must be a time in tau, not {t!r}") from None
+    if not math.isfinite(t):
+        raise ValueError(f"t must be a finite time in tau, not {t}")
+    return t
+
+
 class EventClock:
     """Events (voids, spots) at a steady rate per tau, evenly spaced: event k at t = k / rate.
 
@@ -60,7 +99,7 @@ class EventClock:
 
     def due(self, t: float) -> int:
         """How many more events are due by time t (and count them as done)."""
-        target = math.floor(self.rate * t + 1e-9)
+        target = math.floor(self.rate * finite_time(t) + 1e-9)
         n = max(0, target - self.count)
         self.count += n
         return n

@@ -34,7 +34,7 @@ from siloflow import _engine
 from siloflow.theory import particle_volume
 from siloflow.models.bands import assign_bands
 from siloflow.errors import InputError, RunError
-from siloflow.models.base import EngineModel
+from siloflow.models.base import EngineModel, finite_time, model_inputs
 from siloflow.progress import Progress
 from siloflow.scenario import Scenario
 from siloflow.scenario.limits import particles_needed
@@ -70,7 +70,7 @@ class DemModel(EngineModel):
     has_velocities = True
 
     def __init__(self, scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
-        self.scenario = scn = scenario
+        self.scenario = scn = model_inputs("dem", scenario, threads)
         c, o, d, r = scn.container, scn.orifice, scn.dem, scn.run
         self.dt = d.dt
         self.engine = _engine.DemEngine(
@@ -198,7 +198,7 @@ class DemModel(EngineModel):
         """Run every step due by time t; a blow-up raises RunError (the trajectory so far stays).
         Steps go in calls of about PARTICLE_STEPS_PER_CALL particle-steps, between which Python
         answers Ctrl-C (a step does not depend on how the steps are split into calls)."""
-        target = int(round(t / self.dt))
+        target = int(round(finite_time(t) / self.dt))
         chunk = max(1, PARTICLE_STEPS_PER_CALL // max(1, self.engine.n_inside))
         try:
             while target > self.engine.step:

@@ -21,7 +21,7 @@ from siloflow import _engine
 from siloflow.theory import particle_volume
 from siloflow.models.bands import assign_bands
 from siloflow.errors import InputError
-from siloflow.models.base import EventClock, EventModel
+from siloflow.models.base import EventClock, EventModel, model_inputs
 from siloflow.scenario import Scenario
 from siloflow.scenario.limits import DEFAULT_DISCHARGE
 from siloflow.io.start_state import check_start_state, load_start_state
@@ -102,7 +102,7 @@ class SpotModel(EventModel):
     events_per_call = 32
 
     def __init__(self, scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
-        self.scenario = scn = scenario
+        self.scenario = scn = scenario = model_inputs("spot", scenario, threads)
         c, o, sp = scn.container, scn.orifice, scn.spot
         self.dimension = dim = scn.dimension
         if scn.particles.from_:

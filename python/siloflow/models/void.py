@@ -16,7 +16,7 @@ import numpy as np
 
 from siloflow import _engine
 from siloflow.models.bands import assign_bands
-from siloflow.models.base import EventClock, EventModel
+from siloflow.models.base import EventClock, EventModel, model_inputs
 from siloflow.scenario import Scenario
 
 #: Lattice constants of touching unit disks and the diffusion length b = d_x^2 / (2 h).
@@ -29,6 +29,7 @@ class VoidModel(EventModel):
     events_per_call = 20_000  # ~0.2 s of voids (benchmarks/RESULTS.md: 94,600 voids/s)
 
     def __init__(self, scenario: Scenario, checkpoint: dict | None = None):
+        scenario = model_inputs("void", scenario)
         c, o = scenario.container, scenario.orifice
         self.scenario = scenario
         self.engine = _engine.VoidLattice(

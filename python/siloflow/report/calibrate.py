@@ -84,8 +84,8 @@ def fit_profile_width(heights, variance, variance_err=None) -> Value:
     if e is not None:
         ok &= np.isfinite(e)
     z, v = z[ok], v[ok]
-    if len(z) < 2:
-        raise CalibrationError("profile width: needs at least two heights with a measured variance")
+    if len(np.unique(z)) < 2:     # (one height, however often: no slope; the inverse below was singular)
+        raise CalibrationError("profile width: needs at least two different heights with a measured variance")
     if e is not None and np.all(e[ok] > 0):
         w = 1.0 / e[ok] ** 2
     else:
