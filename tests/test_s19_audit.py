@@ -256,3 +256,17 @@ def test_the_model_api_checks_its_inputs():
     assert m.step > 0
     with pytest.raises(CalibrationError, match="two different heights"):
         fit_profile_width([5, 5, 5], [1.0, 1.1, 0.9])
+
+
+def test_a_spot_run_that_misses_its_discharge_says_so(tmp_path, capsys):
+    """spot.w = 0.6 drained 1.3 per tau of the 5 asked, in silence (a reinserted bed loosens, and
+    large spots drain less than N_s w each)."""
+    import json
+
+    base = ["run", "spot-quick", "--set", "run.duration=100", "--set", "run.snapshot_interval=5", "--set",
+            "run.reinsert=true", "--quiet", "--no-figures"]
+    assert main(base + ["--set", "spot.w=0.6", "--out", str(tmp_path / "a")]) == 0
+    assert "% off spot.discharge = 5" in capsys.readouterr().err
+    assert "off spot.discharge" in json.loads((tmp_path / "a" / "summary.json").read_text())["discharge_rate"]["note"]
+    assert main(base + ["--out", str(tmp_path / "b")]) == 0            # the default w: on target
+    assert "off spot.discharge" not in capsys.readouterr().err

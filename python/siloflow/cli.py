@@ -429,6 +429,8 @@ def _cmd_run(args) -> int:
             raise InputError("--np, --launcher: only with --engine lammps (siloflow's engine takes --threads)")
         summary = run(scenario, out, force=args.force, progress=not args.quiet, threads=args.threads,
                       resume=args.resume)
+    if summary["discharge_rate"].get("note"):
+        print(f"siloflow: warning: the discharge: {summary['discharge_rate']['note']}", file=sys.stderr)
     packing = (summary.get("model_figures") or {}).get("packing") or {}
     if packing.get("relaxed") is False:
         from siloflow.models.spot import PACKING_MAX_SWEEPS, PACKING_TOLERANCE

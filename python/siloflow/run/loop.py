@@ -441,7 +441,32 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
         summary["discharge_rate"]["why"] = summary["discharge_rate_kg_s"]["why"] = why
     if wall <= 0:
         summary["particle_steps_per_s_why"] = "the run took no measurable wall time"
+    note = _target_note(scenario, rate, rate_err, stopped)
+    if note:
+        summary["discharge_rate"]["note"] = note
     return explain_non_finite(summary)
+
+
+#: How far a spot run's discharge may miss spot.discharge before its summary says so.
+TARGET_SLACK = 0.2
+
+
+def _target_note(scenario: Scenario, rate: float, err: float, stopped) -> str | None:
+    """Where a spot run's steady discharge misses its target ``spot.discharge`` by more than
+    TARGET_SLACK and three standard errors: its spots are injected for N_s w particles each, as
+    the packing was at the start, and a spot drains less where the packing has loosened (a
+    reinserted bed) or w is large."""
+    from siloflow.scenario.limits import DEFAULT_DISCHARGE
+
+    sp = scenario.spot
+    if scenario.model != "spot" or sp.injection_rate is not None or stopped is not None or scenario.orifice.width <= 0:
+        return None
+    target = sp.discharge or DEFAULT_DISCHARGE
+    if not (math.isfinite(rate) and math.isfinite(err)) or abs(rate - target) <= max(TARGET_SLACK * target, 3 * err):
+        return None
+    return (f"{rate:.4g} ± {err:.2g} particles/tau, {100 * (rate - target) / target:+.0f} % off spot.discharge = "
+            f"{target:g}: spots are injected for N_s w particles each, as the packing was at the start; a "
+            "packing loosened by reinsertion, or a large spot.w, drains less a spot")
 
 
 def explain_non_finite(data: dict) -> dict:
