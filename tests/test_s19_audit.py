@@ -270,3 +270,11 @@ def test_a_spot_run_that_misses_its_discharge_says_so(tmp_path, capsys):
     assert "off spot.discharge" in json.loads((tmp_path / "a" / "summary.json").read_text())["discharge_rate"]["note"]
     assert main(base + ["--out", str(tmp_path / "b")]) == 0            # the default w: on target
     assert "off spot.discharge" not in capsys.readouterr().err
+
+
+def test_a_missing_comparison_figure_says_why():
+    """compare.json gave "kept": {"value": null} with no reason (no track dropped far enough)."""
+    from siloflow.report.calibrate import Value
+
+    assert Value(float("nan"), why="no track dropped").as_dict()["why"] == "no track dropped"
+    assert "why" not in Value(1.0, 0.1, "%", why="unused").as_dict()

@@ -54,10 +54,14 @@ class Value:
     value: float
     error: float = float("nan")
     unit: str = ""
+    why: str = ""          # why the value is missing (NaN), where that is known
 
     def as_dict(self) -> dict:
         f = lambda v: float(v) if v is not None and math.isfinite(v) else None  # noqa: E731
-        return {"value": f(self.value), "error": f(self.error), "unit": self.unit}
+        out = {"value": f(self.value), "error": f(self.error), "unit": self.unit}
+        if self.why and out["value"] is None:
+            out["why"] = self.why
+        return out
 
     def text(self, fmt: str = ".3g") -> str:
         if not math.isfinite(self.value):

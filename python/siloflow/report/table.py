@@ -15,11 +15,11 @@ LABELS = {"dem": "DEM (reference)", "spot": "spot (calibrated)", "void": "void (
 REFINED = "spot_refined"          # the second calibration pass's column (report.refine), when it ran
 
 
-def quantity(value, error=float("nan"), unit="") -> Value:
-    """A :class:`Value` from numbers that may be None (then NaN)."""
+def quantity(value, error=float("nan"), unit="", why: str = "") -> Value:
+    """A :class:`Value` from numbers that may be None (then NaN); ``why`` it may be missing."""
     v = float(value) if value is not None else float("nan")
     e = float(error) if error is not None else float("nan")
-    return Value(v, e, unit)
+    return Value(v, e, unit, why)
 
 
 def model_figures(run) -> dict:
@@ -35,6 +35,12 @@ def model_figures(run) -> dict:
         b = Value(float("nan"))
     fit = interval_correlation_fit(run)
     first, second = pk.g_peaks()
+    kept = quantity(100 * nb.kept, 100 * nb.kept_err, "%")
+    if not np.isfinite(kept.value):
+        kept.why = (f"no track dropped min_drop = {nb.min_drop:.3g} d through the window in the run "
+                    f"({nb.crossings} crossings)")
+    g_why = "" if np.isfinite(first.position) else \
+        f"{pk.g_centres_per_frame * len(pk.times):.0f} g(r) centres in all frames (the bulk region is narrow)"
     return {
         "dimension": quantity(run.dimension),
         "discharge": quantity(q.rate, q.rate_err, "particles/τ"),
@@ -42,11 +48,11 @@ def model_figures(run) -> dict:
         "b": Value(b.value, b.error, "d"),
         "b_p": quantity(dif.b_p, dif.b_p_err, "d"),
         "Pe": quantity(dif.Pe, dif.Pe_err, ""),
-        "kept": quantity(100 * nb.kept, 100 * nb.kept_err, "%"),
+        "kept": kept,
         "overlap": quantity(100 * pk.mean_overlap_fraction, 100 * pk.mean_overlap_fraction_err, "%"),
         "phi": quantity(run.phi, pk.mean_packing_fraction_err if np.isfinite(pk.mean_packing_fraction) else None, ""),
-        "g1": quantity(first.position, first.position_err, "d"),
-        "g1_height": quantity(first.height, first.height_err, ""),
+        "g1": quantity(first.position, first.position_err, "d", g_why),
+        "g1_height": quantity(first.height, first.height_err, "", g_why),
         "g2": quantity(second.position, second.position_err, "d"),
         "spot_R": quantity(fit.radius, fit.radius_err, "d"),
         "spot_A": quantity(fit.amplitude, fit.amplitude_err, ""),
