@@ -1,6 +1,6 @@
 """Session 19, what earlier audits left out:
 
-* ``siloflow lammps export`` writes the sidecar of its deck's dumps (``dump.silo.siloflow.json``),
+* ``siloflow lammps export`` writes the sidecar of its deck's dumps (``siloflow-dump.silo.json``),
   so that they analyse with the scenario's container and times (the deck's box is 1 d wider and
   reaches below the floor; times were steps without ``--timestep``);
 * ``sweep --fit beverloo`` with fewer than three widths fails before any variant runs (it ran
@@ -50,7 +50,10 @@ def test_a_decks_sidecar_gives_every_dump_its_time_and_the_container(tmp_path):
     side = write_family_sidecar(tmp_path / "dump.silo", timestep=2e-4, dimension=3, floor_z=0.0, box=box,
                                 run={"geometry": geo})
     assert side == family_sidecar(tmp_path / "dump.silo.500") and family_sidecar(tmp_path / "dump.lammpstrj") is None
-    traj = LammpsDump(sorted(str(p) for p in tmp_path.glob("dump.silo.[0-9]*")))
+    assert side.endswith("siloflow-dump.silo.json")
+    # the dumps' own wildcard (OVITO's "dump.silo.*") matches the dumps alone
+    assert sorted(p.name for p in tmp_path.glob("dump.silo.*")) == ["dump.silo.0", "dump.silo.500"]
+    traj = LammpsDump(sorted(str(p) for p in tmp_path.glob("dump.silo.*")))
     assert traj.time_known and traj.geometry_known
     np.testing.assert_allclose(traj.times, [0.0, 0.1])
     np.testing.assert_allclose(traj[1].box, box)                 # the container, not the deck's box
@@ -70,7 +73,7 @@ def test_an_exported_decks_dumps_analyse_with_the_scenarios_container(tmp_path, 
     out = tmp_path / "deck"
     assert main(["lammps", "export", "dem-quick", "--set", f'particles.from="{bed}"', "--set", "orifice.width=0",
                  "--set", "run.duration=0.2", "--set", "run.snapshot_interval=0.1", "--out", str(out)]) == 0
-    assert "dump.silo.siloflow.json" in capsys.readouterr().out
+    assert "siloflow-dump.silo.json" in capsys.readouterr().out
     subprocess.run([lammps.find_lmp(), "-in", "in.silo"], cwd=out, check=True, capture_output=True)
     src = open_source(str(out / "dump.silo.*"))
     np.testing.assert_allclose(src.trajectory.times, [0.0, 0.1, 0.2])   # 500 steps of dem.dt 2e-4 each

@@ -481,7 +481,7 @@ RUN_FILES = ("scenario.toml", "trajectory.h5", "summary.json", "log.txt", "check
 
 def _export_target(target: Path, source: Path) -> Path:
     """``--out`` of an export, checked: not the trajectory it reads, nor a file of a run."""
-    from siloflow.io.lammps_dump import SIDECAR
+    from siloflow.io.lammps_dump import FAMILY_PREFIX, SIDECAR
     from siloflow.io.trajectory import pattern_files
     from siloflow.run import RUN_MARKER
 
@@ -493,7 +493,7 @@ def _export_target(target: Path, source: Path) -> Path:
     in_run = (target.parent / RUN_MARKER).is_file()
     if in_run and (target.name in RUN_FILES or (target.name.startswith("analysis_") and target.suffix == ".png")):
         raise InputError(f"--out {target}: is a file of the run in {target.parent}; give another file name")
-    if target.name.endswith(SIDECAR):
+    if target.name.endswith(SIDECAR) or (target.name.startswith(FAMILY_PREFIX) and target.suffix == ".json"):
         raise InputError(f"--out {target}: is the name of a dump's sidecar ({SIDECAR}); give another file name")
     return target
 
@@ -548,7 +548,7 @@ def _cmd_lammps(args) -> int:
     check_exportable(scenario)
     deck, data, state = export(scenario, args.out, threads=args.threads)
     print(f"wrote {deck}, {data} ({len(state.positions)} particles from {state.source}) and "
-          f"{deck.parent / 'dump.silo.siloflow.json'} (the dumps' container and times, for siloflow analyze)")
+          f"{deck.parent / 'siloflow-dump.silo.json'} (the dumps' container and times, for siloflow analyze)")
     lmp = find_lmp() or "lmp"
     print(f"run it: cd {deck.parent} && mpirun -np 2 {lmp} -in {deck.name}   (as root: mpirun --allow-run-as-root ...)")
     return 0

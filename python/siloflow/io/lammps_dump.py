@@ -50,6 +50,8 @@ _FLOAT = "%.12g"
 _COLUMNS = ("id", "type", "x", "y", "z", "vx", "vy", "vz", "radius")
 _STILL = ("id", "type", "x", "y", "z", "radius")         # frames without velocities
 SIDECAR = ".siloflow.json"
+#: A deck's sidecar, for all its dumps: FAMILY_PREFIX + STEM + ".json" (:func:`family_sidecar`).
+FAMILY_PREFIX = "siloflow-"
 #: Particles that left, in a constant-N dump, sit this far below the lowest point of the box.
 PARK_BELOW = 10.0
 #: How far below the floor every frame's box reaches, so that the box (and a constant-N dump's
@@ -155,27 +157,29 @@ def _save_sidecar(target: str, side: dict, box, run: dict | None) -> str:
 
 
 def family_sidecar(path: str | os.PathLike) -> str | None:
-    """The sidecar of a family of dumps that one deck writes, ``STEM.siloflow.json`` for the
-    dumps ``STEM.STEP`` (``dump silo all custom N dump.silo.*``), or None where the file's name
-    ends in no step."""
-    path = os.fspath(path)
-    stem, _, step = path.rpartition(".")
-    return stem + SIDECAR if stem and step.isdigit() else None
+    """The sidecar of a family of dumps that one deck writes, ``siloflow-STEM.json`` beside the
+    dumps ``STEM.STEP`` (``dump silo all custom N dump.silo.*``; a name the dumps' own wildcard
+    does not match, so OVITO's ``dump.silo.*`` loads the dumps alone), or None where the file's
+    name ends in no step."""
+    head, name = os.path.split(os.fspath(path))
+    stem, _, step = name.rpartition(".")
+    return os.path.join(head, FAMILY_PREFIX + stem + ".json") if stem and step.isdigit() else None
 
 
 def write_family_sidecar(stem: str | os.PathLike, *, timestep: float, dimension: int, id_offset: int = 0,
                          floor_z: float | None = None, box: Sequence[Sequence[float]] | None = None,
                          run: dict | None = None) -> str:
-    """Write ``STEM.siloflow.json``, the sidecar of every dump ``STEM.STEP`` a deck will write
-    (``siloflow lammps export``): a frame's time is its step times ``timestep``, and ``box``,
-    ``floor_z`` and ``run`` are as :func:`write_sidecar`'s. A dump's own sidecar wins over it."""
+    """Write ``siloflow-STEM.json`` (:func:`family_sidecar`), the sidecar of every dump
+    ``STEM.STEP`` a deck will write (``siloflow lammps export``): a frame's time is its step times
+    ``timestep``, and ``box``, ``floor_z`` and ``run`` are as :func:`write_sidecar`'s. A dump's own
+    sidecar wins over it; returns its path."""
     if not (isinstance(timestep, (int, float)) and np.isfinite(timestep) and timestep > 0):
         raise ValueError(f"timestep must be a positive number, not {timestep!r}")
     stem = os.fspath(stem)
     side = {"format": "siloflow dump sidecar", "version": 1, "dump": os.path.basename(stem) + ".*",
             "dimension": dimension, "constant_n": False, "parked_below_z": None, "id_offset": id_offset,
             "floor_z": floor_z, "steps": [], "times": [], "timestep": float(timestep)}
-    return _save_sidecar(stem + SIDECAR, side, box, run)
+    return _save_sidecar(family_sidecar(stem + ".0"), side, box, run)
 
 
 def format_rows(table: np.ndarray, row_format: str) -> Iterator[str]:

@@ -155,6 +155,9 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     if checkpoint is not None and int(checkpoint["meta"]["frames"]) == len(snapshot_times(scenario)):
         done = finished_summary(out, toml_text)
         if done is not None:        # nothing to resume: the files stay as the run left them
+            _resume_history(out, len(snapshot_times(scenario)))   # (but damaged ones are named, as ever)
+            from siloflow.io.trajectory import open_trajectory
+            open_trajectory(out / "trajectory.h5")
             print(f"siloflow: {out}: the run is complete (all {len(snapshot_times(scenario))} frames); "
                   "nothing to resume", file=sys.stderr)
             return done
