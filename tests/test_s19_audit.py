@@ -278,3 +278,27 @@ def test_a_missing_comparison_figure_says_why():
 
     assert Value(float("nan"), why="no track dropped").as_dict()["why"] == "no track dropped"
     assert "why" not in Value(1.0, 0.1, "%", why="unused").as_dict()
+
+
+def test_a_bed_at_rest_has_no_profile_variance_and_an_unflowed_window_says_why():
+    """A bed at rest printed and plotted "var -242 d²" (the noise of a zero flux), and its
+    diffusion gave b_p = null with nothing under skipped or beside it."""
+    import numpy as np
+
+    from siloflow.analysis import Diffusion, VelocityProfile, compute_all
+    from siloflow.io.trajectory import Frame
+    from siloflow.plot.analyses import _var_text
+
+    rng = np.random.default_rng(3)
+    n, box = 4000, np.array([[-10.0, 10.0], [0.0, 30.0]])
+    pos = rng.uniform(box[:, 0], box[:, 1], (n, 2))
+    frames = []
+    for k in range(12):
+        vel = rng.normal(0.0, 1e-3, (n, 2))                  # jiggling, no flow
+        frames.append(Frame(k, 0.5 * k, pos + 1e-4 * rng.normal(size=pos.shape), np.arange(n),
+                            np.zeros(n, np.int32), box, vel))
+    vp, dif = VelocityProfile([5.0, 15.0], thickness=2.0), Diffusion(window=(10.0, 20.0))
+    compute_all([vp, dif], frames)
+    assert np.all(np.isnan(vp.variance)) and not vp.flowing.any()
+    assert _var_text(vp.variance[0]) == "var n/a: no clear flow"
+    assert np.isnan(dif.b_p) and dif.b_p_why.startswith("no bin of distance dropped holds")

@@ -80,6 +80,7 @@ def test_an_exported_decks_dumps_analyse_with_the_scenarios_container(tmp_path, 
     g = src.geometry
     assert (g.width, g.depth, g.z_floor, g.orifice_width) == (10.0, 6.0, 0.0, 0.0)
     assert g.fill_height == pytest.approx(0.6 + 1.1 + 0.5)      # the bed's top, not dem-quick's 16
+    assert src.units.d_m == 0.003 and src.units.density_kg_m3 == 2500.0   # dem-quick's units
     assert src.trajectory[0].positions.shape == (24, 3)
 
 

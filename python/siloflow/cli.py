@@ -181,7 +181,7 @@ def _compare_parsers(sub) -> None:
                    "its spot settings (radius, dz, rule and the relaxation's), seed, bands and units are used")
     _add_overrides(c, "spot.relax=true")
     c.add_argument("--out", required=True, metavar="DIR", help="output folder (DIR/dem, DIR/spot, DIR/void and the report)")
-    c.add_argument("--dem", metavar="DIR|FILE", help="reuse this DEM run: a run directory, H5MD file or LAMMPS dumps")
+    c.add_argument("--dem", metavar="DIR|FILE", help="reuse this DEM run: a run directory, H5MD file, LAMMPS dumps (a glob) or a folder of dumps")
     c.add_argument("--spot-dimension", type=int, choices=(2, 3), default=None,
                    help="the spot run's dimension: 3 (default for a 3D reference) on the reference's own geometry, "
                    "or 2 on its (x, z) plane with the discharge mapping")
@@ -372,6 +372,11 @@ def _collapse(reports, out: Path, figures: bool) -> None:
     make_out_dir(out)
     write_json(out / "diffusion_collapse.json", check)
     verdict = collapse_verdict(check)
+    models = sorted({r.source.geometry.model or "unknown" for r in reports if r.results.diffusion is not None})
+    if len(models) > 1:     # the check is of one material at several flow rates (Choi et al.), not across models
+        print(f"siloflow: warning: the collapse check compares runs of different models ({', '.join(models)}); it "
+              "asks whether one system's diffusion follows distance dropped over flow rates, which runs of "
+              "different models do not answer", file=sys.stderr)
     print(f"collapse check over {len(runs)} runs: diffusion collapses on {verdict} "
           f"(b_p: p = {check['distance']['p']:.3g}; D_t: p = {check['time']['p']:.3g}) -> {out / 'diffusion_collapse.json'}")
     if figures:
@@ -432,8 +437,8 @@ def _cmd_run(args) -> int:
     if summary["discharge_rate"].get("note"):
         print(f"siloflow: warning: the discharge: {summary['discharge_rate']['note']}", file=sys.stderr)
     packing = (summary.get("model_figures") or {}).get("packing") or {}
-    if packing.get("relaxed") is False:
-        from siloflow.models.spot import PACKING_MAX_SWEEPS, PACKING_TOLERANCE
+    from siloflow.models.spot import PACKING_MAX_SWEEPS, PACKING_TOLERANCE
+    if packing.get("relaxed") is False and packing["max_overlap"] > 2 * PACKING_TOLERANCE:   # (stuck, not just short)
         print(f"siloflow: warning: the generated packing still overlaps by {packing['max_overlap']:.3g} d after "
               f"{PACKING_MAX_SWEEPS} sweeps (the generator stops at {PACKING_TOLERANCE:g} d): "
               f"particles.packing_fraction = {scenario.particles.packing_fraction:g} is near the densest this "

@@ -38,7 +38,8 @@ dropped, their ``b_p`` agree and their ``D_t`` scale with the flow rate.
 Public API: ``Diffusion(window=(z_lo, z_hi) | Window, *, x_range=None, y_range=None,
 component=0, detrend="flow", bins=20, max_lag=200, min_samples=20, blocks=10, start=-inf,
 stop=inf)``; after ``compute``: ``dh`` (mean drop per bin, d), ``variance``, ``variance_err``
-(d^2), ``mean_dx``, ``samples`` (per bin), ``b_p``, ``b_p_err`` (d), ``Pe``, ``Pe_err``,
+(d^2), ``mean_dx``, ``samples`` (per bin), ``b_p``, ``b_p_err`` (d), ``b_p_why`` (why b_p is NaN,
+else empty), ``Pe``, ``Pe_err``,
 ``lag`` (mean time per lag bin, tau), ``time_variance``, ``time_variance_err``, ``D_t``,
 ``D_t_err`` (d^2/tau), ``tracks`` (tracks started), ``n_samples``; with ``"flow"``, ``beta`` (the
 drift terms' coefficients, per d dropped) and ``b_p_step`` (d). ``collapse(runs)``.
@@ -344,6 +345,10 @@ class Diffusion(FrameAnalysis):
         # and a Pe of 4e4 from its first bin); a flowing bed's first bin has about half
         use = (self.samples >= self.min_samples) & (self.dh >= 0.25 * self.window.height / self.n_bins)
         self.b_p = _slope(self.variance, self.dh, self.samples, use)
+        self.b_p_why = "" if np.isfinite(self.b_p) else (
+            f"no bin of distance dropped holds {self.min_samples} samples that dropped at least a quarter of a bin "
+            f"({0.25 * self.window.height / self.n_bins:.3g} d) through the window (z {self.window.z[0]:g}–"
+            f"{self.window.z[1]:g} d): the particles did not flow through it long enough")
         grouped, _ = self._by_dh.blocks.grouped()
         cb = self._by_dh.curves(grouped, beta)
         self.variance_err = block_error(cb["var"])

@@ -45,7 +45,9 @@ class VelocityProfile(FrameAnalysis):
 
     After :meth:`compute`: ``x`` (bin centres), ``v_down[height, bin]`` and ``v_down_err`` in
     d/tau, ``counts`` (samples per bin), and per height the profile's centre ``mean_x``, its
-    ``variance`` (second moment of v about its centre) and ``variance_err``.
+    ``variance`` (second moment of v about its centre) and ``variance_err``; NaN at heights where
+    the flux through the slab is not clearly downward (``flowing`` False: within three block
+    errors of zero, or a variance that is not positive).
     """
 
     label = "velocity profile"
@@ -130,6 +132,14 @@ class VelocityProfile(FrameAnalysis):
         self.v_down_err = block_error(block_v)
         self.mean_x_err = block_error(bm)
         self.variance_err = block_error(bv)
+        # A profile's moments need a downward flow: where the flux through the slab is not
+        # clearly positive (a bed at rest), its noise gave centres anywhere and negative variances.
+        flux = self.v_down.sum(axis=1)
+        flux_err = np.asarray(block_error(np.sum(block_v, axis=2)), dtype=np.float64)
+        still = ~(flux > 3.0 * np.where(np.isfinite(flux_err), flux_err, 0.0)) | ~(self.variance > 0)
+        for name in ("mean_x", "mean_x_err", "variance", "variance_err"):
+            getattr(self, name)[still] = np.nan
+        self.flowing = ~still
 
     def _moments(self, v: np.ndarray):
         w = v.sum(axis=1)

@@ -386,4 +386,6 @@ def write_dumps_sidecar(scn: Scenario, stem: Path, fill_height: float | None = N
     fill = c.fill_height if fill_height is None else fill_height
     geo = Geometry(3, c.width, c.depth, fill, o.width, o.shape, scn.model, scn.name)
     return Path(write_family_sidecar(stem, timestep=scn.dem.dt, dimension=3, id_offset=0, floor_z=float(box[-1, 0]),
-                                     box=box, run={"geometry": asdict(geo)}))
+                                     box=box, run={"geometry": asdict(geo), "units": {
+                                         "d_m": scn.units.d, "density_kg_m3": scn.units.density,
+                                         "tau_s": scn.tau_seconds}}))

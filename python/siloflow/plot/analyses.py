@@ -14,6 +14,12 @@ from siloflow.plot.particles import mixing_figure
 from siloflow.plot.style import errorbar, finish, pyplot, save
 
 
+def _var_text(var: float) -> str:
+    """A profile's variance for a legend: "var n/a (no flow)" where the slab's flux was not
+    clearly downward (VelocityProfile leaves it NaN)."""
+    return f"var {var:.3g} d²" if np.isfinite(var) else "var n/a: no clear flow"
+
+
 def pm(value, error, fmt: str = ".3g") -> str:
     """``value ± error`` for a legend; "n/a" where nothing was measured (a bed at rest has no
     b_p), and no "± nan" where the error is unknown.
@@ -38,7 +44,7 @@ def velocity_profile_figure(profile: VelocityProfile, path, *, theory=None, titl
     for k, z in enumerate(profile.heights):
         colour = f"C{k}"
         ax.errorbar(profile.x, profile.v_down[k], yerr=profile.v_down_err[k], fmt="o", ms=3,
-                    color=colour, label=f"simulation, z = {z:.3g} d  (var {profile.variance[k]:.3g} d²)")
+                    color=colour, label=f"simulation, z = {z:.3g} d  ({_var_text(profile.variance[k])})")
         if theory is not None:
             ax.plot(xs, theory(xs, z), "-", color=colour, lw=1.2, label=f"theory, z = {z:.3g} d")
     ax.set_xlabel("x / d")
@@ -60,7 +66,7 @@ def velocity_profile_figure(profile: VelocityProfile, path, *, theory=None, titl
 def draw_profile(ax, profile: VelocityProfile, k: int, *, label: str, color=None):
     """The downward-velocity profile at the ``k``-th height, with block error bars."""
     errorbar(ax, profile.x, profile.v_down[k], profile.v_down_err[k], fmt="o-", ms=2.5, lw=0.9,
-             color=color, label=f"{label}: var {profile.variance[k]:.3g} d²")
+             color=color, label=f"{label}: {_var_text(profile.variance[k])}")
     ax.set_xlabel("x / d")
     ax.set_ylabel("downward velocity / (d/τ)")
 
@@ -198,7 +204,7 @@ def neighbours_figure(nb, path, *, title: str = "") -> Path:
     ax.set_ylabel("fraction of initial neighbours kept")
     ax.set_ylim(0, 1.05)
     ax.set_title(title or "Neighbour persistence", fontsize=9)
-    ax.legend(fontsize=7, loc="lower left")
+    ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)
     return save(fig, path)
 
@@ -251,7 +257,10 @@ def packing_maps_figure(pk, path, *, title: str = "") -> Path:
     ex, ez = pk.map_edges
     aspect = (ex[-1] - ex[0]) / (ez[-1] - ez[0])
     fig, axes = plt.subplots(1, 2, figsize=(2 * min(6.0, 1.6 + 5.5 * aspect) + 0.5, 6.0), sharey=True)
-    m1 = axes[0].pcolormesh(ex, ez, 100 * pk.overlap_map.T, cmap="magma_r", shading="flat")
+    over = 100 * pk.overlap_map.T
+    top = float(np.nanmax(over)) if np.isfinite(over).any() else 0.0
+    # from 0: a fraction is never negative (an all-zero map had a colour bar from -0.1 to 0.1 %)
+    m1 = axes[0].pcolormesh(ex, ez, over, cmap="magma_r", shading="flat", vmin=0.0, vmax=max(top, 1.0))
     fig.colorbar(m1, ax=axes[0], label=f"particles overlapping > {pk.threshold:g} d / %")
     m2 = axes[1].pcolormesh(ex, ez, pk.packing_map.T, cmap="viridis", shading="flat")
     fig.colorbar(m2, ax=axes[1], label="local packing fraction (cells span the depth)")

@@ -145,7 +145,9 @@ def correlation_figure(runs: dict, path, labels: dict, spot_radius: float | None
                     fit = vc.fit_spot_radius(r.dimension)
                     if np.isfinite(fit.radius):
                         x = np.linspace(1.0, rmax, 200)
-                        ax.plot(x, fit.amplitude * spot_correlation(x, fit.radius, r.dimension), ":", color=f"C{c}",
+                        # dotted for the instantaneous fit, dash-dotted over an interval (two fits, one colour)
+                        ax.plot(x, fit.amplitude * spot_correlation(x, fit.radius, r.dimension),
+                                ":" if k == 0 else "-.", color=f"C{c}" if k == 0 else "0.25",
                                 lw=1.4, label=f"fit{what}: A = {fit.amplitude:.2f}, R_s = {fit.radius:.2f} d")
         if spot_radius:
             x = np.linspace(0.0, rmax, 300)

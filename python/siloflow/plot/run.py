@@ -29,7 +29,7 @@ def run_figures(run_dir) -> dict:
     traj = open_trajectory(run_dir / "trajectory.h5")
     scn = validate(tomllib.loads((run_dir / "scenario.toml").read_text()), str(run_dir / "scenario.toml"))
     out = {}
-    label = f"{scn.name}: {scn.model} model"
+    label = f"{scn.name}: {'DEM' if scn.model == 'dem' else scn.model + ' model'}"
     out["mixing"] = mixing_figure(traj, run_dir / "mixing.png", title=label).name
 
     if len(traj) >= 2:

@@ -57,8 +57,12 @@ def _v(x):
     return x if math.isfinite(x) else None
 
 
-def quantity(value, error, unit: str) -> dict:
-    return {"value": _v(value), "error": _v(error), "unit": unit}
+def quantity(value, error, unit: str, why: str = "") -> dict:
+    """A number for analysis.json: ``why`` goes beside a value that could not be measured."""
+    out = {"value": _v(value), "error": _v(error), "unit": unit}
+    if why and out["value"] is None:
+        out["why"] = why
+    return out
 
 
 def series(values, errors=None, unit: str = "") -> dict:
@@ -136,7 +140,7 @@ def report(src: Source, res: Results) -> dict:
         df = res.diffusion
         data["diffusion"] = {
             "window": df.window.as_dict(), "detrend": df.detrend, "tracks": df.tracks,
-            "b_p": quantity(df.b_p, df.b_p_err, "d"), "Pe": quantity(df.Pe, df.Pe_err, ""),
+            "b_p": quantity(df.b_p, df.b_p_err, "d", df.b_p_why), "Pe": quantity(df.Pe, df.Pe_err, "", df.b_p_why),
             "D_t": quantity(df.D_t, df.D_t_err, "d^2/tau"),
             "dh": series(df.dh, unit="d"), "variance": series(df.variance, df.variance_err, "d^2"),
             "samples": series(df.samples, unit="samples"),

@@ -483,7 +483,8 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
 
     refined = None
     if refine_seeds:
-        _say(progress, f"4/5 second calibration pass: spot runs over {refine_seeds} seeds -> {out / REFINED_DIR}")
+        _say(progress, f"4/5 second calibration pass: spot runs over {refine_seeds} seed{'s' * (refine_seeds != 1)} "
+                       f"-> {out / REFINED_DIR}")
         refined = second_pass(out, runs, cal, opts, refine_seeds, kappa_spots=kappa_spots,
                               workers=refine_workers, processes=refine_processes, progress=progress)
 
@@ -566,7 +567,7 @@ def second_pass(out: Path, runs: dict, cal: Calibration, opts: Options, seeds: i
     mean = {k: seed_mean([f[k] for f in per_seed]) for k in per_seed[0]}
     mean["speedup"] = Value(dem_wall / mean["wall"].value if dem_wall and mean["wall"].value else float("nan"),
                             float("nan"), "×")
-    label = f"spot (pass 2, {len(ok)} seeds)"
+    label = f"spot (pass 2, {len(ok)} seed{'s' * (len(ok) != 1)})"
     return {"seeds": seeds_ok, "b_s": (Value(b_s1, cal.b_s.error, "d"), b2), "w": (Value(w1, cal.w.error, ""), w2),
             "kappa_ratio": kappa_ratio, "notes": notes, "pass1": f1, "pass2": mean, "per_seed": per_seed,
             "column": {"label": label, "dimension": first.dimension, "path": str(out / REFINED_DIR),
@@ -598,7 +599,8 @@ def pass_blocks(refined: dict, dem: dict) -> list:
     """The report's section on the two passes: each pass's b_s and w, and its b, b_p and
     discharge against the reference's, with the ratios (1 is calibrated)."""
     n = len(refined["seeds"])
-    head = ["quantity", "DEM (target)", "pass 1", f"pass 2 (mean of {n} seeds)", "pass 1 / DEM", "pass 2 / DEM"]
+    head = ["quantity", "DEM (target)", "pass 1", f"pass 2 (mean of {n} seed{'s' * (n != 1)})", "pass 1 / DEM",
+            "pass 2 / DEM"]
     rows = [["spot b_s (d, set)", "—", refined["b_s"][0].text(), refined["b_s"][1].text(), "", ""],
             ["spot w (set)", "—", refined["w"][0].text(), refined["w"][1].text(), "", ""]]
     for key, what, unit in PASS_ROWS:
