@@ -302,3 +302,14 @@ def test_a_bed_at_rest_has_no_profile_variance_and_an_unflowed_window_says_why()
     assert np.all(np.isnan(vp.variance)) and not vp.flowing.any()
     assert _var_text(vp.variance[0]) == "var n/a: no clear flow"
     assert np.isnan(dif.b_p) and dif.b_p_why.startswith("no bin of distance dropped holds")
+
+
+def test_a_bed_too_soft_for_its_weight_stops_at_the_floor(tmp_path, capsys):
+    """kn = 300 let every sphere sink through the closed floor during the pour; only pair
+    overlaps were held to dem.max_overlap, so the run 'succeeded' with 1000 of 1000 discharged
+    and figures of an empty silo."""
+    assert main(["run", "dem-quick", "--set", "dem.kn=300", "--set", "dem.gamma_n=5", "--set", "dem.gamma_t=5",
+                 "--set", "particles.count=200", "--threads", "1", "--out", str(tmp_path / "d"), "--quiet",
+                 "--no-figures"]) == 1
+    err = capsys.readouterr().err
+    assert "limit dem.max_overlap = 0.1" in err and "raise dem.kn" in err

@@ -252,6 +252,9 @@ struct Flags {
     below: bool,
     bad: bool,
     moved: bool,
+    /// The deepest overlap with a wall or the floor, as a fraction of the diameter (the pairs'
+    /// is the pair pass's): a bed too soft for its weight sinks through the floor, unnoticed.
+    wall: f64,
 }
 
 /// The first half of a step for one particle: half kick, drift, and the checks.
@@ -365,12 +368,14 @@ impl ReduceCtx<'_> {
             let rr = r * r;
             let rsq_of = |d: &[f64; 3]| d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
             let mut apart = [false; 3];
+            let mut nearest = rr;
             if walls.x {
                 let del = [plane(-hw, hw, x[0]), 0.0, 0.0];
                 let rsq = rsq_of(&del);
                 if rsq >= rr {
                     apart[0] = true;
                 } else {
+                    nearest = nearest.min(rsq);
                     add(wall(0, del, rsq, &mut ws[k][0], &v[k], &w[k]), &mut fi, &mut ti);
                 }
             }
@@ -380,6 +385,7 @@ impl ReduceCtx<'_> {
                 if rsq >= rr {
                     apart[1] = true;
                 } else {
+                    nearest = nearest.min(rsq);
                     add(wall(1, del, rsq, &mut ws[k][1], &v[k], &w[k]), &mut fi, &mut ti);
                 }
             }
@@ -389,6 +395,7 @@ impl ReduceCtx<'_> {
                 if rsq >= rr {
                     apart[2] = true;
                 } else {
+                    nearest = nearest.min(rsq);
                     add(wall(2, del, rsq, &mut ws[k][2], &v[k], &w[k]), &mut fi, &mut ti);
                 }
             }
@@ -398,6 +405,9 @@ impl ReduceCtx<'_> {
                 if a && ws[k][slot].iter().any(|h| h.to_bits() != 0) {
                     ws[k][slot] = [0.0; 3];
                 }
+            }
+            if nearest < rr {
+                fl.wall = fl.wall.max((r - nearest.sqrt()) / (2.0 * r));
             }
             f[k] = fi;
             t[k] = ti;

@@ -331,12 +331,15 @@ impl Dem {
                         fl.below |= f.below;
                         fl.bad |= f.bad;
                         fl.moved |= f.moved;
+                        fl.wall = fl.wall.max(f.wall);
                     });
                     for (a, v) in [(&sh.below, fl.below), (&sh.bad, fl.bad), (&sh.moved, fl.moved)] {
                         if v {
                             a.store(true, Relaxed);
                         }
                     }
+                    // judged with the next step's pairs (the worst is taken after their pass)
+                    sh.worst.fetch_max(fl.wall.to_bits(), Relaxed);
                 }
                 let t3 = std::time::Instant::now();
                 barrier.wait(|| {
@@ -377,7 +380,7 @@ impl Dem {
             steps: sh.steps.load(Relaxed),
             worst: f64::from_bits(sh.last_worst.load(Relaxed)),
             blowup: sh.blowup.load(Relaxed),
-            flags: next.then(|| Flags { below: sh.below.load(Relaxed), bad: sh.bad.load(Relaxed), moved: sh.moved.load(Relaxed) }),
+            flags: next.then(|| Flags { below: sh.below.load(Relaxed), bad: sh.bad.load(Relaxed), moved: sh.moved.load(Relaxed), wall: 0.0 }),
         }
     }
 }
