@@ -12,7 +12,7 @@ stage, and (unless ``--no-animation``) draws ``OUT/compare/draining.gif``: the t
 side by side.
 
     .venv/bin/python benchmarks/chapter_comparison.py --out runs/chapter --docs docs/chapter   # full: ~17 min on 2 cores
-    .venv/bin/python benchmarks/chapter_comparison.py --out runs/chapter-smoke --duration 3 --interval 0.5   # smoke
+    .venv/bin/python benchmarks/chapter_comparison.py --out runs/chapter-smoke --duration 10 --interval 0.5   # smoke: 3 min
 
 DEM costs about 55 s per tau of drainage on one core here (20,000 spheres, 10^4 steps per tau);
 the full length (50 tau) is most of an hour.
