@@ -70,7 +70,7 @@ def write_trajectory(path: Path, n: int, frames: int, velocities: bool, seed: in
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--particles", type=int, default=55_000)
     p.add_argument("--frames", type=int, default=100)
     p.add_argument("--no-velocities", action="store_true")

@@ -324,7 +324,7 @@ def scale(args, base: Path, lmp: str, pos0, vel0) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--bed", default=BED)
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--settings", default="settled,draining")

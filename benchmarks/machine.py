@@ -21,3 +21,8 @@ def cpu_model() -> str:
 def describe() -> str:
     """E.g. 'x86_64, AMD EPYC (AVX2), 2 cores, python 3.11.7'."""
     return f"{platform.machine()}, {cpu_model()}, {os.cpu_count()} cores, python {platform.python_version()}"
+
+
+if __name__ == "__main__":      # a helper of the benchmarks; run alone, it says what it does
+    print(__doc__.split("\n\n")[0].replace("\n", " "))
+    print(describe())

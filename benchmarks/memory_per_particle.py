@@ -52,7 +52,10 @@ r0 = rss()
 """
 
 
-def main():
+def main(argv=None):
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__.split("\n\n")[0]).parse_args(argv)   # (--help; no options)
     from siloflow.scenario.limits import BYTES_PER_PARTICLE
 
     print(f"{'model':<6} {'particles':>10} {'measured B':>11} {'estimate B':>11}")

@@ -18,7 +18,7 @@ from siloflow.scenario import load_scenario
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("compare_dir", type=Path)
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--out", type=Path, required=True)

@@ -40,7 +40,7 @@ from = "{bed}"
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--bed", default=str(BED))
     p.add_argument("--repeats", type=int, default=5)
     args = p.parse_args()

@@ -33,7 +33,7 @@ def engine_rate(width: float, fill: float, seconds: float) -> tuple[int, float, 
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--sites", type=float, default=1e6)
     p.add_argument("--seconds", type=float, default=5.0)
     args = p.parse_args()

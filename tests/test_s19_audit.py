@@ -313,3 +313,44 @@ def test_a_bed_too_soft_for_its_weight_stops_at_the_floor(tmp_path, capsys):
                  "--no-figures"]) == 1
     err = capsys.readouterr().err
     assert "limit dem.max_overlap = 0.1" in err and "raise dem.kn" in err
+
+
+def test_a_beverloo_fit_that_cannot_hold_is_refused():
+    """Rates that do not grow with the width gave C = 2e-10, k = 0 as a fit."""
+    from siloflow.analysis.beverloo import fit_beverloo
+    from siloflow.errors import InputError
+
+    with pytest.raises(InputError, match="does not grow with the orifice width"):
+        fit_beverloo([2.0, 3.0, 4.0], [5.0, 5.0, 4.9], None, exponent=2.5, rho_b=1.0)
+
+
+def test_a_bad_value_in_a_varied_list_leaves_the_column_numeric(tmp_path):
+    """[2.0, "a", 40.0] made the whole column strings in results.parquet ('2.0', 'a', '40.0')."""
+    import pandas as pd
+
+    from siloflow.report.sweep import sweep
+
+    path = tmp_path / "s.toml"
+    path.write_text('scenario = "void-quick"\n[set]\n"run.duration" = 2.0\n[vary]\n"orifice.width" = [2.0, "a", 4.0]\n')
+    res = sweep(path, tmp_path / "out", workers=1, processes=False, progress=False)
+    t = pd.read_parquet(tmp_path / "out" / "results.parquet")
+    assert t["orifice.width"].dtype == "float64" and t["orifice.width"].isna().sum() == 1
+    assert list(t["status"]) == ["ok", "failed", "ok"] and len(res.failed) == 1
+
+
+def test_figures_of_runs_named_alike_do_not_overwrite_each_other(tmp_path, capsys):
+    """Two runs' trajectory.h5 (or two folders named alike) wrote one set of figures, the second
+    over the first; --only fig2-9 with no run wrote nothing, in silence."""
+    from siloflow.plot.chapter import run_names
+
+    assert run_names(["a/void/trajectory.h5", "b/void", "c/x.h5", "d/x.h5"]) == ["void", "void_2", "x", "x_2"]
+    for d in ("a/void", "b/void"):
+        assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(tmp_path / d), "--quiet",
+                     "--no-figures"]) == 0
+    out = tmp_path / "figs"
+    assert main(["figures", str(tmp_path / "a/void/trajectory.h5"), str(tmp_path / "b/void"), "--out", str(out),
+                 "--only", "fig2-6", "--quiet"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["fig2-6_velocity_profiles_void.png",
+                                                      "fig2-6_velocity_profiles_void_2.png"]
+    assert main(["figures", "--only", "fig2-9", "--out", str(tmp_path / "none")]) == 2
+    assert "give at least one run" in capsys.readouterr().err and not (tmp_path / "none").exists()

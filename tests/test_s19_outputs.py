@@ -84,19 +84,24 @@ def test_an_exported_decks_dumps_analyse_with_the_scenarios_container(tmp_path, 
     assert src.trajectory[0].positions.shape == (24, 3)
 
 
-def _sweep_file(tmp_path, widths):
+def _sweep_file(tmp_path, widths, scenario="void-quick"):
     path = tmp_path / "s.toml"
-    path.write_text('scenario = "void-quick"\n[set]\n"run.duration" = 4.0\n'
+    path.write_text(f'scenario = "{scenario}"\n[set]\n"run.duration" = 4.0\n'
                     f'[vary]\n"orifice.width" = {widths}\n')
     return path
 
 
 def test_fit_beverloo_over_two_widths_is_refused_before_the_sweep_runs(tmp_path, capsys):
     out = tmp_path / "out"
-    assert main(["sweep", str(_sweep_file(tmp_path, "[2.0, 4.0]")), "--out", str(out), "--fit", "beverloo",
-                 "--quiet"]) == 2
+    assert main(["sweep", str(_sweep_file(tmp_path, "[2.0, 4.0]", "dem-quick")), "--out", str(out), "--fit",
+                 "beverloo", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "three orifice widths at least" in err and "over 2" in err and "Traceback" not in err
+    assert not out.exists()
+    # a void or spot sweep drains at the rate it is given: nothing to fit (it gave C = 6e-16, k = -7e10)
+    assert main(["sweep", str(_sweep_file(tmp_path, "[2.0, 3.0, 4.0]")), "--out", str(out), "--fit",
+                 "beverloo", "--quiet"]) == 2
+    assert "a void model, which drains at the rate it is given" in capsys.readouterr().err
     assert not out.exists()
 
 

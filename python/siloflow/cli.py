@@ -625,6 +625,11 @@ def _cmd_sweep(args) -> int:
         from siloflow.report.beverloo import describe, fit_sweep
         print("\n".join(describe(fit_sweep(out, t))))
         print(f"  wrote {out / 'beverloo.json'} and {out / 'beverloo.png'}")
+    elif result.ran and (out / "beverloo.json").exists():   # a fit of the table before these runs
+        for stale in ("beverloo.json", "beverloo.png"):
+            (out / stale).unlink(missing_ok=True)
+        print(f"  removed {out / 'beverloo.json'} and .png: they fitted the table before this sweep (--fit beverloo "
+              "fits it again)")
     if result.failed:
         print(f"siloflow: {len(result.failed)} of {len(t)} variants failed (rerun to retry them)", file=sys.stderr)
         return 1

@@ -81,6 +81,10 @@ def fit_beverloo(widths, rates, errors=None, *, exponent: float, rho_b: float, g
     scale = rho_b * math.sqrt(g) * length
     # start from the straight line W^(1/p) = (C scale)^(1/p) (D - k)
     slope, icpt = np.polyfit(D, W ** (1.0 / exponent), 1)
+    if not slope > 0:      # (curve_fit then ran to C ~ 1e-16, k ~ -7e10 and called it a fit)
+        raise InputError("Beverloo fit: the discharge does not grow with the orifice width "
+                         f"(rates {', '.join(f'{w:.4g}' for w in W)} at widths {', '.join(f'{d:g}' for d in D)}); "
+                         "Beverloo's law has nothing to fit")
     k0 = min(-icpt / slope if slope > 0 else 0.0, D.min() - 0.1)
     C0 = max(slope, 1e-9) ** exponent / scale
 
@@ -95,5 +99,8 @@ def fit_beverloo(widths, rates, errors=None, *, exponent: float, rho_b: float, g
         chi2 = float(np.sum(((W - model(D, C, k)) / sigma) ** 2) / dof)
         cov = cov * max(chi2, 1.0)
     err = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    if not (np.all(np.isfinite(err)) and C > 0 and k < D.min() - 1e-3):
+        raise InputError(f"Beverloo fit: did not converge (C = {C:.3g} ± {err[0]:.2g}, k = {k:.3g} ± {err[1]:.2g} d, "
+                         "k at its bound below the smallest width): the rates do not follow the law")
     return BeverlooFit(C=float(C), C_err=float(err[0]), k=float(k), k_err=float(err[1]), chi2_per_dof=chi2,
                        points=int(len(D)), exponent=exponent, rho_b=rho_b, g=g, length=length)

@@ -80,6 +80,28 @@ def spot_correlation_figure(path, *, radius: float = 2.5) -> Path:
 
 
 
+def run_names(paths) -> list[str]:
+    """A distinct name per input, for file tags and titles: a run folder's name (also for its
+    ``trajectory.h5``), a file's name without its extension, ``_2``, ``_3``... on a clash (two
+    inputs named alike wrote one set of figures over the other's)."""
+    names, seen = [], {}
+    for k, path in enumerate(paths):
+        p = Path(str(path).rstrip("/"))
+        name = (p.parent.name if p.name == "trajectory.h5" else p.stem if p.suffix else p.name).replace("*", "")
+        name = name.strip(".") or f"run{k}"
+        seen[name] = seen.get(name, 0) + 1
+        names.append(name if seen[name] == 1 else f"{name}_{seen[name]}")
+    return names
+
+
+def _run_label(name: str, geo, n_runs: int) -> str:
+    """A figure's title for a run: its scenario, model and dimension (and its folder's name
+    when several runs are drawn: two of one scenario looked alike)."""
+    what = ("DEM" if geo.model == "dem" else f"{geo.model} model") if geo.model else ""
+    label = f"{geo.name or name} ({what}, {geo.dimension}D)" if what else f"{geo.name or name} ({geo.dimension}D)"
+    return f"{name}: {label}" if n_runs > 1 and geo.name and geo.name != name else label
+
+
 def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, only=None,
                     progress: bool = False, **source_options) -> dict:
     """Redraw the chapter's figures: from theory alone (Fig. 2-2 tracer density of the void
@@ -95,6 +117,9 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
     out_dir = Path(out_dir)
     want = set(only or CHAPTER)
     ends = [frame_times(s.trajectory) for s in sources]
+    per_run = sorted(want - {"fig2-2", "fig2-4"})
+    if only and per_run and not sources:       # (it wrote nothing, and an empty folder)
+        raise InputError(f"--only {','.join(per_run)}: drawn from runs; give at least one run")
     if time is not None and "fig2-9" in want:
         for s, times in zip(sources, ends):
             if not times[0] - 1e-9 <= time <= times[-1] + 1e-9:
@@ -105,11 +130,11 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
         files["fig2-2"] = tracer_density_figure(out_dir / "fig2-2_tracer_density.png")
     if "fig2-4" in want:
         files["fig2-4"] = spot_correlation_figure(out_dir / "fig2-4_spot_correlation.png")
-    names = [Path(s.path.rstrip("/")).name.replace("*", "") or f"run{k}" for k, s in enumerate(sources)]
+    names = run_names([s.path for s in sources])
     for name, src in zip(names, sources):
         tag = f"_{name}" if len(sources) > 1 else ""
         geo, units = src.geometry, src.units
-        label = (geo.name or name) + (f" ({geo.model} model)" if geo.model else "")
+        label = _run_label(name, geo, len(sources))
         todo = [a for a, f in (("profile", "fig2-6"), ("correlation", "fig2-7"), ("correlation", "fig2-8")) if f in want]
         opts = Options().resolved(geo, len(src.trajectory))
         res = measure(src, opts, only=tuple(set(todo)), progress=progress) if todo else None
@@ -141,7 +166,7 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
         for name, src, times in zip(names, sources, ends):
             k = int(np.argmin(np.abs(times - t)))
             geo = src.geometry
-            panels.append(((geo.name or name) + (f" ({geo.model})" if geo.model else ""), src.trajectory[k]))
+            panels.append((_run_label(name, geo, len(sources)), src.trajectory[k]))
             shown.append(float(times[k]))
         when = f"{shown[0]:.4g} τ" if np.ptp(shown) == 0 else ", ".join(f"{v:.4g}" for v in shown) + " τ"
         files["fig2-9"] = snapshots_figure(panels, out_dir / "fig2-9_snapshots.png", title=f"Colour bands at t = {when}")

@@ -12,12 +12,14 @@ from siloflow.io.trajectory import Frame, frame_times
 from siloflow.plot.style import BAND_COLOURS, band_colours, pyplot
 
 
-def draw_particles(ax, frame: Frame, *, y_range=(-2.0, 2.0), view: str = "slice", colours=None) -> int:
+def draw_particles(ax, frame: Frame, *, y_range=(-2.0, 2.0), view: str = "slice", colours=None,
+                   on_top=None) -> int:
     """Draw the frame's particles as true-size disks coloured by band; returns how many.
 
     3D frames are shown as the slice ``y_range[0] < y < y_range[1]`` seen along y
     (``view="slice"``), or every particle seen from the front, the front-most on top
-    (``view="projection"``). ``colours`` (one per particle) replaces the band colours.
+    (``view="projection"``). ``colours`` (one per particle) replaces the band colours;
+    ``on_top`` (one value per particle) draws the largest last.
     """
     from matplotlib.collections import EllipseCollection
 
@@ -28,6 +30,8 @@ def draw_particles(ax, frame: Frame, *, y_range=(-2.0, 2.0), view: str = "slice"
     rows = np.flatnonzero(ok)
     if frame.dimension == 3 and view == "projection":
         rows = rows[np.argsort(pos[rows, 1], kind="stable")]   # front (+y) drawn last
+    if on_top is not None:
+        rows = rows[np.argsort(np.asarray(on_top)[rows], kind="stable")]
     xz = pos[rows][:, [0, -1]]
     d = 2.0 * frame.radii()[rows]
     face = list(np.array(band_colours(frame.species[rows]), dtype=object)) if colours is None \
@@ -110,9 +114,10 @@ def snapshots_figure(panels, path, *, title: str = "", view: str = "slice") -> P
 
 
 def overlap_closeups_figure(trajectory, path, *, times=None, region=None, threshold: float = 0.1,
-                            title: str = "", y_range=(-2.0, 2.0)) -> Path:
+                            title: str = "", y_range=(-0.5, 0.5)) -> Path:
     """Fig. 2-10: close-ups near the orifice at several times, particles coloured by their
-    largest overlap with a neighbour (grey: none beyond ``threshold``)."""
+    largest overlap with a neighbour (grey: none beyond ``threshold``), the overlapping ones on
+    top; a 3D run's slice one diameter thick (a thicker one piled grey disks over them)."""
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
 
@@ -144,7 +149,7 @@ def overlap_closeups_figure(trajectory, path, *, times=None, region=None, thresh
         overlap = np.full(len(pos), -np.inf)
         overlap[ok] = over
         colours = [cmap(norm(o)) if o > threshold else "0.78" for o in overlap]
-        draw_particles(ax, frame, y_range=y_range, colours=colours)
+        draw_particles(ax, frame, y_range=y_range, colours=colours, on_top=overlap)
         sel = ok & (pos[:, 0] > x0) & (pos[:, 0] < x1) & (pos[:, -1] > z0) & (pos[:, -1] < z1)
         if frame.dimension == 3:
             sel &= (pos[:, 1] > y_range[0]) & (pos[:, 1] < y_range[1])

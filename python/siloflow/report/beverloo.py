@@ -21,6 +21,7 @@ from pathlib import Path
 
 from siloflow.analysis.beverloo import BEVERLOO_C, BEVERLOO_K, beverloo_exponent, fit_beverloo
 from siloflow.errors import InputError
+from siloflow.report.sweep_file import fixed_overrides
 from siloflow.io.atomic import write_json
 from siloflow.plot.beverloo import beverloo_figure
 from siloflow.scenario import load_scenario
@@ -33,6 +34,10 @@ def check_sweep(spec) -> None:
     """Refuse, before any variant runs, a sweep that ``--fit beverloo`` could not fit: one that
     does not vary ``orifice.width`` over three widths at least, or varies anything else (seeds
     are replicates)."""
+    model = load_scenario(spec.base, list(fixed_overrides(spec))).model
+    if model != "dem":
+        raise InputError(f"--fit beverloo: the sweep's scenario is a {model} model, which drains at the rate it is "
+                         "given (void.injection_rate, spot.discharge), not by Beverloo's law: sweep a DEM scenario")
     axes = spec.axes()
     if KEY not in axes:
         raise InputError(f"--fit beverloo: the sweep does not vary {KEY}")

@@ -179,7 +179,12 @@ class _Book:
                 df[c] = df[c].astype("Int64")   # counts stay integers beside the blanks of failed rows
         for c in keys:
             if df[c].dtype == object and len({type(x) for x in df[c]}) > 1:
-                df[c] = df[c].astype(str)       # a column of mixed kinds (parquet needs one type)
+                number = df[c].map(lambda x: isinstance(x, (int, float)) and not isinstance(x, bool))
+                if number.any() and (df.loc[~number, "status"] == "failed").all():
+                    # numbers, and values that failed as the key's (their error says so): numbers stay
+                    df[c] = pd.to_numeric(df[c].where(number), errors="coerce")
+                else:
+                    df[c] = df[c].astype(str)   # a column of mixed kinds (parquet needs one type)
         return df
 
 
