@@ -43,13 +43,13 @@ def _add_overrides(parser, example: str) -> None:
 
 def _threads(text: str) -> int:
     """``--threads N``: checked here, before any work starts, for every command that takes it."""
-    from siloflow.models.base import MAX_THREADS_PER_CORE   # (the model API's limit too)
+    from siloflow.models.base import MAX_THREADS_PER_CORE, max_threads   # (the model API's limit too)
 
     try:
         n = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be an integer (got {text!r})") from None
-    most = MAX_THREADS_PER_CORE * (os.cpu_count() or 1)
+    most = max_threads()
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1 (got {n})")
     if n > most:

@@ -379,12 +379,10 @@ def write_dumps_sidecar(scn: Scenario, stem: Path, fill_height: float | None = N
     from dataclasses import asdict
 
     from siloflow.io.lammps_dump import write_family_sidecar
-    from siloflow.io.source import Geometry
+    from siloflow.io.source import scenario_geometry
 
     box = np.array(scn.box, dtype=np.float64)
-    c, o = scn.container, scn.orifice
-    fill = c.fill_height if fill_height is None else fill_height
-    geo = Geometry(3, c.width, c.depth, fill, o.width, o.shape, scn.model, scn.name)
+    geo = scenario_geometry(scn, 3, fill_height)
     return Path(write_family_sidecar(stem, timestep=scn.dem.dt, dimension=3, id_offset=0, floor_z=float(box[-1, 0]),
                                      box=box, run={"geometry": asdict(geo), "units": {
                                          "d_m": scn.units.d, "density_kg_m3": scn.units.density,

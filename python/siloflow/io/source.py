@@ -239,16 +239,20 @@ def _h5md_units(traj) -> Units:
                  "trajectory /parameters")
 
 
+def scenario_geometry(scn, dimension: int, fill_height: float | None = None) -> Geometry:
+    """The container a scenario gives, in ``dimension`` dimensions (``fill_height``: the bed's own,
+    where it is known and need not be the scenario's)."""
+    c, o = scn.container, scn.orifice
+    return Geometry(dimension, c.width, c.depth if dimension == 3 else None,
+                    c.fill_height if fill_height is None else fill_height, o.width, o.shape, scn.model, scn.name)
+
+
 def _scenario_geometry(traj, path: str) -> Geometry | None:
     """The container as the H5MD's scenario gives it, or None (no scenario, or one that does not load)."""
     text = traj.scenario_text
-    dim = traj.dimension
     if text:
         try:
-            scn = validate(tomllib.loads(text), f"{path} /parameters scenario")
-            c, o = scn.container, scn.orifice
-            return Geometry(dim, c.width, c.depth if dim == 3 else None, c.fill_height, o.width,
-                            o.shape, scn.model, scn.name)
+            return scenario_geometry(validate(tomllib.loads(text), f"{path} /parameters scenario"), traj.dimension)
         except (InputError, tomllib.TOMLDecodeError):
             pass
     return None

@@ -52,12 +52,17 @@ class Model(Protocol):
 MAX_THREADS_PER_CORE = 8
 
 
+def max_threads() -> int:
+    """The most worker threads a model takes on this machine (the command line's limit too)."""
+    import os
+
+    return MAX_THREADS_PER_CORE * (os.cpu_count() or 1)
+
+
 def model_inputs(name: str, scenario, threads: int | None = None) -> Scenario:
     """A model's constructor arguments, checked (the Python API's; the command line checks its
     own): ``scenario`` a :class:`Scenario` of this model (or a scenario's name or file, loaded),
     ``threads`` None or a whole number from 0 (one per core) to MAX_THREADS_PER_CORE per core."""
-    import os
-
     if isinstance(scenario, str):
         from siloflow.scenario import load_scenario
         scenario = load_scenario(scenario)
@@ -67,7 +72,7 @@ def model_inputs(name: str, scenario, threads: int | None = None) -> Scenario:
     if scenario.model != name:
         raise InputError(f"{scenario.name}: a {scenario.model} scenario, not a {name} one (build_model picks "
                          "the model a scenario names)")
-    most = MAX_THREADS_PER_CORE * (os.cpu_count() or 1)
+    most = max_threads()
     if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
                                 or not 0 <= threads <= most):
         raise ValueError(f"threads must be None or a whole number from 0 (one per core) to {most} "

@@ -30,7 +30,7 @@ from siloflow.io.h5md import H5MDWriter
 from siloflow.models.base import build_model
 from siloflow.progress import Progress
 from siloflow.scenario import Scenario
-from siloflow.io.trajectory import RUN_MARKER, Frame
+from siloflow.io.trajectory import RUN_MARKER, Frame, open_trajectory
 
 SUMMARY = "summary.json"      # ... and this a finished one
 
@@ -152,15 +152,14 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
         if checkpoint is None:
             raise
         raise InputError(f"{checkpoint['path']}: not a usable {scenario.model} checkpoint ({exc!r})") from None
-    if checkpoint is not None and int(checkpoint["meta"]["frames"]) == len(snapshot_times(scenario)):
-        done = finished_summary(out, toml_text)
-        if done is not None:        # nothing to resume: the files stay as the run left them
-            _resume_history(out, len(snapshot_times(scenario)))   # (but damaged ones are named, as ever)
-            from siloflow.io.trajectory import open_trajectory
-            open_trajectory(out / "trajectory.h5")
-            print(f"siloflow: {out}: the run is complete (all {len(snapshot_times(scenario))} frames); "
-                  "nothing to resume", file=sys.stderr)
-            return done
+    n_frames = len(snapshot_times(scenario))
+    done = finished_summary(out, toml_text) if checkpoint is not None and int(checkpoint["meta"]["frames"]) == n_frames \
+        else None
+    if done is not None:            # nothing to resume: the files stay as the run left them
+        _resume_history(out, n_frames)               # (but a damaged log or trajectory is named, as ever)
+        open_trajectory(out / "trajectory.h5")
+        print(f"siloflow: {out}: the run is complete (all {n_frames} frames); nothing to resume", file=sys.stderr)
+        return done
     if checkpoint is not None:
         return _run_into(out, scenario, model, toml_text, checkpoint, progress)
     staging = staging_dir(out, force)

@@ -249,6 +249,14 @@ class Scenario(_Section):
 RANDOM_CLOSE_PACKING = {3: 0.64, 2: 0.84}
 
 
+def _between_steps(key: str, value: float, dt: float, why: str) -> list[str]:
+    """The problem of a DEM time ``key`` that is not a whole number of ``dem.dt`` steps, if it is one."""
+    k = value / dt
+    if k < 1e12 and abs(k - round(k)) > 1e-6 * k:
+        return [f"{key}: {value} is not a whole number of dem.dt = {dt} steps ({k:.6g}): {why}"]
+    return []
+
+
 def _consistency(s: Scenario) -> list[str]:
     """Rules that tie keys together; each message names the keys."""
     errors = []
@@ -265,7 +273,7 @@ def _consistency(s: Scenario) -> list[str]:
     if s.model == "dem" and s.dem.pour_low is not None and s.dem.pour_high is not None \
             and s.dem.pour_high <= s.dem.pour_low:
         errors.append(f"dem.pour_high: {s.dem.pour_high} is not above dem.pour_low = {s.dem.pour_low}")
-    phi_max = RANDOM_CLOSE_PACKING[dim] if dim in RANDOM_CLOSE_PACKING else 1.0
+    phi_max = RANDOM_CLOSE_PACKING.get(dim, 1.0)
     if s.model == "spot" and s.particles.from_ is None and s.particles.packing_fraction is not None \
             and s.particles.packing_fraction > phi_max:
         errors.append(f"particles.packing_fraction: {s.particles.packing_fraction} is denser than random close "
@@ -301,13 +309,12 @@ def _consistency(s: Scenario) -> list[str]:
     if s.model == "dem" and s.run.snapshot_interval < s.dem.dt:
         errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is shorter than dem.dt = {s.dem.dt} "
                       "(a snapshot needs at least one time step)")
-    elif s.model == "dem" and (k := s.run.snapshot_interval / s.dem.dt) < 1e12 and abs(k - round(k)) > 1e-6 * k:
-        errors.append(f"run.snapshot_interval: {s.run.snapshot_interval} is not a whole number of dem.dt = "
-                      f"{s.dem.dt} steps ({k:.6g}): its frames would fall between steps")
-    if s.model == "dem" and s.run.duration >= s.dem.dt and (k := s.run.duration / s.dem.dt) < 1e12 \
-            and abs(k - round(k)) > 1e-6 * k:
-        errors.append(f"run.duration: {s.run.duration} is not a whole number of dem.dt = {s.dem.dt} steps "
-                      f"({k:.6g}): the last frame would fall between steps (its time and step would disagree)")
+    elif s.model == "dem":
+        errors += _between_steps("run.snapshot_interval", s.run.snapshot_interval, s.dem.dt,
+                                 "its frames would fall between steps")
+    if s.model == "dem" and s.run.duration >= s.dem.dt:
+        errors += _between_steps("run.duration", s.run.duration, s.dem.dt,
+                                 "the last frame would fall between steps (its time and step would disagree)")
     if s.spot.radius < 0.5:
         errors.append(f"spot.radius: {s.spot.radius} is smaller than a particle radius")
     elif s.model == "spot" and s.spot.relax_reach > RELAX_REACH_RADII * s.spot.radius:
