@@ -98,15 +98,31 @@ def ideal_gas_g(box, n, seed):
     pk = Packing(region=inner.tolist(), blocks=20).compute(frames)
     ok = pk.r > 0.5
     pull = (pk.g[ok] - 1.0) / pk.g_err[ok]
+    pk.test_frames = frames
     return pk, inner, ok, float(np.sum(pull ** 2)), int(ok.sum())
 
 
 def test_ideal_gas_has_flat_g():
     # The shells that reach beyond the walls are normalised by the part of them inside (the
     # region's whole depth is used in 3D).
+    from siloflow.analysis.packing import box_fraction
+
     pk, inner, _, chi2, dof = ideal_gas_g([[-10.0, 10.0], [-10.0, 10.0], [0.0, 20.0]], 8000, seed=2)
     assert abs(chi2 - dof) < 4 * np.sqrt(2 * dof), (chi2, dof)
-    assert pk.mean_packing_fraction == pytest.approx(8000 * np.pi / 6 / np.prod(np.diff(inner)), rel=1e-12)
+    # The packing fraction counts each sphere by its volume inside the region (session 20:
+    # counting centres aliased on lattices; box_fraction is checked against quadrature in
+    # test_s20_maps_fits.py): here the frames' own spheres, to round-off ...
+    vol = np.prod(np.diff(inner))
+    per_frame = [np.sum(box_fraction(f.positions, 0.5, inner)) * np.pi / 6 / vol for f in pk.test_frames]
+    assert pk.mean_packing_fraction == pytest.approx(np.mean(per_frame), rel=1e-12)
+    # ... which for centres uniform in the region is the centres' 8000 pi/6 / V less what sticks
+    # out of its faces: E[fraction inside] = int_{|s| < R} prod_k (L_k - |s_k|) ds / (V v), with
+    # the ball's moments int |s_z| = pi R^4 / 2, int |s_y s_z| = 8 R^5 / 15, int |s_x s_y s_z| = R^6 / 6.
+    L, R, v = np.diff(inner).ravel(), 0.5, np.pi / 6
+    inside = (np.prod(L) * v - np.pi * R ** 4 / 2 * (L[0] * L[1] + L[1] * L[2] + L[0] * L[2])
+              + 8 * R ** 5 / 15 * L.sum() - R ** 6 / 6) / (np.prod(L) * v)
+    want = 8000 * v / vol * inside
+    assert inside < 0.98 and abs(pk.mean_packing_fraction - want) < 4 * np.std(per_frame, ddof=1) / np.sqrt(len(per_frame))
 
 
 def test_g_of_an_ideal_gas_in_a_slab_thinner_than_r_max():

@@ -8,11 +8,14 @@
   bottom before their refresh were lost).
 """
 
+import dataclasses
 import json
 
 import numpy as np
+import pytest
 
 from siloflow.bridges import lammps, lammps_run
+from siloflow.io.source import open_source
 from siloflow.io.trajectory import open_trajectory
 from siloflow.scenario import load_scenario
 from test_lammps_engine import lammps_cli, small_bed
@@ -73,6 +76,12 @@ def test_a_reinsertion_run_with_a_large_dt_keeps_every_particle(tmp_path):
     traj = open_trajectory(out)
     assert all(frame.present.all() for frame in traj)
     assert traj.discharge()[1][-1] > 20
+    # its dumps analyse like its folder (their sidecars record the discharge, units, container)
+    run_src, dump_src = open_source(str(out)), open_source(str(out / "dumps" / "dump.silo.*"))
+    np.testing.assert_array_equal(dump_src.discharge_counts[1], run_src.discharge_counts[1])
+    assert dump_src.units.d_m == run_src.units.d_m and dump_src.units.tau_s == run_src.units.tau_s
+    assert dataclasses.replace(dump_src.geometry, fill_height=0.0) == dataclasses.replace(run_src.geometry, fill_height=0.0)
+    assert dump_src.geometry.fill_height == pytest.approx(run_src.geometry.fill_height, abs=0.5)  # the bed's top
 
 
 

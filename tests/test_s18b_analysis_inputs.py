@@ -99,8 +99,21 @@ def test_packing_box_of_other_dimension_is_refused_and_a_good_one_measures():
     region = [(-5.0, 5.0), (5.0, 20.0)]
     pk = Packing(region=region, regions={"all": [(-np.inf, np.inf), (-np.inf, np.inf)]}).compute(traj)
     pos = traj[0].positions
-    inside = (np.abs(pos[:, 0]) < 5.0) & (pos[:, 1] >= 5.0) & (pos[:, 1] < 20.0)
-    assert pk.packing_fraction[0] == pytest.approx(inside.sum() * np.pi / 4 / (10.0 * 15.0))
+    # Each disk by its area inside the region (session 20: counting centres aliased on lattices),
+    # here by integrating the chord of each disk that an edge cuts.
+    from scipy.integrate import quad
+
+    def area_inside(x, z):
+        def chord(u):
+            h = np.sqrt(max(0.25 - (u - x) ** 2, 0.0))
+            return max(0.0, min(20.0, z + h) - max(5.0, z - h))
+        lo, hi = max(-5.0, x - 0.5), min(5.0, x + 0.5)
+        # (the chord has kinks where the circle crosses the edges z = 5 and z = 20)
+        kinks = [x + s * np.sqrt(0.25 - (e - z) ** 2) for e in (5.0, 20.0) for s in (-1, 1) if abs(e - z) < 0.5]
+        return quad(chord, lo, hi, epsabs=1e-13, limit=200, points=[k for k in kinks if lo < k < hi] or None)[0] \
+            if hi > lo else 0.0
+    held = sum(area_inside(x, z) for x, z in pos)
+    assert pk.packing_fraction[0] == pytest.approx(held / (10.0 * 15.0))
 
 
 def test_discharge_from_counts_checks_its_arrays():

@@ -151,6 +151,8 @@ class FrameAnalysis:
         self.start, self.stop = (np.nan, np.nan) if bad else (float(start), float(stop))
 
     # hooks -------------------------------------------------------------------------------
+    def _bind(self, trajectory) -> None:
+        """Settings that depend on what is measured (e.g. the model that wrote it), before ``_reset``."""
     def _reset(self) -> None: ...
     def _frame(self, snap: Snapshot) -> None: ...
     def _interval(self, iv: Interval) -> None: ...
@@ -187,6 +189,7 @@ def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], 
         raise TypeError(f"compute_all: analyses must be FrameAnalysis objects (VelocityProfile(), Packing(), ...); "
                         f"got {', '.join(wrong)}")
     for a in analyses:
+        a._bind(trajectory)
         a._reset()
     prev: dict[int, Snapshot] = {}
     total = len(trajectory) if hasattr(trajectory, "__len__") else 0

@@ -1,4 +1,4 @@
-"""Beverloo's law (docs/physics.md, "Background"), and its fit to discharge rates against orifice width.
+"""Beverloo's law (docs/physics.md §7.2), and its fit to discharge rates against orifice width.
 
 ``W = C rho_b sqrt(g) (D_o - k d)^(5/2)`` for a circular orifice of diameter D_o; a slit gives
 ``(W_s - k d)^(3/2)`` per unit length (3D: times the slit's length, the container depth; 2D:

@@ -24,7 +24,10 @@ velocity="stored", start=-inf, stop=inf)``; after ``compute``: ``r`` (bin centre
 ``C_err``, ``pairs`` (pair count per bin), ``r_mean`` (mean pair distance per bin, d: evaluate
 theory there where pairs pile up, near contact), ``variance`` and ``variance_err`` (<u^2> in the
 region, (d/tau)^2), ``n_particles`` (per sample), ``n_samples``, ``mean_field`` (the :class:`MeanField` subtracted), ``fit_spot_radius()`` (a :class:`SpotFit`:
-radius and amplitude of ``A C_spot(r; R_s)`` for r >= 1 d, with errors).
+radius and amplitude of ``A C_spot(r; R_s)`` for r >= 1 d, with errors). For several regions:
+``fit_test_squares(centres, side, x_range, z_range)`` (squares fitted to a silo, no two sharing
+particles: a :class:`TestSquares`) and ``combined_spot_fit(correlations, dimension)`` (one fit
+for them all, with the regions left out and why: a :class:`CombinedFit`).
 """
 
 from __future__ import annotations
@@ -287,3 +290,310 @@ def _fit_spot(r, c, sigma, dim, amplitude: bool) -> np.ndarray:
         return nan
     inside = 1.01 * rlo < R < 0.99 * rhi and (not amplitude or 1.01 * alo < A < 0.99 * ahi)
     return np.array([R, A]) if inside else nan
+
+
+# --- Test squares that fit the silo, and one fit for several of them (Fig. 2-7, 2-8) ----------
+
+#: The smallest test square worth a C(r): 4 d holds a few dozen particles a sample, pairs out to
+#: 5.7 d (the contact shell and the decay over the first few d).
+MIN_SIDE = 4.0
+
+
+class TestSquares(NamedTuple):
+    """Test squares fitted to a container: their centres ``[(x, z), ...]``, common ``side`` (d),
+    the indices of the centres asked for that they stand for (``kept``, in order), and ``notes``
+    (what was changed, and why; empty when nothing was)."""
+
+    centres: list
+    side: float
+    kept: tuple
+    notes: list
+    __test__ = False       # (not a pytest class)
+
+
+def _place(centres, side, x_range, z_range):
+    """The squares of side ``side`` at ``centres``, each moved inside the container and, where it
+    overlaps one placed before it, moved off along the axis on which they are farther apart;
+    None when one still overlaps (or the container is smaller than the square)."""
+    (x0, x1), (z0, z1) = x_range, z_range
+    h = 0.5 * side
+    if x1 - x0 < side - 1e-9 or z1 - z0 < side - 1e-9:
+        return None
+    placed = []
+    for cx, cz in centres:
+        cx, cz = float(np.clip(cx, x0 + h, x1 - h)), float(np.clip(cz, z0 + h, z1 - h))
+        for px, pz in placed:
+            dx, dz = cx - px, cz - pz
+            if max(abs(dx), abs(dz)) >= side - 1e-9:
+                continue
+            if abs(dx) >= abs(dz):
+                # away from the other square; a tie (one above the other's centre) towards the roomier side
+                sign = np.sign(dx) if dx != 0 else (1.0 if x1 - px >= px - x0 else -1.0)
+                cx = float(np.clip(px + sign * side, x0 + h, x1 - h))
+            else:
+                sign = np.sign(dz) if dz != 0 else (1.0 if z1 - pz >= pz - z0 else -1.0)
+                cz = float(np.clip(pz + sign * side, z0 + h, z1 - h))
+        if any(max(abs(cx - px), abs(cz - pz)) < side - 1e-9 for px, pz in placed):
+            return None
+        placed.append((round(cx, 3), round(cz, 3)))
+    return placed
+
+
+def shared_squares(centres, side: float, x_range, z_range) -> list[tuple[int, int, float]]:
+    """Pairs of test squares ``(i, j, fraction)`` that share more than half of what the smaller
+    covers of the container ``x_range`` x ``z_range``: their C(r) repeat one another."""
+    (x0, x1), (z0, z1), half = x_range, z_range, 0.5 * side
+
+    def square(c):       # within the container: what the correlation can see of it
+        return (max(c[0] - half, x0), min(c[0] + half, x1)), (max(c[1] - half, z0), min(c[1] + half, z1))
+
+    def area(sq):
+        return max(0.0, sq[0][1] - sq[0][0]) * max(0.0, sq[1][1] - sq[1][0])
+
+    out = []
+    for i, a in enumerate(centres):
+        for j in range(i + 1, len(centres)):
+            sa, sb = square(a), square(centres[j])
+            both = ((max(sa[0][0], sb[0][0]), min(sa[0][1], sb[0][1])), (max(sa[1][0], sb[1][0]), min(sa[1][1], sb[1][1])))
+            smaller = min(area(sa), area(sb))
+            if smaller > 0 and area(both) > 0.5 * smaller:
+                out.append((i, j, area(both) / smaller))
+    return out
+
+
+def fit_test_squares(centres, side: float, x_range, z_range, *, min_side: float = MIN_SIDE,
+                     step: float = 0.5) -> TestSquares:
+    """Test squares for C(r) that fit the silo: inside the container ``x_range`` x ``z_range``
+    (the width and the fill), one common side, and no two overlapping, so that distinct
+    regions hold distinct particles (the chapter's 16 d squares in a narrow silo each covered
+    most of it, and the "three regions" repeated one C(r)).
+
+    The side is the largest multiple of ``step`` up to ``side`` at which every square fits, each
+    moved inside the walls and the fill where it sticks out and off a square it overlaps
+    (:func:`_place`). If no side of at least ``min_side`` fits them all, the fewest squares are
+    left out (those asked for last first) for the largest side that then fits. A container
+    narrower or shallower than ``min_side`` holds no such square: one square as large as the
+    container at the first centre, with a note saying so."""
+    asked = [(float(c[0]), float(c[1])) for c in centres]
+    side = float(side)
+    notes = []
+    if not asked:
+        return TestSquares([], side, (), notes)
+    (x0, x1), (z0, z1) = (tuple(map(float, x_range)), tuple(map(float, z_range)))
+    room = min(x1 - x0, z1 - z0)
+    if room < min_side:
+        s = max(min(side, room), 0.0)
+        c = _place([asked[0]], s, (x0, x1), (z0, z1)) or [asked[0]]
+        notes.append(f"the silo ({x1 - x0:.3g} d wide, filled to {z1 - z0:.3g} d) is too small for even one test "
+                     f"square of {min_side:g} d: one square of {s:.3g} d at ({c[0][0]:g}, {c[0][1]:g}) instead of "
+                     f"{len(asked)}; its C(r) reaches only ~{s:.2g} d")
+        return TestSquares(c, s, (0,), notes)
+    sides = [side] + list(np.arange(np.floor(side / step) * step, min_side - 1e-9, -step))
+    sides = [s for s in dict.fromkeys(round(float(s), 9) for s in sides) if s >= min_side - 1e-9] or [min_side]
+    from itertools import combinations
+    best = None
+    for k in range(len(asked), 0, -1):
+        for keep in combinations(range(len(asked)), k):     # earlier squares first
+            for s in sides:
+                if best is not None and s <= best[1]:
+                    break
+                placed = _place([asked[i] for i in keep], s, (x0, x1), (z0, z1))
+                if placed is not None:
+                    best = (keep, s, placed)
+                    break
+        if best is not None:
+            break
+    if best is None:     # (min_side fits the container, so one square always fits)
+        best = ((0,), min_side, _place([asked[0]], min_side, (x0, x1), (z0, z1)))
+    keep, s, placed = best
+    if s < side:
+        notes.append(f"test squares of {s:g} d, not {side:g} d: {side:g} d squares do not fit "
+                     f"{'side by side ' if len(keep) > 1 else ''}in this silo ({x1 - x0:.3g} d wide, "
+                     f"filled to {z1 - z0:.3g} d) without sharing particles")
+    left = [i for i in range(len(asked)) if i not in keep]
+    if left:
+        what = ", ".join(f"({asked[i][0]:g}, {asked[i][1]:g})" for i in left)
+        notes.append(f"left out the test square{'s' * (len(left) > 1)} at {what}: no {min_side:g} d square fits there "
+                     f"beside the others without sharing their particles")
+    for i, c in zip(keep, placed):
+        if max(abs(c[0] - asked[i][0]), abs(c[1] - asked[i][1])) > 1e-6:
+            notes.append(f"the test square at ({asked[i][0]:g}, {asked[i][1]:g}) moved to ({c[0]:g}, {c[1]:g}): "
+                         f"inside the container and clear of the others")
+    return TestSquares(placed, s, tuple(keep), notes)
+
+
+def shared_fraction(a: "VelocityCorrelation", b: "VelocityCorrelation") -> float:
+    """The share of the smaller of two test squares that the other covers too, in (x, z); 0 when
+    their y slices (3D) do not meet."""
+    ya, yb = a.y_range, b.y_range
+    if ya is not None and yb is not None and not max(ya[0], yb[0]) < min(ya[1], yb[1]):
+        return 0.0
+    both = 1.0
+    for k in (0, 1):
+        lo = max(a.centre[k] - 0.5 * a.side, b.centre[k] - 0.5 * b.side)
+        hi = min(a.centre[k] + 0.5 * a.side, b.centre[k] + 0.5 * b.side)
+        both *= max(0.0, hi - lo)
+    return both / min(a.side, b.side) ** 2
+
+
+def squares_overlap(a: "VelocityCorrelation", b: "VelocityCorrelation") -> bool:
+    """Whether two test regions can share particles (their squares and y slices overlap)."""
+    return shared_fraction(a, b) > 1e-9
+
+
+#: Squares sharing more than this share of the smaller one repeat one C(r): one of them is left
+#: out of a combined fit (as ``siloflow analyze`` notes them: report.analyze.shared_squares).
+SHARED_LIMIT = 0.5
+
+
+#: A region's fit this many standard errors from the others' combined fit is an outlier.
+OUTLIER_SIGMAS = 4.0
+
+
+class CombinedFit(NamedTuple):
+    """One fit of ``A C_spot(r; R_s)`` for several test regions (:func:`combined_spot_fit`):
+    the fit and its errors, the combined C(r) it was fitted to (``r``, ``C``, ``C_err``), the
+    indices of the regions ``used``, and ``left_out``: {index: why}."""
+
+    radius: float
+    radius_err: float
+    amplitude: float
+    amplitude_err: float
+    r: np.ndarray
+    C: np.ndarray
+    C_err: np.ndarray
+    used: tuple
+    left_out: dict
+
+
+def _weighted_c(cs, errs):
+    """Per bin, the inverse-variance weighted mean of the regions' C(r) and its error (NaN where
+    no region has a finite value with a positive error)."""
+    cs, errs = np.asarray(cs, dtype=np.float64), np.asarray(errs, dtype=np.float64)
+    ok = np.isfinite(cs) & np.isfinite(errs) & (errs > 0)
+    w = np.where(ok, 1.0 / np.where(ok, errs, 1.0) ** 2, 0.0)
+    total = w.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.where(total > 0, (w * np.where(ok, cs, 0.0)).sum(axis=0) / np.where(total > 0, total, 1.0), np.nan)
+        err = np.where(total > 0, 1.0 / np.sqrt(np.where(total > 0, total, 1.0)), np.nan)
+    return c, err, w
+
+
+def combined_spot_fit(correlations, dimension: int | None = None, r_min: float = 1.0,
+                      amplitude: bool = True, outlier_sigmas: float = OUTLIER_SIGMAS) -> CombinedFit:
+    """One ``A C_spot(r; R_s)`` for several test regions' :class:`VelocityCorrelation`: a single
+    weighted least-squares fit to their C(r) averaged bin by bin with inverse-variance weights
+    (the plain mean of the regions' fitted R_s and A, drawn before, followed one bad fit
+    wherever it went). Left out, and said so in ``left_out``: a region whose own fit failed (no
+    spot-like correlation, or too few bins); one whose square shares more than half of its
+    area (:data:`SHARED_LIMIT`) with a region kept before it (its C(r) is no independent
+    measurement; ``siloflow analyze`` keeps its squares as asked); and, among three or more,
+    a region whose own R_s or A lies more than ``outlier_sigmas`` standard errors from the fit
+    of the others (the farthest first, one at a time while three remain). Errors: a jackknife over
+    the blocks of samples, left out of every region at once (the regions see the same frames);
+    where the regions' blocks differ, the inverse-variance combination of their fits' errors."""
+    vcs = list(correlations)
+    dim = dimension or getattr(vcs[0], "_dimension", 3) if vcs else (dimension or 3)
+    nan = float("nan")
+    left: dict = {}
+    fits = {}
+    for k, vc in enumerate(vcs):
+        fit = vc.fit_spot_radius(dim, r_min=r_min, amplitude=amplitude)
+        if not (np.isfinite(fit.radius) and np.isfinite(fit.amplitude)):
+            left[k] = "its own fit failed (no spot-like correlation, or too few bins)"
+            continue
+        clash = next((j for j in fits if shared_fraction(vcs[j], vc) > SHARED_LIMIT), None)
+        if clash is not None:
+            c = vcs[clash].centre
+            left[k] = (f"its square shares {100 * shared_fraction(vcs[clash], vc):.0f} % of its particles "
+                       f"with the one at ({c[0]:g}, {c[1]:g})")
+            continue
+        fits[k] = fit
+    same_bins = all(np.array_equal(vc.r, vcs[0].r) for vc in vcs)
+
+    def fit_of(keys):
+        if not keys:
+            return np.full(2, nan), None
+        if not same_bins:
+            return _mean_of_fits([fits[k] for k in keys]), None
+        c, err, _ = _weighted_c([vcs[k].C for k in keys], [vcs[k].C_err for k in keys])
+        ok = np.isfinite(c) & np.isfinite(err) & (err > 0) & (vcs[0].r >= r_min)
+        if ok.sum() < 3:
+            return np.full(2, nan), (c, err)
+        return _fit_spot(vcs[0].r[ok], c[ok], err[ok], dim, amplitude), (c, err)
+
+    # Outliers: the region farthest from the fit of the others, while three or more remain.
+    used = list(fits)
+    while len(used) >= 3:
+        worst, worst_z = None, outlier_sigmas
+        for k in used:
+            others = [j for j in used if j != k]
+            best, _ = fit_of(others)
+            err_others = _error_of(vcs, others, fits, dim, r_min, amplitude, same_bins)
+            mine = np.array([fits[k].radius, fits[k].amplitude])
+            mine_err = np.array([fits[k].radius_err, fits[k].amplitude_err if amplitude else 0.0])
+            with np.errstate(invalid="ignore", divide="ignore"):
+                z = np.abs(mine - best) / np.sqrt(mine_err ** 2 + err_others ** 2)
+            z = z[np.isfinite(z)]
+            if len(z) and z.max() > worst_z:
+                worst, worst_z = k, float(z.max())
+        if worst is None:
+            break
+        used.remove(worst)
+        f = fits[worst]
+        left[worst] = (f"an outlier: its own fit (R_s = {f.radius:.3g} d, A = {f.amplitude:.3g}) lies "
+                       f"{worst_z:.1f} standard errors from the others'")
+    best, data = fit_of(used)
+    err = _error_of(vcs, used, fits, dim, r_min, amplitude, same_bins)
+    r = vcs[0].r if vcs else np.zeros(0)
+    c, c_err = data if data is not None else (np.full(len(r), nan), np.full(len(r), nan))
+    if not np.all(np.isfinite(best)):
+        best, err = np.full(2, nan), np.full(2, nan)
+    return CombinedFit(float(best[0]), float(err[0]), float(best[1]), float(err[1]) if amplitude else 0.0,
+                       r, c, c_err, tuple(used), {k: left[k] for k in sorted(left)})
+
+
+def _mean_of_fits(fits) -> np.ndarray:
+    """Inverse-variance weighted mean of fits' ``[R, A]`` (a plain mean where errors are unknown)."""
+    vals = np.array([[f.radius, f.amplitude] for f in fits])
+    errs = np.array([[f.radius_err, f.amplitude_err] for f in fits])
+    ok = np.isfinite(errs) & (errs > 0)
+    out = np.empty(2)
+    for j in range(2):
+        if ok[:, j].all():
+            w = 1.0 / errs[:, j] ** 2
+            out[j] = np.sum(w * vals[:, j]) / w.sum()
+        else:
+            out[j] = np.mean(vals[:, j])
+    return out
+
+
+def _error_of(vcs, keys, fits, dim, r_min, amplitude, same_bins) -> np.ndarray:
+    """Standard errors of the combined fit of the regions ``keys``: a jackknife over the blocks
+    of samples (left out of every region at once), else the fits' inverse-variance combination."""
+    nan = np.full(2, np.nan)
+    if not keys:
+        return nan
+    blocks = [getattr(vcs[k], "_block_sums", None) for k in keys]
+    if same_bins and all(b is not None for b in blocks) and len({len(b) for b in blocks}) == 1 and len(blocks[0]) >= 2:
+        totals = [b.sum(axis=0) for b in blocks]
+        errs = [vcs[k].C_err for k in keys]
+        r = vcs[keys[0]].r
+        loo = []
+        for i in range(len(blocks[0])):
+            if not any(b[i][1].any() for b in blocks):
+                continue            # an empty block leaves nothing out
+            cs = [ratio((t - b[i])[0], (t - b[i])[1]) for t, b in zip(totals, blocks)]
+            c, err, _ = _weighted_c(cs, errs)
+            ok = np.isfinite(c) & np.isfinite(err) & (err > 0) & (r >= r_min)
+            if ok.sum() >= 3:
+                loo.append(_fit_spot(r[ok], c[ok], err[ok], dim, amplitude))
+        loo = np.array(loo).reshape(-1, 2)
+        loo = loo[np.all(np.isfinite(loo), axis=1)]
+        n = len(loo)
+        if n >= 2:
+            return np.sqrt((n - 1) / n * np.sum((loo - loo.mean(axis=0)) ** 2, axis=0))
+        return nan
+    e = np.array([[fits[k].radius_err, fits[k].amplitude_err] for k in keys])
+    with np.errstate(divide="ignore"):
+        return 1.0 / np.sqrt(np.sum(1.0 / e ** 2, axis=0))

@@ -6,7 +6,8 @@ the window's (sideways it may wander out: see :class:`~siloflow.analysis.window.
 Every later frame gives a sample: distance dropped ``dh = z0 - z``, time ``dt = t - t0`` and
 lateral displacement ``dx = x - x0``. Samples are binned in ``dh`` (and, for the collapse
 check, in ``dt``), and in each bin the spread of ``dx`` is measured *with the mean flow
-removed*. By default (``detrend="flow"``) the lateral drift per distance dropped (the
+removed*. By default (``detrend="auto"``: ``"linear"`` for a void run's trajectory, else ``"flow"``,
+:func:`default_detrend`) the lateral drift per distance dropped (the
 streamlines' slope), odd in the lateral coordinate about the silo's axis (:func:`flow_terms`), is
 fitted by least squares on every followed particle's one-interval steps, pooled over the run,
 and integrated over each particle's own drops along its own path: ``dx - path . beta`` is the
@@ -36,7 +37,7 @@ dropped, their ``b_p`` agree and their ``D_t`` scale with the flow rate.
     >>> dif.dh, dif.variance, dif.variance_err     # the curve, d and d^2             # doctest: +SKIP
 
 Public API: ``Diffusion(window=(z_lo, z_hi) | Window, *, x_range=None, y_range=None,
-component=0, detrend="flow", bins=20, max_lag=200, min_samples=20, blocks=10, start=-inf,
+component=0, detrend="auto", bins=20, max_lag=200, min_samples=20, blocks=10, start=-inf,
 stop=inf)``; after ``compute``: ``dh`` (mean drop per bin, d), ``variance``, ``variance_err``
 (d^2), ``mean_dx``, ``samples`` (per bin), ``b_p``, ``b_p_err`` (d), ``b_p_why`` (why b_p is NaN,
 else empty), ``Pe``, ``Pe_err``,
@@ -62,6 +63,13 @@ _DETRENDS = {"none": 0, "mean": 1, "linear": 4, "flow": 5}
 #: c (1, z, z^2) and c^3, c and z scaled. Per distance dropped, not per time: the streamlines
 #: keep their shape while the flow speeds up (a DEM run's first tau) or varies across the silo.
 _FLOW_TERMS = 4
+#: The time curve's lag unit is the median of the first LAG_FRAMES frame intervals (the
+#: time-curve samples of those frames wait for it): one odd interval, such as a shorter first
+#: one, does not set it. A sample joins lag bin k when its time since entry is within
+#: LAG_TOLERANCE units of k units; others (a run's shorter last interval, frames off the grid)
+#: join none, so that each bin keeps one time.
+LAG_FRAMES = 16
+LAG_TOLERANCE = 0.1
 
 
 def default_detrend(model: str | None) -> str:
@@ -186,10 +194,13 @@ class Diffusion(FrameAnalysis):
         x_range, y_range: horizontal extent of the window (with a ``(z_lo, z_hi)`` window);
             None spans the container.
         component: the lateral axis measured (0 = x; 1 = y in 3D).
-        detrend: ``"flow"`` (default), ``"linear"``, ``"mean"`` or ``"none"``; see the module
-            docstring.
+        detrend: ``"flow"``, ``"linear"``, ``"mean"`` or ``"none"``; see the module
+            docstring. ``"auto"`` (default): :func:`default_detrend` of the model that wrote the
+            trajectory (an H5MD run's ``model``; ``"flow"`` where it is not known, e.g. dumps),
+            chosen when computing; ``detrend`` then says which.
         bins: number of bins of distance dropped over the window's height.
-        max_lag: longest time since entry kept for the time curve, in frame intervals.
+        max_lag: longest time since entry kept for the time curve, in frame intervals (the
+            median of the first ``LAG_FRAMES``: frames need not be evenly spaced).
         min_samples: bins with fewer samples are left out of the b_p and D_t fits (and of b_p's,
             bins whose mean drop is under a quarter of their width: a bed at rest has no b_p).
         blocks: consecutive blocks of frames for the error bars.
@@ -199,34 +210,40 @@ class Diffusion(FrameAnalysis):
     label = "diffusion"
 
     def __init__(self, window, *, x_range=None, y_range=None, component: int = 0,
-                 detrend: str = "flow", bins: int = 20, max_lag: int = 200,
+                 detrend: str = "auto", bins: int = 20, max_lag: int = 200,
                  min_samples: int = 20, blocks: int = 10, start: float = -np.inf,
                  stop: float = np.inf):
         p = Params(type(self).__name__)
         self.window = as_window(window, x_range, y_range, p)
         component = p.lateral_axis("component", component)
-        p.choice("detrend", detrend, sorted(_DETRENDS))
+        p.choice("detrend", detrend, sorted([*_DETRENDS, "auto"]))
         bins = p.count("bins", bins)
         max_lag = p.count("max_lag", max_lag)
         min_samples = p.count("min_samples", min_samples, 0)
         blocks = p.blocks(blocks)
         if not p.problems:           # moment matrices by drop bin and by lag, each block chunk
-            q = _Moments.width(_DETRENDS[detrend])
+            q = _Moments.width(max(_DETRENDS.values()) if detrend == "auto" else _DETRENDS[detrend])
             p.sums(KeyedBlocks.nbytes(blocks, bins + max_lag + 1, q * q),
                    f"bins = {bins}, max_lag = {max_lag} and blocks = {blocks}")
         super().__init__(start=start, stop=stop, params=p)
         p.done()
         self.component, self.detrend, self.n_bins = int(component), detrend, int(bins)
+        self._detrend_setting = detrend
         self.max_lag, self.min_samples, self.blocks = int(max_lag), int(min_samples), blocks
         self.edges = np.linspace(0.0, self.window.height, self.n_bins + 1)
+
+    def _bind(self, trajectory):
+        if self._detrend_setting == "auto":   # void runs: "linear" (default_detrend's why)
+            self.detrend = default_detrend(getattr(trajectory, "model", None))
 
     def _reset(self):
         p = _DETRENDS[self.detrend]
         self._tracks = Tracks(self.window)
         self._by_dh = _Moments(self.n_bins, p, self.blocks)
         self._by_dt = _Moments(self.max_lag, p, self.blocks)
-        self._dt_frame = None
-        self._prev_time = None
+        self._times = []            # frame times until the lag unit is set
+        self._lag_unit = None
+        self._pending = []          # time-curve samples (dt, v, key) waiting for it
         self.tracks = 0
         self.n_samples = 0
         self._xc = None
@@ -278,9 +295,8 @@ class Diffusion(FrameAnalysis):
             self._xc, self._xs = 0.5 * (xr[0] + xr[1]), max(0.5 * (xr[1] - xr[0]), 1e-9)
             self._zc, self._zs = 0.5 * (w.z[0] + w.z[1]), max(0.5 * w.height, 1e-9)
             self._axis = 0.5 * (box[self.component, 0] + box[self.component, 1])
-        if self._prev_time is not None and self._dt_frame is None:
-            self._dt_frame = snap.time - self._prev_time
-        self._prev_time = snap.time
+        if self._lag_unit is None:
+            self._times.append(snap.time)
         pos = snap.positions
         dim = pos.shape[1]
         before = self._tracks.last.copy()    # where each followed particle was last frame
@@ -302,15 +318,32 @@ class Diffusion(FrameAnalysis):
         key = self._tracks.key[s]
         self._by_dh.add(b[ok], self._by_dh.vectors(None if phi is None else phi[ok],
                                                     dx[ok], dh[ok], dt[ok]), key[ok])
-        if self._dt_frame:
-            lags = dt / self._dt_frame
-            lag = np.rint(lags).astype(np.int64) - 1
-            # a time between the frame intervals (a run's shorter last one) belongs to no lag bin
-            okt = (lag >= 0) & (lag < self.max_lag) & (np.abs(lags - np.rint(lags)) < 1e-3)
+        later = dt > 0
+        v = self._by_dt.vectors(None if phi is None else phi[later], dx[later], dh[later], dt[later])
+        if self._lag_unit is None:
+            self._pending.append((dt[later], v, key[later]))
+            if len(self._times) > LAG_FRAMES:
+                self._set_lag_unit()
         else:
-            lag, okt = np.zeros(len(dt), np.int64), np.zeros(len(dt), bool)
-        self._by_dt.add(lag[okt], self._by_dt.vectors(None if phi is None else phi[okt],
-                                                       dx[okt], dh[okt], dt[okt]), key[okt])
+            self._add_lags(dt[later], v, key[later])
+
+    def _set_lag_unit(self) -> None:
+        """The lag unit from the frame intervals seen (the lower median of the positive ones: an
+        interval the frames have), then the time-curve samples that waited for it."""
+        steps = np.diff(self._times)
+        steps = np.sort(steps[steps > 0])
+        self._lag_unit = float(steps[(len(steps) - 1) // 2]) if len(steps) else np.inf
+        pending, self._pending, self._times = self._pending, [], []
+        for dt, v, key in pending:
+            self._add_lags(dt, v, key)
+
+    def _add_lags(self, dt: np.ndarray, v: np.ndarray, key: np.ndarray) -> None:
+        """Time-curve samples into the lag bins of the actual times since entry."""
+        lags = dt / self._lag_unit
+        k = np.rint(lags)
+        # a time between the lag bins (a run's shorter last interval) belongs to none
+        ok = (k >= 1) & (k <= self.max_lag) & (np.abs(lags - k) < LAG_TOLERANCE)
+        self._by_dt.add(k[ok].astype(np.int64) - 1, v[ok], key[ok])
 
     def _fit_flow(self) -> np.ndarray:
         """The lateral drift per drop of the "flow" detrend, by least squares on every followed
@@ -336,6 +369,9 @@ class Diffusion(FrameAnalysis):
     def _finish(self):
         if self.n_samples == 0:
             raise ValueError("diffusion: no frame in the time window")
+        if self._lag_unit is None:          # fewer than LAG_FRAMES intervals: all of them
+            self._set_lag_unit()
+        self._by_dt.add(np.zeros(0, np.int64), np.zeros((0, self._by_dt.q)), np.zeros(0, np.int64))
         beta = self._fit_flow() if self.detrend == "flow" else None
         tot, _ = self._by_dh.blocks.total()
         c = self._by_dh.curves(tot, beta)

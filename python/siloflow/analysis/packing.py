@@ -3,12 +3,14 @@
 Per frame: each particle's nearest-neighbour distance, and its largest overlap with a neighbour,
 ``R_i + R_j - r_ij`` (1 - r for unit diameters); the fraction of particles overlapping a
 neighbour by more than ``threshold`` (10 % of d by default); the packing fraction of a bulk
-region (particle volume of the centres inside it over its volume: d = 1 spheres in 3D, disks in
-2D). Averaged over frames: the nearest-neighbour distance distribution, the radial distribution
-function g(r) in the bulk region, and maps on a coarse (x, z) grid of the overlap fraction and
-the local packing fraction (cells span the whole depth in 3D), which show where packings go
-wrong (near the orifice, where the shear is largest); and, per frame, the overlap fraction in
-named regions of your choice (``regions={"orifice": [(-5, 5), (0, 10)]}``).
+region (the particle volume inside it over its volume, each particle by the part of its own
+sphere in 3D, disk in 2D, that lies inside: :func:`box_fraction`, exact; counting centres
+aliased against layered packings). Averaged over frames: the nearest-neighbour distance
+distribution, the radial distribution function g(r) in the bulk region, and maps on a coarse
+(x, z) grid of the overlap fraction and the local packing fraction (cells span the whole depth
+in 3D; each particle split over the cells it reaches into: :func:`cell_volumes`), which show
+where packings go wrong (near the orifice, where the shear is largest); and, per frame, the
+overlap fraction in named regions of your choice (``regions={"orifice": [(-5, 5), (0, 10)]}``).
 
     >>> pk = Packing().compute(traj)                                  # doctest: +SKIP
     >>> pk.times, pk.overlap_fraction, pk.packing_fraction           # per frame   # doctest: +SKIP
@@ -25,7 +27,9 @@ stop=inf)``; after ``compute``, per frame used: ``times``, ``overlap_fraction``,
 ``nn_density`` (probability density, 1/d), ``nn_mean`` (+ ``_err``), ``r``, ``g``, ``g_err``,
 ``map_edges`` ((x edges, z edges)), ``overlap_map``, ``packing_map``, ``region`` (the bulk
 region used, last frame), ``g_peaks()`` (first and second peak of g(r), positions and heights
-with jackknife errors over the blocks).
+with jackknife errors over the blocks). Geometry: ``box_fraction(positions, radii, box)`` (the
+fraction of each particle inside an axis-aligned box) and ``cell_volumes(positions, radii,
+x_edges, z_edges)`` (the particle volume in each cell of an (x, z) grid).
 """
 
 from __future__ import annotations
@@ -64,6 +68,191 @@ def shell_fraction(y0: np.ndarray, r: np.ndarray, lo: float, hi: float) -> np.nd
     r = np.maximum(np.asarray(r, dtype=np.float64)[None, :], 1e-12)
     h = np.minimum(hi, y0 + r) - np.maximum(lo, y0 - r)
     return np.clip(h / (2 * r), 0.0, 1.0)
+
+
+# --- How much of a particle lies in a box (docs/measurements.md §5.6) --------------------------
+# A packing fraction counts each particle by the part of its own disk or sphere inside the cell,
+# exactly: counting centres in boxes aliased against layered packings (the void lattice's rows
+# are sqrt(3)/2 d apart, so 4 d cells held 4 or 5 rows: stripes of 0.98 / 0.79, and a bulk
+# region 0.911, above the densest disk packing). The functions below are the exact areas and
+# volumes of a unit disk or sphere beyond planes: corners ``x >= a, z >= b`` (and ``y >= c``),
+# which inclusion-exclusion turns into any axis-aligned box. Every angle is an arctan2 of two
+# lengths (an arccos near 1 lost half the digits: 2e-8 of a sphere at a tangent plane).
+
+def _segment(x):
+    """``int_0^x sqrt(1 - t^2) dt`` for |x| <= 1."""
+    q = np.sqrt(np.maximum(1.0 - x * x, 0.0))
+    return 0.5 * (x * q + np.arctan2(x, q))
+
+
+def _disk_cap(b):
+    """Area of the unit disk with z >= b."""
+    b = np.clip(b, -1.0, 1.0)
+    return 2.0 * (_segment(1.0) - _segment(b))
+
+
+def _disk_corner(a, b):
+    """Area of the unit disk with x >= a and z >= b."""
+    a, b = np.clip(a, -1.0, 1.0), np.clip(b, -1.0, 1.0)
+    bp = np.abs(b)
+    c = np.sqrt(np.maximum(1.0 - bp * bp, 0.0))
+    lo = np.clip(a, -c, c)
+    core = _segment(c) - _segment(lo) - bp * (c - lo)      # x >= a, z >= |b|
+    return np.where(b >= 0, core, 2.0 * (_segment(1.0) - _segment(a)) - core)
+
+
+def _sphere_cap(b):
+    """Volume of the unit sphere with z >= b."""
+    b = np.clip(b, -1.0, 1.0)
+    return np.pi * (1.0 - b) ** 2 * (2.0 + b) / 3.0
+
+
+def _acos_slice(x, b):
+    """``int (1 - x^2) arccos(b / sqrt(1 - x^2)) dx`` (b >= 0, x^2 <= 1 - b^2): the antiderivative
+    of the area of the unit sphere's slice at x beyond the plane z = b, less its chord term."""
+    x2 = 1.0 - b * b
+    q = np.sqrt(np.maximum(x2 - x * x, 0.0))
+    # arccos(b / rho) = arctan2(q, b), but pi/2 at a pole on the plane (b = 0 = q, x = +-1)
+    acos = np.where((q == 0) & (b == 0), 0.5 * np.pi, np.arctan2(q, b))
+    return ((x - x ** 3 / 3.0) * acos + b / 6.0 * (x2 - 4.0) * np.arctan2(x, q)
+            - b / 6.0 * x * q + 2.0 / 3.0 * np.arctan2(b * x, q))
+
+
+def _chord_area(x, b):
+    """``int sqrt(1 - b^2 - x^2) dx``."""
+    x2 = 1.0 - b * b
+    q = np.sqrt(np.maximum(x2 - x * x, 0.0))
+    return 0.5 * (x * q + x2 * np.arctan2(x, q))
+
+
+def _sphere_prism(a, b):
+    """Volume of the unit sphere with x >= a and z >= b (y free)."""
+    a, b = np.clip(a, -1.0, 1.0), np.clip(b, -1.0, 1.0)
+    bp = np.abs(b)
+    top = np.sqrt(np.maximum(1.0 - bp * bp, 0.0))
+    lo = np.clip(a, -top, top)
+
+    def k(x):
+        return _acos_slice(x, bp) - bp * _chord_area(x, bp)
+    core = k(top) - k(lo)                                   # x >= a, z >= |b|
+    return np.where(b >= 0, core, _sphere_cap(a) - core)
+
+
+def _sphere_octant(a, b, c):
+    """Volume of the unit sphere with x >= a, y >= b and z >= c."""
+    a, b, c = np.clip(a, -1.0, 1.0), np.clip(b, -1.0, 1.0), np.clip(c, -1.0, 1.0)
+    bp, cp = np.abs(b), np.abs(c)
+    top = np.sqrt(np.maximum(1.0 - bp * bp - cp * cp, 0.0))
+    lo = np.clip(a, -top, top)
+
+    def f(x):    # the slice at x beyond y = |b| and z = |c|, integrated over x
+        return (0.5 * (_acos_slice(x, cp) + _acos_slice(x, bp) - 0.5 * np.pi * (x - x ** 3 / 3.0))
+                - 0.5 * (bp * _chord_area(x, bp) + cp * _chord_area(x, cp)) + bp * cp * x)
+    t = f(top) - f(lo)                                      # x >= a, y >= |b|, z >= |c|
+    t = np.where(b < 0, _sphere_prism(a, cp) - t, t)        # mirror y: y >= b = all less y > |b|
+    return np.where(c < 0, _sphere_prism(a, b) - t, t)      # mirror z
+
+
+def box_fraction(positions: np.ndarray, radii, box) -> np.ndarray:
+    """The fraction of each particle's disk (2D) or sphere (3D) inside the axis-aligned ``box``
+    ``[(lo, hi), ...]`` (one row per axis; infinite ends are open), exact to round-off."""
+    pos = np.asarray(positions, dtype=np.float64)
+    box = np.asarray(box, dtype=np.float64)
+    n, dim = pos.shape
+    out = np.zeros(n)
+    if n == 0:
+        return out
+    r = np.maximum(np.broadcast_to(np.asarray(radii, dtype=np.float64), (n,)), 1e-300)[:, None]
+    lo, hi = (box[:, 0] - pos) / r, (box[:, 1] - pos) / r      # the box's faces, in radii from the centre
+    reach = np.all((lo < 1.0) & (hi > -1.0), axis=1)           # some of the particle is inside
+    cuts = (lo > -1.0) | (hi < 1.0)                            # a face passes through the particle
+    ncut = np.where(reach, cuts.sum(axis=1), -1)
+    out[ncut == 0] = 1.0
+    lo, hi = np.clip(lo, -1.0, 1.0), np.clip(hi, -1.0, 1.0)
+    cap, corner, full = (_disk_cap, _disk_corner, np.pi) if dim == 2 else (_sphere_cap, _sphere_prism, 4.0 / 3.0 * np.pi)
+    # One face or two opposite ones: the slab between them (caps). Faces of two axes: the four
+    # corners of the rectangle they make. Of three axes (3D): the box's eight corners.
+    one = np.flatnonzero(ncut == 1)
+    if len(one):
+        k = np.argmax(cuts[one], axis=1)
+        out[one] = (cap(lo[one, k]) - cap(hi[one, k])) / full
+    two = np.flatnonzero(ncut == 2)
+    if len(two):
+        ax = np.argsort(~cuts[two], axis=1, kind="stable")[:, :2]     # the two cut axes, in order
+        (x0, z0), (x1, z1) = np.take_along_axis(lo[two], ax, 1).T, np.take_along_axis(hi[two], ax, 1).T
+        out[two] = (corner(x0, z0) - corner(x1, z0) - corner(x0, z1) + corner(x1, z1)) / full
+    three = np.flatnonzero(ncut == 3)
+    if len(three):
+        vol = np.zeros(len(three))
+        for ends in np.ndindex(2, 2, 2):            # inclusion-exclusion over the box's corners
+            c = [(lo, hi)[e][three, k] for k, e in enumerate(ends)]
+            vol += (-1) ** sum(ends) * _sphere_octant(*c)
+        out[three] = vol / full
+    return np.clip(out, 0.0, 1.0)
+
+
+def cell_volumes(positions: np.ndarray, radii, x_edges: np.ndarray, z_edges: np.ndarray) -> np.ndarray:
+    """``(len(x_edges) - 1, len(z_edges) - 1)``: the particle area (2D) or volume (3D, cells
+    spanning the whole depth in y) inside each cell of the (x, z) grid, each particle split
+    exactly over the cells it reaches into; what lies beyond the grid is left out."""
+    pos = np.asarray(positions, dtype=np.float64)
+    n, dim = pos.shape
+    x_edges, z_edges = np.asarray(x_edges, dtype=np.float64), np.asarray(z_edges, dtype=np.float64)
+    nx, nz = len(x_edges) - 1, len(z_edges) - 1
+    total = np.zeros(nx * nz)
+    if n == 0:
+        return total.reshape(nx, nz)
+    r = np.maximum(np.broadcast_to(np.asarray(radii, dtype=np.float64), (n,)), 1e-300)
+    volume = (np.pi if dim == 2 else 4.0 / 3.0 * np.pi) * r ** dim
+    x, z = pos[:, 0], pos[:, -1]
+    fx = np.searchsorted(x_edges, x - r, side="right") - 1      # first and last cell reached, per axis
+    lx = np.searchsorted(x_edges, x + r, side="left") - 1
+    fz = np.searchsorted(z_edges, z - r, side="right") - 1
+    lz = np.searchsorted(z_edges, z + r, side="left") - 1
+    # Most particles lie in one cell: whole.
+    whole = (fx == lx) & (fz == lz)
+    ok = whole & (fx >= 0) & (fx < nx) & (fz >= 0) & (fz < nz)
+    total += np.bincount(fx[ok] * nz + fz[ok], weights=volume[ok], minlength=nx * nz)
+    rest = np.flatnonzero(~whole)
+    if not len(rest):
+        return total.reshape(nx, nz)
+    r, volume, x, z = r[rest], volume[rest], x[rest], z[rest]
+    fx, lx, fz, lz = fx[rest], lx[rest], fz[rest], lz[rest]
+    m = len(rest)
+    cap, corner, full = (_disk_cap, _disk_corner, np.pi) if dim == 2 else (_sphere_cap, _sphere_prism, 4.0 / 3.0 * np.pi)
+
+    def planes(p, first, last, edges):
+        """The cell boundaries through each particle along one axis, in radii from its centre:
+        ``(m, k + 1)`` from -1 to +1 (k: the most cells one particle spans)."""
+        k = int((last - first).max()) + 1
+        cut = np.ones((len(p), k + 1))
+        cut[:, 0] = -1.0
+        for j in range(1, k):
+            e = edges[np.clip(first + j, 0, len(edges) - 1)]
+            cut[:, j] = np.where(j <= last - first, np.clip((e - p) / r, -1.0, 1.0), 1.0)
+        return k, cut
+
+    kx, cx = planes(x, fx, lx, x_edges)
+    kz, cz = planes(z, fz, lz, z_edges)
+    # g[i, j]: the part of the (unit) particle beyond its i-th plane in x and its j-th in z.
+    g = np.zeros((kx + 1, kz + 1, m))
+    g[0, 0] = full
+    for i in range(1, kx):
+        g[i, 0] = cap(cx[:, i])
+    for j in range(1, kz):
+        g[0, j] = cap(cz[:, j])
+    for i in range(1, kx):
+        for j in range(1, kz):
+            both = np.flatnonzero((cx[:, i] < 1.0) & (cz[:, j] < 1.0))
+            g[i, j, both] = corner(cx[both, i], cz[both, j])
+    scale = volume / full
+    for i in range(kx):
+        for j in range(kz):
+            ix, iz = fx + i, fz + j
+            part = (g[i, j] - g[i + 1, j] - g[i, j + 1] + g[i + 1, j + 1]) * scale
+            ok = (ix >= 0) & (ix < nx) & (iz >= 0) & (iz < nz) & (part > 0)
+            total += np.bincount(ix[ok] * nz + iz[ok], weights=part[ok], minlength=nx * nz)
+    return total.reshape(nx, nz)
 
 
 def particle_overlaps(positions: np.ndarray, radii: np.ndarray, tree=None, *, reach: float = 2.0):
@@ -296,7 +485,10 @@ class Packing(FrameAnalysis):
         reg = self.region = self.bulk_region(snap)
         inside = np.all((pos >= reg[:, 0]) & (pos < reg[:, 1]), axis=1)   # half-open: no double count
         vol = float(np.prod(reg[:, 1] - reg[:, 0]))
-        self.packing_fraction.append(float(particle_volume(radii[inside], dim).sum() / vol) if vol > 0 else np.nan)
+        # Each particle by the part of it inside the region (counting centres aliased: a lattice's
+        # rows fall in or out whole, 0.911 for the void lattice); g(r) still takes the centres.
+        held = float(np.dot(box_fraction(pos, radii, reg), particle_volume(radii, dim)))
+        self.packing_fraction.append(held / vol if vol > 0 else np.nan)
         self._g_frame(pos, tree, reg, inside, dim, snap.box, float(np.mean(radii)))
         self._add_maps(pos, over, radii, dim)
         self._add_regions(pos, over)
@@ -365,7 +557,9 @@ class Packing(FrameAnalysis):
         size = self._map_n.size
         self._map_n += np.bincount(flat, minlength=size).reshape(shape)
         self._map_over += np.bincount(flat, weights=over[ok].astype(np.float64), minlength=size).reshape(shape)
-        self._map_vol += np.bincount(flat, weights=particle_volume(radii[ok], dim), minlength=size).reshape(shape)
+        # Each particle's area (volume) split over the cells it reaches into, exactly (centres in
+        # 4 d cells took 4 or 5 of the void lattice's rows: stripes of 0.98 / 0.79).
+        self._map_vol += cell_volumes(pos, radii, ex, ez)
         self._map_frames += 1
 
     def _finish(self):

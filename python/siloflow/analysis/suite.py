@@ -22,7 +22,7 @@ from typing import Sequence
 from siloflow.analysis import checks
 from siloflow.analysis.base import compute_all
 from siloflow.analysis.checks import MAX_BINS  # noqa: F401  (siloflow.analysis.suite.MAX_BINS)
-from siloflow.analysis.correlation import VelocityCorrelation
+from siloflow.analysis.correlation import VelocityCorrelation, fit_test_squares, shared_squares
 from siloflow.analysis.diffusion import Diffusion, default_detrend
 from siloflow.analysis.discharge import Discharge, discharge_from_counts
 from siloflow.analysis.mean_field import MeanField
@@ -74,6 +74,8 @@ class Options:
     #: where frames carry velocities (DEM), also C(r) of the displacements between frames
     displacement_correlations: bool = True
     detrend: str | None = None
+    #: what fitting the default test squares into the container changed (set by ``resolved``)
+    region_notes: list = field(default_factory=list)
 
     def resolved(self, geo: Geometry, frames: int | None = None) -> "Options":
         """A copy with every default filled in from the geometry (and the number of frames)."""
@@ -85,9 +87,15 @@ class Options:
             o.heights = [round(z0 + 0.1 * F, 1), round(z0 + 0.3 * F, 1)]
         if o.regions is None:
             # The chapter's test squares in its 50 d wide silo filled to 110 d: (0, 88), (14, 88)
-            # and (0, 32), scaled to this container.
+            # and (0, 32), scaled to this container; where they then mostly cover the same
+            # particles (a narrow silo: one C(r) three times), fitted into it apart
             o.regions = [(xc, round(z0 + 0.8 * F, 1)), (round(xc + 0.28 * W, 1), round(z0 + 0.8 * F, 1)),
                          (xc, round(z0 + 0.29 * F, 1))]
+            inside = ((xc - 0.5 * W, xc + 0.5 * W), (z0, z0 + F))
+            if shared_squares(o.regions, o.side, *inside):
+                squares = fit_test_squares(o.regions, o.side, *inside)
+                o.regions = [(round(x, 1), round(z, 1)) for x, z in squares.centres]
+                o.side, o.region_notes = squares.side, list(squares.notes)
         if geo.dimension == 3 and geo.depth:
             half = geo.depth / 2
             if o.wall_slice is None:

@@ -376,14 +376,20 @@ def write_dumps_sidecar(scn: Scenario, stem: Path, fill_height: float | None = N
     scenario's container, not the deck's box (1 d wider round the walls, reaching below the
     floor), and their times as steps of ``dem.dt``. Ids stay LAMMPS's (id_offset 0: 1..N are the
     data file's rows). ``fill_height``: the bed's (a poured bed's top need not be the scenario's)."""
-    from dataclasses import asdict
-
     from siloflow.io.lammps_dump import write_family_sidecar
-    from siloflow.io.source import scenario_geometry
 
     box = np.array(scn.box, dtype=np.float64)
-    geo = scenario_geometry(scn, 3, fill_height)
     return Path(write_family_sidecar(stem, timestep=scn.dem.dt, dimension=3, id_offset=0, floor_z=float(box[-1, 0]),
-                                     box=box, run={"geometry": asdict(geo), "units": {
-                                         "d_m": scn.units.d, "density_kg_m3": scn.units.density,
-                                         "tau_s": scn.tau_seconds}}))
+                                     box=box, run=sidecar_record(scn, fill_height)))
+
+
+def sidecar_record(scn: Scenario, fill_height: float | None = None) -> dict:
+    """What a dump sidecar records of the run beyond its frames (io.lammps_dump.write_sidecar's
+    ``run``), as an export of a native run's H5MD has it: the container (``geometry``, the 3D
+    deck's; ``fill_height`` as :func:`write_dumps_sidecar`'s) and the scale (``units``)."""
+    from dataclasses import asdict
+
+    from siloflow.io.source import scenario_geometry
+
+    return {"geometry": asdict(scenario_geometry(scn, 3, fill_height)),
+            "units": {"d_m": scn.units.d, "density_kg_m3": scn.units.density, "tau_s": scn.tau_seconds}}

@@ -63,7 +63,8 @@ import numpy as np
 from siloflow import __version__
 from siloflow.bridges.lammps import (DENSITY, DIAMETER, LMP_NAMES, Z_REMOVE, BedState, box_bounds, data_file,
                                      drain_commands, dump_commands, find_lmp, floor_commands, mapped_coefficients,
-                                     setup_commands, snapshot_problems, snapshot_steps, thermo_commands)
+                                     setup_commands, sidecar_record, snapshot_problems, snapshot_steps,
+                                     thermo_commands)
 from siloflow.errors import InputError, RunError
 from siloflow.io.atomic import write_json, write_text
 from siloflow.io.h5md import H5MDWriter
@@ -590,17 +591,24 @@ def dump_paths(out: Path) -> list[Path]:
                   key=lambda p: int(p.name.rsplit(".", 1)[1]))
 
 
-def write_dump_sidecars(scn: Scenario, out: Path, steps: list[int], times: np.ndarray) -> None:
+def write_dump_sidecars(scn: Scenario, out: Path, steps: list[int], times: np.ndarray,
+                        discharge: list[int] | None = None, fill_height: float | None = None) -> None:
     """Beside each dump ``dumps/dump.silo.STEP``, the sidecar ``dump.silo.STEP.siloflow.json``
     (io/lammps_dump.py) that ``siloflow analyze`` reads: the frame's time and the container's
     box (the deck's box has a margin of 1 d round the walls and reaches below the floor, so
     the dumps alone would give a container 2 d wider and deeper with its floor at the box's
-    bottom). LAMMPS's ids stay as the dump has them (id_offset 0: 1..N are the start state's
+    bottom), and, as a native run's export has them, the container (``geometry``: orifice,
+    model, ``fill_height``: the bed's, as the deck's export has it), the scale (``units``) and
+    the frame's cumulative ``discharge`` (with reinsertion the dumps' atom count says nothing
+    of it). LAMMPS's ids stay as the dump has them (id_offset 0: 1..N are the start state's
     rows, not siloflow's ids minus one)."""
     box = np.array(scn.box, dtype=np.float64)  # the container, vertical last; the deck is 3D
-    for step, t in zip(steps, times):
+    record = sidecar_record(scn, fill_height)
+    for k, (step, t) in enumerate(zip(steps, times)):
+        if discharge is not None:
+            record["discharge"] = {"steps": [int(step)], "times": [float(t)], "values": [int(discharge[k])]}
         write_sidecar(out / DUMP_DIR / f"dump.silo.{step}", [step], [float(t)], dimension=3, id_offset=0,
-                      floor_z=float(box[-1, 0]), box=box)
+                      floor_z=float(box[-1, 0]), box=box, run=record)
 
 
 def first_dump(out: Path, dt: float):
@@ -693,7 +701,7 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
              "refresh_every_steps": CHUNK, "restart_every_steps": restart_every(scn), "fill": fill}
     if resumed_step is not None:  # wall_s of the frames before it are not known (0)
         stats["resumed_from_step"] = resumed_step
-    write_dump_sidecars(scn, out, steps, times)
+    write_dump_sidecars(scn, out, steps, times, discharge, fill_height=top)
     summary = summarize(scn, _Counts(ids, inside, discharge[-1], work, stats), times, np.array(discharge), wall)
     write_json(out / "summary.json", summary)
     return summary

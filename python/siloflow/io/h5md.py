@@ -286,6 +286,18 @@ class H5MDTrajectory:
     def scenario_text(self) -> str:
         return str(self.file["parameters"].attrs.get("scenario", "")) if "parameters" in self.file else ""
 
+    @property
+    def model(self) -> str | None:
+        """The model that wrote the file ("void", "spot", "dem"), from its resolved scenario; None
+        where it has none (another writer's file)."""
+        import tomllib
+
+        try:
+            model = tomllib.loads(self.scenario_text).get("model")
+        except tomllib.TOMLDecodeError:
+            return None
+        return model if isinstance(model, str) else None
+
     def discharge(self) -> tuple[np.ndarray, np.ndarray]:
         """Times and cumulative discharge counts (zeros where the file records none: ``has_discharge``)."""
         if _DIS not in self.file:

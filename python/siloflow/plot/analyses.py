@@ -115,22 +115,32 @@ def mean_field_figure(mf, path, *, title: str = "") -> Path:
 
 
 def draw_correlation(ax, items, dimension, *, title=""):
+    """C(r) of each test region with error bars, and one spot-model curve for them all: a single
+    fit of ``A C_spot(r; R_s)`` to their C(r) averaged with inverse-variance weights
+    (:func:`~siloflow.analysis.correlation.combined_spot_fit`; the plain mean of the regions'
+    fitted parameters, drawn before, followed one bad fit). Regions left out of that fit (a
+    failed fit, a square sharing particles with another, an outlier) are named in the legend."""
+    from siloflow.analysis.correlation import combined_spot_fit
     from siloflow.theory import spot_correlation
 
-    fits = []
     for k, (label, vc) in enumerate(items):
         ok = vc.pairs > 0
         errorbar(ax, vc.r[ok], vc.C[ok], vc.C_err[ok], fmt="o-", ms=2.5, lw=0.8, color=f"C{k}",
                   label=label)
-        fit = vc.fit_spot_radius(dimension)
-        if np.isfinite(fit.radius):
-            fits.append((fit.radius, fit.amplitude))
     r = np.linspace(0, items[0][1].edges[-1], 300) if items else np.linspace(0, 8, 300)
-    if fits:
-        R, A = np.mean(fits, axis=0)
-        what = "fitted" if len(fits) == 1 else f"mean of the {len(fits)} regions' fits"
+    combined = combined_spot_fit([vc for _, vc in items], dimension) if items else None
+    if combined is not None and np.isfinite(combined.radius):
+        n = len(combined.used)
+        what = "fitted" if n == 1 else f"one fit to the {n} regions' C(r), inverse-variance mean"
+        R, A = combined.radius, combined.amplitude
         ax.plot(r, A * spot_correlation(r, R, dimension), "k--", lw=1.2,
-                label=f"A C_spot(r; R_s), {dimension}D: A = {A:.2f}, R_s = {R:.2f} d ({what}, r ≥ 1 d)")
+                label=f"A C_spot(r; R_s), {dimension}D: A = {pm(A, combined.amplitude_err, '.2f')}, "
+                      f"R_s = {pm(R, combined.radius_err, '.2f')} d\n({what}, r ≥ 1 d)")
+    if combined is not None and combined.left_out:
+        import textwrap
+        why = "\n".join(textwrap.fill(f"{items[k][0]}: {reason}", 70, subsequent_indent="   ")
+                        for k, reason in combined.left_out.items())
+        ax.plot([], [], " ", label=f"left out of the fit:\n{why}")
     ax.axhline(0.0, color="0.6", lw=0.6)
     ax.set_xlabel("r / d")
     ax.set_ylabel("C(r)")
@@ -140,15 +150,25 @@ def draw_correlation(ax, items, dimension, *, title=""):
     ax.grid(alpha=0.3)
 
 
-def correlation_figure(groups, path, *, dimension: int, title: str = "") -> Path:
+def correlation_figure(groups, path, *, dimension: int, title: str = "", notes=()) -> Path:
     """C(r) with error bars: one panel per slice, one curve per test region, and the spot-model
-    form with the fitted radius. ``groups`` = [(panel title, [(label, VelocityCorrelation)])]."""
+    form with the fitted radius. ``groups`` = [(panel title, [(label, VelocityCorrelation)])];
+    ``notes``: lines printed under the panels (how the test squares were fitted to the silo)."""
     plt = pyplot()
-    fig, axes = plt.subplots(1, len(groups), figsize=(5.6 * len(groups), 4.3), squeeze=False)
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.6 * len(groups), 4.3 + 0.18 * len(notes)), squeeze=False)
     for ax, (panel, items) in zip(axes[0], groups):
         draw_correlation(ax, items, dimension, title=panel)
     if title:
         fig.suptitle(title, fontsize=10)
+    if notes:
+        import textwrap
+        lines = [textwrap.fill(f"Note: {n}", int(24 * fig.get_figwidth()), subsequent_indent="   ") for n in notes]
+        rows = sum(t.count("\n") + 1 for t in lines)
+        fig.text(0.01, 0.005, "\n".join(lines), fontsize=6.5, va="bottom", ha="left", color="0.25")
+        fig.tight_layout(rect=(0, min(0.4, 0.012 + 0.12 * rows / fig.get_figheight()), 1, 1))
+        fig.savefig(path, dpi=150)
+        plt.close(fig)
+        return Path(path)
     return save(fig, path)
 
 

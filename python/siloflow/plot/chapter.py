@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from siloflow.analysis.correlation import MIN_SIDE
 from siloflow.errors import InputError
 from siloflow.io.atomic import make_out_dir
 from siloflow.io.trajectory import frame_times
@@ -106,7 +108,8 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
                     progress: bool = False, **source_options) -> dict:
     """Redraw the chapter's figures: from theory alone (Fig. 2-2 tracer density of the void
     model, Fig. 2-4 spot-model C(r)) and from runs (2-6 velocity profiles at two heights, 2-7 and
-    2-8 correlations in three test squares for the wall and bulk slices, 2-9 runs side by side at
+    2-8 correlations in three test squares for the wall and bulk slices, fitted apart into a silo
+    too narrow for the chapter's (:func:`~siloflow.analysis.correlation.fit_test_squares`), 2-9 runs side by side at
     one time, 2-10 overlap close-ups near the orifice). ``runs`` are run directories, H5MD files
     or dumps; ``only`` a subset of :data:`CHAPTER`. Returns {figure: path}."""
     from siloflow.analysis import Options, measure
@@ -137,6 +140,12 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
         label = _run_label(name, geo, len(sources))
         todo = [a for a, f in (("profile", "fig2-6"), ("correlation", "fig2-7"), ("correlation", "fig2-8")) if f in want]
         opts = Options().resolved(geo, len(src.trajectory))
+        # the chapter's squares, fitted apart where the silo is too narrow for them (Options)
+        square_notes = opts.region_notes if "correlation" in todo else []
+        if square_notes and (len(opts.regions) < 3 or opts.side < MIN_SIDE):
+            # fewer regions than the chapter's, or none of a useful size: said on the terminal too
+            for note in square_notes:
+                print(f"siloflow: warning: {label}: Fig. 2-7/2-8: {note}", file=sys.stderr)
         res = measure(src, opts, only=tuple(set(todo)), progress=progress) if todo else None
         if res is not None and res.profile is not None and "fig2-6" in want:
             p = out_dir / f"fig2-6_velocity_profiles{tag}.png"
@@ -156,7 +165,8 @@ def chapter_figures(runs=(), out_dir="figures", *, time: float | None = None, on
                     where = "" if y is None else (f", y > {y[0]:g} d" if not np.isfinite(y[1]) else f", {y[0]:g} < y < {y[1]:g} d")
                     files[f"{fig_id}{tag}"] = correlation_figure(
                         [(f"{what}{where}", items)], out_dir / f"{fig_id}_correlation_{key}{tag}.png",
-                        dimension=geo.dimension, title=f"{label}: velocity correlations")
+                        dimension=geo.dimension, title=f"{label}: velocity correlations, {opts.side:g} d test squares",
+                        notes=square_notes)
         if "fig2-10" in want:
             files[f"fig2-10{tag}"] = overlap_closeups_figure(
                 src.trajectory, out_dir / f"fig2-10_overlap_closeups{tag}.png", title=f"{label}: overlaps near the orifice")

@@ -39,6 +39,7 @@ import numpy as np
 
 from siloflow.analysis.suite import Options, Results, check_options, measure, near_orifice
 from siloflow.analysis.packing import MIN_G_CENTRES
+from siloflow.analysis.correlation import shared_squares as squares_share
 from siloflow.errors import InputError
 from siloflow.interrupt import deferred_interrupt
 from siloflow.io.atomic import json_text, make_out_dir, write_npz, write_text
@@ -287,29 +288,14 @@ class Report:
 
 
 def shared_squares(o: Options, src: Source) -> list[str]:
-    """Notes on test squares that mostly cover the same particles (the default squares, scaled to a
-    narrow silo, or --regions close together): their C(r) then repeat one another."""
-    geo, half = src.geometry, 0.5 * o.side
-    x0, x1 = geo.x_centre - 0.5 * geo.width, geo.x_centre + 0.5 * geo.width
-    z0, z1 = geo.z_floor, geo.z_floor + geo.fill_height
-
-    def square(c):       # within the container: what the correlation can see of it
-        return (max(c[0] - half, x0), min(c[0] + half, x1)), (max(c[1] - half, z0), min(c[1] + half, z1))
-
-    def area(sq):
-        return max(0.0, sq[0][1] - sq[0][0]) * max(0.0, sq[1][1] - sq[1][0])
-
-    notes, regions = [], list(o.regions or ())
-    for i, a in enumerate(regions):
-        for b in regions[i + 1:]:
-            sa, sb = square(a), square(b)
-            both = ((max(sa[0][0], sb[0][0]), min(sa[0][1], sb[0][1])), (max(sa[1][0], sb[1][0]), min(sa[1][1], sb[1][1])))
-            smaller = min(area(sa), area(sb))
-            if smaller > 0 and area(both) > 0.5 * smaller:
-                notes.append(f"the test squares at ({a[0]:g}, {a[1]:g}) and ({b[0]:g}, {b[1]:g}) (side {o.side:g} d) share "
-                             f"{100 * area(both) / smaller:.0f} % of what they cover of the container: their C(r) repeat "
-                             "one another; give --side or --regions")
-    return notes
+    """Notes on test squares that mostly cover the same particles (--regions close together, or
+    a --side too large for the silo): their C(r) then repeat one another."""
+    geo, regions = src.geometry, list(o.regions or ())
+    pairs = squares_share(regions, o.side, (geo.x_centre - 0.5 * geo.width, geo.x_centre + 0.5 * geo.width),
+                          (geo.z_floor, geo.z_floor + geo.fill_height))
+    return [f"the test squares at ({regions[i][0]:g}, {regions[i][1]:g}) and ({regions[j][0]:g}, {regions[j][1]:g}) "
+            f"(side {o.side:g} d) share {100 * f:.0f} % of what they cover of the container: their C(r) repeat "
+            "one another; give --side or --regions" for i, j, f in pairs]
 
 
 #: Below this many centres a frame, g(r) says so (its peaks then rest on a few particles' shells).
@@ -392,7 +378,7 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     opts = options.resolved(src.geometry, len(src.trajectory))
     check_options(opts)
     check_against_source(opts, src, places=check_places)
-    src.notes += shared_squares(opts, src) + unused_y(opts, src)
+    src.notes += opts.region_notes + shared_squares(opts, src) + unused_y(opts, src)
     res = measure(src, opts, progress=progress)
     src.notes += few_g_centres(res)
     data = report(src, res)

@@ -275,6 +275,8 @@ def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: 
     wall = wall_before + time.perf_counter() - wall0
 
     summary = summarize(scenario, model, times, np.array(discharge), wall)
+    if "note" in summary.get("transient", {}):
+        print(f"siloflow: warning: {summary['transient']['note']}", file=sys.stderr)
     summary["startup_s"] = startup
     if startup is None:
         summary["startup_why"] = "no /proc on this system to time the process from its start"
@@ -443,10 +445,48 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
         summary["discharge_rate"]["why"] = summary["discharge_rate_kg_s"]["why"] = why
     if wall <= 0:
         summary["particle_steps_per_s_why"] = "the run took no measurable wall time"
-    note = _target_note(scenario, rate, rate_err, stopped)
+    start_up = transient(scenario, model)
+    short = start_up is not None and duration < 2 * start_up and scenario.orifice.width > 0
+    if start_up is not None:
+        summary["transient"] = {"value": start_up, "unit": "tau", "method": TRANSIENT_METHOD}
+        if short:
+            summary["transient"]["note"] = _transient_note(scenario, duration, start_up,
+                                                             start_up * model.clock.rate)
+    # (a run cut short misses its target for that reason, not the one the target note gives)
+    note = None if short else _target_note(scenario, rate, rate_err, stopped)
     if note:
         summary["discharge_rate"]["note"] = note
     return explain_non_finite(summary)
+
+
+TRANSIENT_METHOD = ("2 / (w x injection rate), w = 1 for the void model: the discharge lags its steady rate by "
+                    "about 1/w events (a spot run's N_s / Q) and is within ~10 % of it after twice that")
+
+
+def transient(scenario: Scenario, model) -> float | None:
+    """The start-up transient of a void or spot run, in tau: ``2 / (w rate)``, ``rate`` the
+    events (voids, spots) per tau and ``w`` the fraction of an event's step a particle takes (a
+    void moves it a whole site: w = 1); None for DEM. The events climb the whole bed the moment
+    they enter (docs/physics.md §2.4, §3.3), so the mean flow is there from the first one, but
+    the discharge is not: the bed gives up about N_s particles (the drain of 1/w spots) before
+    particles leave at the steady rate (measured, docs/measurements.md §5.1: a lag of 0.85-1.0 /
+    (w rate) on spot-quick and a small 3D silo, for several w, radii, dz, b_s and Q; 0.45
+    relaxed), within ~10 % of it after twice that. A void drains its particle at once: the lag
+    is the first void's wait."""
+    if scenario.model not in ("void", "spot"):
+        return None
+    w = model.w if scenario.model == "spot" else 1.0
+    value = 2.0 / (w * model.clock.rate)
+    return value if math.isfinite(value) else None
+
+
+def _transient_note(scenario: Scenario, duration: float, start_up: float, events: float) -> str:
+    """A run shorter than twice its transient (of ``events`` voids or spots): the summary's
+    rate, the slope over the second half of the run, then starts before the discharge is steady."""
+    return (f"run.duration = {duration:g} tau is shorter than twice the {scenario.model} model's start-up transient "
+            f"(~{start_up:.3g} tau = 2 / (w x injection rate), the first {events:.0f} {scenario.model}s, while "
+            f"particles leave below the steady rate): the discharge rate, the slope over the run's second half, "
+            f"measures the start-up; run for at least {2 * start_up:.3g} tau")
 
 
 #: How far a spot run's discharge may miss spot.discharge before its summary says so.
