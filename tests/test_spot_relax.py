@@ -47,10 +47,10 @@ def silo_3d():
             "auto": drained_model("true", SILO_3D, 30.0),
             "auto_w005": drained_model("true", SILO_3D + ["spot.w=0.005"], 30.0),
             # more packings and spot streams, for the seed-to-seed scatter: two for every 10th
-            # step, whose compaction is far beyond it; eight for "auto", whose column change
-            # (its spread 0.007 from one packing to the next, four particles) is bounded
+            # step, whose compaction is far beyond it; 29 for "auto", whose column change (its
+            # spread 0.01 from one packing to the next) is bounded
             **{f"{name}_seed{seed}": drained_model("true", SILO_3D + extra + [f"seed={seed}"], 30.0)
-               for name, extra, seeds in (("every10", ["spot.relax_every=10"], (2, 3)), ("auto", [], range(2, 10)))
+               for name, extra, seeds in (("every10", ["spot.relax_every=10"], (2, 3)), ("auto", [], range(2, 31)))
                for seed in seeds}}
 
 
@@ -76,8 +76,9 @@ def test_the_automatic_intervals_relax_more_often_near_the_floor(silo_3d):
     all within 5 d of the floor, a mean overlap of 0.030-0.032 d, and compacts the column over
     the orifice by 0.04-0.05 (seeds 1-3); "auto", with half as many relaxations in the bulk,
     leaves 0-0.5 % (0-3 particles), 0.016-0.018 d (the overlaps under the 0.015 d tolerance
-    included), and keeps the column (-0.006 to +0.013, seeds 1-9). Each spot still drains about
-    N_s w particles (1.01-1.06 measured)."""
+    included), and keeps the column (+0.004 ± 0.002 over seeds 1-30; before the reinserted
+    particles rolled into pockets, docs/physics.md §3.8, their loose top let it spread: -0.001).
+    Each spot still drains about N_s w particles (1.01-1.06 measured)."""
     (every10, start10), (auto, start), (half_w, start_h) = silo_3d["every10"], silo_3d["auto"], silo_3d["auto_w005"]
     assert (every10.relax_every, every10.relax_every_floor) == (10, 10)
     assert (auto.relax_every, auto.relax_every_floor) == (20, 2)
@@ -92,9 +93,9 @@ def test_the_automatic_intervals_relax_more_often_near_the_floor(silo_3d):
         assert np.mean(ov > 0.1) < 0.005 and ov.mean() < 0.6 * ov10.mean(), (np.mean(ov > 0.1), ov.mean())
 
     # Over three packings and spot streams every 10th step (seeds 1-3: the column's change is
-    # 0.042-0.053, each spot drains 0.88-0.89 N_s w) and nine "auto" (seeds 1-9: -0.006 to
-    # +0.013, mean +0.001; 1.01-1.06 N_s w), means and their standard errors from the seeds'
-    # spread:
+    # 0.042-0.053, each spot drains 0.88-0.89 N_s w) and 30 "auto" (seeds 1-30: mean +0.0041,
+    # standard error 0.0019; nine seeds left 0.0027, too wide to bound it), means and their
+    # standard errors from the seeds' spread:
     def over_seeds(name):
         runs = [silo_3d[name]] + [v for k, v in silo_3d.items() if k.startswith(f"{name}_seed")]
         dphi = [column_fraction(m, m.positions(), 1.0, 10.0) - column_fraction(m, s0, 1.0, 10.0) for m, s0 in runs]
@@ -103,8 +104,8 @@ def test_the_automatic_intervals_relax_more_often_near_the_floor(silo_3d):
 
     (d10, d10_se), (r10, _) = over_seeds("every10")
     (d, d_se), (r, r_se) = over_seeds("auto")
-    # "auto" keeps the column (within 0.01, its counting error, at 3 standard errors of nine
-    # packings: 99 % one-sided with Student's t), relaxing every 10th step compacts it by far
+    # "auto" keeps the column (within 0.01, one packing's spread, at 3 standard errors of 30
+    # packings: 99.7 % one-sided with Student's t), relaxing every 10th step compacts it by far
     # more than the scatter, and each spot drains N_s w within 10 % (the relaxed column
     # dilates a little, so a little more); every 10th, less.
     assert abs(d) + 3 * d_se < 0.01, (d, d_se)
@@ -128,12 +129,16 @@ def test_relaxation_keeps_the_block_motion(silo_3d):
 
 def test_relaxation_in_2d_removes_most_overlaps():
     """2D disks pack denser and order near the floor; relaxation still takes the fraction
-    overlapping by more than 0.1 d from ~75 % to under 10 % (what is left sits by the floor)."""
+    overlapping by more than 0.1 d from ~80 % to under 10 % (what is left sits by the floor),
+    and the mean overlap (gaps count 0) to a tenth: 0.021-0.028 d against 0.23-0.25 d (seeds
+    1-4). (A mean that counted gaps as negative overlaps read lower while reinserted disks lay
+    loose on top.)"""
     extra = ["run.reinsert=true"]
     (basic, _), (relaxed, _) = (drained_model(r, extra + ["spot.relax_every=1"], 40.0) for r in ("false", "true"))
-    assert np.mean(overlaps(basic.positions()) > 0.1) > 0.5
-    ov = overlaps(relaxed.positions())
-    assert np.mean(ov > 0.1) < 0.1 and ov.mean() < 0.02, (np.mean(ov > 0.1), ov.mean())
+    ob, ov = overlaps(basic.positions()), overlaps(relaxed.positions())
+    assert np.mean(ob > 0.1) > 0.5
+    mean, mean_basic = np.maximum(ov, 0.0).mean(), np.maximum(ob, 0.0).mean()
+    assert np.mean(ov > 0.1) < 0.1 and mean < 0.15 * mean_basic, (np.mean(ov > 0.1), mean, mean_basic)
 
 
 def test_relaxation_without_flow_leaves_a_valid_packing_valid():

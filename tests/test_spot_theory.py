@@ -126,8 +126,9 @@ def test_velocity_profile_variance_grows_as_2_b_s_z():
 
 def test_discharge_matches_the_target():
     """Each spot drains N_s w particles, N_s measured on the packing. Over one silo volume of
-    drainage; longer runs with reinsertion come out lower (10 % after two volumes) as the
-    re-deposited packing loosens and spots find fewer particles: the density problem again."""
+    drainage (reinserted particles roll into pockets, docs/physics.md §3.8, so that longer runs
+    stay on target too: 6.13 per tau against 6 over the second volume of spot-quick; a top
+    that stayed loose had drained 10 % less after two volumes)."""
     from siloflow.run.loop import run, steady_rate
     from siloflow.scenario import load_scenario
     from siloflow.io.h5md import H5MDTrajectory

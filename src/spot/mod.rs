@@ -11,10 +11,10 @@
 //!
 //! Particles are confined by the side walls and the floor (spots would otherwise push them
 //! through); one whose centre drops below z = 0 over the orifice leaves, or with reinsertion
-//! is dropped back onto the top of the packing into a hollow at a random lateral position:
-//! the particles that left during an epoch (of [`EPOCH`] spots, or fewer where the caller ends
-//! it: at a snapshot) rain back when its last spot has left, in the order they left, from the
-//! model's own stream.
+//! is dropped back onto the top of the packing at a random lateral position and rolls into a
+//! stable pocket ([`deposit`]): the particles that left during an epoch (of [`EPOCH`] spots,
+//! or fewer where the caller ends it: at a snapshot) rain back when its last spot has left, in
+//! the order they left, from the model's own stream.
 //!
 //! A spot's steps are drawn one by one and applied in batches: the particles move in their
 //! cells' slots ([`store`]) and are filed anew once a batch. With `relax` a batch is the
@@ -28,6 +28,7 @@
 //! number of threads. Each thread climbs the spots through its own band of heights, so that
 //! the cells there stay in its core's cache.
 
+pub mod deposit;
 pub mod packing;
 pub mod relax;
 pub mod simd;
@@ -38,6 +39,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::*};
 use crate::cells::CellGrid;
 use crate::geometry::Container;
 use crate::rng::Stream;
+use deposit::Deposit;
 use relax::{Relax, Relaxer};
 use store::Store;
 
@@ -63,7 +65,7 @@ pub struct SpotConfig {
     pub reinsert: bool,
     pub relax: Option<Relax>,
     /// Top of the neighbour grid, and a height no spot climbs past (a safety net): set it
-    /// well above the packing, which may rise as reinserted particles settle loosely.
+    /// well above the packing, which may rise as reinserted particles settle.
     pub ceiling: f64,
     pub seed: u64,
 }
@@ -420,20 +422,28 @@ impl SpotModel {
         self.overlapped_chunks += overlapped.into_inner();
     }
 
-    /// Drop particle `p` (which has left) straight down at a random lateral position until it
-    /// touches the packing; of a few tries the lowest wins, as a grain rolls into a hollow
-    /// (dropping it where it left would stack a tower over the orifice).
+    /// Rain particle `p` (which has left) back onto the packing: dropped straight down at a
+    /// random lateral position, it rolls over the particles it touches (which stay put) into a
+    /// stable pocket ([`deposit`]: on three supports, two in 2D, a wall or the floor among them
+    /// where it meets one). Of a few tries the lowest pocket wins (the surface then stays as
+    /// level as a poured one; dropping it where it left would stack a tower over the orifice).
     fn reinsert(&mut self, p: usize) {
         let dim = self.cfg.dim;
-        let c = self.cfg.container.clone();
-        let mut best = [0.0, 0.0, f64::INFINITY];
+        let c = &self.cfg.container;
+        let deposit = Deposit::new(&self.cells, c, dim);
+        let (mut best, mut drop) = ([0.0, 0.0, f64::INFINITY], [0.0; 3]);
         for _ in 0..REINSERT_TRIES {
             let x = (c.half_width() - 0.5) * (2.0 * self.rng.uniform() - 1.0);
             let y = if dim == 3 { (0.5 * c.depth - 0.5) * (2.0 * self.rng.uniform() - 1.0) } else { 0.0 };
-            let z = self.resting_height(x, y);
-            if z < best[2] {
-                best = [x, y, z];
+            let (first, rest) = deposit.settle(x, y);
+            if rest[2] < best[2] {
+                (best, drop) = (rest, first);
             }
+        }
+        // (the roll's contacts are exact to rounding; should one ever end in an overlap, the
+        // first contact of the drop, which overlaps nothing, is taken instead)
+        if !deposit.clear(best, 1e-6) {
+            best = drop;
         }
         let slot = &mut self.pos[p * dim..(p + 1) * dim];
         slot[0] = best[0];
@@ -442,30 +452,6 @@ impl SpotModel {
         }
         slot[dim - 1] = best[2];
         self.cells.insert(p as u32, &self.pos[p * dim..(p + 1) * dim]);
-    }
-
-    /// Height at which a sphere dropped down the vertical line (x, y) first touches another
-    /// (or the floor): scan the column's cell layers from the top down, stopping below the
-    /// highest contact found.
-    fn resting_height(&self, x: f64, y: f64) -> f64 {
-        let dim = self.cfg.dim;
-        let g = &self.cells.grid;
-        let mut rest: f64 = 0.5;
-        let mut probe = [x, y, 0.0];
-        for layer in (0..g.n[dim - 1]).rev() {
-            let bottom = g.lo[dim - 1] + layer as f64 * g.size;
-            if bottom + g.size + 1.0 < rest {
-                break; // nothing lower can hold it higher
-            }
-            probe[dim - 1] = bottom + 0.5 * g.size;
-            self.cells.for_each_candidate(&probe[..dim], 0.5 * g.size, |_, c| {
-                let h2 = (c[0] - x).powi(2) + if dim == 3 { (c[1] - y).powi(2) } else { 0.0 };
-                if h2 < 1.0 {
-                    rest = rest.max(c[dim - 1] + (1.0 - h2).sqrt());
-                }
-            });
-        }
-        rest
     }
 }
 
@@ -929,6 +915,190 @@ mod tests {
         }
     }
 
+    /// A model of the particles `pos` (a bed that the tests only rain onto), with room for
+    /// `extra` more, out of the packing, to rain back.
+    fn bed(dim: usize, width: f64, depth: f64, mut pos: Vec<f64>, extra: usize) -> SpotModel {
+        let container = Container { width, depth, orifice_shape: OrificeShape::Slit, orifice_width: 2.0 };
+        pos.extend(std::iter::repeat_n(f64::NAN, extra * dim));
+        let cfg = SpotConfig { container, dim, radius: 2.5, b_s: 1.0, dz: 0.2, w: 0.05, rule: Rule::Midpoint, reinsert: true,
+                               relax: None, ceiling: 60.0, seed: 3 };
+        SpotModel::new(cfg, pos).unwrap()
+    }
+
+    /// Whether a particle at `x` (`(x, y, z)`, y = 0 in 2D) rests in `m`'s packing, found
+    /// without the roll's machinery: it overlaps nothing by more than 1e-7, and the up
+    /// direction lies in the cone of its contacts' normals (the spheres, walls and floor within
+    /// 1e-7 of it; some `dim` of them, by Carathéodory). Returns that and the spheres it touches.
+    fn rests(m: &SpotModel, x: [f64; 3]) -> (bool, usize) {
+        let (dim, c) = (m.cfg.dim, &m.cfg.container);
+        let mut normals: Vec<[f64; 3]> = Vec::new();
+        let mut overlap = false;
+        for q in 0..m.n_particles() {
+            if !m.cells.contains(q as u32) {
+                continue;
+            }
+            let y = m.cells.position(q as u32);
+            let y = if dim == 3 { y } else { [y[0], 0.0, y[1]] };
+            let w = [x[0] - y[0], x[1] - y[1], x[2] - y[2]];
+            let r = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+            if r == 0.0 {
+                continue; // itself
+            }
+            overlap |= r < 1.0 - 1e-7;
+            if r < 1.0 + 1e-7 {
+                normals.push([w[0] / r, w[1] / r, w[2] / r]);
+            }
+        }
+        let balls = normals.len();
+        let (wx, wy) = (c.half_width() - 0.5, 0.5 * c.depth - 0.5);
+        for (gap, n) in [(wx - x[0], [-1.0, 0.0, 0.0]), (wx + x[0], [1.0, 0.0, 0.0]), (x[2] - 0.5, [0.0, 0.0, 1.0])]
+            .into_iter().chain((dim == 3).then_some([(wy - x[1], [0.0, -1.0, 0.0]), (wy + x[1], [0.0, 1.0, 0.0])]).into_iter().flatten())
+        {
+            overlap |= gap < -1e-7;
+            if gap < 1e-7 {
+                normals.push(n);
+            }
+        }
+        // up = sum of lambda_i n_i, lambda >= 0, over the subsets of `dim` contacts (in 2D the
+        // (x, z) components)
+        let det2 = |a: [f64; 3], b: [f64; 3]| a[0] * b[2] - a[2] * b[0];
+        let det3 = |a: [f64; 3], b: [f64; 3], c: [f64; 3]| {
+            a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])
+        };
+        let up = [0.0, 0.0, 1.0];
+        let k = normals.len();
+        let mut held = normals.iter().any(|n| n[2] > 1.0 - 1e-12); // the floor, or a sphere right below
+        for i in 0..k {
+            for j in i + 1..k {
+                if dim == 2 {
+                    let d = det2(normals[i], normals[j]);
+                    if d.abs() > 1e-9 {
+                        let (li, lj) = (det2(up, normals[j]) / d, det2(normals[i], up) / d);
+                        held |= li >= -1e-9 && lj >= -1e-9;
+                    }
+                    continue;
+                }
+                for l in j + 1..k {
+                    let (a, b, cc) = (normals[i], normals[j], normals[l]);
+                    let d = det3(a, b, cc);
+                    if d.abs() > 1e-9 {
+                        let lam = [det3(up, b, cc) / d, det3(a, up, cc) / d, det3(a, b, up) / d];
+                        held |= lam.iter().all(|&v| v >= -1e-9);
+                    }
+                }
+            }
+        }
+        (held && !overlap, balls)
+    }
+
+    #[test]
+    fn a_particle_rained_back_rolls_into_a_pocket() {
+        // 3D: onto a triangular layer of spheres (spacing 1.05, not touching) on the floor, it
+        // rests in a hollow on three of them, 0.5 + sqrt(1 - a^2/3) high; from any drop point
+        // (near the walls: on spheres and a wall, or the floor); never overlapping
+        let a = 1.05f64;
+        let (width, depth) = (16.0, 8.0);
+        let mut layer = Vec::new();
+        for row in 0..8 {
+            let y = -3.5 + row as f64 * a * 3f64.sqrt() / 2.0;
+            let mut x = -7.5 + if row % 2 == 1 { 0.5 * a } else { 0.0 };
+            while x <= 7.5 {
+                layer.extend([x, y, 0.5]);
+                x += a;
+            }
+        }
+        let m = bed(3, width, depth, layer, 0);
+        let deposit = Deposit::new(&m.cells, &m.cfg.container, 3);
+        let pocket = 0.5 + (1.0 - a * a / 3.0).sqrt();
+        let mut rng = Stream::new(1);
+        let (mut inner, mut pieces_seen) = (0, 0);
+        for _ in 0..400 {
+            let (x, y) = (7.5 * (2.0 * rng.uniform() - 1.0), 3.5 * (2.0 * rng.uniform() - 1.0));
+            let (drop, rest) = deposit.settle(x, y);
+            let (held, balls) = rests(&m, rest);
+            assert!(held, "dropped at ({x}, {y}): not at rest at {rest:?}");
+            assert!(rest[2] <= drop[2] + 1e-12);
+            pieces_seen += (rest != drop) as usize;
+            if rest[0].abs() < 6.0 && rest[1].abs() < 1.5 {
+                assert!((rest[2] - pocket).abs() < 1e-9 && balls == 3, "{rest:?} on {balls}, pocket {pocket}");
+                inner += 1;
+            }
+        }
+        assert!(inner > 100 && pieces_seen > 390, "{inner} {pieces_seen}");
+        // 2D: onto a row of disks 1.2 apart, between two of them, 1.3 high
+        let row: Vec<f64> = (0..14).flat_map(|i| [-7.8 + 1.2 * i as f64, 0.5]).collect();
+        let m = bed(2, 17.0, 1.0, row, 0);
+        let deposit = Deposit::new(&m.cells, &m.cfg.container, 2);
+        for i in 0..300 {
+            let x = -8.0 + 16.0 * (i as f64 + 0.5) / 300.0;
+            let (_, rest) = deposit.settle(x, 0.0);
+            let (held, balls) = rests(&m, rest);
+            assert!(held, "dropped at {x}: not at rest at {rest:?}");
+            if rest[0].abs() < 7.0 {
+                assert!((rest[2] - 1.3).abs() < 1e-9 && balls == 2, "{rest:?} on {balls}");
+            }
+        }
+        // a lone sphere (disk) on the floor: over it, down its side to the floor beside it
+        for dim in [2, 3] {
+            let m = bed(dim, 10.0, 8.0, if dim == 3 { vec![0.0, 0.0, 0.5] } else { vec![0.0, 0.5] }, 0);
+            let deposit = Deposit::new(&m.cells, &m.cfg.container, dim);
+            let (x, y) = if dim == 3 { (0.3, -0.2) } else { (0.3, 0.0) };
+            let (drop, rest) = deposit.settle(x, y);
+            let h = (rest[0] * rest[0] + rest[1] * rest[1]).sqrt();
+            assert!(drop[2] > 1.4 && (rest[2] - 0.5).abs() < 1e-12 && (h - 1.0).abs() < 1e-9, "dim {dim}: {rest:?}");
+            assert!((rest[1] * x - rest[0] * y).abs() < 1e-9 && rest[0] > 0.0, "dim {dim}: off the vertical plane, {rest:?}");
+        }
+    }
+
+    #[test]
+    fn rained_back_particles_rest_on_the_packing_overlapping_none() {
+        // 150 particles rained one after another onto a random packing (each tried at
+        // REINSERT_TRIES places, the lowest kept): every one rests on the particles below it,
+        // or a wall, overlapping none of them
+        for dim in [2, 3] {
+            let container = Container { width: 12.0, depth: 6.0, orifice_shape: OrificeShape::Slit, orifice_width: 2.0 };
+            let phi = if dim == 3 { 0.58 } else { 0.78 };
+            let packing = random_packing(&container, dim, 8.0, phi, 0.02, 1200, 7);
+            let n = packing.positions.len() / dim;
+            let mut m = bed(dim, 12.0, 6.0, packing.positions, 150);
+            for p in n..n + 150 {
+                m.reinsert(p);
+            }
+            for p in n..n + 150 {
+                let x = m.cells.position(p as u32);
+                let x = if dim == 3 { x } else { [x[0], 0.0, x[1]] };
+                let (held, balls) = rests(&m, x);
+                assert!(held && balls >= 1, "dim {dim}: particle {p} at {x:?} does not rest ({balls} spheres)");
+            }
+        }
+    }
+
+    #[test]
+    fn dropped_one_by_one_onto_the_floor_they_pack_as_visscher_bolsterli() {
+        // each dropped at a uniform random point and rolled to rest on those before it: random
+        // sequential deposition, phi 0.582 in 3D (Visscher & Bolsterli 1972; 0.5822 measured
+        // here over 8 streams, sd 0.010 a pile), 0.822 in 2D (sd 0.006), away from the walls
+        // and the floor and 4 d below the top; within 4 sd
+        for (dim, width, depth, n, want, sd) in [(2, 40.0, 1.0, 1500, 0.822, 0.006), (3, 16.0, 16.0, 3000, 0.582, 0.010)] {
+            let mut m = bed(dim, width, depth, vec![], n);
+            m.rng = Stream::new(100);
+            let c = m.cfg.container.clone();
+            for p in 0..n {
+                let x = (c.half_width() - 0.5) * (2.0 * m.rng.uniform() - 1.0);
+                let y = if dim == 3 { (0.5 * c.depth - 0.5) * (2.0 * m.rng.uniform() - 1.0) } else { 0.0 };
+                let (_, r) = Deposit::new(&m.cells, &c, dim).settle(x, y);
+                m.cells.insert(p as u32, &if dim == 3 { r.to_vec() } else { vec![r[0], r[2]] });
+            }
+            let at: Vec<[f64; 3]> = (0..n).map(|p| m.cells.position(p as u32)).collect();
+            let top = at.iter().map(|x| x[dim - 1]).fold(0.0, f64::max);
+            let inner = |x: &&[f64; 3]| x[0].abs() < 0.5 * width - 3.0 && (dim == 2 || x[1].abs() < 0.5 * depth - 3.0)
+                && x[dim - 1] > 3.0 && x[dim - 1] < top - 4.0;
+            let (area, v) = if dim == 3 { ((width - 6.0) * (depth - 6.0), std::f64::consts::PI / 6.0) } else { (width - 6.0, std::f64::consts::PI / 4.0) };
+            let phi = at.iter().filter(inner).count() as f64 * v / (area * (top - 7.0));
+            assert!((phi - want).abs() < 4.0 * sd, "dim {dim}: phi {phi}, Visscher-Bolsterli {want}");
+        }
+    }
+
     #[test]
     fn restored_state_continues_bit_for_bit() {
         let mut a = model(2, Rule::Midpoint, true, 4.0, 3);
@@ -942,3 +1112,4 @@ mod tests {
         assert_eq!(a.state(), c.state());
     }
 }
+

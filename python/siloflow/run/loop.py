@@ -496,8 +496,8 @@ TARGET_SLACK = 0.2
 def _target_note(scenario: Scenario, rate: float, err: float, stopped) -> str | None:
     """Where a spot run's steady discharge misses its target ``spot.discharge`` by more than
     TARGET_SLACK and three standard errors: its spots are injected for N_s w particles each, as
-    the packing was at the start, and a spot drains less where the packing has loosened (a
-    reinserted bed) or w is large."""
+    the packing was at the start, and a spot drains less where the packing has loosened (by
+    the spots' own dilation, or a bed that is not the one the target assumed) or w is large."""
     from siloflow.scenario.limits import DEFAULT_DISCHARGE
 
     sp = scenario.spot
@@ -508,7 +508,7 @@ def _target_note(scenario: Scenario, rate: float, err: float, stopped) -> str | 
         return None
     return (f"{rate:.4g} ± {err:.2g} particles/tau, {100 * (rate - target) / target:+.0f} % off spot.discharge = "
             f"{target:g}: spots are injected for N_s w particles each, as the packing was at the start; a "
-            "packing loosened by reinsertion, or a large spot.w, drains less a spot")
+            "loosened packing, or a large spot.w, drains less a spot")
 
 
 def explain_non_finite(data: dict) -> dict:
