@@ -254,15 +254,19 @@ def test_a_bed_at_rest_analyses_without_warnings(tmp_path, capsys):
 
 
 def test_test_squares_that_cover_the_same_particles_are_noted(void_run, tmp_path, capsys):
-    """On a narrow silo the default C(r) squares (side 16 d) cover the same particles: a note says
-    so, naming them; squares apart get none."""
+    """On a narrow silo the default C(r) squares (side 16 d) would cover the same particles: they
+    are fitted apart, and a note says how; --regions that cover the same particles get a note
+    naming them; squares apart get none."""
     out = tmp_path / "narrow"
     assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures", "--set", "container.width=10",
                  "--set", "run.duration=2", "--set", "run.snapshot_interval=1"]) == 0
     capsys.readouterr()
     assert main(["analyze", str(out), "--no-figures", "--quiet"]) == 0
     printed = capsys.readouterr().out
-    assert "note: the test squares at (0, " in printed and "share 100 % of what they cover" in printed, printed
+    assert "note: test squares of 10 d, not 16 d" in printed and "share" not in printed, printed
+    assert main(["analyze", str(out), "--no-figures", "--quiet", "--regions=0:10,1:10", "--out", str(tmp_path / "close")]) == 0
+    printed = capsys.readouterr().out
+    assert "note: the test squares at (0, 10) and (1, 10)" in printed and "share 100 % of what they cover" in printed, printed
     assert main(["analyze", str(out), "--no-figures", "--quiet", "--side", "3", "--regions=-3:10,3:10",
                  "--out", str(tmp_path / "apart")]) == 0
     assert "test squares" not in capsys.readouterr().out
