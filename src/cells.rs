@@ -44,6 +44,17 @@ impl CellGrid {
         if k <= 0.0 { 0 } else { (k as usize).min(self.n[a] - 1) }
     }
 
+    /// [`CellGrid::cell_of`] with the dimension a constant (`D` = `self.dim`; the loop unrolls).
+    #[inline(always)]
+    pub fn cell_of_in<const D: usize>(&self, p: &[f64; 3]) -> usize {
+        debug_assert_eq!(D, self.dim);
+        let mut idx = 0;
+        for a in (0..D).rev() {
+            idx = idx * self.n[a] + self.axis(a, p[a]);
+        }
+        idx
+    }
+
     /// Index of the cell holding point `p` (clamped into the grid).
     #[inline]
     pub fn cell_of(&self, p: &[f64]) -> usize {

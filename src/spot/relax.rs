@@ -76,10 +76,13 @@ fn dist2(x: &[f64; 3], c: &[f64; 3]) -> f64 {
 /// moved it.
 #[inline(always)]
 fn role_of(inside: bool, flags: u8) -> Role {
-    [Role::Fixed, Role::Relaxes, Role::Block][inside as usize * (1 + (flags & MOVED != 0) as usize)]
+    ROLES[inside as usize * (1 + (flags & MOVED != 0) as usize)]
 }
 
+const ROLES: [Role; 4] = [Role::Fixed, Role::Relaxes, Role::Block, Role::Fixed];
+
 #[derive(Clone, Copy, Debug, PartialEq)]
+#[repr(u8)]
 enum Role {
     /// Around the region: pushes, is not pushed.
     Fixed,
@@ -97,10 +100,11 @@ pub struct Relaxer {
     /// The spot's radius.
     radius: f64,
     container: Container,
-    /// The particles gathered, in the order found: slots, roles, local cells.
+    /// The particles gathered, in the order found: slots, local cells with roles
+    /// (`cell << 2 | role`), positions.
     found_idx: Vec<u32>,
-    found_role: Vec<Role>,
-    cell: Vec<u32>,
+    found_code: Vec<u32>,
+    found_x: [Vec<f64>; 3],
     /// The same in cell order, where the sweep works: slots, roles, coordinates one array per
     /// axis (padded by `PAD` far-away entries so that a vector load past a row's end stays in
     /// bounds), and what the pairs pushed each.
@@ -128,8 +132,8 @@ impl Relaxer {
             radius,
             container,
             found_idx: Vec::new(),
-            found_role: Vec::new(),
-            cell: Vec::new(),
+            found_code: Vec::new(),
+            found_x: [Vec::new(), Vec::new(), Vec::new()],
             idx: Vec::new(),
             role: Vec::new(),
             soa: [Vec::new(), Vec::new(), Vec::new()],
@@ -162,21 +166,38 @@ impl Relaxer {
             self.sweep::<2>(n_axis, relax.strength);
         }
         let back = self.block_take_back(dim);
+        self.write_back(store, &back, touched)
+    }
+
+    /// Write the relaxed particles back into their slots (the block's less `back`) and mark
+    /// them [`RELAXED`], appending to `touched` the slots marked first; returns how many.
+    fn write_back(&self, store: &mut Store, back: &[f64; 3], touched: &mut Vec<u32>) -> usize {
+        let n = self.idx.len();
+        touched.reserve(n);
+        let (mut t, out) = (touched.len(), touched.as_mut_ptr());
         let mut relaxed = 0;
-        for (i, &s) in self.idx.iter().enumerate() {
-            if self.role[i] != Role::Fixed {
-                let s = s as usize;
-                let block = (self.role[i] == Role::Block) as u8 as f64;
+        for i in 0..n {
+            // SAFETY: i < n, the length of idx, role and (less the padding) soa; the slots are
+            // the store's; touched has room for n more
+            unsafe {
+                let role = *self.role.get_unchecked(i);
+                if role == Role::Fixed {
+                    continue;
+                }
+                let s = *self.idx.get_unchecked(i) as usize;
+                let block = (role == Role::Block) as u8 as f64;
                 for a in 0..3 {
-                    store.x[a][s] = self.soa[a][i] - block * back[a];
+                    *store.x[a].get_unchecked_mut(s) = *self.soa[a].get_unchecked(i) - block * back[a];
                 }
-                if store.flags[s] == 0 {
-                    touched.push(s as u32);
-                }
-                store.flags[s] |= RELAXED;
+                let f = store.flags.get_unchecked_mut(s);
+                *out.add(t) = s as u32;
+                t += (*f == 0) as usize;
+                *f |= RELAXED;
                 relaxed += 1;
             }
         }
+        // SAFETY: the first t entries are written, within the capacity reserved
+        unsafe { touched.set_len(t) };
         relaxed
     }
 
@@ -226,34 +247,46 @@ impl Relaxer {
 
     /// Counting sort of the gathered particles into a local grid of `n_axis` cells a side, with
     /// their roles (within `reach2` of `centre`, moved or not): each cell's particles
-    /// contiguous, their coordinates scattered straight into the sweep's arrays.
+    /// contiguous, their coordinates scattered straight into the sweep's arrays. Each gathered
+    /// slot is read once (its position kept in `found_x`), and the loops index unchecked: the
+    /// bounds checks and reloads were half of this sort's time.
     fn sort_into_cells<const D: usize>(&mut self, store: &Store, centre: &[f64; 3], reach2: f64, halo: f64, n_axis: usize,
                                       size: f64) {
         let n_cells = n_axis.pow(D as u32);
-        let Relaxer { found_idx, found_role, cell, idx, role, soa, start, fill, relaxing, .. } = self;
+        let Relaxer { found_idx, found_code, found_x, idx, role, soa, start, fill, relaxing, .. } = self;
         let n = found_idx.len();
         let per_size = 1.0 / size; // (a rounding off by one cell is within the search's slack)
         let top = (n_axis - 1) as f64;
+        let corner = [centre[0] - halo, centre[1] - halo, centre[2] - halo];
         let [p0, p1, p2] = &store.x;
-        found_role.clear();
-        cell.clear();
+        let flags = &store.flags[..];
+        found_code.resize(n, 0);
+        for v in found_x.iter_mut() {
+            v.resize(n, 0.0);
+        }
         start.clear();
         start.resize(n_cells + 1, 0);
         // each gathered particle's position, role and local cell
-        for &s in found_idx.iter() {
-            let s = s as usize;
-            let x = [p0[s], p1[s], p2[s]];
-            found_role.push(role_of(dist2(&x, centre) < reach2, store.flags[s]));
-            let mut c = 0;
-            for a in (0..D).rev() {
-                // within [0, n_axis - 1] (gathered particles lie within the halo: the clamps
-                // only catch roundings), so the cast needs no checks
-                let k = ((x[a] - (centre[a] - halo)) * per_size).max(0.0).min(top);
-                // SAFETY: k is finite and in [0, n_axis - 1]
-                c = c * n_axis + unsafe { k.to_int_unchecked::<u32>() } as usize;
+        for k in 0..n {
+            // SAFETY: k < n, the length of found_idx, found_code and found_x; the gathered
+            // slots are the store's, within its axes and flags; c < n_cells (below)
+            unsafe {
+                let s = *found_idx.get_unchecked(k) as usize;
+                let x = [*p0.get_unchecked(s), *p1.get_unchecked(s), *p2.get_unchecked(s)];
+                let r = role_of(dist2(&x, centre) < reach2, *flags.get_unchecked(s));
+                let mut c = 0;
+                for a in (0..D).rev() {
+                    // within [0, n_axis - 1] (gathered particles lie within the halo: the clamps
+                    // only catch roundings), so the cast needs no checks
+                    let q = ((x[a] - corner[a]) * per_size).max(0.0).min(top);
+                    c = c * n_axis + q.to_int_unchecked::<u32>() as usize;
+                }
+                for a in 0..3 {
+                    *found_x[a].get_unchecked_mut(k) = x[a];
+                }
+                *found_code.get_unchecked_mut(k) = (c as u32) << 2 | r as u32;
+                *start.get_unchecked_mut(c + 1) += 1;
             }
-            cell.push(c as u32);
-            start[c + 1] += 1;
         }
         for c in 0..n_cells {
             start[c + 1] += start[c];
@@ -272,18 +305,20 @@ impl Relaxer {
         relaxing.clear();
         relaxing.resize(n_cells, false);
         let [s0, s1, s2] = soa;
-        for (i, &c) in cell.iter().enumerate() {
-            let c = c as usize;
-            relaxing[c] |= found_role[i] != Role::Fixed;
-            let k = fill[c] as usize;
-            fill[c] += 1;
-            let s = found_idx[i];
-            idx[k] = s;
-            role[k] = found_role[i];
-            let s = s as usize;
-            s0[k] = p0[s];
-            s1[k] = p1[s];
-            s2[k] = p2[s];
+        for k in 0..n {
+            // SAFETY: k < n; a code's cell is < n_cells, and fill[c] < start[c + 1] <= n
+            unsafe {
+                let code = *found_code.get_unchecked(k);
+                let (c, r) = ((code >> 2) as usize, ROLES[(code & 3) as usize]);
+                *relaxing.get_unchecked_mut(c) |= r != Role::Fixed;
+                let d = *fill.get_unchecked(c) as usize;
+                *fill.get_unchecked_mut(c) += 1;
+                *idx.get_unchecked_mut(d) = *found_idx.get_unchecked(k);
+                *role.get_unchecked_mut(d) = r;
+                *s0.get_unchecked_mut(d) = *found_x[0].get_unchecked(k);
+                *s1.get_unchecked_mut(d) = *found_x[1].get_unchecked(k);
+                *s2.get_unchecked_mut(d) = *found_x[2].get_unchecked(k);
+            }
         }
     }
 

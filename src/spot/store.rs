@@ -284,31 +284,46 @@ impl Store {
         n
     }
 
-    /// Move the particles in slots `hits` by `-step` (the dimension a constant: the loops unroll).
+    /// Move the particles in slots `hits` by `-step` (the dimension a constant: the loops
+    /// unroll), confined as [`Container::confine`] does. Whether a slot is marked first (and
+    /// so appended to `touched`) is a coin toss in a batch whose steps overlap: it is counted,
+    /// not branched on.
     #[inline(always)]
     fn move_hits<const D: usize>(&mut self, container: &Container, step: &[f64; 3], hits: &[u32],
                                  touched: &mut Vec<u32>, left: &mut Vec<(u32, [f64; 3])>) {
+        let walls = walls(container);
+        let [x0, x1, x2] = &mut self.x;
+        let flags = &mut self.flags[..];
+        touched.reserve(hits.len());
+        let mut t = touched.len();
+        let out = touched.as_mut_ptr();
         for &s in hits {
             let s = s as usize;
-            let before = [self.x[0][s], self.x[1][s], self.x[2][s]];
-            let mut x = before;
-            for a in 0..D {
-                x[a] -= step[a];
-            }
-            container.confine(&mut x[..D], 0.5);
-            if self.flags[s] == 0 {
-                touched.push(s as u32);
-            }
-            self.flags[s] |= MOVED;
-            if x[D - 1] < 0.0 {
-                x = [FAR; 3];
-                self.flags[s] |= GONE;
-                left.push((s as u32, before));
-            }
-            for (a, v) in self.x.iter_mut().enumerate() {
-                v[s] = x[a];
+            // SAFETY: hits are slots of the store (within its axes and flags); `touched` has
+            // room for one more entry per hit
+            unsafe {
+                let before = [*x0.get_unchecked(s), *x1.get_unchecked(s), *x2.get_unchecked(s)];
+                let mut x = before;
+                for a in 0..D {
+                    x[a] -= step[a];
+                }
+                confine::<D>(container, &walls, &mut x);
+                let f = *flags.get_unchecked(s);
+                *out.add(t) = s as u32;
+                t += (f == 0) as usize;
+                *flags.get_unchecked_mut(s) = f | MOVED;
+                if x[D - 1] < 0.0 {
+                    x = [FAR; 3];
+                    *flags.get_unchecked_mut(s) |= GONE;
+                    left.push((s as u32, before));
+                }
+                *x0.get_unchecked_mut(s) = x[0];
+                *x1.get_unchecked_mut(s) = x[1];
+                *x2.get_unchecked_mut(s) = x[2];
             }
         }
+        // SAFETY: the first t entries are written, t <= the capacity reserved
+        unsafe { touched.set_len(t) };
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -352,6 +367,37 @@ impl Store {
         n
     }
 
+    /// Clear the marks of the slots in `touched`, confine the particles there (the relaxed
+    /// ones need it; for those only the spot moved, confined at every step, it changes
+    /// nothing, and it costs less than a branch on which is which), and overwrite the first
+    /// entries of `touched` with the particles to take out or file anew (bit 31: gone).
+    /// Returns how many.
+    #[inline(always)]
+    fn clear_marks<const D: usize>(&mut self, container: &Container, touched: &mut [u32]) -> usize {
+        let walls = walls(container);
+        let mut n = 0;
+        for k in 0..touched.len() {
+            // SAFETY: k < touched.len() and n <= k; the touched are slots of the store
+            unsafe {
+                let s = *touched.get_unchecked(k) as usize;
+                let f = *self.flags.get_unchecked(s);
+                *self.flags.get_unchecked_mut(s) = 0;
+                let mut x = [*self.x[0].get_unchecked(s), *self.x[1].get_unchecked(s), *self.x[2].get_unchecked(s)];
+                let gone = f & GONE != 0;
+                if !gone {
+                    confine::<D>(container, &walls, &mut x);
+                    for a in 0..D {
+                        *self.x[a].get_unchecked_mut(s) = x[a];
+                    }
+                }
+                let refile = gone || x[D - 1] < 0.0 || self.grid.cell_of_in::<D>(&x) != self.cell_of_slot(s);
+                *touched.get_unchecked_mut(n) = *self.id.get_unchecked(s) | (gone as u32) << 31;
+                n += refile as usize;
+            }
+        }
+        n
+    }
+
     /// End a batch: the particles that left during its steps (`left`, in the order they left)
     /// and those the relaxation pushed below the floor are taken out and appended to
     /// `departed`, their last position above the floor written into `pos`; the relaxed ones
@@ -368,24 +414,7 @@ impl Store {
         // are done. The others (gone, departing or filed anew), by particle: taking one out
         // of its cell moves another into its slot. The order they are taken in is the
         // touched order either way.
-        let mut n = 0;
-        for k in 0..touched.len() {
-            let s = touched[k] as usize;
-            let f = self.flags[s];
-            self.flags[s] = 0;
-            let mut x = [self.x[0][s], self.x[1][s], self.x[2][s]];
-            if f & RELAXED != 0 {
-                container.confine(&mut x[..dim], 0.5);
-                for (a, v) in self.x.iter_mut().enumerate() {
-                    v[s] = x[a];
-                }
-            }
-            let leaves = f & GONE != 0 || x[dim - 1] < 0.0;
-            if leaves || self.grid.cell_of(&x[..dim]) != self.cell_of_slot(s) {
-                touched[n] = self.id[s] | if f & GONE != 0 { 1 << 31 } else { 0 };
-                n += 1;
-            }
-        }
+        let n = if dim == 3 { self.clear_marks::<3>(container, touched) } else { self.clear_marks::<2>(container, touched) };
         for &t in &touched[..n] {
             let p = t & !(1 << 31);
             if t & (1 << 31) != 0 {
@@ -403,6 +432,25 @@ impl Store {
         }
         touched.clear();
         left.clear();
+    }
+}
+
+/// The walls' limits for a centre (x, then y in 3D): half the width and depth less a radius.
+#[inline(always)]
+fn walls(container: &Container) -> [f64; 2] {
+    [container.half_width() - 0.5, 0.5 * container.depth - 0.5]
+}
+
+/// [`Container::confine`] for a particle of diameter 1 (the same bits), the dimension a
+/// constant.
+#[inline(always)]
+fn confine<const D: usize>(container: &Container, walls: &[f64; 2], x: &mut [f64; 3]) {
+    for a in 0..D - 1 {
+        x[a] = x[a].min(walls[a]).max(-walls[a]);
+    }
+    let y = if D == 3 { x[1] } else { 0.0 };
+    if x[D - 1] < 0.5 && !container.over_orifice(x[0], y) {
+        x[D - 1] = 0.5;
     }
 }
 
