@@ -62,9 +62,15 @@ pub fn halo(radius: f64, reach: f64) -> f64 {
 /// local grid stays as it was built.
 const SLACK: f64 = 0.05;
 
-/// Padding of the sweep's coordinate arrays, and the coordinate there (far from everything).
+/// Padding of the sweep's coordinate arrays, and the coordinate there (far from everything);
+/// the same for their single-precision copies (eight-wide loads; squared, still finite).
 const PAD: usize = 4;
 const FAR: f64 = 1e30;
+const NEAR_PAD: usize = 8;
+const NEAR_FAR: f32 = 1e18;
+/// The single-precision sieve's bound over the pairs' double-precision one (relative): well
+/// above its rounding (~1e-6 of r² a few diameters from the centre), well below any overlap.
+const SIEVE_MARGIN: f64 = 1e-4;
 
 /// Squared distance of `x` from `c` (2D pads both with zeros: the same as two terms).
 #[inline(always)]
@@ -111,6 +117,12 @@ pub struct Relaxer {
     idx: Vec<u32>,
     role: Vec<Role>,
     soa: [Vec<f64>; 3],
+    /// `soa` less `origin` (the relaxation's centre) in single precision, kept beside it: the
+    /// AVX2 scan sieves eight candidates at a time there (twice four, and one chunk a row where
+    /// it took one or two), then checks each one found in `soa`.
+    near: [Vec<f32>; 3],
+    origin: [f64; 3],
+    near2: f32,
     shift: Vec<[f64; 3]>,
     start: Vec<u32>,
     fill: Vec<u32>,
@@ -137,6 +149,9 @@ impl Relaxer {
             idx: Vec::new(),
             role: Vec::new(),
             soa: [Vec::new(), Vec::new(), Vec::new()],
+            near: [Vec::new(), Vec::new(), Vec::new()],
+            origin: [0.0; 3],
+            near2: ((1.0 - params.tolerance).powi(2) * (1.0 + SIEVE_MARGIN)) as f32,
             shift: Vec::new(),
             start: Vec::new(),
             fill: Vec::new(),
@@ -253,7 +268,8 @@ impl Relaxer {
     fn sort_into_cells<const D: usize>(&mut self, store: &Store, centre: &[f64; 3], reach2: f64, halo: f64, n_axis: usize,
                                       size: f64) {
         let n_cells = n_axis.pow(D as u32);
-        let Relaxer { found_idx, found_code, found_x, idx, role, soa, start, fill, relaxing, .. } = self;
+        self.origin = *centre;
+        let Relaxer { found_idx, found_code, found_x, idx, role, soa, near, start, fill, relaxing, .. } = self;
         let n = found_idx.len();
         let per_size = 1.0 / size; // (a rounding off by one cell is within the search's slack)
         let top = (n_axis - 1) as f64;
@@ -302,6 +318,12 @@ impl Relaxer {
             }
             c[n..n + PAD].fill(FAR);
         }
+        for c in near.iter_mut() {
+            if c.len() < n + NEAR_PAD {
+                c.resize(n + NEAR_PAD, NEAR_FAR);
+            }
+            c[n..n + NEAR_PAD].fill(NEAR_FAR);
+        }
         relaxing.clear();
         relaxing.resize(n_cells, false);
         let [s0, s1, s2] = soa;
@@ -318,6 +340,9 @@ impl Relaxer {
                 *s0.get_unchecked_mut(d) = *found_x[0].get_unchecked(k);
                 *s1.get_unchecked_mut(d) = *found_x[1].get_unchecked(k);
                 *s2.get_unchecked_mut(d) = *found_x[2].get_unchecked(k);
+                for a in 0..3 {
+                    *near[a].get_unchecked_mut(d) = (*found_x[a].get_unchecked(k) - centre[a]) as f32;
+                }
             }
         }
     }
@@ -341,9 +366,11 @@ impl Relaxer {
     }
 
     /// One Gauss–Seidel sweep on `soa`, in the particles' (cell) order. Each relaxing particle
-    /// settles against its candidates in increasing index order; with `AVX2` four candidates'
-    /// distances at a time, settling the first one that touches and scanning on from the next,
-    /// which settles exactly the pairs the one-by-one scan settles, with the same arithmetic:
+    /// settles against its candidates in increasing index order; with `AVX2` it sieves eight
+    /// candidates at a time in `near` (single precision, a bound a little wide), checks the
+    /// first one found in double precision as the one-by-one scan does, settles it if it
+    /// touches and sieves on from the next. The sieve misses none that the check would accept,
+    /// so this settles exactly the pairs the one-by-one scan settles, with the same arithmetic:
     /// the two give the same bits.
     #[inline(always)]
     fn sweep_with<const D: usize, const AVX2: bool>(&mut self, n_axis: usize, k: f64) {
@@ -396,23 +423,24 @@ impl Relaxer {
         if x[D - 1] < 0.5 && !container.over_orifice(x[0], y) {
             x[D - 1] += k * (0.5 - x[D - 1]);
         }
-        for (a, c) in self.soa.iter_mut().enumerate().take(D) {
-            c[i] = x[a];
-        }
+        self.put::<D, AVX2>(i, &x);
         for &(start, end) in rows {
             if AVX2 {
                 #[cfg(target_arch = "x86_64")]
                 {
+                    let mut x32 = self.near_of(&x);
                     let mut j = start;
                     while j < end {
-                        // SAFETY: AVX2 is enabled here (sweep_avx2), and soa holds PAD entries
-                        // past every row's end
-                        let bits = unsafe { simd::within4::<D>(&self.soa, j, end, &x, 0.0, self.contact2) };
+                        // SAFETY: AVX2 is enabled here (sweep_avx2), and near holds NEAR_PAD
+                        // entries past every row's end
+                        let bits = unsafe { simd::within8::<D>(&self.near, j, end, &x32, self.near2) };
                         if bits == 0 {
-                            j += 4;
+                            j += 8;
                         } else {
                             j += bits.trailing_zeros() as usize;
-                            self.settle_pair::<D>(i, &mut x, j, k);
+                            if self.settle_pair::<D, true>(i, &mut x, j, k) {
+                                x32 = self.near_of(&x);
+                            }
                             j += 1;
                         }
                     }
@@ -420,36 +448,59 @@ impl Relaxer {
             } else {
                 for j in start..end {
                     if j != i {
-                        self.settle_pair::<D>(i, &mut x, j, k);
+                        self.settle_pair::<D, false>(i, &mut x, j, k);
                     }
                 }
             }
         }
     }
 
-    /// Push `i` (at `x`) and `j` apart if they overlap by more than the tolerance.
+    /// `x` as an entry of `near`.
     #[inline(always)]
-    fn settle_pair<const D: usize>(&mut self, i: usize, x: &mut [f64; 3], j: usize, k: f64) {
+    fn near_of(&self, x: &[f64; 3]) -> [f32; 3] {
+        [(x[0] - self.origin[0]) as f32, (x[1] - self.origin[1]) as f32, (x[2] - self.origin[2]) as f32]
+    }
+
+    /// Store particle `i` at `x` (and in `near`, which the AVX2 scan reads).
+    #[inline(always)]
+    fn put<const D: usize, const AVX2: bool>(&mut self, i: usize, x: &[f64; 3]) {
+        for a in 0..D {
+            self.soa[a][i] = x[a];
+            if AVX2 {
+                self.near[a][i] = (x[a] - self.origin[a]) as f32;
+            }
+        }
+    }
+
+    /// Push `i` (at `x`) and `j` apart if they overlap by more than the tolerance; whether they
+    /// did.
+    #[inline(always)]
+    fn settle_pair<const D: usize, const AVX2: bool>(&mut self, i: usize, x: &mut [f64; 3], j: usize, k: f64) -> bool {
         let mut sep = [0.0; 3];
         for (a, c) in self.soa.iter().enumerate().take(D) {
             sep[a] = x[a] - c[j];
         }
         let r2: f64 = sep[..D].iter().map(|v| v * v).sum();
         if !(r2 < self.contact2 && r2 > 0.0) {
-            return;
+            return false;
         }
         let r = r2.sqrt();
         let both = self.role[j] != Role::Fixed;
         let f = k * (1.0 - r) / r * if both { 0.5 } else { 1.0 };
         for a in 0..D {
             x[a] += f * sep[a];
-            self.soa[a][i] = x[a];
             self.shift[i][a] += f * sep[a];
-            if both {
-                self.soa[a][j] -= f * sep[a];
+        }
+        self.put::<D, AVX2>(i, x);
+        if both {
+            let mut y = [self.soa[0][j], self.soa[1][j], self.soa[2][j]];
+            for a in 0..D {
+                y[a] -= f * sep[a];
                 self.shift[j][a] -= f * sep[a];
             }
+            self.put::<D, AVX2>(j, &y);
         }
+        true
     }
 
     /// What each particle of the block gives back so that the block keeps its mean motion:

@@ -1,7 +1,8 @@
 //! AVX2 helpers of the spot model's scans (a step's hits, the relaxation's pairs): four
 //! candidates' squared distances at a time, summed in the scalar code's order (no fused
-//! multiply-add, so both give the same bits), and the indices of the ones kept packed to the
-//! front (branch-free: whether a candidate is kept is a coin toss).
+//! multiply-add, so both give the same bits), or eight in single precision as a sieve for a
+//! double-precision check, and the indices of the ones kept packed to the front (branch-free:
+//! whether a candidate is kept is a coin toss).
 
 /// Whether this CPU runs the helpers.
 pub fn available() -> bool {
@@ -31,6 +32,30 @@ pub unsafe fn within4<const D: usize>(soa: &[Vec<f64>; 3], j: usize, end: usize,
                             _mm256_cmp_pd::<_CMP_GT_OQ>(r2, _mm256_set1_pd(lo2)));
     let bits = _mm256_movemask_pd(hit) as u32;
     if end - j < 4 { bits & ((1 << (end - j)) - 1) } else { bits }
+}
+
+/// Bit `l` set where candidate `j + l` (`l < 8`, `j + l < end`) lies at `0 < r² < hi2` from the
+/// point `x`, in single precision: eight at a time, for a scan that then checks each candidate
+/// found in double precision (with `hi2` a little over the double-precision bound, it finds
+/// every candidate that check accepts).
+///
+/// # Safety
+/// AVX2 must be available and every `soa[a]` hold `j + 8` entries.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub unsafe fn within8<const D: usize>(soa: &[Vec<f32>; 3], j: usize, end: usize, x: &[f32; 3], hi2: f32) -> u32 {
+    use std::arch::x86_64::*;
+    let sep = |a: usize| _mm256_sub_ps(_mm256_set1_ps(x[a]), _mm256_loadu_ps(soa[a].as_ptr().add(j)));
+    let (s0, s1) = (sep(0), sep(1));
+    let mut r2 = _mm256_add_ps(_mm256_mul_ps(s0, s0), _mm256_mul_ps(s1, s1));
+    if D == 3 {
+        let s2 = sep(2);
+        r2 = _mm256_add_ps(r2, _mm256_mul_ps(s2, s2));
+    }
+    let hit = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(r2, _mm256_set1_ps(hi2)),
+                            _mm256_cmp_ps::<_CMP_GT_OQ>(r2, _mm256_setzero_ps()));
+    let bits = _mm256_movemask_ps(hit) as u32;
+    if end - j < 8 { bits & ((1 << (end - j)) - 1) } else { bits }
 }
 
 /// Store at `out` the indices `j + l` of the bits `l` set in `bits` (`< 16`), in order;
