@@ -605,6 +605,34 @@ mod tests {
         }
     }
 
+    /// The single-precision sieve finds a pair just inside the settling bound, a few
+    /// diameters from the ball's centre where its roundings are largest, and the pair just
+    /// outside stays: as the double-precision scan decides.
+    #[test]
+    fn the_sieve_finds_pairs_at_the_settling_bound() {
+        if !simd::available() {
+            return;
+        }
+        let c = Container { width: 20.0, depth: 20.0, orifice_shape: OrificeShape::Circle, orifice_width: 2.0 };
+        let bound = 1.0 - 0.015;
+        for (gap, settles) in [(bound * (1.0 - 1e-12), true), (bound * (1.0 + 1e-12), false)] {
+            // a relaxing particle 2.7 d from the centre with a fixed one beyond it on a
+            // diagonal, and two relaxing ones 2.6 and 3.4 d out along x
+            let e = gap / 3f64.sqrt();
+            let pos = vec![1.5, 1.2, 6.9, 1.5 + e, 1.2 + e, 6.9 + e, -2.0, -1.2, 3.9, -2.0 - gap, -1.2, 3.9];
+            let mut out = Vec::new();
+            for avx2 in [true, false] {
+                let mut x = pos.clone();
+                let mut r = Relaxer::new(Relax { strength: 0.8, reach: 1.0, tolerance: 0.015, every: 1, floor_every: 1 }, 3, 2.5, c.clone());
+                r.avx2 = avx2;
+                relax_in_store(&mut r, &mut x, &[-10.0, -10.0, 0.0], &[10.0, 10.0, 20.0], 1.0, &[0.0, 0.0, 5.0], |_| false);
+                out.push(x);
+            }
+            assert!(out[0].iter().zip(&out[1]).all(|(a, b)| a.to_bits() == b.to_bits()), "gap {gap}");
+            assert_eq!(out[0] != pos, settles, "gap {gap}: {:?}", out[0]);
+        }
+    }
+
     #[test]
     fn overlaps_within_the_tolerance_stay_and_larger_ones_settle() {
         // each visit settles 0.8 of what overlap is left, while more than the tolerance is
