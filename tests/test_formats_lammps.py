@@ -353,7 +353,10 @@ def test_the_sidecar_carries_the_runs_container_units_and_discharge(tmp_path):
     assert dump.timestep_conflict(0.01 * (1 + 1e-12)) is None  # the same, to rounding
     # an old sidecar, times only: nothing recorded
     plain = LammpsDump(write_dump(frames, tmp_path / "old")).recorded
-    assert plain == {"geometry": None, "units": None, "discharge": None}
+    assert plain == {"geometry": None, "units": None, "discharge": None, "transient": None}
+    # a void or spot run's start-up transient travels with it (the discharge leaves it out)
+    timed = LammpsDump(write_dump(frames, tmp_path / "t", run={**RECORD, "transient": 2.5})).recorded
+    assert timed["transient"] == 2.5
 
 
 @pytest.mark.parametrize("key, value, words", [
@@ -361,6 +364,8 @@ def test_the_sidecar_carries_the_runs_container_units_and_discharge(tmp_path):
     ("geometry", {**RECORD["geometry"], "dimension": 4}, "dimension 2 or 3"),
     ("units", {"d_m": -1.0}, "units must be positive"),
     ("discharge", {"steps": [0], "times": [0.0, 1.0], "values": [0]}, "differ in length"),
+    ("transient", -1.0, "transient must be positive"),
+    ("transient", "soon", "transient must be a finite number"),
 ])
 def test_a_bad_record_in_a_sidecar_is_refused_naming_it(tmp_path, key, value, words):
     import json

@@ -96,7 +96,7 @@ def test_an_exported_dump_analyses_like_its_run(which, void_run, spot_run, tmp_p
     assert_same_analysis(h5, got, skip={"/packing/nearest_neighbour/density"})
     assert got["model"] == which and got["geometry"] == h5["geometry"]
     assert got["units"]["d_m"] == 0.003 and got["units"]["density_kg_m3"] == 2500.0
-    assert got["discharge"]["source"] == "recorded by the run (/observables/discharge)"
+    assert got["discharge"]["source"].startswith("recorded by the run (/observables/discharge)")
     if which == "void":
         assert got["diffusion"]["detrend"] == "linear" and got["diffusion"]["tracks"] == 432
         assert got["diffusion"]["b_p"]["value"] == pytest.approx(0.12710, abs=1e-5)

@@ -179,7 +179,8 @@ def test_the_lammps_engines_sidecars_carry_units_geometry_and_discharge(tmp_path
     assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(native), *QUIET]) == 0
     assert main(["export", str(native), "--format", "lammps", "--out", str(tmp_path / "v.lammpstrj")]) == 0
     exported = json.loads((tmp_path / "v.lammpstrj.siloflow.json").read_text())
-    assert set(exported) - {"constant_n"} <= set(side)
+    # (a void or spot run's start-up transient is not DEM's: a DEM run has none to record)
+    assert set(exported) - {"constant_n", "transient"} <= set(side) and "transient" in exported
     assert set(exported["geometry"]) == set(side["geometry"])
     # and the dumps analyse with them: the recorded discharge (three frames of 3 spheres would
     # give none), the units, the orifice

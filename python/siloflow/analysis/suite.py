@@ -32,6 +32,7 @@ from siloflow.analysis.velocity_profile import VelocityProfile
 from siloflow.analysis.window import Window
 from siloflow.errors import InputError
 from siloflow.io.source import Geometry, Source
+from siloflow.io.trajectory import frame_times
 
 
 @dataclass
@@ -204,14 +205,15 @@ def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progres
         first_pass["profile"] = VelocityProfile(o.heights, thickness=o.slab, bin_width=o.profile_bin,
                                                 blocks=o.blocks, **kw)
     if "discharge" in only:
+        dkw, after = discharge_window(src, o)
         if src.discharge_counts is not None:
             try:
-                res.discharge = discharge_from_counts(*src.discharge_counts, blocks=o.blocks, **kw)
-                res.discharge_source = "recorded by the run (/observables/discharge)"
+                res.discharge = discharge_from_counts(*src.discharge_counts, blocks=o.blocks, **dkw)
+                res.discharge_source = "recorded by the run (/observables/discharge)" + after
             except ValueError as exc:
                 res.skipped["discharge"] = str(exc)
         else:
-            first_pass["discharge"] = Discharge(blocks=o.blocks, **kw)
+            first_pass["discharge"] = Discharge(blocks=o.blocks, **dkw)
     if "mean_field" in only or "correlation" in only:
         first_pass["mean_field"] = MeanField(cell=o.cell, **kw)
     window = Window(z=tuple(o.window), x=tuple(o.window_x) if o.window_x else None,
@@ -226,7 +228,7 @@ def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progres
                                         regions={"near_orifice": near_orifice(geo)}, **kw)
     _run(first_pass, traj, res, progress, "analysis, pass 1")
     if "discharge" in first_pass and "discharge" not in res.skipped:
-        res.discharge_source = "particles that left or were reinserted, counted frame to frame"
+        res.discharge_source = "particles that left or were reinserted, counted frame to frame" + after
     for name in ("profile", "discharge", "mean_field", "diffusion", "neighbours", "packing"):
         if name in first_pass and name not in res.skipped:
             setattr(res, name, first_pass[name])
@@ -251,6 +253,24 @@ def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progres
             res.correlations = [c for c in done if c[2].velocity == "stored"]
             res.displacement_correlations = [c for c in done if c[2].velocity == "displacement"]
     return res
+
+
+def discharge_window(src: Source, o: Options) -> tuple[dict, str]:
+    """The discharge's time window, and what the report says of it: the options' (``--start``,
+    ``--stop``), except that without ``--start`` a void or spot run's own start-up transient
+    (``src.transient``) is left out, where that leaves at least the second half of the frames'
+    time: until then the bed gives up fewer particles than the steady rate (a spot run's
+    first-frame rate read 4.2 particles/tau against a steady 5.04 on spot-quick)."""
+    kw = dict(start=o.start, stop=o.stop)
+    if o.start != -math.inf or src.transient is None:
+        return kw, ""
+    times = frame_times(src.trajectory)
+    t0, t1 = float(times[0]), float(min(times[-1], o.stop))
+    if not t0 < src.transient <= 0.5 * (t0 + t1):
+        return kw, ""
+    kw["start"] = src.transient
+    return kw, (f", from t = {src.transient:.3g} tau: the run's start-up transient (2 / (w x injection rate), "
+                "summary.json) left out; --start sets the window")
 
 
 def near_orifice(geo: Geometry) -> list[tuple[float, float]]:

@@ -8,7 +8,8 @@ Layout, readable with plain h5py::
     /particles/all/velocity/{value,step,time}   when the model has velocities
     /particles/all/id, /species        fixed per particle
     /observables/discharge/{value,step,time}    cumulative particles out of the orifice
-    /parameters                        attrs: scenario (resolved TOML), d_m, density_kg_m3, ...
+    /parameters                        attrs: scenario (resolved TOML), d_m, density_kg_m3, tau_s, model,
+                                       transient_tau (void and spot runs: the start-up, tau)
 
 The file is flushed after every frame, so a run killed at any moment leaves a readable file with
 every frame written before the kill. It is written in HDF5's single-writer/multiple-reader mode

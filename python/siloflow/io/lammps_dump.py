@@ -130,7 +130,7 @@ def write_sidecar(path: str | os.PathLike, steps: Sequence[int], times: Sequence
     container's bounds ``[[xlo, xhi], [ylo, yhi], [zlo, zhi]]`` in the dump's axes (y from -0.5
     to 0.5 for a 2D frame), for dumps whose box is wider than the container; the reader gives
     the frames this box. ``run``: :func:`~siloflow.io.source.run_record` of the run the frames
-    come from; its ``geometry``, ``units`` and ``discharge`` are written as they are. Readers
+    come from; its ``geometry``, ``units``, ``discharge`` and ``transient`` are written as they are. Readers
     before ``box`` and ``run`` ignore them (the format stays version 1).
     """
     path = os.fspath(path)
@@ -146,7 +146,7 @@ def _save_sidecar(target: str, side: dict, box, run: dict | None) -> str:
     record where given; returns ``target``."""
     if box is not None:
         side["box"] = [[float(lo), float(hi)] for lo, hi in box]
-    for key in ("geometry", "units", "discharge"):
+    for key in ("geometry", "units", "discharge", "transient"):
         if run and run.get(key) is not None:
             side[key] = run[key]
     try:
@@ -340,7 +340,7 @@ class LammpsDump(Sequence):
         cumulative counts, in step order, from every sidecar that has it, else None; the times
         are ``step * timestep`` where ``timestep`` is given, as the frames' are)."""
         sides = [s for s in self.sidecars.values() if s is not None]
-        out = {key: next((s[key] for s in sides if s[key] is not None), None) for key in ("geometry", "units")}
+        out = {key: next((s[key] for s in sides if s[key] is not None), None) for key in ("geometry", "units", "transient")}
         seen = {}
         for s in sides:
             if s["discharge"] is not None:
@@ -443,7 +443,8 @@ def _read_sidecar(path: str) -> dict | None:
                 "steps": [int(s) for s in data["steps"]], "time_list": [float(t) for t in data["times"]],
                 "parked_below_z": data.get("parked_below_z"), "id_offset": int(data.get("id_offset", 0)),
                 "floor_z": data.get("floor_z"), "box": box, "geometry": _sidecar_geometry(data.get("geometry")),
-                "units": _sidecar_units(data.get("units")), "discharge": _sidecar_discharge(data.get("discharge"))}
+                "units": _sidecar_units(data.get("units")), "discharge": _sidecar_discharge(data.get("discharge")),
+                "transient": _sidecar_transient(data.get("transient"))}
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(f"{side}: unreadable time sidecar of {path} ({exc}); delete it and give --timestep") from None
 
@@ -486,6 +487,16 @@ def _sidecar_units(units) -> dict | None:
     if any(v is not None and v <= 0 for v in out.values()):
         raise ValueError("units must be positive")
     return out
+
+
+def _sidecar_transient(value) -> float | None:
+    """A sidecar's ``transient`` (the run's start-up, tau), checked; None where it has none."""
+    if value is None:
+        return None
+    value = _finite(value, "transient")
+    if value <= 0:
+        raise ValueError(f"transient must be positive, not {value}")
+    return value
 
 
 def _sidecar_discharge(dis) -> tuple[list[int], list[float], list[int]] | None:

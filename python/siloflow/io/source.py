@@ -22,6 +22,7 @@ export) gets ``FILE.analysis/`` beside it (:func:`default_out_dir`): the run's a
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tomllib
@@ -119,6 +120,9 @@ class Source:
     discharge_counts: tuple[np.ndarray, np.ndarray] | None = None
     #: options that override what the input records (also in ``notes``): ``analyze`` prints them
     warnings: list[str] = field(default_factory=list)
+    #: a void or spot run's start-up transient (tau), as its summary.json records it: the
+    #: discharge is below its steady rate until then (run.loop.transient)
+    transient: float | None = None
 
 
 #: What :func:`default_out_dir` appends to the name of a file in a run's folder.
@@ -152,7 +156,8 @@ def run_record(traj) -> dict | None:
     """What the analysis of an H5MD trajectory takes from the file beyond its frames, for the
     sidecar of a dump exported from it: ``geometry`` (a :class:`Geometry` as a dict, where the
     file's scenario gives it), ``units`` (its /parameters d_m, density_kg_m3, tau_s) and
-    ``discharge`` (the recorded cumulative counts). None for other trajectories."""
+    ``discharge`` (the recorded cumulative counts) and ``transient`` (the run's start-up, from its
+    summary.json, for a void or spot run's own trajectory.h5). None for other trajectories."""
     if not (hasattr(traj, "file") and hasattr(traj, "scenario_text")):
         return None
     geo = _scenario_geometry(traj, traj.path)
@@ -165,6 +170,7 @@ def run_record(traj) -> dict | None:
         steps = traj.file["observables/discharge/step"][:len(times)]
         record["discharge"] = {"steps": [int(s) for s in steps], "times": [float(t) for t in times],
                                "values": [int(v) for v in values]}
+    record["transient"] = _h5md_transient(traj)
     return record
 
 
@@ -208,7 +214,27 @@ def open_source(path, *, d: float | None = None, density: float | None = None,
         units.tau_s = math.sqrt(d / 9.81)
     if density is not None:
         units.density_kg_m3 = density
-    return Source(path, traj, geo, units, out_dir, notes + warnings, counts, warnings)
+    transient = _h5md_transient(traj) if hasattr(traj, "file") else getattr(traj, "recorded", {}).get("transient")
+    return Source(path, traj, geo, units, out_dir, notes + warnings, counts, warnings, transient)
+
+
+def _h5md_transient(traj) -> float | None:
+    """The start-up transient (tau) of the void or spot run an H5MD trajectory comes from: its
+    ``/parameters`` ``transient_tau`` (written by the run, copied by an export), else, for a run
+    written before that, the ``summary.json`` beside its own trajectory.h5; None for DEM."""
+    attrs = traj.file["parameters"].attrs if "parameters" in traj.file else {}
+    value = attrs.get("transient_tau")
+    if value is None and os.path.basename(traj.path) == "trajectory.h5":
+        try:
+            summary = Path(traj.path).with_name("summary.json").read_text(encoding="utf-8")
+            value = json.loads(summary)["transient"]["value"]
+        except (OSError, ValueError, KeyError, TypeError):   # no summary (yet), or none recorded
+            return None
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) and value > 0 else None
 
 
 def _differs(a: float, b: float) -> bool:

@@ -94,7 +94,8 @@ def report(src: Source, res: Results) -> dict:
     if res.discharge is not None:
         q = res.discharge
         d = {"rate": quantity(q.rate, q.rate_err, "particles/tau"), "source": res.discharge_source,
-             "particles": _v(q.events), "duration": quantity(q.duration, None, "tau")}
+             "particles": _v(q.events), "duration": quantity(q.duration, None, "tau"),
+             "window": {"values": [_v(q.times[0]), _v(q.times[-1])], "unit": "tau"}}
         if u.tau_s:
             d["rate_per_s"] = quantity(q.rate / u.tau_s, q.rate_err / u.tau_s, "particles/s")
         if mass and u.tau_s:
@@ -245,6 +246,9 @@ def summary_lines(src: Source, data: dict) -> list[str]:
     if "discharge" in data:
         d = data["discharge"]
         extra = f"  ({pm(d['rate_kg_s'])} kg/s)" if "rate_kg_s" in d else ""
+        w0, w1 = d["window"]["values"]
+        if w0 > t0 or w1 < t1:
+            extra += f", over t = {w0:.4g}–{w1:.4g} tau" + (" (the run's start-up left out)" if "start-up" in d["source"] else "")
         lines.append(f"  discharge        {pm(d['rate'], '.4g')} particles/tau{extra}")
     if "velocity_profiles" in data:
         for h in data["velocity_profiles"]["heights"]:

@@ -222,6 +222,9 @@ def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: 
     times = snapshot_times(scenario)
     params = {"d_m": scenario.units.d, "density_kg_m3": scenario.units.density,
               "tau_s": scenario.tau_seconds, "model": scenario.model}
+    start_up = transient(scenario, model)
+    if start_up is not None:            # analyses leave it out of the discharge (io.source)
+        params["transient_tau"] = start_up
     every = scenario.run.checkpoint_every
 
     first = int(checkpoint["meta"]["frames"]) if checkpoint is not None else 0
