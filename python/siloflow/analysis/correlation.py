@@ -339,25 +339,34 @@ def _place(centres, side, x_range, z_range):
     return placed
 
 
-def shared_squares(centres, side: float, x_range, z_range) -> list[tuple[int, int, float]]:
-    """Pairs of test squares ``(i, j, fraction)`` that share more than half of what the smaller
-    covers of the container ``x_range`` x ``z_range``: their C(r) repeat one another."""
-    (x0, x1), (z0, z1), half = x_range, z_range, 0.5 * side
-
-    def square(c):       # within the container: what the correlation can see of it
-        return (max(c[0] - half, x0), min(c[0] + half, x1)), (max(c[1] - half, z0), min(c[1] + half, z1))
+def overlap_share(a, side_a: float, b, side_b: float, within=None) -> float:
+    """The share of the smaller of two test squares (centres ``a``, ``b`` in (x, z)) that the
+    other covers too; with ``within`` (``(x_range, z_range)``: the container), of what each covers
+    of it, which is what a correlation sees of a square that sticks out. 0 for a square that
+    covers nothing."""
+    def square(c, side):
+        h = 0.5 * side
+        sq = [(c[0] - h, c[0] + h), (c[1] - h, c[1] + h)]
+        return sq if within is None else [(max(lo, w[0]), min(hi, w[1])) for (lo, hi), w in zip(sq, within)]
 
     def area(sq):
         return max(0.0, sq[0][1] - sq[0][0]) * max(0.0, sq[1][1] - sq[1][0])
 
+    sa, sb = square(a, side_a), square(b, side_b)
+    smaller = min(area(sa), area(sb))
+    both = [(max(p[0], q[0]), min(p[1], q[1])) for p, q in zip(sa, sb)]
+    return area(both) / smaller if smaller > 0 else 0.0
+
+
+def shared_squares(centres, side: float, x_range, z_range) -> list[tuple[int, int, float]]:
+    """Pairs of test squares ``(i, j, fraction)`` that share more than half of what the smaller
+    covers of the container ``x_range`` x ``z_range``: their C(r) repeat one another."""
     out = []
     for i, a in enumerate(centres):
         for j in range(i + 1, len(centres)):
-            sa, sb = square(a), square(centres[j])
-            both = ((max(sa[0][0], sb[0][0]), min(sa[0][1], sb[0][1])), (max(sa[1][0], sb[1][0]), min(sa[1][1], sb[1][1])))
-            smaller = min(area(sa), area(sb))
-            if smaller > 0 and area(both) > 0.5 * smaller:
-                out.append((i, j, area(both) / smaller))
+            f = overlap_share(a, side, centres[j], side, within=(x_range, z_range))
+            if f > 0.5:
+                out.append((i, j, f))
     return out
 
 
@@ -428,12 +437,7 @@ def shared_fraction(a: "VelocityCorrelation", b: "VelocityCorrelation") -> float
     ya, yb = a.y_range, b.y_range
     if ya is not None and yb is not None and not max(ya[0], yb[0]) < min(ya[1], yb[1]):
         return 0.0
-    both = 1.0
-    for k in (0, 1):
-        lo = max(a.centre[k] - 0.5 * a.side, b.centre[k] - 0.5 * b.side)
-        hi = min(a.centre[k] + 0.5 * a.side, b.centre[k] + 0.5 * b.side)
-        both *= max(0.0, hi - lo)
-    return both / min(a.side, b.side) ** 2
+    return overlap_share(a.centre, a.side, b.centre, b.side)
 
 
 def squares_overlap(a: "VelocityCorrelation", b: "VelocityCorrelation") -> bool:
