@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from siloflow.analysis import Packing
-from siloflow.analysis.packing import g_peak_estimates
+from siloflow.analysis.packing import box_fraction, g_peak_estimates
 from analysis_synthetic import fcc_lattice, frame, hex_lattice
 
 HEX_PHI = np.pi / (2 * np.sqrt(3))     # touching disks on a triangular lattice
@@ -34,7 +34,8 @@ def test_triangular_crystal():
     first = pk.r < 1.2
     shells = np.pi * np.diff(pk.g_edges ** 2)
     pos = hex_frames(n_frames=1)[0].positions
-    rho = np.all((pos >= [-15, 5]) & (pos < [15, 30]), axis=1).sum() / (30 * 25)  # g's density
+    # g's density: the particles the region holds, each by the part of it inside (as for φ)
+    rho = box_fraction(pos, 0.5, [(-15, 15), (5, 30)]).sum() / (30 * 25)
     assert np.sum(pk.g[first] * rho * shells[first]) == pytest.approx(6.0, rel=1e-9)
 
 
@@ -45,8 +46,7 @@ def test_fcc_crystal_coordination_and_packing_fraction():
     assert pk.nn_mean == pytest.approx(1.0)
     assert pk.mean_packing_fraction == pytest.approx(FCC_PHI, rel=0.03)
     shells = 4 / 3 * np.pi * np.diff(pk.g_edges ** 3)
-    inside = np.all((pos >= [3, 2, 3]) & (pos < [17, 7, 17]), axis=1).sum()
-    rho = inside / (14 * 5 * 14)
+    rho = box_fraction(pos, 0.5, [(3, 17), (2, 7), (3, 17)]).sum() / (14 * 5 * 14)
     assert np.sum(pk.g[pk.r < 1.2] * rho * shells[pk.r < 1.2]) == pytest.approx(12.0, rel=1e-9)
 
 
@@ -89,40 +89,46 @@ def test_polydisperse_radii():
 
 def ideal_gas_g(box, n, seed):
     """Packing of 20 frames of `n` uniform centres half a diameter inside the front and back
-    walls of `box` (where unit spheres can be), the region that inner box; and the chi² of g
-    against 1 over r > 0.5 d with its degrees of freedom."""
+    walls of `box` (where unit spheres can be), the region that inner box less a radius at each
+    face (so that as much of the gas's spheres reaches into it as sticks out: g's density counts
+    each by the part of it inside); and the chi² of g against 1 over r > 0.5 d with its degrees
+    of freedom."""
     rng = np.random.default_rng(seed)
     box = np.asarray(box, dtype=float)
     inner = box + [[0, 0], [0.5, -0.5], [0, 0]]
     frames = [frame(k, float(k), rng.uniform(inner[:, 0], inner[:, 1], size=(n, 3)), box) for k in range(20)]
-    pk = Packing(region=inner.tolist(), blocks=20).compute(frames)
+    region = inner + [[0.5, -0.5]]
+    pk = Packing(region=region.tolist(), blocks=20).compute(frames)
     ok = pk.r > 0.5
     pull = (pk.g[ok] - 1.0) / pk.g_err[ok]
     pk.test_frames = frames
-    return pk, inner, ok, float(np.sum(pull ** 2)), int(ok.sum())
+    return pk, region, ok, float(np.sum(pull ** 2)), int(ok.sum())
 
 
 def test_ideal_gas_has_flat_g():
     # The shells that reach beyond the walls are normalised by the part of them inside (the
     # region's whole depth is used in 3D).
-    from siloflow.analysis.packing import box_fraction
-
-    pk, inner, _, chi2, dof = ideal_gas_g([[-10.0, 10.0], [-10.0, 10.0], [0.0, 20.0]], 8000, seed=2)
+    pk, region, _, chi2, dof = ideal_gas_g([[-10.0, 10.0], [-10.0, 10.0], [0.0, 20.0]], 8000, seed=2)
     assert abs(chi2 - dof) < 4 * np.sqrt(2 * dof), (chi2, dof)
     # The packing fraction counts each sphere by its volume inside the region (session 20:
     # counting centres aliased on lattices; box_fraction is checked against quadrature in
     # test_s20_maps_fits.py): here the frames' own spheres, to round-off ...
-    vol = np.prod(np.diff(inner))
-    per_frame = [np.sum(box_fraction(f.positions, 0.5, inner)) * np.pi / 6 / vol for f in pk.test_frames]
+    vol = np.prod(np.diff(region))
+    per_frame = [np.sum(box_fraction(f.positions, 0.5, region)) * np.pi / 6 / vol for f in pk.test_frames]
     assert pk.mean_packing_fraction == pytest.approx(np.mean(per_frame), rel=1e-12)
-    # ... which for centres uniform in the region is the centres' 8000 pi/6 / V less what sticks
-    # out of its faces: E[fraction inside] = int_{|s| < R} prod_k (L_k - |s_k|) ds / (V v), with
-    # the ball's moments int |s_z| = pi R^4 / 2, int |s_y s_z| = 8 R^5 / 15, int |s_x s_y s_z| = R^6 / 6.
+    # ... which for centres uniform a radius beyond the region's faces is the gas's own n v / V
+    inner = np.array([[-10.0, 10.0], [-9.5, 9.5], [0.0, 20.0]])
+    want = 8000 * np.pi / 6 / np.prod(np.diff(inner))
+    assert abs(pk.mean_packing_fraction - want) < 4 * np.std(per_frame, ddof=1) / np.sqrt(len(per_frame))
+    # ... and for centres uniform in the region only, that less what sticks out of its faces:
+    # E[fraction inside] = int_{|s| < R} prod_k (L_k - |s_k|) ds / (V v), with the ball's
+    # moments int |s_z| = pi R^4 / 2, int |s_y s_z| = 8 R^5 / 15, int |s_x s_y s_z| = R^6 / 6.
+    rng = np.random.default_rng(4)
     L, R, v = np.diff(inner).ravel(), 0.5, np.pi / 6
+    only = [np.sum(box_fraction(rng.uniform(inner[:, 0], inner[:, 1], (8000, 3)), R, inner)) / 8000 for _ in range(20)]
     inside = (np.prod(L) * v - np.pi * R ** 4 / 2 * (L[0] * L[1] + L[1] * L[2] + L[0] * L[2])
               + 8 * R ** 5 / 15 * L.sum() - R ** 6 / 6) / (np.prod(L) * v)
-    want = 8000 * v / vol * inside
-    assert inside < 0.98 and abs(pk.mean_packing_fraction - want) < 4 * np.std(per_frame, ddof=1) / np.sqrt(len(per_frame))
+    assert inside < 0.98 and abs(np.mean(only) - inside) < 4 * np.std(only, ddof=1) / np.sqrt(len(only))
 
 
 def test_g_of_an_ideal_gas_in_a_slab_thinner_than_r_max():
@@ -224,7 +230,8 @@ def test_g_peaks_of_an_ideal_gas_and_of_a_random_packing_in_lammps():
 
     rng = np.random.default_rng(6)
     box = np.array([[-10.0, 10.0], [-10.0, 10.0], [0.0, 20.0]])
-    gas = Packing(region=box.tolist()).compute([frame(0, 0.0, rng.uniform(box[:, 0], box[:, 1], (8000, 3)), box)])
+    region = (box + [[0.5, -0.5]]).tolist()        # as much of the gas reaches in as sticks out
+    gas = Packing(region=region).compute([frame(0, 0.0, rng.uniform(box[:, 0], box[:, 1], (8000, 3)), box)])
     assert np.isnan(gas.g_peaks()[1].position)
     bed = Path("/work/shared/beds/settled_20k.data.xz")
     if not bed.exists():

@@ -244,6 +244,21 @@ def test_bulk_packing_fraction_of_a_lattice_does_not_alias(height):
     assert pk.mean_packing_fraction <= 0.9069 + bound
 
 
+@pytest.mark.parametrize("height", [9.5, 12.0, 15.2, 20.0])
+def test_g_of_a_lattice_does_not_alias_with_its_region(height):
+    """g(r)'s density is the region's count of particles by the part of each inside, as for φ
+    (session 22): its contact shell, which holds exactly the lattice's six neighbours, then
+    reads 6 / (rho shell) for the lattice's own density rho = 2 / sqrt(3), within the disk's
+    bound for that region (counting centres had put it off by up to a row in the region)."""
+    from siloflow.analysis.packing import shell_volume
+
+    pk = Packing(region=[(-13.0, 13.0), (3.1, 3.1 + height)]).compute([hex_frame()])
+    k = int(np.argmin(abs(pk.r - 1.0)))
+    expected = 6.0 / (2.0 / np.sqrt(3.0) * shell_volume(pk.g_edges, 2)[k])
+    bound = aliasing_bound([(1.0, 0.0), (0.5, ROW)], [((0.0, 0.0), 1.0)], disk_kernel, (26.0, height))
+    assert abs(pk.g[k] / expected - 1.0) <= bound + 1e-9, (pk.g[k], expected, bound)
+
+
 def _void_start(width=None, fill=None):
     from siloflow.models.void import VoidModel
     from siloflow.scenario import load_scenario

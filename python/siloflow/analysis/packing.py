@@ -483,13 +483,14 @@ class Packing(FrameAnalysis):
                      np.array([float(n)]))
         # Bulk region: packing fraction and g(r).
         reg = self.region = self.bulk_region(snap)
-        inside = np.all((pos >= reg[:, 0]) & (pos < reg[:, 1]), axis=1)   # half-open: no double count
         vol = float(np.prod(reg[:, 1] - reg[:, 0]))
-        # Each particle by the part of it inside the region (counting centres aliased: a lattice's
-        # rows fall in or out whole, 0.911 for the void lattice); g(r) still takes the centres.
-        held = float(np.dot(box_fraction(pos, radii, reg), particle_volume(radii, dim)))
+        # Each particle by the part of it inside the region, for φ and for g(r)'s density alike
+        # (counting centres aliased: a lattice's rows fall in or out whole, 0.911 for the void
+        # lattice, and g(r)'s heights moved with them).
+        part = box_fraction(pos, radii, reg)
+        held = float(np.dot(part, particle_volume(radii, dim)))
         self.packing_fraction.append(held / vol if vol > 0 else np.nan)
-        self._g_frame(pos, tree, reg, inside, dim, snap.box, float(np.mean(radii)))
+        self._g_frame(pos, tree, reg, float(part.sum()), dim, snap.box, float(np.mean(radii)))
         self._add_maps(pos, over, radii, dim)
         self._add_regions(pos, over)
 
@@ -498,12 +499,12 @@ class Packing(FrameAnalysis):
             inside = np.all((pos >= box[:, 0]) & (pos < box[:, 1]), axis=1)
             self.region_overlap_fraction[name].append(float(over[inside].mean()) if inside.any() else np.nan)
 
-    def _g_frame(self, pos, tree, reg, inside, dim, box, radius):
+    def _g_frame(self, pos, tree, reg, held, dim, box, radius):
         from scipy.spatial import cKDTree
 
         rmax = self.g_edges[-1]
         vol = float(np.prod(reg[:, 1] - reg[:, 0]))
-        rho = inside.sum() / vol if vol > 0 else 0.0
+        rho = held / vol if vol > 0 else 0.0      # held: how many particles the region holds
         lo, hi = reg[:, 0] + rmax, reg[:, 1] - rmax
         if dim == 3:
             # The depth of a quasi-2D silo is thinner than 2 r_max: take centres from the region's
