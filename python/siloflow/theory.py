@@ -76,6 +76,46 @@ def void_velocity(x, z, discharge: float, b: float = None, sources=(0.0,), walls
     return discharge * h * void_density(x, z, b, sources, walls)
 
 
+def lattice_x_range(width: float, dx: float = LATTICE_DX) -> tuple[float, float]:
+    """An x range over a void container ``width`` wide whose bins (of a multiple of ``d_x``)
+    hold the sites of both row parities centred on the bin: its edges lie half a site off the
+    sites (at whole and half d), where the box's own edges would put every other row's sites on
+    the bins' edges and a measured profile a quarter of a site to the right.
+
+    >>> lattice_x_range(30.0)
+    (-15.25, 14.75)
+    """
+    return (-width / 2.0 - dx / 2.0, width / 2.0 - dx / 2.0)
+
+
+def void_profile(discharge: float, orifice_width: float, width: float, slab: float | None = None,
+                 h: float = LATTICE_H):
+    """The void model's mean velocity profile in a silo, as a function ``v(x, z)`` (d/tau):
+    :func:`void_velocity` for a slit ``orifice_width`` wide (its bottom-row sites,
+    :func:`lattice_orifice_sites`) between the walls of a container ``width`` wide (the
+    lattice's outermost sites are 0.5 d in from each wall, so the mirror lies half a site
+    beyond them), averaged over the lattice rows within ``slab / 2`` of z (a measured profile's
+    slab holds whole rows, whose heights are not z). What ``siloflow run`` and ``siloflow
+    analyze`` draw beside a void run's measured profiles.
+
+    >>> v = void_profile(discharge=1.0, orifice_width=1.0, width=40.0)
+    >>> bool(np.isclose(v(0.0, 10.0), void_velocity(0.0, 10.0, 1.0, walls=19.75)))
+    True
+    """
+    sites = lattice_orifice_sites(orifice_width)
+    walls = width / 2.0 - 0.5 + LATTICE_DX / 2.0
+
+    def v(x, z):
+        if slab is None:
+            return void_velocity(x, z, discharge, sources=sites, walls=walls, h=h)
+        rows = h * np.arange(np.ceil((z - slab / 2) / h), np.floor((z + slab / 2) / h) + 1)
+        rows = rows[(np.abs(rows - z) < slab / 2) & (rows > 0)]
+        if rows.size == 0:
+            return void_velocity(x, z, discharge, sources=sites, walls=walls, h=h)
+        return np.mean([void_velocity(x, r, discharge, sources=sites, walls=walls, h=h) for r in rows], axis=0)
+    return v
+
+
 def tracer_mean(x0, z0, z):
     """Mean lateral position at height z of a tracer that started at (x0, z0): ``x0 z / z0``."""
     return np.asarray(x0) * np.asarray(z) / np.asarray(z0)

@@ -203,7 +203,7 @@ def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progres
     first_pass: dict[str, object] = {}
     if "profile" in only:
         first_pass["profile"] = VelocityProfile(o.heights, thickness=o.slab, bin_width=o.profile_bin,
-                                                blocks=o.blocks, **kw)
+                                                x_range=profile_x_range(geo, o.profile_bin), blocks=o.blocks, **kw)
     if "discharge" in only:
         dkw, after = discharge_window(src, o)
         if src.discharge_counts is not None:
@@ -271,6 +271,19 @@ def discharge_window(src: Source, o: Options) -> tuple[dict, str]:
     kw["start"] = src.transient
     return kw, (f", from t = {src.transient:.3g} tau: the run's start-up transient (2 / (w x injection rate), "
                 "summary.json) left out; --start sets the window")
+
+
+def profile_x_range(geo: Geometry, bin_width: float) -> tuple[float, float] | None:
+    """The velocity profile's x range: the box's (None), except for a void run's lattice, whose
+    bins (of whole sites, 0.5 d) are put half a site off its sites (``theory.lattice_x_range``): with the
+    box's edges every other row's sites lie on them, and the profile read a quarter of a site
+    to the right."""
+    from siloflow import theory
+
+    if geo.model != "void" or geo.dimension != 2 or (bin_width / theory.LATTICE_DX) % 1:
+        return None
+    lo, hi = theory.lattice_x_range(geo.width)
+    return (geo.x_centre + lo, geo.x_centre + hi)
 
 
 def near_orifice(geo: Geometry) -> list[tuple[float, float]]:

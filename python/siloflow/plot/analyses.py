@@ -294,6 +294,19 @@ def packing_maps_figure(pk, path, *, title: str = "") -> Path:
     return save(fig, path)
 
 
+def void_theory(geo, res):
+    """docs/physics.md §2's profile for a void run (a 2D slit, the measured discharge), as
+    ``siloflow run`` draws it; None for other models or without a discharge."""
+    from siloflow import theory
+
+    if (geo.model != "void" or geo.dimension != 2 or not geo.orifice_width
+            or res.profile is None or res.discharge is None or not np.isfinite(res.discharge.rate)):
+        return None
+    v = theory.void_profile(res.discharge.rate, geo.orifice_width, geo.width, slab=res.profile.thickness)
+    # the geometry's own frame: a dump's box need not put the orifice at x = 0 or the floor at z = 0
+    return lambda x, z: v(np.asarray(x) - geo.x_centre, np.asarray(z) - geo.z_floor)
+
+
 def analysis_figures(src, res, out_dir) -> dict:
     """The figures of ``siloflow analyze``, into ``out_dir``; returns {name: filename}."""
     out_dir = Path(out_dir)
@@ -307,7 +320,7 @@ def analysis_figures(src, res, out_dir) -> dict:
     if res.profile is not None:
         files["velocity_profile"] = velocity_profile_figure(
             res.profile, out_dir / "analysis_velocity_profile.png", title=f"{label}: velocity profiles",
-            units=(units.d_m, units.tau_s) if units.speed else None).name
+            theory=void_theory(geo, res), units=(units.d_m, units.tau_s) if units.speed else None).name
     if res.mean_field is not None:
         files["mean_field"] = mean_field_figure(res.mean_field, out_dir / "analysis_mean_field.png",
                                                 title=f"{label}: mean velocity (mirror-folded)").name

@@ -34,16 +34,14 @@ def run_figures(run_dir) -> dict:
 
     if len(traj) >= 2:
         heights = default_heights(scn.container.fill_height)
-        vp = VelocityProfile(heights).compute(traj)
+        void = scn.model == "void"
+        vp = VelocityProfile(heights, x_range=theory.lattice_x_range(scn.container.width) if void else None
+                             ).compute(traj)
         curve = None
-        if scn.model == "void":
+        if void:
             times, discharge = traj.discharge()
             q = (discharge[-1] - discharge[0]) / (times[-1] - times[0])
-            sites = theory.lattice_orifice_sites(scn.orifice.width)
-            walls = scn.container.width / 2 - 0.5 + theory.LATTICE_DX / 2
-
-            def curve(x, z):
-                return theory.void_velocity(x, z, q, sources=sites, walls=walls)
+            curve = theory.void_profile(q, scn.orifice.width, scn.container.width, slab=vp.thickness)
         out["velocity_profile"] = velocity_profile_figure(
             vp, run_dir / "velocity_profile.png", theory=curve,
             title=f"{label}, averaged over t = {traj.times[0]:.3g}–{traj.times[-1]:.3g} τ",
