@@ -16,7 +16,9 @@ Every model runs through the ``siloflow run`` command line in its own process:
 The cost is the run's own wall clock (log.txt: wall seconds at each snapshot) over the drained
 particles, counted after a transient (``--skip-tau`` of DEM, while the flow starts; the first
 ``--skip-drained`` particles of the spot model, while the first spots compact the bed): seconds
-per drained particle, and the ratio DEM / spot. Validity, from the last frame of
+per drained particle, and the ratio DEM / spot within each repetition (DEM's run, then the spot
+runs, each ``--spot-runs`` times and its median taken: a spot run is a few seconds, which a
+burst of the VM's stolen time stretches by up to a third, where DEM's minutes average them). Validity, from the last frame of
 trajectory.h5: the fraction of particles overlapping a neighbour by more than 0.1 d, and the
 packing fraction (centres counted) of the column over the orifice (|x| < 4, 3 d above the floor
 to 8 d below the bed top) and of a wider band (|x| < 15), against DEM's last frame.
@@ -140,6 +142,9 @@ def main() -> None:
     ap.add_argument("--relax-every", default="", help="comma-separated spot.relax_every values to run "
                     "(default: the engine's default only, the key not set)")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each (default 1; best wall time reported)")
+    ap.add_argument("--spot-runs", type=int, default=3,
+                    help="spot runs in each repetition, their median its figure (default 3: a spot run "
+                         "takes 2-8 s, which the VM's bursts of stolen time can stretch by a third)")
     ap.add_argument("--work", default=None, help="folder for beds and runs (default: a temporary one)")
     ap.add_argument("--siloflow", default=str(ROOT / ".venv/bin/siloflow"), help="the siloflow command")
     args = ap.parse_args()
@@ -169,21 +174,30 @@ def main() -> None:
                 out = work / f"{name}-{label.replace(' ', '-').replace('=', '')}"
                 load0 = load_average()
                 t0 = time.perf_counter()
-                proc = siloflow(args.siloflow, scenario, out, sets, args.threads)
+                # the same run (the same bits) again: the median of its times, the last one's files
+                timed = []
+                for _ in range(1 if label == "dem" else max(1, args.spot_runs)):
+                    proc = siloflow(args.siloflow, scenario, out, sets, args.threads)
+                    if proc.returncode != 0:
+                        break
+                    timed.append(cost(log_rows(out), **window))
                 if proc.returncode != 0:
                     print(f"{name} {label}: siloflow failed ({proc.returncode}): {proc.stderr.strip()}", file=sys.stderr)
                     continue
-                per, drained, wall = cost(log_rows(out), **window)
+                per, drained, wall = sorted(timed)[len(timed) // 2]
                 summary = json.loads((out / "summary.json").read_text())
                 row = {"bed": name, "particles": n, "model": label, "rep": rep, "s_per_drained": per,
                        "drained": drained, "wall_s": wall, "process_s": time.perf_counter() - t0,
-                       "load": (load0 + load_average()) / 2, **validity(out, top)}
+                       "load": (load0 + load_average()) / 2,
+                       "s_per_drained_each": [t[0] for t in timed], **validity(out, top)}
                 if scenario == "spot-silo-3d":
                     figs = summary["model_figures"]
                     row["steps_per_spot"] = figs["spot_steps"] / max(1, figs["spots"])
                     row["drained_per_spot"] = summary["discharged"] / max(1, figs["spots"])
+                spread = (f", of {len(timed)}: {min(t[0] for t in timed) * 1e3:.3f}-{max(t[0] for t in timed) * 1e3:.3f}"
+                          if len(timed) > 1 else "")
                 print(f"{name} {label:>16} rep {rep}: {per * 1e3:9.3f} ms/drained ({drained} drained in "
-                      f"{wall:.1f} s), overlapping > 0.1 d {100 * row['overlap_fraction']:.3f} %, phi column "
+                      f"{wall:.1f} s{spread}), overlapping > 0.1 d {100 * row['overlap_fraction']:.3f} %, phi column "
                       f"{row['phi_column']:.4f}, band {row['phi_band']:.4f}, load {row['load']:.2f}", flush=True)
                 results.append(row)
                 per_rep.setdefault(label, {})[rep] = per
