@@ -212,9 +212,11 @@ def main() -> None:
             ratio = dem["s_per_drained"] / row["s_per_drained"]
             dphi = (row["phi_column"] / dem["phi_column"] - 1.0) * 100
             pairs = [per_rep["dem"][r] / t for r, t in per_rep[label].items() if r in per_rep["dem"]]
-            within = (f" (within repetitions: median {np.median(pairs):.1f}x, {min(pairs):.1f}-{max(pairs):.1f}x)"
-                      if len(pairs) > 1 else "")
-            print(f"  {label:>16}: {row['s_per_drained'] * 1e3:9.3f} ms/drained, DEM/this {ratio:8.1f}x{within}, "
+            # the figure is the median of the ratios within repetitions (run side by side); the
+            # ratio of the two bests pairs runs from different moments of the VM's clock
+            within = (f"DEM/this {np.median(pairs):8.1f}x (median within repetitions, {min(pairs):.1f}-"
+                      f"{max(pairs):.1f}x; of the bests {ratio:.1f}x)" if len(pairs) > 1 else f"DEM/this {ratio:8.1f}x")
+            print(f"  {label:>16}: {row['s_per_drained'] * 1e3:9.3f} ms/drained (best), {within}, "
                   f"overlapping {100 * row['overlap_fraction']:.3f} %, phi column {row['phi_column']:.4f} "
                   f"({dphi:+.2f} % vs DEM), band {row['phi_band']:.4f}")
     (work / "results.json").write_text(json.dumps(results, indent=1) + "\n")
