@@ -898,20 +898,23 @@ mod tests {
     }
 
     #[test]
-    fn the_four_wide_scans_change_nothing() {
-        // the step's hits and the relaxation's pairs found four at a time (AVX2) or one by one
+    fn the_wide_scans_change_nothing() {
+        // the step's hits, the relaxation's gather and its pairs found eight at a time
+        // (AVX-512, where the CPU has it), four (AVX2) or one by one
         for dim in [2, 3] {
-            let run = |scalar: bool| {
+            let run = |scalar: bool, eight: bool| {
                 let mut m = model(dim, Rule::Midpoint, true, 6.0, 6);
                 m.cfg.w = 0.02;
                 m.cfg.relax = Some(Relax { strength: 0.8, reach: 1.0, tolerance: 0.0, every: 6, floor_every: 2 });
                 m.scalar = scalar;
+                m.cells.avx512 &= eight;
                 m.inject(150, true);
                 m
             };
-            let (fast, slow) = (run(false), run(true));
-            assert!(fast.counters.discharged > 0 && fast.counters.relax_moves > 0);
-            assert_eq!(fast.state(), slow.state(), "dim {dim}");
+            let (widest, four, slow) = (run(false, true), run(false, false), run(true, false));
+            assert!(widest.counters.discharged > 0 && widest.counters.relax_moves > 0);
+            assert_eq!(widest.state(), slow.state(), "dim {dim}");
+            assert_eq!(four.state(), slow.state(), "dim {dim}");
         }
     }
 

@@ -221,6 +221,10 @@ impl Relaxer {
     fn gather(&mut self, store: &Store, c: &[f64; 3], halo: f64, drift: f64) {
         #[cfg(target_arch = "x86_64")]
         if self.avx2 && store.avx2 {
+            if store.avx512 {
+                // SAFETY: the CPU has AVX-512 F and VL (checked when the store was made)
+                return unsafe { self.gather_avx512(store, c, halo, drift) };
+            }
             // SAFETY: the CPU has AVX2 and POPCNT (checked when the relaxer and store were made)
             return unsafe { self.gather_avx2(store, c, halo, drift) };
         }
@@ -245,16 +249,34 @@ impl Relaxer {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,popcnt")]
     unsafe fn gather_avx2(&mut self, store: &Store, c: &[f64; 3], halo: f64, drift: f64) {
+        self.gather_wide::<4>(store, c, halo, drift)
+    }
+
+    /// The same, eight at a time.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,popcnt,avx512f,avx512vl")]
+    unsafe fn gather_avx512(&mut self, store: &Store, c: &[f64; 3], halo: f64, drift: f64) {
+        self.gather_wide::<8>(store, c, halo, drift)
+    }
+
+    /// `W` (4 or 8) at a time, inlined into the callers above, which enable the instructions.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn gather_wide<const W: usize>(&mut self, store: &Store, c: &[f64; 3], halo: f64, drift: f64) {
         let halo2 = halo * halo;
         let idx = &mut self.found_idx;
         idx.clear();
         store.for_each_slot_range(c, halo + drift, |a, b| {
             let mut n = idx.len();
-            idx.resize(n + b - a + 4, 0);
-            for j in (a..b).step_by(4) {
-                // SAFETY: the store's axes hold 4 entries past the last slot, idx 4 past n
-                let bits = simd::within4::<3>(&store.x, j, b, c, -1.0, halo2);
-                n += simd::compress4(j as u32, bits, idx.as_mut_ptr().add(n));
+            idx.resize(n + b - a + W, 0);
+            for j in (a..b).step_by(W) {
+                // SAFETY: the callers enable the width's instructions; the store's axes hold 8
+                // entries past the last slot, idx W past n
+                n += if W == 8 {
+                    simd::compress8(j as u32, simd::within8d::<3>(&store.x, j, b, c, halo2), idx.as_mut_ptr().add(n))
+                } else {
+                    simd::compress4(j as u32, simd::within4::<3>(&store.x, j, b, c, -1.0, halo2), idx.as_mut_ptr().add(n))
+                };
             }
             idx.truncate(n);
         });

@@ -23,7 +23,7 @@ pub const GONE: u8 = 4;
 /// relaxation reaches it.
 const FAR: f64 = 1e30;
 /// Entries past the last slot, for the scans' four-wide loads.
-const PAD: usize = 4;
+const PAD: usize = 8; // the scans read eight past a range's end (AVX-512)
 const NONE: u32 = u32::MAX;
 /// Free slots every cell keeps at the start of an epoch ([`Store::make_room`]): particles enter
 /// a cell only by the moves of a few batches (a few, at most, each) until the next epoch.
@@ -47,6 +47,8 @@ pub struct Store {
     /// Particle -> its slot (`NONE` when not filed).
     slot: Vec<u32>,
     pub(crate) avx2: bool,
+    /// eight at a time (AVX-512 F and VL), where `avx2` too
+    pub(crate) avx512: bool,
 }
 
 impl Store {
@@ -57,7 +59,8 @@ impl Store {
         let mut s = Store { grid, cap: 2 * ROOM, shift: (2 * ROOM).trailing_zeros(), count: vec![0; n_cells],
                             base: vec![NONE; n_cells], block_cell: Vec::new(), id: Vec::new(),
                             x: std::array::from_fn(|_| vec![FAR; PAD]), flags: Vec::new(),
-                            slot: vec![NONE; n_particles], avx2: simd::available() };
+                            slot: vec![NONE; n_particles], avx2: simd::available(),
+                            avx512: simd::available512() };
         s.resize(2 * ROOM);
         s
     }
@@ -89,7 +92,8 @@ impl Store {
         let slot = std::mem::take(&mut self.slot);
         let fresh = Store { grid: self.grid.clone(), cap, shift: cap.trailing_zeros(), count: vec![0; self.count.len()],
                             base: vec![NONE; self.count.len()], block_cell: Vec::new(), id: Vec::new(),
-                            x: std::array::from_fn(|_| vec![FAR; PAD]), flags: Vec::new(), slot, avx2: self.avx2 };
+                            x: std::array::from_fn(|_| vec![FAR; PAD]), flags: Vec::new(), slot, avx2: self.avx2,
+                            avx512: self.avx512 };
         let old = std::mem::replace(self, fresh);
         let lc = self.layer_cells();
         let mut layers: Vec<usize> = old.block_cell.iter().map(|&c| c as usize / lc).collect();
@@ -268,14 +272,17 @@ impl Store {
     pub fn displace(&mut self, container: &Container, centre: &[f64; 3], reach: f64, radius: f64, step: &[f64; 3],
                     hits: &mut Vec<u32>, touched: &mut Vec<u32>, left: &mut Vec<(u32, [f64; 3])>) -> usize {
         #[cfg(target_arch = "x86_64")]
-        let n = if self.avx2 {
+        let n = if self.avx2 && self.avx512 {
+            // SAFETY: the CPU has AVX-512 F and VL (checked when the store was made)
+            unsafe { self.find_hits_avx512(centre, reach, radius, hits) }
+        } else if self.avx2 {
             // SAFETY: the CPU has AVX2 and POPCNT (checked when the store was made)
             unsafe { self.find_hits_avx2(centre, reach, radius, hits) }
         } else {
-            self.find_hits::<false>(centre, reach, radius, hits)
+            self.find_hits::<1>(centre, reach, radius, hits)
         };
         #[cfg(not(target_arch = "x86_64"))]
-        let n = self.find_hits::<false>(centre, reach, radius, hits);
+        let n = self.find_hits::<1>(centre, reach, radius, hits);
         if self.grid.dim == 3 {
             self.move_hits::<3>(container, step, &hits[..n], touched, left);
         } else {
@@ -329,22 +336,39 @@ impl Store {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,popcnt")]
     unsafe fn find_hits_avx2(&self, centre: &[f64; 3], reach: f64, radius: f64, hits: &mut Vec<u32>) -> usize {
-        self.find_hits::<true>(centre, reach, radius, hits)
+        self.find_hits::<4>(centre, reach, radius, hits)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,popcnt,avx512f,avx512vl")]
+    unsafe fn find_hits_avx512(&self, centre: &[f64; 3], reach: f64, radius: f64, hits: &mut Vec<u32>) -> usize {
+        self.find_hits::<8>(centre, reach, radius, hits)
     }
 
     /// The slots strictly within `radius` of `centre`, cell by cell, found branch-free (a
     /// step's ~430 candidates for ~60 hits made the test a mispredicted branch in every
     /// seventh), into the first entries of `hits` (which only grows: zeroing it for every cell
-    /// cost a tenth of the scan); with `AVX2` four at a time, the same ones. Returns how many.
+    /// cost a tenth of the scan); `W` at a time (1, 4 with AVX2 or 8 with AVX-512), the same
+    /// ones. Returns how many.
     #[inline(always)]
-    fn find_hits<const AVX2: bool>(&self, centre: &[f64; 3], reach: f64, radius: f64, hits: &mut Vec<u32>) -> usize {
+    fn find_hits<const W: usize>(&self, centre: &[f64; 3], reach: f64, radius: f64, hits: &mut Vec<u32>) -> usize {
         let r2max = radius * radius;
         let mut n = 0;
         self.for_each_slot_range(centre, reach, |a, b| {
             if hits.len() < n + b - a + PAD {
                 hits.resize(2 * (n + b - a + PAD), 0);
             }
-            if AVX2 {
+            if W == 8 {
+                #[cfg(target_arch = "x86_64")]
+                for j in (a..b).step_by(8) {
+                    // SAFETY: AVX-512 F and VL are enabled here (find_hits_avx512); the axes hold
+                    // PAD entries past the last slot, and hits PAD past n
+                    unsafe {
+                        let bits = simd::within8d::<3>(&self.x, j, b, centre, r2max);
+                        n += simd::compress8(j as u32, bits, hits.as_mut_ptr().add(n));
+                    }
+                }
+            } else if W == 4 {
                 #[cfg(target_arch = "x86_64")]
                 for j in (a..b).step_by(4) {
                     // SAFETY: AVX2 and POPCNT are enabled here (find_hits_avx2); the axes hold
