@@ -8,7 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from siloflow.analysis.suite import profile_x_range
 from siloflow.analysis.velocity_profile import VelocityProfile
+from siloflow.io.source import scenario_geometry
 from siloflow.io.trajectory import open_trajectory
 from siloflow.plot.analyses import draw_correlation, velocity_profile_figure
 from siloflow.plot.particles import mixing_figure
@@ -34,11 +36,11 @@ def run_figures(run_dir) -> dict:
 
     if len(traj) >= 2:
         heights = default_heights(scn.container.fill_height)
-        void = scn.model == "void"
-        vp = VelocityProfile(heights, x_range=theory.lattice_x_range(scn.container.width) if void else None
-                             ).compute(traj)
+        # the bins analyze's profile has (a void lattice's half a site off its sites)
+        x_range = profile_x_range(scenario_geometry(scn, scn.dimension), 1.0)
+        vp = VelocityProfile(heights, x_range=x_range).compute(traj)
         curve = None
-        if void:
+        if scn.model == "void":
             times, discharge = traj.discharge()
             q = (discharge[-1] - discharge[0]) / (times[-1] - times[0])
             curve = theory.void_profile(q, scn.orifice.width, scn.container.width, slab=vp.thickness)
