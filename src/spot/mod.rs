@@ -23,9 +23,9 @@
 //! §7), which keep the packing valid; without, [`BASIC_BATCH`] steps.
 //!
 //! With several threads the spots of an epoch climb at once, each one far enough below the one
-//! before it ([`SpotModel::lag_steps`]) that the two never read or move the same particles or
-//! cells: the result is the one of the spots climbing one after another, bit for bit, for any
-//! number of threads. Each thread climbs the spots through its own band of heights, so that
+//! before it ([`SpotModel::lag_steps`]) that neither moves a particle or changes a cell that the
+//! other reads or changes: the result is the one of the spots climbing one after another, bit
+//! for bit, for any number of threads. Each thread climbs the spots through its own band of heights, so that
 //! the cells there stay in its core's cache.
 
 pub mod deposit;
@@ -293,37 +293,47 @@ impl SpotModel {
         Silo { cfg: &self.cfg, pos: &mut self.pos, cells: &mut self.cells }
     }
 
-    /// How many steps a spot waits for the one before it: then, climbing at the same pace, the
-    /// two never read or move the same particles or cells, even `CHUNK` steps apart. A spot
-    /// at height h applies a batch of steps drawn up to h (at most [`Climb::batch_len`], its
-    /// own `dz` included), reading and moving the particles of the cells within `reach` of
-    /// them: the steps' balls, the relaxation's halo, each widened by how far the batch may
-    /// have moved a particle out of its cell. So a spot `apart` below another meets no cell row of it (its
-    /// rows of cells are `size` tall).
+    /// How many steps a spot keeps below the first step that the one before it has not yet
+    /// applied (its batch's first): then, climbing at the same pace, the two never read or
+    /// write the same particles or cells, even `CHUNK` steps apart. A spot that has applied
+    /// its steps up to height h touches nothing below h less its `reach` from then on; one
+    /// that climbs a chunk from step p applies steps up to (p + `CHUNK`) `dz` (its own `dz`
+    /// included). What each reads and what it writes around its steps: the steps' balls and
+    /// the relaxation's halo are read; the particles of the steps' balls and of the relaxed
+    /// ball are moved and filed anew; each widened by how far the batch may have moved a
+    /// particle out of its cell. Reads may overlap; a read and a write, or two writes, may not,
+    /// down to the cells (their rows are `size` tall).
     pub fn lag_steps(&self) -> usize {
         let cfg = &self.cfg;
-        let (longest, halo) = match cfg.relax {
-            Some(r) => (r.every.max(1), relax::halo(cfg.radius, r.reach)),
-            None => (BASIC_BATCH, 0.0),
+        let (read, write) = match cfg.relax {
+            Some(r) => (relax::halo(cfg.radius, r.reach), cfg.radius + r.reach),
+            None => (cfg.radius, cfg.radius),
         };
         // a batch's particles move up to MAX_TRAVEL, and one step further (no longer than the
-        // container's diagonal, mirrored at the walls), and the floor may lift them: the steps
-        // and the relaxation read the cells that much beyond their balls
+        // container's diagonal, mirrored at the walls): the steps and the relaxation look that
+        // much beyond their balls. Near the floor (the spot below, whose lag keeps the one
+        // above far from it) they may lift a particle FLOOR_LIFT too.
         let step = (cfg.dz.powi(2) + cfg.container.width.powi(2) + cfg.container.depth.powi(2)).sqrt();
-        let reach = halo.max(cfg.radius) + MAX_TRAVEL + cfg.w * step + FLOOR_LIFT;
+        let drift = MAX_TRAVEL + cfg.w * step;
+        let (read_above, write_above) = (read + drift, write + drift);
+        let (read_below, write_below) = (read_above + FLOOR_LIFT, write_above + FLOOR_LIFT);
         // + 0.5 d: the particles' own moves meanwhile (w dz a step, and the relaxation's pushes)
-        let apart = (longest + 1) as f64 * cfg.dz + 2.0 * reach + self.cells.grid.size + 0.5;
+        let apart = (read_below + write_above).max(write_below + read_above) + self.cells.grid.size + 0.5;
+        // and the spot above clear of the floor's lift (its steps at least `lag` dz up)
+        let apart = apart.max(cfg.radius + drift + FLOOR_LIFT + cfg.dz);
         // saturating: a huge w or reach (an infinite apart) is no lag at all, not a short one
         ((apart / cfg.dz).ceil() as usize).saturating_add(CHUNK)
     }
 
     /// Climb the spots at once on `self.threads` threads: each takes the oldest spot in its band
-    /// of heights that may move on (the one above it, if still climbing, at least
-    /// [`SpotModel::lag_steps`] ahead once it has), for `CHUNK` steps.
+    /// of heights that may move on (the one above it, if still climbing, has applied its steps
+    /// [`SpotModel::lag_steps`] beyond those this one will have drawn), for `CHUNK` steps.
     fn climb_together(&mut self, climbs: &mut [Climb]) {
         const DONE: usize = usize::MAX;
         let (e, lag) = (climbs.len(), self.lag_steps());
+        // steps drawn, and the first of them not yet applied (the batch's), by spot
         let progress: Vec<AtomicUsize> = (0..e).map(|_| AtomicUsize::new(0)).collect();
+        let front: Vec<AtomicUsize> = (0..e).map(|_| AtomicUsize::new(0)).collect();
         let busy: Vec<AtomicBool> = (0..e).map(|_| AtomicBool::new(false)).collect();
         let first_live = AtomicUsize::new(0);
         let failed = AtomicBool::new(false);
@@ -351,13 +361,14 @@ impl SpotModel {
                 // the oldest spot in this thread's band that may move on, else (when idle long
                 // enough) the oldest of any; the youngest, to test the interleaving
                 let (mut mine, mut any) = (None, None);
-                let mut above = None; // progress of the nearest older spot still climbing
+                // the first step that the nearest older spot still climbing has not applied
+                let mut above = None;
                 for k in first..e {
                     let p = progress[k].load(Acquire);
                     if p == DONE {
                         continue;
                     }
-                    let free = above.is_none_or(|q: usize| q >= p.saturating_add(lag));
+                    let free = above.is_none_or(|f: usize| f >= p.saturating_add(lag));
                     if free && !busy[k].load(Relaxed) {
                         let pick = Some((k, p, above.is_some()));
                         if youngest_first {
@@ -370,7 +381,7 @@ impl SpotModel {
                             }
                         }
                     }
-                    above = Some(p);
+                    above = Some(front[k].load(Acquire));
                 }
                 let pick = if youngest_first || idle >= PATIENCE { mine.or(any) } else { mine };
                 let mut moved = false;
@@ -378,16 +389,18 @@ impl SpotModel {
                     if !busy[k].swap(true, Acquire) {
                         if progress[k].load(Acquire) == p {
                             // SAFETY: `busy[k]` gives this thread spot k alone; every spot still
-                            // climbing above it is at least `lag` steps ahead, and climbs only
-                            // on, so the particles, cells and marks this chunk reads and writes
-                            // are ones no other thread touches meanwhile (`lag_steps`). The
-                            // progress stores (Release) and loads (Acquire) order each chunk after
-                            // the chunks it follows.
+                            // climbing above it has applied its steps at least `lag` beyond p,
+                            // and climbs only on, so the particles, cells and marks this chunk
+                            // writes are ones no other thread reads or writes meanwhile, and
+                            // those it reads no other thread writes (`lag_steps`). The progress
+                            // and front stores (Release) and loads (Acquire) order each chunk
+                            // after the chunks it follows.
                             let (model, c) = unsafe { shared.get(k) };
                             c.advance(&mut model.silo(), p + CHUNK);
                             if below_another {
                                 overlapped.fetch_add(1, Relaxed);
                             }
+                            front[k].store(c.steps - c.batch.len(), Release);
                             progress[k].store(if c.done { DONE } else { c.steps }, Release);
                             if c.done {
                                 let mut f = first;
@@ -863,7 +876,7 @@ mod tests {
     #[test]
     fn threads_and_calls_change_nothing() {
         // tall enough (50 d) for spots to climb at once: each waits for the one above it to
-        // be `lag_steps` ahead (10 d bare, 15 d relaxed)
+        // have applied its steps `lag_steps` ahead (~13 d bare, ~15 d relaxed)
         for (dim, relax) in [(2, None), (3, Some(4))] {
             let run = |threads: usize, interleave: bool, calls: &[u64]| {
                 let container = Container { width: 14.0, depth: 6.0, orifice_shape: OrificeShape::Circle, orifice_width: 5.0 };
