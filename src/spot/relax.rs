@@ -446,16 +446,18 @@ impl Relaxer {
             x[D - 1] += k * (0.5 - x[D - 1]);
         }
         self.put::<D, AVX2>(i, &x);
+        // (`x` in single precision, for the sieve: brought up to date after each push)
+        #[cfg(target_arch = "x86_64")]
+        let (mut x32, near2) = (self.near_of(&x), self.near2);
         for &(start, end) in rows {
             if AVX2 {
                 #[cfg(target_arch = "x86_64")]
                 {
-                    let mut x32 = self.near_of(&x);
                     let mut j = start;
                     while j < end {
                         // SAFETY: AVX2 is enabled here (sweep_avx2), and near holds NEAR_PAD
                         // entries past every row's end
-                        let bits = unsafe { simd::within8::<D>(&self.near, j, end, &x32, self.near2) };
+                        let bits = unsafe { simd::within8::<D>(&self.near, j, end, &x32, near2) };
                         if bits == 0 {
                             j += 8;
                         } else {
