@@ -96,8 +96,9 @@ const GONE: f64 = f64::NAN;
 /// (~0.7 particles a spot in the correlation silo: the surface waits for ~11).
 pub const EPOCH: u64 = 16;
 
-/// Steps a spot climbs between two looks at the spot above it (with several threads).
-const CHUNK: usize = 8;
+/// Steps a spot climbs between two looks at the spot above it (with several threads): 4 was
+/// 0.96-0.97 of 8's time at two threads on the 20k bed, 2 and 16 no better (RESULTS.md).
+const CHUNK: usize = 4;
 
 /// Steps of a batch without relaxation: the particles they move are filed anew together.
 const BASIC_BATCH: usize = 16;
