@@ -18,10 +18,11 @@ particles, counted after a transient (``--skip-tau`` of DEM, while the flow star
 ``--skip-drained`` particles of the spot model, while the first spots compact the bed): seconds
 per drained particle, and the ratio DEM / spot within each repetition (DEM's run, then the spot
 runs, each ``--spot-runs`` times and its median taken: a spot run is a few seconds, which a
-burst of the VM's stolen time stretches by up to a third, where DEM's minutes average them). Validity, from the last frame of
-trajectory.h5: the fraction of particles overlapping a neighbour by more than 0.1 d, and the
-packing fraction (centres counted) of the column over the orifice (|x| < 4, 3 d above the floor
-to 8 d below the bed top) and of a wider band (|x| < 15), against DEM's last frame.
+burst of the VM's stolen time stretches by up to a third, where DEM's minutes average them).
+Validity, from the last frame of trajectory.h5: the fraction of particles overlapping a
+neighbour by more than 0.1 d, and the packing fraction (centres counted) of the column over the
+orifice (|x| < 4, 3 d above the floor to 8 d below the bed top) and of a wider band (|x| < 15),
+against DEM's last frame.
 
     .venv/bin/python benchmarks/spot_vs_dem.py                       # both beds, 1 thread
     .venv/bin/python benchmarks/spot_vs_dem.py --beds 20k --repeat 2 --relax-every 1,4,8
@@ -141,7 +142,9 @@ def main() -> None:
     ap.add_argument("--skip-drained", type=int, default=200, help="spot transient left out (particles, default 200)")
     ap.add_argument("--relax-every", default="", help="comma-separated spot.relax_every values to run "
                     "(default: the engine's default only, the key not set)")
-    ap.add_argument("--repeat", type=int, default=1, help="runs of each (default 1; best wall time reported)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="repetitions, each DEM then the spot runs (default 1; reported: the median "
+                         "of the ratios within repetitions, and the best times)")
     ap.add_argument("--spot-runs", type=int, default=3,
                     help="spot runs in each repetition, their median its figure (default 3: a spot run "
                          "takes 2-8 s, which the VM's bursts of stolen time can stretch by a third)")

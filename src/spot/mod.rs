@@ -25,8 +25,8 @@
 //! With several threads the spots of an epoch climb at once, each one far enough below the one
 //! before it ([`SpotModel::lag_steps`]) that neither moves a particle or changes a cell that the
 //! other reads or changes: the result is the one of the spots climbing one after another, bit
-//! for bit, for any number of threads. Each thread climbs the spots through its own band of heights, so that
-//! the cells there stay in its core's cache.
+//! for bit, for any number of threads. Each thread climbs the spots through its own band of
+//! heights, so that the cells there stay in its core's cache.
 
 pub mod deposit;
 pub mod packing;

@@ -1,6 +1,6 @@
 //! AVX2 helpers of the spot model's scans (a step's hits, the relaxation's pairs): four
-//! candidates' squared distances at a time (eight with AVX-512), summed in the scalar code's order (no fused
-//! multiply-add, so both give the same bits), or eight in single precision as a sieve for a
+//! candidates' squared distances at a time (eight with AVX-512), summed in the scalar code's
+//! order (no fused multiply-add, so all give the same bits), or eight in single precision as a sieve for a
 //! double-precision check, and the indices of the ones kept packed to the front (branch-free:
 //! whether a candidate is kept is a coin toss).
 

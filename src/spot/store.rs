@@ -22,8 +22,8 @@ pub const GONE: u8 = 4;
 /// Where a particle that left during a batch is parked until the batch ends: no step or
 /// relaxation reaches it.
 const FAR: f64 = 1e30;
-/// Entries past the last slot, for the scans' four-wide loads.
-const PAD: usize = 8; // the scans read eight past a range's end (AVX-512)
+/// Entries past the last slot, for the scans' wide loads (eight past a range's end with AVX-512).
+const PAD: usize = 8;
 const NONE: u32 = u32::MAX;
 /// Free slots every cell keeps at the start of an epoch ([`Store::make_room`]): particles enter
 /// a cell only by the moves of a few batches (a few, at most, each) until the next epoch.
