@@ -163,7 +163,8 @@ def _lammps_parser(sub) -> None:
                         "Then, in DIR: mpirun -np 2 lmp -in in.silo (as root add --allow-run-as-root). "
                         "The floor is closed (orifice.width = 0) or has a slit of at least 1 d (two zero-thickness "
                         "fix wall/gran/region plates, drained particles evaporated below z = -1); a circular "
-                        "orifice and run.reinsert have no exact LAMMPS equivalent and are refused (exit 2).")
+                        "orifice and run.reinsert with an open orifice have no exact LAMMPS equivalent and are "
+                        "refused (exit 2; with orifice.width = 0 nothing drains, and run.reinsert exports).")
     x.add_argument("scenario", metavar="SCENARIO")
     x.add_argument("--out", metavar="DIR", required=True, help="folder for in.silo and data.silo")
     _add_overrides(x, "orifice.width=0")
@@ -177,8 +178,9 @@ def _compare_parsers(sub) -> None:
                        "--spot-dimension 2 maps it to the plane) to it (injection rates from the discharge, b_s from the "
                        "velocity-profile width, w from the particle diffusion), run both, measure all three the same "
                        "way and write DIR/report.md, DIR/report.html (self-contained), DIR/compare.json and figures.")
-    c.add_argument("scenario", metavar="SCENARIO", help="a DEM scenario (built-in name or TOML path); with --dem, "
-                   "its spot settings (radius, dz, rule and the relaxation's), seed, bands and units are used")
+    c.add_argument("scenario", metavar="SCENARIO", nargs="?", default="demo-silo",
+                   help="a DEM scenario (built-in name or TOML path; default demo-silo, the demo's quasi-2D silo); "
+                   "with --dem, its spot settings (radius, dz, rule and the relaxation's), seed, bands and units are used")
     _add_overrides(c, "spot.relax=true")
     c.add_argument("--out", required=True, metavar="DIR", help="output folder (DIR/dem, DIR/spot, DIR/void and the report)")
     c.add_argument("--dem", metavar="DIR|FILE", help="reuse this DEM run: a run directory, H5MD file, LAMMPS dumps (a glob) or a folder of dumps")
@@ -217,8 +219,7 @@ def _range(text: str):
             raise ValueError
         pair = (float(lo) if lo.strip() else float("-inf"), float(hi) if hi.strip() else float("inf"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LO:HI, e.g. 3.2: or -2:2 (write --option=-2:2 when LO is "
-                                         f"negative), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected LO:HI, e.g. 3.2: or -2:2, got {text!r}") from None
     if not pair[0] < pair[1]:
         raise argparse.ArgumentTypeError(f"needs LO < HI, got {text!r}")
     return pair
@@ -273,8 +274,7 @@ def _analyze_parser(sub) -> None:
     a.add_argument("--r-max", type=float, default=8.0, metavar="D", help="largest r of C(r), d (default 8)")
     a.add_argument("--window", type=_range, metavar="ZLO:ZHI", help="observation window heights, d (default "
                    "Choi's: 0.33 of the fill height, centred at 0.57 of it)")
-    a.add_argument("--window-x", type=_range, metavar="LO:HI", help="window extent in x, d (default -8.5:8.5, at most the container's half-width; "
-                   "write --window-x=-8.5:8.5 for a negative LO)")
+    a.add_argument("--window-x", type=_range, metavar="LO:HI", help="window extent in x, d (default -8.5:8.5, at most the container's half-width)")
     a.add_argument("--window-y", type=_range, metavar="LO:HI", help="window extent in y, d (default all)")
     a.add_argument("--cutoff", type=float, default=1.2, metavar="D", help="neighbour cut-off, d (default 1.2)")
     a.add_argument("--overlap", type=float, default=0.1, metavar="D", help="overlap threshold, d (default 0.1)")
@@ -383,6 +383,8 @@ def _collapse(reports, out: Path, figures: bool) -> None:
         from siloflow.plot.analyses import diffusion_figure
         path = diffusion_figure(runs, out / "diffusion_collapse.png", title="Diffusion collapse across runs")
         print(f"  figure: {path}")
+    else:   # an earlier check's figure would no longer be this json's
+        (out / "diffusion_collapse.png").unlink(missing_ok=True)
 
 
 def _cmd_figures(args) -> int:
@@ -505,16 +507,23 @@ def _export_target(target: Path, source: Path) -> Path:
 
 def _cmd_export(args) -> int:
     from siloflow.io.atomic import check_out_file, make_out_dir
-    from siloflow.io.trajectory import open_trajectory
+    from siloflow.io.trajectory import open_trajectory, pattern_files
 
     run_dir = Path(args.run_dir)
     for option, fmt in (("constant_n", "lammps"), ("binary", "vtk")):
         if getattr(args, option) and args.format != fmt:
             raise InputError(f"--{option.replace('_', '-')}: applies to --format {fmt} only (got --format {args.format})")
     traj = open_trajectory(run_dir)
+    # without --out, the output goes beside the input: in a run folder given, else in the folder
+    # of the file (an H5MD file, a dump, or a pattern's first dump)
+    files = pattern_files(run_dir)
+    beside = run_dir if run_dir.is_dir() else Path(files[0] if files else run_dir).parent
     one_file = {"lammps": "dump.silo.lammpstrj", "h5md": "trajectory.h5md"}.get(args.format)
     if one_file:
-        target = check_out_file(_export_target(Path(args.out), run_dir) if args.out else run_dir / one_file)
+        default = beside / one_file
+        if not args.out and any(default.exists() and os.path.samefile(default, p) for p in files or [run_dir]):
+            raise InputError(f"{run_dir}: the default output {default} is the file this export reads; give --out")
+        target = check_out_file(_export_target(Path(args.out), run_dir) if args.out else default)
     if args.format == "lammps":
         from siloflow.io.lammps_dump import write_dump
         from siloflow.io.source import run_record
@@ -529,10 +538,10 @@ def _cmd_export(args) -> int:
                              "which the physical units need")
         make_out_dir(target.parent)
         target = write_physical_h5md(traj, target,
-                                     d_m=units.d_m, tau_s=units.tau_s, scenario_text=traj.scenario_text)
+                                     d_m=units.d_m, tau_s=units.tau_s, scenario_text=getattr(traj, "scenario_text", ""))
     else:
         from siloflow.io.vtk import write_vtk
-        folder = Path(args.out) if args.out else run_dir / "vtk"
+        folder = Path(args.out) if args.out else beside / "vtk"
         fresh = not folder.exists()
         folder = make_out_dir(folder)
         try:
@@ -647,9 +656,28 @@ BAD_PATH = {errno.ENAMETOOLONG, errno.EACCES, errno.EPERM, errno.EROFS, errno.EN
             errno.ELOOP}
 
 
+def _negative_values_joined(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """``argv`` with each value that starts with a minus sign and a digit or point (``-1.5:1.5``,
+    ``-2e-3``) joined to the option it follows (``--bulk-slice=-1.5:1.5``): argparse would take
+    it for an option, and say the option before it expected an argument."""
+    takes_value = set()
+    for action in parser._actions:                      # the subcommands' options (argparse's own tables)
+        for sub in (action.choices or {}).values() if isinstance(action, argparse._SubParsersAction) else ():
+            takes_value |= {o for a in sub._actions if a.option_strings and a.nargs is None and a.const is None
+                            and not isinstance(a, (argparse._StoreTrueAction, argparse._HelpAction)) for o in a.option_strings}
+    out: list[str] = []
+    for tok in argv:
+        if out and out[-1] in takes_value and len(tok) > 1 and tok[0] == "-" and (tok[1].isdigit() or tok[1] == "."):
+            out[-1] = f"{out[-1]}={tok}"
+        else:
+            out.append(tok)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
-        args = _parser().parse_args(argv)
+        parser = _parser()
+        args = parser.parse_args(_negative_values_joined(parser, sys.argv[1:] if argv is None else list(argv)))
     except SystemExit as exc:               # argparse: --help (0) or a bad option (2, message printed)
         return int(exc.code or 0)
     try:

@@ -93,8 +93,8 @@ def void_profile(discharge: float, orifice_width: float, width: float, slab: flo
     """The void model's mean velocity profile in a silo, as a function ``v(x, z)`` (d/tau):
     :func:`void_velocity` for a slit ``orifice_width`` wide (its bottom-row sites,
     :func:`lattice_orifice_sites`) between the walls of a container ``width`` wide (the
-    lattice's outermost sites are 0.5 d in from each wall, so the mirror lies half a site
-    beyond them), averaged over the lattice rows within ``slab / 2`` of z (a measured profile's
+    lattice's outermost sites are the last column at least 0.5 d in from each wall, and the
+    mirror lies half a site beyond them), averaged over the lattice rows within ``slab / 2`` of z (a measured profile's
     slab holds whole rows, whose heights are not z). What ``siloflow run`` and ``siloflow
     analyze`` draw beside a void run's measured profiles.
 
@@ -103,7 +103,8 @@ def void_profile(discharge: float, orifice_width: float, width: float, slab: flo
     True
     """
     sites = lattice_orifice_sites(orifice_width)
-    walls = width / 2.0 - 0.5 + LATTICE_DX / 2.0
+    # the outermost column, as the engine lays it out (src/void.rs), then half a site on
+    walls = np.floor((width / 2.0 - 0.5) / LATTICE_DX + 1e-9) * LATTICE_DX + LATTICE_DX / 2.0
 
     def v(x, z):
         if slab is None:
@@ -175,14 +176,14 @@ def _offsets(rng, lo, hi):
 
 
 def spot_correlation_mc(r: float, radius: float, b_s: float, dz: float, dimension: int,
-                        rule: str = "midpoint", region=(16.0, 16.0), n_spots: int = 200_000,
+                        rule: str = "midpoint", region=None, n_spots: int = 200_000,
                         seed: int = 0) -> tuple[float, float]:
     """Two-tracer Monte Carlo of ``C(r)``, the correlation of two particles' horizontal (x)
     displacements by one passing spot, a distance ``r`` apart (docs/physics.md §3), for either
     rule: for the start rule the overlap fraction :func:`spot_correlation`, for the midpoint rule
     that plus the tail its correlated hits add. Pair directions are weighted as a rectangular
-    test region of sides ``region`` (x, then y in 3D, then z) holds them, ``prod(L_a − r|n_a|)``:
-    what :class:`siloflow.analysis.VelocityCorrelation` averages over. Paths are sampled as in
+    test region of sides ``region`` (x, then y in 3D, then z; default 16 d each) holds them,
+    ``prod(L_a − r|n_a|)``: what :class:`siloflow.analysis.VelocityCorrelation` averages over. Paths are sampled as in
     :func:`spot_kappa` (offsets over the box where a path can hit either tracer, weighted by its
     size). Returns ``(C, standard error)`` from 20 batches.
     """
@@ -195,7 +196,9 @@ def spot_correlation_mc(r: float, radius: float, b_s: float, dz: float, dimensio
     n_steps = int(np.ceil(2.0 * reach / dz))
     mid = n_steps // 2
     z0 = dz * (np.arange(n_steps) - mid) + (0.5 * dz if rule == "midpoint" else 0.0)
-    sides = np.asarray(region, dtype=np.float64)
+    sides = np.asarray((16.0,) * dimension if region is None else region, dtype=np.float64)
+    if sides.shape != (dimension,):
+        raise ValueError(f"region must have {dimension} sides (x{', y' if dimension == 3 else ''}, z), got {region!r}")
     per_batch = max(1, n_spots // (20 * OFFSETS))
     batches = []
     for _ in range(20):

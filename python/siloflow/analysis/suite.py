@@ -131,7 +131,8 @@ def check_options(o: Options) -> None:
     problems = []
 
     def opt(name):
-        return f"--{name.replace('_', '-')}"
+        # r_bin, C(r)'s bin width, is no option of the command line: it is named as Options' field
+        return "Options.r_bin" if name == "r_bin" else f"--{name.replace('_', '-')}"
 
     def check(name, problem):
         if problem:
@@ -141,7 +142,7 @@ def check_options(o: Options) -> None:
     for name, value in positive.items():
         check(name, checks.positive(value))
     check("overlap", checks.at_least_zero(o.overlap))
-    bins = checks.too_many_bins(o.r_max, o.r_bin, about=f"of --r-bin {o.r_bin} d")
+    bins = checks.too_many_bins(o.r_max, o.r_bin, about=f"of {o.r_bin:g} d (C(r)'s bin width)")
     check("r_max", bins and f"{o.r_max} {bins}")
     if math.isfinite(o.cutoff) and o.cutoff > MAX_CUTOFF:
         problems.append(f"--cutoff: {o.cutoff} d is beyond {MAX_CUTOFF} d (neighbours are particles in contact)")

@@ -46,9 +46,10 @@ Refused (``check_exportable``, exit 2):
   particle is); open regions match every particle (Region::match); ``fix wall/gran`` and
   ``wall/gran/region`` refuse dynamic groups. (LAMMPS 29 Sep 2021 update 2, Debian 20220106.)
 * a slit narrower than one diameter: a particle can touch both edges; siloflow takes the nearer.
-* ``run.reinsert``: siloflow moves a drained particle to ``run.reinsert_height`` keeping x, y and
-  its velocity and lifts it clear of the particles there; a periodic z box would wrap it but
-  also couple the bottom and the top of the box, and nothing in LAMMPS does the lift.
+* ``run.reinsert`` with an open orifice: siloflow moves a drained particle to ``run.reinsert_height``
+  keeping x, y and its velocity and lifts it clear of the particles there; a periodic z box would
+  wrap it but also couple the bottom and the top of the box, and nothing in LAMMPS does the lift.
+  A closed floor (``orifice.width = 0``) drains nothing, so reinsertion exports there.
 """
 
 from __future__ import annotations

@@ -174,6 +174,9 @@ def open_for_reading(path):
     a SWMR reader would wait for its missing end forever (HDF5 retries such reads)."""
     import h5py
 
+    if not os.path.exists(path):          # (h5py's "unable to synchronously open file ... flags = 40")
+        raise InputError(f"{path}: no such file")
+
     def cut_short(stored: int, size: int) -> InputError:
         return InputError(f"{path}: the file is cut short ({size} of its {stored} bytes): not a whole "
                           "HDF5 trajectory (a copy interrupted, or a full disk)")
@@ -234,7 +237,8 @@ class H5MDTrajectory:
             group = _PHYS
             self._physical(f)
         else:
-            raise InputError(f"{self.path}: not an H5MD trajectory (no /{_POS})")
+            raise InputError(f"{self.path}: not a trajectory (a run directory, an H5MD file or a LAMMPS dump): "
+                             f"an HDF5 file without /{_POS}, so not an H5MD trajectory")
         self._pos, self._vel = f"{group}/position", f"{group}/velocity"
         pos = f[self._pos]["value"]
         self.n_frames = min(pos.shape[0], f[self._pos]["step"].shape[0], f[self._pos]["time"].shape[0])
@@ -328,6 +332,7 @@ class H5MDTrajectory:
         if self._length != 1.0 or self._time != 1.0:                # physical units: back to d, tau
             pos = pos / self._length
             vel = None if vel is None else vel * (self._time / self._length)
+        self._check_finite(index, pos, vel)
         return Frame(step=int(self.steps[index]), time=float(self.times[index]),
                      positions=pos, ids=self.ids, species=self.species,
                      box=self.box, velocities=vel)
@@ -335,6 +340,26 @@ class H5MDTrajectory:
     def __iter__(self):
         for i in range(self.n_frames):
             yield self[i]
+
+    def _check_finite(self, index: int, pos: np.ndarray, vel: np.ndarray | None) -> None:
+        """Refuse what no analysis can take: an infinite coordinate, or a particle NaN in some
+        axes only (NaN in every axis is a particle that has left, as H5MDWriter writes it), and a
+        present particle's velocity that is not finite."""
+        gone = np.isnan(pos).all(axis=1)
+        bad = ~np.isfinite(pos) & ~gone[:, None]
+        what = "position"
+        if not bad.any() and vel is not None:
+            bad = ~np.isfinite(vel) & ~gone[:, None]
+            what = "velocity"
+        if not bad.any():
+            return
+        row, axis = np.argwhere(bad)[0]
+        value = float((pos if what == "position" else vel)[row, axis])
+        axes = "xz" if self.dimension == 2 else "xyz"
+        why = repr(value) if not np.isnan(value) else "NaN, for a particle that is present" if what == "velocity" \
+            else "NaN in some axes only (a particle that has left is NaN in every axis)"
+        raise InputError(f"{self.path}: frame {index} (step {int(self.steps[index])}, t = {float(self.times[index]):.6g}): "
+                         f"particle id {int(self.ids[row])} has a non-finite {what} in {axes[axis]}: {why}")
 
     def close(self) -> None:
         self.file.close()
@@ -404,6 +429,14 @@ def write_physical_h5md(trajectory, path, *, d_m: float, tau_s: float, scenario_
         f.create_group("parameters").attrs.update(params)
         for frame in trajectory:
             check()
+            if frame.positions.shape != (n, dim) or not np.array_equal(frame.ids, first.ids):
+                # (LAMMPS dumps whose atoms come and go: H5MD rows are the same particles throughout)
+                paths = getattr(trajectory, "paths", None) or [getattr(trajectory, "path", "the trajectory")]
+                more = f" (and {len(paths) - 1} more dumps)" if len(paths) > 1 else ""
+                raise InputError(f"{paths[0]}{more}: the frame at step "
+                                 f"{frame.step} holds other particles than the first ({len(frame.ids)}, not {n}): "
+                                 "an H5MD export needs the same particles in every frame (export the run's "
+                                 "trajectory.h5, or a dump written with --constant-n)")
             t = float(frame.time) * ps
             _append(part["position"], pad(frame.positions) * nm, frame.step, t)
             if vel:

@@ -285,7 +285,27 @@ class LammpsDump(Sequence):
                 found = [dataclasses.replace(e, side_time=t) for e, t in zip(found, side["time_list"])]
             entries += found
         self._entries = sorted(entries, key=lambda e: e.step)  # stable: ties keep file order
+        self._check_repeats()
         self._dimension = dimension if dimension is not None else self._infer_dimension()
+
+    def _check_repeats(self) -> None:
+        """Refuse a frame given twice: a timestep that comes again at the same time (a dump
+        concatenated with itself, or a glob matching two copies), which would make intervals of
+        zero length. An event model's frames may share a step at different times (no event
+        between two snapshots: the sidecar's or ITEM: TIME's times tell them apart), and are kept."""
+        for a, b in zip(self._entries, self._entries[1:]):
+            if a.step != b.step or self._time(a) != self._time(b):
+                continue
+            where = f"line {a.line}" if a.path == b.path else f"{a.path}:{a.line}"
+            own = [e.time if e.time is not None else self._sidecar_time(e) for e in (a, b)]
+            if self.timestep is not None and None not in own and own[0] != own[1]:
+                raise InputError(f"{b.path}:{b.line}: the frame at timestep {b.step} and the one at {where} share "
+                                 f"this step, and with --timestep {self.timestep:g} the same time, "
+                                 f"t = {self._time(b):.6g}, though {'ITEM: TIME' if b.time is not None else 'the sidecar'} "
+                                 "gives them different times: leave --timestep out to use those")
+            raise InputError(f"{b.path}:{b.line}: timestep {b.step} comes again (t = {self._time(b):.6g}), as the frame "
+                             f"at {where}: each frame must come once, in time order (a dump concatenated with "
+                             "itself, or the same frames in two files?)")
 
     @property
     def dimension(self) -> int:
@@ -400,6 +420,7 @@ class LammpsDump(Sequence):
         lines = _Lines(entry.path, data, entry.line)
         header = _parse_header(lines)
         table = _parse_atoms(entry.path, data[lines.pos:], lines.line, header)
+        _check_ids(entry.path, table, lines.line, header)
         frame = _to_frame(header, table, dimension, self._time(entry))
         side = self.sidecars.get(entry.path)
         if side is not None and side["parked_below_z"] is not None:     # constant-N: back to NaN
@@ -560,15 +581,18 @@ class _Lines:
 
     def expect(self, number: int, text: str, item: str) -> None:
         if text != item and not text.startswith(item + " "):
-            raise self.error(number, f"expected {item!r}, found {text[:60]!r}")
+            raise self.error(number, f"expected {item!r}, found {_shown(text, 60)}")
 
     def number(self, kind: type, what: str):
         number, text = self.next(what)
         try:
-            return kind(text)
+            value = kind(text)
         except ValueError:
             article = "an integer" if kind is int else "a number"
-            raise self.error(number, f"{what} must be {article}, found {text[:60]!r}") from None
+            raise self.error(number, f"{what} must be {article}, found {_shown(text, 60)}") from None
+        if kind is float and not np.isfinite(value):
+            raise self.error(number, f"{what} must be a finite number, found {_shown(text, 60)}")
+        return value
 
 
 def _parse_header(lines: _Lines) -> _Header:
@@ -601,10 +625,13 @@ def _bounds(lines: _Lines) -> tuple[float, float]:
     try:
         if len(parts) < 2:
             raise ValueError
-        return float(parts[0]), float(parts[1])
+        lo, hi = float(parts[0]), float(parts[1])
     except ValueError:
         raise lines.error(number, f"box bounds line must start with two numbers lo hi, "
-                                  f"found {text[:60]!r}") from None
+                                  f"found {_shown(text, 60)}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        raise lines.error(number, f"box bounds must be finite numbers, found {_shown(text, 60)}")
+    return lo, hi
 
 
 def _column_map(lines: _Lines, number: int, names: list[str]) -> dict[str, int]:
@@ -625,9 +652,69 @@ def _index_file(path: str) -> list[_Entry]:
             if os.fstat(fh.fileno()).st_size == 0:
                 raise InputError(f"{path}:1: empty file, expected 'ITEM: TIMESTEP'")
             with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                _check_is_dump(path, data[:_SNIFF])
                 return _index_data(path, data)
     except OSError as exc:
         raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+
+
+#: How much of a file's start :func:`_check_is_dump` looks at.
+_SNIFF = 4096
+#: What a file that is not a dump is, by its first bytes (for :func:`_check_is_dump`).
+_SIGNATURES = ((b"\x89HDF\r\n\x1a\n", "an HDF5 file"), (b"\x89PNG\r\n\x1a\n", "a PNG image"),
+               (b"PK\x03\x04", "a zip archive (a NumPy .npz, such as a run's checkpoint.npz?)"),
+               (b"\x93NUMPY", "a NumPy .npy array"),
+               (b"\x1f\x8b", "gzip-compressed data (a compressed dump? gunzip it first)"),
+               (b"BZh", "bzip2-compressed data (a compressed dump? bunzip2 it first)"),
+               (b"\xfd7zXZ\x00", "xz-compressed data (a compressed dump? unxz it first)"),
+               (b"%PDF-", "a PDF document"), (b"\xff\xd8\xff", "a JPEG image"))
+#: Bytes that no text file holds (control characters other than whitespace).
+_CONTROL = bytes(set(range(32)) - {9, 10, 11, 12, 13}) + b"\x7f"
+NOT_A_TRAJECTORY = "not a trajectory (a run directory, an H5MD file or a LAMMPS dump)"
+
+
+def _shown(text: str | bytes, limit: int = 40) -> str:
+    """``repr`` of the start of ``text``, at most about ``limit`` characters (with ``...`` where cut)."""
+    if len(repr(text)) <= limit:
+        return repr(text)
+    n = min(len(text), limit)
+    while n > 1 and len(repr(text[:n])) > limit:
+        n -= 1
+    return repr(text[:n]) + "..."
+
+
+def _check_is_dump(path: str, head: bytes) -> None:
+    """Refuse a file that is not a LAMMPS text dump at all (an image, an archive, a JSON file),
+    by its first bytes, saying what it looks like, rather than quoting it as a bad first line."""
+    for signature, kind in _SIGNATURES:
+        if head.startswith(signature):
+            if signature.startswith(b"\x89HDF"):
+                raise InputError(f"{path}: an HDF5 file (an H5MD trajectory?), not a LAMMPS dump: give it on its own, "
+                                 "not in a list or pattern of dumps")
+            raise InputError(f"{path}: {NOT_A_TRAJECTORY}: {kind}, starting {_shown(head[:32])}")
+    if head.lstrip().startswith(b"ITEM:"):   # a dump (whose frames may be wrong: _index_data says where)
+        return
+    try:
+        head.decode("utf-8")
+        text = True
+    except UnicodeDecodeError as exc:        # (a character cut at the end of ``head`` is not binary)
+        text = exc.start >= len(head) - 3
+    if not text or any(c in _CONTROL for c in head):
+        raise InputError(f"{path}: {NOT_A_TRAJECTORY}: binary data, starting {_shown(head[:32])}")
+    lines = head.decode("utf-8", errors="replace").splitlines()
+    number, first = next(((k, line.strip()) for k, line in enumerate(lines, 1) if line.strip()), (1, ""))
+    if not first:
+        raise InputError(f"{path}:1: {NOT_A_TRAJECTORY}: expected 'ITEM: TIMESTEP', found only blank lines")
+    hint = ""
+    if path.endswith(SIDECAR):
+        hint = f" (the time sidecar of the dump {os.path.basename(path[:-len(SIDECAR)])}: give the dump itself)"
+    elif first[0] in "{[":
+        hint = " (JSON text)"
+    elif first.startswith("<"):
+        hint = " (XML: a VTK .vtp/.pvd export? analyze reads the run or its trajectory.h5, not VTK)"
+    elif any(line.split()[1:] == ["atoms"] for line in lines[1:40] if line.strip()):
+        hint = " (a LAMMPS data file: a start state, for particles.from, not a trajectory)"
+    raise InputError(f"{path}:{number}: {NOT_A_TRAJECTORY}: expected 'ITEM: TIMESTEP', found {_shown(first)}{hint}")
 
 
 def _index_data(path: str, data) -> list[_Entry]:
@@ -699,7 +786,42 @@ def _parse_atoms(path: str, block: bytes, first_line: int, header: _Header) -> n
             table = None
     if table is None or table.shape != (header.n_atoms, len(header.names)):
         raise _diagnose(path, text, first_line, header)
+    used = _used_columns(header.columns)
+    bad = ~np.isfinite(table[:, used])
+    if bad.any():                 # float() reads 'nan' and 'inf': no analysis can take them
+        row, column = np.argwhere(bad)[0]
+        index = used[column]
+        token = [r for r in text.splitlines() if r.strip()][row].split()[index]
+        raise InputError(f"{path}:{first_line + row}: non-finite value {token[:40]!r} in column {header.names[index]}")
     return table
+
+
+def _used_columns(columns: dict[str, int]) -> list[int]:
+    """The indices of the columns a frame is made of (:func:`_to_frame`): id, type, the
+    coordinate form of each axis that is read, velocities where all three are there, and radius
+    (or diameter). Other columns (a compute's output) are not read, and not checked."""
+    used = [columns[name] for name in ("id", "type") if name in columns]
+    for axis in "xyz":
+        used += [next(columns[axis + s] for s, _ in _COORDINATE_FORMS if axis + s in columns)]
+    if all(v in columns for v in ("vx", "vy", "vz")):
+        used += [columns[v] for v in ("vx", "vy", "vz")]
+    size = next((name for name in ("radius", "diameter") if name in columns), None)
+    return used + ([columns[size]] if size else [])
+
+
+def _check_ids(path: str, table: np.ndarray, first_line: int, header: _Header) -> None:
+    """Refuse a frame that lists an atom id twice (two dumps' atoms pasted into one frame?):
+    the frames pair particles by id."""
+    if "id" not in header.columns or len(table) < 2:
+        return
+    ids = table[:, header.columns["id"]]
+    order = np.argsort(ids, kind="stable")
+    same = np.flatnonzero(ids[order][1:] == ids[order][:-1])
+    if len(same):
+        again = int(order[same + 1].min())             # the first line that repeats an id
+        first = int(np.flatnonzero(ids == ids[again])[0])
+        raise InputError(f"{path}:{first_line + again}: atom id {int(ids[again])} comes twice in the frame at "
+                         f"timestep {header.step} (also on line {first_line + first}): each atom once per frame")
 
 
 def _diagnose(path: str, text: str, first_line: int, header: _Header) -> InputError:

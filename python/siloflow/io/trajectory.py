@@ -128,7 +128,7 @@ def open_trajectory(path: str | os.PathLike, *, timestep: float | None = None,
         from siloflow.io.lammps_dump import LammpsDump
         return LammpsDump(files, timestep=timestep, dimension=dimension)
     if not os.path.exists(path):
-        raise InputError(f"{path}: no such file")
+        raise InputError(_no_frames_yet(path) or f"{path}: no such file")
     with open(path, "rb") as fh:
         magic = fh.read(8)
     if magic == b"\x89HDF\r\n\x1a\n":
@@ -139,3 +139,41 @@ def open_trajectory(path: str | os.PathLike, *, timestep: float | None = None,
         raise InputError(f"{path}: not an HDF5 file ({what}: damaged, or not written whole)")
     from siloflow.io.lammps_dump import LammpsDump
     return LammpsDump([path], timestep=timestep, dimension=dimension)
+
+
+def _no_frames_yet(path: str) -> str | None:
+    """What to say of a run folder's missing ``trajectory.h5`` where the run never wrote one: it
+    was stopped before its first snapshot (a DEM run while pouring its bed leaves only
+    ``scenario.toml`` and a pour checkpoint, which ``--resume`` goes on from). None where the
+    file is missing for another reason (a finished run's, deleted)."""
+    import json
+    import shlex
+
+    run = os.path.dirname(path) or "."
+    if os.path.basename(path) != "trajectory.h5" or not os.path.isfile(os.path.join(run, RUN_MARKER)) \
+            or os.path.exists(os.path.join(run, "summary.json")):
+        return None
+    scenario = shlex.quote(os.path.join(run, RUN_MARKER))
+    if os.path.isdir(os.path.join(run, "dumps")):     # --engine lammps: trajectory.h5 comes from them at the end
+        dumps = shlex.quote(os.path.join(run, "dumps", "dump.silo.*"))
+        return (f"{run}: the LAMMPS run has no trajectory.h5 yet (it is made from the run's dumps when the run "
+                f"ends): analyse the dumps, {dumps}, or continue the run with: siloflow run {scenario} "
+                f"--engine lammps --out {shlex.quote(run)} --resume")
+    checkpoint = os.path.join(run, "checkpoint.npz")
+    if not os.path.exists(checkpoint):
+        return (f"{run}: the run has no frames: it was stopped before its first snapshot, and before any "
+                f"checkpoint to continue from; start it again with: siloflow run {scenario} --out {shlex.quote(run)} --force")
+    try:
+        with np.load(checkpoint, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+        pour = meta.get("pour") if int(meta["frames"]) == 0 else None
+    except Exception:                # damaged: --resume says how
+        pour = {}
+    if pour is None:                 # the checkpoint follows frames: the trajectory was there, and is gone
+        return None
+    while_ = ""
+    if isinstance(pour, dict) and pour.get("phase") in ("pouring", "settling"):
+        while_ = (f" while pouring its bed ({pour['inserted']} particles in)" if pour["phase"] == "pouring"
+                  and isinstance(pour.get("inserted"), int) else f" while {pour['phase']} its bed")
+    return (f"{run}: the run has no frames yet: it was stopped{while_}, before its first snapshot; continue it "
+            f"with: siloflow run {scenario} --out {shlex.quote(run)} --resume")

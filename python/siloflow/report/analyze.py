@@ -229,6 +229,20 @@ def arrays(res: Results) -> dict:
     return out
 
 
+def frames_line(src: Source, data: dict) -> str:
+    """The frames analysed and their times: ``21 frames (t = 0–20 tau)``, or where --start/--stop
+    leave some out, ``1 of 21 frames (t = 20 tau, of 0–20 tau)``."""
+    t0, t1 = data["time_range"]["values"]
+    settings = data.get("settings") or {}
+    start, stop = settings.get("start"), settings.get("stop")      # None: open (infinite)
+    times = np.asarray(frame_times(src.trajectory), dtype=float)
+    used = times[(times >= (-math.inf if start is None else start)) & (times <= (math.inf if stop is None else stop))]
+    if len(used) == len(times) or not len(used):
+        return f"{len(times)} frames (t = {t0:.4g}–{t1:.4g} tau)"
+    span = f"{used[0]:.4g}" if used[0] == used[-1] else f"{used[0]:.4g}–{used[-1]:.4g}"
+    return f"{len(used)} of {len(times)} frames (t = {span} tau, of {t0:.4g}–{t1:.4g} tau)"
+
+
 def summary_lines(src: Source, data: dict) -> list[str]:
     """A short human-readable summary for the terminal."""
     def pm(q, fmt=".3g", scale=1.0, unit=""):
@@ -240,8 +254,7 @@ def summary_lines(src: Source, data: dict) -> list[str]:
 
     t0, t1 = data["time_range"]["values"]
     geo = src.geometry
-    lines = [f"{src.path}: {geo.model or 'unknown'} model, {geo.dimension}D, {data['frames']} frames "
-             f"(t = {t0:.4g}–{t1:.4g} tau)"]
+    lines = [f"{src.path}: {geo.model or 'unknown'} model, {geo.dimension}D, {frames_line(src, data)}"]
     lines += [f"  note: {n}" for n in src.notes]
     if "discharge" in data:
         d = data["discharge"]
@@ -280,6 +293,19 @@ def summary_lines(src: Source, data: dict) -> list[str]:
     for name, why in data["skipped"].items():
         lines.append(f"  skipped {name}: {why}")
     return lines
+
+
+#: Every figure ``analyze`` writes (siloflow.plot.analyses.analysis_figures): those of an earlier
+#: analysis in the same folder that this one does not write again (``--no-figures``, or an analysis
+#: skipped this time) are removed with it, so that the folder's figures are analysis.json's.
+FIGURES = ("analysis_mixing.png", "analysis_velocity_profile.png", "analysis_mean_field.png",
+           "analysis_correlation.png", "analysis_diffusion.png", "analysis_neighbours.png",
+           "analysis_packing.png", "analysis_packing_maps.png")
+
+
+def stale_figures(out_dir: Path, written) -> list[Path]:
+    """The figures an earlier analysis left in ``out_dir`` that this one, writing ``written``, did not."""
+    return [out_dir / name for name in FIGURES if name not in set(written) and (out_dir / name).is_file()]
 
 
 @dataclass
@@ -325,7 +351,8 @@ def few_g_centres(res: Results) -> list[str]:
 
 def unused_y(o: Options, src: Source) -> list[str]:
     """Notes for the y ranges a 2D run, which has no y, leaves unused (they apply to 3D runs: with
-    several inputs the same options serve both)."""
+    several inputs the same options serve both, so they are not refused); ``analyze`` also prints
+    them as warnings on stderr."""
     if src.geometry.dimension != 2:
         return []
     given = [name for name, span in (("--window-y", o.window_y), ("--wall-slice", o.wall_slice),
@@ -372,7 +399,8 @@ def check_against_source(o: Options, src: Source, places: bool = False) -> None:
 def analyze(path, *, options: Options | None = None, out=None, d: float | None = None,
             density: float | None = None, timestep: float | None = None, gravity: float | None = None,
             figures: bool = True, progress: bool = False, check_places: bool = False) -> Report:
-    """Analyse one trajectory and write ``analysis.json``, ``analysis.npz`` and figures.
+    """Analyse one trajectory and write ``analysis.json``, ``analysis.npz`` and figures, removing
+    the figures of an earlier analysis there that this one does not draw (:data:`FIGURES`).
     ``check_places``: refuse --regions and --window beside the bed (:func:`check_against_source`)."""
     options = options or Options()
     check_options(options)
@@ -382,7 +410,10 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     opts = options.resolved(src.geometry, len(src.trajectory))
     check_options(opts)
     check_against_source(opts, src, places=check_places)
-    src.notes += opts.region_notes + shared_squares(opts, src) + unused_y(opts, src)
+    unused = unused_y(opts, src)
+    for line in unused:                     # an option given and not used: said where it is seen
+        print(f"siloflow: warning: {line}", file=sys.stderr)
+    src.notes += opts.region_notes + shared_squares(opts, src) + unused
     res = measure(src, opts, progress=progress)
     src.notes += few_g_centres(res)
     data = report(src, res)
@@ -401,6 +432,8 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
                 os.replace(staging / name, src.out_dir / name)
             write_npz(src.out_dir / "analysis.npz", arrays(res))
             write_text(src.out_dir / "analysis.json", text)    # the JSON, which names them, last
+            for path in stale_figures(src.out_dir, data.get("figures", {}).values()):
+                path.unlink(missing_ok=True)                   # an earlier analysis's, out of date
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     files = [src.out_dir / f for f in ("analysis.json", "analysis.npz", *data.get("figures", {}).values())]

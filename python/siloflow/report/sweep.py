@@ -7,7 +7,7 @@ on Dask, one run directory each, gathered into one table.
 
 Layout of ``OUT``: ``variants/NAME/`` (a run directory, :func:`siloflow.run.run`, with
 ``analysis.json`` when the sweep says ``analyze = true``), ``sweep.json`` (the manifest: the sweep
-and every variant's overrides and status, rewritten as each variant finishes), ``results.csv``
+and every variant's overrides and status, rewritten as variants finish), ``results.csv``
 and ``results.parquet`` (one row per variant).
 
 A variant is finished when its directory holds ``summary.json`` (written last by a run) and a
@@ -37,7 +37,7 @@ from siloflow.io.atomic import write_bytes, write_json, write_text
 from siloflow.progress import Progress
 from siloflow.report.sweep_file import (SweepSpec, Variant, base_problems, fixed_overrides, read_sweep, refuse,
                                         variants)
-from siloflow.run import finished_summary, run_or_reuse
+from siloflow.run import SUMMARY, finished_summary, run_or_reuse
 from siloflow.scenario import load_scenario
 
 MANIFEST = "sweep.json"     # a directory holding this is a sweep (a rerun resumes it)
@@ -222,7 +222,8 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
         except InputError as exc:          # invalid values: this variant's failure, not the sweep's
             book.enter(v.name, {"status": "failed", "error": str(exc)})
             continue
-        summary = finished_summary(run_dir, scenario.to_toml())
+        # (the resolved TOML only where a run may be finished: it is a third of the time a variant takes here)
+        summary = finished_summary(run_dir, scenario.to_toml()) if (run_dir / SUMMARY).is_file() else None
         if summary is None or (spec.analyze and not (run_dir / ANALYSIS).is_file()):
             todo.append(v)
             book.enter(v.name, {"status": "pending", "error": ""})
@@ -269,13 +270,41 @@ def _run_tasks(book: _Book, todo: list[Variant], client, threads: int | None, pr
                             threads, key=f"siloflow-{v.name}-{uuid.uuid4().hex[:8]}", pure=False)
         futures[fut] = v
     ok = failed = 0
-    with Progress(len(todo), f"sweep {book.spec.name}", unit="variant", enabled=progress) as bar:
-        for fut in as_completed(futures):
-            try:
-                row = fut.result()
-            except Exception as exc:  # noqa: BLE001 - e.g. a worker that died: the variant failed
-                row = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-            book.enter(futures[fut].name, row, finished=True)
-            book.save()
-            ok, failed = (ok + 1, failed) if row["status"] == "ok" else (ok, failed + 1)
-            bar.update(1, ok=ok, failed=failed)
+    saver = _Saver(book)
+    try:
+        with Progress(len(todo), f"sweep {book.spec.name}", unit="variant", enabled=progress) as bar:
+            for fut in as_completed(futures):
+                try:
+                    row = fut.result()
+                except Exception as exc:  # noqa: BLE001 - e.g. a worker that died: the variant failed
+                    row = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+                book.enter(futures[fut].name, row, finished=True)
+                saver.changed()
+                ok, failed = (ok + 1, failed) if row["status"] == "ok" else (ok, failed + 1)
+                bar.update(1, ok=ok, failed=failed)
+    finally:
+        saver.flush()       # stopped (Ctrl-C) or done: the manifest has every variant that ended
+
+
+class _Saver:
+    """Saves the manifest as variants end, but spends at most about 1/:attr:`SHARE` of the time
+    writing it: each save writes every variant, so saving after each one of a sweep of 10,000
+    (a 4 MB manifest, 0.3 s a save) would take 50 minutes, growing as the square of the sweep."""
+
+    SHARE = 20
+
+    def __init__(self, book: _Book):
+        self.book, self.pending, self.next_at = book, False, 0.0
+
+    def changed(self) -> None:
+        self.pending = True
+        if time.monotonic() >= self.next_at:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        t0 = time.monotonic()
+        self.book.save()
+        t1 = time.monotonic()
+        self.pending, self.next_at = False, t1 + self.SHARE * (t1 - t0)

@@ -16,7 +16,9 @@ errors naming the key)::
     "dem.mu" = {start = 0.3, stop = 0.7, num = 3}    # inclusive, like numpy.linspace
 
 Keys may be quoted dotted keys or TOML tables (``[vary.orifice] width = [...]``). Each variant
-is the base scenario with ``--set``-style overrides: the fixed ones, then its own values.
+is the base scenario with ``--set``-style overrides: the fixed ones, then its own values. A sweep
+has at most :data:`MAX_VARIANTS` variants (the product of the lists' lengths, or their common
+length for "zip", times the seeds), counted before any is made.
 
     >>> spec = parse_sweep('scenario = "void-quick"\\nseeds = 2\\n[vary]\\n"orifice.width" = [2.0, 4]')
     >>> [v.name for v in variants(spec)]
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +44,10 @@ from siloflow.scenario import load_scenario, read_toml
 from siloflow.scenario.overrides import is_value_key
 
 Scalar = Union[bool, int, float, str]  # bool first: pydantic's strict union keeps TOML's types
+
+#: Variants a sweep may have: beyond, listing them alone takes minutes and gigabytes (three ranges of
+#: 10,000, 10,000 and 1,000 values are 1e11), and running them a lifetime.
+MAX_VARIANTS = 100_000
 
 
 class Range(BaseModel):
@@ -93,6 +100,38 @@ class SweepSpec(BaseModel):
     def axes(self) -> dict[str, list]:
         """Every varied key and its values, ranges expanded."""
         return {k: (v.values() if isinstance(v, Range) else list(v)) for k, v in self.vary.items()}
+
+    def axis_lengths(self) -> dict[str, int]:
+        """How many values every varied key has (ranges not expanded)."""
+        return {k: (v.num if isinstance(v, Range) else len(v)) for k, v in self.vary.items()}
+
+    def seed_count(self) -> int:
+        """How many seeds every point runs with (1 without seeds)."""
+        return 1 if self.seeds is None else (self.seeds if isinstance(self.seeds, int) else len(self.seeds))
+
+    def variant_count(self) -> int | None:
+        """How many variants the sweep has, from the lengths alone (nothing is built); None for a
+        "zip" of lists of different lengths (refused on its own)."""
+        lengths = list(self.axis_lengths().values())
+        if self.mode == "zip":
+            if len(set(lengths)) > 1:
+                return None
+            points = lengths[0] if lengths else 1
+        else:
+            points = math.prod(lengths)
+        return points * self.seed_count()
+
+    def count_problem(self) -> str | None:
+        """Why a sweep of more than :data:`MAX_VARIANTS` variants is refused, or None."""
+        n = self.variant_count()
+        if n is None or n <= MAX_VARIANTS:
+            return None
+        counts = [f"{k}: {m:,}" for k, m in self.axis_lengths().items()]
+        how = " x ".join(counts) if self.mode == "product" else f"zipped {', '.join(counts)}"
+        if self.seeds is not None:
+            how += f" x seeds: {self.seed_count():,}"
+        return (f"vary: {n:,} variants ({how}), more than the {MAX_VARIANTS:,} a sweep may have; "
+                "vary fewer values, or split the sweep into several files")
 
     def record(self) -> dict:
         """The sweep as the manifest records it."""
@@ -266,6 +305,8 @@ def _spec_problems(spec: SweepSpec) -> list[str]:
         problems.append("seeds: an empty list gives no variants; give at least one seed, or leave seeds out")
     if spec.seed_list is not None and len(set(spec.seed_list)) != len(spec.seed_list):
         problems.append("seeds: repeats a seed")
+    if spec.count_problem():       # counted from the lengths: nothing the size of the sweep is built
+        problems.append(spec.count_problem())
     return problems
 
 
@@ -309,7 +350,10 @@ def fixed_overrides(spec: SweepSpec) -> tuple[str, ...]:
 
 def variants(spec: SweepSpec) -> list[Variant]:
     """Every variant of the sweep, in a fixed order (the product in the file's key order, or the
-    zipped points), each point repeated for every seed."""
+    zipped points), each point repeated for every seed. InputError for more than
+    :data:`MAX_VARIANTS`, before any is made."""
+    if spec.count_problem():
+        raise InputError(spec.count_problem())
     axes = spec.axes()
     keys = list(axes)
     if not keys:

@@ -353,6 +353,10 @@ def _resume_history(out: Path, first: int) -> tuple[list[int], str]:
     """Discharge counts of the first ``first`` frames, and log.txt's lines up to them."""
     from siloflow.io.h5md import open_for_reading
 
+    if not (out / "trajectory.h5").is_file():
+        raise InputError(f"{out / 'trajectory.h5'}: missing; the run's trajectory is needed to resume it "
+                         f"(its checkpoint follows {first} frames of it); run again with --force instead of "
+                         "--resume to start afresh")
     try:
         with open_for_reading(out / "trajectory.h5") as f:
             discharge = [int(v) for v in f["observables/discharge/value"][:first]]

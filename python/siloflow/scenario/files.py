@@ -65,8 +65,10 @@ def load_scenario(name_or_path: str, overrides: list[str] | tuple[str, ...] = ()
     text, source = _read_source(name_or_path)
     data = read_toml(text, source)
     file_fill = isinstance(data.get("container"), dict) and "fill_height" in data["container"]
-    data = apply_overrides(data, list(overrides), source)
     set_keys = {".".join(parse_override(o)[0]) for o in overrides}
+    if overrides:
+        data = Scenario.forget_derived(data, set_keys)
+    data = apply_overrides(data, list(overrides), source)
     if "name" not in data:
         data["name"] = Path(name_or_path).stem
     start = data.get("particles", {}).get("from") if isinstance(data.get("particles"), dict) else None

@@ -14,6 +14,7 @@ reported at once, each naming its dotted key.
 
 from __future__ import annotations
 
+import copy
 import math
 import re
 from pathlib import Path
@@ -191,6 +192,39 @@ class Scenario(_Section):
         s.dem.kt, s.dem.gamma_t = s.dem.kt_value, s.dem.gamma_t_value
         s.particles.packing_fraction = s.packing_fraction_value
         return s
+
+    @staticmethod
+    def forget_derived(data: dict[str, Any], keep: set[str]) -> dict[str, Any]:
+        """Parsed scenario ``data`` without the values :meth:`resolved` writes out (``dem.kt``,
+        ``dem.gamma_t``, ``run.reinsert_height``, ``particles.packing_fraction``) where they
+        equal their derivation from ``data`` itself and ``keep`` (the keys given with ``--set``)
+        does not name them: a run's scenario.toml run again with ``--set dem.kn=...`` then takes
+        2/7 of the new kn for kt, not the old kn's, as the scenario it came from did.
+
+        >>> Scenario.forget_derived({"dem": {"kn": 2e5, "kt": 2e5 * 2 / 7, "gamma_t": 50.0}}, set())
+        {'dem': {'kn': 200000.0}}
+        """
+        def num(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+        def drop(section: str, key: str, derived) -> None:
+            table = out.get(section)
+            if isinstance(table, dict) and f"{section}.{key}" not in keep and num(table.get(key)) \
+                    and num(derived) and math.isclose(table[key], derived, rel_tol=1e-12):
+                del table[key]
+
+        out = copy.deepcopy(data)
+        dem = out.get("dem") if isinstance(out.get("dem"), dict) else {}
+        field = Dem.model_fields
+        kn, gamma_n = dem.get("kn", field["kn"].default), dem.get("gamma_n", field["gamma_n"].default)
+        hertz = dem.get("contact", field["contact"].default) == "hertz"
+        drop("dem", "kt", 2.0 / 7.0 * kn if num(kn) else None)
+        drop("dem", "gamma_t", (gamma_n if hertz else 0.0) if num(gamma_n) else None)
+        container = out.get("container") if isinstance(out.get("container"), dict) else {}
+        drop("run", "reinsert_height", container.get("fill_height"))
+        dim = out.get("dimension") or (2 if out.get("model") == "void" else 3)
+        drop("particles", "packing_fraction", 0.58 if dim == 3 else 0.80)
+        return out
 
     @property
     def packing_fraction_value(self) -> float:
