@@ -52,3 +52,18 @@ def fcc_lattice(nx, ny, nz, spacing=1.0):
     base = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]]) * a
     cells = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1).reshape(-1, 1, 3)
     return (cells * a + base).reshape(-1, 3)
+
+
+def falling(dimension=2, n_frames=6, n=400, seed=0):
+    """Particles falling at 1 d/tau with a random lateral jitter, in time order."""
+    rng = np.random.default_rng(seed)
+    box = box_of(dimension, width=20.0, depth=6.0, height=40.0)
+    lo, hi = box[:, 0] + 0.5, box[:, 1] - 0.5
+    pos = rng.uniform(lo, hi, size=(n, dimension))
+    out = []
+    for k in range(n_frames):
+        out.append(frame(k, float(k), pos.copy(), box))
+        pos = pos.copy()
+        pos[:, -1] -= 1.0
+        pos[:, 0] += rng.normal(0.0, 0.1, n)
+    return out

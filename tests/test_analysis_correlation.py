@@ -4,7 +4,8 @@ The synthetic field is a sum of independent random kicks from Poisson-placed bal
 (analysis_synthetic.spot_field): the covariance of two particles' velocities is proportional to
 the overlap of the balls around them, so C(r) is the spot-model formula of docs/physics.md §3 in the
 positions' dimension. Every frame is independent, so block errors (one frame per block) are
-honest standard errors, and the bounds are 4 of them.
+honest standard errors, and the bounds are 4 of them. Subtracting a mean field the
+correlation computes itself takes two passes over the frames, so a one-shot iterator is refused.
 """
 
 import numpy as np
@@ -12,7 +13,8 @@ import pytest
 
 from siloflow import theory
 from siloflow.analysis import MeanField, VelocityCorrelation
-from analysis_synthetic import box_of, frame, spot_field
+from siloflow.analysis.checks import ParameterError
+from analysis_synthetic import box_of, falling, frame, spot_field
 
 R = 2.5
 CENTRE = (0.0, 30.0)
@@ -204,3 +206,14 @@ def test_displacement_velocity_of_a_trajectory_with_stored_velocities():
     assert np.all(np.abs(stored.C[ok]) < 4 * stored.C_err[ok])
     with pytest.raises(ValueError, match="velocity"):
         VelocityCorrelation(CENTRE, velocity="instant")
+
+
+def test_field_subtraction_needs_two_passes_not_a_one_shot_iterator():
+    traj = falling()
+    with pytest.raises(ParameterError, match="one-shot iterator"):
+        VelocityCorrelation((0.0, 20.0)).compute(iter(traj))
+    # with the mean field given, one pass is enough, also from an iterator
+    mf = MeanField().compute(traj)
+    a = VelocityCorrelation((0.0, 20.0), mean_field=mf).compute(iter(traj))
+    b = VelocityCorrelation((0.0, 20.0)).compute(traj)
+    np.testing.assert_allclose(a.C, b.C, equal_nan=True)

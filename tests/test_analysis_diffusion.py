@@ -2,13 +2,21 @@
 
 Particles fall at a constant speed and take independent lateral Gaussian steps of variance
 2 b_p per d dropped, so <dx^2> = 2 b_p dh exactly; a periodic run puts them back at the top.
-Bounds are 4 block errors; blocks hold whole tracks, which are independent here.
+Bounds are 4 block errors; blocks hold whole tracks, which are independent here. The time
+curve's lags come from the frames' actual spacing (the median of the first intervals), so
+unevenly spaced frames give the curve of evenly spaced ones; ``Diffusion()`` detrends as the
+analysis suite does for the model that wrote the trajectory.
 """
+
+import dataclasses
 
 import numpy as np
 import pytest
 
 from siloflow.analysis import Diffusion, Window, collapse
+from siloflow.io.h5md import H5MDTrajectory
+from siloflow.run import run
+from siloflow.scenario import load_scenario
 from analysis_synthetic import frame
 
 B_P = 0.05
@@ -212,3 +220,61 @@ def test_a_bed_that_hardly_moves_has_no_b_p():
     assert np.isnan(d.b_p) and np.isnan(d.Pe)
     moving = Diffusion(WINDOW, detrend="none").compute(falling(30, 1.0, seed=4))
     assert np.isfinite(moving.b_p)
+
+
+def test_diffusion_chooses_the_detrend_of_the_model_that_wrote_the_trajectory(tmp_path):
+    """``Diffusion()`` on a void run's trajectory detrends as the analysis suite does ("linear":
+    the "flow" fit puts the lattice's b_p at ~1.5 b, docs/measurements.md §5.4), and keeps "flow"
+    where the model is not known (frames without a file, dumps)."""
+    out = tmp_path / "void"
+    run(load_scenario("void-quick", ["run.duration=20"]), out, progress=False)
+    traj = H5MDTrajectory(out / "trajectory.h5")
+    assert traj.model == "void"
+    auto = Diffusion((5.0, 15.0)).compute(traj)
+    linear = Diffusion((5.0, 15.0), detrend="linear").compute(traj)
+    assert auto.detrend == "linear" and auto.b_p == linear.b_p
+    assert Diffusion((5.0, 15.0)).compute(list(traj)).detrend == "flow"
+    # the lattice's b = 0.144 d (docs/physics.md §2.3), within the measurement's error
+    assert abs(auto.b_p - 0.144) < 4 * auto.b_p_err + 0.02, (auto.b_p, auto.b_p_err)
+    assert np.isfinite(auto.b_p_err)
+
+
+def _retimed(frames, times):
+    """The frames at other times."""
+    return [dataclasses.replace(f, time=float(t)) for f, t in zip(frames, times)]
+
+
+def test_diffusion_lags_come_from_the_frames_actual_spacing():
+    """Unevenly spaced frames (a repeated first frame, dumps that start at another spacing, a
+    first interval off the others' grid) give the time curve of the evenly spaced ones; with the
+    first interval as the unit they would give no curve, only the even lags, or every 13th."""
+    frames = falling(60, 1.0, seed=5)
+    even = Diffusion(WINDOW, detrend="none").compute(frames)
+    assert np.allclose(even.lag[:5], [1, 2, 3, 4, 5]) and abs(even.D_t - 0.05) < 4 * even.D_t_err
+
+    repeated = Diffusion(WINDOW, detrend="none").compute([frames[0]] + frames)
+    np.testing.assert_allclose(repeated.lag, even.lag)
+    np.testing.assert_array_equal(repeated.lag_samples, even.lag_samples)
+    np.testing.assert_allclose(repeated.time_variance, even.time_variance, rtol=1e-12)
+
+    coarse_first = Diffusion(WINDOW, detrend="none").compute([frames[0]] + frames[2:])   # intervals 2, 1, 1, ...
+    assert np.allclose(coarse_first.lag[:5], [1, 2, 3, 4, 5])
+    assert coarse_first.lag_samples.sum() > 0.95 * even.lag_samples.sum()
+    assert abs(coarse_first.D_t - even.D_t) < 0.01 * even.D_t
+
+    # the first interval 1.3 where the others are 1: the tracks that entered in frame 0 are off
+    # the grid (k + 0.3 tau) and join no bin; the others keep theirs
+    off = Diffusion(WINDOW, detrend="none").compute(_retimed(frames, [-0.3] + list(range(1, 60))))
+    assert np.allclose(off.lag[:5], [1, 2, 3, 4, 5])
+    assert off.lag_samples.sum() > 0.5 * even.lag_samples.sum()
+    assert abs(off.D_t - 0.05) < 4 * off.D_t_err
+
+    # varying intervals all along (1, 2 and 3 tau: the frames a sampler kept): the lags that
+    # the frames have, at whole intervals; with "flow" too
+    keep = np.r_[0, 2, np.flatnonzero(np.random.default_rng(1).random(60) < 0.6)]
+    keep = np.unique(keep[keep != 1])
+    some = [frames[k] for k in keep]
+    for detrend in ("none", "flow"):
+        d = Diffusion(WINDOW, detrend=detrend).compute(some)
+        assert np.allclose(d.lag, np.rint(d.lag)) and d.lag[0] == 1.0
+        assert abs(d.D_t - 0.05) < 4 * d.D_t_err, (detrend, d.D_t, d.D_t_err)

@@ -1,11 +1,13 @@
-"""Packing on crystals, compressed crystals, planted overlaps and an ideal gas."""
+"""Packing on crystals, compressed crystals, planted overlaps and an ideal gas; regions of the
+trajectory's dimension only, and g(r)'s peak errors from the blocks that sampled g."""
 
 import numpy as np
 import pytest
 
 from siloflow.analysis import Packing
+from siloflow.analysis.checks import ParameterError
 from siloflow.analysis.packing import box_fraction, g_peak_estimates
-from analysis_synthetic import fcc_lattice, frame, hex_lattice
+from analysis_synthetic import falling, fcc_lattice, frame, hex_lattice
 
 HEX_PHI = np.pi / (2 * np.sqrt(3))     # touching disks on a triangular lattice
 FCC_PHI = np.pi / (3 * np.sqrt(2))     # touching spheres, face-centred cubic
@@ -110,9 +112,9 @@ def test_ideal_gas_has_flat_g():
     # region's whole depth is used in 3D).
     pk, region, _, chi2, dof = ideal_gas_g([[-10.0, 10.0], [-10.0, 10.0], [0.0, 20.0]], 8000, seed=2)
     assert abs(chi2 - dof) < 4 * np.sqrt(2 * dof), (chi2, dof)
-    # The packing fraction counts each sphere by its volume inside the region (session 20:
-    # counting centres aliased on lattices; box_fraction is checked against quadrature in
-    # test_s20_maps_fits.py): here the frames' own spheres, to round-off ...
+    # The packing fraction counts each sphere by its volume inside the region (counting centres
+    # aliases on lattices; box_fraction is checked against quadrature in
+    # test_packing_fraction_maps.py): here the frames' own spheres, to round-off ...
     vol = np.prod(np.diff(region))
     per_frame = [np.sum(box_fraction(f.positions, 0.5, region)) * np.pi / 6 / vol for f in pk.test_frames]
     assert pk.mean_packing_fraction == pytest.approx(np.mean(per_frame), rel=1e-12)
@@ -248,3 +250,54 @@ def test_g_peaks_of_an_ideal_gas_and_of_a_random_packing_in_lammps():
     assert abs(first.position - 1.0) < 0.03, first
     assert np.sqrt(3) - 0.05 < second.position < 2.05, second
     assert first.height > 2.0 and 1.0 < second.height < first.height
+
+
+def test_packing_box_of_other_dimension_is_refused_and_a_good_one_measures():
+    traj = falling(2)
+    with pytest.raises(ParameterError, match="3 axes, the trajectory is 2D"):
+        Packing(region=[(-5.0, 5.0), (-1.0, 1.0), (5.0, 20.0)]).compute(traj)
+    region = [(-5.0, 5.0), (5.0, 20.0)]
+    pk = Packing(region=region, regions={"all": [(-np.inf, np.inf), (-np.inf, np.inf)]}).compute(traj)
+    pos = traj[0].positions
+    # Each disk by its area inside the region (counting centres aliases on lattices), here by
+    # integrating the chord of each disk that an edge cuts.
+    from scipy.integrate import quad
+
+    def area_inside(x, z):
+        def chord(u):
+            h = np.sqrt(max(0.25 - (u - x) ** 2, 0.0))
+            return max(0.0, min(20.0, z + h) - max(5.0, z - h))
+        lo, hi = max(-5.0, x - 0.5), min(5.0, x + 0.5)
+        # (the chord has kinks where the circle crosses the edges z = 5 and z = 20)
+        kinks = [x + s * np.sqrt(0.25 - (e - z) ** 2) for e in (5.0, 20.0) for s in (-1, 1) if abs(e - z) < 0.5]
+        return quad(chord, lo, hi, epsabs=1e-13, limit=200, points=[k for k in kinks if lo < k < hi] or None)[0] \
+            if hi > lo else 0.0
+    held = sum(area_inside(x, z) for x, z in pos)
+    assert pk.packing_fraction[0] == pytest.approx(held / (10.0 * 15.0))
+
+
+def test_g_peak_errors_come_from_the_blocks_that_sampled_g():
+    # A core with centres in one frame only (a narrow silo): the other nine blocks are empty and
+    # leaving one out changes nothing, so a jackknife over all ten would say +- 0 for a g(r) of
+    # one block.
+    from analysis_synthetic import hex_lattice
+    rng = np.random.default_rng(3)
+    lattice = hex_lattice(30.0, 30.0)
+    box = np.array([[-15.5, 15.5], [-0.5, 30.5]])
+    frames = []
+    for k in range(10):
+        pos = lattice + rng.normal(0.0, 0.03, lattice.shape)
+        if k:
+            pos = pos[np.abs(pos[:, 0]) > 6.5]       # no centre in the core (|x| < 6.03) but in frame 0
+        frames.append(frame(k, float(k), pos, box))
+    region = [(-9.0, 9.0), (2.0, 28.0)]               # core |x| < 6: only frame 0 has centres there
+    pk = Packing(region=region, blocks=10).compute(frames)
+    assert (pk._g_blocks[1][:, 0] > 0).sum() == 1
+    first, _ = pk.g_peaks()
+    assert first.position == pytest.approx(1.0, abs=0.03)
+    assert np.isnan(first.position_err) and np.isnan(first.height_err)
+    # with every frame sampling g, the errors are finite and not zero
+    full = Packing(region=region, blocks=10).compute(
+        [frame(k, float(k), lattice + rng.normal(0.0, 0.03, lattice.shape), box) for k in range(10)])
+    p1, _ = full.g_peaks()
+    assert np.isfinite(p1.height_err) and p1.height_err > 0

@@ -1,16 +1,21 @@
 """The analysis classes check their parameters when constructed (as HOOMD-blue does), like the
 command line checks `siloflow analyze`'s options: a value no analysis can use is a ValueError (a
 ParameterError, also an InputError) naming the class, the parameter and the value, raised before
-any frame is read; valid values behave as before."""
+any frame is read; valid values behave as before.
+
+What a trajectory brings is checked when it is computed, rather than giving a wrong number or a
+bare IndexError / AttributeError: frames out of time order, component 1 of a 2D trajectory (its
+height), a mean field not yet computed or of the other dimension, an item that is no analysis.
+``discharge_from_counts`` and ``collapse`` check their arrays and labels likewise."""
 
 import math
 
 import numpy as np
 import pytest
 
-from analysis_synthetic import box_of, frame
+from analysis_synthetic import box_of, falling, frame
 from siloflow.analysis import (Diffusion, Discharge, MeanField, NeighbourPersistence, Options, Packing,
-                               VelocityCorrelation, VelocityProfile, Window, check_options,
+                               VelocityCorrelation, VelocityProfile, Window, check_options, collapse,
                                discharge_from_counts)
 from siloflow.analysis.checks import MAX_BINS, ParameterError
 from siloflow.errors import InputError
@@ -20,7 +25,7 @@ from siloflow.io.trajectory import open_trajectory
 
 nan, inf = math.nan, math.inf
 
-# (constructor, what the message must contain): each bad value of the audit, and its siblings
+# (constructor, what the message must contain): each bad value, and its siblings
 BAD = [
     (lambda: VelocityProfile(heights=[nan]), "VelocityProfile: heights must be finite numbers (got [nan])"),
     (lambda: VelocityProfile(heights=[5.0, inf]), "heights must be finite numbers (got [5.0, inf])"),
@@ -72,7 +77,7 @@ BAD = [
     (lambda: Packing(threshold=-1.0), "Packing: threshold must be a finite number at least 0 (got -1.0)"),
     (lambda: Packing(g_bin=0.0), "Packing: g_bin must be a positive finite number (got 0.0)"),
     (lambda: Packing(r_max=1e9), "Packing: r_max 1000000000.0 gives 2e+10 bins of g_bin 0.05, more than 100000"),
-    # sums that would exhaust the memory (an audit: 30 GiB and more, allocated before any frame)
+    # sums that would exhaust the memory (30 GiB and more, which would be allocated before any frame)
     (lambda: VelocityProfile([5.0], blocks=10**9), "VelocityProfile: blocks must be at most 1000 (got 1000000000)"),
     (lambda: Diffusion((10.0, 50.0), bins=10**5),
      "Diffusion: bins = 100000, max_lag = 200 and blocks = 10 would keep 7.76 GiB of sums, more than 1 GiB"),
@@ -152,7 +157,7 @@ def test_the_command_line_checks_share_the_words():
     with pytest.raises(InputError) as info:
         check_options(Options(r_max=1e9, blocks=1, heights=[nan], slab=nan))
     text = str(info.value)
-    assert "--r-max: 1000000000.0 gives 4e+09 bins of --r-bin 0.25 d, more than 100000" in text
+    assert "--r-max: 1000000000.0 gives 4e+09 bins of 0.25 d (C(r)'s bin width), more than 100000" in text
     assert "--blocks: must be a whole number >= 2 (got 1)" in text
     with pytest.raises(InputError, match="--blocks: must be at most 1000 "):
         check_options(Options(blocks=10**6))
@@ -186,3 +191,89 @@ def test_h5md_trajectories_slice_like_lammps_dumps(tmp_path):
     with pytest.raises(TypeError, match="integer or a slice"):
         h5[1.0]
     h5.close()
+
+
+def test_frames_out_of_time_order_are_refused():
+    # Reversed frames would give "no frame interval in the time window", shuffled ones other
+    # numbers for the same frames.
+    traj = falling()
+    good = Discharge().compute(traj)
+    assert np.isfinite(good.rate)
+    for bad in (traj[::-1], [traj[0], traj[3], traj[1], traj[2], traj[4], traj[5]]):
+        for analysis in (Discharge(), VelocityProfile([20.0]), Diffusion((10.0, 30.0)), Packing()):
+            with pytest.raises(ParameterError, match="time order"):
+                analysis.compute(bad)
+    # frames at one time (a repeated snapshot) are taken
+    VelocityProfile([20.0]).compute([traj[0], traj[0], *traj[1:]])
+
+
+def test_component_1_of_a_2d_trajectory_is_refused():
+    # 2D positions are (x, z): component 1 is the height, which would give C(r) of the vertical
+    # velocity and a "lateral" displacement equal to minus the drop.
+    traj = falling(2)
+    with pytest.raises(ParameterError, match="component"):
+        Diffusion((10.0, 30.0), component=1).compute(traj)
+    with pytest.raises(ParameterError, match="component"):
+        VelocityCorrelation((0.0, 20.0), component=1, subtract="none").compute(traj)
+    # in 3D it is y, and measured
+    Diffusion((10.0, 30.0), component=1).compute(falling(3))
+
+
+def test_mean_field_is_checked():
+    traj2, traj3 = falling(2), falling(3)
+    with pytest.raises(ParameterError, match="mean_field must be a MeanField"):
+        VelocityCorrelation((0.0, 20.0), mean_field=5)
+    with pytest.raises(ParameterError, match="not been computed"):
+        VelocityCorrelation((0.0, 20.0), mean_field=MeanField()).compute(traj2)
+    mf2 = MeanField().compute(traj2)
+    with pytest.raises(ParameterError, match="2D, the trajectory 3D"):
+        VelocityCorrelation((0.0, 20.0), mean_field=mf2).compute(traj3)
+    # MeanField.at on a 2D field takes (n, 2): a 3-column array would be read as (x, y), a single
+    # point would raise IndexError
+    with pytest.raises(ParameterError, match=r"\(n, 2\)"):
+        mf2.at(np.array([[0.0, 0.0, 5.0]]))
+    with pytest.raises(ParameterError, match=r"\(n, 2\)"):
+        mf2.at(np.array([0.0, 5.0]))
+    vz = mf2.at(np.array([[0.0, 20.0]]))[0, 1]
+    assert vz == pytest.approx(-1.0)                   # every particle falls at 1 d/tau
+
+
+@pytest.mark.parametrize("kw, name", [
+    (dict(region=[(0.0, 1.0)]), "region"),                       # one axis: broadcast against x and z
+    (dict(region=[(5.0, -5.0), (30.0, 2.0)]), "region"),         # lo > hi: volume > 0, fraction 0
+    (dict(regions=[(0.0, 1.0)]), "regions"),
+    (dict(regions={"a": [(0.0, 1.0)]}), r"regions\['a'\]"),
+    (dict(seed="x"), "seed"),
+])
+def test_packing_boxes_and_seed_are_checked(kw, name):
+    with pytest.raises(ParameterError, match=name):
+        Packing(**kw)
+
+
+def test_discharge_from_counts_checks_its_arrays():
+    with pytest.raises(ParameterError, match="counts must be one count per time"):
+        discharge_from_counts([0.0, 1.0, 2.0], [0.0, 5.0])
+    with pytest.raises(ParameterError, match="times must be finite and in increasing order"):
+        discharge_from_counts([0.0, 2.0, 1.0], [0.0, 5.0, 10.0])
+    q = discharge_from_counts([0.0, 1.0, 3.0], [0.0, 5.0, 9.0])
+    assert q.rate == pytest.approx(3.0)
+
+
+def test_collapse_labels_name_every_run():
+    runs = [Diffusion((10.0, 30.0)).compute(falling(seed=s)) for s in (1, 2)]
+    with pytest.raises(ParameterError, match="labels"):
+        collapse(runs, ["only one"])
+    assert [r["label"] for r in collapse(runs, ["a", "b"])["runs"]] == ["a", "b"]
+
+
+def test_what_is_no_analysis_and_no_dimension_are_refused():
+    # compute_all([5], ...) would die in AttributeError on the first frame, and
+    # fit_spot_radius(dimension=4) give NaNs as if the data were too thin.
+    from siloflow.analysis import compute_all
+    traj = falling()
+    with pytest.raises(TypeError, match="1: int"):
+        compute_all([Discharge(), 5], traj)
+    vc = VelocityCorrelation((0.0, 20.0), subtract="region").compute(traj)
+    with pytest.raises(ParameterError, match="dimension must be 2 or 3"):
+        vc.fit_spot_radius(dimension=4)
+    assert len(vc.fit_spot_radius()) == 4

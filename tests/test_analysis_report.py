@@ -1,13 +1,16 @@
 """``siloflow analyze`` and ``siloflow figures`` end to end: the report, its units and errors,
-LAMMPS dumps in shuffled order giving the same report as the H5MD run, edge cases, bad input."""
+LAMMPS dumps in shuffled order giving the same report as the H5MD run, edge cases, bad input.
+A g(r) that rests on few centres or none says so in the report's notes (a narrow silo's bulk
+region holds a handful); figures of runs named alike get names of their own."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from siloflow.analysis import Options
-from siloflow.report.analyze import analyze
+from siloflow.report.analyze import FEW_G_CENTRES, analyze, few_g_centres
 from siloflow.cli import main
 from siloflow.io.h5md import H5MDWriter
 from siloflow.io.lammps_dump import write_dump
@@ -242,3 +245,41 @@ def test_options_the_trajectory_cannot_serve_are_refused(void_run, tmp_path, cap
     err = capsys.readouterr().err
     assert "--start/--stop" in err and "--heights: 10000 outside the bed" in err and "Traceback" not in err
     assert not (tmp_path / "a" / "analysis.json").exists()
+
+
+def _packing(per_frame, frames=10):
+    """Results whose g(r) sampled ``per_frame`` centres a frame over ``frames`` frames."""
+    return SimpleNamespace(packing=SimpleNamespace(g_centres_per_frame=per_frame, g_edges=np.array([0.025, 2.975]),
+                                                   times=np.arange(frames)))
+
+
+def test_g_of_r_with_few_or_no_centres_says_so(tmp_path, capsys):
+    assert few_g_centres(_packing(float(FEW_G_CENTRES))) == [] and few_g_centres(SimpleNamespace(packing=None)) == []
+    assert "rests on 12 centres a frame" in few_g_centres(_packing(12.0))[0]
+    assert few_g_centres(_packing(1.0, 5))[0].startswith("g(r)'s peaks not given: 5 centres in all frames")
+    # a void silo 5 d wide: no particle is 3 d from both ends of the bulk region in x
+    out = tmp_path / "v"
+    assert main(["run", "void-quick", "--set", "container.width=5", "--set", "orifice.width=2", "--out", str(out),
+                 "--quiet", "--no-figures"]) == 0
+    assert main(["analyze", str(out), "--quiet", "--no-figures"]) == 0
+    notes = json.loads((out / "analysis.json").read_text())["notes"]
+    assert any(n.startswith("g(r) not measured: no particle lies at least r_max") for n in notes), notes
+    assert "g(r) not measured" in capsys.readouterr().out
+
+
+def test_figures_of_runs_named_alike_do_not_overwrite_each_other(tmp_path, capsys):
+    """Two runs' trajectory.h5 (or two folders named alike) get a set of figures each, not one
+    the second writes over; --only fig2-9 with no run is refused (it would write nothing)."""
+    from siloflow.plot.chapter import run_names
+
+    assert run_names(["a/void/trajectory.h5", "b/void", "c/x.h5", "d/x.h5"]) == ["void", "void_2", "x", "x_2"]
+    for d in ("a/void", "b/void"):
+        assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(tmp_path / d), "--quiet",
+                     "--no-figures"]) == 0
+    out = tmp_path / "figs"
+    assert main(["figures", str(tmp_path / "a/void/trajectory.h5"), str(tmp_path / "b/void"), "--out", str(out),
+                 "--only", "fig2-6", "--quiet"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["fig2-6_velocity_profiles_void.png",
+                                                      "fig2-6_velocity_profiles_void_2.png"]
+    assert main(["figures", "--only", "fig2-9", "--out", str(tmp_path / "none")]) == 2
+    assert "give at least one run" in capsys.readouterr().err and not (tmp_path / "none").exists()

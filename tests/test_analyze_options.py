@@ -42,3 +42,14 @@ def test_figures_with_a_bad_input_write_no_figure(tmp_path, capsys):
     assert main(["figures", str(tmp_path / "no-such-run"), "--out", str(out), "--quiet"]) == 2
     assert "no-such-run" in capsys.readouterr().err
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_a_negative_lower_end_is_a_value_not_an_option(tmp_path, capsys):
+    """--bulk-slice -1.5:1.5 (the default written out) parses as --bulk-slice=-1.5:1.5."""
+    from siloflow.cli import _negative_values_joined, _parser
+    p = _parser()
+    argv = ["analyze", "RUN", "--bulk-slice", "-1.5:1.5", "--regions", "-2:8", "--start", "-1e-3", "--quiet"]
+    joined = _negative_values_joined(p, argv)
+    assert joined == ["analyze", "RUN", "--bulk-slice=-1.5:1.5", "--regions=-2:8", "--start=-1e-3", "--quiet"]
+    args = p.parse_args(joined)
+    assert args.bulk_slice == (-1.5, 1.5) and args.start == -1e-3

@@ -102,3 +102,20 @@ def write_column(path, n):
     lines = ["column", "", f"{n} atoms", "1 atom types", "", "Atoms # sphere", ""]
     path.write_text("\n".join(lines + [f"{i + 1} 1 1.0 1.9099 0 0 {0.5 + i}" for i in range(n)]) + "\n")
     return path
+
+
+def test_unreadable_references_and_start_states_say_what_they_are(tmp_path, capsys):
+    """An empty trajectory.h5 as a reference is named an empty HDF5 file (not read as a LAMMPS
+    dump: "expected 'ITEM: TIMESTEP'"), and a checkpoint given as a start state not a text file
+    (not "'utf-8' codec can't decode byte 0xa6")."""
+    import numpy as np
+
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    (ref / "trajectory.h5").write_bytes(b"")
+    assert main(["compare", "dem-quick", "--dem", str(ref), "--out", str(tmp_path / "c"), "--quiet"]) == 2
+    assert "trajectory.h5: not an HDF5 file (empty" in capsys.readouterr().err
+    np.savez(tmp_path / "checkpoint.npz", a=np.arange(3))
+    assert main(["run", "dem-quick", "--set", f'particles.from="{tmp_path / "checkpoint.npz"}"', "--out",
+                 str(tmp_path / "r"), "--quiet"]) == 2
+    assert "not a text file, so not a LAMMPS data file" in capsys.readouterr().err

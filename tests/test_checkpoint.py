@@ -1,5 +1,6 @@
 """Checkpoints and ``siloflow run --resume`` (docs/formats.md, "Run directory"): a run interrupted and
-resumed ends with the trajectory of a run that never stopped, bit for bit."""
+resumed ends with the trajectory of a run that never stopped, bit for bit. --resume checks that it
+can write in the run's folder before it runs on, and leaves a finished run as it is."""
 
 import os
 import signal
@@ -188,6 +189,32 @@ def test_event_model_run_resumes_bit_identical(tmp_path, monkeypatch, name, extr
 def test_checkpoint_every_is_validated(start, tmp_path, capsys):
     assert main(args(start, tmp_path / "x", every=0)) == 2
     assert "run.checkpoint_every" in capsys.readouterr().err
+
+
+def test_resume_in_a_folder_it_cannot_write_is_refused_first(tmp_path, capsys, monkeypatch):
+    """Refused before the rest of the run, which would fail at the end writing the summary."""
+    import os
+
+    run = tmp_path / "v"
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--quiet", "--no-figures"]) == 0
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if str(p) == str(run) else real(p, mode, **kw))
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--resume", "--quiet"]) == 2
+    assert "--resume: cannot write in" in capsys.readouterr().err
+
+
+def test_resume_of_a_finished_run_changes_nothing(tmp_path, capsys):
+    """Nothing to resume: no '# resumed from checkpoint.npz after frame 21' in the log, no
+    resumption recorded in the summary."""
+    import json
+
+    run = tmp_path / "v"
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--quiet", "--no-figures"]) == 0
+    log, summary = (run / "log.txt").read_text(), json.loads((run / "summary.json").read_text())
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--resume", "--quiet",
+                 "--no-figures"]) == 0
+    assert "the run is complete" in capsys.readouterr().err
+    assert (run / "log.txt").read_text() == log and json.loads((run / "summary.json").read_text()) == summary
 
 
 # --- checkpoints while a DEM bed is poured and settled (no particles.from) ---------------------

@@ -450,7 +450,7 @@ def test_demo_end_to_end(tmp_path, capsys):
 
 
 def test_demo_replaces_an_old_run_directory_but_nothing_else(tmp_path, monkeypatch):
-    """``make demo`` used to write a void run into runs/demo: ``siloflow demo`` replaces such a
+    """A run directory in runs/demo (what a ``siloflow run --out runs/demo`` leaves): ``siloflow demo`` replaces such a
     run directory (as ``run --force`` would) and refuses any other non-empty folder."""
     import siloflow.report.compare as cmp
 
@@ -679,7 +679,7 @@ def test_an_interrupted_comparison_resumes_reusing_its_finished_runs(tmp_path, m
     assert main(args + ["--resume"]) == 2
     assert "holds a finished comparison" in capsys.readouterr().err
 
-    # --force replaces an unfinished comparison (before, it refused: "not a comparison directory")
+    # --force replaces an unfinished comparison (not refused as "not a comparison directory")
     (out / "compare.json").unlink()
     calls = []
     monkeypatch.setattr(cmp, "compare_into", lambda scn, where, **kw: calls.append(kw) or "done")
@@ -691,3 +691,54 @@ def test_an_interrupted_comparison_resumes_reusing_its_finished_runs(tmp_path, m
     (tmp_path / "demo" / "compare.inputs.json").write_text(json.dumps(inputs))
     assert cmp.demo(tmp_path / "demo", progress=False) == "done" and calls[-1]["resume"] is True
     assert cmp.demo(tmp_path / "demo", progress=False, refine_seeds=1) == "done" and "resume" not in calls[-1]
+
+
+@pytest.mark.parametrize("setting,words", [
+    ("spot.relax_reach=6", "spot.relax_reach: 6.0 is more than 2 x spot.radius"),
+    ("spot.dz=100", "spot.dz: 100.0 is longer than container.fill_height"),
+    ("spot.dz=1e-9", "spot.dz: 1e-09 takes"),
+    ("spot.radius=100", "spot.radius: 100.0 is larger than the container")])
+def test_compare_refuses_spot_settings_before_the_reference_runs(tmp_path, capsys, setting, words):
+    """Settings the comparison's spot run cannot take are refused before the reference runs (17 s
+    for dem-quick, hours for the chapter's silo): found after it, they would leave a half-written
+    folder --resume cannot finish, or a traceback (dz = 100: a ValueError in spot_kappa;
+    dz = 1e-9: a 52 GiB allocation)."""
+    out = tmp_path / "c"
+    assert main(["compare", "dem-quick", "--out", str(out), "--set", setting, "--refine-seeds", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert words in err and "spot run of the comparison" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_the_comparison_table_names_a_reference_that_is_not_dem(tmp_path):
+    """--dem takes any trajectory: a void run as the reference is "void (reference)", not
+    "DEM (reference)"."""
+    from types import SimpleNamespace
+
+    from siloflow.report import table
+
+    runs = {k: SimpleNamespace(source=SimpleNamespace(geometry=SimpleNamespace(model=m)), dimension=2, path=k,
+                               wall_s=1.0) for k, m in (("dem", "void"), ("spot", "spot"), ("void", "void"))}
+    table.run_figures, real = (lambda r, wall: {}), table.run_figures
+    try:
+        labels = [t["label"] for t in table.comparison_table(runs)]
+        runs["dem"].source.geometry.model = "dem"
+        assert [t["label"] for t in table.comparison_table(runs)][0] == "DEM (reference)"
+    finally:
+        table.run_figures = real
+    assert labels == ["void (reference)", "spot (calibrated)", "void (calibrated)"]
+
+
+def test_a_missing_comparison_figure_says_why():
+    """A figure compare.json has no value for says why beside its null ("kept": no track dropped
+    far enough)."""
+    from siloflow.report.calibrate import Value
+
+    assert Value(float("nan"), why="no track dropped").as_dict()["why"] == "no track dropped"
+    assert "why" not in Value(1.0, 0.1, "%", why="unused").as_dict()
+
+
+def test_compare_without_a_scenario_takes_the_demo_silo():
+    """DESIGN's `compare [SCENARIO] --out DIR`: SCENARIO may be left out."""
+    from siloflow.cli import _parser
+    assert _parser().parse_args(["compare", "--out", "x"]).scenario == "demo-silo"

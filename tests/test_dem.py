@@ -1,4 +1,6 @@
-"""DEM through the run loop: pouring, H5MD with velocities, start states, threads, blow-ups."""
+"""DEM through the run loop: pouring, H5MD with velocities, start states, threads, blow-ups; a
+duration of no whole number of steps refused, and a bed too soft for its weight stopped at the
+floor."""
 
 import json
 
@@ -80,13 +82,31 @@ def test_blowup_stops_with_exit_1_and_keeps_the_trajectory(tmp_path, capsys):
     assert "overlap" in err and "lower dem.dt or raise dem.kn" in err
     with h5py.File(out / "trajectory.h5") as f:
         assert f["particles/all/position/value"].shape[0] >= 1
-    # damping too strong for the step is refused up front, naming it (an audit: gamma_n = 1e6 blew up,
-    # blamed on dem.dt and dem.kn)
+    # damping too strong for the step is refused up front, naming it (gamma_n = 1e6 would blow up,
+    # and the blow-up's message would blame dem.dt and dem.kn)
     rc = main(["run", "dem-quick", "--out", str(tmp_path / "damped"), "--quiet", "--no-figures",
                "--set", "dem.gamma_n=1e6", "--set", "run.duration=0.1", "--set", "run.snapshot_interval=0.05"])
     err = capsys.readouterr().err
     assert rc == 2 and "dem.gamma_n: 1e+06 is beyond the integrator's stability limit" in err, err
     assert not (tmp_path / "damped").exists()
+
+
+def test_a_dem_duration_between_steps_is_refused(capsys):
+    """run.duration = 1.30001 is refused: its run would stop at step 6500 and record its last
+    frame at t = 1.30001."""
+    assert main(["run", "dem-quick", "--set", "run.duration=1.30001", "--out", "unused", "--quiet"]) == 2
+    assert "run.duration: 1.30001 is not a whole number of dem.dt = 0.0002 steps" in capsys.readouterr().err
+
+
+def test_a_bed_too_soft_for_its_weight_stops_at_the_floor(tmp_path, capsys):
+    """kn = 300 lets every sphere sink through the closed floor during the pour: the floor's
+    overlaps are held to dem.max_overlap like the pairs', so the run stops with exit 1 instead of
+    'succeeding' with 1000 of 1000 discharged and figures of an empty silo."""
+    assert main(["run", "dem-quick", "--set", "dem.kn=300", "--set", "dem.gamma_n=5", "--set", "dem.gamma_t=5",
+                 "--set", "particles.count=200", "--threads", "1", "--out", str(tmp_path / "d"), "--quiet",
+                 "--no-figures"]) == 1
+    err = capsys.readouterr().err
+    assert "limit dem.max_overlap = 0.1" in err and "raise dem.kn" in err
 
 
 def test_dem_scenarios_resolve():

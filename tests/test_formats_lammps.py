@@ -1,5 +1,8 @@
-"""LAMMPS text dumps: our canonical writer round-trips, and the reader accepts real variants."""
+"""LAMMPS text dumps: our canonical writer round-trips, and the reader accepts real variants.
+Sidecars carry the run's record: one beside a dump, or one for a family of dumps (a LAMMPS deck's
+``dump.silo.*``), which gives every dump its time and the container; a dump's own one wins."""
 
+import json
 import re
 import textwrap
 
@@ -9,7 +12,8 @@ import numpy as np
 import pytest
 
 from siloflow.errors import InputError
-from siloflow.io.lammps_dump import LammpsDump, write_dump
+from siloflow.io.lammps_dump import LammpsDump, family_sidecar, write_dump, write_family_sidecar
+from siloflow.io.source import open_source
 from siloflow.io.trajectory import Frame, open_trajectory
 
 
@@ -385,3 +389,44 @@ def test_a_pattern_skips_the_folders_it_matches(tmp_path):
     (tmp_path / "dump.silo.analysis").mkdir()
     dump = open_trajectory(str(tmp_path / "dump.silo.*"))
     assert dump.paths == [str(tmp_path / "dump.silo.lammpstrj")] and [f.step for f in dump] == [3]
+
+
+#: A dump as a deck writes it, in a box 1 d wider than dem-quick's container and reaching below its floor.
+DUMP = """ITEM: TIMESTEP
+{step}
+ITEM: NUMBER OF ATOMS
+2
+ITEM: BOX BOUNDS ff ff fm
+-6 6
+-4 4
+-2 17
+ITEM: ATOMS id type x y z vx vy vz radius
+1 1 0.5 0.0 1.0 0 0 0 0.5
+2 1 -1.5 1.0 2.0 0 0 0 0.5
+"""
+
+
+def test_a_decks_sidecar_gives_every_dump_its_time_and_the_container(tmp_path):
+    for step in (0, 500):
+        (tmp_path / f"dump.silo.{step}").write_text(DUMP.format(step=step))
+    box = [[-5.0, 5.0], [-3.0, 3.0], [0.0, 16.0]]
+    geo = {"dimension": 3, "width": 10.0, "depth": 6.0, "fill_height": 16.0, "orifice_width": 0.0,
+           "orifice_shape": "slit", "model": "dem", "name": "t", "x_centre": 0.0, "y_centre": 0.0, "z_floor": 0.0}
+    side = write_family_sidecar(tmp_path / "dump.silo", timestep=2e-4, dimension=3, floor_z=0.0, box=box,
+                                run={"geometry": geo})
+    assert side == family_sidecar(tmp_path / "dump.silo.500") and family_sidecar(tmp_path / "dump.lammpstrj") is None
+    assert side.endswith("siloflow-dump.silo.json")
+    # the dumps' own wildcard (OVITO's "dump.silo.*") matches the dumps alone
+    assert sorted(p.name for p in tmp_path.glob("dump.silo.*")) == ["dump.silo.0", "dump.silo.500"]
+    traj = LammpsDump(sorted(str(p) for p in tmp_path.glob("dump.silo.*")))
+    assert traj.time_known and traj.geometry_known
+    np.testing.assert_allclose(traj.times, [0.0, 0.1])
+    np.testing.assert_allclose(traj[1].box, box)                 # the container, not the deck's box
+    src = open_source(str(tmp_path / "dump.silo.*"))
+    assert (src.geometry.width, src.geometry.depth, src.geometry.z_floor) == (10.0, 6.0, 0.0)
+    # a dump's own sidecar wins over the deck's
+    own = tmp_path / "dump.silo.500.siloflow.json"
+    own.write_text(json.dumps({"format": "siloflow dump sidecar", "version": 1, "steps": [500], "times": [7.0]}))
+    assert LammpsDump([str(tmp_path / "dump.silo.500")]).times[0] == 7.0
+    with pytest.raises(ValueError, match="timestep"):
+        write_family_sidecar(tmp_path / "x", timestep=0.0, dimension=3)

@@ -122,7 +122,7 @@ def test_a_sidecar_without_the_runs_record_analyses_as_before(void_run, tmp_path
     h5 = analyze(void_run, out=tmp_path / "a", figures=False).data
     old = analyze(dump, out=tmp_path / "b", figures=False).data
     assert dump.exists() and old["model"] is None and old["diffusion"]["detrend"] == "flow"
-    assert old["diffusion"]["b_p"]["value"] == pytest.approx(0.157, abs=1e-3)        # the audit's number
+    assert old["diffusion"]["b_p"]["value"] == pytest.approx(0.157, abs=1e-3)        # the figure measured by hand
     assert old["time_range"] == h5["time_range"] and "rate_kg_s" not in old["discharge"]
     assert old["units"]["d_m"] is None and old["geometry"]["fill_height"] != h5["geometry"]["fill_height"]
     # the discharge is counted frame to frame: the same here
@@ -358,3 +358,41 @@ def test_h5md_writer_resumes_a_killed_file(tmp_path):
     w.close()
     t = H5MDTrajectory(path)
     assert list(t.steps) == [0, 1, 9]
+
+
+def test_an_exported_dump_keeps_the_times_of_frames_that_share_a_step(tmp_path):
+    """An event model's frames share a step where no event falls between two snapshots (a void
+    every 2 tau, snapshots every 1). The sidecar's times go frame by frame, not by step: looked
+    up by step, every second frame would take the next one's time (10 of 21), and `analyze` of
+    the dump would disagree with the run's."""
+    from siloflow.io import open_trajectory
+
+    run = tmp_path / "v"
+    assert main(["run", "void-quick", "--set", "void.injection_rate=0.5", "--out", str(run), "--quiet",
+                 "--no-figures"]) == 0
+    assert main(["export", str(run), "--format", "lammps"]) == 0
+    a, b = open_trajectory(run), open_trajectory(run / "dump.silo.lammpstrj")
+    steps = [f.step for f in a]
+    assert len(set(steps)) < len(steps)                   # the case: steps repeat
+    assert [f.time for f in b] == [f.time for f in a] and [f.step for f in b] == steps
+
+
+def test_a_dumps_box_holds_particles_above_the_fill_height(tmp_path):
+    """A reinserting run's bed rises above its fill height: the dump's box (boundary ff) reaches
+    above its highest particle, not to the fill height (which would leave a third of the
+    particles outside the box in OVITO)."""
+    import numpy as np
+
+    from siloflow.io.lammps_dump import LammpsDump, write_dump
+    from siloflow.io.trajectory import Frame
+
+    pos = np.array([[0.0, 5.0], [1.0, 31.5]])
+    frame = Frame(step=0, time=0.0, positions=pos, ids=np.arange(2), species=np.zeros(2, np.int32),
+                  box=np.array([[-5.0, 5.0], [0.0, 20.0]]))
+    path = write_dump([frame], tmp_path / "d.lammpstrj")
+    text = (tmp_path / "d.lammpstrj").read_text().splitlines()
+    zlo, zhi = map(float, text[text.index("ITEM: BOX BOUNDS ff ff fm") + 3].split())
+    assert zhi == 32.0 and zlo == -2.0
+    back = LammpsDump(path)[0]                     # the sidecar keeps the container's box
+    np.testing.assert_allclose(back.positions, pos)
+    np.testing.assert_allclose(back.box, frame.box)

@@ -8,18 +8,28 @@
 * The command: refusals (no lmp, narrow orifice, reinsertion into the bed) exit 2 naming what to do and
   write nothing; a LAMMPS error exits 1 with LAMMPS's ERROR line; --launcher replaces
   "mpirun -np N"; the deck's chunks add up to run.duration; thermo rows move the progress.
+* The bed and the deck's box: a bed LAMMPS pours in one batch settles before the orifice opens
+  (right after the batch its kinetic energy reads 0 in mid-air, so the settle check looks past
+  it); a lost atom (one that left the deck's box: a blow-up) stops the run with exit 1 instead of
+  counting as discharged; the box reaches far enough below the floor that particles falling
+  between two refreshes (reinsertion) or deletions (a plain drain) at a large dem.dt stay in it.
 * --resume: a run cut short (a --launcher that shortens the deck) and resumed from its newest
   complete restart file gives the uninterrupted run's dumps digit for digit (slit; circle with
-  reinsertion); another scenario or no restart file yet exits 2 naming it.
+  reinsertion); another scenario or no restart file yet exits 2 naming it. A run keeps only its
+  newest two restart files (~40 MB each at 174k spheres), all that --resume can need.
 * End to end (slow): from one bed poured by siloflow, ``--engine lammps --np 2`` and siloflow's
   engine give the same discharge within statistical error (slit: the same trajectory for the
   first 0.5 tau; circle: the construction), and the run directory passes the same checks as ours
   (open_trajectory, analyze).
 * The dumps in ``DIR/dumps`` analyse with the container's geometry (floor z = 0, width, depth) and
-  the run's times, from the sidecar written beside each; without one the floor is not the deck's
-  box bottom 2 d below it.
+  the run's times, from the sidecar written beside each, which also carries the units and the
+  discharge (the keys of a native run's export); without one the floor is not the deck's box
+  bottom 2 d below it. The deck ``siloflow lammps export`` writes gets one sidecar for all its
+  dumps (``siloflow-dump.silo.json``), so they analyse with the scenario's container and times
+  too (the deck's box is 1 d wider and reaches below the floor).
 """
 
+import dataclasses
 import io
 import json
 import os
@@ -30,11 +40,15 @@ import pytest
 
 from siloflow.bridges import lammps, lammps_run
 from siloflow.cli import main
+from siloflow.io.source import open_source
 from siloflow.io.trajectory import open_trajectory
 from siloflow.progress import Progress
 from test_lammps_orifice import COLUMNS, engine
 from test_lammps_parity import LMP, WIDTH, needs_lmp, read_dump
 from siloflow.scenario import load_scenario
+from analysis_synthetic import frame
+
+QUIET = ["--quiet", "--no-figures"]
 
 
 def circle_scenario(contact, width, overrides=()):
@@ -294,6 +308,134 @@ def test_a_runs_dumps_analyse_like_its_trajectory(tmp_path):
     np.testing.assert_array_equal(dumps.trajectory[-1].positions, run.trajectory[-1].positions)
 
 
+@needs_lmp
+def test_an_exported_decks_dumps_analyse_with_the_scenarios_container(tmp_path, capsys):
+    bed = small_bed(tmp_path / "bed.data")
+    out = tmp_path / "deck"
+    assert main(["lammps", "export", "dem-quick", "--set", f'particles.from="{bed}"', "--set", "orifice.width=0",
+                 "--set", "run.duration=0.2", "--set", "run.snapshot_interval=0.1", "--out", str(out)]) == 0
+    assert "siloflow-dump.silo.json" in capsys.readouterr().out
+    subprocess.run([lammps.find_lmp(), "-in", "in.silo"], cwd=out, check=True, capture_output=True)
+    src = open_source(str(out / "dump.silo.*"))
+    np.testing.assert_allclose(src.trajectory.times, [0.0, 0.1, 0.2])   # 500 steps of dem.dt 2e-4 each
+    g = src.geometry
+    assert (g.width, g.depth, g.z_floor, g.orifice_width) == (10.0, 6.0, 0.0, 0.0)
+    assert g.fill_height == pytest.approx(0.6 + 1.1 + 0.5)      # the bed's top, not dem-quick's 16
+    assert src.units.d_m == 0.003 and src.units.density_kg_m3 == 2500.0   # dem-quick's units
+    assert src.trajectory[0].positions.shape == (24, 3)
+
+
+def _fake_dumps(tmp_path, scn, steps, times):
+    """The dumps a deck writes (canonical LAMMPS text dumps), without LAMMPS: a few spheres over
+    the floor of dem-quick's container."""
+    from siloflow.io.lammps_dump import write_dump
+
+    (tmp_path / lammps_run.DUMP_DIR).mkdir()
+    pos = np.array([[0.0, 0.0, 0.6], [1.5, 0.0, 0.6], [-1.5, 1.0, 1.6]])
+    box = np.array(scn.box)
+    for step, t in zip(steps, times):
+        write_dump([frame(step, t, pos, box, velocities=np.zeros_like(pos), radius=np.full(3, 0.5))],
+                   tmp_path / lammps_run.DUMP_DIR / f"dump.silo.{step}")
+
+
+def test_the_lammps_engines_sidecars_carry_units_geometry_and_discharge(tmp_path):
+    scn = load_scenario("dem-quick", ["orifice.width=3.0", "run.reinsert=true"])
+    steps, times, counts = [0, 2500, 5000], np.array([0.0, 0.5, 1.0]), [0, 4, 9]
+    _fake_dumps(tmp_path, scn, steps, times)
+    lammps_run.write_dump_sidecars(scn, tmp_path, steps, times, counts, fill_height=2.1)
+    side = json.loads((tmp_path / "dumps" / "dump.silo.2500.siloflow.json").read_text())
+    assert side["units"] == {"d_m": scn.units.d, "density_kg_m3": scn.units.density, "tau_s": scn.tau_seconds}
+    assert side["discharge"] == {"steps": [2500], "times": [0.5], "values": [4]}
+    assert side["geometry"]["orifice_width"] == 3.0 and side["geometry"]["orifice_shape"] == "circle"
+    assert side["geometry"]["fill_height"] == 2.1 and side["steps"] == [2500]      # the bed's top
+    # the fields a native run's export has (void-quick: the same keys in 2D)
+    native = tmp_path / "void"
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(native), *QUIET]) == 0
+    assert main(["export", str(native), "--format", "lammps", "--out", str(tmp_path / "v.lammpstrj")]) == 0
+    exported = json.loads((tmp_path / "v.lammpstrj.siloflow.json").read_text())
+    # (a void or spot run's start-up transient is not DEM's: a DEM run has none to record)
+    assert set(exported) - {"constant_n", "transient"} <= set(side) and "transient" in exported
+    assert set(exported["geometry"]) == set(side["geometry"])
+    # and the dumps analyse with them: the recorded discharge (three frames of 3 spheres would
+    # give none), the units, the orifice
+    src = open_source(str(tmp_path / "dumps" / "dump.silo.*"))
+    assert src.units.d_m == scn.units.d and src.geometry.orifice_width == 3.0
+    np.testing.assert_array_equal(src.discharge_counts[1], counts)
+    assert src.geometry.fill_height == 2.1
+
+
+#: 20 spheres in a 4 x 4 d box: one batch of fix pour (the region holds 90 at dem.pour_fraction)
+ONE_BATCH = ("particles.count=20", "container.width=4.0", "container.depth=4.0", "container.fill_height=3.0",
+             "orifice.width=0", "dem.pour_low=1.0", "dem.pour_high=4.0", "run.duration=0.1",
+             "run.snapshot_interval=0.1")
+
+
+@needs_lmp
+def test_a_bed_poured_in_one_batch_settles_before_the_opening(tmp_path):
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", *[a for s in ONE_BATCH for a in ("--set", s)], "--out", str(out)) == 0
+    fill = json.loads((out / "summary.json").read_text())["model_figures"]["fill"]
+    assert fill["source"] == "LAMMPS fix pour" and fill["settled"] is True
+    assert 0 < fill["kinetic_energy_per_particle"] < 1e-4
+    assert fill["pour_and_settle_steps"] > 1000  # (not 100: the first check after the batch)
+    bed = open_trajectory(out)[0].positions
+    assert bed.shape == (20, 3) and np.max(bed[:, 2]) < 2.5  # on the floor, not at the pour height
+
+
+@needs_lmp
+def test_a_lost_atom_stops_the_run_with_exit_1(tmp_path, capsys):
+    pos = np.array([[0.0, 0.0, 3.0], [2.0, 0.0, 3.0], [-2.0, 0.0, 3.0]])
+    vel = np.zeros_like(pos)
+    vel[0, 0] = 2e4  # 4 d per step: through the wall at x = 5 and out of the box
+    bed = tmp_path / "fast.data"
+    bed.write_text(lammps.data_file(load_scenario("dem-quick"), lammps.BedState(pos, vel, np.zeros_like(pos), "t")))
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "orifice.width=0",
+                      "--set", "run.duration=0.2", "--set", "run.snapshot_interval=0.1", "--out", str(out)) == 1
+    err = capsys.readouterr().err
+    assert "Lost atoms" in err and "lower dem.dt" in err and "Traceback" not in err
+    assert not (out / "summary.json").exists() and (out / "dumps" / "dump.silo.0").exists()
+
+
+def test_the_reinsertion_decks_box_has_room_for_a_refresh_wait():
+    base = ["orifice.width=3.0", "run.reinsert=true", "run.reinsert_height=17.0"]
+    default = load_scenario("dem-quick", base)               # dt 2e-4: the default box (2 d below)
+    assert lammps_run.refresh_bottom(default, 17.0) > lammps.Z_REMOVE - 1.0
+    big = load_scenario("dem-quick", [*base, "dem.dt=2e-3"])  # 0.4 tau between refreshes
+    bottom = lammps_run.refresh_bottom(big, 17.0)
+    fall = np.sqrt(2 * 18.0) * 0.4 + 0.5 * 0.4 ** 2          # from z = 17 to -1, then 0.4 tau on
+    assert bottom < lammps.Z_REMOVE - fall
+    assert lammps.box_bounds(big, np.zeros((1, 3)), 0.0, bottom)[2][0] == bottom
+    assert lammps.box_bounds(default, np.zeros((1, 3)), 0.0, -1.5)[2][0] == lammps.Z_REMOVE - 1.0
+
+
+@needs_lmp
+def test_a_reinsertion_run_with_a_large_dt_keeps_every_particle(tmp_path):
+    bed = small_bed(tmp_path / "bed.data", (6, 4, 3))
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "orifice.width=3.0",
+                      "--set", "run.reinsert=true", "--set", "run.reinsert_height=8.0", "--set", "dem.dt=2e-3",
+                      "--set", "run.duration=6.0", "--out", str(out)) == 0
+    traj = open_trajectory(out)
+    assert all(frame.present.all() for frame in traj)
+    assert traj.discharge()[1][-1] > 20
+    # its dumps analyse like its folder (their sidecars record the discharge, units, container)
+    run_src, dump_src = open_source(str(out)), open_source(str(out / "dumps" / "dump.silo.*"))
+    np.testing.assert_array_equal(dump_src.discharge_counts[1], run_src.discharge_counts[1])
+    assert dump_src.units.d_m == run_src.units.d_m and dump_src.units.tau_s == run_src.units.tau_s
+    assert dataclasses.replace(dump_src.geometry, fill_height=0.0) == dataclasses.replace(run_src.geometry, fill_height=0.0)
+    assert dump_src.geometry.fill_height == pytest.approx(run_src.geometry.fill_height, abs=0.5)  # the bed's top
+
+
+def test_a_drain_without_reinsertion_has_the_same_room_to_fall():
+    """Without reinsertion the particles that leave are deleted every CHUNK steps too, falling
+    meanwhile: the box leaves them the same room (a lost atom stops a run)."""
+    big = load_scenario("dem-quick", ["orifice.width=3.0", "dem.dt=2e-3"])
+    fall = np.sqrt(2 * 18.0) * 0.4 + 0.5 * 0.4 ** 2          # from z = 17 to -1, then 0.4 tau on
+    assert lammps_run.refresh_bottom(big, 17.0) < lammps.Z_REMOVE - fall
+    assert lammps_run.refresh_bottom(load_scenario("dem-quick", ["orifice.width=0"]), 17.0) is None
+
+
 # ---------------------------------------------------------------- end to end (slow)
 
 @pytest.fixture(scope="module")
@@ -476,3 +618,12 @@ def test_resume_refuses_another_scenario_and_a_run_without_restart_files(tmp_pat
     assert "run.duration" in capsys.readouterr().err
     assert lammps_cli("dem-quick", *sets, "--out", str(tmp_path / "nothing"), "--resume") == 2
     assert "not a run directory of --engine lammps" in capsys.readouterr().err
+
+
+def test_a_lammps_run_keeps_its_newest_two_restart_files(tmp_path):
+    (tmp_path / lammps_run.RESTART_DIR).mkdir()
+    for step in (100, 2000, 300, 40000):
+        (tmp_path / lammps_run.RESTART_DIR / f"restart.{step}").write_bytes(b"x")
+    (tmp_path / lammps_run.RESTART_DIR / "restart.notes").write_text("kept: not a step")
+    lammps_run.prune_restarts(tmp_path)
+    assert sorted(os.listdir(tmp_path / lammps_run.RESTART_DIR)) == ["restart.2000", "restart.40000", "restart.notes"]

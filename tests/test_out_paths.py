@@ -1,7 +1,9 @@
 """Command-line inputs a new user gets wrong, each exit 2 naming the option before any work and
 leaving nothing behind: an --out that cannot be made (a file in its place or on its path), an
 export option of the other format, a LAMMPS launcher or $SILOFLOW_LMP that does not exist,
-analysis places beside the bed. And the collapse check's verdict in words."""
+analysis places beside the bed, an empty --out or a name too long for the file system, an
+export over a run's figures or another export's sidecar. And the collapse check's verdict in
+words."""
 
 import pytest
 
@@ -281,3 +283,38 @@ def test_y_ranges_on_a_2d_run_are_noted_as_unused(void_run, tmp_path, capsys):
     assert "note: --window-y, --bulk-slice: not used, the run is 2D (x, z) and has no y" in printed, printed
     assert main(["analyze", str(void_run), "--no-figures", "--quiet", "--out", str(tmp_path / "plain")]) == 0
     assert "has no y" not in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", ["mixing.png", "velocity_profile.png", "analysis_packing.png",
+                                  "dump.silo.lammpstrj.siloflow.json"])
+def test_export_refuses_a_runs_figures_and_a_sidecar_as_its_out(tmp_path, capsys, name):
+    """Written over, a PNG would become HDF5, and a sidecar would leave the other export's dump
+    unreadable."""
+    run, other = tmp_path / "v", tmp_path / "w"
+    for d in (run, other):
+        assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(d), "--quiet"]) == 0
+    (other / "analysis_packing.png").write_bytes(b"png")
+    target = other / name
+    before = target.read_bytes() if target.exists() else None
+    assert main(["export", str(run), "--format", "lammps", "--out", str(target)]) == 2
+    assert "give another file name" in capsys.readouterr().err
+    assert (target.read_bytes() if target.exists() else None) == before
+
+
+def test_a_name_too_long_for_the_file_system_is_exit_2(tmp_path, capsys):
+    """run and export --out with a 300-character name: exit 2 with the system's words, no OSError
+    traceback."""
+    long = "a" * 300
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(tmp_path / long), "--quiet"]) == 2
+    assert "File name too long" in capsys.readouterr().err
+    run = tmp_path / "v"
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--quiet", "--no-figures"]) == 0
+    assert main(["export", str(run), "--format", "lammps", "--out", str(tmp_path / long)]) == 2
+    err = capsys.readouterr().err
+    assert "File name too long" in err and "Traceback" not in err
+
+
+def test_an_empty_out_is_refused(capsys):
+    """--out "" is refused, not taken as no --out (which would run into runs/void-quick)."""
+    assert main(["run", "void-quick", "--out", ""]) == 2
+    assert "--out: an empty path" in capsys.readouterr().err

@@ -1,5 +1,10 @@
-"""Run directories, the H5MD layout, determinism, kill-safety and export (docs/formats.md contracts)."""
+"""Run directories, the H5MD layout, determinism, kill-safety and export (docs/formats.md contracts).
 
+A run's scenario.toml records its paths absolute, so the run can be run again from it anywhere;
+progress lines say no ETA until there is a rate; a void run through an orifice narrower than a
+particle warns that the model drains all the same."""
+
+import io
 import json
 import os
 import signal
@@ -16,6 +21,7 @@ from siloflow.cli import main
 from siloflow.io.h5md import H5MDTrajectory
 from siloflow.io.lammps_dump import LammpsDump
 from siloflow.io.vtk import read_vtp
+from siloflow.progress import Progress
 from siloflow.scenario import load_scenario, validate
 
 
@@ -158,6 +164,18 @@ def test_plain_progress_lines_without_a_terminal(tmp_path):
     assert "\r" not in proc.stderr
 
 
+def test_a_progress_line_with_no_rate_says_no_eta():
+    log = io.StringIO()
+    with Progress(10.0, "x", unit="tau", stream=log):
+        pass                                        # closed at once: nothing done
+    assert "nan" not in log.getvalue() and "eta" not in log.getvalue()
+    log = io.StringIO()
+    p = Progress(10.0, "x", unit="tau", stream=log, every=0.0)
+    p.start -= 1.0
+    p.update(5.0)
+    assert "eta 1 s" in log.getvalue()
+
+
 def test_export_lammps_and_vtk_round_trip(quick_run):
     assert main(["export", str(quick_run), "--format", "lammps"]) == 0
     dump = LammpsDump([quick_run / "dump.silo.lammpstrj"])
@@ -223,3 +241,47 @@ def test_a_full_disk_stops_the_run_cleanly_and_resume_finishes_it(tmp_path):
     a, b = H5MDTrajectory(out / "trajectory.h5"), H5MDTrajectory(tmp_path / "ref" / "trajectory.h5")
     assert len(a) == len(b) == 301
     np.testing.assert_array_equal(a[-1].positions, b[-1].positions)
+
+
+def test_a_runs_scenario_toml_runs_again_from_another_folder(tmp_path, monkeypatch):
+    """A scenario file's relative particles.from ('../ref/bed.data') goes into the run's
+    scenario.toml as an absolute path: relative to where the run started, the run could not be
+    run again from another folder."""
+    from siloflow.scenario import load_scenario
+    from test_lammps_engine import small_bed
+
+    (tmp_path / "ref").mkdir()
+    (tmp_path / "sc").mkdir()
+    small_bed(tmp_path / "ref" / "bed.data")
+    (tmp_path / "sc" / "from.toml").write_text('model = "dem"\n[particles]\nfrom = "../ref/bed.data"\n'
+                                              "[run]\nduration = 0.1\nsnapshot_interval = 0.1\n")
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "sc/from.toml", "--out", "rr/a", "--quiet", "--no-figures"]) == 0
+    saved = (tmp_path / "rr" / "a" / "scenario.toml").read_text()
+    assert f'from = "{tmp_path / "sc" / ".." / "ref" / "bed.data"}"' in saved
+    monkeypatch.chdir(tmp_path / "rr")
+    assert main(["run", "a/scenario.toml", "--out", "b", "--quiet", "--no-figures"]) == 0
+    assert load_scenario("a/scenario.toml").particles.from_.startswith(str(tmp_path))
+
+
+def test_a_void_orifice_narrower_than_a_particle_warns(tmp_path, capsys):
+    assert main(["run", "void-quick", "--set", "orifice.width=0.5", "--out", str(tmp_path / "v"), "--quiet",
+                 "--no-figures"]) == 0
+    err = capsys.readouterr().err
+    assert "orifice.width = 0.5 d is narrower than a particle" in err and "void model drains" in err
+    assert main(["run", "void-quick", "--out", str(tmp_path / "w"), "--quiet", "--no-figures"]) == 0
+    assert "narrower" not in capsys.readouterr().err
+
+
+def test_a_resolved_scenario_rerun_with_set_derives_its_defaults_anew(tmp_path):
+    """A run's scenario.toml writes kt = 2/7 kn, gamma_t and reinsert_height out; run again with
+    --set dem.kn (or contact, fill_height) they follow the new value, unless set themselves."""
+    from siloflow.scenario import load_scenario
+    path = tmp_path / "resolved.toml"
+    path.write_text(load_scenario("dem-quick").to_toml())
+    s = load_scenario(str(path), ["dem.kn=1e5", 'dem.contact="hooke"', "container.fill_height=20"])
+    assert s.dem.kt == pytest.approx(2 / 7 * 1e5) and s.dem.gamma_t == 0.0
+    assert s.run.reinsert_height == 20.0
+    s = load_scenario(str(path), ["dem.kn=1e5", "dem.kt=3"])
+    assert s.dem.kt == 3.0
+    assert load_scenario(str(path)).to_toml() == path.read_text()

@@ -1,4 +1,6 @@
-"""The spot model's scenario plumbing: w rules, injection rate, start states, determinism."""
+"""The spot model's scenario plumbing: w rules, injection rate, start states, determinism; a
+start packing denser than random close packing refused, and a run that misses its target
+discharge saying so."""
 
 import numpy as np
 import pytest
@@ -64,6 +66,34 @@ def test_spots_climbing_at_once_give_the_serial_run(tmp_path, extra):
         summary = json.loads((out / "summary.json").read_text())
         assert summary["model_figures"]["threads"] == threads and summary["discharged"] > 5
     assert runs[1].tobytes() == runs[2].tobytes()
+
+
+def test_a_spot_packing_denser_than_random_close_packing_is_refused_and_a_stuck_one_warned(tmp_path, capsys):
+    """phi = 0.99 in 2D is refused: its packing's particles would overlap by 0.175 d. A 3D packing
+    that cannot be made without overlaps runs with a warning."""
+    assert main(["run", "spot-quick", "--set", "particles.packing_fraction=0.99", "--out", str(tmp_path / "a")]) == 2
+    assert "denser than random close packing in 2D (0.84)" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    assert main(["run", "spot-quick", "--set", "dimension=3", "--set", "container.width=8", "--set",
+                 "container.depth=5", "--set", "container.fill_height=8", "--set", "orifice.width=3", "--set",
+                 "particles.packing_fraction=0.63", "--set", "run.duration=1", "--out", str(tmp_path / "b"),
+                 "--quiet", "--no-figures"]) == 0
+    assert "the generated packing still overlaps by" in capsys.readouterr().err
+
+
+def test_a_spot_run_that_misses_its_discharge_says_so(tmp_path, capsys):
+    """spot.w = 0.6 drains 1.3 per tau of the 5 asked (a reinserted bed loosens, and large spots
+    drain less than N_s w each): the run warns, and its summary notes it."""
+    import json
+
+    base = ["run", "spot-quick", "--set", "run.duration=100", "--set", "run.snapshot_interval=5", "--set",
+            "run.reinsert=true", "--quiet", "--no-figures"]
+    assert main(base + ["--set", "spot.w=0.6", "--out", str(tmp_path / "a")]) == 0
+    assert "% off spot.discharge = 5" in capsys.readouterr().err
+    assert "off spot.discharge" in json.loads((tmp_path / "a" / "summary.json").read_text())["discharge_rate"]["note"]
+    assert main(base + ["--out", str(tmp_path / "b")]) == 0            # the default w: on target
+    assert "off spot.discharge" not in capsys.readouterr().err
+
 
 LAMMPS_DATA = """LAMMPS data file written by hand
 

@@ -1,9 +1,14 @@
-"""particles.from that no model can start from: exit 2 naming the atom (issue 14 §4)."""
+"""particles.from that no model can start from: exit 2 naming the atom (issue 14 §4), a DEM
+sphere sunk into the floor or a wall included; a frame PATH@K the file does not have is one of
+the validation's problems, reported with the others. The run records the start state's own
+particle count."""
 
 import numpy as np
 import pytest
 
 from siloflow.cli import main
+
+QUIET = ["--quiet", "--no-figures"]
 
 # dem-quick's container: walls at x = +-5, y = +-3, floor at z = 0.
 GOOD = np.array([[-1.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 2.5]])
@@ -116,7 +121,8 @@ def test_the_fill_height_is_the_start_beds(tmp_path, capsys):
 
 def test_a_shown_scenario_takes_a_start_state_given_on_the_command_line(tmp_path, capsys, monkeypatch):
     """`scenarios --show` writes fill_height and reinsert_height out; a --set particles.from
-    replaces the first (written for the pour) and the second is no rule without run.reinsert."""
+    replaces the first (written for the pour), and the second, written as the first's default,
+    follows it; set below the bed's top, it is no rule without run.reinsert."""
     from siloflow.scenario import load_scenario
 
     monkeypatch.chdir(tmp_path)
@@ -124,11 +130,13 @@ def test_a_shown_scenario_takes_a_start_state_given_on_the_command_line(tmp_path
     write_data(tmp_path / "bed.data", rows(column))
     assert main(["scenarios", "--show", "dem-quick"]) == 0
     (tmp_path / "my.toml").write_text(capsys.readouterr().out)
-    s = load_scenario("my.toml", ['particles.from="bed.data"'])
+    s = load_scenario("my.toml", ['particles.from="bed.data"', "run.reinsert=true"])
+    assert s.container.fill_height == 20.0 and s.run.reinsert_height == 20.0
+    s = load_scenario("my.toml", ['particles.from="bed.data"', "run.reinsert_height=16"])
     assert s.container.fill_height == 20.0 and s.run.reinsert_height == 16.0 and not s.run.reinsert
     with pytest.raises(Exception, match=r"run.reinsert_height: 16.0 is below container.fill_height = 20.0, "
                                         r"the top of the bed of particles.from = 'bed.data'"):
-        load_scenario("my.toml", ['particles.from="bed.data"', "run.reinsert=true"])
+        load_scenario("my.toml", ['particles.from="bed.data"', "run.reinsert_height=16", "run.reinsert=true"])
 
 
 @pytest.mark.parametrize("fill, ok", [(8.0, True), (7.9, False), (15.0, True), (15.1, False)])
@@ -172,3 +180,58 @@ def test_frame_problems_are_listed_with_the_others(tmp_path, capsys):
                        f"  seed: Input should be greater than or equal to 0 (got -1)\n"
                        f"  particles.from: {tmp_path / 't.h5'}@{frame}: {expect}\n"
                        f"  container.depth: 0.5 is shallower than one particle diameter\n")
+
+
+def test_a_missing_frame_of_particles_from_is_a_validation_problem(tmp_path, capsys):
+    src = tmp_path / "src"
+    assert main(["run", "spot-quick", "--set", "dimension=3", "--set", "container.depth=6", "--set",
+                 "container.width=12", "--set", "container.fill_height=12", "--set", "run.duration=2",
+                 "--out", str(src), *QUIET]) == 0
+    capsys.readouterr()
+    out = tmp_path / "x"
+    spec = f"{src / 'trajectory.h5'}@99999"
+    assert main(["run", "spot-silo-3d", "--set", f"particles.from={spec}", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == f"siloflow: error: spot-silo-3d (built-in): particles.from: {spec}: no such frame (0..2)"
+    assert not out.exists()
+    assert main(["run", "spot-silo-3d", "--set", f"particles.from={spec}", "--set", "spot.radius=-1",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "2 problems" in err and "spot.radius" in err and "@99999: no such frame (0..2)" in err
+    assert "Traceback" not in err and not out.exists()
+
+
+def test_a_dem_start_sunk_into_the_floor_or_a_wall_is_refused_naming_the_atom():
+    """A frame of a run through a wider orifice, started with a closed one, can hold spheres sunk
+    0.45 d into the new floor: refused naming the atom, where the run would stop at step 12 as a
+    blow-up advising dem.dt."""
+    import numpy as np
+
+    from siloflow.errors import InputError
+    from siloflow.io.start_state import StartState, check_start_state
+    from siloflow.scenario import load_scenario
+
+    def check(z, x=0.0, orifice=("orifice.width=0",)):
+        pos = np.array([[x, 0.0, z], [2.0, 0.0, 0.5]])
+        check_start_state(StartState(pos, None, np.array([7, 8]), "bed"), load_scenario("dem-quick", list(orifice)))
+
+    with pytest.raises(InputError, match=r"atom 7 at z = 0.2 overlaps the floor by 0.3 d, more than dem.max_overlap"):
+        check(0.2)
+    check(0.45)                                               # within dem.max_overlap
+    check(0.2, orifice=("orifice.width=3",))                  # over the hole: falling through it
+    with pytest.raises(InputError, match=r"atom 7 at x = 4.8 overlaps the wall at x = \+-5 by 0.3 d"):
+        check(3.0, x=4.8)
+
+
+def test_a_dem_start_states_count_is_the_one_recorded(tmp_path):
+    """particles.count = 5 with a bed of 24 runs the 24 and records count = 24."""
+    import tomllib
+
+    from test_lammps_engine import small_bed
+
+    bed = small_bed(tmp_path / "bed.data")
+    out = tmp_path / "d"
+    assert main(["run", "dem-quick", "--set", f'particles.from="{bed}"', "--set", "particles.count=5", "--set",
+                 "run.duration=0.1", "--set", "run.snapshot_interval=0.1", "--out", str(out), "--quiet",
+                 "--no-figures"]) == 0
+    assert tomllib.loads((out / "scenario.toml").read_text())["particles"]["count"] == 24

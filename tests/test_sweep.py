@@ -1,6 +1,12 @@
 """``siloflow sweep``: variants on Dask, one table, failures reported, resumable; and the
 Beverloo fit against its closed form. Tiny void-quick variants (a fraction of a second each) on
-an in-process cluster, except one test of the default cluster of worker processes."""
+an in-process cluster, except one test of the default cluster of worker processes.
+
+The table keeps one type a column, as parquet needs: a failed variant's value or a figure no
+variant has is NaN in a float column, and whole numbers too large for int64 stay floats. A
+sweep file with nothing to run (an empty seed list) and a Beverloo fit that cannot hold (fewer
+than three widths, a model that drains at the rate it is given, rates that do not grow with the
+width) are refused before any variant runs."""
 
 import json
 import shutil
@@ -19,7 +25,7 @@ from siloflow.cli import main
 from siloflow.errors import InputError
 from siloflow.report.beverloo import fit_sweep
 from siloflow.report.sweep import sweep
-from siloflow.report.sweep_file import parse_sweep, variants
+from siloflow.report.sweep_file import Range, parse_sweep, variants
 from siloflow.scenario import load_scenario
 
 SHORT = "\n[set.run]\nduration = 2.0\nsnapshot_interval = 0.5\n"
@@ -302,6 +308,76 @@ def test_ranges_are_inclusive_and_keep_integers():
     assert spec.axes()["orifice.width"] == [0.1, 0.2, 0.3]
 
 
+def write_bare(tmp_path, text):
+    """A void-quick sweep file of ``text`` alone: the scenario's own run length and snapshots."""
+    path = tmp_path / "s.toml"
+    path.write_text('scenario = "void-quick"\n' + text)
+    return path
+
+
+def test_an_empty_seed_list_exits_2_naming_seeds(tmp_path, capsys):
+    """seeds = [] is refused before anything is written: it gives no variant to run."""
+    out = tmp_path / "out"
+    assert main(["sweep", str(write_bare(tmp_path, "seeds = []\n")), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "seeds: an empty list" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_integer_ranges_beyond_int64_stay_floats():
+    """Whole numbers past 2**53 stay floats: as Python ints they are too large for parquet's int64."""
+    big = Range(start=1, stop=1e20, num=2, log=True).values()
+    assert big == [1.0, 1e20] and all(type(v) is float for v in big)
+    small = Range(start=1, stop=1000, num=4, log=True).values()
+    assert small == [1, 10, 100, 1000] and all(type(v) is int for v in small)
+
+
+def test_a_figure_no_variant_has_is_a_float_column(tmp_path, capsys):
+    """Two snapshots in the second half: no variant has a rate error. The column is float64 NaN,
+    not None (object), so that results.parquet keeps its type and `siloflow sweep` can print
+    the rows."""
+    path = write_bare(tmp_path, '[set]\n"run.duration" = 2.0\n[vary]\n"orifice.width" = [2.0]\n')
+    res = sweep(path, tmp_path / "out", workers=1, processes=False, progress=False)
+    t = res.table
+    assert t["discharge_rate_error"].dtype == "float64" and t["discharge_rate_error"].isna().all()
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "out" / "results.parquet"), t)
+    # the command line's report of the same (finished) sweep
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    assert "orifice.width=2" in capsys.readouterr().out
+
+
+def test_a_bad_value_in_a_varied_list_leaves_the_column_numeric(tmp_path):
+    """The variant of the bad value fails and its value is NaN: the column stays float64, not
+    strings ('2.0', 'a', '4.0'), in results.parquet."""
+    import pandas as pd
+
+    from siloflow.report.sweep import sweep
+
+    path = tmp_path / "s.toml"
+    path.write_text('scenario = "void-quick"\n[set]\n"run.duration" = 2.0\n[vary]\n"orifice.width" = [2.0, "a", 4.0]\n')
+    res = sweep(path, tmp_path / "out", workers=1, processes=False, progress=False)
+    t = pd.read_parquet(tmp_path / "out" / "results.parquet")
+    assert t["orifice.width"].dtype == "float64" and t["orifice.width"].isna().sum() == 1
+    assert list(t["status"]) == ["ok", "failed", "ok"] and len(res.failed) == 1
+
+
+def _sweep_file(tmp_path, widths, scenario="void-quick"):
+    """A sweep file over ``widths`` (a TOML list) of 4 tau runs."""
+    path = tmp_path / "s.toml"
+    path.write_text(f'scenario = "{scenario}"\n[set]\n"run.duration" = 4.0\n'
+                    f'[vary]\n"orifice.width" = {widths}\n')
+    return path
+
+
+def test_a_rerun_keeps_the_finished_times_of_the_variants_it_skips(tmp_path):
+    path, out = _sweep_file(tmp_path, "[2.0]"), tmp_path / "out"
+    sweep(path, out, workers=1, processes=False, progress=False)
+    first = json.loads((out / "sweep.json").read_text())["variants"]["orifice.width=2"]["finished"]
+    res = sweep(path, out, workers=1, processes=False, progress=False)
+    assert res.skipped == ["orifice.width=2"]
+    assert json.loads((out / "sweep.json").read_text())["variants"]["orifice.width=2"]["finished"] == first
+
+
 # ---- Beverloo's law -----------------------------------------------------------------------------
 
 def test_beverloo_fit_recovers_the_law_with_honest_errors():
@@ -355,6 +431,29 @@ def test_fit_sweep_on_a_slit_table(tmp_path):
                                                             ("variant", "orifice.width", "dem.mu")]]
     with pytest.raises(InputError, match="also varies dem.mu"):
         fit_sweep(tmp_path, other)
+
+
+def test_a_beverloo_fit_that_cannot_hold_is_refused():
+    """Rates that do not grow with the width are refused, not fitted (C = 2e-10, k = 0)."""
+    from siloflow.analysis.beverloo import fit_beverloo
+    from siloflow.errors import InputError
+
+    with pytest.raises(InputError, match="does not grow with the orifice width"):
+        fit_beverloo([2.0, 3.0, 4.0], [5.0, 5.0, 4.9], None, exponent=2.5, rho_b=1.0)
+
+
+def test_fit_beverloo_over_two_widths_is_refused_before_the_sweep_runs(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["sweep", str(_sweep_file(tmp_path, "[2.0, 4.0]", "dem-quick")), "--out", str(out), "--fit",
+                 "beverloo", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "three orifice widths at least" in err and "over 2" in err and "Traceback" not in err
+    assert not out.exists()
+    # a void or spot sweep drains at the rate it is given: nothing to fit (a fit gives C = 6e-16, k = -7e10)
+    assert main(["sweep", str(_sweep_file(tmp_path, "[2.0, 3.0, 4.0]")), "--out", str(out), "--fit",
+                 "beverloo", "--quiet"]) == 2
+    assert "a void model, which drains at the rate it is given" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_the_sweeps_workers_leave_ctrl_c_to_the_sweep():

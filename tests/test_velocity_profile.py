@@ -1,4 +1,5 @@
-"""VelocityProfile on synthetic trajectories with known answers."""
+"""VelocityProfile on synthetic trajectories with known answers; its bins fitted to each
+trajectory's own box, and a bed at rest without a variance to show (nor a b_p), saying why."""
 
 import numpy as np
 import pytest
@@ -6,6 +7,7 @@ from scipy.special import erf
 
 from siloflow.analysis import VelocityProfile, compute_all
 from siloflow.io.trajectory import Frame
+from analysis_synthetic import falling
 
 
 def gaussian_flow_frames(n_frames, variance, dimension, with_velocities, seed=0, n=20_000):
@@ -99,3 +101,41 @@ def test_single_frame_without_velocities_has_no_interval():
     frames = gaussian_flow_frames(1, 4.0, 2, False)
     with pytest.raises(ValueError):
         VelocityProfile([10.0]).compute(frames)
+
+
+def test_profile_bins_do_not_depend_on_an_earlier_compute():
+    # compute() fits the bin width to the box (1.4 d: one bin) without keeping it: a later
+    # compute() on another trajectory starting from that would give 14 bins of 1.43 d over 20 d.
+    a = falling()
+    for f in a:
+        f.box = np.array([[-0.7, 0.7], [0.0, 40.0]])
+    b = falling(seed=5)
+    reused = VelocityProfile([20.0], bin_width=1.0).compute(a).compute(b)
+    fresh = VelocityProfile([20.0], bin_width=1.0).compute(b)
+    np.testing.assert_array_equal(reused.x, fresh.x)
+    np.testing.assert_allclose(reused.v_down, fresh.v_down)
+    assert fresh.bin_width == 1.0 and len(fresh.x) == 20
+
+
+def test_a_bed_at_rest_has_no_profile_variance_and_an_unflowed_window_says_why():
+    """A bed at rest has no profile variance to print or plot (a zero flux's noise reads like
+    "var -242 d²"), and its diffusion's b_p = null comes with the reason."""
+    import numpy as np
+
+    from siloflow.analysis import Diffusion, VelocityProfile, compute_all
+    from siloflow.io.trajectory import Frame
+    from siloflow.plot.analyses import _var_text
+
+    rng = np.random.default_rng(3)
+    n, box = 4000, np.array([[-10.0, 10.0], [0.0, 30.0]])
+    pos = rng.uniform(box[:, 0], box[:, 1], (n, 2))
+    frames = []
+    for k in range(12):
+        vel = rng.normal(0.0, 1e-3, (n, 2))                  # jiggling, no flow
+        frames.append(Frame(k, 0.5 * k, pos + 1e-4 * rng.normal(size=pos.shape), np.arange(n),
+                            np.zeros(n, np.int32), box, vel))
+    vp, dif = VelocityProfile([5.0, 15.0], thickness=2.0), Diffusion(window=(10.0, 20.0))
+    compute_all([vp, dif], frames)
+    assert np.all(np.isnan(vp.variance)) and not vp.flowing.any()
+    assert _var_text(vp.variance[0]) == "var n/a: no clear flow"
+    assert np.isnan(dif.b_p) and dif.b_p_why.startswith("no bin of distance dropped holds")

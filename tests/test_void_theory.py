@@ -1,15 +1,28 @@
 """The void model against docs/physics.md §2, within statistical error (fixed seeds).
 
-Both tests use reinsertion, which keeps the lattice full below a flat surface, so every void is
-a free ±d_x random walk from the orifice: the conditions of the theory. The orifice is one site
-wide (a point orifice) and the walls are far from the flowing zone.
+The profile and tracer tests use reinsertion, which keeps the lattice full below a flat surface,
+so every void is a free ±d_x random walk from the orifice: the conditions of the theory. The
+orifice is one site wide (a point orifice) and the walls are far from the flowing zone.
+
+``siloflow analyze`` draws §2's velocity profile beside a void run's measured one, as
+``siloflow run`` does (``theory.void_profile``: the void density of the slit's bottom-row sites
+between mirrored walls, scaled by the measured discharge, averaged over the slab's rows, no
+fitted parameter), and bins a void run's profile on the lattice's sites; with reinsertion the
+two agree within errors.
 """
+
+import dataclasses
+import math
 
 import numpy as np
 import pytest
 
+import siloflow.plot.analyses as analyses
 from siloflow import theory
 from siloflow.analysis import VelocityProfile
+from siloflow.analysis.suite import Options, measure
+from siloflow.cli import main
+from siloflow.io.source import open_source
 from siloflow.run.loop import frames
 from siloflow.scenario import load_scenario
 from siloflow.models.void import B, DX, H, VoidModel
@@ -116,3 +129,73 @@ def test_particles_are_conserved(tmp_path):
         assert frame.present.sum() + discharge[i] == summary["particles"]
     assert discharge[-1] == summary["discharged"] > 0
     assert summary["particles_inside"] + summary["discharged"] == summary["particles"]
+
+
+@pytest.fixture(scope="module")
+def void_run(tmp_path_factory):
+    # one void a frame interval (on average): a particle's displacement over an interval is
+    # then the velocity at its site, as the closed form has it
+    out = tmp_path_factory.mktemp("void-profile") / "void"
+    assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures",
+                 "--set", "run.reinsert=true", "--set", "run.duration=1500", "--set", "run.snapshot_interval=1.0",
+                 "--set", "void.injection_rate=1.0", "--set", "container.width=20",
+                 "--set", "container.fill_height=30"]) == 0
+    return out
+
+
+def test_the_theory_analyze_draws_is_the_measured_profile(void_run):
+    src = open_source(void_run)
+    # well above the orifice's three sites, where the walk's continuum limit holds
+    res = measure(src, Options(heights=[9.0, 18.0]).resolved(src.geometry, len(src.trajectory)),
+                  only=("profile", "discharge"))
+    v = analyses.void_theory(src.geometry, res)
+    assert v is not None
+    prof = res.profile
+    # the bins are centred on the lattice's sites (with the box's edges every other row's sites
+    # would lie on them, and the centre read 4.3 and 2.2 standard errors to the right)
+    assert np.all(np.abs(prof.mean_x) < 3 * prof.mean_x_err), (prof.mean_x, prof.mean_x_err)
+    for k, z in enumerate(prof.heights):
+        want = v(prof.x, z)
+        # where the flow is (the tails' few events have no Gaussian errors)
+        top = want > 0.2 * want.max()
+        assert top.sum() >= 5, (z, prof.x, want)
+        pull = (prof.v_down[k][top] - want[top]) / prof.v_down_err[k][top]
+        assert np.abs(pull).max() < 4.0, (z, pull)
+        assert abs(pull.mean()) < 3.0 / math.sqrt(top.sum()), (z, pull)
+        # and it tells profiles apart: the same curve 1.5x wider (b 2.25x) is far off
+        wider = v(prof.x / 1.5, z) / 1.5
+        far = (prof.v_down[k][top] - wider[top]) / prof.v_down_err[k][top]
+        assert np.abs(far).max() > 6.0, far
+    # only a void run has this closed form
+    assert analyses.void_theory(dataclasses.replace(src.geometry, model="spot"), res) is None
+
+
+def test_analyze_passes_the_theory_to_its_figure(void_run, tmp_path, monkeypatch):
+    drawn = {}
+    real = analyses.velocity_profile_figure
+
+    def spy(profile, path, **kw):
+        drawn["theory"] = kw.get("theory")
+        return real(profile, path, **kw)
+
+    monkeypatch.setattr(analyses, "velocity_profile_figure", spy)
+    assert main(["analyze", str(void_run), "--out", str(tmp_path / "a"), "--quiet"]) == 0
+    assert (tmp_path / "a" / "analysis_velocity_profile.png").stat().st_size > 0
+    assert drawn["theory"] is not None
+    assert np.all(np.isfinite(drawn["theory"](np.linspace(-5, 5, 11), 3.0)))
+
+
+@pytest.mark.parametrize("width", [40.0, 66.667, 21.3])
+def test_the_profiles_mirror_lies_half_a_site_beyond_the_outermost_column(width):
+    """The reflected profile is flat where the walls' mirror lies: half a site beyond the
+    lattice's outermost column, wherever the container's width puts that column (66.667: the
+    column at 32.5, the mirror at 32.75, not 0.5 d in from the wall)."""
+    from siloflow import _engine
+    lattice = _engine.VoidLattice(width=width, fill_height=10.0, orifice_width=2.0, orifice_shape="slit",
+                                  reinsert=False, seed=1)
+    mirror = lattice.positions()[:, 0].max() + theory.LATTICE_DX / 2
+    v = theory.void_profile(discharge=1.0, orifice_width=2.0, width=width)
+    z, eps = 0.3 * width, 1e-4
+    slope = (v(mirror + eps, z) - v(mirror - eps, z)) / (2 * eps)
+    inside = (v(mirror - 1.0 + eps, z) - v(mirror - 1.0 - eps, z)) / (2 * eps)
+    assert abs(slope) < 1e-6 * abs(inside)

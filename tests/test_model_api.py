@@ -1,0 +1,37 @@
+"""The models' Python API (VoidModel, SpotModel, DemModel) checks its inputs as the command
+line does, each refusal naming what is wrong: a scenario of another model, a thread count, a time
+to advance to; a scenario's name is loaded. The calibration's profile-width fit needs two heights."""
+
+import pytest
+
+
+def test_the_model_api_checks_its_inputs():
+    """Unchecked, VoidModel would run a 3D DEM scenario as a lattice and SpotModel a void one;
+    threads = 10,000 would start 10,000 threads and -1 raise OverflowError; advance_to(nan) and
+    (inf) numpy and overflow errors; one height's profile width a raw LinAlgError."""
+    from siloflow.errors import InputError
+    from siloflow.models.dem import DemModel
+    from siloflow.models.spot import SpotModel
+    from siloflow.models.void import VoidModel
+    from siloflow.report.calibrate import CalibrationError, fit_profile_width
+    from siloflow.scenario import load_scenario
+
+    with pytest.raises(InputError, match="a dem scenario, not a void one"):
+        VoidModel(load_scenario("dem-quick"))
+    with pytest.raises(InputError, match="a void scenario, not a spot one"):
+        SpotModel(load_scenario("void-quick"))
+    with pytest.raises(InputError, match="a spot scenario, not a dem one"):
+        DemModel(load_scenario("spot-quick"))
+    for bad in (-1, 10_000, 1.5, True):
+        with pytest.raises(ValueError, match="threads must be None or a whole number"):
+            SpotModel(load_scenario("spot-quick"), threads=bad)
+    with pytest.raises(TypeError, match="scenario must be a Scenario"):
+        VoidModel(42)
+    m = VoidModel("void-quick")                            # a name is loaded
+    for t in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="t must be a finite time"):
+            m.advance_to(t)
+    m.advance_to(1.0)
+    assert m.step > 0
+    with pytest.raises(CalibrationError, match="two different heights"):
+        fit_profile_width([5, 5, 5], [1.0, 1.1, 0.9])
