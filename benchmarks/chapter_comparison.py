@@ -11,7 +11,7 @@ and speed-up over DEM. This script then prints the table's key figures, the wall
 stage, and (unless ``--no-animation``) draws ``OUT/compare/draining.gif``: the three draining
 side by side.
 
-    .venv/bin/python benchmarks/chapter_comparison.py --out runs/chapter --docs docs/chapter   # full: ~17 min on 2 cores
+    .venv/bin/python benchmarks/chapter_comparison.py --out runs/chapter --docs docs/chapter   # full: 10-17 min on 2 cores
     .venv/bin/python benchmarks/chapter_comparison.py --out runs/chapter-smoke --duration 10 --interval 0.5   # smoke: 3 min
 
 DEM costs about 55 s per tau of drainage on one core here (20,000 spheres, 10^4 steps per tau);
@@ -146,7 +146,7 @@ def animation(cmp_dir: Path, path: Path, *, frames: int = 24, dpi: int = 80) -> 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="runs/chapter", help="output folder (OUT/compare holds the report)")
-    p.add_argument("--duration", type=float, default=50.0, help="tau of drainage (default 50: ~17 min on 2 cores; "
+    p.add_argument("--duration", type=float, default=50.0, help="tau of drainage (default 50: 10-17 min on 2 cores; "
                    "10 for a smoke run)")
     p.add_argument("--interval", type=float, default=1.0, help="snapshot interval, tau (default 1)")
     p.add_argument("--reinsert-height", type=float, default=50.0,

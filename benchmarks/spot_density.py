@@ -77,7 +77,9 @@ def main(argv=None) -> int:
     k = int(np.argmin(np.abs(times - args.at)))
     out = args.out or cmp_dir / "spot-from-dem"
     cmd = [str(Path(sys.executable).with_name("siloflow")), "run", str(spot / "scenario.toml"), "--out", str(out), "--force",
-           "--no-figures", "--quiet", "--set", f"particles.from={str((dem / 'trajectory.h5').resolve()) + f'@{k}'!r}"]
+           "--no-figures", "--quiet", "--set", f"particles.from={str((dem / 'trajectory.h5').resolve()) + f'@{k}'!r}",
+           # the bed's own height, not that of the reinserted particles still falling onto it
+           "--set", f"container.fill_height={scn.run.reinsert_height!r}"]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     subprocess.run(cmd, check=True)
