@@ -277,3 +277,18 @@ def test_what_is_no_analysis_and_no_dimension_are_refused():
     with pytest.raises(ParameterError, match="dimension must be 2 or 3"):
         vc.fit_spot_radius(dimension=4)
     assert len(vc.fit_spot_radius()) == 4
+
+
+def test_measure_takes_a_path_and_its_default_options(tmp_path):
+    """``measure(source, Options())``, as the package's docstring writes it: the options' defaults
+    are filled in from the source's geometry (they raised "heights must be finite numbers (got
+    None)"), a path is opened as open_source opens it, and an unknown analysis is named."""
+    from siloflow.analysis.suite import measure
+    from siloflow.cli import main
+    run = tmp_path / "void"
+    assert main(["run", "void-quick", "--out", str(run), "--quiet", "--no-figures",
+                 "--set", "run.duration=4", "--set", "run.snapshot_interval=1"]) == 0
+    res = measure(str(run), Options(), only=("profile", "discharge"))
+    assert res.profile is not None and np.isfinite(res.discharge.rate)
+    with pytest.raises(ValueError, match="only: no analysis named 'bogus'"):
+        measure(str(run), only=("bogus",))

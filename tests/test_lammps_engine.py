@@ -33,6 +33,7 @@ import dataclasses
 import io
 import json
 import os
+import re
 import subprocess
 
 import numpy as np
@@ -40,6 +41,7 @@ import pytest
 
 from siloflow.bridges import lammps, lammps_run
 from siloflow.cli import main
+from siloflow.errors import InputError
 from siloflow.io.source import open_source
 from siloflow.io.trajectory import open_trajectory
 from siloflow.progress import Progress
@@ -627,3 +629,23 @@ def test_a_lammps_run_keeps_its_newest_two_restart_files(tmp_path):
     (tmp_path / lammps_run.RESTART_DIR / "restart.notes").write_text("kept: not a step")
     lammps_run.prune_restarts(tmp_path)
     assert sorted(os.listdir(tmp_path / lammps_run.RESTART_DIR)) == ["restart.2000", "restart.40000", "restart.notes"]
+
+
+@needs_lmp
+def test_a_bed_lammps_pours_drains_without_reinsertion(tmp_path):
+    """fix evaporate schedules its first step when it is defined: defined before the pour, whose
+    reset_timestep 0 ends it, it never fired, and the drained spheres left the box (lost atoms)."""
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", *[a for s in POURED for a in ("--set", s)], "--set", 'orifice.shape="slit"',
+                      "--set", "orifice.width=3.0", "--set", "run.duration=2.0", "--np", "1", "--out", str(out)) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["discharged"] >= 5, summary["discharged"]  # 9 when measured
+    last = open_trajectory(out)[-1].positions
+    assert np.isfinite(last[:, 0]).sum() == 300 - summary["discharged"]
+
+
+@pytest.mark.parametrize("launcher, words", [('mpirun "-np', "not a command line (No closing quotation)"),
+                                             ("", "--launcher: empty")])
+def test_a_launcher_that_is_no_command_line_is_an_input_error(launcher, words):
+    with pytest.raises(InputError, match=re.escape(words)):
+        lammps_run.launch_command("lmp", 1, launcher)

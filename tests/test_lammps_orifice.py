@@ -56,7 +56,7 @@ def engine(scn, pos, vel, om):
 def run_lammps(scn, pos, vel, om, folder, steps, every, no_pairs=False):
     (folder / "data.silo").write_text(lammps.data_file(scn, lammps.BedState(pos, vel, om, "orifice test")))
     deck = lammps.input_deck(scn, steps=steps, dump_every=every, dump_file="dump.orifice", dump_columns=COLUMNS,
-                             float_format="%.17g")
+                             float_format="%.17g", open_first=True)
     if no_pairs:  # single spheres: no pair forces at all
         deck = deck.replace("pair_coeff      * *\n", "pair_coeff      * *\nneigh_modify    exclude type 1 1\n")
     (folder / "in.silo").write_text(deck)
@@ -177,7 +177,11 @@ def test_open_slit_deck_has_plates_and_removal():
     deck = lammps.input_deck(scenario("hertz", 2.0), steps=10)
     assert "region          floorlo block INF -1.0 INF INF 0.0 0.0 side out" in deck
     assert "region          floorhi block 1.0 INF INF INF 0.0 0.0 side out" in deck
-    assert "zplane" not in deck and "fix             drain all evaporate 1 " in deck
+    assert "fix             drain all evaporate 1 " in deck
+    # the floor closed for the forces of step 0, then the plates: as siloflow run opens it
+    closed_first, opened = deck.index("fix             closed closed wall/gran"), deck.index("run             0 post no")
+    assert closed_first < opened < deck.index("group           opened type 1") < deck.index("run             10 pre no")
+    assert "zplane" not in lammps.input_deck(scenario("hertz", 2.0), steps=10, open_first=True)
     assert "region          below block INF INF INF INF INF -1.0" in deck
     assert lammps.box_bounds(scenario("hertz", 2.0), np.zeros((1, 3)))[2][0] == lammps.Z_REMOVE - 1.0
     closed = lammps.input_deck(scenario("hertz", 0.0), steps=10)
@@ -197,8 +201,9 @@ def read_data_file(path):
 @needs_lmp
 def test_exported_slit_deck_drains_as_siloflow_does(tmp_path):
     """End to end: `siloflow lammps export` pours 60 spheres over a slit, LAMMPS drains them for
-    2 tau (10,000 steps) with the canonical dump; siloflow from the same data file removes the same
-    spheres and its positions agree to the dump's 12 digits (measured 6e-12)."""
+    2 tau (10,000 steps) with the canonical dump; siloflow from the same data file, the orifice
+    opened after the forces of step 0 as `siloflow run` opens it, removes the same spheres and its
+    positions agree to the dump's 12 digits (measured 6e-12)."""
     out = tmp_path / "deck"
     overrides = ['orifice.shape="slit"', "orifice.width=2.0", "particles.count=60", "container.fill_height=4.0",
                  "run.duration=2.0", "run.snapshot_interval=0.5"]
@@ -219,8 +224,8 @@ def test_exported_slit_deck_drains_as_siloflow_does(tmp_path):
                             reinsert_height=None, threads=1, seed=1)
     pos, vel, om = read_data_file(out / "data.silo")
     eng.add_particles(pos, velocities=vel, omegas=om)
-    eng.open_orifice()
     eng.setup()
+    eng.open_orifice()
     done_steps = 0
     for step in (2500, 5000, 7500, 10000):  # dem-quick: dt = 2e-4, a dump every 0.5 tau
         eng.run(step - done_steps)
@@ -234,3 +239,26 @@ def test_exported_slit_deck_drains_as_siloflow_does(tmp_path):
         print(f"exported slit, step {step}: {len(ids)} spheres, max |dx| {err:.2e}")
         assert err < 1e-10
     assert eng.discharged > 0  # some drained (7 when measured)
+
+
+def test_a_start_states_spins_go_into_the_deck(tmp_path, capsys):
+    """particles.from's angular velocities reach LAMMPS as siloflow's engine takes them (they
+    were written as zero), in the export and in --engine lammps's data file alike."""
+    scn = load_scenario("dem-quick", ["orifice.width=0"])
+    pos = np.array([[x, 0.0, 0.5] for x in (-3.0, -1.5, 0.0, 1.5, 3.0)])
+    rng = np.random.default_rng(3)
+    vel, om = rng.normal(0, 0.1, pos.shape), rng.normal(0, 0.5, pos.shape)
+    (tmp_path / "spin.data").write_text(lammps.data_file(scn, lammps.BedState(pos, vel, om, "spins")))
+    out = tmp_path / "deck"
+    assert main(["lammps", "export", "dem-quick", "--out", str(out), "--set", "orifice.width=0",
+                 "--set", f"particles.from={str(tmp_path / 'spin.data')!r}"]) == 0
+    _, v, w = read_data_file(out / "data.silo")
+    assert np.allclose(v, vel, rtol=1e-12) and np.allclose(w, om, rtol=1e-12)
+    if LMP is None:
+        return
+    run = tmp_path / "run"
+    assert main(["run", "dem-quick", "--engine", "lammps", "--np", "1", "--out", str(run), "--quiet",
+                 "--set", "orifice.width=0", "--set", f"particles.from={str(tmp_path / 'spin.data')!r}",
+                 "--set", "run.duration=0.01", "--set", "run.snapshot_interval=0.01"]) == 0
+    _, v, w = read_data_file(run / "data.silo")
+    assert np.allclose(v, vel, rtol=1e-12) and np.allclose(w, om, rtol=1e-12)

@@ -35,3 +35,20 @@ def test_the_model_api_checks_its_inputs():
     assert m.step > 0
     with pytest.raises(CalibrationError, match="two different heights"):
         fit_profile_width([5, 5, 5], [1.0, 1.1, 0.9])
+
+
+def test_a_scenario_built_or_changed_in_code_is_checked_as_a_file_is():
+    """A Scenario's fields take any value once it exists: a silo of 1e12 lattice sites aborted the
+    interpreter and spot.dz = 0 divided by zero, where load_scenario names the keys."""
+    from siloflow.errors import InputError
+    from siloflow.models.base import build_model
+    from siloflow.scenario import load_scenario
+    from siloflow.scenario.schema import Scenario
+
+    with pytest.raises(InputError, match="container.width, container.fill_height: this silo needs about"):
+        build_model(Scenario(model="void", name="x", container=dict(width=1e6, fill_height=1e6)))
+    s = load_scenario("spot-quick")
+    s.spot.dz = 0.0
+    with pytest.raises(InputError, match="spot.dz: Input should be greater than 0"):
+        build_model(s)
+    assert type(build_model("void-quick")).__name__ == "VoidModel"   # a name, as the models take

@@ -195,9 +195,19 @@ class Results:
 ALL = ("profile", "discharge", "mean_field", "correlation", "diffusion", "neighbours", "packing")
 
 
-def measure(src: Source, options: Options, *, only: Sequence[str] = ALL, progress: bool = False) -> Results:
-    """Run the analyses named in ``only`` on the source (two passes over its frames)."""
-    o = options
+def measure(src: Source, options: Options | None = None, *, only: Sequence[str] = ALL,
+            progress: bool = False) -> Results:
+    """Run the analyses named in ``only`` on the source (two passes over its frames):
+    ``src`` a :class:`~siloflow.io.Source` (:func:`~siloflow.io.open_source`) or what
+    ``open_source`` opens (a run directory, an H5MD file, dumps); ``options`` default
+    ``Options()``, its unset defaults filled in from the source's geometry."""
+    if not isinstance(src, Source):
+        from siloflow.io import open_source
+        src = open_source(src)
+    unknown = sorted(set(only) - set(ALL))
+    if unknown:
+        raise ValueError(f"only: no analysis named {', '.join(map(repr, unknown))} (the analyses: {', '.join(ALL)})")
+    o = (options or Options()).resolved(src.geometry, len(src.trajectory))
     res = Results(o)
     traj, geo = src.trajectory, src.geometry
     kw = dict(start=o.start, stop=o.stop)

@@ -205,7 +205,8 @@ def bed_state(scn: Scenario, threads: int | None = None) -> BedState:
         check_start_state(st, scn)
         pos = np.asarray(st.positions, dtype=np.float64)
         vel = np.zeros_like(pos) if st.velocities is None else np.asarray(st.velocities, dtype=np.float64)
-        return BedState(pos, vel, np.zeros_like(pos), st.source)
+        om = np.zeros_like(pos) if st.omegas is None else np.asarray(st.omegas, dtype=np.float64)
+        return BedState(pos, vel, om, st.source)
     from siloflow.models.dem import DemModel
 
     model = DemModel(scn, threads=threads)
@@ -338,19 +339,34 @@ def snapshot_steps(scn: Scenario) -> tuple[int, int]:
 
 def input_deck(scn: Scenario, *, data: str = "data.silo", steps: int | None = None, dump_every: int | None = None,
                dump_file: str = "dump.silo.*", dump_columns: tuple[str, ...] = DUMP_COLUMNS,
-               float_format: str = "%.12g", thermo_every: int | None = None) -> str:
+               float_format: str = "%.12g", thermo_every: int | None = None, open_first: bool = False) -> str:
     """The LAMMPS input deck (text). Defaults: ``run.duration / dem.dt`` steps, a canonical dump
-    every ``run.snapshot_interval``."""
+    every ``run.snapshot_interval``. An open orifice opens after the forces of step 0, as in
+    ``siloflow run``; ``open_first`` opens it before them (the rim's forces at step 0, for tests
+    of the contact law)."""
     check_exportable(scn)
     style, _, (_, _, wall) = mapped_coefficients(scn)
     all_steps, every = snapshot_steps(scn)
     steps = all_steps if steps is None else steps
     dump_every = every if dump_every is None else dump_every
     thermo_every = max(1, dump_every) if thermo_every is None else thermo_every
-    return (setup_commands(scn, data) + floor_commands(scn, style, wall) + drain_commands(scn) + "\n"
-            + output_commands(dump_every=dump_every, thermo_every=thermo_every, dump_file=dump_file,
-                              dump_columns=dump_columns, float_format=float_format)
-            + f"run             {steps}\n")
+    output = output_commands(dump_every=dump_every, thermo_every=thermo_every, dump_file=dump_file,
+                             dump_columns=dump_columns, float_format=float_format)
+    if scn.orifice.width <= 0 or open_first:
+        return (setup_commands(scn, data) + floor_commands(scn, style, wall) + drain_commands(scn) + "\n" + output
+                + f"run             {steps}\n")
+    # siloflow opens the orifice after the forces of the closed bed are computed (its first half
+    # kick feels the closed floor): a run 0 computes them with a closed floor on group closed
+    # (every particle) while the open floor acts on nobody, then the groups swap and the run goes
+    # on with pre no, keeping those forces (as siloflow run --engine lammps does)
+    return (setup_commands(scn, data) + f"""\
+# the bed as it was before the orifice opened: the forces of step 0 with the floor closed
+group           closed type 1
+group           opened empty
+fix             closed closed wall/gran {style} {wall.args()} zplane 0.0 NULL
+""" + floor_commands(scn, style, wall, "opened") + drain_commands(scn) + "\n" + output
+            + "run             0 post no\n# the orifice opens\ngroup           closed clear\ngroup           opened type 1\n"
+            + f"run             {steps} pre no\n")
 
 
 def export(scn: Scenario, out: str | os.PathLike, threads: int | None = None) -> tuple[Path, Path, BedState]:

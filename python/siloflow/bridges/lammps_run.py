@@ -325,9 +325,12 @@ def run_deck(scn: Scenario, restart: tuple[str, int] | None = None) -> str:
 # the bed as it was before the orifice opened: the forces of step 0 with the floor closed
 {groups}fix             closed closed wall/gran {style} {wall.args()} zplane 0.0 NULL
 """
-            + floor + drain + "\n"
+            + floor + "\n"
             + thermo_commands(min(every, CHUNK * max(1, every // (10 * CHUNK)))) + "thermo_modify   flush yes\n"
             + ("" if scn.particles.from_ or restart else pour_commands(scn))
+            # after the pour: fix evaporate schedules its first step when defined, and the
+            # pour's reset_timestep 0 would leave that step far ahead (nothing would drain)
+            + drain + "\n"
             + dump_commands(every, f"{DUMP_DIR}/dump.silo.*"))
     deck += "run             0 post no\n"
     if restart is None:
@@ -359,7 +362,13 @@ def launch_command(lmp: str, np_: int, launcher: str | None, deck: str = DECK, l
     """``mpirun -np N lmp -in in.silo ...``; ``launcher`` (a command line) replaces ``mpirun -np N``."""
     args = [lmp, "-in", deck, "-log", log]
     if launcher is not None:
-        return shlex.split(launcher) + args
+        try:
+            words = shlex.split(launcher)
+        except ValueError as exc:   # an unbalanced quote
+            raise InputError(f"--launcher {launcher!r}: not a command line ({exc})") from None
+        if not words:
+            raise InputError("--launcher: empty; give a command line such as \"srun\" or \"mpirun -np 4\"")
+        return words + args
     if np_ == 1 and shutil.which("mpirun") is None:
         return args
     mpirun = shutil.which("mpirun")
@@ -501,7 +510,8 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         start = load_start_state(scn.particles.from_, 3)
         pos = np.asarray(start.positions, dtype=np.float64)
         vel = np.zeros_like(pos) if start.velocities is None else np.asarray(start.velocities, dtype=np.float64)
-        state, top = BedState(pos, vel, np.zeros_like(pos), start.source), 0.0
+        om = np.zeros_like(pos) if start.omegas is None else np.asarray(start.omegas, dtype=np.float64)
+        state, top = BedState(pos, vel, om, start.source), 0.0
         check_reinsert_height(scn, pos)
     else:  # poured by LAMMPS: the start state is the first dump, ids 0..N-1 as siloflow's pour
         pos = np.zeros((0, 3))

@@ -77,7 +77,12 @@ def model_inputs(name: str, scenario, threads: int | None = None) -> Scenario:
                                 or not 0 <= threads <= most):
         raise ValueError(f"threads must be None or a whole number from 0 (one per core) to {most} "
                          f"({MAX_THREADS_PER_CORE} per core), not {threads!r}")
-    return scenario
+    # checked again as load_scenario checks a file: a Scenario built directly or changed since
+    # (its fields take any value) would reach the engines unchecked (a lattice of 1e12 sites
+    # aborted the interpreter; spot.dz = 0 divided by zero)
+    from siloflow.scenario.schema import validate
+    return validate(scenario.model_dump(by_alias=True, exclude_none=True), f"{name} model: scenario {scenario.name!r}",
+                    fill_height_given=True)
 
 
 def finite_time(t) -> float:
@@ -194,6 +199,9 @@ def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict
     0: one per core);
     ``checkpoint`` (from :func:`siloflow.run.checkpoint.load_checkpoint`) restores a saved state.
     Call its ``prepare()`` before the first frame (DEM pours and settles its bed there)."""
+    if isinstance(scenario, str):
+        from siloflow.scenario import load_scenario
+        scenario = load_scenario(scenario)
     if checkpoint is not None and scenario.model not in CHECKPOINTED:
         raise InputError(f"--resume: the {scenario.model} model has no checkpoints yet "
                          f"(resumable: {', '.join(CHECKPOINTED)})")
