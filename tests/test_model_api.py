@@ -52,3 +52,27 @@ def test_a_scenario_built_or_changed_in_code_is_checked_as_a_file_is():
     with pytest.raises(InputError, match="spot.dz: Input should be greater than 0"):
         build_model(s)
     assert type(build_model("void-quick")).__name__ == "VoidModel"   # a name, as the models take
+
+
+@pytest.mark.parametrize("engine, bad, message", [
+    ("void", dict(width=float("inf")), "width: must be a finite number above 0 (got inf)"),
+    ("void", dict(fill_height=float("nan")), "fill_height: must be a finite number above 0 (got NaN)"),
+    ("spot", dict(dz=0.0), "dz: must be a finite number above 0 (got 0)"),
+    ("spot", dict(w=-0.1), "w: must be a finite number at least 0 (got -0.1)"),
+])
+def test_the_engines_refuse_sizes_they_cannot_take(engine, bad, message):
+    """The compiled engines check their own numbers too (an infinite lattice width panicked, a
+    spot of dz = 0 climbed for ever)."""
+    import numpy as np
+    from siloflow import _engine
+    if engine == "void":
+        args = dict(width=20.0, fill_height=10.0, orifice_width=2.0, orifice_shape="slit", reinsert=False, seed=1)
+        make = _engine.VoidLattice
+    else:
+        args = dict(positions=np.array([[0.0, 0.0, 0.5]]), width=10.0, depth=4.0, orifice_width=2.0,
+                    orifice_shape="slit", radius=2.5, b_s=1.5, dz=0.2, w=0.01, rule="midpoint", reinsert=False,
+                    relax=None, relax_every=1, relax_every_floor=1, relax_tolerance=0.0, ceiling=20.0, seed=1,
+                    threads=1)
+        make = _engine.SpotModel
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        make(**{**args, **bad})

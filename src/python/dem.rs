@@ -17,6 +17,9 @@ use crate::rng::StreamState;
 /// Built from a resolved scenario by `siloflow.models.dem.DemModel`, which passes every
 /// parameter; then, as the model does:
 ///
+/// >>> from siloflow.models.dem import DemModel
+/// >>> from siloflow.scenario import load_scenario
+/// >>> eng = DemModel(load_scenario("dem-quick"), threads=1).engine
 /// >>> eng.start_pour(n=200, z_low=12.0, z_high=30.0, fraction=0.1, settle_ke=1e-4, settle_max_time=100.0)
 /// >>> while eng.pour(10_000) != "done": pass
 /// >>> eng.open_orifice(); eng.run(20_000)

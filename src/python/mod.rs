@@ -12,6 +12,16 @@ mod dem;
 mod spot_model;
 mod void_lattice;
 
+/// `value` if it is a finite number above `floor` (at or above it with `or_equal`), else a
+/// ValueError naming it: an infinite width panicked in the lattice, a zero dz never ended a climb.
+pub(crate) fn finite_above(name: &str, value: f64, floor: f64, or_equal: bool) -> PyResult<f64> {
+    if value.is_finite() && (value > floor || (or_equal && value == floor)) {
+        return Ok(value);
+    }
+    let bound = if or_equal { "at least" } else { "above" };
+    Err(PyValueError::new_err(format!("{name}: must be a finite number {bound} {floor} (got {value})")))
+}
+
 pub(crate) fn shape(name: &str) -> PyResult<OrificeShape> {
     match name {
         "slit" => Ok(OrificeShape::Slit),

@@ -4,14 +4,19 @@ use numpy::{PyArray1, PyReadonlyArray1, PyArray2, PyArrayMethods, PyReadonlyArra
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
-use super::shape;
+use super::{finite_above, shape};
 use crate::geometry::Container;
 use crate::spot::packing;
 use crate::spot::relax::Relax;
 use crate::spot::{self, Rule, SpotConfig};
 
 fn container(width: f64, depth: f64, orifice_shape: &str, orifice_width: f64) -> PyResult<Container> {
-    Ok(Container { width, depth, orifice_shape: shape(orifice_shape)?, orifice_width })
+    Ok(Container {
+        width: finite_above("width", width, 0.0, false)?,
+        depth: finite_above("depth", depth, 0.0, true)?,
+        orifice_shape: shape(orifice_shape)?,
+        orifice_width: finite_above("orifice_width", orifice_width, 0.0, true)?,
+    })
 }
 
 /// A random dense packing of unit disks (2D) or spheres (3D) in the container, relaxed until
@@ -87,6 +92,10 @@ impl SpotModel {
         threads: usize,
     ) -> PyResult<Self> {
         let dim = positions.shape()[1];
+        for (name, v, equal) in [("radius", radius, false), ("b_s", b_s, true), ("dz", dz, false), ("w", w, true),
+                                 ("ceiling", ceiling, false)] {
+            finite_above(name, v, 0.0, equal)?;
+        }
         if relax_every < 1 {
             return Err(PyValueError::new_err(format!("spot.relax_every: must be at least 1 (got {relax_every})")));
         }

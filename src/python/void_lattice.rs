@@ -4,13 +4,13 @@ use numpy::{PyReadonlyArray1, PyArray1, PyArray2, PyArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
-use super::shape;
+use super::{finite_above, shape};
 use crate::geometry::Container;
 use crate::void::{self, VoidConfig};
 
 /// The void lattice (docs/physics.md §2). Keyword-only constructor; lengths in d.
 ///
-/// >>> lat = VoidLattice(width=40.0, fill_height=30.0, orifice_width=3.0, seed=1)
+/// >>> lat = VoidLattice(width=40.0, fill_height=30.0, orifice_width=3.0, orifice_shape="slit", reinsert=False, seed=1)
 /// >>> lat.inject(100)   # voids that found a particle to remove
 /// 100
 #[pyclass(module = "siloflow._engine")]
@@ -30,7 +30,13 @@ impl VoidLattice {
         reinsert: bool,
         seed: u64,
     ) -> PyResult<Self> {
-        let container = Container { width, depth: 0.0, orifice_shape: shape(orifice_shape)?, orifice_width };
+        let container = Container {
+            width: finite_above("width", width, 0.0, false)?,
+            depth: 0.0,
+            orifice_shape: shape(orifice_shape)?,
+            orifice_width: finite_above("orifice_width", orifice_width, 0.0, true)?,
+        };
+        let fill_height = finite_above("fill_height", fill_height, 0.0, false)?;
         let cfg = VoidConfig { container, fill_height, reinsert, seed };
         let inner = void::VoidLattice::new(&cfg).map_err(PyValueError::new_err)?;
         Ok(VoidLattice { inner })
