@@ -292,3 +292,22 @@ def test_measure_takes_a_path_and_its_default_options(tmp_path):
     assert res.profile is not None and np.isfinite(res.discharge.rate)
     with pytest.raises(ValueError, match="only: no analysis named 'bogus'"):
         measure(str(run), only=("bogus",))
+
+
+def test_results_read_before_compute_say_so_and_neighbours_are_bounded():
+    """A result read before compute() names the analysis and compute (it was a bare "no
+    attribute 'variance'"); max_neighbours = 1e6 passed and then exhausted the memory."""
+    with pytest.raises(AttributeError, match=r"VelocityProfile has no 'variance' yet: its results are set by compute"):
+        VelocityProfile([5.0]).variance
+    with pytest.raises(ParameterError, match="max_neighbours must be at most 256"):
+        NeighbourPersistence(window=(1.0, 5.0), max_neighbours=10**6)
+
+
+def test_mean_field_axes_must_be_the_trajectorys():
+    """On 2D frames, mirror=(1,) folded the field along z (upward flow at the top) and a 3D box
+    gridded z over the y range: both are refused, naming the parameter."""
+    traj = falling(dimension=2)
+    with pytest.raises(ParameterError, match="mirror axis 1 is not a horizontal axis of a 2D trajectory"):
+        MeanField(mirror=(1,)).compute(traj)
+    with pytest.raises(ParameterError, match="box must give \\[lo, hi\\] for each of the trajectory's 2 axes"):
+        MeanField(box=[[-15, 15], [-3, 3], [0, 40]]).compute(traj)

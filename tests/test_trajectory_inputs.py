@@ -311,3 +311,28 @@ def test_an_h5md_export_of_dumps_whose_atoms_come_and_go_is_refused(void_run, tm
     c = tmp_path / "c.lammpstrj"                   # a constant-N dump exports
     assert main(["export", str(void_run), "--format", "lammps", "--constant-n", "--out", str(c)]) == 0
     assert main(["export", str(c), "--format", "h5md", "--out", str(tmp_path / "c.h5md")]) == 0
+
+
+def test_readers_are_context_managers_and_say_when_closed(tmp_path):
+    """``with open_trajectory(...) as traj``, as MDAnalysis readers; a closed H5MD file says so
+    (h5py raised a bare KeyError), and a frame out of range names the index given."""
+    from siloflow.io.trajectory import open_trajectory
+    run = tmp_path / "void"
+    assert main(["run", "void-quick", "--out", str(run), "--quiet", "--no-figures",
+                 "--set", "run.duration=2", "--set", "run.snapshot_interval=1"]) == 0
+    with open_trajectory(run) as traj:
+        assert len(traj[0].positions) > 0
+        with pytest.raises(IndexError, match=r"frame -100 out of range \(3 frames"):
+            traj[-100]
+    with pytest.raises(ValueError, match="the trajectory is closed"):
+        traj[0]
+    assert main(["export", str(run), "--format", "lammps"]) == 0
+    with open_trajectory(str(run / "dump.silo.lammpstrj")) as dump:
+        assert len(dump) == 3
+
+
+def test_open_source_checks_its_units():
+    from siloflow.io import open_source
+    for kw in (dict(d=-1.0), dict(density=0.0), dict(timestep=float("nan")), dict(d="x")):
+        with pytest.raises(InputError, match=f"open_source: {next(iter(kw))} must be a positive finite number"):
+            open_source("nowhere", **kw)

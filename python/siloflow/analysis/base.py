@@ -172,6 +172,13 @@ class FrameAnalysis:
         compute_all([self], trajectory, progress=progress, desc=self.label)
         return self
 
+    def __getattr__(self, name: str):
+        # only for attributes not found: the results, which _finish sets, read before compute()
+        if name.startswith("_"):
+            raise AttributeError(name)
+        raise AttributeError(f"{type(self).__name__} has no {name!r} yet: its results are set by "
+                             f"compute(trajectory), which has not finished")
+
 
 def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], *,
                 progress: bool = False, desc: str = "analysis",

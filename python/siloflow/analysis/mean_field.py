@@ -90,7 +90,13 @@ class MeanField(FrameAnalysis):
         problem = _grid_problem(self.cell, box)
         if problem:
             raise ParameterError(f"{type(self).__name__}: cell {problem}")
+        if box.shape != (dim, 2):
+            raise ParameterError(f"{type(self).__name__}: box must give [lo, hi] for each of the trajectory's "
+                                 f"{dim} axes (got {box.tolist()})")
         self.axes = self._mirror_axes(dim)
+        if any(a >= dim - 1 for a in self.axes):   # the last axis is the vertical: no mirror there
+            raise ParameterError(f"{type(self).__name__}: mirror axis {max(self.axes)} is not a horizontal axis of a "
+                                 f"{dim}D trajectory (horizontal: {', '.join(map(str, range(dim - 1)))})")
         edges = []
         for k in range(dim):
             lo, hi = box[k]

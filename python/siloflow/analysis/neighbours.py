@@ -30,6 +30,9 @@ from siloflow.analysis.checks import Params
 from siloflow.analysis.diffusion import as_window
 from siloflow.analysis.window import Tracks, grow
 
+#: The most neighbours a particle may keep: a 3 d shell around a sphere holds ~200.
+MAX_NEIGHBOURS = 256
+
 
 class NeighbourPersistence(FrameAnalysis):
     """Fraction of a particle's initial neighbours kept while it drops through a window.
@@ -58,6 +61,11 @@ class NeighbourPersistence(FrameAnalysis):
         if min_drop is not None:
             p.at_least_zero("min_drop", min_drop)
         max_neighbours = p.count("max_neighbours", max_neighbours)
+        # each particle's k closest are kept for every frame: a million would exhaust the memory,
+        # and a shell of a few diameters holds far fewer (MAX_NEIGHBOURS)
+        if isinstance(max_neighbours, int) and max_neighbours > MAX_NEIGHBOURS:
+            p.add("max_neighbours", f"must be at most {MAX_NEIGHBOURS} (got {max_neighbours}): a shell "
+                                    f"within a few diameters holds far fewer")
         blocks = p.blocks(blocks)
         if not p.problems:
             p.sums(KeyedBlocks.nbytes(blocks, bins + 1, 1), f"bins = {bins} and blocks = {blocks}")

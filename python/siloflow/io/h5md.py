@@ -323,10 +323,14 @@ class H5MDTrajectory:
             index = operator.index(index)
         except TypeError:
             raise TypeError(f"frame index must be an integer or a slice, not {type(index).__name__}") from None
+        given = index
         if index < 0:
             index += self.n_frames
         if not 0 <= index < self.n_frames:
-            raise IndexError(f"frame {index} out of range (0..{self.n_frames - 1})")
+            raise IndexError(f"frame {given} out of range ({self.n_frames} frames: 0..{self.n_frames - 1}, "
+                             f"or -{self.n_frames}..-1 from the end)")
+        if not self.file.id.valid:
+            raise ValueError(f"{self.path}: the trajectory is closed")
         pos = self.file[self._pos]["value"][index][:, self._axes]
         vel = self.file[self._vel]["value"][index][:, self._axes] if self.has_velocities else None
         if self._length != 1.0 or self._time != 1.0:                # physical units: back to d, tau
@@ -363,6 +367,12 @@ class H5MDTrajectory:
 
     def close(self) -> None:
         self.file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 #: The particle group of :func:`write_physical_h5md` (the name MDAnalysis looks for).

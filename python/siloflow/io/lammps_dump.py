@@ -273,6 +273,9 @@ class LammpsDump(Sequence):
             raise InputError("no LAMMPS dump files given")
         if dimension not in (None, 2, 3):
             raise ValueError(f"dimension must be 2, 3 or None, not {dimension!r}")
+        if timestep is not None and not (isinstance(timestep, (int, float)) and not isinstance(timestep, bool)
+                                         and np.isfinite(timestep) and timestep > 0):
+            raise ValueError(f"timestep must be a positive finite time per step (tau) or None, not {timestep!r}")
         self.timestep = timestep
         self.sidecars = {p: _read_sidecar(p) for p in self.paths}
         entries = []
@@ -329,6 +332,15 @@ class LammpsDump(Sequence):
         if not -len(self) <= k < len(self):
             raise IndexError(f"frame {k} out of range for {len(self)} frames")
         return self._read(self._entries[k], self._dimension)
+
+    def close(self) -> None:
+        """Nothing to release (each frame is read from its file on access); as the H5MD reader's."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
     def __iter__(self) -> Iterator[Frame]:
         for entry in self._entries:

@@ -179,6 +179,10 @@ def open_source(path, *, d: float | None = None, density: float | None = None,
                 out: str | os.PathLike | None = None) -> Source:
     """Open a run directory, H5MD file or LAMMPS dumps, and work out geometry, units and where
     the output goes (``out``, else the run directory or the dumps' folder)."""
+    for name, value in (("d", d), ("density", density), ("timestep", timestep), ("gravity", gravity)):
+        if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                                      and math.isfinite(value) and value > 0):
+            raise InputError(f"open_source: {name} must be a positive finite number, not {value!r}")
     path = os.fspath(path)
     traj = open_trajectory(path, timestep=timestep)
     if len(traj) == 0:
