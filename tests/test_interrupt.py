@@ -14,7 +14,9 @@ from siloflow.models.base import build_model
 from siloflow.scenario import load_scenario
 
 
-def test_ctrl_c_in_one_long_snapshot_interval(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_in_one_long_snapshot_interval(tmp_path, sig):
+    """Ctrl-C, or SIGTERM (a batch scheduler's stop), is answered within seconds: exit 130."""
     out = tmp_path / "long"
     # one interval of 1e8 voids (about a minute in one engine call)
     cmd = [sys.executable, "-m", "siloflow.cli", "run", "void-quick", "--out", str(out), "--no-figures", "--quiet",
@@ -27,7 +29,7 @@ def test_ctrl_c_in_one_long_snapshot_interval(tmp_path):
     time.sleep(0.5)
     assert proc.poll() is None, proc.stderr.read()
     sent = time.monotonic()
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     rc = proc.wait(timeout=30)
     took = time.monotonic() - sent
     assert rc == 130 and "interrupted" in proc.stderr.read()

@@ -308,6 +308,12 @@ def test_a_runs_dumps_analyse_like_its_trajectory(tmp_path):
     assert (geo.x_centre, geo.y_centre) == (0.0, 0.0)  # (the fill height: the bed's top, not the scenario's)
     np.testing.assert_array_equal(frame_times(dumps.trajectory), frame_times(run.trajectory))
     np.testing.assert_array_equal(dumps.trajectory[-1].positions, run.trajectory[-1].positions)
+    # as a run stopped before its end leaves them: the deck's sidecar, written first, gives the times
+    for side in (out / "dumps").glob("dump.silo.*.siloflow.json"):
+        side.unlink()
+    stopped = open_source(str(out / "dumps" / "dump.silo.*"))
+    np.testing.assert_allclose(frame_times(stopped.trajectory), frame_times(run.trajectory), rtol=1e-12)
+    assert (stopped.geometry.width, stopped.geometry.depth) == (10.0, 6.0)
 
 
 @needs_lmp
@@ -578,7 +584,8 @@ def test_resume_from_a_restart_file_gives_the_uninterrupted_run(poured, orifice,
     assert "--resume" in capsys.readouterr().err
     # the newest two are kept (1000's deleted): all --resume can need
     assert sorted(p.name for p in (cut / "restarts").iterdir()) == ["restart.2000", "restart.3000"]
-    assert len(list((cut / "dumps").iterdir())) == 7  # steps 0, 500, ..., 3000
+    assert len(list((cut / "dumps").glob("dump.silo.*"))) == 7  # steps 0, 500, ..., 3000 (and the sidecar)
+    assert (cut / "dumps" / "siloflow-dump.silo.json").exists()
     (cut / "dumps" / "dump.silo.3000").write_text("half a dump\n")  # as a kill mid-write leaves it
     assert lammps_cli("dem-quick", *sets, "--out", str(cut), "--resume") == 0
     assert "read_restart    restarts/restart.2000" in (cut / "in.resume").read_text()
@@ -649,3 +656,24 @@ def test_a_bed_lammps_pours_drains_without_reinsertion(tmp_path):
 def test_a_launcher_that_is_no_command_line_is_an_input_error(launcher, words):
     with pytest.raises(InputError, match=re.escape(words)):
         lammps_run.launch_command("lmp", 1, launcher)
+
+
+def test_a_start_state_outside_the_container_is_refused_as_by_siloflows_engine(tmp_path, capsys):
+    """--engine lammps checks particles.from as siloflow's engine does (it ran a bed wider than
+    the walls), and a launcher that writes no dump is a failed run that says so."""
+    bed = tmp_path / "wide.data"
+    scn = load_scenario("dem-quick", ["orifice.width=0"])
+    pos = np.array([[x, 0.0, 0.5] for x in (-7.9, 0.0, 3.0)])
+    bed.write_text(lammps.data_file(scn, lammps.BedState(pos, np.zeros_like(pos), np.zeros_like(pos), "wide")))
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--out", str(out)) == 2
+    assert "atom 1 at x = -7.9 is outside the walls" in capsys.readouterr().err and not out.exists()
+
+
+def test_a_launcher_that_writes_no_dump_is_a_failed_run(tmp_path, capsys, monkeypatch):
+    bed = small_bed(tmp_path / "bed.data")
+    monkeypatch.setenv("SILOFLOW_LMP", "/bin/true")
+    out = tmp_path / "run"
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "run.duration=0.01",
+                      "--set", "run.snapshot_interval=0.01", "--np", "1", "--out", str(out)) == 1
+    assert "ended without writing a dump" in capsys.readouterr().err

@@ -674,7 +674,18 @@ def _negative_values_joined(parser: argparse.ArgumentParser, argv: list[str]) ->
     return out
 
 
+def _sigterm_as_ctrl_c() -> None:
+    """SIGTERM (a batch scheduler's stop, `kill`) taken as Ctrl-C: the run stops cleanly, keeps
+    what it wrote and stops its child processes (LAMMPS under mpirun), where the default would
+    end this process at once and leave them running."""
+    import signal
+    import threading
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda signum, frame: signal.raise_signal(signal.SIGINT))
+
+
 def main(argv: list[str] | None = None) -> int:
+    _sigterm_as_ctrl_c()
     try:
         parser = _parser()
         args = parser.parse_args(_negative_values_joined(parser, sys.argv[1:] if argv is None else list(argv)))

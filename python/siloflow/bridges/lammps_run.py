@@ -9,7 +9,9 @@ siloflow's progress, and afterwards converts the dumps (``dumps/dump.silo.STEP``
 analyze DIR`` and ``siloflow compare --dem DIR`` take it unchanged. Beside each dump it writes
 a sidecar (``dump.silo.STEP.siloflow.json``, io/lammps_dump.py) with the frame's time and the
 container's box, so that ``siloflow analyze "DIR/dumps/dump.silo.*"`` measures the container,
-not the deck's wider box. LAMMPS's own log is ``log.lammps``.
+not the deck's wider box; before LAMMPS starts, the deck's sidecar for all of them
+(``dumps/siloflow-dump.silo.json``: times as steps of ``dem.dt``), so that the dumps of a run
+stopped or failed analyse too. LAMMPS's own log is ``log.lammps``.
 
 What the deck does beyond ``siloflow lammps export`` (exact for closed floors and slits;
 docs/physics.md §4.3):
@@ -64,14 +66,14 @@ from siloflow import __version__
 from siloflow.bridges.lammps import (DENSITY, DIAMETER, LMP_NAMES, Z_REMOVE, BedState, box_bounds, data_file,
                                      drain_commands, dump_commands, find_lmp, floor_commands, mapped_coefficients,
                                      setup_commands, sidecar_record, snapshot_problems, snapshot_steps,
-                                     thermo_commands)
+                                     thermo_commands, write_dumps_sidecar)
 from siloflow.errors import InputError, RunError
 from siloflow.io.atomic import write_json, write_text
 from siloflow.io.h5md import H5MDWriter
 from siloflow.io.lammps_dump import SIDECAR, LammpsDump, write_sidecar
 from siloflow.models.bands import assign_bands
 from siloflow.models.dem import particle_count, pour_region
-from siloflow.io.start_state import load_start_state
+from siloflow.io.start_state import check_start_state, load_start_state
 from siloflow.progress import Progress
 from siloflow.run.loop import prepare_out_dir, snapshot_times, summarize
 from siloflow.scenario import Scenario
@@ -508,6 +510,7 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         raise InputError(f"--launcher: cannot start {shlex.join(command)}: {command[0]}: no such command")
     if scn.particles.from_:
         start = load_start_state(scn.particles.from_, 3)
+        check_start_state(start, scn)   # as siloflow's engine checks it: atoms inside the walls, apart
         pos = np.asarray(start.positions, dtype=np.float64)
         vel = np.zeros_like(pos) if start.velocities is None else np.asarray(start.velocities, dtype=np.float64)
         om = np.zeros_like(pos) if start.omegas is None else np.asarray(start.omegas, dtype=np.float64)
@@ -527,6 +530,9 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         write_text(out / DATA, data_file(scn, state, top, refresh_bottom(scn, box_top)))
         write_text(out / DECK, deck)
         (out / DUMP_DIR).mkdir()
+        # the dumps' times and container before the run ends (each dump's own sidecar, written
+        # at the end, wins): the dumps of a run stopped or failed analyse without --timestep
+        write_dumps_sidecar(scn, out / DUMP_DIR / "dump.silo")
         (out / RESTART_DIR).mkdir()
     else:
         path, first = restart
@@ -662,6 +668,9 @@ def convert(scn: Scenario, out: Path, toml_text: str, ids: np.ndarray, start: np
             command: list[str], reinserted: tuple[np.ndarray, np.ndarray],
             walls: list[tuple[int, float]], pour: dict | None = None, resumed_step: int | None = None) -> dict:
     """LAMMPS's dumps -> trajectory.h5, log.txt and summary.json, as our engine writes them."""
+    if not dump_paths(out):   # (a launcher or binary that ran something else, and succeeded)
+        raise RunError(f"{shlex.join(command)} ended without writing a dump into {out / DUMP_DIR}: is it LAMMPS? "
+                       f"see {out / LOG}; {_how_to_go_on(out)}")
     dumps = LammpsDump(dump_paths(out), timestep=scn.dem.dt, dimension=3)
     times = snapshot_times(scn)
     n0, dt = len(start), scn.dem.dt
