@@ -432,8 +432,9 @@ class LammpsDump(Sequence):
         lines = _Lines(entry.path, data, entry.line)
         header = _parse_header(lines)
         table = _parse_atoms(entry.path, data[lines.pos:], lines.line, header)
-        _check_ids(entry.path, table, lines.line, header)
         frame = _to_frame(header, table, dimension, self._time(entry))
+        if len(frame.ids) > 1 and np.any(frame.ids[1:] == frame.ids[:-1]):   # (sorted by id: a repeat is adjacent)
+            _check_ids(entry.path, table, lines.line, header)
         side = self.sidecars.get(entry.path)
         if side is not None and side["parked_below_z"] is not None:     # constant-N: back to NaN
             frame.positions[frame.positions[:, -1] <= side["parked_below_z"] + 1e-9] = np.nan
@@ -823,7 +824,7 @@ def _used_columns(columns: dict[str, int]) -> list[int]:
 
 def _check_ids(path: str, table: np.ndarray, first_line: int, header: _Header) -> None:
     """Refuse a frame that lists an atom id twice (two dumps' atoms pasted into one frame?):
-    the frames pair particles by id."""
+    the frames pair particles by id. Called where the sorted frame shows a repeat, to name its lines."""
     if "id" not in header.columns or len(table) < 2:
         return
     ids = table[:, header.columns["id"]]
