@@ -2,7 +2,7 @@
 
 DEM, the relaxed 3D spot model and the 2D void model, calibrated to DEM by ``siloflow compare``
 (docs/calibration.md §6), all starting from the LAMMPS-settled 20,000-sphere bed
-(``/work/shared/beds/settled_20k.data.xz``, bed top near 45 d) in the correlation silo's geometry:
+(``beds/settled_20k.data.xz``, bed top near 46 d) in the correlation silo's geometry:
 walls at x = ±25 and y = ±4, a circular orifice of radius 4 (width 8) at x = y = 0, periodic
 reinsertion. ``compare`` writes the full report into ``OUT/compare``: velocity profiles at
 three heights, b and b_p, C(r) in the bulk and front-wall slices against the spot formula and
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-BED = Path("/work/shared/beds/settled_20k.data.xz")
+BED = Path(__file__).resolve().parents[1] / "beds" / "settled_20k.data.xz"
 
 
 def bed_file(bed: Path, out: Path) -> Path:

@@ -1,7 +1,7 @@
 """siloflow's DEM against LAMMPS on the LAMMPS-settled bed (issue 12; target: at least 2x
 LAMMPS's throughput at equal core count).
 
-The bed is /work/shared/beds/settled_20k.data.xz (20,000 spheres settled by LAMMPS in the
+The bed is beds/settled_20k.data.xz (20,000 spheres settled by LAMMPS in the
 correlation silo's 50 x 8 d cross-section, top near 45 d); Hertz with history and walls with the
 ``dem-correlation-silo`` constants (mapped to LAMMPS by ``siloflow.lammps``), dt = 1e-4, from the
 bed's own velocities. Two settings, each code in its own process, alternated:
@@ -55,7 +55,7 @@ from siloflow.scenario import load_scenario
 from machine import describe  # benchmarks/machine.py
 
 # The reference bed lives beside the repository, in the project's shared/ folder (see its README).
-BED = str(Path(__file__).resolve().parents[2] / "shared" / "beds" / "settled_20k.data.xz")
+BED = str(Path(__file__).resolve().parents[1] / "beds" / "settled_20k.data.xz")
 WIDTH, DEPTH = 50.0, 8.0
 ORIFICE_RADIUS = 4.0
 

@@ -20,7 +20,7 @@ n = e.n_particles
 """,
     "spot": """
 pos, _ = _engine.random_packing(dimension=3, width=30.0, depth=10.0, fill_height=50.0,
-                                packing_fraction=0.58, tolerance=0.01, max_sweeps=4000, seed=1)
+                                packing_fraction=0.58, tolerance=0.01, max_sweeps=4000, seed=1, progress=None)
 e = _engine.SpotModel(positions=pos, width=30.0, depth=10.0, orifice_width=4.0, orifice_shape="slit",
                       radius=2.5, b_s=1.5, dz=0.2, w=0.01, rule="midpoint", reinsert=False, relax=(0.8, 1.0), relax_every=4, relax_every_floor=4,
                       relax_tolerance=Spot().relax_tolerance,

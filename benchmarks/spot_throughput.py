@@ -55,7 +55,8 @@ def main() -> None:
     t0 = time.perf_counter()
     pos, (sweeps, overlap, phi) = _engine.random_packing(
         dimension=3, width=c.width, depth=c.depth, fill_height=c.fill_height,
-        packing_fraction=scn.particles.packing_fraction, tolerance=0.01, max_sweeps=4000, seed=1)
+        packing_fraction=scn.particles.packing_fraction, tolerance=0.01, max_sweeps=4000, seed=1,
+        progress=None)
     print(f"machine: {describe()}, "
           f"{threads} thread(s)")
     print(f"packing: {len(pos)} particles, phi {phi:.3f}, max overlap {overlap:.4f}, "

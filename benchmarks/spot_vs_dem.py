@@ -2,7 +2,7 @@
 time per drained particle, at equal cores, and the spot packing's validity (issue 11 §2).
 
 The correlation silo (walls x = ±25, y = ±4, circular orifice of radius 4, periodic
-reinsertion), from the LAMMPS-settled reference bed /work/shared/beds/settled_20k.data.xz
+reinsertion), from the LAMMPS-settled reference bed beds/settled_20k.data.xz
 (20,000 spheres, top ~45 d) and from a 55,000-sphere bed made of copies of it stacked on top of
 each other (each copy lifted clear of the one below; DEM settles the seams in its first tau).
 Every model runs through the ``siloflow run`` command line in its own process:
@@ -46,7 +46,7 @@ from scipy.spatial import cKDTree
 from machine import describe  # benchmarks/machine.py
 
 ROOT = Path(__file__).resolve().parent.parent
-BED = Path("/work/shared/beds/settled_20k.data.xz")
+BED = ROOT / "beds" / "settled_20k.data.xz"
 
 
 def read_bed(path: Path) -> tuple[list[str], np.ndarray]:

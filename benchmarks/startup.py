@@ -19,7 +19,7 @@ from pathlib import Path
 
 from machine import describe  # benchmarks/machine.py
 
-BED = Path(__file__).resolve().parents[2] / "shared" / "beds" / "settled_20k.data.xz"
+BED = Path(__file__).resolve().parents[1] / "beds" / "settled_20k.data.xz"
 SCENARIO = """name = "startup"
 model = "dem"
 [container]

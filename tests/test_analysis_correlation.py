@@ -105,19 +105,20 @@ def test_subtracting_the_interpolated_mean_field():
     assert np.all(raw.C[far] > 4 * raw.C_err[far]) and raw.C[far].mean() > 0.05
 
 
-def drifting_spot_frames(seed, rattle=False):
-    """41 frames 0.01 apart of 800 disks moved by a spot field while drifting down; with
-    ``rattle``, stored velocities of pure noise (uncorrelated) beside the positions."""
+def drifting_spot_frames(seed, rattle=False, converge=0.0, n_frames=41):
+    """``n_frames`` frames 0.01 apart of 800 disks moved by a spot field while drifting down
+    (and in towards x = 0 at ``converge`` times x); with ``rattle``, stored velocities of pure
+    noise (uncorrelated) beside the positions."""
     rng = np.random.default_rng(seed)
     box = box_of(2)
     lo, hi = np.array([-10.0, 20.0]), np.array([10.0, 40.0])
     pos = rng.uniform(lo, hi, size=(800, 2))
     spots = 6.0 / (np.pi * R * R)
     frames, dt = [], 0.01
-    for k in range(41):
+    for k in range(n_frames):
         vel = rng.normal(size=pos.shape) if rattle else None
         frames.append(frame(k, k * dt, pos.copy(), box, velocities=vel))
-        u = spot_field(pos, R, spots, rng, lo, hi)
+        u = spot_field(pos, R, spots, rng, lo, hi) - converge * pos[:, 0]
         pos = pos + dt * np.column_stack([u, -np.ones(len(u))])
     return frames
 
@@ -206,6 +207,23 @@ def test_displacement_velocity_of_a_trajectory_with_stored_velocities():
     assert np.all(np.abs(stored.C[ok]) < 4 * stored.C_err[ok])
     with pytest.raises(ValueError, match="velocity"):
         VelocityCorrelation(CENTRE, velocity="instant")
+
+
+def test_displacement_correlation_subtracts_the_mean_displacement_field():
+    """DEM-like frames: stored velocities of pure rattling (mean zero), positions moved by a
+    spot field plus a converging drift. C(r) of the displacements must subtract the mean field
+    of the displacements: the stored velocities' mean (zero here; in a converging flow, not the
+    mean over a snapshot interval) leaves the drift in, correlated at every distance."""
+    frames = drifting_spot_frames(37, rattle=True, converge=0.3, n_frames=81)
+    disp = VelocityCorrelation(CENTRE, velocity="displacement", cell=2.0, blocks=40).compute(frames)
+    assert disp.mean_field.velocity_kind == "displacement"
+    assert_matches_theory(disp, 2)
+    stored_field = MeanField(cell=2.0).compute(frames)
+    wrong = VelocityCorrelation(CENTRE, velocity="displacement", mean_field=stored_field, blocks=40).compute(frames)
+    far = (wrong.r > 2 * R) & (wrong.pairs > 100)
+    assert np.all(wrong.C[far] > 4 * wrong.C_err[far])
+    with pytest.raises(ValueError, match="velocity"):
+        MeanField(velocity="instant")
 
 
 def test_field_subtraction_needs_two_passes_not_a_one_shot_iterator():

@@ -118,6 +118,17 @@ def test_collapse_onto_distance_dropped_not_time():
     assert fast.D_t == pytest.approx(2 * slow.D_t, rel=0.1)
 
 
+def test_the_linear_detrend_of_y_is_in_y():
+    """3D, the walk and its drift (set by the entry position) in y, x only jittering: the
+    linear detrend of component 1 fits the drift against the entry y (it took the entry x,
+    left the drift in and read b_p twelve times too high)."""
+    frames = []
+    for f in falling(500, 0.41, seed=2, beta=0.02, gamma=0.5, dimension=3):
+        frames.append(dataclasses.replace(f, positions=f.positions[:, [1, 0, 2]], box=f.box[[1, 0, 2]]))
+    dif = Diffusion(WINDOW, bins=100, detrend="linear", component=1).compute(frames)
+    assert abs(dif.b_p - B_P) < 4 * dif.b_p_err and dif.b_p_err < 0.05 * B_P
+
+
 def test_3d_window_with_x_range_and_particles_that_leave():
     # Non-periodic: particles that reach the floor leave (NaN) and their tracks end.
     frames = falling(300, 0.41, seed=5, dimension=3, periodic=False)
@@ -234,9 +245,9 @@ def test_diffusion_chooses_the_detrend_of_the_model_that_wrote_the_trajectory(tm
     linear = Diffusion((5.0, 15.0), detrend="linear").compute(traj)
     assert auto.detrend == "linear" and auto.b_p == linear.b_p
     assert Diffusion((5.0, 15.0)).compute(list(traj)).detrend == "flow"
-    # the lattice's b = 0.144 d (docs/physics.md §2.3), within the measurement's error
-    assert abs(auto.b_p - 0.144) < 4 * auto.b_p_err + 0.02, (auto.b_p, auto.b_p_err)
-    assert np.isfinite(auto.b_p_err)
+    # (b_p against the lattice's b, with statistical bounds, is the void tests' below: this
+    # run's orifice makes the flow converge, b_p ~0.9 b, which a bound here would only blur)
+    assert np.isfinite(auto.b_p) and 0 < auto.b_p_err < 0.2 * auto.b_p
 
 
 def _retimed(frames, times):

@@ -222,7 +222,7 @@ def test_the_second_peak_of_a_split_shell_is_its_larger_branch():
 
 def test_g_peaks_of_an_ideal_gas_and_of_a_random_packing_in_lammps():
     """No shells in an ideal gas (no second peak, the first bin of 0.5..1.5 is noise near 1);
-    the LAMMPS-settled bed (shared/beds): contact at 1 d and the second shell between sqrt(3) d
+    the LAMMPS-settled bed (beds/): contact at 1 d and the second shell between sqrt(3) d
     (two triangles sharing an edge) and 2 d (three spheres in a row), where random sphere
     packings put their split second peak."""
     import lzma
@@ -235,9 +235,7 @@ def test_g_peaks_of_an_ideal_gas_and_of_a_random_packing_in_lammps():
     region = (box + [[0.5, -0.5]]).tolist()        # as much of the gas reaches in as sticks out
     gas = Packing(region=region).compute([frame(0, 0.0, rng.uniform(box[:, 0], box[:, 1], (8000, 3)), box)])
     assert np.isnan(gas.g_peaks()[1].position)
-    bed = Path("/work/shared/beds/settled_20k.data.xz")
-    if not bed.exists():
-        pytest.skip("the shared LAMMPS bed is not on this machine")
+    bed = Path(__file__).resolve().parents[1] / "beds" / "settled_20k.data.xz"
     import tempfile
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "bed.data"

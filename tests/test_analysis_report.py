@@ -209,6 +209,22 @@ def test_several_inputs_check_the_collapse(void_run, tmp_path, capsys):
     assert "collapse check over 2 runs" in capsys.readouterr().out
 
 
+def test_several_inputs_are_all_checked_before_any_is_analysed(tmp_path, capsys):
+    """One good run among bad inputs: exit 2 listing every bad one, and nothing written (the
+    good run was analysed, its analysis.json written, before the bad one was even opened)."""
+    good = tmp_path / "good"
+    assert main(["run", "void-quick", "--out", str(good), "--quiet", "--no-figures", "--set", "run.duration=5"]) == 0
+    for f in good.glob("analysis*"):
+        f.unlink()
+    (tmp_path / "cut.h5").write_bytes(b"\x89HDF\r\n\x1a\n")
+    capsys.readouterr()
+    assert main(["analyze", str(good), str(tmp_path / "nonexist"), str(tmp_path / "cut.h5"), "--quiet",
+                 "--no-figures"]) == 2
+    err = capsys.readouterr().err
+    assert "analyze: 2 of 3 inputs have problems:" in err and "nonexist" in err and "cut.h5" in err, err
+    assert not list(good.glob("analysis*")) and "Traceback" not in err
+
+
 def test_figures_from_theory_and_from_a_run(void_run, tmp_path, capsys):
     assert main(["figures", "--out", str(tmp_path / "theory"), "--quiet"]) == 0
     assert sorted(p.name for p in (tmp_path / "theory").iterdir()) == [

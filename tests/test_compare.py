@@ -160,10 +160,10 @@ def _spot_reference(tmp_path, *, dimension=2, b_s=1.0, w=0.03, seed=3, discharge
 #: The 2D calibration reference of the tests below (_spot_reference: b_s = 1, w = 0.03, 40 tau,
 #: 10 d x 25 d diffusion window), calibrated over seeds 3-34 (32 seeds; /tmp/cmpfix/seeds.py of
 #: the fix): w scatters by 0.158 w between seeds (quoted errors: median 0.14 w, rms 0.15 w, so
-#: honest on average, but 0.09-0.31 w from seed to seed); b_s scatters by 0.064 d, 1.66 times
-#: the rms of its quoted (profile-fit) errors, 0.039 d: those understate a seed's error.
+#: honest on average, but 0.09-0.31 w from seed to seed); b_s scatters by 0.066 d over seeds
+#: 15-34, 1.20 times the rms of its quoted errors (0.055 d, the fit's made block by block: the
+#: fit's own error, taking the heights as independent, was 0.038 d, 1.75 times too small).
 W_SEED_SD = 0.16
-B_S_ERROR_INFLATION = 1.7
 
 
 def test_calibration_recovers_b_s_and_w_of_a_spot_run(tmp_path):
@@ -184,8 +184,9 @@ def test_calibration_recovers_b_s_and_w_of_a_spot_run(tmp_path):
     # (seeded: the same number), and w = b_p / (kappa b_s) with the three relative errors added
     # in quadrature.
     vp, dif = ref.results.profile, ref.results.diffusion
-    fit = fit_profile_width(vp.heights, vp.variance, vp.variance_err)
+    fit = fit_profile_width(vp.heights, vp.variance, vp.variance_err, vp.block_variance)
     assert (cal.b_s.value, cal.b_s.error) == (fit.value, fit.error)
+    assert fit.error > fit_profile_width(vp.heights, vp.variance, vp.variance_err).error   # the blocks' is the larger
     assert (cal.b_p_ref.value, cal.b_p_ref.error) == (dif.b_p, dif.b_p_err)
     kappa, kappa_err = theory.spot_kappa(scn.spot.radius, cal.b_s.value, scn.spot.dz, 2, scn.spot.rule,
                                          n_spots=kappa_spots)
@@ -195,9 +196,9 @@ def test_calibration_recovers_b_s_and_w_of_a_spot_run(tmp_path):
     assert cal.w.error == pytest.approx(cal.w.value * math.sqrt(sum(r * r for r in rel)), rel=1e-12)
     # Physics, loosely (one seed): within 4 of the seeds' standard deviations, from the spread
     # over seeds 3-34 (W_SEED_SD: |w / w_set - 1| < 0.64; this seed: w = 0.94 w_set) and the
-    # quoted b_s errors inflated to it (B_S_ERROR_INFLATION; this seed: 0.88 +- 0.045 d). A w 2x
-    # too high fails here already; half, 3.1 seed sd low, is the slow test's to catch.
-    assert abs(cal.b_s.value - b_s) < 4 * B_S_ERROR_INFLATION * cal.b_s.error, cal.b_s
+    # quoted b_s error (this seed: 0.88 +- 0.064 d). A w 2x too high fails here already; half,
+    # 3.1 seed sd low, is the slow test's to catch.
+    assert abs(cal.b_s.value - b_s) < 4 * cal.b_s.error, cal.b_s
     assert cal.b_s.error < 0.1 * b_s
     assert abs(cal.w.value - w) < 4 * W_SEED_SD * w, cal.w
     # the quoted error of one seed ranges over 0.09-0.31 w (seeds 3-34; this seed 0.31)
@@ -217,8 +218,8 @@ def calibration_over_seeds(ws, w_errors, bs, b_errors, *, w_set: float, b_set: f
     * Unbiased: the mean w, and the mean b_s, within 4 standard errors of the set value, the
       standard error from the seeds' spread (sd / sqrt(n)), not from the quoted errors.
     * Precise: the seeds' spread of w under 0.2 w, and their median quoted error too.
-    * Honest errors: the seeds' spread over the rms quoted error, for w as it stands and for
-      b_s once inflated by B_S_ERROR_INFLATION, is 1 within what n seeds can tell: a sample sd
+    * Honest errors: the seeds' spread over the rms quoted error, for w and for b_s, is 1
+      within what n seeds can tell: a sample sd
       over n - 1 = 19 degrees of freedom lies within 0.42-1.69 of the true one with the
       probability of 4 sigma (chi-squared quantiles at 3.2e-5 either side).
     * At most one seed's w beyond 3 of its quoted sigma (the quoted errors come from 10 blocks,
@@ -239,7 +240,7 @@ def calibration_over_seeds(ws, w_errors, bs, b_errors, *, w_set: float, b_set: f
         failed.append(f"w scatters by {ws.std(ddof=1) / w_set:.3f} w between seeds")
     if not np.median(w_errors / ws) < 0.2:
         failed.append(f"median quoted w error {np.median(w_errors / ws):.3f} w")
-    for name, x, err in (("w", ws, w_errors), ("b_s", bs, B_S_ERROR_INFLATION * b_errors)):
+    for name, x, err in (("w", ws, w_errors), ("b_s", bs, b_errors)):
         ratio = x.std(ddof=1) / math.sqrt(np.mean(err ** 2))
         if not lo < ratio < hi:
             failed.append(f"{name}: seed spread / rms error = {ratio:.2f}, outside {lo:.2f}-{hi:.2f}")
@@ -256,7 +257,8 @@ def test_calibrated_w_over_seeds_is_unbiased_within_its_errors(tmp_path):
     and the quoted errors consistent with the spread). Measured (seeds 15-34): w 0.0270, 2.8 SE
     (0.0011) low, of which about 4 % is the midpoint rule's physics kappa leaves out
     (docs/calibration.md §6.3); spread 0.163 w; median quoted error 0.145 w; spread over rms
-    error 1.12 (w), 1.75 (b_s; 1.03 once inflated by 1.7: uninflated it fails the 1.69 bound);
+    error 1.20 (b_s, its errors from block-by-block fits; the fit's own errors gave 1.75 and
+    failed the 1.69 bound);
     b_s 0.971, 2.0 SE low; one seed beyond 3 sigma (-4.6).
     With the old per-bin detrend of the diffusion, w came out 27 % low and most seeds beyond
     3 sigma. A seed's quoted w error is 0.09-0.31 w: 5 of these 20 are above 0.2 w, so the
@@ -450,18 +452,23 @@ def test_demo_end_to_end(tmp_path, capsys):
 
 
 def test_demo_replaces_an_old_run_directory_but_nothing_else(tmp_path, monkeypatch):
-    """A run directory in runs/demo (what a ``siloflow run --out runs/demo`` leaves): ``siloflow demo`` replaces such a
-    run directory (as ``run --force`` would) and refuses any other non-empty folder."""
+    """A run directory in runs/demo (what an old ``make demo`` left there): ``siloflow demo``
+    replaces it (as ``run --force`` would); a run directory elsewhere (``demo --out MYRUN``) is
+    refused and kept, as is any other non-empty folder."""
     import siloflow.report.compare as cmp
 
     calls = []
     monkeypatch.setattr(cmp, "compare", lambda name, out, **kw: calls.append((name, out, kw)) or "done")
-    old = tmp_path / "demo"
-    old.mkdir()
-    (old / "scenario.toml").write_text("name = 'void-silo'\n")
-    (old / "trajectory.h5").write_bytes(b"x")
-    assert cmp.demo(old, progress=False) == "done"
-    assert calls[0][0].name == "demo-silo" and list(old.iterdir()) == []
+    monkeypatch.chdir(tmp_path)
+    for old in (tmp_path / "runs" / "demo", tmp_path / "myrun"):
+        old.mkdir(parents=True)
+        (old / "scenario.toml").write_text("name = 'void-silo'\n")
+        (old / "trajectory.h5").write_bytes(b"x")
+    with pytest.raises(InputError, match="myrun: holds a siloflow run, not a comparison"):
+        cmp.demo(tmp_path / "myrun", progress=False)
+    assert (tmp_path / "myrun" / "trajectory.h5").exists() and not calls
+    assert cmp.demo("runs/demo", progress=False) == "done"
+    assert calls[0][0].name == "demo-silo" and list((tmp_path / "runs" / "demo").iterdir()) == []
     other = tmp_path / "mine"
     other.mkdir()
     (other / "notes.txt").write_text("keep")

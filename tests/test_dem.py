@@ -115,3 +115,11 @@ def test_dem_scenarios_resolve():
     silo = load_scenario("dem-correlation-silo")
     assert silo.particles.count == 55000 and silo.orifice.width == 8.0 and silo.run.reinsert_height == 181.0
     assert silo.dem.kt == pytest.approx(2 / 7 * 2e5) and silo.dem.gamma_t == 50.0
+
+
+def test_a_blow_up_while_the_bed_settles_is_named_as_settling(tmp_path, capsys):
+    """Hooke springs at a step that the pour survives and the settling does not: the message
+    names the stage that failed (it said "pouring failed" for both)."""
+    assert main(["run", "dem-quick", "--set", 'dem.contact="hooke"', "--set", "dem.dt=0.0025",
+                 "--out", str(tmp_path / "r"), "--quiet"]) == 1
+    assert "run failed: settling failed: an overlap reached" in capsys.readouterr().err

@@ -36,6 +36,29 @@ def test_ctrl_c_in_one_long_snapshot_interval(tmp_path, sig):
     assert took < 5, f"answered after {took:.1f} s"
 
 
+def test_a_stop_amid_frame_writing_is_not_swallowed(tmp_path):
+    """Large frames written back to back (a 2-million-site lattice, a frame every tau): most
+    of the time goes to h5py, whose weakref callbacks swallowed the KeyboardInterrupt that
+    SIGTERM raised, and the run went on to its end (exit 0). Each of a few stops is answered
+    within seconds, quietly (no "Exception ignored")."""
+    for k in range(3):
+        out = tmp_path / f"big{k}"
+        cmd = [sys.executable, "-m", "siloflow.cli", "run", "void-quick", "--out", str(out), "--no-figures",
+               "--quiet", "--set", "container.fill_height=1e5", "--set", "run.duration=200"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 60
+        while not (out / "trajectory.h5").exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(1.0 + 0.37 * k)
+        assert proc.poll() is None, proc.stderr.read()
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=60)
+        err = proc.stderr.read()
+        assert rc == 130 and "interrupted" in err and "Exception ignored" not in err, (rc, err)
+        assert time.monotonic() - sent < 10
+
+
 @pytest.mark.parametrize("name", ["void-quick", "spot-quick"])
 def test_event_calls_in_pieces_change_nothing(name, monkeypatch):
     scn = load_scenario(name, ["run.duration=3"])

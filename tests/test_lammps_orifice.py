@@ -163,14 +163,26 @@ def test_export_refuses_what_it_cannot_reproduce(setting, key, tmp_path, capsys)
         argv += ["--set", s]
     assert main(argv) == 2
     err = capsys.readouterr().err
-    assert err.startswith(f"siloflow: error: {key}:") and "Traceback" not in err and not out.exists()
+    assert err.startswith(f"siloflow: error: dem-quick: {key}:") and "Traceback" not in err and not out.exists()
 
 
 def test_export_names_every_problem_at_once(tmp_path, capsys):
     """The built-in correlation silo has a circle and reinsertion: both keys in one message."""
     assert main(["lammps", "export", "dem-correlation-silo", "--out", str(tmp_path / "deck")]) == 2
     err = capsys.readouterr().err
-    assert "orifice.shape:" in err and "; run.reinsert:" in err and not (tmp_path / "deck").exists()
+    assert err.startswith("siloflow: error: dem-correlation-silo: 2 problems:\n  orifice.shape: ")
+    assert "\n  run.reinsert: " in err and not (tmp_path / "deck").exists()
+
+
+def test_export_lists_two_problems_in_the_scenario_format(tmp_path, capsys):
+    """A narrow slit and reinsertion: a count, then one problem a line (docs/cli.md)."""
+    out = tmp_path / "deck"
+    assert main(["lammps", "export", "dem-quick", "--set", 'orifice.shape="slit"', "--set", "orifice.width=0.5",
+                 "--set", "run.reinsert=true", "--out", str(out)]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == "siloflow: error: dem-quick: 2 problems:"
+    assert [line.split(":")[0] for line in lines[1:]] == ["  orifice.width", "  run.reinsert"]
+    assert "; run.reinsert" not in lines[1] and not out.exists()
 
 
 def test_open_slit_deck_has_plates_and_removal():

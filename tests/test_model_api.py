@@ -37,6 +37,22 @@ def test_the_model_api_checks_its_inputs():
         fit_profile_width([5, 5, 5], [1.0, 1.1, 0.9])
 
 
+def test_a_dem_model_drains_only_once_prepared():
+    """Before prepare() (the pour) the bed does not exist: advance_to ran the empty engine
+    silently and positions/n_particles raised AttributeError ('ids'); each now says to pour first,
+    and works once prepared."""
+    from siloflow.errors import RunError
+    from siloflow.models.dem import DemModel
+
+    m = DemModel("dem-quick")
+    for use in (lambda: m.advance_to(0.1), m.positions, m.velocities, lambda: m.n_particles, lambda: m.work):
+        with pytest.raises(RunError, match=r"not poured yet: call prepare\(\) first"):
+            use()
+    m.prepare()
+    m.advance_to(0.01)
+    assert m.positions().shape == (m.n_particles, 3) and m.step > 0
+
+
 def test_a_scenario_built_or_changed_in_code_is_checked_as_a_file_is():
     """A Scenario's fields take any value once it exists: a silo of 1e12 lattice sites aborted the
     interpreter and spot.dz = 0 divided by zero, where load_scenario names the keys."""
@@ -76,3 +92,17 @@ def test_the_engines_refuse_sizes_they_cannot_take(engine, bad, message):
         make = _engine.SpotModel
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
         make(**{**args, **bad})
+
+
+def test_the_spot_packing_shows_its_progress(capsys):
+    """A generated packing takes minutes for a tall 3D silo (spot-silo-3d printed nothing for
+    them): with progress its sweeps are reported (a bar at a terminal, lines elsewhere), the
+    packing the same as without."""
+    from siloflow.models.spot import SpotModel
+
+    quiet = SpotModel("spot-quick")
+    assert capsys.readouterr().err == ""
+    shown = SpotModel("spot-quick", progress=True)
+    err = capsys.readouterr().err
+    assert "packing" in err and "sweep" in err, err
+    assert (shown.positions() == quiet.positions()).all()

@@ -318,3 +318,15 @@ def test_an_empty_out_is_refused(capsys):
     """--out "" is refused, not taken as no --out (which would run into runs/void-quick)."""
     assert main(["run", "void-quick", "--out", ""]) == 2
     assert "--out: an empty path" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/proc/self"), reason="needs Linux's /proc")
+@pytest.mark.parametrize("fmt", ["h5md", "lammps"])
+def test_an_export_into_a_folder_that_takes_no_file_is_refused(fmt, void_run, capsys):
+    """/proc lets root pass every permission check and still makes no file: refused naming
+    --out and why, not h5py's "Unable to synchronously create file"."""
+    out = "/proc/x.silo-export"
+    assert main(["export", str(void_run), "--format", fmt, "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"siloflow: error: --out {out}: ") and err.count("\n") == 1, err
+    assert "cannot write" in err and "Traceback" not in err and "h5py" not in err, err

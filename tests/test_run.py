@@ -110,6 +110,33 @@ def test_overrides_reach_the_run(tmp_path):
     assert summary["discharged"] == 20 and summary["frames"] == 6
 
 
+def test_an_inline_table_override_keeps_the_tables_other_keys():
+    """--set 'container={width=30}' is --set container.width=30: void-quick's fill height (40)
+    stays; the table replaced whole took the schema's default (264) and ran another silo."""
+    from siloflow.scenario import load_scenario
+
+    scn = load_scenario("void-quick", ["container={width=30}", "void={injection_rate=4}"])
+    base = load_scenario("void-quick")
+    assert scn.container.width == 30 and scn.container.fill_height == base.container.fill_height
+    assert scn.void.injection_rate == 4
+    assert load_scenario("void-quick", ["container.width=30"]).container == scn.container
+
+
+def test_a_trajectory_larger_than_the_free_space_is_refused_up_front(tmp_path, monkeypatch, capsys):
+    """The frames' size against the space free where the run goes: refused before any output
+    (a run that fills the disk stops there, hours in). Here the disk is made to look small."""
+    import collections
+    import shutil
+
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**6, 10**6 - 5000, 5000))
+    out = tmp_path / "big"
+    assert run_cli("void-quick", "--out", str(out), "--no-figures") == 2
+    err = capsys.readouterr().err
+    assert "run.snapshot_interval, run.duration: 21 frames of" in err and "GB free in" in err, err
+    assert not out.exists()
+
+
 def test_a_duration_between_snapshots_is_run_to_its_end(tmp_path):
     """2.5 tau in frames of 1 tau: frames at 0, 1, 2 and 2.5 (it stopped at 2 before, silently)."""
     out = tmp_path / "o"

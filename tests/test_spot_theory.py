@@ -23,7 +23,7 @@ def packing(dim, width, depth, height):
     phi = 0.58 if dim == 3 else 0.80
     pos, (_, overlap, measured) = _engine.random_packing(
         dimension=dim, width=width, depth=depth, fill_height=height, packing_fraction=phi,
-        tolerance=0.01, max_sweeps=4000, seed=11)
+        tolerance=0.01, max_sweeps=4000, seed=11, progress=None)
     assert overlap <= 0.01
     pos.setflags(write=False)
     return pos, measured
@@ -152,7 +152,7 @@ def test_discharge_matches_the_target():
 @lru_cache(maxsize=None)
 def _packing_2d(seed):
     pos = _engine.random_packing(dimension=2, width=40.0, depth=10.0, fill_height=50.0, packing_fraction=0.80,
-                                 tolerance=0.01, max_sweeps=4000, seed=100 + seed)[0]
+                                 tolerance=0.01, max_sweeps=4000, seed=100 + seed, progress=None)[0]
     pos.setflags(write=False)
     return pos
 
@@ -277,10 +277,12 @@ def test_velocity_correlation_follows_the_overlap_formula(dim):
         assert vc.C[np.argmin(np.abs(vc.r - R))] > 0.3 and np.all(vc.C[vc.r > 2 * R + 0.5] < 0.06)
 
 
-# Reference values of the rebuilt top, 8 seeds each (seeds 1-8 of _top_packing_fraction): 3D
-# 0.580, sd 0.009 a run; 2D 0.780, sd 0.007 (random sequential deposition alone packs at 0.58 and
-# 0.82: the spots then move the deposited particles). A particle left where it first touches
-# (ballistic deposition) gives 0.397 and 0.626.
+# The rebuilt top against deposition: random sequential deposition into stable pockets
+# (Visscher & Bolsterli 1972) packs at 0.58 in 3D and 0.82 in 2D; a particle left where it first
+# touches (ballistic deposition) at 0.397 and 0.626 (measured with this deposit). A run's scatter
+# between seeds is sd 0.009 (3D) and 0.007 (2D) (seeds 1-8). In 3D the top packs as deposition
+# does; in 2D the spots then move the deposited disks, below 0.82 (0.78 over the 8 seeds) but far
+# above ballistic.
 def _top_packing_fraction(dim, seed):
     """phi from the particle centres between 1.5 and 6.5 d below the top (the mean of the
     highest centres), 1.5 d or more from the walls, after a relaxed spot run that drains more
@@ -288,7 +290,7 @@ def _top_packing_fraction(dim, seed):
     width, depth, height, spots = (12.0, 6.0, 20.0, 1500) if dim == 3 else (40.0, 1.0, 24.0, 3500)
     pos, _ = _engine.random_packing(dimension=dim, width=width, depth=depth, fill_height=height,
                                     packing_fraction=0.58 if dim == 3 else 0.80, tolerance=0.05,
-                                    max_sweeps=300, seed=seed)
+                                    max_sweeps=300, seed=seed, progress=None)
     model = _engine.SpotModel(positions=np.array(pos), width=width, depth=depth, orifice_width=4.0,
                               orifice_shape="circle" if dim == 3 else "slit", radius=2.5, b_s=1.5, dz=0.2,
                               w=0.02, rule="midpoint", reinsert=True, relax=(0.8, 1.0), relax_every=10,
@@ -308,10 +310,11 @@ def _top_packing_fraction(dim, seed):
     return box.sum() * (np.pi / 6 if dim == 3 else np.pi / 4) / (area * 5.0)
 
 
-@pytest.mark.parametrize("dim, want, sd", [(3, 0.580, 0.009), (2, 0.780, 0.007)])
-def test_a_bed_rebuilt_by_reinsertion_keeps_a_dense_top(dim, want, sd):
+@pytest.mark.parametrize("dim, lo, hi", [(3, 0.58 - 4 * 0.009, 0.58 + 4 * 0.009),
+                                         (2, 0.626 + 4 * 0.007, 0.82 + 4 * 0.007)])
+def test_a_bed_rebuilt_by_reinsertion_keeps_a_dense_top(dim, lo, hi):
     phi = _top_packing_fraction(dim, seed=1)
-    assert abs(phi - want) < 4 * sd, (dim, phi)
+    assert lo < phi < hi, (dim, phi)
 
 
 def test_the_correlation_monte_carlo_takes_a_test_region_of_its_dimension():

@@ -3,6 +3,8 @@ sphere sunk into the floor or a wall included; a frame PATH@K the file does not 
 the validation's problems, reported with the others. The run records the start state's own
 particle count."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -48,10 +50,14 @@ def test_a_good_start_state_runs(tmp_path, capsys):
     ("nan", "atom 2 has a non-finite coordinate (nan, 0, 1)"),
     ("inf_velocity", "atom 3 has a non-finite velocity (0, inf, 0)"),
     ("duplicate", "atom id 1 appears more than once"),
+    ("duplicate_with_velocities", "atom id 1 appears more than once"),
     ("coincident", "atoms 1 and 3 are at the same place (-1, 0, 1)"),
     ("beyond_x", "atom 2 at x = 5.5 is outside the walls (at x = +-5: container.width = 10.0)"),
     ("beyond_y", "atom 3 at y = -3.2 is outside the walls (at y = +-3: container.depth = 6.0)"),
     ("below", "atom 1 at z = -0.5 is below the floor (z = 0)"),
+    # the bed's only atom below the floor: named, not a fill height < 1 d or spot.dz blamed
+    ("all_below", "atom 1 at z = -5 is below the floor (z = 0)"),
+    ("no_atoms", "holds no atoms (the header says 0 atoms); a start state needs at least one particle"),
 ])
 def test_bad_atoms_are_refused_naming_them(tmp_path, capsys, model, case, expect):
     pos, ids, vel = GOOD.copy(), None, None
@@ -61,6 +67,8 @@ def test_bad_atoms_are_refused_naming_them(tmp_path, capsys, model, case, expect
         vel = [(1, 0, 0, 0), (2, 0, 0, 0), (3, 0, "inf", 0)]
     elif case == "duplicate":
         ids = [1, 2, 1]
+    elif case == "duplicate_with_velocities":    # Velocities lists 1, 2, 3: still the duplicate that is named
+        ids, vel = [1, 2, 1], [(1, 0, 0, 0), (2, 0, 0, 0), (3, 0, 0, 0)]
     elif case == "coincident":
         pos[2] = pos[0]
     elif case == "beyond_x":
@@ -69,8 +77,14 @@ def test_bad_atoms_are_refused_naming_them(tmp_path, capsys, model, case, expect
         pos[2, 1] = -3.2
     elif case == "below":
         pos[0, 2] = -0.5
+    elif case == "all_below":
+        pos = np.array([[0.0, 0.0, -5.0]])
+    elif case == "no_atoms":                     # "0 atoms" and an empty Atoms section
+        pos = np.zeros((0, 3))
     data = write_data(tmp_path / "bad.data", rows(pos, ids), vel)
-    rc, err, out = _run(tmp_path, capsys, data, model)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")           # no numpy warning on the way (loadtxt of no rows)
+        rc, err, out = _run(tmp_path, capsys, data, model)
     assert rc == 2, err
     assert err == f"siloflow: error: particles.from: {data}: {expect}\n"
     assert not out.exists()

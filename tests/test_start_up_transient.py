@@ -75,7 +75,8 @@ def test_the_built_in_scenarios_are_past_their_transient(tmp_path, capsys):
 def test_the_spot_discharge_lags_by_about_one_over_w_spots():
     """The estimate behind the transient: over 4 seeds of spot-quick the cumulative count's
     line over the second half crosses zero at ~1/(w rate), for w = 0.01 and 0.02 (10 seeds:
-    0.87 and 1.00 of it, 0.12 between seeds)."""
+    0.87 and 1.00 of it, 0.12 between seeds). The estimate is good to a quarter: 4 standard
+    errors of a 4-seed mean (0.06 each), which a lag of 0.87 passes and one of 0.7 or 1.3 fails."""
     for w in (0.01, 0.02):
         ratios = []
         for seed in range(1, 5):
@@ -89,7 +90,7 @@ def test_the_spot_discharge_lags_by_about_one_over_w_spots():
             late = times >= 15.0
             slope, intercept = np.polyfit(times[late], np.array(counts)[late], 1)
             ratios.append(-intercept / slope * w * model.clock.rate)
-        assert 0.6 < np.mean(ratios) < 1.4, (w, ratios)
+        assert abs(np.mean(ratios) - 1.0) < 4 * 0.12 / np.sqrt(len(ratios)), (w, ratios)
 
 
 def discharge(src, **options):

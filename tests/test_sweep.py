@@ -297,6 +297,19 @@ def test_scenario_paths_are_relative_to_the_sweep_file(tmp_path):
     assert load_scenario(spec.base, v[1].overrides).seed == 2
 
 
+def test_a_folder_named_as_a_builtin_is_not_the_base_scenario(tmp_path, monkeypatch):
+    """A run's --out named after its built-in (``siloflow run void-quick --out void-quick``) beside
+    the sweep file: ``scenario = "void-quick"`` is still the built-in, as for ``siloflow run``."""
+    (tmp_path / "void-quick").mkdir()
+    monkeypatch.chdir(tmp_path)
+    spec = parse_sweep('scenario = "void-quick"\nseeds = 1\n', "s.toml", base_dir=tmp_path)
+    assert spec.base == "void-quick"
+    assert load_scenario(spec.base, variants(spec)[0].overrides).model == "void"
+    # a path to the folder is still refused, naming it
+    with pytest.raises(InputError, match=r"void-quick: is a directory, not a scenario file"):
+        parse_sweep('scenario = "./void-quick"\nseeds = 1\n', "s.toml", base_dir=tmp_path)
+
+
 def test_ranges_are_inclusive_and_keep_integers():
     spec = parse_sweep('scenario = "void-quick"\n[vary]\n"bands.count" = {start = 2, stop = 8, num = 4}\n'
                        '"void.injection_rate" = {start = 1, stop = 100, num = 3, log = true}\n')

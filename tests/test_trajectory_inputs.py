@@ -336,3 +336,53 @@ def test_open_source_checks_its_units():
     for kw in (dict(d=-1.0), dict(density=0.0), dict(timestep=float("nan")), dict(d="x")):
         with pytest.raises(InputError, match=f"open_source: {next(iter(kw))} must be a positive finite number"):
             open_source("nowhere", **kw)
+
+
+def test_a_frame_built_in_code_is_checked_and_a_trajectory_keeps_its_dimension():
+    """Frames made in Python (the API's own readers are checked above): arrays of the wrong
+    length or a NaN time are named when the Frame is made, not met as numpy errors deep in an
+    analysis; a 3D frame after 2D ones is refused by the analyses."""
+    from siloflow.analysis import VelocityProfile
+    from siloflow.analysis.checks import ParameterError
+    from siloflow.io.trajectory import Frame
+
+    box2, box3 = np.array([[-5.0, 5.0], [0.0, 10.0]]), np.array([[-5.0, 5.0], [-1.0, 1.0], [0.0, 10.0]])
+
+    def make(**kw):
+        n = len(kw.get("positions", np.zeros((3, 2))))
+        args = dict(step=0, time=0.0, positions=np.zeros((3, 2)), ids=np.arange(n), species=np.zeros(n, np.int32),
+                    box=box2)
+        return Frame(**{**args, **kw})
+
+    make()
+    for kw, msg in ((dict(ids=np.arange(2)), r"ids must have shape \(3,\) for 3 particles in 2D \(got \(2,\)\)"),
+                    (dict(velocities=np.zeros((3, 3))), r"velocities must have shape \(3, 2\)"),
+                    (dict(radius=np.full(4, 0.5)), r"radius must have shape \(3,\)"),
+                    (dict(box=box3), r"box must have shape \(2, 2\)"),
+                    (dict(time=float("nan")), "time must be a finite number"),
+                    (dict(positions=np.zeros((3, 4)), ids=np.arange(3)), r"positions must be \(N, 2\) or \(N, 3\)")):
+        with pytest.raises(ValueError, match=msg):
+            make(**kw)
+    frames = [make(), make(step=1, time=1.0, positions=np.zeros((3, 3)), box=box3)]
+    with pytest.raises(ParameterError, match="frame 1 is 3D, the frames before it 2D"):
+        VelocityProfile([5.0]).compute(frames)
+
+
+def test_an_export_of_a_trajectory_with_no_frame_is_refused(tmp_path, capsys):
+    """Every format refuses it as analyze does (not "wrote frame.pvd (0 frames)"), writing nothing."""
+    from siloflow.io.h5md import H5MDWriter
+
+    run = tmp_path / "zero"
+    run.mkdir()
+    box = np.array([[-5.0, 5.0], [0.0, 10.0]])
+    with H5MDWriter(run / "trajectory.h5", ids=np.arange(1, 3), species=np.zeros(2, np.int32), box=box):
+        pass
+    for source in (run, run / "trajectory.h5"):
+        assert refused(capsys, ["analyze", str(source), "--quiet", "--no-figures"]) == \
+            f"{source}: the trajectory has no frame"
+        for fmt in ("vtk", "lammps", "h5md"):
+            assert refused(capsys, ["export", str(source), "--format", fmt]) == f"{source}: the trajectory has no frame"
+            out = tmp_path / f"out-{fmt}"
+            assert refused(capsys, ["export", str(source), "--format", fmt, "--out", str(out)], out) == \
+                f"{source}: the trajectory has no frame"
+    assert sorted(p.name for p in run.iterdir()) == ["trajectory.h5"]

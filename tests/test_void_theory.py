@@ -89,12 +89,12 @@ def _tracer_paths(seed, n_voids):
 def test_tracers_follow_a_brownian_bridge():
     """Mean x0 z / z0 and variance 2 b z (1 - z / z0) (exactly, on the lattice, the bridge of
     theory.tracer_variance_lattice); the error bars come from the spread over seeds."""
-    per_seed_var, per_seed_mean, ratio_cont = [], [], []
+    per_seed_var, per_seed_mean, ratio_cont, ratio_want = [], [], [], []
     for seed in range(1, 41):
         x0, n0, x_at, gone = _tracer_paths(seed, n_voids=20_000)
         assert gone.all(), "every tracer should have left through the orifice"
         z0 = n0 * H
-        res, scaled, cont = [], [], []
+        res, scaled, cont, want = [], [], [], []
         for k in range(len(x0)):
             n = np.arange(n0[k] // 4, 3 * n0[k] // 4 + 1)
             z = n * H
@@ -102,19 +102,21 @@ def test_tracers_follow_a_brownian_bridge():
             res.append(dev)
             scaled.append(dev**2 / theory.tracer_variance_lattice(z, z0[k], x0[k]))
             cont.append(dev**2 / theory.tracer_variance(z, z0[k], B))
+            want.append(theory.tracer_variance_lattice(z, z0[k], x0[k]) / theory.tracer_variance(z, z0[k], B))
         per_seed_mean.append(np.mean(np.concatenate(res)))
         per_seed_var.append(np.mean(np.concatenate(scaled)))
         ratio_cont.append(np.mean(np.concatenate(cont)))
+        ratio_want.append(np.mean(np.concatenate(want)))
     m, se_m = np.mean(per_seed_mean), np.std(per_seed_mean, ddof=1) / np.sqrt(len(per_seed_mean))
     v, se_v = np.mean(per_seed_var), np.std(per_seed_var, ddof=1) / np.sqrt(len(per_seed_var))
     assert abs(m) < 4 * se_m, f"mean deviation from x0 z/z0: {m} ± {se_m}"
     assert abs(v - 1.0) < 4 * se_v, f"variance / bridge theory = {v} ± {se_v}"
     assert se_v < 0.025, "too few samples to pin the variance"
     # Against the continuum form the lattice walk is wider by n0/(n0-1) ~ 1.03 at these depths,
-    # less the (x0/z0)^2 shrinkage: within a few per cent, as the bridge formula says.
-    c = np.mean(ratio_cont)
-    assert 0.96 < c < 1.08
-    assert v == pytest.approx(1.0, abs=4 * se_v)
+    # less the (x0/z0)^2 shrinkage: by as much as the bridge formula says, sample by sample.
+    c, se_c = np.mean(ratio_cont), np.std(ratio_cont, ddof=1) / np.sqrt(len(ratio_cont))
+    c_want = np.mean(ratio_want)
+    assert abs(c - c_want) < 4 * se_c and abs(c_want - 1.0) > 0.01, (c, se_c, c_want)
 
 
 def test_particles_are_conserved(tmp_path):

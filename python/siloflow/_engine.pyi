@@ -2,7 +2,7 @@
 and keyword-only: the defaults live in the scenario schema (siloflow.scenario.schema), and the
 model classes in siloflow.models pass them all from a resolved scenario."""
 
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -15,9 +15,10 @@ Shape = Literal["slit", "circle"]
 F64 = NDArray[np.float64]
 
 def random_packing(*, dimension: int, width: float, depth: float, fill_height: float,
-                   packing_fraction: float, tolerance: float, max_sweeps: int,
-                   seed: int) -> tuple[F64, tuple[int, float, float]]:
-    """Random dense packing: ``(positions, (sweeps, max_overlap, packing_fraction))``."""
+                   packing_fraction: float, tolerance: float, max_sweeps: int, seed: int,
+                   progress: Callable[[int, float], object] | None) -> tuple[F64, tuple[int, float, float]]:
+    """Random dense packing: ``(positions, (sweeps, max_overlap, packing_fraction))``;
+    ``progress(sweeps, max_overlap)`` before every sweep."""
 
 def pair_sums(positions: F64, u: F64, *, inv_width: float, nbins: int) -> tuple[F64, F64]:
     """Sums of u_i u_j, u_i², u_j² and pair counts binned by distance (the C(r) kernel)."""

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from siloflow import __version__
 from siloflow.errors import InputError, RunError, is_engine_panic
+from siloflow.interrupt import taken_signals
 
 EPILOG = """examples:
   siloflow scenarios
@@ -331,7 +332,7 @@ def _check_units(args) -> None:
 def _cmd_analyze(args) -> int:
     from siloflow.analysis import check_options
     from siloflow.io.atomic import check_out_dir
-    from siloflow.report.analyze import analyze
+    from siloflow.report.analyze import analyze_source, open_analysis
 
     options = _options(args)
     check_options(options)
@@ -340,10 +341,21 @@ def _cmd_analyze(args) -> int:
         check_out_dir(args.out)
     reports = []
     single_out = args.out if len(args.inputs) == 1 else None
+    # every input opened and checked before any is measured: a bad one among several writes nothing
+    opened, problems = [], []
     for path in args.inputs:
-        rep = analyze(path, options=options, out=single_out, d=args.d, density=args.density,
-                      timestep=args.timestep, figures=not args.no_figures, progress=not args.quiet,
-                      check_places=True)
+        try:
+            opened.append(open_analysis(path, options=options, out=single_out, d=args.d, density=args.density,
+                                        timestep=args.timestep, check_places=True))
+        except InputError as exc:
+            problems.append(str(exc))
+    if len(problems) == 1:
+        raise InputError(problems[0])
+    if problems:
+        raise InputError(f"analyze: {len(problems)} of {len(args.inputs)} inputs have problems:\n"
+                         + "\n".join(f"  {line}" for p in problems for line in p.splitlines()))
+    for src, opts in opened:
+        rep = analyze_source(src, opts, figures=not args.no_figures, progress=not args.quiet)
         print("\n".join(rep.summary))
         print(f"  wrote {rep.files[0]}" + (f" and {len(rep.files) - 1} more files in {rep.files[0].parent}"
                                            if len(rep.files) > 1 else ""))
@@ -514,6 +526,8 @@ def _cmd_export(args) -> int:
         if getattr(args, option) and args.format != fmt:
             raise InputError(f"--{option.replace('_', '-')}: applies to --format {fmt} only (got --format {args.format})")
     traj = open_trajectory(run_dir)
+    if len(traj) == 0:                 # as analyze refuses it; before anything is written
+        raise InputError(f"{run_dir}: the trajectory has no frame")
     # without --out, the output goes beside the input: in a run folder given, else in the folder
     # of the file (an H5MD file, a dump, or a pattern's first dump)
     files = pattern_files(run_dir)
@@ -674,18 +688,15 @@ def _negative_values_joined(parser: argparse.ArgumentParser, argv: list[str]) ->
     return out
 
 
-def _sigterm_as_ctrl_c() -> None:
-    """SIGTERM (a batch scheduler's stop, `kill`) taken as Ctrl-C: the run stops cleanly, keeps
-    what it wrote and stops its child processes (LAMMPS under mpirun), where the default would
-    end this process at once and leave them running."""
-    import signal
-    import threading
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, lambda signum, frame: signal.raise_signal(signal.SIGINT))
-
-
 def main(argv: list[str] | None = None) -> int:
-    _sigterm_as_ctrl_c()
+    # Ctrl-C and SIGTERM alike stop a run cleanly (SIGTERM's default would end this process at
+    # once and leave LAMMPS under mpirun running), even where Python swallows the first
+    # KeyboardInterrupt (siloflow.interrupt)
+    with taken_signals():
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     try:
         parser = _parser()
         args = parser.parse_args(_negative_values_joined(parser, sys.argv[1:] if argv is None else list(argv)))

@@ -21,9 +21,10 @@ fn container(width: f64, depth: f64, orifice_shape: &str, orifice_width: f64) ->
 
 /// A random dense packing of unit disks (2D) or spheres (3D) in the container, relaxed until
 /// no overlap exceeds `tolerance`. Returns `(positions, info)`, info with `sweeps`,
-/// `max_overlap` and `packing_fraction`.
+/// `max_overlap` and `packing_fraction`. `progress(sweeps, max_overlap)`, unless None, is called
+/// before every sweep (the largest overlap of the last; inf before the first).
 #[pyfunction]
-#[pyo3(signature = (*, dimension, width, depth, fill_height, packing_fraction, tolerance, max_sweeps, seed))]
+#[pyo3(signature = (*, dimension, width, depth, fill_height, packing_fraction, tolerance, max_sweeps, seed, progress))]
 #[allow(clippy::too_many_arguments)]
 pub fn random_packing<'py>(
     py: Python<'py>,
@@ -35,17 +36,26 @@ pub fn random_packing<'py>(
     tolerance: f64,
     max_sweeps: usize,
     seed: u64,
+    progress: Option<Py<PyAny>>,
 ) -> PyResult<(Bound<'py, PyArray2<f64>>, (usize, f64, f64))> {
     if !(dimension == 2 || dimension == 3) {
         return Err(PyValueError::new_err("dimension must be 2 or 3"));
     }
     let c = container(width, depth, "slit", 0.0)?;
-    // Ctrl-C between sweeps: checked with the GIL taken back for a moment (before, the signal
-    // waited for the whole packing, then broke numpy's first import and panicked)
+    // Ctrl-C and the progress between sweeps: with the GIL taken back for a moment (before, the
+    // signal waited for the whole packing, then broke numpy's first import and panicked)
     let mut interrupted: Option<PyErr> = None;
     let p = py.detach(|| {
         packing::random_packing_until(&c, dimension, fill_height, packing_fraction, tolerance, max_sweeps, seed,
-                                      &mut || Python::attach(|py| py.check_signals()).map_err(|e| interrupted = Some(e)).is_err())
+                                      &mut |sweeps, overlap| {
+            Python::attach(|py| {
+                py.check_signals()?;
+                if let Some(f) = &progress {
+                    f.call1(py, (sweeps, overlap))?;
+                }
+                Ok::<(), PyErr>(())
+            }).map_err(|e| interrupted = Some(e)).is_err()
+        })
     });
     if let Some(e) = interrupted {
         return Err(e);

@@ -82,6 +82,9 @@ pub struct Deposit<'a> {
     /// Side walls half a diameter in and the floor (z ≥ 0.5: everywhere, the orifice too,
     /// which a particle rained onto the top of the packing does not reach).
     planes: Vec<(V, f64)>,
+    /// The highest layer of cells holding a particle: a fall starts its scan just above it,
+    /// not at the ceiling, twice the packing's height up (the layers between hold nothing).
+    top: usize,
 }
 
 impl<'a> Deposit<'a> {
@@ -94,7 +97,7 @@ impl<'a> Deposit<'a> {
             planes.push(([0.0, -1.0, 0.0], -wy));
         }
         planes.push(([0.0, 0.0, 1.0], 0.5));
-        Deposit { cells, dim, planes }
+        Deposit { cells, dim, planes, top: cells.top_layer() }
     }
 
     /// A store position as `(x, y, z)`.
@@ -164,7 +167,8 @@ impl<'a> Deposit<'a> {
         let reach = (0.5 * g.size).max(1.0);
         let mut rest: f64 = 0.5;
         let mut probe = self.probe(p);
-        for layer in (0..g.n[v]).rev() {
+        // a layer's probe reads at most one layer above it (reach <= size): none above top + 1
+        for layer in (0..(self.top + 2).min(g.n[v])).rev() {
             let bottom = g.lo[v] + layer as f64 * g.size;
             if bottom > p[2] {
                 continue; // its particles are all above p

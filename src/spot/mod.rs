@@ -125,6 +125,9 @@ pub struct SpotModel {
     departed: Vec<u32>,
     /// Climbs' scratch space, kept from one epoch to the next.
     spare: Vec<Climb>,
+    /// The relaxation's scratch space, one per thread: a spot may climb on another thread
+    /// than its last chunk's, the scratch stays in its core's cache.
+    relaxers: Vec<Relaxer>,
     threads: usize,
     /// Chunks climbed while a spot above was still climbing (with several threads): how much
     /// the spots overlapped in time.
@@ -142,6 +145,8 @@ struct Silo<'a> {
     cfg: &'a SpotConfig,
     pos: &'a mut [f64],
     cells: &'a mut Store,
+    /// The climbing thread's relaxation (with `relax`).
+    relaxer: Option<&'a mut Relaxer>,
 }
 
 /// One spot's climb: where it is, its random stream, its current batch, and scratch space.
@@ -165,7 +170,6 @@ struct Climb {
     hits: Vec<u32>,
     /// Particles that left, in order (with `reinsert`, to rain back).
     departed: Vec<u32>,
-    relaxer: Option<Relaxer>,
     counters: SpotCounters,
 }
 
@@ -203,6 +207,7 @@ impl SpotModel {
             rng,
             departed: Vec::new(),
             spare: Vec::new(),
+            relaxers: Vec::new(),
             threads: 1,
             overlapped_chunks: 0,
             interleave: false,
@@ -249,21 +254,29 @@ impl SpotModel {
             if self.scalar {
                 self.cells.avx2 = false;
             }
-            let mut climbs: Vec<Climb> = (0..e as u64).map(|k| {
-                let mut c = self.spare.pop().unwrap_or_else(|| Climb::new(&self.cfg));
-                if self.scalar {
-                    c.relaxer.iter_mut().for_each(|r| r.avx2 = false);
+            if let Some(r) = self.cfg.relax {
+                while self.relaxers.len() < self.threads.max(1) {
+                    self.relaxers.push(Relaxer::new(r, self.cfg.dim, self.cfg.radius, self.cfg.container.clone()));
                 }
+            }
+            if self.scalar {
+                self.relaxers.iter_mut().for_each(|r| r.avx2 = false);
+            }
+            let mut climbs: Vec<Climb> = (0..e as u64).map(|k| {
+                let mut c = self.spare.pop().unwrap_or_else(Climb::new);
                 c.start(&self.cfg, self.counters.spots + k);
                 c
             }).collect();
+            let mut relaxers = std::mem::take(&mut self.relaxers);
             if (self.threads > 1 || self.interleave) && e > 1 {
-                self.climb_together(&mut climbs);
+                self.climb_together(&mut climbs, &mut relaxers);
             } else {
+                let mut silo = self.silo(relaxers.first_mut());
                 for c in climbs.iter_mut() {
-                    c.advance(&mut self.silo(), usize::MAX);
+                    c.advance(&mut silo, usize::MAX);
                 }
             }
+            self.relaxers = relaxers;
             for c in climbs.iter_mut() {
                 self.counters.add(&c.counters);
                 self.departed.append(&mut c.departed);
@@ -290,8 +303,8 @@ impl SpotModel {
         self.departed.clear();
     }
 
-    fn silo(&mut self) -> Silo<'_> {
-        Silo { cfg: &self.cfg, pos: &mut self.pos, cells: &mut self.cells }
+    fn silo<'a>(&'a mut self, relaxer: Option<&'a mut Relaxer>) -> Silo<'a> {
+        Silo { cfg: &self.cfg, pos: &mut self.pos, cells: &mut self.cells, relaxer }
     }
 
     /// How many steps a spot keeps below the first step that the one before it has not yet
@@ -329,7 +342,7 @@ impl SpotModel {
     /// Climb the spots at once on `self.threads` threads: each takes the oldest spot in its band
     /// of heights that may move on (the one above it, if still climbing, has applied its steps
     /// [`SpotModel::lag_steps`] beyond those this one will have drawn), for `CHUNK` steps.
-    fn climb_together(&mut self, climbs: &mut [Climb]) {
+    fn climb_together(&mut self, climbs: &mut [Climb], relaxers: &mut [Relaxer]) {
         const DONE: usize = usize::MAX;
         let (e, lag) = (climbs.len(), self.lag_steps());
         // steps drawn, and the first of them not yet applied (the batch's), by spot
@@ -351,7 +364,7 @@ impl SpotModel {
         // core's with every spot. A thread idle for a while takes whatever may move on.
         const PATIENCE: u32 = 64;
         let band = |p: usize| (p / lag.max(1)).min(n_threads - 1);
-        let work = |me: usize| {
+        let work = |me: usize, mut relaxer: Option<&mut Relaxer>| {
             let _guard = FailGuard(&failed);
             let mut idle = 0u32;
             loop {
@@ -397,7 +410,7 @@ impl SpotModel {
                             // and front stores (Release) and loads (Acquire) order each chunk
                             // after the chunks it follows.
                             let (model, c) = unsafe { shared.get(k) };
-                            c.advance(&mut model.silo(), p + CHUNK);
+                            c.advance(&mut model.silo(relaxer.as_deref_mut()), p + CHUNK);
                             if below_another {
                                 overlapped.fetch_add(1, Relaxed);
                             }
@@ -427,11 +440,14 @@ impl SpotModel {
                 }
             }
         };
+        let mut relaxers = relaxers.iter_mut();
+        let first = relaxers.next();
         std::thread::scope(|scope| {
             for me in 1..n_threads {
-                scope.spawn(move || work(me));
+                let relaxer = relaxers.next();
+                scope.spawn(move || work(me, relaxer));
             }
-            work(0);
+            work(0, first);
         });
         self.overlapped_chunks += overlapped.into_inner();
     }
@@ -501,7 +517,7 @@ impl Drop for FailGuard<'_> {
 }
 
 impl Climb {
-    fn new(cfg: &SpotConfig) -> Self {
+    fn new() -> Self {
         Climb {
             rng: Stream::new(0),
             s: [0.0; 3],
@@ -513,7 +529,6 @@ impl Climb {
             left: Vec::new(),
             hits: Vec::new(),
             departed: Vec::new(),
-            relaxer: cfg.relax.map(|r| Relaxer::new(r, cfg.dim, cfg.radius, cfg.container.clone())),
             counters: SpotCounters::default(),
         }
     }
@@ -600,7 +615,7 @@ impl Climb {
             moved = true;
         }
         if moved {
-            if let Some(relaxer) = self.relaxer.as_mut() {
+            if let Some(relaxer) = silo.relaxer.as_deref_mut() {
                 let (first, last) = (self.batch[0][0], self.batch[self.batch.len() - 1][0]);
                 let mut mid = [0.0; 3];
                 for a in 0..dim {

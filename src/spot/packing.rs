@@ -31,14 +31,15 @@ pub fn particle_volume(dim: usize) -> f64 {
 /// `phi`, relaxing overlaps below `tolerance` (in d) within at most `max_sweeps` sweeps.
 pub fn random_packing(container: &Container, dim: usize, fill_height: f64, phi: f64, tolerance: f64,
                       max_sweeps: usize, seed: u64) -> Packing {
-    random_packing_until(container, dim, fill_height, phi, tolerance, max_sweeps, seed, &mut || false)
+    random_packing_until(container, dim, fill_height, phi, tolerance, max_sweeps, seed, &mut |_, _| false)
 }
 
-/// [`random_packing`], asking `stop` before every sweep (Ctrl-C: a dense packing of 10^5 spheres
-/// takes minutes): where it says so, the packing so far.
+/// [`random_packing`], asking `stop` before every sweep, with the sweeps done and the largest
+/// overlap of the last (infinite before the first): a dense packing of 10^5 spheres takes
+/// minutes, for a progress bar and Ctrl-C. Where it says stop, the packing so far.
 #[allow(clippy::too_many_arguments)]
 pub fn random_packing_until(container: &Container, dim: usize, fill_height: f64, phi: f64, tolerance: f64,
-                            max_sweeps: usize, seed: u64, stop: &mut dyn FnMut() -> bool) -> Packing {
+                            max_sweeps: usize, seed: u64, stop: &mut dyn FnMut(usize, f64) -> bool) -> Packing {
     let closed = Container { orifice_width: 0.0, ..container.clone() };
     let (lo, hi) = container.bounds(dim, fill_height);
     let volume: f64 = (0..dim).map(|a| hi[a] - lo[a]).product();
@@ -63,7 +64,7 @@ pub fn random_packing_until(container: &Container, dim: usize, fill_height: f64,
     // and the surface rises just enough.
     let grow = (max_sweeps * 2 / 5).max(1);
     let lid_until = max_sweeps * 4 / 5;
-    while sweeps < max_sweeps && (max_overlap > tolerance || sweeps < grow) && !stop() {
+    while sweeps < max_sweeps && (max_overlap > tolerance || sweeps < grow) && !stop(sweeps, max_overlap) {
         let lid = if sweeps < lid_until { fill_height } else { f64::INFINITY };
         let sigma = (0.7 + 0.3 * sweeps as f64 / grow as f64).min(1.0);
         sweeps += 1;
@@ -71,8 +72,10 @@ pub fn random_packing_until(container: &Container, dim: usize, fill_height: f64,
         // Gauss–Seidel: each sphere moves at once by a fraction of its summed half-overlaps.
         for p in 0..n {
             push.iter_mut().for_each(|v| *v = 0.0);
-            let me: Vec<f64> = pos[p * dim..(p + 1) * dim].to_vec();
-            cells.for_each_candidate(&me, sigma, |q, _| {
+            let mut me = [0.0; 3];
+            me[..dim].copy_from_slice(&pos[p * dim..(p + 1) * dim]);
+            let me = &me[..dim];
+            cells.for_each_candidate(me, sigma, |q, _| {
                 let q = q as usize;
                 if q == p {
                     return;

@@ -122,13 +122,18 @@ impl Store {
         if fullest + ROOM > self.cap {
             self.resize(fullest + 2 * ROOM);
         }
-        let lc = self.layer_cells();
-        let top = self.count.iter().rposition(|&k| k > 0).map_or(0, |c| c / lc);
+        let (lc, top) = (self.layer_cells(), self.top_layer());
         for k in 0..(top + 3).min(self.count.len() / lc) {
             if self.base[k * lc] == NONE {
                 self.add_layer(k);
             }
         }
+    }
+
+    /// The highest layer of cells that holds a particle (0 when none does).
+    pub fn top_layer(&self) -> usize {
+        let lc = self.layer_cells();
+        self.count.iter().rposition(|&k| k > 0).map_or(0, |c| c / lc)
     }
 
     /// The slots of cell `c` in use.

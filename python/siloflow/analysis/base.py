@@ -26,6 +26,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from siloflow.analysis.checks import ParameterError, Params
+from siloflow.interrupt import check_requested
 from siloflow.io.trajectory import Frame
 
 
@@ -203,6 +204,7 @@ def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], 
     last_time = -np.inf
     with Progress(total, desc, unit="frame", enabled=progress and total > 0) as bar:
         for index, frame in enumerate(trajectory):
+            check_requested()
             bar.update(1)
             # Frames out of time order would pair the wrong frames (intervals, tracks, blocks)
             # and give other numbers, or none at all, for the same frames: refuse them.
@@ -210,6 +212,11 @@ def compute_all(analyses: Sequence[FrameAnalysis], trajectory: Iterable[Frame], 
                 raise ParameterError(f"trajectory: frame {index} at t = {frame.time:.6g} comes after a frame at "
                                      f"t = {last_time:.6g}: frames must be in time order")
             last_time = frame.time
+            if index == 0:
+                dimension = frame.dimension
+            elif frame.dimension != dimension:
+                raise ParameterError(f"trajectory: frame {index} is {frame.dimension}D, the frames before it "
+                                     f"{dimension}D: one trajectory has one dimension")
             snap = Snapshot(frame)
             intervals: dict[int, Interval] = {}
             for k, a in enumerate(analyses):

@@ -91,7 +91,8 @@ class VelocityCorrelation(FrameAnalysis):
         subtract: ``"field"`` subtracts the interpolated mean field (``mean_field``, or one
             computed from the same frames first when None: the trajectory is read twice);
             ``"region"`` subtracts each sample's mean over the region; ``"none"`` nothing.
-        mean_field: a computed :class:`MeanField` to subtract.
+        mean_field: a computed :class:`MeanField` to subtract, of the same ``velocity`` kind
+            (None: computed in a pass of its own).
         velocity: ``"stored"`` takes a frame's stored velocities where it has them (DEM: the
             instantaneous velocity, rattling included); ``"displacement"`` always takes the
             displacement between consecutive frames over the interval's length, the velocity
@@ -142,7 +143,7 @@ class VelocityCorrelation(FrameAnalysis):
                 raise ParameterError(f"{type(self).__name__}: subtract='field' without a mean_field reads "
                                      "the trajectory twice: pass a sequence of frames (a list, "
                                      "open_trajectory(...)) or a computed mean_field, not a one-shot iterator")
-            self.mean_field = MeanField(cell=self.cell, start=self.start, stop=self.stop)
+            self.mean_field = MeanField(cell=self.cell, velocity=self.velocity, start=self.start, stop=self.stop)
             compute_all([self.mean_field], trajectory, progress=progress, desc="mean field")
         compute_all([self], trajectory, progress=progress, desc=self.label)
         return self

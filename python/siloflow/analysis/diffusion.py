@@ -290,8 +290,9 @@ class Diffusion(FrameAnalysis):
             p = Params(type(self).__name__)
             p.add("component", horizontal(self.component, snap.dimension))
             p.done()
-            w, box = self.window, snap.box
-            xr = w.x if w.x is not None else (box[0, 0], box[0, 1])
+            # the drift terms are in the measured component's coordinate (x, or y in 3D)
+            w, box, c = self.window, snap.box, self.component
+            xr = (w.x if c == 0 else w.y) or (box[c, 0], box[c, 1])
             self._xc, self._xs = 0.5 * (xr[0] + xr[1]), max(0.5 * (xr[1] - xr[0]), 1e-9)
             self._zc, self._zs = 0.5 * (w.z[0] + w.z[1]), max(0.5 * w.height, 1e-9)
             self._axis = 0.5 * (box[self.component, 0] + box[self.component, 1])
@@ -306,7 +307,7 @@ class Diffusion(FrameAnalysis):
         s = step.stayed
         p = pos[step.row_of[s]]
         ref = self._tracks.ref[s]            # entry positions, padded to 3 columns
-        x0, z0 = ref[:, 0], ref[:, dim - 1]
+        x0, z0 = ref[:, self.component], ref[:, dim - 1]
         dh = z0 - p[:, -1]
         dt = snap.time - self._tracks.t0[s]
         dx = p[:, self.component] - ref[:, self.component]

@@ -42,16 +42,22 @@ class MeanField(FrameAnalysis):
             or a tuple of axis indices (0 = x, 1 = y in 3D). Mirror planes pass through the
             centre of the box (x = 0 for siloflow containers).
         box: ``(dim, 2)`` bounds to grid; default the first frame's box.
+        velocity: ``"stored"`` averages a frame's stored velocities where it has them (DEM's
+            instantaneous ones); ``"displacement"`` the displacements between consecutive frames
+            over the interval (the mean that :class:`VelocityCorrelation` with
+            ``velocity="displacement"`` must subtract: in a converging flow the two differ).
+            Void and spot frames carry no velocities: both are their displacements.
         start, stop: only frames with ``start <= time <= stop``.
     """
 
     label = "mean field"
     wants_samples = True
 
-    def __init__(self, *, cell: float = 1.0, mirror=True, box=None, start: float = -np.inf,
-                 stop: float = np.inf):
+    def __init__(self, *, cell: float = 1.0, mirror=True, box=None, velocity: str = "stored",
+                 start: float = -np.inf, stop: float = np.inf):
         p = Params(type(self).__name__)
         p.positive("cell", cell)
+        p.choice("velocity", velocity, ("stored", "displacement"))
         if not (mirror is None or isinstance(mirror, (bool, np.bool_))):
             try:
                 axes = list(mirror)
@@ -73,6 +79,8 @@ class MeanField(FrameAnalysis):
         super().__init__(start=start, stop=stop, params=p)
         p.done()
         self.cell, self.mirror, self.box = float(cell), mirror, None if box is None else np.asarray(box, float)
+        self.velocity_kind = velocity   # (its result, the field, is `velocity`)
+        self.from_displacements = velocity == "displacement"
 
     def _mirror_axes(self, dim: int) -> tuple[int, ...]:
         if self.mirror is True:

@@ -35,7 +35,7 @@ from siloflow.io.source import Geometry, Source
 from siloflow.io.trajectory import frame_times
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Options:
     """Where and how to measure; None means the default taken from the container.
 
@@ -227,6 +227,11 @@ def measure(src: Source, options: Options | None = None, *, only: Sequence[str] 
             first_pass["discharge"] = Discharge(blocks=o.blocks, **dkw)
     if "mean_field" in only or "correlation" in only:
         first_pass["mean_field"] = MeanField(cell=o.cell, **kw)
+    # C(r) of displacements subtracts the mean displacement field, not the mean of the stored
+    # (instantaneous) velocities: in the converging flow over the orifice the two differ
+    displaced_field = None
+    if "correlation" in only and o.displacement_correlations and traj[0].velocities is not None and len(traj) > 1:
+        displaced_field = first_pass["mean_field_displacement"] = MeanField(cell=o.cell, velocity="displacement", **kw)
     window = Window(z=tuple(o.window), x=tuple(o.window_x) if o.window_x else None,
                     y=tuple(o.window_y) if o.window_y else None)
     if "diffusion" in only:
@@ -249,15 +254,15 @@ def measure(src: Source, options: Options | None = None, *, only: Sequence[str] 
             res.skipped["correlation"] = "needs the mean field: " + res.skipped.get("mean_field", "not computed")
         else:
             second = {}
-            modes = ["stored"]
-            if o.displacement_correlations and traj[0].velocities is not None and len(traj) > 1:
-                modes.append("displacement")
-            for mode in modes:
+            fields = {"stored": res.mean_field}
+            if displaced_field is not None and "mean_field_displacement" not in res.skipped:
+                fields["displacement"] = displaced_field
+            for mode, field in fields.items():
                 for name, y in o.slices(geo.dimension):
                     for centre in o.regions:
                         key = f"{name} ({centre[0]:g}, {centre[1]:g})" + (" displacement" if mode != "stored" else "")
                         second[key] = VelocityCorrelation(centre, side=o.side, y_range=y, r_max=o.r_max,
-                                                          bin_width=o.r_bin, mean_field=res.mean_field,
+                                                          bin_width=o.r_bin, mean_field=field,
                                                           blocks=o.blocks, velocity=mode, **kw)
             _run(second, traj, res, progress, "analysis, pass 2 (correlations)")
             done = [(k.split(" ")[0], vc.centre, vc) for k, vc in second.items() if k not in res.skipped]

@@ -139,6 +139,9 @@ class VelocityProfile(FrameAnalysis):
         still = ~(flux > 3.0 * np.where(np.isfinite(flux_err), flux_err, 0.0)) | ~(self.variance > 0)
         for name in ("mean_x", "mean_x_err", "variance", "variance_err"):
             getattr(self, name)[still] = np.nan
+        # each block's variances (blocks x heights): a fit across heights per block gives an
+        # error that knows the heights' fluctuations are correlated (one flow feeds them all)
+        self.block_variance = np.where(still, np.nan, bv)
         self.flowing = ~still
 
     def _moments(self, v: np.ndarray):

@@ -66,6 +66,7 @@ from siloflow import __version__
 from siloflow.errors import InputError
 from siloflow.io.atomic import check_out_dir, make_out_dir
 from siloflow.scenario import Scenario
+from siloflow.scenario.schema import join_problems
 
 #: Names the Debian/Ubuntu, conda and source builds give the LAMMPS binary.
 LMP_NAMES = ("lmp", "lmp_serial", "lmp_stable", "lmp_mpi", "lmp_openmpi")
@@ -90,7 +91,7 @@ def find_lmp() -> str | None:
     return None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class GranCoeffs:
     """The six arguments of a LAMMPS gran style: ``Kn Kt gamma_n gamma_t xmu dampflag``."""
 
@@ -117,7 +118,7 @@ def mapped_coefficients(scn: Scenario) -> tuple[str, GranCoeffs, tuple[GranCoeff
     damp = 1 if gamma_t > 0 else 0
 
     def coeffs(f: float, mu: float) -> GranCoeffs:
-        return GranCoeffs(f * d.kn, f * kt, f * d.gamma_n, f * gamma_t, mu, damp)
+        return GranCoeffs(kn=f * d.kn, kt=f * kt, gamma_n=f * d.gamma_n, gamma_t=f * gamma_t, mu=mu, dampflag=damp)
 
     return style, coeffs(pair_f, d.mu), tuple(coeffs(wall_f, mu) for mu in d.mu_walls)
 
@@ -134,9 +135,10 @@ class BedState:
 
 def check_exportable(scn: Scenario) -> None:
     """InputError naming every key the export cannot reproduce (all of them at once)."""
+    # named by the scenario, in validation's format (one line, or a count and one a line)
     if scn.model != "dem":
-        raise InputError(f"model: the LAMMPS export is for DEM scenarios (got {scn.model!r}); "
-                         "use --set model=\"dem\"")
+        raise InputError(join_problems(scn.name, [f"model: the LAMMPS export is for DEM scenarios (got {scn.model!r}); "
+                                                  "use --set model=\"dem\""]))
     o, problems = scn.orifice, []
     if o.width > 0 and o.shape == "circle":
         problems.append(
@@ -155,7 +157,7 @@ def check_exportable(scn: Scenario) -> None:
                         "export with --set run.reinsert=false")
     problems += snapshot_problems(scn)
     if problems:
-        raise InputError("; ".join(problems))
+        raise InputError(join_problems(scn.name, problems))
 
 
 #: siloflow's removal height (src/dem/mod.rs, Z_REMOVE): particles whose centre falls below it leave.

@@ -68,6 +68,7 @@ from siloflow.bridges.lammps import (DENSITY, DIAMETER, LMP_NAMES, Z_REMOVE, Bed
                                      setup_commands, sidecar_record, snapshot_problems, snapshot_steps,
                                      thermo_commands, write_dumps_sidecar)
 from siloflow.errors import InputError, RunError
+from siloflow.scenario.schema import join_problems
 from siloflow.io.atomic import write_json, write_text
 from siloflow.io.h5md import H5MDWriter
 from siloflow.io.lammps_dump import SIDECAR, LammpsDump, write_sidecar
@@ -116,7 +117,7 @@ def check_runnable(scn: Scenario) -> None:
                         "touch the rim twice, where siloflow takes the nearer point only; use orifice.width >= 1")
     problems += snapshot_problems(scn)
     if problems:
-        raise InputError("; ".join(problems))
+        raise InputError(join_problems(scn.name, problems))
 
 
 def check_reinsert_height(scn: Scenario, positions: np.ndarray) -> None:

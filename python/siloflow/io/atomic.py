@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -148,4 +149,13 @@ def check_out_file(path: str | os.PathLike, option: str = "--out") -> Path:
     except InputError:
         raise InputError(f"{option} {path}: cannot write it: its folder {path.parent} cannot be made "
                          "(a file is in the way, or no permission)") from None
+    parent = path.parent
+    if parent.is_dir():
+        # permissions say yes to root everywhere: a file made and dropped at once (unnamed where the
+        # file system allows) finds what they do not (/proc, a read-only file system, a full one)
+        try:
+            tempfile.TemporaryFile(dir=parent).close()
+        except OSError as exc:
+            raise InputError(f"{option} {path}: cannot write a file in {parent} "
+                             f"({exc.strerror or exc})") from None
     return path

@@ -37,7 +37,7 @@ from siloflow.io.trajectory import RUN_MARKER, Frame, frame_times, open_trajecto
 from siloflow.scenario import validate
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Geometry:
     """What the defaults are taken from: the run's scenario, or a dump's box and particles."""
 
@@ -58,7 +58,7 @@ class Geometry:
 UNIT_SCALES = ("d_m", "density_kg_m3", "tau_s")
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Units:
     """Physical scale, for conversions: particle diameter (m), material density (kg/m^3), tau (s)."""
 
@@ -265,16 +265,17 @@ def _sidecar_name(dump) -> str:
 
 def _h5md_units(traj) -> Units:
     attrs = dict(traj.file["parameters"].attrs) if "parameters" in traj.file else {}
-    return Units(_num(attrs.get("d_m")), _num(attrs.get("density_kg_m3")), _num(attrs.get("tau_s")),
-                 "trajectory /parameters")
+    return Units(d_m=_num(attrs.get("d_m")), density_kg_m3=_num(attrs.get("density_kg_m3")),
+                 tau_s=_num(attrs.get("tau_s")), source="trajectory /parameters")
 
 
 def scenario_geometry(scn, dimension: int, fill_height: float | None = None) -> Geometry:
     """The container a scenario gives, in ``dimension`` dimensions (``fill_height``: the bed's own,
     where it is known and need not be the scenario's)."""
     c, o = scn.container, scn.orifice
-    return Geometry(dimension, c.width, c.depth if dimension == 3 else None,
-                    c.fill_height if fill_height is None else fill_height, o.width, o.shape, scn.model, scn.name)
+    return Geometry(dimension=dimension, width=c.width, depth=c.depth if dimension == 3 else None,
+                    fill_height=c.fill_height if fill_height is None else fill_height, orifice_width=o.width,
+                    orifice_shape=o.shape, model=scn.model, name=scn.name)
 
 
 def _scenario_geometry(traj, path: str) -> Geometry | None:
@@ -299,7 +300,7 @@ def _geometry_from_frames(traj, box: np.ndarray, dim: int) -> Geometry:
     fill = float(np.percentile(z, 99.5)) + 0.5 - float(box[-1, 0]) if len(z) else float(box[-1, 1] - box[-1, 0])
     width = float(box[0, 1] - box[0, 0])
     depth = float(box[1, 1] - box[1, 0]) if dim == 3 else None
-    return Geometry(dim, width, depth, fill, x_centre=float(box[0].mean()),
+    return Geometry(dimension=dim, width=width, depth=depth, fill_height=fill, x_centre=float(box[0].mean()),
                     y_centre=float(box[1].mean()) if dim == 3 else 0.0, z_floor=float(box[-1, 0]))
 
 
@@ -314,7 +315,8 @@ def _from_dump(traj, path, d, density, gravity, notes):
     if abs(diam - 1.0) <= 1e-3:                      # in d, as the run was: its record applies
         rec = recorded.get("units")
         if rec is not None:
-            units = Units(rec["d_m"], rec["density_kg_m3"], rec["tau_s"], "dump sidecar (the run's /parameters)")
+            units = Units(d_m=rec["d_m"], density_kg_m3=rec["density_kg_m3"], tau_s=rec["tau_s"],
+                          source="dump sidecar (the run's /parameters)")
         counts = recorded.get("discharge")
         if counts is not None and len(counts[0]) < 2:
             counts = None
@@ -332,7 +334,7 @@ def _from_dump(traj, path, d, density, gravity, notes):
         notes.append(f"lengths rescaled by the particle diameter {diam:.6g} and times by "
                      f"tau = sqrt(d/g) = {tau:.6g} (g = {g:g} in the dump's units)")
         if diam < 0.1 and d is None:
-            units = Units(diam, density, math.sqrt(diam / 9.81), "SI dump (diameter in m)")
+            units = Units(d_m=diam, density_kg_m3=density, tau_s=math.sqrt(diam / 9.81), source="SI dump (diameter in m)")
         first = traj[0]
     box = np.array(first.box, dtype=np.float64)
     if not known:

@@ -119,8 +119,8 @@ _SUMMARIES: dict[tuple, BedSummary | None] = {}
 
 def bed_summary(spec: str, dimension: int) -> tuple[BedSummary | None, str | None]:
     """``(summary, frame problem)`` of a ``particles.from`` value. The summary is None when
-    the state cannot be read or holds no particle: the model names that problem when it loads
-    the state (as it always did). The frame problem of ``PATH@K`` (K not a whole number, or no
+    the state cannot be read, holds no particle or has a centre below the floor: the model
+    names that problem when it loads the state (as it always did). The frame problem of ``PATH@K`` (K not a whole number, or no
     such frame) is returned instead, for validation to list with the rest.
 
     Cached by file, frame and modification time: a sweep validates the same start state once
@@ -138,13 +138,23 @@ def bed_summary(spec: str, dimension: int) -> tuple[BedSummary | None, str | Non
             return None, str(exc)
         except (InputError, OSError, KeyError, ValueError):
             return None, None
-        z = np.sort(z[np.isfinite(z)])[::-1]
-        _SUMMARIES[key] = BedSummary(z) if len(z) else None
+        z = z[np.isfinite(z)]
+        # a centre below the floor: no bed height to take (it would blame container.fill_height);
+        # the model names the atom when it loads the state (check_start_state)
+        _SUMMARIES[key] = BedSummary(np.sort(z)[::-1]) if len(z) and not (z < 0.0).any() else None
     return _SUMMARIES[key], None
 
 
 #: Atoms closer than this (d) are coincident: no contact normal between them.
 COINCIDENT = 1e-6
+
+
+def check_unique_ids(ids: np.ndarray, where: str) -> None:
+    """Raise InputError naming the first atom id that appears more than once."""
+    order = np.argsort(ids, kind="stable")
+    same = np.flatnonzero(np.diff(ids[order]) == 0)
+    if len(same):
+        raise InputError(f"{where}: atom id {ids[order][same[0]]} appears more than once")
 
 
 def check_start_state(state: StartState, scenario) -> None:
@@ -155,10 +165,7 @@ def check_start_state(state: StartState, scenario) -> None:
         if values is not None and not np.isfinite(values).all():
             k = int(np.flatnonzero(~np.isfinite(values).all(axis=1))[0])
             raise InputError(f"{where}: atom {ids[k]} has a non-finite {name} ({_vector(values[k])})")
-    order = np.argsort(ids, kind="stable")
-    same = np.flatnonzero(np.diff(ids[order]) == 0)
-    if len(same):
-        raise InputError(f"{where}: atom id {ids[order][same[0]]} appears more than once")
+    check_unique_ids(ids, where)
     box, axes = np.array(scenario.box), "xyz" if pos.shape[1] == 3 else "xz"
     c = scenario.container
     for a in range(pos.shape[1] - 1):
@@ -294,6 +301,9 @@ def _from_lammps_data(path: Path) -> StartState:
             sections[m.group(1)] = (i, m.group(2))
     if n_atoms is None:
         raise InputError(f"{path}: not a LAMMPS data file (no 'N atoms' line in the header)")
+    if n_atoms < 1:                  # (before loadtxt, which warns of an empty block)
+        raise InputError(f"particles.from: {path}: holds no atoms (the header says {n_atoms} atoms); "
+                         "a start state needs at least one particle")
     if "Atoms" not in sections:
         raise InputError(f"{path}: no Atoms section")
     start, style = sections["Atoms"]
@@ -304,6 +314,8 @@ def _from_lammps_data(path: Path) -> StartState:
     if table.shape[1] <= max(cols):
         raise InputError(f"{path}:{start + 1}: Atoms rows have {table.shape[1]} columns, too few for style {style or 'sphere'}")
     ids = table[:, 0].astype(np.int64)
+    # before the Velocities cross-check, which a duplicate id fails without naming it
+    check_unique_ids(ids, f"particles.from: {path}")
     order = np.argsort(ids)
     pos = table[order][:, list(cols)]
     vel = om = None

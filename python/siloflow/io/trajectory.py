@@ -15,6 +15,7 @@ need the whole trajectory in memory.
 from __future__ import annotations
 
 import glob
+import math
 import os
 from dataclasses import dataclass, field
 from typing import Iterator, Protocol, Sequence
@@ -47,6 +48,28 @@ class Frame:
     box: np.ndarray
     velocities: np.ndarray | None = None
     radius: np.ndarray | None = field(default=None)
+
+    def __post_init__(self):
+        # shapes only (cheap, every frame read): a mismatch named here, not as a numpy error deep
+        # in an analysis
+        shape, problems = np.shape(self.positions), []
+        if len(shape) != 2 or shape[1] not in (2, 3):
+            problems.append(f"positions must be (N, 2) or (N, 3) (got shape {shape})")
+        else:
+            n, dim = shape
+            for name, want in (("ids", (n,)), ("species", (n,)), ("box", (dim, 2)),
+                               ("velocities", (n, dim)), ("radius", (n,))):
+                got = getattr(self, name)
+                if (got is not None or name in ("ids", "species", "box")) and np.shape(got) != want:
+                    problems.append(f"{name} must have shape {want} for {n} particles in {dim}D (got {np.shape(got)})")
+        try:
+            finite = math.isfinite(self.time)
+        except TypeError:
+            finite = False
+        if not finite:
+            problems.append(f"time must be a finite number (got {self.time!r})")
+        if problems:
+            raise ValueError("Frame: " + "; ".join(problems))
 
     @property
     def dimension(self) -> int:

@@ -12,6 +12,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from siloflow.errors import InputError
+from siloflow.interrupt import check_requested
 from siloflow.scenario import Scenario
 
 
@@ -168,6 +169,7 @@ class EventModel(EngineModel):
         ``events_per_call`` so that Ctrl-C is answered during a long snapshot interval."""
         n = self.clock.due(t)
         while n > 0:
+            check_requested()
             k = min(n, self.events_per_call)
             n -= k
             self.inject(k, last=n == 0)
@@ -194,10 +196,12 @@ class EventModel(EngineModel):
 CHECKPOINTED = ("void", "spot", "dem")
 
 
-def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None) -> Model:
+def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None, *,
+                progress: bool = False) -> Model:
     """The model of a scenario; ``threads`` is for the models that use them (DEM, spot; None or
     0: one per core);
-    ``checkpoint`` (from :func:`siloflow.run.checkpoint.load_checkpoint`) restores a saved state.
+    ``checkpoint`` (from :func:`siloflow.run.checkpoint.load_checkpoint`) restores a saved state;
+    ``progress``: a bar for the spot model's packing, which takes minutes for a tall 3D silo.
     Call its ``prepare()`` before the first frame (DEM pours and settles its bed there)."""
     if isinstance(scenario, str):
         from siloflow.scenario import load_scenario
@@ -210,7 +214,7 @@ def build_model(scenario: Scenario, threads: int | None = None, checkpoint: dict
         return VoidModel(scenario, checkpoint=checkpoint)
     if scenario.model == "spot":
         from siloflow.models.spot import SpotModel
-        return SpotModel(scenario, threads=threads, checkpoint=checkpoint)
+        return SpotModel(scenario, threads=threads, checkpoint=checkpoint, progress=progress)
     if scenario.model == "dem":
         from siloflow.models.dem import DemModel
         return DemModel(scenario, threads=threads, checkpoint=checkpoint)

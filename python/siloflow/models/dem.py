@@ -34,10 +34,11 @@ from siloflow import _engine
 from siloflow.theory import particle_volume
 from siloflow.models.bands import assign_bands
 from siloflow.errors import InputError, RunError
+from siloflow.interrupt import check_requested
 from siloflow.models.base import EngineModel, finite_time, model_inputs
 from siloflow.progress import Progress
 from siloflow.scenario import Scenario
-from siloflow.scenario.limits import particles_needed
+from siloflow.scenario.limits import particles_needed, pour_estimate
 from siloflow.io.start_state import check_start_state, load_start_state
 
 #: Steps per engine call while pouring (the GIL is released inside each); a multiple of
@@ -176,12 +177,13 @@ class DemModel(EngineModel):
             phase = e.pour_phase
             try:
                 while phase != "done":
+                    check_requested()
                     phase = self._pour_chunk(min(POUR_CHUNK, every - e.step % every))
                     report.update(phase)
                     if save is not None and (phase == "done" or e.step % every == 0):
                         save()
             except RuntimeError as exc:
-                raise RunError(f"pouring failed: {exc}") from None
+                raise RunError(f"{'settling' if e.pour_phase == 'settling' else 'pouring'} failed: {exc}") from None
         batches, pour_steps, settle_steps, settled, short, inserted = e.pour_stats()
         self.fill = {"particles": inserted, "batches": batches, "pour_region": list(pour_region(self.scenario)),
                      "pour_time_tau": pour_steps * d.dt, "settle_time_tau": settle_steps * d.dt,
@@ -190,23 +192,37 @@ class DemModel(EngineModel):
         self.pouring = False
         self._open(None)
 
+    def _poured(self) -> None:
+        """The drainage's methods need the bed: a pour not yet run says so (not an AttributeError)."""
+        if self.pouring:
+            raise RunError("DEM: the bed is not poured yet: call prepare() first (it pours and settles "
+                           "the bed, then opens the orifice)")
+
     @property
     def n_particles(self) -> int:
+        self._poured()
         return len(self.ids)
+
+    def positions(self) -> np.ndarray:
+        self._poured()
+        return self.engine.positions()
 
     def advance_to(self, t: float) -> None:
         """Run every step due by time t; a blow-up raises RunError (the trajectory so far stays).
         Steps go in calls of about PARTICLE_STEPS_PER_CALL particle-steps, between which Python
         answers Ctrl-C (a step does not depend on how the steps are split into calls)."""
+        self._poured()
         target = int(round(finite_time(t) / self.dt))
         chunk = max(1, PARTICLE_STEPS_PER_CALL // max(1, self.engine.n_inside))
         try:
             while target > self.engine.step:
+                check_requested()
                 self.engine.run(min(chunk, target - self.engine.step))
         except RuntimeError as exc:
             raise RunError(f"DEM stopped at t = {self.engine.step * self.dt:.6g}: {exc}") from None
 
     def velocities(self) -> np.ndarray:
+        self._poured()
         return self.engine.velocities()
 
     @property
@@ -216,6 +232,7 @@ class DemModel(EngineModel):
     @property
     def work(self) -> int:
         """Particle-steps since the orifice opened (the throughput unit of DEM)."""
+        self._poured()
         return self.engine.particle_steps - self.work0
 
     def stats(self) -> dict:
@@ -226,25 +243,33 @@ class DemModel(EngineModel):
 
 
 class _PourReport:
-    """Progress of a pour: inserted of total particles, then settling time (of at most
-    ``dem.settle_max_time``) with the kinetic energy per particle against ``dem.settle_ke``."""
+    """Progress of a pour: its time against the time its batches take to fall
+    (:func:`~siloflow.scenario.limits.pour_estimate`; counted in particles, the estimate grew
+    between batches, seconds claimed for days of a pour with little gravity), then settling
+    time (of at most ``dem.settle_max_time``) with the kinetic energy per particle against
+    ``dem.settle_ke``."""
 
     def __init__(self, scenario: Scenario, engine, *, enabled: bool):
         self.name, self.engine, self.enabled = scenario.name, engine, enabled
         self.dt, self.ke_target = scenario.dem.dt, scenario.dem.settle_ke
         self.total_particles, self.max_time = particle_count(scenario), scenario.dem.settle_max_time
+        pour = pour_estimate(scenario, self.total_particles)
+        # the pour ends as its last batch goes in: one fall before the estimate's end
+        self.pour_tau = pour["tau"] * max(pour["batches"] - 1, 1) / pour["batches"] if pour else None
         self.bar, self.settling, self.shown = None, False, 0.0
 
     def update(self, phase: str) -> None:
         if not self.enabled:
             return
-        batches, _, settle_steps, _, _, inserted = self.engine.pour_stats()
+        batches, pour_steps, settle_steps, _, _, inserted = self.engine.pour_stats()
         if self.bar is None and phase == "pouring":
-            self.bar = Progress(self.total_particles, f"{self.name} pouring", unit="particles")
+            self.bar = Progress(self.pour_tau or self.total_particles, f"{self.name} pouring",
+                                unit="tau" if self.pour_tau else "particles")
         if not self.settling:
             if self.bar is not None:
-                self.bar.update(inserted - self.shown, batches=batches)
-                self.shown = inserted
+                done = pour_steps * self.dt if self.pour_tau else inserted
+                self.bar.update(done - self.shown, particles=f"{inserted}/{self.total_particles}", batches=batches)
+                self.shown = done
             if phase == "pouring":
                 return
             self.close()

@@ -25,6 +25,7 @@ from siloflow.models.base import EventClock, EventModel, model_inputs
 from siloflow.scenario import Scenario
 from siloflow.scenario.limits import DEFAULT_DISCHARGE
 from siloflow.io.start_state import check_start_state, load_start_state
+from siloflow.progress import Progress
 
 #: Largest overlap (in d) left in a generated packing (docs/physics.md: below 1 % of d).
 PACKING_TOLERANCE = 0.01
@@ -101,7 +102,8 @@ class SpotModel(EventModel):
     # to ~0.1 s a call
     events_per_call = 32
 
-    def __init__(self, scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None):
+    def __init__(self, scenario: Scenario, threads: int | None = None, checkpoint: dict | None = None, *,
+                 progress: bool = False):
         self.scenario = scn = scenario = model_inputs("spot", scenario, threads)
         c, o, sp = scn.container, scn.orifice, scn.spot
         self.dimension = dim = scn.dimension
@@ -114,10 +116,18 @@ class SpotModel(EventModel):
             self.packing = {"source": state.source,
                             "packing_fraction": len(positions) * particle_volume(dim) / (area * top)}
         else:
-            positions, (sweeps, overlap, phi) = _engine.random_packing(
-                dimension=dim, width=c.width, depth=c.depth, fill_height=c.fill_height,
-                packing_fraction=scn.particles.packing_fraction, tolerance=PACKING_TOLERANCE,
-                max_sweeps=PACKING_MAX_SWEEPS, seed=scn.seed)
+            # minutes for the 10^5 spheres of a tall 3D silo: a bar (at most PACKING_MAX_SWEEPS;
+            # it stops once every overlap is below the tolerance, past the growth's first 40 %)
+            n = scn.particles.packing_fraction * c.width * (c.depth if dim == 3 else 1.0) * c.fill_height \
+                / particle_volume(dim)
+            with Progress(PACKING_MAX_SWEEPS, f"packing {n:,.0f} particles", unit="sweep",
+                          enabled=progress) as bar:
+                def show(sweeps: int, overlap: float) -> None:
+                    bar.update(sweeps - bar.done, max_overlap=f"{overlap:.3g}")
+                positions, (sweeps, overlap, phi) = _engine.random_packing(
+                    dimension=dim, width=c.width, depth=c.depth, fill_height=c.fill_height,
+                    packing_fraction=scn.particles.packing_fraction, tolerance=PACKING_TOLERANCE,
+                    max_sweeps=PACKING_MAX_SWEEPS, seed=scn.seed, progress=show if progress else None)
             self.packing = {"source": "generated", "packing_fraction": phi, "sweeps": sweeps,
                             "max_overlap": overlap, "relaxed": bool(overlap <= PACKING_TOLERANCE)}
         if len(positions) == 0:

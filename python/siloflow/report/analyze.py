@@ -402,6 +402,16 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     """Analyse one trajectory and write ``analysis.json``, ``analysis.npz`` and figures, removing
     the figures of an earlier analysis there that this one does not draw (:data:`FIGURES`).
     ``check_places``: refuse --regions and --window beside the bed (:func:`check_against_source`)."""
+    src, opts = open_analysis(path, options=options, out=out, d=d, density=density, timestep=timestep,
+                              gravity=gravity, check_places=check_places)
+    return analyze_source(src, opts, figures=figures, progress=progress)
+
+
+def open_analysis(path, *, options: Options | None = None, out=None, d: float | None = None,
+                  density: float | None = None, timestep: float | None = None, gravity: float | None = None,
+                  check_places: bool = False) -> tuple[Source, Options]:
+    """The source and its resolved options, every check of :func:`analyze` done (InputError)
+    and nothing written: so that several inputs are all checked before any is measured."""
     options = options or Options()
     check_options(options)
     src = open_source(path, d=d, density=density, timestep=timestep, gravity=gravity, out=out)
@@ -414,6 +424,11 @@ def analyze(path, *, options: Options | None = None, out=None, d: float | None =
     for line in unused:                     # an option given and not used: said where it is seen
         print(f"siloflow: warning: {line}", file=sys.stderr)
     src.notes += opts.region_notes + shared_squares(opts, src) + unused
+    return src, opts
+
+
+def analyze_source(src: Source, opts: Options, *, figures: bool = True, progress: bool = False) -> Report:
+    """:func:`analyze` of a source that :func:`open_analysis` opened and checked."""
     res = measure(src, opts, progress=progress)
     src.notes += few_g_centres(res)
     data = report(src, res)

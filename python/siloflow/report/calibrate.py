@@ -76,11 +76,16 @@ def number_density(phi: float, dimension: int) -> float:
     return phi / particle_volume(dimension)
 
 
-def fit_profile_width(heights, variance, variance_err=None) -> Value:
+def fit_profile_width(heights, variance, variance_err=None, block_variance=None) -> Value:
     """``b`` of ``var(z) = 2 b z + c``, the growth of the velocity profile's variance with
     height, by weighted least squares (weights 1/err²; unweighted where the errors are not all
-    finite and positive). The error is the fit's, scaled by sqrt(chi²/dof) when that exceeds 1.
-    Needs at least two heights with a finite variance (three for an error)."""
+    finite and positive). The error is the fit's, scaled by sqrt(chi²/dof) when that exceeds 1,
+    or, with ``block_variance`` (blocks x heights: each time block's variances, as
+    :class:`~siloflow.analysis.VelocityProfile` keeps them), the standard error of the same fit
+    made block by block, where that is larger: the heights' variances share their flow's
+    fluctuations, which the fit, taking them as independent, leaves out (one run's fit error
+    was 0.6 of the spread of b between seeds). Needs at least two heights with a finite
+    variance (three for an error)."""
     z = np.asarray(heights, dtype=np.float64)
     v = np.asarray(variance, dtype=np.float64)
     e = None if variance_err is None else np.asarray(variance_err, dtype=np.float64)
@@ -105,6 +110,15 @@ def fit_profile_width(heights, variance, variance_err=None) -> Value:
         err = math.sqrt(cov[0, 0] * scale)
     else:
         err = float("nan")
+    if block_variance is not None:
+        per_block = []
+        for bv in np.asarray(block_variance, dtype=np.float64)[:, ok]:
+            good = np.isfinite(bv)
+            if len(np.unique(z[good])) >= 2:
+                Ab, wb = A[good], w[good]
+                per_block.append(np.linalg.solve(Ab.T @ (Ab * wb[:, None]), (Ab * wb[:, None]).T @ bv[good])[0])
+        if len(per_block) >= 2:
+            err = max(err, float(np.std(per_block, ddof=1) / math.sqrt(len(per_block))))
     return Value(float(beta[0]), err, "d")
 
 
@@ -168,7 +182,7 @@ MIN_B_S = 0.05
 def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None, phi_ref: float,
               phi_void: float, phi_spot: float, heights, variance, variance_err, b_p: Value,
               spot_radius: float, spot_dz: float, spot_rule: str = "midpoint",
-              kappa_spots: int = 100_000, spot_dimension: int = 2) -> Calibration:
+              kappa_spots: int = 100_000, spot_dimension: int = 2, block_variance=None) -> Calibration:
     """docs/calibration.md §6 from a reference's measurements: the void rate from its ``discharge``
     (:func:`discharge_2d`: the void run is 2D), the spot discharge the same way for a 2D spot
     run and the reference's own for a 3D one (``spot_dimension = 3``, which needs a 3D
@@ -188,7 +202,7 @@ def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None
     else:
         spot_q = discharge_2d(discharge.value, reference_dimension, depth=depth, phi_ref=phi_ref,
                               phi_model=phi_spot, q_ref_err=discharge.error)
-    b_ref = fit_profile_width(heights, variance, variance_err)
+    b_ref = fit_profile_width(heights, variance, variance_err, block_variance)
     b_s = Value(b_ref.value, b_ref.error, "d")
     if not b_s.value > MIN_B_S:
         notes.append(f"fitted b = {b_ref.text()} d is below {MIN_B_S} d; the spot run uses b_s = {MIN_B_S} d")

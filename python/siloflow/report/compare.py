@@ -631,7 +631,7 @@ def calibrate_from(ref: ModelRun, scn: Scenario, kappa_spots: int = 100_000, spo
         discharge=Value(q.rate, q.rate_err, "particles/tau"), reference_dimension=ref.dimension,
         depth=ref.depth, phi_ref=ref.phi, phi_void=number_to_phi(1.0 / LATTICE_H),
         phi_spot=scn.particles.packing_fraction if scn.dimension == 2 else 0.80,
-        heights=vp.heights, variance=vp.variance, variance_err=vp.variance_err,
+        heights=vp.heights, variance=vp.variance, variance_err=vp.variance_err, block_variance=vp.block_variance,
         b_p=Value(dif.b_p, dif.b_p_err, "d"), spot_radius=scn.spot.radius, spot_dz=scn.spot.dz,
         spot_rule=scn.spot.rule, kappa_spots=kappa_spots, spot_dimension=spot_dimension)
 
@@ -768,12 +768,16 @@ DEMO_REFINE_SEEDS = 0
 def demo(out="runs/demo", *, threads: int | None = None, force: bool = True, progress: bool = True,
          refine_seeds: int = DEMO_REFINE_SEEDS) -> CompareResult:
     """``compare`` on the built-in ``demo-silo`` (a few minutes on 2 cores). ``out`` may hold a
-    previous comparison, or a previous siloflow run (what ``make demo`` wrote before it ran the
-    comparison): with ``force`` either is replaced. A demo that was interrupted there goes on
-    where it stopped (``compare --resume``)."""
+    previous comparison, which ``force`` replaces; the default ``runs/demo`` may also hold the
+    run an old ``make demo`` wrote there before it ran the comparison. Any other run directory is
+    refused: ``demo --out`` pointed at a user's run would delete it. A demo that was interrupted
+    goes on where it stopped (``compare --resume``)."""
     out = Path(out)
     if force and (out / RUN_MARKER).is_file() and not (out / MARKER).exists():
-        prepare_out_dir(out, True)            # an old run directory: replaced, as run --force does
+        if out.resolve() != Path("runs/demo").resolve():
+            raise InputError(f"--out {out}: holds a siloflow run, not a comparison; the demo replaces only a "
+                             "previous comparison (give another --out, or remove the run first)")
+        prepare_out_dir(out, True)            # make demo's old run there: replaced, as run --force does
     scenario = load_scenario("demo-silo")
     options = dict(threads=threads, progress=progress, refine_seeds=refine_seeds)
     if force and resume_problem(out, comparison_inputs(scenario, None, options)) is None:

@@ -41,6 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from siloflow.errors import InputError
 from siloflow.scenario import load_scenario, read_toml
+from siloflow.scenario.files import builtin_over_folder
 from siloflow.scenario.overrides import is_value_key
 
 Scalar = Union[bool, int, float, str]  # bool first: pydantic's strict union keeps TOML's types
@@ -144,6 +145,8 @@ def base_scenario(scenario: str, base_dir: str | Path = ".") -> str:
     path = Path(scenario)
     if not path.is_absolute():
         path = (Path(base_dir) / path).resolve()
+    if builtin_over_folder(scenario, path):    # as siloflow run takes it: a run's --out is no scenario
+        return scenario
     if path.exists() or path.suffix == ".toml" or "/" in scenario:
         return str(path)
     return scenario

@@ -30,7 +30,7 @@ def model_figures(run) -> dict:
     n = number_density(run.phi, run.dimension)
     flux_factor = 1.0 / (n * (run.depth if run.dimension == 3 else 1.0))
     try:
-        b = fit_profile_width(vp.heights, vp.variance, vp.variance_err)
+        b = fit_profile_width(vp.heights, vp.variance, vp.variance_err, vp.block_variance)
     except ValueError:
         b = Value(float("nan"))
     fit = interval_correlation_fit(run)

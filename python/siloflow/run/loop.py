@@ -122,6 +122,26 @@ def snapshot_times(scenario: Scenario) -> np.ndarray:
     return times
 
 
+def check_room(out: Path, scenario: Scenario, model, n_frames: int) -> None:
+    """InputError where the frames alone (uncompressed: positions, and DEM's velocities) would
+    not fit in the space free where ``out`` goes: a run that filled the disk stopped there, hours
+    in (a 1e6 d wide void silo wrote 53 GB in 3 minutes)."""
+    if getattr(model, "pouring", False):      # DEM's bed, still to be poured
+        from siloflow.models.dem import particle_count
+        n = particle_count(scenario)
+    else:
+        n = len(model.positions())
+    need = n_frames * n * scenario.effective_dimension * 8 * (2 if getattr(model, "has_velocities", False) else 1)
+    where = Path(out).absolute()
+    while not where.exists():
+        where = where.parent
+    free = shutil.disk_usage(where).free
+    if need > free:
+        raise InputError(f"run.snapshot_interval, run.duration: {n_frames} frames of {n:,} particles make about "
+                         f"{need / 1e9:.3g} GB of trajectory, more than the {free / 1e9:.3g} GB free in {where}; "
+                         "raise run.snapshot_interval, shorten run.duration, or free some space")
+
+
 def frames(model, times: Iterable[float]) -> Iterator[Frame]:
     """Advance ``model`` through ``times`` and yield a :class:`Frame` at each: a trajectory in
     memory, for analyses and tests that need finer snapshots than are worth writing to disk."""
@@ -147,12 +167,14 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     checkpoint = _resume_checkpoint(scenario, out, toml_text, force) if resume else None
     # input errors surface before any output exists
     try:
-        model = build_model(scenario, threads=threads, checkpoint=checkpoint)
+        model = build_model(scenario, threads=threads, checkpoint=checkpoint, progress=progress)
     except (KeyError, TypeError, ValueError) as exc:
         if checkpoint is None:
             raise
         raise InputError(f"{checkpoint['path']}: not a usable {scenario.model} checkpoint ({exc!r})") from None
     n_frames = len(snapshot_times(scenario))
+    if checkpoint is None:
+        check_room(out, scenario, model, n_frames)
     done = finished_summary(out, toml_text) if checkpoint is not None and int(checkpoint["meta"]["frames"]) == n_frames \
         else None
     if done is not None:            # nothing to resume: the files stay as the run left them

@@ -37,12 +37,18 @@ def read_toml(text: str, source: str) -> dict[str, Any]:
         raise InputError(f"{source}: malformed TOML: {exc}") from None
 
 
+def builtin_over_folder(name_or_path: str, path: Path | None = None) -> bool:
+    """Whether ``name_or_path`` is a built-in's name and ``path`` (default: it, here) a folder:
+    a folder of that name (a run's --out, say) is no scenario, so the built-in is meant."""
+    path = Path(name_or_path) if path is None else path
+    return path.is_dir() and "/" not in name_or_path and (builtin_dir() / f"{name_or_path}.toml").is_file()
+
+
 def _read_source(name_or_path: str) -> tuple[str, str]:
     """Text and display name of a scenario given by built-in name or path."""
     path = Path(name_or_path)
     builtin = builtin_dir() / f"{name_or_path}.toml"
-    if path.is_dir() and "/" not in name_or_path and builtin.is_file():
-        # a folder of that name here (a run's --out, say) is no scenario: the built-in is meant
+    if builtin_over_folder(name_or_path):
         return builtin.read_text(encoding="utf-8"), f"{name_or_path} (built-in)"
     if path.is_dir():
         raise InputError(f"{path}: is a directory, not a scenario file")

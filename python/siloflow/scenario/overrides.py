@@ -1,4 +1,5 @@
-"""``--set KEY=VALUE`` overrides: dotted keys of the scenario file, values read as TOML."""
+"""``--set KEY=VALUE`` overrides: dotted keys of the scenario file, values read as TOML (an
+inline table sets the keys it names, as their dotted keys would)."""
 
 from __future__ import annotations
 
@@ -58,5 +59,18 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str = "t
             if not isinstance(got, dict):
                 raise InputError(f"--set {text!r}: {source} gives {prefix} as a value ({got!r}), not a table")
             table = got
-        table[parts[-1]] = value
+        old = table.get(parts[-1])
+        if isinstance(value, dict) and isinstance(old, dict):
+            _merge(old, value)   # {width=3} sets container.width: the table's other keys stay
+        else:
+            table[parts[-1]] = value
     return data
+
+
+def _merge(table: dict[str, Any], value: dict[str, Any]) -> None:
+    """Set the keys of the inline table ``value`` in ``table``, nested tables key by key."""
+    for k, v in value.items():
+        if isinstance(v, dict) and isinstance(table.get(k), dict):
+            _merge(table[k], v)
+        else:
+            table[k] = v

@@ -117,7 +117,9 @@ class Dem(_Section):
     mu_floor: NonNegative | None = None  # the floor's and the orifice rim's
     dt: Positive = 1e-4
     gravity: NonNegative = 1.0
-    skin: Positive = 0.1  # Verlet skin (d); the list is rebuilt when a particle moves skin/2
+    # Verlet skin (d); the list is rebuilt when a particle moves skin/2. At most 1 d: a wider one
+    # lists pairs far beyond contact (1e3 d listed every pair and poured 11 particles a second)
+    skin: Annotated[float, Field(gt=0, le=1.0)] = 0.1
     max_overlap: Fraction = 0.1  # stop the run (exit 1) when an overlap exceeds this fraction of d
     pour_low: Positive | None = None  # insertion region (docs/physics.md §4); default 1.25 fill_height
     pour_high: Positive | None = None  # default pour_low + max(10, fill_height / 8)
@@ -468,7 +470,7 @@ def validate(data: dict[str, Any], source: str = "scenario", *, fill_height_give
         rules = _start_state(scn, fill_height_given) + _consistency(scn)
         lines += [p for p in rules if not reported & _keys_named(p)]
     if lines:
-        err = InputError(_join(source, lines))
+        err = InputError(join_problems(source, lines))
         err.problems = (source, lines)     # for callers that list them among their own (sweep files)
         raise err
     return scn.resolved()
@@ -509,7 +511,8 @@ def _keys_named(message: str) -> set[str]:
     return {k for k in schema_keys() if re.search(rf"(?<![\w.]){re.escape(k)}(?![\w])", message)}
 
 
-def _join(source: str, lines: list[str]) -> str:
+def join_problems(source: str, lines: list[str]) -> str:
+    """The problems of `source` as one message: a line, or their count and one a line."""
     if len(lines) == 1:
         return f"{source}: {lines[0]}"
     return f"{source}: {len(lines)} problems:\n" + "\n".join(f"  {line}" for line in lines)
