@@ -123,3 +123,7 @@ def test_a_blow_up_while_the_bed_settles_is_named_as_settling(tmp_path, capsys):
     assert main(["run", "dem-quick", "--set", 'dem.contact="hooke"', "--set", "dem.dt=0.0025",
                  "--out", str(tmp_path / "r"), "--quiet"]) == 1
     assert "run failed: settling failed: an overlap reached" in capsys.readouterr().err
+    # the pour's checkpoint is kept, and the log, which has no frame yet, says why
+    assert (tmp_path / "r" / "checkpoint.npz").is_file()
+    log = (tmp_path / "r" / "log.txt").read_text().splitlines()
+    assert log[0].startswith("# siloflow ") and "settling failed: an overlap reached" in log[-1], log

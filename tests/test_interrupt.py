@@ -34,6 +34,9 @@ def test_ctrl_c_in_one_long_snapshot_interval(tmp_path, sig):
     took = time.monotonic() - sent
     assert rc == 130 and "interrupted" in proc.stderr.read()
     assert took < 5, f"answered after {took:.1f} s"
+    # the log says why the run has fewer rows than it asked for
+    assert (out / "log.txt").read_text().splitlines()[-1].startswith("# stopped at step "), (out / "log.txt").read_text()
+    assert "interrupted" in (out / "log.txt").read_text().splitlines()[-1]
 
 
 def test_a_stop_amid_frame_writing_is_not_swallowed(tmp_path):

@@ -37,7 +37,7 @@ def test_an_out_that_cannot_be_made_is_refused(command, where, void_run, tmp_pat
 
 def test_an_h5md_export_into_a_file_path_is_refused(void_run, tmp_path, capsys):
     (tmp_path / "afile").write_text("")
-    for out, expect in ((tmp_path / "afile" / "x.h5", "cannot write it: its folder"),
+    for out, expect in ((tmp_path / "afile" / "x.h5", f"cannot write it: {tmp_path / 'afile'}: exists and is not a directory"),
                         (tmp_path, "is a directory; give a file name")):
         assert main(["export", str(void_run), "--format", "h5md", "--out", str(out)]) == 2
         assert f"--out {out}: {expect}" in capsys.readouterr().err
@@ -167,7 +167,8 @@ def test_a_lammps_export_makes_its_folder_and_never_leaves_half_a_dump(void_run,
     assert (tmp_path / "new" / "d.dump").is_file()
     (tmp_path / "afile").write_text("")
     assert main(["export", str(void_run), "--format", "lammps", "--out", str(tmp_path / "afile" / "d")]) == 2
-    assert f"--out {tmp_path / 'afile' / 'd'}: cannot write it: its folder" in capsys.readouterr().err
+    assert f"--out {tmp_path / 'afile' / 'd'}: cannot write it: {tmp_path / 'afile'}: exists and is not a directory" \
+        in capsys.readouterr().err
 
     def frames_then_a_failure():
         yield from list(open_trajectory(void_run))[:2]
@@ -321,11 +322,12 @@ def test_an_empty_out_is_refused(capsys):
 
 
 @pytest.mark.skipif(not __import__("os").path.isdir("/proc/self"), reason="needs Linux's /proc")
-@pytest.mark.parametrize("fmt", ["h5md", "lammps"])
-def test_an_export_into_a_folder_that_takes_no_file_is_refused(fmt, void_run, capsys):
+@pytest.mark.parametrize("fmt, out", [("h5md", "/proc/x.silo-export"), ("lammps", "/proc/x.silo-export"),
+                                      ("vtk", "/proc"), ("vtk", "/proc/x.silo-export")])
+def test_an_export_into_a_folder_that_takes_no_file_is_refused(fmt, out, void_run, capsys):
     """/proc lets root pass every permission check and still makes no file: refused naming
-    --out and why, not h5py's "Unable to synchronously create file"."""
-    out = "/proc/x.silo-export"
+    --out and why, not h5py's "Unable to synchronously create file" (nor, for VTK's folder of
+    files, the first frame's file name)."""
     assert main(["export", str(void_run), "--format", fmt, "--out", out]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"siloflow: error: --out {out}: ") and err.count("\n") == 1, err

@@ -113,6 +113,9 @@ def _checked_out_dir(path: Path, option: str) -> Path:
             raise InputError(f"{option} {path}: exists and is not a directory")
         if not os.access(path, os.W_OK | os.X_OK):
             raise InputError(f"{option} {path}: cannot write in this directory (permission denied)")
+        why = _unwritable(path)
+        if why:
+            raise InputError(f"{option} {path}: cannot write a file in this directory ({why})")
         return path
     parent = path.absolute().parent
     while not parent.exists():
@@ -121,7 +124,21 @@ def _checked_out_dir(path: Path, option: str) -> Path:
         raise InputError(f"{option} {path}: cannot create it: {parent} is a file, not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise InputError(f"{option} {path}: cannot create it: no permission to write in {parent}")
+    why = _unwritable(parent)
+    if why:
+        raise InputError(f"{option} {path}: cannot create it: cannot write a file in {parent} ({why})")
     return path
+
+
+def _unwritable(folder: Path) -> str | None:
+    """Why no file can be written in ``folder``, or None. Permissions say yes to root everywhere:
+    a file made and dropped at once (unnamed where the file system allows) finds what they do
+    not (/proc, a read-only file system, a full one)."""
+    try:
+        tempfile.TemporaryFile(dir=folder).close()
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
 
 
 def make_out_dir(path: str | os.PathLike, option: str = "--out") -> Path:
@@ -146,16 +163,6 @@ def check_out_file(path: str | os.PathLike, option: str = "--out") -> Path:
         raise InputError(f"{option} {path}: is a directory; give a file name")
     try:
         check_out_dir(path.parent, option)
-    except InputError:
-        raise InputError(f"{option} {path}: cannot write it: its folder {path.parent} cannot be made "
-                         "(a file is in the way, or no permission)") from None
-    parent = path.parent
-    if parent.is_dir():
-        # permissions say yes to root everywhere: a file made and dropped at once (unnamed where the
-        # file system allows) finds what they do not (/proc, a read-only file system, a full one)
-        try:
-            tempfile.TemporaryFile(dir=parent).close()
-        except OSError as exc:
-            raise InputError(f"{option} {path}: cannot write a file in {parent} "
-                             f"({exc.strerror or exc})") from None
+    except InputError as exc:       # what is wrong with its folder, named after the file
+        raise InputError(f"{option} {path}: cannot write it: {str(exc).removeprefix(option + ' ')}") from None
     return path

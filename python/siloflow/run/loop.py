@@ -239,7 +239,39 @@ def run_or_reuse(scenario: Scenario, run_dir: Path, *, threads: int | None = Non
 
 def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: dict | None,
               progress: bool) -> dict:
-    """The run loop proper, writing into ``out`` (which exists, empty unless resuming)."""
+    """The run loop proper, writing into ``out`` (which exists, empty unless resuming); a run
+    that fails or is stopped says why at the end of its ``log.txt`` (a failed pour has only that)."""
+    try:
+        return _run_loop(out, scenario, model, toml_text, checkpoint, progress)
+    except RunError as exc:
+        _log_stop(out, scenario, model, f"run failed: {exc}")
+        raise
+    except KeyboardInterrupt:
+        _log_stop(out, scenario, model, "interrupted (Ctrl-C or SIGTERM)")
+        raise
+
+
+def _log_header(scenario: Scenario, model) -> str:
+    ids = getattr(model, "ids", None)           # (a DEM bed still being poured has none yet)
+    count = "its bed not poured yet" if ids is None else f"{len(ids)} particles"
+    return (f"# siloflow {__version__} {scenario.model} model, scenario {scenario.name}, "
+            f"seed {scenario.seed}, {count}\n")
+
+
+def _log_stop(out: Path, scenario: Scenario, model, why: str) -> None:
+    """Append why the run stopped to ``out/log.txt`` (created, with its header, if the run
+    stopped before its first frame). A log that cannot be written does not hide the reason."""
+    log = out / "log.txt"
+    try:
+        head = "" if log.exists() else _log_header(scenario, model)
+        with open(log, "a", encoding="utf-8") as fh:
+            fh.write(f"{head}# stopped at step {model.step}: {why}\n")
+    except OSError:
+        pass
+
+
+def _run_loop(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: dict | None,
+              progress: bool) -> dict:
     can_checkpoint = hasattr(model, "checkpoint_state")
     times = snapshot_times(scenario)
     params = {"d_m": scenario.units.d, "density_kg_m3": scenario.units.density,
@@ -269,8 +301,7 @@ def _run_into(out: Path, scenario: Scenario, model, toml_text: str, checkpoint: 
     with open_traj() as traj, open(out / "log.txt", "w", encoding="utf-8") as log, \
             Progress(float(times[-1]), scenario.name, unit="tau", enabled=progress) as bar:
         if log_head is None:
-            log.write(f"# siloflow {__version__} {scenario.model} model, scenario {scenario.name}, "
-                      f"seed {scenario.seed}, {len(model.ids)} particles\n")
+            log.write(_log_header(scenario, model))
             if checkpoint is not None:
                 log.write(f"# resumed the pour from {CHECKPOINT} at pour step {checkpoint['meta']['step']}\n")
             log.write(f"# {'step':>10} {'time':>10} {'inside':>9} {'discharged':>10} {'wall_s':>9}\n")
