@@ -26,6 +26,7 @@ against DEM's last frame.
 
     .venv/bin/python benchmarks/spot_vs_dem.py                       # both beds, 1 thread
     .venv/bin/python benchmarks/spot_vs_dem.py --beds 20k --repeat 2 --relax-every 1,4,8
+    .venv/bin/python benchmarks/spot_vs_dem.py --beds 20k --repeat 3 --threads 1,2   # both, interleaved
 """
 
 from __future__ import annotations
@@ -132,10 +133,50 @@ def load_average() -> float:
     return os.getloadavg()[0]
 
 
+def within(per_rep: dict, a, b) -> list[float]:
+    """The ratios time(a) / time(b) of the repetitions that ran both."""
+    return [per_rep[a][r] / t for r, t in per_rep.get(b, {}).items() if r in per_rep.get(a, {})]
+
+
+def timed_run(args, work: Path, name: str, n: int, top: float, label: str, scenario: str, sets: list[str],
+              window: dict, threads: int, rep: int) -> dict | None:
+    """One model's figure in one repetition: DEM once, a spot model the median of ``--spot-runs``
+    runs of the same bits (the last one's files kept); None where siloflow failed."""
+    out = work / f"{name}-{label.replace(' ', '-').replace('=', '')}-t{threads}"
+    load0 = load_average()
+    t0 = time.perf_counter()
+    timed = []
+    for _ in range(1 if label == "dem" else max(1, args.spot_runs)):
+        proc = siloflow(args.siloflow, scenario, out, sets, threads)
+        if proc.returncode != 0:
+            print(f"{name} {label} ({threads} threads): siloflow failed ({proc.returncode}): {proc.stderr.strip()}",
+                  file=sys.stderr)
+            return None
+        timed.append(cost(log_rows(out), **window))
+    per, drained, wall = sorted(timed)[len(timed) // 2]
+    summary = json.loads((out / "summary.json").read_text())
+    row = {"bed": name, "particles": n, "model": label, "threads": threads, "rep": rep, "s_per_drained": per,
+           "drained": drained, "wall_s": wall, "process_s": time.perf_counter() - t0,
+           "load": (load0 + load_average()) / 2,
+           "s_per_drained_each": [t[0] for t in timed], **validity(out, top)}
+    if scenario == "spot-silo-3d":
+        figs = summary["model_figures"]
+        row["steps_per_spot"] = figs["spot_steps"] / max(1, figs["spots"])
+        row["drained_per_spot"] = summary["discharged"] / max(1, figs["spots"])
+    spread = (f", of {len(timed)}: {min(t[0] for t in timed) * 1e3:.3f}-{max(t[0] for t in timed) * 1e3:.3f}"
+              if len(timed) > 1 else "")
+    print(f"{name} {label:>16} {threads}t rep {rep}: {per * 1e3:9.3f} ms/drained ({drained} drained in "
+          f"{wall:.1f} s{spread}), overlapping > 0.1 d {100 * row['overlap_fraction']:.3f} %, phi column "
+          f"{row['phi_column']:.4f}, band {row['phi_band']:.4f}, load {row['load']:.2f}", flush=True)
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--beds", default="20k,55k", help="20k and/or 55k (default both)")
-    ap.add_argument("--threads", type=int, default=1, help="threads of each model (default 1)")
+    ap.add_argument("--threads", default="1", help="threads of each model, or a comma-separated list (e.g. 1,2): "
+                    "every repetition then runs each count in turn, so that each model's gain from its "
+                    "cores is measured within one moment of the VM (default 1)")
     ap.add_argument("--dem-tau", type=float, default=2.5, help="DEM run length in tau (default 2.5)")
     ap.add_argument("--skip-tau", type=float, default=1.0, help="DEM transient left out (tau, default 1)")
     ap.add_argument("--spot-drain", type=int, default=2000, help="particles the spot runs drain (default 2000)")
@@ -143,8 +184,8 @@ def main() -> None:
     ap.add_argument("--relax-every", default="", help="comma-separated spot.relax_every values to run "
                     "(default: the engine's default only, the key not set)")
     ap.add_argument("--repeat", type=int, default=1,
-                    help="repetitions, each DEM then the spot runs (default 1; reported: the median "
-                         "of the ratios within repetitions, and the best times)")
+                    help="repetitions, each DEM then the spot runs at each thread count (default 1; "
+                         "reported: the median of the ratios within repetitions, and the best times)")
     ap.add_argument("--spot-runs", type=int, default=3,
                     help="spot runs in each repetition, their median its figure (default 3: a spot run "
                          "takes 2-8 s, which the VM's bursts of stolen time can stretch by a third)")
@@ -159,6 +200,7 @@ def main() -> None:
           f"load {load_average():.2f} at start; work in {work}")
     beds = make_beds(work, args.beds.split(","))
     everies = [int(k) for k in args.relax_every.split(",") if k] or [None]
+    thread_counts = [int(t) for t in args.threads.split(",") if t]
     results = []
     for name, (bed, top, n) in beds.items():
         base = [f"particles.from={bed}", f"container.fill_height={top!r}"]
@@ -173,55 +215,43 @@ def main() -> None:
             runs.append((label, "spot-silo-3d", spot + extra, {"skip_drained": args.skip_drained}))
         best, per_rep = {}, {}
         for rep in range(args.repeat):
-            for label, scenario, sets, window in runs:
-                out = work / f"{name}-{label.replace(' ', '-').replace('=', '')}"
-                load0 = load_average()
-                t0 = time.perf_counter()
-                # the same run (the same bits) again: the median of its times, the last one's files
-                timed = []
-                for _ in range(1 if label == "dem" else max(1, args.spot_runs)):
-                    proc = siloflow(args.siloflow, scenario, out, sets, args.threads)
-                    if proc.returncode != 0:
-                        break
-                    timed.append(cost(log_rows(out), **window))
-                if proc.returncode != 0:
-                    print(f"{name} {label}: siloflow failed ({proc.returncode}): {proc.stderr.strip()}", file=sys.stderr)
+            for threads in thread_counts:
+                for label, scenario, sets, window in runs:
+                    key = (label, threads)
+                    row = timed_run(args, work, name, n, top, label, scenario, sets, window, threads, rep)
+                    if row is None:
+                        continue
+                    results.append(row)
+                    per_rep.setdefault(key, {})[rep] = row["s_per_drained"]
+                    if key not in best or row["s_per_drained"] < best[key]["s_per_drained"]:
+                        best[key] = row
+        for threads in thread_counts:
+            dem = best.get(("dem", threads))
+            if dem is None:
+                continue
+            print(f"--- {name} ({n} particles, {threads} thread(s)), best of {args.repeat} "
+                  f"(and DEM / this within each repetition, run side by side: the VM's clock wanders):")
+            for (label, t), row in best.items():
+                if t != threads:
                     continue
-                per, drained, wall = sorted(timed)[len(timed) // 2]
-                summary = json.loads((out / "summary.json").read_text())
-                row = {"bed": name, "particles": n, "model": label, "rep": rep, "s_per_drained": per,
-                       "drained": drained, "wall_s": wall, "process_s": time.perf_counter() - t0,
-                       "load": (load0 + load_average()) / 2,
-                       "s_per_drained_each": [t[0] for t in timed], **validity(out, top)}
-                if scenario == "spot-silo-3d":
-                    figs = summary["model_figures"]
-                    row["steps_per_spot"] = figs["spot_steps"] / max(1, figs["spots"])
-                    row["drained_per_spot"] = summary["discharged"] / max(1, figs["spots"])
-                spread = (f", of {len(timed)}: {min(t[0] for t in timed) * 1e3:.3f}-{max(t[0] for t in timed) * 1e3:.3f}"
-                          if len(timed) > 1 else "")
-                print(f"{name} {label:>16} rep {rep}: {per * 1e3:9.3f} ms/drained ({drained} drained in "
-                      f"{wall:.1f} s{spread}), overlapping > 0.1 d {100 * row['overlap_fraction']:.3f} %, phi column "
-                      f"{row['phi_column']:.4f}, band {row['phi_band']:.4f}, load {row['load']:.2f}", flush=True)
-                results.append(row)
-                per_rep.setdefault(label, {})[rep] = per
-                if label not in best or per < best[label]["s_per_drained"]:
-                    best[label] = row
-        dem = best.get("dem")
-        if dem is None:
-            continue
-        print(f"--- {name} ({n} particles, {args.threads} thread(s)), best of {args.repeat} "
-              f"(and DEM / this within each repetition, run side by side: the VM's clock wanders):")
-        for label, row in best.items():
-            ratio = dem["s_per_drained"] / row["s_per_drained"]
-            dphi = (row["phi_column"] / dem["phi_column"] - 1.0) * 100
-            pairs = [per_rep["dem"][r] / t for r, t in per_rep[label].items() if r in per_rep["dem"]]
-            # the figure is the median of the ratios within repetitions (run side by side); the
-            # ratio of the two bests pairs runs from different moments of the VM's clock
-            within = (f"DEM/this {np.median(pairs):8.1f}x (median within repetitions, {min(pairs):.1f}-"
-                      f"{max(pairs):.1f}x; of the bests {ratio:.1f}x)" if len(pairs) > 1 else f"DEM/this {ratio:8.1f}x")
-            print(f"  {label:>16}: {row['s_per_drained'] * 1e3:9.3f} ms/drained (best), {within}, "
-                  f"overlapping {100 * row['overlap_fraction']:.3f} %, phi column {row['phi_column']:.4f} "
-                  f"({dphi:+.2f} % vs DEM), band {row['phi_band']:.4f}")
+                ratio = dem["s_per_drained"] / row["s_per_drained"]
+                dphi = (row["phi_column"] / dem["phi_column"] - 1.0) * 100
+                pairs = within(per_rep, ("dem", threads), (label, threads))
+                # the figure is the median of the ratios within repetitions (run side by side); the
+                # ratio of the two bests pairs runs from different moments of the VM's clock
+                ratios = (f"DEM/this {np.median(pairs):8.1f}x (median within repetitions, {min(pairs):.1f}-"
+                          f"{max(pairs):.1f}x; of the bests {ratio:.1f}x)" if len(pairs) > 1 else f"DEM/this {ratio:8.1f}x")
+                print(f"  {label:>16}: {row['s_per_drained'] * 1e3:9.3f} ms/drained (best), {ratios}, "
+                      f"overlapping {100 * row['overlap_fraction']:.3f} %, phi column {row['phi_column']:.4f} "
+                      f"({dphi:+.2f} % vs DEM), band {row['phi_band']:.4f}")
+        if len(thread_counts) > 1:
+            lo, hi = thread_counts[0], thread_counts[-1]
+            print(f"--- {name}: each model's gain from {lo} to {hi} threads (time at {lo} / time at {hi}, "
+                  f"within each repetition):")
+            for label in dict.fromkeys(label for label, _, _, _ in runs):
+                gains = within(per_rep, (label, lo), (label, hi))
+                if gains:
+                    print(f"  {label:>16}: {np.median(gains):.2f}x (median; {', '.join(f'{g:.2f}' for g in gains)})")
     (work / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     print(f"results: {work / 'results.json'}; load {load_average():.2f} at the end")
 
