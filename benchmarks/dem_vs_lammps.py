@@ -54,7 +54,7 @@ from siloflow.scenario import load_scenario
 
 from machine import describe  # benchmarks/machine.py
 
-# The reference bed lives beside the repository, in the project's shared/ folder (see its README).
+# The reference bed, in the repository (beds/README.md).
 BED = str(Path(__file__).resolve().parents[1] / "beds" / "settled_20k.data.xz")
 WIDTH, DEPTH = 50.0, 8.0
 ORIFICE_RADIUS = 4.0
