@@ -127,3 +127,8 @@ def test_a_blow_up_while_the_bed_settles_is_named_as_settling(tmp_path, capsys):
     assert (tmp_path / "r" / "checkpoint.npz").is_file()
     log = (tmp_path / "r" / "log.txt").read_text().splitlines()
     assert log[0].startswith("# siloflow ") and "settling failed: an overlap reached" in log[-1], log
+    # and what reads the run says it failed (resuming would fail again), not that it was stopped
+    assert main(["export", str(tmp_path / "r"), "--format", "lammps"]) == 2
+    err = capsys.readouterr().err
+    assert "it failed while settling its bed" in err and "settling failed: an overlap reached" in err, err
+    assert "--resume" not in err and "--force" in err, err

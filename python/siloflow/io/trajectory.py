@@ -198,5 +198,20 @@ def _no_frames_yet(path: str) -> str | None:
     if isinstance(pour, dict) and pour.get("phase") in ("pouring", "settling"):
         while_ = (f" while pouring its bed ({pour['inserted']} particles in)" if pour["phase"] == "pouring"
                   and isinstance(pour.get("inserted"), int) else f" while {pour['phase']} its bed")
+    failed = _failure(run)
+    if failed:                       # (resuming would meet the same failure: the input must change)
+        return (f"{run}: the run has no frames: it failed{while_}, before its first snapshot ({failed}); "
+                f"fix the cause and start it again with: siloflow run SCENARIO --out {shlex.quote(run)} --force")
     return (f"{run}: the run has no frames yet: it was stopped{while_}, before its first snapshot; continue it "
             f"with: siloflow run {scenario} --out {shlex.quote(run)} --resume")
+
+
+def _failure(run: str) -> str | None:
+    """Why the run in folder ``run`` failed, as the last line of its log.txt says (siloflow.run), or None."""
+    try:
+        with open(os.path.join(run, "log.txt"), encoding="utf-8", errors="replace") as fh:
+            last = fh.read()[-4096:].rstrip("\n").rsplit("\n", 1)[-1]
+    except OSError:
+        return None
+    head, sep, why = last.partition(": run failed: ")
+    return why.strip() if sep and head.startswith("# stopped at step ") else None
