@@ -127,6 +127,10 @@ def test_the_linear_detrend_of_y_is_in_y():
         frames.append(dataclasses.replace(f, positions=f.positions[:, [1, 0, 2]], box=f.box[[1, 0, 2]]))
     dif = Diffusion(WINDOW, bins=100, detrend="linear", component=1).compute(frames)
     assert abs(dif.b_p - B_P) < 4 * dif.b_p_err and dif.b_p_err < 0.05 * B_P
+    # a depth range open at both ends is the whole depth: the same fit as no range (its centre
+    # and scale were infinite, the drift terms NaN)
+    open_y = Diffusion(Window(z=WINDOW, y=(-np.inf, np.inf)), bins=100, detrend="linear", component=1).compute(frames)
+    assert np.isfinite(open_y.b_p) and open_y.b_p == pytest.approx(dif.b_p, rel=1e-9)
 
 
 def test_3d_window_with_x_range_and_particles_that_leave():

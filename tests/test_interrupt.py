@@ -47,7 +47,7 @@ def test_a_stop_amid_frame_writing_is_not_swallowed(tmp_path):
     for k in range(3):
         out = tmp_path / f"big{k}"
         cmd = [sys.executable, "-m", "siloflow.cli", "run", "void-quick", "--out", str(out), "--no-figures",
-               "--quiet", "--set", "container.fill_height=1e5", "--set", "run.duration=200"]
+               "--quiet", "--set", "container.fill_height=1e5", "--set", "run.duration=40"]   # (1.3 GB of frames: check_room)
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 60
         while not (out / "trajectory.h5").exists() and time.monotonic() < deadline:
@@ -145,3 +145,32 @@ def test_ctrl_c_while_the_spot_model_builds_its_packing(tmp_path):
     assert rc == 130 and "interrupted" in err and "panicked" not in err, err
     assert took < 3, f"answered after {took:.1f} s"
     assert not out.exists()
+
+
+@pytest.mark.parametrize("fmt", ["lammps", "vtk"])
+def test_a_stop_taken_amid_an_export_ends_it_and_writes_nothing(fmt, tmp_path, monkeypatch):
+    """The exports check for a stop between frames (h5py, reading them, may swallow the
+    KeyboardInterrupt itself: the export then ran to its end and exited 0): a stop remembered
+    by siloflow.interrupt ends the export at its next frame, and no file is left."""
+    from siloflow import interrupt
+    from siloflow.io.lammps_dump import write_dump
+    from siloflow.io.trajectory import Frame
+    from siloflow.io.vtk import write_vtk
+
+    frames = [Frame(step=k, time=float(k), positions=np.full((3, 3), float(k)), ids=np.arange(3),
+                    species=np.zeros(3, np.int32), box=np.array([[-5.0, 5.0], [-5.0, 5.0], [0.0, 10.0]]))
+              for k in range(4)]
+
+    def stop_after_two():
+        for k, f in enumerate(frames):
+            if k == 2:
+                monkeypatch.setattr(interrupt, "_requested", True)
+            yield f
+
+    with pytest.raises(KeyboardInterrupt):
+        if fmt == "lammps":
+            write_dump(stop_after_two(), tmp_path / "d.lammpstrj")
+        else:
+            write_vtk(stop_after_two(), tmp_path / "vtk")
+    left = [p.name for p in tmp_path.rglob("*") if p.is_file()]
+    assert left == [], left

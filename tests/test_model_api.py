@@ -2,6 +2,7 @@
 line does, each refusal naming what is wrong: a scenario of another model, a thread count, a time
 to advance to; a scenario's name is loaded. The calibration's profile-width fit needs two heights."""
 
+import numpy as np
 import pytest
 
 
@@ -49,8 +50,11 @@ def test_a_dem_model_drains_only_once_prepared():
         with pytest.raises(RunError, match=r"not poured yet: call prepare\(\) first"):
             use()
     m.prepare()
+    assert m.step == 0                       # t = 0: the orifice has just opened
+    before = m.positions().copy()
     m.advance_to(0.01)
-    assert m.positions().shape == (m.n_particles, 3) and m.step > 0
+    assert m.positions().shape == (m.n_particles, 3) and m.step == round(0.01 / m.dt)
+    assert np.abs(m.positions() - before).max() > 0    # the bed moved (it settled to 1e-4 ke, not to rest)
 
 
 def test_a_scenario_built_or_changed_in_code_is_checked_as_a_file_is():

@@ -331,4 +331,4 @@ def test_an_export_into_a_folder_that_takes_no_file_is_refused(fmt, out, void_ru
     assert main(["export", str(void_run), "--format", fmt, "--out", out]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"siloflow: error: --out {out}: ") and err.count("\n") == 1, err
-    assert "cannot write" in err and "Traceback" not in err and "h5py" not in err, err
+    assert ("cannot write" in err or "no permission to write" in err) and "Traceback" not in err and "h5py" not in err, err

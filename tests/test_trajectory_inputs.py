@@ -7,6 +7,7 @@ its first frame, and where an export of a file goes by default."""
 import json
 import shutil
 
+import h5py
 import numpy as np
 import pytest
 
@@ -121,6 +122,20 @@ def test_an_h5md_position_that_no_analysis_can_take_is_refused(tmp_path, capsys)
     assert refused(capsys, args, out) == (f"{half}: frame 1 (step 1, t = 1): particle id 0 has a non-finite "
                                           "position in x: NaN in some axes only (a particle that has left is NaN "
                                           "in every axis)")
+
+
+def test_an_h5md_whose_ids_or_times_do_not_fit_its_positions_is_refused(tmp_path, capsys):
+    """An external H5MD file with a species list of another length, or a NaN time: exit 2
+    naming the file and the dataset (it was a traceback from the first frame built)."""
+    for name, change in (("species", lambda f: (f.__delitem__("particles/all/species"),
+                                                f.create_dataset("particles/all/species", data=np.zeros(2, np.int32)))),
+                         ("time", lambda f: f["particles/all/position/time"].__setitem__(1, np.nan))):
+        path = h5md(tmp_path / f"{name}.h5")
+        with h5py.File(path, "r+") as f:
+            change(f)
+        args, out = analyze(path, tmp_path / name)
+        said = refused(capsys, args, out)
+        assert said.startswith(f"{path}: /particles/all/") and name in said, said
 
 
 # ------------------------------------------------------------------ ids and frames given twice

@@ -342,6 +342,8 @@ def _cmd_analyze(args) -> int:
     reports = []
     single_out = args.out if len(args.inputs) == 1 else None
     # every input opened and checked before any is measured: a bad one among several writes nothing
+    # (each holds its file open until measured: the soft limit on open files raised to fit them)
+    _room_for_open_files(len(args.inputs))
     opened, problems = [], []
     for path in args.inputs:
         try:
@@ -355,7 +357,10 @@ def _cmd_analyze(args) -> int:
         raise InputError(f"analyze: {len(problems)} of {len(args.inputs)} inputs have problems:\n"
                          + "\n".join(f"  {line}" for p in problems for line in p.splitlines()))
     for src, opts in opened:
-        rep = analyze_source(src, opts, figures=not args.no_figures, progress=not args.quiet)
+        try:
+            rep = analyze_source(src, opts, figures=not args.no_figures, progress=not args.quiet)
+        finally:                        # (its file no longer needed: the results are in rep)
+            getattr(src.trajectory, "close", lambda: None)()
         print("\n".join(rep.summary))
         print(f"  wrote {rep.files[0]}" + (f" and {len(rep.files) - 1} more files in {rep.files[0].parent}"
                                            if len(rep.files) > 1 else ""))
@@ -363,6 +368,19 @@ def _cmd_analyze(args) -> int:
     if len(reports) > 1:
         _collapse(reports, Path(args.out) if args.out else reports[0].source.out_dir, not args.no_figures)
     return 0
+
+
+def _room_for_open_files(n: int) -> None:
+    """Raise the soft limit on open files (1,024 on many systems) toward its hard limit where
+    ``n`` inputs, a few files each, would not fit under it."""
+    try:
+        import resource
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        want = 4 * n + 64
+        if soft != resource.RLIM_INFINITY and soft < want:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (want if hard == resource.RLIM_INFINITY else min(want, hard), hard))
+    except (ImportError, ValueError, OSError):
+        pass
 
 
 def collapse_verdict(check: dict) -> str:

@@ -68,8 +68,8 @@ def check_requested() -> None:
 
 @contextmanager
 def deferred_interrupt():
-    """Hold SIGINT (in the main thread) for the block: it is raised as KeyboardInterrupt by the
-    block's ``check()`` calls, or when the block ends. Elsewhere, a no-op."""
+    """Hold SIGINT and SIGTERM (in the main thread) for the block: they are raised as
+    KeyboardInterrupt by the block's ``check()`` calls, or when the block ends. Elsewhere, a no-op."""
     if threading.current_thread() is not threading.main_thread():
         yield lambda: None
         return

@@ -293,6 +293,8 @@ class Diffusion(FrameAnalysis):
             # the drift terms are in the measured component's coordinate (x, or y in 3D)
             w, box, c = self.window, snap.box, self.component
             xr = (w.x if c == 0 else w.y) or (box[c, 0], box[c, 1])
+            # an open end (a window unbounded on that side) is the box's wall there
+            xr = tuple(float(v) if np.isfinite(v) else float(box[c, k]) for k, v in enumerate(xr))
             self._xc, self._xs = 0.5 * (xr[0] + xr[1]), max(0.5 * (xr[1] - xr[0]), 1e-9)
             self._zc, self._zs = 0.5 * (w.z[0] + w.z[1]), max(0.5 * w.height, 1e-9)
             self._axis = 0.5 * (box[self.component, 0] + box[self.component, 1])

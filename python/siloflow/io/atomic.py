@@ -133,7 +133,7 @@ def _checked_out_dir(path: Path, option: str) -> Path:
 def _unwritable(folder: Path) -> str | None:
     """Why no file can be written in ``folder``, or None. Permissions say yes to root everywhere:
     a file made and dropped at once (unnamed where the file system allows) finds what they do
-    not (/proc, a read-only file system, a full one)."""
+    not (/proc, a read-only file system, one out of inodes; a full disk is check_room's)."""
     try:
         tempfile.TemporaryFile(dir=folder).close()
     except OSError as exc:

@@ -264,6 +264,12 @@ class H5MDTrajectory:
         self.has_discharge = _DIS in f
         self.times = f[self._pos]["time"][: self.n_frames] / self._time
         self.steps = f[self._pos]["step"][: self.n_frames]
+        # what Frame would refuse mid-analysis (a traceback there), named here with the file
+        for name, arr in (("id", self.ids), ("species", self.species)):
+            if len(arr) != n:
+                raise InputError(f"{self.path}: /{group}/{name} holds {len(arr)} values for {n} particles")
+        if not np.all(np.isfinite(self.times)):
+            raise InputError(f"{self.path}: /{self._pos}/time holds a value that is not a finite number")
 
     def _physical(self, f) -> None:
         """Scales of siloflow's physical-units export, or an input error saying what it is."""

@@ -41,6 +41,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from siloflow.errors import InputError
+from siloflow.interrupt import check_requested
 from siloflow.io.atomic import atomic_path, write_json
 from siloflow.io.source import UNIT_SCALES, Geometry
 from siloflow.io.trajectory import Frame
@@ -94,6 +95,7 @@ def write_dump(frames: Iterable[Frame], path: str | os.PathLike, *, constant_n: 
             raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
         with fh:
             for frame in frames:
+                check_requested()            # (h5py's reads may swallow the KeyboardInterrupt itself)
                 here, top = _write_frame(fh, frame, constant_n)
                 box = np.asarray(frame.box, dtype=np.float64)
                 floor = float(box[-1, 0]) if floor is None else floor

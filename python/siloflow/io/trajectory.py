@@ -183,25 +183,30 @@ def _no_frames_yet(path: str) -> str | None:
                 f"ends): analyse the dumps, {dumps}, or continue the run with: siloflow run {scenario} "
                 f"--engine lammps --out {shlex.quote(run)} --resume")
     checkpoint = os.path.join(run, "checkpoint.npz")
+    pour: dict | None = {}
+    if os.path.exists(checkpoint):
+        try:
+            with np.load(checkpoint, allow_pickle=False) as z:
+                meta = json.loads(str(z["meta"]))
+            pour = meta.get("pour") if int(meta["frames"]) == 0 else None
+        except Exception:                # damaged: --resume says how
+            pour = {}
+    if pour is None:                 # the checkpoint follows frames: the trajectory was there, and is gone
+        return None
+    failed = _failure(run)
+    if failed:                       # (resuming would meet the same failure: the input must change)
+        stage = next((f" while {verb} its bed" for verb, said in (("pouring", "pouring failed"),
+                                                                  ("settling", "settling failed"))
+                      if failed.startswith(said)), "")
+        return (f"{run}: the run has no frames: it failed{stage}, before its first snapshot ({failed}); "
+                f"fix the cause and start it again with: siloflow run SCENARIO --out {shlex.quote(run)} --force")
     if not os.path.exists(checkpoint):
         return (f"{run}: the run has no frames: it was stopped before its first snapshot, and before any "
                 f"checkpoint to continue from; start it again with: siloflow run {scenario} --out {shlex.quote(run)} --force")
-    try:
-        with np.load(checkpoint, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-        pour = meta.get("pour") if int(meta["frames"]) == 0 else None
-    except Exception:                # damaged: --resume says how
-        pour = {}
-    if pour is None:                 # the checkpoint follows frames: the trajectory was there, and is gone
-        return None
     while_ = ""
     if isinstance(pour, dict) and pour.get("phase") in ("pouring", "settling"):
         while_ = (f" while pouring its bed ({pour['inserted']} particles in)" if pour["phase"] == "pouring"
                   and isinstance(pour.get("inserted"), int) else f" while {pour['phase']} its bed")
-    failed = _failure(run)
-    if failed:                       # (resuming would meet the same failure: the input must change)
-        return (f"{run}: the run has no frames: it failed{while_}, before its first snapshot ({failed}); "
-                f"fix the cause and start it again with: siloflow run SCENARIO --out {shlex.quote(run)} --force")
     return (f"{run}: the run has no frames yet: it was stopped{while_}, before its first snapshot; continue it "
             f"with: siloflow run {scenario} --out {shlex.quote(run)} --resume")
 

@@ -27,7 +27,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from siloflow.errors import InputError
-from siloflow.interrupt import deferred_interrupt
+from siloflow.interrupt import check_requested, deferred_interrupt
 from siloflow.io.lammps_dump import format_rows
 from siloflow.io.trajectory import Frame
 
@@ -70,6 +70,7 @@ def write_vtk(frames: Iterable[Frame], directory: str | os.PathLike, name: str =
     try:
         datasets = []
         for k, frame in enumerate(frames):
+            check_requested()                # (h5py's reads may swallow the KeyboardInterrupt itself)
             file = f"{name}_{k:05d}.vtp"
             _write_vtp(os.path.join(staging, file), frame, binary)
             datasets.append((float(frame.time), file))
