@@ -122,16 +122,16 @@ def snapshot_times(scenario: Scenario) -> np.ndarray:
     return times
 
 
-def check_room(out: Path, scenario: Scenario, model, n_frames: int) -> None:
+def check_room(out: Path, scenario: Scenario, n_frames: int) -> None:
     """InputError where the frames alone (uncompressed: positions, and DEM's velocities) would
     not fit in the space free where ``out`` goes: a run that filled the disk stopped there, hours
-    in (a 1e6 d wide void silo wrote 53 GB in 3 minutes)."""
-    if getattr(model, "pouring", False):      # DEM's bed, still to be poured
-        from siloflow.models.dem import particle_count
-        n = particle_count(scenario)
-    else:
-        n = len(model.positions())
-    need = n_frames * n * scenario.effective_dimension * 8 * (2 if getattr(model, "has_velocities", False) else 1)
+    in (a 1e6 d wide void silo wrote 53 GB in 3 minutes). From the scenario's particle count,
+    before the model is built (a spot packing takes minutes)."""
+    from siloflow.scenario.limits import particles_needed
+
+    # (the void lattice's columns are LATTICE_DX = half a diameter apart, a particle in every other)
+    n = int(particles_needed(scenario) / (2 if scenario.model == "void" else 1))
+    need = n_frames * n * scenario.effective_dimension * 8 * (2 if scenario.model == "dem" else 1)
     where = Path(out).absolute()
     while not where.exists():
         where = where.parent
@@ -165,6 +165,9 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     out = Path(out)
     toml_text = scenario.to_toml()
     checkpoint = _resume_checkpoint(scenario, out, toml_text, force) if resume else None
+    n_frames = len(snapshot_times(scenario))
+    if checkpoint is None:
+        check_room(out, scenario, n_frames)
     # input errors surface before any output exists
     try:
         model = build_model(scenario, threads=threads, checkpoint=checkpoint, progress=progress)
@@ -172,9 +175,6 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
         if checkpoint is None:
             raise
         raise InputError(f"{checkpoint['path']}: not a usable {scenario.model} checkpoint ({exc!r})") from None
-    n_frames = len(snapshot_times(scenario))
-    if checkpoint is None:
-        check_room(out, scenario, model, n_frames)
     done = finished_summary(out, toml_text) if checkpoint is not None and int(checkpoint["meta"]["frames"]) == n_frames \
         else None
     if done is not None:            # nothing to resume: the files stay as the run left them
