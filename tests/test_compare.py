@@ -749,3 +749,15 @@ def test_compare_without_a_scenario_takes_the_demo_silo():
     """DESIGN's `compare [SCENARIO] --out DIR`: SCENARIO may be left out."""
     from siloflow.cli import _parser
     assert _parser().parse_args(["compare", "--out", "x"]).scenario == "demo-silo"
+
+
+def test_a_missing_value_read_back_from_json_is_missing_again():
+    """A fit that gives no number (a spot-size fit at its bound) is written as null: read back
+    for the report it is NaN again, "n/a", where ``text()`` raised TypeError on None and the
+    comparison stopped with a traceback after its finished marker was written."""
+    missing = Value(float("nan"), float("nan"), "d", why="at the fit's bound")
+    d = json.loads(json.dumps(missing.as_dict()))
+    assert d["value"] is None and d["error"] is None
+    assert Value(**d).text() == "n/a" and math.isnan(Value(**d).value)
+    partly = Value(**json.loads(json.dumps(Value(2.5, float("nan"), "d").as_dict())))
+    assert partly.text() == "2.5" and math.isnan(partly.error)

@@ -145,6 +145,12 @@ def test_refuses_a_void_scenario_and_a_narrow_orifice(tmp_path, capsys):
                       "--set", "run.snapshot_interval=1", "--out", str(tmp_path / "c")) == 2
     assert "run.duration: 2.5 is not a whole number of run.snapshot_interval = 1.0: LAMMPS" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
+    # fix pour's seed is a positive 32-bit integer (seed 0 poured seed 1's bed; 2^31 failed in LAMMPS)
+    for seed in (0, 2**31):
+        assert lammps_cli("dem-quick", "--set", f"seed={seed}", "--out", str(tmp_path / "d")) == 2
+        assert f"seed: LAMMPS's fix pour, which pours the bed, takes a seed from 1 to 2^31 - 1 (got {seed})" \
+            in capsys.readouterr().err
+        assert not (tmp_path / "d").exists()
 
 
 def test_np_and_launcher_need_the_lammps_engine(tmp_path, capsys):

@@ -92,6 +92,10 @@ def test_turning_analysis_on_analyses_finished_runs_without_rerunning_them(tmp_p
     assert sorted(again.ran) == ["seed=1", "seed=2"] and "b_p" in again.table
     assert [p.stat().st_mtime_ns for p in summaries] == mtimes
     assert len(list(out.glob("variants/*/analysis.json"))) == 2
+    # a damaged analysis.json is analysed again, not a traceback that stops the sweep
+    (out / "variants" / "seed=2" / "analysis.json").write_text("[1, 2")
+    third = run_sweep(path, out)
+    assert third.ran == ["seed=2"] and third.skipped == ["seed=1"] and third.table["b_p"].notna().all()
 
 
 def test_a_failing_variant_is_reported_and_the_others_finish(tmp_path, capsys):

@@ -112,6 +112,9 @@ def check_runnable(scn: Scenario) -> None:
                         f"({scn.container.fill_height}); the LAMMPS deck lifts a reinserted particle over one overlap per pass, "
                         "a climb through the whole bed, so "
                         f"--engine lammps needs run.reinsert_height >= {scn.container.fill_height + DIAMETER}")
+    if not scn.particles.from_ and not 1 <= scn.seed < 2**31:
+        problems.append(f"seed: LAMMPS's fix pour, which pours the bed, takes a seed from 1 to 2^31 - 1 "
+                        f"(got {scn.seed}); give another, or a start state with particles.from")
     if 0 < o.width < DIAMETER:
         problems.append(f"orifice.width: an orifice narrower than one diameter (got {o.width}) lets a particle "
                         "touch the rim twice, where siloflow takes the nearer point only; use orifice.width >= 1")
@@ -252,7 +255,7 @@ def pour_commands(scn: Scenario) -> str:
 # the empty box during the run has ke 0 after it, and the bed would "settle" in mid-air
 compute_modify  thermo_temp dynamic/dof yes
 region          pour block {-hw + r!r} {hw - r!r} {-hd + r!r} {hd - r!r} {low!r} {high!r} units box
-fix             pour closed pour {n} 1 {max(1, scn.seed)} region pour vol {d.pour_fraction!r} 200 diam one {DIAMETER!r} dens {DENSITY!r} {DENSITY!r} vel 0.0 0.0 0.0 0.0 0.0 id next
+fix             pour closed pour {n} 1 {scn.seed} region pour vol {d.pour_fraction!r} 200 diam one {DIAMETER!r} dens {DENSITY!r} {DENSITY!r} vel 0.0 0.0 0.0 0.0 0.0 id next
 variable        pourchunk loop {pour_chunks}
 label           pouring
 run             {POUR_CHECK} post no
@@ -581,8 +584,8 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
                     if time.perf_counter() - pruned > PRUNE_EVERY_S:
                         prune_restarts(out)
                         pruned = time.perf_counter()
-            except KeyboardInterrupt:  # Ctrl-C: stop LAMMPS too (mpirun passes SIGTERM to its ranks)
-                proc.terminate()
+            except BaseException:  # Ctrl-C, or a failure here (a full disk): stop LAMMPS too, not
+                proc.terminate()   # leave it running on its own (mpirun passes SIGTERM to its ranks)
                 proc.wait()
                 raise
         rc = proc.wait()

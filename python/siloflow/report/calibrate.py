@@ -56,6 +56,11 @@ class Value:
     unit: str = ""
     why: str = ""          # why the value is missing (NaN), where that is known
 
+    def __post_init__(self):
+        # as_dict writes a missing number as None (JSON has no NaN): read back, it is NaN again
+        self.value = float("nan") if self.value is None else self.value
+        self.error = float("nan") if self.error is None else self.error
+
     def as_dict(self) -> dict:
         f = lambda v: float(v) if v is not None and math.isfinite(v) else None  # noqa: E731
         out = {"value": f(self.value), "error": f(self.error), "unit": self.unit}

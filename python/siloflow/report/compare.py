@@ -511,8 +511,10 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
             "refinement": refinement_json(refined),
             "figures": {k: v.name for k, v in figs.items()},
             "total_wall_s": time.perf_counter() - t0}
-    write_json(out / MARKER, data)
+    # the report first: the marker says the comparison is finished, so that a report that
+    # failed leaves it to --resume
     md, page = write_report(out, data, cal, table, figs, runs, refined)
+    write_json(out / MARKER, data)
     return CompareResult(out, cal, runs, table, data, md, page, figs, refined)
 
 

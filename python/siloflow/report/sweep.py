@@ -230,7 +230,12 @@ def sweep(spec: SweepSpec | str | Path, out: str | Path, *, scheduler: str | Non
             continue
         row = {"status": "ok", "error": "", **summary_columns(summary)}
         if spec.analyze:
-            row.update(analysis_columns(json.loads((run_dir / ANALYSIS).read_text(encoding="utf-8"))))
+            try:
+                row.update(analysis_columns(json.loads((run_dir / ANALYSIS).read_text(encoding="utf-8"))))
+            except (OSError, ValueError, AttributeError, TypeError, KeyError):   # damaged: run it again
+                todo.append(v)
+                book.enter(v.name, {"status": "pending", "error": ""})
+                continue
         book.enter(v.name, row)
         finished = before.get(v.name, {}).get("finished") if isinstance(before.get(v.name), dict) else None
         if isinstance(finished, str):
