@@ -137,6 +137,25 @@ def test_spot_relaxation_of_the_comparison_run():
     assert not spot_relax(load_scenario("demo-silo", ["spot.relax=false"]).spot, 3)
 
 
+def test_a_3d_comparison_whose_scenario_turns_relaxation_off_says_so(tmp_path, capsys, monkeypatch):
+    """A run's resolved scenario.toml writes spot.relax = false (a default written out): the
+    3D spot run is then the basic model, which compare says (it ran it silently)."""
+    import siloflow.report.compare as cmp
+
+    _, ref_dir = _spot_reference(tmp_path, dimension=3, width=12.0, depth=6.0, fill_height=12.0,
+                                 orifice=4.0, duration=4.0, discharge=20.0)
+
+    def stop(*args, **kwargs):
+        raise InputError("stopped after the warning")
+    monkeypatch.setattr(cmp, "measure_run", stop)
+    resolved = validate({"model": "dem", "spot": {"relax": False}})
+    for scn, warned in ((resolved, True), (validate({"model": "dem"}), False)):
+        with pytest.raises(InputError, match="stopped after the warning"):
+            compare(scn, tmp_path / f"cmp{warned}", dem=ref_dir, progress=False)
+        err = capsys.readouterr().err
+        assert ("spot.relax = false, so the 3D spot run is the basic model" in err) == warned, err
+
+
 def test_w_from_diffusion_propagates_errors():
     w = w_from_diffusion(Value(0.02, 0.002), Value(1.0, 0.03), Value(0.7, 0.007))
     assert w.value == pytest.approx(0.02 / 0.7)

@@ -457,6 +457,11 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
     times = frame_times(probe.trajectory)
     duration, interval = float(times[-1] - times[0]), float(np.median(np.diff(times)))
     spot_dim = spot_dimension or (3 if first.dimension == 3 else 2)
+    if spot_dim == 3 and not spot_relax(scn.spot, 3):
+        # (a run's resolved scenario.toml writes every default, spot.relax = false among them)
+        print(f"siloflow: warning: {scn.name}: spot.relax = false, so the 3D spot run is the basic model, whose "
+              "overlaps grow (docs/physics.md §3.7); --set spot.relax=true relaxes it, as compare does "
+              "where spot.relax is not given", file=sys.stderr)
     own = reference_settings(probe, scn, own=ran_reference)
     shape = geo.orifice_shape or scn.orifice.shape
     where = RunGeometry(width, fill, orifice, depth=float(box[1, 1] - box[1, 0]) if first.dimension == 3 else None,
