@@ -17,6 +17,8 @@
   complete restart file gives the uninterrupted run's dumps digit for digit (slit; circle with
   reinsertion); another scenario or no restart file yet exits 2 naming it. A run keeps only its
   newest two restart files (~40 MB each at 174k spheres), all that --resume can need.
+* --force over an older run: a LAMMPS that fails before its first dump leaves it in place (the
+  failed deck beside it, in .run.new, named); a run that finishes replaces it, nothing left beside.
 * End to end (slow): from one bed poured by siloflow, ``--engine lammps --np 2`` and siloflow's
   engine give the same discharge within statistical error (slit: the same trajectory for the
   first 0.5 tau; circle: the construction), and the run directory passes the same checks as ours
@@ -683,3 +685,37 @@ def test_a_launcher_that_writes_no_dump_is_a_failed_run(tmp_path, capsys, monkey
     assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "run.duration=0.01",
                       "--set", "run.snapshot_interval=0.01", "--np", "1", "--out", str(out)) == 1
     assert "ended without writing a dump" in capsys.readouterr().err
+
+
+def _old_run(out):
+    """A finished run's folder to be replaced (--force deletes only a folder with scenario.toml)."""
+    out.mkdir()
+    (out / "scenario.toml").write_text("# an older run\n")
+    (out / "summary.json").write_text("{}\n")
+
+
+def test_force_over_an_old_run_keeps_it_when_lammps_fails_before_its_first_dump(tmp_path, capsys, monkeypatch):
+    fake = tmp_path / "lmp"
+    fake.write_text("#!/bin/sh\necho 'ERROR: Unknown command (src/input.cpp:1)'\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("SILOFLOW_LMP", str(fake))
+    bed, out = small_bed(tmp_path / "bed.data"), tmp_path / "run"
+    _old_run(out)
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--np", "1", "--launcher", "env",
+                      "--out", str(out), "--force") == 1
+    err = capsys.readouterr().err
+    assert "ERROR: Unknown command" in err and f"the previous run in {out} is kept" in err
+    assert (out / "scenario.toml").read_text() == "# an older run\n" and (out / "summary.json").exists()
+    assert (tmp_path / ".run.new" / "in.silo").exists()   # the failed deck, named in the message, for a look
+    assert str(tmp_path / ".run.new") in err
+
+
+@needs_lmp
+def test_force_replaces_an_old_run_once_lammps_has_run(tmp_path):
+    bed, out = small_bed(tmp_path / "bed.data"), tmp_path / "run"
+    _old_run(out)
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--set", "run.duration=0.02",
+                      "--set", "run.snapshot_interval=0.01", "--np", "1", "--out", str(out), "--force") == 0
+    assert "older run" not in (out / "scenario.toml").read_text() and (out / "dumps" / "dump.silo.0").exists()
+    assert json.loads((out / "summary.json").read_text())["model_figures"]["engine"] == "lammps"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bed.data", "run"]

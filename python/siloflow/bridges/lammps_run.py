@@ -76,7 +76,7 @@ from siloflow.models.bands import assign_bands
 from siloflow.models.dem import particle_count, pour_region
 from siloflow.io.start_state import check_start_state, load_start_state
 from siloflow.progress import Progress
-from siloflow.run.loop import prepare_out_dir, snapshot_times, summarize
+from siloflow.run.loop import replace_run, snapshot_times, staging_dir, summarize
 from siloflow.scenario import Scenario
 from siloflow.theory import particle_volume
 
@@ -512,6 +512,7 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
                else launch_command(lmp, np_, launcher, RESUME_DECK, RESUME_LOG))
     if shutil.which(command[0]) is None:  # before the run directory is touched
         raise InputError(f"--launcher: cannot start {shlex.join(command)}: {command[0]}: no such command")
+    start = None
     if scn.particles.from_:
         start = load_start_state(scn.particles.from_, 3)
         check_start_state(start, scn)   # as siloflow's engine checks it: atoms inside the walls, apart
@@ -526,9 +527,10 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         if restart is not None:  # the pour is over: its bed is the dump of step 0 (kept by a resumption)
             pos = first_dump(out, dt=scn.dem.dt).positions
     old_screen: list[str] = []
+    final = out   # a --force replacement runs beside the old run, which goes only once it has dumps
     if restart is None:
         deck = run_deck(scn)
-        prepare_out_dir(out, force)
+        out = staging_dir(final, force)
         write_text(out / "scenario.toml", toml_text)
         box_top = box_bounds(scn, state.positions, top)[2][1]      # (the fall starts at most there)
         write_text(out / DATA, data_file(scn, state, top, refresh_bottom(scn, box_top)))
@@ -552,6 +554,33 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
             re.match(r"siloflow-reinsert \S+ \S+\s*$", ln) and int(float(ln.split()[1])) < first)]
         write_text(out / RESUME_DECK, run_deck(scn, (f"{RESTART_DIR}/{path.name}", first)))
 
+    launch = dict(command=command, toml_text=toml_text, restart=restart, old_screen=old_screen, pos=pos,
+                  start=start, progress=progress)
+    if out == final:
+        return _launch(scn, out, **launch)
+    try:
+        summary = _launch(scn, out, **launch)
+    except (RunError, KeyboardInterrupt) as exc:
+        if not dump_paths(out):  # nothing to show: the old run stays, the failed one beside it for a look
+            if isinstance(exc, RunError):
+                raise RunError(f"{exc}\n(the previous run in {final} is kept)") from None
+            shutil.rmtree(out, ignore_errors=True)
+            raise
+        replace_run(final, out)
+        if isinstance(exc, RunError):  # its paths name the run where it now is
+            raise RunError(str(exc).replace(str(out), str(final))) from None
+        raise
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    replace_run(final, out)
+    return summary
+
+
+def _launch(scn: Scenario, out: Path, *, command: list[str], toml_text: str, restart: tuple[Path, int] | None,
+            old_screen: list[str], pos: np.ndarray, start, progress: bool) -> dict:
+    """Run the deck written in ``out`` and convert its dumps (``start``: the start state read
+    from particles.from, None for a bed LAMMPS pours)."""
     dt = scn.dem.dt
     times = snapshot_times(scn)
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
@@ -596,7 +625,7 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
     if rc != 0:
         raise RunError(failure_message(out, command, rc, thermo.errors, screen, LOG if restart is None else RESUME_LOG)
                        + "\n" + _how_to_go_on(out))
-    if scn.particles.from_:
+    if start is not None:
         ids = np.asarray(start.ids, dtype=np.int64)
     else:
         bed = first_dump(out, dt)
