@@ -140,3 +140,24 @@ def test_bad_lammps_data_names_file_and_line(tmp_path, text, message):
     path.write_text(text)
     with pytest.raises(InputError, match=message):
         load_start_state(str(path), 3)
+
+
+def test_a_fill_height_above_the_start_beds_top_changes_nothing(tmp_path):
+    """container.fill_height may lie up to half the bed above a start state's top: the spot
+    model measures N_s (hence its injection rate), the packing fraction and the colour bands on
+    the bed itself, not on the empty space above it (N_s was sampled there, the rate raised)."""
+    from siloflow.bridges.lammps import BedState, data_file
+
+    g = np.stack(np.meshgrid(np.arange(9), np.arange(5), np.arange(8), indexing="ij"), -1).reshape(-1, 3)
+    pos = (g - [4, 2, 0]) * 1.05 + [0.0, 0.0, 0.6]          # a loose cubic bed, top 8.45
+    bed = tmp_path / "bed.data"
+    bed.write_text(data_file(load_scenario("dem-quick"), BedState(pos, 0 * pos, 0 * pos, "lattice")))
+    sets = ["dimension=3", "container.width=10", "container.depth=6", "orifice.shape='circle'",
+            "orifice.width=3", f"particles.from='{bed}'"]
+    at_top, above = SpotModel(load_scenario("spot-quick", sets)), \
+        SpotModel(load_scenario("spot-quick", sets + ["container.fill_height=12.0"]))
+    assert at_top.scenario.container.fill_height == pytest.approx(8.45)
+    assert above.n_s == at_top.n_s and above.injection_rate == at_top.injection_rate
+    assert above.packing["packing_fraction"] == at_top.packing["packing_fraction"]
+    np.testing.assert_array_equal(above.species, at_top.species)
+    assert set(above.species) == {0, 1, 2, 3}

@@ -112,9 +112,12 @@ class SpotModel(EventModel):
             check_start_state(state, scn)
             positions = np.ascontiguousarray(state.positions, dtype=np.float64)
             area = c.width * (c.depth if dim == 3 else 1.0)
-            top = max(c.fill_height, float(np.nanmax(positions[:, -1])) + 0.5)
+            # the bed's own top: container.fill_height may lie up to half the bed above it
+            # (scenario/schema.py), and the empty space there is no packing a spot meets
+            bed_top = float(np.nanmax(positions[:, -1])) + 0.5
+            fill = min(c.fill_height, bed_top)
             self.packing = {"source": state.source,
-                            "packing_fraction": len(positions) * particle_volume(dim) / (area * top)}
+                            "packing_fraction": len(positions) * particle_volume(dim) / (area * bed_top)}
         else:
             # minutes for the 10^5 spheres of a tall 3D silo: a bar (at most PACKING_MAX_SWEEPS;
             # it stops once every overlap is below the tolerance, past the growth's first 40 %)
@@ -128,6 +131,7 @@ class SpotModel(EventModel):
                     dimension=dim, width=c.width, depth=c.depth, fill_height=c.fill_height,
                     packing_fraction=scn.particles.packing_fraction, tolerance=PACKING_TOLERANCE,
                     max_sweeps=PACKING_MAX_SWEEPS, seed=scn.seed, progress=show if progress else None)
+            fill = c.fill_height
             self.packing = {"source": "generated", "packing_fraction": phi, "sweeps": sweeps,
                             "max_overlap": overlap, "relaxed": bool(overlap <= PACKING_TOLERANCE)}
         if len(positions) == 0:
@@ -138,7 +142,7 @@ class SpotModel(EventModel):
         self.box = np.array(scn.box)
         # Each spot drains N_s w particles; N_s as the spots meet it in this container (walls
         # cut spots short: 64 rather than 72 particles in the 8 d deep correlation silo).
-        self.n_s = measured_particles_per_spot(positions, self.box, sp.radius, c.fill_height, scn.seed)
+        self.n_s = measured_particles_per_spot(positions, self.box, sp.radius, fill, scn.seed)
         self.n_s_bulk = particles_per_spot(phi, sp.radius, dim)
         rate = sp.injection_rate if sp.injection_rate is not None else \
             (sp.discharge or DEFAULT_DISCHARGE) / (self.n_s * self.w)
@@ -151,7 +155,7 @@ class SpotModel(EventModel):
             relax_every=self.relax_every, relax_every_floor=self.relax_every_floor,
             relax_tolerance=sp.relax_tolerance, ceiling=2.0 * top + 4.0 * sp.radius, seed=scn.seed, threads=threads or 0)
         self.ids = np.arange(len(positions), dtype=np.int64)
-        self.species = assign_bands(positions[:, -1], c.fill_height, scn.bands.count)
+        self.species = assign_bands(positions[:, -1], fill, scn.bands.count)
         if checkpoint is not None:
             self._restore(checkpoint)
 
