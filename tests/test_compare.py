@@ -780,3 +780,22 @@ def test_a_missing_value_read_back_from_json_is_missing_again():
     assert Value(**d).text() == "n/a" and math.isnan(Value(**d).value)
     partly = Value(**json.loads(json.dumps(Value(2.5, float("nan"), "d").as_dict())))
     assert partly.text() == "2.5" and math.isnan(partly.error)
+
+
+def test_a_reference_of_dumps_that_record_no_orifice_takes_the_scenarios_or_says_so(tmp_path, capsys):
+    """Dumps whose sidecar has times only: the runs take the scenario's orifice width; with
+    orifice.width = 0 there is none, refused naming both before anything is written (the check
+    took 1 d in its place, the runs 0)."""
+    from siloflow.io.lammps_dump import write_dump
+    from siloflow.io.trajectory import open_trajectory
+
+    _, ref_dir = _spot_reference(tmp_path, duration=4.0, fill_height=20.0)
+    dumps = tmp_path / "dumps"
+    dumps.mkdir()
+    write_dump(iter(open_trajectory(ref_dir)), dumps / "dump.silo.lammpstrj")     # (no run record)
+    out = tmp_path / "cmp"
+    assert main(["compare", "demo-silo", "--dem", str(dumps), "--set", "orifice.width=0", "--out", str(out),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "the reference does not record its orifice" in err and "--set orifice.width=W" in err
+    assert "Traceback" not in err and not out.exists()

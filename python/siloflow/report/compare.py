@@ -306,8 +306,7 @@ def checked_inputs(scenario, dem=None, *, spot_dimension: int | None = None, ref
         if spot_dimension == 3 and ref_dim != 3:
             raise InputError(f"{dem}: --spot-dimension 3 needs a 3D reference (this one is {ref_dim}D)")
         box = np.asarray(ref[0].box)
-        geo = RunGeometry(float(box[0, 1] - box[0, 0]), bed_height(ref[0]),
-                          float(src.geometry.orifice_width or scn.orifice.width or 1.0),
+        geo = RunGeometry(float(box[0, 1] - box[0, 0]), bed_height(ref[0]), reference_orifice(src, scn, dem),
                           depth=float(box[1, 1] - box[1, 0]) if ref_dim == 3 else None,
                           orifice_shape=src.geometry.orifice_shape or scn.orifice.shape)
     else:
@@ -316,6 +315,17 @@ def checked_inputs(scenario, dem=None, *, spot_dimension: int | None = None, ref
                           orifice_shape=scn.orifice.shape)
     check_model_scenarios(scn, geo, spot_dimension or (3 if ref_dim == 3 else 2))
     return scn, dem
+
+
+def reference_orifice(src, scn: Scenario, dem) -> float:
+    """The orifice width of the runs: the reference's (its run or sidecar records it), else the
+    scenario's; InputError where neither has one (the runs would have none to drain through)."""
+    width = float(src.geometry.orifice_width or scn.orifice.width)
+    if width <= 0:
+        raise InputError(f"--dem {dem}: the reference does not record its orifice (a dump without its "
+                         f"sidecar) and {scn.name}'s orifice.width is 0: give the reference's with "
+                         "--set orifice.width=W")
+    return width
 
 
 def check_model_scenarios(scn: Scenario, geo: RunGeometry, spot_dimension: int) -> None:
@@ -453,7 +463,7 @@ def compare_into(scenario, out, *, dem=None, threads: int | None = None,
     width = float(box[0, 1] - box[0, 0])
     fill = bed_height(first)
     geo = probe.geometry
-    orifice = float(geo.orifice_width if geo.orifice_width else scn.orifice.width)
+    orifice = reference_orifice(probe, scn, dem)
     times = frame_times(probe.trajectory)
     duration, interval = float(times[-1] - times[0]), float(np.median(np.diff(times)))
     spot_dim = spot_dimension or (3 if first.dimension == 3 else 2)
