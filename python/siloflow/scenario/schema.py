@@ -15,6 +15,7 @@ reported at once, each naming its dotted key.
 from __future__ import annotations
 
 import copy
+import json
 import math
 import re
 from pathlib import Path
@@ -416,6 +417,8 @@ def _describe(err: dict[str, Any]) -> str:
     kind = err["type"]
     if kind == "extra_forbidden":
         return f"{loc}: unknown key"
+    if kind == "model_type":   # pydantic's "a valid dictionary or instance of Run"
+        return f"{loc}: is a table ([{loc}] and its keys, or {loc}.KEY = VALUE), not a value{got_text(err)}"
     return f"{loc}: {err['msg']}{got_text(err)}"
 
 
@@ -426,10 +429,24 @@ def got_text(err: dict[str, Any], limit: int = 60) -> str:
     got = err.get("input")
     if got is None or err["type"] == "missing":
         return ""
-    text = repr(got)
+    text = toml_text(got)
     if isinstance(got, (dict, list, tuple)) and len(text) > limit:
         text = text[:limit - 5].rstrip(", ") + ", ..." + text[-1]
     return f" (got {text})"
+
+
+def toml_text(value: Any) -> str:
+    """A value as TOML spells it (true, "text", [1, 2], {a = 1}), as the user wrote it, not
+    Python's repr (True, 'text')."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_text(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {toml_text(v)}" for k, v in value.items()) + "}"
+    return repr(value)
 
 
 def _section_keys(loc: str) -> str:
