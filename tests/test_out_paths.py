@@ -332,3 +332,12 @@ def test_an_export_into_a_folder_that_takes_no_file_is_refused(fmt, out, void_ru
     err = capsys.readouterr().err
     assert err.startswith(f"siloflow: error: --out {out}: ") and err.count("\n") == 1, err
     assert ("cannot write" in err or "no permission to write" in err) and "Traceback" not in err and "h5py" not in err, err
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/proc/self"), reason="needs Linux's /proc")
+def test_a_run_into_a_folder_that_takes_no_file_names_out_not_the_disk_space(capsys):
+    """/proc reports no free space: a run there said its frames would not fit, blaming
+    run.snapshot_interval and run.duration; the folder is what is wrong."""
+    assert main(["run", "void-quick", "--out", "/proc/x-siloflow-run", "--set", "run.duration=2"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("siloflow: error: --out /proc/x-siloflow-run: cannot create it") and "run." not in err, err

@@ -46,6 +46,18 @@ def test_a_silo_that_empties_reports_the_rate_while_it_flowed(tmp_path, capsys):
     assert summary["discharge_rate"]["value"] == pytest.approx(10.0, rel=0.01)
     assert "stopped at t = 103 tau" in summary["discharge_rate"]["method"]
     assert "the flow stopped at t = 103 tau" in capsys.readouterr().out
+    # emptied at t = 2 of a run with frames at every tau: too few frames for a slope, the
+    # mean over the flow, and said so (it said "slope")
+    out = tmp_path / "fast"
+    assert run_cli("void-quick", "--out", str(out), "--set", "run.duration=5", "--set", "void.injection_rate=1000",
+                   "--no-figures") == 0
+    rate = json.loads((out / "summary.json").read_text())["discharge_rate"]
+    assert rate["method"] == "mean over the flow, which stopped at t = 2 tau" and rate["error"] is None
+    assert rate["value"] == pytest.approx(1022 / 2)
+    out = tmp_path / "short"
+    assert run_cli("void-quick", "--out", str(out), "--set", "run.duration=2", "--no-figures") == 0
+    rate = json.loads((out / "summary.json").read_text())["discharge_rate"]
+    assert rate["method"].startswith("mean over the run") and rate["value"] == pytest.approx(10.0)
 
 
 def test_run_directory_contents(quick_run):

@@ -167,6 +167,7 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     checkpoint = _resume_checkpoint(scenario, out, toml_text, force) if resume else None
     n_frames = len(snapshot_times(scenario))
     if checkpoint is None:
+        check_out_dir(out)  # (first: a folder that cannot be made is no question of disk space)
         check_room(out, scenario, n_frames)
     # input errors surface before any output exists
     try:
@@ -451,15 +452,21 @@ STOPPED = 0.9
 
 def steady_rate(times: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
     """Discharge rate (per tau) and its standard error: least-squares slope of the cumulative
-    count over the second half of the run, past the start-up transient."""
+    count over the second half of the run, past the start-up transient; with fewer than three
+    frames there (:func:`too_few_for_a_slope`), the mean rate over the whole run, error NaN."""
     keep = times >= 0.5 * times[-1]
     t, c = times[keep], counts[keep].astype(np.float64)
-    if len(t) < 3:
+    if too_few_for_a_slope(times):
         return (float(counts[-1] / times[-1]) if times[-1] > 0 else 0.0), float("nan")
     if np.ptp(c) == 0:
         return 0.0, 0.0                       # nothing left: exactly none (a fit gives round-off)
     (slope, icpt), cov = np.polyfit(t, c, 1, cov=True)
     return float(slope), float(np.sqrt(max(cov[0, 0], 0.0)))
+
+
+def too_few_for_a_slope(times: np.ndarray) -> bool:
+    """Whether the second half of ``times`` holds fewer than three frames to fit a slope to."""
+    return int(np.count_nonzero(times >= 0.5 * times[-1])) < 3
 
 
 def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarray, wall: float) -> dict:
@@ -472,11 +479,14 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
         # the flow stopped (the silo emptied, or it jammed): the rate is that of the flow before
         flowing = times <= stopped
         rate, rate_err = steady_rate(times[flowing], discharge[flowing])
-        method = f"slope over the second half of the flow, which stopped at t = {stopped:.6g} tau"
+        how = "mean over the flow" if too_few_for_a_slope(times[flowing]) else \
+            "slope over the second half of the flow"
+        method = f"{how}, which stopped at t = {stopped:.6g} tau"
     else:
         stopped = None
         rate, rate_err = steady_rate(times, discharge)
-        method = "slope over the second half of the run"
+        method = "mean over the run (too few frames for a slope over its second half)" \
+            if too_few_for_a_slope(times) else "slope over the second half of the run"
     summary = {
         "siloflow": __version__,
         "scenario": scenario.name,
