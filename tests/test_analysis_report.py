@@ -244,6 +244,7 @@ def test_figures_from_theory_and_from_a_run(void_run, tmp_path, capsys):
     (["analyze", "RUN", "--window", "30:10"], "argument --window: needs LO < HI"),
     (["analyze", "RUN", "--regions", "0:1,2"], "argument --regions: expected X:Z"),
     (["figures", "--only", "fig9"], "--only: unknown figure fig9"),
+    (["figures", "RUN", "--only", "fig2-6,"], "--only: an empty figure name in 'fig2-6,'"),
 ])
 def test_bad_input_exits_2_naming_the_option(void_run, args, message, capsys):
     args = [str(void_run) if a == "RUN" else a for a in args]

@@ -215,6 +215,14 @@ def test_resume_of_a_finished_run_changes_nothing(tmp_path, capsys):
                  "--no-figures"]) == 0
     assert "the run is complete" in capsys.readouterr().err
     assert (run / "log.txt").read_text() == log and json.loads((run / "summary.json").read_text()) == summary
+    # its figures listed only where they are (a resumed finished run keeps its summary's list)
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--quiet", "--force"]) == 0
+    capsys.readouterr()
+    (run / "mixing.png").unlink()
+    assert main(["run", "void-quick", "--set", "run.duration=2", "--out", str(run), "--resume", "--quiet",
+                 "--no-figures"]) == 0
+    shown = capsys.readouterr().out
+    assert "mixing.png" not in shown and f"figure: {run / 'velocity_profile.png'}" in shown
 
 
 # --- checkpoints while a DEM bed is poured and settled (no particles.from) ---------------------

@@ -799,3 +799,21 @@ def test_a_reference_of_dumps_that_record_no_orifice_takes_the_scenarios_or_says
     err = capsys.readouterr().err
     assert "the reference does not record its orifice" in err and "--set orifice.width=W" in err
     assert "Traceback" not in err and not out.exists()
+
+
+def test_a_reference_without_a_particle_diffusion_says_why_and_what_to_do(tmp_path):
+    """b_p not measured (too little drop through compare's window): the calibration names the
+    window's reason and asks for a longer reference, not a window compare has no option for."""
+    from siloflow.io.source import open_source
+    from siloflow.report.calibrate import CalibrationError
+
+    _, ref_dir = _spot_reference(tmp_path, duration=4.0, fill_height=20.0)
+    ref = measure_run("dem", ref_dir, comparison_options(20.0, 40.0, 4.0).resolved(open_source(ref_dir).geometry, 5),
+                      False)
+    dif = ref.results.diffusion
+    assert dif.b_p > 0 and dif.b_p_why == ""
+    dif.b_p, dif.b_p_why = float("nan"), "no bin of distance dropped holds 20 samples (z 8-18 d)"
+    with pytest.raises(CalibrationError, match=r"b_p = nan is not positive \(no bin of distance dropped holds 20 "
+                                               r"samples \(z 8-18 d\)\); w cannot be set: give a reference run that "
+                                               r"drains longer$"):
+        calibrate_from(ref, load_scenario("demo-silo"))

@@ -181,10 +181,11 @@ def _compare_parsers(sub) -> None:
                        "way and write DIR/report.md, DIR/report.html (self-contained), DIR/compare.json and figures.")
     c.add_argument("scenario", metavar="SCENARIO", nargs="?", default="demo-silo",
                    help="a DEM scenario (built-in name or TOML path; default demo-silo, the demo's quasi-2D silo); "
-                   "with --dem, its spot settings (radius, dz, rule and the relaxation's), seed, bands and units are used")
+                   "with --dem, any model's, of which the spot settings (radius, dz, rule and the relaxation's), seed, bands and units are used")
     _add_overrides(c, "spot.relax=true")
     c.add_argument("--out", required=True, metavar="DIR", help="output folder (DIR/dem, DIR/spot, DIR/void and the report)")
-    c.add_argument("--dem", metavar="DIR|FILE", help="reuse this DEM run: a run directory, H5MD file, LAMMPS dumps (a glob) or a folder of dumps")
+    c.add_argument("--dem", metavar="DIR|FILE", help="reuse this reference run, normally DEM's (a spot or void run is taken too, and the report names "
+                   "its model): a run directory, H5MD file, LAMMPS dumps (a glob) or a folder of dumps")
     c.add_argument("--spot-dimension", type=int, choices=(2, 3), default=None,
                    help="the spot run's dimension: 3 (default for a 3D reference) on the reference's own geometry, "
                    "or 2 on its (x, z) plane with the discharge mapping")
@@ -423,6 +424,8 @@ def _cmd_figures(args) -> int:
     from siloflow.plot.chapter import chapter_figures
 
     _check_units(args)
+    if args.only is not None and "" in args.only:
+        raise InputError(f"--only: an empty figure name in {','.join(args.only)!r} (choose from {', '.join(CHAPTER)})")
     unknown = [f for f in (args.only or []) if f not in CHAPTER]
     if unknown:
         raise InputError(f"--only: unknown figure {', '.join(unknown)} (choose from {', '.join(CHAPTER)})")
@@ -495,7 +498,8 @@ def _cmd_run(args) -> int:
           f"({flow}) in {summary['wall_time_s']:.2f} s wall")
     print(f"run directory: {out}")
     for name in summary.get("figures", {}).values():
-        print(f"  figure: {out / name}")
+        if (out / name).is_file():  # (a finished run resumed keeps its summary, not always its figures)
+            print(f"  figure: {out / name}")
     return 0
 
 

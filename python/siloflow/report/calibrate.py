@@ -187,14 +187,16 @@ MIN_B_S = 0.05
 def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None, phi_ref: float,
               phi_void: float, phi_spot: float, heights, variance, variance_err, b_p: Value,
               spot_radius: float, spot_dz: float, spot_rule: str = "midpoint",
-              kappa_spots: int = 100_000, spot_dimension: int = 2, block_variance=None) -> Calibration:
+              kappa_spots: int = 100_000, spot_dimension: int = 2, block_variance=None,
+              b_p_why: str = "") -> Calibration:
     """docs/calibration.md §6 from a reference's measurements: the void rate from its ``discharge``
     (:func:`discharge_2d`: the void run is 2D), the spot discharge the same way for a 2D spot
     run and the reference's own for a 3D one (``spot_dimension = 3``, which needs a 3D
     reference), ``b_s`` from its profile variances at ``heights`` (:func:`fit_profile_width`),
     and ``w`` from its particle diffusion ``b_p`` with kappa of the spot model in
     ``spot_dimension`` for ``spot_rule``. A fitted b_s or w outside what the spot model accepts
-    is clipped and the clipping recorded in ``notes``."""
+    is clipped and the clipping recorded in ``notes``; ``b_p_why``: why b_p was not measured, for
+    the message where it is not positive."""
     from siloflow.theory import lattice_b, spot_kappa
 
     notes = []
@@ -218,8 +220,9 @@ def calibrate(*, discharge: Value, reference_dimension: int, depth: float | None
         k, ke = spot_kappa(spot_radius, b_s.value, spot_dz, spot_dimension, spot_rule, n_spots=kappa_spots)
         kappa = Value(k, ke, "")
     if not (math.isfinite(b_p.value) and b_p.value > 0):
-        raise CalibrationError(f"calibration: the reference's particle diffusion b_p = {b_p.value} is not positive; "
-                         "w cannot be set (run it longer, or widen the observation window)")
+        raise CalibrationError(f"calibration: the reference's particle diffusion b_p = {b_p.value} is not positive"
+                               f"{' (' + b_p_why + ')' if b_p_why else ''}; w cannot be set: give a reference run "
+                               "that drains longer")
     w = w_from_diffusion(b_p, b_s, kappa)
     if w.value >= 0.5:
         notes.append(f"w = {w.text()} from b_p is implausibly large; the spot run uses w = 0.5")

@@ -650,7 +650,8 @@ def calibrate_from(ref: ModelRun, scn: Scenario, kappa_spots: int = 100_000, spo
         phi_spot=scn.particles.packing_fraction if scn.dimension == 2 else 0.80,
         heights=vp.heights, variance=vp.variance, variance_err=vp.variance_err, block_variance=vp.block_variance,
         b_p=Value(dif.b_p, dif.b_p_err, "d"), spot_radius=scn.spot.radius, spot_dz=scn.spot.dz,
-        spot_rule=scn.spot.rule, kappa_spots=kappa_spots, spot_dimension=spot_dimension)
+        spot_rule=scn.spot.rule, kappa_spots=kappa_spots, spot_dimension=spot_dimension,
+        b_p_why=getattr(dif, "b_p_why", ""))
 
 
 def reference_spot_size(ref: ModelRun) -> list[dict]:
