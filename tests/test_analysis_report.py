@@ -300,3 +300,25 @@ def test_figures_of_runs_named_alike_do_not_overwrite_each_other(tmp_path, capsy
                                                       "fig2-6_velocity_profiles_void_2.png"]
     assert main(["figures", "--only", "fig2-9", "--out", str(tmp_path / "none")]) == 2
     assert "give at least one run" in capsys.readouterr().err and not (tmp_path / "none").exists()
+
+
+def test_a_run_given_twice_is_refused(void_run, tmp_path, capsys):
+    assert main(["analyze", str(void_run), str(void_run) + "/", "--out", str(tmp_path / "both"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "is given twice" in err and not (tmp_path / "both").exists()
+
+
+def test_a_flow_that_stopped_in_the_window_is_said(tmp_path, capsys):
+    """void-quick at 1000 voids per tau empties by t = 2 of 5: the discharge over the window is a
+    mean over flow and standstill, and analyze says when the flow stopped (as summary.json does)."""
+    out = tmp_path / "fast"
+    assert main(["run", "void-quick", "--out", str(out), "--quiet", "--no-figures", "--set", "run.duration=5",
+                 "--set", "void.injection_rate=1000"]) == 0
+    capsys.readouterr()
+    assert main(["analyze", str(out), "--quiet", "--no-figures"]) == 0
+    assert "the flow stopped at t = 2 tau" in capsys.readouterr().out
+    d = json.loads((out / "analysis.json").read_text())["discharge"]
+    assert d["flow_stopped"]["value"] == 2.0 and d["particles"] == 22
+    # a steady flow: no such note
+    assert main(["analyze", str(out), "--quiet", "--no-figures", "--stop", "2"]) == 0
+    assert "flow stopped" not in capsys.readouterr().out

@@ -340,6 +340,12 @@ def _cmd_analyze(args) -> int:
     _check_units(args)
     if args.out:
         check_out_dir(args.out)
+    seen: dict[str, str] = {}
+    for path in args.inputs:   # (a run given twice would be measured twice and "collapse" on itself)
+        key = os.path.realpath(path)
+        if key in seen:
+            raise InputError(f"analyze: {path} is given twice (as {seen[key]} too); give each run once")
+        seen[key] = path
     reports = []
     single_out = args.out if len(args.inputs) == 1 else None
     # every input opened and checked before any is measured: a bad one among several writes nothing

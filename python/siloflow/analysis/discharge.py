@@ -10,7 +10,9 @@ is total events over total time; its error comes from consecutive blocks of inte
 
 Public API: ``Discharge(*, blocks=10, start=-inf, stop=inf)``; after ``compute``: ``rate``,
 ``rate_err`` (particles/tau), ``events`` (total), ``duration`` (tau), ``times`` and
-``cumulative`` (events since the first frame, per frame). ``discharge_from_counts(times,
+``cumulative`` (events since the first frame, per frame), ``stopped`` (the time of the last
+event where that came before nine tenths of the window: the silo emptied or jammed, and the
+rate is a mean over flow and standstill; else None). ``discharge_from_counts(times,
 counts, blocks=10, start, stop)`` returns the same attributes from a recorded count.
 """
 
@@ -21,6 +23,11 @@ import numpy as np
 from siloflow.analysis.base import FrameAnalysis
 from siloflow.analysis.blocking import block_error
 from siloflow.analysis.checks import Params
+
+
+#: The flow has stopped where the count last rose before this fraction of the window (summary.json's
+#: rate too, run/loop.py).
+STOPPED = 0.9
 
 
 class Discharge(FrameAnalysis):
@@ -63,6 +70,9 @@ def _fill(out, times, events, dt, blocks):
     groups = np.array_split(np.arange(len(dt)), min(blocks, len(dt)))
     est = np.array([events[g].sum() / dt[g].sum() for g in groups])
     out.rate_err = float(block_error(est[:, None])[0])
+    changed = np.flatnonzero(events)
+    last = float(times[changed[-1] + 1]) if len(changed) else float(times[0])
+    out.stopped = last if last < times[0] + STOPPED * (times[-1] - times[0]) else None
     return out
 
 

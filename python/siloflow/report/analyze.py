@@ -96,6 +96,8 @@ def report(src: Source, res: Results) -> dict:
         d = {"rate": quantity(q.rate, q.rate_err, "particles/tau"), "source": res.discharge_source,
              "particles": _v(q.events), "duration": quantity(q.duration, None, "tau"),
              "window": {"values": [_v(q.times[0]), _v(q.times[-1])], "unit": "tau"}}
+        if q.stopped is not None:
+            d["flow_stopped"] = quantity(q.stopped, None, "tau")
         if u.tau_s:
             d["rate_per_s"] = quantity(q.rate / u.tau_s, q.rate_err / u.tau_s, "particles/s")
         if mass and u.tau_s:
@@ -262,6 +264,9 @@ def summary_lines(src: Source, data: dict) -> list[str]:
         w0, w1 = d["window"]["values"]
         if w0 > t0 or w1 < t1:
             extra += f", over t = {w0:.4g}–{w1:.4g} tau" + (" (the run's start-up left out)" if "start-up" in d["source"] else "")
+        if "flow_stopped" in d:
+            extra += (f"; the flow stopped at t = {d['flow_stopped']['value']:.4g} tau (emptied or jammed): a mean over "
+                      "flow and standstill, --stop sets the window")
         lines.append(f"  discharge        {pm(d['rate'], '.4g')} particles/tau{extra}")
     if "velocity_profiles" in data:
         for h in data["velocity_profiles"]["heights"]:

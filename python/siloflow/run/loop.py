@@ -25,6 +25,9 @@ import numpy as np
 from siloflow import __version__
 from siloflow.run.checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint, scenario_differences
 from siloflow.errors import InputError, RunError
+# STOPPED: a run whose discharge count last changed before this fraction of its duration has
+# stopped flowing (emptied or jammed): its rate is measured over the flow before that
+from siloflow.analysis.discharge import STOPPED
 from siloflow.io.atomic import check_out_dir, make_out_dir, room, write_json, write_text
 from siloflow.io.h5md import H5MDWriter
 from siloflow.models.base import build_model
@@ -444,10 +447,6 @@ def _is_log_row(line: str) -> bool:
     except ValueError:
         return False
 
-
-#: A run whose discharge count last changed before this fraction of its duration has stopped
-#: flowing (emptied or jammed): its rate is measured over the flow before that.
-STOPPED = 0.9
 
 
 def steady_rate(times: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
