@@ -339,3 +339,28 @@ def test_a_spot_checkpoint_without_the_departed_array_is_refused(tmp_path, capsy
     capsys.readouterr()
     assert main(run + ["--resume"]) == 2
     assert "not a usable spot checkpoint: no departed" in capsys.readouterr().err
+
+
+def test_an_analysis_of_the_run_so_far_goes_when_it_resumes(tmp_path, monkeypatch, capsys):
+    """analyze of a stopped run, then --resume: its analysis.json (of the frames so far) would
+    stay beside the finished run, read as its; it is removed, and said."""
+    from siloflow.models.base import EventModel
+
+    out = tmp_path / "run"
+    go = ["run", "void-quick", "--out", str(out), "--quiet", "--no-figures", "--set", "run.checkpoint_every=2"]
+    real = EventModel.advance_to
+
+    def advance_to(self, t):
+        if t > 10.0 + 1e-9:
+            raise KeyboardInterrupt
+        real(self, t)
+
+    with monkeypatch.context() as m:
+        m.setattr(EventModel, "advance_to", advance_to)
+        assert main(go) == 130
+    assert main(["analyze", str(out), "--quiet"]) == 0
+    assert (out / "analysis.json").exists() and (out / "analysis_mixing.png").exists()
+    capsys.readouterr()
+    assert main([*go, "--resume"]) == 0
+    assert "removed its analysis of the run so far (analysis.json" in capsys.readouterr().err
+    assert not [p.name for p in out.glob("analysis*")]
