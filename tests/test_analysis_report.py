@@ -302,10 +302,14 @@ def test_figures_of_runs_named_alike_do_not_overwrite_each_other(tmp_path, capsy
     assert "give at least one run" in capsys.readouterr().err and not (tmp_path / "none").exists()
 
 
-def test_a_run_given_twice_is_refused(void_run, tmp_path, capsys):
-    assert main(["analyze", str(void_run), str(void_run) + "/", "--out", str(tmp_path / "both"), "--quiet"]) == 2
+@pytest.mark.parametrize("second", ["RUN/", "RUN/trajectory.h5"])
+def test_a_run_given_twice_is_refused(void_run, second, tmp_path, capsys):
+    for f in void_run.glob("diffusion_collapse*"):
+        f.unlink()
+    assert main(["analyze", str(void_run), second.replace("RUN", str(void_run)), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "is given twice" in err and not (tmp_path / "both").exists()
+    assert f"the same run as {void_run} (both analyses would go to {void_run})" in err, err
+    assert not list(void_run.glob("diffusion_collapse*"))
 
 
 def test_a_flow_that_stopped_in_the_window_is_said(tmp_path, capsys):
@@ -322,3 +326,7 @@ def test_a_flow_that_stopped_in_the_window_is_said(tmp_path, capsys):
     # a steady flow: no such note
     assert main(["analyze", str(out), "--quiet", "--no-figures", "--stop", "2"]) == 0
     assert "flow stopped" not in capsys.readouterr().out
+    # nothing flowing at all (after the silo emptied): no flow to have stopped
+    assert main(["analyze", str(out), "--quiet", "--no-figures", "--start", "3"]) == 0
+    assert "flow stopped" not in capsys.readouterr().out
+    assert "flow_stopped" not in json.loads((out / "analysis.json").read_text())["discharge"]

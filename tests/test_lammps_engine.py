@@ -595,7 +595,9 @@ def test_resume_from_a_restart_file_gives_the_uninterrupted_run(poured, orifice,
     assert len(list((cut / "dumps").glob("dump.silo.*"))) == 7  # steps 0, 500, ..., 3000 (and the sidecar)
     assert (cut / "dumps" / "siloflow-dump.silo.json").exists()
     (cut / "dumps" / "dump.silo.3000").write_text("half a dump\n")  # as a kill mid-write leaves it
+    (cut / "analysis.json").write_text("{}\n")   # an analysis of the run so far: removed, and said
     assert lammps_cli("dem-quick", *sets, "--out", str(cut), "--resume") == 0
+    assert not (cut / "analysis.json").exists() and "removed its analysis" in capsys.readouterr().err
     assert "read_restart    restarts/restart.2000" in (cut / "in.resume").read_text()
     whole, resumed = open_trajectory(tmp_path / "whole"), open_trajectory(cut)
     assert len(whole) == len(resumed) == 21
@@ -719,3 +721,21 @@ def test_force_replaces_an_old_run_once_lammps_has_run(tmp_path):
     assert "older run" not in (out / "scenario.toml").read_text() and (out / "dumps" / "dump.silo.0").exists()
     assert json.loads((out / "summary.json").read_text())["model_figures"]["engine"] == "lammps"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bed.data", "run"]
+
+
+def test_force_keeps_the_dumps_of_a_lammps_run_whose_conversion_fails(tmp_path, capsys, monkeypatch):
+    """LAMMPS wrote dumps, then reading them failed (here a garbled dump): the new run's files
+    take the older run's place, to look at or --resume, and the message names them there (the
+    staging folder was deleted with them, hours of LAMMPS)."""
+    fake = tmp_path / "lmp"
+    fake.write_text("#!/bin/sh\necho 'not a dump' > dumps/dump.silo.0\nexit 0\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("SILOFLOW_LMP", str(fake))
+    bed, out = small_bed(tmp_path / "bed.data"), tmp_path / "run"
+    _old_run(out)
+    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--np", "1", "--launcher", "env",
+                      "--out", str(out), "--force") == 2
+    err = capsys.readouterr().err
+    assert f"{out / 'dumps' / 'dump.silo.0'}" in err and ".run.new" not in err and "Traceback" not in err, err
+    assert (out / "dumps" / "dump.silo.0").read_text() == "not a dump\n" and (out / "in.silo").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bed.data", "lmp", "run"]

@@ -340,12 +340,6 @@ def _cmd_analyze(args) -> int:
     _check_units(args)
     if args.out:
         check_out_dir(args.out)
-    seen: dict[str, str] = {}
-    for path in args.inputs:   # (a run given twice would be measured twice and "collapse" on itself)
-        key = os.path.realpath(path)
-        if key in seen:
-            raise InputError(f"analyze: {path} is given twice (as {seen[key]} too); give each run once")
-        seen[key] = path
     reports = []
     single_out = args.out if len(args.inputs) == 1 else None
     # every input opened and checked before any is measured: a bad one among several writes nothing
@@ -358,6 +352,15 @@ def _cmd_analyze(args) -> int:
                                         timestep=args.timestep, check_places=True))
         except InputError as exc:
             problems.append(str(exc))
+    # one run named twice (RUN and RUN/trajectory.h5, a dumps folder and its glob) would be
+    # measured twice into one folder and "collapse" on itself
+    seen: dict[str, str] = {}
+    for path, (src, _) in zip(args.inputs, opened) if not problems else ():   # (aligned if all opened)
+        where = os.path.realpath(src.out_dir)
+        if where in seen:
+            problems.append(f"{path}: the same run as {seen[where]} (both analyses would go to {src.out_dir}); "
+                            "give each run once")
+        seen.setdefault(where, path)
     if len(problems) == 1:
         raise InputError(problems[0])
     if problems:

@@ -70,9 +70,9 @@ def _fill(out, times, events, dt, blocks):
     groups = np.array_split(np.arange(len(dt)), min(blocks, len(dt)))
     est = np.array([events[g].sum() / dt[g].sum() for g in groups])
     out.rate_err = float(block_error(est[:, None])[0])
-    changed = np.flatnonzero(events)
-    last = float(times[changed[-1] + 1]) if len(changed) else float(times[0])
-    out.stopped = last if last < times[0] + STOPPED * (times[-1] - times[0]) else None
+    changed = np.flatnonzero(events)   # (none at all: no flow to have stopped)
+    last = float(times[changed[-1] + 1]) if len(changed) else None
+    out.stopped = last if last is not None and last < times[0] + STOPPED * (times[-1] - times[0]) else None
     return out
 
 

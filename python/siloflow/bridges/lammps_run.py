@@ -76,7 +76,7 @@ from siloflow.models.bands import assign_bands
 from siloflow.models.dem import particle_count, pour_region
 from siloflow.io.start_state import check_start_state, load_start_state
 from siloflow.progress import Progress
-from siloflow.run.loop import replace_run, snapshot_times, staging_dir, summarize
+from siloflow.run.loop import drop_stale_analysis, replace_run, snapshot_times, staging_dir, summarize
 from siloflow.scenario import Scenario
 from siloflow.theory import particle_volume
 
@@ -542,6 +542,7 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         (out / RESTART_DIR).mkdir()
     else:
         path, first = restart
+        drop_stale_analysis(out)
         for dump in dump_paths(out):  # written again from the restart on
             if int(dump.name.rsplit(".", 1)[1]) >= first:
                 dump.unlink()
@@ -560,18 +561,17 @@ def run_lammps(scn: Scenario, out: str | os.PathLike, *, np_: int = 1, launcher:
         return _launch(scn, out, **launch)
     try:
         summary = _launch(scn, out, **launch)
-    except (RunError, KeyboardInterrupt) as exc:
-        if not dump_paths(out):  # nothing to show: the old run stays, the failed one beside it for a look
+    except BaseException as exc:
+        if not dump_paths(out):  # nothing to show: the old run stays (a failed deck beside it, for a look)
             if isinstance(exc, RunError):
                 raise RunError(f"{exc}\n(the previous run in {final} is kept)") from None
             shutil.rmtree(out, ignore_errors=True)
             raise
+        # LAMMPS wrote dumps (a failure, Ctrl-C, or one converting them): kept where asked for,
+        # to --resume or look at, and the message names them there
         replace_run(final, out)
-        if isinstance(exc, RunError):  # its paths name the run where it now is
-            raise RunError(str(exc).replace(str(out), str(final))) from None
-        raise
-    except BaseException:
-        shutil.rmtree(out, ignore_errors=True)
+        if isinstance(exc, (RunError, InputError)):
+            raise type(exc)(str(exc).replace(str(out), str(final))) from None
         raise
     replace_run(final, out)
     return summary

@@ -37,7 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
-from siloflow.analysis.suite import Options, Results, check_options, measure, near_orifice
+# FIGURES: every figure analyze writes; those of an earlier analysis in the same folder that this
+# one does not write again (--no-figures, or an analysis skipped this time) are removed with it,
+# so that the folder's figures are analysis.json's
+from siloflow.analysis.suite import FIGURES, Options, Results, check_options, measure, near_orifice
 from siloflow.analysis.packing import MIN_G_CENTRES
 from siloflow.analysis.correlation import shared_squares as squares_share
 from siloflow.errors import InputError
@@ -298,14 +301,6 @@ def summary_lines(src: Source, data: dict) -> list[str]:
     for name, why in data["skipped"].items():
         lines.append(f"  skipped {name}: {why}")
     return lines
-
-
-#: Every figure ``analyze`` writes (siloflow.plot.analyses.analysis_figures): those of an earlier
-#: analysis in the same folder that this one does not write again (``--no-figures``, or an analysis
-#: skipped this time) are removed with it, so that the folder's figures are analysis.json's.
-FIGURES = ("analysis_mixing.png", "analysis_velocity_profile.png", "analysis_mean_field.png",
-           "analysis_correlation.png", "analysis_diffusion.png", "analysis_neighbours.png",
-           "analysis_packing.png", "analysis_packing_maps.png")
 
 
 def stale_figures(out_dir: Path, written) -> list[Path]:

@@ -320,7 +320,10 @@ def checked_inputs(scenario, dem=None, *, spot_dimension: int | None = None, ref
 def reference_orifice(src, scn: Scenario, dem) -> float:
     """The orifice width of the runs: the reference's (its run or sidecar records it), else the
     scenario's; InputError where neither has one (the runs would have none to drain through)."""
-    width = float(src.geometry.orifice_width or scn.orifice.width)
+    recorded = src.geometry.orifice_width
+    if recorded is not None and recorded <= 0:
+        raise InputError(f"--dem {dem}: the reference's orifice is closed (width 0): no flow to compare")
+    width = float(scn.orifice.width if recorded is None else recorded)
     if width <= 0:
         raise InputError(f"--dem {dem}: the reference does not record its orifice (a dump without its "
                          f"sidecar) and {scn.name}'s orifice.width is 0: give the reference's with "

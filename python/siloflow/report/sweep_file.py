@@ -43,6 +43,7 @@ from siloflow.errors import InputError
 from siloflow.scenario import load_scenario, read_toml
 from siloflow.scenario.files import builtin_over_folder
 from siloflow.scenario.overrides import is_value_key
+from siloflow.scenario.schema import toml_text
 
 Scalar = Union[bool, int, float, str]  # bool first: pydantic's strict union keeps TOML's types
 
@@ -219,7 +220,7 @@ def _describe(err: dict, errors: list[dict]) -> str:
     if err["type"] == "extra_forbidden":
         return f"{loc}: unknown key"
     got = err.get("input")
-    shown = "" if isinstance(got, (dict, list)) or got is None else f" (got {got!r})"
+    shown = "" if isinstance(got, (dict, list)) or got is None else f" (got {toml_text(got)})"
     if len(_key_path(err)) == 2 and loc.startswith("vary."):
         return f"{loc}: expected a list of values or a range {{start, stop, num}}{shown}"
     if sum(_key_path(e) == _key_path(err) for e in errors) > 1 and loc.split(".")[0] in ("vary", "set"):

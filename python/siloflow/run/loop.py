@@ -187,7 +187,7 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
         print(f"siloflow: {out}: the run is complete (all {n_frames} frames); nothing to resume", file=sys.stderr)
         return done
     if checkpoint is not None:
-        _drop_stale_analysis(out)
+        drop_stale_analysis(out)
         return _run_into(out, scenario, model, toml_text, checkpoint, progress)
     staging = staging_dir(out, force)
     if staging == out:
@@ -209,13 +209,13 @@ def run(scenario: Scenario, out: str | os.PathLike, *, force: bool = False, prog
     return summary
 
 
-def _drop_stale_analysis(out: Path) -> None:
+def drop_stale_analysis(out: Path) -> None:
     """An analysis of the run so far, left in ``out`` (``siloflow analyze`` of a stopped run), is
     of frames the resumed run rewrites and extends: removed, and said, not left to be read as
     the finished run's."""
-    from siloflow.report.analyze import FIGURES
+    from siloflow.analysis.suite import OUTPUT_FILES
 
-    stale = [out / f for f in ("analysis.json", "analysis.npz", *FIGURES) if (out / f).is_file()]
+    stale = [out / f for f in OUTPUT_FILES if (out / f).is_file()]
     for f in stale:
         f.unlink()
     if stale:

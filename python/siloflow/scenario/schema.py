@@ -15,6 +15,7 @@ reported at once, each naming its dotted key.
 from __future__ import annotations
 
 import copy
+import datetime
 import json
 import math
 import re
@@ -445,8 +446,14 @@ def toml_text(value: Any) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(toml_text(v) for v in value) + "]"
     if isinstance(value, dict):
-        return "{" + ", ".join(f"{k} = {toml_text(v)}" for k, v in value.items()) + "}"
+        return "{" + ", ".join(f"{_toml_key(str(k))} = {toml_text(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, (datetime.date, datetime.time)):    # (a TOML date where a number goes)
+        return value.isoformat()
     return repr(value)
+
+
+def _toml_key(key: str) -> str:
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key, ensure_ascii=False)
 
 
 def _section_keys(loc: str) -> str:
