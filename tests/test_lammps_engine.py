@@ -696,15 +696,23 @@ def _old_run(out):
     (out / "summary.json").write_text("{}\n")
 
 
-def test_force_over_an_old_run_keeps_it_when_lammps_fails_before_its_first_dump(tmp_path, capsys, monkeypatch):
+def _force_with_a_fake_lmp(tmp_path, monkeypatch, script: str) -> tuple:
+    """``run --engine lammps --force`` over an older run, LAMMPS being the shell ``script``:
+    (exit status, the run folder)."""
     fake = tmp_path / "lmp"
-    fake.write_text("#!/bin/sh\necho 'ERROR: Unknown command (src/input.cpp:1)'\nexit 1\n")
+    fake.write_text("#!/bin/sh\n" + script)
     fake.chmod(0o755)
     monkeypatch.setenv("SILOFLOW_LMP", str(fake))
     bed, out = small_bed(tmp_path / "bed.data"), tmp_path / "run"
     _old_run(out)
-    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--np", "1", "--launcher", "env",
-                      "--out", str(out), "--force") == 1
+    return lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--np", "1", "--launcher", "env",
+                      "--out", str(out), "--force"), out
+
+
+def test_force_over_an_old_run_keeps_it_when_lammps_fails_before_its_first_dump(tmp_path, capsys, monkeypatch):
+    status, out = _force_with_a_fake_lmp(tmp_path, monkeypatch, "echo 'ERROR: Unknown command (src/input.cpp:1)'\n"
+                                                                "exit 1\n")
+    assert status == 1
     err = capsys.readouterr().err
     assert "ERROR: Unknown command" in err and f"the previous run in {out} is kept" in err
     assert (out / "scenario.toml").read_text() == "# an older run\n" and (out / "summary.json").exists()
@@ -727,14 +735,8 @@ def test_force_keeps_the_dumps_of_a_lammps_run_whose_conversion_fails(tmp_path, 
     """LAMMPS wrote dumps, then reading them failed (here a garbled dump): the new run's files
     take the older run's place, to look at or --resume, and the message names them there (the
     staging folder was deleted with them, hours of LAMMPS)."""
-    fake = tmp_path / "lmp"
-    fake.write_text("#!/bin/sh\necho 'not a dump' > dumps/dump.silo.0\nexit 0\n")
-    fake.chmod(0o755)
-    monkeypatch.setenv("SILOFLOW_LMP", str(fake))
-    bed, out = small_bed(tmp_path / "bed.data"), tmp_path / "run"
-    _old_run(out)
-    assert lammps_cli("dem-quick", "--set", f'particles.from="{bed}"', "--np", "1", "--launcher", "env",
-                      "--out", str(out), "--force") == 2
+    status, out = _force_with_a_fake_lmp(tmp_path, monkeypatch, "echo 'not a dump' > dumps/dump.silo.0\nexit 0\n")
+    assert status == 2
     err = capsys.readouterr().err
     assert f"{out / 'dumps' / 'dump.silo.0'}" in err and ".run.new" not in err and "Traceback" not in err, err
     assert (out / "dumps" / "dump.silo.0").read_text() == "not a dump\n" and (out / "in.silo").exists()
