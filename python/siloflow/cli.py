@@ -354,13 +354,14 @@ def _cmd_analyze(args) -> int:
             problems.append(str(exc))
     # one run named twice (RUN and RUN/trajectory.h5, a dumps folder and its glob) would be
     # measured twice into one folder and "collapse" on itself
-    seen: dict[str, str] = {}
-    for path, (src, _) in zip(args.inputs, opened) if not problems else ():   # (aligned if all opened)
-        where = os.path.realpath(src.out_dir)
-        if where in seen:
-            problems.append(f"{path}: the same run as {seen[where]} (both analyses would go to {src.out_dir}); "
-                            "give each run once")
-        seen.setdefault(where, path)
+    if not problems:                    # (then opened is aligned with the inputs)
+        seen: dict[str, str] = {}
+        for path, (src, _) in zip(args.inputs, opened):
+            where = os.path.realpath(src.out_dir)
+            if where in seen:
+                problems.append(f"{path}: the same run as {seen[where]} (both analyses would go to "
+                                f"{src.out_dir}); give each run once")
+            seen.setdefault(where, path)
     if len(problems) == 1:
         raise InputError(problems[0])
     if problems:

@@ -25,8 +25,8 @@ from siloflow.analysis.blocking import block_error
 from siloflow.analysis.checks import Params
 
 
-#: The flow has stopped where the count last rose before this fraction of the window (summary.json's
-#: rate too, run/loop.py).
+#: The flow has stopped where the count last rose before this fraction of the window
+#: (:func:`flow_stopped`; summary.json's rate too, run/loop.py).
 STOPPED = 0.9
 
 
@@ -70,10 +70,18 @@ def _fill(out, times, events, dt, blocks):
     groups = np.array_split(np.arange(len(dt)), min(blocks, len(dt)))
     est = np.array([events[g].sum() / dt[g].sum() for g in groups])
     out.rate_err = float(block_error(est[:, None])[0])
-    changed = np.flatnonzero(events)   # (none at all: no flow to have stopped)
-    last = float(times[changed[-1] + 1]) if len(changed) else None
-    out.stopped = last if last is not None and last < times[0] + STOPPED * (times[-1] - times[0]) else None
+    out.stopped = flow_stopped(times, out.cumulative)
     return out
+
+
+def flow_stopped(times, cumulative) -> float | None:
+    """When the flow stopped: the time of the count's last rise where that came before
+    :data:`STOPPED` of the window (the silo emptied or jammed); None where it rose later, or never."""
+    rises = np.flatnonzero(np.diff(cumulative))
+    if not len(rises):
+        return None
+    last = float(times[rises[-1] + 1])
+    return last if last < times[0] + STOPPED * (times[-1] - times[0]) else None
 
 
 class _Counted:

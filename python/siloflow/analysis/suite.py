@@ -271,12 +271,12 @@ def measure(src: Source, options: Options | None = None, *, only: Sequence[str] 
     return res
 
 
-#: Every figure ``siloflow analyze`` writes into its output folder (siloflow.plot.analyses), and
-#: all its files there: analysis.json, its curves, and the collapse check of several runs (in the
-#: first one's folder unless --out), which a resumed run removes (siloflow.run.loop).
+#: Every figure ``siloflow analyze`` writes into its output folder (siloflow.plot.analyses).
 FIGURES = ("analysis_mixing.png", "analysis_velocity_profile.png", "analysis_mean_field.png",
            "analysis_correlation.png", "analysis_diffusion.png", "analysis_neighbours.png",
            "analysis_packing.png", "analysis_packing_maps.png")
+#: Every file it writes there: analysis.json, its curves and figures, and the collapse check of
+#: several runs (in the first one's folder unless --out); a resumed run removes them (siloflow.run.loop).
 OUTPUT_FILES = ("analysis.json", "analysis.npz", *FIGURES, "diffusion_collapse.json", "diffusion_collapse.png")
 
 

@@ -195,9 +195,8 @@ def _no_frames_yet(path: str) -> str | None:
         return None
     failed = _failure(run)
     if failed:                       # (resuming would meet the same failure: the input must change)
-        stage = next((f" while {verb} its bed" for verb, said in (("pouring", "pouring failed"),
-                                                                  ("settling", "settling failed"))
-                      if failed.startswith(said)), "")
+        stage = next((f" while {verb} its bed" for verb in ("pouring", "settling")
+                      if failed.startswith(f"{verb} failed")), "")
         return (f"{run}: the run has no frames: it failed{stage}, before its first snapshot ({failed}); "
                 f"fix the cause and start it again with: siloflow run SCENARIO --out {shlex.quote(run)} --force")
     if not os.path.exists(checkpoint):

@@ -25,9 +25,7 @@ import numpy as np
 from siloflow import __version__
 from siloflow.run.checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint, scenario_differences
 from siloflow.errors import InputError, RunError
-# STOPPED: a run whose discharge count last changed before this fraction of its duration has
-# stopped flowing (emptied or jammed): its rate is measured over the flow before that
-from siloflow.analysis.discharge import STOPPED
+from siloflow.analysis.discharge import flow_stopped
 from siloflow.io.atomic import check_out_dir, make_out_dir, room, write_json, write_text
 from siloflow.io.h5md import H5MDWriter
 from siloflow.models.base import build_model
@@ -463,15 +461,14 @@ def _is_log_row(line: str) -> bool:
         return False
 
 
-
 def steady_rate(times: np.ndarray, counts: np.ndarray) -> tuple[float, float]:
     """Discharge rate (per tau) and its standard error: least-squares slope of the cumulative
     count over the second half of the run, past the start-up transient; with fewer than three
     frames there (:func:`too_few_for_a_slope`), the mean rate over the whole run, error NaN."""
-    keep = times >= 0.5 * times[-1]
-    t, c = times[keep], counts[keep].astype(np.float64)
     if too_few_for_a_slope(times):
         return (float(counts[-1] / times[-1]) if times[-1] > 0 else 0.0), float("nan")
+    keep = times >= 0.5 * times[-1]
+    t, c = times[keep], counts[keep].astype(np.float64)
     if np.ptp(c) == 0:
         return 0.0, 0.0                       # nothing left: exactly none (a fit gives round-off)
     (slope, icpt), cov = np.polyfit(t, c, 1, cov=True)
@@ -487,9 +484,8 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
     """summary.json of a run: ``model`` gives ids, n_inside, discharged, work and stats() (also
     the LAMMPS engine's, bridges/lammps_run.py)."""
     duration = float(times[-1])
-    changed = np.flatnonzero(np.diff(discharge))
-    stopped = float(times[changed[-1] + 1]) if len(changed) else None
-    if stopped is not None and stopped < STOPPED * duration:
+    stopped = flow_stopped(times, discharge)
+    if stopped is not None:
         # the flow stopped (the silo emptied, or it jammed): the rate is that of the flow before
         flowing = times <= stopped
         rate, rate_err = steady_rate(times[flowing], discharge[flowing])
@@ -497,7 +493,6 @@ def summarize(scenario: Scenario, model, times: np.ndarray, discharge: np.ndarra
             "slope over the second half of the flow"
         method = f"{how}, which stopped at t = {stopped:.6g} tau"
     else:
-        stopped = None
         rate, rate_err = steady_rate(times, discharge)
         method = "mean over the run (too few frames for a slope over its second half)" \
             if too_few_for_a_slope(times) else "slope over the second half of the run"
