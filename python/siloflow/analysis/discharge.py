@@ -13,7 +13,8 @@ Public API: ``Discharge(*, blocks=10, start=-inf, stop=inf)``; after ``compute``
 ``cumulative`` (events since the first frame, per frame), ``stopped`` (the time of the last
 event where that came before nine tenths of the window: the silo emptied or jammed, and the
 rate is a mean over flow and standstill; else None). ``discharge_from_counts(times,
-counts, blocks=10, start, stop)`` returns the same attributes from a recorded count.
+counts, blocks=10, start, stop)`` returns the same attributes from a recorded count;
+``flow_stopped(times, cumulative)`` is the ``stopped`` test on any cumulative count.
 """
 
 from __future__ import annotations
